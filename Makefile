@@ -1,0 +1,45 @@
+# Reward Dynamics Lab: `make run` sets up and starts the main job, `make test` sets up and passes the tests.
+PYTHON ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+QUERY_DB := data/queries-s2-n10000-seed0.npz
+
+.PHONY: install run test lint format bench querydb experiments clean
+
+$(STAMP): pyproject.toml
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "$(PYTHON) not found; set PYTHON=..."; exit 1; }
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+$(QUERY_DB): | $(STAMP)
+	$(BIN)/rdyn build-queries --n 10000 --subqueries 2 --seed 0 --out $(QUERY_DB)
+
+querydb: $(QUERY_DB)
+
+run: $(STAMP) $(QUERY_DB)
+	$(BIN)/rdyn simulate --world driving --database $(QUERY_DB) --acquisition information \
+		--user oracle --queries 40 --truths 2 --out results/make-run
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: $(STAMP)
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
+
+test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/python scripts/bench_core.py
+
+clean:
+	rm -rf $(VENV) results .pytest_cache .hypothesis

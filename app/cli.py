@@ -1,0 +1,34 @@
+"""The `rdyn` command line: experiments and tools around the learning core and the driving world."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the argument parser with every subcommand registered."""
+    parser = argparse.ArgumentParser(prog="rdyn", description="Reward Dynamics Lab tools.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    from app.experiments import cli as experiments_cli
+
+    experiments_cli.register(sub)
+    try:
+        from app.driving import cli as driving_cli
+    except ImportError:  # the driving world is optional for the core
+        driving_cli = None
+    if driving_cli is not None:
+        driving_cli.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the `rdyn` command line and return its exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

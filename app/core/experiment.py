@@ -1,0 +1,154 @@
+"""Simulation experiments of the paper's Section VI: learn a simulated user's reward dynamics
+from actively (or randomly) chosen hierarchical queries and track r (eq. 12) per iteration.
+
+Pure NumPy: the CLI in :mod:`app.experiments` adds files, plots and progress output.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from app.core.acquisition import QuerySelector
+from app.core.likelihood import AnswerData
+from app.core.metrics import alignment
+from app.core.model import Array, ModelSpec
+from app.core.priors import BoundedUniformPrior, Prior
+from app.core.samplers import MetropolisHastings, Posterior, SequentialMonteCarlo
+from app.core.users import SimulatedUser, draw_ground_truth
+
+SAMPLERS = ("smc", "mh")
+
+
+@dataclass
+class ExperimentConfig:
+    """One experiment: how queries are chosen, who answers, and how the posterior is sampled."""
+
+    acquisition: str = "information"
+    sampler: str = "smc"
+    user: str = "oracle"
+    queries: int = 100
+    truths: int = 5
+    samples: int = 1000
+    seed: int = 0
+    threads: int = 2
+    sampler_options: dict = field(default_factory=dict)
+
+
+def random_feature_database(
+    n: int, spec: ModelSpec, rng: np.random.Generator, low: float = -1.0, high: float = 1.0
+) -> Array:
+    """The paper's random-data world: every feature of every node uniform in [low, high]."""
+    return rng.uniform(low, high, size=(n, spec.n_nodes, spec.features))
+
+
+def make_sampler(
+    name: str, prior: Prior, samples: int, rng: np.random.Generator, **options: object
+) -> MetropolisHastings | SequentialMonteCarlo:
+    """Build the named sampler ("smc" or "mh") with ``samples`` posterior samples."""
+    if name == "smc":
+        return SequentialMonteCarlo(prior, n_particles=samples, rng=rng, **options)
+    if name == "mh":
+        return MetropolisHastings(prior, n_samples=samples, rng=rng, **options)
+    raise ValueError(f"sampler must be one of {SAMPLERS}, got {name!r}")
+
+
+Progress = Callable[[int, int, dict], None]
+
+
+def run_truth(
+    features: Array,
+    truth: Array,
+    spec: ModelSpec,
+    config: ExperimentConfig,
+    rng: np.random.Generator,
+    *,
+    truth_index: int = 0,
+    prior: Prior | None = None,
+    progress: Progress | None = None,
+) -> list[dict]:
+    """Run one simulated user through ``config.queries`` queries; one row per iteration.
+
+    Row 0 is the prior (no answers). Each row holds r per parameter, the sampler's
+    diagnostics, the acquisition score of the query just asked, and the seconds spent
+    selecting and updating.
+    """
+    prior = prior or BoundedUniformPrior(spec)
+    sampler = make_sampler(config.sampler, prior, config.samples, rng, **config.sampler_options)
+    selector = QuerySelector(features, spec, config.acquisition, threads=config.threads)
+    user = SimulatedUser(truth, spec, config.user, rng)
+    data = AnswerData(spec)
+    posterior = sampler.update(data)
+    rows = [_row(truth_index, 0, posterior, truth, spec, float("nan"), 0.0, 0.0, -1)]
+    asked: list[int] = []
+    for it in range(1, config.queries + 1):
+        t0 = time.perf_counter()
+        choice = selector.select(posterior.samples, posterior.weights, exclude=asked, rng=rng)
+        t1 = time.perf_counter()
+        asked.append(choice.index)
+        data.append(features[choice.index], user.answer(features[choice.index]))
+        posterior = sampler.update(data)
+        t2 = time.perf_counter()
+        row = _row(
+            truth_index, it, posterior, truth, spec, choice.score, t1 - t0, t2 - t1, choice.index
+        )
+        rows.append(row)
+        if progress is not None:
+            progress(truth_index, it, row)
+    return rows
+
+
+def _row(
+    truth_index: int,
+    iteration: int,
+    posterior: Posterior,
+    truth: Array,
+    spec: ModelSpec,
+    score: float,
+    select_s: float,
+    update_s: float,
+    query: int,
+) -> dict:
+    r = alignment(posterior.samples, truth, spec, posterior.weights)
+    diag = posterior.diagnostics
+    return {
+        "truth": truth_index,
+        "iteration": iteration,
+        **{f"r_{k}": v for k, v in r.items()},
+        "query": query,
+        "score": score,
+        "acceptance": diag.acceptance,
+        "ess": diag.ess,
+        "rhat": diag.rhat,
+        "sampler_steps": diag.steps,
+        "select_seconds": select_s,
+        "update_seconds": update_s,
+    }
+
+
+def ground_truths(spec: ModelSpec, count: int, rng: np.random.Generator) -> list[Array]:
+    """``count`` ground truths with N(0, 1) entries (label-switching order enforced)."""
+    return [draw_ground_truth(spec, rng) for _ in range(count)]
+
+
+def run_experiment(
+    features: Array,
+    spec: ModelSpec,
+    config: ExperimentConfig,
+    truths: list[Array] | None = None,
+    progress: Progress | None = None,
+) -> list[dict]:
+    """Run every ground truth (drawn from ``config.seed`` unless given); all rows together."""
+    seq = np.random.SeedSequence(config.seed)
+    if truths is None:
+        truths = ground_truths(spec, config.truths, np.random.default_rng(seq.spawn(1)[0]))
+    else:
+        seq.spawn(1)
+    rows: list[dict] = []
+    for i, (truth, child) in enumerate(zip(truths, seq.spawn(len(truths)), strict=True)):
+        rng = np.random.default_rng(child)
+        rows += run_truth(features, truth, spec, config, rng, truth_index=i, progress=progress)
+    return rows

@@ -1,0 +1,134 @@
+"""Log-likelihood of a participant's answered hierarchical queries (eqs. 5-6).
+
+Only the answered path of each query matters, so a query is reduced to, per sub-query i, the
+features of the previously chosen trajectory (q0 for i=1) and the feature difference between
+the chosen and the other option.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from app.core.model import (
+    Array,
+    ModelSpec,
+    mode_utilities,
+    path_nodes,
+    sigmoid,
+    transition_matrices,
+    unpack,
+)
+
+
+class AnswerData:
+    """The answered queries of one participant, reduced to what the likelihood needs.
+
+    ``parent`` (Q, s, d): features of the trajectory before each sub-query;
+    ``delta`` (Q, s, d): φ(chosen) − φ(other) of each sub-query.
+    """
+
+    def __init__(self, spec: ModelSpec) -> None:
+        self.spec = spec
+        d, s = spec.features, spec.subqueries
+        self.parent = np.zeros((0, s, d))
+        self.delta = np.zeros((0, s, d))
+        self.answers = np.zeros((0, s), dtype=np.int64)
+
+    def __len__(self) -> int:
+        return self.parent.shape[0]
+
+    def append(self, features: Array, answers: Array) -> AnswerData:
+        """Add queries: features (Q, 2**(s+1)-1, d) or (2**(s+1)-1, d); answers (Q, s) in {0,1}."""
+        features = np.asarray(features, dtype=float)
+        answers = np.asarray(answers, dtype=np.int64)
+        if features.ndim == 2:
+            features, answers = features[None], answers.reshape(1, -1)
+        s = self.spec.subqueries
+        expected = (self.spec.n_nodes, self.spec.features)
+        if features.shape[1:] != expected or answers.shape != (features.shape[0], s):
+            raise ValueError(
+                f"expected features (Q, {expected[0]}, {expected[1]}) and answers (Q, {s}); "
+                f"got {features.shape} and {answers.shape}"
+            )
+        if np.any((answers != 0) & (answers != 1)):
+            raise ValueError("answers must be 0 (option A) or 1 (option B)")
+        parent, delta = reduce_paths(features, answers, s)
+        self.parent = np.concatenate([self.parent, parent])
+        self.delta = np.concatenate([self.delta, delta])
+        self.answers = np.concatenate([self.answers, answers])
+        return self
+
+    def subset(self, index: slice | Array) -> AnswerData:
+        """A copy holding only the queries selected by ``index``."""
+        out = AnswerData(self.spec)
+        out.parent, out.delta = self.parent[index], self.delta[index]
+        out.answers = self.answers[index]
+        return out
+
+
+def reduce_paths(features: Array, answers: Array, subqueries: int) -> tuple[Array, Array]:
+    """Per sub-query parent features and chosen-minus-other differences, (Q, s, d) each."""
+    nodes = path_nodes(answers, subqueries)
+    chosen = nodes[:, 1:]
+    other = np.where(chosen % 2 == 1, chosen + 1, chosen - 1)
+    q = np.arange(features.shape[0])[:, None]
+    parent = features[q, nodes[:, :-1]]
+    delta = features[q, chosen] - features[q, other]
+    return parent, delta
+
+
+def log_likelihood_per_query(theta: Array, data: AnswerData) -> Array:
+    """log P(a_1..a_s | θ_m, q) for every answered query and sample: (Q, M) (eq. 6)."""
+    spec = data.spec
+    if len(data) == 0:
+        return np.zeros((0, theta.shape[0]))
+    if spec.rows_equal:
+        return _log_lik_factorised(theta, data)
+    w, alpha = unpack(theta, spec.modes, spec.features)
+    beta = mode_utilities(alpha)
+    Q, M = len(data), theta.shape[0]
+    f = np.broadcast_to(spec.initial, (Q, M, spec.modes))
+    total = np.zeros((Q, M))
+    for i in range(spec.subqueries):
+        T = transition_matrices(data.parent[:, i, None, :], beta, spec.G)[:, 0]  # (Q,M,k,k)
+        p = sigmoid(np.einsum("qd,mkd->qmk", data.delta[:, i], w))
+        f = np.einsum("qmj,qmjl->qml", f, T) * p
+        norm = f.sum(axis=-1, keepdims=True)
+        total += np.log(norm[..., 0])
+        f = f / norm
+    return total
+
+
+def _log_lik_factorised(theta: Array, data: AnswerData) -> Array:
+    """Rows-equal G: the mode of each sub-query depends only on the previous trajectory."""
+    spec = data.spec
+    if spec.modes == 2:
+        return _log_lik_two_modes(theta, data)
+    w, alpha = unpack(theta, spec.modes, spec.features)
+    beta = mode_utilities(alpha)
+    T = transition_matrices(data.parent, beta, spec.G)[..., 0, :]  # (Q, s, M, k)
+    p = sigmoid(np.einsum("qsd,mkd->qsmk", data.delta, w))
+    return np.log((T * p).sum(axis=-1)).sum(axis=1)
+
+
+def _log_lik_two_modes(theta: Array, data: AnswerData) -> Array:
+    """k=2, rows-equal G (eq. 9): P = p σ(w_1·Δ) + (1−p) σ(w_2·Δ), p = σ(α·φ + log G11/G12).
+
+    Written over one denominator with e_j = exp(−w_j·Δ), e_a = exp(−α·φ − b), which is exact
+    in float64 on the prior's bounded support; matrix products keep it fast.
+    """
+    spec = data.spec
+    d, M = spec.features, theta.shape[0]
+    bias = np.log(spec.G[0, 0] / spec.G[0, 1])
+    delta = data.delta.reshape(-1, d)
+    parent = data.parent.reshape(-1, d)
+    a1 = np.exp(np.clip(-(delta @ theta[:, :d].T), -700, 700)) + 1.0
+    a2 = np.exp(np.clip(-(delta @ theta[:, d : 2 * d].T), -700, 700)) + 1.0
+    ea = np.exp(np.clip(-(parent @ theta[:, 2 * d :].T) - bias, -700, 700))
+    logp = np.log(a2 + ea * a1) - np.log1p(ea) - np.log(a1) - np.log(a2)
+    return logp.reshape(len(data), spec.subqueries, M).sum(axis=1)
+
+
+def log_likelihood(theta: Array, data: AnswerData) -> Array:
+    """Total log-likelihood of all answered queries for every sample: (M,)."""
+    return log_likelihood_per_query(theta, data).sum(axis=0)

@@ -1,0 +1,275 @@
+"""The reward-dynamics model: parameters, mode transitions and answer probabilities (eqs. 2-9).
+
+A hierarchical query with s sub-queries is a binary tree of ``2**(s+1) - 1`` trajectory
+segments stored in heap order: node 0 is the demonstration q0, and the two options that
+follow node n are node ``2n+1`` (option A) and ``2n+2`` (option B). Query features are an
+array of shape (N, 2**(s+1) - 1, d).
+
+An answer tuple (a_1, ..., a_s) with A=0, B=1 has index ``t = sum_i a_i * 2**(s-i)``, so
+a_1 is the most significant bit; for s=2 the order is AA, AB, BA, BB. Its trajectory is the
+leaf ``2**s - 1 + t`` of the tree.
+
+Parameters of one sample are a flat vector theta = [w_1, ..., w_k, alpha_1, ..., alpha_{k-1}]
+of length (2k-1)·d, where w_j are the reward weights of mode j and alpha_j = beta_j - beta_k
+the mode-utility weights relative to the last mode (beta_k = 0).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+Array = np.ndarray
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """The shape of a reward-dynamics model: modes k, features d, sub-queries s and prior G.
+
+    ``G`` is the k×k row-stochastic transition prior of eq. 3; ``initial`` the distribution of
+    the mode during q0 (eq. 4: the stationary distribution of G unless given).
+    """
+
+    modes: int
+    features: int
+    subqueries: int
+    G: Array
+    initial: Array
+
+    @classmethod
+    def create(
+        cls,
+        modes: int,
+        features: int,
+        subqueries: int,
+        G: Array | None = None,
+        initial: Array | None = None,
+    ) -> ModelSpec:
+        """Validate and build a spec; G defaults to uniform, ``initial`` to G's stationary law."""
+        if modes < 1 or features < 1 or subqueries < 1:
+            raise ValueError("modes, features and subqueries must all be >= 1")
+        G = np.full((modes, modes), 1.0 / modes) if G is None else np.asarray(G, dtype=float)
+        validate_transition_prior(G, modes)
+        pi = stationary_distribution(G) if initial is None else np.asarray(initial, dtype=float)
+        if pi.shape != (modes,) or np.any(pi < 0) or not np.isclose(pi.sum(), 1.0):
+            raise ValueError("initial mode distribution must be a probability vector of length k")
+        return cls(modes, features, subqueries, G, pi / pi.sum())
+
+    @property
+    def n_params(self) -> int:
+        """Length of one flat parameter vector: (2k - 1)·d."""
+        return (2 * self.modes - 1) * self.features
+
+    @property
+    def n_nodes(self) -> int:
+        """Trajectories per hierarchical query: 2**(s+1) - 1."""
+        return 2 ** (self.subqueries + 1) - 1
+
+    @property
+    def n_answers(self) -> int:
+        """Number of answer tuples per query: 2**s."""
+        return 2**self.subqueries
+
+    @property
+    def rows_equal(self) -> bool:
+        """True when every row of G is the same, so transitions forget the previous mode."""
+        return bool(np.allclose(self.G, self.G[0][None, :]))
+
+    def parameter_names(self) -> list[str]:
+        """Names of the flat parameter vector's entries, e.g. ``w1[0]``, ``alpha1[4]``."""
+        names = [f"w{j + 1}[{i}]" for j in range(self.modes) for i in range(self.features)]
+        names += [f"alpha{j + 1}[{i}]" for j in range(self.modes - 1) for i in range(self.features)]
+        return names
+
+
+def validate_transition_prior(G: Array, modes: int) -> None:
+    """Raise ValueError unless G is a k×k row-stochastic matrix."""
+    if G.shape != (modes, modes):
+        raise ValueError(f"G must be {modes}x{modes}, got shape {G.shape}")
+    if not np.all(np.isfinite(G)) or np.any(G < 0):
+        raise ValueError("G must have finite, non-negative entries")
+    if not np.allclose(G.sum(axis=1), 1.0, atol=1e-9):
+        raise ValueError("G must be row-stochastic (every row sums to 1)")
+
+
+def transition_prior(kind: str | Array, modes: int) -> Array:
+    """A named transition prior G (eq. 3): "uniform", "identity", "band" or a given matrix.
+
+    "band" lets a mode move only to itself and its neighbours (sequential modes), each
+    reachable mode equally likely, as in the paper's G ∈ {0, 1/c} assumption.
+    """
+    if not isinstance(kind, str):
+        G = np.asarray(kind, dtype=float)
+    elif kind == "uniform":
+        G = np.full((modes, modes), 1.0 / modes)
+    elif kind == "identity":
+        G = np.eye(modes)
+    elif kind == "band":
+        idx = np.arange(modes)
+        G = (np.abs(idx[:, None] - idx[None, :]) <= 1).astype(float)
+        G /= G.sum(axis=1, keepdims=True)
+    else:
+        raise ValueError(f"unknown transition prior {kind!r} (uniform, identity, band or a matrix)")
+    validate_transition_prior(G, modes)
+    return G
+
+
+def stationary_distribution(G: Array) -> Array:
+    """Stationary distribution π = πG of a row-stochastic G (eq. 4).
+
+    When the chain has several stationary laws (e.g. G = I) the average of the ergodic ones
+    is returned, which for G = I is uniform; a designer who wants another passes ``initial``.
+    """
+    k = G.shape[0]
+    # Cesàro average of G^t converges to the projection onto stationary laws for any chain.
+    P = np.eye(k)
+    avg = np.zeros((k, k))
+    for _ in range(200):
+        avg += P
+        P = P @ G
+    avg /= 200.0
+    pi = avg.mean(axis=0)
+    return pi / pi.sum()
+
+
+def unpack(theta: Array, modes: int, features: int) -> tuple[Array, Array]:
+    """Split flat parameters (M, (2k-1)d) into w (M, k, d) and alpha (M, k-1, d)."""
+    theta = np.asarray(theta)
+    M = theta.shape[0]
+    w = theta[:, : modes * features].reshape(M, modes, features)
+    alpha = theta[:, modes * features :].reshape(M, modes - 1, features)
+    return w, alpha
+
+
+def pack(w: Array, alpha: Array) -> Array:
+    """Join w (M, k, d) and alpha (M, k-1, d) into flat parameters (M, (2k-1)d)."""
+    M = w.shape[0]
+    return np.concatenate([w.reshape(M, -1), alpha.reshape(M, -1)], axis=1)
+
+
+def mode_utilities(alpha: Array) -> Array:
+    """beta (M, k, d) from alpha (M, k-1, d), with beta_k = 0."""
+    zeros = np.zeros((alpha.shape[0], 1, alpha.shape[2]), dtype=alpha.dtype)
+    return np.concatenate([alpha, zeros], axis=1)
+
+
+def transition_matrices(phi: Array, beta: Array, G: Array) -> Array:
+    """Mode-transition matrices of eq. 3 after a trajectory with features phi.
+
+    phi: (..., d) features of the previously chosen trajectory (leading dims broadcast with M);
+    beta: (M, k, d); G: (k, k). Returns T with T[..., m, j0, j1] = P(m_i = j1 | m_{i-1} = j0).
+    """
+    u = np.einsum("...d,mkd->...mk", phi, beta)
+    u = u - u.max(axis=-1, keepdims=True)
+    with np.errstate(divide="ignore"):
+        logits = np.log(G)[None, :, :] + u[..., None, :]
+    logits = logits - logits.max(axis=-1, keepdims=True)
+    e = np.exp(logits)
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+def sigmoid(x: Array) -> Array:
+    """Numerically stable logistic function."""
+    out = np.empty_like(x, dtype=float)
+    pos = x >= 0
+    out[pos] = 1.0 / (1.0 + np.exp(-x[pos]))
+    ex = np.exp(x[~pos])
+    out[~pos] = ex / (1.0 + ex)
+    return out
+
+
+def choice_probabilities(phi_a: Array, phi_b: Array, w: Array) -> Array:
+    """P(answer A | mode j) of eq. 2 for every mode: σ(w_j·(φ_A − φ_B)).
+
+    phi_a, phi_b: (..., d); w: (M, k, d). Returns (..., M, k).
+    """
+    return sigmoid(np.einsum("...d,mkd->...mk", phi_a - phi_b, w))
+
+
+def answer_probabilities(features: Array, theta: Array, spec: ModelSpec, chunk: int = 256) -> Array:
+    """P(a_1..a_s | θ_m, q_n) for every answer tuple by the forward recursion of eq. 6.
+
+    features: (N, 2**(s+1)-1, d) in heap order; theta: (M, (2k-1)d). Returns (N, M, 2**s),
+    float64, each row summing to 1. Works in chunks of ``chunk`` queries to bound memory.
+    """
+    features = np.asarray(features, dtype=float)
+    N = features.shape[0]
+    out = np.empty((N, theta.shape[0], spec.n_answers))
+    for start in range(0, N, chunk):
+        sl = slice(start, min(start + chunk, N))
+        out[sl] = _forward_tree(features[sl], theta, spec)
+    return out
+
+
+def _forward_tree(features: Array, theta: Array, spec: ModelSpec) -> Array:
+    """Forward messages over the query tree for one chunk; returns leaf masses (n, M, 2**s)."""
+    w, alpha = unpack(theta, spec.modes, spec.features)
+    beta = mode_utilities(alpha)
+    n, M = features.shape[0], theta.shape[0]
+    f = np.broadcast_to(spec.initial, (n, M, 1, spec.modes))  # mode m_0 during q0
+    for depth in range(spec.subqueries):
+        first, count = 2**depth - 1, 2**depth
+        parents = np.arange(first, first + count)
+        T = transition_matrices(features[:, parents, :], beta, spec.G)  # (n,c,M,k,k)
+        T = T.transpose(0, 2, 1, 3, 4)  # (n, M, c, k, k)
+        pA = choice_probabilities(
+            features[:, 2 * parents + 1, :], features[:, 2 * parents + 2, :], w
+        ).transpose(0, 2, 1, 3)  # (n, M, c, k)
+        g = np.einsum("nmcj,nmcjl->nmcl", f, T)
+        f = np.stack([g * pA, g * (1.0 - pA)], axis=3).reshape(n, M, 2 * count, spec.modes)
+    return f.sum(axis=-1)
+
+
+def answer_probabilities_factorised(features: Array, theta: Array, spec: ModelSpec) -> Array:
+    """Fast path when every row of G is equal (the paper's k=2, uniform G case, eq. 9).
+
+    Then the mode of sub-query i depends only on the previously chosen trajectory, and
+    P(a) = Π_i Σ_j T_j(φ_{parent}) σ(±w_j·Δφ_i). Same shapes and result as
+    :func:`answer_probabilities`.
+    """
+    if not spec.rows_equal:
+        raise ValueError("the factorised form needs a G whose rows are all equal")
+    features = np.asarray(features, dtype=float)
+    node_pA = _node_choice_probability(features, theta, spec)  # (N, M, internal)
+    return leaf_probabilities(node_pA, spec.subqueries)
+
+
+def _node_choice_probability(features: Array, theta: Array, spec: ModelSpec) -> Array:
+    """P(option A at internal node n) marginalised over the mode, for rows-equal G."""
+    w, alpha = unpack(theta, spec.modes, spec.features)
+    beta = mode_utilities(alpha)
+    internal = np.arange(2**spec.subqueries - 1)
+    T = transition_matrices(features[:, internal, :], beta, spec.G)[..., 0, :]  # (N,I,M,k)
+    pA = choice_probabilities(
+        features[:, 2 * internal + 1, :], features[:, 2 * internal + 2, :], w
+    )  # (N, I, M, k)
+    return (T * pA).sum(axis=-1).transpose(0, 2, 1)
+
+
+def leaf_probabilities(node_pA: Array, subqueries: int) -> Array:
+    """Answer-tuple probabilities (..., 2**s) from P(A) at each internal node (..., 2**s - 1)."""
+    prob = np.ones(node_pA.shape[:-1] + (1,), dtype=node_pA.dtype)
+    for depth in range(subqueries):
+        first, count = 2**depth - 1, 2**depth
+        p = node_pA[..., first : first + count]
+        prob = np.stack([prob * p, prob * (1.0 - p)], axis=-1).reshape(
+            node_pA.shape[:-1] + (2 * count,)
+        )
+    return prob
+
+
+def path_nodes(answers: Array, subqueries: int) -> Array:
+    """Tree nodes visited by answer tuples: (Q, s) answers in {0,1} -> (Q, s+1) node indices."""
+    answers = np.asarray(answers, dtype=np.int64)
+    nodes = np.zeros((answers.shape[0], subqueries + 1), dtype=np.int64)
+    for i in range(subqueries):
+        nodes[:, i + 1] = 2 * nodes[:, i] + 1 + answers[:, i]
+    return nodes
+
+
+def answer_index(answers: Array) -> Array:
+    """Answer-tuple index t = Σ_i a_i 2**(s-i) of (Q, s) answers in {0, 1}."""
+    answers = np.asarray(answers, dtype=np.int64)
+    s = answers.shape[1]
+    return answers @ (2 ** np.arange(s - 1, -1, -1))

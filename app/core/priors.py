@@ -1,0 +1,116 @@
+"""Priors over reward-dynamics parameters.
+
+Both priors share the support of the paper: ||w_j|| ≤ 1, ||α_j|| ≤ 1 (our bound; the paper
+bounds the norms without giving a value) and the label-switching order
+β_{1,1} > β_{2,1} > ... > β_{k,1}; with β_k = 0 this is α_1[0] > α_2[0] > ... > α_{k-1}[0] > 0.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from app.core.model import Array, ModelSpec, pack, unpack
+
+
+class Prior(Protocol):
+    """What a sampler needs from a prior."""
+
+    spec: ModelSpec
+
+    def log_prob(self, theta: Array) -> Array:
+        """Unnormalised log density of flat parameters (M, P): (M,), −inf outside the support."""
+        ...
+
+    def sample(self, rng: np.random.Generator, size: int) -> Array:
+        """Draw ``size`` flat parameter vectors (size, P)."""
+        ...
+
+
+def in_support(theta: Array, spec: ModelSpec, bound: float = 1.0) -> Array:
+    """Boolean (M,): norms within ``bound`` and the label-switching order holds."""
+    w, alpha = unpack(theta, spec.modes, spec.features)
+    ok = np.all(np.linalg.norm(w, axis=-1) <= bound, axis=-1)
+    if spec.modes > 1:
+        ok &= np.all(np.linalg.norm(alpha, axis=-1) <= bound, axis=-1)
+        first = np.concatenate([alpha[:, :, 0], np.zeros((theta.shape[0], 1))], axis=1)
+        ok &= np.all(np.diff(first, axis=1) < 0, axis=1)
+    return ok
+
+
+def uniform_ball(rng: np.random.Generator, shape: tuple[int, ...], d: int, radius: float) -> Array:
+    """Uniform draws from the d-ball of ``radius``: array of ``shape + (d,)``."""
+    x = rng.standard_normal(shape + (d,))
+    x /= np.linalg.norm(x, axis=-1, keepdims=True)
+    return x * radius * rng.random(shape + (1,)) ** (1.0 / d)
+
+
+class BoundedUniformPrior:
+    """The paper's prior: uniform over the support described in the module docstring."""
+
+    def __init__(self, spec: ModelSpec, bound: float = 1.0) -> None:
+        self.spec = spec
+        self.bound = bound
+
+    def log_prob(self, theta: Array) -> Array:
+        """0 inside the support, −inf outside."""
+        return np.where(in_support(theta, self.spec, self.bound), 0.0, -np.inf)
+
+    def sample(self, rng: np.random.Generator, size: int) -> Array:
+        """Exact uniform draws: flip α's first components positive, then sort them descending.
+
+        The ball is symmetric in each coordinate, and sorting i.i.d. draws gives the uniform law
+        on the ordered region, so no rejection is needed.
+        """
+        k, d = self.spec.modes, self.spec.features
+        w = uniform_ball(rng, (size, k), d, self.bound)
+        alpha = uniform_ball(rng, (size, k - 1), d, self.bound)
+        if k > 1:
+            alpha[:, :, 0] = np.abs(alpha[:, :, 0])
+            order = np.argsort(-alpha[:, :, 0], axis=1)
+            alpha = np.take_along_axis(alpha, order[:, :, None], axis=1)
+        return pack(w, alpha)
+
+
+class GaussianPrior:
+    """An informative prior: a Gaussian (e.g. fitted to earlier participants' posterior samples)
+    restricted to the paper's support. This is the user study's "jump-start" prior.
+    """
+
+    def __init__(self, spec: ModelSpec, mean: Array, cov: Array, bound: float = 1.0) -> None:
+        P = spec.n_params
+        mean, cov = np.asarray(mean, dtype=float), np.asarray(cov, dtype=float)
+        if mean.shape != (P,) or cov.shape != (P, P):
+            raise ValueError(f"mean must have shape ({P},) and cov ({P}, {P})")
+        self.spec, self.mean, self.cov, self.bound = spec, mean, cov, bound
+        self._chol = np.linalg.cholesky(cov)
+
+    @classmethod
+    def from_samples(
+        cls, spec: ModelSpec, samples: Array, inflate: float = 1.0, jitter: float = 1e-4
+    ) -> GaussianPrior:
+        """Fit mean and covariance to samples (M, P); ``inflate`` scales the covariance."""
+        samples = np.asarray(samples, dtype=float)
+        cov = np.cov(samples, rowvar=False) * inflate + jitter * np.eye(samples.shape[1])
+        return cls(spec, samples.mean(axis=0), cov)
+
+    def log_prob(self, theta: Array) -> Array:
+        """Gaussian log density (unnormalised) inside the support, −inf outside."""
+        z = np.linalg.solve(self._chol, (theta - self.mean).T)
+        lp = -0.5 * np.sum(z * z, axis=0)
+        return np.where(in_support(theta, self.spec, self.bound), lp, -np.inf)
+
+    def sample(self, rng: np.random.Generator, size: int) -> Array:
+        """Rejection-sample the truncated Gaussian; fails loudly if the support is too unlikely."""
+        out: list[Array] = []
+        have, tries = 0, 0
+        while have < size:
+            draw = self.mean + rng.standard_normal((4 * size, self.mean.size)) @ self._chol.T
+            keep = draw[in_support(draw, self.spec, self.bound)]
+            out.append(keep)
+            have += keep.shape[0]
+            tries += 1
+            if tries > 200:
+                raise RuntimeError("Gaussian prior puts almost no mass on the support")
+        return np.concatenate(out)[:size]

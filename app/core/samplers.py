@@ -1,0 +1,310 @@
+"""Posterior samplers for reward dynamics (eq. 5).
+
+Two samplers share one interface, ``update(data) -> Posterior``:
+
+* :class:`MetropolisHastings` — the paper's sampler: many random-walk chains run in lock-step
+  from prior draws, adaptive step size during burn-in, thinning.
+* :class:`SequentialMonteCarlo` — resample-move SMC that carries its particles from one answer
+  to the next, tempering each new query's likelihood in adaptively chosen steps and
+  rejuvenating with covariance-scaled random-walk moves. It copes with the multimodal
+  posterior on which plain MH does not mix.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.core.diagnostics import (
+    Diagnostics,
+    effective_sample_size,
+    rhat,
+    split_rhat,
+    weight_ess,
+)
+from app.core.likelihood import AnswerData, log_likelihood, log_likelihood_per_query
+from app.core.model import Array
+from app.core.priors import Prior
+
+
+@dataclass
+class Posterior:
+    """Weighted posterior samples (M, P) with normalised weights (M,) and diagnostics."""
+
+    samples: Array
+    weights: Array
+    diagnostics: Diagnostics
+
+    def mean(self) -> Array:
+        """Posterior mean of the flat parameters (P,)."""
+        return self.weights @ self.samples
+
+    def resampled(self, rng: np.random.Generator, size: int | None = None) -> Array:
+        """Equally weighted draws (size, P) by systematic resampling."""
+        size = self.samples.shape[0] if size is None else size
+        return self.samples[systematic_resample(self.weights, rng, size)]
+
+
+def systematic_resample(weights: Array, rng: np.random.Generator, size: int) -> Array:
+    """Indices drawn by systematic resampling of normalised ``weights``."""
+    cdf = np.cumsum(weights)
+    cdf[-1] = 1.0
+    u = (rng.random() + np.arange(size)) / size
+    return np.minimum(np.searchsorted(cdf, u), weights.size - 1)
+
+
+def log_posterior(theta: Array, prior: Prior, data: AnswerData) -> Array:
+    """Unnormalised log posterior (M,); −inf outside the prior's support."""
+    lp = prior.log_prob(theta)
+    ok = np.isfinite(lp)
+    out = np.full(theta.shape[0], -np.inf)
+    if np.any(ok):
+        out[ok] = lp[ok] + log_likelihood(theta[ok], data)
+    return out
+
+
+class MetropolisHastings:
+    """Vectorised multi-chain random-walk Metropolis-Hastings, as in the paper.
+
+    Every call to :meth:`update` starts ``chains`` chains from fresh prior draws (or, with
+    ``warm_start``, from the previous call's last states), adapts each chain's step size during
+    ``burn_in`` towards ``target_acceptance`` (Robbins-Monro on the log step), then keeps every
+    ``thin``-th state until ``n_samples`` samples are collected.
+    """
+
+    name = "mh"
+
+    def __init__(
+        self,
+        prior: Prior,
+        *,
+        n_samples: int = 1000,
+        chains: int = 50,
+        burn_in: int = 200,
+        thin: int = 7,
+        step: float = 0.15,
+        target_acceptance: float = 0.3,
+        warm_start: bool = False,
+        rng: np.random.Generator,
+    ) -> None:
+        if n_samples % chains:
+            raise ValueError("n_samples must be a multiple of chains")
+        self.prior, self.rng = prior, rng
+        self.n_samples, self.chains, self.burn_in, self.thin = n_samples, chains, burn_in, thin
+        self.step, self.target, self.warm_start = step, target_acceptance, warm_start
+        self._state: Array | None = None
+
+    def update(self, data: AnswerData) -> Posterior:
+        """Sample the posterior given all answered queries in ``data``."""
+        t0 = time.perf_counter()
+        per_chain = self.n_samples // self.chains
+        x = self._initial_states()
+        lp = log_posterior(x, self.prior, data)
+        log_step = np.full(self.chains, np.log(self.step))
+        kept = np.empty((self.chains, per_chain, x.shape[1]))
+        accepted, total_steps = 0, self.burn_in + per_chain * self.thin
+        for t in range(total_steps):
+            prop = x + np.exp(log_step)[:, None] * self.rng.standard_normal(x.shape)
+            lp_prop = log_posterior(prop, self.prior, data)
+            accept = np.log(self.rng.random(self.chains)) < lp_prop - lp
+            x[accept], lp[accept] = prop[accept], lp_prop[accept]
+            if t < self.burn_in:
+                log_step += (accept - self.target) / np.sqrt(t + 1.0)
+            else:
+                accepted += int(accept.sum())
+                j = t - self.burn_in
+                if (j + 1) % self.thin == 0:
+                    kept[:, j // self.thin] = x
+        self._state = x.copy()
+        samples = kept.reshape(-1, x.shape[1])
+        diag = Diagnostics(
+            sampler=self.name,
+            acceptance=accepted / (self.chains * per_chain * self.thin),
+            ess=float(np.min(effective_sample_size(kept))),
+            rhat=float(np.max(split_rhat(kept))),
+            steps=total_steps,
+            seconds=time.perf_counter() - t0,
+            extra={"step_median": float(np.median(np.exp(log_step)))},
+        )
+        weights = np.full(samples.shape[0], 1.0 / samples.shape[0])
+        return Posterior(samples, weights, diag)
+
+    def _initial_states(self) -> Array:
+        if self.warm_start and self._state is not None:
+            return self._state.copy()
+        return self.prior.sample(self.rng, self.chains)
+
+
+class SequentialMonteCarlo:
+    """Resample-move SMC over the growing data set, with adaptive likelihood tempering.
+
+    The ``n_particles`` particles form ``populations`` independent populations (resampled and
+    moved separately), so R̂ across populations is an honest check of agreement. Each new
+    query's likelihood enters through temperatures 0 < λ_1 < ... < 1 chosen so that every
+    population's weight ESS stays above ``ess_threshold``·size; after each such step the
+    population is resampled and moved by random-walk MH with its own covariance (scaled
+    adaptively), for as many steps as needed for ~90% of particles to have moved.
+    """
+
+    name = "smc"
+
+    def __init__(
+        self,
+        prior: Prior,
+        *,
+        n_particles: int = 1000,
+        populations: int = 4,
+        ess_threshold: float = 0.5,
+        min_moves: int = 2,
+        max_moves: int = 20,
+        rng: np.random.Generator,
+    ) -> None:
+        if n_particles % populations:
+            raise ValueError("n_particles must be a multiple of populations")
+        self.prior, self.rng = prior, rng
+        self.M, self.pops, self.threshold = n_particles, populations, ess_threshold
+        self.min_moves, self.max_moves = min_moves, max_moves
+        self.particles = prior.sample(rng, n_particles)
+        self.log_w = np.zeros(n_particles)
+        self.loglik = np.zeros(n_particles)  # log-likelihood of the data absorbed so far
+        self.scale = 2.38 / np.sqrt(self.particles.shape[1])
+        self.seen = 0
+        self._stats = {"accepted": 0, "proposed": 0, "moves": 0, "stages": 0}
+
+    def update(self, data: AnswerData) -> Posterior:
+        """Absorb the queries of ``data`` not yet seen (data must extend the previous data)."""
+        t0 = time.perf_counter()
+        self._stats = dict.fromkeys(self._stats, 0)
+        if len(data) < self.seen:
+            raise ValueError("SMC data can only grow; start a new sampler for other data")
+        for q in range(self.seen, len(data)):
+            self._absorb(data.subset(slice(0, q)), data.subset(slice(q, q + 1)))
+            self.seen = q + 1
+        return self.posterior(time.perf_counter() - t0)
+
+    def posterior(self, seconds: float = 0.0) -> Posterior:
+        """The current particles, weights and diagnostics."""
+        w = np.exp(self.log_w - self.log_w.max())
+        w /= w.sum()
+        st = self._stats
+        diag = Diagnostics(
+            sampler=self.name,
+            acceptance=st["accepted"] / st["proposed"] if st["proposed"] else float("nan"),
+            ess=weight_ess(self.log_w),
+            rhat=self._population_rhat(w),
+            steps=st["moves"],
+            seconds=seconds,
+            extra={
+                "stages": st["stages"],
+                "unique": int(np.unique(self.particles, axis=0).shape[0]),
+                "scale": float(self.scale),
+            },
+        )
+        return Posterior(self.particles.copy(), w, diag)
+
+    def _absorb(self, old: AnswerData, new: AnswerData) -> None:
+        ll_new = log_likelihood(self.particles, new)
+        lam = 0.0
+        while lam < 1.0:
+            nxt = self._next_temperature(ll_new, lam)
+            self.log_w += (nxt - lam) * ll_new
+            lam = nxt
+            self._stats["stages"] += 1
+            if lam < 1.0 or self._min_population_ess() < self.threshold * self.M / self.pops:
+                ll_new = ll_new[self._resample()]
+                ll_new = self._move(_concat(old, new), lam, ll_new)
+        self.loglik += ll_new
+
+    def _next_temperature(self, ll_new: Array, lam: float) -> float:
+        """Largest λ' ≤ 1 keeping every population's ESS ≥ threshold (bisection)."""
+        target = self.threshold * self.M / self.pops
+
+        def min_ess(nxt: float) -> float:
+            lw = (self.log_w + (nxt - lam) * ll_new).reshape(self.pops, -1)
+            return min(weight_ess(row) for row in lw)
+
+        if min_ess(1.0) >= target:
+            return 1.0
+        lo, hi = lam, 1.0
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if min_ess(mid) >= target else (lo, mid)
+        return max(lo, lam + 1e-6)
+
+    def _min_population_ess(self) -> float:
+        return min(weight_ess(row) for row in self.log_w.reshape(self.pops, -1))
+
+    def _resample(self) -> Array:
+        """Resample each population in place; returns the indices used."""
+        size = self.M // self.pops
+        idx = []
+        for p in range(self.pops):
+            lw = self.log_w[p * size : (p + 1) * size]
+            w = np.exp(lw - lw.max())
+            idx.append(p * size + systematic_resample(w / w.sum(), self.rng, size))
+        idx = np.concatenate(idx)
+        self.particles, self.loglik = self.particles[idx], self.loglik[idx]
+        self.log_w = np.zeros(self.M)
+        return idx
+
+    def _move(self, data: AnswerData, lam: float, ll_new: Array) -> Array:
+        """Random-walk MH moves of the tempered posterior; returns the moved ll_new."""
+        size, P = self.M // self.pops, self.particles.shape[1]
+        chol = np.empty((self.pops, P, P))
+        for p in range(self.pops):
+            cov = np.cov(self.particles[p * size : (p + 1) * size], rowvar=False)
+            chol[p] = np.linalg.cholesky(cov + 1e-6 * np.eye(P))
+        log_prior = self.prior.log_prob(self.particles)
+        not_moved = np.ones(self.M, dtype=bool)
+        steps, acc_total = 0, 0
+        while steps < self.max_moves:
+            z = self.rng.standard_normal((self.pops, size, P))
+            prop = self.particles + self.scale * np.einsum("pij,psj->psi", chol, z).reshape(-1, P)
+            lp_prop = self.prior.log_prob(prop)
+            ok = np.isfinite(lp_prop)
+            ll_old_p = np.full(self.M, -np.inf)
+            ll_new_p = np.full(self.M, -np.inf)
+            if np.any(ok):
+                per_query = log_likelihood_per_query(prop[ok], data)
+                ll_old_p[ok] = per_query[:-1].sum(axis=0)
+                ll_new_p[ok] = per_query[-1]
+            cur = log_prior + self.loglik + lam * ll_new
+            new_lp = lp_prop + ll_old_p + lam * ll_new_p
+            accept = np.log(self.rng.random(self.M)) < new_lp - cur
+            self.particles[accept] = prop[accept]
+            log_prior[accept], self.loglik[accept] = lp_prop[accept], ll_old_p[accept]
+            ll_new = np.where(accept, ll_new_p, ll_new)
+            not_moved &= ~accept
+            steps += 1
+            acc_total += int(accept.sum())
+            self._adapt_scale(accept.mean())
+            if steps >= self.min_moves and not_moved.mean() < 0.1:
+                break
+        self._stats["accepted"] += acc_total
+        self._stats["proposed"] += steps * self.M
+        self._stats["moves"] += steps
+        return ll_new
+
+    def _adapt_scale(self, rate: float) -> None:
+        # Keep the random-walk acceptance in a useful band (about 0.2-0.4).
+        self.scale *= float(np.exp(0.5 * (rate - 0.3)))
+        self.scale = float(np.clip(self.scale, 0.02, 3.0))
+
+    def _population_rhat(self, weights: Array) -> float:
+        size = self.M // self.pops
+        draws = np.empty((self.pops, size, self.particles.shape[1]))
+        for p in range(self.pops):
+            w = weights[p * size : (p + 1) * size]
+            idx = systematic_resample(w / w.sum(), np.random.default_rng(p), size)
+            draws[p] = self.particles[p * size : (p + 1) * size][idx]
+        return float(np.max(rhat(draws)))
+
+
+def _concat(old: AnswerData, new: AnswerData) -> AnswerData:
+    out = AnswerData(old.spec)
+    out.parent = np.concatenate([old.parent, new.parent])
+    out.delta = np.concatenate([old.delta, new.delta])
+    out.answers = np.concatenate([old.answers, new.answers])
+    return out

@@ -1,0 +1,214 @@
+"""`rdyn simulate` and `rdyn summarize`: the paper's simulation experiments from the shell."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from app.core.acquisition import METHODS
+from app.core.experiment import (
+    SAMPLERS,
+    ExperimentConfig,
+    random_feature_database,
+    run_experiment,
+)
+from app.core.model import Array, ModelSpec, transition_prior
+from app.core.users import canonical_truth
+from app.experiments import report
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``simulate`` and ``summarize`` subcommands."""
+    p = sub.add_parser("simulate", help="run simulated users through active learning")
+    p.add_argument(
+        "--world",
+        choices=("random", "driving"),
+        default="random",
+        help="random-feature queries (no dynamics) or the driving query database",
+    )
+    p.add_argument(
+        "--database", type=Path, help="driving query database (.npz) for --world driving"
+    )
+    p.add_argument("--acquisition", choices=METHODS, default="information")
+    p.add_argument(
+        "--sampler",
+        choices=SAMPLERS,
+        default="smc",
+        help="smc: resample-move SMC (default); mh: the paper's Metropolis-Hastings",
+    )
+    p.add_argument("--user", choices=("oracle", "noisy"), default="oracle")
+    p.add_argument("--modes", "-k", type=int, default=2)
+    p.add_argument("--subqueries", "-s", type=int, default=2)
+    p.add_argument("--features", "-d", type=int, default=5)
+    p.add_argument(
+        "--transition-prior",
+        default="uniform",
+        help="uniform, identity, band, or a JSON k×k matrix",
+    )
+    p.add_argument("--queries", type=int, default=100, help="queries per simulated user")
+    p.add_argument("--database-size", type=int, default=10000, help="random-feature queries")
+    p.add_argument("--truths", type=int, default=5, help="number of ground truths")
+    p.add_argument("--truths-file", type=Path, help='JSON [{"w": [[...]], "alpha": [[...]]}, ...]')
+    p.add_argument("--samples", type=int, default=1000, help="posterior samples M")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2, help="threads for query selection")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/simulate"),
+        help="folder for results.csv, r.png and config.json",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=simulate)
+
+    q = sub.add_parser("summarize", help="tables and a comparison plot of several runs")
+    q.add_argument("runs", nargs="+", type=Path, help="result folders (or results.csv files)")
+    q.add_argument("--at", default="10,20,40,60,100", help="checkpoints (comma-separated)")
+    q.add_argument("--plot", type=Path, help="write a comparison PNG here")
+    q.add_argument("--title", default="")
+    q.set_defaults(func=summarize)
+
+
+def load_truths(path: Path, spec: ModelSpec) -> list[Array]:
+    """Read ground truths from JSON, check their shapes, and put them in label order."""
+    try:
+        items = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise SystemExit(f"cannot read ground truths from {path}: {exc}") from exc
+    k, d = spec.modes, spec.features
+    truths = []
+    for i, item in enumerate(items if isinstance(items, list) else []):
+        w = np.asarray(item.get("w"), dtype=float)
+        alpha = np.asarray(item.get("alpha", np.zeros((0, d))), dtype=float).reshape(-1, d)
+        if w.shape != (k, d) or alpha.shape != (k - 1, d):
+            raise SystemExit(f"ground truth {i}: w must be {k}x{d} and alpha {k - 1}x{d}")
+        truths.append(canonical_truth(w, alpha))
+    if not truths:
+        raise SystemExit(f"{path}: expected a non-empty JSON list of {{'w', 'alpha'}} objects")
+    return truths
+
+
+def _features(args: argparse.Namespace) -> tuple[Array, ModelSpec, dict]:
+    if args.world == "random":
+        G = transition_prior(_parse_g(args.transition_prior), args.modes)
+        spec = ModelSpec.create(args.modes, args.features, args.subqueries, G)
+        rng = np.random.default_rng([args.seed, 7])
+        feats = random_feature_database(args.database_size, spec, rng)
+        return feats, spec, {"database": f"random-uniform[-1,1] n={args.database_size}"}
+    if args.database is None or not args.database.exists():
+        raise SystemExit(
+            "--world driving needs --database PATH of a query database; build one with "
+            "`rdyn build-queries --n 10000 --subqueries 2 --seed 0`"
+        )
+    from app.driving.querydb import QueryDatabase  # the world is only needed here
+
+    db = QueryDatabase.load(args.database)
+    G = transition_prior(_parse_g(args.transition_prior), args.modes)
+    spec = ModelSpec.create(args.modes, db.features.shape[2], db.subqueries, G)
+    return db.features, spec, {"database": f"{args.database} sha256={db.checksum[:12]}"}
+
+
+def _parse_g(text: str) -> str | Array:
+    if text in ("uniform", "identity", "band"):
+        return text
+    try:
+        return np.asarray(json.loads(text), dtype=float)
+    except (json.JSONDecodeError, ValueError) as exc:
+        raise SystemExit(f"--transition-prior: not a name or a JSON matrix: {text}") from exc
+
+
+def simulate(args: argparse.Namespace) -> int:
+    """Run the experiment, then write results.csv, r.png and config.json into --out."""
+    try:
+        features, spec, info = _features(args)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+    truths = load_truths(args.truths_file, spec) if args.truths_file else None
+    n_truths = len(truths) if truths else args.truths
+    config = ExperimentConfig(
+        acquisition=args.acquisition,
+        sampler=args.sampler,
+        user=args.user,
+        queries=args.queries,
+        truths=n_truths,
+        samples=args.samples,
+        seed=args.seed,
+        threads=args.threads,
+    )
+    start = time.perf_counter()
+    progress = None if args.quiet else _progress(config, start)
+    rows = run_experiment(features, spec, config, truths=truths, progress=progress)
+    if not args.quiet and sys.stderr.isatty():
+        print(file=sys.stderr)
+    extra = {
+        "world": args.world,
+        "acquisition": args.acquisition,
+        "sampler": args.sampler,
+        "user": args.user,
+        "modes": spec.modes,
+        "subqueries": spec.subqueries,
+        "features": spec.features,
+        "samples": args.samples,
+        "seed": args.seed,
+    }
+    out: Path = args.out
+    report.write_csv(out / "results.csv", rows, extra)
+    title = (
+        f"{args.world} world, {args.acquisition} + {args.sampler}, {args.user} users, "
+        f"k={spec.modes} s={spec.subqueries} d={spec.features}, {n_truths} truths"
+    )
+    report.plot_r(rows, out / "r.png", title)
+    meta = {
+        **extra,
+        **info,
+        "queries": args.queries,
+        "truths": n_truths,
+        "transition_prior": spec.G.tolist(),
+        "seconds": time.perf_counter() - start,
+    }
+    (out / "config.json").write_text(json.dumps(meta, indent=2))
+    print(report.summary_table({out.name: rows}, _checkpoints(args.queries)))
+    print(f"wrote {out / 'results.csv'}, {out / 'r.png'}, {out / 'config.json'}")
+    return 0
+
+
+def _checkpoints(queries: int) -> list[int]:
+    return [c for c in (10, 20, 40, 60, 100) if c <= queries] or [queries]
+
+
+def _progress(config: ExperimentConfig, start: float):
+    def show(truth: int, it: int, row: dict) -> None:
+        rs = " ".join(f"{k[2:]}={v:.2f}" for k, v in row.items() if k.startswith("r_"))
+        done = truth * config.queries + it
+        rate = (time.perf_counter() - start) / done
+        eta = rate * (config.truths * config.queries - done)
+        print(
+            f"\rtruth {truth + 1}/{config.truths} query {it}/{config.queries} {rs} "
+            f"{rate:.2f}s/query eta {eta:.0f}s   ",
+            end="",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    return show
+
+
+def summarize(args: argparse.Namespace) -> int:
+    """Print a Markdown table of several runs and optionally plot them together."""
+    runs = {}
+    for path in args.runs:
+        csv_path = path / "results.csv" if path.is_dir() else path
+        if not csv_path.exists():
+            raise SystemExit(f"no results at {csv_path}")
+        runs[csv_path.parent.name] = report.read_csv(csv_path)
+    checkpoints = [int(c) for c in args.at.split(",") if c.strip()]
+    print(report.summary_table(runs, checkpoints))
+    if args.plot:
+        report.plot_comparison(runs, args.plot, args.title)
+        print(f"wrote {args.plot}")
+    return 0
