@@ -118,18 +118,27 @@ def transition_prior(kind: str | Array, modes: int) -> Array:
 def stationary_distribution(G: Array) -> Array:
     """Stationary distribution π = πG of a row-stochastic G (eq. 4).
 
-    When the chain has several stationary laws (e.g. G = I) the average of the ergodic ones
-    is returned, which for G = I is uniform; a designer who wants another passes ``initial``.
+    Each closed communicating class of the chain has its own stationary law; when there are
+    several (e.g. G = I) their average is returned, which for G = I is uniform. A designer who
+    wants another one passes ``initial`` to :meth:`ModelSpec.create`.
     """
     k = G.shape[0]
-    # Cesàro average of G^t converges to the projection onto stationary laws for any chain.
-    P = np.eye(k)
-    avg = np.zeros((k, k))
-    for _ in range(200):
-        avg += P
-        P = P @ G
-    avg /= 200.0
-    pi = avg.mean(axis=0)
+    reach = (G > 0) | np.eye(k, dtype=bool)
+    for _ in range(k):  # transitive closure
+        reach = reach | ((reach.astype(int) @ reach.astype(int)) > 0)
+    pi = np.zeros(k)
+    classes = {tuple(np.flatnonzero(reach[i] & reach[:, i])) for i in range(k)}
+    closed = [
+        c for c in classes if not np.any(reach[list(c)][:, [j for j in range(k) if j not in c]])
+    ]
+    for c in closed:
+        idx = list(c)
+        sub = G[np.ix_(idx, idx)]
+        A = np.vstack([sub.T - np.eye(len(idx)), np.ones((1, len(idx)))])
+        b = np.zeros(len(idx) + 1)
+        b[-1] = 1.0
+        pi[idx] += np.linalg.lstsq(A, b, rcond=None)[0] / len(closed)
+    pi = np.clip(pi, 0.0, None)
     return pi / pi.sum()
 
 

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.driving.dynamics import LANE_WIDTH, in_collision, nearest_lane, step
+from app.driving.dynamics import DT, LANE_WIDTH, in_collision, nearest_lane
 
 FAMILIES = ("cut_in", "slow_leader", "yielding", "tailgater", "overtaker")
 PARAM_NAMES = ("side", "gap", "speed", "speed_after")
@@ -155,40 +155,61 @@ def _sigmoid(z: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.tanh(0.5 * z))
 
 
-def _lane_plan(env0: np.ndarray, ego0: np.ndarray, family: np.ndarray, params: np.ndarray):
-    """Per-segment lateral plan from the start states.
+def _clip(a: np.ndarray, lo, hi) -> np.ndarray:
+    """np.clip without its per-call overhead (this runs in the inner loop)."""
+    return np.minimum(np.maximum(a, lo), hi)
 
-    Returns (x_from, x_to, from_ego, to_ego): fixed lateral targets and flags for where the
-    target is instead the ego's current x (clipped to the outer lane centres).
-    """
+
+@dataclass(frozen=True)
+class _SegmentPlan:
+    """Per-segment constants of the controller, (M,) arrays fixed at the segment start."""
+
+    x_from: np.ndarray  # fixed lateral targets (road units)
+    x_to: np.ndarray
+    from_ego: np.ndarray  # bool: the target is the ego x instead
+    to_ego: np.ndarray
+    x_own: np.ndarray  # E's own lane centre
+    follow: np.ndarray  # 1.0 for a tailgater
+    yields: np.ndarray  # 1.0 for a yielding car
+    gap: np.ndarray
+    speed: np.ndarray
+    after: np.ndarray
+
+
+def _segment_plan(env0: np.ndarray, ego0: np.ndarray, family: np.ndarray, params: np.ndarray):
+    """The controller's constants from the segment's start states."""
     ego_lane = nearest_lane(ego0[:, 0])
     own_lane = nearest_lane(env0[:, 0])
     names = np.array(FAMILIES)[family]
-    lane_from = np.where(names == "overtaker", side_lane(ego_lane, params[:, 0]), own_lane)
-    lane_to = np.where(names == "overtaker", ego_lane, own_lane)
-    from_ego = names == "tailgater"
-    to_ego = np.isin(names, ["cut_in", "tailgater"])
-    return lane_from * LANE_WIDTH, lane_to * LANE_WIDTH, from_ego, to_ego
+    overtaker = names == "overtaker"
+    return _SegmentPlan(
+        x_from=np.where(overtaker, side_lane(ego_lane, params[:, 0]), own_lane) * LANE_WIDTH,
+        x_to=np.where(overtaker, ego_lane, own_lane) * LANE_WIDTH,
+        from_ego=names == "tailgater",
+        to_ego=np.isin(names, ["cut_in", "tailgater"]),
+        x_own=own_lane * LANE_WIDTH,
+        follow=(names == "tailgater").astype(float),
+        yields=(names == "yielding").astype(float),
+        gap=params[:, 1],
+        speed=params[:, 2],
+        after=params[:, 3],
+    )
 
 
-def _target_speed(env, ego, s, family, params, x_own):
+def _target_speed(plan: _SegmentPlan, x, y, ego_x, ego_y, ego_fwd, s):
     """Target speed v* of the environment car at one step (see the module docstring)."""
-    x, y = env[:, 0], env[:, 1]
-    gap, speed, after = params[:, 1], params[:, 2], params[:, 3]
-    ego_fwd = ego[:, 3] * np.sin(ego[:, 2])
-    v_follow = np.clip(ego_fwd + K_P * (ego[:, 1] - gap - y), 0.0, speed)
-    names = np.array(FAMILIES)[family]
+    v_follow = _clip(ego_fwd + K_P * (ego_y - plan.gap - y), 0.0, plan.speed)
     # A yielding car drops back only when the ego edges towards its lane and it is not ahead.
-    intent = _sigmoid((YIELD_INTENT - np.abs(ego[:, 0] - x_own)) / 0.015)
-    not_ahead = _sigmoid((YIELD_AHEAD - (y - ego[:, 1])) / 0.05)
-    follow = np.select([names == "tailgater", names == "yielding"], [1.0, intent * not_ahead], 0.0)
+    intent = _sigmoid((YIELD_INTENT - np.abs(ego_x - plan.x_own)) / 0.015)
+    not_ahead = _sigmoid((YIELD_AHEAD - (y - ego_y)) / 0.05)
+    follow = plan.follow + plan.yields * intent * not_ahead
     # Once in the ego's lane (cut in), stay at speed_after even if the ego closes up again.
-    merged = np.maximum(s, _sigmoid((0.06 - np.abs(x - ego[:, 0])) / 0.02))
-    v_target = speed + merged * (after - speed)
+    merged = np.maximum(s, _sigmoid((0.06 - np.abs(x - ego_x)) / 0.02))
+    v_target = plan.speed + merged * (plan.after - plan.speed)
     v_target = v_target + follow * (v_follow - v_target)
     # Any family keeps MIN_FOLLOW_GAP behind the ego when in its lane behind it.
-    close = _sigmoid((0.12 - np.abs(x - ego[:, 0])) / 0.02) * _sigmoid((ego[:, 1] - y) / 0.02)
-    v_safe = np.maximum(ego_fwd + K_P * (ego[:, 1] - y - MIN_FOLLOW_GAP), 0.0)
+    close = _sigmoid((0.12 - np.abs(x - ego_x)) / 0.02) * _sigmoid((ego_y - y) / 0.02)
+    v_safe = np.maximum(ego_fwd + K_P * (ego_y - y - MIN_FOLLOW_GAP), 0.0)
     return v_target - close * np.maximum(v_target - v_safe, 0.0)
 
 
@@ -198,7 +219,7 @@ def env_segment(
     """Simulate the environment car over one segment, reacting to the ego car.
 
     The car's control at step t depends only on its own state and the ego's state at step t
-    (causal); see the module docstring for the law.
+    (causal); see the module docstring for the law. Explicit Euler as in ``dynamics.step``.
 
     Args:
         env0: (M, 4) environment-car states at the segment start.
@@ -209,22 +230,27 @@ def env_segment(
         (M, T, 4) environment-car states; row 0 is ``env0``.
     """
     env0 = np.asarray(env0, dtype=float)
-    ego_states = np.asarray(ego_states, dtype=float)
-    x_from, x_to, from_ego, to_ego = _lane_plan(env0, ego_states[:, 0], family, params)
-    x_own = nearest_lane(env0[:, 0]) * LANE_WIDTH
-    states = np.empty(ego_states.shape)
-    states[:, 0] = env0
-    for t in range(ego_states.shape[1] - 1):
-        env, ego = states[:, t], ego_states[:, t]
-        x, y, theta, v = env.T
-        ego_x = np.clip(ego[:, 0], -LANE_WIDTH, LANE_WIDTH)
-        s = _sigmoid((y - ego[:, 1] - params[:, 1]) / 0.04)
-        start = np.where(from_ego, ego_x, x_from)
-        x_target = start + s * (np.where(to_ego, ego_x, x_to) - start)
-        v_target = _target_speed(env, ego, s, family, params, x_own)
+    ego = np.ascontiguousarray(np.moveaxis(np.asarray(ego_states, dtype=float), -1, 0))
+    plan = _segment_plan(env0, ego[:, :, 0].T, np.asarray(family), np.asarray(params))
+    ego_fwd = ego[3] * np.sin(ego[2])
+    out = np.empty((4, ego.shape[2], ego.shape[1]))
+    x, y, theta, v = out[:, 0] = env0.T
+    for t in range(ego.shape[2] - 1):
+        ego_x, ego_y = ego[0, :, t], ego[1, :, t]
+        lane_x = _clip(ego_x, -LANE_WIDTH, LANE_WIDTH)
+        s = _sigmoid((y - ego_y - plan.gap) / 0.04)
+        start = np.where(plan.from_ego, lane_x, plan.x_from)
+        x_target = start + s * (np.where(plan.to_ego, lane_x, plan.x_to) - start)
+        v_target = _target_speed(plan, x, y, ego_x, ego_y, ego_fwd[:, t], s)
         v_eff = np.maximum(v, 0.3)
-        theta_target = np.pi / 2 - np.clip(K_X * (x_target - x) / v_eff, -0.5, 0.5)
-        steer = np.clip(K_THETA * (theta_target - theta) / v_eff, -1.0, 1.0)
-        accel = np.clip(v_target + K_V * (v_target - v), -1.0, 1.0)
-        states[:, t + 1] = step(env, np.stack([steer, accel], axis=-1))
-    return states
+        theta_target = np.pi / 2 - _clip(K_X * (x_target - x) / v_eff, -0.5, 0.5)
+        steer = _clip(K_THETA * (theta_target - theta) / v_eff, -1.0, 1.0)
+        accel = _clip(v_target + K_V * (v_target - v), -1.0, 1.0)
+        x, y, theta, v = (
+            x + DT * v * np.cos(theta),
+            y + DT * v * np.sin(theta),
+            theta + DT * v * steer,
+            v + DT * (accel - v),
+        )
+        out[:, t + 1] = x, y, theta, v
+    return np.ascontiguousarray(out.transpose(2, 1, 0))

@@ -1,0 +1,242 @@
+"""Locally optimal ego continuations for a reward w, and the validation weights of the study.
+
+The planner maximises R(ξ) = w · φ_scaled(ξ) (the paper's linear reward, with the database's
+feature scaling) over the ego's INTERVALS × 2 control parameters within [−1, 1], with scipy's
+L-BFGS-B from several random starts (DESIGN.md section 2, "Validation trajectories"). The
+gradient is a central finite difference, all 2·10 + 1 rollouts evaluated in one vectorised
+batch. The environment car is either reactive (an ``EnvCar``: it is re-simulated against every
+candidate ego trajectory, as in the query database) or a fixed (STEPS + 1, 4) state array.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize
+
+from app.driving.clips import segment_clip
+from app.driving.dynamics import DT, INTERVALS, STEPS, rollout
+from app.driving.features import FEATURE_NAMES, raw_features, scale_features
+from app.driving.scenarios import FAMILIES, env_segment
+
+FD_STEP = 1e-6
+"""Central finite-difference step on the controls."""
+HELD_FEATURES = ("road_boundary", "proximity")
+"""Components of ŵ_j kept fixed in the perturbed weights (staying on the road, collisions)."""
+PERTURB_SCALE = 0.5
+RANDOM_SCALE = 2.0
+
+
+@dataclass(frozen=True)
+class EnvCar:
+    """A reactive environment car at a segment start: state (4,), family index, params (4,)."""
+
+    state: np.ndarray
+    family: int
+    params: np.ndarray
+
+
+EnvModel = EnvCar | np.ndarray
+
+
+@dataclass(frozen=True)
+class PlannedSegment:
+    """A planned ego segment: controls (INTERVALS, 2), states and env_states (STEPS + 1, 4),
+    scaled and raw features (d,), the reward w · features, and the scenario family."""
+
+    controls: np.ndarray
+    states: np.ndarray
+    env_states: np.ndarray
+    features: np.ndarray
+    raw_features: np.ndarray
+    reward: float
+    scenario: str | None = None
+
+    def clip(self, *, t0: float = STEPS * DT, extra: dict | None = None) -> dict:
+        """The JSON-able clip of the segment (default start time: after a q0 demo)."""
+        return segment_clip(
+            self.states,
+            self.env_states,
+            self.raw_features,
+            self.features,
+            scenario=self.scenario,
+            t0=t0,
+            extra=extra,
+        )
+
+
+def simulate_continuations(
+    controls: np.ndarray, ego_state: np.ndarray, env: EnvModel
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ego and environment states, each (B, STEPS + 1, 4), for controls (B, INTERVALS, 2)."""
+    controls = np.asarray(controls, dtype=float)
+    ego = rollout(np.broadcast_to(ego_state, (len(controls), 4)), controls)
+    if isinstance(env, EnvCar):
+        b = len(controls)
+        family = np.full(b, env.family)
+        env_states = env_segment(
+            np.tile(env.state, (b, 1)), ego, family, np.tile(env.params, (b, 1))
+        )
+    else:
+        env_states = np.broadcast_to(np.asarray(env, dtype=float), ego.shape)
+    return ego, env_states
+
+
+def continuation_rewards(
+    w: np.ndarray,
+    controls: np.ndarray,
+    ego_state: np.ndarray,
+    env: EnvModel,
+    feature_mean: np.ndarray,
+    feature_std: np.ndarray,
+) -> np.ndarray:
+    """Rewards w · φ_scaled, shape (B,), of continuations with controls (B, INTERVALS, 2)."""
+    ego, env_states = simulate_continuations(controls, ego_state, env)
+    scaled = scale_features(raw_features(ego, env_states), feature_mean, feature_std)
+    return scaled @ np.asarray(w, dtype=float)
+
+
+def _objective(x, w, ego_state, env, mean, std):
+    """Negative reward and its central-difference gradient at flat controls x (2·INTERVALS,)."""
+    k = x.size
+    batch = np.vstack([x, x + FD_STEP * np.eye(k), x - FD_STEP * np.eye(k)])
+    r = continuation_rewards(w, batch.reshape(-1, INTERVALS, 2), ego_state, env, mean, std)
+    return -r[0], -(r[1 : k + 1] - r[k + 1 :]) / (2 * FD_STEP)
+
+
+def plan_continuation(
+    w: np.ndarray,
+    ego_state: np.ndarray,
+    env: EnvModel,
+    *,
+    feature_mean: np.ndarray,
+    feature_std: np.ndarray,
+    rng: np.random.Generator,
+    restarts: int = 5,
+    maxiter: int = 100,
+) -> PlannedSegment:
+    """The ego segment from ``ego_state`` that locally maximises w · φ_scaled.
+
+    Args:
+        w: (d,) reward weights on the scaled features.
+        ego_state: (4,) ego state at the segment start.
+        env: an ``EnvCar`` (reactive) or the environment car's fixed (STEPS + 1, 4) states.
+        feature_mean, feature_std: (d,) scaling of the query database.
+        rng: draws the ``restarts`` uniform starting controls (deterministic for a seed).
+        maxiter: L-BFGS-B iteration limit per start.
+    """
+    args = (
+        np.asarray(w, dtype=float),
+        np.asarray(ego_state, dtype=float),
+        env,
+        feature_mean,
+        feature_std,
+    )
+    bounds = [(-1.0, 1.0)] * (2 * INTERVALS)
+    best = None
+    for x0 in rng.uniform(-1.0, 1.0, size=(restarts, 2 * INTERVALS)):
+        res = minimize(
+            _objective,
+            x0,
+            args=args,
+            jac=True,
+            method="L-BFGS-B",
+            bounds=bounds,
+            options={"maxiter": maxiter},
+        )
+        if best is None or res.fun < best.fun:
+            best = res
+    controls = np.clip(best.x, -1.0, 1.0).reshape(INTERVALS, 2)
+    return _segment(controls, *args)
+
+
+def _segment(controls, w, ego_state, env, mean, std) -> PlannedSegment:
+    ego, env_states = simulate_continuations(controls[None], ego_state, env)
+    raw = raw_features(ego, env_states)[0]
+    scaled = scale_features(raw, mean, std)
+    scenario = FAMILIES[env.family] if isinstance(env, EnvCar) else None
+    return PlannedSegment(
+        controls, ego[0], np.array(env_states[0]), scaled, raw, float(scaled @ w), scenario
+    )
+
+
+def plan_for_query(
+    db, query_index: int, w: np.ndarray, rng: np.random.Generator, *, restarts: int = 5
+) -> PlannedSegment:
+    """Plan the continuation of query ``query_index``'s q0 demo for w (a validation clip).
+
+    ``db`` is a ``QueryDatabase``; the segment starts at q0's last ego and environment-car
+    states, with the query's reactive environment car and the database's scaling.
+    """
+    ego_state, env = query_start(db, query_index)
+    return plan_continuation(
+        w,
+        ego_state,
+        env,
+        feature_mean=db.feature_mean,
+        feature_std=db.feature_std,
+        rng=rng,
+        restarts=restarts,
+    )
+
+
+def query_start(db, query_index: int) -> tuple[np.ndarray, EnvCar]:
+    """The ego state (4,) and ``EnvCar`` at the end of a database query's q0 demo."""
+    tree = db.tree_states(query_index)
+    env = EnvCar(tree.env_end[0, 0], int(db.family[query_index]), db.scenario_params[query_index])
+    return tree.ego_end[0, 0], env
+
+
+def validation_weights(
+    w_hat_1: np.ndarray,
+    w_hat_2: np.ndarray,
+    rng: np.random.Generator,
+    *,
+    random_centre: int | None = None,
+) -> dict[str, np.ndarray]:
+    """The five reward vectors of one rating question (the paper's user study, section V-E).
+
+    - "w1", "w2": copies of ŵ_1, ŵ_2 (posterior means);
+    - "w1_perturbed", "w2_perturbed": w^p_j ~ N(ŵ_j, (0.5 |ŵ_j|)²) elementwise, except the
+      road-boundary and proximity (collision) components, held at ŵ_j's values;
+    - "random": w_r ~ N(ŵ_j, (2 |ŵ_j|)²) elementwise (no component held), centred on ŵ_j for
+      j = ``random_centre`` (0 → ŵ_1, 1 → ŵ_2), or j uniformly at random when None.
+    No vector is normalised: the planner's argmax does not depend on the scale of w.
+    Draw order (for reproducibility): w1_perturbed, w2_perturbed, the centre, random.
+    """
+    hats = [np.asarray(w_hat_1, dtype=float), np.asarray(w_hat_2, dtype=float)]
+    held = [FEATURE_NAMES.index(name) for name in HELD_FEATURES]
+    out = {"w1": hats[0].copy(), "w2": hats[1].copy()}
+    for j, hat in enumerate(hats, start=1):
+        w = rng.normal(hat, PERTURB_SCALE * np.abs(hat))
+        w[held] = hat[held]
+        out[f"w{j}_perturbed"] = w
+    centre = int(rng.integers(2)) if random_centre is None else int(random_centre)
+    out["random"] = rng.normal(hats[centre], RANDOM_SCALE * np.abs(hats[centre]))
+    return out
+
+
+def plan_validation(
+    db,
+    query_index: int,
+    weights: Mapping[str, np.ndarray],
+    rng: np.random.Generator,
+    *,
+    restarts: int = 5,
+) -> dict[str, PlannedSegment]:
+    """Plan the continuation of a query's q0 demo for each named weight vector."""
+    ego_state, env = query_start(db, query_index)
+    return {
+        name: plan_continuation(
+            w,
+            ego_state,
+            env,
+            feature_mean=db.feature_mean,
+            feature_std=db.feature_std,
+            rng=rng,
+            restarts=restarts,
+        )
+        for name, w in weights.items()
+    }

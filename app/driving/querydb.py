@@ -1,0 +1,311 @@
+"""The hierarchical query database: random queries, their features, storage and clips.
+
+A query is a tree of 2^(s+1) − 1 ego segments in heap order (``app.driving.tree``): node 0 is
+the q0 demonstration and nodes 2p + 1 / 2p + 2 are options A / B continuing node p. The
+environment car (``app.driving.scenarios``) runs through all of them, continuous in state.
+
+Features are stored raw and scaled: standardised per feature over every trajectory in the
+database, φ_scaled = (φ_raw − mean) / std, with mean and std stored. A sub-query whose two
+options lie closer than ``min_option_distance`` in scaled feature space (Euclidean norm of
+the scaled difference, ``option_distance``) is a near-duplicate: its two options are redrawn
+(from the same start state) and the query re-simulated, until no pair in the database is below
+the threshold under the database's final scaling.
+
+The file (``save``/``load``) is an .npz of the parameters that re-create every clip exactly
+(initial states, float32 controls, environment-car family and parameters), the raw features,
+the scaling, a JSON metadata string and a SHA-256 checksum over all of it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from app.driving.clips import segment_clip
+from app.driving.dynamics import DT, INTERVALS, LANE_WIDTH, STEPS
+from app.driving.features import FEATURE_NAMES, feature_scaling, scale_features
+from app.driving.sampling import RANDOM_FRACTION, sample_controls
+from app.driving.scenarios import FAMILIES, PARAM_NAMES, Scenarios, sample_scenarios
+from app.driving.tree import TreeResult, level, n_nodes, node_label, simulate_tree
+
+FILE_FORMAT = "rdyn-querydb"
+FILE_VERSION = 1
+MIN_OPTION_DISTANCE = 0.5
+"""Default near-duplicate threshold (scaled feature units)."""
+MAX_REDRAW_ROUNDS = 100
+_ARRAYS = ("family", "scenario_params", "ego_initial", "env_initial", "controls")
+_ARRAYS += ("raw_features", "feature_mean", "feature_std")
+
+
+class QueryDatabaseError(ValueError):
+    """A query database file cannot be read or fails its checksum."""
+
+
+def option_distance(raw_a: np.ndarray, raw_b: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """‖(φ_A − φ_B) / std‖₂, the distance of two options in scaled feature space.
+
+    Args:
+        raw_a, raw_b: (..., d) raw features; std: (d,) feature standard deviations.
+
+    Returns:
+        (...,) distances.
+    """
+    return np.linalg.norm((np.asarray(raw_a) - np.asarray(raw_b)) / std, axis=-1)
+
+
+def near_duplicate_pairs(raw: np.ndarray, std: np.ndarray, threshold: float) -> np.ndarray:
+    """Which sub-queries of each query are near-duplicates.
+
+    Args:
+        raw: (n, 2^(s+1) − 1, d) raw features in heap order; std: (d,) scaling.
+        threshold: minimum allowed ``option_distance``.
+
+    Returns:
+        (n, 2^s − 1) bool; entry [q, p] is True when the options 2p + 1 and 2p + 2 that
+        continue node p of query q are closer than ``threshold``.
+    """
+    parents = np.arange((np.shape(raw)[1] - 1) // 2)
+    return option_distance(raw[:, 2 * parents + 1], raw[:, 2 * parents + 2], std) < threshold
+
+
+@dataclass(frozen=True, eq=False)
+class QueryDatabase:
+    """A database of N hierarchical queries (see the module docstring).
+
+    Attributes:
+        family: (N,) int8 environment-car family index into ``FAMILIES``.
+        scenario_params: (N, 4) environment-car parameters (``PARAM_NAMES``).
+        ego_initial, env_initial: (N, 4) initial states (x, y, θ, v).
+        controls: (N, nodes, INTERVALS, 2) float32 ego controls in heap order.
+        raw_features: (N, nodes, d) raw features; feature_mean, feature_std: (d,) scaling.
+        subqueries, seed, min_option_distance, random_fraction: build settings.
+    """
+
+    family: np.ndarray
+    scenario_params: np.ndarray
+    ego_initial: np.ndarray
+    env_initial: np.ndarray
+    controls: np.ndarray
+    raw_features: np.ndarray
+    feature_mean: np.ndarray
+    feature_std: np.ndarray
+    subqueries: int
+    seed: int
+    min_option_distance: float
+    random_fraction: float
+    feature_names: tuple[str, ...] = FEATURE_NAMES
+    features: np.ndarray = field(init=False, repr=False)
+    checksum: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        scaled = scale_features(self.raw_features, self.feature_mean, self.feature_std)
+        object.__setattr__(self, "features", scaled)
+        object.__setattr__(self, "checksum", content_checksum(self._arrays(), self._metadata()))
+
+    def __len__(self) -> int:
+        return len(self.family)
+
+    @property
+    def n_nodes(self) -> int:
+        """Segments per query, 2^(s+1) − 1."""
+        return n_nodes(self.subqueries)
+
+    @property
+    def scenario_families(self) -> np.ndarray:
+        """(N,) family name of each query's environment car."""
+        return np.array(FAMILIES)[self.family]
+
+    @property
+    def scenarios(self) -> Scenarios:
+        """The queries' scenarios (families, parameters, initial states)."""
+        return Scenarios(self.family, self.scenario_params, self.ego_initial, self.env_initial)
+
+    def _arrays(self) -> dict[str, np.ndarray]:
+        return {name: getattr(self, name) for name in _ARRAYS}
+
+    def _metadata(self) -> dict:
+        return {
+            "format": FILE_FORMAT,
+            "version": FILE_VERSION,
+            "subqueries": int(self.subqueries),
+            "seed": int(self.seed),
+            "min_option_distance": float(self.min_option_distance),
+            "random_fraction": float(self.random_fraction),
+            "feature_names": list(self.feature_names),
+            "families": list(FAMILIES),
+            "param_names": list(PARAM_NAMES),
+            "dt": DT,
+            "steps": STEPS,
+            "intervals": INTERVALS,
+            "lane_width": LANE_WIDTH,
+        }
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the database to an .npz file (compressed) with its metadata and checksum."""
+        meta = json.dumps(self._metadata(), sort_keys=True)
+        with open(path, "wb") as fh:
+            np.savez_compressed(
+                fh, **self._arrays(), metadata=np.array(meta), checksum=np.array(self.checksum)
+            )
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> QueryDatabase:
+        """Read a database written by ``save``; raise ``QueryDatabaseError`` if it is unreadable,
+        of another format, or its content does not match its stored checksum."""
+        arrays, meta, stored = _read_npz(path)
+        if meta.get("format") != FILE_FORMAT or meta.get("version") != FILE_VERSION:
+            raise QueryDatabaseError(f"{path}: not a query database file of version {FILE_VERSION}")
+        if content_checksum(arrays, meta) != stored:
+            raise QueryDatabaseError(
+                f"{path}: checksum mismatch, the file is corrupted or was modified"
+            )
+        keys = ("subqueries", "seed", "min_option_distance", "random_fraction")
+        db = cls(**arrays, **{k: meta[k] for k in keys}, feature_names=tuple(meta["feature_names"]))
+        if db._metadata() != meta:
+            raise QueryDatabaseError(
+                f"{path}: built for other driving-world constants or features than this code"
+            )
+        return db
+
+    def tree_states(self, query_index: int) -> TreeResult:
+        """Re-simulate one query from its stored parameters, keeping all states.
+
+        Returns a ``TreeResult`` with m = 1: ``ego_states``/``env_states`` (1, nodes, STEPS + 1, 4).
+        """
+        q = self._check_query(query_index)
+        controls = self.controls[q : q + 1].astype(np.float64)
+        return simulate_tree(
+            self.scenarios.take(slice(q, q + 1)), controls, self.subqueries, keep_states=True
+        )
+
+    def segment_states(self, query_index: int, node: int) -> tuple[np.ndarray, np.ndarray]:
+        """(ego, env) states, each (STEPS + 1, 4), of one node of one query."""
+        self._check_node(node)
+        tree = self.tree_states(query_index)
+        return tree.ego_states[0, node], tree.env_states[0, node]
+
+    def clip(self, query_index: int, node: int) -> dict:
+        """The JSON-able clip (``app.driving.clips``) of one node of one query."""
+        ego, env = self.segment_states(query_index, node)
+        return self._clip(query_index, node, ego, env)
+
+    def query_clips(self, query_index: int) -> list[dict]:
+        """The clips of all nodes of one query, in heap order (one re-simulation)."""
+        tree = self.tree_states(query_index)
+        return [
+            self._clip(query_index, n, tree.ego_states[0, n], tree.env_states[0, n])
+            for n in range(self.n_nodes)
+        ]
+
+    def _clip(self, q: int, node: int, ego: np.ndarray, env: np.ndarray) -> dict:
+        extra = {"query": int(q), "node": int(node), "label": node_label(node)}
+        return segment_clip(
+            ego,
+            env,
+            self.raw_features[q, node],
+            self.features[q, node],
+            feature_names=self.feature_names,
+            scenario=str(self.scenario_families[q]),
+            t0=level(node) * STEPS * DT,
+            extra=extra,
+        )
+
+    def _check_query(self, query_index: int) -> int:
+        if not 0 <= int(query_index) < len(self):
+            raise IndexError(f"query index {query_index} out of range [0, {len(self)})")
+        return int(query_index)
+
+    def _check_node(self, node: int) -> None:
+        if not 0 <= int(node) < self.n_nodes:
+            raise IndexError(f"node {node} out of range [0, {self.n_nodes})")
+
+
+def content_checksum(arrays: dict[str, np.ndarray], metadata: dict) -> str:
+    """Hex SHA-256 over the metadata JSON and each array's name, dtype, shape and bytes."""
+    digest = hashlib.sha256(json.dumps(metadata, sort_keys=True).encode())
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        digest.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        digest.update(a.tobytes())
+    return digest.hexdigest()
+
+
+def _read_npz(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict, str]:
+    """Arrays, metadata and stored checksum of a database file, or QueryDatabaseError."""
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            arrays = {name: npz[name] for name in _ARRAYS}
+            meta = json.loads(str(npz["metadata"]))
+            stored = str(npz["checksum"])
+    except FileNotFoundError:
+        raise
+    except Exception as exc:  # zip, zlib, KeyError, JSON or format errors all mean "unreadable"
+        raise QueryDatabaseError(f"{path}: unreadable query database ({exc})") from exc
+    return arrays, meta, stored
+
+
+def build_query_database(
+    n: int,
+    subqueries: int = 2,
+    seed: int = 0,
+    *,
+    min_option_distance: float = MIN_OPTION_DISTANCE,
+    random_fraction: float = RANDOM_FRACTION,
+    progress: Callable[[str], None] | None = None,
+) -> QueryDatabase:
+    """Build n random hierarchical queries with s = ``subqueries`` (deterministic for ``seed``).
+
+    Scenarios come from ``sample_scenarios`` (families balanced, colliding starts redrawn),
+    ego controls from ``sample_controls``; near-duplicate sub-queries are redrawn (module
+    docstring). ``progress`` receives human-readable status lines.
+    """
+    if n < 1 or subqueries < 1:
+        raise ValueError("need n >= 1 queries and subqueries >= 1")
+    say = progress or (lambda _msg: None)
+    rng = np.random.default_rng(seed)
+    scen = sample_scenarios(n, rng)
+    controls = np.zeros((n, n_nodes(subqueries), INTERVALS, 2))
+    say(f"simulating {n} queries x {n_nodes(subqueries)} segments")
+    tree = simulate_tree(
+        scen, controls, subqueries, sampler=lambda s: sample_controls(s, rng, random_fraction)
+    )
+    _redraw_near_duplicates(
+        scen, controls, tree, subqueries, rng, min_option_distance, random_fraction, say
+    )
+    mean, std = feature_scaling(tree.raw)
+    return QueryDatabase(
+        scen.family.astype(np.int8),
+        scen.params,
+        scen.ego0,
+        scen.env0,
+        controls.astype(np.float32),
+        tree.raw,
+        mean,
+        std,
+        subqueries,
+        seed,
+        min_option_distance,
+        random_fraction,
+    )
+
+
+def _redraw_near_duplicates(scen, controls, tree, subqueries, rng, threshold, fraction, say):
+    """Redraw near-duplicate option pairs in place until none remains under the final scaling."""
+    for round_ in range(1, MAX_REDRAW_ROUNDS + 1):
+        _, std = feature_scaling(tree.raw)
+        q, p = np.nonzero(near_duplicate_pairs(tree.raw, std, threshold))
+        if q.size == 0:
+            return
+        say(f"redraw round {round_}: {q.size} near-duplicate sub-queries")
+        start = tree.ego_end[q, p]
+        for option in (1, 2):
+            controls[q, 2 * p + option] = sample_controls(start, rng, fraction)
+        rows = np.unique(q)
+        sub = simulate_tree(scen.take(rows), controls[rows], subqueries)
+        tree.raw[rows], tree.ego_end[rows], tree.env_end[rows] = sub.raw, sub.ego_end, sub.env_end
+    raise RuntimeError(f"near-duplicates remain after {MAX_REDRAW_ROUNDS} redraw rounds")

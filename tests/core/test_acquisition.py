@@ -1,0 +1,166 @@
+"""Acquisition functions: known rankings, eq. 11 vs the expected-removal form, fast vs exact."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from app.core.acquisition import (
+    FusedKernel,
+    QuerySelector,
+    exact_scores,
+    scores_from_probabilities,
+)
+from app.core.model import ModelSpec, answer_probabilities, transition_prior
+from app.core.priors import BoundedUniformPrior
+
+SPEC = ModelSpec.create(2, 3, 2)
+
+
+def posterior_like(rng, M=400):
+    """Samples that agree that feature 1 is good (w[1] = 0.8 in both modes) and disagree on
+    the sign of feature 0, as after some learning."""
+    theta = BoundedUniformPrior(SPEC).sample(rng, M) * 0.3
+    theta[:, 0] = 0.5 * np.sign(rng.normal(size=M))
+    theta[:, 3] = 0.5 * np.sign(rng.normal(size=M))
+    theta[:, 1] = theta[:, 4] = 0.8
+    return theta
+
+
+def hand_built_database():
+    """Query 0: the options differ in feature 1, whose answer every sample already knows.
+    Query 1: the options differ in feature 0, on which the samples disagree."""
+    db = np.zeros((2, 7, 3))
+    db[0, [1, 3, 5], 1] = 3.0
+    db[1, [1, 3, 5], 0] = 3.0
+    return db
+
+
+@pytest.mark.parametrize("method", ["volume", "information"])
+@pytest.mark.parametrize("exact", [True, False])
+def test_informative_query_ranks_first(method, exact):
+    rng = np.random.default_rng(0)
+    theta = posterior_like(rng)
+    sel = QuerySelector(hand_built_database(), SPEC, method)
+    scores = sel.scores(theta, exact=exact)
+    order = np.argsort(scores) if method == "volume" else np.argsort(-scores)
+    assert list(order) == [1, 0]
+    assert sel.select(theta, rng=rng).index == 1
+
+
+def test_volume_removal_prefers_identical_options_information_gain_does_not():
+    """The flaw Bıyık et al. (2019) describe: options that do not differ make every sample
+    predict 50/50, which minimises eq. 11 although the answer teaches nothing."""
+    rng = np.random.default_rng(1)
+    theta = posterior_like(rng)
+    db = np.concatenate([np.zeros((1, 7, 3)), hand_built_database()])  # query 0: identical
+    vr = QuerySelector(db, SPEC, "volume").scores(theta, exact=True)
+    ig = QuerySelector(db, SPEC, "information").scores(theta, exact=True)
+    assert np.argmin(vr) == 0 and vr[0] == pytest.approx(0.25)
+    assert np.argmax(ig) == 2 and ig[0] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_identical_options_carry_no_information():
+    rng = np.random.default_rng(1)
+    theta = posterior_like(rng)
+    db = np.concatenate([np.zeros((1, 7, 3)), hand_built_database()])
+    ig = QuerySelector(db, SPEC, "information").scores(theta, exact=True)
+    assert ig[0] == pytest.approx(0.0, abs=1e-12)
+    assert np.all(ig >= -1e-12)
+
+
+def test_eq11_equals_expected_volume_removal():
+    """Σ_a (Σ_m P)² / M² = 1 − E_a[E_θ[1 − P(a | θ)]] with p(a | D) = mean_m P (Section V)."""
+    rng = np.random.default_rng(2)
+    feats = rng.uniform(-1, 1, size=(20, 7, 3))
+    theta = posterior_like(rng, 300)
+    P = answer_probabilities(feats, theta, SPEC)
+    M = theta.shape[0]
+    eq11 = np.sum(P.sum(axis=1) ** 2, axis=1) / M**2
+    expected_removed = np.zeros(20)
+    for n in range(20):
+        for a in range(4):
+            p_a = P[n, :, a].mean()
+            expected_removed[n] += p_a * np.mean(1.0 - P[n, :, a])
+    np.testing.assert_allclose(1.0 - eq11, expected_removed, rtol=1e-12)
+    score = scores_from_probabilities(P, np.full(M, 1 / M), "volume")
+    np.testing.assert_allclose(score, eq11, rtol=1e-12)
+    assert np.argmin(score) == np.argmax(expected_removed)
+
+
+@pytest.mark.parametrize("method", ["volume", "information"])
+@pytest.mark.parametrize("s", [1, 2, 3])
+def test_fused_float32_kernel_agrees_with_exact_path(method, s):
+    rng = np.random.default_rng(s)
+    spec = ModelSpec.create(2, 5, s, np.array([[0.7, 0.3], [0.7, 0.3]]))
+    feats = rng.uniform(-1, 1, size=(500, spec.n_nodes, 5))
+    theta = BoundedUniformPrior(spec).sample(rng, 700)
+    weights = rng.dirichlet(np.ones(700))
+    exact = exact_scores(feats, theta, weights, spec, method)
+    for threads in (1, 2):
+        fast = FusedKernel(feats, spec).scores(theta, weights, method, chunk=37, threads=threads)
+        np.testing.assert_allclose(fast, exact, rtol=2e-4, atol=2e-6)
+    best = np.argmin(exact) if method == "volume" else np.argmax(exact)
+    chosen = np.argmin(fast) if method == "volume" else np.argmax(fast)
+    assert abs(exact[chosen] - exact[best]) <= 1e-5 * max(1.0, abs(exact[best]))
+
+
+def test_exact_path_for_general_G_and_chunk_independence():
+    rng = np.random.default_rng(4)
+    spec = ModelSpec.create(3, 2, 2, transition_prior("band", 3))
+    feats = rng.normal(size=(50, 7, 2))
+    theta = BoundedUniformPrior(spec).sample(rng, 60)
+    w = np.full(60, 1 / 60)
+    a = exact_scores(feats, theta, w, spec, "information", chunk=7)
+    b = exact_scores(feats, theta, w, spec, "information", chunk=50)
+    np.testing.assert_allclose(a, b, rtol=1e-12)
+    assert QuerySelector(feats, spec, "information").kernel is None
+
+
+@pytest.mark.parametrize("method", ["volume", "information", "random"])
+def test_asked_queries_are_excluded(method):
+    rng = np.random.default_rng(5)
+    feats = rng.uniform(-1, 1, size=(30, 7, 3))
+    theta = posterior_like(rng, 100)
+    sel = QuerySelector(feats, SPEC, method)
+    asked: list[int] = []
+    for _ in range(30):
+        asked.append(sel.select(theta, exclude=asked, rng=rng).index)
+    assert sorted(asked) == list(range(30))
+    with pytest.raises(ValueError, match="every query"):
+        sel.select(theta, exclude=asked, rng=rng)
+
+
+def test_selector_refuses_bad_input():
+    with pytest.raises(ValueError, match="acquisition must be one of"):
+        QuerySelector(np.zeros((3, 7, 3)), SPEC, "entropy")
+    with pytest.raises(ValueError, match="features must be"):
+        QuerySelector(np.zeros((3, 5, 3)), SPEC, "volume")
+
+
+def test_large_database_is_scored_in_bounded_chunks():
+    """N = 100 000 with M = 50: the fused kernel never holds more than one chunk of work."""
+    rng = np.random.default_rng(6)
+    spec = ModelSpec.create(2, 5, 2)
+    feats = rng.uniform(-1, 1, size=(100_000, 7, 5)).astype(np.float32)
+    theta = BoundedUniformPrior(spec).sample(rng, 50)
+    scores = QuerySelector(feats, spec, "volume").scores(theta)
+    assert scores.shape == (100_000,) and np.all(np.isfinite(scores))
+    np.testing.assert_allclose(
+        scores[:200], exact_scores(feats[:200], theta, np.full(50, 0.02), spec, "volume"), rtol=2e-4
+    )
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), k=st.integers(1, 3), scale=st.floats(0.1, 5.0))
+def test_information_gain_is_non_negative_and_zero_for_identical_options(seed, k, scale):
+    rng = np.random.default_rng(seed)
+    spec = ModelSpec.create(k, 3, 2, rng.dirichlet(np.ones(k), size=k))
+    feats = scale * rng.normal(size=(6, 7, 3))
+    feats[0, 2] = feats[0, 1]  # every sub-query of query 0 has identical options
+    feats[0, 4], feats[0, 6] = feats[0, 3], feats[0, 5]
+    theta = scale * rng.normal(size=(40, spec.n_params))
+    P = answer_probabilities(feats, theta, spec)
+    ig = scores_from_probabilities(P, np.full(40, 1 / 40), "information")
+    assert np.all(ig >= -1e-10)
+    assert ig[0] == pytest.approx(0.0, abs=1e-10)

@@ -1,0 +1,176 @@
+"""Samplers against an importance-sampling reference (10^6 prior draws) on a small problem."""
+
+import numpy as np
+import pytest
+
+from app.core.diagnostics import effective_sample_size, rhat, split_rhat, weight_ess
+from app.core.likelihood import AnswerData, log_likelihood
+from app.core.model import ModelSpec, pack
+from app.core.priors import BoundedUniformPrior, GaussianPrior, in_support
+from app.core.samplers import MetropolisHastings, SequentialMonteCarlo
+from app.core.users import SimulatedUser
+
+QUANTILES = (0.1, 0.5, 0.9)
+
+
+def weighted_quantiles(x, w, qs):
+    order = np.argsort(x)
+    cdf = np.cumsum(w[order])
+    cdf /= cdf[-1]
+    return np.array([x[order][np.searchsorted(cdf, q)] for q in qs])
+
+
+@pytest.fixture(scope="module")
+def problem():
+    """d=2, k=2, s=2, 20 answers of a noisy user with a truth inside the support."""
+    rng = np.random.default_rng(2024)
+    spec = ModelSpec.create(2, 2, 2)
+    truth = pack(np.array([[[0.8, 0.3], [-0.5, 0.6]]]), np.array([[[0.7, -0.4]]]))[0]
+    features = rng.uniform(-2, 2, size=(20, 7, 2))
+    user = SimulatedUser(truth, spec, "noisy", rng)
+    answers = np.array([user.answer(q) for q in features])
+    data = AnswerData(spec).append(features, answers)
+    prior = BoundedUniformPrior(spec)
+    draws = prior.sample(np.random.default_rng(7), 1_000_000)
+    logw = np.concatenate([log_likelihood(c, data) for c in np.array_split(draws, 10)])
+    w = np.exp(logw - logw.max())
+    w /= w.sum()
+    ref_mean = w @ draws
+    ref_sd = np.sqrt(w @ (draws - ref_mean) ** 2)
+    ref_q = np.array([weighted_quantiles(draws[:, p], w, QUANTILES) for p in range(draws.shape[1])])
+    return {
+        "spec": spec,
+        "data": data,
+        "prior": prior,
+        "mean": ref_mean,
+        "sd": ref_sd,
+        "quantiles": ref_q,
+        "is_ess": 1.0 / np.sum(w * w),
+    }
+
+
+def make(name, prior, seed):
+    rng = np.random.default_rng(seed)
+    if name == "smc":
+        return SequentialMonteCarlo(prior, n_particles=4000, populations=4, rng=rng)
+    return MetropolisHastings(
+        prior, n_samples=4000, chains=100, burn_in=1000, thin=25, step=0.3, rng=rng
+    )
+
+
+@pytest.mark.parametrize("name", ["smc", "mh"])
+def test_sampler_matches_importance_sampling_reference(problem, name):
+    # The reference itself is precise: its ESS is in the tens of thousands.
+    assert problem["is_ess"] > 20_000
+    sampler = make(name, problem["prior"], seed=1)
+    if name == "smc":  # the SMC sampler sees the answers one by one, as in a study
+        for q in range(1, len(problem["data"]) + 1):
+            post = sampler.update(problem["data"].subset(slice(0, q)))
+    else:
+        post = sampler.update(problem["data"])
+    samples = post.resampled(np.random.default_rng(0))
+    assert np.all(in_support(post.samples, problem["spec"]))
+    # Monte-Carlo tolerance: 5 standard errors with an effective size of 1000 (a quarter of
+    # the 4000 samples, an allowance for the correlation between samples).
+    tol = 5 * problem["sd"] / np.sqrt(1000)
+    np.testing.assert_array_less(np.abs(samples.mean(axis=0) - problem["mean"]), tol)
+    q = np.quantile(samples, QUANTILES, axis=0).T
+    np.testing.assert_array_less(np.abs(q - problem["quantiles"]), np.outer(2.5 * tol, [1, 1, 1]))
+    d = post.diagnostics
+    # SMC populations agree closely; the paper's MH still shows its slow mixing after 2000 steps.
+    assert d.rhat < {"smc": 1.05, "mh": 1.2}[name]
+    assert d.ess > 200
+    if name == "mh":
+        assert 0.15 < d.acceptance < 0.5  # the adapted step lands near the 0.3 target
+
+
+def test_samplers_are_reproducible_with_a_seed(problem):
+    for name in ("smc", "mh"):
+        a = make(name, problem["prior"], 5).update(problem["data"]).samples
+        b = make(name, problem["prior"], 5).update(problem["data"]).samples
+        np.testing.assert_array_equal(a, b)
+
+
+def test_smc_data_may_only_grow(problem):
+    smc = make("smc", problem["prior"], 3)
+    smc.update(problem["data"])
+    with pytest.raises(ValueError, match="only grow"):
+        smc.update(problem["data"].subset(slice(0, 5)))
+
+
+def test_mh_does_not_mix_on_a_multimodal_target_and_says_so():
+    """Two well-separated modes: chains started in different modes give a large split-R̂."""
+    spec = ModelSpec.create(1, 1, 1)
+
+    class TwoBumps:
+        def __init__(self):
+            self.spec = spec
+
+        def log_prob(self, theta):
+            x = theta[:, 0]
+            inside = np.abs(x) <= 1
+            lp = np.logaddexp(-0.5 * ((x - 0.7) / 0.03) ** 2, -0.5 * ((x + 0.7) / 0.03) ** 2)
+            return np.where(inside, lp, -np.inf)
+
+        def sample(self, rng, size):
+            return rng.choice([-0.7, 0.7], size=(size, 1)) + 0.01 * rng.normal(size=(size, 1))
+
+    mh = MetropolisHastings(
+        TwoBumps(),
+        n_samples=200,
+        chains=20,
+        burn_in=100,
+        thin=2,
+        step=0.01,
+        rng=np.random.default_rng(0),
+    )
+    post = mh.update(AnswerData(spec))
+    assert post.diagnostics.rhat > 2.0
+
+
+def test_gaussian_prior_from_samples_keeps_the_support():
+    spec = ModelSpec.create(2, 3, 2)
+    rng = np.random.default_rng(0)
+    base = BoundedUniformPrior(spec).sample(rng, 5000)
+    near = base[np.linalg.norm(base[:, :3] - 0.3, axis=1) < 0.6]
+    prior = GaussianPrior.from_samples(spec, near)
+    draws = prior.sample(rng, 2000)
+    assert draws.shape == (2000, spec.n_params)
+    assert np.all(in_support(draws, spec))
+    np.testing.assert_allclose(draws.mean(axis=0)[:3], near.mean(axis=0)[:3], atol=0.05)
+    outside = draws[:3].copy()
+    outside[:, 0] = 5.0
+    assert np.all(prior.log_prob(outside) == -np.inf)
+    assert np.all(np.isfinite(prior.log_prob(draws[:10])))
+
+
+def test_uniform_prior_draws_are_uniform_on_the_support():
+    from scipy import stats
+
+    spec = ModelSpec.create(3, 4, 2)
+    draws = BoundedUniformPrior(spec).sample(np.random.default_rng(1), 20000)
+    assert np.all(in_support(draws, spec))
+    # ||w||^d is uniform on [0, 1] for a uniform draw from the d-ball.
+    radius = np.linalg.norm(draws[:, :4], axis=1)
+    assert stats.kstest(radius**4, "uniform").pvalue > 1e-3
+    # Ordered first components of alpha: the largest of two positive halves.
+    a1, a2 = draws[:, 12], draws[:, 16]
+    assert np.all(a1 > a2) and np.all(a2 > 0)
+
+
+def test_rhat_and_ess_on_known_chains():
+    rng = np.random.default_rng(0)
+    iid = rng.normal(size=(4, 2000, 2))
+    assert np.all(np.abs(split_rhat(iid) - 1) < 0.01)
+    np.testing.assert_allclose(effective_sample_size(iid), 8000, rtol=0.25)
+    shifted = iid + np.array([0, 0, 3, 3])[:, None, None]
+    assert np.all(rhat(shifted) > 1.5)
+    # AR(1) with rho: ESS ≈ n (1 − rho) / (1 + rho).
+    rho, n = 0.8, 20000
+    x = np.zeros((2, n, 1))
+    e = rng.normal(size=(2, n))
+    for t in range(1, n):
+        x[:, t, 0] = rho * x[:, t - 1, 0] + e[:, t]
+    np.testing.assert_allclose(effective_sample_size(x)[0], 2 * n * (1 - rho) / (1 + rho), rtol=0.2)
+    assert weight_ess(np.zeros(10)) == pytest.approx(10)
+    assert weight_ess(np.array([0.0, -np.inf, -np.inf])) == pytest.approx(1)
