@@ -70,10 +70,12 @@ def exact_scores(
 class FusedKernel:
     """Float32 scores for k=2, rows-equal G, fused per chunk to stay in cache.
 
-    Per database it precomputes, for every internal node, [Δφ | φ_parent] with Δφ the
-    difference between the node's two options; one selection then costs, per chunk of
-    queries, one small matrix product against [−w_1, −w_2 | −α] and a handful of in-place
-    passes. Chunks are shared between threads (NumPy releases the GIL in its loops).
+    Per database it precomputes, for every internal node n of every query, the difference
+    Δφ_n between the node's two options and the node's own features φ_n (the trajectory the
+    mode transition depends on). A selection then costs, per chunk of queries, three small
+    matrix products against −w_1, −w_2, −α and a handful of in-place passes over
+    preallocated per-thread buffers; chunks are shared between threads (NumPy releases the
+    GIL inside its loops).
     """
 
     def __init__(self, features: Array, spec: ModelSpec) -> None:
@@ -82,35 +84,34 @@ class FusedKernel:
         self.spec = spec
         internal = np.arange(2**spec.subqueries - 1)
         f = np.asarray(features, dtype=np.float32)
-        delta = f[:, 2 * internal + 1] - f[:, 2 * internal + 2]
-        self.inputs = np.ascontiguousarray(np.concatenate([delta, f[:, internal]], axis=2))
+        self.delta = np.ascontiguousarray(f[:, 2 * internal + 1] - f[:, 2 * internal + 2])
+        self.parent = np.ascontiguousarray(f[:, internal])
         self.bias = float(np.log(spec.G[0, 0] / spec.G[0, 1]))
-        self.max_input_norm = float(np.linalg.norm(self.inputs, axis=2).max(initial=0.0))
-
-    def _weights(self, theta: Array) -> tuple[Array, bool]:
-        """The (2d, 3M) block matrix [[−w1, −w2, 0], [0, 0, −α]] and whether exp may overflow."""
-        d = self.spec.features
-        w, alpha = unpack(theta, 2, d)
-        M = theta.shape[0]
-        big = np.zeros((2 * d, 3 * M), dtype=np.float32)
-        big[:d, :M], big[:d, M : 2 * M], big[d:, 2 * M :] = -w[:, 0].T, -w[:, 1].T, -alpha[:, 0].T
-        bound = self.max_input_norm * float(np.linalg.norm(theta, axis=1).max()) + abs(self.bias)
-        return big, bound > 80.0
+        norms = [np.linalg.norm(x, axis=2).max(initial=0.0) for x in (self.delta, self.parent)]
+        self.max_input_norm = float(max(norms))
 
     def scores(
         self, theta: Array, weights: Array, method: str, chunk: int = 32, threads: int = 2
     ) -> Array:
         """Scores (N,) as in :func:`scores_from_probabilities`, in float32 internally."""
-        big, clip = self._weights(theta)
+        if method not in ("volume", "information"):
+            raise ValueError(f"unknown scored method {method!r}")
+        d = self.spec.features
+        w, alpha = unpack(theta, 2, d)
+        mats = [np.ascontiguousarray(-m.T, dtype=np.float32) for m in (w[:, 0], w[:, 1])]
+        mats.append(np.ascontiguousarray(-alpha[:, 0].T, dtype=np.float32))
+        bound = self.max_input_norm * float(np.linalg.norm(theta, axis=1).max()) + abs(self.bias)
+        clip = bound > 80.0  # exp() of float32 overflows past 88
         wt = np.asarray(weights, dtype=np.float32)
-        N = self.inputs.shape[0]
+        N = self.delta.shape[0]
         starts = list(range(0, N, chunk))
         out = np.empty(N)
 
-        def run(part: Iterable[int]) -> None:
+        def run(part: list[int]) -> None:
+            work = _Workspace(chunk, self.delta.shape[1], wt.shape[0], self.spec.subqueries)
             for s in part:
                 sl = slice(s, min(s + chunk, N))
-                out[sl] = self._chunk(sl, big, wt, method, clip)
+                out[sl] = self._chunk(sl, mats, wt, method, clip, work)
 
         if threads > 1 and len(starts) > 1:
             parts = [starts[i::threads] for i in range(threads)]
@@ -120,61 +121,72 @@ class FusedKernel:
             run(starts)
         return out
 
-    def _chunk(self, sl: slice, big: Array, wt: Array, method: str, clip: bool) -> Array:
-        x = self.inputs[sl]
-        n, internal, _ = x.shape
-        M = wt.shape[0]
-        e = x.reshape(n * internal, -1) @ big  # [−w1·Δφ, −w2·Δφ, −α·φ]
-        e[:, 2 * M :] -= self.bias
-        if clip:
-            np.minimum(e, 80.0, out=e)
-        np.exp(e, out=e)
-        a1, a2, ea = e[:, :M], e[:, M : 2 * M], e[:, 2 * M :]
-        a1 += 1.0
-        a2 += 1.0
-        # P(A) = p σ1 + (1−p) σ2 with p = 1/(1+ea), σ_j = 1/a_j, over one common denominator.
-        num = ea * a1
-        num += a2
+    def _chunk(
+        self, sl: slice, mats: list[Array], wt: Array, method: str, clip: bool, work: _Workspace
+    ) -> Array:
+        delta, parent = self.delta[sl], self.parent[sl]
+        n, internal, d = delta.shape
+        rows = n * internal
+        e1, e2, ea, num = (buf[:rows] for buf in work.node)
+        np.matmul(delta.reshape(rows, d), mats[0], out=e1)  # −w_1·Δφ
+        np.matmul(delta.reshape(rows, d), mats[1], out=e2)  # −w_2·Δφ
+        np.matmul(parent.reshape(rows, d), mats[2], out=ea)  # −α·φ
+        ea -= self.bias
+        for x in (e1, e2, ea):
+            if clip:
+                np.minimum(x, 80.0, out=x)
+            np.exp(x, out=x)
+        # P(A) = p σ1 + (1−p) σ2 with p = 1/(1+ea), σ_j = 1/(1+e_j), over one denominator.
+        e1 += 1.0
+        e2 += 1.0
+        np.multiply(ea, e1, out=num)
+        num += e2
         ea += 1.0
-        ea *= a1
-        ea *= a2
+        ea *= e1
+        ea *= e2
         num /= ea
-        pA = num.reshape(n, internal, M)
-        return _scores_from_node_probabilities(pA, wt, self.spec.subqueries, method)
+        leaves = _leaf_probabilities(num.reshape(n, internal, -1), work, self.spec.subqueries)
+        mean = leaves.reshape(-1, leaves.shape[2]) @ wt  # (n·2^s,)
+        mean = mean.reshape(n, -1).astype(float)
+        if method == "volume":
+            return np.sum(mean * mean, axis=1)
+        logs = work.logs[: leaves.shape[0]]
+        np.maximum(leaves, 1e-30, out=logs)
+        np.log(logs, out=logs)
+        logs *= leaves
+        per_sample = logs.sum(axis=1)  # −H(P(· | θ_m)) for every sample, (n, M)
+        return _entropy(mean) + (per_sample @ wt).astype(float)
 
 
-def _scores_from_node_probabilities(pA: Array, wt: Array, s: int, method: str) -> Array:
-    """Scores from P(A) at each internal node, pA (n, 2**s − 1, M) (chain rule over the tree)."""
-    n, _, M = pA.shape
-    reach = np.ones((n, 1, M), dtype=pA.dtype)  # probability of reaching each node at a depth
-    ent = np.zeros((n, M), dtype=pA.dtype) if method == "information" else None
+class _Workspace:
+    """Per-thread float32 buffers for one chunk (no page faults from fresh allocations)."""
+
+    def __init__(self, chunk: int, internal: int, M: int, subqueries: int) -> None:
+        self.node = [np.empty((chunk * internal, M), dtype=np.float32) for _ in range(4)]
+        leaves = 2**subqueries
+        self.leaves = [
+            np.empty((chunk, 2**i, M), dtype=np.float32) for i in range(1, 1 + subqueries)
+        ]
+        self.logs = np.empty((chunk, leaves, M), dtype=np.float32)
+
+
+def _leaf_probabilities(pA: Array, work: _Workspace, s: int) -> Array:
+    """Answer-tuple probabilities (n, 2**s, M) from P(A) at the internal nodes (n, 2**s − 1, M)."""
+    n = pA.shape[0]
+    reach = None
     for depth in range(s):
         first, count = 2**depth - 1, 2**depth
         p = pA[:, first : first + count]
-        if ent is not None:
-            h = _binary_entropy(p)
-            h *= reach
-            ent += h.sum(axis=1)
-        left = reach * p
-        reach = np.stack([left, reach - left], axis=2).reshape(n, 2 * count, M)
-    mean = reach @ wt  # (n, 2**s)
-    if method == "volume":
-        return np.sum(mean.astype(float) ** 2, axis=1)
-    if method == "information":
-        return _entropy(mean.astype(float)) - (ent @ wt).astype(float)
-    raise ValueError(f"unknown scored method {method!r}")
-
-
-def _binary_entropy(p: Array) -> Array:
-    """−p log p − (1−p) log(1−p), clipped away from 0 and 1 for float32."""
-    q = np.clip(p, 1e-30, 1.0 - 1e-7)
-    r = 1.0 - q
-    h = np.log(q)
-    h *= q
-    np.log(r, out=r)
-    r *= 1.0 - q
-    h += r
-    return np.negative(h, out=h)
+        nxt = work.leaves[depth][:n]
+        left, right = nxt[:, 0::2], nxt[:, 1::2]
+        if reach is None:
+            left[:] = p
+            np.subtract(1.0, p, out=right)
+        else:
+            np.multiply(reach, p, out=left)
+            np.subtract(reach, left, out=right)
+        reach = nxt
+    return reach
 
 
 class QuerySelector:

@@ -8,9 +8,10 @@ node's E starts at its parent's last E state (E is continuous across a query's s
 
 Controller (E at (x, y, θ, v); ego at (x_e, y_e, θ_e, v_e); all per step):
     s   = sigmoid((y − y_e − gap) / 0.04)                      (→ 1 once E is ``gap`` ahead)
-    x*  = x_from + s·(x_to − x_from)                           (target lateral position)
-    v*  = speed + max(s, sigmoid((0.06 − |x − x_e|) / 0.02))·(speed_after − speed)
-          (so a car that has cut in stays at speed_after), or, when following, moved towards
+    s'  = max(s, sigmoid((0.08 − |x − x_e|) / 0.01))           (→ 1 also once in the ego's lane)
+    x*  = x_from + s·(x_to − x_from)   (s' for cut_in)         (target lateral position)
+    v*  = speed + s'·(speed_after − speed)   (so a car that has cut in stays in the ego's lane
+          at speed_after even when the ego closes up again), or, when following, moved towards
           v_follow = clip(v_e sin θ_e + K_P·(y_e − gap − y), 0, speed)
     and capped (softly, when E is in the ego's lane behind it) so that E does not close to
     less than ``MIN_FOLLOW_GAP`` behind the ego;
@@ -64,12 +65,12 @@ EGO_SPEED = (0.3, 0.7)
 EGO_JITTER = (0.02, 0.05)
 """Half-ranges of the ego's initial lateral offset from its lane centre and heading noise."""
 K_X, K_THETA, K_V, K_P = 1.0, 3.0, 1.0, 1.0
-YIELD_INTENT = 0.12
+YIELD_INTENT = 0.11
 """Lateral ego–lane distance below which a yielding car reads a merge (lane width 0.17)."""
 YIELD_AHEAD = 0.35
 """A yielding car further ahead of the ego than this does not drop back."""
 MIN_FOLLOW_GAP = 0.17
-"""Smallest centre distance E keeps behind the predicted ego in its lane (car length 0.15)."""
+"""Smallest centre distance E keeps behind the ego in its lane (car length 0.15)."""
 MAX_REJECTION_ROUNDS = 100
 
 
@@ -171,6 +172,7 @@ class _SegmentPlan:
     x_own: np.ndarray  # E's own lane centre
     follow: np.ndarray  # 1.0 for a tailgater
     yields: np.ndarray  # 1.0 for a yielding car
+    latch: np.ndarray  # 1.0 for a cut-in car: once in the ego's lane it stays there
     gap: np.ndarray
     speed: np.ndarray
     after: np.ndarray
@@ -190,21 +192,20 @@ def _segment_plan(env0: np.ndarray, ego0: np.ndarray, family: np.ndarray, params
         x_own=own_lane * LANE_WIDTH,
         follow=(names == "tailgater").astype(float),
         yields=(names == "yielding").astype(float),
+        latch=(names == "cut_in").astype(float),
         gap=params[:, 1],
         speed=params[:, 2],
         after=params[:, 3],
     )
 
 
-def _target_speed(plan: _SegmentPlan, x, y, ego_x, ego_y, ego_fwd, s):
+def _target_speed(plan: _SegmentPlan, x, y, ego_x, ego_y, ego_fwd, merged):
     """Target speed v* of the environment car at one step (see the module docstring)."""
     v_follow = _clip(ego_fwd + K_P * (ego_y - plan.gap - y), 0.0, plan.speed)
     # A yielding car drops back only when the ego edges towards its lane and it is not ahead.
-    intent = _sigmoid((YIELD_INTENT - np.abs(ego_x - plan.x_own)) / 0.015)
+    intent = _sigmoid((YIELD_INTENT - np.abs(ego_x - plan.x_own)) / 0.01)
     not_ahead = _sigmoid((YIELD_AHEAD - (y - ego_y)) / 0.05)
     follow = plan.follow + plan.yields * intent * not_ahead
-    # Once in the ego's lane (cut in), stay at speed_after even if the ego closes up again.
-    merged = np.maximum(s, _sigmoid((0.06 - np.abs(x - ego_x)) / 0.02))
     v_target = plan.speed + merged * (plan.after - plan.speed)
     v_target = v_target + follow * (v_follow - v_target)
     # Any family keeps MIN_FOLLOW_GAP behind the ego when in its lane behind it.
@@ -239,9 +240,12 @@ def env_segment(
         ego_x, ego_y = ego[0, :, t], ego[1, :, t]
         lane_x = _clip(ego_x, -LANE_WIDTH, LANE_WIDTH)
         s = _sigmoid((y - ego_y - plan.gap) / 0.04)
+        # Once in the ego's lane (cut in), stay in it at speed_after even if the ego closes up.
+        merged = np.maximum(s, _sigmoid((0.08 - np.abs(x - ego_x)) / 0.01))
+        s_lateral = s + plan.latch * (merged - s)
         start = np.where(plan.from_ego, lane_x, plan.x_from)
-        x_target = start + s * (np.where(plan.to_ego, lane_x, plan.x_to) - start)
-        v_target = _target_speed(plan, x, y, ego_x, ego_y, ego_fwd[:, t], s)
+        x_target = start + s_lateral * (np.where(plan.to_ego, lane_x, plan.x_to) - start)
+        v_target = _target_speed(plan, x, y, ego_x, ego_y, ego_fwd[:, t], merged)
         v_eff = np.maximum(v, 0.3)
         theta_target = np.pi / 2 - _clip(K_X * (x_target - x) / v_eff, -0.5, 0.5)
         steer = _clip(K_THETA * (theta_target - theta) / v_eff, -1.0, 1.0)

@@ -82,7 +82,7 @@ def eq9(phi, w1, w2, alpha):
         total = 0.0
         for j1, j2 in itertools.product((0, 1), repeat=2):
             term = 1.0
-            for wj, chosen, other, prev, j in ((w1, n1, o1, 0, j1), (w2, n2, o2, n1, j2)):
+            for chosen, other, prev, j in ((n1, o1, 0, j1), (n2, o2, n1, j2)):
                 wm = w1 if j == 0 else w2
                 choice = np.exp(wm @ phi[chosen]) / (
                     np.exp(wm @ phi[chosen]) + np.exp(wm @ phi[other])

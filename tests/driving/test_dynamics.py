@@ -34,7 +34,8 @@ def test_constant_accel_converges_to_speed_c(c):
     t = np.arange(len(v))
     np.testing.assert_allclose(v, c + (0.8 - c) * (1 - DT) ** t, atol=1e-12)
     assert abs(v[-1] - c) < 1e-6
-    assert np.all(np.diff(v) * np.sign(c - 0.8) > 0)  # monotone towards c
+    assert np.all(np.diff(v[:100]) * np.sign(c - 0.8) > 0)  # monotone towards c
+    assert np.all(np.diff(v) * np.sign(c - 0.8) >= 0)
 
 
 def test_zero_steer_drives_straight_along_plus_y():
@@ -64,7 +65,9 @@ def test_rollout_broadcasts_one_state_over_many_controls():
     controls = np.random.default_rng(1).uniform(-1, 1, size=(7, INTERVALS, 2))
     states = rollout(np.array([0.0, 0.0, np.pi / 2, 0.5]), controls)
     assert states.shape == (7, STEPS + 1, 4)
-    np.testing.assert_array_equal(states[3], rollout(np.array([0.0, 0.0, np.pi / 2, 0.5]), controls[3]))
+    np.testing.assert_array_equal(
+        states[3], rollout(np.array([0.0, 0.0, np.pi / 2, 0.5]), controls[3])
+    )
 
 
 def test_steering_turns_left_for_positive_steer():

@@ -1,0 +1,110 @@
+"""Benchmark of the learning core at the paper's scale (`make bench`).
+
+Measures, on random-feature queries (k=2, s=2, d=5, features uniform in [-1, 1]):
+1. the full per-answer update: SMC (M=1000) absorbing one more answer after 50, then
+   information-gain selection over N=10 000 queries with M=1000 — median over 20 answers;
+2. the same update when the SMC rejuvenates (resample + move), which is the slow case;
+3. selection alone (fused float32 kernel) at N ∈ {10 000, 100 000}, M=1000, for volume
+   removal and information gain, and the exact float64 path at N=10 000 for comparison;
+4. the paper's MH (50 chains, 340 steps) after 50 answers.
+Timings are medians of repeated runs in this process; the machine is noisy, so compare within
+one run. Results are printed as a table and written to results/bench.json.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from app.core.acquisition import QuerySelector, exact_scores
+from app.core.experiment import random_feature_database
+from app.core.likelihood import AnswerData
+from app.core.model import ModelSpec
+from app.core.priors import BoundedUniformPrior
+from app.core.samplers import MetropolisHastings, SequentialMonteCarlo
+from app.core.users import SimulatedUser, draw_ground_truth
+
+
+def timed(fn, repeats: int) -> list[float]:
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def ms(values: list[float]) -> str:
+    return f"{1000 * statistics.median(values):8.1f} ms (median of {len(values)})"
+
+
+def main() -> None:
+    rng = np.random.default_rng(0)
+    spec = ModelSpec.create(2, 5, 2)
+    prior = BoundedUniformPrior(spec)
+    feats = random_feature_database(10_000, spec, rng)
+    user = SimulatedUser(draw_ground_truth(spec, rng), spec, "oracle", rng)
+    selector = QuerySelector(feats, spec, "information")
+    data = AnswerData(spec)
+    smc = SequentialMonteCarlo(prior, n_particles=1000, rng=rng)
+    post = smc.update(data)
+    asked: list[int] = []
+    for _ in range(50):  # reach the paper's scale: 50 answered, actively chosen queries
+        q = selector.select(post.samples, post.weights, exclude=asked, rng=rng).index
+        asked.append(q)
+        data.append(feats[q], user.answer(feats[q]))
+        post = smc.update(data)
+    results: dict[str, list[float]] = {}
+
+    def full_update(state: SequentialMonteCarlo, d: AnswerData, q: int) -> None:
+        d.append(feats[q], user.answer(feats[q]))
+        p = state.update(d)
+        selector.select(p.samples, p.weights, exclude=asked, rng=rng)
+
+    candidates = [i for i in rng.permutation(10_000) if i not in asked][:20]
+    results["full_update"] = []
+    results["full_update_rejuvenating"] = []
+    for q in candidates:
+        state, d = copy.deepcopy(smc), copy.deepcopy(data)
+        t0 = time.perf_counter()
+        full_update(state, d, q)
+        results["full_update"].append(time.perf_counter() - t0)
+        forced = copy.deepcopy(smc)
+        forced.threshold = 1.01  # every population's ESS is below this: resample and move
+        d = copy.deepcopy(data)
+        t0 = time.perf_counter()
+        full_update(forced, d, q)
+        results["full_update_rejuvenating"].append(time.perf_counter() - t0)
+
+    theta, weights = post.samples, post.weights
+    for n in (10_000, 100_000):
+        big = feats if n == 10_000 else random_feature_database(n, spec, rng)
+        for method in ("volume", "information"):
+            sel = QuerySelector(big, spec, method)
+            reps = 15 if n == 10_000 else 5
+            results[f"select_{method}_N{n}"] = timed(lambda s=sel: s.scores(theta, weights), reps)
+    results["select_information_N10000_exact_float64"] = timed(
+        lambda: exact_scores(feats, theta, weights, spec, "information"), 2
+    )
+    mh = MetropolisHastings(prior, n_samples=1000, rng=rng)
+    results["mh_update_50_answers"] = timed(lambda: mh.update(data), 5)
+
+    print("Learning-core benchmark (k=2, s=2, d=5, M=1000)")
+    for name, values in results.items():
+        print(f"  {name:44s} {ms(values)}")
+    out = Path("results/bench.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    summary = {
+        k: {"median_ms": 1e3 * statistics.median(v), "n": len(v)} for k, v in results.items()
+    }
+    out.write_text(json.dumps(summary, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

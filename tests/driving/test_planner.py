@@ -1,0 +1,124 @@
+"""Planner (validation trajectories) and validation weights."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.driving.dynamics import INTERVALS, STEPS
+from app.driving.features import FEATURE_NAMES
+from app.driving.planner import (
+    EnvCar,
+    continuation_rewards,
+    plan_continuation,
+    plan_for_query,
+    query_start,
+    simulate_continuations,
+    validation_weights,
+)
+
+# Reward: stay near v = 1 (negative weight on (v − 1)²) and away from the road edges.
+W_FAST_ON_ROAD = np.array([-1.0, -1.0, 0.0, 0.0, 0.0])
+
+
+@pytest.fixture(scope="module")
+def planned(small_db):
+    q = int(np.flatnonzero(small_db.scenario_families == "slow_leader")[0])
+    return q, plan_for_query(small_db, q, W_FAST_ON_ROAD, np.random.default_rng(3))
+
+
+def test_optimum_beats_200_random_continuations(small_db, planned):
+    q, seg = planned
+    ego_state, env = query_start(small_db, q)
+    random_controls = np.random.default_rng(4).uniform(-1, 1, size=(200, INTERVALS, 2))
+    rewards = continuation_rewards(
+        W_FAST_ON_ROAD, random_controls, ego_state, env, small_db.feature_mean, small_db.feature_std
+    )
+    assert seg.reward > rewards.max()
+
+
+def test_planned_segment_is_consistent(small_db, planned):
+    q, seg = planned
+    ego_state, env = query_start(small_db, q)
+    assert seg.controls.shape == (INTERVALS, 2) and np.all(np.abs(seg.controls) <= 1)
+    assert seg.states.shape == seg.env_states.shape == (STEPS + 1, 4)
+    np.testing.assert_array_equal(seg.states[0], ego_state)
+    np.testing.assert_array_equal(seg.env_states[0], env.state)
+    np.testing.assert_allclose(
+        seg.features, (seg.raw_features - small_db.feature_mean) / small_db.feature_std
+    )
+    assert np.isclose(seg.reward, W_FAST_ON_ROAD @ seg.features)
+    again = continuation_rewards(
+        W_FAST_ON_ROAD, seg.controls[None], ego_state, env, small_db.feature_mean,
+        small_db.feature_std,
+    )  # fmt: skip
+    assert np.isclose(again[0], seg.reward)
+    assert seg.scenario == "slow_leader"
+    clip = seg.clip()
+    assert clip["t0"] == 5.0 and len(clip["ego"]) == STEPS + 1
+    # This reward wants full throttle: the optimiser finds the accel bound.
+    assert np.all(seg.controls[:, 1] > 0.95)
+
+
+def test_planner_is_reproducible_for_a_seed(small_db, planned):
+    q, seg = planned
+    again = plan_for_query(small_db, q, W_FAST_ON_ROAD, np.random.default_rng(3))
+    np.testing.assert_array_equal(again.controls, seg.controls)
+    assert again.reward == seg.reward
+
+
+def test_planner_with_a_fixed_environment_trajectory():
+    ego_state = np.array([0.0, 0.0, np.pi / 2, 0.5])
+    env_states = np.tile([0.17, 0.5, np.pi / 2, 0.0], (STEPS + 1, 1))  # parked car, next lane
+    mean, std = np.zeros(5), np.ones(5)
+    seg = plan_continuation(
+        W_FAST_ON_ROAD, ego_state, env_states, feature_mean=mean, feature_std=std,
+        rng=np.random.default_rng(0), restarts=2,
+    )  # fmt: skip
+    np.testing.assert_array_equal(seg.env_states, env_states)
+    rnd = np.random.default_rng(1).uniform(-1, 1, size=(200, INTERVALS, 2))
+    assert (
+        seg.reward
+        > continuation_rewards(W_FAST_ON_ROAD, rnd, ego_state, env_states, mean, std).max()
+    )
+    assert seg.scenario is None
+
+
+def test_reactive_env_car_follows_the_planned_ego(small_db):
+    q = int(np.flatnonzero(small_db.scenario_families == "tailgater")[0])
+    ego_state, env = query_start(small_db, q)
+    assert isinstance(env, EnvCar)
+    slow, fast = np.tile([0.0, 0.2], (INTERVALS, 1)), np.tile([0.0, 1.0], (INTERVALS, 1))
+    _, env_states = simulate_continuations(np.stack([slow, fast]), ego_state, env)
+    assert env_states[0, -1, 1] < env_states[1, -1, 1]  # the tailgater keeps up with a fast ego
+
+
+def test_validation_weights_hold_road_and_collision_components():
+    w1 = np.array([0.3, -0.5, 0.2, -0.7, 0.1])
+    w2 = np.array([-0.2, 0.4, -0.6, -0.1, 0.5])
+    rng = np.random.default_rng(0)
+    draws = [validation_weights(w1, w2, rng) for _ in range(3000)]
+    assert set(draws[0]) == {"w1", "w2", "w1_perturbed", "w2_perturbed", "random"}
+    held = [FEATURE_NAMES.index("road_boundary"), FEATURE_NAMES.index("proximity")]
+    free = [i for i in range(5) if i not in held]
+    for key, hat in (("w1_perturbed", w1), ("w2_perturbed", w2)):
+        sample = np.array([d[key] for d in draws])
+        np.testing.assert_array_equal(sample[:, held], np.broadcast_to(hat[held], (3000, 2)))
+        # N(ŵ, (0.5|ŵ|)²): standard errors of mean and std are about 1.8% and 1.3% of 0.5|ŵ|.
+        np.testing.assert_allclose(sample[:, free].mean(0), hat[free], atol=0.1 * 0.5 * 0.7)
+        np.testing.assert_allclose(sample[:, free].std(0), 0.5 * np.abs(hat[free]), rtol=0.06)
+    np.testing.assert_array_equal(draws[0]["w1"], w1)
+
+
+def test_random_weights_are_wide_and_centred_on_one_of_the_two():
+    w1 = np.array([1.0, -1.0, 0.0, 0.5, 0.5])  # zero at index 2: identifies centre ŵ_1
+    w2 = np.array([-0.5, 0.0, 1.0, 0.5, -1.0])  # zero at index 1: identifies centre ŵ_2
+    rng = np.random.default_rng(1)
+    randoms = np.array([validation_weights(w1, w2, rng)["random"] for _ in range(400)])
+    centre1, centre2 = randoms[:, 2] == 0.0, randoms[:, 1] == 0.0
+    assert np.all(centre1 ^ centre2)  # exactly one centre per draw
+    assert 0.4 < centre1.mean() < 0.6
+    fixed = np.array(
+        [validation_weights(w1, w2, rng, random_centre=0)["random"] for _ in range(3000)]
+    )
+    np.testing.assert_allclose(fixed.std(0)[[0, 1, 3, 4]], 2 * np.abs(w1[[0, 1, 3, 4]]), rtol=0.06)
