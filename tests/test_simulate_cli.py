@@ -154,3 +154,33 @@ def test_summarize_tables_and_plots_several_runs(tmp_path, capsys):
     table = capsys.readouterr().out
     assert "| random | w1 |" in table and "| information | alpha1 |" in table
     assert plot.stat().st_size > 10_000
+
+
+def test_driving_world_experiment_with_mode_likelihood(tmp_path):
+    db = tmp_path / "q.npz"
+    assert main(["build-queries", "--n", "300", "--seed", "3", "--out", str(db)]) == 0
+    out = tmp_path / "drive"
+    args = [
+        "simulate",
+        "--world",
+        "driving",
+        "--database",
+        str(db),
+        "--queries",
+        "5",
+        "--truths",
+        "2",
+        "--samples",
+        "200",
+        "--mode-likelihood",
+        "0.6",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
+    assert main(args) == 0
+    rows = read(out / "results.csv")
+    assert {r["world"] for r in rows} == {"driving"}
+    assert all(abs(float(r["truth_p_mode1"]) - 0.6) <= 0.01 for r in rows)
+    meta = json.loads((out / "config.json").read_text())
+    assert "sha256=" in meta["database"]

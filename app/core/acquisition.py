@@ -7,7 +7,8 @@
 
 Scores are computed in chunks of queries so memory stays bounded for any database size. For
 k=2 with a rows-equal G (the paper's case) a fused float32 kernel is used, optionally on
-several threads; the float64 forward recursion of :mod:`app.core.model` is the exact path and
+several worker processes (:mod:`app.core.parallel`); the float64 forward recursion of
+:mod:`app.core.model` is the exact path and
 its test oracle.
 """
 
@@ -20,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from app.core.model import Array, ModelSpec, answer_probabilities, unpack
+from app.core.parallel import ParallelKernel
 
 METHODS = ("volume", "information", "random")
 
@@ -91,7 +93,7 @@ class FusedKernel:
         self.max_input_norm = float(max(norms))
 
     def scores(
-        self, theta: Array, weights: Array, method: str, chunk: int = 32, threads: int = 2
+        self, theta: Array, weights: Array, method: str, chunk: int = 32, threads: int = 1
     ) -> Array:
         """Scores (N,) as in :func:`scores_from_probabilities`, in float32 internally."""
         if method not in ("volume", "information"):
@@ -193,7 +195,12 @@ class QuerySelector:
     """Chooses the next query from a fixed database with a given acquisition method."""
 
     def __init__(
-        self, features: Array, spec: ModelSpec, method: str = "information", threads: int = 2
+        self,
+        features: Array,
+        spec: ModelSpec,
+        method: str = "information",
+        threads: int = 1,
+        workers: int = 1,
     ) -> None:
         if method not in METHODS:
             raise ValueError(f"acquisition must be one of {METHODS}, got {method!r}")
@@ -203,7 +210,16 @@ class QuerySelector:
         self.features, self.spec, self.method = np.asarray(features, dtype=float), spec, method
         self.threads = threads
         fast = spec.modes == 2 and spec.rows_equal and method != "random"
-        self.kernel = FusedKernel(self.features, spec) if fast else None
+        self.kernel: FusedKernel | ParallelKernel | None = None
+        if fast and workers > 1:
+            self.kernel = ParallelKernel(self.features, spec, workers)
+        elif fast:
+            self.kernel = FusedKernel(self.features, spec)
+
+    def close(self) -> None:
+        """Release worker processes, if any."""
+        if isinstance(self.kernel, ParallelKernel):
+            self.kernel.close()
 
     def scores(self, theta: Array, weights: Array | None = None, exact: bool = False) -> Array:
         """Scores of every query (see :func:`scores_from_probabilities`)."""

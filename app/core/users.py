@@ -74,3 +74,54 @@ class SimulatedUser:
             return int(self.rng.choice(p.size, p=p / p.sum()))
         best = np.flatnonzero(np.isclose(p, p.max(), rtol=0, atol=1e-12))
         return int(best[0] if best.size == 1 else self.rng.choice(best))
+
+
+def mode_one_likelihood(theta: Array, spec: ModelSpec, trajectories: Array) -> float:
+    """Mean probability of mode 1 after the given trajectories (n, d): p(m = M_1) (Fig. 4).
+
+    Uses the first row of G; for a rows-equal G (the paper's case) this is exact.
+    """
+    beta = mode_utilities(unpack(np.asarray(theta)[None], spec.modes, spec.features)[1])
+    T = transition_matrices(trajectories, beta, spec.G)[:, 0]  # (n, k, k)
+    return float(T[:, 0, 0].mean())
+
+
+def truth_with_mode_likelihood(
+    spec: ModelSpec,
+    trajectories: Array,
+    target: float,
+    rng: np.random.Generator,
+    tolerance: float = 0.01,
+    tries: int = 2000,
+) -> Array:
+    """A ground truth whose mean p(m = M_1) over ``trajectories`` (n, d) is ``target``.
+
+    w and β are drawn from N(0, 1) as usual; a draw already within ``tolerance`` is kept,
+    otherwise α's length is rescaled by a factor in [1/4, 4] (its direction kept) by bisection
+    until the mean mode-1 probability hits the target; directions that cannot reach it are
+    redrawn. Used for the paper's mode-likelihood experiment (Fig. 4, right).
+    """
+    if spec.modes != 2:
+        raise ValueError("mode likelihoods are defined here for k=2")
+    d = spec.features
+    for _ in range(tries):
+        theta = draw_ground_truth(spec, rng)
+        direction = theta[2 * d :].copy()
+
+        def p_at(scale: float, theta: Array = theta, direction: Array = direction) -> float:
+            theta[2 * d :] = scale * direction
+            return mode_one_likelihood(theta, spec, trajectories)
+
+        if abs(p_at(1.0) - target) <= tolerance:
+            return theta
+        lo, hi = 0.25, 4.0
+        f_lo, f_hi = p_at(lo) - target, p_at(hi) - target
+        if f_lo * f_hi > 0:
+            continue
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            f_mid = p_at(mid) - target
+            lo, hi, f_lo = (mid, hi, f_mid) if f_mid * f_lo > 0 else (lo, mid, f_lo)
+        if abs(p_at(0.5 * (lo + hi)) - target) <= tolerance:
+            return theta
+    raise ValueError(f"no ground truth reaches p(m = M_1) = {target} on these trajectories")

@@ -14,11 +14,12 @@ from app.core.acquisition import METHODS
 from app.core.experiment import (
     SAMPLERS,
     ExperimentConfig,
+    ground_truths,
     random_feature_database,
     run_experiment,
 )
 from app.core.model import Array, ModelSpec, transition_prior
-from app.core.users import canonical_truth
+from app.core.users import canonical_truth, mode_one_likelihood, truth_with_mode_likelihood
 from app.experiments import report
 
 
@@ -54,6 +55,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--database-size", type=int, default=10000, help="random-feature queries")
     p.add_argument("--truths", type=int, default=5, help="number of ground truths")
     p.add_argument("--truths-file", type=Path, help='JSON [{"w": [[...]], "alpha": [[...]]}, ...]')
+    p.add_argument(
+        "--mode-likelihood",
+        type=float,
+        help="k=2: draw truths whose mean p(m=M1) over the database is this (Fig. 4)",
+    )
     p.add_argument("--samples", type=int, default=1000, help="posterior samples M")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2, help="threads for query selection")
@@ -113,6 +119,25 @@ def _features(args: argparse.Namespace) -> tuple[Array, ModelSpec, dict]:
     return db.features, spec, {"database": f"{args.database} sha256={db.checksum[:12]}"}
 
 
+def _truths(args: argparse.Namespace, features: Array, spec: ModelSpec) -> list[Array]:
+    """Ground truths from --truths-file, or drawn (N(0, 1); --mode-likelihood adjusts α)."""
+    if args.truths_file:
+        return load_truths(args.truths_file, spec)
+    rng = np.random.default_rng(np.random.SeedSequence(args.seed).spawn(1)[0])
+    if args.mode_likelihood is None:
+        return ground_truths(spec, args.truths, rng)
+    if spec.modes != 2 or not 0.0 < args.mode_likelihood < 1.0:
+        raise SystemExit("--mode-likelihood needs --modes 2 and a value strictly between 0 and 1")
+    trajectories = features[:, : 2**spec.subqueries - 1].reshape(-1, spec.features)
+    try:
+        return [
+            truth_with_mode_likelihood(spec, trajectories, args.mode_likelihood, rng)
+            for _ in range(args.truths)
+        ]
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+
+
 def _parse_g(text: str) -> str | Array:
     if text in ("uniform", "identity", "band"):
         return text
@@ -128,8 +153,8 @@ def simulate(args: argparse.Namespace) -> int:
         features, spec, info = _features(args)
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
-    truths = load_truths(args.truths_file, spec) if args.truths_file else None
-    n_truths = len(truths) if truths else args.truths
+    truths = _truths(args, features, spec)
+    n_truths = len(truths)
     config = ExperimentConfig(
         acquisition=args.acquisition,
         sampler=args.sampler,
@@ -143,6 +168,11 @@ def simulate(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     progress = None if args.quiet else _progress(config, start)
     rows = run_experiment(features, spec, config, truths=truths, progress=progress)
+    if spec.modes == 2:
+        trajectories = features[:, : 2**spec.subqueries - 1].reshape(-1, spec.features)
+        p_mode1 = [mode_one_likelihood(t, spec, trajectories) for t in truths]
+        for row in rows:
+            row["truth_p_mode1"] = p_mode1[row["truth"]]
     if not args.quiet and sys.stderr.isatty():
         print(file=sys.stderr)
     extra = {
@@ -155,6 +185,7 @@ def simulate(args: argparse.Namespace) -> int:
         "features": spec.features,
         "samples": args.samples,
         "seed": args.seed,
+        "mode_likelihood": "" if args.mode_likelihood is None else args.mode_likelihood,
     }
     out: Path = args.out
     report.write_csv(out / "results.csv", rows, extra)
@@ -203,8 +234,8 @@ def summarize(args: argparse.Namespace) -> int:
     runs = {}
     for path in args.runs:
         csv_path = path / "results.csv" if path.is_dir() else path
-        if not csv_path.exists():
-            raise SystemExit(f"no results at {csv_path}")
+        if csv_path.suffix != ".csv" or not csv_path.exists():
+            raise SystemExit(f"no results CSV at {csv_path}")
         runs[csv_path.parent.name] = report.read_csv(csv_path)
     checkpoints = [int(c) for c in args.at.split(",") if c.strip()]
     print(report.summary_table(runs, checkpoints))

@@ -164,3 +164,18 @@ def test_information_gain_is_non_negative_and_zero_for_identical_options(seed, k
     ig = scores_from_probabilities(P, np.full(40, 1 / 40), "information")
     assert np.all(ig >= -1e-10)
     assert ig[0] == pytest.approx(0.0, abs=1e-10)
+
+
+def test_parallel_kernel_gives_the_same_scores_as_one_process():
+    rng = np.random.default_rng(7)
+    spec = ModelSpec.create(2, 5, 2)
+    feats = rng.uniform(-1, 1, size=(1001, 7, 5))
+    theta = BoundedUniformPrior(spec).sample(rng, 300)
+    one = QuerySelector(feats, spec, "information")
+    two = QuerySelector(feats, spec, "information", workers=2)
+    try:
+        np.testing.assert_array_equal(two.scores(theta), one.scores(theta))
+        asked = [int(np.argmax(one.scores(theta)))]
+        assert two.select(theta, exclude=asked, rng=rng).index != asked[0]
+    finally:
+        two.close()

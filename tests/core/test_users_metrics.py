@@ -74,3 +74,18 @@ def test_alignment_metric():
     ortho = np.zeros((1, 9))
     ortho[0, :3] = [2.0, -1.0, 0.0]  # ⟂ w1* = (1, 2, 3)
     assert alignment(ortho, truth, spec)["w1"] == pytest.approx(0.0)
+
+
+def test_truths_with_a_given_mode_likelihood():
+    from app.core.users import mode_one_likelihood, truth_with_mode_likelihood
+
+    rng = np.random.default_rng(3)
+    spec = ModelSpec.create(2, 3, 2)
+    # Skewed features, as in the driving world, make mode likelihoods away from 0.5 reachable.
+    trajectories = 3.0 * (rng.exponential(size=(3000, 3)) - 1.0)
+    for target in (0.3, 0.5, 0.7):
+        truth = truth_with_mode_likelihood(spec, trajectories, target, rng)
+        assert mode_one_likelihood(truth, spec, trajectories) == pytest.approx(target, abs=0.01)
+        assert np.linalg.norm(truth[6:]) > 0.1  # the dynamics are not switched off
+    with pytest.raises(ValueError, match="no ground truth"):
+        truth_with_mode_likelihood(spec, trajectories, 0.999, rng, tries=20)

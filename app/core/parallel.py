@@ -1,0 +1,71 @@
+"""Query scoring on several processes, one shard of the database each.
+
+NumPy threads do not scale on the selection kernel: its passes are short, so the threads spend
+their time handing the GIL to each other (measured: no speed-up with 2 threads). Processes
+sidestep the GIL. Each worker holds the whole database (a few MB) and its own
+:class:`FusedKernel` for its shard; a selection sends the samples (M × P floats) to every
+worker and concatenates the scores. Workers are started with "spawn", which is safe beside
+threads (web servers, BLAS), and live until :meth:`ParallelKernel.close`.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+from app.core.model import Array, ModelSpec
+
+_WORKER: dict = {}
+
+
+def _init_worker(features: Array, spec: ModelSpec, bounds: list[tuple[int, int]]) -> None:
+    from app.core.acquisition import FusedKernel
+
+    _WORKER["kernels"] = {lo: FusedKernel(features[lo:hi], spec) for lo, hi in bounds}
+
+
+def _score_shard(lo: int, theta: Array, weights: Array, method: str) -> tuple[int, Array]:
+    kernel = _WORKER["kernels"][lo]
+    return lo, kernel.scores(theta, weights, method, threads=1)
+
+
+class ParallelKernel:
+    """The fused float32 kernel run over ``workers`` processes (same results, same interface)."""
+
+    def __init__(self, features: Array, spec: ModelSpec, workers: int = 2) -> None:
+        N = features.shape[0]
+        edges = np.linspace(0, N, workers + 1).astype(int)
+        self.bounds = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+        self.workers = workers
+        self._pool = ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=mp.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(np.asarray(features, dtype=np.float32), spec, self.bounds),
+        )
+        self._N = N
+
+    def scores(self, theta: Array, weights: Array, method: str, threads: int = 1) -> Array:
+        """Scores (N,) as :meth:`FusedKernel.scores`; ``threads`` is ignored (one per worker)."""
+        theta = np.ascontiguousarray(theta)
+        weights = np.ascontiguousarray(weights)
+        futures = [
+            self._pool.submit(_score_shard, lo, theta, weights, method) for lo, _ in self.bounds
+        ]
+        out = np.empty(self._N)
+        for fut in futures:
+            lo, part = fut.result()
+            out[lo : lo + part.size] = part
+        return out
+
+    def close(self) -> None:
+        """Stop the worker processes."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> ParallelKernel:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
