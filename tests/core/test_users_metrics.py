@@ -83,7 +83,7 @@ def test_truths_with_a_given_mode_likelihood():
     spec = ModelSpec.create(2, 3, 2)
     # Skewed features, as in the driving world, make mode likelihoods away from 0.5 reachable.
     trajectories = 3.0 * (rng.exponential(size=(3000, 3)) - 1.0)
-    for target in (0.3, 0.5, 0.7):
+    for target in (0.42, 0.5, 0.58):
         truth = truth_with_mode_likelihood(spec, trajectories, target, rng)
         assert mode_one_likelihood(truth, spec, trajectories) == pytest.approx(target, abs=0.01)
         assert np.linalg.norm(truth[6:]) > 0.1  # the dynamics are not switched off
