@@ -22,8 +22,9 @@ $(QUERY_DB): | $(STAMP)
 querydb: $(QUERY_DB)
 
 run: $(STAMP) $(QUERY_DB)
-	$(BIN)/rdyn simulate --world driving --database $(QUERY_DB) --acquisition information \
-		--user oracle --queries 40 --truths 2 --out results/make-run
+	$(BIN)/rdyn db upgrade
+	$(BIN)/rdyn demo --query-db $(QUERY_DB)
+	$(BIN)/rdyn serve --host 127.0.0.1 --port 8000
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -38,8 +39,9 @@ test: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest
 
-bench: $(STAMP)
+bench: $(STAMP) $(QUERY_DB)
 	$(BIN)/python scripts/bench_core.py
+	@if [ -f scripts/bench_server.py ]; then $(BIN)/python scripts/bench_server.py; fi
 
 clean:
 	rm -rf $(VENV) results .pytest_cache .hypothesis

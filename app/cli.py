@@ -14,12 +14,15 @@ def build_parser() -> argparse.ArgumentParser:
     from app.experiments import cli as experiments_cli
 
     experiments_cli.register(sub)
+    from app.driving import cli as driving_cli
+
+    driving_cli.register(sub)
     try:
-        from app.driving import cli as driving_cli
-    except ImportError:  # the driving world is optional for the core
-        driving_cli = None
-    if driving_cli is not None:
-        driving_cli.register(sub)
+        from app.web import cli as web_cli
+    except ImportError:  # the study server is being built (issue 4)
+        web_cli = None
+    if web_cli is not None:
+        web_cli.register(sub)
     return parser
 
 

@@ -2,10 +2,11 @@
 
 Measures, on random-feature queries (k=2, s=2, d=5, features uniform in [-1, 1]):
 1. the full per-answer update: SMC (M=1000) absorbing one more answer after 50, then
-   information-gain selection over N=10 000 queries with M=1000 — median over 20 answers;
+   information-gain selection over N=10 000 queries with M=1000 on 2 worker processes —
+   median over 20 answers;
 2. the same update when the SMC rejuvenates (resample + move), which is the slow case;
-3. selection alone (fused float32 kernel) at N ∈ {10 000, 100 000}, M=1000, for volume
-   removal and information gain, and the exact float64 path at N=10 000 for comparison;
+3. selection alone (fused float32 kernel, in 1 and in 2 processes) at N ∈ {10 000, 100 000},
+   M=1000, for volume removal and information gain, and the exact float64 path at N=10 000;
 4. the paper's MH (50 chains, 340 steps) after 50 answers.
 Timings are medians of repeated runs in this process; the machine is noisy, so compare within
 one run. Results are printed as a table and written to results/bench.json.
@@ -49,7 +50,7 @@ def main() -> None:
     prior = BoundedUniformPrior(spec)
     feats = random_feature_database(10_000, spec, rng)
     user = SimulatedUser(draw_ground_truth(spec, rng), spec, "oracle", rng)
-    selector = QuerySelector(feats, spec, "information")
+    selector = QuerySelector(feats, spec, "information", workers=2)
     data = AnswerData(spec)
     smc = SequentialMonteCarlo(prior, n_particles=1000, rng=rng)
     post = smc.update(data)
@@ -81,13 +82,17 @@ def main() -> None:
         full_update(forced, d, q)
         results["full_update_rejuvenating"].append(time.perf_counter() - t0)
 
+    selector.close()
     theta, weights = post.samples, post.weights
     for n in (10_000, 100_000):
         big = feats if n == 10_000 else random_feature_database(n, spec, rng)
         for method in ("volume", "information"):
-            sel = QuerySelector(big, spec, method)
-            reps = 15 if n == 10_000 else 5
-            results[f"select_{method}_N{n}"] = timed(lambda s=sel: s.scores(theta, weights), reps)
+            for workers in (1, 2):
+                sel = QuerySelector(big, spec, method, workers=workers)
+                reps = 15 if n == 10_000 else 5
+                key = f"select_{method}_N{n}_{workers}proc"
+                results[key] = timed(lambda s=sel: s.scores(theta, weights), reps)
+                sel.close()
     results["select_information_N10000_exact_float64"] = timed(
         lambda: exact_scores(feats, theta, weights, spec, "information"), 2
     )

@@ -173,6 +173,34 @@ class SequentialMonteCarlo:
         self.seen = 0
         self._stats = {"accepted": 0, "proposed": 0, "moves": 0, "stages": 0}
 
+    def get_state(self) -> dict:
+        """Everything needed to continue this sampler later (arrays, floats and the RNG state).
+
+        Together with :meth:`from_state` this lets a server keep a participant's sampler in a
+        database between answers; the continuation is bit-identical to an uninterrupted run.
+        """
+        return {
+            "particles": self.particles.copy(),
+            "log_w": self.log_w.copy(),
+            "loglik": self.loglik.copy(),
+            "scale": float(self.scale),
+            "seen": int(self.seen),
+            "rng": self.rng.bit_generator.state,
+        }
+
+    @classmethod
+    def from_state(cls, prior: Prior, state: dict, **options: object) -> SequentialMonteCarlo:
+        """Rebuild a sampler saved by :meth:`get_state` (same ``options`` as when it was made)."""
+        rng = np.random.default_rng()
+        rng.bit_generator.state = state["rng"]
+        smc = cls(prior, n_particles=len(state["particles"]), rng=rng, **options)
+        smc.particles = np.array(state["particles"], dtype=float)
+        smc.log_w = np.array(state["log_w"], dtype=float)
+        smc.loglik = np.array(state["loglik"], dtype=float)
+        smc.scale, smc.seen = float(state["scale"]), int(state["seen"])
+        rng.bit_generator.state = state["rng"]  # __init__ drew the initial particles from rng
+        return smc
+
     def update(self, data: AnswerData) -> Posterior:
         """Absorb the queries of ``data`` not yet seen (data must extend the previous data)."""
         t0 = time.perf_counter()

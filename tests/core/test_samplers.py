@@ -174,3 +174,15 @@ def test_rhat_and_ess_on_known_chains():
     np.testing.assert_allclose(effective_sample_size(x)[0], 2 * n * (1 - rho) / (1 + rho), rtol=0.2)
     assert weight_ess(np.zeros(10)) == pytest.approx(10)
     assert weight_ess(np.array([0.0, -np.inf, -np.inf])) == pytest.approx(1)
+
+
+def test_smc_state_round_trip_continues_identically(problem):
+    data = problem["data"]
+    straight = make("smc", problem["prior"], 11)
+    straight.update(data.subset(slice(0, 10)))
+    saved = straight.get_state()
+    end = straight.update(data)
+    resumed = SequentialMonteCarlo.from_state(problem["prior"], saved, populations=4)
+    again = resumed.update(data)
+    np.testing.assert_array_equal(again.samples, end.samples)
+    np.testing.assert_array_equal(again.weights, end.weights)
