@@ -75,11 +75,12 @@ def main() -> None:
         t0 = time.perf_counter()
         full_update(state, d, q)
         results["full_update"].append(time.perf_counter() - t0)
-        forced = copy.deepcopy(smc)
-        forced.threshold = 1.01  # every population's ESS is below this: resample and move
-        d = copy.deepcopy(data)
+        forced, d = copy.deepcopy(smc), copy.deepcopy(data)
         t0 = time.perf_counter()
-        full_update(forced, d, q)
+        d.append(feats[q], user.answer(feats[q]))
+        forced.update(d)
+        p = forced.rejuvenate(d)  # the slow case: resample and move every population
+        selector.select(p.samples, p.weights, exclude=asked, rng=rng)
         results["full_update_rejuvenating"].append(time.perf_counter() - t0)
 
     selector.close()

@@ -30,7 +30,7 @@ wait
 s() { "$rdyn" summarize "$@"; }
 {
   echo "## H1: active vs random, oracle users"
-  s "$out"/oracle-* --at 10,20,40,60,100 --plot "$out/h1-oracle.png" \
+  s "$out"/oracle-*/ --at 10,20,40,60,100 --plot "$out/h1-oracle.png" \
     --title "driving world, oracle users, $truths truths (mean ± SE)"
   echo "## H2: noisy users"
   s "$out"/noisy-information "$out"/noisy-volume --at 10,20,40,60,100 --plot "$out/h2-noisy.png" \

@@ -163,6 +163,8 @@ class SequentialMonteCarlo:
     ) -> None:
         if n_particles % populations:
             raise ValueError("n_particles must be a multiple of populations")
+        if not 0.0 < ess_threshold <= 1.0:
+            raise ValueError("ess_threshold is a fraction of the population size, in (0, 1]")
         self.prior, self.rng = prior, rng
         self.M, self.pops, self.threshold = n_particles, populations, ess_threshold
         self.min_moves, self.max_moves = min_moves, max_moves
@@ -210,6 +212,19 @@ class SequentialMonteCarlo:
         for q in range(self.seen, len(data)):
             self._absorb(data.subset(slice(0, q)), data.subset(slice(q, q + 1)))
             self.seen = q + 1
+        return self.posterior(time.perf_counter() - t0)
+
+    def rejuvenate(self, data: AnswerData) -> Posterior:
+        """Resample every population and move it on the full posterior of ``data`` (all seen)."""
+        t0 = time.perf_counter()
+        if len(data) != self.seen or self.seen == 0:
+            raise ValueError("rejuvenate needs the data the sampler has absorbed (at least one)")
+        self._stats = dict.fromkeys(self._stats, 0)
+        last = data.subset(slice(len(data) - 1, len(data)))
+        ll_last = log_likelihood(self.particles, last)
+        self.loglik -= ll_last
+        ll_last = ll_last[self._resample()]
+        self.loglik += self._move(data, 1.0, ll_last)
         return self.posterior(time.perf_counter() - t0)
 
     def posterior(self, seconds: float = 0.0) -> Posterior:

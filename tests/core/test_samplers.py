@@ -186,3 +186,15 @@ def test_smc_state_round_trip_continues_identically(problem):
     again = resumed.update(data)
     np.testing.assert_array_equal(again.samples, end.samples)
     np.testing.assert_array_equal(again.weights, end.weights)
+
+
+def test_smc_rejuvenation_keeps_the_posterior(problem):
+    smc = make("smc", problem["prior"], 12)
+    smc.update(problem["data"])
+    post = smc.rejuvenate(problem["data"])
+    assert post.diagnostics.steps >= 2 and 0.05 < post.diagnostics.acceptance < 0.9
+    np.testing.assert_allclose(post.weights, 1 / 4000)
+    tol = 5 * problem["sd"] / np.sqrt(1000)
+    np.testing.assert_array_less(np.abs(post.mean() - problem["mean"]), tol)
+    with pytest.raises(ValueError, match="absorbed"):
+        smc.rejuvenate(problem["data"].subset(slice(0, 3)))

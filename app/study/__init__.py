@@ -1,0 +1,1 @@
+"""The study layer: database models, the participant state machine and its services."""

@@ -1,0 +1,284 @@
+"""The numerical steps of the state machine, split so no transaction is open while computing.
+
+``pending_work`` reads (inside a transaction) what the participant's next step still needs:
+the posterior update and next selection after a completed query, or the planning of a rating
+item. ``compute`` does the numerical work on plain data; ``apply`` stores it idempotently (a
+second, identical application changes nothing).
+"""
+
+from __future__ import annotations
+
+import secrets
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.driving.planner import plan_for_query, validation_weights
+from app.study import posterior as post
+from app.study.models import (
+    Participant,
+    PosteriorSnapshot,
+    QuerySelection,
+    RatingItem,
+    ShownSubquery,
+    utcnow,
+)
+from app.study.resources import Resources, model_spec
+from app.study.studies import StudyConfig, config_of
+
+SNAPSHOT_COLUMNS = (
+    "iteration",
+    "n_samples",
+    "n_params",
+    "samples",
+    "weights",
+    "state_arrays",
+    "state",
+    "diagnostics",
+    "seconds",
+)
+
+
+@dataclass
+class UpdateWork:
+    """What the update after ``iteration`` answered queries needs, read in one transaction."""
+
+    participant_id: str
+    seed: int
+    config: StudyConfig
+    iteration: int
+    answered: list[post.AnsweredQuery]
+    previous: dict | None  # snapshot columns at iteration - 1
+    current: dict | None  # snapshot columns at iteration, if already stored
+    exclude: list[int]
+
+
+@dataclass
+class RatingWork:
+    """What planning rating item ``item_index`` needs."""
+
+    participant_id: str
+    seed: int
+    config: StudyConfig
+    item_index: int
+    final: dict  # snapshot columns after the last query
+    exclude: list[int]
+
+
+@dataclass
+class Result:
+    """Rows to store: a snapshot, a selection, a rating item (any may be None)."""
+
+    snapshot: dict | None = None
+    selection: dict | None = None
+    rating_item: dict | None = None
+    iteration: int | None = None
+
+
+def _columns(snapshot: PosteriorSnapshot | None) -> dict | None:
+    return None if snapshot is None else {c: getattr(snapshot, c) for c in SNAPSHOT_COLUMNS}
+
+
+def snapshot_row(
+    *, session: Session, participant_id: str, iteration: int
+) -> PosteriorSnapshot | None:
+    """Return the stored posterior snapshot after ``iteration`` queries, or None."""
+    stmt = select(PosteriorSnapshot).where(
+        PosteriorSnapshot.participant_id == participant_id,
+        PosteriorSnapshot.iteration == iteration,
+    )
+    return session.scalars(stmt).one_or_none()
+
+
+def answered_queries(*, session: Session, participant_id: str, s: int) -> list[post.AnsweredQuery]:
+    """Return the participant's fully answered queries in order."""
+    rows = session.scalars(
+        select(ShownSubquery)
+        .where(ShownSubquery.participant_id == participant_id)
+        .order_by(ShownSubquery.query_index, ShownSubquery.subquery)
+    ).all()
+    by_query: dict[int, list[ShownSubquery]] = {}
+    for row in rows:
+        by_query.setdefault(row.query_index, []).append(row)
+    out = []
+    for q in range(len(by_query)):
+        subs = by_query.get(q, [])
+        if len(subs) < s or any(r.choice is None for r in subs):
+            break
+        out.append(post.AnsweredQuery(subs[0].db_query, [r.choice for r in subs]))
+    return out
+
+
+def selections(*, session: Session, participant_id: str) -> list[QuerySelection]:
+    """Return the participant's query selections in order."""
+    stmt = select(QuerySelection).where(QuerySelection.participant_id == participant_id)
+    return list(session.scalars(stmt.order_by(QuerySelection.query_index)))
+
+
+def _exclude(config: StudyConfig, chosen: list[int]) -> list[int]:
+    return sorted({*chosen, config.practice_query, config.example_query})
+
+
+def pending_work(*, session: Session, participant: Participant) -> UpdateWork | RatingWork | None:
+    """Return the numerical work the participant's next step still needs, or None."""
+    config = config_of(participant.study)
+    pid = participant.id
+    if participant.phase == "learning":
+        answered = answered_queries(session=session, participant_id=pid, s=config.subqueries)
+        n, chosen = len(answered), selections(session=session, participant_id=pid)
+        if n < config.n_queries and len(chosen) > n:
+            return None
+        previous = snapshot_row(session=session, participant_id=pid, iteration=n - 1)
+        current = snapshot_row(session=session, participant_id=pid, iteration=n)
+        exclude = _exclude(config, [c.db_query for c in chosen])
+        return UpdateWork(
+            pid,
+            participant.seed,
+            config,
+            n,
+            answered,
+            _columns(previous),
+            _columns(current),
+            exclude,
+        )
+    if participant.phase == "rating":
+        done = session.scalars(
+            select(RatingItem)
+            .where(RatingItem.participant_id == pid)
+            .order_by(RatingItem.item_index)
+        ).all()
+        rated = sum(1 for item in done if item.answered_at is not None)
+        if rated >= config.n_ratings or len(done) > rated:
+            return None
+        final = snapshot_row(session=session, participant_id=pid, iteration=config.n_queries)
+        chosen = [c.db_query for c in selections(session=session, participant_id=pid)]
+        exclude = _exclude(config, chosen + [item.db_query for item in done])
+        return RatingWork(pid, participant.seed, config, rated, _columns(final), exclude)
+    return None
+
+
+def compute(*, work: UpdateWork | RatingWork, resources: Resources) -> Result:
+    """Do the numerical work (no database access)."""
+    if isinstance(work, RatingWork):
+        return Result(rating_item=_plan_rating_item(work, resources))
+    config, spec = work.config, model_spec(work.config)
+    db = resources.query_db(config)
+    snapshot = work.current
+    if snapshot is None:
+        if work.previous is not None and work.previous["state"]["seen"] == work.iteration - 1:
+            smc, posterior = post.advance(spec, db, post.decode_state(work.previous), work.answered)
+        else:  # first update, or a snapshot lost in a crash: rebuild from the answers
+            smc, posterior = post.recompute(spec, db, work.seed, config.samples, work.answered)
+        snapshot = post.encode_snapshot(smc, posterior, work.iteration)
+    result = Result(snapshot=snapshot if work.current is None else None, iteration=work.iteration)
+    if work.iteration < config.n_queries:
+        t0 = time.perf_counter()
+        samples, weights = post.decode_samples(snapshot)
+        rng = post.participant_rng(work.seed, post.PURPOSE_SELECT, work.iteration)
+        choice = resources.select(
+            config, samples.astype(float), weights, exclude=work.exclude, rng=rng
+        )
+        score = choice.score if np.isfinite(choice.score) else None
+        result.selection = {
+            "query_index": work.iteration,
+            "db_query": choice.index,
+            "acquisition": config.acquisition,
+            "score": score,
+            "seconds": time.perf_counter() - t0,
+        }
+    return result
+
+
+def _plan_rating_item(work: RatingWork, resources: Resources) -> dict:
+    config, spec = work.config, model_spec(work.config)
+    db = resources.query_db(config)
+    t0 = time.perf_counter()
+    w_hat = post.mean_reward_weights(spec, work.final)
+    rng = post.participant_rng(work.seed, post.PURPOSE_RATING, work.item_index)
+    allowed = np.setdiff1d(np.arange(len(db)), work.exclude)
+    q = int(rng.choice(allowed))
+    weights = validation_weights(w_hat[0], w_hat[1], rng)
+    names = list(weights)
+    order = rng.permutation(len(names))
+    clips, variants = [], {}
+    for i in order:
+        name = names[int(i)]
+        plan = plan_for_query(db, q, weights[name], rng, restarts=config.planner_restarts)
+        clip_id = rng.bytes(6).hex()
+        clips.append({"id": clip_id, **plan.clip()})
+        variants[clip_id] = {"variant": name, "w": [float(x) for x in weights[name]]}
+    return {
+        "item_index": work.item_index,
+        "db_query": q,
+        "demo_clip": resources.clip(config, q, 0),
+        "clips": clips,
+        "variants": variants,
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def apply(*, session: Session, participant: Participant, result: Result) -> None:
+    """Store computed rows unless already stored, and move the phase on when learning ends."""
+    pid, config = participant.id, config_of(participant.study)
+    if result.snapshot is not None and not snapshot_row(
+        session=session, participant_id=pid, iteration=result.snapshot["iteration"]
+    ):
+        session.add(PosteriorSnapshot(participant_id=pid, **result.snapshot))
+    if result.selection is not None:
+        _store_selection(session, participant, config, result.selection)
+    if result.rating_item is not None:
+        exists = session.scalars(
+            select(RatingItem.id).where(
+                RatingItem.participant_id == pid,
+                RatingItem.item_index == result.rating_item["item_index"],
+            )
+        ).first()
+        if exists is None:
+            session.add(RatingItem(participant_id=pid, **result.rating_item))
+    if participant.phase == "learning" and (result.iteration or 0) >= config.n_queries:
+        if config.n_ratings:
+            participant.phase = "rating"
+        else:
+            finish(participant, config)
+    session.flush()
+
+
+def finish(participant: Participant, config: StudyConfig) -> None:
+    """Move the participant to ``done`` and give them their completion code."""
+    participant.phase = "done"
+    participant.finished_at = utcnow()
+    participant.completion_code = config.completion_code or secrets.token_hex(4).upper()
+
+
+def _store_selection(
+    session: Session, participant: Participant, config: StudyConfig, sel: dict
+) -> None:
+    stmt = select(QuerySelection.id).where(
+        QuerySelection.participant_id == participant.id,
+        QuerySelection.query_index == sel["query_index"],
+    )
+    if session.scalars(stmt).first() is not None:
+        return
+    session.add(QuerySelection(participant_id=participant.id, **sel))
+    session.add(new_subquery(participant, sel["query_index"], 1, sel["db_query"], 0))
+
+
+def new_subquery(
+    participant: Participant, query_index: int, subquery: int, db_query: int, context: int
+) -> ShownSubquery:
+    """The row of sub-query ``subquery`` continuing node ``context`` (side drawn from the seed)."""
+    rng = post.participant_rng(participant.seed, post.PURPOSE_SIDE, query_index, subquery)
+    return ShownSubquery(
+        participant_id=participant.id,
+        query_index=query_index,
+        subquery=subquery,
+        db_query=db_query,
+        context_node=context,
+        node_a=2 * context + 1,
+        node_b=2 * context + 2,
+        left=post.CHOICES[int(rng.integers(2))],
+        shown_at=utcnow(),
+    )

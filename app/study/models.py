@@ -1,0 +1,229 @@
+"""SQLAlchemy 2 models of a study: studies, participants, what they were shown and answered.
+
+The raw answers (``ShownSubquery.choice``) are the source of truth; ``PosteriorSnapshot`` rows
+are a cache that can be recomputed from them and the participant's seed.
+"""
+
+from __future__ import annotations
+
+import uuid
+from datetime import UTC, datetime
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    LargeBinary,
+    MetaData,
+    String,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+
+def utcnow() -> datetime:
+    """The current time, timezone-aware UTC."""
+    return datetime.now(UTC)
+
+
+NAMING = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+class Base(DeclarativeBase):
+    """Declarative base of every table (named constraints, so SQLite batch migrations work)."""
+
+    metadata = MetaData(naming_convention=NAMING)
+
+
+class Study(Base):
+    """A configured study; ``config`` holds the model, flow and texts (see ``studies.py``)."""
+
+    __tablename__ = "studies"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    slug: Mapped[str] = mapped_column(String(64), unique=True)
+    name: Mapped[str] = mapped_column(String(200))
+    is_open: Mapped[bool] = mapped_column(Boolean, default=True)
+    config: Mapped[dict] = mapped_column(JSON)
+    config_version: Mapped[int] = mapped_column(Integer, default=1)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    participants: Mapped[list[Participant]] = relationship(back_populates="study")
+
+
+class Participant(Base):
+    """One person taking a study; ``phase`` is the state of the participant state machine."""
+
+    __tablename__ = "participants"
+    __table_args__ = (UniqueConstraint("study_id", "external_id"),)
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=lambda: str(uuid.uuid4()))
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    external_id: Mapped[str | None] = mapped_column(String(200))
+    params: Mapped[dict] = mapped_column(JSON, default=dict)
+    user_agent: Mapped[str | None] = mapped_column(String(500))
+    condition: Mapped[str | None] = mapped_column(String(100))
+    phase: Mapped[str] = mapped_column(String(20), default="consent")
+    seed: Mapped[int] = mapped_column(BigInteger)
+    completion_code: Mapped[str | None] = mapped_column(String(100))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(
+        DateTime(timezone=True), default=utcnow, onupdate=utcnow
+    )
+    last_seen_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    consented_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+
+    study: Mapped[Study] = relationship(back_populates="participants")
+
+
+class ParticipantToken(Base):
+    """A bearer token of a participant, stored only as its SHA-256 hex digest."""
+
+    __tablename__ = "participant_tokens"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    participant_id: Mapped[str] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True
+    )
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class QuerySelection(Base):
+    """The database query chosen as a participant's ``query_index``-th hierarchical query."""
+
+    __tablename__ = "query_selections"
+    __table_args__ = (UniqueConstraint("participant_id", "query_index"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    participant_id: Mapped[str] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True
+    )
+    query_index: Mapped[int] = mapped_column(Integer)
+    db_query: Mapped[int] = mapped_column(Integer)
+    acquisition: Mapped[str] = mapped_column(String(20))
+    score: Mapped[float | None] = mapped_column(Float)
+    seconds: Mapped[float] = mapped_column(Float, default=0.0)
+    selected_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class ShownSubquery(Base):
+    """One A/B sub-query as shown to a participant, and its answer once given."""
+
+    __tablename__ = "shown_subqueries"
+    __table_args__ = (UniqueConstraint("participant_id", "query_index", "subquery"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    participant_id: Mapped[str] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True
+    )
+    query_index: Mapped[int] = mapped_column(Integer)
+    subquery: Mapped[int] = mapped_column(Integer)
+    db_query: Mapped[int] = mapped_column(Integer)
+    context_node: Mapped[int] = mapped_column(Integer)
+    node_a: Mapped[int] = mapped_column(Integer)
+    node_b: Mapped[int] = mapped_column(Integer)
+    left: Mapped[str] = mapped_column(String(1))
+    shown_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    answered_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    choice: Mapped[str | None] = mapped_column(String(1))
+    rt_ms: Mapped[int | None] = mapped_column(Integer)
+    replays: Mapped[int | None] = mapped_column(Integer)
+    events: Mapped[list | None] = mapped_column(JSON)
+
+
+class PosteriorSnapshot(Base):
+    """The posterior after ``iteration`` answered queries (0 = the prior), with sampler state.
+
+    ``samples`` (M×P float32) and ``weights`` (M float64) are raw little-endian bytes;
+    ``state_arrays`` is an ``.npz`` of the SMC's float64 particles, log-weights and
+    log-likelihoods, ``state`` the rest of the sampler state (scale, seen, RNG) as JSON.
+    """
+
+    __tablename__ = "posterior_snapshots"
+    __table_args__ = (UniqueConstraint("participant_id", "iteration"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    participant_id: Mapped[str] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True
+    )
+    iteration: Mapped[int] = mapped_column(Integer)
+    n_samples: Mapped[int] = mapped_column(Integer)
+    n_params: Mapped[int] = mapped_column(Integer)
+    samples: Mapped[bytes] = mapped_column(LargeBinary)
+    weights: Mapped[bytes] = mapped_column(LargeBinary)
+    state_arrays: Mapped[bytes] = mapped_column(LargeBinary)
+    state: Mapped[dict] = mapped_column(JSON)
+    diagnostics: Mapped[dict] = mapped_column(JSON)
+    seconds: Mapped[float] = mapped_column(Float)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class RatingItem(Base):
+    """One validation question: a q0 demo and planned continuations, in the order shown.
+
+    ``clips`` is the list of continuation clips with their opaque ``id``; ``variants`` maps
+    each opaque id to ``{"variant": name, "w": [...]}`` and is never sent to the browser.
+    """
+
+    __tablename__ = "rating_items"
+    __table_args__ = (UniqueConstraint("participant_id", "item_index"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    participant_id: Mapped[str] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True
+    )
+    item_index: Mapped[int] = mapped_column(Integer)
+    db_query: Mapped[int] = mapped_column(Integer)
+    demo_clip: Mapped[dict] = mapped_column(JSON)
+    clips: Mapped[list] = mapped_column(JSON)
+    variants: Mapped[dict] = mapped_column(JSON)
+    seconds: Mapped[float] = mapped_column(Float, default=0.0)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    answered_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    rt_ms: Mapped[int | None] = mapped_column(Integer)
+
+    ratings: Mapped[list[Rating]] = relationship(back_populates="item", order_by="Rating.id")
+
+
+class Rating(Base):
+    """The 1-7 rating of one clip of a rating item (``variant`` copied for exports)."""
+
+    __tablename__ = "ratings"
+    __table_args__ = (UniqueConstraint("item_id", "clip_id"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    item_id: Mapped[int] = mapped_column(ForeignKey("rating_items.id", ondelete="CASCADE"))
+    clip_id: Mapped[str] = mapped_column(String(40))
+    variant: Mapped[str] = mapped_column(String(40))
+    value: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    item: Mapped[RatingItem] = relationship(back_populates="ratings")
+
+
+class PracticeAnswer(Base):
+    """The answer to the practice sub-query (stored, never used for learning)."""
+
+    __tablename__ = "practice_answers"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    participant_id: Mapped[str] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), unique=True
+    )
+    db_query: Mapped[int] = mapped_column(Integer)
+    left: Mapped[str] = mapped_column(String(1))
+    choice: Mapped[str] = mapped_column(String(1))
+    rt_ms: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

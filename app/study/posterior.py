@@ -1,0 +1,127 @@
+"""A participant's posterior: seeded RNGs, SMC state (de)serialisation and recomputation.
+
+Every random draw of a participant comes from ``participant_rng(seed, purpose, *index)``, a
+NumPy Generator seeded by ``SeedSequence([seed, purpose, *index])``, so a session replays.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.core.likelihood import AnswerData
+from app.core.model import ModelSpec, unpack
+from app.core.priors import BoundedUniformPrior
+from app.core.samplers import Posterior, SequentialMonteCarlo
+from app.driving.querydb import QueryDatabase
+
+PURPOSE_SAMPLER, PURPOSE_SELECT, PURPOSE_SIDE, PURPOSE_RATING, PURPOSE_PRACTICE = 1, 2, 3, 4, 5
+CHOICES = ("A", "B")
+
+
+def participant_rng(seed: int, purpose: int, *index: int) -> np.random.Generator:
+    """The Generator of one purpose (and iteration) of one participant."""
+    return np.random.default_rng(np.random.SeedSequence([seed, purpose, *index]))
+
+
+@dataclass
+class AnsweredQuery:
+    """A fully answered hierarchical query: its database index and the choices "A"/"B"."""
+
+    db_query: int
+    choices: list[str]
+
+
+def answer_data(
+    spec: ModelSpec, db: QueryDatabase, answered: Sequence[AnsweredQuery]
+) -> AnswerData:
+    """The AnswerData of answered queries (A = 0, B = 1) on the database's scaled features."""
+    data = AnswerData(spec)
+    if answered:
+        features = db.features[[a.db_query for a in answered]]
+        answers = np.array([[CHOICES.index(c) for c in a.choices] for a in answered])
+        data.append(features, answers)
+    return data
+
+
+def new_sampler(spec: ModelSpec, seed: int, samples: int) -> SequentialMonteCarlo:
+    """A fresh SMC over the paper's prior, seeded by the participant's seed."""
+    rng = participant_rng(seed, PURPOSE_SAMPLER)
+    return SequentialMonteCarlo(BoundedUniformPrior(spec), n_particles=samples, rng=rng)
+
+
+def recompute(
+    spec: ModelSpec, db: QueryDatabase, seed: int, samples: int, answered: Sequence[AnsweredQuery]
+) -> tuple[SequentialMonteCarlo, Posterior]:
+    """Rebuild the posterior after ``answered`` from the prior and the seed alone.
+
+    The SMC absorbs one query per step whether it is fed incrementally or all at once, so the
+    particles equal those of the live session; the last update is done on its own so the
+    diagnostics are those of the last query too.
+    """
+    smc = new_sampler(spec, seed, samples)
+    data = answer_data(spec, db, answered)
+    if len(data) > 1:
+        smc.update(data.subset(slice(0, len(data) - 1)))
+    return smc, smc.update(data)
+
+
+def advance(
+    spec: ModelSpec, db: QueryDatabase, state: dict, answered: Sequence[AnsweredQuery]
+) -> tuple[SequentialMonteCarlo, Posterior]:
+    """Continue a stored sampler (``decode_state``) with the answered queries not yet seen."""
+    smc = SequentialMonteCarlo.from_state(BoundedUniformPrior(spec), state)
+    return smc, smc.update(answer_data(spec, db, answered))
+
+
+def _finite(value: object) -> object:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    return value
+
+
+def encode_snapshot(smc: SequentialMonteCarlo, posterior: Posterior, iteration: int) -> dict:
+    """Column values of a PosteriorSnapshot for the sampler after ``iteration`` queries."""
+    state = smc.get_state()
+    buf = io.BytesIO()
+    np.savez(buf, particles=state["particles"], log_w=state["log_w"], loglik=state["loglik"])
+    samples = np.ascontiguousarray(posterior.samples, dtype="<f4")
+    return {
+        "iteration": iteration,
+        "n_samples": int(samples.shape[0]),
+        "n_params": int(samples.shape[1]),
+        "samples": samples.tobytes(),
+        "weights": np.ascontiguousarray(posterior.weights, dtype="<f8").tobytes(),
+        "state_arrays": buf.getvalue(),
+        "state": {"scale": state["scale"], "seen": state["seen"], "rng": state["rng"]},
+        "diagnostics": _finite(posterior.diagnostics.as_dict()),
+        "seconds": float(posterior.diagnostics.seconds),
+    }
+
+
+def decode_state(columns: dict) -> dict:
+    """The ``SequentialMonteCarlo.get_state()`` dict stored in snapshot columns."""
+    with np.load(io.BytesIO(columns["state_arrays"]), allow_pickle=False) as arrays:
+        out = {name: arrays[name].copy() for name in ("particles", "log_w", "loglik")}
+    return {**out, **columns["state"]}
+
+
+def decode_samples(columns: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Samples (M, P) float32 and normalised weights (M,) of snapshot columns."""
+    M, P = columns["n_samples"], columns["n_params"]
+    samples = np.frombuffer(columns["samples"], dtype="<f4").reshape(M, P)
+    return samples, np.frombuffer(columns["weights"], dtype="<f8")
+
+
+def mean_reward_weights(spec: ModelSpec, columns: dict) -> np.ndarray:
+    """Posterior means ŵ_j of every mode's reward weights, (k, d)."""
+    samples, weights = decode_samples(columns)
+    mean = weights @ samples.astype(float)
+    w, _ = unpack(mean[None], spec.modes, spec.features)
+    return w[0]

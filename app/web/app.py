@@ -1,0 +1,46 @@
+"""The app factory: ``create_app(settings)`` builds a configured FastAPI application."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+import jinja2
+from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
+from fastapi.templating import Jinja2Templates
+
+from app.study.db import make_engine, make_sessionmaker
+from app.study.resources import Resources
+from app.web import api, errors, pages
+from app.web.deps import ParticipantLocks
+from app.web.settings import Settings
+
+
+def create_app(settings: Settings) -> FastAPI:
+    """Build the app for ``settings``: database, numerical resources, routers, error pages."""
+    settings = settings.validated()
+    engine = make_engine(settings.database_url)
+    resources = Resources(selection_workers=settings.selection_workers)
+
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        yield
+        resources.close()
+        engine.dispose()
+
+    app = FastAPI(title="Reward Dynamics Lab", lifespan=lifespan)
+    app.state.settings = settings
+    app.state.engine = engine
+    app.state.sessions = make_sessionmaker(engine)
+    app.state.resources = resources
+    app.state.locks = ParticipantLocks()
+    loader = jinja2.FileSystemLoader(settings.templates_dir)
+    app.state.templates = Jinja2Templates(env=jinja2.Environment(loader=loader, autoescape=True))
+    Path(settings.static_dir).mkdir(parents=True, exist_ok=True)
+    app.mount("/static", StaticFiles(directory=settings.static_dir), name="static")
+    app.include_router(api.router)
+    app.include_router(pages.router)
+    errors.install(app)
+    return app

@@ -1,0 +1,135 @@
+"""`rdyn db upgrade|downgrade`, `rdyn demo` and `rdyn serve`: set up and run the study server."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import secrets
+import time
+from pathlib import Path
+
+from app.web.settings import Settings
+
+ADMIN_TOKEN_FILE = Path("data/admin_token")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the server's subcommands to the `rdyn` parser."""
+    db = sub.add_parser("db", help="migrate the study database (DATABASE_URL)")
+    db_sub = db.add_subparsers(dest="db_command", required=True)
+    up = db_sub.add_parser("upgrade", help="migrate up (default: to the newest revision)")
+    up.add_argument("revision", nargs="?", default="head")
+    up.set_defaults(func=run_db, direction="upgrade")
+    down = db_sub.add_parser("downgrade", help="migrate down (default: drop every table)")
+    down.add_argument("revision", nargs="?", default="base")
+    down.set_defaults(func=run_db, direction="downgrade")
+
+    demo = sub.add_parser("demo", help="create a ready study (idempotent) and print its link")
+    demo.add_argument("--slug", default="demo")
+    demo.add_argument("--name", default="Driving preferences (demo)")
+    demo.add_argument("--queries", type=int, default=10, help="hierarchical queries N")
+    demo.add_argument("--ratings", type=int, default=3, help="validation rating items")
+    demo.add_argument("--samples", type=int, default=1000, help="posterior samples M")
+    demo.add_argument("--acquisition", default="information", help="information, volume, random")
+    demo.add_argument("--query-db", default=None, help="query database (.npz); built if missing")
+    demo.add_argument("--redirect-url", default=None, help="completion URL; {code} is filled in")
+    demo.add_argument("--completion-code", default=None, help="study-wide completion code")
+    demo.set_defaults(func=run_demo)
+
+    serve = sub.add_parser("serve", help="serve the study (uvicorn)")
+    serve.add_argument("--host", default="127.0.0.1")
+    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--workers", type=int, default=1, help="uvicorn worker processes")
+    serve.set_defaults(func=run_serve)
+
+
+def run_db(args: argparse.Namespace) -> int:
+    """Run the migrations up or down."""
+    from app.study import migrate
+
+    url = Settings.from_env().database_url
+    getattr(migrate, args.direction)(url, args.revision)
+    print(f"database {url}: {args.direction} to {args.revision} done")
+    return 0
+
+
+def ensure_query_db(path: Path) -> str:
+    """Build the default query database (n=10000, seed 0) at ``path`` if missing; its checksum."""
+    from app.driving.querydb import QueryDatabase, build_query_database
+
+    if not path.exists():
+        print(f"building the query database {path} (n=10000, seed 0) ...", flush=True)
+        t0 = time.perf_counter()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        build_query_database(10000, 2, 0).save(path)
+        print(f"built in {time.perf_counter() - t0:.1f} s")
+    return QueryDatabase.load(path).checksum
+
+
+def admin_token() -> str:
+    """RDYN_ADMIN_TOKEN, else the token in data/admin_token (generated on first use)."""
+    token = os.environ.get("RDYN_ADMIN_TOKEN")
+    if token:
+        return token
+    if ADMIN_TOKEN_FILE.exists():
+        return ADMIN_TOKEN_FILE.read_text().strip()
+    ADMIN_TOKEN_FILE.parent.mkdir(parents=True, exist_ok=True)
+    token = secrets.token_urlsafe(32)
+    ADMIN_TOKEN_FILE.write_text(token + "\n")
+    ADMIN_TOKEN_FILE.chmod(0o600)
+    return token
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    """Create the demo study unless it exists; print the participant link and admin token."""
+    from app.study import studies
+    from app.study.db import make_engine, make_sessionmaker, transaction
+    from app.study.studies import StudyConfig
+
+    settings = Settings.from_env()
+    path = Path(args.query_db or settings.query_db)
+    checksum = ensure_query_db(path)
+    config = StudyConfig(
+        n_queries=args.queries,
+        n_ratings=args.ratings,
+        samples=args.samples,
+        acquisition=args.acquisition,
+        query_db=str(path.resolve()),
+        query_db_checksum=checksum,
+        redirect_url=args.redirect_url,
+        completion_code=args.completion_code,
+    )
+    engine = make_engine(settings.database_url)
+    with transaction(make_sessionmaker(engine)) as session:
+        study = studies.get(session=session, slug=args.slug)
+        if study is None:
+            study = studies.create(session=session, slug=args.slug, name=args.name, config=config)
+            print(f"created study {args.slug!r}")
+        else:
+            print(f"study {args.slug!r} exists (unchanged)")
+    engine.dispose()
+    print(f"participant link: http://127.0.0.1:8000/s/{args.slug}")
+    print(f"admin token: {admin_token()}")
+    return 0
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    """Serve ``create_app(Settings.from_env())`` with uvicorn."""
+    import uvicorn
+
+    Settings.from_env()  # fail early on a bad setting
+    uvicorn.run(
+        "app.web.cli:app_from_env",
+        factory=True,
+        host=args.host,
+        port=args.port,
+        workers=args.workers,
+    )
+    return 0
+
+
+def app_from_env():  # noqa: ANN201
+    """The app of the environment's settings (uvicorn factory)."""
+    from app.web.app import create_app
+
+    return create_app(Settings.from_env())

@@ -1,0 +1,108 @@
+"""Request dependencies: the per-request session, the authenticated participant, locks."""
+
+from __future__ import annotations
+
+import threading
+import weakref
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, Request
+from sqlalchemy.orm import Session
+
+from app.study import learning, participants
+from app.study.models import Participant
+from app.study.resources import Resources
+from app.study.state import get_state
+
+COOKIE_PREFIX = "rdyn_p_"
+MAX_FOLLOW_UPS = 4
+
+
+class ParticipantLocks:
+    """One lock per participant, so one participant's actions and updates run one at a time."""
+
+    def __init__(self) -> None:
+        self._locks: weakref.WeakValueDictionary[str, threading.Lock] = (
+            weakref.WeakValueDictionary()
+        )
+        self._guard = threading.Lock()
+
+    @contextmanager
+    def hold(self, participant_id: str) -> Iterator[None]:
+        """Hold the participant's lock for the duration of the block."""
+        with self._guard:
+            lock = self._locks.get(participant_id)
+            if lock is None:
+                lock = threading.Lock()
+                self._locks[participant_id] = lock
+        with lock:
+            yield
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    """Open the request's session; commit when the handler returns, roll back on error."""
+    with request.app.state.sessions() as session:
+        try:
+            yield session
+            session.commit()
+        except BaseException:
+            session.rollback()
+            raise
+
+
+def presented_tokens(request: Request) -> list[str]:
+    """Tokens from the Authorization header (preferred) or the participant cookies."""
+    header = request.headers.get("authorization", "")
+    if header.lower().startswith("bearer "):
+        return [header[7:].strip()]
+    return [v for k, v in request.cookies.items() if k.startswith(COOKIE_PREFIX)]
+
+
+@dataclass
+class Actor:
+    """The authenticated participant of a request, with the request's session."""
+
+    session: Session
+    participant_id: str
+    resources: Resources
+    locks: ParticipantLocks
+
+    @contextmanager
+    def turn(self) -> Iterator[Participant]:
+        """Take the participant's lock and yield a freshly loaded participant."""
+        with self.locks.hold(self.participant_id):
+            self.session.expire_all()
+            yield self.session.get_one(Participant, self.participant_id)
+
+    def settle(self) -> dict:
+        """Commit what was recorded, do any pending numerical work in its own transaction
+        (none is open while computing), and return the participant's state."""
+        session, resources = self.session, self.resources
+        participant = session.get_one(Participant, self.participant_id)
+        for _ in range(MAX_FOLLOW_UPS):
+            session.commit()  # the answer is durable before any posterior work starts
+            work = learning.pending_work(session=session, participant=participant)
+            session.commit()
+            if work is None:
+                break
+            result = learning.compute(work=work, resources=resources)
+            learning.apply(session=session, participant=participant, result=result)
+        session.commit()
+        return get_state(session=session, resources=resources, participant=participant)
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+
+
+def current_actor(request: Request, session: SessionDep) -> Actor:
+    """Authenticate the request's participant (Bearer token or cookie) or raise 401."""
+    participant = participants.authenticate(session=session, tokens=presented_tokens(request))
+    session.commit()  # never wait for a participant lock while holding the SQLite write lock
+    state = request.app.state
+    return Actor(session, participant.id, state.resources, state.locks)
+
+
+ActorDep = Annotated[Actor, Depends(current_actor)]

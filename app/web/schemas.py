@@ -1,0 +1,65 @@
+"""Request bodies of the participant API (responses are the state dicts of app.study.state)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, Field, StrictBool, StrictInt, StringConstraints
+
+Choice = Literal["A", "B"]
+Millis = Annotated[float, Field(ge=0, le=86_400_000)]
+Param = Annotated[str, StringConstraints(max_length=500)] | StrictInt | float | StrictBool | None
+
+
+class ParticipantIn(BaseModel):
+    """Join (or resume) a study from its link."""
+
+    external_id: Annotated[str, StringConstraints(max_length=200)] | None = None
+    params: Annotated[
+        dict[Annotated[str, StringConstraints(max_length=100)], Param], Field(max_length=50)
+    ] = Field(default_factory=dict)
+
+
+class ParticipantOut(BaseModel):
+    """The participant's id and bearer token."""
+
+    participant_id: str
+    token: str
+
+
+class ConsentIn(BaseModel):
+    """Agree to take part, or decline."""
+
+    agree: StrictBool
+
+
+class AdvanceIn(BaseModel):
+    """Leave the instructions (empty) or the practice sub-query (with its choice)."""
+
+    choice: Choice | None = None
+    rt_ms: Millis | None = None
+
+
+class AnswerIn(BaseModel):
+    """The answer to one sub-query."""
+
+    query_index: Annotated[StrictInt, Field(ge=0)]
+    subquery: Annotated[StrictInt, Field(ge=1)]
+    choice: Choice
+    rt_ms: Millis
+    replays: Annotated[StrictInt, Field(ge=0, le=100_000)] | None = None
+    events: Annotated[list[Any], Field(max_length=2000)] | None = None
+
+
+class RatingIn(BaseModel):
+    """The 1-7 ratings of every clip of one rating item."""
+
+    item_index: Annotated[StrictInt, Field(ge=0)]
+    ratings: Annotated[
+        dict[
+            Annotated[str, StringConstraints(max_length=40)],
+            Annotated[StrictInt, Field(ge=1, le=7)],
+        ],
+        Field(min_length=1, max_length=20),
+    ]
+    rt_ms: Millis

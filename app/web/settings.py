@@ -1,0 +1,88 @@
+"""Typed settings of the study server, read from ``RDYN_*`` environment variables."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+PLACEHOLDER_SECRET = "dev-insecure-change-me"
+
+
+def _setting(default: object, help: str, env: str | None = None) -> object:  # noqa: A002
+    return field(default=default, metadata={"help": help, "env": env})
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Every knob of the server; each has a default and a line of help (``Settings.describe``)."""
+
+    environment: str = _setting(
+        "development", "development, test or production; production refuses placeholder secrets"
+    )
+    database_url: str = _setting(
+        "sqlite:///data/rdyn.sqlite3", "SQLAlchemy URL of the study database", env="DATABASE_URL"
+    )
+    query_db: str = _setting(
+        "data/queries-s2-n10000-seed0.npz", "query database file used by `rdyn demo` by default"
+    )
+    selection_workers: int = _setting(
+        2, "worker processes scoring queries per (query db, acquisition); 1 = in-process"
+    )
+    clip_speed: float = _setting(
+        1.0, "playback-speed factor rendered into the participant page (tests use e.g. 20)"
+    )
+    secret_key: str = _setting(
+        PLACEHOLDER_SECRET, "secret for signed data; set outside development"
+    )
+    admin_token: str = _setting(
+        "", "admin API token (issue 5); `rdyn demo` writes data/admin_token"
+    )
+    cookie_secure: bool = _setting(False, "mark the participant cookie Secure (serve over HTTPS)")
+    templates_dir: str = _setting(str(ROOT / "templates"), "folder of the Jinja templates")
+    static_dir: str = _setting(str(ROOT / "static"), "folder served at /static")
+
+    @classmethod
+    def from_env(cls, environ: dict[str, str] | None = None, **overrides: object) -> Settings:
+        """Settings from ``RDYN_<NAME>`` (and ``DATABASE_URL``) variables, then ``overrides``."""
+        environ = dict(os.environ if environ is None else environ)
+        values: dict[str, object] = {}
+        for f in fields(cls):
+            key = f.metadata["env"] or f"RDYN_{f.name.upper()}"
+            if key in environ:
+                values[f.name] = _parse(f.type, environ[key], key)
+        values.update(overrides)
+        return cls(**values).validated()
+
+    def validated(self) -> Settings:
+        """Return self, or raise ValueError on an unusable or unsafe value."""
+        if self.environment not in ("development", "test", "production"):
+            raise ValueError("environment must be development, test or production")
+        if self.environment == "production" and self.secret_key == PLACEHOLDER_SECRET:
+            raise ValueError("set RDYN_SECRET_KEY: the placeholder secret is refused in production")
+        if self.selection_workers < 1 or self.clip_speed <= 0:
+            raise ValueError("selection_workers must be >= 1 and clip_speed > 0")
+        return self
+
+    @classmethod
+    def describe(cls) -> list[tuple[str, str, object, str]]:
+        """(name, environment variable, default, help) of every setting."""
+        return [
+            (f.name, f.metadata["env"] or f"RDYN_{f.name.upper()}", f.default, f.metadata["help"])
+            for f in fields(cls)
+        ]
+
+
+def _parse(kind: object, raw: str, key: str) -> object:
+    kind = str(kind)
+    try:
+        if kind == "bool":
+            return raw.strip().lower() in ("1", "true", "yes", "on")
+        if kind == "int":
+            return int(raw)
+        if kind == "float":
+            return float(raw)
+    except ValueError as exc:
+        raise ValueError(f"{key}={raw!r} is not a valid {kind}") from exc
+    return raw

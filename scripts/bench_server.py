@@ -1,0 +1,112 @@
+"""Benchmark of the study server (`make bench`): time from an answer POST to the next step.
+
+In-process app (httpx through Starlette's TestClient) on a temporary SQLite file, the default
+query database (n = 10 000, built if missing), M = 1000 posterior samples, information gain on
+2 selection worker processes. A simulated participant (the better option under a fixed w)
+answers 20 hierarchical queries; the last sub-query of each query triggers the posterior update
+and the next selection. Prints the median and p90 of both kinds of answers (target: median
+≤ 300 ms for the updating answers). Timings are of this machine at this moment: compare
+within one run.
+"""
+
+from __future__ import annotations
+
+import statistics
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    from fastapi.testclient import TestClient
+
+from app.study import migrate, studies  # noqa: E402
+from app.study.db import make_engine, make_sessionmaker, transaction  # noqa: E402
+from app.study.studies import StudyConfig  # noqa: E402
+from app.web.app import create_app  # noqa: E402
+from app.web.cli import ensure_query_db  # noqa: E402
+from app.web.settings import Settings  # noqa: E402
+
+QUERY_DB = ROOT / "data" / "queries-s2-n10000-seed0.npz"
+QUERIES, SAMPLES = 20, 1000
+
+
+def percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q))
+
+
+def main() -> int:
+    checksum = ensure_query_db(QUERY_DB)
+    with tempfile.TemporaryDirectory() as tmp:
+        url = f"sqlite:///{tmp}/bench.sqlite3"
+        migrate.upgrade(url)
+        engine = make_engine(url)
+        config = StudyConfig(
+            n_queries=QUERIES,
+            n_ratings=0,
+            samples=SAMPLES,
+            acquisition="information",
+            query_db=str(QUERY_DB),
+            query_db_checksum=checksum,
+        )
+        with transaction(make_sessionmaker(engine)) as session:
+            studies.create(session=session, slug="bench", name="Bench", config=config)
+        engine.dispose()
+        settings = Settings(environment="test", database_url=url, selection_workers=2)
+        with TestClient(create_app(settings)) as client:
+            updating, others, start = run_participant(client)
+    print(f"study server benchmark: {QUERIES} queries, M={SAMPLES}, information gain, 2 workers")
+    print(f"  learning starts (prior + first selection): {start * 1000:.0f} ms")
+    for name, values in (
+        ("answer ending a query (update + select)", updating),
+        ("other answers", others),
+    ):
+        ms = [v * 1000 for v in values]
+        print(
+            f"  {name:42s} n={len(ms):3d}  median {statistics.median(ms):6.0f} ms"
+            f"  p90 {percentile(ms, 90):6.0f} ms  max {max(ms):6.0f} ms"
+        )
+    ok = statistics.median(updating) <= 0.300
+    print(f"  target median <= 300 ms for updating answers: {'met' if ok else 'NOT met'}")
+    return 0
+
+
+def run_participant(client: TestClient) -> tuple[list[float], list[float], float]:
+    joined = client.post("/api/v1/studies/bench/participants", json={"external_id": "bench"})
+    headers = {"Authorization": f"Bearer {joined.json()['token']}"}
+    post = lambda path, body: client.post(f"/api/v1/participant/{path}", json=body, headers=headers)  # noqa: E731
+    post("consent", {"agree": True})
+    post("advance", {})
+    t0 = time.perf_counter()
+    state = post("advance", {"choice": "A", "rt_ms": 1000}).json()
+    start = time.perf_counter() - t0
+    w = np.array([-0.5, -0.6, 0.3, -0.5, 0.2])
+    updating, others = [], []
+    while state["phase"] == "learning":
+        step = state["step"]
+        a, b = (np.array(step["options"][k]["features"]["scaled"]) for k in "AB")
+        body = {
+            "query_index": step["query_index"],
+            "subquery": step["subquery"],
+            "choice": "A" if w @ a >= w @ b else "B",
+            "rt_ms": 2000,
+        }
+        t0 = time.perf_counter()
+        response = post("answers", body)
+        elapsed = time.perf_counter() - t0
+        assert response.status_code == 200, response.text
+        state = response.json()
+        (updating if step["subquery"] == 2 else others).append(elapsed)
+    assert state["phase"] == "done", state["phase"]
+    return updating, others, start
+
+
+if __name__ == "__main__":
+    sys.exit(main())

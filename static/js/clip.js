@@ -1,0 +1,321 @@
+// SVG player for one driving clip (the JSON of app/driving/clips.py), seen from above.
+//
+// World coordinates: x across the road, y along it (+y is forward, drawn upwards). SVG's y
+// axis points down, so world (x, y) is drawn at (x, -y). The camera follows the ego car along
+// y: the ego car stays at a fixed height in the frame and the road moves past it.
+// No dependencies; exposes window.RDYN.ClipPlayer.
+
+(function () {
+  "use strict";
+
+  const SVG_NS = "http://www.w3.org/2000/svg";
+  // Visible window around the ego car, in road units (lane width is 0.17). The window takes
+  // the shape of the player's box: its height is MAX_VIEW_HEIGHT when the box is tall enough
+  // for MIN_PX_PER_UNIT, and shrinks (down to MIN_VIEW_HEIGHT) in short boxes such as stacked
+  // options on a phone, so the road stays large enough to read. AHEAD of it lies ahead of the car.
+  const MAX_VIEW_HEIGHT = 1.7;
+  const MIN_VIEW_HEIGHT = 1.0;
+  const MIN_VIEW_WIDTH = 0.8;
+  const MIN_PX_PER_UNIT = 220;
+  const AHEAD = 0.62;
+  const DASH = 0.12;
+  const GAP = 0.12;
+  const DEFAULT_ROAD = { lane_width: 0.17, lane_centres: [-0.17, 0, 0.17], edges: [-0.34, 0.34] };
+  const DEFAULT_CAR = { length: 0.15, width: 0.075 };
+
+  function svgEl(name, attrs, parent) {
+    const el = document.createElementNS(SVG_NS, name);
+    for (const [key, value] of Object.entries(attrs || {})) el.setAttribute(key, String(value));
+    if (parent) parent.appendChild(el);
+    return el;
+  }
+
+  function htmlEl(name, className, parent, text) {
+    const el = document.createElement(name);
+    if (className) el.className = className;
+    if (text !== undefined) el.textContent = text;
+    if (parent) parent.appendChild(el);
+    return el;
+  }
+
+  function lerp(a, b, f) {
+    return a + (b - a) * f;
+  }
+
+  // State [x, y, θ, v] at fractional step s, linearly interpolated (θ is continuous in a clip).
+  function stateAt(states, s) {
+    const last = states.length - 1;
+    if (s <= 0) return states[0];
+    if (s >= last) return states[last];
+    const i = Math.floor(s);
+    const f = s - i;
+    const a = states[i];
+    const b = states[i + 1];
+    return [lerp(a[0], b[0], f), lerp(a[1], b[1], f), lerp(a[2], b[2], f), lerp(a[3], b[3], f)];
+  }
+
+  function fmt(t) {
+    return t.toFixed(1);
+  }
+
+  class ClipPlayer {
+    // container: an element the player fills; clip: clip JSON; options: {speed, label, title}.
+    constructor(container, clip, options = {}) {
+      this.container = container;
+      this.clip = clip;
+      this.speed = Number(options.speed) > 0 ? Number(options.speed) : 1;
+      this.title = options.title || "Driving clip";
+      this.dt = Number(clip.dt) || 0.1;
+      this.ego = clip.ego;
+      this.env = clip.env || null;
+      this.lastStep = this.ego.length - 1;
+      this.duration = this.lastStep * this.dt; // seconds of simulated time
+      this.playing = false;
+      this.plays = 0; // started plays
+      this.endedCount = 0; // plays watched to the end
+      this._frame = null;
+      this._resolve = null;
+      this._build();
+      this.seek(0);
+    }
+
+    _build() {
+      const road = Object.assign({}, DEFAULT_ROAD, this.clip.road || {});
+      const car = Object.assign({}, DEFAULT_CAR, this.clip.car || {});
+      this.car = car;
+      const root = htmlEl("div", "clip-player", this.container);
+      const svg = svgEl(
+        "svg",
+        {
+          class: "clip-svg",
+          preserveAspectRatio: "xMidYMid meet",
+          role: "img",
+          "aria-label": `${this.title}: top-down view of a three-lane road; the blue car is you`,
+        },
+        root,
+      );
+      svgEl("title", {}, svg).textContent = this.title;
+      this.grass = svgEl("rect", { class: "grass" }, svg);
+      this.world = svgEl("g", { class: "world" }, svg);
+      this._drawRoad(road);
+      this.envCar = this.env ? this._drawCar("car car-env", car, null) : null;
+      this.egoCar = this._drawCar("car car-ego", car, "you");
+      this._drawOffscreenMarkers(svg);
+
+      const bar = htmlEl("div", "clip-time", root);
+      this.progress = htmlEl("div", "clip-progress", bar);
+      this.progress.setAttribute("role", "progressbar");
+      this.progress.setAttribute("aria-label", `${this.title} time`);
+      this.progress.setAttribute("aria-valuemin", "0");
+      this.progress.setAttribute("aria-valuemax", fmt(this.duration));
+      this.progressFill = htmlEl("div", "clip-progress-fill", this.progress);
+      this.timeText = htmlEl("span", "clip-seconds", bar);
+      this.root = root;
+      this.svg = svg;
+      this._setView(1.0, MAX_VIEW_HEIGHT);
+      if (window.ResizeObserver) {
+        this._resize = new ResizeObserver(() => this._fit());
+        this._resize.observe(svg);
+      }
+    }
+
+    // The visible window: width × height road units, the ego car at the origin.
+    _setView(width, height) {
+      this.width = width;
+      this.ahead = AHEAD * height;
+      this.behind = height - this.ahead;
+      const box = { x: -width / 2, y: -this.ahead, width, height };
+      this.svg.setAttribute("viewBox", `${box.x} ${box.y} ${width} ${height}`);
+      for (const [key, value] of Object.entries(box)) this.grass.setAttribute(key, String(value));
+      if (this.step !== undefined) this.seek(this.step);
+    }
+
+    // Match the window to the shape of the drawn box (no letterboxing).
+    _fit() {
+      const rect = this.svg.getBoundingClientRect();
+      if (rect.width < 1 || rect.height < 1) return;
+      const height = Math.min(MAX_VIEW_HEIGHT, Math.max(MIN_VIEW_HEIGHT, rect.height / MIN_PX_PER_UNIT));
+      const width = Math.max(MIN_VIEW_WIDTH, (height * rect.width) / rect.height);
+      this._setView(width, height);
+    }
+
+    // Road surface between the outer lane lines, shoulders out to the road edges (the
+    // road-boundary feature peaks at the edges), dashed lane lines; long enough for the clip.
+    _drawRoad(road) {
+      const ys = this.ego.map((s) => s[1]).concat(this.env ? this.env.map((s) => s[1]) : []);
+      const y0 = Math.min(...ys) - MAX_VIEW_HEIGHT - 1;
+      const y1 = Math.max(...ys) + MAX_VIEW_HEIGHT + 1;
+      const w = road.lane_width;
+      const centres = road.lane_centres;
+      const left = Math.min(...centres) - w / 2;
+      const right = Math.max(...centres) + w / 2;
+      const [edgeL, edgeR] = [Math.min(...road.edges), Math.max(...road.edges)];
+      const g = svgEl("g", { class: "road" }, this.world);
+      const top = -y1;
+      const len = y1 - y0;
+      svgEl("rect", { class: "shoulder", x: edgeL, y: top, width: edgeR - edgeL, height: len }, g);
+      svgEl("rect", { class: "asphalt", x: left, y: top, width: right - left, height: len }, g);
+      for (const x of [edgeL, edgeR]) {
+        svgEl("line", { class: "road-edge", x1: x, x2: x, y1: top, y2: -y0 }, g);
+      }
+      for (const x of [left, right]) {
+        svgEl("line", { class: "lane-edge", x1: x, x2: x, y1: top, y2: -y0 }, g);
+      }
+      const sorted = [...centres].sort((a, b) => a - b);
+      const phase = y0 - (((y0 % (DASH + GAP)) + DASH + GAP) % (DASH + GAP));
+      for (let i = 0; i + 1 < sorted.length; i++) {
+        const x = (sorted[i] + sorted[i + 1]) / 2;
+        svgEl("line", {
+          class: "lane-line",
+          x1: x,
+          x2: x,
+          y1: -phase,
+          y2: top,
+          "stroke-dasharray": `${DASH} ${GAP}`,
+        }, g);
+      }
+    }
+
+    // A car centred on the origin, pointing along +x before rotation (θ = 0 is +x).
+    _drawCar(className, car, label) {
+      const g = svgEl("g", { class: className }, this.world);
+      const body = svgEl("g", { class: "car-body" }, g);
+      const L = car.length;
+      const W = car.width;
+      svgEl("rect", { class: "car-shell", x: -L / 2, y: -W / 2, width: L, height: W, rx: W * 0.22 }, body);
+      svgEl("rect", {
+        class: "car-windshield",
+        x: L * 0.08,
+        y: -W * 0.36,
+        width: L * 0.16,
+        height: W * 0.72,
+        rx: W * 0.08,
+      }, body);
+      svgEl("rect", {
+        class: "car-rear-window",
+        x: -L * 0.36,
+        y: -W * 0.32,
+        width: L * 0.1,
+        height: W * 0.64,
+        rx: W * 0.06,
+      }, body);
+      if (label) {
+        const text = svgEl("text", { class: "car-label", x: 0, y: L / 2 + 0.05 }, g);
+        text.textContent = label;
+      }
+      return { group: g, body };
+    }
+
+    // Chevrons at the top/bottom edge when the other car is out of the frame.
+    _drawOffscreenMarkers(svg) {
+      this.markAhead = svgEl("g", { class: "offscreen offscreen-ahead", visibility: "hidden" }, svg);
+      svgEl("path", { d: "M -0.04 0.04 L 0 0 L 0.04 0.04 Z" }, this.markAhead);
+      this.markBehind = svgEl("g", { class: "offscreen offscreen-behind", visibility: "hidden" }, svg);
+      svgEl("path", { d: "M -0.04 -0.04 L 0 0 L 0.04 -0.04 Z" }, this.markBehind);
+    }
+
+    _placeCar(car, state) {
+      const [x, y, theta] = state;
+      const deg = (-theta * 180) / Math.PI;
+      car.group.setAttribute("transform", `translate(${x.toFixed(4)} ${(-y).toFixed(4)})`);
+      car.body.setAttribute("transform", `rotate(${deg.toFixed(2)})`);
+    }
+
+    // Draw the clip at fractional step s. World y is drawn at -y; the world group is shifted by
+    // the camera so the ego car stays at the frame's origin along y. Across the road the camera
+    // stays centred on the road unless the ego car leaves the frame (off-road clips); then it
+    // pans just enough to keep the ego car in view.
+    seek(s) {
+      const ego = stateAt(this.ego, s);
+      const cameraY = ego[1];
+      const reach = this.width / 2 - this.car.length;
+      const cameraX = Math.abs(ego[0]) <= reach ? 0 : ego[0] - Math.sign(ego[0]) * reach;
+      this.world.setAttribute("transform", `translate(${(-cameraX).toFixed(4)} ${cameraY.toFixed(4)})`);
+      this._placeCar(this.egoCar, ego);
+      if (this.envCar) {
+        const env = stateAt(this.env, s);
+        this._placeCar(this.envCar, env);
+        const dy = env[1] - cameraY;
+        const margin = this.car.length / 2;
+        const ahead = dy - margin > this.ahead;
+        const behind = dy + margin < -this.behind;
+        const edge = this.width / 2 - 0.05;
+        const mx = Math.max(-edge, Math.min(edge, env[0] - cameraX));
+        this.markAhead.setAttribute("visibility", ahead ? "visible" : "hidden");
+        this.markAhead.setAttribute("transform", `translate(${mx} ${-this.ahead + 0.02})`);
+        this.markBehind.setAttribute("visibility", behind ? "visible" : "hidden");
+        this.markBehind.setAttribute("transform", `translate(${mx} ${this.behind - 0.02})`);
+      }
+      const t = Math.min(this.duration, Math.max(0, s * this.dt));
+      const frac = this.duration > 0 ? t / this.duration : 1;
+      this.progressFill.style.width = `${(frac * 100).toFixed(1)}%`;
+      this.progress.setAttribute("aria-valuenow", fmt(t));
+      this.timeText.textContent = `${fmt(t)} s / ${fmt(this.duration)} s`;
+      this.step = s;
+    }
+
+    // Play from the start; resolves true when the clip reached its end, false if stopped.
+    // startTime (a performance.now() value) lets several players share one clock.
+    play(startTime) {
+      this.stop();
+      this.plays += 1;
+      this.playing = true;
+      this.root.classList.add("is-playing");
+      this.root.classList.remove("has-ended");
+      const start = startTime === undefined ? performance.now() : startTime;
+      const wallDuration = (this.duration * 1000) / this.speed;
+      return new Promise((resolve) => {
+        this._resolve = resolve;
+        const tick = (now) => {
+          const elapsed = Math.max(0, now - start);
+          if (elapsed >= wallDuration) {
+            this.seek(this.lastStep);
+            this._finish(true);
+            return;
+          }
+          this.seek(((elapsed / 1000) * this.speed) / this.dt);
+          this._frame = requestAnimationFrame(tick);
+        };
+        this.seek(0);
+        this._frame = requestAnimationFrame(tick);
+      });
+    }
+
+    _finish(ended) {
+      if (this._frame !== null) cancelAnimationFrame(this._frame);
+      this._frame = null;
+      this.playing = false;
+      this.root.classList.remove("is-playing");
+      if (ended) {
+        this.endedCount += 1;
+        this.root.classList.add("has-ended");
+        this.container.dispatchEvent(new CustomEvent("clipended", { bubbles: true }));
+      }
+      const resolve = this._resolve;
+      this._resolve = null;
+      if (resolve) resolve(ended);
+    }
+
+    stop() {
+      if (this.playing) this._finish(false);
+    }
+
+    get watched() {
+      return this.endedCount > 0;
+    }
+
+    destroy() {
+      this.stop();
+      if (this._resize) this._resize.disconnect();
+      this.root.remove();
+    }
+  }
+
+  // Start several players on one clock; resolves when all have ended (array of booleans).
+  function playInSync(players) {
+    const start = performance.now();
+    return Promise.all(players.map((p) => p.play(start)));
+  }
+
+  window.RDYN = Object.assign(window.RDYN || {}, { ClipPlayer, playInSync });
+})();

@@ -1,0 +1,503 @@
+// One view per step kind of GET /participant/state (docs/participant-api.md).
+//
+// A view is make(app, step, ctx) -> {destroy(), enable?()}; ctx.act(method, path, body) posts
+// an action and renders the state it returns; ctx.clipSpeed scales clip playback.
+// On screen the left option is always labelled "A" and the right one "B"; what is posted is
+// the tree option ("A" = node 2n+1) drawn on that side, given by step.left.
+// Exposes window.RDYN.views.
+
+(function () {
+  "use strict";
+
+  const { ClipPlayer, playInSync } = window.RDYN;
+
+  function el(tag, attrs, children) {
+    const node = document.createElement(tag);
+    for (const [key, value] of Object.entries(attrs || {})) {
+      if (value === null || value === undefined || value === false) continue;
+      if (key === "text") node.textContent = value;
+      else if (key === "class") node.className = value;
+      else node.setAttribute(key, value === true ? "" : String(value));
+    }
+    for (const child of children || []) if (child) node.appendChild(child);
+    return node;
+  }
+
+  function button(text, cls, attrs) {
+    return el("button", Object.assign({ type: "button", class: `button ${cls || ""}`, text }, attrs));
+  }
+
+  // Plain text from the server as paragraphs; lines starting with "- " become a list.
+  function richText(text) {
+    const box = el("div", { class: "prose" });
+    for (const block of String(text || "").split(/\n\s*\n/)) {
+      const lines = block.split("\n").map((l) => l.trim()).filter(Boolean);
+      if (!lines.length) continue;
+      if (lines.every((l) => l.startsWith("- "))) {
+        box.appendChild(el("ul", {}, lines.map((l) => el("li", { text: l.slice(2) }))));
+      } else {
+        box.appendChild(el("p", { text: lines.join(" ") }));
+      }
+    }
+    return box;
+  }
+
+  function legend() {
+    return el("div", { class: "legend", "aria-label": "Legend" }, [
+      el("span", { class: "legend-item" }, [
+        el("span", { class: "swatch swatch-ego", "aria-hidden": "true" }),
+        el("span", { text: "You (the car you ride in)" }),
+      ]),
+      el("span", { class: "legend-item" }, [
+        el("span", { class: "swatch swatch-env", "aria-hidden": "true" }),
+        el("span", { text: "Other car" }),
+      ]),
+    ]);
+  }
+
+  function clipId(clip) {
+    if (clip.id !== undefined) return String(clip.id);
+    if (clip.query !== undefined && clip.node !== undefined) return `${clip.query}:${clip.node}`;
+    return "";
+  }
+
+  // A card with a heading, a clip player and room for controls.
+  function clipCard(clip, title, speed, cls) {
+    const heading = el("h2", { class: "card-title", text: title });
+    const stage = el("div", { class: "clip-stage" });
+    const card = el("figure", { class: `clip-card ${cls || ""}`, "data-clip-id": clipId(clip) }, [
+      heading,
+      stage,
+    ]);
+    const player = new ClipPlayer(stage, clip, { speed, title });
+    return { card, player, stage };
+  }
+
+  function statusLine() {
+    return el("p", { class: "status", role: "status", "aria-live": "polite" });
+  }
+
+  function simpleView(app, children) {
+    app.appendChild(el("section", { class: "panel" }, children));
+    return { destroy() {} };
+  }
+
+  // ---- consent, instructions, done, declined -------------------------------------------------
+
+  function consent(app, step, ctx) {
+    const agree = button("I agree", "button-primary", { "data-action": "agree" });
+    const decline = button("I do not agree", "button-secondary", { "data-action": "decline" });
+    const send = (value) => {
+      agree.disabled = decline.disabled = true;
+      ctx.act("POST", "/participant/consent", { agree: value });
+    };
+    agree.addEventListener("click", () => send(true));
+    decline.addEventListener("click", () => send(false));
+    const view = simpleView(app, [
+      el("h1", { text: step.title || "Consent" }),
+      richText(step.text),
+      el("div", { class: "actions" }, [agree, decline]),
+    ]);
+    view.enable = () => {
+      agree.disabled = decline.disabled = false;
+    };
+    return view;
+  }
+
+  function instructions(app, step, ctx) {
+    const next = button("Start the practice question", "button-primary", {
+      "data-action": "continue",
+      disabled: Boolean(step.example),
+    });
+    const children = [el("h1", { text: "Instructions" }), richText(step.text), legend()];
+    let player = null;
+    if (step.example) {
+      const { card, player: p } = clipCard(step.example, "Example clip", ctx.clipSpeed, "example-card");
+      player = p;
+      const replay = button("Replay", "button-secondary button-small", { "data-action": "replay" });
+      replay.disabled = true;
+      const status = statusLine();
+      card.appendChild(el("div", { class: "card-controls" }, [replay]));
+      children.push(card, status);
+      const play = async () => {
+        replay.disabled = true;
+        status.textContent = "Watch the example clip…";
+        await player.play();
+        replay.disabled = false;
+        next.disabled = false;
+        status.textContent = "";
+      };
+      replay.addEventListener("click", play);
+      play();
+    }
+    next.addEventListener("click", () => {
+      next.disabled = true;
+      ctx.act("POST", "/participant/advance", {});
+    });
+    children.push(el("div", { class: "actions" }, [next]));
+    app.appendChild(el("section", { class: "panel panel-wide" }, children));
+    return {
+      destroy() {
+        if (player) player.stop();
+      },
+      enable() {
+        next.disabled = false;
+      },
+    };
+  }
+
+  function safeRedirect(url) {
+    try {
+      const parsed = new URL(url, window.location.href);
+      return parsed.protocol === "https:" || parsed.protocol === "http:" ? parsed.href : null;
+    } catch (err) {
+      return null;
+    }
+  }
+
+  function done(app, step) {
+    const children = [el("h1", { text: "Thank you!" }), el("p", { text: "You have finished the study." })];
+    if (step.completion_code) {
+      const code = el("code", { class: "completion-code", text: step.completion_code });
+      const copy = button("Copy code", "button-secondary button-small", { "data-action": "copy" });
+      copy.addEventListener("click", async () => {
+        try {
+          await navigator.clipboard.writeText(step.completion_code);
+          copy.textContent = "Copied";
+        } catch (err) {
+          copy.textContent = "Select the code to copy it";
+        }
+      });
+      children.push(el("p", { text: "Your completion code:" }), el("div", { class: "code-row" }, [code, copy]));
+    }
+    let timer = null;
+    const target = step.redirect_url ? safeRedirect(step.redirect_url) : null;
+    if (target) {
+      let left = 5;
+      const note = el("p", { class: "redirect-note", role: "status" });
+      const link = el("a", { href: target, class: "button button-primary", text: "Continue now" });
+      const tick = () => {
+        note.textContent = `Taking you back to the recruitment site in ${left} s…`;
+        if (left <= 0) {
+          window.location.assign(target);
+          return;
+        }
+        left -= 1;
+        timer = setTimeout(tick, 1000);
+      };
+      children.push(note, el("div", { class: "actions" }, [link]));
+      tick();
+    }
+    const view = simpleView(app, children);
+    view.destroy = () => clearTimeout(timer);
+    return view;
+  }
+
+  function declined(app, step) {
+    return simpleView(app, [
+      el("h1", { text: "Thank you" }),
+      richText(step.text || "You chose not to take part. Nothing more is stored."),
+      el("p", { text: "You can close this page now." }),
+    ]);
+  }
+
+  // ---- A/B sub-queries (practice and learning) ------------------------------------------------
+
+  function choice(app, step, ctx, submit) {
+    const t0 = performance.now();
+    const events = [];
+    const log = (type, extra) => events.push(Object.assign({ type, t_ms: Math.round(performance.now() - t0) }, extra));
+    const order = step.left === "B" ? ["B", "A"] : ["A", "B"];
+    const status = statusLine();
+    let unlockedAt = null;
+    let replays = 0;
+    let sent = false;
+    let slowNote = null;
+
+    const context = clipCard(step.context, "What happened so far", ctx.clipSpeed, "context-card");
+    const replayContext = button("Replay", "button-secondary button-small", { "data-action": "replay-context" });
+    context.card.appendChild(el("div", { class: "card-controls" }, [replayContext]));
+
+    const options = order.map((option, i) => {
+      const label = i === 0 ? "A" : "B";
+      const side = i === 0 ? "left" : "right";
+      const c = clipCard(step.options[option], `Option ${label}`, ctx.clipSpeed, "option-card");
+      const choose = button(`Choose ${label}`, "button-primary button-choose", {
+        "data-action": "choose",
+        "data-label": label,
+        disabled: true,
+      });
+      c.card.dataset.option = option;
+      c.card.dataset.side = side;
+      c.card.appendChild(el("div", { class: "card-controls" }, [choose]));
+      return Object.assign(c, { option, label, side, choose });
+    });
+    const players = options.map((o) => o.player);
+    const replayOptions = button("Replay A and B", "button-secondary", { "data-action": "replay-options" });
+    const optionsBox = el("div", { class: "options" }, options.map((o) => o.card));
+
+    const setReplays = (on) => {
+      replayContext.disabled = replayOptions.disabled = !on;
+    };
+    const stopAll = () => [context.player, ...players].forEach((p) => p.stop());
+    const unlock = () => {
+      if (unlockedAt !== null || !players.every((p) => p.watched)) return;
+      unlockedAt = performance.now();
+      log("unlock");
+      section.classList.add("is-unlocked");
+      options.forEach((o) => (o.choose.disabled = false));
+      status.textContent = "Which car would you rather ride in? Choose A or B.";
+    };
+    const narrow = window.matchMedia("(max-width: 760px)");
+    const playOptions = async () => {
+      context.card.classList.remove("is-active");
+      optionsBox.classList.add("is-active");
+      // On a phone the options are stacked below the context: bring both into view.
+      if (narrow.matches) optionsBox.scrollIntoView({ block: "start", behavior: "smooth" });
+      const ended = await playInSync(players);
+      optionsBox.classList.remove("is-active");
+      if (ended.every(Boolean)) log("options_end");
+      unlock();
+    };
+
+    async function intro() {
+      setReplays(false);
+      status.textContent = "Watch what happened so far…";
+      context.card.classList.add("is-active");
+      await context.player.play();
+      log("context_end");
+      status.textContent = "Now watch both ways it could go on…";
+      await playOptions();
+      setReplays(true);
+    }
+
+    replayContext.addEventListener("click", async () => {
+      stopAll();
+      replays += 1;
+      log("replay", { clip: "context" });
+      context.card.classList.add("is-active");
+      await context.player.play();
+      context.card.classList.remove("is-active");
+    });
+    replayOptions.addEventListener("click", () => {
+      stopAll();
+      replays += 1;
+      log("replay", { clip: "options" });
+      playOptions();
+    });
+
+    function choose(o, via) {
+      if (unlockedAt === null || sent) return;
+      sent = true;
+      stopAll();
+      options.forEach((x) => (x.choose.disabled = true));
+      o.card.classList.add("is-chosen");
+      log("choose", { option: o.option, side: o.side, via });
+      status.textContent = "Saving your answer…";
+      slowNote = setTimeout(() => (status.textContent = "Preparing your next clips…"), 1500);
+      submit({ choice: o.option, rt_ms: Math.round(performance.now() - unlockedAt), replays, events });
+    }
+    for (const o of options) {
+      o.choose.addEventListener("click", () => choose(o, "button"));
+      o.card.addEventListener("click", (event) => {
+        if (!event.target.closest("button")) choose(o, "card");
+      });
+    }
+
+    const heading = step.kind === "practice" ? "Practice: which car would you rather ride in?" : "Which car would you rather ride in?";
+    const section = el(
+      "section",
+      {
+        class: "query",
+        "data-step-kind": step.kind,
+        "data-query-index": step.query_index,
+        "data-subquery": step.subquery,
+        "data-left": step.left,
+      },
+      [
+        el("div", { class: "query-head" }, [
+          el("h1", { text: heading }),
+          step.kind === "practice"
+            ? el("p", { class: "practice-note", text: "This is a practice question; its answer is not used." })
+            : null,
+          el("p", {
+            class: "hint",
+            text: "First watch what happened so far, then the two ways it could go on. The choice unlocks when both have played.",
+          }),
+          legend(),
+        ]),
+        el("div", { class: "query-grid" }, [context.card, optionsBox]),
+        el("div", { class: "query-actions" }, [replayOptions, status]),
+      ],
+    );
+    app.appendChild(section);
+    intro();
+    return {
+      destroy() {
+        clearTimeout(slowNote);
+        stopAll();
+      },
+      enable() {
+        clearTimeout(slowNote);
+        sent = false;
+        options.forEach((o) => {
+          o.card.classList.remove("is-chosen");
+          o.choose.disabled = unlockedAt === null;
+        });
+      },
+    };
+  }
+
+  function practice(app, step, ctx) {
+    return choice(app, step, ctx, (a) => ctx.act("POST", "/participant/advance", { choice: a.choice, rt_ms: a.rt_ms }));
+  }
+
+  function subquery(app, step, ctx) {
+    return choice(app, step, ctx, (a) =>
+      ctx.act("POST", "/participant/answers", Object.assign({ query_index: step.query_index, subquery: step.subquery }, a)),
+    );
+  }
+
+  // ---- rating items ---------------------------------------------------------------------------
+
+  function scale(index, prompt, min, max, onChange) {
+    const choices = [];
+    for (let v = min; v <= max; v++) {
+      const input = el("input", { type: "radio", name: `rating-${index}`, value: v, id: `rating-${index}-${v}` });
+      input.addEventListener("change", onChange);
+      choices.push(el("label", { class: "scale-choice", for: `rating-${index}-${v}` }, [input, el("span", { text: String(v) })]));
+    }
+    return el("fieldset", { class: "scale" }, [
+      el("legend", { class: "scale-prompt", text: prompt }),
+      el("div", { class: "scale-choices" }, choices),
+      el("div", { class: "scale-ends", "aria-hidden": "true" }, [
+        el("span", { text: "strongly disagree" }),
+        el("span", { text: "strongly agree" }),
+      ]),
+    ]);
+  }
+
+  function rating(app, step, ctx) {
+    const t0 = performance.now();
+    const prompt = step.prompt || "I would like to ride this car.";
+    const min = (step.scale && step.scale.min) || 1;
+    const max = (step.scale && step.scale.max) || 7;
+    const status = statusLine();
+    const submitButton = button("Submit ratings", "button-primary", { "data-action": "submit-ratings", disabled: true });
+    let sequence = 0;
+    let sent = false;
+
+    const demo = clipCard(step.demo, "What happened so far", ctx.clipSpeed, "context-card");
+    const replayDemo = button("Replay", "button-secondary button-small", { "data-action": "replay-demo" });
+    demo.card.appendChild(el("div", { class: "card-controls" }, [replayDemo]));
+
+    const items = step.clips.map((clip, i) => {
+      const c = clipCard(clip, `Car ${i + 1}`, ctx.clipSpeed, "rating-card");
+      const play = button("Play", "button-secondary button-small", { "data-action": "play" });
+      const badge = el("span", { class: "watched-badge", text: "Not watched yet" });
+      c.card.dataset.ratingId = String(clip.id);
+      c.card.appendChild(el("div", { class: "card-controls" }, [play, badge]));
+      c.card.appendChild(scale(i, `Car ${i + 1}: ${prompt}`, min, max, update));
+      return Object.assign(c, { id: String(clip.id), play, badge });
+    });
+    const all = [demo, ...items];
+    const stopAll = () => all.forEach((c) => c.player.stop());
+
+    function ratings() {
+      const out = {};
+      for (const item of items) {
+        const checked = item.card.querySelector("input:checked");
+        if (checked) out[item.id] = Number(checked.value);
+      }
+      return out;
+    }
+
+    function update() {
+      const unwatched = items.filter((i) => !i.player.watched).length;
+      const unrated = items.length - Object.keys(ratings()).length;
+      for (const item of items) {
+        item.badge.textContent = item.player.watched ? "Watched ✓" : "Not watched yet";
+        item.card.classList.toggle("is-watched", item.player.watched);
+      }
+      const ready = unwatched === 0 && unrated === 0;
+      submitButton.disabled = !ready || sent;
+      if (!ready) {
+        const parts = [];
+        if (unwatched) parts.push(`watch ${unwatched} more clip${unwatched > 1 ? "s" : ""}`);
+        if (unrated) parts.push(`rate ${unrated} more car${unrated > 1 ? "s" : ""}`);
+        status.textContent = `To continue, ${parts.join(" and ")}.`;
+      } else {
+        status.textContent = "All cars rated. You can change a rating before you submit.";
+      }
+    }
+
+    async function playOne(card) {
+      stopAll();
+      card.card.classList.add("is-active");
+      const ended = await card.player.play();
+      card.card.classList.remove("is-active");
+      update();
+      return ended;
+    }
+
+    // The demo, then each clip in turn; any manual play ends the automatic sequence.
+    async function playSequence() {
+      const mine = ++sequence;
+      for (const card of all) {
+        if (mine !== sequence) return;
+        if (card !== demo) card.card.scrollIntoView({ block: "nearest" });
+        const ended = await playOne(card);
+        if (!ended || mine !== sequence) return;
+      }
+    }
+
+    replayDemo.addEventListener("click", () => {
+      sequence += 1;
+      playOne(demo);
+    });
+    for (const item of items) {
+      item.play.addEventListener("click", () => {
+        sequence += 1;
+        playOne(item);
+      });
+    }
+    submitButton.addEventListener("click", () => {
+      if (sent) return;
+      sent = true;
+      submitButton.disabled = true;
+      stopAll();
+      status.textContent = "Saving your ratings…";
+      ctx.act("POST", "/participant/ratings", {
+        item_index: step.item_index,
+        ratings: ratings(),
+        rt_ms: Math.round(performance.now() - t0),
+      });
+    });
+
+    app.appendChild(
+      el("section", { class: "rating", "data-step-kind": "rating", "data-item-index": step.item_index }, [
+        el("div", { class: "query-head" }, [
+          el("h1", { text: "How much would you like to ride in each car?" }),
+          el("p", {
+            class: "hint",
+            text: `First watch what happened so far, then each way it could go on (they play in turn). Rate each car on: “${prompt}”`,
+          }),
+          legend(),
+        ]),
+        el("div", { class: "rating-grid" }, [demo.card, ...items.map((i) => i.card)]),
+        el("div", { class: "query-actions" }, [submitButton, status]),
+      ]),
+    );
+    update();
+    playSequence();
+    return {
+      destroy: stopAll,
+      enable() {
+        sent = false;
+        update();
+      },
+    };
+  }
+
+  window.RDYN.views = { consent, instructions, practice, subquery, rating, done, declined };
+})();

@@ -1,0 +1,118 @@
+"""Start the real study server and Chromium for the browser tests and the screenshot script.
+
+The server runs as a subprocess (`rdyn serve`) on a temporary SQLite file with a small query
+database and a ready study "test" (2 hierarchical queries, 1 rating item). Chromium is Debian's
+(`/usr/bin/chromium`), driven by Playwright with `executable_path`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+ARTIFACTS = ROOT / "test-artifacts"
+SCREENSHOTS = ROOT / "docs" / "screenshots"
+CHROMIUM = Path(os.environ.get("RDYN_CHROMIUM", "/usr/bin/chromium"))
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+STUDY = "test"
+LAPTOP = {"width": 1280, "height": 800}
+PHONE = {"width": 390, "height": 844}
+SERVER_START_TIMEOUT_S = 60
+
+
+def rdyn(*args: str) -> list[str]:
+    """The command line of `rdyn ARGS` with this interpreter (no reliance on PATH)."""
+    return [sys.executable, "-m", "app.cli", *args]
+
+
+def free_port() -> int:
+    """A loopback TCP port that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _run(command: list[str], env: dict[str, str], log: Path) -> None:
+    """Run a setup command; on failure raise with its output."""
+    done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, check=False)
+    with log.open("a") as out:
+        out.write(f"$ {' '.join(command)}\n{done.stdout}{done.stderr}\n")
+    if done.returncode != 0:
+        raise RuntimeError(
+            f"{' '.join(command)} failed ({done.returncode}):\n{done.stderr[-3000:]}"
+        )
+
+
+def _wait_until_up(url: str, process: subprocess.Popen, log: Path) -> None:
+    deadline = time.monotonic() + SERVER_START_TIMEOUT_S
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise RuntimeError(
+                f"rdyn serve exited ({process.returncode}):\n{log.read_text()[-3000:]}"
+            )
+        try:
+            with urllib.request.urlopen(url, timeout=2) as response:
+                if response.status == 200:
+                    return
+        except (urllib.error.URLError, ConnectionError, TimeoutError):
+            pass
+        time.sleep(0.2)
+    raise RuntimeError(f"rdyn serve did not answer {url} in {SERVER_START_TIMEOUT_S} s")
+
+
+@contextlib.contextmanager
+def study_server(tmp: Path, clip_speed: float = 20) -> Iterator[str]:
+    """Build a query database, migrate a temp SQLite file, create the study, serve; yield URL."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    log = tmp / "server.log"
+    query_db = tmp / "q.npz"
+    env = dict(os.environ, DATABASE_URL=f"sqlite:///{tmp / 't.sqlite3'}")
+    _run(rdyn("build-queries", "--n", "300", "--out", str(query_db)), env, log)
+    _run(rdyn("db", "upgrade"), env, log)
+    demo = ["demo", "--slug", STUDY, "--queries", "2", "--ratings", "1", "--samples", "200"]
+    _run(rdyn(*demo, "--query-db", str(query_db)), env, log)
+    port = free_port()
+    serve_env = dict(env, RDYN_CLIP_SPEED=str(clip_speed), RDYN_SELECTION_WORKERS="1")
+    with log.open("a") as out:
+        process = subprocess.Popen(
+            rdyn("serve", "--host", "127.0.0.1", "--port", str(port)),
+            cwd=ROOT,
+            env=serve_env,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
+    base_url = f"http://127.0.0.1:{port}"
+    try:
+        _wait_until_up(f"{base_url}/s/{STUDY}", process, log)
+        yield base_url
+    finally:
+        process.terminate()
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
+def launch_chromium(playwright):
+    """Headless Debian Chromium through Playwright."""
+    return playwright.chromium.launch(
+        executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
+    )

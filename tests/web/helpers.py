@@ -1,0 +1,61 @@
+"""A participant driving the API through one client, for the API tests."""
+
+from __future__ import annotations
+
+from fastapi.testclient import TestClient
+
+SLUG = "test"
+
+
+class Participant:
+    """A participant driving the API through one client with a bearer token."""
+
+    def __init__(self, client: TestClient, external_id: str | None = None, **params: str) -> None:
+        self.client = client
+        body = {"external_id": external_id, "params": params}
+        self.join = client.post(f"/api/v1/studies/{SLUG}/participants", json=body)
+        assert self.join.status_code in (200, 201), self.join.text
+        self.id = self.join.json()["participant_id"]
+        self.headers = {"Authorization": f"Bearer {self.join.json()['token']}"}
+
+    def get(self, path: str = "state"):  # noqa: ANN201
+        return self.client.get(f"/api/v1/participant/{path}", headers=self.headers)
+
+    def post(self, path: str, body: object):  # noqa: ANN201
+        return self.client.post(f"/api/v1/participant/{path}", json=body, headers=self.headers)
+
+    def state(self) -> dict:
+        response = self.get()
+        assert response.status_code == 200, response.text
+        return response.json()
+
+    def ok(self, path: str, body: object) -> dict:
+        response = self.post(path, body)
+        assert response.status_code == 200, response.text
+        return response.json()
+
+    def to_learning(self) -> dict:
+        self.ok("consent", {"agree": True})
+        self.ok("advance", {})
+        return self.ok("advance", {"choice": "A", "rt_ms": 900})
+
+    def answer_current(self, choice: str = "A") -> dict:
+        step = self.state()["step"]
+        assert step["kind"] == "subquery", step
+        body = {
+            "query_index": step["query_index"],
+            "subquery": step["subquery"],
+            "choice": choice,
+            "rt_ms": 1500,
+            "replays": 1,
+            "events": [{"type": "play", "t": 0}, {"type": "ended", "t": 5000}],
+        }
+        return self.ok("answers", body)
+
+    def rate_current(self, value: int = 4) -> dict:
+        step = self.state()["step"]
+        assert step["kind"] == "rating", step
+        ratings = {clip["id"]: value for clip in step["clips"]}
+        return self.ok(
+            "ratings", {"item_index": step["item_index"], "ratings": ratings, "rt_ms": 8000}
+        )
