@@ -19,6 +19,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+from sqlalchemy import select
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -29,6 +30,7 @@ with warnings.catch_warnings():
 
 from app.study import migrate, studies  # noqa: E402
 from app.study.db import make_engine, make_sessionmaker, transaction  # noqa: E402
+from app.study.models import PosteriorSnapshot, QuerySelection  # noqa: E402
 from app.study.studies import StudyConfig  # noqa: E402
 from app.web.app import create_app  # noqa: E402
 from app.web.cli import ensure_query_db  # noqa: E402
@@ -59,9 +61,19 @@ def main() -> int:
         with transaction(make_sessionmaker(engine)) as session:
             studies.create(session=session, slug="bench", name="Bench", config=config)
         engine.dispose()
-        settings = Settings(environment="test", database_url=url, selection_workers=2)
+        settings = Settings(
+            environment="test",
+            secret_key="not-a-placeholder",
+            database_url=url,
+            selection_workers=2,
+        )
         with TestClient(create_app(settings)) as client:
             updating, others, start = run_participant(client)
+        engine = make_engine(url)
+        with make_sessionmaker(engine)() as session:
+            update_s = list(session.scalars(select(PosteriorSnapshot.seconds)))[1:]
+            select_s = list(session.scalars(select(QuerySelection.seconds)))[1:]
+        engine.dispose()
     print(f"study server benchmark: {QUERIES} queries, M={SAMPLES}, information gain, 2 workers")
     print(f"  learning starts (prior + first selection): {start * 1000:.0f} ms")
     for name, values in (
@@ -73,6 +85,10 @@ def main() -> int:
             f"  {name:42s} n={len(ms):3d}  median {statistics.median(ms):6.0f} ms"
             f"  p90 {percentile(ms, 90):6.0f} ms  max {max(ms):6.0f} ms"
         )
+    print(
+        f"  of which SMC update median {statistics.median(update_s) * 1000:.1f} ms, "
+        f"selection median {statistics.median(select_s) * 1000:.0f} ms"
+    )
     ok = statistics.median(updating) <= 0.300
     print(f"  target median <= 300 ms for updating answers: {'met' if ok else 'NOT met'}")
     return 0

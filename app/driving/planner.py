@@ -17,7 +17,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from app.driving.clips import segment_clip
-from app.driving.dynamics import DT, INTERVALS, STEPS, rollout
+from app.driving.dynamics import DT, INTERVALS, LANE_WIDTH, ROAD_EDGES, STEPS, rollout
 from app.driving.features import FEATURE_NAMES, raw_features, scale_features
 from app.driving.scenarios import FAMILIES, env_segment
 
@@ -27,6 +27,11 @@ HELD_FEATURES = ("road_boundary", "proximity")
 """Components of ŵ_j kept fixed in the perturbed weights (staying on the road, collisions)."""
 PERTURB_SCALE = 0.5
 RANDOM_SCALE = 2.0
+OFFROAD_PENALTY = 50.0
+"""Weight of the optional feasibility term for validation clips: mean squared distance beyond
+the road edges, in lane widths. Not a reward feature: road_boundary is 0 far off the road, so
+a plain w·φ optimum can leave the road entirely (seen in the participant pages). The study
+server plans rating clips with it; the default planner is the paper's plain argmax of w·φ."""
 
 
 @dataclass(frozen=True)
@@ -98,11 +103,20 @@ def continuation_rewards(
     return scaled @ np.asarray(w, dtype=float)
 
 
-def _objective(x, w, ego_state, env, mean, std):
-    """Negative reward and its central-difference gradient at flat controls x (2·INTERVALS,)."""
+def offroad_penalty(ego: np.ndarray) -> np.ndarray:
+    """Mean squared distance (in lane widths) of the ego centre beyond the road edges: (B,)."""
+    beyond = np.maximum(np.abs(ego[..., 0]) - ROAD_EDGES[1], 0.0) / LANE_WIDTH
+    return np.mean(beyond**2, axis=-1)
+
+
+def _objective(x, w, ego_state, env, mean, std, penalty):
+    """Negative (reward − penalty·off-road) and its central-difference gradient at controls x."""
     k = x.size
     batch = np.vstack([x, x + FD_STEP * np.eye(k), x - FD_STEP * np.eye(k)])
-    r = continuation_rewards(w, batch.reshape(-1, INTERVALS, 2), ego_state, env, mean, std)
+    ego, env_states = simulate_continuations(batch.reshape(-1, INTERVALS, 2), ego_state, env)
+    r = scale_features(raw_features(ego, env_states), mean, std) @ w
+    if penalty:
+        r = r - penalty * offroad_penalty(ego)
     return -r[0], -(r[1 : k + 1] - r[k + 1 :]) / (2 * FD_STEP)
 
 
@@ -116,8 +130,10 @@ def plan_continuation(
     rng: np.random.Generator,
     restarts: int = 5,
     maxiter: int = 100,
+    offroad: float = 0.0,
 ) -> PlannedSegment:
-    """The ego segment from ``ego_state`` that locally maximises w · φ_scaled.
+    """The ego segment from ``ego_state`` that locally maximises w · φ_scaled (minus
+    ``offroad`` × the mean squared lane widths beyond the road edges, when ``offroad`` > 0).
 
     Args:
         w: (d,) reward weights on the scaled features.
@@ -126,6 +142,7 @@ def plan_continuation(
         feature_mean, feature_std: (d,) scaling of the query database.
         rng: draws the ``restarts`` uniform starting controls (deterministic for a seed).
         maxiter: L-BFGS-B iteration limit per start.
+        offroad: weight of the feasibility term (e.g. ``OFFROAD_PENALTY`` for rating clips).
     """
     args = (
         np.asarray(w, dtype=float),
@@ -140,7 +157,7 @@ def plan_continuation(
         res = minimize(
             _objective,
             x0,
-            args=args,
+            args=(*args, offroad),
             jac=True,
             method="L-BFGS-B",
             bounds=bounds,
@@ -163,7 +180,13 @@ def _segment(controls, w, ego_state, env, mean, std) -> PlannedSegment:
 
 
 def plan_for_query(
-    db, query_index: int, w: np.ndarray, rng: np.random.Generator, *, restarts: int = 5
+    db,
+    query_index: int,
+    w: np.ndarray,
+    rng: np.random.Generator,
+    *,
+    restarts: int = 5,
+    offroad: float = 0.0,
 ) -> PlannedSegment:
     """Plan the continuation of query ``query_index``'s q0 demo for w (a validation clip).
 
@@ -179,6 +202,7 @@ def plan_for_query(
         feature_std=db.feature_std,
         rng=rng,
         restarts=restarts,
+        offroad=offroad,
     )
 
 
@@ -225,6 +249,7 @@ def plan_validation(
     rng: np.random.Generator,
     *,
     restarts: int = 5,
+    offroad: float = 0.0,
 ) -> dict[str, PlannedSegment]:
     """Plan the continuation of a query's q0 demo for each named weight vector."""
     ego_state, env = query_start(db, query_index)
@@ -237,6 +262,7 @@ def plan_validation(
             feature_std=db.feature_std,
             rng=rng,
             restarts=restarts,
+            offroad=offroad,
         )
         for name, w in weights.items()
     }

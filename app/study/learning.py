@@ -16,7 +16,8 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.driving.planner import plan_for_query, validation_weights
+from app.driving.dynamics import LANE_WIDTH, ROAD_EDGES, in_collision
+from app.driving.planner import OFFROAD_PENALTY, plan_for_query, query_start, validation_weights
 from app.study import posterior as post
 from app.study.models import (
     Participant,
@@ -192,21 +193,33 @@ def compute(*, work: UpdateWork | RatingWork, resources: Resources) -> Result:
     return result
 
 
+def _demo_query(db, allowed: np.ndarray, rng: np.random.Generator, tries: int = 100) -> int:
+    """A random demo whose q0 ends with the ego car on the road, clear of the other car."""
+    q = int(rng.choice(allowed))
+    for _ in range(tries):
+        ego, env = query_start(db, q)
+        if abs(ego[0]) < ROAD_EDGES[1] - LANE_WIDTH / 2 and not in_collision(ego, env.state):
+            return q
+        q = int(rng.choice(allowed))
+    return q
+
+
 def _plan_rating_item(work: RatingWork, resources: Resources) -> dict:
     config, spec = work.config, model_spec(work.config)
     db = resources.query_db(config)
     t0 = time.perf_counter()
     w_hat = post.mean_reward_weights(spec, work.final)
     rng = post.participant_rng(work.seed, post.PURPOSE_RATING, work.item_index)
-    allowed = np.setdiff1d(np.arange(len(db)), work.exclude)
-    q = int(rng.choice(allowed))
+    q = _demo_query(db, np.setdiff1d(np.arange(len(db)), work.exclude), rng)
     weights = validation_weights(w_hat[0], w_hat[1], rng)
     names = list(weights)
     order = rng.permutation(len(names))
     clips, variants = [], {}
     for i in order:
         name = names[int(i)]
-        plan = plan_for_query(db, q, weights[name], rng, restarts=config.planner_restarts)
+        plan = plan_for_query(
+            db, q, weights[name], rng, restarts=config.planner_restarts, offroad=OFFROAD_PENALTY
+        )
         clip_id = rng.bytes(6).hex()
         clips.append({"id": clip_id, **plan.clip()})
         variants[clip_id] = {"variant": name, "w": [float(x) for x in weights[name]]}

@@ -76,6 +76,12 @@ class Resources:
         """Select the next query for a study."""
         return self.selector(config).select(theta, weights, exclude=exclude, rng=rng)
 
+    def warm_up(self, config: StudyConfig) -> None:
+        """Build the study's selector and run one selection, so worker processes are started."""
+        spec = model_spec(config)
+        theta = np.zeros((config.samples, spec.n_params))
+        self.select(config, theta, None, exclude=[], rng=np.random.default_rng(0))
+
     def clip(self, config: StudyConfig, db_query: int, node: int) -> dict:
         """The JSON clip of one node of a database query, with its id ``"{query}:{node}"``."""
         db = self.query_db(config)

@@ -8,9 +8,11 @@ from pathlib import Path
 
 import jinja2
 from fastapi import FastAPI
+from fastapi.concurrency import run_in_threadpool
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 
+from app.study import studies
 from app.study.db import make_engine, make_sessionmaker
 from app.study.resources import Resources
 from app.web import api, errors, pages
@@ -26,6 +28,7 @@ def create_app(settings: Settings) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        await run_in_threadpool(warm_up, app)
         yield
         resources.close()
         engine.dispose()
@@ -44,3 +47,17 @@ def create_app(settings: Settings) -> FastAPI:
     app.include_router(pages.router)
     errors.install(app)
     return app
+
+
+def warm_up(app: FastAPI) -> None:
+    """Load the query databases and start the selectors of every open study (best effort)."""
+    try:
+        with app.state.sessions() as session:
+            configs = [studies.config_of(s) for s in studies.list_open(session=session)]
+    except Exception:  # noqa: BLE001 - e.g. a database not migrated yet; requests will say so
+        return
+    for config in configs:
+        try:
+            app.state.resources.warm_up(config)
+        except Exception:  # noqa: BLE001 - a missing query database is reported per request
+            continue

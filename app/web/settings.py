@@ -19,7 +19,8 @@ class Settings:
     """Every knob of the server; each has a default and a line of help (``Settings.describe``)."""
 
     environment: str = _setting(
-        "development", "development, test or production; production refuses placeholder secrets"
+        "development",
+        "development, test or production; only development accepts the placeholder secret",
     )
     database_url: str = _setting(
         "sqlite:///data/rdyn.sqlite3", "SQLAlchemy URL of the study database", env="DATABASE_URL"
@@ -59,8 +60,10 @@ class Settings:
         """Return self, or raise ValueError on an unusable or unsafe value."""
         if self.environment not in ("development", "test", "production"):
             raise ValueError("environment must be development, test or production")
-        if self.environment == "production" and self.secret_key == PLACEHOLDER_SECRET:
-            raise ValueError("set RDYN_SECRET_KEY: the placeholder secret is refused in production")
+        if self.environment != "development" and self.secret_key == PLACEHOLDER_SECRET:
+            raise ValueError(
+                "set RDYN_SECRET_KEY: the placeholder secret is refused outside development"
+            )
         if self.selection_workers < 1 or self.clip_speed <= 0:
             raise ValueError("selection_workers must be >= 1 and clip_speed > 0")
         return self

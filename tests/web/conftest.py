@@ -82,7 +82,12 @@ def make_env(
         db_file = tmp_path / f"study{len(made)}.sqlite3"
         shutil.copy(migrated_template, db_file)
         url = f"sqlite:///{db_file}"
-        settings = Settings(environment="test", database_url=url, selection_workers=1)
+        settings = Settings(
+            environment="test",
+            secret_key="not-a-placeholder",
+            database_url=url,
+            selection_workers=1,
+        )
         engine = make_engine(url)
         defaults = dict(n_queries=2, n_ratings=1, samples=200, planner_restarts=1)
         cfg = StudyConfig(query_db=str(query_db_path), **{**defaults, **config})
