@@ -15,7 +15,7 @@ from fastapi.templating import Jinja2Templates
 from app.study import studies
 from app.study.db import make_engine, make_sessionmaker
 from app.study.resources import Resources
-from app.web import api, errors, pages
+from app.web import admin_api, admin_pages, api, errors, pages
 from app.web.deps import ParticipantLocks
 from app.web.settings import Settings
 
@@ -44,7 +44,9 @@ def create_app(settings: Settings) -> FastAPI:
     Path(settings.static_dir).mkdir(parents=True, exist_ok=True)
     app.mount("/static", StaticFiles(directory=settings.static_dir), name="static")
     app.include_router(api.router)
+    app.include_router(admin_api.router)
     app.include_router(pages.router)
+    app.include_router(admin_pages.router)
     errors.install(app)
     return app
 
