@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from dataclasses import replace
 from pathlib import Path
 
 import jinja2
@@ -16,6 +17,7 @@ from app.study import studies
 from app.study.db import make_engine, make_sessionmaker
 from app.study.resources import Resources
 from app.web import admin_api, admin_pages, api, errors, pages
+from app.web.auth import ensure_admin_token
 from app.web.deps import ParticipantLocks
 from app.web.settings import Settings
 
@@ -23,6 +25,7 @@ from app.web.settings import Settings
 def create_app(settings: Settings) -> FastAPI:
     """Build the app for ``settings``: database, numerical resources, routers, error pages."""
     settings = settings.validated()
+    settings = replace(settings, admin_token=ensure_admin_token(settings))
     engine = make_engine(settings.database_url)
     resources = Resources(selection_workers=settings.selection_workers)
 

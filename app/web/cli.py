@@ -3,14 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import os
-import secrets
 import time
 from pathlib import Path
 
 from app.web.settings import Settings
-
-ADMIN_TOKEN_FILE = Path("data/admin_token")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -66,18 +62,11 @@ def ensure_query_db(path: Path) -> str:
     return QueryDatabase.load(path).checksum
 
 
-def admin_token() -> str:
+def admin_token(settings: Settings | None = None) -> str:
     """RDYN_ADMIN_TOKEN, else the token in data/admin_token (generated on first use)."""
-    token = os.environ.get("RDYN_ADMIN_TOKEN")
-    if token:
-        return token
-    if ADMIN_TOKEN_FILE.exists():
-        return ADMIN_TOKEN_FILE.read_text().strip()
-    ADMIN_TOKEN_FILE.parent.mkdir(parents=True, exist_ok=True)
-    token = secrets.token_urlsafe(32)
-    ADMIN_TOKEN_FILE.write_text(token + "\n")
-    ADMIN_TOKEN_FILE.chmod(0o600)
-    return token
+    from app.web.auth import ensure_admin_token
+
+    return ensure_admin_token(settings or Settings.from_env())
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -109,7 +98,7 @@ def run_demo(args: argparse.Namespace) -> int:
             print(f"study {args.slug!r} exists (unchanged)")
     engine.dispose()
     print(f"participant link: http://127.0.0.1:8000/s/{args.slug}")
-    print(f"admin token: {admin_token()}")
+    print(f"admin token: {admin_token(settings)}")
     return 0
 
 
@@ -117,7 +106,8 @@ def run_serve(args: argparse.Namespace) -> int:
     """Serve ``create_app(Settings.from_env())`` with uvicorn."""
     import uvicorn
 
-    Settings.from_env()  # fail early on a bad setting
+    settings = Settings.from_env()  # fail early on a bad setting
+    print(f"admin token: {admin_token(settings)}", flush=True)
     uvicorn.run(
         "app.web.cli:app_from_env",
         factory=True,

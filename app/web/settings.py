@@ -38,7 +38,10 @@ class Settings:
         PLACEHOLDER_SECRET, "secret for signed data; set outside development"
     )
     admin_token: str = _setting(
-        "", "admin API token (issue 5); `rdyn demo` writes data/admin_token"
+        "", "admin API token; when empty, read from (or generated into) admin_token_file"
+    )
+    admin_token_file: str = _setting(
+        "data/admin_token", "file holding the generated admin token when RDYN_ADMIN_TOKEN is unset"
     )
     cookie_secure: bool = _setting(False, "mark the participant cookie Secure (serve over HTTPS)")
     templates_dir: str = _setting(str(ROOT / "templates"), "folder of the Jinja templates")

@@ -22,7 +22,7 @@ from app.study.models import Base
 from app.study.studies import StudyConfig
 from app.web.app import create_app
 from app.web.settings import Settings
-from tests.web.helpers import SLUG
+from tests.web.helpers import ADMIN_TOKEN, SLUG
 
 
 @pytest.fixture(scope="session")
@@ -87,6 +87,7 @@ def make_env(
             secret_key="not-a-placeholder",
             database_url=url,
             selection_workers=1,
+            admin_token=ADMIN_TOKEN,
         )
         engine = make_engine(url)
         defaults = dict(n_queries=2, n_ratings=1, samples=200, planner_restarts=1)
