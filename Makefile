@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 QUERY_DB := data/queries-s2-n10000-seed0.npz
 
-.PHONY: install run test lint format bench querydb experiments clean
+.PHONY: install run test test-pg lint format bench bench-load querydb experiments clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "$(PYTHON) not found; set PYTHON=..."; exit 1; }
@@ -42,6 +42,19 @@ test: $(STAMP)
 bench: $(STAMP) $(QUERY_DB)
 	$(BIN)/python scripts/bench_core.py
 	@if [ -f scripts/bench_server.py ]; then $(BIN)/python scripts/bench_server.py; fi
+
+# The API tests against a throw-away PostgreSQL server on loopback (stopped afterwards).
+test-pg: $(STAMP)
+	@export RDYN_PG_STATE=$$(mktemp -u /tmp/rdyn-pg-make.XXXXXX.env); \
+	trap 'scripts/pg_test_server.sh stop' EXIT; \
+	url=$$(scripts/pg_test_server.sh start) || exit 1; \
+	echo "PostgreSQL test server: $$url"; \
+	RDYN_TEST_DATABASE_URL=$$url $(BIN)/python -m pytest -q tests/web
+
+# Many simulated participants at a human pace against a real uvicorn server (not a test).
+# Options: make bench-load BENCH_ARGS="--participants 20 --database-url postgresql+psycopg://..."
+bench-load: $(STAMP) $(QUERY_DB)
+	$(BIN)/python scripts/bench_load.py $(BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) results .pytest_cache .hypothesis

@@ -1,13 +1,34 @@
-"""Engines and sessions: SQLite in WAL mode with writes begun by ``BEGIN IMMEDIATE``."""
+"""Engines, sessions and the cross-process participant lock, for SQLite and PostgreSQL.
+
+SQLite: WAL mode, every transaction begun by ``BEGIN IMMEDIATE``. PostgreSQL (``postgresql+
+psycopg://``): a checked connection pool, and ``participant_lock`` (a session-level advisory
+lock) so that one participant's actions run one at a time across uvicorn workers.
+"""
 
 from __future__ import annotations
 
+import hashlib
+import threading
+import weakref
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Engine, create_engine, event, func, select
 from sqlalchemy.orm import Session, sessionmaker
+
+# Per worker process. A request holds at most one pooled connection at a time (plus one lock
+# connection from the separate lock pool), and FastAPI runs sync routes on 40 threads.
+PG_POOL = {"pool_size": 10, "max_overflow": 30, "pool_timeout": 30, "pool_recycle": 1800}
+PG_LOCK_POOL = {"pool_size": 2, "max_overflow": 40, "pool_timeout": 30, "pool_recycle": 1800}
+
+_lock_engines: weakref.WeakKeyDictionary[Engine, Engine] = weakref.WeakKeyDictionary()
+_lock_engines_guard = threading.Lock()
+
+
+def is_sqlite(url: str) -> bool:
+    """Whether ``url`` names a SQLite database."""
+    return url.startswith("sqlite")
 
 
 def make_engine(url: str) -> Engine:
@@ -16,9 +37,11 @@ def make_engine(url: str) -> Engine:
     pysqlite's own transaction handling is switched off and every transaction starts with
     ``BEGIN IMMEDIATE`` (SQLAlchemy's "Serializable isolation / Savepoints" recipe), so two
     writers never deadlock on a read lock upgraded to a write lock: the second one waits.
+    Other backends (PostgreSQL) get a pool that checks connections before handing them out,
+    so a restarted database server costs one failed check, not a failed request.
     """
-    if not url.startswith("sqlite"):
-        return create_engine(url, pool_pre_ping=True)
+    if not is_sqlite(url):
+        return create_engine(url, pool_pre_ping=True, **PG_POOL)
     path = url.split(":///", 1)[-1]
     if path and path != ":memory:":
         Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -51,3 +74,50 @@ def transaction(factory: sessionmaker[Session]) -> Iterator[Session]:
     """One session and transaction for scripts: commit on success, roll back on error."""
     with factory() as session, session.begin():
         yield session
+
+
+def participant_lock_key(participant_id: str) -> int:
+    """The signed 64-bit advisory-lock key of a participant (stable across processes)."""
+    digest = hashlib.sha256(b"rdyn-participant:" + participant_id.encode()).digest()
+    return int.from_bytes(digest[:8], "big", signed=True)
+
+
+def _lock_engine(engine: Engine) -> Engine:
+    """A second pool on ``engine``'s database for lock connections, disposed with it.
+
+    Locks come from their own pool so that a thread holding a lock and waiting for a session
+    connection can never starve the threads that hold session connections (no pool deadlock).
+    """
+    with _lock_engines_guard:
+        lock_engine = _lock_engines.get(engine)
+        if lock_engine is None:
+            lock_engine = create_engine(engine.url, pool_pre_ping=True, **PG_LOCK_POOL)
+            _lock_engines[engine] = lock_engine
+            event.listen(engine, "engine_disposed", lambda _engine: lock_engine.dispose())
+        return lock_engine
+
+
+@contextmanager
+def participant_lock(session: Session, participant_id: str) -> Iterator[None]:
+    """Hold the participant's database-wide lock for the block (all processes, all workers).
+
+    PostgreSQL: ``pg_advisory_lock`` on a connection of its own, so it outlives the commits
+    inside the block (the action's, then the posterior work's) and is released even if the
+    block fails (``pg_advisory_unlock``; a dropped connection releases it too). SQLite needs
+    nothing: every transaction begins with ``BEGIN IMMEDIATE``, which serialises writers of
+    the file across processes. Take it after the per-process ``ParticipantLocks`` lock, so
+    threads of one process queue there and hold at most one lock connection per participant.
+    """
+    engine = session.get_bind()
+    if engine.dialect.name != "postgresql":
+        yield
+        return
+    key = participant_lock_key(participant_id)
+    with _lock_engine(engine).connect() as conn:
+        conn.execute(select(func.pg_advisory_lock(key)))
+        conn.commit()  # keep no transaction open while the block runs
+        try:
+            yield
+        finally:
+            conn.execute(select(func.pg_advisory_unlock(key)))
+            conn.commit()

@@ -23,7 +23,7 @@ from app.study.models import (
     ShownSubquery,
     utcnow,
 )
-from app.study.studies import config_of
+from app.study.studies import participant_config
 
 MAX_EVENTS_BYTES = 64_000
 
@@ -68,7 +68,7 @@ def advance(
     elif choice is None:
         pass  # a resend of leaving the instructions
     elif phase == "practice":
-        config = config_of(participant.study)
+        config = participant_config(participant)
         session.add(
             PracticeAnswer(
                 participant_id=participant.id,
@@ -133,7 +133,7 @@ def answer(
         raise BadInputError(f"events must serialise to at most {MAX_EVENTS_BYTES} bytes")
     row.choice, row.rt_ms, row.replays, row.events = choice, rt_ms, replays, events
     row.answered_at = utcnow()
-    if subquery < config_of(participant.study).subqueries:
+    if subquery < participant_config(participant).subqueries:
         chosen = row.node_a if choice == "A" else row.node_b
         session.add(new_subquery(participant, query_index, subquery + 1, row.db_query, chosen))
     session.flush()
@@ -177,7 +177,7 @@ def rate(
         variant = item.variants[clip_id]["variant"]
         session.add(Rating(item_id=item.id, clip_id=clip_id, variant=variant, value=value))
     item.answered_at, item.rt_ms = utcnow(), rt_ms
-    config = config_of(participant.study)
+    config = participant_config(participant)
     if item_index + 1 >= config.n_ratings:
         finish(participant, config)
     session.flush()

@@ -28,7 +28,7 @@ from app.study.models import (
     utcnow,
 )
 from app.study.resources import Resources, model_spec
-from app.study.studies import StudyConfig, config_of
+from app.study.studies import StudyConfig, participant_config
 
 SNAPSHOT_COLUMNS = (
     "iteration",
@@ -125,7 +125,7 @@ def _exclude(config: StudyConfig, chosen: list[int]) -> list[int]:
 
 def pending_work(*, session: Session, participant: Participant) -> UpdateWork | RatingWork | None:
     """Return the numerical work the participant's next step still needs, or None."""
-    config = config_of(participant.study)
+    config = participant_config(participant)
     pid = participant.id
     if participant.phase == "learning":
         answered = answered_queries(session=session, participant_id=pid, s=config.subqueries)
@@ -167,12 +167,15 @@ def compute(*, work: UpdateWork | RatingWork, resources: Resources) -> Result:
         return Result(rating_item=_plan_rating_item(work, resources))
     config, spec = work.config, model_spec(work.config)
     db = resources.query_db(config)
-    snapshot = work.current
+    snapshot, prior = work.current, post.study_prior(spec, config.prior)
     if snapshot is None:
         if work.previous is not None and work.previous["state"]["seen"] == work.iteration - 1:
-            smc, posterior = post.advance(spec, db, post.decode_state(work.previous), work.answered)
+            state = post.decode_state(work.previous)
+            smc, posterior = post.advance(spec, db, state, work.answered, prior)
         else:  # first update, or a snapshot lost in a crash: rebuild from the answers
-            smc, posterior = post.recompute(spec, db, work.seed, config.samples, work.answered)
+            smc, posterior = post.recompute(
+                spec, db, work.seed, config.samples, work.answered, prior
+            )
         snapshot = post.encode_snapshot(smc, posterior, work.iteration)
     result = Result(snapshot=snapshot if work.current is None else None, iteration=work.iteration)
     if work.iteration < config.n_queries:
@@ -235,7 +238,7 @@ def _plan_rating_item(work: RatingWork, resources: Resources) -> dict:
 
 def apply(*, session: Session, participant: Participant, result: Result) -> None:
     """Store computed rows unless already stored, and move the phase on when learning ends."""
-    pid, config = participant.id, config_of(participant.study)
+    pid, config = participant.id, participant_config(participant)
     if result.snapshot is not None and not snapshot_row(
         session=session, participant_id=pid, iteration=result.snapshot["iteration"]
     ):

@@ -54,6 +54,7 @@ class Study(Base):
     slug: Mapped[str] = mapped_column(String(64), unique=True)
     name: Mapped[str] = mapped_column(String(200))
     is_open: Mapped[bool] = mapped_column(Boolean, default=True)
+    status: Mapped[str] = mapped_column(String(20), default="open")  # draft|open|paused|closed
     config: Mapped[dict] = mapped_column(JSON)
     config_version: Mapped[int] = mapped_column(Integer, default=1)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
@@ -73,6 +74,8 @@ class Participant(Base):
     params: Mapped[dict] = mapped_column(JSON, default=dict)
     user_agent: Mapped[str | None] = mapped_column(String(500))
     condition: Mapped[str | None] = mapped_column(String(100))
+    config_version: Mapped[int | None] = mapped_column(Integer)  # the study's, when they joined
+    simulated: Mapped[bool] = mapped_column(Boolean, default=False)  # a dry-run participant
     phase: Mapped[str] = mapped_column(String(20), default="consent")
     seed: Mapped[int] = mapped_column(BigInteger)
     completion_code: Mapped[str | None] = mapped_column(String(100))

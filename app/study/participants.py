@@ -8,6 +8,8 @@ import secrets
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.study import conditions
+from app.study import posterior as post
 from app.study.errors import UnauthorisedError
 from app.study.models import Participant, ParticipantToken, Study, utcnow
 
@@ -44,6 +46,7 @@ def create_or_resume(
     params: dict,
     user_agent: str | None,
     cookie_token: str | None,
+    simulated: bool = False,
 ) -> tuple[Participant, str, bool]:
     """Return (participant, token, created): resume by external id or cookie, else create."""
     external_id = (external_id or "").strip() or None
@@ -64,13 +67,18 @@ def create_or_resume(
         token = cookie_token if same else issue_token(session=session, participant=existing)
         session.flush()
         return existing, token, False
+    seed = secrets.randbits(62)
+    rng = post.participant_rng(seed, post.PURPOSE_CONDITION)
     participant = Participant(
         study_id=study.id,
         external_id=external_id,
         params=params,
         user_agent=(user_agent or "")[:500] or None,
         phase="consent",
-        seed=secrets.randbits(62),
+        seed=seed,
+        config_version=study.config_version,
+        simulated=simulated,
+        condition=conditions.assign(session=session, study=study, rng=rng, simulated=simulated),
     )
     session.add(participant)
     session.flush()

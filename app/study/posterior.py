@@ -15,11 +15,12 @@ import numpy as np
 
 from app.core.likelihood import AnswerData
 from app.core.model import ModelSpec, unpack
-from app.core.priors import BoundedUniformPrior
+from app.core.priors import BoundedUniformPrior, GaussianPrior, Prior
 from app.core.samplers import Posterior, SequentialMonteCarlo
 from app.driving.querydb import QueryDatabase
 
 PURPOSE_SAMPLER, PURPOSE_SELECT, PURPOSE_SIDE, PURPOSE_RATING, PURPOSE_PRACTICE = 1, 2, 3, 4, 5
+PURPOSE_CONDITION = 6
 CHOICES = ("A", "B")
 
 
@@ -48,14 +49,30 @@ def answer_data(
     return data
 
 
-def new_sampler(spec: ModelSpec, seed: int, samples: int) -> SequentialMonteCarlo:
-    """A fresh SMC over the paper's prior, seeded by the participant's seed."""
+def study_prior(spec: ModelSpec, gaussian: dict | None) -> Prior:
+    """The paper's bounded uniform prior, or the Gaussian fitted to earlier participants'
+    posteriors (``{"mean": (P,), "cov": (P, P)}``, the user study's jump-start prior)."""
+    if not gaussian:
+        return BoundedUniformPrior(spec)
+    return GaussianPrior(spec, np.asarray(gaussian["mean"]), np.asarray(gaussian["cov"]))
+
+
+def new_sampler(
+    spec: ModelSpec, seed: int, samples: int, prior: Prior | None = None
+) -> SequentialMonteCarlo:
+    """A fresh SMC over ``prior`` (default: the paper's), seeded by the participant's seed."""
     rng = participant_rng(seed, PURPOSE_SAMPLER)
-    return SequentialMonteCarlo(BoundedUniformPrior(spec), n_particles=samples, rng=rng)
+    prior = prior if prior is not None else BoundedUniformPrior(spec)
+    return SequentialMonteCarlo(prior, n_particles=samples, rng=rng)
 
 
 def recompute(
-    spec: ModelSpec, db: QueryDatabase, seed: int, samples: int, answered: Sequence[AnsweredQuery]
+    spec: ModelSpec,
+    db: QueryDatabase,
+    seed: int,
+    samples: int,
+    answered: Sequence[AnsweredQuery],
+    prior: Prior | None = None,
 ) -> tuple[SequentialMonteCarlo, Posterior]:
     """Rebuild the posterior after ``answered`` from the prior and the seed alone.
 
@@ -63,7 +80,7 @@ def recompute(
     particles equal those of the live session; the last update is done on its own so the
     diagnostics are those of the last query too.
     """
-    smc = new_sampler(spec, seed, samples)
+    smc = new_sampler(spec, seed, samples, prior)
     data = answer_data(spec, db, answered)
     if len(data) > 1:
         smc.update(data.subset(slice(0, len(data) - 1)))
@@ -71,10 +88,15 @@ def recompute(
 
 
 def advance(
-    spec: ModelSpec, db: QueryDatabase, state: dict, answered: Sequence[AnsweredQuery]
+    spec: ModelSpec,
+    db: QueryDatabase,
+    state: dict,
+    answered: Sequence[AnsweredQuery],
+    prior: Prior | None = None,
 ) -> tuple[SequentialMonteCarlo, Posterior]:
     """Continue a stored sampler (``decode_state``) with the answered queries not yet seen."""
-    smc = SequentialMonteCarlo.from_state(BoundedUniformPrior(spec), state)
+    prior = prior if prior is not None else BoundedUniformPrior(spec)
+    smc = SequentialMonteCarlo.from_state(prior, state)
     return smc, smc.update(answer_data(spec, db, answered))
 
 

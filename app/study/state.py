@@ -7,14 +7,14 @@ from sqlalchemy.orm import Session
 from app.study.flow import answered_query_count, current_subquery, practice_left, rating_items
 from app.study.models import Participant
 from app.study.resources import Resources
-from app.study.studies import StudyConfig, config_of
+from app.study.studies import StudyConfig, participant_config
 
 RATING_PROMPT = "I would like to ride this car."
 
 
 def get_state(*, session: Session, resources: Resources, participant: Participant) -> dict:
     """Return ``{"phase", "progress", "step"}`` for the participant (see participant-api.md)."""
-    config = config_of(participant.study)
+    config = participant_config(participant)
     phase = participant.phase
     total = config.n_queries
     done = answered_query_count(session=session, participant_id=participant.id, s=config.subqueries)

@@ -1,7 +1,140 @@
-"""The admin REST API under /api/v1 (studies, exports, posteriors, deletion, dry runs)."""
+"""The admin REST API under /api/v1 (studies, exports, posteriors, deletion, dry runs).
+
+Every route here requires the admin token (``Authorization: Bearer``) or an admin session
+(``app.web.auth.require_admin``). The public study routes of ``api.py`` keep ``GET
+/api/v1/studies[/{slug}]``, so the admin listing and detail are under ``/api/v1/admin/studies``.
+"""
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Depends, Query, Request
+from fastapi.responses import StreamingResponse
 
-router = APIRouter(prefix="/api/v1", tags=["admin"])
+from app.study import admin, dryrun, exports
+from app.study.errors import NotFoundError
+from app.study.models import Study
+from app.web.admin_schemas import DryRunIn, StudyIn, StudyOut, StudyPatch
+from app.web.auth import require_admin
+from app.web.deps import SessionDep
+
+router = APIRouter(prefix="/api/v1", tags=["admin"], dependencies=[Depends(require_admin)])
+MEDIA = {"csv": "text/csv; charset=utf-8", "json": "application/json"}
+
+
+def study_out(study: Study, counts: dict | None = None) -> StudyOut:
+    """The API view of a study."""
+    return StudyOut(
+        slug=study.slug,
+        name=study.name,
+        status=study.status,
+        is_open=study.is_open,
+        config_version=study.config_version,
+        config=study.config,
+        counts=counts,
+    )
+
+
+@router.get("/admin/studies")
+def list_studies(session: SessionDep) -> list[StudyOut]:
+    """List every study (draft, open, paused, closed) with participant counts."""
+    return [study_out(s.study, s.counts) for s in admin.list_studies(session=session)]
+
+
+@router.post("/studies", status_code=201)
+def create_study(body: StudyIn, request: Request, session: SessionDep) -> StudyOut:
+    """Create a draft study from a validated configuration."""
+    study = admin.create_study(
+        session=session,
+        slug=body.slug,
+        name=body.name,
+        config=body.config.changes(),
+        resources=request.app.state.resources,
+    )
+    return study_out(study)
+
+
+@router.get("/admin/studies/{slug}")
+def get_study(slug: str, session: SessionDep) -> StudyOut:
+    """Return one study (any status) with its configuration and counts."""
+    study = admin.get_or_raise(session=session, slug=slug)
+    return study_out(study, admin.counts(session=session, study=study))
+
+
+@router.patch("/studies/{slug}")
+def update_study(slug: str, body: StudyPatch, request: Request, session: SessionDep) -> StudyOut:
+    """Rename a study or change its configuration (409 once a participant started)."""
+    study = admin.update_study(
+        session=session,
+        slug=slug,
+        name=body.name,
+        config=body.config.changes() if body.config else None,
+        resources=request.app.state.resources,
+    )
+    return study_out(study)
+
+
+def _status_route(action: str) -> None:
+    def change_status(slug: str, session: SessionDep) -> StudyOut:
+        return study_out(admin.set_status(session=session, slug=slug, action=action))
+
+    change_status.__doc__ = f"{action.capitalize()} a study."
+    change_status.__name__ = f"{action}_study"
+    router.post(f"/studies/{{slug}}/{action}")(change_status)
+
+
+for _action in admin.ACTIONS:
+    _status_route(_action)
+
+
+@router.get("/studies/{slug}/export/{filename}")
+def export(
+    slug: str,
+    filename: str,
+    request: Request,
+    session: SessionDep,
+    simulated: str = Query("false", description="false (real only), true or all"),
+) -> StreamingResponse:
+    """Stream one long-format export (``participants|subqueries|ratings|posteriors.csv|json``)."""
+    kind, _, fmt = filename.partition(".")
+    if fmt not in exports.FORMATS:
+        raise NotFoundError(f"unknown export format {fmt!r} (csv or json)")
+    state = request.app.state
+    study = admin.get_or_raise(session=session, slug=slug)
+    job = exports.Export(sessions=state.sessions, resources=state.resources, study=study, kind=kind)
+    rows = job.rows(exports.parse_simulated(simulated))
+    session.commit()  # release SQLite's write lock: the rows are read in their own transactions
+    body = (exports.csv_lines if fmt == "csv" else exports.json_chunks)(job.columns(), rows)
+    headers = {"Content-Disposition": f'attachment; filename="{slug}-{filename}"'}
+    return StreamingResponse(body, media_type=MEDIA[fmt], headers=headers)
+
+
+@router.get("/participants/{participant_id}/posterior")
+def participant_posterior(
+    participant_id: str, session: SessionDep, iteration: int | None = Query(None, ge=0)
+) -> dict:
+    """Return a participant's posterior samples after ``iteration`` queries (default latest)."""
+    return admin.participant_posterior(
+        session=session, participant_id=participant_id, iteration=iteration
+    )
+
+
+@router.delete("/participants/{participant_id}")
+def delete_participant(participant_id: str, session: SessionDep) -> dict:
+    """Delete all of a participant's data (GDPR erasure)."""
+    deleted = admin.delete_participant(session=session, participant_id=participant_id)
+    return {"deleted": deleted}
+
+
+@router.post("/studies/{slug}/dry-run", status_code=202)
+def start_dry_run(slug: str, body: DryRunIn, request: Request, session: SessionDep) -> dict:
+    """Start a dry run of simulated participants in a background thread; return its job."""
+    admin.get_or_raise(session=session, slug=slug)
+    jobs = dryrun.jobs_of(request.app)
+    job = jobs.start(app=request.app, slug=slug, n=body.n, user=body.user, queries=body.queries)
+    return job.as_dict()
+
+
+@router.get("/dry-runs/{job_id}")
+def dry_run_status(job_id: str, request: Request) -> dict:
+    """Return a dry run's status and, when finished, its result."""
+    return dryrun.jobs_of(request.app).get_or_raise(job_id).as_dict()

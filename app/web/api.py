@@ -5,6 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request, Response
 
 from app.study import flow, participants, studies
+from app.web.auth import require_admin
 from app.web.deps import COOKIE_PREFIX, ActorDep, SessionDep
 from app.web.schemas import AdvanceIn, AnswerIn, ConsentIn, ParticipantIn, ParticipantOut, RatingIn
 
@@ -33,6 +34,9 @@ def join_study(
     session: SessionDep,
 ) -> ParticipantOut:
     """Create a participant from the study link, or resume the same external id / cookie."""
+    simulated = body.simulated or request.headers.get("x-rdyn-simulated") == "1"
+    if simulated:
+        require_admin(request)  # only a dry run (with the admin token) marks data simulated
     study = studies.get_or_raise(session=session, slug=slug)
     cookie = COOKIE_PREFIX + slug
     participant, token, created = participants.create_or_resume(
@@ -42,6 +46,7 @@ def join_study(
         params=body.params,
         user_agent=request.headers.get("user-agent"),
         cookie_token=request.cookies.get(cookie),
+        simulated=simulated,
     )
     response.status_code = 201 if created else 200
     secure = request.app.state.settings.cookie_secure

@@ -1,4 +1,4 @@
-"""`rdyn db upgrade|downgrade`, `rdyn demo` and `rdyn serve`: set up and run the study server."""
+"""`rdyn db upgrade|downgrade`, `rdyn demo`, `rdyn dry-run`, `rdyn serve`: run the study server."""
 
 from __future__ import annotations
 
@@ -31,6 +31,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     demo.add_argument("--redirect-url", default=None, help="completion URL; {code} is filled in")
     demo.add_argument("--completion-code", default=None, help="study-wide completion code")
     demo.set_defaults(func=run_demo)
+
+    dry = sub.add_parser("dry-run", help="run simulated participants through a study's HTTP flow")
+    dry.add_argument("--study", required=True, help="study slug")
+    dry.add_argument("--n", type=int, default=10, help="simulated participants")
+    dry.add_argument("--user", choices=("oracle", "noisy"), default="oracle")
+    dry.add_argument("--queries", type=int, default=None, help="stop after Q queries (default N)")
+    dry.add_argument("--base-url", default=None, help="a running server; default: in-process")
+    dry.add_argument("--truths-file", default=None, help="JSON list of ground truths (P values)")
+    dry.add_argument("--plot", default=None, help="write the r plot (PNG) here")
+    dry.add_argument("--seed", type=int, default=0, help="seed of the truths and the users")
+    dry.set_defaults(func=run_dry_run)
 
     serve = sub.add_parser("serve", help="serve the study (uvicorn)")
     serve.add_argument("--host", default="127.0.0.1")
@@ -99,6 +110,45 @@ def run_demo(args: argparse.Namespace) -> int:
     engine.dispose()
     print(f"participant link: http://127.0.0.1:8000/s/{args.slug}")
     print(f"admin token: {admin_token(settings)}")
+    return 0
+
+
+def run_dry_run(args: argparse.Namespace) -> int:
+    """Run a dry run against --base-url or the configured database in-process; print r."""
+    import json
+
+    import httpx
+    import numpy as np
+
+    from app.study import dryrun
+
+    settings = Settings.from_env()
+    truths = json.loads(Path(args.truths_file).read_text()) if args.truths_file else None
+    options = dict(
+        slug=args.study,
+        admin_token=admin_token(settings),
+        n=args.n,
+        user=args.user,
+        queries=args.queries,
+        truths=truths,
+        rng=np.random.default_rng(args.seed),
+        progress=lambda k: print(f"participant {k}/{args.n} done", flush=True),
+    )
+    if args.base_url:
+        with httpx.Client(base_url=args.base_url, timeout=120) as client:
+            report = dryrun.run_dry_run(client, **options)
+    else:
+        from app.web.app import create_app
+
+        with dryrun.in_process_client(create_app(settings)) as client:
+            report = dryrun.run_dry_run(client, **options)
+    print(dryrun.summary(report))
+    if args.plot:
+        from app.experiments.report import plot_r
+
+        title = f"dry run {args.study}: {args.n} {args.user} participants"
+        plot_r(report.rows, Path(args.plot), title)
+        print(f"plot: {args.plot}")
     return 0
 
 

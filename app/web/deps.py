@@ -13,6 +13,7 @@ from fastapi import Depends, Request
 from sqlalchemy.orm import Session
 
 from app.study import learning, participants
+from app.study.db import participant_lock
 from app.study.models import Participant
 from app.study.resources import Resources
 from app.study.state import get_state
@@ -73,7 +74,10 @@ class Actor:
     @contextmanager
     def turn(self) -> Iterator[Participant]:
         """Take the participant's lock and yield a freshly loaded participant."""
-        with self.locks.hold(self.participant_id):
+        with (
+            self.locks.hold(self.participant_id),
+            participant_lock(self.session, self.participant_id),
+        ):
             self.session.expire_all()
             yield self.session.get_one(Participant, self.participant_id)
 

@@ -18,6 +18,7 @@ class ParticipantIn(BaseModel):
     params: Annotated[
         dict[Annotated[str, StringConstraints(max_length=100)], Param], Field(max_length=50)
     ] = Field(default_factory=dict)
+    simulated: StrictBool = False  # a dry-run participant; needs the admin token
 
 
 class ParticipantOut(BaseModel):

@@ -1,15 +1,22 @@
-"""Fixtures of the API tests: a real app on a real SQLite file made by the migration."""
+"""Fixtures of the API tests: a real app on a real database made by the migration.
+
+SQLite files by default; a fresh PostgreSQL database per test when ``RDYN_TEST_DATABASE_URL``
+is set (``.ci/run`` runs this suite both ways).
+"""
 
 from __future__ import annotations
 
+import os
 import shutil
+import uuid
 import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from sqlalchemy import func, select
+from sqlalchemy import create_engine, func, make_url, select
+from sqlalchemy.pool import NullPool
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")  # starlette prefers httpx2; httpx works
@@ -39,6 +46,82 @@ def migrated_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("template") / "template.sqlite3"
     migrate.upgrade(f"sqlite:///{path}")
     return path
+
+
+PG_URL_ENV = "RDYN_TEST_DATABASE_URL"  # e.g. the URL printed by scripts/pg_test_server.sh
+
+
+class PgDatabases:
+    """Create and drop databases on the PostgreSQL server of ``RDYN_TEST_DATABASE_URL``."""
+
+    def __init__(self, url: str) -> None:
+        self.url = make_url(url)
+        self.admin = create_engine(self.url, isolation_level="AUTOCOMMIT", poolclass=NullPool)
+        self.template: str | None = None
+
+    def url_of(self, name: str) -> str:
+        return self.url.set(database=name).render_as_string(hide_password=False)
+
+    def create(self, *, migrated: bool) -> str:
+        """A new database (a copy of the migrated template when ``migrated``); its URL."""
+        if migrated and self.template is None:
+            self.template = f"rdyn_tpl_{uuid.uuid4().hex[:12]}"
+            self._execute(f'CREATE DATABASE "{self.template}"')
+            migrate.upgrade(self.url_of(self.template))
+        name = f"rdyn_t_{uuid.uuid4().hex[:12]}"
+        template = f' TEMPLATE "{self.template}"' if migrated else ""
+        self._execute(f'CREATE DATABASE "{name}"{template}')
+        return self.url_of(name)
+
+    def drop(self, url: str) -> None:
+        self._execute(f'DROP DATABASE IF EXISTS "{make_url(url).database}" WITH (FORCE)')
+
+    def close(self) -> None:
+        if self.template is not None:
+            self.drop(self.url_of(self.template))
+        self.admin.dispose()
+
+    def _execute(self, sql: str) -> None:
+        with self.admin.connect() as conn:
+            conn.exec_driver_sql(sql)
+
+
+@pytest.fixture(scope="session")
+def pg_databases() -> Iterator[PgDatabases | None]:
+    """The PostgreSQL server to test against, or None (then every test uses SQLite)."""
+    url = os.environ.get(PG_URL_ENV)
+    if not url:
+        yield None
+        return
+    databases = PgDatabases(url)
+    yield databases
+    databases.close()
+
+
+@pytest.fixture
+def fresh_database(
+    migrated_template: Path, pg_databases: PgDatabases | None
+) -> Iterator[Callable[..., str]]:
+    """Make a new database for this test (dropped after it): ``fresh_database(path)`` → URL.
+
+    SQLite: a copy of the migrated template at ``path``. With ``RDYN_TEST_DATABASE_URL``: a new
+    PostgreSQL database cloned from a migrated one. ``migrated=False`` gives an empty database.
+    """
+    made: list[str] = []
+
+    def build(path: Path, *, migrated: bool = True) -> str:
+        if pg_databases is None:
+            if migrated:
+                shutil.copy(migrated_template, path)
+            made.append(f"sqlite:///{path}")
+        else:
+            made.append(pg_databases.create(migrated=migrated))
+        return made[-1]
+
+    yield build
+    if pg_databases is not None:
+        for url in made:
+            pg_databases.drop(url)
 
 
 @dataclass
@@ -73,15 +156,13 @@ def _models() -> list[type[Base]]:
 
 @pytest.fixture
 def make_env(
-    tmp_path: Path, query_db_path: Path, migrated_template: Path
+    tmp_path: Path, query_db_path: Path, fresh_database: Callable[..., str]
 ) -> Iterator[Callable[..., Env]]:
     """Build an app whose database has one study ``test`` configured by keyword overrides."""
     made: list[Env] = []
 
     def build(**config: object) -> Env:
-        db_file = tmp_path / f"study{len(made)}.sqlite3"
-        shutil.copy(migrated_template, db_file)
-        url = f"sqlite:///{db_file}"
+        url = fresh_database(tmp_path / f"study{len(made)}.sqlite3")
         settings = Settings(
             environment="test",
             secret_key="not-a-placeholder",

@@ -1,0 +1,324 @@
+"""Researcher services: create, edit, open/pause/close studies; inspect and delete participants.
+
+A study's configuration can be edited only while no real participant has consented (simulated
+dry-run participants do not lock it); every edit increments ``config_version`` and each
+participant stores the version it joined with.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import asdict, dataclass, field
+from datetime import timedelta
+from pathlib import Path
+
+import numpy as np
+from sqlalchemy import delete, func, select
+from sqlalchemy.orm import Session
+
+from app.core.priors import GaussianPrior
+from app.study import posterior as post
+from app.study.errors import BadInputError, ConflictError, NotFoundError
+from app.study.learning import snapshot_row
+from app.study.models import (
+    Participant,
+    ParticipantToken,
+    PosteriorSnapshot,
+    PracticeAnswer,
+    QuerySelection,
+    Rating,
+    RatingItem,
+    ShownSubquery,
+    Study,
+    utcnow,
+)
+from app.study.resources import Resources, model_spec
+from app.study.studies import StudyConfig, config_of
+
+SLUG_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
+EDITABLE = tuple(
+    name for name in StudyConfig.__dataclass_fields__ if name not in ("query_db_checksum", "prior")
+)
+ACTIONS = {"open": "open", "pause": "paused", "close": "closed"}
+ALLOWED_FROM = {
+    "open": ("draft", "paused"),
+    "pause": ("open",),
+    "close": ("draft", "open", "paused"),
+}
+ABANDONED_AFTER = timedelta(minutes=30)
+DEFAULT_PRIOR_MIN_QUERIES = 50
+
+
+@dataclass
+class StudySummary:
+    """A study with its participant counts by state, real and simulated apart."""
+
+    study: Study
+    counts: dict[str, dict[str, int]] = field(default_factory=dict)
+
+
+def get_or_raise(*, session: Session, slug: str) -> Study:
+    """Return the study with ``slug`` whatever its status, or raise NotFoundError."""
+    study = session.scalars(select(Study).where(Study.slug == slug)).one_or_none()
+    if study is None:
+        raise NotFoundError(f"no study {slug!r}")
+    return study
+
+
+def participant_state(participant: Participant) -> str:
+    """started, in_progress, completed, declined or abandoned (not seen for 30 min)."""
+    if participant.phase == "done":
+        return "completed"
+    if participant.phase == "declined":
+        return "declined"
+    last_seen = participant.last_seen_at
+    if last_seen.tzinfo is None:  # SQLite returns naive datetimes
+        last_seen = last_seen.replace(tzinfo=utcnow().tzinfo)
+    if utcnow() - last_seen > ABANDONED_AFTER:
+        return "abandoned"
+    return "in_progress" if participant.phase in ("learning", "rating") else "started"
+
+
+def counts(*, session: Session, study: Study) -> dict[str, dict[str, int]]:
+    """Participants of ``study`` by state, as ``{"real": {...}, "simulated": {...}}``."""
+    states = ("started", "in_progress", "completed", "declined", "abandoned")
+    out = {kind: dict.fromkeys(("total", *states), 0) for kind in ("real", "simulated")}
+    stmt = select(Participant).where(Participant.study_id == study.id)
+    for participant in session.scalars(stmt):
+        bucket = out["simulated" if participant.simulated else "real"]
+        bucket[participant_state(participant)] += 1
+        bucket["total"] += 1
+    return out
+
+
+def list_studies(*, session: Session) -> list[StudySummary]:
+    """Return every study (any status) with its participant counts, oldest first."""
+    rows = session.scalars(select(Study).order_by(Study.id))
+    return [StudySummary(s, counts(session=session, study=s)) for s in rows]
+
+
+def has_started(*, session: Session, study: Study) -> bool:
+    """Whether a real (not simulated) participant has consented to ``study``."""
+    stmt = select(func.count()).where(
+        Participant.study_id == study.id,
+        Participant.simulated.is_(False),
+        Participant.consented_at.is_not(None),
+    )
+    return bool(session.scalar(stmt))
+
+
+def _checked_config(*, session: Session, data: dict, resources: Resources) -> StudyConfig:
+    unknown = set(data) - set(EDITABLE)
+    if unknown:
+        raise BadInputError(f"unknown configuration keys: {', '.join(sorted(unknown))}")
+    config = StudyConfig(**data).validate()
+    if not Path(config.query_db).exists():
+        raise BadInputError(f"query_db: no query database at {config.query_db}")
+    config.query_db_checksum = ""
+    try:
+        db = resources.query_db(config)
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is the researcher's input
+        raise BadInputError(f"query_db: cannot read {config.query_db}: {exc}") from exc
+    if db.subqueries != config.subqueries:
+        raise BadInputError(
+            f"subqueries s = {config.subqueries} but the query database has s = {db.subqueries}"
+        )
+    for name in ("practice_query", "example_query"):
+        if not 0 <= getattr(config, name) < len(db):
+            raise BadInputError(f"{name} must be a query of the database (0..{len(db) - 1})")
+    config.query_db_checksum = db.checksum
+    config.prior = fit_prior(session=session, config=config) if config.prior_from else None
+    return config
+
+
+def fit_prior(*, session: Session, config: StudyConfig) -> dict:
+    """Fit the jump-start Gaussian prior to the final posteriors named by ``prior_from``.
+
+    Each source participant's last snapshot is resampled by its weights (fixed seed, so the
+    prior is reproducible) and the pooled samples give ``GaussianPrior.from_samples``.
+    """
+    spec = model_spec(config)
+    snapshots = _prior_sources(session=session, source=config.prior_from)
+    pooled, ids = [], []
+    rng = np.random.default_rng(0)
+    for participant_id, snapshot in snapshots:
+        if snapshot.n_params != spec.n_params:
+            raise BadInputError(
+                f"prior_from: participant {participant_id} has {snapshot.n_params} parameters, "
+                f"this study's model has {spec.n_params}"
+            )
+        samples, weights = post.decode_samples(_columns(snapshot))
+        idx = rng.choice(len(weights), size=len(weights), p=weights / weights.sum())
+        pooled.append(samples[idx].astype(float))
+        ids.append(participant_id)
+    prior = GaussianPrior.from_samples(spec, np.concatenate(pooled))
+    try:
+        prior.sample(np.random.default_rng(0), 16)
+    except RuntimeError as exc:
+        raise BadInputError(f"prior_from: {exc}") from exc
+    return {"mean": prior.mean.tolist(), "cov": prior.cov.tolist(), "participants": ids}
+
+
+def _prior_sources(*, session: Session, source: dict | list) -> list[tuple[str, PosteriorSnapshot]]:
+    if isinstance(source, list):
+        stmt = select(Participant).where(Participant.id.in_(source))
+        min_queries = 1
+    else:
+        study = get_or_raise(session=session, slug=source["study"])
+        stmt = select(Participant).where(
+            Participant.study_id == study.id, Participant.simulated.is_(False)
+        )
+        min_queries = source.get("min_queries", DEFAULT_PRIOR_MIN_QUERIES)
+    found = []
+    for participant in session.scalars(stmt.order_by(Participant.created_at)):
+        last = session.scalar(
+            select(func.max(PosteriorSnapshot.iteration)).where(
+                PosteriorSnapshot.participant_id == participant.id
+            )
+        )
+        if last is not None and last >= min_queries:
+            row = snapshot_row(session=session, participant_id=participant.id, iteration=last)
+            found.append((participant.id, row))
+    if isinstance(source, list) and len(found) != len(set(source)):
+        raise BadInputError("prior_from: some participants are unknown or answered no query")
+    if not found:
+        raise BadInputError(f"prior_from: no participant answered >= {min_queries} queries")
+    return found
+
+
+def create_study(
+    *, session: Session, slug: str, name: str, config: dict, resources: Resources
+) -> Study:
+    """Create a draft study (closed to participants until opened) from a config dict."""
+    if not SLUG_RE.match(slug):
+        raise BadInputError("slug must be 1-64 lowercase letters, digits, '-' or '_'")
+    if session.scalars(select(Study.id).where(Study.slug == slug)).first() is not None:
+        raise ConflictError(f"study {slug!r} exists")
+    checked = _checked_config(session=session, data=config, resources=resources)
+    study = Study(
+        slug=slug,
+        name=name,
+        status="draft",
+        is_open=False,
+        config=asdict(checked),
+        config_version=1,
+    )
+    session.add(study)
+    session.flush()
+    return study
+
+
+def update_study(
+    *,
+    session: Session,
+    slug: str,
+    resources: Resources,
+    name: str | None = None,
+    config: dict | None = None,
+) -> Study:
+    """Rename a study and/or change its configuration (merged key by key) before it started."""
+    study = get_or_raise(session=session, slug=slug)
+    if config:
+        if has_started(session=session, study=study):
+            raise ConflictError("the configuration cannot change after a participant started")
+        current = {k: v for k, v in asdict(config_of(study)).items() if k in EDITABLE}
+        merged = {**current, **config}
+        checked = _checked_config(session=session, data=merged, resources=resources)
+        study.config = asdict(checked)
+        study.config_version += 1
+        session.execute(  # those who have not consented yet run the new version
+            Participant.__table__.update()
+            .where(Participant.study_id == study.id, Participant.consented_at.is_(None))
+            .values(config_version=study.config_version)
+        )
+    if name is not None:
+        if not name.strip():
+            raise BadInputError("name must not be empty")
+        study.name = name
+    session.flush()
+    return study
+
+
+def set_status(*, session: Session, slug: str, action: str) -> Study:
+    """Open, pause or close a study (a closed study stays closed)."""
+    if action not in ACTIONS:
+        raise NotFoundError(f"unknown study action {action!r} (open, pause, close)")
+    study = get_or_raise(session=session, slug=slug)
+    if study.status == ACTIONS[action]:
+        return study
+    if study.status not in ALLOWED_FROM[action]:
+        raise ConflictError(f"cannot {action} a study that is {study.status}")
+    study.status = ACTIONS[action]
+    study.is_open = study.status == "open"
+    session.flush()
+    return study
+
+
+def get_participant_or_raise(*, session: Session, participant_id: str) -> Participant:
+    """Return the participant with ``participant_id`` or raise NotFoundError."""
+    participant = session.get(Participant, participant_id)
+    if participant is None:
+        raise NotFoundError(f"no participant {participant_id!r}")
+    return participant
+
+
+def participant_posterior(
+    *, session: Session, participant_id: str, iteration: int | None = None
+) -> dict:
+    """The posterior samples after ``iteration`` queries (default: the latest), named."""
+    participant = get_participant_or_raise(session=session, participant_id=participant_id)
+    if iteration is None:
+        iteration = session.scalar(
+            select(func.max(PosteriorSnapshot.iteration)).where(
+                PosteriorSnapshot.participant_id == participant.id
+            )
+        )
+    row = (
+        None
+        if iteration is None
+        else snapshot_row(session=session, participant_id=participant.id, iteration=iteration)
+    )
+    if row is None:
+        raise NotFoundError(f"participant {participant_id} has no posterior at {iteration}")
+    samples, weights = post.decode_samples(_columns(row))
+    spec = model_spec(config_of(participant.study).for_condition(participant.condition))
+    return {
+        "participant_id": participant.id,
+        "iteration": row.iteration,
+        "parameter_names": spec.parameter_names(),
+        "samples": samples.astype(float).tolist(),
+        "weights": weights.tolist(),
+        "mean": (weights @ samples.astype(float)).tolist(),
+        "diagnostics": row.diagnostics,
+        "seconds": row.seconds,
+    }
+
+
+def delete_participant(*, session: Session, participant_id: str) -> dict[str, int]:
+    """Delete every row of a participant (GDPR erasure); return the rows deleted per table."""
+    participant = get_participant_or_raise(session=session, participant_id=participant_id)
+    item_ids = select(RatingItem.id).where(RatingItem.participant_id == participant.id)
+    deleted = {"ratings": _delete(session, delete(Rating).where(Rating.item_id.in_(item_ids)))}
+    for model in (
+        RatingItem,
+        PosteriorSnapshot,
+        ShownSubquery,
+        QuerySelection,
+        PracticeAnswer,
+        ParticipantToken,
+    ):
+        stmt = delete(model).where(model.participant_id == participant.id)
+        deleted[model.__tablename__] = _delete(session, stmt)
+    session.delete(participant)
+    session.flush()
+    deleted["participants"] = 1
+    return deleted
+
+
+def _columns(row: PosteriorSnapshot) -> dict:
+    names = ("n_samples", "n_params", "samples", "weights")
+    return {name: getattr(row, name) for name in names}
+
+
+def _delete(session: Session, stmt) -> int:  # noqa: ANN001
+    return int(session.execute(stmt).rowcount or 0)

@@ -1,0 +1,274 @@
+"""The user-study analysis of the paper's Section VII: pure functions on arrays, and a loader.
+
+- Fig. 5a: ŵ_1 and ŵ_2 (final posterior means) of every participant, per feature;
+- Fig. 5b: the percentage difference of average reward between ŵ_1 and ŵ_2 per participant;
+- Fig. 6: ratings per trajectory kind (ŵ_1, ŵ_2, perturbed, random) with a within-subject
+  test: Friedman across the kinds, Wilcoxon signed-rank post-hoc pairs, Holm-corrected.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import warnings
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy import stats
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.study import posterior as post
+from app.study.learning import snapshot_row
+from app.study.models import Participant, Rating, RatingItem, Study
+from app.study.resources import Resources, model_spec
+from app.study.studies import config_of, participant_config
+
+KINDS = ("ŵ1", "ŵ2", "perturbed", "random")
+VARIANT_KIND = {
+    "w1": "ŵ1",
+    "w2": "ŵ2",
+    "w1_perturbed": "perturbed",
+    "w2_perturbed": "perturbed",
+    "random": "random",
+}
+MIN_TEST_N = 5  # below this the Holm-corrected Wilcoxon pairs cannot reach p < 0.05
+
+
+def weighted_quantiles(values: np.ndarray, weights: np.ndarray | None, qs: list[float]) -> list:
+    """Quantiles ``qs`` (in [0, 1]) of ``values`` (M,) under normalised ``weights`` (M,)."""
+    v = np.asarray(values, dtype=float)
+    w = np.full(v.shape, 1.0 / len(v)) if weights is None else np.asarray(weights, dtype=float)
+    order = np.argsort(v)
+    v, w = v[order], w[order]
+    cdf = np.cumsum(w) - 0.5 * w
+    cdf /= w.sum()
+    return [float(np.interp(q, cdf, v)) for q in qs]
+
+
+def box_summary(values: np.ndarray, weights: np.ndarray | None = None) -> dict[str, float]:
+    """5th, 25th, 50th, 75th and 95th (weighted) percentiles and the mean of ``values``."""
+    low, q1, median, q3, high = weighted_quantiles(values, weights, [0.05, 0.25, 0.5, 0.75, 0.95])
+    w = None if weights is None else np.asarray(weights, dtype=float)
+    mean = float(np.average(np.asarray(values, dtype=float), weights=w))
+    return {"low": low, "q1": q1, "median": median, "q3": q3, "high": high, "mean": mean}
+
+
+def weighted_histogram(
+    values: np.ndarray, weights: np.ndarray | None, bins: int = 20
+) -> dict[str, list[float]]:
+    """Density histogram of a weighted marginal: ``{"counts": (bins,), "edges": (bins+1,)}``."""
+    counts, edges = np.histogram(values, bins=bins, weights=weights, density=True)
+    return {"counts": counts.tolist(), "edges": edges.tolist()}
+
+
+def percentage_difference(w1: np.ndarray, w2: np.ndarray, mean_features: np.ndarray) -> np.ndarray:
+    """100 (ŵ_1·φ̄ − ŵ_2·φ̄) / ((|ŵ_1·φ̄| + |ŵ_2·φ̄|) / 2) per participant (Section VII).
+
+    w1, w2: (n, d) posterior means; mean_features: φ̄ (d,), the average feature values of the
+    query database. The paper divides by an undefined τ̄; we use the mean magnitude of the two
+    average rewards (the usual percentage difference). A zero denominator gives NaN.
+    """
+    r1 = np.asarray(w1, dtype=float) @ mean_features
+    r2 = np.asarray(w2, dtype=float) @ mean_features
+    scale = (np.abs(r1) + np.abs(r2)) / 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(scale > 0, 100.0 * (r1 - r2) / scale, np.nan)
+
+
+def kind_table(
+    ratings: list[tuple[str, str, float]], kinds: tuple[str, ...] = KINDS
+) -> tuple[list[str], np.ndarray]:
+    """Participants × kinds table of mean ratings from ``(participant, variant, value)`` rows.
+
+    Variants map to kinds by ``VARIANT_KIND`` (both perturbed variants are "perturbed"); only
+    participants who rated every kind are kept (the test is within-subject). Returns the
+    participant ids and the (n, K) table.
+    """
+    sums: dict[str, dict[str, list[float]]] = {}
+    for pid, variant, value in ratings:
+        kind = VARIANT_KIND.get(variant, variant)
+        if kind in kinds:
+            sums.setdefault(pid, {}).setdefault(kind, []).append(float(value))
+    ids = [pid for pid, by in sums.items() if all(k in by for k in kinds)]
+    table = np.array([[np.mean(sums[pid][k]) for k in kinds] for pid in ids]).reshape(
+        -1, len(kinds)
+    )
+    return ids, table
+
+
+def holm(pvalues: list[float]) -> list[float]:
+    """Holm-Bonferroni adjusted p-values (step-down, monotone, capped at 1)."""
+    m = len(pvalues)
+    order = sorted(range(m), key=lambda i: pvalues[i])
+    adjusted = [0.0] * m
+    running = 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * pvalues[i]))
+        adjusted[i] = running
+    return adjusted
+
+
+@dataclass
+class PairTest:
+    """A Wilcoxon signed-rank test of two kinds: statistic, raw and Holm-adjusted p."""
+
+    a: str
+    b: str
+    statistic: float | None
+    p: float | None
+    p_holm: float | None = None
+
+
+@dataclass
+class WithinSubjectTest:
+    """Friedman across kinds with Wilcoxon post-hoc pairs, or why it was not run."""
+
+    n: int
+    kinds: list[str]
+    friedman_statistic: float | None = None
+    friedman_p: float | None = None
+    pairs: list[PairTest] = field(default_factory=list)
+    message: str | None = None
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def _wilcoxon(x: np.ndarray, y: np.ndarray) -> tuple[float | None, float | None]:
+    if np.allclose(x, y):
+        return 0.0, 1.0  # no difference at all: scipy refuses, the answer is "no evidence"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = stats.wilcoxon(x, y)
+    return _finite(result.statistic), _finite(result.pvalue)
+
+
+def friedman_wilcoxon(
+    table: np.ndarray, kinds: tuple[str, ...] = KINDS, *, min_n: int = MIN_TEST_N
+) -> WithinSubjectTest:
+    """Friedman test over the columns of ``table`` (n participants × K kinds), then every
+    pair by the Wilcoxon signed-rank test with Holm's correction; "needs ≥ N" when n < min_n."""
+    n = int(table.shape[0])
+    out = WithinSubjectTest(n=n, kinds=list(kinds))
+    if n < min_n:
+        out.message = f"needs ≥ {min_n} participants who rated every kind (have {n})"
+        return out
+    if np.allclose(table, table[:, :1]):
+        out.friedman_statistic, out.friedman_p = 0.0, 1.0
+    else:
+        result = stats.friedmanchisquare(*table.T)
+        out.friedman_statistic, out.friedman_p = _finite(result.statistic), _finite(result.pvalue)
+    for i, j in itertools.combinations(range(len(kinds)), 2):
+        statistic, p = _wilcoxon(table[:, i], table[:, j])
+        out.pairs.append(PairTest(kinds[i], kinds[j], statistic, p))
+    raw = [pair.p if pair.p is not None else 1.0 for pair in out.pairs]
+    for pair, adjusted in zip(out.pairs, holm(raw), strict=True):
+        pair.p_holm = adjusted
+    return out
+
+
+def rating_distribution(table: np.ndarray, kinds: tuple[str, ...] = KINDS) -> list[dict]:
+    """Per kind: n, mean, standard deviation and box summary of the participants' ratings."""
+    out = []
+    for k, kind in enumerate(kinds):
+        col = table[:, k] if table.size else np.array([])
+        row: dict = {"kind": kind, "n": int(col.size), "values": col.tolist()}
+        if col.size:
+            sd = float(col.std(ddof=1)) if col.size > 1 else 0.0
+            row.update(mean=float(col.mean()), sd=sd, box=box_summary(col))
+        out.append(row)
+    return out
+
+
+# --- loader: the study's data as arrays (the only part that touches the database) -------------
+
+
+def is_simulated_column():  # noqa: ANN201 - a SQLAlchemy column, or None before the migration
+    """``Participant.simulated`` when the model has it (dry-run participants), else None."""
+    return getattr(Participant, "simulated", None)
+
+
+def study_participants(
+    *, session: Session, study: Study, include_simulated: bool = False
+) -> list[Participant]:
+    """Return the study's participants, oldest first (real ones only unless asked)."""
+    stmt = select(Participant).where(Participant.study_id == study.id)
+    column = is_simulated_column()
+    if column is not None and not include_simulated:
+        stmt = stmt.where(column.is_not(True))
+    return list(session.scalars(stmt.order_by(Participant.created_at)))
+
+
+def final_reward_weights(
+    *, session: Session, study: Study, participants: list[Participant]
+) -> tuple[list[str], np.ndarray]:
+    """Ids and (n, k, d) ŵ of the participants whose posterior after the last query exists."""
+    spec = model_spec(config_of(study))
+    ids, weights = [], []
+    for p in participants:
+        n_queries = participant_config(p).n_queries
+        row = snapshot_row(session=session, participant_id=p.id, iteration=n_queries)
+        if row is not None:
+            columns = {
+                "n_samples": row.n_samples,
+                "n_params": row.n_params,
+                "samples": row.samples,
+                "weights": row.weights,
+            }
+            ids.append(p.id)
+            weights.append(post.mean_reward_weights(spec, columns))
+    return ids, np.array(weights).reshape(len(ids), spec.modes, spec.features)
+
+
+def rating_rows(*, session: Session, participants: list[Participant]) -> list[tuple]:
+    """``(participant id, variant, value)`` of every rating of ``participants``."""
+    ids = [p.id for p in participants]
+    if not ids:
+        return []
+    stmt = (
+        select(RatingItem.participant_id, Rating.variant, Rating.value)
+        .join(Rating, Rating.item_id == RatingItem.id)
+        .where(RatingItem.participant_id.in_(ids))
+    )
+    return [tuple(row) for row in session.execute(stmt)]
+
+
+def study_analysis(
+    *, session: Session, study: Study, resources: Resources, include_simulated: bool = False
+) -> dict:
+    """Return the Section VII analysis of a study as plain data (the page's JSON twin)."""
+    config = config_of(study)
+    people = study_participants(session=session, study=study, include_simulated=include_simulated)
+    ids, w = final_reward_weights(session=session, study=study, participants=people)
+    names = list(resources.query_db(config).feature_names)
+    weights = {
+        f"ŵ{j + 1}": [box_summary(w[:, j, i]) if len(ids) else None for i in range(len(names))]
+        for j in range(config.modes)
+    }
+    points = {f"ŵ{j + 1}": w[:, j, :].T.tolist() for j in range(config.modes)}
+    pct: list[float | None] = []
+    if config.modes >= 2 and len(ids):
+        phi = resources.query_db(config).features.mean(axis=(0, 1))
+        pct = [_finite(x) for x in percentage_difference(w[:, 0], w[:, 1], phi)]
+    rated_ids, table = kind_table(rating_rows(session=session, participants=people))
+    test = friedman_wilcoxon(table)
+    labels = {p.id: p.external_id or p.id[:8] for p in people}
+    return {
+        "study": {"slug": study.slug, "name": study.name},
+        "include_simulated": include_simulated,
+        "features": names,
+        "n_participants": len(people),
+        "n_with_posterior": len(ids),
+        "reward_weights": {"boxes": weights, "points": points},
+        "percentage_difference": [
+            {"participant": labels[pid], "id": pid, "value": v}
+            for pid, v in zip(ids, pct, strict=False)
+        ],
+        "ratings": {
+            "n": len(rated_ids),
+            "distribution": rating_distribution(table),
+            "test": asdict(test),
+        },
+    }

@@ -1,0 +1,335 @@
+"""What the researcher dashboard shows: a study's participants by state, one participant's
+answers, posterior after each query and ratings. Read-only services returning plain data."""
+
+from __future__ import annotations
+
+import statistics
+from datetime import UTC, datetime
+
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.study import admin, analysis
+from app.study import posterior as post
+from app.study.errors import NotFoundError
+from app.study.models import (
+    Participant,
+    PosteriorSnapshot,
+    RatingItem,
+    ShownSubquery,
+    Study,
+)
+from app.study.resources import Resources, model_spec
+from app.study.studies import StudyConfig, config_of, participant_config
+
+STATES = ("started", "in_progress", "completed", "declined", "abandoned")
+EXPORTS = ("participants", "subqueries", "ratings", "posteriors")
+
+
+def _utc(t: datetime | None) -> datetime | None:
+    return t if t is None or t.tzinfo else t.replace(tzinfo=UTC)  # SQLite drops the zone
+
+
+def participant_state(participant: Participant, now: datetime) -> str:  # noqa: ARG001
+    """started / in_progress / completed / declined / abandoned (30 min idle, not finished)."""
+    return admin.participant_state(participant)
+
+
+def is_simulated(participant: Participant) -> bool:
+    """Whether the participant was made by a dry run (``simulated`` column, when present)."""
+    return bool(getattr(participant, "simulated", False))
+
+
+def conditions_of(config: StudyConfig) -> list[str]:
+    """The names of the study's between-subject conditions (none: an empty list)."""
+    raw = getattr(config, "conditions", None) or config.extra.get("conditions") or []
+    return [c["name"] if isinstance(c, dict) else str(c) for c in raw]
+
+
+def _query_durations(session: Session, ids: list[str]) -> list[float]:
+    """Seconds from showing sub-query 1 to the last answer of every fully answered query."""
+    if not ids:
+        return []
+    rows = session.execute(
+        select(
+            ShownSubquery.participant_id,
+            ShownSubquery.query_index,
+            ShownSubquery.shown_at,
+            ShownSubquery.answered_at,
+        ).where(ShownSubquery.participant_id.in_(ids))
+    ).all()
+    spans: dict[tuple, list] = {}
+    for pid, q, shown, answered in rows:
+        span = spans.setdefault((pid, q), [None, None, True])
+        span[0] = shown if span[0] is None else min(span[0], shown)
+        span[2] = span[2] and answered is not None
+        if answered is not None:
+            span[1] = answered if span[1] is None else max(span[1], answered)
+    return [(b - a).total_seconds() for a, b, done in spans.values() if done and b is not None]
+
+
+def _median(values: list[float]) -> float | None:
+    return statistics.median(values) if values else None
+
+
+def _participant_row(p: Participant, now: datetime) -> dict:
+    return {
+        "id": p.id,
+        "external_id": p.external_id,
+        "condition": p.condition,
+        "phase": p.phase,
+        "state": participant_state(p, now),
+        "simulated": is_simulated(p),
+        "created_at": _utc(p.created_at).isoformat(),
+        "last_seen_at": _utc(p.last_seen_at).isoformat(),
+        "last_seen_minutes": round((now - _utc(p.last_seen_at)).total_seconds() / 60, 1),
+        "finished_at": p.finished_at and _utc(p.finished_at).isoformat(),
+    }
+
+
+def _group_summary(session: Session, people: list[Participant], now: datetime) -> dict:
+    rows = [_participant_row(p, now) for p in people]
+    counts = {state: sum(1 for r in rows if r["state"] == state) for state in STATES}
+    totals = [
+        (_utc(p.finished_at) - _utc(p.created_at)).total_seconds()
+        for p in people
+        if p.phase == "done" and p.finished_at is not None
+    ]
+    return {
+        "counts": counts,
+        "total": len(rows),
+        "median_seconds_per_query": _median(_query_durations(session, [p.id for p in people])),
+        "median_seconds_total": _median(totals),
+        "participants": rows,
+    }
+
+
+def condition_balance(config: StudyConfig, rows: list[dict]) -> list[dict]:
+    """Per condition: completed, active (started or in progress) and all participants."""
+    names = conditions_of(config) + sorted(
+        {r["condition"] or "" for r in rows} - set(conditions_of(config))
+    )
+    out = []
+    for name in names:
+        mine = [r for r in rows if (r["condition"] or "") == name]
+        active = sum(1 for r in mine if r["state"] in ("started", "in_progress"))
+        completed = sum(1 for r in mine if r["state"] == "completed")
+        out.append(
+            {
+                "condition": name or "(none)",
+                "completed": completed,
+                "active": active,
+                "all": len(mine),
+            }
+        )
+    return out
+
+
+def study_dashboard(*, session: Session, study: Study, now: datetime | None = None) -> dict:
+    """Return the live dashboard of a study: real and simulated participants, separately."""
+    now = now or datetime.now(UTC)
+    config = config_of(study)
+    people = analysis.study_participants(session=session, study=study, include_simulated=True)
+    real = _group_summary(session, [p for p in people if not is_simulated(p)], now)
+    simulated = _group_summary(session, [p for p in people if is_simulated(p)], now)
+    base = f"/api/v1/studies/{study.slug}/export"
+    return {
+        "study": _study_summary(study, config),
+        "generated_at": now.isoformat(),
+        "real": real,
+        "simulated": simulated,
+        "conditions": condition_balance(config, real["participants"]),
+        "exports": [
+            {"name": f"{name}.{fmt}", "url": f"{base}/{name}.{fmt}"}
+            for name in EXPORTS
+            for fmt in ("csv", "json")
+        ],
+    }
+
+
+def _study_summary(study: Study, config: StudyConfig) -> dict:
+    return {
+        "slug": study.slug,
+        "name": study.name,
+        "status": study_status(study),
+        "config_version": study.config_version,
+        "n_queries": config.n_queries,
+        "n_ratings": config.n_ratings,
+        "modes": config.modes,
+        "subqueries": config.subqueries,
+        "acquisition": config.acquisition,
+        "conditions": conditions_of(config),
+    }
+
+
+def study_status(study: Study) -> str:
+    """draft / open / paused / closed."""
+    return study.status or ("open" if study.is_open else "closed")
+
+
+def shown_clip(
+    *, session: Session, participant: Participant, resources: Resources, db_query: int, node: int
+) -> dict:
+    """The clip of node ``node`` of a query the participant was shown (404 otherwise)."""
+    shown = session.scalars(
+        select(ShownSubquery.id).where(
+            ShownSubquery.participant_id == participant.id,
+            ShownSubquery.db_query == db_query,
+            (ShownSubquery.context_node == node)
+            | (ShownSubquery.node_a == node)
+            | (ShownSubquery.node_b == node),
+        )
+    ).first()
+    if shown is None:
+        raise NotFoundError("the participant was not shown this clip")
+    return resources.clip(participant_config(participant), db_query, node)
+
+
+def _answers(session: Session, participant_id: str) -> list[dict]:
+    rows = session.scalars(
+        select(ShownSubquery)
+        .where(ShownSubquery.participant_id == participant_id)
+        .order_by(ShownSubquery.query_index, ShownSubquery.subquery)
+    )
+    return [
+        {
+            "query_index": r.query_index,
+            "subquery": r.subquery,
+            "db_query": r.db_query,
+            "context_node": r.context_node,
+            "nodes": {"A": r.node_a, "B": r.node_b},
+            "left": r.left,
+            "choice": r.choice,
+            "side_chosen": None
+            if r.choice is None
+            else ("left" if r.choice == r.left else "right"),
+            "rt_ms": r.rt_ms,
+            "replays": r.replays,
+            "answered_at": r.answered_at and _utc(r.answered_at).isoformat(),
+        }
+        for r in rows
+    ]
+
+
+def _ratings(session: Session, participant_id: str) -> list[dict]:
+    items = session.scalars(
+        select(RatingItem)
+        .where(RatingItem.participant_id == participant_id)
+        .order_by(RatingItem.item_index)
+    )
+    return [
+        {
+            "item_index": item.item_index,
+            "db_query": item.db_query,
+            "variant": rating.variant,
+            "kind": analysis.VARIANT_KIND.get(rating.variant, rating.variant),
+            "rating": rating.value,
+            "w": item.variants.get(rating.clip_id, {}).get("w"),
+            "rt_ms": item.rt_ms,
+        }
+        for item in items
+        for rating in item.ratings
+    ]
+
+
+def _diagnostics(snapshots: list[PosteriorSnapshot]) -> list[dict]:
+    return [
+        {
+            "iteration": s.iteration,
+            "rhat": s.diagnostics.get("rhat"),
+            "ess": s.diagnostics.get("ess"),
+            "acceptance": s.diagnostics.get("acceptance"),
+            "seconds": s.seconds,
+            "n_samples": s.n_samples,
+        }
+        for s in snapshots
+    ]
+
+
+def posterior_marginals(
+    spec_names: list[str], features: list[str], snapshot: PosteriorSnapshot, modes: int
+) -> dict:
+    """Per parameter group (w1 … wk, alpha1 … alpha(k-1)) and feature: mean, box, histogram."""
+    columns = {
+        "n_samples": snapshot.n_samples,
+        "n_params": snapshot.n_params,
+        "samples": snapshot.samples,
+        "weights": snapshot.weights,
+    }
+    samples, weights = post.decode_samples(columns)
+    samples = samples.astype(float)
+    d = len(features)
+    groups = [f"w{j + 1}" for j in range(modes)] + [f"alpha{j + 1}" for j in range(modes - 1)]
+    out = {}
+    for g, group in enumerate(groups):
+        cells = []
+        for i in range(d):
+            values = samples[:, g * d + i]
+            cells.append(
+                {
+                    "name": spec_names[g * d + i],
+                    "feature": features[i],
+                    **analysis.box_summary(values, weights),
+                    "histogram": analysis.weighted_histogram(values, weights, bins=24),
+                }
+            )
+        out[group] = cells
+    return out
+
+
+def participant_detail(
+    *,
+    session: Session,
+    participant: Participant,
+    resources: Resources,
+    iteration: int | None = None,
+) -> dict:
+    """Return one participant's answers, posterior at ``iteration`` (default: the latest),
+    per-iteration diagnostics and posterior means, and ratings."""
+    study = participant.study
+    config = participant_config(participant)
+    spec = model_spec(config)
+    features = list(resources.query_db(config).feature_names)
+    snapshots = list(
+        session.scalars(
+            select(PosteriorSnapshot)
+            .where(PosteriorSnapshot.participant_id == participant.id)
+            .order_by(PosteriorSnapshot.iteration)
+        )
+    )
+    iterations = [s.iteration for s in snapshots]
+    if iteration is None and iterations:
+        iteration = iterations[-1]
+    if iteration is not None and iteration not in iterations:
+        raise NotFoundError(f"no posterior after {iteration} queries for this participant")
+    chosen = next((s for s in snapshots if s.iteration == iteration), None)
+    means = [{"iteration": s.iteration, **_means(spec, s)} for s in snapshots]
+    return {
+        "participant": _participant_row(participant, datetime.now(UTC)),
+        "study": {"slug": study.slug, "name": study.name, "n_queries": config.n_queries},
+        "features": features,
+        "answers": _answers(session, participant.id),
+        "iterations": iterations,
+        "iteration": iteration,
+        "marginals": chosen
+        and posterior_marginals(spec.parameter_names(), features, chosen, config.modes),
+        "posterior_means": means,
+        "diagnostics": _diagnostics(snapshots),
+        "ratings": _ratings(session, participant.id),
+    }
+
+
+def _means(spec, snapshot: PosteriorSnapshot) -> dict:  # noqa: ANN001
+    columns = {
+        "n_samples": snapshot.n_samples,
+        "n_params": snapshot.n_params,
+        "samples": snapshot.samples,
+        "weights": snapshot.weights,
+    }
+    samples, weights = post.decode_samples(columns)
+    mean = weights @ samples.astype(float)
+    d = spec.features
+    groups = [f"w{j + 1}" for j in range(spec.modes)]
+    groups += [f"alpha{j + 1}" for j in range(spec.modes - 1)]
+    return {g: np.round(mean[i * d : (i + 1) * d], 4).tolist() for i, g in enumerate(groups)}

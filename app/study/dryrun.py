@@ -1,0 +1,338 @@
+"""Dry runs: simulated participants with known reward dynamics through a study's real HTTP flow.
+
+Each simulated participant joins with the admin token (so it is marked ``simulated``), consents,
+passes the instructions and practice, answers every sub-query as ``app.core.users``'s user
+model would on the scaled features of the clips the API returns, and rates at random. After
+each query its posterior is read back from the admin API and compared with the ground truth by
+r (eq. 12). ``client`` is any httpx-style client: a real server or the app in-process.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from app.core.metrics import alignment, parameter_labels
+from app.core.model import ModelSpec, choice_probabilities, transition_matrices
+from app.core.users import SimulatedUser, draw_ground_truth
+from app.study.errors import NotFoundError
+from app.study.resources import model_spec
+from app.study.studies import StudyConfig
+
+API = "/api/v1"
+
+
+class DryRunError(RuntimeError):
+    """The server answered a dry-run request with an unexpected status."""
+
+
+class StepUser(SimulatedUser):
+    """A SimulatedUser answering one sub-query at a time from the clips' features.
+
+    Equivalent to ``SimulatedUser.answer`` on the query's tree: at each sub-query the mode
+    moves by eq. 3 given the context (parent) clip, then options A/B are compared by eq. 2.
+    """
+
+    def start_query(self) -> None:
+        """Draw the initial mode of a new hierarchical query."""
+        self.mode = self._pick(self.spec.initial)
+
+    def choose(self, context: np.ndarray, a: np.ndarray, b: np.ndarray) -> str:
+        """Answer one sub-query given the scaled features (d,) of its context and options."""
+        T = transition_matrices(context, self.beta, self.spec.G)[0]
+        self.mode = self._pick(T[self.mode])
+        pA = choice_probabilities(a, b, self.w)[0, self.mode]
+        return "A" if self._pick(np.array([pA, 1.0 - pA])) == 0 else "B"
+
+
+@dataclass
+class DryRunReport:
+    """r per participant and query count, and response times of answers (seconds)."""
+
+    slug: str
+    user: str
+    labels: list[str]
+    rows: list[dict] = field(default_factory=list)  # participant, iteration, r_<label>...
+    answer_seconds: list[float] = field(default_factory=list)
+    participant_ids: list[str] = field(default_factory=list)
+
+    def mean_r(self) -> list[dict]:
+        """Mean r across participants per query count."""
+        out = []
+        for it in sorted({row["iteration"] for row in self.rows}):
+            group = [row for row in self.rows if row["iteration"] == it]
+            means = {f"r_{v}": float(np.mean([g[f"r_{v}"] for g in group])) for v in self.labels}
+            out.append({"iteration": it, "participants": len(group), **means})
+        return out
+
+    def timing(self) -> dict[str, float | None]:
+        """Median and 90th percentile of the time per answer (s)."""
+        if not self.answer_seconds:
+            return {"median": None, "p90": None, "n": 0}
+        xs = np.asarray(self.answer_seconds)
+        return {"median": float(np.median(xs)), "p90": float(np.quantile(xs, 0.9)), "n": xs.size}
+
+    def table(self) -> str:
+        """A Markdown table of mean r per query count, and the answer times."""
+        head = "| queries | n | " + " | ".join(f"r {v}" for v in self.labels) + " |"
+        lines = [head, "|" + "---|" * (len(self.labels) + 2)]
+        for row in self.mean_r():
+            cells = " | ".join(f"{row[f'r_{v}']:.3f}" for v in self.labels)
+            lines.append(f"| {row['iteration']} | {row['participants']} | {cells} |")
+        t = self.timing()
+        if t["n"]:
+            lines.append(
+                f"\ntime per answer: median {t['median'] * 1000:.0f} ms, "
+                f"p90 {t['p90'] * 1000:.0f} ms ({t['n']} answers)"
+            )
+        return "\n".join(lines)
+
+    def as_dict(self) -> dict:
+        """JSON view: mean r table, per-participant rows, timing, participant ids."""
+        return {
+            "slug": self.slug,
+            "user": self.user,
+            "labels": self.labels,
+            "mean_r": self.mean_r(),
+            "rows": self.rows,
+            "timing": self.timing(),
+            "participant_ids": self.participant_ids,
+        }
+
+
+def _ok(response, what: str) -> dict:  # noqa: ANN001
+    if response.status_code >= 400:
+        raise DryRunError(f"{what}: HTTP {response.status_code}: {response.text[:300]}")
+    return response.json()
+
+
+class SimulatedSession:
+    """One simulated participant driving the participant API through ``client``."""
+
+    def __init__(self, client, slug: str, admin_headers: dict, user: StepUser) -> None:  # noqa: ANN001
+        self.client, self.slug, self.admin, self.user = client, slug, admin_headers, user
+        body = {"external_id": f"dry-run-{uuid.uuid4()}", "params": {"dry_run": "1"}}
+        joined = _ok(
+            client.post(
+                f"{API}/studies/{slug}/participants",
+                json={**body, "simulated": True},
+                headers={**admin_headers, "X-Rdyn-Simulated": "1"},
+            ),
+            "join",
+        )
+        self.id = joined["participant_id"]
+        self.headers = {"Authorization": f"Bearer {joined['token']}"}
+        client.cookies.clear()  # each simulated participant is its own browser
+
+    def post(self, path: str, body: dict) -> dict:
+        """POST a participant action and return the new state."""
+        return _ok(
+            self.client.post(f"{API}/participant/{path}", json=body, headers=self.headers), path
+        )
+
+    def start(self) -> dict:
+        """Consent, leave the instructions, answer the practice at random; the learning state."""
+        self.post("consent", {"agree": True})
+        self.post("advance", {})
+        choice = "A" if self.user.rng.random() < 0.5 else "B"
+        return self.post("advance", {"choice": choice, "rt_ms": 1000})
+
+    def answer(self, step: dict) -> tuple[dict, float]:
+        """Answer the shown sub-query as the user model would; (new state, seconds)."""
+        if step["subquery"] == 1:
+            self.user.start_query()
+        feats = [
+            np.asarray(clip["features"]["scaled"], dtype=float)
+            for clip in (step["context"], step["options"]["A"], step["options"]["B"])
+        ]
+        body = {
+            "query_index": step["query_index"],
+            "subquery": step["subquery"],
+            "choice": self.user.choose(*feats),
+            "rt_ms": 1200,
+            "replays": 0,
+        }
+        t0 = time.perf_counter()
+        state = self.post("answers", body)
+        return state, time.perf_counter() - t0
+
+    def rate(self, step: dict) -> dict:
+        """Rate every clip of a rating item at random (1..7)."""
+        ratings = {clip["id"]: int(self.user.rng.integers(1, 8)) for clip in step["clips"]}
+        return self.post(
+            "ratings", {"item_index": step["item_index"], "ratings": ratings, "rt_ms": 4000}
+        )
+
+    def posterior(self, iteration: int) -> np.ndarray:
+        """The stored posterior samples (M, P) and weights after ``iteration`` queries."""
+        url = f"{API}/participants/{self.id}/posterior"
+        data = _ok(self.client.get(url, params={"iteration": iteration}, headers=self.admin), url)
+        return np.asarray(data["samples"]), np.asarray(data["weights"])
+
+
+def study_spec(client, slug: str, admin_headers: dict) -> ModelSpec:  # noqa: ANN001
+    """The model of a study, read from the admin API."""
+    data = _ok(client.get(f"{API}/admin/studies/{slug}", headers=admin_headers), "study")
+    return model_spec(StudyConfig.from_json(data["config"]))
+
+
+def run_dry_run(
+    client,  # noqa: ANN001 - httpx.Client or starlette TestClient
+    *,
+    slug: str,
+    admin_token: str,
+    n: int,
+    user: str = "oracle",
+    queries: int | None = None,
+    truths: Sequence[Sequence[float]] | None = None,
+    rng: np.random.Generator,
+    progress: Callable[[int], None] | None = None,
+) -> DryRunReport:
+    """Run ``n`` simulated participants through study ``slug``; r per query count (eq. 12)."""
+    if user not in ("oracle", "noisy"):
+        raise ValueError("user must be oracle or noisy")
+    admin_headers = {"Authorization": f"Bearer {admin_token}"}
+    spec = study_spec(client, slug, admin_headers)
+    if truths is not None and len(truths) < n:
+        raise ValueError(f"{len(truths)} ground truths given for {n} participants")
+    report = DryRunReport(slug, user, parameter_labels(spec))
+    for i in range(n):
+        truth = np.asarray(truths[i], float) if truths is not None else draw_ground_truth(spec, rng)
+        if truth.shape != (spec.n_params,):
+            raise ValueError(f"a ground truth needs {spec.n_params} values")
+        sim = SimulatedSession(client, slug, admin_headers, StepUser(truth, spec, user, rng))
+        report.participant_ids.append(sim.id)
+        _run_one(sim, truth, spec, queries, report, i)
+        if progress is not None:
+            progress(i + 1)
+    return report
+
+
+def _record_r(
+    sim: SimulatedSession, truth: np.ndarray, spec: ModelSpec, it: int, report, i: int
+) -> None:  # noqa: ANN001
+    samples, weights = sim.posterior(it)
+    r = alignment(samples, truth, spec, weights)
+    report.rows.append({"participant": i, "iteration": it, **{f"r_{k}": v for k, v in r.items()}})
+
+
+def _run_one(
+    sim: SimulatedSession,
+    truth: np.ndarray,
+    spec: ModelSpec,
+    queries: int | None,
+    report: DryRunReport,
+    i: int,
+) -> None:
+    state = sim.start()
+    total = state["progress"]["total"]
+    limit = total if queries is None else min(queries, total)
+    _record_r(sim, truth, spec, 0, report, i)
+    while state["phase"] == "learning" and state["step"]["kind"] == "subquery":
+        step = state["step"]
+        if step["query_index"] >= limit:
+            return  # stopped early on purpose (--queries below the study's N)
+        state, seconds = sim.answer(step)
+        report.answer_seconds.append(seconds)
+        if step["subquery"] == spec.subqueries:
+            _record_r(sim, truth, spec, step["query_index"] + 1, report, i)
+    while state["phase"] == "rating" and state["step"]["kind"] == "rating":
+        state = sim.rate(state["step"])
+
+
+@dataclass
+class DryRunJob:
+    """A dry run started from the API, running in a background thread."""
+
+    id: str
+    slug: str
+    n: int
+    user: str
+    queries: int | None
+    status: str = "running"  # running, done, failed
+    done: int = 0
+    result: dict | None = None
+    error: str | None = None
+    started: float = field(default_factory=time.time)
+    finished: float | None = None
+
+    def as_dict(self) -> dict:
+        """JSON view of the job."""
+        keys = ("id", "slug", "n", "user", "queries", "status", "done", "result", "error")
+        out = {k: getattr(self, k) for k in keys}
+        return {**out, "started": self.started, "finished": self.finished}
+
+
+class DryRunJobs:
+    """The dry runs of one app process."""
+
+    def __init__(self) -> None:
+        self._jobs: dict[str, DryRunJob] = {}
+        self._lock = threading.Lock()
+
+    def start(self, *, app, slug: str, n: int, user: str, queries: int | None) -> DryRunJob:  # noqa: ANN001
+        """Start a dry run against ``app`` in-process, in a daemon thread."""
+        job = DryRunJob(uuid.uuid4().hex[:12], slug, n, user, queries)
+        with self._lock:
+            self._jobs[job.id] = job
+        threading.Thread(target=self._run, args=(app, job), daemon=True).start()
+        return job
+
+    def _run(self, app, job: DryRunJob) -> None:  # noqa: ANN001
+        try:
+            with in_process_client(app) as client:
+                report = run_dry_run(
+                    client,
+                    slug=job.slug,
+                    admin_token=app.state.settings.admin_token,
+                    n=job.n,
+                    user=job.user,
+                    queries=job.queries,
+                    rng=np.random.default_rng(),
+                    progress=lambda k: setattr(job, "done", k),
+                )
+            job.result, job.status = report.as_dict(), "done"
+        except Exception as exc:  # noqa: BLE001 - reported to the researcher through the job
+            job.error, job.status = f"{type(exc).__name__}: {exc}", "failed"
+        job.finished = time.time()
+
+    def get_or_raise(self, job_id: str) -> DryRunJob:
+        """The job with ``job_id`` or NotFoundError."""
+        with self._lock:
+            job = self._jobs.get(job_id)
+        if job is None:
+            raise NotFoundError(f"no dry run {job_id!r}")
+        return job
+
+
+_JOBS_LOCK = threading.Lock()
+
+
+def in_process_client(app):  # noqa: ANN001, ANN201
+    """An httpx client calling ``app`` in this process (no lifespan: the app is running)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # starlette prefers httpx2; httpx works
+        from fastapi.testclient import TestClient
+    return TestClient(app)
+
+
+def jobs_of(app) -> DryRunJobs:  # noqa: ANN001
+    """The dry-run registry of ``app`` (created on first use)."""
+    with _JOBS_LOCK:
+        if getattr(app.state, "dry_runs", None) is None:
+            app.state.dry_runs = DryRunJobs()
+        return app.state.dry_runs
+
+
+def summary(report: DryRunReport) -> str:
+    """The printed summary of a dry run."""
+    return f"dry run of {report.slug!r}: {len(report.participant_ids)} {report.user} " + (
+        f"participants\n\n{report.table()}"
+    )

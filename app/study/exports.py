@@ -1,0 +1,326 @@
+"""Long-format exports of a study: participants, sub-queries, ratings, posteriors (CSV / JSON).
+
+One row per event. Rows are produced page by page (``PAGE`` participants per short
+transaction): on SQLite every transaction takes the write lock (``BEGIN IMMEDIATE``), so a
+single transaction held open while a slow client downloads would stall the participants.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections.abc import Iterator
+from datetime import datetime
+
+import numpy as np
+from sqlalchemy import select, tuple_
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.driving.querydb import QueryDatabase
+from app.study import admin
+from app.study import posterior as post
+from app.study.errors import NotFoundError
+from app.study.models import (
+    Participant,
+    PosteriorSnapshot,
+    QuerySelection,
+    RatingItem,
+    ShownSubquery,
+    Study,
+)
+from app.study.resources import Resources, model_spec
+from app.study.studies import config_of
+
+KINDS = ("participants", "subqueries", "ratings", "posteriors")
+FORMATS = ("csv", "json")
+PAGE = 50
+RECRUITER_KEYS = ("PROLIFIC_PID", "STUDY_ID", "SESSION_ID", "workerId", "assignmentId", "hitId")
+PARTICIPANT_COLUMNS = [
+    "study",
+    "config_version",
+    "participant_id",
+    "external_id",
+    *RECRUITER_KEYS,
+    "condition",
+    "simulated",
+]
+
+
+def parse_simulated(value: str) -> bool | None:
+    """``false`` (real only, the default), ``true`` (simulated only) or ``all`` (None)."""
+    choices = {"false": False, "true": True, "all": None}
+    if value not in choices:
+        raise NotFoundError("simulated must be true, false or all")
+    return choices[value]
+
+
+class Export:
+    """One export of one study: its columns and a generator of its rows."""
+
+    def __init__(
+        self, *, sessions: sessionmaker[Session], resources: Resources, study: Study, kind: str
+    ) -> None:
+        if kind not in KINDS:
+            raise NotFoundError(f"unknown export {kind!r} ({', '.join(KINDS)})")
+        self.sessions, self.kind = sessions, kind
+        self.slug, self.study_id = study.slug, study.id
+        self.config = config_of(study)
+        self.spec = model_spec(self.config)
+        self.db: QueryDatabase = resources.query_db(self.config)
+        self.features = list(self.db.feature_names)
+        self.params = self.spec.parameter_names()
+
+    def columns(self) -> list[str]:
+        """The column names of this export, in order."""
+        extra = {
+            "participants": [
+                "phase",
+                "state",
+                "seed",
+                "user_agent",
+                "completion_code",
+                "queries_answered",
+                "created_at",
+                "consented_at",
+                "finished_at",
+                "last_seen_at",
+            ],
+            "subqueries": self._subquery_columns(),
+            "ratings": [
+                "item_index",
+                "db_query",
+                "clip_id",
+                "position",
+                "variant",
+                *[f"w_{f}" for f in self.features],
+                "rating",
+                "rt_ms",
+                "shown_at",
+                "answered_at",
+            ],
+            "posteriors": [
+                "iteration",
+                "n_samples",
+                "seconds",
+                *[f"mean_{p}" for p in self.params],
+                *[f"sd_{p}" for p in self.params],
+                "diagnostics",
+                "created_at",
+            ],
+        }[self.kind]
+        return PARTICIPANT_COLUMNS + extra
+
+    def _subquery_columns(self) -> list[str]:
+        clips = []
+        for role in ("context", "a", "b"):
+            clips += [f"{role}_clip", *[f"{role}_{f}" for f in self.features]]
+        return [
+            "query_index",
+            "subquery",
+            "db_query",
+            *clips,
+            "left",
+            "choice",
+            "chosen_clip",
+            "rt_ms",
+            "replays",
+            "shown_at",
+            "answered_at",
+            "acquisition",
+            "selection_score",
+            "selection_seconds",
+            *[f"before_{p}" for p in self.params],
+            *[f"after_{p}" for p in self.params],
+        ]
+
+    def rows(self, simulated: bool | None = False) -> Iterator[dict]:
+        """Every row, participant by participant, oldest first (a short transaction per page)."""
+        after: tuple | None = None
+        while True:
+            with self.sessions() as session:
+                stmt = select(Participant).where(Participant.study_id == self.study_id)
+                if simulated is not None:
+                    stmt = stmt.where(Participant.simulated.is_(simulated))
+                if after is not None:
+                    stmt = stmt.where(tuple_(Participant.created_at, Participant.id) > after)
+                order = (Participant.created_at, Participant.id)
+                page = list(session.scalars(stmt.order_by(*order).limit(PAGE)))
+                chunk = [row for p in page for row in self._rows_of(session, p)]
+                session.rollback()
+            yield from chunk
+            if len(page) < PAGE:
+                return
+            after = (page[-1].created_at, page[-1].id)
+
+    def _rows_of(self, session: Session, p: Participant) -> list[dict]:
+        base = {
+            "study": self.slug,
+            "config_version": p.config_version,
+            "participant_id": p.id,
+            "external_id": p.external_id,
+            **{key: (p.params or {}).get(key) for key in RECRUITER_KEYS},
+            "condition": p.condition,
+            "simulated": p.simulated,
+        }
+        return getattr(self, f"_{self.kind}")(session, p, base)
+
+    def _participants(self, session: Session, p: Participant, base: dict) -> list[dict]:
+        answered = session.scalars(
+            select(ShownSubquery).where(
+                ShownSubquery.participant_id == p.id, ShownSubquery.choice.is_not(None)
+            )
+        ).all()
+        done = sum(1 for r in answered if r.subquery == self.config.subqueries)
+        row = {
+            "phase": p.phase,
+            "state": admin.participant_state(p),
+            "seed": p.seed,
+            "user_agent": p.user_agent,
+            "completion_code": p.completion_code,
+            "queries_answered": done,
+            "created_at": p.created_at,
+            "consented_at": p.consented_at,
+            "finished_at": p.finished_at,
+            "last_seen_at": p.last_seen_at,
+        }
+        return [{**base, **row}]
+
+    def _means(self, session: Session, p: Participant) -> dict[int, np.ndarray]:
+        stmt = select(PosteriorSnapshot).where(PosteriorSnapshot.participant_id == p.id)
+        out = {}
+        for snap in session.scalars(stmt):
+            samples, weights = post.decode_samples(admin._columns(snap))
+            out[snap.iteration] = weights @ samples.astype(float)
+        return out
+
+    def _clip(self, role: str, q: int, node: int) -> dict:
+        values = self.db.features[q, node]
+        named = {f"{role}_{f}": float(v) for f, v in zip(self.features, values, strict=True)}
+        return {f"{role}_clip": f"{q}:{node}", **named}
+
+    def _summary(self, prefix: str, mean: np.ndarray | None) -> dict:
+        if mean is None:
+            return {f"{prefix}_{p}": None for p in self.params}
+        return {f"{prefix}_{p}": float(v) for p, v in zip(self.params, mean, strict=True)}
+
+    def _subqueries(self, session: Session, p: Participant, base: dict) -> list[dict]:
+        means = self._means(session, p)
+        chosen = {
+            s.query_index: s
+            for s in session.scalars(
+                select(QuerySelection).where(QuerySelection.participant_id == p.id)
+            )
+        }
+        stmt = select(ShownSubquery).where(ShownSubquery.participant_id == p.id)
+        stmt = stmt.order_by(ShownSubquery.query_index, ShownSubquery.subquery)
+        out = []
+        for r in session.scalars(stmt):
+            sel = chosen.get(r.query_index)
+            node = {"A": r.node_a, "B": r.node_b}.get(r.choice or "")
+            out.append(
+                {
+                    **base,
+                    "query_index": r.query_index,
+                    "subquery": r.subquery,
+                    "db_query": r.db_query,
+                    **self._clip("context", r.db_query, r.context_node),
+                    **self._clip("a", r.db_query, r.node_a),
+                    **self._clip("b", r.db_query, r.node_b),
+                    "left": r.left,
+                    "choice": r.choice,
+                    "chosen_clip": None if node is None else f"{r.db_query}:{node}",
+                    "rt_ms": r.rt_ms,
+                    "replays": r.replays,
+                    "shown_at": r.shown_at,
+                    "answered_at": r.answered_at,
+                    "acquisition": sel.acquisition if sel else None,
+                    "selection_score": sel.score if sel else None,
+                    "selection_seconds": sel.seconds if sel else None,
+                    **self._summary("before", means.get(r.query_index)),
+                    **self._summary("after", means.get(r.query_index + 1)),
+                }
+            )
+        return out
+
+    def _ratings(self, session: Session, p: Participant, base: dict) -> list[dict]:
+        stmt = select(RatingItem).where(RatingItem.participant_id == p.id)
+        out = []
+        for item in session.scalars(stmt.order_by(RatingItem.item_index)):
+            position = {clip["id"]: i for i, clip in enumerate(item.clips)}
+            for rating in item.ratings:
+                w = item.variants.get(rating.clip_id, {}).get("w") or [None] * len(self.features)
+                row = {
+                    "item_index": item.item_index,
+                    "db_query": item.db_query,
+                    "clip_id": rating.clip_id,
+                    "position": position.get(rating.clip_id),
+                    "variant": rating.variant,
+                    **{f"w_{f}": v for f, v in zip(self.features, w, strict=True)},
+                    "rating": rating.value,
+                    "rt_ms": item.rt_ms,
+                    "shown_at": item.created_at,
+                    "answered_at": item.answered_at,
+                }
+                out.append({**base, **row})
+        return out
+
+    def _posteriors(self, session: Session, p: Participant, base: dict) -> list[dict]:
+        stmt = select(PosteriorSnapshot).where(PosteriorSnapshot.participant_id == p.id)
+        out = []
+        for snap in session.scalars(stmt.order_by(PosteriorSnapshot.iteration)):
+            samples, weights = post.decode_samples(admin._columns(snap))
+            x = samples.astype(float)
+            mean = weights @ x
+            sd = np.sqrt(np.maximum(weights @ (x - mean) ** 2, 0.0))
+            row = {
+                "iteration": snap.iteration,
+                "n_samples": snap.n_samples,
+                "seconds": snap.seconds,
+                **self._summary("mean", mean),
+                **self._summary("sd", sd),
+                "diagnostics": snap.diagnostics,
+                "created_at": snap.created_at,
+            }
+            out.append({**base, **row})
+        return out
+
+
+def _plain(value: object) -> object:
+    if isinstance(value, datetime):
+        return value.isoformat()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def csv_lines(columns: list[str], rows: Iterator[dict]) -> Iterator[str]:
+    """The CSV text of ``rows`` (header first), a line at a time; JSON values as JSON text."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+
+    def flush() -> str:
+        text = buf.getvalue()
+        buf.seek(0)
+        buf.truncate()
+        return text
+
+    writer.writerow(columns)
+    yield flush()
+    for row in rows:
+        cells = []
+        for c in columns:
+            v = _plain(row.get(c))
+            cells.append(json.dumps(v) if isinstance(v, (dict, list)) else v)
+        writer.writerow(["" if v is None else v for v in cells])
+        yield flush()
+
+
+def json_chunks(columns: list[str], rows: Iterator[dict]) -> Iterator[str]:
+    """A JSON array of row objects (keys in column order), a row at a time."""
+    yield "["
+    for i, row in enumerate(rows):
+        obj = {c: _plain(row.get(c)) for c in columns}
+        yield ("," if i else "") + "\n" + json.dumps(obj)
+    yield "\n]\n"

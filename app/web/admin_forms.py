@@ -1,0 +1,265 @@
+"""The dashboard's HTML forms: study form values ⇄ configuration dicts, and the calls of the
+admin services behind each form (create, edit, open/pause/close, delete, dry run)."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import asdict
+
+from fastapi import Request
+from sqlalchemy.orm import Session
+
+from app.study import admin, dashboard
+from app.study.errors import BadInputError, StudyError
+from app.study.models import Study
+from app.study.studies import ACQUISITIONS, StudyConfig, config_of
+from app.web import auth
+
+INT_FIELDS = (
+    "modes",
+    "subqueries",
+    "n_queries",
+    "n_ratings",
+    "samples",
+    "planner_restarts",
+    "practice_query",
+    "example_query",
+)
+TEXT_FIELDS = (
+    "query_db",
+    "consent_title",
+    "consent_text",
+    "instructions_text",
+    "declined_text",
+)
+OPTIONAL_FIELDS = ("completion_code", "redirect_url")
+TRANSITION_KINDS = ("uniform", "identity", "band", "matrix")
+CONDITION_ROWS = 4
+DRY_RUN_USERS = ("oracle", "noisy")
+# Where a service's message belongs on the form: the first of these names it mentions.
+FIELD_NAMES = (
+    "slug", "name", "transition_prior", "prior_from", "conditions", "condition", "acquisition",
+    "planner_restarts", "practice_query", "example_query", "n_queries", "n_ratings", "samples",
+    "modes", "subqueries", "query_db", *TEXT_FIELDS[1:], *OPTIONAL_FIELDS,
+)  # fmt: skip
+
+
+async def read_form(request: Request) -> dict[str, str]:
+    """The submitted form as a dict of strings, after checking its CSRF token."""
+    form = await request.form()
+    values = {k: v for k, v in form.items() if isinstance(v, str)}
+    auth.verify_csrf(request, values.get(auth.CSRF_FIELD))
+    return values
+
+
+def field_of(message: str) -> str | None:
+    """The form field a validation message is about (None: a message for the whole form)."""
+    if re.match(r"study '.*' exists", message):
+        return "slug"
+    for name in FIELD_NAMES:
+        if re.search(rf"(^|[^a-z_]){name}([^a-z_]|$)", message):
+            return "conditions" if name == "condition" else name
+    return None
+
+
+def form_values(study: Study | None) -> dict[str, str]:
+    """The form's initial values: the study's configuration, or the defaults for a new one."""
+    config = config_of(study) if study is not None else StudyConfig()
+    data = asdict(config)
+    values = {k: "" if data[k] is None else str(data[k]) for k in (*INT_FIELDS, *TEXT_FIELDS)}
+    values.update({k: data[k] or "" for k in OPTIONAL_FIELDS})
+    values["acquisition"] = config.acquisition
+    G = config.transition_prior
+    values["transition_prior"] = G if isinstance(G, str) else "matrix"
+    values["transition_matrix"] = "" if isinstance(G, str) else matrix_text(G)
+    for i, condition in enumerate(config.conditions[:CONDITION_ROWS]):
+        for key in ("name", "acquisition", "n_queries", "samples"):
+            values[f"condition_{key}_{i}"] = str(condition.get(key, ""))
+    source = config.prior_from
+    if isinstance(source, dict):
+        values["prior_from_study"] = source.get("study", "")
+        values["prior_from_min_queries"] = str(source.get("min_queries", ""))
+    values["slug"] = study.slug if study is not None else ""
+    values["name"] = study.name if study is not None else ""
+    return values
+
+
+def matrix_text(G: list[list[float]]) -> str:
+    """A matrix as text, one row per line."""
+    return "\n".join(" ".join(f"{x:g}" for x in row) for row in G)
+
+
+def _int(values: dict[str, str], key: str, errors: dict[str, str]) -> int | None:
+    raw = values.get(key, "").strip()
+    try:
+        return int(raw)
+    except ValueError:
+        errors[key] = f"{key} must be a whole number"
+        return None
+
+
+def _matrix(raw: str, errors: dict[str, str]) -> list[list[float]] | None:
+    try:
+        rows = [[float(x) for x in line.replace(",", " ").split()] for line in raw.splitlines()]
+    except ValueError:
+        errors["transition_prior"] = "the matrix must hold numbers, one row per line"
+        return None
+    rows = [row for row in rows if row]
+    if not rows:
+        errors["transition_prior"] = "enter the k×k matrix G, one row per line"
+    return rows
+
+
+def _conditions(values: dict[str, str], errors: dict[str, str]) -> list[dict]:
+    out = []
+    for i in range(CONDITION_ROWS):
+        name = values.get(f"condition_name_{i}", "").strip()
+        if not name:
+            continue
+        condition: dict = {"name": name}
+        if values.get(f"condition_acquisition_{i}"):
+            condition["acquisition"] = values[f"condition_acquisition_{i}"]
+        for key in ("n_queries", "samples"):
+            if values.get(f"condition_{key}_{i}", "").strip():
+                number = _int(values, f"condition_{key}_{i}", errors)
+                if number is not None:
+                    condition[key] = number
+        out.append(condition)
+    if any(k.startswith("condition_") for k in errors):
+        errors["conditions"] = "condition sizes must be whole numbers"
+    return out
+
+
+def config_from_form(values: dict[str, str]) -> tuple[dict, dict[str, str]]:
+    """The configuration dict of a submitted form and the per-field parse errors."""
+    errors: dict[str, str] = {}
+    config: dict = {k: _int(values, k, errors) for k in INT_FIELDS}
+    config.update({k: values.get(k, "") for k in TEXT_FIELDS})
+    config.update({k: values.get(k, "").strip() or None for k in OPTIONAL_FIELDS})
+    config["acquisition"] = values.get("acquisition", "")
+    kind = values.get("transition_prior", "uniform")
+    if kind == "matrix":
+        config["transition_prior"] = _matrix(values.get("transition_matrix", ""), errors)
+    else:
+        config["transition_prior"] = kind
+    config["conditions"] = _conditions(values, errors)
+    source = values.get("prior_from_study", "").strip()
+    config["prior_from"] = None
+    if source:
+        config["prior_from"] = {"study": source}
+        if values.get("prior_from_min_queries", "").strip():
+            config["prior_from"]["min_queries"] = _int(values, "prior_from_min_queries", errors)
+    return config, errors
+
+
+def form_context(
+    study: Study | None,
+    values: dict[str, str] | None,
+    errors: dict[str, str] | None = None,
+    message: str | None = None,
+    *,
+    locked: bool = False,
+) -> dict:
+    """Everything the study form template needs."""
+    return {
+        "study": None if study is None else {"slug": study.slug, "name": study.name},
+        "values": values if values is not None else form_values(study),
+        "errors": errors or {},
+        "message": message,
+        "locked": locked,
+        "acquisitions": ACQUISITIONS,
+        "transition_kinds": TRANSITION_KINDS,
+        "condition_rows": range(CONDITION_ROWS),
+    }
+
+
+def _failed(study: Study | None, values: dict, exc: StudyError, *, locked: bool = False) -> dict:
+    field = field_of(exc.detail)
+    errors = {field: exc.detail} if field else {}
+    return form_context(study, values, errors, None if field else exc.detail, locked=locked)
+
+
+def create_study(*, session: Session, form: dict[str, str], resources) -> str | dict:  # noqa: ANN001
+    """Create a draft study from the form: its slug, or the form context with the errors."""
+    config, errors = config_from_form(form)
+    if errors:
+        return form_context(None, form, errors, "Please correct the marked fields.")
+    try:
+        study = admin.create_study(
+            session=session,
+            slug=form.get("slug", "").strip(),
+            name=form.get("name", "").strip() or form.get("slug", ""),
+            config=config,
+            resources=resources,
+        )
+    except StudyError as exc:
+        session.rollback()
+        return _failed(None, form, exc)
+    return study.slug
+
+
+def update_study(*, session: Session, slug: str, form: dict[str, str], resources) -> str | dict:  # noqa: ANN001
+    """Save an edited study: its slug, or the form context with the errors."""
+    study = admin.get_or_raise(session=session, slug=slug)
+    locked = admin.has_started(session=session, study=study)
+    if "n_queries" not in form:  # the locked form sends only the name
+        admin.update_study(session=session, slug=slug, resources=resources, name=form.get("name"))
+        return slug
+    config, errors = config_from_form(form)
+    form = {**form, "slug": slug}
+    if errors:
+        return form_context(study, form, errors, "Please correct the marked fields.")
+    try:
+        admin.update_study(
+            session=session, slug=slug, resources=resources, name=form.get("name"), config=config
+        )
+    except StudyError as exc:
+        session.rollback()
+        return _failed(study, form, exc, locked=locked)
+    return slug
+
+
+def edit_context(*, session: Session, slug: str) -> dict:
+    """The filled study form, marked locked once a real participant has started."""
+    study = admin.get_or_raise(session=session, slug=slug)
+    locked = admin.has_started(session=session, study=study)
+    message = (
+        "A participant has started this study, so its configuration can no longer change "
+        "(only its name). Create a new study for a changed design."
+        if locked
+        else None
+    )
+    return form_context(study, None, message=message, locked=locked)
+
+
+def studies_overview(*, session: Session) -> dict:
+    """Every study with its status and participant counts (real and simulated)."""
+    rows = []
+    for summary in admin.list_studies(session=session):
+        study, config = summary.study, config_of(summary.study)
+        rows.append(
+            {
+                "slug": study.slug,
+                "name": study.name,
+                "status": study.status,
+                "config_version": study.config_version,
+                "n_queries": config.n_queries,
+                "conditions": dashboard.conditions_of(config),
+                "counts": summary.counts,
+            }
+        )
+    return {"studies": rows}
+
+
+def start_dry_run(*, session: Session, slug: str, n: int, user: str, request: Request) -> dict:
+    """Start a dry run of ``n`` simulated participants; the job id and where to poll it."""
+    from app.study import dryrun
+
+    admin.get_or_raise(session=session, slug=slug)
+    if not 1 <= n <= 50:
+        raise BadInputError("a dry run takes 1 to 50 simulated participants")
+    if user not in DRY_RUN_USERS:
+        raise BadInputError(f"the simulated user must be one of {', '.join(DRY_RUN_USERS)}")
+    app = request.app
+    job = dryrun.jobs_of(app).start(app=app, slug=slug, n=n, user=user, queries=None)
+    return {"id": job.id, "status_url": f"/api/v1/dry-runs/{job.id}"}

@@ -1,0 +1,99 @@
+#!/usr/bin/env bash
+# A throw-away PostgreSQL server for the tests: scripts/pg_test_server.sh start|stop|url
+#
+# start  initdb into a new temporary folder, serve on 127.0.0.1 only (a free port, trust auth,
+#        unix socket inside that folder), create the database "rdyn"; prints the SQLAlchemy URL.
+#        As root the server runs as an unprivileged user (RDYN_PG_USER, default nobody).
+# stop   stop the server and delete its folder (fine to call when nothing runs).
+# url    print the SQLAlchemy URL of the running server.
+#
+# RDYN_PG_STATE (default /tmp/rdyn-pg-test.env) records where the running server lives, so
+# start/stop/url of one shell session find each other.
+set -euo pipefail
+
+STATE=${RDYN_PG_STATE:-${TMPDIR:-/tmp}/rdyn-pg-test.env}
+RUN_AS=${RDYN_PG_USER:-nobody}
+DB_NAME=rdyn
+SUPERUSER=rdyn
+
+find_bin() {
+  for dir in /usr/lib/postgresql/*/bin /usr/local/bin /usr/bin; do
+    if [ -x "$dir/$1" ]; then echo "$dir/$1"; return 0; fi
+  done
+  echo "pg_test_server: $1 not found (install PostgreSQL's server package)" >&2
+  return 1
+}
+
+as_server_user() {  # run a command as the unprivileged server user when we are root
+  if [ "$(id -u)" = 0 ]; then
+    runuser -u "$RUN_AS" -- "$@"
+  else
+    "$@"
+  fi
+}
+
+free_port() {  # a port the kernel just handed out on loopback
+  local py
+  py=$(command -v python3 || command -v python3.11 || echo .venv/bin/python)
+  "$py" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'
+}
+
+url_of() { echo "postgresql+psycopg://${SUPERUSER}@127.0.0.1:$1/${DB_NAME}"; }
+
+cmd_start() {
+  if [ -f "$STATE" ]; then
+    # shellcheck disable=SC1090
+    . "$STATE"
+    if as_server_user "$(find_bin pg_ctl)" -D "$PGDIR/data" status >/dev/null 2>&1; then
+      url_of "$PGPORT"
+      return 0
+    fi
+    rm -rf "$PGDIR" "$STATE"
+  fi
+  local initdb pg_ctl psql dir port
+  initdb=$(find_bin initdb)
+  pg_ctl=$(find_bin pg_ctl)
+  psql=$(find_bin psql)
+  dir=$(mktemp -d "${TMPDIR:-/tmp}/rdyn-pg.XXXXXX")
+  if [ "$(id -u)" = 0 ]; then chown "$RUN_AS" "$dir"; fi
+  as_server_user "$initdb" -D "$dir/data" -U "$SUPERUSER" -A trust -E UTF8 --no-locale \
+    >"$dir/initdb.log" 2>&1 || { cat "$dir/initdb.log" >&2; rm -rf "$dir"; return 1; }
+  port=$(free_port)
+  # Loopback only, socket in our folder, no fsync (test data), enough connections for the suite.
+  local opts="-c listen_addresses=127.0.0.1 -p $port -k $dir -c fsync=off"
+  opts+=" -c synchronous_commit=off -c full_page_writes=off -c max_connections=200"
+  if ! as_server_user "$pg_ctl" -D "$dir/data" -l "$dir/server.log" -o "$opts" -w -t 60 \
+    start >/dev/null; then
+    cat "$dir/server.log" >&2
+    rm -rf "$dir"
+    return 1
+  fi
+  printf 'PGDIR=%q\nPGPORT=%q\n' "$dir" "$port" >"$STATE"
+  as_server_user "$psql" -h 127.0.0.1 -p "$port" -U "$SUPERUSER" -d postgres -qAt \
+    -c "CREATE DATABASE ${DB_NAME}" >/dev/null
+  url_of "$port"
+}
+
+cmd_stop() {
+  [ -f "$STATE" ] || return 0
+  # shellcheck disable=SC1090
+  . "$STATE"
+  if [ -d "$PGDIR/data" ]; then
+    as_server_user "$(find_bin pg_ctl)" -D "$PGDIR/data" -m fast -w stop >/dev/null 2>&1 || true
+  fi
+  rm -rf "$PGDIR" "$STATE"
+}
+
+cmd_url() {
+  [ -f "$STATE" ] || { echo "pg_test_server: not running (run: $0 start)" >&2; return 1; }
+  # shellcheck disable=SC1090
+  . "$STATE"
+  url_of "$PGPORT"
+}
+
+case "${1:-}" in
+  start) cmd_start ;;
+  stop) cmd_stop ;;
+  url) cmd_url ;;
+  *) echo "usage: $0 start|stop|url" >&2; exit 2 ;;
+esac

@@ -1,0 +1,21 @@
+// Admin pages: confirm dangerous form submissions (forms with data-confirm). No dependencies.
+(function () {
+  "use strict";
+
+  document.addEventListener("submit", (event) => {
+    const form = event.target;
+    if (!(form instanceof HTMLFormElement) || !form.dataset.confirm) return;
+    if (!window.confirm(form.dataset.confirm)) event.preventDefault();
+  });
+
+  // Small DOM helper shared by the admin scripts.
+  function el(name, attrs, parent, text) {
+    const node = document.createElement(name);
+    for (const [key, value] of Object.entries(attrs || {})) node.setAttribute(key, String(value));
+    if (text !== undefined && text !== null) node.textContent = String(text);
+    if (parent) parent.appendChild(node);
+    return node;
+  }
+
+  window.RDYN_ADMIN = Object.assign(window.RDYN_ADMIN || {}, { el });
+})();

@@ -1,0 +1,171 @@
+"""Known-answer tests of the Section VII analysis and of the SVG charts."""
+
+from __future__ import annotations
+
+import itertools
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from app.study import analysis
+from app.web import charts
+from app.web.admin_forms import config_from_form, field_of
+
+SVG = "{http://www.w3.org/2000/svg}"
+
+# 8 participants × 4 kinds (ŵ1, ŵ2, perturbed, random), made by hand.
+TABLE = np.array(
+    [
+        [6, 6, 4, 2],
+        [7, 5, 5, 1],
+        [5, 6, 3, 3],
+        [6, 7, 4, 2],
+        [7, 6, 2, 1],
+        [5, 5, 4, 3],
+        [6, 4, 5, 2],
+        [4, 6, 3, 1],
+    ],
+    dtype=float,
+)
+
+
+def test_friedman_and_wilcoxon_equal_scipy_with_holm() -> None:
+    result = analysis.friedman_wilcoxon(TABLE)
+    expected = stats.friedmanchisquare(*TABLE.T)
+    assert result.n == 8
+    assert result.friedman_statistic == pytest.approx(expected.statistic)
+    assert result.friedman_p == pytest.approx(expected.pvalue)
+    pairs = list(itertools.combinations(range(4), 2))
+    raw = [stats.wilcoxon(TABLE[:, i], TABLE[:, j]).pvalue for i, j in pairs]
+    assert [(p.a, p.b) for p in result.pairs] == [
+        (analysis.KINDS[i], analysis.KINDS[j]) for i, j in pairs
+    ]
+    assert [p.p for p in result.pairs] == pytest.approx(raw)
+    # Holm by hand: sort, multiply by (m - rank), running maximum, cap at 1.
+    order = np.argsort(raw)
+    holm = np.empty(6)
+    running = 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (6 - rank) * raw[i]))
+        holm[i] = running
+    assert [p.p_holm for p in result.pairs] == pytest.approx(holm)
+    assert result.friedman_p < 0.01  # ŵ ratings clearly above random in this table
+
+
+def test_holm_known_values() -> None:
+    assert analysis.holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
+    assert analysis.holm([0.5, 0.9]) == pytest.approx([1.0, 1.0])
+
+
+def test_small_n_says_what_it_needs_instead_of_crashing() -> None:
+    result = analysis.friedman_wilcoxon(TABLE[:3])
+    assert result.friedman_p is None and result.pairs == []
+    assert "needs ≥ 5" in result.message and "have 3" in result.message
+    empty = analysis.friedman_wilcoxon(np.empty((0, 4)))
+    assert empty.n == 0 and "needs" in empty.message
+
+
+def test_identical_ratings_give_no_evidence_not_an_error() -> None:
+    result = analysis.friedman_wilcoxon(np.full((6, 4), 4.0))
+    assert result.friedman_p == 1.0
+    assert all(p.p == 1.0 and p.p_holm == 1.0 for p in result.pairs)
+
+
+def test_kind_table_pools_perturbed_and_keeps_complete_participants() -> None:
+    rows = [
+        ("a", "w1", 6), ("a", "w2", 5), ("a", "w1_perturbed", 4), ("a", "w2_perturbed", 2),
+        ("a", "random", 1), ("a", "w1", 4),
+        ("b", "w1", 7), ("b", "w2", 7),  # no perturbed or random: dropped
+    ]  # fmt: skip
+    ids, table = analysis.kind_table(rows)
+    assert ids == ["a"]
+    assert table.tolist() == [[5.0, 5.0, 3.0, 1.0]]
+
+
+def test_percentage_difference_hand_computed() -> None:
+    phi = np.array([1.0, 2.0, 0.0, 0.0, 0.0])
+    w1 = np.array([[1.0, 1.0, 0, 0, 0], [0.0, 1.0, 0, 0, 0], [0.0, 0.0, 1, 0, 0]])
+    w2 = np.array([[1.0, 0.5, 0, 0, 0], [0.0, 1.0, 0, 0, 0], [0.0, 0.0, 2, 0, 0]])
+    # rewards: (3, 2) → 100·1/2.5 = 40; (2, 2) → 0; (0, 0) → undefined
+    out = analysis.percentage_difference(w1, w2, phi)
+    assert out[0] == pytest.approx(40.0)
+    assert out[1] == pytest.approx(0.0)
+    assert np.isnan(out[2])
+    # antisymmetric in (ŵ1, ŵ2)
+    assert analysis.percentage_difference(w2, w1, phi)[0] == pytest.approx(-40.0)
+
+
+def test_weighted_quantiles_match_unweighted_and_follow_weights() -> None:
+    values = np.arange(1.0, 6.0)
+    assert analysis.weighted_quantiles(values, None, [0.5]) == pytest.approx([3.0])
+    heavy = np.array([0.0, 0.0, 0.0, 0.0, 1.0])
+    assert analysis.weighted_quantiles(values, heavy, [0.5]) == pytest.approx([5.0])
+    box = analysis.box_summary(values)
+    assert box["low"] <= box["q1"] <= box["median"] <= box["q3"] <= box["high"]
+    assert box["mean"] == 3.0
+
+
+def _parse(svg: str) -> ET.Element:
+    root = ET.fromstring(svg)
+    assert root.tag == f"{SVG}svg"
+    assert all("style" not in el.attrib for el in root.iter())
+    assert not list(root.iter(f"{SVG}script"))
+    return root
+
+
+def test_charts_are_well_formed_svg() -> None:
+    box = charts.BoxStats(-1.0, -0.5, 0.0, 0.5, 1.0)
+    svgs = [
+        charts.histogram([1, 3, 2], [0, 1, 2, 3], title="h", x_label="x"),
+        charts.box_plot(["a", "b"], {"s1": [box, None], "s2": [box, box]}, title="b",
+                        points={"s1": [[0.1, 0.2], []], "s2": [[], [0.3]]}),
+        charts.bar_chart(["p1", "p2", "p3"], [10.0, -5.0, float("nan")], errors=[1, 2, 0],
+                         title="bars"),
+        charts.line_chart([0, 1, 2], {"r": [1.0, None, 1.2], "e": [0.5, 0.6, 0.7]}, title="l"),
+        charts.box_plot([], {}, title="empty"),
+        charts.line_chart([], {}, title="empty"),
+    ]  # fmt: skip
+    for svg in svgs:
+        _parse(svg)
+    bars = _parse(svgs[2])
+    assert len([r for r in bars.iter(f"{SVG}rect")]) == 2  # the NaN bar is left out
+    boxes = _parse(svgs[1])
+    assert len(list(boxes.iter(f"{SVG}circle"))) == 3
+
+
+def test_chart_labels_are_escaped() -> None:
+    evil = '<script>alert("x")</script>'
+    svg = charts.bar_chart([evil], [1.0], title=evil, y_label=evil)
+    root = _parse(svg)
+    assert "<script>" not in svg
+    texts = [t.text for t in root.iter(f"{SVG}text")] + [root.find(f"{SVG}title").text]
+    assert evil in texts  # shown as text, not markup
+    hist = charts.histogram([1], [0, 1], title=evil, x_label=evil)
+    assert "<script>" not in hist and _parse(hist) is not None
+
+
+def test_histogram_rejects_mismatched_edges() -> None:
+    with pytest.raises(ValueError, match="edges"):
+        charts.histogram([1, 2], [0, 1], title="bad")
+
+
+def test_study_form_parses_conditions_and_matrix_and_maps_messages() -> None:
+    values = {
+        "modes": "2", "subqueries": "2", "n_queries": "3", "n_ratings": "0", "samples": "200",
+        "planner_restarts": "1", "practice_query": "0", "example_query": "1",
+        "acquisition": "volume", "transition_prior": "matrix",
+        "transition_matrix": "0.9 0.1\n0.2, 0.8", "condition_name_0": "active",
+        "condition_name_1": "random", "condition_acquisition_1": "random",
+        "condition_n_queries_1": "x",
+    }  # fmt: skip
+    config, errors = config_from_form(values)
+    assert config["transition_prior"] == [[0.9, 0.1], [0.2, 0.8]]
+    assert config["conditions"] == [{"name": "active"}, {"name": "random", "acquisition": "random"}]
+    assert "conditions" in errors and config["prior_from"] is None
+    assert field_of("modes k must be between 1 and 6") == "modes"
+    assert field_of("transition_prior: G must be row-stochastic") == "transition_prior"
+    assert field_of("condition 'x': samples must be …") == "conditions"
+    assert field_of("study 'st' exists") == "slug"
+    assert field_of("something else entirely") is None

@@ -1,0 +1,122 @@
+"""Dry runs: simulated participants through the real HTTP flow, r per query count, marked
+simulated and left out of the default exports; the API job; the CLI."""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+
+import numpy as np
+import pytest
+
+from app.core.model import ModelSpec, transition_prior
+from app.core.users import SimulatedUser
+from app.study import dryrun
+from app.study.models import Participant as ParticipantRow
+from tests.web.helpers import ADMIN, ADMIN_TOKEN, SLUG
+
+
+def test_step_user_answers_as_the_tree_user() -> None:
+    spec = ModelSpec.create(2, 5, 2, transition_prior("uniform", 2))
+    rng = np.random.default_rng(3)
+    theta = rng.standard_normal(spec.n_params)
+    for _ in range(20):
+        tree = rng.standard_normal((7, 5))
+        whole = SimulatedUser(theta, spec, "oracle", np.random.default_rng(1)).answer(tree)
+        step = dryrun.StepUser(theta, spec, "oracle", np.random.default_rng(1))
+        step.start_query()
+        node, answers = 0, []
+        for _ in range(2):
+            choice = step.choose(tree[node], tree[2 * node + 1], tree[2 * node + 2])
+            answers.append("AB".index(choice))
+            node = 2 * node + 1 + answers[-1]
+        assert answers == whole.tolist()
+
+
+def test_dry_run_reports_r_and_marks_data_simulated(make_env) -> None:  # noqa: ANN001
+    env = make_env(n_queries=3, n_ratings=1)
+    report = dryrun.run_dry_run(
+        env.client(),
+        slug=SLUG,
+        admin_token=ADMIN_TOKEN,
+        n=2,
+        user="oracle",
+        rng=np.random.default_rng(0),
+    )
+    assert sorted({(r["participant"], r["iteration"]) for r in report.rows}) == [
+        (p, i) for p in range(2) for i in range(4)
+    ]
+    assert all(-1 <= r["r_w1"] <= 1 for r in report.rows)
+    assert [row["iteration"] for row in report.mean_r()] == [0, 1, 2, 3]
+    assert len(report.answer_seconds) == 2 * 3 * 2
+    assert "| 3 | 2 |" in report.table() and "time per answer" in report.table()
+    assert env.count(ParticipantRow) == 2
+    client = env.client()
+    people = client.get(f"/api/v1/studies/{SLUG}/export/participants.csv", headers=ADMIN).text
+    assert list(csv.DictReader(io.StringIO(people))) == []
+    sims = client.get(
+        f"/api/v1/studies/{SLUG}/export/participants.json?simulated=true", headers=ADMIN
+    )
+    states = [(p["simulated"], p["phase"]) for p in sims.json()]
+    assert states == [(True, "done"), (True, "done")]
+
+
+def test_given_truths_and_early_stop(env) -> None:  # noqa: ANN001
+    truth = [0.5] * 15
+    report = dryrun.run_dry_run(
+        env.client(),
+        slug=SLUG,
+        admin_token=ADMIN_TOKEN,
+        n=1,
+        queries=1,
+        truths=[truth],
+        rng=np.random.default_rng(0),
+    )
+    assert [r["iteration"] for r in report.rows] == [0, 1]
+    with pytest.raises(ValueError, match="ground truths"):
+        dryrun.run_dry_run(
+            env.client(),
+            slug=SLUG,
+            admin_token=ADMIN_TOKEN,
+            n=2,
+            truths=[truth],
+            rng=np.random.default_rng(0),
+        )
+    with pytest.raises(dryrun.DryRunError, match="403"):
+        dryrun.run_dry_run(
+            env.client(), slug=SLUG, admin_token="wrong", n=1, rng=np.random.default_rng(0)
+        )
+
+
+def test_dry_run_job_through_the_api(env) -> None:  # noqa: ANN001
+    client = env.client()
+    bad = client.post(f"/api/v1/studies/{SLUG}/dry-run", json={"n": 0}, headers=ADMIN)
+    assert bad.status_code == 422
+    missing = client.post("/api/v1/studies/nope/dry-run", json={"n": 1}, headers=ADMIN)
+    assert missing.status_code == 404
+    job = client.post(f"/api/v1/studies/{SLUG}/dry-run", json={"n": 1, "queries": 1}, headers=ADMIN)
+    assert job.status_code == 202, job.text
+    job_id = job.json()["id"]
+    for _ in range(600):  # wait for the background thread (bounded; no timing assert)
+        status = client.get(f"/api/v1/dry-runs/{job_id}", headers=ADMIN).json()
+        if status["status"] != "running":
+            break
+        time.sleep(0.1)
+    assert status["status"] == "done", status
+    assert [row["iteration"] for row in status["result"]["mean_r"]] == [0, 1]
+    assert client.get("/api/v1/dry-runs/nope", headers=ADMIN).status_code == 404
+
+
+def test_cli_dry_run_in_process(env, monkeypatch, capsys, tmp_path) -> None:  # noqa: ANN001
+    from app.cli import main
+
+    monkeypatch.setenv("DATABASE_URL", env.url)
+    monkeypatch.setenv("RDYN_ADMIN_TOKEN", ADMIN_TOKEN)
+    monkeypatch.setenv("RDYN_SELECTION_WORKERS", "1")
+    plot = tmp_path / "r.png"
+    code = main(["dry-run", "--study", SLUG, "--n", "1", "--queries", "1", "--plot", str(plot)])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "| queries | n | r w1 | r w2 | r alpha1 |" in out and "| 1 | 1 |" in out
+    assert plot.stat().st_size > 1000
