@@ -107,6 +107,30 @@ def has_started(*, session: Session, study: Study) -> bool:
     return bool(session.scalar(stmt))
 
 
+@dataclass(frozen=True)
+class QueryDbPolicy:
+    """Where a study's query database may live (None: anywhere) and its largest size."""
+
+    dirs: tuple[Path, ...] | None = None
+    max_bytes: int | None = None
+
+
+ANYWHERE = QueryDbPolicy()
+
+
+def check_query_db_file(path: str, policy: QueryDbPolicy) -> None:
+    """Raise BadInputError if ``path`` is outside the allowed folders or too large to load."""
+    resolved = Path(path).resolve()  # symlinks and ".." cannot escape the folder
+    if policy.dirs is not None and not any(resolved.is_relative_to(d) for d in policy.dirs):
+        allowed = ", ".join(str(d) for d in policy.dirs)
+        raise BadInputError(f"query_db: {path} is outside the data folder ({allowed})")
+    size = resolved.stat().st_size
+    if policy.max_bytes is not None and size > policy.max_bytes:
+        raise BadInputError(
+            f"query_db: {path} is {size} bytes, above the limit of {policy.max_bytes}"
+        )
+
+
 def _checked_config(*, session: Session, data: dict, resources: Resources) -> StudyConfig:
     unknown = set(data) - set(EDITABLE)
     if unknown:
@@ -114,6 +138,7 @@ def _checked_config(*, session: Session, data: dict, resources: Resources) -> St
     config = StudyConfig(**data).validate()
     if not Path(config.query_db).exists():
         raise BadInputError(f"query_db: no query database at {config.query_db}")
+    check_query_db_file(config.query_db, getattr(resources, "query_db_policy", ANYWHERE))
     config.query_db_checksum = ""
     try:
         db = resources.query_db(config)

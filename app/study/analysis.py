@@ -174,7 +174,14 @@ def rating_distribution(table: np.ndarray, kinds: tuple[str, ...] = KINDS) -> li
     out = []
     for k, kind in enumerate(kinds):
         col = table[:, k] if table.size else np.array([])
-        row: dict = {"kind": kind, "n": int(col.size), "values": col.tolist()}
+        row: dict = {
+            "kind": kind,
+            "n": int(col.size),
+            "values": col.tolist(),
+            "mean": None,
+            "sd": None,
+            "box": None,
+        }
         if col.size:
             sd = float(col.std(ddof=1)) if col.size > 1 else 0.0
             row.update(mean=float(col.mean()), sd=sd, box=box_summary(col))

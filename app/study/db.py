@@ -14,13 +14,20 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from sqlalchemy import Engine, create_engine, event, func, select
+from sqlalchemy import Engine, create_engine, event, func, make_url, select
 from sqlalchemy.orm import Session, sessionmaker
 
 # Per worker process. A request holds at most one pooled connection at a time (plus one lock
 # connection from the separate lock pool), and FastAPI runs sync routes on 40 threads.
 PG_POOL = {"pool_size": 10, "max_overflow": 30, "pool_timeout": 30, "pool_recycle": 1800}
 PG_LOCK_POOL = {"pool_size": 2, "max_overflow": 40, "pool_timeout": 30, "pool_recycle": 1800}
+# SQLite: every transaction takes the file's write lock (BEGIN IMMEDIATE), so at most one runs
+# at a time anyway. One pooled connection per process turns the wait for it into an immediate
+# in-process hand-over (the pool's queue) instead of SQLite's busy handler, which polls with
+# sleeps of up to 100 ms: under load the lock then sat idle between transactions and requests
+# queued into timeouts. The busy timeout still covers other processes (CLI, several workers).
+SQLITE_POOL = {"pool_size": 1, "max_overflow": 0, "pool_timeout": 20}
+SQLITE_BUSY_TIMEOUT_S = 20
 
 _lock_engines: weakref.WeakKeyDictionary[Engine, Engine] = weakref.WeakKeyDictionary()
 _lock_engines_guard = threading.Lock()
@@ -45,7 +52,14 @@ def make_engine(url: str) -> Engine:
     path = url.split(":///", 1)[-1]
     if path and path != ":memory:":
         Path(path).parent.mkdir(parents=True, exist_ok=True)
-    engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
+    if make_url(url).database in (None, "", ":memory:"):
+        engine = create_engine(url, connect_args={"check_same_thread": False})
+    else:
+        engine = create_engine(
+            url,
+            connect_args={"check_same_thread": False, "timeout": SQLITE_BUSY_TIMEOUT_S},
+            **SQLITE_POOL,
+        )
 
     @event.listens_for(engine, "connect")
     def _on_connect(dbapi_connection, _record) -> None:  # noqa: ANN001
@@ -53,7 +67,7 @@ def make_engine(url: str) -> Engine:
         cursor = dbapi_connection.cursor()
         cursor.execute("PRAGMA journal_mode=WAL")
         cursor.execute("PRAGMA foreign_keys=ON")
-        cursor.execute("PRAGMA busy_timeout=30000")
+        cursor.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_S * 1000}")
         cursor.execute("PRAGMA synchronous=NORMAL")
         cursor.close()
 

@@ -12,6 +12,7 @@ import json
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from app.study import faults
 from app.study import posterior as post
 from app.study.errors import BadInputError, ConflictError, OutOfTurnError
 from app.study.learning import finish, new_subquery
@@ -137,6 +138,7 @@ def answer(
         chosen = row.node_a if choice == "A" else row.node_b
         session.add(new_subquery(participant, query_index, subquery + 1, row.db_query, chosen))
     session.flush()
+    faults.point("answer:before_commit")
 
 
 def rating_items(*, session: Session, participant_id: str) -> list[RatingItem]:
@@ -181,6 +183,7 @@ def rate(
     if item_index + 1 >= config.n_ratings:
         finish(participant, config)
     session.flush()
+    faults.point("rating:before_commit")
 
 
 def answered_query_count(*, session: Session, participant_id: str, s: int) -> int:

@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 
 from app.driving.dynamics import LANE_WIDTH, ROAD_EDGES, in_collision
 from app.driving.planner import OFFROAD_PENALTY, plan_for_query, query_start, validation_weights
+from app.study import faults
 from app.study import posterior as post
 from app.study.models import (
     Participant,
@@ -182,9 +183,15 @@ def compute(*, work: UpdateWork | RatingWork, resources: Resources) -> Result:
         t0 = time.perf_counter()
         samples, weights = post.decode_samples(snapshot)
         rng = post.participant_rng(work.seed, post.PURPOSE_SELECT, work.iteration)
-        choice = resources.select(
-            config, samples.astype(float), weights, exclude=work.exclude, rng=rng
+        choice = resources.select(  # the prior (iteration 0) is shared: scored once
+            config,
+            samples.astype(float),
+            weights,
+            exclude=work.exclude,
+            rng=rng,
+            shared=work.iteration == 0,
         )
+        faults.point("select:during")
         score = choice.score if np.isfinite(choice.score) else None
         result.selection = {
             "query_index": work.iteration,
@@ -278,6 +285,7 @@ def _store_selection(
     )
     if session.scalars(stmt).first() is not None:
         return
+    faults.point("posterior:after_store")  # the snapshot is flushed (autoflush)
     session.add(QuerySelection(participant_id=participant.id, **sel))
     session.add(new_subquery(participant, sel["query_index"], 1, sel["db_query"], 0))
 

@@ -21,6 +21,7 @@ from app.driving.querydb import QueryDatabase
 
 PURPOSE_SAMPLER, PURPOSE_SELECT, PURPOSE_SIDE, PURPOSE_RATING, PURPOSE_PRACTICE = 1, 2, 3, 4, 5
 PURPOSE_CONDITION = 6
+PURPOSE_PRIOR = 7  # the prior sample, shared by every participant (not seeded by theirs)
 CHOICES = ("A", "B")
 
 
@@ -60,10 +61,19 @@ def study_prior(spec: ModelSpec, gaussian: dict | None) -> Prior:
 def new_sampler(
     spec: ModelSpec, seed: int, samples: int, prior: Prior | None = None
 ) -> SequentialMonteCarlo:
-    """A fresh SMC over ``prior`` (default: the paper's), seeded by the participant's seed."""
-    rng = participant_rng(seed, PURPOSE_SAMPLER)
+    """A fresh SMC over ``prior`` (default: the paper's): the initial particles are the shared
+    prior sample (``shared_prior_rng``), every later draw (resampling, moves) comes from the
+    participant's seed. So every participant of a study starts from the same prior posterior and
+    its scores are computed once (``Resources`` caches them); sessions still replay exactly."""
     prior = prior if prior is not None else BoundedUniformPrior(spec)
-    return SequentialMonteCarlo(prior, n_particles=samples, rng=rng)
+    smc = SequentialMonteCarlo(prior, n_particles=samples, rng=shared_prior_rng(samples))
+    smc.rng = participant_rng(seed, PURPOSE_SAMPLER)
+    return smc
+
+
+def shared_prior_rng(samples: int) -> np.random.Generator:
+    """The Generator of the prior sample of ``samples`` particles (the same for everyone)."""
+    return np.random.default_rng(np.random.SeedSequence([0, PURPOSE_PRIOR, samples]))
 
 
 def recompute(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -22,17 +23,65 @@ def model_spec(config: StudyConfig) -> ModelSpec:
     return ModelSpec.create(config.modes, 5, config.subqueries, G)
 
 
+SCORE_CACHE = 8  # scores kept per selector: the shared prior's (one per M and prior)
+
+
 @dataclass
 class LockedSelector:
-    """A QuerySelector with a lock: its kernel's buffers and workers are not thread-safe."""
+    """A QuerySelector with a lock: its kernel's buffers and workers are not thread-safe.
+
+    The scores of a posterior seen before (same samples and weights, byte for byte: in
+    practice the shared prior sample of ``posterior.new_sampler``) are reused, so the first
+    selection of every participant after the first costs no numerical work and never waits
+    for the lock. Exclusions and ties are applied per call exactly as ``QuerySelector.select``.
+    """
 
     selector: QuerySelector
     lock: threading.Lock = field(default_factory=threading.Lock)
+    scores: OrderedDict = field(default_factory=OrderedDict)
+    guard: threading.Lock = field(default_factory=threading.Lock)
 
-    def select(self, theta: np.ndarray, weights: np.ndarray, *, exclude: list[int], rng):  # noqa: ANN001
-        """Select the best query not excluded (see QuerySelector.select)."""
-        with self.lock:
-            return self.selector.select(theta, weights, exclude=exclude, rng=rng)
+    def select(self, theta, weights, *, exclude: list[int], rng, shared: bool = False):  # noqa: ANN001
+        """Select the best query not excluded (see QuerySelector.select); ``shared``: the
+        posterior is one many participants have (the prior), so its scores are kept."""
+        if self.selector.method == "random" or not shared:
+            with self.lock:
+                return self.selector.select(theta, weights, exclude=exclude, rng=rng)
+        key = _digest(theta, weights)
+        with self.guard:
+            cached = self.scores.get(key)
+        if cached is None:
+            with self.lock:
+                with self.guard:
+                    cached = self.scores.get(key)
+                if cached is None:
+                    cached = self.selector.scores(theta, weights)
+        with self.guard:
+            self.scores[key] = cached
+            self.scores.move_to_end(key)
+            while len(self.scores) > SCORE_CACHE:
+                self.scores.popitem(last=False)
+        return _best(cached, self.selector.method, exclude, rng)
+
+
+def _digest(theta: np.ndarray, weights: np.ndarray | None) -> bytes:
+    h = hashlib.sha256(np.ascontiguousarray(theta, dtype=float).tobytes())
+    h.update(b"-" if weights is None else np.ascontiguousarray(weights, dtype=float).tobytes())
+    return h.digest()
+
+
+def _best(all_scores: np.ndarray, method: str, exclude: list[int], rng) -> Selection:  # noqa: ANN001
+    """The selection of QuerySelector.select from precomputed scores."""
+    excluded = np.zeros(all_scores.shape[0], dtype=bool)
+    excluded[list(exclude)] = True
+    if excluded.all():
+        raise ValueError("every query in the database has been asked")
+    scores = all_scores.copy()
+    scores[excluded] = np.nan
+    key = scores if method == "volume" else -scores
+    best = np.flatnonzero(key == np.nanmin(key))
+    idx = int(best[0] if best.size == 1 else rng.choice(best))
+    return Selection(idx, float(scores[idx]), scores)
 
 
 class Resources:
@@ -72,15 +121,22 @@ class Resources:
                 self._selectors[key] = LockedSelector(sel)
             return self._selectors[key]
 
-    def select(self, config: StudyConfig, theta, weights, *, exclude, rng) -> Selection:  # noqa: ANN001
-        """Select the next query for a study."""
-        return self.selector(config).select(theta, weights, exclude=exclude, rng=rng)
+    def select(self, config: StudyConfig, theta, weights, *, exclude, rng, shared=False):  # noqa: ANN001
+        """Select the next query for a study (``shared``: see LockedSelector.select)."""
+        selector = self.selector(config)
+        return selector.select(theta, weights, exclude=exclude, rng=rng, shared=shared)
 
     def warm_up(self, config: StudyConfig) -> None:
-        """Build the study's selector and run one selection, so worker processes are started."""
+        """Build the study's selector (its worker processes start) and score the shared prior
+        sample, so the first selection of every participant is ready before the first one."""
+        from app.study import posterior as post
+
         spec = model_spec(config)
-        theta = np.zeros((config.samples, spec.n_params))
-        self.select(config, theta, None, exclude=[], rng=np.random.default_rng(0))
+        prior = post.study_prior(spec, config.prior)
+        smc, posterior = post.recompute(spec, self.query_db(config), 0, config.samples, [], prior)
+        samples, weights = post.decode_samples(post.encode_snapshot(smc, posterior, 0))
+        rng = np.random.default_rng(0)  # as learning.compute sees it: float32 samples, stored
+        self.select(config, samples.astype(float), weights, exclude=[], rng=rng, shared=True)
 
     def clip(self, config: StudyConfig, db_query: int, node: int) -> dict:
         """The JSON clip of one node of a database query, with its id ``"{query}:{node}"``."""

@@ -110,7 +110,7 @@ def export(
 
 @router.get("/participants/{participant_id}/posterior")
 def participant_posterior(
-    participant_id: str, session: SessionDep, iteration: int | None = Query(None, ge=0)
+    participant_id: str, session: SessionDep, iteration: int | None = Query(None, ge=0, le=10**6)
 ) -> dict:
     """Return a participant's posterior samples after ``iteration`` queries (default latest)."""
     return admin.participant_posterior(

@@ -49,8 +49,15 @@ def _login_form(request: Request, target: str, error: str | None, status: int) -
     response = render(
         request, "admin/login.html", {"next": target, "error": error, "login_csrf": token}, status
     )
+    secure = request.app.state.settings.cookie_secure or request.url.scheme == "https"
     response.set_cookie(
-        LOGIN_CSRF_COOKIE, token, max_age=3600, httponly=True, samesite="strict", path="/admin"
+        LOGIN_CSRF_COOKIE,
+        token,
+        max_age=3600,
+        httponly=True,
+        samesite="strict",
+        secure=secure,
+        path="/admin",
     )
     return response
 
@@ -62,16 +69,34 @@ def login(
     csrf_token: Annotated[str, Form()] = "",
     next: Annotated[str, Form()] = "/admin",  # noqa: A002
 ) -> Response:
-    """Check the login form's token; set the session cookie and go to ``next``."""
+    """Check the login form's token; set the session cookie and go to ``next``.
+
+    Failed passwords are rate limited per client address (``security.LoginLimiter``): once the
+    limit is reached every attempt, right or wrong, is 429 with Retry-After until it expires.
+    """
+    limiter, client = request.app.state.login_limiter, _client(request)
+    wait = limiter.retry_after(client)
+    if wait is not None:
+        message = f"Too many failed logins; try again in {wait} seconds."
+        response = _login_form(request, safe_next(next), message, 429)
+        response.headers["Retry-After"] = str(wait)
+        return response
     expected = request.cookies.get(LOGIN_CSRF_COOKIE, "")
     if not expected or not hmac.compare_digest(expected, csrf_token):
         return _login_form(request, safe_next(next), "The form expired; please try again.", 403)
     if not auth.check_login_password(request.app.state.settings, password):
+        limiter.failed(client)
         return _login_form(request, safe_next(next), "That is not the admin token.", 401)
+    limiter.succeeded(client)
     response = RedirectResponse(safe_next(next), status_code=303)
     auth.login_session(response, request.app.state.settings, request=request)
     response.delete_cookie(LOGIN_CSRF_COOKIE, path="/admin")
     return response
+
+
+def _client(request: Request) -> str:
+    # the proxy's X-Forwarded-For is applied only for trusted proxies (forwarded_allow_ips)
+    return request.client.host if request.client else "unknown"
 
 
 @router.post("/logout")

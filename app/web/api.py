@@ -49,7 +49,7 @@ def join_study(
         simulated=simulated,
     )
     response.status_code = 201 if created else 200
-    secure = request.app.state.settings.cookie_secure
+    secure = request.app.state.settings.cookie_secure or request.url.scheme == "https"
     response.set_cookie(cookie, token, httponly=True, samesite="lax", path="/", secure=secure)
     return ParticipantOut(participant_id=participant.id, token=token)
 

@@ -7,6 +7,7 @@ from contextlib import asynccontextmanager
 from dataclasses import replace
 from pathlib import Path
 
+import anyio.to_thread
 import jinja2
 from fastapi import FastAPI
 from fastapi.concurrency import run_in_threadpool
@@ -16,7 +17,7 @@ from fastapi.templating import Jinja2Templates
 from app.study import studies
 from app.study.db import make_engine, make_sessionmaker
 from app.study.resources import Resources
-from app.web import admin_api, admin_pages, api, errors, pages
+from app.web import admin_api, admin_pages, api, errors, pages, security
 from app.web.auth import ensure_admin_token
 from app.web.deps import ParticipantLocks
 from app.web.settings import Settings
@@ -31,6 +32,8 @@ def create_app(settings: Settings) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        # the sync routes' threadpool (anyio's default: 40 threads, too few for 200 participants)
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.threads
         await run_in_threadpool(warm_up, app)
         yield
         resources.close()
@@ -51,6 +54,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.include_router(pages.router)
     app.include_router(admin_pages.router)
     errors.install(app)
+    security.install(app, settings)
     return app
 
 

@@ -12,7 +12,7 @@ from typing import Annotated
 from fastapi import Depends, Request
 from sqlalchemy.orm import Session
 
-from app.study import learning, participants
+from app.study import faults, learning, participants
 from app.study.db import participant_lock
 from app.study.models import Participant
 from app.study.resources import Resources
@@ -44,7 +44,11 @@ class ParticipantLocks:
 
 
 def get_session(request: Request) -> Iterator[Session]:
-    """Open the request's session; commit when the handler returns, roll back on error."""
+    """Open the request's session; commit when the handler returns, roll back on error.
+
+    The session takes a pooled connection only for a transaction and gives it back at each
+    commit, so a request holds none while it waits for a lock or computes.
+    """
     with request.app.state.sessions() as session:
         try:
             yield session
@@ -92,6 +96,7 @@ class Actor:
             session.commit()
             if work is None:
                 break
+            faults.point("answer:after_commit")  # committed; posterior work next
             result = learning.compute(work=work, resources=resources)
             learning.apply(session=session, participant=participant, result=result)
         session.commit()

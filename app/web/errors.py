@@ -6,6 +6,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response
 from jinja2 import TemplateNotFound
+from sqlalchemy import exc as sa_exc
 from starlette.exceptions import HTTPException
 
 from app.study.errors import StudyError
@@ -15,17 +16,32 @@ def _wants_json(request: Request) -> bool:
     return request.url.path.startswith("/api/")
 
 
-def error_response(request: Request, status: int, message: str) -> Response:
+BUSY_MESSAGE = "The server is busy; please retry"
+BUSY_RETRY_AFTER_S = 2
+# The database is locked, down or out of connections: a retry will likely succeed. (Integrity
+# errors are not here: they are a conflict, not a busy server.)
+UNAVAILABLE = (
+    sa_exc.OperationalError,
+    sa_exc.InterfaceError,
+    sa_exc.DisconnectionError,
+    sa_exc.TimeoutError,
+)
+
+
+def error_response(
+    request: Request, status: int, message: str, headers: dict[str, str] | None = None
+) -> Response:
     """The JSON error ``{"detail": message}`` for /api, else the rendered error page."""
     if _wants_json(request):
-        return JSONResponse({"detail": message}, status_code=status)
+        return JSONResponse({"detail": message}, status_code=status, headers=headers)
     templates = request.app.state.templates
+    context = {"status": status, "message": message}
     try:
         return templates.TemplateResponse(
-            request, "error.html", {"status": status, "message": message}, status_code=status
+            request, "error.html", context, status_code=status, headers=headers
         )
     except TemplateNotFound:
-        return PlainTextResponse(f"{status}: {message}", status_code=status)
+        return PlainTextResponse(f"{status}: {message}", status_code=status, headers=headers)
 
 
 def _validation_message(exc: RequestValidationError) -> str:
@@ -36,12 +52,42 @@ def _validation_message(exc: RequestValidationError) -> str:
     return "invalid request: " + "; ".join(parts)
 
 
+ERROR_SCHEMA = {
+    "title": "Error",
+    "type": "object",
+    "properties": {"detail": {"type": "string", "title": "Detail"}},
+    "required": ["detail"],
+}
+
+
+def _openapi_with_string_errors(app: FastAPI) -> None:
+    """Make the documented 422 body what ``_validation`` returns: ``{"detail": "<message>"}``."""
+    default = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schema = default()
+            schema.get("components", {}).get("schemas", {})["HTTPValidationError"] = ERROR_SCHEMA
+        return app.openapi_schema
+
+    app.openapi = openapi
+
+
 def install(app: FastAPI) -> None:
-    """Register the exception handlers on ``app``."""
+    """Register the exception handlers on ``app`` (and document their error body)."""
+    _openapi_with_string_errors(app)
 
     @app.exception_handler(StudyError)
     def _study_error(request: Request, exc: StudyError) -> Response:
         return error_response(request, exc.status, exc.detail)
+
+    def _unavailable(request: Request, _exc: Exception) -> Response:
+        # The session dependency has already rolled the request's transaction back.
+        headers = {"Retry-After": str(BUSY_RETRY_AFTER_S)}
+        return error_response(request, 503, BUSY_MESSAGE, headers)
+
+    for kind in UNAVAILABLE:
+        app.add_exception_handler(kind, _unavailable)
 
     @app.exception_handler(RequestValidationError)
     def _validation(request: Request, exc: RequestValidationError) -> Response:

@@ -7,6 +7,9 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, Field, StrictBool, StrictInt, StringConstraints
 
 Choice = Literal["A", "B"]
+# far above any study's N, s or rating items (those are 409 out of turn), far below what the
+# database can store (a 64-bit integer overflowed into a 500 before; found by schemathesis)
+MAX_INDEX = 1_000_000
 Millis = Annotated[float, Field(ge=0, le=86_400_000)]
 Param = Annotated[str, StringConstraints(max_length=500)] | StrictInt | float | StrictBool | None
 
@@ -44,8 +47,8 @@ class AdvanceIn(BaseModel):
 class AnswerIn(BaseModel):
     """The answer to one sub-query."""
 
-    query_index: Annotated[StrictInt, Field(ge=0)]
-    subquery: Annotated[StrictInt, Field(ge=1)]
+    query_index: Annotated[StrictInt, Field(ge=0, le=MAX_INDEX)]
+    subquery: Annotated[StrictInt, Field(ge=1, le=MAX_INDEX)]
     choice: Choice
     rt_ms: Millis
     replays: Annotated[StrictInt, Field(ge=0, le=100_000)] | None = None
@@ -55,7 +58,7 @@ class AnswerIn(BaseModel):
 class RatingIn(BaseModel):
     """The 1-7 ratings of every clip of one rating item."""
 
-    item_index: Annotated[StrictInt, Field(ge=0)]
+    item_index: Annotated[StrictInt, Field(ge=0, le=MAX_INDEX)]
     ratings: Annotated[
         dict[
             Annotated[str, StringConstraints(max_length=40)],

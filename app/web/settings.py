@@ -46,6 +46,29 @@ class Settings:
     cookie_secure: bool = _setting(False, "mark the participant cookie Secure (serve over HTTPS)")
     templates_dir: str = _setting(str(ROOT / "templates"), "folder of the Jinja templates")
     static_dir: str = _setting(str(ROOT / "static"), "folder served at /static")
+    threads: int = _setting(
+        256,
+        "threads running the (sync) routes; most wait on a participant's lock, the database or "
+        "the selector, so allow about one per concurrent participant",
+    )
+    max_body_bytes: int = _setting(262_144, "largest request body (bytes) of the API; 413 above")
+    max_admin_body_bytes: int = _setting(
+        1_048_576, "largest request body (bytes) of the dashboard and study configurations"
+    )
+    max_query_db_bytes: int = _setting(
+        268_435_456, "largest query database file (bytes) a study may use"
+    )
+    query_db_dirs: str = _setting(
+        "",
+        "folders (os.pathsep-separated) a study's query database must be in; "
+        "empty: `data` in production, anywhere in development and test",
+    )
+    forwarded_allow_ips: str = _setting(
+        "",
+        "comma-separated proxy addresses whose X-Forwarded-Proto/-For are trusted; empty: none",
+    )
+    login_max_failures: int = _setting(5, "failed admin logins per client address per window")
+    login_window_seconds: int = _setting(300, "window (s) of the admin login rate limit")
 
     @classmethod
     def from_env(cls, environ: dict[str, str] | None = None, **overrides: object) -> Settings:
@@ -67,8 +90,13 @@ class Settings:
             raise ValueError(
                 "set RDYN_SECRET_KEY: the placeholder secret is refused outside development"
             )
+        if self.threads < 1:
+            raise ValueError("threads must be >= 1")
         if self.selection_workers < 1 or self.clip_speed <= 0:
             raise ValueError("selection_workers must be >= 1 and clip_speed > 0")
+        limits = (self.max_body_bytes, self.max_admin_body_bytes, self.max_query_db_bytes)
+        if min(limits) < 1 or self.login_max_failures < 1 or self.login_window_seconds < 1:
+            raise ValueError("size limits and the login rate limit must be positive")
         return self
 
     @classmethod

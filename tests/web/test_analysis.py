@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -169,3 +170,19 @@ def test_study_form_parses_conditions_and_matrix_and_maps_messages() -> None:
     assert field_of("condition 'x': samples must be …") == "conditions"
     assert field_of("study 'st' exists") == "slug"
     assert field_of("something else entirely") is None
+
+
+def test_rating_distribution_without_ratings_has_explicit_empty_summaries():
+    """A study with answers but no ratings yet: every summary is None, never missing (the
+    analysis page formats them; a missing key broke it)."""
+    rows = analysis.rating_distribution(np.zeros((0, len(analysis.KINDS))))
+    assert [r["kind"] for r in rows] == list(analysis.KINDS)
+    assert all(
+        r["n"] == 0 and r["mean"] is None and r["sd"] is None and r["box"] is None for r in rows
+    )
+    import jinja2
+
+    templates = Path(__file__).resolve().parents[2] / "templates"
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(templates), autoescape=True)
+    macros = env.get_template("admin/macros.html").module
+    assert str(macros.num(rows[0]["mean"])).strip() == "–"

@@ -1,0 +1,33 @@
+"""Fault injection for the crash tests: ``point(name)`` SIGKILLs the process at a named point.
+
+Inert unless the environment names a point when this module is imported (test-only):
+
+- ``RDYN_FAULT_POINT=NAME`` kills the process with SIGKILL at ``point(NAME)``;
+- ``RDYN_FAULT_AFTER=n`` (default 1) only on the n-th time this process reaches that point.
+
+The points (``tests/web/test_faults.py``, docs/server.md "Faults"): ``answer:before_commit``,
+``answer:after_commit``, ``posterior:after_store``, ``select:during``, ``rating:before_commit``.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+
+FAULT_POINT = os.environ.get("RDYN_FAULT_POINT", "")
+FAULT_AFTER = int(os.environ.get("RDYN_FAULT_AFTER", "1") or "1")
+
+_hits = 0
+_guard = threading.Lock()
+
+
+def point(name: str) -> None:
+    """Kill this process (SIGKILL, no clean-up) if ``name`` is the configured fault point."""
+    global _hits
+    if not FAULT_POINT or name != FAULT_POINT:
+        return
+    with _guard:
+        _hits += 1
+        if _hits >= FAULT_AFTER:
+            os.kill(os.getpid(), signal.SIGKILL)

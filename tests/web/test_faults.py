@@ -1,0 +1,425 @@
+"""SIGKILL at each point of an answer's handling, then restart: nothing lost, nothing doubled.
+
+Each test serves a real ``rdyn serve`` (uvicorn, loopback, a SQLite file) with
+``RDYN_FAULT_POINT`` set (``app/study/faults.py``), drives a participant with httpx until the
+process kills itself, restarts the server on the same file without the fault and checks the
+database (read with ``sqlite3``), the resumed state, resends, the posterior (bit for bit against
+a recomputation from the stored answers) and the rest of the session (equal to that of an
+uncrashed participant with the same seed and the same choices).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import sqlite3
+import subprocess
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import pytest
+
+from app.study import posterior as post
+from app.study import studies
+from app.study.db import make_engine, make_sessionmaker, transaction
+from app.study.resources import Resources, model_spec
+from app.study.studies import StudyConfig
+from tests.browser.harness import ROOT, _wait_until_up, free_port, rdyn
+from tests.web.helpers import ADMIN_TOKEN, SLUG
+
+N_QUERIES, SUBQUERIES, SAMPLES = 3, 2, 200
+CHOICES = "ABBABA"  # the participant's choice at sub-query (q, s): CHOICES[q * 2 + s - 1]
+MAX_STEPS = 40
+SUBQUERY_TABLE_COLUMNS = "query_index, subquery, db_query, context_node, left, choice"
+
+
+@dataclass
+class Server:
+    """One ``rdyn serve`` process on a free loopback port."""
+
+    process: subprocess.Popen
+    url: str
+
+
+@pytest.fixture
+def serve(tmp_path: Path) -> Iterator[Callable[..., Server]]:
+    """``serve(db_path, fault=None, after=1)`` starts a server; every one is killed at the end."""
+    started: list[Server] = []
+
+    def start(db_path: Path, fault: str | None = None, after: int = 1) -> Server:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("RDYN_FAULT_")}
+        env.update(
+            DATABASE_URL=f"sqlite:///{db_path}",
+            RDYN_ENVIRONMENT="test",
+            RDYN_SECRET_KEY="not-a-placeholder",
+            RDYN_ADMIN_TOKEN=ADMIN_TOKEN,
+            RDYN_SELECTION_WORKERS="1",  # in-process: a SIGKILL leaves no orphaned workers
+        )
+        if fault is not None:
+            env.update(RDYN_FAULT_POINT=fault, RDYN_FAULT_AFTER=str(after))
+        port = free_port()
+        log = tmp_path / f"server{len(started)}.log"
+        with log.open("w") as out:
+            process = subprocess.Popen(
+                rdyn("serve", "--host", "127.0.0.1", "--port", str(port)),
+                cwd=ROOT,
+                env=env,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+            )
+        server = Server(process, f"http://127.0.0.1:{port}")
+        started.append(server)
+        _wait_until_up(f"{server.url}/api/v1/studies/{SLUG}", process, log)
+        return server
+
+    yield start
+    for server in started:
+        if server.process.poll() is None:
+            server.process.kill()
+        server.process.wait(timeout=30)
+
+
+def make_study_db(path: Path, template: Path, query_db: Path, n_ratings: int) -> StudyConfig:
+    """A migrated SQLite file with the study ``test`` (N = 3, s = 2, M = 200); its config."""
+    shutil.copy(template, path)
+    engine = make_engine(f"sqlite:///{path}")
+    config = StudyConfig(
+        query_db=str(query_db),
+        n_queries=N_QUERIES,
+        subqueries=SUBQUERIES,
+        n_ratings=n_ratings,
+        samples=SAMPLES,
+        planner_restarts=1,
+    )
+    with transaction(make_sessionmaker(engine)) as session:
+        studies.create(session=session, slug=SLUG, name="Fault study", config=config)
+    engine.dispose()
+    return config
+
+
+class Client:
+    """A participant of one study, talking to whichever server is up (its token survives)."""
+
+    def __init__(self, server: Server) -> None:
+        self.http = httpx.Client(base_url=server.url, timeout=120)
+        response = self.http.post(f"/api/v1/studies/{SLUG}/participants", json={})
+        assert response.status_code == 201, response.text
+        self.id = response.json()["participant_id"]
+        self.headers = {"Authorization": f"Bearer {response.json()['token']}"}
+
+    def connect(self, server: Server) -> None:
+        self.http.close()
+        self.http = httpx.Client(base_url=server.url, timeout=120)
+
+    def close(self) -> None:
+        self.http.close()
+
+    def state(self) -> dict:
+        response = self.http.get("/api/v1/participant/state", headers=self.headers)
+        assert response.status_code == 200, response.text
+        return response.json()
+
+    def post(self, action: tuple[str, dict]) -> dict:
+        path, body = action
+        response = self.http.post(f"/api/v1/participant/{path}", json=body, headers=self.headers)
+        assert response.status_code == 200, response.text
+        return response.json()
+
+    def drive(self) -> tuple[str, dict] | None:
+        """Take the next step until the study is done; on a dropped connection return the
+        action whose request failed (None if the study finished without one)."""
+        state = self.state()
+        for _ in range(MAX_STEPS):
+            if state["phase"] == "done":
+                return None
+            action = next_action(state)
+            try:
+                state = self.post(action)
+            except httpx.TransportError:
+                return action
+        raise AssertionError(f"the participant did not finish in {MAX_STEPS} steps: {state}")
+
+
+def next_action(state: dict) -> tuple[str, dict]:
+    """The request that answers the pending step (fixed choices)."""
+    step = state["step"]
+    kind = step["kind"]
+    if kind == "consent":
+        return "consent", {"agree": True}
+    if kind == "instructions":
+        return "advance", {}
+    if kind == "practice":
+        return "advance", {"choice": "A", "rt_ms": 900}
+    if kind == "subquery":
+        q, s = step["query_index"], step["subquery"]
+        body = {"query_index": q, "subquery": s, "choice": CHOICES[q * SUBQUERIES + s - 1]}
+        return "answers", {**body, "rt_ms": 1500, "replays": 1, "events": []}
+    if kind == "rating":
+        ratings = {clip["id"]: 4 for clip in step["clips"]}
+        return "ratings", {"item_index": step["item_index"], "ratings": ratings, "rt_ms": 8000}
+    raise AssertionError(f"no action for step {step}")
+
+
+# --- the database, read with sqlite3 (the server is dead or running; WAL readers never block)
+
+
+def query(db_path: Path, sql: str, *args: object) -> list[tuple]:
+    conn = sqlite3.connect(db_path, timeout=30)
+    try:
+        return conn.execute(sql, args).fetchall()
+    finally:
+        conn.close()
+
+
+def subquery_rows(db_path: Path, pid: str) -> list[tuple]:
+    return query(
+        db_path,
+        f"SELECT {SUBQUERY_TABLE_COLUMNS}, answered_at FROM shown_subqueries"
+        " WHERE participant_id = ? ORDER BY query_index, subquery",
+        pid,
+    )
+
+
+def iterations(db_path: Path, pid: str) -> list[int]:
+    sql = "SELECT iteration FROM posterior_snapshots WHERE participant_id = ? ORDER BY 1"
+    return [r[0] for r in query(db_path, sql, pid)]
+
+
+def selection_indexes(db_path: Path, pid: str) -> list[int]:
+    sql = "SELECT query_index FROM query_selections WHERE participant_id = ? ORDER BY 1"
+    return [r[0] for r in query(db_path, sql, pid)]
+
+
+def check_consistent(db_path: Path, pid: str) -> None:
+    """Nothing half-written: the invariants every committed transaction keeps."""
+    assert query(db_path, "PRAGMA integrity_check") == [("ok",)]
+    assert query(db_path, "PRAGMA foreign_key_check") == []
+    rows = subquery_rows(db_path, pid)
+    selections = dict(
+        query(
+            db_path,
+            "SELECT query_index, db_query FROM query_selections WHERE participant_id = ?",
+            pid,
+        )
+    )
+    snaps = iterations(db_path, pid)
+    answered = [r for r in rows if r[5] is not None]
+    complete = sum(1 for r in answered if r[1] == SUBQUERIES)
+    assert len(rows) - len(answered) <= 1  # at most one pending sub-query ...
+    assert rows[: len(answered)] == answered  # ... and it is the last one shown
+    assert all(r[6] is not None for r in answered)
+    by_key = {(r[0], r[1]): r for r in rows}
+    for q, s, db_query, context, *_ in rows:
+        assert selections.get(q) == db_query  # a sub-query only of a stored selection
+        if s == 1:
+            assert context == 0
+        else:  # sub-query s continues the node chosen at s - 1
+            prev = by_key[(q, s - 1)]
+            assert prev[5] is not None and context == 2 * prev[3] + (1 if prev[5] == "A" else 2)
+    for q in selections:  # a selection always comes with its first sub-query and its posterior
+        assert (q, 1) in by_key and q in snaps
+    assert snaps == list(range(len(snaps))) and len(snaps) <= complete + 1
+
+
+def check_posterior(db_path: Path, pid: str, config: StudyConfig) -> None:
+    """Every stored snapshot equals the one rebuilt from the stored answers and seed, bit for
+    bit (computed here, from the raw rows, in this process)."""
+    (seed,) = query(db_path, "SELECT seed FROM participants WHERE id = ?", pid)[0]
+    rows = subquery_rows(db_path, pid)
+    answered = [
+        post.AnsweredQuery(rows[i][2], [rows[i + k][5] for k in range(SUBQUERIES)])
+        for i in range(0, len(rows) - SUBQUERIES + 1, SUBQUERIES)
+        if all(rows[i + k][5] is not None for k in range(SUBQUERIES))
+    ]
+    stored = query(
+        db_path,
+        "SELECT iteration, samples, weights, state_arrays, state FROM posterior_snapshots"
+        " WHERE participant_id = ? ORDER BY iteration",
+        pid,
+    )
+    assert stored, "no posterior stored"
+    db, spec = Resources().query_db(config), model_spec(config)
+    for n, samples, weights, state_arrays, state in stored:
+        again = post.encode_snapshot(*post.recompute(spec, db, seed, SAMPLES, answered[:n]), n)
+        assert samples == again["samples"] and weights == again["weights"], n
+        assert state_arrays == again["state_arrays"] and json.loads(state) == again["state"], n
+
+
+def session_of(db_path: Path, pid: str) -> dict:
+    """What a participant saw and stored, minus times: comparable across participants."""
+
+    def rows(sql: str) -> list[tuple]:
+        return query(db_path, sql, pid)
+
+    return {
+        "subqueries": rows(
+            f"SELECT {SUBQUERY_TABLE_COLUMNS} FROM shown_subqueries WHERE participant_id = ?"
+            " ORDER BY query_index, subquery"
+        ),
+        "selections": rows(
+            "SELECT query_index, db_query FROM query_selections WHERE participant_id = ?"
+            " ORDER BY query_index"
+        ),
+        "snapshots": rows(
+            "SELECT iteration, samples, weights, state_arrays FROM posterior_snapshots"
+            " WHERE participant_id = ? ORDER BY iteration"
+        ),
+        "rating_items": rows(
+            "SELECT item_index, db_query, clips, variants, answered_at IS NOT NULL"
+            " FROM rating_items WHERE participant_id = ? ORDER BY item_index"
+        ),
+        "ratings": rows(
+            "SELECT i.item_index, r.clip_id, r.variant, r.value FROM ratings r"
+            " JOIN rating_items i ON i.id = r.item_id WHERE i.participant_id = ?"
+            " ORDER BY i.item_index, r.clip_id"
+        ),
+        "phase": rows("SELECT phase, completion_code IS NOT NULL FROM participants WHERE id = ?"),
+    }
+
+
+@dataclass(frozen=True)
+class Case:
+    point: str
+    after: int  # RDYN_FAULT_AFTER
+    killed: tuple  # the request that dies: ("answers", q, s) or ("ratings", item)
+    committed: bool  # whether that request's own transaction was committed before the kill
+    snapshots: list[int]  # posterior iterations stored when the process died
+    resume: tuple  # the step after the restart: ("subquery", q, s), ("rating", i), ("done",)
+    n_ratings: int = 0
+
+
+CASES = [
+    # the answer to 1/1 is flushed (and 1/2 shown), then the kill: both vanish
+    Case("answer:before_commit", 3, ("answers", 1, 1), False, [0, 1], ("subquery", 1, 1)),
+    # the answer completing query 0 is committed; no posterior 1, no selection 1 yet
+    Case("answer:after_commit", 2, ("answers", 0, 2), True, [0], ("subquery", 1, 1)),
+    # the last answer is committed; the final posterior and the rating item are not
+    Case("answer:after_commit", 4, ("answers", 2, 2), True, [0, 1, 2], ("rating", 0), 1),
+    # posterior 1 is flushed, the kill comes before selection 1: the transaction is lost
+    Case("posterior:after_store", 2, ("answers", 0, 2), True, [0], ("subquery", 1, 1)),
+    # selection 2 is being computed (no transaction open)
+    Case("select:during", 3, ("answers", 1, 2), True, [0, 1], ("subquery", 2, 1)),
+    # the ratings of the only item are flushed, then the kill: none is kept
+    Case("rating:before_commit", 1, ("ratings", 0), False, [0, 1, 2, 3], ("rating", 0), 1),
+]
+
+
+def killed_request(action: tuple[str, dict]) -> tuple:
+    path, body = action
+    if path == "answers":
+        return path, body["query_index"], body["subquery"]
+    if path == "ratings":
+        return path, body["item_index"]
+    return (path,)
+
+
+def resumed_step(state: dict) -> tuple:
+    step = state["step"]
+    if step["kind"] == "subquery":
+        return "subquery", step["query_index"], step["subquery"]
+    if step["kind"] == "rating":
+        return "rating", step["item_index"]
+    return (step["kind"],)
+
+
+def answered_count(db_path: Path, pid: str) -> int:
+    sql = "SELECT count(*) FROM shown_subqueries WHERE participant_id = ? AND choice IS NOT NULL"
+    return query(db_path, sql, pid)[0][0]
+
+
+def rating_count(db_path: Path, pid: str) -> int:
+    sql = (
+        "SELECT count(*) FROM ratings r JOIN rating_items i ON i.id = r.item_id"
+        " WHERE i.participant_id = ?"
+    )
+    return query(db_path, sql, pid)[0][0]
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: f"{c.point}-{c.after}")
+def test_a_sigkill_loses_no_committed_answer_and_the_session_resumes(
+    case: Case,
+    serve: Callable[..., Server],
+    tmp_path: Path,
+    migrated_template: Path,
+    query_db_path: Path,
+) -> None:
+    db_path = tmp_path / "faults.sqlite3"
+    config = make_study_db(db_path, migrated_template, query_db_path, case.n_ratings)
+
+    # 1. drive until the server kills itself at the fault point
+    server = serve(db_path, fault=case.point, after=case.after)
+    p = Client(server)
+    try:
+        action = p.drive()
+        assert action is not None, "the fault point was never reached"
+        assert server.process.wait(timeout=30) == -signal.SIGKILL
+        assert killed_request(action) == case.killed
+
+        # 2. the database after the crash: committed work kept, nothing half-written
+        pid = p.id
+        check_consistent(db_path, pid)
+        if case.killed[0] == "answers":
+            _, q, s = case.killed
+            answers_before = q * SUBQUERIES + s - (0 if case.committed else 1)
+        else:
+            answers_before = N_QUERIES * SUBQUERIES
+        assert answered_count(db_path, pid) == answers_before
+        assert rating_count(db_path, pid) == 0
+        assert iterations(db_path, pid) == case.snapshots
+        killed_row = [r for r in subquery_rows(db_path, pid) if (r[0], r[1]) == case.killed[1:]]
+        if case.killed[0] == "answers":  # the killed sub-query: answered iff committed
+            assert len(killed_row) == 1 and (killed_row[0][5] is not None) == case.committed
+
+        # 3. restart without the fault: the participant resumes at the right step
+        server = serve(db_path)
+        p.connect(server)
+        state = p.state()
+        assert resumed_step(state) == case.resume
+        check_consistent(db_path, pid)
+        assert answered_count(db_path, pid) == answers_before
+        missing = [n for n in iterations(db_path, pid) if n not in case.snapshots]
+        lost_posterior = case.committed and case.killed[0] == "answers"
+        assert missing == ([case.snapshots[-1] + 1] if lost_posterior else [])  # recomputed
+        check_posterior(db_path, pid, config)
+
+        # 4. the browser retries the killed request, twice: applied once
+        before = subquery_rows(db_path, pid)
+        first = p.post(action)
+        assert p.post(action) == first == p.state()
+        after = subquery_rows(db_path, pid)
+        if case.killed[0] == "answers":
+            assert answered_count(db_path, pid) == q * SUBQUERIES + s
+            if case.committed:
+                assert after == before  # not even answered_at changed
+        else:
+            item_clips = query(
+                db_path, "SELECT clips FROM rating_items WHERE participant_id = ?", pid
+            )
+            assert rating_count(db_path, pid) == len(json.loads(item_clips[0][0]))
+        check_consistent(db_path, pid)
+
+        # 5. the participant finishes; the session equals an uncrashed one with the same seed
+        assert p.drive() is None
+        assert p.state()["phase"] == "done"
+        check_consistent(db_path, pid)
+        check_posterior(db_path, pid, config)
+        assert iterations(db_path, pid) == list(range(N_QUERIES + 1))
+        assert answered_count(db_path, pid) == N_QUERIES * SUBQUERIES
+
+        ref = Client(server)
+        try:
+            (seed,) = query(db_path, "SELECT seed FROM participants WHERE id = ?", pid)[0]
+            conn = sqlite3.connect(db_path, timeout=30)
+            with conn:  # before the first draw of the seed (the practice side)
+                conn.execute("UPDATE participants SET seed = ? WHERE id = ?", (seed, ref.id))
+            conn.close()
+            assert ref.drive() is None
+            assert session_of(db_path, ref.id) == session_of(db_path, pid)
+        finally:
+            ref.close()
+    finally:
+        p.close()
