@@ -17,6 +17,7 @@ def _wants_json(request: Request) -> bool:
 
 
 BUSY_MESSAGE = "The server is busy; please retry"
+UNSTORABLE_MESSAGE = "The request contains a value the database cannot store (e.g. a NUL character)"
 BUSY_RETRY_AFTER_S = 2
 # The database is locked, down or out of connections: a retry will likely succeed. (Integrity
 # errors are not here: they are a conflict, not a busy server.)
@@ -88,6 +89,12 @@ def install(app: FastAPI) -> None:
 
     for kind in UNAVAILABLE:
         app.add_exception_handler(kind, _unavailable)
+
+    @app.exception_handler(sa_exc.DataError)
+    def _unstorable(request: Request, _exc: Exception) -> Response:
+        # E.g. a NUL character, which PostgreSQL text cannot hold (SQLite stores it). The
+        # session dependency has rolled back, so nothing of the request is stored.
+        return error_response(request, 422, UNSTORABLE_MESSAGE)
 
     @app.exception_handler(RequestValidationError)
     def _validation(request: Request, exc: RequestValidationError) -> Response:

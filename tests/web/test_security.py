@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import csv
 import io
+import os
 import re
 import sqlite3
 from dataclasses import replace
@@ -21,6 +22,13 @@ from app.web import security
 from app.web.app import create_app
 from app.web.settings import ROOT
 from tests.web.helpers import ADMIN, ADMIN_TOKEN, SLUG, Participant
+
+# These two read the SQLite file and its WAL directly or use SQLite PRAGMAs; on the PostgreSQL
+# run of the suite (RDYN_TEST_DATABASE_URL) the rest of this file still runs.
+SQLITE_ONLY = pytest.mark.skipif(
+    os.environ.get("RDYN_TEST_DATABASE_URL", "").startswith("postgresql"),
+    reason="inspects the SQLite file / SQLite PRAGMAs; covered by the SQLite run",
+)
 
 XSS = ["<script>alert(1)</script>", '"><img src=x onerror=alert(1)>']
 
@@ -187,6 +195,7 @@ def test_participant_tokens_come_from_secrets_with_at_least_128_bits(env, monkey
     assert calls and all(n >= 16 for n in calls)
 
 
+@SQLITE_ONLY
 def test_no_plaintext_token_is_stored(env) -> None:  # noqa: ANN001
     client = env.client()
     tokens = []
@@ -387,6 +396,7 @@ def test_a_locked_database_is_a_clear_503_and_nothing_is_written(env) -> None:  
         assert client.get(f"/api/v1/studies/{SLUG}").status_code == 200  # lock gone: fine
 
 
+@SQLITE_ONLY
 def test_a_failure_mid_transaction_leaves_no_partial_rows(env) -> None:  # noqa: ANN001
     from fastapi.testclient import TestClient
 
