@@ -12,19 +12,9 @@ from sqlalchemy.orm import Session
 from app.study import admin, dashboard
 from app.study.errors import BadInputError, StudyError
 from app.study.models import Study
-from app.study.studies import ACQUISITIONS, StudyConfig, config_of
+from app.study.studies import ACQUISITIONS, INT_FIELDS, StudyConfig, config_of
 from app.web import auth
 
-INT_FIELDS = (
-    "modes",
-    "subqueries",
-    "n_queries",
-    "n_ratings",
-    "samples",
-    "planner_restarts",
-    "practice_query",
-    "example_query",
-)
 TEXT_FIELDS = (
     "query_db",
     "consent_title",
