@@ -193,7 +193,12 @@ def plan_for_query(
     ``db`` is a ``QueryDatabase``; the segment starts at q0's last ego and environment-car
     states, with the query's reactive environment car and the database's scaling.
     """
-    ego_state, env = query_start(db, query_index)
+    return _plan_from(db, query_start(db, query_index), w, rng, restarts, offroad)
+
+
+def _plan_from(db, start, w, rng, restarts: int, offroad: float) -> PlannedSegment:
+    """Plan from a query start (ego state, env car) with the database's feature scaling."""
+    ego_state, env = start
     return plan_continuation(
         w,
         ego_state,
@@ -252,17 +257,5 @@ def plan_validation(
     offroad: float = 0.0,
 ) -> dict[str, PlannedSegment]:
     """Plan the continuation of a query's q0 demo for each named weight vector."""
-    ego_state, env = query_start(db, query_index)
-    return {
-        name: plan_continuation(
-            w,
-            ego_state,
-            env,
-            feature_mean=db.feature_mean,
-            feature_std=db.feature_std,
-            rng=rng,
-            restarts=restarts,
-            offroad=offroad,
-        )
-        for name, w in weights.items()
-    }
+    start = query_start(db, query_index)
+    return {name: _plan_from(db, start, w, rng, restarts, offroad) for name, w in weights.items()}
