@@ -6,7 +6,8 @@ Measures, on random-feature queries (k=2, s=2, d=5, features uniform in [-1, 1])
    median over 20 answers;
 2. the same update when the SMC rejuvenates (resample + move), which is the slow case;
 3. selection alone (fused float32 kernel, in 1 and in 2 processes) at N ∈ {10 000, 100 000},
-   M=1000, for volume removal and information gain, and the exact float64 path at N=10 000;
+   M=1000, for volume removal and information gain, the screened (two-stage) information-gain
+   selection of the study server, and the exact float64 path at N=10 000;
 4. the paper's MH (50 chains, 340 steps) after 50 answers.
 Timings are medians of repeated runs in this process; the machine is noisy, so compare within
 one run. Results are printed as a table and written to results/bench.json.
@@ -22,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.core.acquisition import QuerySelector, exact_scores
+from app.core.acquisition import QuerySelector, Screening, exact_scores
 from app.core.experiment import random_feature_database
 from app.core.likelihood import AnswerData
 from app.core.model import ModelSpec
@@ -94,6 +95,11 @@ def main() -> None:
                 key = f"select_{method}_N{n}_{workers}proc"
                 results[key] = timed(lambda s=sel: s.scores(theta, weights), reps)
                 sel.close()
+    for workers in (1, 2):  # the study server's default: screen on 128 draws, rescore 256
+        sel = QuerySelector(feats, spec, "information", workers=workers, screen=Screening())
+        key = f"select_information_N10000_screened_{workers}proc"
+        results[key] = timed(lambda s=sel: s.select(theta, weights, rng=rng), 15)
+        sel.close()
     results["select_information_N10000_exact_float64"] = timed(
         lambda: exact_scores(feats, theta, weights, spec, "information"), 2
     )

@@ -104,6 +104,8 @@ def test_ground_truths_from_a_json_file(tmp_path):
         (["--truths-file", "{path}"], "w must be 2x5"),
         (["--world", "driving", "--database", "/nonexistent.npz"], "build-queries"),
         (["--transition-prior", "[[0.5, 0.6], [0.5, 0.5]]"], "row-stochastic"),
+        (["--screen", "128"], "PARTICLES:CANDIDATES"),
+        (["--screen", "0:10"], "PARTICLES:CANDIDATES"),
     ],
 )
 def test_bad_input_is_refused_with_a_clear_message(tmp_path, extra, message):
@@ -184,3 +186,14 @@ def test_driving_world_experiment_with_mode_likelihood(tmp_path):
     assert all(abs(float(r["truth_p_mode1"]) - 0.6) <= 0.01 for r in rows)
     meta = json.loads((out / "config.json").read_text())
     assert "sha256=" in meta["database"]
+
+
+def test_screened_selection_runs_and_is_recorded(tmp_path):
+    out = tmp_path / "screened"
+    args = ["simulate", "--queries", "4", "--truths", "1", "--samples", "200", "--quiet"]
+    args += ["--database-size", "400", "--screen", "50:40", "--out", str(out)]
+    assert main(args) == 0
+    assert json.loads((out / "config.json").read_text())["screen"] == "50:40"
+    rows = read(out / "results.csv")
+    assert [r["iteration"] for r in rows] == ["0", "1", "2", "3", "4"]
+    assert len({r["query"] for r in rows[1:]}) == 4 and all(float(r["score"]) > 0 for r in rows[1:])

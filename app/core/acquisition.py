@@ -5,6 +5,9 @@
 * information gain: argmax_q I(a; θ) = H(E_θ P(a)) − E_θ H(P(a | θ));
 * random: uniform over the queries not yet asked.
 
+A :class:`Screening` makes a selection two-stage (screen every query on a few posterior draws,
+rescore the best candidates on the whole posterior) at about a sixth of the cost.
+
 Scores are computed in chunks of queries so memory stays bounded for any database size. For
 k=2 with a rows-equal G (the paper's case) a fused float32 kernel is used, optionally on
 several worker processes (:mod:`app.core.parallel`); the float64 forward recursion of
@@ -22,17 +25,39 @@ import numpy as np
 
 from app.core.model import Array, ModelSpec, answer_probabilities, unpack
 from app.core.parallel import ParallelKernel
+from app.core.samplers import systematic_resample
 
 METHODS = ("volume", "information", "random")
 
 
 @dataclass
 class Selection:
-    """The chosen query, its score, and the scores of every query (NaN where excluded)."""
+    """The chosen query, its score, and the scores of every query (NaN where excluded, or
+    where a screened selection did not rescore the query; ``screened`` counts those rescored)."""
 
     index: int
     score: float
     scores: Array
+    screened: int | None = None
+
+
+@dataclass(frozen=True)
+class Screening:
+    """Two-stage selection: screen, then rescore the best few on the whole posterior.
+
+    Every allowed query is scored on ``particles`` draws from the posterior (systematic
+    resampling, so the draws are equally weighted), and the ``candidates`` best of them are
+    scored again on all the samples with their weights; the best rescored query is chosen, so
+    its score is the full-posterior one. With ``particles`` ≈ M/8 and ``candidates`` ≈ N/40 the
+    cost is about a sixth of scoring everything (measured agreement: docs/core.md).
+    """
+
+    particles: int = 128
+    candidates: int = 256
+
+    def __post_init__(self) -> None:
+        if self.particles < 1 or self.candidates < 1:
+            raise ValueError("screening needs particles >= 1 and candidates >= 1")
 
 
 def scores_from_probabilities(P: Array, weights: Array, method: str) -> Array:
@@ -93,9 +118,18 @@ class FusedKernel:
         self.max_input_norm = float(max(norms))
 
     def scores(
-        self, theta: Array, weights: Array, method: str, chunk: int = 32, threads: int = 1
+        self,
+        theta: Array,
+        weights: Array,
+        method: str,
+        chunk: int = 32,
+        threads: int = 1,
+        rows: Array | None = None,
     ) -> Array:
-        """Scores (N,) as in :func:`scores_from_probabilities`, in float32 internally."""
+        """Scores (N,) as in :func:`scores_from_probabilities`, in float32 internally.
+
+        ``rows``: score only these queries (in this order); ``chunk``: queries per pass.
+        """
         if method not in ("volume", "information"):
             raise ValueError(f"unknown scored method {method!r}")
         d = self.spec.features
@@ -105,15 +139,19 @@ class FusedKernel:
         bound = self.max_input_norm * float(np.linalg.norm(theta, axis=1).max()) + abs(self.bias)
         clip = bound > 80.0  # exp() of float32 overflows past 88
         wt = np.asarray(weights, dtype=np.float32)
-        N = self.delta.shape[0]
+        delta, parent = self.delta, self.parent
+        if rows is not None:
+            rows = np.asarray(rows, dtype=np.intp)
+            delta, parent = delta[rows], parent[rows]
+        N = delta.shape[0]
         starts = list(range(0, N, chunk))
         out = np.empty(N)
 
         def run(part: list[int]) -> None:
-            work = _Workspace(chunk, self.delta.shape[1], wt.shape[0], self.spec.subqueries)
+            work = _Workspace(chunk, delta.shape[1], wt.shape[0], self.spec.subqueries)
             for s in part:
                 sl = slice(s, min(s + chunk, N))
-                out[sl] = self._chunk(sl, mats, wt, method, clip, work)
+                out[sl] = self._chunk(delta[sl], parent[sl], mats, wt, method, clip, work)
 
         if threads > 1 and len(starts) > 1:
             parts = [starts[i::threads] for i in range(threads)]
@@ -124,9 +162,15 @@ class FusedKernel:
         return out
 
     def _chunk(
-        self, sl: slice, mats: list[Array], wt: Array, method: str, clip: bool, work: _Workspace
+        self,
+        delta: Array,
+        parent: Array,
+        mats: list[Array],
+        wt: Array,
+        method: str,
+        clip: bool,
+        work: _Workspace,
     ) -> Array:
-        delta, parent = self.delta[sl], self.parent[sl]
         n, internal, d = delta.shape
         rows = n * internal
         e1, e2, ea, num = (buf[:rows] for buf in work.node)
@@ -201,6 +245,7 @@ class QuerySelector:
         method: str = "information",
         threads: int = 1,
         workers: int = 1,
+        screen: Screening | None = None,
     ) -> None:
         if method not in METHODS:
             raise ValueError(f"acquisition must be one of {METHODS}, got {method!r}")
@@ -208,7 +253,7 @@ class QuerySelector:
         if features.ndim != 3 or features.shape[1:] != expected:
             raise ValueError(f"features must be (N, {expected[0]}, {expected[1]})")
         self.features, self.spec, self.method = np.asarray(features, dtype=float), spec, method
-        self.threads = threads
+        self.threads, self.screen = threads, screen
         fast = spec.modes == 2 and spec.rows_equal and method != "random"
         self.kernel: FusedKernel | ParallelKernel | None = None
         if fast and workers > 1:
@@ -221,12 +266,20 @@ class QuerySelector:
         if isinstance(self.kernel, ParallelKernel):
             self.kernel.close()
 
-    def scores(self, theta: Array, weights: Array | None = None, exact: bool = False) -> Array:
-        """Scores of every query (see :func:`scores_from_probabilities`)."""
+    def scores(
+        self,
+        theta: Array,
+        weights: Array | None = None,
+        exact: bool = False,
+        rows: Array | None = None,
+    ) -> Array:
+        """Scores of every query, or of ``rows`` in their order (see
+        :func:`scores_from_probabilities`)."""
         weights = _normalised(weights, theta.shape[0])
         if self.kernel is not None and not exact:
-            return self.kernel.scores(theta, weights, self.method, threads=self.threads)
-        return exact_scores(self.features, theta, weights, self.spec, self.method)
+            return self.kernel.scores(theta, weights, self.method, threads=self.threads, rows=rows)
+        features = self.features if rows is None else self.features[np.asarray(rows, dtype=np.intp)]
+        return exact_scores(features, theta, weights, self.spec, self.method)
 
     def select(
         self,
@@ -237,7 +290,12 @@ class QuerySelector:
         rng: np.random.Generator,
         exact: bool = False,
     ) -> Selection:
-        """Pick the best query not in ``exclude`` (ties and ``random`` broken with ``rng``)."""
+        """Pick the best query not in ``exclude`` (ties and ``random`` broken with ``rng``).
+
+        With ``self.screen`` set (and fewer screening particles than samples, fewer candidates
+        than allowed queries) the selection is two-stage, see :class:`Screening`; the
+        screening draws come from ``rng``.
+        """
         N = self.features.shape[0]
         excluded = np.zeros(N, dtype=bool)
         excluded[list(exclude)] = True
@@ -246,12 +304,37 @@ class QuerySelector:
         if self.method == "random":
             idx = int(rng.choice(np.flatnonzero(~excluded)))
             return Selection(idx, float("nan"), np.full(N, np.nan))
+        M, screen = theta.shape[0], self.screen
+        if screen is not None and screen.particles < M and screen.candidates < (~excluded).sum():
+            return self._screened(theta, _normalised(weights, M), excluded, rng, exact, screen)
         scores = self.scores(theta, weights, exact=exact)
         scores[excluded] = np.nan
+        return self._best(scores, rng)
+
+    def _best(self, scores: Array, rng: np.random.Generator, screened: int | None = None):
         key = scores if self.method == "volume" else -scores
         best = np.flatnonzero(key == np.nanmin(key))
         idx = int(best[0] if best.size == 1 else rng.choice(best))
-        return Selection(idx, float(scores[idx]), scores)
+        return Selection(idx, float(scores[idx]), scores, screened)
+
+    def _screened(
+        self,
+        theta: Array,
+        weights: Array,
+        excluded: Array,
+        rng: np.random.Generator,
+        exact: bool,
+        screen: Screening,
+    ) -> Selection:
+        draws = theta[systematic_resample(weights, rng, screen.particles)]
+        coarse = self.scores(draws, None, exact=exact)
+        key = coarse if self.method == "volume" else -coarse
+        key[excluded] = np.inf
+        top = np.argpartition(key, screen.candidates - 1)[: screen.candidates]
+        top.sort()
+        scores = np.full(self.features.shape[0], np.nan)
+        scores[top] = self.scores(theta, weights, exact=exact, rows=top)
+        return self._best(scores, rng, screened=int(top.size))
 
 
 def _normalised(weights: Array | None, M: int) -> Array:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from app.core.acquisition import QuerySelector
+from app.core.acquisition import QuerySelector, Screening
 from app.core.likelihood import AnswerData
 from app.core.metrics import alignment
 from app.core.model import Array, ModelSpec
@@ -36,6 +36,7 @@ class ExperimentConfig:
     seed: int = 0
     threads: int = 2
     sampler_options: dict = field(default_factory=dict)
+    screen: Screening | None = None  # two-stage selection (None: score every query on all M)
 
 
 def random_feature_database(
@@ -78,7 +79,9 @@ def run_truth(
     """
     prior = prior or BoundedUniformPrior(spec)
     sampler = make_sampler(config.sampler, prior, config.samples, rng, **config.sampler_options)
-    selector = QuerySelector(features, spec, config.acquisition, threads=config.threads)
+    selector = QuerySelector(
+        features, spec, config.acquisition, threads=config.threads, screen=config.screen
+    )
     user = SimulatedUser(truth, spec, config.user, rng)
     data = AnswerData(spec)
     posterior = sampler.update(data)

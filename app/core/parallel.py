@@ -26,9 +26,11 @@ def _init_worker(features: Array, spec: ModelSpec, bounds: list[tuple[int, int]]
     _WORKER["kernels"] = {lo: FusedKernel(features[lo:hi], spec) for lo, hi in bounds}
 
 
-def _score_shard(lo: int, theta: Array, weights: Array, method: str) -> tuple[int, Array]:
+def _score_shard(
+    lo: int, theta: Array, weights: Array, method: str, rows: Array | None = None
+) -> tuple[int, Array]:
     kernel = _WORKER["kernels"][lo]
-    return lo, kernel.scores(theta, weights, method, threads=1)
+    return lo, kernel.scores(theta, weights, method, threads=1, rows=rows)
 
 
 class ParallelKernel:
@@ -47,17 +49,37 @@ class ParallelKernel:
         )
         self._N = N
 
-    def scores(self, theta: Array, weights: Array, method: str, threads: int = 1) -> Array:
-        """Scores (N,) as :meth:`FusedKernel.scores`; ``threads`` is ignored (one per worker)."""
+    def scores(
+        self,
+        theta: Array,
+        weights: Array,
+        method: str,
+        threads: int = 1,
+        rows: Array | None = None,
+    ) -> Array:
+        """Scores as :meth:`FusedKernel.scores` (of ``rows`` only, in their order, if given);
+        ``threads`` is ignored (one per worker)."""
         theta = np.ascontiguousarray(theta)
         weights = np.ascontiguousarray(weights)
-        futures = [
-            self._pool.submit(_score_shard, lo, theta, weights, method) for lo, _ in self.bounds
-        ]
-        out = np.empty(self._N)
-        for fut in futures:
-            lo, part = fut.result()
-            out[lo : lo + part.size] = part
+        if rows is None:
+            futures = [
+                self._pool.submit(_score_shard, lo, theta, weights, method) for lo, _ in self.bounds
+            ]
+            out = np.empty(self._N)
+            for fut in futures:
+                lo, part = fut.result()
+                out[lo : lo + part.size] = part
+            return out
+        rows = np.asarray(rows, dtype=np.intp)
+        out = np.empty(rows.size)
+        jobs = []
+        for lo, hi in self.bounds:
+            mine = np.flatnonzero((rows >= lo) & (rows < hi))
+            if mine.size:
+                fut = self._pool.submit(_score_shard, lo, theta, weights, method, rows[mine] - lo)
+                jobs.append((mine, fut))
+        for mine, fut in jobs:
+            out[mine] = fut.result()[1]
         return out
 
     def close(self) -> None:

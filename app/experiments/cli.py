@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.core.acquisition import METHODS
+from app.core.acquisition import METHODS, Screening
 from app.core.experiment import (
     SAMPLERS,
     ExperimentConfig,
@@ -63,6 +63,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--samples", type=int, default=1000, help="posterior samples M")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2, help="threads for query selection")
+    p.add_argument(
+        "--screen",
+        metavar="PARTICLES:CANDIDATES",
+        help="two-stage selection: screen every query on PARTICLES posterior draws, rescore "
+        "the best CANDIDATES on all samples (e.g. 128:256; default: score everything)",
+    )
     p.add_argument(
         "--out",
         type=Path,
@@ -147,6 +153,18 @@ def _parse_g(text: str) -> str | Array:
         raise SystemExit(f"--transition-prior: not a name or a JSON matrix: {text}") from exc
 
 
+def _parse_screen(text: str | None) -> Screening | None:
+    if not text:
+        return None
+    try:
+        particles, candidates = (int(x) for x in text.split(":"))
+        return Screening(particles, candidates)
+    except ValueError as exc:
+        raise SystemExit(
+            f"--screen: expected PARTICLES:CANDIDATES, two positive integers, got {text!r}"
+        ) from exc
+
+
 def simulate(args: argparse.Namespace) -> int:
     """Run the experiment, then write results.csv, r.png and config.json into --out."""
     try:
@@ -164,6 +182,7 @@ def simulate(args: argparse.Namespace) -> int:
         samples=args.samples,
         seed=args.seed,
         threads=args.threads,
+        screen=_parse_screen(args.screen),
     )
     start = time.perf_counter()
     progress = None if args.quiet else _progress(config, start)
@@ -186,6 +205,7 @@ def simulate(args: argparse.Namespace) -> int:
         "samples": args.samples,
         "seed": args.seed,
         "mode_likelihood": "" if args.mode_likelihood is None else args.mode_likelihood,
+        "screen": args.screen or "",
     }
     out: Path = args.out
     report.write_csv(out / "results.csv", rows, extra)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.core.acquisition import QuerySelector, Selection
+from app.core.acquisition import QuerySelector, Screening, Selection
 from app.core.model import ModelSpec, transition_prior
 from app.driving.querydb import QueryDatabase
 from app.study.errors import NotFoundError
@@ -21,6 +21,13 @@ def model_spec(config: StudyConfig) -> ModelSpec:
     """The ModelSpec of a study (d = 5 driving features)."""
     G = transition_prior(config.transition_prior, config.modes)
     return ModelSpec.create(config.modes, 5, config.subqueries, G)
+
+
+def screening(config: StudyConfig) -> Screening | None:
+    """The study's two-stage selection, or None to score every query on every sample."""
+    if config.screen_particles <= 0:
+        return None
+    return Screening(config.screen_particles, config.screen_candidates)
 
 
 SCORE_CACHE = 8  # scores kept per selector: the shared prior's (one per M and prior)
@@ -112,11 +119,17 @@ class Resources:
         """The selector of the study's database and acquisition, built once per process."""
         db = self.query_db(config)
         spec = model_spec(config)
+        screen = screening(config)
         key = (db.checksum, config.acquisition, spec.modes, spec.subqueries, spec.G.tobytes())
+        key += (screen,)
         with self._lock:
             if key not in self._selectors:
                 sel = QuerySelector(
-                    db.features, spec, config.acquisition, workers=self.selection_workers
+                    db.features,
+                    spec,
+                    config.acquisition,
+                    workers=self.selection_workers,
+                    screen=screen,
                 )
                 self._selectors[key] = LockedSelector(sel)
             return self._selectors[key]

@@ -20,6 +20,8 @@ INT_FIELDS = (
     "n_ratings",
     "samples",
     "planner_restarts",
+    "screen_particles",
+    "screen_candidates",
     "practice_query",
     "example_query",
 )
@@ -50,6 +52,10 @@ class StudyConfig:
     acquisition: str = "information"
     samples: int = 1000
     planner_restarts: int = 2
+    # Two-stage selection (app.core.acquisition.Screening): every query scored on this many
+    # posterior draws, the best screen_candidates rescored on all samples; 0 = score everything.
+    screen_particles: int = 128
+    screen_candidates: int = 256
     query_db: str = "data/queries-s2-n10000-seed0.npz"
     query_db_checksum: str = ""
     practice_query: int = 0
@@ -88,6 +94,8 @@ class StudyConfig:
     def from_json(cls, data: dict) -> StudyConfig:
         """Rebuild a config stored by ``asdict``; unknown keys are kept in ``extra``."""
         known = {k: v for k, v in data.items() if k in cls.__dataclass_fields__}
+        if "samples" in data and "screen_particles" not in data:
+            known["screen_particles"] = 0  # stored before screening existed: as it ran then
         extra = {k: v for k, v in data.items() if k not in cls.__dataclass_fields__}
         config = cls(**known)
         config.extra.update(extra)
@@ -114,6 +122,10 @@ def _check_numbers(config: StudyConfig) -> None:
         raise BadInputError("samples must be a multiple of 4 between 4 and 100000 (SMC)")
     if config.planner_restarts < 1:
         raise BadInputError("planner_restarts must be >= 1")
+    if not 0 <= config.screen_particles <= 100_000:
+        raise BadInputError("screen_particles must be between 0 (no screening) and 100000")
+    if not 1 <= config.screen_candidates <= 100_000:
+        raise BadInputError("screen_candidates must be between 1 and 100000")
     if config.n_ratings and config.modes != 2:
         raise BadInputError("rating items need k = 2 modes (validation weights of ŵ_1, ŵ_2)")
 

@@ -29,7 +29,8 @@ DRY_RUN_USERS = ("oracle", "noisy")
 # Where a service's message belongs on the form: the first of these names it mentions.
 FIELD_NAMES = (
     "slug", "name", "transition_prior", "prior_from", "conditions", "condition", "acquisition",
-    "planner_restarts", "practice_query", "example_query", "n_queries", "n_ratings", "samples",
+    "planner_restarts", "screen_particles", "screen_candidates", "practice_query",
+    "example_query", "n_queries", "n_ratings", "samples",
     "modes", "subqueries", "query_db", *TEXT_FIELDS[1:], *OPTIONAL_FIELDS,
 )  # fmt: skip
 

@@ -47,6 +47,8 @@ class StudyConfigIn(Strict):
     acquisition: Acquisition | None = None
     samples: PositiveInt | None = None
     planner_restarts: PositiveInt | None = None
+    screen_particles: Annotated[StrictInt, Field(ge=0, le=100_000)] | None = None
+    screen_candidates: Annotated[StrictInt, Field(ge=1, le=100_000)] | None = None
     query_db: Text | None = None
     practice_query: Annotated[StrictInt, Field(ge=0)] | None = None
     example_query: Annotated[StrictInt, Field(ge=0)] | None = None

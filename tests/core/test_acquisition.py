@@ -8,11 +8,15 @@ from hypothesis import strategies as st
 from app.core.acquisition import (
     FusedKernel,
     QuerySelector,
+    Screening,
     exact_scores,
     scores_from_probabilities,
 )
+from app.core.likelihood import AnswerData
 from app.core.model import ModelSpec, answer_probabilities, transition_prior
 from app.core.priors import BoundedUniformPrior
+from app.core.samplers import SequentialMonteCarlo
+from app.core.users import SimulatedUser, draw_ground_truth
 
 SPEC = ModelSpec.create(2, 3, 2)
 
@@ -177,5 +181,102 @@ def test_parallel_kernel_gives_the_same_scores_as_one_process():
         np.testing.assert_array_equal(two.scores(theta), one.scores(theta))
         asked = [int(np.argmax(one.scores(theta)))]
         assert two.select(theta, exclude=asked, rng=rng).index != asked[0]
+    finally:
+        two.close()
+
+
+def learned_posteriors(feats, spec, rng, n: int, answers: int = 12):
+    """Posteriors (samples, weights) of an SMC after 0, 3, 6, ... answers of an oracle user."""
+    user = SimulatedUser(draw_ground_truth(spec, rng), spec, "oracle", rng)
+    smc = SequentialMonteCarlo(BoundedUniformPrior(spec), n_particles=n, rng=rng)
+    data, out = AnswerData(spec), []
+    post = smc.update(data)
+    for i in range(answers + 1):
+        if i % 3 == 0:
+            out.append((post.samples, post.weights))
+        q = int(rng.integers(feats.shape[0]))
+        data.append(feats[q], user.answer(feats[q]))
+        post = smc.update(data)
+    return out
+
+
+@pytest.mark.parametrize("method", ["volume", "information"])
+def test_screened_selection_rescores_candidates_on_the_whole_posterior(method):
+    rng = np.random.default_rng(11)
+    spec = ModelSpec.create(2, 5, 2)
+    feats = rng.uniform(-1, 1, size=(700, 7, 5))
+    (theta, weights), *_ = learned_posteriors(feats, spec, rng, 400, answers=3)[1:]
+    full = QuerySelector(feats, spec, method)
+    screened = QuerySelector(feats, spec, method, screen=Screening(particles=50, candidates=40))
+    exclude = list(range(0, 700, 7))
+    choice = screened.select(theta, weights, exclude=exclude, rng=rng)
+    rescored = np.flatnonzero(np.isfinite(choice.scores))
+    assert choice.screened == rescored.size == 40
+    assert not set(rescored) & set(exclude) and choice.index in rescored
+    reference = full.scores(theta, weights)  # the candidates carry their full-posterior score
+    np.testing.assert_allclose(choice.scores[rescored], reference[rescored], rtol=1e-5)
+    best = np.nanargmin if method == "volume" else np.nanargmax
+    assert choice.index == rescored[best(choice.scores[rescored])]
+    assert choice.score == choice.scores[choice.index]
+
+
+@pytest.mark.parametrize("world_seed", [0, 1])
+def test_screened_selection_finds_the_best_query_of_learned_posteriors(world_seed):
+    """128 draws and 256 candidates out of 3000 queries: the chosen query's information gain
+    on the whole posterior is (nearly always exactly) the best one's."""
+    rng = np.random.default_rng(world_seed)
+    spec = ModelSpec.create(2, 5, 2)
+    feats = rng.uniform(-1, 1, size=(3000, 7, 5))
+    full = QuerySelector(feats, spec, "information")
+    screened = QuerySelector(feats, spec, "information", screen=Screening(128, 256))
+    same, ratios = 0, []
+    posteriors = learned_posteriors(feats, spec, rng, 1000)
+    for theta, weights in posteriors:
+        best = full.select(theta, weights, rng=rng)
+        choice = screened.select(theta, weights, rng=rng)
+        same += choice.index == best.index
+        ratios.append(best.scores[choice.index] / best.score)
+    assert same >= len(posteriors) - 1
+    assert min(ratios) > 0.97
+
+
+def test_screening_is_skipped_where_it_would_not_save_work():
+    rng = np.random.default_rng(5)
+    feats = rng.uniform(-1, 1, size=(300, 7, 3))
+    theta = BoundedUniformPrior(SPEC).sample(rng, 100)
+    full = QuerySelector(feats, SPEC, "information").select(theta, rng=rng)
+    for screen in (Screening(particles=100, candidates=10), Screening(10, candidates=300)):
+        choice = QuerySelector(feats, SPEC, "information", screen=screen).select(theta, rng=rng)
+        assert choice.screened is None and choice.index == full.index
+        np.testing.assert_array_equal(choice.scores, full.scores)
+    with pytest.raises(ValueError, match="particles >= 1"):
+        Screening(0, 10)
+
+
+def test_screening_never_picks_an_excluded_query():
+    rng = np.random.default_rng(9)
+    feats = rng.uniform(-1, 1, size=(200, 7, 3))
+    theta = BoundedUniformPrior(SPEC).sample(rng, 200)
+    sel = QuerySelector(feats, SPEC, "information", screen=Screening(20, 5))
+    asked = list(range(190))
+    for _ in range(5):  # 10 left, then fewer than the 5 candidates: screening turns itself off
+        asked.append(sel.select(theta, exclude=asked, rng=rng).index)
+    assert len(set(asked)) == len(asked) == 195
+
+
+def test_scores_of_chosen_rows_equal_the_whole_database_scores():
+    rng = np.random.default_rng(3)
+    spec = ModelSpec.create(2, 5, 2)
+    feats = rng.uniform(-1, 1, size=(501, 7, 5))
+    theta = BoundedUniformPrior(spec).sample(rng, 64)
+    rows = rng.permutation(501)[:77]
+    exact = QuerySelector(feats, spec, "information")
+    np.testing.assert_array_equal(
+        exact.scores(theta, exact=True, rows=rows), exact.scores(theta, exact=True)[rows]
+    )
+    np.testing.assert_allclose(exact.scores(theta, rows=rows), exact.scores(theta)[rows], 1e-5)
+    two = QuerySelector(feats, spec, "information", workers=2)
+    try:
+        np.testing.assert_allclose(two.scores(theta, rows=rows), exact.scores(theta)[rows], 1e-5)
     finally:
         two.close()

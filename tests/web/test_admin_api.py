@@ -125,6 +125,8 @@ BAD_CONFIGS = [
     ({"prior_from": {"study": "test", "min_queries": 50}}, "no participant answered"),
     ({"practice_query": 100000}, "practice_query"),
     ({"no_such_key": 1}, "no_such_key"),
+    ({"screen_particles": -1}, "screen_particles"),
+    ({"screen_candidates": 0}, "screen_candidates"),
 ]
 
 

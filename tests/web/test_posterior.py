@@ -7,6 +7,7 @@ import threading
 import numpy as np
 from sqlalchemy import delete, select, update
 
+from app.core.acquisition import Screening
 from app.study import posterior as post
 from app.study.db import make_sessionmaker
 from app.study.learning import answered_queries
@@ -124,3 +125,53 @@ def test_a_double_submit_of_the_last_subquery_updates_once(make_env):
     assert [code for code, _ in results] == [200, 200, 200]
     assert all(state == results[0][1] for _, state in results)
     assert env.counts()["posterior_snapshots"] == 2 and env.counts()["query_selections"] == 2
+
+
+def replayed_selection(env, participant_id: str, config: StudyConfig, iteration: int) -> int:
+    """The query a selector built from the study's settings picks from the stored snapshot."""
+    from app.core.acquisition import QuerySelector
+    from app.study.resources import screening
+
+    with make_sessionmaker(env.engine)() as session:
+        seed = session.get_one(ParticipantRow, participant_id).seed
+    snap = stored(env, PosteriorSnapshot, participant_id, PosteriorSnapshot.iteration)[iteration]
+    chosen = stored(env, QuerySelection, participant_id, QuerySelection.query_index)
+    db = Resources().query_db(config)
+    selector = QuerySelector(
+        db.features, model_spec(config), "information", screen=screening(config)
+    )
+    samples, weights = post.decode_samples(snap.__dict__)
+    exclude = sorted({*(c.db_query for c in chosen[:iteration]), 0, 1})
+    rng = post.participant_rng(seed, post.PURPOSE_SELECT, iteration)
+    return selector.select(samples.astype(float), weights, exclude=exclude, rng=rng).index
+
+
+def test_selections_follow_the_studys_screening_setting(make_env):
+    """Screening is on by default (128 draws, 256 candidates; M = 200 here) and 0 turns it
+    off; either way the stored selection is the one its setting makes from the stored
+    posterior (the participant's own selection RNG)."""
+    for screen_particles in (128, 0):
+        env = make_env(n_queries=3, n_ratings=0, screen_particles=screen_particles)
+        config = config_of(env)
+        assert config.screen_particles == screen_particles and config.screen_candidates == 256
+        p = Participant(env.client())
+        p.to_learning()
+        for choice in "ABBA":
+            p.answer_current(choice)
+        chosen = stored(env, QuerySelection, p.id, QuerySelection.query_index)
+        for iteration in (1, 2):
+            assert chosen[iteration].db_query == replayed_selection(env, p.id, config, iteration)
+        used = env.app.state.resources.selector(config).selector.screen
+        assert used == (Screening(128, 256) if screen_particles else None)
+
+
+def test_configs_stored_before_screening_keep_scoring_every_query():
+    from dataclasses import asdict
+
+    from app.study.resources import screening
+
+    legacy = {k: v for k, v in asdict(StudyConfig()).items() if not k.startswith("screen_")}
+    assert screening(StudyConfig.from_json(legacy)) is None
+    current = StudyConfig.from_json(asdict(StudyConfig()))
+    assert (current.screen_particles, current.screen_candidates) == (128, 256)
+    assert screening(current).particles == 128
