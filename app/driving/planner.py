@@ -4,13 +4,16 @@ The planner maximises R(ξ) = w · φ_scaled(ξ) (the paper's linear reward, wit
 feature scaling) over the ego's INTERVALS × 2 control parameters within [−1, 1], with scipy's
 L-BFGS-B from several random starts (DESIGN.md section 2, "Validation trajectories"). The
 gradient is a central finite difference, all 2·10 + 1 rollouts evaluated in one vectorised
-batch. The environment car is either reactive (an ``EnvCar``: it is re-simulated against every
+batch; the runs of several starts and weight vectors go in lockstep, one batch for all of
+them per round (the reactive environment car's per-step loop dominates a small batch). The
+environment car is either reactive (an ``EnvCar``: it is re-simulated against every
 candidate ego trajectory, as in the query database) or a fixed (STEPS + 1, 4) state array.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import threading
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -109,15 +112,158 @@ def offroad_penalty(ego: np.ndarray) -> np.ndarray:
     return np.mean(beyond**2, axis=-1)
 
 
-def _objective(x, w, ego_state, env, mean, std, penalty):
-    """Negative (reward − penalty·off-road) and its central-difference gradient at controls x."""
-    k = x.size
-    batch = np.vstack([x, x + FD_STEP * np.eye(k), x - FD_STEP * np.eye(k)])
+def _rewards(batch, W, ego_state, env, mean, std, penalty) -> np.ndarray:
+    """Reward − penalty·off-road of controls ``batch`` (B, 2·INTERVALS), row b scored with
+    W[b]; row by row (sum of products, no BLAS), so a row's value does not depend on the
+    batch it is in."""
     ego, env_states = simulate_continuations(batch.reshape(-1, INTERVALS, 2), ego_state, env)
-    r = scale_features(raw_features(ego, env_states), mean, std) @ w
+    r = np.sum(scale_features(raw_features(ego, env_states), mean, std) * W, axis=1)
     if penalty:
         r = r - penalty * offroad_penalty(ego)
-    return -r[0], -(r[1 : k + 1] - r[k + 1 :]) / (2 * FD_STEP)
+    return r
+
+
+def _objectives(X, W, ego_state, env, mean, std, penalty):
+    """Negative objectives (B,) and their central-difference gradients (B, k) at controls
+    X (B, k) for reward weights W (B, d): all B·(2k + 1) rollouts in one batch."""
+    B, k = X.shape
+    steps = FD_STEP * np.eye(k)
+    batch = np.concatenate([X[:, None], X[:, None] + steps, X[:, None] - steps], axis=1)
+    W_rows = np.repeat(W, 2 * k + 1, axis=0)
+    r = _rewards(batch.reshape(-1, k), W_rows, ego_state, env, mean, std, penalty)
+    r = r.reshape(B, 2 * k + 1)
+    return -r[:, 0], -(r[:, 1 : k + 1] - r[:, k + 1 :]) / (2 * FD_STEP)
+
+
+class _Lockstep:
+    """Runs several L-BFGS-B minimisations in lockstep, one thread each, evaluating all their
+    pending objectives in one vectorised batch: the environment car's per-step Python loop
+    is paid once per round instead of once per run. Each run sees exactly the values it would
+    see alone (rows are scored independently), so the results equal sequential runs."""
+
+    def __init__(self, evaluate, runs: int) -> None:
+        self._evaluate = evaluate  # (ids, X) -> (f (B,), g (B, k))
+        self._cond = threading.Condition()
+        self._pending: dict[int, np.ndarray] = {}
+        self._results: dict[int, tuple[float, np.ndarray]] = {}
+        self._active = runs
+        self._error: BaseException | None = None
+
+    def objective(self, x: np.ndarray, run: int) -> tuple[float, np.ndarray]:
+        with self._cond:
+            self._pending[run] = np.array(x, dtype=float)
+            self._flush()
+            while run not in self._results:
+                if self._error is not None:
+                    raise RuntimeError("a batched planner evaluation failed") from self._error
+                self._cond.wait()
+            return self._results.pop(run)
+
+    def finished(self) -> None:
+        with self._cond:
+            self._active -= 1
+            self._flush()
+
+    def _flush(self) -> None:
+        """Evaluate once every active run is waiting (called with the condition held)."""
+        if not self._pending or len(self._pending) < self._active or self._error is not None:
+            return
+        runs = sorted(self._pending)
+        try:
+            f, g = self._evaluate(runs, np.stack([self._pending[i] for i in runs]))
+        except BaseException as exc:
+            self._error = exc
+            self._cond.notify_all()
+            raise
+        for j, run in enumerate(runs):
+            self._results[run] = (float(f[j]), g[j])
+        self._pending.clear()
+        self._cond.notify_all()
+
+
+def _minimise_all(starts: np.ndarray, W: np.ndarray, args: tuple, maxiter: int) -> list:
+    """L-BFGS-B from every start (R, k), run r maximising with weights W[r]; the results."""
+    bounds = [(-1.0, 1.0)] * starts.shape[1]
+    options = {"maxiter": maxiter}
+    ego_state, env, mean, std, penalty = args
+
+    def evaluate(runs, X):
+        return _objectives(X, W[runs], ego_state, env, mean, std, penalty)
+
+    if len(starts) == 1:
+        fun = lambda x: tuple(v[0] for v in evaluate([0], x[None]))  # noqa: E731
+        return [
+            minimize(fun, starts[0], jac=True, method="L-BFGS-B", bounds=bounds, options=options)
+        ]
+    lockstep = _Lockstep(evaluate, len(starts))
+    results: list = [None] * len(starts)
+    errors: list[BaseException] = []
+
+    def run(i: int) -> None:
+        try:
+            results[i] = minimize(
+                lockstep.objective,
+                starts[i],
+                args=(i,),
+                jac=True,
+                method="L-BFGS-B",
+                bounds=bounds,
+                options=options,
+            )
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
+            errors.append(exc)
+        finally:
+            lockstep.finished()
+
+    threads = [threading.Thread(target=run, args=(i,), daemon=True) for i in range(len(starts))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        raise errors[0]
+    return results
+
+
+def plan_continuations(
+    ws: Sequence[np.ndarray],
+    ego_state: np.ndarray,
+    env: EnvModel,
+    *,
+    feature_mean: np.ndarray,
+    feature_std: np.ndarray,
+    rng: np.random.Generator,
+    restarts: int = 5,
+    maxiter: int = 100,
+    offroad: float = 0.0,
+) -> list[PlannedSegment]:
+    """The ego segment from ``ego_state`` that locally maximises w · φ_scaled (minus
+    ``offroad`` × the mean squared lane widths beyond the road edges, when ``offroad`` > 0),
+    for every w of ``ws``; all len(ws) × ``restarts`` L-BFGS-B runs go in lockstep.
+
+    Args:
+        ws: reward weight vectors (d,) on the scaled features.
+        ego_state: (4,) ego state at the segment start.
+        env: an ``EnvCar`` (reactive) or the environment car's fixed (STEPS + 1, 4) states.
+        feature_mean, feature_std: (d,) scaling of the query database.
+        rng: draws the uniform starting controls, (len(ws), restarts, 2·INTERVALS) in that
+            order (deterministic for a seed).
+        maxiter: L-BFGS-B iteration limit per start.
+        offroad: weight of the feasibility term (e.g. ``OFFROAD_PENALTY`` for rating clips).
+    """
+    W = np.array([np.asarray(w, dtype=float) for w in ws])
+    ego_state = np.asarray(ego_state, dtype=float)
+    args = (ego_state, env, feature_mean, feature_std, offroad)
+    starts = rng.uniform(-1.0, 1.0, size=(len(W), restarts, 2 * INTERVALS))
+    results = _minimise_all(
+        starts.reshape(-1, 2 * INTERVALS), np.repeat(W, restarts, 0), args, maxiter
+    )
+    out = []
+    for j, w in enumerate(W):
+        best = min(results[j * restarts : (j + 1) * restarts], key=lambda res: res.fun)
+        controls = np.clip(best.x, -1.0, 1.0).reshape(INTERVALS, 2)
+        out.append(_segment(controls, w, ego_state, env, feature_mean, feature_std))
+    return out
 
 
 def plan_continuation(
@@ -132,41 +278,18 @@ def plan_continuation(
     maxiter: int = 100,
     offroad: float = 0.0,
 ) -> PlannedSegment:
-    """The ego segment from ``ego_state`` that locally maximises w · φ_scaled (minus
-    ``offroad`` × the mean squared lane widths beyond the road edges, when ``offroad`` > 0).
-
-    Args:
-        w: (d,) reward weights on the scaled features.
-        ego_state: (4,) ego state at the segment start.
-        env: an ``EnvCar`` (reactive) or the environment car's fixed (STEPS + 1, 4) states.
-        feature_mean, feature_std: (d,) scaling of the query database.
-        rng: draws the ``restarts`` uniform starting controls (deterministic for a seed).
-        maxiter: L-BFGS-B iteration limit per start.
-        offroad: weight of the feasibility term (e.g. ``OFFROAD_PENALTY`` for rating clips).
-    """
-    args = (
-        np.asarray(w, dtype=float),
-        np.asarray(ego_state, dtype=float),
+    """One w of :func:`plan_continuations` (its restarts still run in lockstep)."""
+    return plan_continuations(
+        [w],
+        ego_state,
         env,
-        feature_mean,
-        feature_std,
-    )
-    bounds = [(-1.0, 1.0)] * (2 * INTERVALS)
-    best = None
-    for x0 in rng.uniform(-1.0, 1.0, size=(restarts, 2 * INTERVALS)):
-        res = minimize(
-            _objective,
-            x0,
-            args=(*args, offroad),
-            jac=True,
-            method="L-BFGS-B",
-            bounds=bounds,
-            options={"maxiter": maxiter},
-        )
-        if best is None or res.fun < best.fun:
-            best = res
-    controls = np.clip(best.x, -1.0, 1.0).reshape(INTERVALS, 2)
-    return _segment(controls, *args)
+        feature_mean=feature_mean,
+        feature_std=feature_std,
+        rng=rng,
+        restarts=restarts,
+        maxiter=maxiter,
+        offroad=offroad,
+    )[0]
 
 
 def _segment(controls, w, ego_state, env, mean, std) -> PlannedSegment:
@@ -193,14 +316,14 @@ def plan_for_query(
     ``db`` is a ``QueryDatabase``; the segment starts at q0's last ego and environment-car
     states, with the query's reactive environment car and the database's scaling.
     """
-    return _plan_from(db, query_start(db, query_index), w, rng, restarts, offroad)
+    return _plan_from(db, query_start(db, query_index), [w], rng, restarts, offroad)[0]
 
 
-def _plan_from(db, start, w, rng, restarts: int, offroad: float) -> PlannedSegment:
+def _plan_from(db, start, ws, rng, restarts: int, offroad: float) -> list[PlannedSegment]:
     """Plan from a query start (ego state, env car) with the database's feature scaling."""
     ego_state, env = start
-    return plan_continuation(
-        w,
+    return plan_continuations(
+        ws,
         ego_state,
         env,
         feature_mean=db.feature_mean,
@@ -256,6 +379,9 @@ def plan_validation(
     restarts: int = 5,
     offroad: float = 0.0,
 ) -> dict[str, PlannedSegment]:
-    """Plan the continuation of a query's q0 demo for each named weight vector."""
-    start = query_start(db, query_index)
-    return {name: _plan_from(db, start, w, rng, restarts, offroad) for name, w in weights.items()}
+    """Plan the continuation of a query's q0 demo for each named weight vector (all runs in
+    lockstep, see :func:`plan_continuations`)."""
+    plans = _plan_from(
+        db, query_start(db, query_index), list(weights.values()), rng, restarts, offroad
+    )
+    return dict(zip(weights, plans, strict=True))

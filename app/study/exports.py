@@ -12,7 +12,7 @@ import io
 import json
 import math
 from collections.abc import Iterator
-from datetime import datetime
+from datetime import UTC, datetime
 
 import numpy as np
 from sqlalchemy import select, tuple_
@@ -246,8 +246,13 @@ class Export:
 
     def _ratings(self, session: Session, p: Participant, base: dict) -> list[dict]:
         stmt = select(RatingItem).where(RatingItem.participant_id == p.id)
-        out = []
+        out, previous_answer = [], None
         for item in session.scalars(stmt.order_by(RatingItem.item_index)):
+            # an item planned ahead was shown when the one before it was answered
+            shown_at = item.created_at
+            if previous_answer is not None and _aware(previous_answer) > _aware(shown_at):
+                shown_at = previous_answer
+            previous_answer = item.answered_at
             position = {clip["id"]: i for i, clip in enumerate(item.clips)}
             for rating in item.ratings:
                 w = item.variants.get(rating.clip_id, {}).get("w") or [None] * len(self.features)
@@ -260,7 +265,7 @@ class Export:
                     **{f"w_{f}": v for f, v in zip(self.features, w, strict=True)},
                     "rating": rating.value,
                     "rt_ms": item.rt_ms,
-                    "shown_at": item.created_at,
+                    "shown_at": shown_at,
                     "answered_at": item.answered_at,
                 }
                 out.append({**base, **row})
@@ -324,3 +329,8 @@ def json_chunks(columns: list[str], rows: Iterator[dict]) -> Iterator[str]:
         obj = {c: _plain(row.get(c)) for c in columns}
         yield ("," if i else "") + "\n" + json.dumps(obj)
     yield "\n]\n"
+
+
+def _aware(moment: datetime) -> datetime:
+    """``moment`` with UTC attached when the backend returned it naive (SQLite)."""
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)

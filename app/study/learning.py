@@ -17,7 +17,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.driving.dynamics import LANE_WIDTH, ROAD_EDGES, in_collision
-from app.driving.planner import OFFROAD_PENALTY, plan_for_query, query_start, validation_weights
+from app.driving.planner import OFFROAD_PENALTY, plan_validation, query_start, validation_weights
 from app.study import faults
 from app.study import posterior as post
 from app.study.models import (
@@ -124,10 +124,19 @@ def _exclude(config: StudyConfig, chosen: list[int]) -> list[int]:
     return sorted({*chosen, config.practice_query, config.example_query})
 
 
-def pending_work(*, session: Session, participant: Participant) -> UpdateWork | RatingWork | None:
-    """Return the numerical work the participant's next step still needs, or None."""
+def pending_work(
+    *, session: Session, participant: Participant, ahead: bool = False
+) -> UpdateWork | RatingWork | None:
+    """Return the numerical work the participant's next step still needs, or None.
+
+    ``ahead``: instead, the rating item after the one the participant is rating now, if it
+    is still to be planned (prepared in the background while they rate, see
+    ``app.study.prefetch``); it is the same item, bit for bit, as one planned when needed.
+    """
     config = participant_config(participant)
     pid = participant.id
+    if ahead:
+        return _rating_work(session, participant, config, ahead=True)
     if participant.phase == "learning":
         answered = answered_queries(session=session, participant_id=pid, s=config.subqueries)
         n, chosen = len(answered), selections(session=session, participant_id=pid)
@@ -146,26 +155,34 @@ def pending_work(*, session: Session, participant: Participant) -> UpdateWork | 
             _columns(current),
             exclude,
         )
-    if participant.phase == "rating":
-        done = session.scalars(
-            select(RatingItem)
-            .where(RatingItem.participant_id == pid)
-            .order_by(RatingItem.item_index)
-        ).all()
-        rated = sum(1 for item in done if item.answered_at is not None)
-        if rated >= config.n_ratings or len(done) > rated:
-            return None
-        final = snapshot_row(session=session, participant_id=pid, iteration=config.n_queries)
-        chosen = [c.db_query for c in selections(session=session, participant_id=pid)]
-        exclude = _exclude(config, chosen + [item.db_query for item in done])
-        return RatingWork(pid, participant.seed, config, rated, _columns(final), exclude)
-    return None
+    return _rating_work(session, participant, config, ahead=False)
+
+
+def _rating_work(
+    session: Session, participant: Participant, config: StudyConfig, *, ahead: bool
+) -> RatingWork | None:
+    """The next rating item to plan: with none waiting for the participant (``ahead``
+    False), or with exactly one waiting (``ahead`` True)."""
+    if participant.phase != "rating":
+        return None
+    pid = participant.id
+    done = session.scalars(
+        select(RatingItem).where(RatingItem.participant_id == pid).order_by(RatingItem.item_index)
+    ).all()
+    rated = sum(1 for item in done if item.answered_at is not None)
+    if len(done) >= config.n_ratings or len(done) - rated != (1 if ahead else 0):
+        return None
+    final = snapshot_row(session=session, participant_id=pid, iteration=config.n_queries)
+    chosen = [c.db_query for c in selections(session=session, participant_id=pid)]
+    exclude = _exclude(config, chosen + [item.db_query for item in done])
+    return RatingWork(pid, participant.seed, config, len(done), _columns(final), exclude)
 
 
 def compute(*, work: UpdateWork | RatingWork, resources: Resources) -> Result:
-    """Do the numerical work (no database access)."""
+    """Do the numerical work (no database access); rating items are planned through
+    ``resources.plan`` (a planner process, or this thread)."""
     if isinstance(work, RatingWork):
-        return Result(rating_item=_plan_rating_item(work, resources))
+        return Result(rating_item=resources.plan(plan_rating_item, work))
     config, spec = work.config, model_spec(work.config)
     db = resources.query_db(config)
     snapshot, prior = work.current, post.study_prior(spec, config.prior)
@@ -214,7 +231,9 @@ def _demo_query(db, allowed: np.ndarray, rng: np.random.Generator, tries: int = 
     return q
 
 
-def _plan_rating_item(work: RatingWork, resources: Resources) -> dict:
+def plan_rating_item(work: RatingWork, resources: Resources) -> dict:
+    """The stored form of rating item ``work.item_index``: a q0 demo and the planned
+    continuations of the five validation weights, shuffled, with opaque clip ids."""
     config, spec = work.config, model_spec(work.config)
     db = resources.query_db(config)
     t0 = time.perf_counter()
@@ -222,14 +241,14 @@ def _plan_rating_item(work: RatingWork, resources: Resources) -> dict:
     rng = post.participant_rng(work.seed, post.PURPOSE_RATING, work.item_index)
     q = _demo_query(db, np.setdiff1d(np.arange(len(db)), work.exclude), rng)
     weights = validation_weights(w_hat[0], w_hat[1], rng)
+    plans = plan_validation(
+        db, q, weights, rng, restarts=config.planner_restarts, offroad=OFFROAD_PENALTY
+    )
     names = list(weights)
-    order = rng.permutation(len(names))
     clips, variants = [], {}
-    for i in order:
+    for i in rng.permutation(len(names)):
         name = names[int(i)]
-        plan = plan_for_query(
-            db, q, weights[name], rng, restarts=config.planner_restarts, offroad=OFFROAD_PENALTY
-        )
+        plan = plans[name]
         clip_id = rng.bytes(6).hex()
         clips.append({"id": clip_id, **plan.clip()})
         variants[clip_id] = {"variant": name, "w": [float(x) for x in weights[name]]}

@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import hashlib
+import multiprocessing as mp
 import threading
 from collections import OrderedDict
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -91,11 +96,25 @@ def _best(all_scores: np.ndarray, method: str, exclude: list[int], rng) -> Selec
     return Selection(idx, float(scores[idx]), scores)
 
 
-class Resources:
-    """Query databases and selectors per (path, acquisition), and an LRU cache of clips."""
+_WORKER_RESOURCES: dict[str, Resources] = {}
 
-    def __init__(self, *, selection_workers: int = 1, clip_cache: int = 4096) -> None:
+
+def _plan_in_worker(fn: Callable[[Any, Resources], Any], work: Any) -> Any:
+    """Run ``fn(work, resources)`` in a planner process, with that process's own resources."""
+    resources = _WORKER_RESOURCES.setdefault("resources", Resources(planner_workers=0))
+    return fn(work, resources)
+
+
+class Resources:
+    """Query databases and selectors per (path, acquisition), an LRU cache of clips, and the
+    planner processes (rating items are planned there, off the server's GIL)."""
+
+    def __init__(
+        self, *, selection_workers: int = 1, planner_workers: int = 0, clip_cache: int = 4096
+    ) -> None:
         self.selection_workers = selection_workers
+        self.planner_workers = planner_workers
+        self._planner: ProcessPoolExecutor | None = None
         self._dbs: dict[str, QueryDatabase] = {}
         self._selectors: dict[tuple, LockedSelector] = {}
         self._clips: OrderedDict[tuple, dict] = OrderedDict()
@@ -166,9 +185,39 @@ class Resources:
                 self._clips.popitem(last=False)
         return clip
 
+    def plan(self, fn: Callable[[Any, Resources], Any], work: Any) -> Any:
+        """``fn(work, resources)`` in a planner process (``planner_workers`` ≥ 1, started on
+        first use; a process that died is replaced and the work run again) or in this thread
+        (0). ``fn`` must be a module-level function and ``work`` picklable."""
+        if self.planner_workers < 1:
+            return fn(work, self)
+        for attempt in range(2):
+            pool = self._planner_pool()
+            try:
+                return pool.submit(_plan_in_worker, fn, work).result()
+            except BrokenProcessPool:
+                with self._lock:
+                    if self._planner is pool:
+                        self._planner = None
+                pool.shutdown(wait=False, cancel_futures=True)
+                if attempt:
+                    raise
+        raise AssertionError("unreachable")
+
+    def _planner_pool(self) -> ProcessPoolExecutor:
+        with self._lock:
+            if self._planner is None:
+                self._planner = ProcessPoolExecutor(
+                    max_workers=self.planner_workers, mp_context=mp.get_context("spawn")
+                )
+            return self._planner
+
     def close(self) -> None:
-        """Stop selector worker processes."""
+        """Stop selector and planner worker processes."""
         with self._lock:
             for sel in self._selectors.values():
                 sel.selector.close()
             self._selectors.clear()
+            planner, self._planner = self._planner, None
+        if planner is not None:
+            planner.shutdown(wait=True, cancel_futures=True)

@@ -16,6 +16,7 @@ from fastapi.templating import Jinja2Templates
 
 from app.study import studies
 from app.study.db import make_engine, make_sessionmaker
+from app.study.prefetch import Prefetcher
 from app.study.resources import Resources
 from app.web import admin_api, admin_pages, api, errors, pages, security
 from app.web.auth import ensure_admin_token
@@ -28,7 +29,12 @@ def create_app(settings: Settings) -> FastAPI:
     settings = settings.validated()
     settings = replace(settings, admin_token=ensure_admin_token(settings))
     engine = make_engine(settings.database_url)
-    resources = Resources(selection_workers=settings.selection_workers)
+    resources = Resources(
+        selection_workers=settings.selection_workers, planner_workers=settings.planner_workers
+    )
+    sessions = make_sessionmaker(engine)
+    locks = ParticipantLocks()
+    prefetcher = Prefetcher(sessions, resources, locks.hold) if settings.prefetch else None
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
@@ -36,15 +42,18 @@ def create_app(settings: Settings) -> FastAPI:
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.threads
         await run_in_threadpool(warm_up, app)
         yield
+        if prefetcher is not None:
+            prefetcher.close()
         resources.close()
         engine.dispose()
 
     app = FastAPI(title="Reward Dynamics Lab", lifespan=lifespan)
     app.state.settings = settings
     app.state.engine = engine
-    app.state.sessions = make_sessionmaker(engine)
+    app.state.sessions = sessions
     app.state.resources = resources
-    app.state.locks = ParticipantLocks()
+    app.state.locks = locks
+    app.state.prefetcher = prefetcher
     loader = jinja2.FileSystemLoader(settings.templates_dir)
     app.state.templates = Jinja2Templates(env=jinja2.Environment(loader=loader, autoescape=True))
     Path(settings.static_dir).mkdir(parents=True, exist_ok=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import threading
 import weakref
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Annotated
@@ -74,6 +74,7 @@ class Actor:
     participant_id: str
     resources: Resources
     locks: ParticipantLocks
+    prefetch: Callable[[str], None] | None = None  # plans the next rating item ahead
 
     @contextmanager
     def turn(self) -> Iterator[Participant]:
@@ -100,6 +101,8 @@ class Actor:
             result = learning.compute(work=work, resources=resources)
             learning.apply(session=session, participant=participant, result=result)
         session.commit()
+        if participant.phase == "rating" and self.prefetch is not None:
+            self.prefetch(participant.id)
         return get_state(session=session, resources=resources, participant=participant)
 
 
@@ -111,7 +114,9 @@ def current_actor(request: Request, session: SessionDep) -> Actor:
     participant = participants.authenticate(session=session, tokens=presented_tokens(request))
     session.commit()  # never wait for a participant lock while holding the SQLite write lock
     state = request.app.state
-    return Actor(session, participant.id, state.resources, state.locks)
+    prefetcher = getattr(state, "prefetcher", None)
+    prefetch = None if prefetcher is None else prefetcher.schedule
+    return Actor(session, participant.id, state.resources, state.locks, prefetch)
 
 
 ActorDep = Annotated[Actor, Depends(current_actor)]

@@ -31,6 +31,12 @@ class Settings:
     selection_workers: int = _setting(
         2, "worker processes scoring queries per (query db, acquisition); 1 = in-process"
     )
+    planner_workers: int = _setting(
+        1, "processes planning rating items (off the server's GIL); 0 = in the request thread"
+    )
+    prefetch: bool = _setting(
+        True, "plan each participant's next rating item in the background while they rate"
+    )
     clip_speed: float = _setting(
         1.0, "playback-speed factor rendered into the participant page (tests use e.g. 20)"
     )
@@ -92,6 +98,8 @@ class Settings:
             )
         if self.threads < 1:
             raise ValueError("threads must be >= 1")
+        if self.planner_workers < 0:
+            raise ValueError("planner_workers must be >= 0")
         if self.selection_workers < 1 or self.clip_speed <= 0:
             raise ValueError("selection_workers must be >= 1 and clip_speed > 0")
         limits = (self.max_body_bytes, self.max_admin_body_bytes, self.max_query_db_bytes)

@@ -122,3 +122,44 @@ def test_random_weights_are_wide_and_centred_on_one_of_the_two():
         [validation_weights(w1, w2, rng, random_centre=0)["random"] for _ in range(3000)]
     )
     np.testing.assert_allclose(fixed.std(0)[[0, 1, 3, 4]], 2 * np.abs(w1[[0, 1, 3, 4]]), rtol=0.06)
+
+
+def test_lockstep_runs_equal_runs_one_at_a_time(small_db):
+    """The batched lockstep L-BFGS-B gives every run exactly what it gives alone."""
+    from app.driving.planner import OFFROAD_PENALTY, _minimise_all, query_start
+
+    rng = np.random.default_rng(8)
+    ego_state, env = query_start(small_db, 3)
+    W = rng.normal(size=(6, 5))
+    starts = rng.uniform(-1, 1, size=(6, 10))
+    args = (ego_state, env, small_db.feature_mean, small_db.feature_std, OFFROAD_PENALTY)
+    together = _minimise_all(starts, W, args, maxiter=100)
+    for i, res in enumerate(together):
+        alone = _minimise_all(starts[i : i + 1], W[i : i + 1], args, maxiter=100)[0]
+        np.testing.assert_array_equal(res.x, alone.x)
+        assert (res.fun, res.nfev) == (alone.fun, alone.nfev)
+    assert len({res.nfev for res in together}) > 1  # runs of different lengths were mixed
+
+
+def test_validation_plans_each_weight_vector_like_planning_it_alone(small_db):
+    from app.driving.planner import plan_validation
+
+    rng = np.random.default_rng(2)
+    weights = validation_weights(rng.normal(size=5), rng.normal(size=5), rng)
+    plans = plan_validation(small_db, 4, weights, np.random.default_rng(5), restarts=2)
+    starts = np.random.default_rng(5).uniform(-1.0, 1.0, size=(len(weights), 2, 10))
+    for j, (name, w) in enumerate(weights.items()):
+        alone = [plan_for_query(small_db, 4, w, _Fixed(starts[j, r]), restarts=1) for r in range(2)]
+        best = max(alone, key=lambda seg: seg.reward)
+        np.testing.assert_array_equal(plans[name].controls, best.controls)
+        assert plans[name].reward == best.reward
+
+
+class _Fixed:
+    """An rng whose uniform draw is one given start (what plan_continuations draws first)."""
+
+    def __init__(self, start: np.ndarray) -> None:
+        self.start = start
+
+    def uniform(self, low: float, high: float, size: tuple) -> np.ndarray:
+        return self.start.reshape(size)

@@ -1,0 +1,140 @@
+"""Rating items planned ahead in the background, and the planner process."""
+
+from __future__ import annotations
+
+import time
+
+from sqlalchemy import select
+
+from app.study import learning
+from app.study.db import make_sessionmaker
+from app.study.models import Participant as ParticipantRow
+from app.study.models import RatingItem
+from app.study.resources import Resources
+from app.study.studies import participant_config
+from tests.web.helpers import Participant
+
+ITEM_COLUMNS = ("item_index", "db_query", "demo_clip", "clips", "variants")
+
+
+def items_of(env, participant_id: str) -> list[RatingItem]:
+    with make_sessionmaker(env.engine)() as session:
+        stmt = select(RatingItem).where(RatingItem.participant_id == participant_id)
+        return list(session.scalars(stmt.order_by(RatingItem.item_index)))
+
+
+def wait_for_items(env, participant_id: str, count: int, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while len(items_of(env, participant_id)) < count:
+        assert time.monotonic() < deadline, "the next rating item was not planned ahead"
+        time.sleep(0.05)
+    prefetcher = env.app.state.prefetcher
+    while not prefetcher.idle():  # the background transaction has ended
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+
+
+def planned_when_needed(env, participant_id: str, item_index: int) -> dict:
+    """Rating item ``item_index`` planned as the request path plans it (no item ahead)."""
+    earlier = [item.db_query for item in items_of(env, participant_id)[:item_index]]
+    with make_sessionmaker(env.engine)() as session:  # (one pooled connection: none nested)
+        participant = session.get_one(ParticipantRow, participant_id)
+        config = participant_config(participant)
+        final = learning.snapshot_row(
+            session=session, participant_id=participant_id, iteration=config.n_queries
+        )
+        chosen = [
+            c.db_query for c in learning.selections(session=session, participant_id=participant_id)
+        ]
+        work = learning.RatingWork(
+            participant_id,
+            participant.seed,
+            config,
+            item_index,
+            learning._columns(final),
+            learning._exclude(config, chosen + earlier),
+        )
+    return learning.plan_rating_item(work, Resources())
+
+
+def finish_learning(env) -> Participant:
+    p = Participant(env.client())
+    p.to_learning()
+    for _ in range(2):
+        state = p.answer_current("A")
+    assert state["step"]["kind"] == "rating" and state["step"]["item_index"] == 0
+    return p
+
+
+def test_the_next_item_is_ready_before_the_participant_answers(make_env):
+    env = make_env(n_queries=1, n_ratings=3)
+    p = finish_learning(env)
+    wait_for_items(env, p.id, 2)  # item 1 is planned while item 0 is being rated
+    items = items_of(env, p.id)
+    assert [i.answered_at for i in items] == [None, None]
+    for item in items:  # ahead or not, an item is the one planned when needed, bit for bit
+        expected = planned_when_needed(env, p.id, item.item_index)
+        assert {c: getattr(item, c) for c in ITEM_COLUMNS} == {c: expected[c] for c in ITEM_COLUMNS}
+    assert p.state()["step"]["item_index"] == 0  # the item ahead is not shown early
+    early = {clip["id"]: 4 for clip in items[1].clips}  # the item ahead's real clip ids
+    too_early = p.post("ratings", {"item_index": 1, "ratings": early, "rt_ms": 10})
+    assert too_early.status_code == 409, too_early.text
+    state = p.rate_current(5)
+    assert state["step"]["kind"] == "rating" and state["step"]["item_index"] == 1
+    assert state["step"]["clips"] == items[1].clips  # served as prepared
+    wait_for_items(env, p.id, 3)
+    state = p.rate_current(3)
+    assert state["step"]["item_index"] == 2
+    assert p.rate_current(4)["phase"] == "done"
+    items = items_of(env, p.id)
+    assert [i.item_index for i in items] == [0, 1, 2] and all(i.answered_at for i in items)
+    assert env.app.state.prefetcher.prepared == 2
+
+
+def test_the_export_says_when_an_item_planned_ahead_was_shown(make_env):
+    from tests.web.helpers import ADMIN
+
+    env = make_env(n_queries=1, n_ratings=2)
+    p = finish_learning(env)
+    wait_for_items(env, p.id, 2)
+    time.sleep(0.05)
+    p.rate_current(5)
+    p.rate_current(2)
+    items = items_of(env, p.id)
+    assert items[1].created_at < items[0].answered_at  # planned before it could be shown
+    rows = env.client().get("/api/v1/studies/test/export/ratings.json", headers=ADMIN).json()
+    shown = {r["item_index"]: r["shown_at"] for r in rows}
+    answered = {r["item_index"]: r["answered_at"] for r in rows}
+    assert shown[1] == answered[0] and shown[0] < answered[0]
+
+
+def test_the_planner_process_plans_what_this_thread_plans(make_env):
+    env = make_env(n_queries=1, n_ratings=2)
+    p = finish_learning(env)
+    wait_for_items(env, p.id, 2)
+    with make_sessionmaker(env.engine)() as session:
+        participant = session.get_one(ParticipantRow, p.id)
+        session.query(RatingItem).filter(RatingItem.item_index == 1).delete()
+        session.commit()
+        work = learning.pending_work(session=session, participant=participant, ahead=True)
+    assert isinstance(work, learning.RatingWork) and work.item_index == 1
+    in_thread = Resources().plan(learning.plan_rating_item, work)
+    resources = Resources(planner_workers=1)
+    try:
+        in_process = resources.plan(learning.plan_rating_item, work)
+        again = resources.plan(learning.plan_rating_item, work)  # the same process, reused
+    finally:
+        resources.close()
+    for column in ITEM_COLUMNS:
+        assert in_process[column] == in_thread[column] == again[column]
+
+
+def test_nothing_is_planned_ahead_of_the_last_item_or_after_the_study(make_env):
+    env = make_env(n_queries=1, n_ratings=1)
+    p = finish_learning(env)
+    prefetcher = env.app.state.prefetcher
+    assert prefetcher.prepare(p.id) is False  # one item in all: nothing ahead
+    assert p.rate_current(4)["phase"] == "done"
+    assert prefetcher.prepare(p.id) is False
+    assert prefetcher.prepare("no-such-participant") is False
+    assert len(items_of(env, p.id)) == 1 and prefetcher.prepared == 0
