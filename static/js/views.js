@@ -499,5 +499,29 @@
     };
   }
 
-  window.RDYN.views = { consent, instructions, practice, subquery, rating, done, declined };
+  // ---- preparing: the server is still computing the next step (e.g. after a restart) ---------
+
+  function preparing(app, step, ctx) {
+    let timer = null;
+    let stopped = false;
+    const poll = async () => {
+      if (stopped) return;
+      await ctx.act("GET", "/participant/state");
+      if (!stopped) timer = setTimeout(poll, 2000);
+    };
+    const view = simpleView(app, [
+      el("section", { "data-step-kind": "preparing" }, [
+        el("h1", { text: "One moment" }),
+        el("p", { class: "status", role: "status", "aria-live": "polite", text: "Preparing your next clips…" }),
+      ]),
+    ]);
+    timer = setTimeout(poll, 2000);
+    view.destroy = () => {
+      stopped = true;
+      clearTimeout(timer);
+    };
+    return view;
+  }
+
+  window.RDYN.views = { consent, instructions, practice, subquery, rating, done, declined, preparing };
 })();

@@ -203,3 +203,33 @@ def test_answer_survives_network_errors_and_503(new_page, base_url, artifacts):
     assert reached_server[0]["choice"] == next(
         o["option"] for o in step["options"] if o["side"] == "left"
     )
+
+
+def test_a_step_still_being_prepared_is_shown_and_polled(new_page, base_url, artifacts):
+    """While the server still computes the next step (state ``preparing``, e.g. right after a
+    restart), the page says so and polls until the step is there, without a reload."""
+    page = new_page()
+    p = Participant(page, base_url)
+    through_practice(p)
+    step = p.wait_for_choice("subquery")
+    held = {"left": 2}
+    seen = []
+
+    def still_preparing(route):
+        if route.request.method == "GET" and held["left"] > 0:
+            held["left"] -= 1
+            state = route.fetch().json()
+            seen.append(state["step"]["kind"])
+            state["step"] = {"kind": "preparing"}
+            route.fulfill(json=state)
+        else:
+            route.continue_()
+
+    page.route(re.compile(r"/participant/state$"), still_preparing)
+    page.reload()
+    expect(page.locator("[data-step-kind=preparing]")).to_contain_text(
+        "Preparing your next clips", timeout=10_000
+    )
+    page.screenshot(path=artifacts / "preparing.png")
+    assert p.wait_for_choice("subquery") == step  # after two polls, the real step
+    assert held["left"] == 0 and seen == ["subquery", "subquery"]
