@@ -5,12 +5,14 @@ Starts `rdyn serve` (uvicorn) on 127.0.0.1 against a temporary SQLite file (or
 with `rdyn demo` on the default 10 000-query database (built if missing), then drives
 ``--participants`` simulated participants concurrently with async httpx through the real flow:
 join, consent, instructions, practice, then each sub-query of ``--queries`` hierarchical
-queries, answered A/B at random after a randomised pause of a few seconds. Every participant
-GETs its state once per sub-query (as a reload would). The run stops after ``--max-seconds``.
+queries, answered A/B at random after a randomised pause of a few seconds, then ``--ratings``
+rating items (rated at random after ``--rating-pause`` seconds each). Every participant GETs
+its state once per sub-query (as a reload would). The run stops after ``--max-seconds``.
 
-Prints p50/p95/p99 latency of answer POSTs and state GETs, errors by status, the server
-process tree's CPU, and checks in the database that every acknowledged answer is stored
-exactly once. Everything stays on loopback. Timings are of this machine at this moment.
+Prints p50/p95/p99 latency of answer and rating POSTs and state GETs, errors by status, the
+server process tree's CPU, and checks in the database that every acknowledged answer is stored
+exactly once (and as many rated items as acknowledged). Everything stays on loopback.
+Timings are of this machine at this moment.
 """
 
 from __future__ import annotations
@@ -31,13 +33,13 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import func, select
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from app.study.db import make_engine, make_sessionmaker  # noqa: E402
-from app.study.models import Participant, ShownSubquery, Study  # noqa: E402
+from app.study.models import Participant, RatingItem, ShownSubquery, Study  # noqa: E402
 from app.web.cli import ensure_query_db  # noqa: E402
 
 QUERY_DB = ROOT / "data" / "queries-s2-n10000-seed0.npz"
@@ -48,6 +50,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--participants", type=int, default=200, help="concurrent participants")
     p.add_argument("--queries", type=int, default=3, help="hierarchical queries per participant")
+    p.add_argument("--ratings", type=int, default=0, help="rating items after learning")
+    p.add_argument(
+        "--rating-pause",
+        type=float,
+        nargs=2,
+        default=(20.0, 40.0),
+        metavar=("MIN", "MAX"),
+        help="seconds spent on a rating item (a demo and five clips to watch and rate)",
+    )
     p.add_argument("--workers", type=int, default=1, help="uvicorn worker processes")
     p.add_argument("--database-url", default=None, help="default: a temporary SQLite file")
     p.add_argument("--max-seconds", type=float, default=600.0, help="stop driving after this")
@@ -159,11 +170,13 @@ class Tally:
     """What every participant measured."""
 
     answer_ms: list[float] = field(default_factory=list)
+    rating_ms: list[float] = field(default_factory=list)
     state_ms: list[float] = field(default_factory=list)
     other_ms: list[float] = field(default_factory=list)
     errors: Counter = field(default_factory=Counter)
     acknowledged: dict = field(default_factory=dict)  # (pid, query, subquery) -> choice
     finished: int = 0
+    rated: int = 0
     retries: int = 0
 
 
@@ -215,13 +228,27 @@ async def participant(
     rt = int(rng.uniform(*args.pause) * 1000)
     choice = str(rng.choice(["A", "B"]))
     state = await post("other", "advance", {"choice": choice, "rt_ms": rt})
-    max_steps = 2 * args.queries * 4 + 10  # sub-queries (s <= 4) plus "preparing" polls
+    max_steps = 2 * args.queries * 4 + args.ratings + 60  # sub-queries, items, polls
     for _ in range(max_steps):
         if state is None or time.monotonic() > deadline:
             return
         step = state["step"]
+        if step["kind"] == "preparing":  # as the page does: read the state again shortly
+            await asyncio.sleep(2.0)
+            state = await call(client, tally, "state", "GET", "/participant/state", **kw)
+            continue
+        if step["kind"] == "rating":
+            tally.finished += step["item_index"] == 0
+            pause = rng.uniform(*args.rating_pause)
+            await asyncio.sleep(min(pause, max(0.0, deadline - time.monotonic())))
+            ratings = {clip["id"]: int(rng.integers(1, 8)) for clip in step["clips"]}
+            body = {"item_index": step["item_index"], "ratings": ratings, "rt_ms": int(pause * 1e3)}
+            state = await post("rating", "ratings", body)
+            if state is not None:
+                tally.rated += 1
+            continue
         if step["kind"] != "subquery":
-            tally.finished += state["phase"] in ("rating", "done")
+            tally.finished += state["phase"] == "done" and not args.ratings
             return
         pause = rng.uniform(*args.pause)
         await asyncio.sleep(min(pause, max(0.0, deadline - time.monotonic())))
@@ -272,6 +299,12 @@ def check_answers(url: str, slug: str, acknowledged: dict) -> dict[str, int]:
                 .where(Study.slug == slug, ShownSubquery.choice.is_not(None))
             )
             rows = session.execute(stmt).all()
+            rated = session.scalar(
+                select(func.count(RatingItem.id))
+                .join(Participant, Participant.id == RatingItem.participant_id)
+                .join(Study, Study.id == Participant.study_id)
+                .where(Study.slug == slug, RatingItem.answered_at.is_not(None))
+            )
     finally:
         engine.dispose()
     stored = Counter((r[0], r[1], r[2]) for r in rows)
@@ -283,6 +316,7 @@ def check_answers(url: str, slug: str, acknowledged: dict) -> dict[str, int]:
         "stored more than once": sum(1 for n in stored.values() if n > 1),
         "choice differs": sum(1 for k, c in acknowledged.items() if choice.get(k, c) != c),
         "stored, not acknowledged": sum(1 for k in stored if k not in acknowledged),
+        "rated items stored": int(rated or 0),
     }
 
 
@@ -290,6 +324,7 @@ def latency_rows(tally: Tally) -> list[str]:
     rows = [f"{'requests':<22}{'n':>7}{'p50 ms':>9}{'p95 ms':>9}{'p99 ms':>9}{'max ms':>9}"]
     for name, values in (
         ("answer POST", tally.answer_ms),
+        ("rating POST", tally.rating_ms),
         ("state GET", tally.state_ms),
         ("join/consent/advance", tally.other_ms),
     ):
@@ -306,7 +341,8 @@ def latency_rows(tally: Tally) -> list[str]:
 def report(args, tally: Tally, wall: float, cpu: float, checks: dict, url: str) -> None:
     backend = url.split(":", 1)[0]
     print(
-        f"\nload benchmark: {args.participants} participants x {args.queries} queries, "
+        f"\nload benchmark: {args.participants} participants x {args.queries} queries"
+        f" + {args.ratings} rating items, "
         f"{args.workers} worker(s), {backend}, M={args.samples}, pause {args.pause[0]:g}-"
         f"{args.pause[1]:g} s, {wall:.0f} s of driving"
     )
@@ -314,6 +350,8 @@ def report(args, tally: Tally, wall: float, cpu: float, checks: dict, url: str) 
     errors = ", ".join(f"{k}: {n}" for k, n in sorted(tally.errors.items())) or "none"
     print(f"errors by status: {errors} (resends: {tally.retries})")
     print(f"participants reaching the end of learning: {tally.finished} / {args.participants}")
+    if args.ratings:
+        print(f"rating items answered: {tally.rated} / {args.participants * args.ratings}")
     print(f"server CPU: {cpu:.1f} s over {wall:.0f} s = {100 * cpu / wall:.0f}% of one core")
     print("answers: " + ", ".join(f"{k} {v}" for k, v in checks.items()))
     ok = checks["missing"] == checks["stored more than once"] == checks["choice differs"] == 0
@@ -334,7 +372,7 @@ def main(argv: list[str] | None = None) -> int:
             "RDYN_ADMIN_TOKEN": secrets.token_urlsafe(32),
         }
         rdyn("db", "upgrade", env=env)
-        demo = ["--slug", args.slug, "--queries", str(args.queries), "--ratings", "0"]
+        demo = ["--slug", args.slug, "--queries", str(args.queries), "--ratings", str(args.ratings)]
         rdyn("demo", *demo, "--samples", str(args.samples), "--query-db", str(QUERY_DB), env=env)
         port = free_port()
         base = f"http://127.0.0.1:{port}"
