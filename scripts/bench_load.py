@@ -171,6 +171,7 @@ class Tally:
 
     answer_ms: list[float] = field(default_factory=list)
     rating_ms: list[float] = field(default_factory=list)
+    wait_ms: list[float] = field(default_factory=list)  # "preparing" shown until the item
     state_ms: list[float] = field(default_factory=list)
     other_ms: list[float] = field(default_factory=list)
     errors: Counter = field(default_factory=Counter)
@@ -233,9 +234,12 @@ async def participant(
         if state is None or time.monotonic() > deadline:
             return
         step = state["step"]
-        if step["kind"] == "preparing":  # as the page does: read the state again shortly
-            await asyncio.sleep(2.0)
-            state = await call(client, tally, "state", "GET", "/participant/state", **kw)
+        if step["kind"] == "preparing":  # as the page does: read the state again each second
+            waited = time.perf_counter()
+            while state is not None and state["step"]["kind"] == "preparing":
+                await asyncio.sleep(1.0)
+                state = await call(client, tally, "state", "GET", "/participant/state", **kw)
+            tally.wait_ms.append(1000 * (time.perf_counter() - waited))
             continue
         if step["kind"] == "rating":
             tally.finished += step["item_index"] == 0
@@ -325,6 +329,7 @@ def latency_rows(tally: Tally) -> list[str]:
     for name, values in (
         ("answer POST", tally.answer_ms),
         ("rating POST", tally.rating_ms),
+        ("'preparing' shown", tally.wait_ms),
         ("state GET", tally.state_ms),
         ("join/consent/advance", tally.other_ms),
     ):

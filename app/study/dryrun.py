@@ -135,6 +135,10 @@ class SimulatedSession:
             self.client.post(f"{API}/participant/{path}", json=body, headers=self.headers), path
         )
 
+    def state(self) -> dict:
+        """The participant's current state."""
+        return _ok(self.client.get(f"{API}/participant/state", headers=self.headers), "state")
+
     def start(self) -> dict:
         """Consent, leave the instructions, answer the practice at random; the learning state."""
         self.post("consent", {"agree": True})
@@ -241,7 +245,11 @@ def _run_one(
         report.answer_seconds.append(seconds)
         if step["subquery"] == spec.subqueries:
             _record_r(sim, truth, spec, step["query_index"] + 1, report, i)
-    while state["phase"] == "rating" and state["step"]["kind"] == "rating":
+    while state["phase"] == "rating":
+        if state["step"]["kind"] == "preparing":  # a rating item being planned: read again
+            time.sleep(0.05)
+            state = sim.state()
+            continue
         state = sim.rate(state["step"])
 
 

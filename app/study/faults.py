@@ -6,7 +6,8 @@ Inert unless the environment names a point when this module is imported (test-on
 - ``RDYN_FAULT_AFTER=n`` (default 1) only on the n-th time this process reaches that point.
 
 The points (``tests/web/test_faults.py``, docs/server.md "Faults"): ``answer:before_commit``,
-``answer:after_commit``, ``posterior:after_store``, ``select:during``, ``rating:before_commit``.
+``answer:after_commit``, ``posterior:after_store``, ``select:during``, ``rating:before_commit``,
+``planner:before_store`` (a rating item planned in the background, not yet stored).
 """
 
 from __future__ import annotations

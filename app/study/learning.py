@@ -131,7 +131,7 @@ def pending_work(
 
     ``ahead``: instead, the rating item after the one the participant is rating now, if it
     is still to be planned (prepared in the background while they rate, see
-    ``app.study.prefetch``); it is the same item, bit for bit, as one planned when needed.
+    ``app.study.background``); it is the same item, bit for bit, as one planned when needed.
     """
     config = participant_config(participant)
     pid = participant.id

@@ -15,8 +15,8 @@ from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 
 from app.study import studies
+from app.study.background import BackgroundPlanner
 from app.study.db import make_engine, make_sessionmaker
-from app.study.prefetch import Prefetcher
 from app.study.resources import Resources
 from app.web import admin_api, admin_pages, api, errors, pages, security
 from app.web.auth import ensure_admin_token
@@ -34,7 +34,10 @@ def create_app(settings: Settings) -> FastAPI:
     )
     sessions = make_sessionmaker(engine)
     locks = ParticipantLocks()
-    prefetcher = Prefetcher(sessions, resources, locks.hold) if settings.prefetch else None
+    planner = None
+    if settings.background_planning:
+        threads = max(1, settings.planner_workers)
+        planner = BackgroundPlanner(sessions, resources, locks.hold, threads=threads)
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
@@ -42,8 +45,8 @@ def create_app(settings: Settings) -> FastAPI:
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.threads
         await run_in_threadpool(warm_up, app)
         yield
-        if prefetcher is not None:
-            prefetcher.close()
+        if planner is not None:
+            planner.close()
         resources.close()
         engine.dispose()
 
@@ -53,7 +56,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.state.sessions = sessions
     app.state.resources = resources
     app.state.locks = locks
-    app.state.prefetcher = prefetcher
+    app.state.planner = planner
     loader = jinja2.FileSystemLoader(settings.templates_dir)
     app.state.templates = Jinja2Templates(env=jinja2.Environment(loader=loader, autoescape=True))
     Path(settings.static_dir).mkdir(parents=True, exist_ok=True)

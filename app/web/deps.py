@@ -74,7 +74,8 @@ class Actor:
     participant_id: str
     resources: Resources
     locks: ParticipantLocks
-    prefetch: Callable[[str], None] | None = None  # plans the next rating item ahead
+    # BackgroundPlanner.schedule: rating items are planned there, never in the request
+    background: Callable[..., None] | None = None
 
     @contextmanager
     def turn(self) -> Iterator[Participant]:
@@ -88,21 +89,29 @@ class Actor:
 
     def settle(self) -> dict:
         """Commit what was recorded, do any pending numerical work in its own transaction
-        (none is open while computing), and return the participant's state."""
+        (none is open while computing), and return the participant's state.
+
+        With a background planner, a rating item is never planned here: the participant's
+        due item is scheduled (urgent when they wait for it: the state says ``preparing``).
+        """
         session, resources = self.session, self.resources
         participant = session.get_one(Participant, self.participant_id)
+        waiting = False
         for _ in range(MAX_FOLLOW_UPS):
             session.commit()  # the answer is durable before any posterior work starts
             work = learning.pending_work(session=session, participant=participant)
             session.commit()
             if work is None:
                 break
+            if isinstance(work, learning.RatingWork) and self.background is not None:
+                waiting = True
+                break
             faults.point("answer:after_commit")  # committed; posterior work next
             result = learning.compute(work=work, resources=resources)
             learning.apply(session=session, participant=participant, result=result)
         session.commit()
-        if participant.phase == "rating" and self.prefetch is not None:
-            self.prefetch(participant.id)
+        if participant.phase == "rating" and self.background is not None:
+            self.background(participant.id, urgent=waiting)
         return get_state(session=session, resources=resources, participant=participant)
 
 
@@ -114,9 +123,9 @@ def current_actor(request: Request, session: SessionDep) -> Actor:
     participant = participants.authenticate(session=session, tokens=presented_tokens(request))
     session.commit()  # never wait for a participant lock while holding the SQLite write lock
     state = request.app.state
-    prefetcher = getattr(state, "prefetcher", None)
-    prefetch = None if prefetcher is None else prefetcher.schedule
-    return Actor(session, participant.id, state.resources, state.locks, prefetch)
+    planner = getattr(state, "planner", None)
+    background = None if planner is None else planner.schedule
+    return Actor(session, participant.id, state.resources, state.locks, background)
 
 
 ActorDep = Annotated[Actor, Depends(current_actor)]

@@ -34,8 +34,10 @@ class Settings:
     planner_workers: int = _setting(
         1, "processes planning rating items (off the server's GIL); 0 = in the request thread"
     )
-    prefetch: bool = _setting(
-        True, "plan each participant's next rating item in the background while they rate"
+    background_planning: bool = _setting(
+        True,
+        "plan rating items in the background (the page shows 'preparing' until ready; the "
+        "next item while the participant rates); false = in the request",
     )
     clip_speed: float = _setting(
         1.0, "playback-speed factor rendered into the participant page (tests use e.g. 20)"

@@ -499,7 +499,7 @@
     };
   }
 
-  // ---- preparing: the server is still computing the next step (e.g. after a restart) ---------
+  // ---- preparing: the server is still computing the next step (a rating item) --------------
 
   function preparing(app, step, ctx) {
     let timer = null;
@@ -507,7 +507,7 @@
     const poll = async () => {
       if (stopped) return;
       await ctx.act("GET", "/participant/state");
-      if (!stopped) timer = setTimeout(poll, 2000);
+      if (!stopped) timer = setTimeout(poll, 1000);
     };
     const view = simpleView(app, [
       el("section", { "data-step-kind": "preparing" }, [
@@ -515,7 +515,7 @@
         el("p", { class: "status", role: "status", "aria-live": "polite", text: "Preparing your next clips…" }),
       ]),
     ]);
-    timer = setTimeout(poll, 2000);
+    timer = setTimeout(poll, 1000);
     view.destroy = () => {
       stopped = true;
       clearTimeout(timer);

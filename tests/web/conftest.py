@@ -168,7 +168,7 @@ def make_env(
             secret_key="not-a-placeholder",
             database_url=url,
             selection_workers=1,
-            planner_workers=0,  # in-thread; test_prefetch.py covers the planner process
+            planner_workers=0,  # in-thread; test_background_planning.py covers the planner process
             admin_token=ADMIN_TOKEN,
         )
         engine = make_engine(url)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 from fastapi.testclient import TestClient
 
 SLUG = "test"
@@ -26,10 +28,17 @@ class Participant:
     def post(self, path: str, body: object):  # noqa: ANN201
         return self.client.post(f"/api/v1/participant/{path}", json=body, headers=self.headers)
 
-    def state(self) -> dict:
-        response = self.get()
-        assert response.status_code == 200, response.text
-        return response.json()
+    def state(self, timeout: float = 120.0) -> dict:
+        """The state, read again (as the page does) while the next step is being prepared."""
+        deadline = time.monotonic() + timeout
+        while True:
+            response = self.get()
+            assert response.status_code == 200, response.text
+            state = response.json()
+            if state["step"]["kind"] != "preparing":
+                return state
+            assert time.monotonic() < deadline, "the next step was never ready"
+            time.sleep(0.02)
 
     def ok(self, path: str, body: object) -> dict:
         response = self.post(path, body)

@@ -106,7 +106,8 @@ def test_malformed_ratings_and_consent_are_422(env):
     assert p.post("consent", {}).status_code == 422
     p.to_learning()
     for _ in range(4):
-        state = p.answer_current("B")
+        p.answer_current("B")
+    state = p.state()  # (read again while the rating item is planned in the background)
     step = state["step"]
     ids = [clip["id"] for clip in step["clips"]]
     before = env.counts()

@@ -16,6 +16,7 @@ import shutil
 import signal
 import sqlite3
 import subprocess
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -83,11 +84,9 @@ def serve(tmp_path: Path) -> Iterator[Callable[..., Server]]:
         server.process.wait(timeout=30)
 
 
-def make_study_db(path: Path, template: Path, query_db: Path, n_ratings: int) -> StudyConfig:
-    """A migrated SQLite file with the study ``test`` (N = 3, s = 2, M = 200); its config."""
-    shutil.copy(template, path)
-    engine = make_engine(f"sqlite:///{path}")
-    config = StudyConfig(
+def make_config(query_db: Path, n_ratings: int) -> StudyConfig:
+    """The fault study's configuration (N = 3, s = 2, M = 200, one planner restart)."""
+    return StudyConfig(
         query_db=str(query_db),
         n_queries=N_QUERIES,
         subqueries=SUBQUERIES,
@@ -95,6 +94,13 @@ def make_study_db(path: Path, template: Path, query_db: Path, n_ratings: int) ->
         samples=SAMPLES,
         planner_restarts=1,
     )
+
+
+def make_study_db(path: Path, template: Path, query_db: Path, n_ratings: int) -> StudyConfig:
+    """A migrated SQLite file with the study ``test`` (N = 3, s = 2, M = 200); its config."""
+    shutil.copy(template, path)
+    engine = make_engine(f"sqlite:///{path}")
+    config = make_config(query_db, n_ratings)
     with transaction(make_sessionmaker(engine)) as session:
         studies.create(session=session, slug=SLUG, name="Fault study", config=config)
     engine.dispose()
@@ -119,9 +125,15 @@ class Client:
         self.http.close()
 
     def state(self) -> dict:
-        response = self.http.get("/api/v1/participant/state", headers=self.headers)
-        assert response.status_code == 200, response.text
-        return response.json()
+        """The state, read again (as the page does) while a rating item is being prepared."""
+        deadline = time.monotonic() + 120
+        while True:
+            response = self.http.get("/api/v1/participant/state", headers=self.headers)
+            assert response.status_code == 200, response.text
+            if response.json()["step"]["kind"] != "preparing":
+                return response.json()
+            assert time.monotonic() < deadline, "the next step was never ready"
+            time.sleep(0.05)
 
     def post(self, action: tuple[str, dict]) -> dict:
         path, body = action
@@ -141,6 +153,8 @@ class Client:
                 state = self.post(action)
             except httpx.TransportError:
                 return action
+            if state["step"]["kind"] == "preparing":
+                state = self.state()
         raise AssertionError(f"the participant did not finish in {MAX_STEPS} steps: {state}")
 
 
@@ -410,16 +424,59 @@ def test_a_sigkill_loses_no_committed_answer_and_the_session_resumes(
         assert iterations(db_path, pid) == list(range(N_QUERIES + 1))
         assert answered_count(db_path, pid) == N_QUERIES * SUBQUERIES
 
-        ref = Client(server)
-        try:
-            (seed,) = query(db_path, "SELECT seed FROM participants WHERE id = ?", pid)[0]
-            conn = sqlite3.connect(db_path, timeout=30)
-            with conn:  # before the first draw of the seed (the practice side)
-                conn.execute("UPDATE participants SET seed = ? WHERE id = ?", (seed, ref.id))
-            conn.close()
-            assert ref.drive() is None
-            assert session_of(db_path, ref.id) == session_of(db_path, pid)
-        finally:
-            ref.close()
+        assert_same_as_an_uncrashed_twin(db_path, server, pid)
+    finally:
+        p.close()
+
+
+def assert_same_as_an_uncrashed_twin(db_path: Path, server: Server, pid: str) -> None:
+    """A new participant given ``pid``'s seed, driven to the end on ``server``, stores the same
+    session as ``pid`` (sub-queries, selections, posteriors, rating items, ratings)."""
+    ref = Client(server)
+    try:
+        (seed,) = query(db_path, "SELECT seed FROM participants WHERE id = ?", pid)[0]
+        conn = sqlite3.connect(db_path, timeout=30)
+        with conn:  # before the first draw of the seed (the practice side)
+            conn.execute("UPDATE participants SET seed = ? WHERE id = ?", (seed, ref.id))
+        conn.close()
+        assert ref.drive() is None
+        assert session_of(db_path, ref.id) == session_of(db_path, pid)
+    finally:
+        ref.close()
+
+
+def test_a_sigkill_while_an_item_is_planned_ahead_loses_nothing(
+    serve: Callable[..., Server], tmp_path: Path, migrated_template: Path, query_db_path: Path
+) -> None:
+    """The server dies in the background planning of rating item 1 (planned, not stored) while
+    the participant looks at item 0: after a restart they rate both, and the session equals
+    an uncrashed one."""
+    db_path = tmp_path / "planner.sqlite3"
+    make_study_db(db_path, migrated_template, query_db_path, n_ratings=2)
+    server = serve(db_path, fault="planner:before_store", after=2)  # item 0 is stored first
+    p = Client(server)
+    try:
+        state = p.state()
+        while state["step"]["kind"] != "rating":
+            try:
+                state = p.post(next_action(state))
+                if state["step"]["kind"] == "preparing":
+                    state = p.state()  # item 0 is planned (and stored) in the background
+            except httpx.TransportError:  # the kill came first
+                break
+        assert server.process.wait(timeout=60) == -signal.SIGKILL
+        pid = p.id
+        check_consistent(db_path, pid)
+        assert answered_count(db_path, pid) == N_QUERIES * SUBQUERIES
+        items = query(db_path, "SELECT item_index FROM rating_items WHERE participant_id = ?", pid)
+        assert items == [(0,)] and rating_count(db_path, pid) == 0
+
+        server = serve(db_path)
+        p.connect(server)
+        assert resumed_step(p.state()) == ("rating", 0)
+        assert p.drive() is None
+        assert p.state()["phase"] == "done" and rating_count(db_path, pid) == 2 * 5
+        check_posterior(db_path, pid, make_config(query_db_path, n_ratings=2))
+        assert_same_as_an_uncrashed_twin(db_path, server, pid)
     finally:
         p.close()

@@ -66,7 +66,11 @@ def test_whole_participant_from_link_to_completion_code(make_env):
         if q == 0:
             assert state["progress"] == {"done": 1, "total": 2}
 
+    # the request that ends learning returns at once: the item is planned in the background
     assert state["phase"] == "rating" and state["progress"] == {"done": 0, "total": 1}
+    assert state["step"]["kind"] in ("preparing", "rating")
+    state = p.state()  # read again (as the page does) until it is there
+    assert state["progress"] == {"done": 0, "total": 1}
     step = state["step"]
     assert step["kind"] == "rating" and step["item_index"] == 0
     assert step["prompt"] == "I would like to ride this car." and step["scale"] == {

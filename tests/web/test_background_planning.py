@@ -1,12 +1,15 @@
-"""Rating items planned ahead in the background, and the planner process."""
+"""Rating items planned in the background (urgent ones first, the next one ahead), and the
+planner process."""
 
 from __future__ import annotations
 
+import threading
 import time
 
 from sqlalchemy import select
 
 from app.study import learning
+from app.study.background import AHEAD, URGENT
 from app.study.db import make_sessionmaker
 from app.study.models import Participant as ParticipantRow
 from app.study.models import RatingItem
@@ -26,10 +29,13 @@ def items_of(env, participant_id: str) -> list[RatingItem]:
 def wait_for_items(env, participant_id: str, count: int, timeout: float = 120.0) -> None:
     deadline = time.monotonic() + timeout
     while len(items_of(env, participant_id)) < count:
-        assert time.monotonic() < deadline, "the next rating item was not planned ahead"
+        assert time.monotonic() < deadline, "the rating item was not planned in the background"
         time.sleep(0.05)
-    prefetcher = env.app.state.prefetcher
-    while not prefetcher.idle():  # the background transaction has ended
+    wait_idle(env, deadline)
+
+
+def wait_idle(env, deadline: float) -> None:
+    while not env.app.state.planner.idle():  # its transaction has ended too
         assert time.monotonic() < deadline
         time.sleep(0.05)
 
@@ -58,11 +64,14 @@ def planned_when_needed(env, participant_id: str, item_index: int) -> dict:
 
 
 def finish_learning(env) -> Participant:
+    """A participant through the N = 1 query; the request ending learning returns at once,
+    with the rating item being planned in the background (state ``preparing``)."""
     p = Participant(env.client())
     p.to_learning()
-    for _ in range(2):
-        state = p.answer_current("A")
-    assert state["step"]["kind"] == "rating" and state["step"]["item_index"] == 0
+    p.answer_current("A")
+    state = p.answer_current("A")
+    assert state["phase"] == "rating" and state["step"]["kind"] in ("preparing", "rating")
+    assert p.state()["step"]["item_index"] == 0  # (state() reads again while preparing)
     return p
 
 
@@ -88,7 +97,7 @@ def test_the_next_item_is_ready_before_the_participant_answers(make_env):
     assert p.rate_current(4)["phase"] == "done"
     items = items_of(env, p.id)
     assert [i.item_index for i in items] == [0, 1, 2] and all(i.answered_at for i in items)
-    assert env.app.state.prefetcher.prepared == 2
+    assert env.app.state.planner.prepared == {URGENT: 1, AHEAD: 2}
 
 
 def test_the_export_says_when_an_item_planned_ahead_was_shown(make_env):
@@ -132,9 +141,44 @@ def test_the_planner_process_plans_what_this_thread_plans(make_env):
 def test_nothing_is_planned_ahead_of_the_last_item_or_after_the_study(make_env):
     env = make_env(n_queries=1, n_ratings=1)
     p = finish_learning(env)
-    prefetcher = env.app.state.prefetcher
-    assert prefetcher.prepare(p.id) is False  # one item in all: nothing ahead
+    wait_idle(env, time.monotonic() + 60)
+    planner = env.app.state.planner
+    assert planner.prepare(p.id) is None  # one item in all: nothing ahead
     assert p.rate_current(4)["phase"] == "done"
-    assert prefetcher.prepare(p.id) is False
-    assert prefetcher.prepare("no-such-participant") is False
-    assert len(items_of(env, p.id)) == 1 and prefetcher.prepared == 0
+    assert planner.prepare(p.id) is None
+    assert planner.prepare("no-such-participant") is None
+    assert len(items_of(env, p.id)) == 1 and planner.prepared == {URGENT: 1, AHEAD: 0}
+
+
+def test_waiting_participants_are_planned_before_items_ahead(make_env):
+    """Priority: participant A's item ahead is queued first, B then waits for their first
+    item; with the planner busy, B's is planned before A's."""
+    from app.study.background import BackgroundPlanner
+
+    env = make_env(n_queries=1, n_ratings=2)
+    planner: BackgroundPlanner = env.app.state.planner
+    order: list[tuple[str, int | None]] = []
+    gate = threading.Event()
+    real = planner.prepare
+
+    def traced(pid):  # noqa: ANN001, ANN202
+        gate.wait(60)
+        kind = real(pid)
+        order.append((pid, kind))
+        return kind
+
+    planner.prepare = traced
+    a, b = Participant(env.client()), Participant(env.client())
+    for p in (a, b):
+        p.to_learning()
+        p.answer_current("A")
+    a.answer_current("A")  # A waits for item 0 (urgent; the planner thread holds at the gate)
+    deadline = time.monotonic() + 30
+    while len(planner._running) == 0:  # noqa: SLF001 - the thread took A's job
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    b.answer_current("A")  # B now waits too
+    gate.set()
+    wait_for_items(env, b.id, 2)
+    wait_for_items(env, a.id, 2)
+    assert order[:3] == [(a.id, URGENT), (b.id, URGENT), (a.id, AHEAD)]

@@ -1,0 +1,151 @@
+"""Rating items planned in the background: never inside a request, the one a participant waits
+for first, the next one ahead while they rate.
+
+Planning a rating item (five continuations by L-BFGS-B) takes about a second of CPU, and many
+participants can reach the rating phase together, so no request waits for it. When learning
+ends (or an item is rated) the request returns at once: with the next item if it is stored
+already, else with the step ``preparing``, which the page polls. ``BackgroundPlanner`` keeps a
+priority queue of participants: *urgent* ones (someone is waiting for their current item)
+before *ahead* ones (item i + 1 while they rate item i). Its threads hand the numerical work to
+the planner process (``Resources.plan``), so the server's GIL stays free for requests, and
+each participant is planned by one thread at a time (no duplicated work).
+
+Nothing depends on a job finishing: an item is a deterministic function of the participant's
+seed, final posterior and earlier items, so one planned ahead equals, bit for bit, one planned
+when needed; storing is idempotent under the participant's lock; and after a restart the next
+state request schedules whatever is still due.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import logging
+import threading
+from collections.abc import Callable
+from contextlib import AbstractContextManager
+
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.study import faults, learning
+from app.study.db import participant_lock
+from app.study.models import Participant
+from app.study.resources import Resources
+
+log = logging.getLogger(__name__)
+
+URGENT, AHEAD = 0, 1
+
+
+class BackgroundPlanner:
+    """Threads planning participants' rating items, urgent ones first."""
+
+    def __init__(
+        self,
+        sessions: sessionmaker[Session],
+        resources: Resources,
+        hold: Callable[[str], AbstractContextManager[None]],
+        threads: int = 1,
+    ) -> None:
+        self._sessions, self._resources, self._hold = sessions, resources, hold
+        self._cond = threading.Condition()
+        self._heap: list[tuple[int, int, str]] = []
+        self._queued: dict[str, int] = {}  # participant -> best queued priority
+        self._running: set[str] = set()
+        self._again: dict[str, int] = {}  # scheduled while running: queue again afterwards
+        self._seq = itertools.count()
+        self._closed = False
+        self.prepared = {URGENT: 0, AHEAD: 0}  # items stored, by kind (tests, the log)
+        self._threads = [
+            threading.Thread(target=self._work, name=f"rdyn-planner-{i}", daemon=True)
+            for i in range(max(1, threads))
+        ]
+        for thread in self._threads:
+            thread.start()
+
+    def schedule(self, participant_id: str, *, urgent: bool) -> None:
+        """Plan whatever rating item of the participant is due (``urgent``: they wait for it)."""
+        priority = URGENT if urgent else AHEAD
+        with self._cond:
+            if self._closed:
+                return
+            if participant_id in self._running:
+                self._again[participant_id] = min(priority, self._again.get(participant_id, 9))
+                return
+            if self._queued.get(participant_id, 9) <= priority:
+                return
+            self._queued[participant_id] = priority
+            heapq.heappush(self._heap, (priority, next(self._seq), participant_id))
+            self._cond.notify()
+
+    def _work(self) -> None:
+        while True:
+            with self._cond:
+                while not self._heap and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                priority, _, pid = heapq.heappop(self._heap)
+                if self._queued.get(pid) != priority:
+                    continue  # superseded by an entry of higher priority
+                del self._queued[pid]
+                self._running.add(pid)
+            kind = None
+            try:
+                kind = self.prepare(pid)
+            except Exception:  # noqa: BLE001 - the next state request schedules it again
+                log.exception("planning a rating item failed for participant %s", pid)
+            finally:
+                with self._cond:
+                    self._running.discard(pid)
+                    again = self._again.pop(pid, None)
+                    self._cond.notify_all()
+            if kind == URGENT:  # now the item ahead, behind everyone else's waiting items
+                self.schedule(pid, urgent=False)
+            if again is not None:
+                self.schedule(pid, urgent=again == URGENT)
+
+    def prepare(self, participant_id: str) -> int | None:
+        """Plan and store the participant's due item: the one they wait for (returns URGENT),
+        else the one after it (AHEAD); None if nothing is due."""
+        with self._sessions() as session:
+            participant = session.get(Participant, participant_id)
+            work, kind = None, None
+            if participant is not None:
+                work, kind = learning.pending_work(session=session, participant=participant), URGENT
+                if not isinstance(work, learning.RatingWork):
+                    work = learning.pending_work(
+                        session=session, participant=participant, ahead=True
+                    )
+                    kind = AHEAD
+            session.commit()
+        if not isinstance(work, learning.RatingWork):
+            return None
+        result = learning.compute(work=work, resources=self._resources)
+        faults.point("planner:before_store")
+        with (
+            self._sessions() as session,
+            self._hold(participant_id),
+            participant_lock(session, participant_id),
+        ):
+            participant = session.get(Participant, participant_id)
+            if participant is None or participant.phase != "rating":  # deleted, or finished
+                return None
+            learning.apply(session=session, participant=participant, result=result)
+            session.commit()
+        with self._cond:
+            self.prepared[kind] += 1
+        return kind
+
+    def idle(self) -> bool:
+        """True when nothing is queued or running."""
+        with self._cond:
+            return not self._heap and not self._running
+
+    def close(self) -> None:
+        """Stop: queued work is dropped (planned when next needed), running work finishes."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        for thread in self._threads:
+            thread.join(timeout=60)
