@@ -234,10 +234,11 @@ async def participant(
         if state is None or time.monotonic() > deadline:
             return
         step = state["step"]
-        if step["kind"] == "preparing":  # as the page does: read the state again each second
-            waited = time.perf_counter()
+        if step["kind"] == "preparing":  # as the page does: read again after 1 s, 1.5 s, … 5 s
+            waited, delay = time.perf_counter(), 1.0
             while state is not None and state["step"]["kind"] == "preparing":
-                await asyncio.sleep(1.0)
+                await asyncio.sleep(delay)
+                delay = min(5.0, delay * 1.5)
                 state = await call(client, tally, "state", "GET", "/participant/state", **kw)
             tally.wait_ms.append(1000 * (time.perf_counter() - waited))
             continue

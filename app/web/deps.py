@@ -96,22 +96,22 @@ class Actor:
         """
         session, resources = self.session, self.resources
         participant = session.get_one(Participant, self.participant_id)
-        waiting = False
+        background = self.background
         for _ in range(MAX_FOLLOW_UPS):
             session.commit()  # the answer is durable before any posterior work starts
+            if participant.phase == "rating" and background is not None:
+                break  # rating items: the background planner's (no snapshot read here)
             work = learning.pending_work(session=session, participant=participant)
             session.commit()
             if work is None:
-                break
-            if isinstance(work, learning.RatingWork) and self.background is not None:
-                waiting = True
                 break
             faults.point("answer:after_commit")  # committed; posterior work next
             result = learning.compute(work=work, resources=resources)
             learning.apply(session=session, participant=participant, result=result)
         session.commit()
-        if participant.phase == "rating" and self.background is not None:
-            self.background(participant.id, urgent=waiting)
+        if participant.phase == "rating" and background is not None:
+            waiting = learning.waiting_for_item(session=session, participant=participant)
+            background(participant.id, urgent=waiting)
         return get_state(session=session, resources=resources, participant=participant)
 
 

@@ -502,12 +502,16 @@
   // ---- preparing: the server is still computing the next step (a rating item) --------------
 
   function preparing(app, step, ctx) {
+    // Read the state again after 1 s, then less often (up to every 5 s): many participants can
+    // wait at once, and each read costs the server a little.
     let timer = null;
     let stopped = false;
+    let delay = 1000;
     const poll = async () => {
       if (stopped) return;
       await ctx.act("GET", "/participant/state");
-      if (!stopped) timer = setTimeout(poll, 1000);
+      delay = Math.min(5000, delay * 1.5);
+      if (!stopped) timer = setTimeout(poll, delay);
     };
     const view = simpleView(app, [
       el("section", { "data-step-kind": "preparing" }, [
