@@ -17,7 +17,7 @@ its test oracle.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -246,6 +246,7 @@ class QuerySelector:
         threads: int = 1,
         workers: int = 1,
         screen: Screening | None = None,
+        worker_setup: Callable[[], None] | None = None,
     ) -> None:
         if method not in METHODS:
             raise ValueError(f"acquisition must be one of {METHODS}, got {method!r}")
@@ -257,7 +258,7 @@ class QuerySelector:
         fast = spec.modes == 2 and spec.rows_equal and method != "random"
         self.kernel: FusedKernel | ParallelKernel | None = None
         if fast and workers > 1:
-            self.kernel = ParallelKernel(self.features, spec, workers)
+            self.kernel = ParallelKernel(self.features, spec, workers, setup=worker_setup)
         elif fast:
             self.kernel = FusedKernel(self.features, spec)
 

@@ -11,6 +11,7 @@ threads (web servers, BLAS), and live until :meth:`ParallelKernel.close`.
 from __future__ import annotations
 
 import multiprocessing as mp
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -20,9 +21,16 @@ from app.core.model import Array, ModelSpec
 _WORKER: dict = {}
 
 
-def _init_worker(features: Array, spec: ModelSpec, bounds: list[tuple[int, int]]) -> None:
+def _init_worker(
+    features: Array,
+    spec: ModelSpec,
+    bounds: list[tuple[int, int]],
+    setup: Callable[[], None] | None = None,
+) -> None:
     from app.core.acquisition import FusedKernel
 
+    if setup is not None:
+        setup()
     _WORKER["kernels"] = {lo: FusedKernel(features[lo:hi], spec) for lo, hi in bounds}
 
 
@@ -36,7 +44,14 @@ def _score_shard(
 class ParallelKernel:
     """The fused float32 kernel run over ``workers`` processes (same results, same interface)."""
 
-    def __init__(self, features: Array, spec: ModelSpec, workers: int = 2) -> None:
+    def __init__(
+        self,
+        features: Array,
+        spec: ModelSpec,
+        workers: int = 2,
+        setup: Callable[[], None] | None = None,
+    ) -> None:
+        """``setup``: a picklable function each worker runs first (e.g. to limit BLAS threads)."""
         N = features.shape[0]
         edges = np.linspace(0, N, workers + 1).astype(int)
         self.bounds = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True)]
@@ -45,7 +60,7 @@ class ParallelKernel:
             max_workers=workers,
             mp_context=mp.get_context("spawn"),
             initializer=_init_worker,
-            initargs=(np.asarray(features, dtype=np.float32), spec, self.bounds),
+            initargs=(np.asarray(features, dtype=np.float32), spec, self.bounds, setup),
         )
         self._N = N
 

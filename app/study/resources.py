@@ -97,6 +97,16 @@ def _best(all_scores: np.ndarray, method: str, exclude: list[int], rng) -> Selec
 
 
 _WORKER_RESOURCES: dict[str, Resources] = {}
+_BLAS_LIMIT: list = []
+
+
+def one_blas_thread() -> None:
+    """Run first in every worker process: one BLAS thread. The workers' matrix products are
+    small and several processes share the cores, so OpenBLAS threads only spin (measured: the
+    selection kernel 1.30 → 1.02 CPU s for 5 passes, a rating item 2.0 → 1.5 CPU s)."""
+    from threadpoolctl import threadpool_limits
+
+    _BLAS_LIMIT.append(threadpool_limits(limits=1, user_api="blas"))
 
 
 def _plan_in_worker(fn: Callable[[Any, Resources], Any], work: Any) -> Any:
@@ -149,6 +159,7 @@ class Resources:
                     config.acquisition,
                     workers=self.selection_workers,
                     screen=screen,
+                    worker_setup=one_blas_thread,
                 )
                 self._selectors[key] = LockedSelector(sel)
             return self._selectors[key]
@@ -208,7 +219,9 @@ class Resources:
         with self._lock:
             if self._planner is None:
                 self._planner = ProcessPoolExecutor(
-                    max_workers=self.planner_workers, mp_context=mp.get_context("spawn")
+                    max_workers=self.planner_workers,
+                    mp_context=mp.get_context("spawn"),
+                    initializer=one_blas_thread,
                 )
             return self._planner
 
