@@ -101,9 +101,11 @@ _BLAS_LIMIT: list = []
 
 
 def one_blas_thread() -> None:
-    """Run first in every worker process: one BLAS thread. The workers' matrix products are
-    small and several processes share the cores, so OpenBLAS threads only spin (measured: the
-    selection kernel 1.30 → 1.02 CPU s for 5 passes, a rating item 2.0 → 1.5 CPU s)."""
+    """Run first in every selection worker process: one BLAS thread. Its matrix products are
+    small and several processes share the cores, so OpenBLAS threads only spin (measured: 5
+    kernel passes over N = 10 000, M = 1000 took 1.30 CPU s with them, 1.02 without). The
+    planner process keeps them: a rating item took 1.0 s with them, 1.5 s without (wall, one
+    run), and the 50-participant rating benchmark waited no longer with them."""
     from threadpoolctl import threadpool_limits
 
     _BLAS_LIMIT.append(threadpool_limits(limits=1, user_api="blas"))
@@ -221,7 +223,6 @@ class Resources:
                 self._planner = ProcessPoolExecutor(
                     max_workers=self.planner_workers,
                     mp_context=mp.get_context("spawn"),
-                    initializer=one_blas_thread,
                 )
             return self._planner
 
