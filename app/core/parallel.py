@@ -11,6 +11,9 @@ threads (web servers, BLAS), and live until :meth:`ParallelKernel.close`.
 from __future__ import annotations
 
 import multiprocessing as mp
+import multiprocessing.connection as mp_connection
+import os
+import threading
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 
@@ -21,6 +24,21 @@ from app.core.model import Array, ModelSpec
 _WORKER: dict = {}
 
 
+def exit_with_parent() -> None:
+    """In a worker process: exit when the parent dies (a SIGKILLed server would otherwise leave
+    its idle workers behind, seen after the fault tests). A daemon thread waits on the parent's
+    sentinel, which is ready once the parent is gone (also if it died before this ran)."""
+    parent = mp.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        mp_connection.wait([parent.sentinel])
+        os._exit(0)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def _init_worker(
     features: Array,
     spec: ModelSpec,
@@ -29,6 +47,7 @@ def _init_worker(
 ) -> None:
     from app.core.acquisition import FusedKernel
 
+    exit_with_parent()
     if setup is not None:
         setup()
     _WORKER["kernels"] = {lo: FusedKernel(features[lo:hi], spec) for lo, hi in bounds}

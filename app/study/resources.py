@@ -17,6 +17,7 @@ import numpy as np
 
 from app.core.acquisition import QuerySelector, Screening, Selection
 from app.core.model import ModelSpec, transition_prior
+from app.core.parallel import exit_with_parent
 from app.driving.querydb import QueryDatabase
 from app.study.errors import NotFoundError
 from app.study.studies import StudyConfig
@@ -223,6 +224,7 @@ class Resources:
                 self._planner = ProcessPoolExecutor(
                     max_workers=self.planner_workers,
                     mp_context=mp.get_context("spawn"),
+                    initializer=exit_with_parent,
                 )
             return self._planner
 

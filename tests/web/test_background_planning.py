@@ -182,3 +182,61 @@ def test_waiting_participants_are_planned_before_items_ahead(make_env):
     wait_for_items(env, b.id, 2)
     wait_for_items(env, a.id, 2)
     assert order[:3] == [(a.id, URGENT), (b.id, URGENT), (a.id, AHEAD)]
+
+
+CHILD = """
+import operator, sys
+import numpy as np
+from app.core.acquisition import QuerySelector
+from app.core.model import ModelSpec
+from app.study.resources import Resources, one_blas_thread
+
+resources = Resources(planner_workers=1)
+assert resources.plan(operator.is_, None) is False  # the planner process is up
+spec = ModelSpec.create(2, 5, 2)
+feats = np.random.default_rng(0).uniform(-1, 1, size=(64, 7, 5))
+selector = QuerySelector(feats, spec, "information", workers=2, worker_setup=one_blas_thread)
+selector.scores(np.zeros((8, spec.n_params)))  # the selection workers are up
+pids = [*resources._planner._processes, *selector.kernel._pool._processes]
+print(" ".join(map(str, pids)), flush=True)
+sys.stdin.read()  # wait to be killed
+"""
+
+
+def test_worker_processes_exit_when_the_server_is_killed():
+    """A SIGKILLed server cannot stop its planner and selection workers; they notice the
+    parent is gone and exit on their own (they used to linger, idle, after the fault tests)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    child = subprocess.Popen(
+        [sys.executable, "-c", CHILD], cwd=root, stdin=subprocess.PIPE, stdout=subprocess.PIPE
+    )
+    try:
+        pids = [int(p) for p in child.stdout.readline().split()]
+        assert len(pids) == 3 and all(_alive(pid) for pid in pids)
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait(timeout=10)
+        deadline = time.monotonic() + 15
+        while any(_alive(pid) for pid in pids):
+            assert time.monotonic() < deadline, "a worker outlived its killed parent"
+            time.sleep(0.1)
+    finally:
+        if child.poll() is None:
+            child.kill()
+
+
+def _alive(pid: int) -> bool:
+    import os
+
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie (exited, not yet reaped by init) counts as gone
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().rsplit(")", 1)[1].split()[0] != "Z"
