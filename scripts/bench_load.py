@@ -237,6 +237,8 @@ async def participant(
         if step["kind"] == "preparing":  # as the page does: read again after 1 s, 1.5 s, … 5 s
             waited, delay = time.perf_counter(), 1.0
             while state is not None and state["step"]["kind"] == "preparing":
+                if time.monotonic() > deadline:
+                    return
                 await asyncio.sleep(delay)
                 delay = min(5.0, delay * 1.5)
                 state = await call(client, tally, "state", "GET", "/participant/state", **kw)
@@ -361,6 +363,7 @@ def report(args, tally: Tally, wall: float, cpu: float, checks: dict, url: str) 
     print(f"server CPU: {cpu:.1f} s over {wall:.0f} s = {100 * cpu / wall:.0f}% of one core")
     print("answers: " + ", ".join(f"{k} {v}" for k, v in checks.items()))
     ok = checks["missing"] == checks["stored more than once"] == checks["choice differs"] == 0
+    ok = ok and checks["rated items stored"] >= tally.rated
     print("every acknowledged answer stored exactly once: " + ("yes" if ok else "NO"))
 
 

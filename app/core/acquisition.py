@@ -290,12 +290,13 @@ class QuerySelector:
         exclude: Iterable[int] = (),
         rng: np.random.Generator,
         exact: bool = False,
+        screen: Screening | None | str = "default",
     ) -> Selection:
         """Pick the best query not in ``exclude`` (ties and ``random`` broken with ``rng``).
 
-        With ``self.screen`` set (and fewer screening particles than samples, fewer candidates
-        than allowed queries) the selection is two-stage, see :class:`Screening`; the
-        screening draws come from ``rng``.
+        With a screening (``screen``, by default ``self.screen``; None for none) and fewer
+        screening particles than samples, fewer candidates than allowed queries, the selection
+        is two-stage, see :class:`Screening`; the screening draws come from ``rng``.
         """
         N = self.features.shape[0]
         excluded = np.zeros(N, dtype=bool)
@@ -305,7 +306,8 @@ class QuerySelector:
         if self.method == "random":
             idx = int(rng.choice(np.flatnonzero(~excluded)))
             return Selection(idx, float("nan"), np.full(N, np.nan))
-        M, screen = theta.shape[0], self.screen
+        M = theta.shape[0]
+        screen = self.screen if isinstance(screen, str) else screen
         if screen is not None and screen.particles < M and screen.candidates < (~excluded).sum():
             return self._screened(theta, _normalised(weights, M), excluded, rng, exact, screen)
         scores = self.scores(theta, weights, exact=exact)

@@ -105,6 +105,8 @@ class ParallelKernel:
                 out[lo : lo + part.size] = part
             return out
         rows = np.asarray(rows, dtype=np.intp)
+        if rows.size and (rows.min() < 0 or rows.max() >= self._N):
+            raise IndexError(f"rows must be query indices in [0, {self._N})")
         out = np.empty(rows.size)
         jobs = []
         for lo, hi in self.bounds:

@@ -65,18 +65,22 @@ class BackgroundPlanner:
 
     def schedule(self, participant_id: str, *, urgent: bool) -> None:
         """Plan whatever rating item of the participant is due (``urgent``: they wait for it)."""
-        priority = URGENT if urgent else AHEAD
         with self._cond:
-            if self._closed:
-                return
-            if participant_id in self._running:
-                self._again[participant_id] = min(priority, self._again.get(participant_id, 9))
-                return
-            if self._queued.get(participant_id, 9) <= priority:
-                return
-            self._queued[participant_id] = priority
-            heapq.heappush(self._heap, (priority, next(self._seq), participant_id))
-            self._cond.notify()
+            self._push(participant_id, URGENT if urgent else AHEAD)
+
+    def _push(self, participant_id: str, priority: int) -> None:
+        """Queue (called with the condition held); a participant being planned is queued again
+        once that job ends."""
+        if self._closed:
+            return
+        if participant_id in self._running:
+            self._again[participant_id] = min(priority, self._again.get(participant_id, 9))
+            return
+        if self._queued.get(participant_id, 9) <= priority:
+            return
+        self._queued[participant_id] = priority
+        heapq.heappush(self._heap, (priority, next(self._seq), participant_id))
+        self._cond.notify()
 
     def _work(self) -> None:
         while True:
@@ -96,14 +100,16 @@ class BackgroundPlanner:
             except Exception:  # noqa: BLE001 - the next state request schedules it again
                 log.exception("planning a rating item failed for participant %s", pid)
             finally:
-                with self._cond:
+                with self._cond:  # one step, so idle() never sees a gap before the follow-up
                     self._running.discard(pid)
                     again = self._again.pop(pid, None)
+                    if kind == URGENT:
+                        # the item they waited for is stored: what is due now is the one ahead
+                        # (requests that came in meanwhile saw them waiting for this one)
+                        self._push(pid, AHEAD)
+                    elif again is not None:
+                        self._push(pid, again)
                     self._cond.notify_all()
-            if kind == URGENT:  # now the item ahead, behind everyone else's waiting items
-                self.schedule(pid, urgent=False)
-            if again is not None:
-                self.schedule(pid, urgent=again == URGENT)
 
     def prepare(self, participant_id: str) -> int | None:
         """Plan and store the participant's due item: the one they wait for (returns URGENT),

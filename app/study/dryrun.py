@@ -245,8 +245,11 @@ def _run_one(
         report.answer_seconds.append(seconds)
         if step["subquery"] == spec.subqueries:
             _record_r(sim, truth, spec, step["query_index"] + 1, report, i)
+    deadline = time.monotonic() + 600
     while state["phase"] == "rating":
         if state["step"]["kind"] == "preparing":  # a rating item being planned: read again
+            if time.monotonic() > deadline:
+                raise RuntimeError("a rating item was not ready after 10 minutes")
             time.sleep(0.05)
             state = sim.state()
             continue

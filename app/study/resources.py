@@ -46,7 +46,8 @@ class LockedSelector:
     The scores of a posterior seen before (same samples and weights, byte for byte: in
     practice the shared prior sample of ``posterior.new_sampler``) are reused, so the first
     selection of every participant after the first costs no numerical work and never waits
-    for the lock. Exclusions and ties are applied per call exactly as ``QuerySelector.select``.
+    for the lock. Those are full scores (never screened); exclusions and ties are applied per
+    call as ``QuerySelector.select`` does.
     """
 
     selector: QuerySelector
@@ -54,12 +55,13 @@ class LockedSelector:
     scores: OrderedDict = field(default_factory=OrderedDict)
     guard: threading.Lock = field(default_factory=threading.Lock)
 
-    def select(self, theta, weights, *, exclude: list[int], rng, shared: bool = False):  # noqa: ANN001
-        """Select the best query not excluded (see QuerySelector.select); ``shared``: the
-        posterior is one many participants have (the prior), so its scores are kept."""
+    def select(self, theta, weights, *, exclude: list[int], rng, shared=False, screen=None):  # noqa: ANN001
+        """Select the best query not excluded (see QuerySelector.select, with ``screen``);
+        ``shared``: the posterior is one many participants have (the prior), so its scores
+        are computed in full once and kept (no screening)."""
         if self.selector.method == "random" or not shared:
             with self.lock:
-                return self.selector.select(theta, weights, exclude=exclude, rng=rng)
+                return self.selector.select(theta, weights, exclude=exclude, rng=rng, screen=screen)
         key = _digest(theta, weights)
         with self.guard:
             cached = self.scores.get(key)
@@ -114,8 +116,9 @@ def one_blas_thread() -> None:
 
 def _plan_in_worker(fn: Callable[[Any, Resources], Any], work: Any) -> Any:
     """Run ``fn(work, resources)`` in a planner process, with that process's own resources."""
-    resources = _WORKER_RESOURCES.setdefault("resources", Resources(planner_workers=0))
-    return fn(work, resources)
+    if "resources" not in _WORKER_RESOURCES:
+        _WORKER_RESOURCES["resources"] = Resources(planner_workers=0)
+    return fn(work, _WORKER_RESOURCES["resources"])
 
 
 class Resources:
@@ -151,17 +154,14 @@ class Resources:
         """The selector of the study's database and acquisition, built once per process."""
         db = self.query_db(config)
         spec = model_spec(config)
-        screen = screening(config)
         key = (db.checksum, config.acquisition, spec.modes, spec.subqueries, spec.G.tobytes())
-        key += (screen,)
-        with self._lock:
+        with self._lock:  # one per database and model: the screening is chosen per call
             if key not in self._selectors:
                 sel = QuerySelector(
                     db.features,
                     spec,
                     config.acquisition,
                     workers=self.selection_workers,
-                    screen=screen,
                     worker_setup=one_blas_thread,
                 )
                 self._selectors[key] = LockedSelector(sel)
@@ -170,7 +170,9 @@ class Resources:
     def select(self, config: StudyConfig, theta, weights, *, exclude, rng, shared=False):  # noqa: ANN001
         """Select the next query for a study (``shared``: see LockedSelector.select)."""
         selector = self.selector(config)
-        return selector.select(theta, weights, exclude=exclude, rng=rng, shared=shared)
+        return selector.select(
+            theta, weights, exclude=exclude, rng=rng, shared=shared, screen=screening(config)
+        )
 
     def warm_up(self, config: StudyConfig) -> None:
         """Build the study's selector (its worker processes start) and score the shared prior

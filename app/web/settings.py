@@ -32,7 +32,7 @@ class Settings:
         2, "worker processes scoring queries per (query db, acquisition); 1 = in-process"
     )
     planner_workers: int = _setting(
-        1, "processes planning rating items (off the server's GIL); 0 = in the request thread"
+        1, "processes planning rating items (off the server's GIL); 0 = in the planning thread"
     )
     background_planning: bool = _setting(
         True,

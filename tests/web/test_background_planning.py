@@ -151,37 +151,54 @@ def test_nothing_is_planned_ahead_of_the_last_item_or_after_the_study(make_env):
 
 
 def test_waiting_participants_are_planned_before_items_ahead(make_env):
-    """Priority: participant A's item ahead is queued first, B then waits for their first
-    item; with the planner busy, B's is planned before A's."""
+    """Priority: everyone waiting for an item goes before any item ahead, also when a
+    participant polls while their own item is being planned (that poll must not lift their
+    item ahead over someone who starts waiting later)."""
     from app.study.background import BackgroundPlanner
 
     env = make_env(n_queries=1, n_ratings=2)
     planner: BackgroundPlanner = env.app.state.planner
     order: list[tuple[str, int | None]] = []
-    gate = threading.Event()
+    gates = {}
     real = planner.prepare
 
     def traced(pid):  # noqa: ANN001, ANN202
-        gate.wait(60)
+        if pid in gates and not gates[pid].is_set():
+            gates[pid].wait(60)
         kind = real(pid)
         order.append((pid, kind))
         return kind
 
+    def wait_running(pid: str) -> None:
+        deadline = time.monotonic() + 30
+        while pid not in planner._running:  # noqa: SLF001
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+
     planner.prepare = traced
-    a, b = Participant(env.client()), Participant(env.client())
-    for p in (a, b):
+    a, b, c = (Participant(env.client()) for _ in range(3))
+    gates = {a.id: threading.Event(), b.id: threading.Event()}
+    for p in (a, b, c):
         p.to_learning()
         p.answer_current("A")
-    a.answer_current("A")  # A waits for item 0 (urgent; the planner thread holds at the gate)
-    deadline = time.monotonic() + 30
-    while len(planner._running) == 0:  # noqa: SLF001 - the thread took A's job
-        assert time.monotonic() < deadline
-        time.sleep(0.01)
-    b.answer_current("A")  # B now waits too
-    gate.set()
-    wait_for_items(env, b.id, 2)
-    wait_for_items(env, a.id, 2)
-    assert order[:3] == [(a.id, URGENT), (b.id, URGENT), (a.id, AHEAD)]
+    a.answer_current("A")  # A waits for item 0; the planner thread holds A's job at the gate
+    wait_running(a.id)
+    assert a.get().json()["step"]["kind"] == "preparing"  # A polls while being planned
+    b.answer_current("A")  # B waits too
+    gates[a.id].set()
+    wait_running(b.id)  # A's item is stored; B's job is held
+    c.answer_current("A")  # C starts waiting only now
+    gates[b.id].set()
+    for p in (a, b, c):
+        wait_for_items(env, p.id, 2)
+    assert order == [
+        (a.id, URGENT),
+        (b.id, URGENT),
+        (c.id, URGENT),
+        (a.id, AHEAD),
+        (b.id, AHEAD),
+        (c.id, AHEAD),
+    ]
 
 
 CHILD = """

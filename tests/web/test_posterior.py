@@ -7,7 +7,6 @@ import threading
 import numpy as np
 from sqlalchemy import delete, select, update
 
-from app.core.acquisition import Screening
 from app.study import posterior as post
 from app.study.db import make_sessionmaker
 from app.study.learning import answered_queries
@@ -161,8 +160,12 @@ def test_selections_follow_the_studys_screening_setting(make_env):
         chosen = stored(env, QuerySelection, p.id, QuerySelection.query_index)
         for iteration in (1, 2):
             assert chosen[iteration].db_query == replayed_selection(env, p.id, config, iteration)
-        used = env.app.state.resources.selector(config).selector.screen
-        assert used == (Screening(128, 256) if screen_particles else None)
+        snap = stored(env, PosteriorSnapshot, p.id, PosteriorSnapshot.iteration)[1]
+        samples, weights = post.decode_samples(snap.__dict__)
+        choice = env.app.state.resources.select(  # the server's own selector, as it selects
+            config, samples.astype(float), weights, exclude=[], rng=np.random.default_rng(0)
+        )
+        assert choice.screened == (256 if screen_particles else None)
 
 
 def test_configs_stored_before_screening_keep_scoring_every_query():
