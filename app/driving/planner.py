@@ -184,32 +184,31 @@ class _Lockstep:
 def _minimise_all(starts: np.ndarray, W: np.ndarray, args: tuple, maxiter: int) -> list:
     """L-BFGS-B from every start (R, k), run r maximising with weights W[r]; the results."""
     bounds = [(-1.0, 1.0)] * starts.shape[1]
-    options = {"maxiter": maxiter}
     ego_state, env, mean, std, penalty = args
 
     def evaluate(runs, X):
         return _objectives(X, W[runs], ego_state, env, mean, std, penalty)
 
-    if len(starts) == 1:
-        fun = lambda x: tuple(v[0] for v in evaluate([0], x[None]))  # noqa: E731
-        return [
-            minimize(fun, starts[0], jac=True, method="L-BFGS-B", bounds=bounds, options=options)
-        ]
+    def lbfgs(fun, x0, fun_args=()):  # noqa: ANN001, ANN202
+        return minimize(
+            fun,
+            x0,
+            args=fun_args,
+            jac=True,
+            method="L-BFGS-B",
+            bounds=bounds,
+            options={"maxiter": maxiter},
+        )
+
+    if len(starts) == 1:  # nothing to batch with: no thread
+        return [lbfgs(lambda x: tuple(v[0] for v in evaluate([0], x[None])), starts[0])]
     lockstep = _Lockstep(evaluate, len(starts))
     results: list = [None] * len(starts)
     errors: list[BaseException] = []
 
     def run(i: int) -> None:
         try:
-            results[i] = minimize(
-                lockstep.objective,
-                starts[i],
-                args=(i,),
-                jac=True,
-                method="L-BFGS-B",
-                bounds=bounds,
-                options=options,
-            )
+            results[i] = lbfgs(lockstep.objective, starts[i], (i,))
         except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
             errors.append(exc)
         finally:
