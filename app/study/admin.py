@@ -8,6 +8,7 @@ participant stores the version it joined with.
 from __future__ import annotations
 
 import re
+import stat
 from dataclasses import asdict, dataclass, field
 from datetime import timedelta
 from pathlib import Path
@@ -118,16 +119,36 @@ class QueryDbPolicy:
 ANYWHERE = QueryDbPolicy()
 
 
+MAX_QUERY_DB_PATH = 1024  # characters; PATH_MAX is 4096 bytes, a real path is far shorter
+
+
 def check_query_db_file(path: str, policy: QueryDbPolicy) -> None:
-    """Raise BadInputError if ``path`` is outside the allowed folders or too large to load."""
-    resolved = Path(path).resolve()  # symlinks and ".." cannot escape the folder
-    if policy.dirs is not None and not any(resolved.is_relative_to(d) for d in policy.dirs):
-        allowed = ", ".join(str(d) for d in policy.dirs)
-        raise BadInputError(f"query_db: {path} is outside the data folder ({allowed})")
-    size = resolved.stat().st_size
-    if policy.max_bytes is not None and size > policy.max_bytes:
+    """Raise BadInputError unless ``path`` is a regular file inside the allowed folders and
+    small enough to load.
+
+    Checked with ``stat`` only, never by opening: a FIFO or a device would block the request
+    (and the resources lock) in ``open``; an over-long name is an ``OSError``, not a 500.
+    """
+    shown = path if len(path) <= 200 else path[:200] + "…"
+    if not path or len(path) > MAX_QUERY_DB_PATH:
+        raise BadInputError(f"query_db: the path must be 1 to {MAX_QUERY_DB_PATH} characters")
+    try:
+        resolved = Path(path).resolve()  # symlinks and ".." cannot escape the folder
+        inside = policy.dirs is None or any(resolved.is_relative_to(d) for d in policy.dirs)
+        if not inside:  # before stat: say nothing about files outside the folder
+            allowed = ", ".join(str(d) for d in policy.dirs)
+            raise BadInputError(f"query_db: {shown} is outside the data folder ({allowed})")
+        info = resolved.stat()
+    except FileNotFoundError as exc:
+        raise BadInputError(f"query_db: no query database at {shown}") from exc
+    except (OSError, ValueError) as exc:  # name too long, not a folder, NUL character, ...
+        reason = getattr(exc, "strerror", None) or str(exc)
+        raise BadInputError(f"query_db: cannot use {shown}: {reason}") from exc
+    if not stat.S_ISREG(info.st_mode):
+        raise BadInputError(f"query_db: {shown} is not a regular file")
+    if policy.max_bytes is not None and info.st_size > policy.max_bytes:
         raise BadInputError(
-            f"query_db: {path} is {size} bytes, above the limit of {policy.max_bytes}"
+            f"query_db: {shown} is {info.st_size} bytes, above the limit of {policy.max_bytes}"
         )
 
 
@@ -136,8 +157,8 @@ def _checked_config(*, session: Session, data: dict, resources: Resources) -> St
     if unknown:
         raise BadInputError(f"unknown configuration keys: {', '.join(sorted(unknown))}")
     config = StudyConfig(**data).validate()
-    if not Path(config.query_db).exists():
-        raise BadInputError(f"query_db: no query database at {config.query_db}")
+    if not isinstance(config.query_db, str):
+        raise BadInputError("query_db must be a text (the path of a query database)")
     check_query_db_file(config.query_db, getattr(resources, "query_db_policy", ANYWHERE))
     config.query_db_checksum = ""
     try:
@@ -261,6 +282,18 @@ def update_study(
             raise BadInputError("name must not be empty")
         study.name = name
     session.flush()
+    return study
+
+
+def get_for_dry_run(*, session: Session, slug: str) -> Study:
+    """Return the study with ``slug`` if a dry run can join it now (open), else raise.
+
+    Simulated participants join like real ones, so a draft, paused or closed study would refuse
+    every one of them: the dry run is refused at once instead of failing later.
+    """
+    study = get_or_raise(session=session, slug=slug)
+    if study.status != "open":
+        raise ConflictError(f"a dry run needs an open study; {slug!r} is {study.status}")
     return study
 
 

@@ -324,14 +324,43 @@ class DryRunJobs:
 _JOBS_LOCK = threading.Lock()
 
 
-def in_process_client(app):  # noqa: ANN001, ANN201
-    """An httpx client calling ``app`` in this process (no lifespan: the app is running)."""
+class WithoutLifespan:
+    """An ASGI wrapper of a running app that answers lifespan events itself.
+
+    A ``TestClient`` used as a context manager sends ``lifespan.startup`` and, on exit,
+    ``lifespan.shutdown``; the serving app's shutdown closes its background planner and
+    resources (issue 11, item 1), so those events must never reach it.
+    """
+
+    def __init__(self, app) -> None:  # noqa: ANN001
+        self.app = app
+
+    async def __call__(self, scope, receive, send) -> None:  # noqa: ANN001
+        if scope["type"] != "lifespan":
+            await self.app(scope, receive, send)
+            return
+        while True:
+            message = await receive()
+            if message["type"] == "lifespan.startup":
+                await send({"type": "lifespan.startup.complete"})
+            elif message["type"] == "lifespan.shutdown":
+                await send({"type": "lifespan.shutdown.complete"})
+                return
+
+
+def in_process_client(app, *, lifespan: bool = False):  # noqa: ANN001, ANN201
+    """An httpx-style client calling ``app`` in this process; use it as a context manager.
+
+    By default the app's lifespan is never entered or left (the app is already serving: a dry
+    run started from the API). ``lifespan=True`` runs it, for an app made for this client alone
+    (``rdyn dry-run`` without ``--base-url``).
+    """
     import warnings
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # starlette prefers httpx2; httpx works
         from fastapi.testclient import TestClient
-    return TestClient(app)
+    return TestClient(app if lifespan else WithoutLifespan(app))
 
 
 def jobs_of(app) -> DryRunJobs:  # noqa: ANN001

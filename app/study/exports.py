@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.driving.querydb import QueryDatabase
 from app.study import admin
 from app.study import posterior as post
-from app.study.errors import NotFoundError
+from app.study.errors import BadInputError, NotFoundError
 from app.study.models import (
     Participant,
     PosteriorSnapshot,
@@ -52,7 +52,7 @@ def parse_simulated(value: str) -> bool | None:
     """``false`` (real only, the default), ``true`` (simulated only) or ``all`` (None)."""
     choices = {"false": False, "true": True, "all": None}
     if value not in choices:
-        raise NotFoundError("simulated must be true, false or all")
+        raise BadInputError(f"simulated must be true, false or all, not {value[:50]!r}")
     return choices[value]
 
 
@@ -303,7 +303,7 @@ def _plain(value: object) -> object:
 def csv_lines(columns: list[str], rows: Iterator[dict]) -> Iterator[str]:
     """The CSV text of ``rows`` (header first), a line at a time; JSON values as JSON text."""
     buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
+    writer = csv.writer(buf, lineterminator="\r\n")  # RFC 4180; a CR in a cell is quoted too
 
     def flush() -> str:
         text = buf.getvalue()
@@ -311,15 +311,27 @@ def csv_lines(columns: list[str], rows: Iterator[dict]) -> Iterator[str]:
         buf.truncate()
         return text
 
-    writer.writerow(columns)
+    writer.writerow([spreadsheet_safe(c) for c in columns])
     yield flush()
     for row in rows:
         cells = []
         for c in columns:
             v = _plain(row.get(c))
             cells.append(json.dumps(v) if isinstance(v, (dict, list)) else v)
-        writer.writerow(["" if v is None else v for v in cells])
+        writer.writerow(["" if v is None else spreadsheet_safe(v) for v in cells])
         yield flush()
+
+
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+
+
+def spreadsheet_safe(value: object) -> object:
+    """A CSV cell a spreadsheet will not run: text starting with ``= + - @``, tab or carriage
+    return gets a leading ``'`` (OWASP's CSV-injection advice). Numbers stay numbers; the JSON
+    export keeps every raw value."""
+    if isinstance(value, str) and value.startswith(FORMULA_STARTS):
+        return "'" + value
+    return value
 
 
 def json_chunks(columns: list[str], rows: Iterator[dict]) -> Iterator[str]:

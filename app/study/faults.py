@@ -7,7 +7,9 @@ Inert unless the environment names a point when this module is imported (test-on
 
 The points (``tests/web/test_faults.py``, docs/server.md "Faults"): ``answer:before_commit``,
 ``answer:after_commit``, ``posterior:after_store``, ``select:during``, ``rating:before_commit``,
-``planner:before_store`` (a rating item planned in the background, not yet stored).
+``planner:before_store`` (a rating item planned in the background, not yet stored),
+``request:before_commit`` (a write request's transaction, just before its commit, which
+comes before the response starts).
 """
 
 from __future__ import annotations

@@ -66,8 +66,13 @@ def advance(
                 "the practice question is not shown yet; send {} to leave instructions"
             )
         participant.phase = "practice"
+    elif choice is None and phase == "practice":
+        raise BadInputError(
+            'the practice question needs "choice" ("A" or "B") and "rt_ms"; '
+            "an empty body only leaves the instructions"
+        )
     elif choice is None:
-        pass  # a resend of leaving the instructions
+        pass  # a resend of leaving the instructions, after the practice was answered
     elif phase == "practice":
         config = participant_config(participant)
         session.add(

@@ -10,10 +10,46 @@ from sqlalchemy.orm import Session
 
 from app.study import conditions
 from app.study import posterior as post
-from app.study.errors import UnauthorisedError
+from app.study.errors import StudyError, UnauthorisedError
 from app.study.models import Participant, ParticipantToken, Study, utcnow
 
 EXTERNAL_ID_KEYS = ("PROLIFIC_PID", "workerId")
+PAUSED_MESSAGE = (
+    "This study is paused and is not taking new participants right now. Please come back later."
+)
+CLOSED_MESSAGE = (
+    "This study has closed. Please return it on the site you came from (e.g. Prolific), "
+    "or contact the researchers."
+)
+
+
+class StudyPausedError(StudyError):
+    """A new participant arrived while the study is paused (those already in continue)."""
+
+    status = 403
+
+    def __init__(self) -> None:
+        super().__init__(PAUSED_MESSAGE)
+
+
+class StudyClosedError(StudyError):
+    """The study has closed: nobody joins or resumes through the study link."""
+
+    status = 410
+
+    def __init__(self) -> None:
+        super().__init__(CLOSED_MESSAGE)
+
+
+def check_page_open(*, session: Session, study: Study, cookie_token: str | None) -> None:
+    """Raise unless the study page may be shown: open, or paused to one of its participants
+    (by the study's cookie); StudyClosedError for a closed study."""
+    if study.status == "closed":
+        raise StudyClosedError()
+    if study.status == "paused":
+        known = get_by_token(session=session, token=cookie_token) if cookie_token else None
+        if known is None or known.study_id != study.id:
+            raise StudyPausedError()
 
 
 def hash_token(token: str) -> str:
@@ -48,7 +84,13 @@ def create_or_resume(
     cookie_token: str | None,
     simulated: bool = False,
 ) -> tuple[Participant, str, bool]:
-    """Return (participant, token, created): resume by external id or cookie, else create."""
+    """Return (participant, token, created): resume by external id or cookie, else create.
+
+    Only an open study takes new participants; a paused one resumes those already in it
+    (StudyPausedError for anyone else); a closed one refuses everyone (StudyClosedError).
+    """
+    if study.status == "closed":
+        raise StudyClosedError()
     external_id = (external_id or "").strip() or None
     from_cookie = get_by_token(session=session, token=cookie_token) if cookie_token else None
     if from_cookie is not None and from_cookie.study_id != study.id:
@@ -67,6 +109,8 @@ def create_or_resume(
         token = cookie_token if same else issue_token(session=session, participant=existing)
         session.flush()
         return existing, token, False
+    if study.status != "open":
+        raise StudyPausedError()
     seed = secrets.randbits(62)
     rng = post.participant_rng(seed, post.PURPOSE_CONDITION)
     participant = Participant(

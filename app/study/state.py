@@ -12,6 +12,14 @@ from app.study.studies import StudyConfig, participant_config
 RATING_PROMPT = "I would like to ride this car."
 
 
+PREPARING_QUERY = "Choosing your next question from your answers so far."
+PREPARING_RATING = (
+    "Computing the clips of rating {number} from your answers: each car's driving is planned "
+    "for you. This takes a few seconds, and can take a minute when many participants finish "
+    "at the same time."
+)
+
+
 def get_state(*, session: Session, resources: Resources, participant: Participant) -> dict:
     """Return ``{"phase", "progress", "step"}`` for the participant (see participant-api.md)."""
     config = participant_config(participant)
@@ -69,7 +77,7 @@ def _subquery_step(
 ) -> dict:
     row = current_subquery(session=session, participant_id=participant.id)
     if row is None:  # the next query is still being selected (only after a failure)
-        return {"kind": "preparing"}
+        return {"kind": "preparing", "what": "query", "message": PREPARING_QUERY}
     return {
         "kind": "subquery",
         "query_index": row.query_index,
@@ -84,7 +92,9 @@ def _rating_step(session: Session, participant: Participant) -> tuple[dict, int,
     rated = sum(1 for item in items if item.answered_at is not None)
     pending = [item for item in items if item.answered_at is None]
     if not pending:
-        return {"kind": "preparing"}, rated, len(items)
+        message = PREPARING_RATING.format(number=rated + 1)
+        step = {"kind": "preparing", "what": "rating", "item_index": rated, "message": message}
+        return step, rated, len(items)
     item = pending[0]
     step = {
         "kind": "rating",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
+from urllib.parse import urlsplit
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -22,6 +23,7 @@ INT_FIELDS = (
     "planner_restarts",
     "screen_particles",
     "screen_candidates",
+    "first_query_pool",
     "practice_query",
     "example_query",
 )
@@ -56,6 +58,9 @@ class StudyConfig:
     # posterior draws, the best screen_candidates rescored on all samples; 0 = score everything.
     screen_particles: int = 128
     screen_candidates: int = 256
+    # The first query is drawn (with the participant's seed) among this many best queries
+    # under the shared prior, so participants do not all start with the same clip; 1 = the best.
+    first_query_pool: int = 16
     query_db: str = "data/queries-s2-n10000-seed0.npz"
     query_db_checksum: str = ""
     practice_query: int = 0
@@ -96,6 +101,8 @@ class StudyConfig:
         known = {k: v for k, v in data.items() if k in cls.__dataclass_fields__}
         if "samples" in data and "screen_particles" not in data:
             known["screen_particles"] = 0  # stored before screening existed: as it ran then
+        if "samples" in data and "first_query_pool" not in data:
+            known["first_query_pool"] = 1  # stored before the pool existed: the best, as then
         extra = {k: v for k, v in data.items() if k not in cls.__dataclass_fields__}
         config = cls(**known)
         config.extra.update(extra)
@@ -126,6 +133,8 @@ def _check_numbers(config: StudyConfig) -> None:
         raise BadInputError("screen_particles must be between 0 (no screening) and 100000")
     if not 1 <= config.screen_candidates <= 100_000:
         raise BadInputError("screen_candidates must be between 1 and 100000")
+    if not 1 <= config.first_query_pool <= 1000:
+        raise BadInputError("first_query_pool must be between 1 (the best query) and 1000")
     if config.n_ratings and config.modes != 2:
         raise BadInputError("rating items need k = 2 modes (validation weights of ŵ_1, ŵ_2)")
 
@@ -160,8 +169,14 @@ def _check_texts(config: StudyConfig) -> None:
         value = getattr(config, name)
         if value is not None and not isinstance(value, str):
             raise BadInputError(f"{name} must be a text or null")
-    if config.redirect_url and not config.redirect_url.startswith(("https://", "http://")):
-        raise BadInputError("redirect_url must start with https:// or http://")
+    if config.redirect_url and not _is_web_url(config.redirect_url):
+        raise BadInputError("redirect_url must start with https:// or http:// and name a host")
+
+
+def _is_web_url(url: str) -> bool:
+    # URL schemes are case-insensitive (RFC 3986 3.1): HTTPS://host is as good as https://host
+    parts = urlsplit(url)
+    return parts.scheme.lower() in ("http", "https") and bool(parts.netloc)
 
 
 def _check_conditions(config: StudyConfig) -> None:
@@ -222,6 +237,18 @@ def participant_config(participant: Participant) -> StudyConfig:
 def get(*, session: Session, slug: str) -> Study | None:
     """Return the study with ``slug``, or None."""
     return session.scalars(select(Study).where(Study.slug == slug)).one_or_none()
+
+
+PARTICIPANT_STATUSES = ("open", "paused", "closed")
+
+
+def get_public_or_raise(*, session: Session, slug: str) -> Study:
+    """Return the study with ``slug`` if participants may know of it (open, paused or closed:
+    not a draft), or raise NotFoundError."""
+    study = get(session=session, slug=slug)
+    if study is None or study.status not in PARTICIPANT_STATUSES:
+        raise NotFoundError(f"no study {slug!r}")
+    return study
 
 
 def get_or_raise(*, session: Session, slug: str, open_only: bool = True) -> Study:

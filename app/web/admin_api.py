@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import StreamingResponse
+from sqlalchemy.orm import Session
 
 from app.study import admin, dryrun, exports
 from app.study.errors import NotFoundError
@@ -21,8 +22,8 @@ router = APIRouter(prefix="/api/v1", tags=["admin"], dependencies=[Depends(requi
 MEDIA = {"csv": "text/csv; charset=utf-8", "json": "application/json"}
 
 
-def study_out(study: Study, counts: dict | None = None) -> StudyOut:
-    """The API view of a study."""
+def study_out(study: Study, counts: dict) -> StudyOut:
+    """The API view of a study, with its participant counts."""
     return StudyOut(
         slug=study.slug,
         name=study.name,
@@ -32,6 +33,11 @@ def study_out(study: Study, counts: dict | None = None) -> StudyOut:
         config=study.config,
         counts=counts,
     )
+
+
+def counted(study: Study, session: Session) -> StudyOut:
+    """``study_out`` with the study's counts read now (after the request's changes)."""
+    return study_out(study, admin.counts(session=session, study=study))
 
 
 @router.get("/admin/studies")
@@ -50,14 +56,13 @@ def create_study(body: StudyIn, request: Request, session: SessionDep) -> StudyO
         config=body.config.changes(),
         resources=request.app.state.resources,
     )
-    return study_out(study)
+    return counted(study, session)
 
 
 @router.get("/admin/studies/{slug}")
 def get_study(slug: str, session: SessionDep) -> StudyOut:
     """Return one study (any status) with its configuration and counts."""
-    study = admin.get_or_raise(session=session, slug=slug)
-    return study_out(study, admin.counts(session=session, study=study))
+    return counted(admin.get_or_raise(session=session, slug=slug), session)
 
 
 @router.patch("/studies/{slug}")
@@ -70,12 +75,12 @@ def update_study(slug: str, body: StudyPatch, request: Request, session: Session
         config=body.config.changes() if body.config else None,
         resources=request.app.state.resources,
     )
-    return study_out(study)
+    return counted(study, session)
 
 
 def _status_route(action: str) -> None:
     def change_status(slug: str, session: SessionDep) -> StudyOut:
-        return study_out(admin.set_status(session=session, slug=slug, action=action))
+        return counted(admin.set_status(session=session, slug=slug, action=action), session)
 
     change_status.__doc__ = f"{action.capitalize()} a study."
     change_status.__name__ = f"{action}_study"
@@ -128,7 +133,7 @@ def delete_participant(participant_id: str, session: SessionDep) -> dict:
 @router.post("/studies/{slug}/dry-run", status_code=202)
 def start_dry_run(slug: str, body: DryRunIn, request: Request, session: SessionDep) -> dict:
     """Start a dry run of simulated participants in a background thread; return its job."""
-    admin.get_or_raise(session=session, slug=slug)
+    admin.get_for_dry_run(session=session, slug=slug)
     jobs = dryrun.jobs_of(request.app)
     job = jobs.start(app=request.app, slug=slug, n=body.n, user=body.user, queries=body.queries)
     return job.as_dict()

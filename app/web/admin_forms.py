@@ -29,8 +29,8 @@ DRY_RUN_USERS = ("oracle", "noisy")
 # Where a service's message belongs on the form: the first of these names it mentions.
 FIELD_NAMES = (
     "slug", "name", "transition_prior", "prior_from", "conditions", "condition", "acquisition",
-    "planner_restarts", "screen_particles", "screen_candidates", "practice_query",
-    "example_query", "n_queries", "n_ratings", "samples",
+    "planner_restarts", "screen_particles", "screen_candidates", "first_query_pool",
+    "practice_query", "example_query", "n_queries", "n_ratings", "samples",
     "modes", "subqueries", "query_db", *TEXT_FIELDS[1:], *OPTIONAL_FIELDS,
 )  # fmt: skip
 
@@ -246,7 +246,7 @@ def start_dry_run(*, session: Session, slug: str, n: int, user: str, request: Re
     """Start a dry run of ``n`` simulated participants; the job id and where to poll it."""
     from app.study import dryrun
 
-    admin.get_or_raise(session=session, slug=slug)
+    admin.get_for_dry_run(session=session, slug=slug)
     if not 1 <= n <= 50:
         raise BadInputError("a dry run takes 1 to 50 simulated participants")
     if user not in DRY_RUN_USERS:

@@ -95,8 +95,7 @@ def login(
 
 
 def _client(request: Request) -> str:
-    # the proxy's X-Forwarded-For is applied only for trusted proxies (forwarded_allow_ips)
-    return request.client.host if request.client else "unknown"
+    return request.app.state.login_limiter.client_of(request)
 
 
 @router.post("/logout")

@@ -49,6 +49,7 @@ class StudyConfigIn(Strict):
     planner_restarts: PositiveInt | None = None
     screen_particles: Annotated[StrictInt, Field(ge=0, le=100_000)] | None = None
     screen_candidates: Annotated[StrictInt, Field(ge=1, le=100_000)] | None = None
+    first_query_pool: Annotated[StrictInt, Field(ge=1, le=1000)] | None = None
     query_db: Text | None = None
     practice_query: Annotated[StrictInt, Field(ge=0)] | None = None
     example_query: Annotated[StrictInt, Field(ge=0)] | None = None
@@ -90,7 +91,7 @@ class StudyOut(BaseModel):
     is_open: bool
     config_version: int
     config: dict
-    counts: dict[str, dict[str, int]] | None = None
+    counts: dict[str, dict[str, int]]
 
 
 class DryRunIn(Strict):

@@ -37,7 +37,7 @@ def join_study(
     simulated = body.simulated or request.headers.get("x-rdyn-simulated") == "1"
     if simulated:
         require_admin(request)  # only a dry run (with the admin token) marks data simulated
-    study = studies.get_or_raise(session=session, slug=slug)
+    study = studies.get_public_or_raise(session=session, slug=slug)
     cookie = COOKIE_PREFIX + slug
     participant, token, created = participants.create_or_resume(
         session=session,

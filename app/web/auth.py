@@ -31,6 +31,7 @@ __all__ = [
     "AdminDep",
     "AdminPageDep",
     "CSRF_FIELD",
+    "CSRF_HEADER",
     "SESSION_COOKIE",
     "check_login_password",
     "csrf_token",
@@ -40,6 +41,7 @@ __all__ = [
     "require_admin",
     "require_admin_page",
     "session_id",
+    "verify_cookie_write",
     "verify_csrf",
 ]
 
@@ -157,16 +159,59 @@ def is_admin(request: Request) -> bool:
     return session_id(request) is not None
 
 
+SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+CSRF_HEADER = "x-csrf-token"
+
+
+def _request_origin(request: Request) -> str:
+    """``scheme://host[:port]`` of the request as this server sees it (behind trusted proxies,
+    the forwarded scheme)."""
+    return f"{request.url.scheme}://{request.url.netloc}".lower()
+
+
+def is_same_origin(request: Request) -> bool:
+    """Whether the browser says the request comes from a page of this site.
+
+    ``Sec-Fetch-Site: same-origin`` (every current browser sends it), else an ``Origin``
+    header equal to this server's origin. Neither header (not a browser, or a very old one)
+    is not proof of anything, so it is False.
+    """
+    site = request.headers.get("sec-fetch-site")
+    if site is not None:
+        return site == "same-origin"
+    origin = request.headers.get("origin")
+    return origin is not None and origin.lower() == _request_origin(request)
+
+
+def verify_cookie_write(request: Request) -> None:
+    """Raise 403 unless a state-changing request authenticated by the admin cookie is
+    same-origin or carries the session's CSRF token in ``X-CSRF-Token`` (cross-site request
+    forgery: the cookie alone proves nothing about who sent the request)."""
+    if request.method in SAFE_METHODS:
+        return
+    header = request.headers.get(CSRF_HEADER)
+    expected = csrf_token(request)
+    if header and expected and hmac.compare_digest(expected, header):
+        return
+    if is_same_origin(request):
+        return
+    raise HTTPException(
+        403,
+        "cross-site request refused: send 'Authorization: Bearer <admin token>', or the "
+        "session's CSRF token as 'X-CSRF-Token', from a page of this site",
+    )
+
+
 def require_admin(request: Request) -> None:
     """Dependency of admin API routes: 401 without credentials, 403 with wrong ones.
 
-    A Bearer header must be the admin token (a participant's token is 403); without a header a
-    valid admin session cookie is accepted.
+    A Bearer header must be the admin token (a participant's token is 403; failures count in
+    the admin rate limiter, shared with the login form). Without a header a valid admin
+    session cookie is accepted, for state changes only from this site (``verify_cookie_write``).
     """
     token = _bearer(request)
     if token is not None:
-        if not _token_matches(request.app.state.settings, token):
-            raise HTTPException(403, "this token does not grant admin access")
+        _check_bearer(request, token)
         return
     if session_id(request) is None:
         raise HTTPException(
@@ -174,6 +219,28 @@ def require_admin(request: Request) -> None:
             "admin authentication required: send 'Authorization: Bearer <admin token>'",
             headers={"WWW-Authenticate": "Bearer"},
         )
+    verify_cookie_write(request)
+
+
+def _check_bearer(request: Request, token: str) -> None:
+    settings = request.app.state.settings
+    limiter = getattr(request.app.state, "login_limiter", None)
+    if limiter is None:  # an app without the security middlewares (unit tests of this module)
+        if not _token_matches(settings, token):
+            raise HTTPException(403, "this token does not grant admin access")
+        return
+    client = limiter.client_of(request)
+    wait = limiter.retry_after(client)
+    if wait is not None:
+        raise HTTPException(
+            429,
+            f"Too many failed admin credentials; try again in {wait} s",
+            headers={"Retry-After": str(wait)},
+        )
+    if not _token_matches(settings, token):
+        limiter.failed(client)
+        raise HTTPException(403, "this token does not grant admin access")
+    limiter.succeeded(client)
 
 
 def require_admin_page(request: Request) -> None:

@@ -140,7 +140,7 @@ def run_dry_run(args: argparse.Namespace) -> int:
     else:
         from app.web.app import create_app
 
-        with dryrun.in_process_client(create_app(settings)) as client:
+        with dryrun.in_process_client(create_app(settings), lifespan=True) as client:
             report = dryrun.run_dry_run(client, **options)
     print(dryrun.summary(report))
     if args.plot:

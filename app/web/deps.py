@@ -43,15 +43,23 @@ class ParticipantLocks:
             yield
 
 
+WRITE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+
+
 def get_session(request: Request) -> Iterator[Session]:
     """Open the request's session; commit when the handler returns, roll back on error.
 
+    Used with ``scope="function"`` (``SessionDep``): the commit runs when the handler has
+    returned and before the response starts, so every acknowledged write is durable, and a
+    failing commit (e.g. a locked database) is the response (503) instead of a lost write.
     The session takes a pooled connection only for a transaction and gives it back at each
     commit, so a request holds none while it waits for a lock or computes.
     """
     with request.app.state.sessions() as session:
         try:
             yield session
+            if request.method in WRITE_METHODS:
+                faults.point("request:before_commit")  # the response is not started yet
             session.commit()
         except BaseException:
             session.rollback()
@@ -115,7 +123,8 @@ class Actor:
         return get_state(session=session, resources=resources, participant=participant)
 
 
-SessionDep = Annotated[Session, Depends(get_session)]
+# scope="function": the session's exit (its commit) runs before the response is sent.
+SessionDep = Annotated[Session, Depends(get_session, scope="function")]
 
 
 def current_actor(request: Request, session: SessionDep) -> Actor:

@@ -16,7 +16,7 @@ from collections import OrderedDict, deque
 from collections.abc import Callable
 from pathlib import Path
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
 from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
@@ -130,7 +130,14 @@ async def _send_too_large(send: Send, limit: int) -> None:
 
 
 class LoginLimiter:
-    """Failed admin logins per client address in a sliding window, in memory (per process)."""
+    """Failed admin credentials per client address in a sliding window, in memory (per
+    process): the login form's passwords and the API's Bearer tokens count alike."""
+
+    @staticmethod
+    def client_of(request: Request) -> str:
+        """The client address the limiter counts (X-Forwarded-For only from trusted proxies,
+        applied by the proxy-headers middleware)."""
+        return request.client.host if request.client else "unknown"
 
     def __init__(
         self,

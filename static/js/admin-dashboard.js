@@ -46,7 +46,7 @@
       el("span", { class: `state state-${p.state}` }, el("td", {}, tr), p.state.replace("_", " "));
       el("td", {}, tr, p.phase);
       el("td", {}, tr, `${p.last_seen_minutes} min ago`);
-      el("time", { datetime: p.created_at }, el("td", {}, tr), p.created_at.slice(0, 16).replace("T", " "));
+      el("time", { datetime: p.created_at }, el("td", {}, tr), `${p.created_at.slice(0, 16).replace("T", " ")} UTC`);
     }
   }
 

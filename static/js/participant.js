@@ -139,7 +139,10 @@
       render(state);
       return true;
     } catch (err) {
-      if (err instanceof ApiError && err.status === 409) {
+      // A 422 to leaving the instructions means a retried request already left them (the
+      // practice question now needs a choice): show the state as it is.
+      const leftAlready = err instanceof ApiError && err.status === 422 && path === "/participant/advance" && !(payload && payload.choice);
+      if ((err instanceof ApiError && err.status === 409) || leftAlready) {
         renderedKey = null;
         await loadState();
         return false;
@@ -182,10 +185,27 @@
       else await join();
     } catch (err) {
       app.replaceChildren();
-      fail(err);
+      if (err instanceof ApiError && UNAVAILABLE[err.status]) unavailable(err);
+      else fail(err);
       return;
     }
     await loadState();
+  }
+
+  // A paused study takes no new participants (403), a closed one nobody (410): say so on the
+  // page, as the server's page for /s/{slug} does, instead of an error banner.
+  const UNAVAILABLE = { 403: "This study is paused", 410: "This study has closed" };
+
+  function unavailable(err) {
+    const section = document.createElement("section");
+    section.className = "panel study-unavailable";
+    section.dataset.status = err.status === 403 ? "paused" : "closed";
+    const title = document.createElement("h1");
+    title.textContent = UNAVAILABLE[err.status];
+    const text = document.createElement("p");
+    text.textContent = err.message;
+    section.append(title, text);
+    app.replaceChildren(section);
   }
 
   start();

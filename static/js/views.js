@@ -377,8 +377,36 @@
     ]);
   }
 
+  // Unsent ratings and "watched" marks of the current rating item survive a reload (issue 11,
+  // item 8): kept in sessionStorage under the item's opaque clip ids until the item is sent.
+  const ratingStore = {
+    key: (step) => `rdyn:rating:${step.item_index}:${step.clips.map((c) => c.id).join(",")}`,
+    load(step) {
+      try {
+        return JSON.parse(sessionStorage.getItem(this.key(step)) || "null");
+      } catch (err) {
+        return null;
+      }
+    },
+    save(step, value) {
+      try {
+        sessionStorage.setItem(this.key(step), JSON.stringify(value));
+      } catch (err) {
+        // Private mode without storage: a reload then starts the item afresh.
+      }
+    },
+    clear(step) {
+      try {
+        sessionStorage.removeItem(this.key(step));
+      } catch (err) {
+        // nothing stored
+      }
+    },
+  };
+
   function rating(app, step, ctx) {
-    const t0 = performance.now();
+    const saved = ratingStore.load(step) || {};
+    const started = Number(saved.started) > 0 ? Number(saved.started) : Date.now();
     const prompt = step.prompt || "I would like to ride this car.";
     const min = (step.scale && step.scale.min) || 1;
     const max = (step.scale && step.scale.max) || 7;
@@ -412,7 +440,26 @@
       return out;
     }
 
+    function remember() {
+      const watched = items.filter((i) => i.player.watched).map((i) => i.id);
+      ratingStore.save(step, { started, ratings: ratings(), watched, demo: demo.player.watched });
+    }
+
+    function restore() {
+      const marks = new Set(saved.watched || []);
+      const given = saved.ratings || {};
+      for (const item of items) {
+        if (marks.has(item.id)) item.player.endedCount = Math.max(1, item.player.endedCount);
+        const value = given[item.id];
+        const input = value && item.card.querySelector(`input[value="${Number(value)}"]`);
+        if (input) input.checked = true;
+      }
+      if (saved.demo) demo.player.endedCount = Math.max(1, demo.player.endedCount);
+      return marks.size > 0 || saved.demo;
+    }
+
     function update() {
+      remember();
       const unwatched = items.filter((i) => !i.player.watched).length;
       const unrated = items.length - Object.keys(ratings()).length;
       for (const item of items) {
@@ -440,10 +487,11 @@
       return ended;
     }
 
-    // The demo, then each clip in turn; any manual play ends the automatic sequence.
-    async function playSequence() {
+    // The demo, then each clip in turn (after a reload: only those not watched yet); any
+    // manual play ends the automatic sequence.
+    async function playSequence(cards) {
       const mine = ++sequence;
-      for (const card of all) {
+      for (const card of cards) {
         if (mine !== sequence) return;
         if (card !== demo) card.card.scrollIntoView({ block: "nearest" });
         const ended = await playOne(card);
@@ -467,10 +515,9 @@
       submitButton.disabled = true;
       stopAll();
       status.textContent = "Saving your ratings…";
-      ctx.act("POST", "/participant/ratings", {
-        item_index: step.item_index,
-        ratings: ratings(),
-        rt_ms: Math.round(performance.now() - t0),
+      const body = { item_index: step.item_index, ratings: ratings(), rt_ms: Math.max(0, Date.now() - started) };
+      ctx.act("POST", "/participant/ratings", body).then((ok) => {
+        if (ok) ratingStore.clear(step);
       });
     });
 
@@ -488,8 +535,9 @@
         el("div", { class: "query-actions" }, [submitButton, status]),
       ]),
     );
+    const resumed = restore();
     update();
-    playSequence();
+    playSequence(resumed ? items.filter((i) => !i.player.watched) : all);
     return {
       destroy: stopAll,
       enable() {
@@ -503,26 +551,37 @@
 
   function preparing(app, step, ctx) {
     // Read the state again after 1 s, then less often (up to every 5 s): many participants can
-    // wait at once, and each read costs the server a little.
+    // wait at once, and each read costs the server a little. The server says what it is doing
+    // (step.message); the page adds how long this has taken, so the wait is never a bare card.
     let timer = null;
+    let ticker = null;
     let stopped = false;
     let delay = 1000;
+    const since = Date.now();
     const poll = async () => {
       if (stopped) return;
       await ctx.act("GET", "/participant/state");
       delay = Math.min(5000, delay * 1.5);
       if (!stopped) timer = setTimeout(poll, delay);
     };
+    const elapsed = el("p", { class: "preparing-elapsed muted", text: "" });
     const view = simpleView(app, [
       el("section", { "data-step-kind": "preparing" }, [
         el("h1", { text: "One moment" }),
         el("p", { class: "status", role: "status", "aria-live": "polite", text: "Preparing your next clips…" }),
+        el("p", { class: "preparing-message", text: step.message || "" }),
+        elapsed,
       ]),
     ]);
+    ticker = setInterval(() => {
+      const seconds = Math.round((Date.now() - since) / 1000);
+      elapsed.textContent = seconds >= 3 ? `Working on it for ${seconds} s; this page updates by itself.` : "";
+    }, 1000);
     timer = setTimeout(poll, 1000);
     view.destroy = () => {
       stopped = true;
       clearTimeout(timer);
+      clearInterval(ticker);
     };
     return view;
   }

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import subprocess
 import uuid
 import warnings
 from collections.abc import Callable, Iterator
@@ -29,6 +30,7 @@ from app.study.models import Base
 from app.study.studies import StudyConfig
 from app.web.app import create_app
 from app.web.settings import Settings
+from tests.browser.harness import ROOT, _wait_until_up, free_port, rdyn
 from tests.web.helpers import ADMIN_TOKEN, SLUG
 
 
@@ -191,3 +193,52 @@ def make_env(
 def env(make_env: Callable[..., Env]) -> Env:
     """The default test app: N = 2 queries, 1 rating item, M = 200."""
     return make_env()
+
+
+# --- a real `rdyn serve` (fault, dry-run and commit tests) ----------------------------------
+
+
+@dataclass
+class Server:
+    """One ``rdyn serve`` process on a free loopback port."""
+
+    process: subprocess.Popen
+    url: str
+
+
+@pytest.fixture
+def serve(tmp_path: Path) -> Iterator[Callable[..., Server]]:
+    """``serve(db_path, fault=None, after=1)`` starts a server; every one is killed at the end."""
+    started: list[Server] = []
+
+    def start(db_path: Path, fault: str | None = None, after: int = 1) -> Server:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("RDYN_FAULT_")}
+        env.update(
+            DATABASE_URL=f"sqlite:///{db_path}",
+            RDYN_ENVIRONMENT="test",
+            RDYN_SECRET_KEY="not-a-placeholder",
+            RDYN_ADMIN_TOKEN=ADMIN_TOKEN,
+            RDYN_SELECTION_WORKERS="1",  # in-process: a SIGKILL leaves no orphaned workers
+        )
+        if fault is not None:
+            env.update(RDYN_FAULT_POINT=fault, RDYN_FAULT_AFTER=str(after))
+        port = free_port()
+        log = tmp_path / f"server{len(started)}.log"
+        with log.open("w") as out:
+            process = subprocess.Popen(
+                rdyn("serve", "--host", "127.0.0.1", "--port", str(port)),
+                cwd=ROOT,
+                env=env,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+            )
+        server = Server(process, f"http://127.0.0.1:{port}")
+        started.append(server)
+        _wait_until_up(f"{server.url}/api/v1/studies/{SLUG}", process, log)
+        return server
+
+    yield start
+    for server in started:
+        if server.process.poll() is None:
+            server.process.kill()
+        server.process.wait(timeout=30)

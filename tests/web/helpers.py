@@ -28,7 +28,7 @@ class Participant:
     def post(self, path: str, body: object):  # noqa: ANN201
         return self.client.post(f"/api/v1/participant/{path}", json=body, headers=self.headers)
 
-    def state(self, timeout: float = 120.0) -> dict:
+    def state(self, timeout: float = 600.0) -> dict:
         """The state, read again (as the page does) while the next step is being prepared."""
         deadline = time.monotonic() + timeout
         while True:

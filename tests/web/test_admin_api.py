@@ -59,6 +59,7 @@ def test_every_admin_route_refuses_without_the_admin_token(env, credential: str)
     }[credential]
     before = env.counts()
     for method, path in admin_routes(env.app):
+        env.app.state.login_limiter.succeeded("testclient")  # the limit: test_security.py
         response = client.request(method, concrete(path), headers=headers, json={})
         expected = 401 if credential == "missing" else 403
         assert response.status_code == expected, (method, path, response.text)
@@ -178,3 +179,34 @@ def test_simulated_flag_needs_the_admin_token(env) -> None:  # noqa: ANN001
     assert ok.status_code == 201
     with env.engine.connect() as conn:
         assert conn.execute(ParticipantRow.__table__.select()).mappings().one()["simulated"] is True
+
+
+def test_write_responses_carry_the_counts(env, query_db_path) -> None:  # noqa: ANN001
+    """Issue 11: create, PATCH, open, pause and close returned ``"counts": null``."""
+    client = env.client()
+    Participant(env.client())
+    body = {"slug": "c", "name": "C", "config": {"query_db": str(query_db_path)}}
+    responses = [client.post("/api/v1/studies", json=body, headers=ADMIN)]
+    responses.append(client.patch("/api/v1/studies/c", json={"name": "C2"}, headers=ADMIN))
+    for action in ("open", "pause", "close"):
+        responses.append(client.post(f"/api/v1/studies/{SLUG}/{action}", headers=ADMIN))
+    for response in responses:
+        assert response.status_code in (200, 201), response.text
+        counts = response.json()["counts"]
+        assert set(counts) == {"real", "simulated"}, response.text
+    assert responses[0].json()["counts"]["real"]["total"] == 0
+    assert responses[-1].json()["counts"]["real"]["total"] == 1
+
+
+def test_redirect_url_schemes_are_case_insensitive(env, query_db_path) -> None:  # noqa: ANN001
+    client = env.client()
+    for i, url in enumerate(["HTTPS://app.prolific.com/x?cc={code}", "Http://example.org/"]):
+        config = {"query_db": str(query_db_path), "redirect_url": url}
+        body = {"slug": f"r{i}", "name": "R", "config": config}
+        response = client.post("/api/v1/studies", json=body, headers=ADMIN)
+        assert response.status_code == 201, response.text
+    for url in ["https://", "ftp://example.org/", "HTTPS:/example.org"]:
+        config = {"query_db": str(query_db_path), "redirect_url": url}
+        body = {"slug": "bad", "name": "R", "config": config}
+        response = client.post("/api/v1/studies", json=body, headers=ADMIN)
+        assert response.status_code == 422, (url, response.text)

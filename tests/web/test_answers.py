@@ -41,6 +41,19 @@ def test_a_different_answer_to_an_answered_subquery_is_409(env):
     assert env.counts() == before and p.state() == state
 
 
+def test_an_empty_advance_at_the_practice_says_what_is_missing(env):  # noqa: ANN001
+    """Issue 11: ``advance {}`` at the practice step was a 200 that changed nothing."""
+    p = Participant(env.client())
+    p.ok("consent", {"agree": True})
+    assert p.ok("advance", {})["phase"] == "practice"
+    response = p.post("advance", {})
+    assert response.status_code == 422, response.text
+    assert '"choice"' in response.json()["detail"] and "rt_ms" in response.json()["detail"]
+    assert p.state()["phase"] == "practice" and env.counts()["practice_answers"] == 0
+    p.ok("advance", {"choice": "A", "rt_ms": 900})
+    assert p.ok("advance", {})["phase"] == "learning"  # a late resend: the state, unchanged
+
+
 @pytest.mark.parametrize(
     "change",
     [{"subquery": 2}, {"query_index": 1}, {"query_index": 7, "subquery": 1}, {"subquery": 9}],

@@ -18,6 +18,10 @@ from app.study.studies import participant_config
 from tests.web.helpers import Participant
 
 ITEM_COLUMNS = ("item_index", "db_query", "demo_clip", "clips", "variants")
+# Tests here wait for conditions (an item stored, a job running, the planner idle). This bound
+# only turns a broken planner into a failure instead of a hung run; it is no expectation of
+# speed, so it is generous for a machine shared by several test runs (issue 11, item 10).
+HANG_S = 600.0
 
 
 def items_of(env, participant_id: str) -> list[RatingItem]:
@@ -26,7 +30,7 @@ def items_of(env, participant_id: str) -> list[RatingItem]:
         return list(session.scalars(stmt.order_by(RatingItem.item_index)))
 
 
-def wait_for_items(env, participant_id: str, count: int, timeout: float = 120.0) -> None:
+def wait_for_items(env, participant_id: str, count: int, timeout: float = HANG_S) -> None:
     deadline = time.monotonic() + timeout
     while len(items_of(env, participant_id)) < count:
         assert time.monotonic() < deadline, "the rating item was not planned in the background"
@@ -141,7 +145,7 @@ def test_the_planner_process_plans_what_this_thread_plans(make_env):
 def test_nothing_is_planned_ahead_of_the_last_item_or_after_the_study(make_env):
     env = make_env(n_queries=1, n_ratings=1)
     p = finish_learning(env)
-    wait_idle(env, time.monotonic() + 60)
+    wait_idle(env, time.monotonic() + HANG_S)
     planner = env.app.state.planner
     assert planner.prepare(p.id) is None  # one item in all: nothing ahead
     assert p.rate_current(4)["phase"] == "done"
@@ -163,16 +167,16 @@ def test_waiting_participants_are_planned_before_items_ahead(make_env):
     real = planner.prepare
 
     def traced(pid):  # noqa: ANN001, ANN202
-        if pid in gates and not gates[pid].is_set():
-            gates[pid].wait(60)
+        if pid in gates:  # held until the test has arranged who waits behind this job
+            assert gates[pid].wait(HANG_S), "the test never released the planner"
         kind = real(pid)
         order.append((pid, kind))
         return kind
 
     def wait_running(pid: str) -> None:
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + HANG_S
         while pid not in planner._running:  # noqa: SLF001
-            assert time.monotonic() < deadline
+            assert time.monotonic() < deadline, f"{pid}'s job never started"
             time.sleep(0.01)
 
     planner.prepare = traced
@@ -257,3 +261,28 @@ def _alive(pid: int) -> bool:
     # a zombie (exited, not yet reaped by init) counts as gone
     with open(f"/proc/{pid}/stat") as f:
         return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def test_the_last_answer_says_the_first_item_is_being_prepared(make_env):
+    """Issue 11 item 9: the response to the last learning answer does not carry the first
+    rating item (it is planned in the background); it says what is being prepared."""
+    env = make_env(n_queries=1, n_ratings=2)
+    planner = env.app.state.planner
+    gate, real = threading.Event(), planner.prepare
+
+    def held(pid):  # noqa: ANN001, ANN202
+        assert gate.wait(HANG_S), "the test never released the planner"
+        return real(pid)
+
+    planner.prepare = held
+    p = Participant(env.client())
+    p.to_learning()
+    p.answer_current("A")
+    state = p.answer_current("A")
+    assert state["phase"] == "rating" and state["progress"] == {"done": 0, "total": 2}
+    step = state["step"]
+    assert step["kind"] == "preparing" and step["what"] == "rating" and step["item_index"] == 0
+    assert "rating 1" in step["message"] and "a few seconds" in step["message"]
+    assert p.get().json()["step"] == step  # the poll says the same until the item is stored
+    gate.set()
+    assert p.state()["step"]["kind"] == "rating"

@@ -14,7 +14,7 @@ from app.core.model import ModelSpec, transition_prior
 from app.core.users import SimulatedUser
 from app.study import dryrun
 from app.study.models import Participant as ParticipantRow
-from tests.web.helpers import ADMIN, ADMIN_TOKEN, SLUG
+from tests.web.helpers import ADMIN, ADMIN_TOKEN, SLUG, Participant
 
 
 def test_step_user_answers_as_the_tree_user() -> None:
@@ -120,3 +120,67 @@ def test_cli_dry_run_in_process(env, monkeypatch, capsys, tmp_path) -> None:  # 
     out = capsys.readouterr().out
     assert "| queries | n | r w1 | r w2 | r alpha1 |" in out and "| 1 | 1 |" in out
     assert plot.stat().st_size > 1000
+
+
+def _wait_for_job(client, job_id: str) -> dict:  # noqa: ANN001
+    for _ in range(1200):  # bounded only against a hang; the job itself decides when it ends
+        status = client.get(f"/api/v1/dry-runs/{job_id}", headers=ADMIN).json()
+        if status["status"] != "running":
+            return status
+        time.sleep(0.1)
+    raise AssertionError(f"dry run {job_id} still running: {status}")
+
+
+def test_dry_runs_leave_the_serving_app_running(make_env) -> None:  # noqa: ANN001
+    """Issue 11 item 1: a dry run (done or failed) must not run the app's lifespan shutdown,
+    which closed the background planner: a participant then waited for a rating item forever."""
+    env = make_env(n_queries=1, n_ratings=1)
+    client = env.client()  # enters the app's lifespan once, as `rdyn serve` does
+    job = client.post(f"/api/v1/studies/{SLUG}/dry-run", json={"n": 1, "queries": 1}, headers=ADMIN)
+    assert job.status_code == 202, job.text
+    assert _wait_for_job(client, job.json()["id"])["status"] == "done"
+    failing = dryrun.jobs_of(env.app).start(app=env.app, slug="nope", n=1, user="oracle", queries=1)
+    assert _wait_for_job(client, failing.id)["status"] == "failed"
+    participant = Participant(client)
+    participant.to_learning()
+    participant.answer_current()
+    participant.answer_current()
+    assert participant.state(timeout=300)["step"]["kind"] == "rating"
+
+
+def test_dry_run_on_a_study_that_is_not_open_is_refused_at_once(env) -> None:  # noqa: ANN001
+    client = env.client()
+    assert client.post(f"/api/v1/studies/{SLUG}/close", headers=ADMIN).status_code == 200
+    refused = client.post(f"/api/v1/studies/{SLUG}/dry-run", json={"n": 1}, headers=ADMIN)
+    assert refused.status_code == 409, refused.text
+    assert "closed" in refused.json()["detail"]
+    assert env.count(ParticipantRow) == 0
+
+
+def test_a_real_server_still_plans_rating_items_after_dry_runs(
+    serve,
+    tmp_path,
+    migrated_template,
+    query_db_path,  # noqa: ANN001
+) -> None:
+    """Issue 11 item 1 against `rdyn serve` (its planner thread and planner process)."""
+    import httpx
+
+    from tests.web.test_faults import Client, make_study_db
+
+    db = tmp_path / "dry.sqlite3"
+    make_study_db(db, migrated_template, query_db_path, n_ratings=1)
+    server = serve(db)
+    with httpx.Client(base_url=server.url, timeout=120) as http:
+        job = http.post(
+            f"/api/v1/studies/{SLUG}/dry-run", json={"n": 1, "queries": 1}, headers=ADMIN
+        )
+        assert job.status_code == 202, job.text
+        assert _wait_for_job(http, job.json()["id"])["status"] == "done"
+    person = Client(server)
+    try:
+        assert person.drive() is None  # consent to done, through the rating item
+        final = person.http.get("/api/v1/participant/state", headers=person.headers).json()
+        assert final["phase"] == "done"
+    finally:
+        person.close()

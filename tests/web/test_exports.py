@@ -130,7 +130,7 @@ def check_simulated_filter(env, study) -> None:  # noqa: ANN001
     bad = env.client().get(
         f"/api/v1/studies/{SLUG}/export/participants.csv?simulated=maybe", headers=ADMIN
     )
-    assert bad.status_code == 404
+    assert bad.status_code == 422  # issue 11: a bad filter value is bad input, not a 404
     for name in ("nothing.csv", "participants.xml"):
         response = env.client().get(f"/api/v1/studies/{SLUG}/export/{name}", headers=ADMIN)
         assert response.status_code == 404
@@ -178,3 +178,33 @@ def test_gdpr_delete_removes_every_row(env, study) -> None:  # noqa: ANN001
     assert study["done"].get().status_code == 401  # the token is gone too
     with make_sessionmaker(env.engine)() as session:
         assert session.get(ParticipantRow, study["half"].id) is not None
+
+
+FORMULAS = ['=HYPERLINK("http://evil.example")', "@SUM(1+1)", "+1+1", "-2+3", "\tx", "\rx"]
+
+
+def test_csv_cells_that_a_spreadsheet_would_run_are_neutralised(env) -> None:  # noqa: ANN001
+    """Issue 11 item 7: CSV formula injection through external_id and recruiter parameters."""
+    for i, formula in enumerate(FORMULAS):  # external ids are stripped: tab/CR only in params
+        external_id = formula if formula.strip() == formula else f"id-{i}"
+        person = Participant(env.client(), external_id, PROLIFIC_PID=formula, SESSION_ID=formula)
+        person.ok("consent", {"agree": True})
+    rows = fetch(env, "participants.csv")
+    formulas = [f for f in FORMULAS if f.strip() == f]
+    assert sorted(r["external_id"] for r in rows) == sorted(
+        ["'" + f for f in formulas] + ["id-4", "id-5"]
+    )
+    for column in ("PROLIFIC_PID", "SESSION_ID"):
+        assert sorted(r[column] for r in rows) == sorted("'" + f for f in FORMULAS)
+    assert all(not r["created_at"].startswith("'") for r in rows)  # other cells unchanged
+    raw = fetch(env, "participants.json")  # JSON keeps the raw values
+    assert sorted(r["SESSION_ID"] for r in raw) == sorted(FORMULAS)
+    subqueries = fetch(env, "subqueries.csv")
+    assert all(not v.startswith(("'",)) for r in subqueries for v in r.values() if v)
+
+
+def test_an_unknown_simulated_filter_is_422(env) -> None:  # noqa: ANN001
+    url = f"/api/v1/studies/{SLUG}/export/participants.json"
+    response = env.client().get(url, params={"simulated": "maybe"}, headers=ADMIN)
+    assert response.status_code == 422, response.text
+    assert "true, false or all" in response.json()["detail"]

@@ -11,13 +11,11 @@ uncrashed participant with the same seed and the same choices).
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import signal
 import sqlite3
-import subprocess
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,59 +27,13 @@ from app.study import studies
 from app.study.db import make_engine, make_sessionmaker, transaction
 from app.study.resources import Resources, model_spec
 from app.study.studies import StudyConfig
-from tests.browser.harness import ROOT, _wait_until_up, free_port, rdyn
-from tests.web.helpers import ADMIN_TOKEN, SLUG
+from tests.web.conftest import Server
+from tests.web.helpers import SLUG
 
 N_QUERIES, SUBQUERIES, SAMPLES = 3, 2, 200
 CHOICES = "ABBABA"  # the participant's choice at sub-query (q, s): CHOICES[q * 2 + s - 1]
 MAX_STEPS = 40
 SUBQUERY_TABLE_COLUMNS = "query_index, subquery, db_query, context_node, left, choice"
-
-
-@dataclass
-class Server:
-    """One ``rdyn serve`` process on a free loopback port."""
-
-    process: subprocess.Popen
-    url: str
-
-
-@pytest.fixture
-def serve(tmp_path: Path) -> Iterator[Callable[..., Server]]:
-    """``serve(db_path, fault=None, after=1)`` starts a server; every one is killed at the end."""
-    started: list[Server] = []
-
-    def start(db_path: Path, fault: str | None = None, after: int = 1) -> Server:
-        env = {k: v for k, v in os.environ.items() if not k.startswith("RDYN_FAULT_")}
-        env.update(
-            DATABASE_URL=f"sqlite:///{db_path}",
-            RDYN_ENVIRONMENT="test",
-            RDYN_SECRET_KEY="not-a-placeholder",
-            RDYN_ADMIN_TOKEN=ADMIN_TOKEN,
-            RDYN_SELECTION_WORKERS="1",  # in-process: a SIGKILL leaves no orphaned workers
-        )
-        if fault is not None:
-            env.update(RDYN_FAULT_POINT=fault, RDYN_FAULT_AFTER=str(after))
-        port = free_port()
-        log = tmp_path / f"server{len(started)}.log"
-        with log.open("w") as out:
-            process = subprocess.Popen(
-                rdyn("serve", "--host", "127.0.0.1", "--port", str(port)),
-                cwd=ROOT,
-                env=env,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-            )
-        server = Server(process, f"http://127.0.0.1:{port}")
-        started.append(server)
-        _wait_until_up(f"{server.url}/api/v1/studies/{SLUG}", process, log)
-        return server
-
-    yield start
-    for server in started:
-        if server.process.poll() is None:
-            server.process.kill()
-        server.process.wait(timeout=30)
 
 
 def make_config(query_db: Path, n_ratings: int) -> StudyConfig:

@@ -175,6 +175,34 @@ def test_query_db_must_be_in_the_data_folder_and_small_enough(env, query_db_path
         assert client.post("/api/v1/studies", json=body, headers=ADMIN).status_code == 201
 
 
+def test_special_files_and_long_names_as_query_db_are_422_at_once(env, tmp_path) -> None:  # noqa: ANN001
+    """Issue 11 item 5: a FIFO blocked the request in open(); long names were a 500. The env's
+    app is in development-like mode (no data folder), so the checks hold there too."""
+    fifo = tmp_path / "queries.npz"
+    os.mkfifo(fifo)
+    cases = {
+        str(fifo): "not a regular file",
+        str(tmp_path): "not a regular file",
+        "/dev/zero": "not a regular file",
+        "x" * 5000: "1 to 1024 characters",
+        str(tmp_path / ("n" * 300)): "File name too long",
+        str(tmp_path / "missing.npz"): "no query database",
+        "bad\x00name": "cannot use",
+        "": "query_db",
+    }
+    client = env.client()
+    for path, message in cases.items():
+        body = {"slug": "s2", "name": "Second", "config": {"query_db": path}}
+        response = client.post("/api/v1/studies", json=body, headers=ADMIN)  # a FIFO: no hang
+        assert response.status_code == 422, (path[:50], response.text)
+        assert message in response.json()["detail"], response.text
+        patch = client.patch(
+            f"/api/v1/studies/{SLUG}", json={"config": {"query_db": path}}, headers=ADMIN
+        )
+        assert patch.status_code == 422, (path[:50], patch.text)
+    assert client.get("/api/v1/admin/studies", headers=ADMIN).status_code == 200
+
+
 def test_production_defaults_to_the_data_folder(env) -> None:  # noqa: ANN001
     settings = replace(env.app.state.settings, environment="production")
     assert security.query_db_policy(settings).dirs == (Path("data").resolve(),)
@@ -292,6 +320,56 @@ def test_login_failures_are_rate_limited_per_client(env) -> None:  # noqa: ANN00
     assert "Too many failed logins" in limited.text
     assert admin_login(client).status_code == 429  # even the right token, until it expires
     assert env.app.state.login_limiter.retry_after("other-host") is None
+
+
+def test_wrong_bearer_tokens_share_the_login_limit(env) -> None:  # noqa: ANN001
+    """Issue 11 item 6: one limiter for every admin credential check (form and Bearer)."""
+    client = env.client()
+    wrong = {"Authorization": "Bearer not-the-token"}
+    for _ in range(5):
+        assert client.get("/api/v1/admin/studies", headers=wrong).status_code == 403
+    limited = client.get("/api/v1/admin/studies", headers=wrong)
+    assert limited.status_code == 429 and int(limited.headers["retry-after"]) >= 1
+    assert client.get("/api/v1/admin/studies", headers=ADMIN).status_code == 429
+    assert admin_login(client).status_code == 429  # the login form is locked out as well
+    env.app.state.login_limiter.succeeded("testclient")
+    for _ in range(5):
+        assert admin_login(client, "wrong").status_code == 401
+    # during a lock-out of the login form, Bearer guesses are refused too
+    assert client.get("/api/v1/admin/studies", headers=wrong).status_code == 429
+
+
+def test_cookie_authenticated_admin_writes_need_the_same_origin(env) -> None:  # noqa: ANN001
+    """Issue 11 item 3: CSRF through the admin cookie on the JSON API."""
+    client = env.client()
+    person = Participant(env.client())
+    assert admin_login(client).status_code == 303
+    evil = {"Origin": "http://evil.example"}
+    form = {"content-type": "application/x-www-form-urlencoded"}
+    for action in ("pause", "open", "close"):
+        url = f"/api/v1/studies/{SLUG}/{action}"
+        refused = client.post(url, content=b"x=1", headers={**evil, **form})
+        assert refused.status_code == 403, refused.text
+        cross = client.post(url, headers={"Sec-Fetch-Site": "cross-site", **evil})
+        assert cross.status_code == 403
+        assert client.post(url).status_code == 403  # no proof of origin at all
+    gone = client.delete(f"/api/v1/participants/{person.id}", headers=evil)
+    assert gone.status_code == 403
+    assert client.get(f"/api/v1/admin/studies/{SLUG}").json()["status"] == "open"
+    assert person.get().status_code == 200
+    # from a page of this site: Sec-Fetch-Site, a matching Origin, or the session's CSRF token
+    same = client.post(f"/api/v1/studies/{SLUG}/pause", headers={"Sec-Fetch-Site": "same-origin"})
+    assert same.status_code == 200, same.text
+    origin = {"Origin": "http://testserver"}
+    assert client.post(f"/api/v1/studies/{SLUG}/open", headers=origin).status_code == 200
+    page = client.get(f"/admin/studies/{SLUG}").text
+    token = page.split('name="csrf_token" value="', 1)[1].split('"', 1)[0]
+    url = f"/api/v1/participants/{person.id}"
+    assert client.delete(url, headers={"X-CSRF-Token": token}).status_code == 200
+    # reads through the cookie and every Bearer request are unchanged
+    assert client.get("/api/v1/admin/studies", headers=evil).status_code == 200
+    bearer = env.client().post(f"/api/v1/studies/{SLUG}/close", headers={**ADMIN, **evil})
+    assert bearer.status_code == 200
 
 
 def test_login_limiter_window_slides_and_success_resets() -> None:
