@@ -228,6 +228,7 @@ def compute(*, work: UpdateWork | RatingWork, resources: Resources) -> Result:
             "db_query": choice.index,
             "acquisition": config.acquisition,
             "score": score,
+            "rank": None if config.acquisition == "random" else getattr(choice, "rank", 0),
             "seconds": time.perf_counter() - t0,
         }
     return result

@@ -117,6 +117,9 @@ class QuerySelection(Base):
     db_query: Mapped[int] = mapped_column(Integer)
     acquisition: Mapped[str] = mapped_column(String(20))
     score: Mapped[float | None] = mapped_column(Float)
+    # the chosen query's place among the allowed ones by score (0 = best; the first query is
+    # drawn from the first_query_pool best); None for random selection
+    rank: Mapped[int | None] = mapped_column(Integer)
     seconds: Mapped[float] = mapped_column(Float, default=0.0)
     selected_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 

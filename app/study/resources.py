@@ -36,6 +36,11 @@ def screening(config: StudyConfig) -> Screening | None:
     return Screening(config.screen_particles, config.screen_candidates)
 
 
+def first_query_pool(config: StudyConfig) -> int:
+    """How many of the best queries under the shared prior the first query is drawn from."""
+    return int(getattr(config, "first_query_pool", 1) or 1)
+
+
 SCORE_CACHE = 8  # scores kept per selector: the shared prior's (one per M and prior)
 
 
@@ -55,10 +60,22 @@ class LockedSelector:
     scores: OrderedDict = field(default_factory=OrderedDict)
     guard: threading.Lock = field(default_factory=threading.Lock)
 
-    def select(self, theta, weights, *, exclude: list[int], rng, shared=False, screen=None):  # noqa: ANN001
+    def select(  # noqa: ANN201
+        self,
+        theta,  # noqa: ANN001
+        weights,  # noqa: ANN001
+        *,
+        exclude: list[int],
+        rng,  # noqa: ANN001
+        shared: bool = False,
+        screen=None,  # noqa: ANN001
+        pool: int = 1,
+    ):
         """Select the best query not excluded (see QuerySelector.select, with ``screen``);
         ``shared``: the posterior is one many participants have (the prior), so its scores
-        are computed in full once and kept (no screening)."""
+        are computed in full once and kept (no screening), and the query is drawn with
+        ``rng`` among the ``pool`` best (``pick_from_pool``), so participants who share the
+        prior do not all start with the same query."""
         if self.selector.method == "random" or not shared:
             with self.lock:
                 return self.selector.select(theta, weights, exclude=exclude, rng=rng, screen=screen)
@@ -76,7 +93,7 @@ class LockedSelector:
             self.scores.move_to_end(key)
             while len(self.scores) > SCORE_CACHE:
                 self.scores.popitem(last=False)
-        return _best(cached, self.selector.method, exclude, rng)
+        return pick_from_pool(cached, self.selector.method, exclude, rng, pool)
 
 
 def _digest(theta: np.ndarray, weights: np.ndarray | None) -> bytes:
@@ -85,8 +102,30 @@ def _digest(theta: np.ndarray, weights: np.ndarray | None) -> bytes:
     return h.digest()
 
 
-def _best(all_scores: np.ndarray, method: str, exclude: list[int], rng) -> Selection:  # noqa: ANN001
-    """The selection of QuerySelector.select from precomputed scores."""
+@dataclass
+class PoolSelection(Selection):
+    """A selection drawn from the ``pool`` best queries; ``rank`` is the chosen query's place
+    among the allowed ones by score (0 = the best)."""
+
+    rank: int = 0
+    pool: int = 1
+
+
+def pick_from_pool(
+    all_scores: np.ndarray,
+    method: str,
+    exclude: list[int],
+    rng: np.random.Generator,
+    pool: int = 1,
+) -> PoolSelection:
+    """A query drawn uniformly with ``rng`` among the ``pool`` best allowed by precomputed
+    scores (pool 1: the best, ties broken with ``rng``, as QuerySelector.select does).
+
+    Every participant of a study starts from the same prior, so its scores are the same for
+    all of them; with pool 1 everyone got the same first query (and one clip a person could
+    not judge opened every session). The draw comes from the participant's own selection RNG,
+    so the session still replays from its seed, and the rank is stored with the selection.
+    """
     excluded = np.zeros(all_scores.shape[0], dtype=bool)
     excluded[list(exclude)] = True
     if excluded.all():
@@ -94,9 +133,17 @@ def _best(all_scores: np.ndarray, method: str, exclude: list[int], rng) -> Selec
     scores = all_scores.copy()
     scores[excluded] = np.nan
     key = scores if method == "volume" else -scores
-    best = np.flatnonzero(key == np.nanmin(key))
-    idx = int(best[0] if best.size == 1 else rng.choice(best))
-    return Selection(idx, float(scores[idx]), scores)
+    key = np.where(np.isnan(key), np.inf, key)
+    allowed = int((~excluded).sum())
+    order = np.lexsort((np.arange(key.size), key))[:allowed]  # best first, index breaks ties
+    if pool <= 1:
+        best = order[key[order] == key[order[0]]]
+        rank = 0
+        idx = int(best[0] if best.size == 1 else rng.choice(best))
+    else:
+        rank = int(rng.integers(min(pool, allowed)))
+        idx = int(order[rank])
+    return PoolSelection(idx, float(scores[idx]), scores, rank=rank, pool=max(1, pool))
 
 
 _WORKER_RESOURCES: dict[str, Resources] = {}
@@ -167,11 +214,18 @@ class Resources:
                 self._selectors[key] = LockedSelector(sel)
             return self._selectors[key]
 
-    def select(self, config: StudyConfig, theta, weights, *, exclude, rng, shared=False):  # noqa: ANN001
-        """Select the next query for a study (``shared``: see LockedSelector.select)."""
+    def select(self, config: StudyConfig, theta, weights, *, exclude, rng, shared=False):  # noqa: ANN001, ANN201
+        """Select the next query for a study (``shared``: see LockedSelector.select; the
+        study's ``first_query_pool`` is the pool)."""
         selector = self.selector(config)
         return selector.select(
-            theta, weights, exclude=exclude, rng=rng, shared=shared, screen=screening(config)
+            theta,
+            weights,
+            exclude=exclude,
+            rng=rng,
+            shared=shared,
+            screen=screening(config),
+            pool=first_query_pool(config),
         )
 
     def warm_up(self, config: StudyConfig) -> None:

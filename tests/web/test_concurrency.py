@@ -200,12 +200,18 @@ def test_the_shared_prior_is_scored_once_and_selects_as_a_fresh_selection(env) -
     config = StudyConfig.from_json(rows_config(env))
     samples, weights = post.decode_samples({c: getattr(snaps[0], c) for c in SNAPSHOT_COLUMNS})
     theta, exclude = samples.astype(float), [config.practice_query, config.example_query]
-    cached = resources.select(config, theta, weights, exclude=exclude, rng=rng(), shared=True)
+    selector = resources.selector(config)  # pool 1: the best of the cached scores
+    cached = selector.select(theta, weights, exclude=exclude, rng=rng(), shared=True)
     fresh = resources.select(config, theta, weights, exclude=exclude, rng=rng())
     assert (cached.index, cached.score) == (fresh.index, fresh.score)
     assert len(resources.selector(config).scores) == 1  # scored at start-up, reused since
-    first = [rows(env, QuerySelection, p.id)[0].db_query for p in (a, b)]
-    assert first == [cached.index, cached.index]
+    # each participant's first query is drawn among the pool's best of these shared scores
+    key = -np.where(np.isnan(cached.scores), -np.inf, cached.scores)
+    best = set(np.argsort(key, kind="stable")[: config.first_query_pool].tolist())
+    for p in (a, b):
+        first = rows(env, QuerySelection, p.id)[0]
+        assert first.db_query in best
+        assert first.score == cached.scores[first.db_query]
 
 
 def rng():  # noqa: ANN201
