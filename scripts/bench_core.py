@@ -8,13 +8,21 @@ Measures, on random-feature queries (k=2, s=2, d=5, features uniform in [-1, 1])
 3. selection alone (fused float32 kernel, in 1 and in 2 processes) at N ∈ {10 000, 100 000},
    M=1000, for volume removal and information gain, the screened (two-stage) information-gain
    selection of the study server, and the exact float64 path at N=10 000;
-4. the paper's MH (50 chains, 340 steps) after 50 answers.
+4. the paper's MH (50 chains, 340 steps) after 50 answers;
+5. the model grid (issue 16): screened and full information-gain selection, one process,
+   N=10 000, M=1000 (prior samples, unequal weights), for k=2 with the uniform G, k=2 with
+   G=[[0.8, 0.2], [0.2, 0.8]], k=3 uniform and k=3 band, in interleaved rounds so every model
+   sees the same load; beside them the exact float64 path (what these models ran on before
+   the general fused kernel), and each model's time over the k=2 uniform one (targets: ≤ 2×
+   for k=2, ≤ 4× for k=3).
 Timings are medians of repeated runs in this process; the machine is noisy, so compare within
 one run. Results are printed as a table and written to results/bench.json.
+``--grid-only`` runs only part 5; ``--no-exact`` leaves out its float64 rows (about 10 s each).
 """
 
 from __future__ import annotations
 
+import argparse
 import copy
 import json
 import statistics
@@ -26,7 +34,7 @@ import numpy as np
 from app.core.acquisition import QuerySelector, Screening, exact_scores
 from app.core.experiment import random_feature_database
 from app.core.likelihood import AnswerData
-from app.core.model import ModelSpec
+from app.core.model import ModelSpec, transition_prior
 from app.core.priors import BoundedUniformPrior
 from app.core.samplers import MetropolisHastings, SequentialMonteCarlo
 from app.core.users import SimulatedUser, draw_ground_truth
@@ -45,8 +53,68 @@ def ms(values: list[float]) -> str:
     return f"{1000 * statistics.median(values):8.1f} ms (median of {len(values)})"
 
 
+GRID = (
+    ("k2_uniform", 2, "uniform"),
+    ("k2_G0.8", 2, [[0.8, 0.2], [0.2, 0.8]]),
+    ("k3_uniform", 3, "uniform"),
+    ("k3_band", 3, "band"),
+)
+
+
+def model_grid(rng: np.random.Generator, exact: bool, rounds: int = 15) -> dict:
+    """Selection times for the models of GRID (part 5 of the module docstring)."""
+    cases = []
+    for name, k, G in GRID:
+        spec = ModelSpec.create(k, 5, 2, transition_prior(G, k))
+        feats = random_feature_database(10_000, spec, rng)
+        theta = BoundedUniformPrior(spec).sample(rng, 1000)
+        weights = rng.dirichlet(np.full(1000, 5.0))
+        screened = QuerySelector(feats, spec, "information", screen=Screening(128, 256))
+        cases.append((name, screened, theta, weights))
+    results: dict[str, list[float]] = {}
+
+    def once(key: str, fn) -> None:  # noqa: ANN001
+        t0 = time.perf_counter()
+        fn()
+        results.setdefault(key, []).append(time.perf_counter() - t0)
+
+    for r in range(rounds):
+        for name, sel, theta, weights in cases:
+            pick = lambda s=sel, t=theta, w=weights: s.select(t, w, rng=rng)  # noqa: E731
+            once(f"grid_screened_{name}", pick)
+            if r % 3 == 0:  # full (unscreened) selection: every query on every sample
+                full = lambda s=sel, t=theta, w=weights: s.select(t, w, rng=rng, screen=None)  # noqa: E731
+                once(f"grid_full_{name}", full)
+            if exact and r < 2 and name != "k2_uniform":
+                slow = lambda s=sel, t=theta, w=weights: s.select(t, w, rng=rng, exact=True)  # noqa: E731
+                once(f"grid_screened_{name}_exact_float64", slow)
+    return results
+
+
+def grid_ratios(results: dict[str, list[float]]) -> list[str]:
+    """Each model's median over the k=2 uniform one, with the issue-16 targets."""
+    lines = []
+    for kind in ("screened", "full"):
+        base = statistics.median(results[f"grid_{kind}_k2_uniform"])
+        for name, k, _ in GRID[1:]:
+            ratio = statistics.median(results[f"grid_{kind}_{name}"]) / base
+            target = 2.0 if k == 2 else 4.0
+            met = "met" if ratio <= target else "NOT met"
+            lines.append(
+                f"  {kind} {name} / k2_uniform: {ratio:4.2f}x (target <= {target:.0f}x: {met})"
+            )
+    return lines
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--grid-only", action="store_true", help="run only the model grid")
+    parser.add_argument("--no-exact", action="store_true", help="no float64 rows in the grid")
+    args = parser.parse_args()
     rng = np.random.default_rng(0)
+    if args.grid_only:
+        report(model_grid(rng, exact=not args.no_exact), Path("results/bench-grid.json"))
+        return
     spec = ModelSpec.create(2, 5, 2)
     prior = BoundedUniformPrior(spec)
     feats = random_feature_database(10_000, spec, rng)
@@ -105,11 +173,17 @@ def main() -> None:
     )
     mh = MetropolisHastings(prior, n_samples=1000, rng=rng)
     results["mh_update_50_answers"] = timed(lambda: mh.update(data), 5)
+    results.update(model_grid(rng, exact=not args.no_exact))
+    report(results, Path("results/bench.json"))
 
-    print("Learning-core benchmark (k=2, s=2, d=5, M=1000)")
+
+def report(results: dict[str, list[float]], out: Path) -> None:
+    """Print the table (and the grid's ratios, if it ran) and write the medians to ``out``."""
+    print("Learning-core benchmark (k=2, s=2, d=5, M=1000 unless named)")
     for name, values in results.items():
-        print(f"  {name:44s} {ms(values)}")
-    out = Path("results/bench.json")
+        print(f"  {name:52s} {ms(values)}")
+    if "grid_screened_k2_uniform" in results:
+        print("\n".join(grid_ratios(results)))
     out.parent.mkdir(parents=True, exist_ok=True)
     summary = {
         k: {"median_ms": 1e3 * statistics.median(v), "n": len(v)} for k, v in results.items()

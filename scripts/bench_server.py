@@ -7,10 +7,16 @@ answers 20 hierarchical queries; the last sub-query of each query triggers the p
 and the next selection. Prints the median and p90 of both kinds of answers (target: median
 ≤ 300 ms for the updating answers). Timings are of this machine at this moment: compare
 within one run.
+
+``--modes 3 --transition-prior band`` runs the same participant in a study with k = 3 and a
+band G (issue 16; the study server builds its model from the study config, so this is the
+path a researcher's k = 3 study takes); ``--query-db`` points at another database file of
+s = 2 queries (built there if missing).
 """
 
 from __future__ import annotations
 
+import argparse
 import statistics
 import sys
 import tempfile
@@ -45,19 +51,31 @@ def percentile(values: list[float], q: float) -> float:
 
 
 def main() -> int:
-    checksum = ensure_query_db(QUERY_DB)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--modes", type=int, default=2, help="modes k of the study (default 2)")
+    parser.add_argument(
+        "--transition-prior",
+        default="uniform",
+        help="uniform, identity or band (default uniform)",
+    )
+    parser.add_argument("--query-db", type=Path, default=QUERY_DB, help="s = 2 query database")
+    args = parser.parse_args()
+    query_db = args.query_db.resolve()
+    checksum = ensure_query_db(query_db)
     with tempfile.TemporaryDirectory() as tmp:
         url = f"sqlite:///{tmp}/bench.sqlite3"
         migrate.upgrade(url)
         engine = make_engine(url)
         config = StudyConfig(
+            modes=args.modes,
+            transition_prior=args.transition_prior,
             n_queries=QUERIES,
             n_ratings=0,
             samples=SAMPLES,
             acquisition="information",
-            query_db=str(QUERY_DB),
+            query_db=str(query_db),
             query_db_checksum=checksum,
-        )
+        ).validate()
         with transaction(make_sessionmaker(engine)) as session:
             studies.create(session=session, slug="bench", name="Bench", config=config)
         engine.dispose()
@@ -74,7 +92,10 @@ def main() -> int:
             update_s = list(session.scalars(select(PosteriorSnapshot.seconds)))[1:]
             select_s = list(session.scalars(select(QuerySelection.seconds)))[1:]
         engine.dispose()
-    print(f"study server benchmark: {QUERIES} queries, M={SAMPLES}, information gain, 2 workers")
+    print(
+        f"study server benchmark: k={args.modes}, s=2, G {args.transition_prior}, {QUERIES} "
+        f"queries, M={SAMPLES}, information gain, 2 workers"
+    )
     print(f"  learning starts (prior + first selection): {start * 1000:.0f} ms")
     for name, values in (
         ("answer ending a query (update + select)", updating),

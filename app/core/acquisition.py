@@ -8,26 +8,34 @@
 A :class:`Screening` makes a selection two-stage (screen every query on a few posterior draws,
 rescore the best candidates on the whole posterior) at about a sixth of the cost.
 
-Scores are computed in chunks of queries so memory stays bounded for any database size. For
-k=2 with a rows-equal G (the paper's case) a fused float32 kernel is used, optionally on
-several worker processes (:mod:`app.core.parallel`); the float64 forward recursion of
-:mod:`app.core.model` is the exact path and
-its test oracle.
+Scores are computed in chunks of queries so memory stays bounded for any database size, by
+the fused float32 kernel of :mod:`app.core.kernel` (any k, s and G), optionally on several
+worker processes (:mod:`app.core.parallel`); the float64 forward recursion of
+:mod:`app.core.model` is the exact path and its test oracle.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
-from app.core.model import Array, ModelSpec, answer_probabilities, unpack
+from app.core.kernel import FusedKernel, exact_scores, scores_from_probabilities
+from app.core.model import Array, ModelSpec
 from app.core.parallel import ParallelKernel
 from app.core.samplers import systematic_resample
 
 METHODS = ("volume", "information", "random")
+__all__ = [
+    "METHODS",
+    "FusedKernel",
+    "QuerySelector",
+    "Screening",
+    "Selection",
+    "exact_scores",
+    "scores_from_probabilities",
+]
 
 
 @dataclass
@@ -60,183 +68,13 @@ class Screening:
             raise ValueError("screening needs particles >= 1 and candidates >= 1")
 
 
-def scores_from_probabilities(P: Array, weights: Array, method: str) -> Array:
-    """Acquisition scores (N,) from answer probabilities P (N, M, 2**s) and weights (M,).
-
-    ``volume`` returns Σ_a (Σ_m w_m P)² (smaller is better, eq. 11 up to the constant M²);
-    ``information`` returns the mutual information in nats (larger is better).
-    """
-    mean = np.einsum("nma,m->na", P, weights)
-    if method == "volume":
-        return np.sum(mean * mean, axis=1)
-    if method == "information":
-        return _entropy(mean) - np.einsum("nm,m->n", _entropy(P), weights)
-    raise ValueError(f"unknown scored method {method!r}")
-
-
-def _entropy(p: Array) -> Array:
-    """Entropy in nats over the last axis, with 0·log 0 = 0."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        terms = np.where(p > 0, p * np.log(p), 0.0)
-    return -terms.sum(axis=-1)
-
-
-def exact_scores(
-    features: Array, theta: Array, weights: Array, spec: ModelSpec, method: str, chunk: int = 128
-) -> Array:
-    """Scores by the exact float64 forward recursion, chunked over queries."""
-    N = features.shape[0]
-    out = np.empty(N)
-    for start in range(0, N, chunk):
-        sl = slice(start, min(start + chunk, N))
-        P = answer_probabilities(features[sl], theta, spec, chunk=chunk)
-        out[sl] = scores_from_probabilities(P, weights, method)
-    return out
-
-
-class FusedKernel:
-    """Float32 scores for k=2, rows-equal G, fused per chunk to stay in cache.
-
-    Per database it precomputes, for every internal node n of every query, the difference
-    Δφ_n between the node's two options and the node's own features φ_n (the trajectory the
-    mode transition depends on). A selection then costs, per chunk of queries, three small
-    matrix products against −w_1, −w_2, −α and a handful of in-place passes over
-    preallocated per-thread buffers; chunks are shared between threads (NumPy releases the
-    GIL inside its loops).
-    """
-
-    def __init__(self, features: Array, spec: ModelSpec) -> None:
-        if spec.modes != 2 or not spec.rows_equal:
-            raise ValueError("the fused kernel covers k=2 with a rows-equal G")
-        self.spec = spec
-        internal = np.arange(2**spec.subqueries - 1)
-        f = np.asarray(features, dtype=np.float32)
-        self.delta = np.ascontiguousarray(f[:, 2 * internal + 1] - f[:, 2 * internal + 2])
-        self.parent = np.ascontiguousarray(f[:, internal])
-        self.bias = float(np.log(spec.G[0, 0] / spec.G[0, 1]))
-        norms = [np.linalg.norm(x, axis=2).max(initial=0.0) for x in (self.delta, self.parent)]
-        self.max_input_norm = float(max(norms))
-
-    def scores(
-        self,
-        theta: Array,
-        weights: Array,
-        method: str,
-        chunk: int = 32,
-        threads: int = 1,
-        rows: Array | None = None,
-    ) -> Array:
-        """Scores (N,) as in :func:`scores_from_probabilities`, in float32 internally.
-
-        ``rows``: score only these queries (in this order); ``chunk``: queries per pass.
-        """
-        if method not in ("volume", "information"):
-            raise ValueError(f"unknown scored method {method!r}")
-        d = self.spec.features
-        w, alpha = unpack(theta, 2, d)
-        mats = [np.ascontiguousarray(-m.T, dtype=np.float32) for m in (w[:, 0], w[:, 1])]
-        mats.append(np.ascontiguousarray(-alpha[:, 0].T, dtype=np.float32))
-        bound = self.max_input_norm * float(np.linalg.norm(theta, axis=1).max()) + abs(self.bias)
-        clip = bound > 80.0  # exp() of float32 overflows past 88
-        wt = np.asarray(weights, dtype=np.float32)
-        delta, parent = self.delta, self.parent
-        if rows is not None:
-            rows = np.asarray(rows, dtype=np.intp)
-            delta, parent = delta[rows], parent[rows]
-        N = delta.shape[0]
-        starts = list(range(0, N, chunk))
-        out = np.empty(N)
-
-        def run(part: list[int]) -> None:
-            work = _Workspace(chunk, delta.shape[1], wt.shape[0], self.spec.subqueries)
-            for s in part:
-                sl = slice(s, min(s + chunk, N))
-                out[sl] = self._chunk(delta[sl], parent[sl], mats, wt, method, clip, work)
-
-        if threads > 1 and len(starts) > 1:
-            parts = [starts[i::threads] for i in range(threads)]
-            with ThreadPoolExecutor(threads) as pool:
-                list(pool.map(run, parts))
-        else:
-            run(starts)
-        return out
-
-    def _chunk(
-        self,
-        delta: Array,
-        parent: Array,
-        mats: list[Array],
-        wt: Array,
-        method: str,
-        clip: bool,
-        work: _Workspace,
-    ) -> Array:
-        n, internal, d = delta.shape
-        rows = n * internal
-        e1, e2, ea, num = (buf[:rows] for buf in work.node)
-        np.matmul(delta.reshape(rows, d), mats[0], out=e1)  # −w_1·Δφ
-        np.matmul(delta.reshape(rows, d), mats[1], out=e2)  # −w_2·Δφ
-        np.matmul(parent.reshape(rows, d), mats[2], out=ea)  # −α·φ
-        ea -= self.bias
-        for x in (e1, e2, ea):
-            if clip:
-                np.minimum(x, 80.0, out=x)
-            np.exp(x, out=x)
-        # P(A) = p σ1 + (1−p) σ2 with p = 1/(1+ea), σ_j = 1/(1+e_j), over one denominator.
-        e1 += 1.0
-        e2 += 1.0
-        np.multiply(ea, e1, out=num)
-        num += e2
-        ea += 1.0
-        ea *= e1
-        ea *= e2
-        num /= ea
-        leaves = _leaf_probabilities(num.reshape(n, internal, -1), work, self.spec.subqueries)
-        mean = leaves.reshape(-1, leaves.shape[2]) @ wt  # (n·2^s,)
-        mean = mean.reshape(n, -1).astype(float)
-        if method == "volume":
-            return np.sum(mean * mean, axis=1)
-        logs = work.logs[: leaves.shape[0]]
-        np.maximum(leaves, 1e-30, out=logs)
-        np.log(logs, out=logs)
-        logs *= leaves
-        per_sample = logs.sum(axis=1)  # −H(P(· | θ_m)) for every sample, (n, M)
-        return _entropy(mean) + (per_sample @ wt).astype(float)
-
-
-class _Workspace:
-    """Per-thread float32 buffers for one chunk (no page faults from fresh allocations)."""
-
-    def __init__(self, chunk: int, internal: int, M: int, subqueries: int) -> None:
-        self.node = [np.empty((chunk * internal, M), dtype=np.float32) for _ in range(4)]
-        leaves = 2**subqueries
-        self.leaves = [
-            np.empty((chunk, 2**i, M), dtype=np.float32) for i in range(1, 1 + subqueries)
-        ]
-        self.logs = np.empty((chunk, leaves, M), dtype=np.float32)
-
-
-def _leaf_probabilities(pA: Array, work: _Workspace, s: int) -> Array:
-    """Answer-tuple probabilities (n, 2**s, M) from P(A) at the internal nodes (n, 2**s − 1, M)."""
-    n = pA.shape[0]
-    reach = None
-    for depth in range(s):
-        first, count = 2**depth - 1, 2**depth
-        p = pA[:, first : first + count]
-        nxt = work.leaves[depth][:n]
-        left, right = nxt[:, 0::2], nxt[:, 1::2]
-        if reach is None:
-            left[:] = p
-            np.subtract(1.0, p, out=right)
-        else:
-            np.multiply(reach, p, out=left)
-            np.subtract(reach, left, out=right)
-        reach = nxt
-    return reach
-
-
 class QuerySelector:
-    """Chooses the next query from a fixed database with a given acquisition method."""
+    """Chooses the next query from a fixed database with a given acquisition method.
+
+    features: (N, 2**(s+1) − 1, d). Scores come from the fused float32 kernel (on ``workers``
+    processes when > 1); ``exact=True`` in :meth:`scores` / :meth:`select` uses the float64
+    forward recursion instead.
+    """
 
     def __init__(
         self,
@@ -255,7 +93,7 @@ class QuerySelector:
             raise ValueError(f"features must be (N, {expected[0]}, {expected[1]})")
         self.features, self.spec, self.method = np.asarray(features, dtype=float), spec, method
         self.threads, self.screen = threads, screen
-        fast = spec.modes == 2 and spec.rows_equal and method != "random"
+        fast = method != "random"  # the fused kernel covers every k, s and G
         self.kernel: FusedKernel | ParallelKernel | None = None
         if fast and workers > 1:
             self.kernel = ParallelKernel(self.features, spec, workers, setup=worker_setup)

@@ -19,6 +19,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+from app.core.kernel import FusedKernel
 from app.core.model import Array, ModelSpec
 
 _WORKER: dict = {}
@@ -45,8 +46,6 @@ def _init_worker(
     bounds: list[tuple[int, int]],
     setup: Callable[[], None] | None = None,
 ) -> None:
-    from app.core.acquisition import FusedKernel
-
     exit_with_parent()
     if setup is not None:
         setup()

@@ -118,7 +118,9 @@ def test_exact_path_for_general_G_and_chunk_independence():
     a = exact_scores(feats, theta, w, spec, "information", chunk=7)
     b = exact_scores(feats, theta, w, spec, "information", chunk=50)
     np.testing.assert_allclose(a, b, rtol=1e-12)
-    assert QuerySelector(feats, spec, "information").kernel is None
+    kernel = QuerySelector(feats, spec, "information").kernel  # the fused kernel's forward path
+    assert isinstance(kernel, FusedKernel) and kernel.path == "forward"
+    np.testing.assert_allclose(kernel.scores(theta, w, "information"), a, rtol=2e-4, atol=2e-6)
 
 
 @pytest.mark.parametrize("method", ["volume", "information", "random"])

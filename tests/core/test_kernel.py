@@ -1,0 +1,136 @@
+"""The fused float32 kernel against the exact float64 forward recursion (eq. 6), any k, s, G."""
+
+import numpy as np
+import pytest
+
+from app.core.acquisition import QuerySelector
+from app.core.kernel import FusedKernel, exact_scores
+from app.core.model import ModelSpec, transition_prior
+from app.core.parallel import ParallelKernel
+from app.core.priors import BoundedUniformPrior
+
+RTOL, ATOL = 2e-4, 2e-6  # as for the k = 2 kernel in test_acquisition.py
+
+
+def make_G(kind: str, k: int, rng: np.random.Generator) -> np.ndarray:
+    if kind == "random":
+        return rng.dirichlet(np.ones(k), size=k)
+    return transition_prior(kind, k)
+
+
+def problem(k: int, s: int, G: str, seed: int, N: int = 60, M: int = 80):
+    rng = np.random.default_rng(seed)
+    spec = ModelSpec.create(k, 4, s, make_G(G, k, rng))
+    feats = rng.uniform(-1, 1, size=(N, spec.n_nodes, spec.features))
+    theta = BoundedUniformPrior(spec).sample(rng, M)
+    weights = rng.dirichlet(np.ones(M))
+    return spec, feats, theta, weights
+
+
+def assert_best_is_optimal(fast: np.ndarray, exact: np.ndarray, method: str) -> None:
+    best = np.argmin(exact) if method == "volume" else np.argmax(exact)
+    chosen = np.argmin(fast) if method == "volume" else np.argmax(fast)
+    assert abs(exact[chosen] - exact[best]) <= 1e-5 * max(1.0, abs(exact[best]))
+
+
+@pytest.mark.parametrize("G", ["uniform", "identity", "band", "random"])
+@pytest.mark.parametrize("s", [1, 2, 3])
+@pytest.mark.parametrize("k", [1, 2, 3, 4])
+def test_fused_kernel_agrees_with_exact_path(k, s, G):
+    spec, feats, theta, weights = problem(k, s, G, seed=100 * k + 10 * s + len(G))
+    kernel = FusedKernel(feats, spec)
+    expected = "pair" if k == 2 and G in ("uniform", "band") else "forward"  # band: uniform
+    assert kernel.path == expected
+    for method in ("volume", "information"):
+        exact = exact_scores(feats, theta, weights, spec, method)
+        for chunk in (None, 7):  # the default, and partial last chunks
+            fast = kernel.scores(theta, weights, method, chunk=chunk)
+            np.testing.assert_allclose(fast, exact, rtol=RTOL, atol=ATOL)
+        assert_best_is_optimal(fast, exact, method)
+
+
+@pytest.mark.parametrize("k, G", [(2, "random"), (3, "band"), (4, "uniform")])
+def test_rows_and_threads_give_the_same_scores(k, G):
+    spec, feats, theta, weights = problem(k, 2, G, seed=k, N=301)
+    kernel = FusedKernel(feats, spec)
+    whole = kernel.scores(theta, weights, "information")
+    rows = np.random.default_rng(0).permutation(301)[:45]
+    np.testing.assert_allclose(
+        kernel.scores(theta, weights, "information", rows=rows), whole[rows], rtol=1e-6
+    )
+    threaded = kernel.scores(theta, weights, "information", chunk=16, threads=2)
+    np.testing.assert_allclose(threaded, whole, rtol=1e-6)
+
+
+def test_parallel_kernel_equals_one_process_for_the_general_model():
+    spec, feats, theta, weights = problem(3, 2, "band", seed=5, N=1001, M=200)
+    one = FusedKernel(feats, spec)
+    rows = np.random.default_rng(1).permutation(1001)[:97]
+    with ParallelKernel(feats, spec, workers=2) as two:
+        for method in ("volume", "information"):
+            np.testing.assert_array_equal(
+                two.scores(theta, weights, method), one.scores(theta, weights, method)
+            )
+            np.testing.assert_allclose(
+                two.scores(theta, weights, method, rows=rows),
+                one.scores(theta, weights, method)[rows],
+                rtol=1e-6,
+            )
+
+
+@pytest.mark.parametrize("method", ["volume", "information"])
+@pytest.mark.parametrize(
+    "k, G", [(1, "uniform"), (2, "band"), (3, "band"), (3, "uniform"), (5, "random")]
+)
+def test_selector_uses_the_fused_kernel_and_picks_the_exact_best(k, G, method):
+    spec, feats, theta, weights = problem(k, 2, G, seed=7 * k, N=400, M=120)
+    selector = QuerySelector(feats, spec, method)
+    assert isinstance(selector.kernel, FusedKernel)
+    exact = selector.scores(theta, weights, exact=True)
+    choice = selector.select(theta, weights, rng=np.random.default_rng(0))
+    assert_best_is_optimal(choice.scores, exact, method)
+    np.testing.assert_allclose(choice.scores, exact, rtol=RTOL, atol=ATOL)
+
+
+def test_large_parameters_stay_exact():
+    """σ's exponent clipped where it could overflow float32; transition exponents past the
+    bound send the call to the exact path."""
+    spec, feats, theta, weights = problem(3, 2, "band", seed=3)
+    kernel = FusedKernel(feats, spec)
+    d = spec.features
+    big_w = theta.copy()
+    big_w[:, : 3 * d] *= 60.0  # |w·Δφ| up to ~ 400
+    big_a = theta.copy()
+    big_a[:, 3 * d :] *= 60.0  # |α·φ| past 80
+    for th in (big_w, big_a):
+        for method in ("volume", "information"):
+            fast = kernel.scores(th, weights, method)
+            exact = exact_scores(feats, th, weights, spec, method)
+            assert np.all(np.isfinite(fast))
+            np.testing.assert_allclose(fast, exact, rtol=1e-3, atol=1e-5)
+
+
+def test_rows_equal_G_with_a_zero_entry_uses_the_forward_path():
+    rng = np.random.default_rng(2)
+    spec = ModelSpec.create(2, 3, 2, np.array([[1.0, 0.0], [1.0, 0.0]]), initial=[0.5, 0.5])
+    feats = rng.uniform(-1, 1, size=(50, 7, 3))
+    theta = BoundedUniformPrior(spec).sample(rng, 60)
+    weights = np.full(60, 1 / 60)
+    kernel = FusedKernel(feats, spec)
+    assert kernel.path == "forward"
+    exact = exact_scores(feats, theta, weights, spec, "information")
+    np.testing.assert_allclose(kernel.scores(theta, weights, "information"), exact, RTOL, ATOL)
+
+
+@pytest.mark.parametrize("k, G", [(2, "uniform"), (3, "band")])
+def test_features_of_large_norm_neither_overflow_nor_lose_accuracy(k, G):
+    """The driving database has features of norm up to 67: the exponents must be clipped so
+    that nothing overflows (the pair path's denominator multiplies three of them)."""
+    spec, feats, theta, weights = problem(k, 2, G, seed=11)
+    feats = feats * 30.0  # norms up to 60
+    kernel = FusedKernel(feats, spec)
+    for method in ("volume", "information"):
+        with np.errstate(over="raise", invalid="raise"):
+            fast = kernel.scores(theta, weights, method)
+        exact = exact_scores(feats, theta, weights, spec, method)
+        np.testing.assert_allclose(fast, exact, rtol=RTOL, atol=ATOL)
