@@ -1,29 +1,51 @@
 """Locally optimal ego continuations for a reward w, and the validation weights of the study.
 
 The planner maximises R(ξ) = w · φ_scaled(ξ) (the paper's linear reward, with the database's
-feature scaling) over the ego's INTERVALS × 2 control parameters within [−1, 1], with scipy's
-L-BFGS-B from several random starts (DESIGN.md section 2, "Validation trajectories"). The
-gradient is a central finite difference, all 2·10 + 1 rollouts evaluated in one vectorised
-batch; the runs of several starts and weight vectors go in lockstep, one batch for all of
-them per round (the reactive environment car's per-step loop dominates a small batch). The
-environment car is either reactive (an ``EnvCar``: it is re-simulated against every
+feature scaling), minus an optional feasibility penalty for rating clips, over the ego's
+INTERVALS × 2 control parameters within [−1, 1], with scipy's L-BFGS-B from several random
+starts (DESIGN.md section 2, "Validation trajectories"). Two gradient methods:
+
+- "exact" (default): objective and exact gradient from the compiled rollout
+  (``app.driving.rollout``), scipy's L-BFGS-B routine driven in reverse communication with all
+  runs in lockstep, one compiled batch per round (~0.1 s per rating item);
+- "fd" (the reference): central finite differences, all 2·10 + 1 rollouts of the numpy world
+  in one vectorised batch, runs in lockstep threads of ``scipy.optimize.minimize`` (~1.3 s).
+
+The environment car is either reactive (an ``EnvCar``: it is re-simulated against every
 candidate ego trajectory, as in the query database) or a fixed (STEPS + 1, 4) state array.
+See docs/driving.md, "Planner".
 """
 
 from __future__ import annotations
 
+import functools
 import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import minimize
+from scipy.optimize import _lbfgsb, minimize
+from threadpoolctl import ThreadpoolController
 
 from app.driving.clips import segment_clip
-from app.driving.dynamics import DT, INTERVALS, LANE_WIDTH, ROAD_EDGES, STEPS, rollout
+from app.driving.dynamics import (
+    CAR_LENGTH,
+    CAR_WIDTH,
+    DT,
+    INTERVALS,
+    LANE_WIDTH,
+    ROAD_EDGES,
+    STEPS,
+    in_collision,
+    rollout,
+)
 from app.driving.features import FEATURE_NAMES, raw_features, scale_features
+from app.driving.rollout import BatchObjective, feasibility, segment_plans, simulate_segments
 from app.driving.scenarios import FAMILIES, env_segment
 
+_FACTR = 2.2204460492503131e-09 / np.finfo(float).eps
+_PGTOL = 1e-5
+"""scipy L-BFGS-B's default ftol (as factr) and gtol, which ``minimize`` passes."""
 FD_STEP = 1e-6
 """Central finite-difference step on the controls."""
 HELD_FEATURES = ("road_boundary", "proximity")
@@ -31,10 +53,11 @@ HELD_FEATURES = ("road_boundary", "proximity")
 PERTURB_SCALE = 0.5
 RANDOM_SCALE = 2.0
 OFFROAD_PENALTY = 50.0
-"""Weight of the optional feasibility term for validation clips: mean squared distance beyond
-the road edges, in lane widths. Not a reward feature: road_boundary is 0 far off the road, so
-a plain w·φ optimum can leave the road entirely (seen in the participant pages). The study
-server plans rating clips with it; the default planner is the paper's plain argmax of w·φ."""
+"""Weight ρ of the optional feasibility term for rating clips (``rollout.feasibility``: the ego
+footprint near the road edges, heading beyond 25°, clearance to the environment car below
+0.01; issue 10 item 5), with a feasible-clip fallback (``SAFE_STARTS``). Not a reward feature:
+road_boundary is 0 far off the road, so a plain w·φ optimum can leave the road entirely. The
+study server plans rating clips with it; the default planner is the paper's plain argmax."""
 
 
 @dataclass(frozen=True)
@@ -113,13 +136,13 @@ def offroad_penalty(ego: np.ndarray) -> np.ndarray:
 
 
 def _rewards(batch, W, ego_state, env, mean, std, penalty) -> np.ndarray:
-    """Reward − penalty·off-road of controls ``batch`` (B, 2·INTERVALS), row b scored with
+    """Reward − penalty·feasibility of controls ``batch`` (B, 2·INTERVALS), row b scored with
     W[b]; row by row (sum of products, no BLAS), so a row's value does not depend on the
     batch it is in."""
     ego, env_states = simulate_continuations(batch.reshape(-1, INTERVALS, 2), ego_state, env)
     r = np.sum(scale_features(raw_features(ego, env_states), mean, std) * W, axis=1)
     if penalty:
-        r = r - penalty * offroad_penalty(ego)
+        r = r - penalty * feasibility(ego, env_states)
     return r
 
 
@@ -224,6 +247,127 @@ def _minimise_all(starts: np.ndarray, W: np.ndarray, args: tuple, maxiter: int) 
     return results
 
 
+def _setulb_state(x0: np.ndarray, m: int = 10) -> dict:
+    """Work arrays of one scipy L-BFGS-B run (as ``scipy.optimize._lbfgsb_py`` makes them)."""
+    n = len(x0)
+    return dict(
+        x=np.clip(np.array(x0, dtype=np.float64), -1.0, 1.0),
+        low=np.full(n, -1.0), up=np.full(n, 1.0), nbd=np.full(n, 2, np.int32),
+        wa=np.zeros(2 * m * n + 5 * n + 11 * m * m + 8 * m), iwa=np.zeros(3 * n, np.int32),
+        task=np.zeros(2, np.int32), ln_task=np.zeros(2, np.int32), lsave=np.zeros(4, np.int32),
+        isave=np.zeros(44, np.int32), dsave=np.zeros(29), f=0.0, g=np.zeros(n), nit=0, nfev=0,
+    )  # fmt: skip
+
+
+def _advance(run: dict, maxiter: int, m: int = 10) -> bool:
+    """Drive one L-BFGS-B run until it asks for f and g (True) or stops (False); the same
+    reverse-communication loop as scipy's ``_minimize_lbfgsb`` (maxls 20, its ftol/gtol)."""
+    while True:
+        _lbfgsb.setulb(
+            m, run["x"], run["low"], run["up"], run["nbd"], run["f"], run["g"], _FACTR, _PGTOL,
+            run["wa"], run["iwa"], run["task"], run["lsave"], run["isave"], run["dsave"], 20,
+            run["ln_task"],
+        )  # fmt: skip
+        task = run["task"]
+        if task[0] == 3:  # wants f and g at x
+            return True
+        if task[0] != 1:  # converged, or stopped
+            return False
+        run["nit"] += 1  # a new iterate
+        if run["nit"] >= maxiter:
+            task[0], task[1] = 5, 504
+
+
+def _lbfgsb_lockstep(
+    starts: np.ndarray, evaluate, maxiter: int, *, warm_restarts: bool = False
+) -> list[dict]:
+    """scipy's L-BFGS-B from every start (R, k), all runs in lockstep: every round, the
+    objectives that the waiting runs ask for are computed in one ``evaluate(runs, X)`` call
+    (→ objective to minimise (B,), gradient (B, k)). Returns the runs' final states
+    (``x``, ``f``, ``nit``, ``nfev``); without ``warm_restarts`` each equals
+    ``minimize(method="L-BFGS-B")`` alone.
+
+    With ``warm_restarts``, a run that stops on its convergence test before ``maxiter``
+    iterations is started again from where it stopped (fresh curvature memory), within the
+    same ``maxiter`` iterations in all, until a restart no longer improves it: exact gradients
+    of this piecewise-smooth objective (E's clipped controls, the penalty's max over the
+    separating axes) otherwise often stop on a kink where finite differences, which smooth
+    it, carry on."""
+    runs = [_setulb_state(x0) for x0 in starts]
+    # setulb's tiny BLAS calls cost ~15× more with a multi-threaded BLAS on a busy machine.
+    with _blas_controller().limit(limits=1, user_api="blas"):
+        _run_lockstep(runs, evaluate, maxiter, warm_restarts)
+    return runs
+
+
+@functools.cache
+def _blas_controller() -> ThreadpoolController:
+    return ThreadpoolController()
+
+
+def _restart(run: dict, maxiter: int) -> bool:
+    """Start a converged run again from its x (see ``_lbfgsb_lockstep``); True if it now
+    waits for an evaluation."""
+    improved = run.get("restart_f", np.inf) - run["f"] > _RESTART_GAIN * max(1.0, abs(run["f"]))
+    if run["task"][0] != 4 or run["nit"] >= maxiter or not improved:
+        return False
+    fresh = _setulb_state(run["x"])
+    fresh.update(nit=run["nit"], nfev=run["nfev"], restart_f=run["f"])
+    best = {k: run[k] for k in ("x", "f")}
+    run.clear()
+    run.update(fresh, best_x=best["x"].copy(), best_f=best["f"])
+    return _advance(run, maxiter)
+
+
+_RESTART_GAIN = 1e-6
+"""A warm restart that improves the objective by less than this (relative) is the last."""
+
+
+def _run_lockstep(runs: list[dict], evaluate, maxiter: int, warm_restarts: bool) -> None:
+    waiting = [i for i, run in enumerate(runs) if _advance(run, maxiter)]
+    while waiting:
+        f, g = evaluate(np.array(waiting), np.stack([runs[i]["x"] for i in waiting]))
+        still = []
+        for j, i in enumerate(waiting):
+            run = runs[i]
+            run["f"], run["g"] = float(f[j]), np.array(g[j], dtype=np.float64)
+            run["nfev"] += 1
+            if _advance(run, maxiter) or (warm_restarts and _restart(run, maxiter)):
+                still.append(i)
+        waiting = still
+    for run in runs:  # a restart never ends worse than where it started
+        if "best_f" in run and run["best_f"] < run["f"]:
+            run["x"], run["f"] = run["best_x"], run["best_f"]
+
+
+def _minimise_exact(starts, W, args, maxiter) -> list[dict]:
+    """L-BFGS-B with exact gradients (compiled rollout) from every start (R, k), run r
+    maximising with weights W[r] (R, d); the runs' final states (see ``_lbfgsb_lockstep``)."""
+    ego_state, env, mean, std, penalty = args
+    A = W / std
+    offsets = np.sum(A * mean, axis=1)
+    if isinstance(env, EnvCar):
+        plan = segment_plans(env.state[None], ego_state[None], [env.family], env.params[None])
+        objective = BatchObjective(ego_state, env.state, plan[0], A, offsets, penalty)
+    else:
+        fixed = np.asarray(env, dtype=float)
+        objective = BatchObjective(ego_state, fixed[0], np.zeros(11), A, offsets, penalty, fixed)
+
+    def evaluate(runs, X):
+        J, G = objective(runs, X)
+        return -J, -G
+
+    return _lbfgsb_lockstep(starts, evaluate, maxiter, warm_restarts=True)
+
+
+EXACT_ITERATIONS = 2
+"""The exact planner runs up to this many times ``maxiter`` L-BFGS-B iterations per start
+(most finite-difference runs stop at ``maxiter`` unconverged; exact iterations are cheap)."""
+METHODS = ("exact", "fd")
+"""Planner gradients: "exact" (compiled rollout, forward-mode tangents; default) or "fd"
+(the numpy rollout with central finite differences, the reference)."""
+
+
 def plan_continuations(
     ws: Sequence[np.ndarray],
     ego_state: np.ndarray,
@@ -235,10 +379,11 @@ def plan_continuations(
     restarts: int = 5,
     maxiter: int = 100,
     offroad: float = 0.0,
+    method: str = "exact",
 ) -> list[PlannedSegment]:
     """The ego segment from ``ego_state`` that locally maximises w · φ_scaled (minus
-    ``offroad`` × the mean squared lane widths beyond the road edges, when ``offroad`` > 0),
-    for every w of ``ws``; all len(ws) × ``restarts`` L-BFGS-B runs go in lockstep.
+    ``offroad`` × the feasibility penalty of rating clips, when ``offroad`` > 0), for every w
+    of ``ws``: scipy L-BFGS-B from ``restarts`` starts per w, all runs in lockstep.
 
     Args:
         ws: reward weight vectors (d,) on the scaled features.
@@ -248,21 +393,78 @@ def plan_continuations(
         rng: draws the uniform starting controls, (len(ws), restarts, 2·INTERVALS) in that
             order (deterministic for a seed).
         maxiter: L-BFGS-B iteration limit per start.
-        offroad: weight of the feasibility term (e.g. ``OFFROAD_PENALTY`` for rating clips).
+        offroad: weight ρ of the feasibility penalty (``rollout.feasibility``: road edges less
+            half a car width, heading beyond 25°, footprint clearance to the environment car
+            below 0.01), e.g. ``OFFROAD_PENALTY`` for rating clips.
+        method: "exact" (compiled, exact gradients) or "fd" (finite differences, the reference).
     """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}")
     W = np.array([np.asarray(w, dtype=float) for w in ws])
     ego_state = np.asarray(ego_state, dtype=float)
     args = (ego_state, env, feature_mean, feature_std, offroad)
     starts = rng.uniform(-1.0, 1.0, size=(len(W), restarts, 2 * INTERVALS))
-    results = _minimise_all(
-        starts.reshape(-1, 2 * INTERVALS), np.repeat(W, restarts, 0), args, maxiter
-    )
+    starts, W_runs = starts.reshape(-1, 2 * INTERVALS), np.repeat(W, restarts, 0)
+    if method == "fd":
+        results = [(r.x, r.fun) for r in _minimise_all(starts, W_runs, args, maxiter)]
+    else:
+        exact = _minimise_exact(starts, W_runs, args, EXACT_ITERATIONS * maxiter)
+        results = [(r["x"], r["f"]) for r in exact]
+    runs = [results[j * restarts : (j + 1) * restarts] for j in range(len(W))]
+    controls = _best_controls(runs, ego_state, env, feasible_only=offroad > 0)
+    if offroad > 0:
+        for j in np.flatnonzero(~clip_feasible(*_simulate(controls, ego_state, env))):
+            controls[j] = _feasible_fallback(runs[j], W[j], args, maxiter, method)
+    return _segments(controls, W, ego_state, env, feature_mean, feature_std)
+
+
+SAFE_STARTS = np.array([np.tile([0.0, a], INTERVALS) for a in (1.0, 0.5, 0.0, -0.5, -1.0)])
+"""Extra starts (straight on, several constant accelerations) tried only for a rating clip
+whose restarts all end infeasible (e.g. braking in front of a tailgater)."""
+
+
+def clip_feasible(ego: np.ndarray, env: np.ndarray) -> np.ndarray:
+    """Whether segments (..., T, 4) × 2 meet the rating-clip bounds in every state: the ego's
+    footprint within the road edges, heading within 45° of the road, no overlap with E."""
+    ego, env = np.asarray(ego, dtype=float), np.asarray(env, dtype=float)
+    theta = ego[..., 2]
+    reach = np.abs(ego[..., 0]) + CAR_LENGTH / 2 * np.abs(np.cos(theta))
+    reach = reach + CAR_WIDTH / 2 * np.abs(np.sin(theta))
+    heading = np.abs((theta - np.pi / 2 + np.pi) % (2 * np.pi) - np.pi)
+    ok = (reach <= ROAD_EDGES[1]) & (heading <= np.pi / 4) & ~in_collision(ego, env)
+    return ok.all(axis=-1)
+
+
+def _best_controls(runs, ego_state, env, *, feasible_only: bool) -> np.ndarray:
+    """Controls (n, INTERVALS, 2) of each weight vector's best run (x, f to minimise); with
+    ``feasible_only``, the best feasible run where one is."""
     out = []
-    for j, w in enumerate(W):
-        best = min(results[j * restarts : (j + 1) * restarts], key=lambda res: res.fun)
-        controls = np.clip(best.x, -1.0, 1.0).reshape(INTERVALS, 2)
-        out.append(_segment(controls, w, ego_state, env, feature_mean, feature_std))
-    return out
+    for results in runs:
+        ranked = sorted(results, key=lambda res: res[1])
+        X = np.array([np.clip(x, -1.0, 1.0).reshape(INTERVALS, 2) for x, _ in ranked])
+        ok = clip_feasible(*_simulate(X, ego_state, env)) if feasible_only else [1]
+        out.append(X[int(np.argmax(ok))])
+    return np.array(out)
+
+
+def _feasible_fallback(results, w, args, maxiter, method) -> np.ndarray:
+    """Controls of the best feasible plan for w from ``SAFE_STARTS`` (and the starts
+    themselves), or of the best run in ``results`` when none is feasible."""
+    W = np.tile(w, (len(SAFE_STARTS), 1))
+    if method == "fd":
+        extra = [(r.x, r.fun) for r in _minimise_all(SAFE_STARTS, W, args, maxiter)]
+    else:
+        extra = [(r["x"], r["f"]) for r in _minimise_exact(SAFE_STARTS, W, args, maxiter)]
+    ego_state, env, mean, std, penalty = args
+    start_f = -_rewards(SAFE_STARTS, W, ego_state, env, mean, std, penalty)
+    candidates = [*extra, *zip(SAFE_STARTS, start_f, strict=True), *results]
+    return _best_controls([candidates], ego_state, env, feasible_only=True)[0]
+
+
+def plan_continuations_fd(ws: Sequence[np.ndarray], ego_state: np.ndarray, env: EnvModel,
+                          **kwargs) -> list[PlannedSegment]:  # fmt: skip
+    """:func:`plan_continuations` with finite-difference gradients (the reference planner)."""
+    return plan_continuations(ws, ego_state, env, **kwargs, method="fd")
 
 
 def plan_continuation(
@@ -276,6 +478,7 @@ def plan_continuation(
     restarts: int = 5,
     maxiter: int = 100,
     offroad: float = 0.0,
+    method: str = "exact",
 ) -> PlannedSegment:
     """One w of :func:`plan_continuations` (its restarts still run in lockstep)."""
     return plan_continuations(
@@ -288,17 +491,32 @@ def plan_continuation(
         restarts=restarts,
         maxiter=maxiter,
         offroad=offroad,
+        method=method,
     )[0]
 
 
-def _segment(controls, w, ego_state, env, mean, std) -> PlannedSegment:
-    ego, env_states = simulate_continuations(controls[None], ego_state, env)
-    raw = raw_features(ego, env_states)[0]
-    scaled = scale_features(raw, mean, std)
+def _simulate(controls, ego_state, env) -> tuple[np.ndarray, np.ndarray]:
+    """``simulate_continuations`` by the compiled rollout (equal to ~1e-15)."""
+    if not isinstance(env, EnvCar):
+        return simulate_continuations(controls, ego_state, env)
+    n = len(controls)
+    return simulate_segments(
+        np.tile(ego_state, (n, 1)), controls, np.tile(env.state, (n, 1)),
+        np.full(n, env.family), np.tile(env.params, (n, 1)),
+    )  # fmt: skip
+
+
+def _segments(controls, W, ego_state, env, mean, std) -> list[PlannedSegment]:
+    """PlannedSegments of controls (n, INTERVALS, 2), segment j scored with W[j]."""
+    ego, env_states = _simulate(controls, ego_state, env)
     scenario = FAMILIES[env.family] if isinstance(env, EnvCar) else None
-    return PlannedSegment(
-        controls, ego[0], np.array(env_states[0]), scaled, raw, float(scaled @ w), scenario
-    )
+    raw = raw_features(ego, env_states)
+    scaled = scale_features(raw, mean, std)
+    return [
+        PlannedSegment(controls[j], ego[j], np.array(env_states[j]), scaled[j], raw[j],
+                       float(scaled[j] @ W[j]), scenario)
+        for j in range(len(controls))
+    ]  # fmt: skip
 
 
 def plan_for_query(
@@ -309,16 +527,18 @@ def plan_for_query(
     *,
     restarts: int = 5,
     offroad: float = 0.0,
+    method: str = "exact",
 ) -> PlannedSegment:
     """Plan the continuation of query ``query_index``'s q0 demo for w (a validation clip).
 
     ``db`` is a ``QueryDatabase``; the segment starts at q0's last ego and environment-car
     states, with the query's reactive environment car and the database's scaling.
     """
-    return _plan_from(db, query_start(db, query_index), [w], rng, restarts, offroad)[0]
+    start = query_start(db, query_index)
+    return _plan_from(db, start, [w], rng, restarts, offroad, method)[0]
 
 
-def _plan_from(db, start, ws, rng, restarts: int, offroad: float) -> list[PlannedSegment]:
+def _plan_from(db, start, ws, rng, restarts, offroad, method) -> list[PlannedSegment]:
     """Plan from a query start (ego state, env car) with the database's feature scaling."""
     ego_state, env = start
     return plan_continuations(
@@ -330,14 +550,22 @@ def _plan_from(db, start, ws, rng, restarts: int, offroad: float) -> list[Planne
         rng=rng,
         restarts=restarts,
         offroad=offroad,
+        method=method,
     )
 
 
 def query_start(db, query_index: int) -> tuple[np.ndarray, EnvCar]:
-    """The ego state (4,) and ``EnvCar`` at the end of a database query's q0 demo."""
-    tree = db.tree_states(query_index)
-    env = EnvCar(tree.env_end[0, 0], int(db.family[query_index]), db.scenario_params[query_index])
-    return tree.ego_end[0, 0], env
+    """The ego state (4,) and ``EnvCar`` at the end of a database query's q0 demo.
+
+    Re-simulates q0 alone with the compiled rollout (equal to ``db.tree_states`` to ~1e-15).
+    """
+    q = int(np.arange(len(db))[query_index])
+    family, params = int(db.family[q]), db.scenario_params[q]
+    ego, env = simulate_segments(
+        db.ego_initial[q : q + 1], db.controls[q : q + 1, 0].astype(np.float64),
+        db.env_initial[q : q + 1], db.family[q : q + 1], params[None],
+    )  # fmt: skip
+    return ego[0, -1], EnvCar(env[0, -1], family, params)
 
 
 def validation_weights(
@@ -377,10 +605,10 @@ def plan_validation(
     *,
     restarts: int = 5,
     offroad: float = 0.0,
+    method: str = "exact",
 ) -> dict[str, PlannedSegment]:
     """Plan the continuation of a query's q0 demo for each named weight vector (all runs in
     lockstep, see :func:`plan_continuations`)."""
-    plans = _plan_from(
-        db, query_start(db, query_index), list(weights.values()), rng, restarts, offroad
-    )
+    start, ws = query_start(db, query_index), list(weights.values())
+    plans = _plan_from(db, start, ws, rng, restarts, offroad, method)
     return dict(zip(weights, plans, strict=True))

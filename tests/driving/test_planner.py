@@ -163,3 +163,90 @@ class _Fixed:
 
     def uniform(self, low: float, high: float, size: tuple) -> np.ndarray:
         return self.start.reshape(size)
+
+
+# --- The compiled exact-gradient planner against the finite-difference reference, and the
+# bounds of rating clips (issue 10 item 5) -----------------------------------------------
+
+
+def _ball(rng: np.random.Generator) -> np.ndarray:
+    """A posterior-mean-like ŵ: uniform in the unit ball of R^5 (the study's prior)."""
+    v = rng.normal(size=5)
+    return v / np.linalg.norm(v) * rng.uniform() ** 0.2
+
+
+def _rating_items(db, n_items: int, seed: int):
+    """(query, weights) of rating items drawn like app/study/learning.py: validation_weights of
+    two ŵ draws, demos whose q0 ends on the road, clear of E, heading within 30°."""
+    from app.driving.dynamics import LANE_WIDTH, ROAD_EDGES, in_collision
+
+    rng = np.random.default_rng(seed)
+    demos = []
+    for q in range(len(db)):
+        ego, env = query_start(db, q)
+        if (abs(ego[0]) < ROAD_EDGES[1] - LANE_WIDTH / 2 and not in_collision(ego, env.state)
+                and abs(ego[2] - np.pi / 2) < np.radians(30)):  # fmt: skip
+            demos.append(q)
+    assert len(demos) >= n_items // 2
+    return [(demos[i % len(demos)], validation_weights(_ball(rng), _ball(rng), rng), rng)
+            for i in range(n_items)]  # fmt: skip
+
+
+def _objective(seg, w, rho):
+    from app.driving.rollout import feasibility
+
+    return seg.reward - rho * float(feasibility(seg.states, seg.env_states))
+
+
+@pytest.fixture(scope="module")
+def quality_db():
+    from app.driving.querydb import build_query_database
+
+    return build_query_database(30, 2, 5)
+
+
+@pytest.mark.slow
+def test_exact_planner_is_as_good_as_the_finite_difference_reference(quality_db):
+    """Over 50 weight vectors (10 rating items, restarts=2, the rating-clip penalty, the same
+    starts), the exact-gradient planner's objective is, summed, at least the finite-difference
+    L-BFGS-B result's less 1%, and per vector within 1% of it or better for ≥ 95% of them
+    (seen: 49 of 50; 42% better by more than 1%)."""
+    from app.driving.planner import OFFROAD_PENALTY, plan_validation
+
+    new, ref = [], []
+    for q, weights, rng in _rating_items(quality_db, 10, seed=21):
+        seed = int(rng.integers(1 << 30))
+        kw = dict(restarts=2, offroad=OFFROAD_PENALTY)
+        fd = plan_validation(quality_db, q, weights, np.random.default_rng(seed), method="fd", **kw)
+        ex = plan_validation(quality_db, q, weights, np.random.default_rng(seed), **kw)
+        for name, w in weights.items():
+            ref.append(_objective(fd[name], w, OFFROAD_PENALTY))
+            new.append(_objective(ex[name], w, OFFROAD_PENALTY))
+    new, ref = np.array(new), np.array(ref)
+    assert len(new) >= 50
+    assert new.sum() >= ref.sum() - 0.01 * np.abs(ref).sum()
+    assert np.mean(new >= ref - 0.01 * np.abs(ref)) >= 0.95
+
+
+def test_rating_clips_stay_on_the_road_upright_and_clear(quality_db):
+    """Issue 10 item 5 over 100 weight vectors (20 rating items): every planned clip keeps the
+    ego's footprint within the road edges, its heading within 45° of the road, and clear of
+    the environment car, in every state. Uses app/driving/quality.py's metrics."""
+    from app.driving.planner import OFFROAD_PENALTY, plan_validation
+    from app.driving.quality import segment_quality
+
+    heading, dup, pairs = [], 0, 0
+    for q, weights, rng in _rating_items(quality_db, 20, seed=22):
+        plans = plan_validation(quality_db, q, weights, rng, restarts=2, offroad=OFFROAD_PENALTY)
+        for seg in plans.values():
+            quality = segment_quality(seg.states, seg.env_states)
+            assert quality["on_road"] and not quality["collision"]
+            assert quality["max_heading"] <= np.pi / 4
+            heading.append(float(quality["max_heading"]))
+        feats = np.array([seg.features for seg in plans.values()])
+        dist = np.linalg.norm(feats[:, None] - feats[None], axis=-1)[np.triu_indices(5, 1)]
+        dup, pairs = dup + int(np.sum(dist < 0.5)), pairs + dist.size
+    assert len(heading) >= 50
+    # Reported in docs/driving.md ("Planner"): share beyond 30°, near-duplicate pairs.
+    assert np.mean(np.array(heading) > np.pi / 6) <= 0.05
+    assert dup / pairs <= 0.15

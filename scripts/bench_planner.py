@@ -1,0 +1,157 @@
+"""Benchmark of the rating-item planner and the compiled rollout (issue 13), on one core.
+
+Measures, in one run and pinned to CPU 0 (like ``taskset -c 0``) with BLAS limited to one
+thread:
+1. the first exact-planner item in a fresh process (numba's on-disk cache loaded, or compiled
+   when the cache is missing), as wall time;
+2. one rating item (5 validation weights from two ŵ draws, restarts=2, the rating-clip
+   penalty, from a q0 demo of the database): CPU time per item of the finite-difference
+   reference (``method="fd"``) and of the compiled exact-gradient planner, same items, same
+   seeds, interleaved — medians;
+3. simulating a whole query database's trees (``tree.simulate_tree`` over all queries, as the
+   build does per round) with the numpy rollout and with the compiled ``rollout.env_segment``
+   drop-in — medians;
+4. one clip re-simulation (``db.tree_states`` of one query) both ways — medians.
+Prints a table and writes results/bench_planner.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from unittest import mock
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from app.driving import rollout as compiled
+from app.driving import tree
+from app.driving.planner import OFFROAD_PENALTY, plan_validation, query_start, validation_weights
+from app.driving.querydb import QueryDatabase, build_query_database
+
+FIRST_CALL = """
+import time
+t0 = time.perf_counter()
+import numpy as np
+from app.driving.planner import EnvCar, plan_continuations
+t1 = time.perf_counter()
+env = EnvCar(np.array([0.17, 0.3, np.pi / 2, 0.5]), 0, np.array([1.0, 0.2, 0.9, 0.3]))
+plan_continuations([np.ones(5)], np.array([0.0, 0.0, np.pi / 2, 0.5]), env,
+                   feature_mean=np.zeros(5), feature_std=np.ones(5),
+                   rng=np.random.default_rng(0), restarts=2, offroad=50.0)
+t2 = time.perf_counter()
+print(t1 - t0, t2 - t1)
+"""
+
+
+def ball(rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=5)
+    return v / np.linalg.norm(v) * rng.uniform() ** 0.2
+
+
+def cpu(fn) -> float:
+    t0 = time.process_time()
+    fn()
+    return time.process_time() - t0
+
+
+def med_ms(values: list[float]) -> float:
+    return 1000 * statistics.median(values)
+
+
+def demos(db: QueryDatabase, n: int) -> list[int]:
+    out = []
+    for q in range(len(db)):
+        ego, _ = query_start(db, q)
+        if abs(ego[0]) < 0.25 and abs(ego[2] - np.pi / 2) < np.radians(30):
+            out.append(q)
+        if len(out) == n:
+            break
+    return out
+
+
+def bench_items(db: QueryDatabase, n_items: int) -> dict:
+    rng = np.random.default_rng(0)
+    old, new = [], []
+    for q in demos(db, n_items):
+        weights = validation_weights(ball(rng), ball(rng), rng)
+        seed = int(rng.integers(1 << 30))
+        for method, out in (("fd", old), ("exact", new)):
+            out.append(cpu(lambda m=method, q=q, w=weights, s=seed: plan_validation(
+                db, q, w, np.random.default_rng(s), restarts=2, offroad=OFFROAD_PENALTY,
+                method=m)))  # fmt: skip
+    return {"items": len(old), "fd_ms": med_ms(old), "exact_ms": med_ms(new),
+            "speedup": statistics.median(old) / statistics.median(new)}  # fmt: skip
+
+
+def bench_trees(db: QueryDatabase, repeats: int) -> dict:
+    controls = db.controls.astype(np.float64)
+    scen = db.scenarios
+
+    def run():
+        return tree.simulate_tree(scen, controls.copy(), db.subqueries)
+
+    def one():
+        return db.tree_states(len(db) // 2)
+
+    old = [cpu(run) for _ in range(repeats)]
+    old_clip = [cpu(one) for _ in range(5 * repeats)]
+    with mock.patch.object(tree, "env_segment", compiled.env_segment):
+        run()  # warm
+        new = [cpu(run) for _ in range(repeats)]
+        new_clip = [cpu(one) for _ in range(5 * repeats)]
+    return {"queries": len(db), "numpy_ms": med_ms(old), "compiled_ms": med_ms(new),
+            "clip_numpy_ms": med_ms(old_clip), "clip_compiled_ms": med_ms(new_clip)}  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--db", help="query database .npz (default: build n=2000, seed 0)")
+    parser.add_argument("--items", type=int, default=10)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", default="results/bench_planner.json")
+    args = parser.parse_args()
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {0})
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    first = subprocess.run(
+        ["taskset", "-c", "0", sys.executable, "-c", FIRST_CALL], capture_output=True,
+        text=True, env=env, check=True,
+    ).stdout.split()  # fmt: skip
+    with threadpool_limits(1):
+        db = QueryDatabase.load(args.db) if args.db else build_query_database(2000, 2, 0)
+        plan_validation(db, 0, validation_weights(np.ones(5), np.ones(5), np.random.default_rng(0)),
+                        np.random.default_rng(0), restarts=2, offroad=OFFROAD_PENALTY)  # fmt: skip
+        items = bench_items(db, args.items)
+        trees = bench_trees(db, args.repeats)
+    result = {
+        "load_average": os.getloadavg(),
+        "first_call": {"import_s": float(first[0]), "first_item_s": float(first[1])},
+        "rating_item": items,
+        "tree_simulation": trees,
+    }
+    rows = [
+        ("first exact item, fresh process (wall)", f"{float(first[1]) * 1000:.0f} ms",
+         f"import {float(first[0]) * 1000:.0f} ms"),
+        (f"rating item, median CPU of {items['items']}", f"{items['fd_ms']:.0f} ms (fd)",
+         f"{items['exact_ms']:.1f} ms (exact), ×{items['speedup']:.0f}"),
+        (f"simulate_tree, {trees['queries']} queries", f"{trees['numpy_ms']:.0f} ms (numpy)",
+         f"{trees['compiled_ms']:.0f} ms (compiled)"),
+        ("clip re-simulation (tree_states)", f"{trees['clip_numpy_ms']:.2f} ms (numpy)",
+         f"{trees['clip_compiled_ms']:.2f} ms (compiled)"),
+    ]  # fmt: skip
+    print(f"load average {os.getloadavg()[0]:.2f}; CPU 0 only, BLAS 1 thread")
+    for row in rows:
+        print(f"{row[0]:<44} {row[1]:>22}  {row[2]}")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,179 @@
+"""The compiled rollout (app/driving/rollout.py) against the live numpy world, and its gradient."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from app.driving import rollout as R  # noqa: N812
+from app.driving.dynamics import INTERVALS, STEPS, in_collision, rollout
+from app.driving.features import raw_features
+from app.driving.scenarios import FAMILIES, env_segment, sample_scenarios
+
+
+def _random_controls(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Half uniform controls, half smooth 'driving' ones (gentle steer, varied throttle)."""
+    u = rng.uniform(-1.0, 1.0, size=(n, INTERVALS, 2))
+    smooth = rng.normal(0.0, 0.15, size=(n, 1, 2)) + rng.normal(0.0, 0.05, size=(n, INTERVALS, 2))
+    smooth[..., 1] += rng.uniform(-0.5, 1.0, size=(n, 1))
+    u[n // 2 :] = np.clip(smooth[n // 2 :], -1.0, 1.0)
+    return u
+
+
+def _starts(rng: np.random.Generator, n: int):
+    """Scenarios of every family with jittered start states, so that every branch of the law
+    (cut in done or not, yielding, following, clipped controls) is reached."""
+    scen = sample_scenarios(n, rng)
+    ego0, env0 = scen.ego0.copy(), scen.env0.copy()
+    env0[:, 0] += rng.normal(0.0, 0.05, n)
+    env0[:, 1] += rng.normal(0.0, 0.1, n)
+    env0[:, 2] += rng.normal(0.0, 0.1, n)
+    env0[:, 3] = np.clip(env0[:, 3] + rng.normal(0.0, 0.2, n), -1.0, 1.0)
+    return scen, ego0, env0
+
+
+def test_simulate_segments_equals_rollout_and_env_segment():
+    """The compiled environment car is the live ``scenarios.env_segment`` law (any family),
+    over three chained segments (later segments start from reacted states)."""
+    rng = np.random.default_rng(0)
+    scen, ego0, env0 = _starts(rng, 1000)
+    assert set(scen.family) == set(range(len(FAMILIES)))
+    for _ in range(3):
+        controls = _random_controls(rng, len(ego0))
+        ego, env = R.simulate_segments(ego0, controls, env0, scen.family, scen.params)
+        ego_ref = rollout(ego0, controls)
+        env_ref = env_segment(env0, ego_ref, scen.family, scen.params)
+        np.testing.assert_allclose(ego, ego_ref, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(env, env_ref, rtol=0, atol=1e-10)
+        ego0, env0 = ego[:, -1], env[:, -1]
+
+
+def test_segment_plans_take_the_live_plan_fields():
+    rng = np.random.default_rng(1)
+    scen = sample_scenarios(20, rng)
+    plans = R.segment_plans(scen.env0, scen.ego0, scen.family, scen.params)
+    assert plans.shape == (20, len(R.PLAN_FIELDS))
+
+
+def _objective_reference(u, ego0, env0, family, params, w, mean, std, rho):
+    ego, env = R.simulate_segments(ego0[None], u.reshape(1, INTERVALS, 2), env0[None],
+                                   np.array([family]), params[None])  # fmt: skip
+    ego_np = rollout(ego0[None], u.reshape(1, INTERVALS, 2))
+    env_np = env_segment(env0[None], ego_np, np.array([family]), params[None])
+    reward = ((raw_features(ego_np, env_np)[0] - mean) / std) @ w
+    return reward - rho * R.feasibility(ego, env)[0]
+
+
+@pytest.mark.parametrize("rho", [0.0, 50.0])
+def test_objective_value_and_gradient(rho):
+    """J equals w·φ_scaled − ρ·feasibility of the numpy rollout and features, and its
+    forward-mode gradient equals central finite differences of J."""
+    rng = np.random.default_rng(2)
+    scen, ego0, env0 = _starts(rng, 40)
+    mean = rng.uniform(0.0, 1.0, 5)
+    std = rng.uniform(0.03, 0.5, 5)
+    plans = R.segment_plans(env0, ego0, scen.family, scen.params)
+    for i in range(len(ego0)):
+        w = rng.normal(size=5)
+        A = w / std
+        u = _random_controls(rng, 1)[0].ravel()
+        f, g = R.objective_and_gradient(u, ego0[i], env0[i], plans[i], A, A @ mean, rho)
+        ref = _objective_reference(u, ego0[i], env0[i], scen.family[i], scen.params[i], w,
+                                   mean, std, rho)  # fmt: skip
+        assert f == pytest.approx(ref, abs=1e-9)
+        h, fd = 1e-6, np.empty(10)
+        for k in range(10):
+            e = np.zeros(10)
+            e[k] = h
+            fp = R.objective_and_gradient(u + e, ego0[i], env0[i], plans[i], A, A @ mean, rho)
+            fm = R.objective_and_gradient(u - e, ego0[i], env0[i], plans[i], A, A @ mean, rho)
+            fd[k] = (fp[0] - fm[0]) / (2 * h)
+        np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(fd).max()))
+
+
+def test_gradient_with_a_fixed_environment_trajectory():
+    rng = np.random.default_rng(3)
+    ego0 = np.array([0.0, 0.0, np.pi / 2, 0.5])
+    fixed = np.tile([0.17, 0.4, np.pi / 2, 0.3], (STEPS + 1, 1))
+    fixed[:, 1] += 0.03 * np.arange(STEPS + 1)
+    A = rng.normal(size=5) * 5
+    for _ in range(5):
+        u = rng.uniform(-1, 1, 10)
+        f, g = R.objective_and_gradient(u, ego0, fixed[0], np.zeros(11), A, 0.0, 50.0, fixed)
+        h, fd = 1e-6, np.empty(10)
+        for k in range(10):
+            e = np.zeros(10)
+            e[k] = h
+            fp = R.objective_and_gradient(u + e, ego0, fixed[0], np.zeros(11), A, 0.0, 50.0, fixed)
+            fm = R.objective_and_gradient(u - e, ego0, fixed[0], np.zeros(11), A, 0.0, 50.0, fixed)
+            fd[k] = (fp[0] - fm[0]) / (2 * h)
+        np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(fd).max()))
+
+
+def test_feasibility_terms():
+    """Road: the footprint's reach beyond ROAD_SOFT; heading beyond HEADING_SOFT; overlap:
+    the separating-axis clearance is ≤ 0 exactly where ``dynamics.in_collision`` says so."""
+    rng = np.random.default_rng(4)
+    n = 20000
+    ego = np.stack([rng.uniform(-0.45, 0.45, n), rng.uniform(-0.3, 0.3, n),
+                    np.pi / 2 + rng.uniform(-1.2, 1.2, n), rng.uniform(-1, 1, n)], -1)  # fmt: skip
+    env = np.stack([rng.uniform(-0.3, 0.3, n), rng.uniform(-0.3, 0.3, n),
+                    np.pi / 2 + rng.uniform(-1.2, 1.2, n), rng.uniform(-1, 1, n)], -1)  # fmt: skip
+    pen = R.feasibility(ego[:, None], env[:, None])
+    theta = ego[:, 2]
+    reach = np.abs(ego[:, 0]) + 0.075 * np.abs(np.cos(theta)) + 0.0375 * np.abs(np.sin(theta))
+    heading = np.abs(theta - np.pi / 2)
+    far = np.hypot(*(ego[:, :2] - env[:, :2]).T) > 0.2  # clear of E by more than the margin
+    calm = far & (reach < R.ROAD_SOFT) & (heading < R.HEADING_SOFT)
+    assert calm.any() and np.all(pen[calm] == 0.0)
+    assert np.all(pen[reach > R.ROAD_SOFT + 1e-9] > 0) and np.all(pen[heading > R.HEADING_SOFT] > 0)
+    assert np.all(pen[in_collision(ego, env)] > 0)
+    z = np.concatenate([env, ego], axis=1)
+    sep = np.array([_separation(row) for row in z[:3000]])
+    np.testing.assert_array_equal(sep <= 0, in_collision(ego[:3000], env[:3000]))
+
+
+def _separation(z: np.ndarray) -> float:
+    cs = np.array([np.cos(z[2]), np.sin(z[2]), np.cos(z[6]), np.sin(z[6])])
+    return R._separation(z, cs, np.empty(8))
+
+
+def test_lockstep_lbfgsb_equals_scipy_minimize(small_db):
+    """The reverse-communication L-BFGS-B driver (scipy's private setulb) gives exactly what
+    ``scipy.optimize.minimize(method="L-BFGS-B")`` gives on the same objective: a guard
+    against a change of scipy's internals."""
+    from app.driving.planner import _lbfgsb_lockstep, query_start
+
+    rng = np.random.default_rng(5)
+    ego_state, env = query_start(small_db, 2)
+    plan = R.segment_plans(env.state[None], ego_state[None], [env.family], env.params[None])[0]
+    W = rng.normal(size=(4, 5))
+    A = W / small_db.feature_std
+    offsets = A @ small_db.feature_mean
+    objective = R.BatchObjective(ego_state, env.state, plan, A, offsets, 50.0)
+
+    def evaluate(runs, X):
+        J, G = objective(runs, X)
+        return -J, -G
+
+    starts = rng.uniform(-1, 1, size=(4, 10))
+    runs = _lbfgsb_lockstep(starts, evaluate, maxiter=100)
+    for i, run in enumerate(runs):
+        ref = minimize(lambda x, i=i: tuple(v[0] for v in evaluate([i], x[None])), starts[i],
+                       jac=True, method="L-BFGS-B", bounds=[(-1, 1)] * 10,
+                       options={"maxiter": 100})  # fmt: skip
+        np.testing.assert_array_equal(run["x"], ref.x)
+        assert (run["f"], run["nit"]) == (ref.fun, ref.nit)  # (scipy caches repeated points)
+
+
+def test_env_segment_drop_in_equals_scenarios_env_segment():
+    rng = np.random.default_rng(6)
+    scen, ego0, env0 = _starts(rng, 500)
+    ego = rollout(ego0, _random_controls(rng, 500))
+    np.testing.assert_allclose(
+        R.env_segment(env0, ego, scen.family, scen.params),
+        env_segment(env0, ego, scen.family, scen.params),
+        rtol=0,
+        atol=1e-10,
+    )
