@@ -585,14 +585,41 @@ def validation_weights(
     No vector is normalised: the planner's argmax does not depend on the scale of w.
     Draw order (for reproducibility): w1_perturbed, w2_perturbed, the centre, random.
     """
-    hats = [np.asarray(w_hat_1, dtype=float), np.asarray(w_hat_2, dtype=float)]
+    return mode_validation_weights([w_hat_1, w_hat_2], rng, random_centre=random_centre)
+
+
+def mode_validation_weights(
+    w_hats: Sequence[np.ndarray],
+    rng: np.random.Generator,
+    *,
+    random_centre: int | None = None,
+    modes: Sequence[int] | None = None,
+) -> dict[str, np.ndarray]:
+    """The paper's rating-question design generalised to k learned modes: k + k + 1 vectors.
+
+    "w{j}" = ŵ_j and "w{j}_perturbed" (as in :func:`validation_weights`) for every mode j of
+    ``modes`` (default all, 0-based indices into ``w_hats``; a subset keeps items short for
+    large k), then one "random" vector centred on ŵ_c for c = ``random_centre`` or drawn
+    uniformly among ``modes``. For k = 2 and all modes this is exactly
+    :func:`validation_weights`, draw for draw (perturbations in mode order, the centre, the
+    random vector).
+
+    Args:
+        w_hats: k reward-weight vectors (d,) (posterior means ŵ_1 … ŵ_k).
+        rng: the generator all draws come from.
+    """
+    hats = [np.asarray(w, dtype=float) for w in w_hats]
+    chosen = list(range(len(hats))) if modes is None else [int(j) for j in modes]
+    if not chosen or any(not 0 <= j < len(hats) for j in chosen) or len(set(chosen)) < len(chosen):
+        raise ValueError(f"modes must be distinct indices in [0, {len(hats)})")
     held = [FEATURE_NAMES.index(name) for name in HELD_FEATURES]
-    out = {"w1": hats[0].copy(), "w2": hats[1].copy()}
-    for j, hat in enumerate(hats, start=1):
-        w = rng.normal(hat, PERTURB_SCALE * np.abs(hat))
-        w[held] = hat[held]
-        out[f"w{j}_perturbed"] = w
-    centre = int(rng.integers(2)) if random_centre is None else int(random_centre)
+    out = {f"w{j + 1}": hats[j].copy() for j in chosen}
+    for j in chosen:
+        w = rng.normal(hats[j], PERTURB_SCALE * np.abs(hats[j]))
+        w[held] = hats[j][held]
+        out[f"w{j + 1}_perturbed"] = w
+    drawn = random_centre is None
+    centre = chosen[int(rng.integers(len(chosen)))] if drawn else int(random_centre)
     out["random"] = rng.normal(hats[centre], RANDOM_SCALE * np.abs(hats[centre]))
     return out
 
