@@ -197,3 +197,90 @@ def test_screened_selection_runs_and_is_recorded(tmp_path):
     rows = read(out / "results.csv")
     assert [r["iteration"] for r in rows] == ["0", "1", "2", "3", "4"]
     assert len({r["query"] for r in rows[1:]}) == 4 and all(float(r["score"]) > 0 for r in rows[1:])
+
+
+@pytest.mark.parametrize("bias", [False, True])
+def test_learning_quality_machinery_end_to_end(tmp_path, capsys, bias):
+    """Test-sized learning-quality run: seeded simulate (bias off and on), summarize with the
+    worst truth, wall times and per-truth curves, and diagnose from the kept posteriors."""
+    base = ["simulate", "--queries", "5", "--truths", "3", "--samples", "200", "--quiet"]
+    base += ["--database-size", "300", "--seed", "11"] + (["--mode-bias"] if bias else [])
+    for acq in ("information", "random"):
+        assert main([*base, "--acquisition", acq, "--out", str(tmp_path / acq)]) == 0
+    rows = read(tmp_path / "information" / "results.csv")
+    assert len(rows) == 3 * 6 and all(float(r["elapsed_seconds"]) >= 0 for r in rows)
+    assert {r["mode_bias"] for r in rows} == {"1" if bias else "0"}
+    assert ("r_alpha1_b" in rows[0] and "b1_mean" in rows[0]) == bias
+    if bias:
+        assert all(abs(float(r["b1_mean"])) <= 3.0 for r in rows)
+        assert len({r["b1_true"] for r in rows}) == 3  # each truth has its own bias
+    # Seeded: the same command gives the same learning curves.
+    assert main([*base, "--acquisition", "information", "--out", str(tmp_path / "again")]) == 0
+    again = read(tmp_path / "again" / "results.csv")
+    assert [r["r_w1"] for r in again] == [r["r_w1"] for r in rows]
+    post = np.load(tmp_path / "information" / "posterior.npz")
+    P = 15 + (1 if bias else 0)
+    assert post["samples"].shape == (3, 200, P) and post["asked"].shape == (3, 5)
+    assert (tmp_path / "information" / "truths.png").stat().st_size > 10_000
+    capsys.readouterr()
+    curves = tmp_path / "curves.png"
+    runs = [str(tmp_path / "information"), str(tmp_path / "random")]
+    assert main(["summarize", *runs, "--at", "2,5", "--curves", str(curves)]) == 0
+    text = capsys.readouterr().out
+    assert "worst truth" in text and "| information | w1 | 3 |" in text and ", #" in text
+    assert "| random | 3 |" in text and "elapsed" in text  # the wall-time table
+    assert curves.stat().st_size > 10_000
+    assert main(["diagnose", str(tmp_path / "information"), "--all"]) == 0
+    records = json.loads((tmp_path / "information" / "diagnosis.json").read_text())
+    assert [r["truth"] for r in records] == [0, 1, 2]
+    assert all(
+        r["verdict"]
+        in ("none", "unidentifiable", "label switching", "mode collapse", "alpha at prior")
+        for r in records
+    )
+    assert "| truth |" in capsys.readouterr().out
+    assert main(["summarize", runs[0], "--exclude-unidentifiable"]) == 0
+    assert "- information: diagnosed truths (rdyn diagnose): #0 " in capsys.readouterr().out
+    assert main(["diagnose", str(tmp_path / "information"), "--below", "-2"]) == 0
+    assert "no truth" in capsys.readouterr().out
+
+
+def test_mode_bias_needs_two_modes_and_reads_truth_biases(tmp_path):
+    with pytest.raises(SystemExit, match="at least 2 modes"):
+        main(["simulate", "--modes", "1", "--mode-bias", "--out", str(tmp_path / "x"), "--quiet"])
+    path = tmp_path / "truths.json"
+    path.write_text(
+        json.dumps([{"w": [[1, 0, 0], [0, 1, 0]], "alpha": [[0.5, 0, 0]], "bias": [1.4]}])
+    )
+    out = tmp_path / "b"
+    args = ["simulate", "--features", "3", "--queries", "2", "--samples", "100", "--quiet"]
+    args += ["--mode-bias", "--truths-file", str(path), "--database-size", "100", "--out", str(out)]
+    assert main(args) == 0
+    assert {float(r["b1_true"]) for r in read(out / "results.csv")} == {1.4}
+
+
+def test_paper_experiments_script_takes_truths_and_seed(tmp_path):
+    """scripts/paper_experiments.sh TRUTHS SEED OUT at test size (env overrides)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "QUERIES": "3", "DATABASE_SIZE": "150", "SAMPLES": "100"}
+    env |= {"SAMPLERS": "smc", "MODE_BIAS": "1", "RDYN": str(Path(sys.executable).parent / "rdyn")}
+    out = tmp_path / "paper"
+    subprocess.run(
+        ["bash", str(root / "scripts/paper_experiments.sh"), "2", "5", str(out)],
+        cwd=root,
+        env=env,
+        check=True,
+        capture_output=True,
+        timeout=600,
+    )
+    summary = (out / "summary.md").read_text()
+    assert "Seed 5, 2 truths, 3 queries" in summary and "| smc-information | w1 | 2 |" in summary
+    assert "alpha1_b" in summary and (out / "truths.png").exists()
+    assert "## smc-information" in (out / "diagnosis.md").read_text()
+    meta = json.loads((out / "smc-random" / "config.json").read_text())
+    assert meta["seed"] == 5 and meta["truths"] == 2 and meta["mode_bias"] == 1

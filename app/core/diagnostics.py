@@ -1,15 +1,28 @@
-"""Sampler diagnostics: split-R̂, effective sample size, importance-weight ESS.
+"""Sampler diagnostics (split-R̂, effective sample size, importance-weight ESS) and the
+diagnosis of a simulated truth that was learned badly (:func:`diagnose_truth`).
 
 Formulas follow Gelman et al., Bayesian Data Analysis (3rd ed.), section 11.4-11.5.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+import itertools
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from app.core.model import Array
+from app.core.metrics import alignment
+from app.core.model import (
+    Array,
+    ModelSpec,
+    mode_biases,
+    mode_utilities,
+    pack,
+    sigmoid,
+    transition_matrices,
+    unpack,
+)
+from app.core.priors import BoundedUniformPrior
 
 
 @dataclass
@@ -87,3 +100,225 @@ def weight_ess(log_weights: Array) -> float:
     lw = log_weights - np.max(log_weights)
     w = np.exp(lw)
     return float(w.sum() ** 2 / np.sum(w * w))
+
+
+# --- Why a truth was learned badly -------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DiagnosisThresholds:
+    """Where :func:`diagnose_truth` draws its lines (docs/core.md explains each)."""
+
+    same_modes_cos: float = 0.95  # cos(w_i*, w_j*) at or above: the true modes look alike
+    min_disagreement: float = 0.05  # share of sub-queries the true modes answer differently
+    min_mode_share: float = 0.05  # a true mode used less than this is never observed
+    collapse_cos: float = 0.9  # mean cos(w_i, w_j) over posterior samples: collapsed
+    switch_margin: float = 0.3  # relabelled truth's mean r(w) better by this: label switching
+    mixed_concentration: float = 0.5  # mixed labellings need every ‖E[w_j]‖ ≥ this × E‖w_j‖
+    stuck_spread: float = 0.8  # posterior sd / prior sd of α (and b) at or above: at the prior
+
+
+@dataclass
+class TruthDiagnosis:
+    """What the posterior of one simulated truth does (see :func:`diagnose_truth`)."""
+
+    r: dict[str, float]  # r (eq. 12) as learned
+    r_relabelled: dict[str, float]  # r against the truth with its modes relabelled (best one)
+    relabelling: tuple[int, ...]  # that relabelling: learned mode j ↔ true mode relabelling[j]
+    truth_cos_w: float  # largest cos(w_i*, w_j*) over pairs of true modes
+    truth_disagreement: float  # smallest share of database sub-queries two true modes disagree on
+    truth_choice_gap: float  # smallest mean |σ(w_i*·Δφ) − σ(w_j*·Δφ)| over the database
+    truth_mode_share: list[float]  # how often each true mode is in use on the database
+    posterior_cos_w: float  # largest mean over samples of cos(w_i, w_j)
+    posterior_mean_cos_w: float  # largest cos(E[w_i], E[w_j])
+    posterior_concentration: float  # smallest ‖E[w_j]‖ / E‖w_j‖ (≈ 0 near the prior)
+    alpha_spread: float  # mean posterior sd / prior sd over α's (and b's) entries
+    findings: list[str] = field(default_factory=list)
+
+    @property
+    def verdict(self) -> str:
+        """The first finding (``unidentifiable`` explains the others), or ``none``."""
+        return self.findings[0] if self.findings else "none"
+
+
+def relabel(theta: Array, spec: ModelSpec, order: tuple[int, ...]) -> Array:
+    """Parameters (P,) with mode j of the result being mode ``order[j]`` of ``theta`` (P,).
+
+    β and the mode biases are re-referenced to the new last mode (β_k = 0, b_k = 0), so the
+    model's probabilities are unchanged; the label order of the prior may not hold.
+    """
+    theta = np.asarray(theta, dtype=float)[None]
+    w, alpha = unpack(theta, spec.modes, spec.features)
+    beta = mode_utilities(alpha)[0][list(order)]
+    out_w, out_a = w[:, list(order)], (beta[:-1] - beta[-1])[None]
+    c = mode_biases(theta, spec)
+    if c is None:
+        return pack(out_w, out_a)[0]
+    c = c[0][list(order)]
+    return pack(out_w, out_a, (c[:-1] - c[-1])[None])[0]
+
+
+def diagnose_truth(
+    samples: Array,
+    weights: Array,
+    truth: Array,
+    spec: ModelSpec,
+    features: Array,
+    *,
+    user: str = "oracle",
+    prior_samples: Array | None = None,
+    thresholds: DiagnosisThresholds | None = None,
+    max_queries: int = 5000,
+) -> TruthDiagnosis:
+    """Say why the posterior (samples (M, P), weights (M,)) of ``truth`` (P,) is far from it.
+
+    features: the database (N, 2**(s+1) − 1, d) the queries were chosen from (every
+    ``N // max_queries``-th query is used). Findings, in this order:
+
+    * ``unidentifiable``: two true modes nearly identical on the database (cos(w_i*, w_j*) ≥
+      ``same_modes_cos``, or they answer fewer than ``min_disagreement`` of its sub-queries
+      differently — for ``user="noisy"``, their choice probabilities differ by less than that on
+      average), or a true mode is in use on fewer than ``min_mode_share`` of its transitions (eq.
+      3; the oracle's more probable mode, the noisy user's probability), so never observed;
+    * ``label switching``: the truth with its modes relabelled has a mean r(w) better by
+      ``switch_margin`` (the posterior learned the modes, under each other's names), or the
+      posterior mixes both labellings (posterior means alike and not shrunk to 0 — each
+      ‖E[w_j]‖ ≥ 0.5 E‖w_j‖ — while in the samples the modes differ);
+    * ``mode collapse``: in the posterior samples the modes' w nearly coincide (mean cos ≥
+      ``collapse_cos``) although the true modes differ;
+    * ``alpha at prior``: the posterior spread of α (and b) is still ``stuck_spread`` or more
+      of the prior's (``prior_samples`` (n, P), default 20 000 draws of the bounded prior).
+    """
+    th = thresholds or DiagnosisThresholds()
+    samples, truth = np.asarray(samples, dtype=float), np.asarray(truth, dtype=float)
+    wts = np.asarray(weights, dtype=float) / np.sum(weights)
+    k = spec.modes
+    r = alignment(samples, truth, spec, wts)
+    best, r_best = _best_relabelling(samples, wts, truth, spec, r)
+    cos_s, cos_m, concentration = _posterior_modes(samples, wts, spec)
+    diag = TruthDiagnosis(
+        r=r,
+        r_relabelled=r_best,
+        relabelling=best,
+        posterior_cos_w=cos_s,
+        posterior_mean_cos_w=cos_m,
+        posterior_concentration=concentration,
+        alpha_spread=_alpha_spread(samples, wts, spec, prior_samples),
+        **_truth_on_database(truth, spec, features, max_queries, user),
+    )
+    if k > 1:
+        diag.findings = _findings(diag, th, user)
+    return diag
+
+
+def _best_relabelling(
+    samples: Array, wts: Array, truth: Array, spec: ModelSpec, r: dict[str, float]
+) -> tuple[tuple[int, ...], dict[str, float]]:
+    """The relabelling of the truth's modes with the highest mean r(w), and its r."""
+    w_cols = [f"w{j + 1}" for j in range(spec.modes)]
+    best, r_best = tuple(range(spec.modes)), r
+    for order in itertools.permutations(range(spec.modes)):
+        cand = alignment(samples, relabel(truth, spec, order), spec, wts)
+        if np.mean([cand[c] for c in w_cols]) > np.mean([r_best[c] for c in w_cols]):
+            best, r_best = order, cand
+    return best, r_best
+
+
+def _posterior_modes(samples: Array, wts: Array, spec: ModelSpec) -> tuple[float, float, float]:
+    """Largest mean cos(w_i, w_j) over samples, largest cos(E[w_i], E[w_j]), and the smallest
+    ‖E[w_j]‖ / E‖w_j‖ (near 0 for a posterior still near the prior)."""
+    k, d = spec.modes, spec.features
+    w_s = unpack(samples, k, d)[0]  # (M, k, d)
+    pairs = list(itertools.combinations(range(k), 2))
+    cos_s = max((float(wts @ _cos(w_s[:, i], w_s[:, j])) for i, j in pairs), default=0.0)
+    mean_w = (wts @ w_s.reshape(len(wts), -1)).reshape(k, d)
+    cos_m = max((float(_cos(mean_w[i], mean_w[j])) for i, j in pairs), default=0.0)
+    size = np.maximum(wts @ np.linalg.norm(w_s, axis=-1), 1e-12)
+    return cos_s, cos_m, float(np.min(np.linalg.norm(mean_w, axis=-1) / size))
+
+
+def _findings(diag: TruthDiagnosis, th: DiagnosisThresholds, user: str) -> list[str]:
+    """The findings of :func:`diagnose_truth`, in its order (k ≥ 2)."""
+    out = []
+    gap = diag.truth_disagreement if user == "oracle" else diag.truth_choice_gap
+    if (
+        diag.truth_cos_w >= th.same_modes_cos
+        or gap < th.min_disagreement
+        or min(diag.truth_mode_share) < th.min_mode_share
+    ):
+        out.append("unidentifiable")
+    w_cols = [c for c in diag.r if c.startswith("w")]
+    gain = np.mean([diag.r_relabelled[c] - diag.r[c] for c in w_cols])
+    # Mixed labellings: the modes' posterior means alike although the samples' modes differ,
+    # and the means not shrunk to 0 (a posterior still near the prior has means ≈ 0).
+    mixed = (
+        diag.posterior_mean_cos_w >= th.collapse_cos
+        and diag.posterior_cos_w < 0.5 * th.collapse_cos
+        and diag.posterior_concentration >= th.mixed_concentration
+    )
+    if gain >= th.switch_margin or mixed:
+        out.append("label switching")
+    if diag.posterior_cos_w >= th.collapse_cos and diag.truth_cos_w < th.collapse_cos:
+        out.append("mode collapse")
+    if diag.alpha_spread >= th.stuck_spread:
+        out.append("alpha at prior")
+    return out
+
+
+def _cos(a: Array, b: Array) -> Array:
+    """Cosine between the last axes of a and b (0 where a vector is 0)."""
+    num = np.sum(a * b, axis=-1)
+    den = np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1)
+    return np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
+
+
+def _truth_on_database(
+    truth: Array, spec: ModelSpec, features: Array, max_queries: int, user: str
+) -> dict:
+    """How distinguishable the truth's modes are on the database's sub-queries.
+
+    A mode's share is that of the transitions (from the initial law π, exact for a rows-equal
+    G) after which it is the more probable one (oracle users) or its mean probability (noisy).
+    """
+    k, d = spec.modes, spec.features
+    step = max(1, features.shape[0] // max_queries)
+    feats = np.asarray(features[::step], dtype=float)
+    internal = np.arange(2**spec.subqueries - 1)
+    delta = (feats[:, 2 * internal + 1] - feats[:, 2 * internal + 2]).reshape(-1, d)
+    phi = feats[:, internal].reshape(-1, d)
+    theta = truth[None]
+    w, alpha = unpack(theta, k, d)
+    util = delta @ w[0].T  # (n, k): w_j*·Δφ
+    pairs = list(itertools.combinations(range(k), 2))
+    cos_w = max((float(_cos(w[0, i], w[0, j])) for i, j in pairs), default=0.0)
+    disagree = min(
+        (float(np.mean((util[:, i] > 0) != (util[:, j] > 0))) for i, j in pairs), default=1.0
+    )
+    p = sigmoid(util)
+    gap = min((float(np.mean(np.abs(p[:, i] - p[:, j]))) for i, j in pairs), default=1.0)
+    T = transition_matrices(phi, mode_utilities(alpha), spec.G, mode_biases(theta, spec))[:, 0]
+    marginal = np.einsum("j,njl->nl", spec.initial, T)  # (n, k): P(mode) after φ from π
+    if user == "oracle":
+        share = np.mean(np.argmax(marginal, axis=1)[:, None] == np.arange(k), axis=0)
+    else:
+        share = marginal.mean(axis=0)
+    return {
+        "truth_cos_w": cos_w,
+        "truth_disagreement": disagree,
+        "truth_choice_gap": gap,
+        "truth_mode_share": [float(x) for x in share],
+    }
+
+
+def _alpha_spread(samples: Array, wts: Array, spec: ModelSpec, prior: Array | None) -> float:
+    """Mean over α's (and b's) entries of the posterior sd divided by the prior's."""
+    lo = spec.modes * spec.features
+    if spec.n_params == lo:
+        return 0.0
+    if prior is None:
+        prior = BoundedUniformPrior(spec).sample(np.random.default_rng(0), 20_000)
+    post = samples[:, lo:]
+    mean = wts @ post
+    post_sd = np.sqrt(wts @ (post - mean) ** 2)
+    prior_sd = np.asarray(prior, dtype=float)[:, lo:].std(axis=0)
+    return float(np.mean(post_sd / np.where(prior_sd > 0, prior_sd, 1.0)))

@@ -15,7 +15,7 @@ import numpy as np
 from app.core.acquisition import QuerySelector, Screening
 from app.core.likelihood import AnswerData
 from app.core.metrics import alignment
-from app.core.model import Array, ModelSpec
+from app.core.model import Array, ModelSpec, mode_biases
 from app.core.priors import BoundedUniformPrior, Prior
 from app.core.samplers import MetropolisHastings, Posterior, SequentialMonteCarlo
 from app.core.users import SimulatedUser, draw_ground_truth
@@ -58,6 +58,7 @@ def make_sampler(
 
 
 Progress = Callable[[int, int, dict], None]
+Finished = Callable[[int, Posterior, list[int]], None]  # truth index, last posterior, asked
 
 
 def run_truth(
@@ -70,13 +71,17 @@ def run_truth(
     truth_index: int = 0,
     prior: Prior | None = None,
     progress: Progress | None = None,
+    finished: Finished | None = None,
 ) -> list[dict]:
     """Run one simulated user through ``config.queries`` queries; one row per iteration.
 
     Row 0 is the prior (no answers). Each row holds r per parameter, the sampler's
-    diagnostics, the acquisition score of the query just asked, and the seconds spent
-    selecting and updating.
+    diagnostics, the acquisition score of the query just asked, the seconds spent selecting
+    and updating, and the wall time since this truth started (``elapsed_seconds``). With the
+    mode bias, rows also hold the posterior mean of every b_j and its true value.
+    ``finished`` is called with the last posterior and the asked queries.
     """
+    start = time.perf_counter()
     prior = prior or BoundedUniformPrior(spec)
     sampler = make_sampler(config.sampler, prior, config.samples, rng, **config.sampler_options)
     selector = QuerySelector(
@@ -86,6 +91,7 @@ def run_truth(
     data = AnswerData(spec)
     posterior = sampler.update(data)
     rows = [_row(truth_index, 0, posterior, truth, spec, float("nan"), 0.0, 0.0, -1)]
+    rows[0]["elapsed_seconds"] = time.perf_counter() - start
     asked: list[int] = []
     for it in range(1, config.queries + 1):
         t0 = time.perf_counter()
@@ -98,9 +104,12 @@ def run_truth(
         row = _row(
             truth_index, it, posterior, truth, spec, choice.score, t1 - t0, t2 - t1, choice.index
         )
+        row["elapsed_seconds"] = time.perf_counter() - start
         rows.append(row)
         if progress is not None:
             progress(truth_index, it, row)
+    if finished is not None:
+        finished(truth_index, posterior, asked)
     return rows
 
 
@@ -117,10 +126,17 @@ def _row(
 ) -> dict:
     r = alignment(posterior.samples, truth, spec, posterior.weights)
     diag = posterior.diagnostics
+    bias = {}
+    if spec.mode_bias:
+        mean_b = posterior.weights @ mode_biases(posterior.samples, spec)[:, :-1]
+        true_b = mode_biases(np.asarray(truth, dtype=float)[None], spec)[0, :-1]
+        for j in range(spec.n_bias):
+            bias[f"b{j + 1}_mean"], bias[f"b{j + 1}_true"] = float(mean_b[j]), float(true_b[j])
     return {
         "truth": truth_index,
         "iteration": iteration,
         **{f"r_{k}": v for k, v in r.items()},
+        **bias,
         "query": query,
         "score": score,
         "acceptance": diag.acceptance,
@@ -143,6 +159,7 @@ def run_experiment(
     config: ExperimentConfig,
     truths: list[Array] | None = None,
     progress: Progress | None = None,
+    finished: Finished | None = None,
 ) -> list[dict]:
     """Run every ground truth (drawn from ``config.seed`` unless given); all rows together."""
     seq = np.random.SeedSequence(config.seed)
@@ -153,5 +170,14 @@ def run_experiment(
     rows: list[dict] = []
     for i, (truth, child) in enumerate(zip(truths, seq.spawn(len(truths)), strict=True)):
         rng = np.random.default_rng(child)
-        rows += run_truth(features, truth, spec, config, rng, truth_index=i, progress=progress)
+        rows += run_truth(
+            features,
+            truth,
+            spec,
+            config,
+            rng,
+            truth_index=i,
+            progress=progress,
+            finished=finished,
+        )
     return rows

@@ -17,23 +17,27 @@ preallocated buffers, for any k, s and row-stochastic G:
 The forward step for the 2^i internal nodes n at depth i (φ_n the node's trajectory, the one
 chosen before its sub-query; Δφ_n = φ_{2n+1} − φ_{2n+2}), all samples m and modes j at once::
 
-    u_j  = exp(α_j·φ_n)             (u_k = 1: β_k = 0)                   k − 1 products
+    u_j  = exp(α_j·φ_n + b_j)       (u_k = 1: β_k = 0, b_k = 0)          k − 1 products
     Z    = G u                       Z_{j0} = Σ_j1 G[j0,j1] u_j1          eq. 3 denominators
     g    = u ⊙ (Gᵀ (f / Z))          g_j1 = Σ_j0 f_j0 T(j0 → j1)          eq. 3 and eq. 6
     c_j  = 1 + exp(−w_j·Δφ_n)        1 / σ(w_j·Δφ_n)                      k products, eq. 2
     f_{2n+1} = g / c,  f_{2n+2} = g − f_{2n+1}                            the children
 
-with f = π (``ModelSpec.initial``) at the root; at the last level the children's messages are
-summed over modes into P(answer tuple). G enters as H (each row divided by its largest entry,
-which cancels in f / Z), applied elementwise over its nonzero entries, so band rows are plain
-sums; for a rows-equal G the step collapses to g = H_0 ⊙ u · (Σ_j f_j) / Z (one Z), and for
-G = I (and k = 1) the transitions are the identity and skipped.
+with f = π (``ModelSpec.initial``) at the root and b_j the mode-utility biases
+(``ModelSpec.mode_bias``; without them b_j = 0 and the addition is skipped); at the last level
+the children's messages are summed over modes into P(answer tuple). G enters as H (each row
+divided by its largest entry, which cancels in f / Z), applied elementwise over its nonzero
+entries, so band rows are plain sums; for a rows-equal G the step collapses to
+g = H_0 ⊙ u · (Σ_j f_j) / Z (one Z), and for G = I (and k = 1) the transitions are the identity
+and skipped.
 
 Exactness in float32 (exp overflows past 88): σ's exponent is clipped at 80 only when it could
 pass it (the pair path clips its three exponents at 80/3, as its denominator multiplies them);
-the transition exponents |α_j·φ| are bounded by ‖α_j‖‖φ‖, and while that bound is ≤ 80 every
-Z lies in [e^−80/k, k e^80], so nothing over- or underflows. Beyond it (far outside the prior's
-support, ‖α_j‖ ≤ 1) the kernel falls back to the exact path for that call.
+the transition exponents |α_j·φ + b_j| are bounded by ‖α_j‖‖φ‖ + |b_j|, and while that bound
+is ≤ 80 every Z lies in [e^−80/k, k e^80], so nothing over- or underflows. Beyond it (far
+outside the prior's support, ‖α_j‖ ≤ 1, |b_j| ≤ 3) the kernel falls back to the exact path for
+that call. The pair path subtracts b_1 + log G11/G12 per sample (one pass) instead of the
+constant log G11/G12.
 """
 
 from __future__ import annotations
@@ -43,7 +47,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.core.model import Array, ModelSpec, answer_probabilities, unpack
+from app.core.model import Array, ModelSpec, answer_probabilities, mode_biases, unpack
 
 SCORED = ("volume", "information")
 EXP_LIMIT = 80.0  # float32 exp overflows past 88.7
@@ -98,6 +102,8 @@ class _Params:
     alpha: list[Array]  # α_j, j < k (forward only)
     weights: Array  # (M,) float32
     clip: bool
+    bias: list[Array] | None = None  # mode biases (M,) float32: b_j, j < k (forward) or
+    # [b_1 + log G11/G12] (pair); None without ``ModelSpec.mode_bias``
 
 
 class FusedKernel:
@@ -207,15 +213,20 @@ class FusedKernel:
         w, alpha = unpack(theta, k, d)
         as32 = lambda m: np.ascontiguousarray(m.T, dtype=np.float32)  # noqa: E731
         wt = np.asarray(weights, dtype=np.float32)
+        c = mode_biases(theta, self.spec)  # (M, k) or None
+        top = 0.0 if c is None else float(np.abs(c).max(initial=0.0))  # largest |b_j|
         if self.pair:
             bound = self.max_delta * float(np.linalg.norm(theta, axis=1).max())
             bound = max(bound, self.max_parent * float(np.linalg.norm(theta, axis=1).max()))
             mats = [as32(-w[:, 0]), as32(-w[:, 1]), as32(-alpha[:, 0])]
-            return _Params(mats, [], wt, bound + abs(self.bias) > EXP_LIMIT)
-        if self.moving and self.max_parent * _max_norm(alpha) > EXP_LIMIT:
+            shift = None if c is None else [np.asarray(c[:, 0] + self.bias, dtype=np.float32)]
+            return _Params(mats, [], wt, bound + top + abs(self.bias) > EXP_LIMIT, shift)
+        if self.moving and self.max_parent * _max_norm(alpha) + top > EXP_LIMIT:
             return None
         neg_w = [as32(-w[:, j]) for j in range(k)]
-        return _Params(neg_w, [as32(alpha[:, j]) for j in range(k - 1)], wt, _clip(self, w))
+        alphas = [as32(alpha[:, j]) for j in range(k - 1)]
+        bias = None if c is None else [np.asarray(c[:, j], dtype=np.float32) for j in range(k - 1)]
+        return _Params(neg_w, alphas, wt, _clip(self, w), bias)
 
     def _workspace(self, chunk: int, M: int) -> _Workspace:
         s, k = self.spec.subqueries, self.spec.modes
@@ -229,7 +240,10 @@ class FusedKernel:
         np.matmul(delta.reshape(rows, d), prm.neg_w[0], out=e1)  # −w_1·Δφ
         np.matmul(delta.reshape(rows, d), prm.neg_w[1], out=e2)  # −w_2·Δφ
         np.matmul(parent.reshape(rows, d), prm.neg_w[2], out=ea)  # −α·φ
-        ea -= self.bias
+        if prm.bias is None:
+            ea -= self.bias
+        else:  # − b_1 − log G11/G12 per sample
+            ea -= prm.bias[0]
         for x in (e1, e2, ea):
             if prm.clip:  # a third of the limit: the denominator multiplies all three
                 np.minimum(x, EXP_LIMIT / 3, out=x)
@@ -285,6 +299,8 @@ class FusedKernel:
         u = work.view("U", k, rows)  # u_k = 1 was set when the workspace was made
         for j in range(k - 1):
             np.matmul(phi, prm.alpha[j], out=u[j])
+            if prm.bias is not None:
+                u[j] += prm.bias[j]  # α_j·φ + b_j, b_j per sample (columns)
         np.exp(u[: k - 1], out=u[: k - 1])
         z, g, tmp = work.view("Z", k, rows), work.view("G", k, rows), work.view("T", 1, rows)[0]
         if self.collapse:

@@ -12,6 +12,7 @@ import numpy as np
 from app.core.model import (
     Array,
     ModelSpec,
+    mode_biases,
     mode_utilities,
     path_nodes,
     sigmoid,
@@ -78,19 +79,22 @@ def reduce_paths(features: Array, answers: Array, subqueries: int) -> tuple[Arra
 
 
 def log_likelihood_per_query(theta: Array, data: AnswerData) -> Array:
-    """log P(a_1..a_s | θ_m, q) for every answered query and sample: (Q, M) (eq. 6)."""
+    """log P(a_1..a_s | θ_m, q) for every answered query and sample: (Q, M) (eq. 6).
+
+    theta: (M, P), P = ``spec.n_params`` (with the mode biases last when ``spec.mode_bias``).
+    """
     spec = data.spec
     if len(data) == 0:
         return np.zeros((0, theta.shape[0]))
     if spec.rows_equal:
         return _log_lik_factorised(theta, data)
     w, alpha = unpack(theta, spec.modes, spec.features)
-    beta = mode_utilities(alpha)
+    beta, bias = mode_utilities(alpha), mode_biases(theta, spec)
     Q, M = len(data), theta.shape[0]
     f = np.broadcast_to(spec.initial, (Q, M, spec.modes))
     total = np.zeros((Q, M))
     for i in range(spec.subqueries):
-        T = transition_matrices(data.parent[:, i, None, :], beta, spec.G)[:, 0]  # (Q,M,k,k)
+        T = transition_matrices(data.parent[:, i, None, :], beta, spec.G, bias)[:, 0]  # (Q,M,k,k)
         p = sigmoid(np.einsum("qd,mkd->qmk", data.delta[:, i], w))
         f = np.einsum("qmj,qmjl->qml", f, T) * p
         norm = f.sum(axis=-1, keepdims=True)
@@ -105,17 +109,18 @@ def _log_lik_factorised(theta: Array, data: AnswerData) -> Array:
     if spec.modes == 2:
         return _log_lik_two_modes(theta, data)
     w, alpha = unpack(theta, spec.modes, spec.features)
-    beta = mode_utilities(alpha)
-    T = transition_matrices(data.parent, beta, spec.G)[..., 0, :]  # (Q, s, M, k)
+    beta, bias = mode_utilities(alpha), mode_biases(theta, spec)
+    T = transition_matrices(data.parent, beta, spec.G, bias)[..., 0, :]  # (Q, s, M, k)
     p = sigmoid(np.einsum("qsd,mkd->qsmk", data.delta, w))
     return np.log((T * p).sum(axis=-1)).sum(axis=1)
 
 
 def _log_lik_two_modes(theta: Array, data: AnswerData) -> Array:
-    """k=2, rows-equal G (eq. 9): P = p σ(w_1·Δ) + (1−p) σ(w_2·Δ), p = σ(α·φ + log G11/G12).
+    """k=2, rows-equal G (eq. 9): P = p σ(w_1·Δ) + (1−p) σ(w_2·Δ), p = σ(α·φ + b_1 + log G11/G12)
+    (b_1 the mode-utility bias, 0 unless ``spec.mode_bias``).
 
-    Written over one denominator with e_j = exp(−w_j·Δ), e_a = exp(−α·φ − b), which is exact
-    in float64 on the prior's bounded support; matrix products keep it fast.
+    Written over one denominator with e_j = exp(−w_j·Δ), e_a = exp(−α·φ − b_1 − log G11/G12),
+    which is exact in float64 on the prior's bounded support; matrix products keep it fast.
     """
     spec = data.spec
     d, M = spec.features, theta.shape[0]
@@ -124,7 +129,10 @@ def _log_lik_two_modes(theta: Array, data: AnswerData) -> Array:
     parent = data.parent.reshape(-1, d)
     a1 = np.exp(np.clip(-(delta @ theta[:, :d].T), -700, 700)) + 1.0
     a2 = np.exp(np.clip(-(delta @ theta[:, d : 2 * d].T), -700, 700)) + 1.0
-    ea = np.exp(np.clip(-(parent @ theta[:, 2 * d :].T) - bias, -700, 700))
+    exponent = -(parent @ theta[:, 2 * d : 3 * d].T) - bias
+    if spec.mode_bias:
+        exponent -= theta[:, 3 * d]
+    ea = np.exp(np.clip(exponent, -700, 700))
     logp = np.log(a2 + ea * a1) - np.log1p(ea) - np.log(a1) - np.log(a2)
     return logp.reshape(len(data), spec.subqueries, M).sum(axis=1)
 

@@ -11,7 +11,9 @@ leaf ``2**s - 1 + t`` of the tree.
 
 Parameters of one sample are a flat vector theta = [w_1, ..., w_k, alpha_1, ..., alpha_{k-1}]
 of length (2k-1)·d, where w_j are the reward weights of mode j and alpha_j = beta_j - beta_k
-the mode-utility weights relative to the last mode (beta_k = 0).
+the mode-utility weights relative to the last mode (beta_k = 0). With the optional mode-utility
+bias (``ModelSpec.mode_bias``, k >= 2) the vector ends with b_1, ..., b_{k-1} (b_k = 0), a
+constant feature of the transition model: eq. 3's β_j·φ becomes β_j·φ + b_j.
 """
 
 from __future__ import annotations
@@ -28,7 +30,9 @@ class ModelSpec:
     """The shape of a reward-dynamics model: modes k, features d, sub-queries s and prior G.
 
     ``G`` is the k×k row-stochastic transition prior of eq. 3; ``initial`` the distribution of
-    the mode during q0 (eq. 4: the stationary distribution of G unless given).
+    the mode during q0 (eq. 4: the stationary distribution of G unless given). ``mode_bias``
+    adds a constant b_j to every mode utility (b_k = 0, k − 1 more parameters, eq. 3 with a
+    constant feature); off, the model is the paper's.
     """
 
     modes: int
@@ -36,6 +40,7 @@ class ModelSpec:
     subqueries: int
     G: Array
     initial: Array
+    mode_bias: bool = False
 
     @classmethod
     def create(
@@ -45,21 +50,29 @@ class ModelSpec:
         subqueries: int,
         G: Array | None = None,
         initial: Array | None = None,
+        mode_bias: bool = False,
     ) -> ModelSpec:
         """Validate and build a spec; G defaults to uniform, ``initial`` to G's stationary law."""
         if modes < 1 or features < 1 or subqueries < 1:
             raise ValueError("modes, features and subqueries must all be >= 1")
+        if mode_bias and modes < 2:
+            raise ValueError("a mode-utility bias needs at least 2 modes")
         G = np.full((modes, modes), 1.0 / modes) if G is None else np.asarray(G, dtype=float)
         validate_transition_prior(G, modes)
         pi = stationary_distribution(G) if initial is None else np.asarray(initial, dtype=float)
         if pi.shape != (modes,) or np.any(pi < 0) or not np.isclose(pi.sum(), 1.0):
             raise ValueError("initial mode distribution must be a probability vector of length k")
-        return cls(modes, features, subqueries, G, pi / pi.sum())
+        return cls(modes, features, subqueries, G, pi / pi.sum(), bool(mode_bias))
+
+    @property
+    def n_bias(self) -> int:
+        """Number of mode-utility biases b_1..b_{k-1}: k - 1 with ``mode_bias``, else 0."""
+        return self.modes - 1 if self.mode_bias else 0
 
     @property
     def n_params(self) -> int:
-        """Length of one flat parameter vector: (2k - 1)·d."""
-        return (2 * self.modes - 1) * self.features
+        """Length of one flat parameter vector: (2k - 1)·d, plus k - 1 with ``mode_bias``."""
+        return (2 * self.modes - 1) * self.features + self.n_bias
 
     @property
     def n_nodes(self) -> int:
@@ -80,7 +93,7 @@ class ModelSpec:
         """Names of the flat parameter vector's entries, e.g. ``w1[0]``, ``alpha1[4]``."""
         names = [f"w{j + 1}[{i}]" for j in range(self.modes) for i in range(self.features)]
         names += [f"alpha{j + 1}[{i}]" for j in range(self.modes - 1) for i in range(self.features)]
-        return names
+        return names + [f"b{j + 1}" for j in range(self.n_bias)]
 
 
 def validate_transition_prior(G: Array, modes: int) -> None:
@@ -143,18 +156,35 @@ def stationary_distribution(G: Array) -> Array:
 
 
 def unpack(theta: Array, modes: int, features: int) -> tuple[Array, Array]:
-    """Split flat parameters (M, (2k-1)d) into w (M, k, d) and alpha (M, k-1, d)."""
+    """Split flat parameters (M, P) into w (M, k, d) and alpha (M, k-1, d).
+
+    Entries after the first (2k-1)d (the mode biases, see :func:`mode_biases`) are ignored.
+    """
     theta = np.asarray(theta)
     M = theta.shape[0]
     w = theta[:, : modes * features].reshape(M, modes, features)
-    alpha = theta[:, modes * features :].reshape(M, modes - 1, features)
+    alpha = theta[:, modes * features : (2 * modes - 1) * features].reshape(M, modes - 1, features)
     return w, alpha
 
 
-def pack(w: Array, alpha: Array) -> Array:
-    """Join w (M, k, d) and alpha (M, k-1, d) into flat parameters (M, (2k-1)d)."""
+def mode_biases(theta: Array, spec: ModelSpec) -> Array | None:
+    """The mode-utility constants c (M, k) = [b_1, ..., b_{k-1}, 0] of eq. 3 with the bias,
+    or None when ``spec.mode_bias`` is off. theta: (M, P)."""
+    if not spec.mode_bias:
+        return None
+    theta = np.asarray(theta)
+    b = theta[:, (2 * spec.modes - 1) * spec.features :]
+    return np.concatenate([b, np.zeros((theta.shape[0], 1), dtype=b.dtype)], axis=1)
+
+
+def pack(w: Array, alpha: Array, bias: Array | None = None) -> Array:
+    """Join w (M, k, d), alpha (M, k-1, d) and, with the mode bias, b (M, k-1) into flat
+    parameters (M, P)."""
     M = w.shape[0]
-    return np.concatenate([w.reshape(M, -1), alpha.reshape(M, -1)], axis=1)
+    parts = [w.reshape(M, -1), alpha.reshape(M, -1)]
+    if bias is not None:
+        parts.append(np.asarray(bias, dtype=float).reshape(M, -1))
+    return np.concatenate(parts, axis=1)
 
 
 def mode_utilities(alpha: Array) -> Array:
@@ -163,13 +193,17 @@ def mode_utilities(alpha: Array) -> Array:
     return np.concatenate([alpha, zeros], axis=1)
 
 
-def transition_matrices(phi: Array, beta: Array, G: Array) -> Array:
+def transition_matrices(phi: Array, beta: Array, G: Array, bias: Array | None = None) -> Array:
     """Mode-transition matrices of eq. 3 after a trajectory with features phi.
 
     phi: (..., d) features of the previously chosen trajectory (leading dims broadcast with M);
-    beta: (M, k, d); G: (k, k). Returns T with T[..., m, j0, j1] = P(m_i = j1 | m_{i-1} = j0).
+    beta: (M, k, d); G: (k, k); bias: None or the mode-utility constants (M, k) of
+    :func:`mode_biases`, so that the utility of mode j is β_j·φ + b_j. Returns T with
+    T[..., m, j0, j1] = P(m_i = j1 | m_{i-1} = j0).
     """
     u = np.einsum("...d,mkd->...mk", phi, beta)
+    if bias is not None:
+        u = u + bias
     u = u - u.max(axis=-1, keepdims=True)
     with np.errstate(divide="ignore"):
         logits = np.log(G)[None, :, :] + u[..., None, :]
@@ -199,7 +233,8 @@ def choice_probabilities(phi_a: Array, phi_b: Array, w: Array) -> Array:
 def answer_probabilities(features: Array, theta: Array, spec: ModelSpec, chunk: int = 256) -> Array:
     """P(a_1..a_s | θ_m, q_n) for every answer tuple by the forward recursion of eq. 6.
 
-    features: (N, 2**(s+1)-1, d) in heap order; theta: (M, (2k-1)d). Returns (N, M, 2**s),
+    features: (N, 2**(s+1)-1, d) in heap order; theta: (M, P) with P = ``spec.n_params``
+    ((2k-1)d, plus k-1 mode biases with ``spec.mode_bias``). Returns (N, M, 2**s),
     float64, each row summing to 1. Works in chunks of ``chunk`` queries to bound memory.
     """
     features = np.asarray(features, dtype=float)
@@ -214,13 +249,13 @@ def answer_probabilities(features: Array, theta: Array, spec: ModelSpec, chunk: 
 def _forward_tree(features: Array, theta: Array, spec: ModelSpec) -> Array:
     """Forward messages over the query tree for one chunk; returns leaf masses (n, M, 2**s)."""
     w, alpha = unpack(theta, spec.modes, spec.features)
-    beta = mode_utilities(alpha)
+    beta, bias = mode_utilities(alpha), mode_biases(theta, spec)
     n, M = features.shape[0], theta.shape[0]
     f = np.broadcast_to(spec.initial, (n, M, 1, spec.modes))  # mode m_0 during q0
     for depth in range(spec.subqueries):
         first, count = 2**depth - 1, 2**depth
         parents = np.arange(first, first + count)
-        T = transition_matrices(features[:, parents, :], beta, spec.G)  # (n,c,M,k,k)
+        T = transition_matrices(features[:, parents, :], beta, spec.G, bias)  # (n,c,M,k,k)
         T = T.transpose(0, 2, 1, 3, 4)  # (n, M, c, k, k)
         pA = choice_probabilities(
             features[:, 2 * parents + 1, :], features[:, 2 * parents + 2, :], w
@@ -247,9 +282,9 @@ def answer_probabilities_factorised(features: Array, theta: Array, spec: ModelSp
 def _node_choice_probability(features: Array, theta: Array, spec: ModelSpec) -> Array:
     """P(option A at internal node n) marginalised over the mode, for rows-equal G."""
     w, alpha = unpack(theta, spec.modes, spec.features)
-    beta = mode_utilities(alpha)
+    beta, bias = mode_utilities(alpha), mode_biases(theta, spec)
     internal = np.arange(2**spec.subqueries - 1)
-    T = transition_matrices(features[:, internal, :], beta, spec.G)[..., 0, :]  # (N,I,M,k)
+    T = transition_matrices(features[:, internal, :], beta, spec.G, bias)[..., 0, :]  # (N,I,M,k)
     pA = choice_probabilities(
         features[:, 2 * internal + 1, :], features[:, 2 * internal + 2, :], w
     )  # (N, I, M, k)

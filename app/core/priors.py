@@ -3,6 +3,10 @@
 Both priors share the support of the paper: ||w_j|| ≤ 1, ||α_j|| ≤ 1 (our bound; the paper
 bounds the norms without giving a value) and the label-switching order
 β_{1,1} > β_{2,1} > ... > β_{k,1}; with β_k = 0 this is α_1[0] > α_2[0] > ... > α_{k-1}[0] > 0.
+
+With the mode-utility bias (``ModelSpec.mode_bias``) each b_j is uniform on
+[−bias_bound, bias_bound] (default :data:`BIAS_BOUND` = 3), independently of w and α; the label
+order stays on α's first component (docs/core.md explains both choices).
 """
 
 from __future__ import annotations
@@ -12,6 +16,10 @@ from typing import Protocol
 import numpy as np
 
 from app.core.model import Array, ModelSpec, pack, unpack
+
+# |b_j| ≤ 3 lets one mode be chosen with probability up to σ(3) ≈ 0.95 where α·φ = 0 (the
+# paper's H3 user, in one mode 80% of the time, needs b ≈ log 4 ≈ 1.4 or more).
+BIAS_BOUND = 3.0
 
 
 class Prior(Protocol):
@@ -28,14 +36,20 @@ class Prior(Protocol):
         ...
 
 
-def in_support(theta: Array, spec: ModelSpec, bound: float = 1.0) -> Array:
-    """Boolean (M,): norms within ``bound`` and the label-switching order holds."""
+def in_support(
+    theta: Array, spec: ModelSpec, bound: float = 1.0, bias_bound: float = BIAS_BOUND
+) -> Array:
+    """Boolean (M,) for theta (M, P): norms within ``bound``, the label-switching order holds,
+    and (with ``spec.mode_bias``) every |b_j| ≤ ``bias_bound``."""
     w, alpha = unpack(theta, spec.modes, spec.features)
     ok = np.all(np.linalg.norm(w, axis=-1) <= bound, axis=-1)
     if spec.modes > 1:
         ok &= np.all(np.linalg.norm(alpha, axis=-1) <= bound, axis=-1)
         first = np.concatenate([alpha[:, :, 0], np.zeros((theta.shape[0], 1))], axis=1)
         ok &= np.all(np.diff(first, axis=1) < 0, axis=1)
+    if spec.mode_bias:
+        b = np.asarray(theta)[:, (2 * spec.modes - 1) * spec.features :]
+        ok &= np.all(np.abs(b) <= bias_bound, axis=1)
     return ok
 
 
@@ -49,19 +63,21 @@ def uniform_ball(rng: np.random.Generator, shape: tuple[int, ...], d: int, radiu
 class BoundedUniformPrior:
     """The paper's prior: uniform over the support described in the module docstring."""
 
-    def __init__(self, spec: ModelSpec, bound: float = 1.0) -> None:
+    def __init__(self, spec: ModelSpec, bound: float = 1.0, bias_bound: float = BIAS_BOUND) -> None:
         self.spec = spec
         self.bound = bound
+        self.bias_bound = bias_bound
 
     def log_prob(self, theta: Array) -> Array:
         """0 inside the support, −inf outside."""
-        return np.where(in_support(theta, self.spec, self.bound), 0.0, -np.inf)
+        return np.where(in_support(theta, self.spec, self.bound, self.bias_bound), 0.0, -np.inf)
 
     def sample(self, rng: np.random.Generator, size: int) -> Array:
         """Exact uniform draws: flip α's first components positive, then sort them descending.
 
         The ball is symmetric in each coordinate, and sorting i.i.d. draws gives the uniform law
-        on the ordered region, so no rejection is needed.
+        on the ordered region, so no rejection is needed. Mode biases (if any) are drawn last,
+        so without them the draws are those of the bias-free model.
         """
         k, d = self.spec.modes, self.spec.features
         w = uniform_ball(rng, (size, k), d, self.bound)
@@ -70,7 +86,10 @@ class BoundedUniformPrior:
             alpha[:, :, 0] = np.abs(alpha[:, :, 0])
             order = np.argsort(-alpha[:, :, 0], axis=1)
             alpha = np.take_along_axis(alpha, order[:, :, None], axis=1)
-        return pack(w, alpha)
+        if not self.spec.mode_bias:
+            return pack(w, alpha)
+        bias = rng.uniform(-self.bias_bound, self.bias_bound, size=(size, k - 1))
+        return pack(w, alpha, bias)
 
 
 class GaussianPrior:
@@ -78,12 +97,20 @@ class GaussianPrior:
     restricted to the paper's support. This is the user study's "jump-start" prior.
     """
 
-    def __init__(self, spec: ModelSpec, mean: Array, cov: Array, bound: float = 1.0) -> None:
+    def __init__(
+        self,
+        spec: ModelSpec,
+        mean: Array,
+        cov: Array,
+        bound: float = 1.0,
+        bias_bound: float = BIAS_BOUND,
+    ) -> None:
         P = spec.n_params
         mean, cov = np.asarray(mean, dtype=float), np.asarray(cov, dtype=float)
         if mean.shape != (P,) or cov.shape != (P, P):
             raise ValueError(f"mean must have shape ({P},) and cov ({P}, {P})")
         self.spec, self.mean, self.cov, self.bound = spec, mean, cov, bound
+        self.bias_bound = bias_bound
         self._chol = np.linalg.cholesky(cov)
 
     @classmethod
@@ -99,7 +126,7 @@ class GaussianPrior:
         """Gaussian log density (unnormalised) inside the support, −inf outside."""
         z = np.linalg.solve(self._chol, (theta - self.mean).T)
         lp = -0.5 * np.sum(z * z, axis=0)
-        return np.where(in_support(theta, self.spec, self.bound), lp, -np.inf)
+        return np.where(in_support(theta, self.spec, self.bound, self.bias_bound), lp, -np.inf)
 
     def sample(self, rng: np.random.Generator, size: int) -> Array:
         """Rejection-sample the truncated Gaussian; fails loudly if the support is too unlikely."""
@@ -107,7 +134,7 @@ class GaussianPrior:
         have, tries = 0, 0
         while have < size:
             draw = self.mean + rng.standard_normal((4 * size, self.mean.size)) @ self._chol.T
-            keep = draw[in_support(draw, self.spec, self.bound)]
+            keep = draw[in_support(draw, self.spec, self.bound, self.bias_bound)]
             out.append(keep)
             have += keep.shape[0]
             tries += 1

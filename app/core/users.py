@@ -10,32 +10,45 @@ from app.core.model import (
     Array,
     ModelSpec,
     choice_probabilities,
+    mode_biases,
     mode_utilities,
     pack,
     transition_matrices,
     unpack,
 )
+from app.core.priors import BIAS_BOUND
 
 
-def canonical_truth(w: Array, alpha: Array) -> Array:
+def canonical_truth(w: Array, alpha: Array, bias: Array | None = None) -> Array:
     """Relabel modes so that β_{1,1} > ... > β_{k,1} (the prior's label-switching order).
 
-    w: (k, d), alpha: (k-1, d) with β_k = 0. Relabelling changes no probability of the model.
+    w: (k, d), alpha: (k-1, d) with β_k = 0, bias: None or the mode biases b (k-1,) with
+    b_k = 0 (relabelled with their modes). Relabelling changes no probability of the model.
     Returns flat parameters (P,).
     """
     w, alpha = np.asarray(w, dtype=float), np.asarray(alpha, dtype=float)
     beta = np.vstack([alpha, np.zeros((1, w.shape[1]))])
     order = np.argsort(-beta[:, 0], kind="stable")
     w, beta = w[order], beta[order]
-    return pack(w[None], (beta[:-1] - beta[-1])[None])[0]
+    if bias is None:
+        return pack(w[None], (beta[:-1] - beta[-1])[None])[0]
+    c = np.append(np.asarray(bias, dtype=float).reshape(-1), 0.0)[order]
+    return pack(w[None], (beta[:-1] - beta[-1])[None], (c[:-1] - c[-1])[None])[0]
 
 
 def draw_ground_truth(spec: ModelSpec, rng: np.random.Generator) -> Array:
-    """A ground truth with w_j, β_j entries ~ N(0, 1) (the paper), in label-switching order."""
+    """A ground truth with w_j, β_j entries ~ N(0, 1) (the paper), in label-switching order.
+
+    With ``spec.mode_bias`` the constants c_j of the mode utilities are N(0, 1) too (a constant
+    feature's weight, drawn like β's), so b_j = c_j − c_k; they are drawn after w and β.
+    """
     k, d = spec.modes, spec.features
     w = rng.standard_normal((k, d))
     beta = rng.standard_normal((k, d))
-    return canonical_truth(w, beta[:-1] - beta[-1])
+    if not spec.mode_bias:
+        return canonical_truth(w, beta[:-1] - beta[-1])
+    c = rng.standard_normal(k)
+    return canonical_truth(w, beta[:-1] - beta[-1], c[:-1] - c[-1])
 
 
 class SimulatedUser:
@@ -51,6 +64,7 @@ class SimulatedUser:
         self.theta, self.spec, self.kind, self.rng = np.asarray(theta, float), spec, kind, rng
         w, alpha = unpack(self.theta[None], spec.modes, spec.features)
         self.w, self.beta = w, mode_utilities(alpha)
+        self.bias = mode_biases(self.theta[None], spec)  # (1, k) or None
         self.modes_visited: list[list[int]] = []
 
     def answer(self, query: Array) -> Array:
@@ -59,7 +73,7 @@ class SimulatedUser:
         mode = self._pick(self.spec.initial)
         answers, modes = [], []
         for _ in range(self.spec.subqueries):
-            T = transition_matrices(query[node], self.beta, self.spec.G)[0]  # (k, k)
+            T = transition_matrices(query[node], self.beta, self.spec.G, self.bias)[0]  # (k, k)
             mode = self._pick(T[mode])
             pA = choice_probabilities(query[2 * node + 1], query[2 * node + 2], self.w)[0, mode]
             a = 0 if self._pick(np.array([pA, 1.0 - pA])) == 0 else 1
@@ -81,8 +95,9 @@ def mode_one_likelihood(theta: Array, spec: ModelSpec, trajectories: Array) -> f
 
     Uses the first row of G; for a rows-equal G (the paper's case) this is exact.
     """
-    beta = mode_utilities(unpack(np.asarray(theta)[None], spec.modes, spec.features)[1])
-    T = transition_matrices(trajectories, beta, spec.G)[:, 0]  # (n, k, k)
+    theta = np.asarray(theta, dtype=float)[None]
+    beta = mode_utilities(unpack(theta, spec.modes, spec.features)[1])
+    T = transition_matrices(trajectories, beta, spec.G, mode_biases(theta, spec))[:, 0]  # (n,k,k)
     return float(T[:, 0, 0].mean())
 
 
@@ -93,16 +108,21 @@ def truth_with_mode_likelihood(
     rng: np.random.Generator,
     tolerance: float = 0.01,
     tries: int = 2000,
+    bias_bound: float = BIAS_BOUND,
 ) -> Array:
     """A ground truth whose mean p(m = M_1) over ``trajectories`` (n, d) is ``target``.
 
     w and β are drawn from N(0, 1) as usual; a draw already within ``tolerance`` is kept,
     otherwise α's length is rescaled by a factor in [1/4, 4] (its direction kept) by bisection
     until the mean mode-1 probability hits the target; directions that cannot reach it are
-    redrawn. Used for the paper's mode-likelihood experiment (Fig. 4, right).
+    redrawn. With ``spec.mode_bias`` α is kept as drawn and the bias b_1 is set instead, by
+    bisection within ``bias_bound`` (p(m = M_1) increases with b_1). Used for the paper's
+    mode-likelihood experiment (Fig. 4, right).
     """
     if spec.modes != 2:
         raise ValueError("mode likelihoods are defined here for k=2")
+    if spec.mode_bias:
+        return _truth_by_bias(spec, trajectories, target, rng, tolerance, tries, bias_bound)
     d = spec.features
     for _ in range(tries):
         theta = draw_ground_truth(spec, rng)
@@ -123,5 +143,35 @@ def truth_with_mode_likelihood(
             f_mid = p_at(mid) - target
             lo, hi, f_lo = (mid, hi, f_mid) if f_mid * f_lo > 0 else (lo, mid, f_lo)
         if abs(p_at(0.5 * (lo + hi)) - target) <= tolerance:
+            return theta
+    raise ValueError(f"no ground truth reaches p(m = M_1) = {target} on these trajectories")
+
+
+def _truth_by_bias(
+    spec: ModelSpec,
+    trajectories: Array,
+    target: float,
+    rng: np.random.Generator,
+    tolerance: float,
+    tries: int,
+    bias_bound: float,
+) -> Array:
+    """A k = 2 truth with the mode bias: α as drawn, b_1 ∈ [−bias_bound, bias_bound] bisected."""
+    last = spec.n_params - 1  # b_1
+
+    for _ in range(tries):
+        theta = draw_ground_truth(spec, rng)
+
+        def gap(b: float, theta: Array = theta) -> float:
+            theta[last] = b
+            return mode_one_likelihood(theta, spec, trajectories) - target
+
+        lo, hi = -bias_bound, bias_bound
+        if gap(lo) > 0 or gap(hi) < 0:
+            continue
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if gap(mid) < 0 else (lo, mid)
+        if abs(gap(0.5 * (lo + hi))) <= tolerance:
             return theta
     raise ValueError(f"no ground truth reaches p(m = M_1) = {target} on these trajectories")

@@ -19,6 +19,7 @@ from app.core.experiment import (
     run_experiment,
 )
 from app.core.model import Array, ModelSpec, transition_prior
+from app.core.samplers import Posterior
 from app.core.users import canonical_truth, mode_one_likelihood, truth_with_mode_likelihood
 from app.experiments import report
 
@@ -51,6 +52,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="uniform",
         help="uniform, identity, band, or a JSON k×k matrix",
     )
+    p.add_argument(
+        "--mode-bias",
+        action="store_true",
+        help="k >= 2: a constant feature in the mode utilities (b_j, uniform on [-3, 3]), so a "
+        "user can prefer one mode whatever the trajectory (the paper's H3)",
+    )
     p.add_argument("--queries", type=int, default=100, help="queries per simulated user")
     p.add_argument("--database-size", type=int, default=10000, help="random-feature queries")
     p.add_argument("--truths", type=int, default=5, help="number of ground truths")
@@ -73,7 +80,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--out",
         type=Path,
         default=Path("results/simulate"),
-        help="folder for results.csv, r.png and config.json",
+        help="folder for results.csv, r.png, truths.png, config.json and posterior.npz",
     )
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=simulate)
@@ -83,7 +90,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--at", default="10,20,40,60,100", help="checkpoints (comma-separated)")
     q.add_argument("--plot", type=Path, help="write a comparison PNG here")
     q.add_argument("--title", default="")
+    q.add_argument(
+        "--curves", type=Path, help="write per-truth curves (thin; mean bold) to this PNG"
+    )
+    q.add_argument(
+        "--exclude-unidentifiable",
+        action="store_true",
+        help="leave out truths that `rdyn diagnose` found unidentifiable (listed either way)",
+    )
     q.set_defaults(func=summarize)
+
+    from app.experiments import diagnose
+
+    diagnose.register(sub)
 
 
 def load_truths(path: Path, spec: ModelSpec) -> list[Array]:
@@ -99,16 +118,23 @@ def load_truths(path: Path, spec: ModelSpec) -> list[Array]:
         alpha = np.asarray(item.get("alpha", np.zeros((0, d))), dtype=float).reshape(-1, d)
         if w.shape != (k, d) or alpha.shape != (k - 1, d):
             raise SystemExit(f"ground truth {i}: w must be {k}x{d} and alpha {k - 1}x{d}")
-        truths.append(canonical_truth(w, alpha))
+        bias = None
+        if spec.mode_bias:
+            bias = np.asarray(item.get("bias", np.zeros(k - 1)), dtype=float).reshape(-1)
+            if bias.shape != (k - 1,):
+                raise SystemExit(f"ground truth {i}: bias must have {k - 1} values")
+        truths.append(canonical_truth(w, alpha, bias))
     if not truths:
         raise SystemExit(f"{path}: expected a non-empty JSON list of {{'w', 'alpha'}} objects")
     return truths
 
 
 def _features(args: argparse.Namespace) -> tuple[Array, ModelSpec, dict]:
+    """The query database and the model spec of a run (also used by ``rdyn diagnose``)."""
+    bias = bool(getattr(args, "mode_bias", False))
     if args.world == "random":
         G = transition_prior(_parse_g(args.transition_prior), args.modes)
-        spec = ModelSpec.create(args.modes, args.features, args.subqueries, G)
+        spec = ModelSpec.create(args.modes, args.features, args.subqueries, G, mode_bias=bias)
         rng = np.random.default_rng([args.seed, 7])
         feats = random_feature_database(args.database_size, spec, rng)
         return feats, spec, {"database": f"random-uniform[-1,1] n={args.database_size}"}
@@ -121,7 +147,7 @@ def _features(args: argparse.Namespace) -> tuple[Array, ModelSpec, dict]:
 
     db = QueryDatabase.load(args.database)
     G = transition_prior(_parse_g(args.transition_prior), args.modes)
-    spec = ModelSpec.create(args.modes, db.features.shape[2], db.subqueries, G)
+    spec = ModelSpec.create(args.modes, db.features.shape[2], db.subqueries, G, mode_bias=bias)
     return db.features, spec, {"database": f"{args.database} sha256={db.checksum[:12]}"}
 
 
@@ -186,7 +212,12 @@ def simulate(args: argparse.Namespace) -> int:
     )
     start = time.perf_counter()
     progress = None if args.quiet else _progress(config, start)
-    rows = run_experiment(features, spec, config, truths=truths, progress=progress)
+    final: dict[int, tuple] = {}
+
+    def keep(i: int, posterior: Posterior, asked: list[int]) -> None:
+        final[i] = (posterior.samples, posterior.weights, asked)
+
+    rows = run_experiment(features, spec, config, truths=truths, progress=progress, finished=keep)
     if spec.modes == 2:
         trajectories = features[:, : 2**spec.subqueries - 1].reshape(-1, spec.features)
         p_mode1 = [mode_one_likelihood(t, spec, trajectories) for t in truths]
@@ -206,26 +237,45 @@ def simulate(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "mode_likelihood": "" if args.mode_likelihood is None else args.mode_likelihood,
         "screen": args.screen or "",
+        "mode_bias": int(spec.mode_bias),
     }
     out: Path = args.out
     report.write_csv(out / "results.csv", rows, extra)
+    _write_posteriors(out / "posterior.npz", truths, final)
     title = (
         f"{args.world} world, {args.acquisition} + {args.sampler}, {args.user} users, "
         f"k={spec.modes} s={spec.subqueries} d={spec.features}, {n_truths} truths"
     )
     report.plot_r(rows, out / "r.png", title)
+    report.plot_truth_curves({out.name: rows}, out / "truths.png", title)
     meta = {
         **extra,
         **info,
         "queries": args.queries,
         "truths": n_truths,
         "transition_prior": spec.G.tolist(),
+        "transition_prior_arg": args.transition_prior,
+        "database_size": args.database_size,
+        "database_path": "" if args.database is None else str(args.database),
         "seconds": time.perf_counter() - start,
     }
     (out / "config.json").write_text(json.dumps(meta, indent=2))
     print(report.summary_table({out.name: rows}, _checkpoints(args.queries)))
     print(f"wrote {out / 'results.csv'}, {out / 'r.png'}, {out / 'config.json'}")
     return 0
+
+
+def _write_posteriors(path: Path, truths: list[Array], final: dict[int, tuple]) -> None:
+    """The last posterior of every truth (for ``rdyn diagnose``): samples (T, M, P) float32,
+    weights (T, M), truths (T, P) and the asked queries (T, Q)."""
+    order = sorted(final)
+    np.savez_compressed(
+        path,
+        samples=np.stack([final[i][0] for i in order]).astype(np.float32),
+        weights=np.stack([final[i][1] for i in order]),
+        truths=np.stack([truths[i] for i in order]),
+        asked=np.array([final[i][2] for i in order], dtype=np.int64),
+    )
 
 
 def _checkpoints(queries: int) -> list[int]:
@@ -257,9 +307,38 @@ def summarize(args: argparse.Namespace) -> int:
         if csv_path.suffix != ".csv" or not csv_path.exists():
             raise SystemExit(f"no results CSV at {csv_path}")
         runs[csv_path.parent.name] = report.read_csv(csv_path)
+    notes = _diagnosis_notes(args.runs, runs, args.exclude_unidentifiable)
     checkpoints = [int(c) for c in args.at.split(",") if c.strip()]
     print(report.summary_table(runs, checkpoints))
+    print()
+    print(report.wall_time_table(runs))
+    if notes:
+        print()
+        print("\n".join(notes))
     if args.plot:
         report.plot_comparison(runs, args.plot, args.title)
         print(f"wrote {args.plot}")
+    if args.curves:
+        report.plot_truth_curves(runs, args.curves, args.title)
+        print(f"wrote {args.curves}")
     return 0
+
+
+def _diagnosis_notes(paths: list[Path], runs: dict[str, list[dict]], exclude: bool) -> list[str]:
+    """One line per run with a diagnosis.json (from ``rdyn diagnose``) naming the diagnosed
+    truths and their verdicts; with ``exclude``, unidentifiable truths' rows are dropped."""
+    notes = []
+    for path in paths:
+        folder = path if path.is_dir() else path.parent
+        diag = folder / "diagnosis.json"
+        if not diag.exists():
+            continue
+        records = json.loads(diag.read_text())
+        bad = {rec["truth"] for rec in records if rec["verdict"] == "unidentifiable"}
+        listed = ", ".join(f"#{rec['truth']} {rec['verdict']}" for rec in records) or "none"
+        note = f"- {folder.name}: diagnosed truths (rdyn diagnose): {listed}"
+        if exclude and bad:
+            runs[folder.name] = [r for r in runs[folder.name] if int(r["truth"]) not in bad]
+            note += f"; {len(bad)} unidentifiable left out of the tables"
+        notes.append(note)
+    return notes

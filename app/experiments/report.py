@@ -85,18 +85,119 @@ def plot_r(rows: Sequence[dict], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def worst_by_iteration(rows: Iterable[dict], column: str) -> dict[int, tuple[float, int]]:
+    """The lowest value of ``column`` across truths and that truth's index, per iteration."""
+    worst: dict[int, tuple[float, int]] = {}
+    for row in rows:
+        it, value = int(row["iteration"]), float(row[column])
+        if it not in worst or value < worst[it][0]:
+            worst[it] = (value, int(row["truth"]))
+    return dict(sorted(worst.items()))
+
+
 def summary_table(runs: dict[str, Sequence[dict]], checkpoints: Sequence[int]) -> str:
-    """A Markdown table: one row per run and parameter, mean r ± SE at each checkpoint."""
-    head = "| run | r of | " + " | ".join(f"{c} queries" for c in checkpoints) + " |"
-    lines = [head, "|" + "---|" * (len(checkpoints) + 2)]
+    """A Markdown table: one row per run and parameter; at each checkpoint the mean r ± its
+    standard error across truths and, in brackets, the worst truth's r and index."""
+    head = "| run | r of | truths | " + " | ".join(f"{c} queries" for c in checkpoints) + " |"
+    lines = [
+        "mean r ± SE across truths (worst truth: r, #index)",
+        "",
+        head,
+        "|" + "---|" * (len(checkpoints) + 3),
+    ]
     for name, rows in runs.items():
         for col in r_columns(rows):
             stats = mean_se_by_iteration(rows, col)
+            worst = worst_by_iteration(rows, col)
             cells = [
-                f"{stats[c][0]:.2f} ± {stats[c][1]:.2f}" if c in stats else "–" for c in checkpoints
+                f"{stats[c][0]:.2f} ± {stats[c][1]:.2f} ({worst[c][0]:.2f}, #{worst[c][1]})"
+                if c in stats
+                else "–"
+                for c in checkpoints
             ]
-            lines.append(f"| {name} | {col[2:]} | " + " | ".join(cells) + " |")
+            n = max((v[2] for v in stats.values()), default=0)
+            lines.append(f"| {name} | {col[2:]} | {n} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def wall_times(rows: Sequence[dict]) -> dict[str, float | int | str]:
+    """Wall time of one run: truths, total seconds, seconds per truth and per query.
+
+    From ``elapsed_seconds`` (the wall time since each truth started) when the CSV has it,
+    else the sum of ``select_seconds`` and ``update_seconds`` (older CSVs; a lower bound).
+    """
+    last: dict[int, float] = {}
+    queries: dict[int, int] = defaultdict(int)
+    source = "elapsed" if "elapsed_seconds" in rows[0] else "select + update"
+    for row in rows:
+        t = int(row["truth"])
+        if int(row["iteration"]) > 0:
+            queries[t] += 1
+        if source == "elapsed":
+            last[t] = max(last.get(t, 0.0), float(row["elapsed_seconds"]))
+        else:
+            last[t] = last.get(t, 0.0) + float(row["select_seconds"]) + float(row["update_seconds"])
+    total, n_queries = sum(last.values()), sum(queries.values())
+    return {
+        "truths": len(last),
+        "seconds": total,
+        "per_truth": total / max(len(last), 1),
+        "per_query": total / max(n_queries, 1),
+        "source": source,
+    }
+
+
+def wall_time_table(runs: dict[str, Sequence[dict]]) -> str:
+    """A Markdown table of every run's wall time (see :func:`wall_times`)."""
+    lines = [
+        "| run | truths | wall time | per truth | per query | from |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, rows in runs.items():
+        t = wall_times(rows)
+        lines.append(
+            f"| {name} | {t['truths']} | {t['seconds']:.0f} s | {t['per_truth']:.1f} s | "
+            f"{t['per_query']:.2f} s | {t['source']} |"
+        )
+    return "\n".join(lines)
+
+
+def plot_truth_curves(runs: dict[str, Sequence[dict]], path: Path, title: str) -> None:
+    """Per-truth r curves so the spread shows: one panel per run and parameter, a thin line per
+    truth and the mean in bold."""
+    names = list(runs)
+    cols = r_columns(runs[names[0]])
+    fig, axes = plt.subplots(
+        len(names),
+        len(cols),
+        figsize=(3.6 * len(cols), 2.8 * len(names)),
+        dpi=110,
+        sharex=True,
+        sharey=True,
+        squeeze=False,
+    )
+    for row_axes, name in zip(axes, names, strict=True):
+        rows = runs[name]
+        for ax, col in zip(row_axes, cols, strict=True):
+            curves: dict[int, list[tuple[int, float]]] = defaultdict(list)
+            for row in rows:
+                curves[int(row["truth"])].append((int(row["iteration"]), float(row[col])))
+            for points in curves.values():
+                points.sort()
+                ax.plot(*zip(*points, strict=True), color="tab:blue", lw=0.6, alpha=0.45)
+            stats = mean_se_by_iteration(rows, col)
+            ax.plot(list(stats), [v[0] for v in stats.values()], color="black", lw=2.2)
+            ax.set_title(f"{name}: r({col[2:]})", fontsize=8)
+            ax.grid(alpha=0.3)
+        row_axes[0].set_ylabel("r (eq. 12)")
+    for ax in axes[-1]:
+        ax.set_xlabel("number of queries")
+    axes[0][0].set_ylim(-1.0, 1.0)
+    fig.suptitle(title or "per-truth r (thin) and mean (bold)", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
 
 
 def plot_comparison(runs: dict[str, Sequence[dict]], path: Path, title: str) -> None:

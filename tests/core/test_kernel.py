@@ -18,9 +18,9 @@ def make_G(kind: str, k: int, rng: np.random.Generator) -> np.ndarray:
     return transition_prior(kind, k)
 
 
-def problem(k: int, s: int, G: str, seed: int, N: int = 60, M: int = 80):
+def problem(k: int, s: int, G: str, seed: int, N: int = 60, M: int = 80, bias: bool = False):
     rng = np.random.default_rng(seed)
-    spec = ModelSpec.create(k, 4, s, make_G(G, k, rng))
+    spec = ModelSpec.create(k, 4, s, make_G(G, k, rng), mode_bias=bias)
     feats = rng.uniform(-1, 1, size=(N, spec.n_nodes, spec.features))
     theta = BoundedUniformPrior(spec).sample(rng, M)
     weights = rng.dirichlet(np.ones(M))
@@ -134,3 +134,44 @@ def test_features_of_large_norm_neither_overflow_nor_lose_accuracy(k, G):
             fast = kernel.scores(theta, weights, method)
         exact = exact_scores(feats, theta, weights, spec, method)
         np.testing.assert_allclose(fast, exact, rtol=RTOL, atol=ATOL)
+
+
+@pytest.mark.parametrize("G", ["uniform", "identity", "band", "random"])
+@pytest.mark.parametrize("s", [1, 2, 3])
+@pytest.mark.parametrize("k", [2, 3])
+def test_fused_kernel_with_mode_bias_agrees_with_exact_path(k, s, G):
+    """u_j = exp(α_j·φ + b_j): the pair and the forward paths add the bias per sample."""
+    spec, feats, theta, weights = problem(k, s, G, seed=7 + 100 * k + 10 * s + len(G), bias=True)
+    assert np.abs(theta[:, -(k - 1) :]).max() > 1.4  # biases as large as H3 needs are drawn
+    kernel = FusedKernel(feats, spec)
+    assert kernel.path == ("pair" if k == 2 and G in ("uniform", "band") else "forward")
+    for method in ("volume", "information"):
+        exact = exact_scores(feats, theta, weights, spec, method)
+        for chunk in (None, 7):
+            fast = kernel.scores(theta, weights, method, chunk=chunk)
+            np.testing.assert_allclose(fast, exact, rtol=RTOL, atol=ATOL)
+        assert_best_is_optimal(fast, exact, method)
+    if G != "identity":  # the bias changes the scores (under G = I the modes never move)
+        plain = ModelSpec.create(k, 4, s, spec.G, spec.initial)
+        other = FusedKernel(feats, plain).scores(theta[:, : plain.n_params], weights, "volume")
+        assert not np.allclose(kernel.scores(theta, weights, "volume"), other, rtol=1e-3)
+
+
+def test_mode_bias_through_workers_selector_and_the_exact_fallback():
+    spec, feats, theta, weights = problem(3, 2, "band", seed=9, N=301, M=90, bias=True)
+    one = FusedKernel(feats, spec)
+    with ParallelKernel(feats, spec, workers=2) as two:
+        np.testing.assert_array_equal(
+            two.scores(theta, weights, "information"), one.scores(theta, weights, "information")
+        )
+    selector = QuerySelector(feats, spec, "information")
+    exact = selector.scores(theta, weights, exact=True)
+    choice = selector.select(theta, weights, rng=np.random.default_rng(0))
+    assert_best_is_optimal(choice.scores, exact, "information")
+    for k, G in ((3, "band"), (2, "uniform")):
+        spec_k, feats_k, th, wt = problem(k, 2, G, seed=4, bias=True)
+        th[:, -(k - 1) :] *= 40.0  # |b| past 80: the exact path (forward) or clipping (pair)
+        fast = FusedKernel(feats_k, spec_k).scores(th, wt, "volume")
+        assert np.all(np.isfinite(fast))
+        exact_k = exact_scores(feats_k, th, wt, spec_k, "volume")
+        np.testing.assert_allclose(fast, exact_k, rtol=1e-3, atol=1e-5)

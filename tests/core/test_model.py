@@ -22,7 +22,9 @@ def brute_force(features, theta, spec):
     """Eq. 6 written out: sum over every mode path (j_0..j_s) with plain Python loops."""
     k, d, s = spec.modes, spec.features, spec.subqueries
     w = theta[: k * d].reshape(k, d)
-    beta = np.vstack([theta[k * d :].reshape(k - 1, d), np.zeros((1, d))])
+    beta = np.vstack([theta[k * d : (2 * k - 1) * d].reshape(k - 1, d), np.zeros((1, d))])
+    # The mode-utility bias: constants c_j = b_j (c_k = 0) added to β_j·φ (eq. 3).
+    c = np.append(theta[(2 * k - 1) * d :], 0.0) if spec.mode_bias else np.zeros(k)
     probs = np.zeros(2**s)
     for t, answers in enumerate(itertools.product((0, 1), repeat=s)):
         nodes = [0]
@@ -32,8 +34,9 @@ def brute_force(features, theta, spec):
             p = spec.initial[path[0]]
             for i in range(1, s + 1):
                 phi_prev = features[nodes[i - 1]]
-                num = spec.G[path[i - 1], path[i]] * np.exp(beta[path[i]] @ phi_prev)
-                den = sum(spec.G[path[i - 1], j] * np.exp(beta[j] @ phi_prev) for j in range(k))
+                util = [beta[j] @ phi_prev + c[j] for j in range(k)]
+                num = spec.G[path[i - 1], path[i]] * np.exp(util[path[i]])
+                den = sum(spec.G[path[i - 1], j] * np.exp(util[j]) for j in range(k))
                 chosen, other = nodes[i], nodes[i] + (1 if nodes[i] % 2 == 1 else -1)
                 r_c, r_o = w[path[i]] @ features[chosen], w[path[i]] @ features[other]
                 p *= num / den * np.exp(r_c) / (np.exp(r_c) + np.exp(r_o))
@@ -61,6 +64,48 @@ def test_forward_recursion_equals_brute_force(k, s):
                 P[n, m], brute_force(features[n], theta[m], spec), rtol=1e-10
             )
     np.testing.assert_allclose(P.sum(axis=-1), 1.0, rtol=1e-12)
+
+
+@pytest.mark.parametrize("k", [2, 3])
+@pytest.mark.parametrize("s", [1, 2, 3])
+@pytest.mark.parametrize("G", ["uniform", "band", "random"])
+def test_forward_recursion_with_mode_bias_equals_brute_force(k, s, G):
+    rng = np.random.default_rng(100 * k + 10 * s + len(G))
+    d = 3
+    Gm = random_G(rng, k) if G == "random" else transition_prior(G, k)
+    spec = ModelSpec.create(k, d, s, Gm, mode_bias=True)
+    assert spec.n_params == (2 * k - 1) * d + k - 1
+    assert spec.parameter_names()[-1] == f"b{k - 1}"
+    features = rng.normal(size=(4, spec.n_nodes, d))
+    theta = rng.normal(size=(3, spec.n_params))
+    theta[:, -(k - 1) :] *= 2.0  # biases of the size H3 needs
+    P = answer_probabilities(features, theta, spec)
+    for n in range(4):
+        for m in range(3):
+            np.testing.assert_allclose(
+                P[n, m], brute_force(features[n], theta[m], spec), rtol=1e-10
+            )
+    if spec.rows_equal:
+        np.testing.assert_allclose(
+            answer_probabilities_factorised(features, theta, spec), P, rtol=1e-10
+        )
+    # The bias matters: setting it to 0 gives the bias-free model's probabilities.
+    plain = ModelSpec.create(k, d, s, Gm)
+    zero = theta.copy()
+    zero[:, -(k - 1) :] = 0.0
+    np.testing.assert_allclose(
+        answer_probabilities(features, zero, spec),
+        answer_probabilities(features, theta[:, : plain.n_params], plain),
+        rtol=1e-12,
+    )
+    assert not np.allclose(P, answer_probabilities(features, zero, spec))
+
+
+def test_mode_bias_needs_two_modes():
+    with pytest.raises(ValueError, match="at least 2 modes"):
+        ModelSpec.create(1, 3, 2, mode_bias=True)
+    assert ModelSpec.create(2, 3, 2, mode_bias=True).n_bias == 1
+    assert ModelSpec.create(2, 3, 2).n_params == 9
 
 
 def test_given_initial_distribution_is_used():
@@ -125,11 +170,11 @@ def test_factorised_path_covers_any_rows_equal_G():
 
 
 @pytest.mark.parametrize("G", ["uniform", "band", "random"])
-@pytest.mark.parametrize("k", [1, 2, 3])
-def test_log_likelihood_matches_probability_of_the_answers(G, k):
+@pytest.mark.parametrize("k, bias", [(1, False), (2, False), (3, False), (2, True), (3, True)])
+def test_log_likelihood_matches_probability_of_the_answers(G, k, bias):
     rng = np.random.default_rng(k)
     Gm = random_G(rng, k) if G == "random" else transition_prior(G, k)
-    spec = ModelSpec.create(k, 3, 2, Gm)
+    spec = ModelSpec.create(k, 3, 2, Gm, mode_bias=bias)
     features = rng.normal(size=(8, 7, 3))
     answers = rng.integers(0, 2, size=(8, 2))
     theta = rng.normal(size=(5, spec.n_params))

@@ -198,3 +198,29 @@ def test_smc_rejuvenation_keeps_the_posterior(problem):
     np.testing.assert_array_less(np.abs(post.mean() - problem["mean"]), tol)
     with pytest.raises(ValueError, match="absorbed"):
         smc.rejuvenate(problem["data"].subset(slice(0, 3)))
+
+
+def test_smc_with_mode_bias_matches_importance_sampling_reference():
+    """The samplers need nothing for the bias (a flat vector, the prior's support): SMC's
+    posterior of θ = [w1, w2, α, b] matches an importance-sampling reference, b included."""
+    rng = np.random.default_rng(31)
+    spec = ModelSpec.create(2, 2, 2, mode_bias=True)
+    truth = pack(np.array([[[0.8, 0.3], [-0.5, 0.6]]]), np.array([[[0.6, -0.3]]]), [[1.5]])[0]
+    features = rng.uniform(-2, 2, size=(15, 7, 2))
+    user = SimulatedUser(truth, spec, "noisy", rng)
+    data = AnswerData(spec).append(features, np.array([user.answer(q) for q in features]))
+    prior = BoundedUniformPrior(spec)
+    draws = prior.sample(np.random.default_rng(8), 300_000)
+    assert np.all(in_support(draws, spec)) and np.abs(draws[:, -1]).max() > 2.9
+    logw = np.concatenate([log_likelihood(c, data) for c in np.array_split(draws, 6)])
+    w = np.exp(logw - logw.max())
+    w /= w.sum()
+    ref_mean = w @ draws
+    ref_sd = np.sqrt(w @ (draws - ref_mean) ** 2)
+    smc = SequentialMonteCarlo(prior, n_particles=2000, populations=4, rng=np.random.default_rng(2))
+    for q in range(1, len(data) + 1):
+        post = smc.update(data.subset(slice(0, q)))
+    assert np.all(in_support(post.samples, spec))
+    tol = 5 * ref_sd / np.sqrt(500)
+    np.testing.assert_array_less(np.abs(post.mean() - ref_mean), tol)
+    assert ref_sd[-1] < 0.9 * np.sqrt(3.0)  # the answers moved b from its prior (sd √3)

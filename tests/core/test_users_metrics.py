@@ -89,3 +89,56 @@ def test_truths_with_a_given_mode_likelihood():
         assert np.linalg.norm(truth[6:]) > 0.1  # the dynamics are not switched off
     with pytest.raises(ValueError, match="no ground truth"):
         truth_with_mode_likelihood(spec, trajectories, 0.999, rng, tries=20)
+
+
+def test_mode_bias_in_truths_users_prior_and_metric():
+    from app.core.priors import BoundedUniformPrior
+    from app.core.users import mode_one_likelihood, truth_with_mode_likelihood
+
+    rng = np.random.default_rng(4)
+    spec = ModelSpec.create(2, 3, 2, mode_bias=True)
+    truth = draw_ground_truth(spec, rng)
+    assert truth.shape == (spec.n_params,) and truth[-1] != 0.0
+    # Relabelling moves the bias with its mode: b -> -b when the modes swap.
+    w, alpha, b = rng.normal(size=(2, 3)), np.array([[-0.5, 0.2, 0.1]]), np.array([0.8])
+    canon = canonical_truth(w, alpha, b)
+    assert canon[-1] == pytest.approx(-0.8)
+    q = rng.normal(size=(5, 7, 3))
+    raw = pack(w[None], alpha[None], b[None])
+    np.testing.assert_allclose(
+        answer_probabilities(q, raw, spec), answer_probabilities(q, canon[None], spec)
+    )
+    # The H3 user: mode 1 in 80 % of the transitions with α as drawn (|b| within the prior).
+    trajectories = rng.uniform(-1, 1, size=(3000, 3))
+    h3 = truth_with_mode_likelihood(spec, trajectories, 0.8, rng)
+    assert mode_one_likelihood(h3, spec, trajectories) == pytest.approx(0.8, abs=0.01)
+    assert 0.5 < h3[-1] <= 3.0
+    # A noisy H3 user is in mode 1 about 80 % of the time on these trajectories.
+    user = SimulatedUser(h3, spec, "noisy", rng)
+    for _ in range(1500):
+        user.answer(rng.uniform(-1, 1, size=(7, 3)))
+    share = np.mean([m == 0 for modes in user.modes_visited for m in modes])
+    assert share == pytest.approx(0.8, abs=0.03)
+    # The prior: |b| <= 3, uniform; the label order stays on alpha's first component.
+    prior = BoundedUniformPrior(spec)
+    draws = prior.sample(np.random.default_rng(0), 20000)
+    assert np.all(in_support(draws, spec)) and np.all(draws[:, 6] > 0)
+    assert np.abs(draws[:, -1]).max() == pytest.approx(3.0, abs=0.01)
+    assert np.var(draws[:, -1]) == pytest.approx(3.0, rel=0.05)  # uniform on [-3, 3]
+    outside = draws[:3].copy()
+    outside[:, -1] = 3.5
+    assert not np.any(in_support(outside, spec))
+    # Without the bias the prior draws are the bias-free model's, bit for bit.
+    plain = ModelSpec.create(2, 3, 2)
+    np.testing.assert_array_equal(
+        BoundedUniformPrior(plain).sample(np.random.default_rng(0), 50),
+        prior.sample(np.random.default_rng(0), 50)[:, :-1],
+    )
+    # r: alpha1 alone as before, and alpha1_b over the (d + 1)-vector (alpha1, b1).
+    r = alignment(np.tile(h3, (4, 1)), h3, spec)
+    assert set(r) == {"w1", "w2", "alpha1", "alpha1_b"}
+    assert r["alpha1_b"] == pytest.approx(1.0)
+    flipped = np.tile(h3, (4, 1))
+    flipped[:, -1] *= -1.0
+    r2 = alignment(flipped, h3, spec)
+    assert r2["alpha1"] == pytest.approx(1.0) and r2["alpha1_b"] < 1.0

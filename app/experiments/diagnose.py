@@ -1,0 +1,127 @@
+"""`rdyn diagnose`: why the truths of a finished `rdyn simulate` run that stayed below an r
+threshold were learned badly (mode collapse, label switching, α at the prior, or a truth that
+the database cannot identify), from the run's posterior.npz and config.json."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from app.core.diagnostics import TruthDiagnosis, diagnose_truth
+from app.core.model import Array, ModelSpec
+from app.experiments import report
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``diagnose`` subcommand."""
+    p = sub.add_parser("diagnose", help="why truths of a simulate run stayed below an r")
+    p.add_argument("run", type=Path, help="a result folder of `rdyn simulate`")
+    p.add_argument(
+        "--below",
+        type=float,
+        default=0.3,
+        help="diagnose truths whose final r of some w or alpha is below this (default 0.3)",
+    )
+    p.add_argument("--all", action="store_true", help="diagnose every truth")
+    p.set_defaults(func=diagnose)
+
+
+def rebuild(run: Path) -> tuple[Array, ModelSpec, dict]:
+    """The run's query database and model spec, rebuilt from its config.json."""
+    from app.experiments.cli import _features
+
+    meta = json.loads((run / "config.json").read_text())
+    if "database_size" not in meta:
+        raise SystemExit(f"{run}: config.json predates `rdyn diagnose`; rerun the simulation")
+    args = argparse.Namespace(
+        world=meta["world"],
+        modes=meta["modes"],
+        features=meta["features"],
+        subqueries=meta["subqueries"],
+        transition_prior=meta.get("transition_prior_arg", "uniform"),
+        database_size=meta["database_size"],
+        database=Path(meta["database_path"]) if meta.get("database_path") else None,
+        seed=meta["seed"],
+        mode_bias=bool(meta.get("mode_bias", 0)),
+    )
+    features, spec, _ = _features(args)
+    return features, spec, meta
+
+
+def diagnose_run(run: Path, below: float = 0.3, every: bool = False) -> list[dict]:
+    """One record per diagnosed truth: its final r and the :class:`TruthDiagnosis` fields."""
+    path = run / "posterior.npz"
+    if not path.exists():
+        raise SystemExit(f"no {path}: rerun `rdyn simulate` with this version to keep posteriors")
+    features, spec, meta = rebuild(run)
+    rows = report.read_csv(run / "results.csv")
+    last = max(int(r["iteration"]) for r in rows)
+    final = {int(r["truth"]): r for r in rows if int(r["iteration"]) == last}
+    post = np.load(path)
+    out = []
+    for t, (samples, weights, truth) in enumerate(
+        zip(post["samples"], post["weights"], post["truths"], strict=True)
+    ):
+        r_min = min(float(v) for k, v in final[t].items() if k.startswith("r_"))
+        if not every and r_min >= below:
+            continue
+        diag = diagnose_truth(
+            samples.astype(float), weights, truth, spec, features, user=meta["user"]
+        )
+        out.append({"truth": t, "queries": last, "r_min": r_min, **_record(diag)})
+    return out
+
+
+def _record(diag: TruthDiagnosis) -> dict:
+    return {
+        "verdict": diag.verdict,
+        "findings": diag.findings,
+        "r": diag.r,
+        "r_relabelled": diag.r_relabelled,
+        "relabelling": list(diag.relabelling),
+        "truth_cos_w": diag.truth_cos_w,
+        "truth_disagreement": diag.truth_disagreement,
+        "truth_choice_gap": diag.truth_choice_gap,
+        "truth_mode_share": diag.truth_mode_share,
+        "posterior_cos_w": diag.posterior_cos_w,
+        "posterior_mean_cos_w": diag.posterior_mean_cos_w,
+        "posterior_concentration": diag.posterior_concentration,
+        "alpha_spread": diag.alpha_spread,
+    }
+
+
+def table(records: list[dict]) -> str:
+    """A Markdown table of diagnosed truths."""
+    lines = [
+        "| truth | r (w…, α…) | relabelled r | verdict | cos(w1*, w2*) | disagree | mode share "
+        "| post. cos(w) | α spread |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for rec in records:
+        r = ", ".join(f"{v:.2f}" for v in rec["r"].values())
+        rr = ", ".join(f"{v:.2f}" for v in rec["r_relabelled"].values())
+        share = ", ".join(f"{v:.2f}" for v in rec["truth_mode_share"])
+        verdict = "; ".join(rec["findings"]) or "none"
+        lines.append(
+            f"| {rec['truth']} | {r} | {rr} | {verdict} | {rec['truth_cos_w']:.2f} | "
+            f"{rec['truth_disagreement']:.2f} | {share} | {rec['posterior_cos_w']:.2f} | "
+            f"{rec['alpha_spread']:.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def diagnose(args: argparse.Namespace) -> int:
+    """Print the diagnosis table and write diagnosis.json into the run folder."""
+    records = diagnose_run(args.run, args.below, args.all)
+    (args.run / "diagnosis.json").write_text(json.dumps(records, indent=2))
+    if not records:
+        print(f"no truth of {args.run} ends with an r below {args.below}")
+    else:
+        print(table(records))
+        bad = sum(rec["verdict"] == "unidentifiable" for rec in records)
+        print(f"\n{len(records)} truth(s) diagnosed, {bad} unidentifiable on this database")
+    print(f"wrote {args.run / 'diagnosis.json'}")
+    return 0

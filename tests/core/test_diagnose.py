@@ -1,0 +1,101 @@
+"""The learning-failure diagnosis (app/core/diagnostics.py) on constructed posteriors."""
+
+import numpy as np
+import pytest
+
+from app.core.diagnostics import diagnose_truth, relabel
+from app.core.model import ModelSpec, answer_probabilities, pack
+from app.core.priors import BoundedUniformPrior
+
+SPEC = ModelSpec.create(2, 3, 2)
+W = np.array([[3.0, 0.0, 0.5], [0.0, 3.0, -0.5]])
+ALPHA = np.array([[1.0, 0.8, 0.0]])
+TRUTH = pack(W[None], ALPHA[None])[0]
+
+
+@pytest.fixture(scope="module")
+def database():
+    return np.random.default_rng(0).uniform(-1, 1, size=(2000, 7, 3))
+
+
+def around(theta, n=400, sd=0.03, seed=1):
+    """Posterior samples near theta scaled into the unit balls."""
+    rng = np.random.default_rng(seed)
+    scaled = theta / np.abs(theta).max() * 0.5
+    return scaled + sd * rng.standard_normal((n, theta.size))
+
+
+def diagnose(samples, truth=TRUTH, spec=SPEC, features=None, **kw):
+    return diagnose_truth(samples, np.ones(len(samples)), truth, spec, features, **kw)
+
+
+def test_a_well_learned_truth_has_no_finding(database):
+    diag = diagnose(around(TRUTH), features=database)
+    assert diag.findings == [] and diag.verdict == "none"
+    assert diag.r["w1"] > 0.95 and diag.relabelling == (0, 1)
+    assert diag.truth_disagreement > 0.2 and min(diag.truth_mode_share) > 0.2
+
+
+def test_label_switching_is_found(database):
+    swapped = relabel(TRUTH, SPEC, (1, 0))
+    diag = diagnose(around(swapped), features=database)
+    assert diag.verdict == "label switching"
+    assert diag.relabelling == (1, 0) and diag.r_relabelled["w1"] > 0.95 > 0.2 > diag.r["w1"]
+    # A posterior that mixes both labellings: means alike, samples not.
+    mixed = np.vstack([around(TRUTH), around(swapped)])
+    assert "label switching" in diagnose(mixed, features=database).findings
+
+
+def test_mode_collapse_is_found(database):
+    collapsed = TRUTH.copy()
+    collapsed[3:6] = collapsed[0:3]  # both modes learned as w1*
+    diag = diagnose(around(collapsed), features=database)
+    assert diag.verdict == "mode collapse" and diag.posterior_cos_w > 0.95
+
+
+def test_alpha_stuck_at_the_prior_is_found(database):
+    samples = around(TRUTH, n=2000)
+    samples[:, 6:] = BoundedUniformPrior(SPEC).sample(np.random.default_rng(5), 2000)[:, 6:]
+    diag = diagnose(samples, features=database)
+    assert diag.findings == ["alpha at prior"] and diag.alpha_spread > 0.9
+
+
+def test_unidentifiable_truths_are_reported_as_such(database):
+    alike = TRUTH.copy()
+    alike[3:6] = alike[0:3] * 1.05 + 0.01  # two modes with the same preferences
+    diag = diagnose(around(alike), truth=alike, features=database)
+    assert diag.verdict == "unidentifiable" and diag.truth_cos_w > 0.99
+    # A mode that is never in use: the mode bias keeps the user in mode 1.
+    spec = ModelSpec.create(2, 3, 2, mode_bias=True)
+    one_mode = pack(W[None], ALPHA[None], [[8.0]])[0]
+    diag = diagnose(around(one_mode), truth=one_mode, spec=spec, features=database)
+    assert diag.verdict == "unidentifiable" and diag.truth_mode_share[1] < 0.01
+    noisy = diagnose(around(one_mode), truth=one_mode, spec=spec, features=database, user="noisy")
+    assert noisy.truth_mode_share[1] < 0.05 and noisy.verdict == "unidentifiable"
+
+
+@pytest.mark.parametrize("bias", [False, True])
+def test_relabelling_keeps_every_probability(bias):
+    rng = np.random.default_rng(3)
+    spec = ModelSpec.create(3, 2, 2, rng.dirichlet(np.ones(3), size=3), mode_bias=bias)
+    theta = rng.normal(size=spec.n_params)
+    q = rng.normal(size=(4, 7, 2))
+    for order in [(1, 0, 2), (2, 0, 1), (0, 1, 2)]:
+        np.testing.assert_allclose(
+            answer_probabilities(q, relabel(theta, spec, order)[None], _permuted(spec, order)),
+            answer_probabilities(q, theta[None], spec),
+            rtol=1e-10,
+        )
+
+
+def _permuted(spec, order):
+    """The same model with its modes renamed: G and π permuted alike."""
+    idx = list(order)
+    return ModelSpec.create(
+        spec.modes,
+        spec.features,
+        spec.subqueries,
+        spec.G[np.ix_(idx, idx)],
+        spec.initial[idx],
+        spec.mode_bias,
+    )
