@@ -34,10 +34,10 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore")
     from fastapi.testclient import TestClient
 
-from app.study import migrate, studies  # noqa: E402
+from app.study import admin, migrate  # noqa: E402
 from app.study.db import make_engine, make_sessionmaker, transaction  # noqa: E402
+from app.study.learning.runtime import Resources  # noqa: E402
 from app.study.models import PosteriorSnapshot, QuerySelection  # noqa: E402
-from app.study.studies import StudyConfig  # noqa: E402
 from app.web.app import create_app  # noqa: E402
 from app.web.cli import ensure_query_db  # noqa: E402
 from app.web.settings import Settings  # noqa: E402
@@ -61,23 +61,31 @@ def main() -> int:
     parser.add_argument("--query-db", type=Path, default=QUERY_DB, help="s = 2 query database")
     args = parser.parse_args()
     query_db = args.query_db.resolve()
-    checksum = ensure_query_db(query_db)
+    ensure_query_db(query_db)
     with tempfile.TemporaryDirectory() as tmp:
         url = f"sqlite:///{tmp}/bench.sqlite3"
         migrate.upgrade(url)
         engine = make_engine(url)
-        config = StudyConfig(
-            modes=args.modes,
-            transition_prior=args.transition_prior,
-            n_queries=QUERIES,
-            n_ratings=0,
-            samples=SAMPLES,
-            acquisition="information",
-            query_db=str(query_db),
-            query_db_checksum=checksum,
-        ).validate()
+        config = {
+            "modes": args.modes,
+            "transition_prior": args.transition_prior,
+            "n_queries": QUERIES,
+            "n_ratings": 0,
+            "samples": SAMPLES,
+            "acquisition": "information",
+            "query_db": str(query_db),
+        }
+        resources = Resources()  # the API's validated path (it reads the query database)
         with transaction(make_sessionmaker(engine)) as session:
-            studies.create(session=session, slug="bench", name="Bench", config=config)
+            admin.create_study(
+                session=session,
+                slug="bench",
+                name="Bench",
+                config=config,
+                resources=resources,
+                open_now=True,
+            )
+        resources.close()
         engine.dispose()
         settings = Settings(
             environment="test",

@@ -18,9 +18,9 @@ from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
 from app.core.priors import GaussianPrior
-from app.study import posterior as post
 from app.study.errors import BadInputError, ConflictError, NotFoundError
-from app.study.learning import snapshot_row
+from app.study.learning import snapshot_row, snapshots
+from app.study.learning.runtime import QueryDbPolicy, Resources, model_spec
 from app.study.models import (
     Participant,
     ParticipantToken,
@@ -33,13 +33,9 @@ from app.study.models import (
     Study,
     utcnow,
 )
-from app.study.resources import Resources, model_spec
-from app.study.studies import StudyConfig, config_of
+from app.study.studies import CONFIG_VERSION, EDITABLE, StudyConfig, config_of, get_or_raise
 
 SLUG_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
-EDITABLE = tuple(
-    name for name in StudyConfig.__dataclass_fields__ if name not in ("query_db_checksum", "prior")
-)
 ACTIONS = {"open": "open", "pause": "paused", "close": "closed"}
 ALLOWED_FROM = {
     "open": ("draft", "paused"),
@@ -56,14 +52,6 @@ class StudySummary:
 
     study: Study
     counts: dict[str, dict[str, int]] = field(default_factory=dict)
-
-
-def get_or_raise(*, session: Session, slug: str) -> Study:
-    """Return the study with ``slug`` whatever its status, or raise NotFoundError."""
-    study = session.scalars(select(Study).where(Study.slug == slug)).one_or_none()
-    if study is None:
-        raise NotFoundError(f"no study {slug!r}")
-    return study
 
 
 def participant_state(participant: Participant) -> str:
@@ -108,17 +96,6 @@ def has_started(*, session: Session, study: Study) -> bool:
     return bool(session.scalar(stmt))
 
 
-@dataclass(frozen=True)
-class QueryDbPolicy:
-    """Where a study's query database may live (None: anywhere) and its largest size."""
-
-    dirs: tuple[Path, ...] | None = None
-    max_bytes: int | None = None
-
-
-ANYWHERE = QueryDbPolicy()
-
-
 MAX_QUERY_DB_PATH = 1024  # characters; PATH_MAX is 4096 bytes, a real path is far shorter
 
 
@@ -131,24 +108,29 @@ def check_query_db_file(path: str, policy: QueryDbPolicy) -> None:
     """
     shown = path if len(path) <= 200 else path[:200] + "…"
     if not path or len(path) > MAX_QUERY_DB_PATH:
-        raise BadInputError(f"query_db: the path must be 1 to {MAX_QUERY_DB_PATH} characters")
+        raise BadInputError(
+            f"query_db: the path must be 1 to {MAX_QUERY_DB_PATH} characters", field="query_db"
+        )
     try:
         resolved = Path(path).resolve()  # symlinks and ".." cannot escape the folder
         inside = policy.dirs is None or any(resolved.is_relative_to(d) for d in policy.dirs)
         if not inside:  # before stat: say nothing about files outside the folder
             allowed = ", ".join(str(d) for d in policy.dirs)
-            raise BadInputError(f"query_db: {shown} is outside the data folder ({allowed})")
+            raise BadInputError(
+                f"query_db: {shown} is outside the data folder ({allowed})", field="query_db"
+            )
         info = resolved.stat()
     except FileNotFoundError as exc:
-        raise BadInputError(f"query_db: no query database at {shown}") from exc
+        raise BadInputError(f"query_db: no query database at {shown}", field="query_db") from exc
     except (OSError, ValueError) as exc:  # name too long, not a folder, NUL character, ...
         reason = getattr(exc, "strerror", None) or str(exc)
-        raise BadInputError(f"query_db: cannot use {shown}: {reason}") from exc
+        raise BadInputError(f"query_db: cannot use {shown}: {reason}", field="query_db") from exc
     if not stat.S_ISREG(info.st_mode):
-        raise BadInputError(f"query_db: {shown} is not a regular file")
+        raise BadInputError(f"query_db: {shown} is not a regular file", field="query_db")
     if policy.max_bytes is not None and info.st_size > policy.max_bytes:
         raise BadInputError(
-            f"query_db: {shown} is {info.st_size} bytes, above the limit of {policy.max_bytes}"
+            f"query_db: {shown} is {info.st_size} bytes, above the limit of {policy.max_bytes}",
+            field="query_db",
         )
 
 
@@ -158,20 +140,27 @@ def _checked_config(*, session: Session, data: dict, resources: Resources) -> St
         raise BadInputError(f"unknown configuration keys: {', '.join(sorted(unknown))}")
     config = StudyConfig(**data).validate()
     if not isinstance(config.query_db, str):
-        raise BadInputError("query_db must be a text (the path of a query database)")
-    check_query_db_file(config.query_db, getattr(resources, "query_db_policy", ANYWHERE))
+        raise BadInputError(
+            "query_db must be a text (the path of a query database)", field="query_db"
+        )
+    check_query_db_file(config.query_db, resources.query_db_policy)
     config.query_db_checksum = ""
     try:
         db = resources.query_db(config)
     except Exception as exc:  # noqa: BLE001 - any unreadable file is the researcher's input
-        raise BadInputError(f"query_db: cannot read {config.query_db}: {exc}") from exc
+        raise BadInputError(
+            f"query_db: cannot read {config.query_db}: {exc}", field="query_db"
+        ) from exc
     if db.subqueries != config.subqueries:
         raise BadInputError(
-            f"subqueries s = {config.subqueries} but the query database has s = {db.subqueries}"
+            f"subqueries s = {config.subqueries} but the query database has s = {db.subqueries}",
+            field="subqueries",
         )
     for name in ("practice_query", "example_query"):
         if not 0 <= getattr(config, name) < len(db):
-            raise BadInputError(f"{name} must be a query of the database (0..{len(db) - 1})")
+            raise BadInputError(
+                f"{name} must be a query of the database (0..{len(db) - 1})", field=name
+            )
     config.query_db_checksum = db.checksum
     config.prior = fit_prior(session=session, config=config) if config.prior_from else None
     return config
@@ -184,16 +173,17 @@ def fit_prior(*, session: Session, config: StudyConfig) -> dict:
     prior is reproducible) and the pooled samples give ``GaussianPrior.from_samples``.
     """
     spec = model_spec(config)
-    snapshots = _prior_sources(session=session, source=config.prior_from)
+    sources = _prior_sources(session=session, source=config.prior_from)
     pooled, ids = [], []
     rng = np.random.default_rng(0)
-    for participant_id, snapshot in snapshots:
+    for participant_id, snapshot in sources:
         if snapshot.n_params != spec.n_params:
             raise BadInputError(
                 f"prior_from: participant {participant_id} has {snapshot.n_params} parameters, "
-                f"this study's model has {spec.n_params}"
+                f"this study's model has {spec.n_params}",
+                field="prior_from",
             )
-        samples, weights = post.decode_samples(_columns(snapshot))
+        samples, weights = snapshots.samples_of(snapshot)
         idx = rng.choice(len(weights), size=len(weights), p=weights / weights.sum())
         pooled.append(samples[idx].astype(float))
         ids.append(participant_id)
@@ -201,7 +191,7 @@ def fit_prior(*, session: Session, config: StudyConfig) -> dict:
     try:
         prior.sample(np.random.default_rng(0), 16)
     except RuntimeError as exc:
-        raise BadInputError(f"prior_from: {exc}") from exc
+        raise BadInputError(f"prior_from: {exc}", field="prior_from") from exc
     return {"mean": prior.mean.tolist(), "cov": prior.cov.tolist(), "participants": ids}
 
 
@@ -210,7 +200,7 @@ def _prior_sources(*, session: Session, source: dict | list) -> list[tuple[str, 
         stmt = select(Participant).where(Participant.id.in_(source))
         min_queries = 1
     else:
-        study = get_or_raise(session=session, slug=source["study"])
+        study = get_or_raise(session=session, slug=source["study"], open_only=False)
         stmt = select(Participant).where(
             Participant.study_id == study.id, Participant.simulated.is_(False)
         )
@@ -226,28 +216,39 @@ def _prior_sources(*, session: Session, source: dict | list) -> list[tuple[str, 
             row = snapshot_row(session=session, participant_id=participant.id, iteration=last)
             found.append((participant.id, row))
     if isinstance(source, list) and len(found) != len(set(source)):
-        raise BadInputError("prior_from: some participants are unknown or answered no query")
+        raise BadInputError(
+            "prior_from: some participants are unknown or answered no query", field="prior_from"
+        )
     if not found:
-        raise BadInputError(f"prior_from: no participant answered >= {min_queries} queries")
+        raise BadInputError(
+            f"prior_from: no participant answered >= {min_queries} queries", field="prior_from"
+        )
     return found
 
 
 def create_study(
-    *, session: Session, slug: str, name: str, config: dict, resources: Resources
+    *,
+    session: Session,
+    slug: str,
+    name: str,
+    config: dict,
+    resources: Resources,
+    open_now: bool = False,
 ) -> Study:
-    """Create a draft study (closed to participants until opened) from a config dict."""
+    """Create a draft study (closed to participants until opened) from a config dict; with
+    ``open_now``, open it at once (the CLI demo, the tests' factories, the benchmarks: the
+    same checks as the API's)."""
     if not SLUG_RE.match(slug):
-        raise BadInputError("slug must be 1-64 lowercase letters, digits, '-' or '_'")
+        raise BadInputError("slug must be 1-64 lowercase letters, digits, '-' or '_'", field="slug")
     if session.scalars(select(Study.id).where(Study.slug == slug)).first() is not None:
-        raise ConflictError(f"study {slug!r} exists")
+        raise ConflictError(f"study {slug!r} exists", field="slug")
     checked = _checked_config(session=session, data=config, resources=resources)
     study = Study(
         slug=slug,
         name=name,
-        status="draft",
-        is_open=False,
+        status="open" if open_now else "draft",
         config=asdict(checked),
-        config_version=1,
+        config_version=CONFIG_VERSION,
     )
     session.add(study)
     session.flush()
@@ -263,7 +264,7 @@ def update_study(
     config: dict | None = None,
 ) -> Study:
     """Rename a study and/or change its configuration (merged key by key) before it started."""
-    study = get_or_raise(session=session, slug=slug)
+    study = get_or_raise(session=session, slug=slug, open_only=False)
     if config:
         if has_started(session=session, study=study):
             raise ConflictError("the configuration cannot change after a participant started")
@@ -279,7 +280,7 @@ def update_study(
         )
     if name is not None:
         if not name.strip():
-            raise BadInputError("name must not be empty")
+            raise BadInputError("name must not be empty", field="name")
         study.name = name
     session.flush()
     return study
@@ -291,7 +292,7 @@ def get_for_dry_run(*, session: Session, slug: str) -> Study:
     Simulated participants join like real ones, so a draft, paused or closed study would refuse
     every one of them: the dry run is refused at once instead of failing later.
     """
-    study = get_or_raise(session=session, slug=slug)
+    study = get_or_raise(session=session, slug=slug, open_only=False)
     if study.status != "open":
         raise ConflictError(f"a dry run needs an open study; {slug!r} is {study.status}")
     return study
@@ -301,13 +302,12 @@ def set_status(*, session: Session, slug: str, action: str) -> Study:
     """Open, pause or close a study (a closed study stays closed)."""
     if action not in ACTIONS:
         raise NotFoundError(f"unknown study action {action!r} (open, pause, close)")
-    study = get_or_raise(session=session, slug=slug)
+    study = get_or_raise(session=session, slug=slug, open_only=False)
     if study.status == ACTIONS[action]:
         return study
     if study.status not in ALLOWED_FROM[action]:
         raise ConflictError(f"cannot {action} a study that is {study.status}")
     study.status = ACTIONS[action]
-    study.is_open = study.status == "open"
     session.flush()
     return study
 
@@ -338,7 +338,7 @@ def participant_posterior(
     )
     if row is None:
         raise NotFoundError(f"participant {participant_id} has no posterior at {iteration}")
-    samples, weights = post.decode_samples(_columns(row))
+    samples, weights = snapshots.samples_of(row)
     spec = model_spec(config_of(participant.study).for_condition(participant.condition))
     return {
         "participant_id": participant.id,
@@ -371,11 +371,6 @@ def delete_participant(*, session: Session, participant_id: str) -> dict[str, in
     session.flush()
     deleted["participants"] = 1
     return deleted
-
-
-def _columns(row: PosteriorSnapshot) -> dict:
-    names = ("n_samples", "n_params", "samples", "weights")
-    return {name: getattr(row, name) for name in names}
 
 
 def _delete(session: Session, stmt) -> int:  # noqa: ANN001

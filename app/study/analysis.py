@@ -18,10 +18,10 @@ from scipy import stats
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.study import posterior as post
+from app.study.learning import posterior as post
 from app.study.learning import snapshot_row
+from app.study.learning.runtime import Resources, model_spec
 from app.study.models import Participant, Rating, RatingItem, Study
-from app.study.resources import Resources, model_spec
 from app.study.studies import config_of, participant_config
 
 KINDS = ("ŵ1", "ŵ2", "perturbed", "random")
@@ -218,14 +218,8 @@ def final_reward_weights(
         n_queries = participant_config(p).n_queries
         row = snapshot_row(session=session, participant_id=p.id, iteration=n_queries)
         if row is not None:
-            columns = {
-                "n_samples": row.n_samples,
-                "n_params": row.n_params,
-                "samples": row.samples,
-                "weights": row.weights,
-            }
             ids.append(p.id)
-            weights.append(post.mean_reward_weights(spec, columns))
+            weights.append(post.mean_reward_weights(spec, row))
     return ids, np.array(weights).reshape(len(ids), spec.modes, spec.features)
 
 

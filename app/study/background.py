@@ -7,7 +7,8 @@ ends (or an item is rated) the request returns at once: with the next item if it
 already, else with the step ``preparing``, which the page polls. ``BackgroundPlanner`` keeps a
 priority queue of participants: *urgent* ones (someone is waiting for their current item)
 before *ahead* ones (item i + 1 while they rate item i). Its threads hand the numerical work to
-the planner process (``Resources.plan``), so the server's GIL stays free for requests, and
+the planner process (``Resources.plan``; the read–plan–store order is
+``learning.turn.prepare_rating_item``'s), so the server's GIL stays free for requests, and
 each participant is planned by one thread at a time (no duplicated work).
 
 Nothing depends on a job finishing: an item is a deterministic function of the participant's
@@ -22,15 +23,11 @@ import heapq
 import itertools
 import logging
 import threading
-from collections.abc import Callable
-from contextlib import AbstractContextManager
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.study import faults, learning
-from app.study.db import participant_lock
-from app.study.models import Participant
-from app.study.resources import Resources
+from app.study.learning import turn
+from app.study.learning.runtime import Resources
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +41,7 @@ class BackgroundPlanner:
         self,
         sessions: sessionmaker[Session],
         resources: Resources,
-        hold: Callable[[str], AbstractContextManager[None]],
+        hold: turn.Hold,
         threads: int = 1,
     ) -> None:
         self._sessions, self._resources, self._hold = sessions, resources, hold
@@ -113,32 +110,16 @@ class BackgroundPlanner:
 
     def prepare(self, participant_id: str) -> int | None:
         """Plan and store the participant's due item: the one they wait for (returns URGENT),
-        else the one after it (AHEAD); None if nothing is due."""
-        with self._sessions() as session:
-            participant = session.get(Participant, participant_id)
-            work, kind = None, None
-            if participant is not None:
-                work, kind = learning.pending_work(session=session, participant=participant), URGENT
-                if not isinstance(work, learning.RatingWork):
-                    work = learning.pending_work(
-                        session=session, participant=participant, ahead=True
-                    )
-                    kind = AHEAD
-            session.commit()
-        if not isinstance(work, learning.RatingWork):
+        else the one after it (AHEAD); None if nothing is due (``turn.prepare_rating_item``)."""
+        urgent = turn.prepare_rating_item(
+            sessions=self._sessions,
+            resources=self._resources,
+            hold=self._hold,
+            participant_id=participant_id,
+        )
+        if urgent is None:
             return None
-        result = learning.compute(work=work, resources=self._resources)
-        faults.point("planner:before_store")
-        with (
-            self._sessions() as session,
-            self._hold(participant_id),
-            participant_lock(session, participant_id),
-        ):
-            participant = session.get(Participant, participant_id)
-            if participant is None or participant.phase != "rating":  # deleted, or finished
-                return None
-            learning.apply(session=session, participant=participant, result=result)
-            session.commit()
+        kind = URGENT if urgent else AHEAD
         with self._cond:
             self.prepared[kind] += 1
         return kind

@@ -11,8 +11,9 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.study import admin, analysis
-from app.study import posterior as post
 from app.study.errors import NotFoundError
+from app.study.learning import snapshots
+from app.study.learning.runtime import Resources, model_spec
 from app.study.models import (
     Participant,
     PosteriorSnapshot,
@@ -20,7 +21,6 @@ from app.study.models import (
     ShownSubquery,
     Study,
 )
-from app.study.resources import Resources, model_spec
 from app.study.studies import StudyConfig, config_of, participant_config
 
 STATES = ("started", "in_progress", "completed", "declined", "abandoned")
@@ -165,7 +165,7 @@ def _study_summary(study: Study, config: StudyConfig) -> dict:
 
 def study_status(study: Study) -> str:
     """draft / open / paused / closed."""
-    return study.status or ("open" if study.is_open else "closed")
+    return study.status
 
 
 def shown_clip(
@@ -251,13 +251,7 @@ def posterior_marginals(
     spec_names: list[str], features: list[str], snapshot: PosteriorSnapshot, modes: int
 ) -> dict:
     """Per parameter group (w1 … wk, alpha1 … alpha(k-1)) and feature: mean, box, histogram."""
-    columns = {
-        "n_samples": snapshot.n_samples,
-        "n_params": snapshot.n_params,
-        "samples": snapshot.samples,
-        "weights": snapshot.weights,
-    }
-    samples, weights = post.decode_samples(columns)
+    samples, weights = snapshots.samples_of(snapshot)
     samples = samples.astype(float)
     d = len(features)
     groups = [f"w{j + 1}" for j in range(modes)] + [f"alpha{j + 1}" for j in range(modes - 1)]
@@ -321,14 +315,7 @@ def participant_detail(
 
 
 def _means(spec, snapshot: PosteriorSnapshot) -> dict:  # noqa: ANN001
-    columns = {
-        "n_samples": snapshot.n_samples,
-        "n_params": snapshot.n_params,
-        "samples": snapshot.samples,
-        "weights": snapshot.weights,
-    }
-    samples, weights = post.decode_samples(columns)
-    mean = weights @ samples.astype(float)
+    mean = snapshots.weighted_mean(snapshot)
     d = spec.features
     groups = [f"w{j + 1}" for j in range(spec.modes)]
     groups += [f"alpha{j + 1}" for j in range(spec.modes - 1)]

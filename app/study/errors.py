@@ -8,9 +8,10 @@ class StudyError(Exception):
 
     status = 400
 
-    def __init__(self, detail: str) -> None:
+    def __init__(self, detail: str, *, field: str | None = None) -> None:
         super().__init__(detail)
         self.detail = detail
+        self.field = field  # the input it is about (a study setting, "slug", ...), if one
 
 
 class NotFoundError(StudyError):

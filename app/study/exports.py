@@ -20,8 +20,9 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.driving.querydb import QueryDatabase
 from app.study import admin
-from app.study import posterior as post
 from app.study.errors import BadInputError, NotFoundError
+from app.study.learning import snapshots
+from app.study.learning.runtime import Resources, model_spec
 from app.study.models import (
     Participant,
     PosteriorSnapshot,
@@ -30,7 +31,6 @@ from app.study.models import (
     ShownSubquery,
     Study,
 )
-from app.study.resources import Resources, model_spec
 from app.study.studies import config_of
 
 KINDS = ("participants", "subqueries", "ratings", "posteriors")
@@ -191,8 +191,7 @@ class Export:
         stmt = select(PosteriorSnapshot).where(PosteriorSnapshot.participant_id == p.id)
         out = {}
         for snap in session.scalars(stmt):
-            samples, weights = post.decode_samples(admin._columns(snap))
-            out[snap.iteration] = weights @ samples.astype(float)
+            out[snap.iteration] = snapshots.weighted_mean(snap)
         return out
 
     def _clip(self, role: str, q: int, node: int) -> dict:
@@ -275,7 +274,7 @@ class Export:
         stmt = select(PosteriorSnapshot).where(PosteriorSnapshot.participant_id == p.id)
         out = []
         for snap in session.scalars(stmt.order_by(PosteriorSnapshot.iteration)):
-            samples, weights = post.decode_samples(admin._columns(snap))
+            samples, weights = snapshots.samples_of(snap)
             x = samples.astype(float)
             mean = weights @ x
             sd = np.sqrt(np.maximum(weights @ (x - mean) ** 2, 0.0))

@@ -13,9 +13,9 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.study import faults
-from app.study import posterior as post
 from app.study.errors import BadInputError, ConflictError, OutOfTurnError
 from app.study.learning import finish, new_subquery
+from app.study.learning import posterior as post
 from app.study.models import (
     Participant,
     PracticeAnswer,

@@ -53,7 +53,6 @@ class Study(Base):
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     slug: Mapped[str] = mapped_column(String(64), unique=True)
     name: Mapped[str] = mapped_column(String(200))
-    is_open: Mapped[bool] = mapped_column(Boolean, default=True)
     status: Mapped[str] = mapped_column(String(20), default="open")  # draft|open|paused|closed
     config: Mapped[dict] = mapped_column(JSON)
     config_version: Mapped[int] = mapped_column(Integer, default=1)

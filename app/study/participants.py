@@ -9,8 +9,8 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.study import conditions
-from app.study import posterior as post
 from app.study.errors import StudyError, UnauthorisedError
+from app.study.learning import posterior as post
 from app.study.models import Participant, ParticipantToken, Study, utcnow
 
 EXTERNAL_ID_KEYS = ("PROLIFIC_PID", "workerId")

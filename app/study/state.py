@@ -5,8 +5,8 @@ from __future__ import annotations
 from sqlalchemy.orm import Session
 
 from app.study.flow import answered_query_count, current_subquery, practice_left, rating_items
+from app.study.learning.runtime import Resources
 from app.study.models import Participant
-from app.study.resources import Resources
 from app.study.studies import StudyConfig, participant_config
 
 RATING_PROMPT = "I would like to ride this car."

@@ -2,33 +2,18 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+import json
+from dataclasses import MISSING, dataclass, field, fields, replace
 from urllib.parse import urlsplit
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.core.acquisition import METHODS
 from app.study.errors import BadInputError, NotFoundError
 from app.study.models import Participant, Study
 
 CONFIG_VERSION = 1
-ACQUISITIONS = ("information", "volume", "random")
-CONDITION_OVERRIDES = ("acquisition", "n_queries", "samples")
-INT_FIELDS = (
-    "modes",
-    "subqueries",
-    "n_queries",
-    "n_ratings",
-    "samples",
-    "planner_restarts",
-    "screen_particles",
-    "screen_candidates",
-    "first_query_pool",
-    "practice_query",
-    "example_query",
-)
-TEXT_FIELDS = ("consent_title", "consent_text", "instructions_text", "declined_text", "query_db")
-
 CONSENT_TEXT = (
     "You are invited to take part in a research study on how people judge driving. You will "
     "watch short animations of a car on a road and say which of two continuations you prefer, "
@@ -40,41 +25,195 @@ INSTRUCTIONS_TEXT = (
     "continue, side by side. Watch both to the end (you may replay them), then choose the one "
     "you would rather be driven in. After your choice you see two continuations of it."
 )
+ACQUISITIONS = METHODS  # the core's list: one list of acquisitions
+TRANSITION_KINDS = ("uniform", "identity", "band")  # or a k×k matrix
+MAX_TEXT = 20_000
+# The kinds of setting: how it is checked, typed in the API and shown on the form.
+KINDS = (
+    "int",  # an integer within [low, high] (high None: no upper bound), a multiple_of
+    "text",  # a non-empty text of at most high characters
+    "optional_text",  # a text of at most high characters, or null
+    "choice",  # one of choices
+    "transition_prior",  # one of choices, or a k×k matrix of numbers
+    "conditions",  # the between-subject conditions (their keys: the settings with override)
+    "prior_from",  # {"study", "min_queries"} or a list of participant ids
+    "internal",  # derived when the study is saved; not a researcher's input
+)
+
+
+@dataclass(frozen=True)
+class Setting:
+    """The one declaration of a study setting (``StudyConfig.settings()``): its default, a
+    line of help, its kind and bounds, whether a condition may override it, and its form field
+    (``group``: the fieldset; ``rows``: a text area's height; empty group: not on the form)."""
+
+    kind: str
+    help: str
+    label: str = ""
+    group: str = ""
+    low: int | None = None
+    high: int | None = None
+    multiple_of: int | None = None
+    choices: tuple[str, ...] = ()
+    override: bool = False
+    short: str = ""  # the column of a condition override
+    rows: int = 0
+    name: str = ""
+    default: object = None
+
+    @property
+    def editable(self) -> bool:
+        """Whether a researcher sets it (the API and the form): every kind but internal."""
+        return self.kind != "internal"
+
+    def bounds(self) -> str:
+        """The bounds in words, as the checks and the doc table say them."""
+        if self.kind == "int":
+            step = f"multiple of {self.multiple_of}, " if self.multiple_of else ""
+            top = "" if self.high is None else str(self.high)
+            return f"{step}{self.low}..{top}" if top else f"{step}≥ {self.low}"
+        if self.kind in ("text", "optional_text"):
+            return f"≤ {self.high} characters"
+        if self.kind in ("choice", "transition_prior"):
+            return ", ".join(self.choices) + (" or a k×k matrix" * (self.kind != "choice"))
+        return ""
+
+
+def setting(default: object = None, *, factory: object = None, **declared: object) -> object:
+    """A StudyConfig field with its declaration (``Setting``) in the field's metadata."""
+    meta = {"setting": Setting(**declared)}
+    if factory is not None:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
 
 
 @dataclass
 class StudyConfig:
-    """What a study runs: the model (k, s, G), the flow, the sampler and the texts."""
+    """What a study runs: the model (k, s, G), the flow, the sampler and the texts.
 
-    modes: int = 2
-    subqueries: int = 2
-    transition_prior: str = "uniform"
-    n_queries: int = 10
-    n_ratings: int = 3
-    acquisition: str = "information"
-    samples: int = 1000
-    planner_restarts: int = 2
+    Each field is declared once, here (``setting``): the checks (``check_config``), the admin
+    API's schema (``app.web.admin_schemas``), the dashboard form (``app.web.admin_forms``,
+    ``templates/admin/study_form.html``) and the table in docs/admin-api.md come from it.
+    """
+
+    modes: int = setting(
+        2, kind="int", low=1, high=6, group="model", label="Modes k",
+        help="driving modes k learned; rating items need k = 2",
+    )  # fmt: skip
+    subqueries: int = setting(
+        2, kind="int", low=1, high=6, group="model", label="Sub-queries s",
+        help="sub-queries s per query; must equal the query database's s",
+    )  # fmt: skip
+    transition_prior: str | list = setting(
+        "uniform", kind="transition_prior", choices=TRANSITION_KINDS, group="model",
+        label="Transition prior G",
+        help="uniform (the paper's), identity, band, or a k×k row-stochastic matrix",
+    )  # fmt: skip
+    n_queries: int = setting(
+        10, kind="int", low=1, high=1000, override=True, short="queries", group="flow",
+        label="Hierarchical queries N", help="hierarchical queries each participant answers",
+    )  # fmt: skip
+    n_ratings: int = setting(
+        3, kind="int", low=0, high=50, group="flow", label="Rating questions",
+        help="validation items after learning (0 = none)",
+    )  # fmt: skip
+    acquisition: str = setting(
+        "information", kind="choice", choices=ACQUISITIONS, override=True, short="acquisition",
+        group="flow", label="Acquisition", help="how the next query is chosen",
+    )  # fmt: skip
+    samples: int = setting(
+        1000, kind="int", low=4, high=100_000, multiple_of=4, override=True, short="samples",
+        group="flow", label="Posterior samples M", help="posterior samples M (SMC populations)",
+    )  # fmt: skip
+    planner_restarts: int = setting(
+        2, kind="int", low=1, group="flow", label="Planner restarts",
+        help="L-BFGS-B restarts per rating clip",
+    )  # fmt: skip
     # Two-stage selection (app.core.acquisition.Screening): every query scored on this many
     # posterior draws, the best screen_candidates rescored on all samples; 0 = score everything.
-    screen_particles: int = 128
-    screen_candidates: int = 256
+    screen_particles: int = setting(
+        128, kind="int", low=0, high=100_000, group="flow", label="Screening draws",
+        help="posterior draws every query is first scored on (0 = score every query on all M; "
+        "docs/server.md)",
+    )  # fmt: skip
+    screen_candidates: int = setting(
+        256, kind="int", low=1, high=100_000, group="flow", label="Screening candidates",
+        help="best screened queries rescored on all M",
+    )  # fmt: skip
     # The first query is drawn (with the participant's seed) among this many best queries
     # under the shared prior, so participants do not all start with the same clip; 1 = the best.
-    first_query_pool: int = 16
-    query_db: str = "data/queries-s2-n10000-seed0.npz"
-    query_db_checksum: str = ""
-    practice_query: int = 0
-    example_query: int = 1
-    consent_title: str = "Consent to take part"
-    consent_text: str = CONSENT_TEXT
-    instructions_text: str = INSTRUCTIONS_TEXT
-    declined_text: str = "Thank you. You chose not to take part; you may close this page."
-    completion_code: str | None = None
-    redirect_url: str | None = None
-    conditions: list = field(default_factory=list)  # [{"name", "acquisition"?, ...}]
-    prior_from: dict | list | None = None  # {"study", "min_queries"} or participant ids
-    prior: dict | None = None  # the Gaussian fitted from prior_from: {"mean", "cov", ...}
-    extra: dict = field(default_factory=dict)
+    first_query_pool: int = setting(
+        16, kind="int", low=1, high=1000, group="flow", label="First-query pool",
+        help="the first query is drawn per participant among this many best under the shared "
+        "prior (1 = the best, as configurations stored before this setting run); its rank is "
+        "stored with the selection",
+    )  # fmt: skip
+    query_db: str = setting(
+        "data/queries-s2-n10000-seed0.npz", kind="text", high=MAX_TEXT, group="flow",
+        label="Query database (.npz path)",
+        help="path (≤ 1024 characters) of an existing regular file holding a query database "
+        "(its checksum is stored; docs/security.md)",
+    )  # fmt: skip
+    query_db_checksum: str = setting(
+        "", kind="internal", help="the query database's checksum, stored when the study is saved"
+    )
+    practice_query: int = setting(
+        0, kind="int", low=0, group="flow", label="Practice query",
+        help="database index of the practice question",
+    )  # fmt: skip
+    example_query: int = setting(
+        1, kind="int", low=0, group="flow", label="Example query",
+        help="database index of the instructions' example",
+    )  # fmt: skip
+    consent_title: str = setting(
+        "Consent to take part", kind="text", high=MAX_TEXT, group="texts",
+        label="Consent title", help="heading of the consent page",
+    )  # fmt: skip
+    consent_text: str = setting(
+        CONSENT_TEXT, kind="text", high=MAX_TEXT, group="texts", rows=4, label="Consent text",
+        help="the consent question",
+    )  # fmt: skip
+    instructions_text: str = setting(
+        INSTRUCTIONS_TEXT, kind="text", high=MAX_TEXT, group="texts", rows=4,
+        label="Instructions", help="shown with the example clip",
+    )  # fmt: skip
+    declined_text: str = setting(
+        "Thank you. You chose not to take part; you may close this page.", kind="text",
+        high=MAX_TEXT, group="texts", rows=2, label="Text after declining",
+        help="shown after declining",
+    )  # fmt: skip
+    completion_code: str | None = setting(
+        None, kind="optional_text", high=100, group="texts", label="Completion code",
+        help="study-wide; empty = a random code per participant",
+    )  # fmt: skip
+    redirect_url: str | None = setting(
+        None, kind="optional_text", high=2000, group="texts", label="Redirect URL",
+        help="http(s) URL with a host (scheme in any case); {code} is filled in, e.g. "
+        "https://app.prolific.com/submissions/complete?cc={code}",
+    )  # fmt: skip
+    conditions: list = setting(
+        factory=list, kind="conditions", group="conditions",
+        help='[{"name", and overrides of the settings a condition may override}], unique names',
+    )  # fmt: skip
+    prior_from: dict | list | None = setting(
+        None, kind="prior_from", group="prior",
+        help='{"study": slug, "min_queries": 50} or a list of participant ids',
+    )  # fmt: skip
+    prior: dict | None = setting(
+        None, kind="internal", help="the Gaussian fitted from prior_from when the study is saved"
+    )
+    extra: dict = setting(
+        factory=dict, kind="internal", help="keys of a stored configuration this version lacks"
+    )
+
+    @classmethod
+    def settings(cls) -> dict[str, Setting]:
+        """Every field's declaration, by name, in declaration order."""
+        out = {}
+        for f in fields(cls):
+            default = f.default_factory() if f.default is MISSING else f.default
+            out[f.name] = replace(f.metadata["setting"], name=f.name, default=default)
+        return out
 
     def validate(self) -> StudyConfig:
         """Raise BadInputError unless every value is usable; return self."""
@@ -84,7 +223,8 @@ class StudyConfig:
             try:
                 check_config(replace(self, conditions=[], **overrides))
             except BadInputError as exc:
-                raise BadInputError(f"condition {condition['name']!r}: {exc.detail}") from exc
+                message = f"condition {condition['name']!r}: {exc.detail}"
+                raise BadInputError(message, field="conditions") from exc
         return self
 
     def for_condition(self, name: str | None) -> StudyConfig:
@@ -109,68 +249,98 @@ class StudyConfig:
         return config
 
 
+SETTINGS = StudyConfig.settings()
+EDITABLE = tuple(name for name, s in SETTINGS.items() if s.editable)
+CONDITION_OVERRIDES = tuple(name for name, s in SETTINGS.items() if s.override)
+INT_FIELDS = tuple(name for name, s in SETTINGS.items() if s.kind == "int")
+TEXT_FIELDS = tuple(name for name, s in SETTINGS.items() if s.kind == "text")
+
+
 def _is_int(value: object) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
-def _check_numbers(config: StudyConfig) -> None:
-    for name in INT_FIELDS:
-        if not _is_int(getattr(config, name)):
-            raise BadInputError(f"{name} must be an integer")
-    if config.modes < 1 or config.modes > 6:
-        raise BadInputError("modes k must be between 1 and 6")
-    if config.subqueries < 1 or config.subqueries > 6:
-        raise BadInputError("subqueries s must be between 1 and 6")
-    if config.n_queries < 1 or config.n_queries > 1000:
-        raise BadInputError("n_queries must be between 1 and 1000")
-    if config.n_ratings < 0 or config.n_ratings > 50:
-        raise BadInputError("n_ratings must be between 0 and 50")
-    if config.samples < 4 or config.samples % 4 or config.samples > 100_000:
-        raise BadInputError("samples must be a multiple of 4 between 4 and 100000 (SMC)")
-    if config.planner_restarts < 1:
-        raise BadInputError("planner_restarts must be >= 1")
-    if not 0 <= config.screen_particles <= 100_000:
-        raise BadInputError("screen_particles must be between 0 (no screening) and 100000")
-    if not 1 <= config.screen_candidates <= 100_000:
-        raise BadInputError("screen_candidates must be between 1 and 100000")
-    if not 1 <= config.first_query_pool <= 1000:
-        raise BadInputError("first_query_pool must be between 1 (the best query) and 1000")
+def _check_int(s: Setting, value: object) -> None:
+    if not _is_int(value):
+        raise BadInputError(f"{s.name} must be an integer", field=s.name)
+    low, high = s.low if s.low is not None else value, s.high if s.high is not None else value
+    if value < low or value > high or (s.multiple_of and value % s.multiple_of):
+        raise BadInputError(f"{s.name} must be {_int_rule(s)}", field=s.name)
+
+
+def _int_rule(s: Setting) -> str:
+    step = f"a multiple of {s.multiple_of} " if s.multiple_of else ""
+    if s.high is None:
+        return f"{step or 'an integer '}>= {s.low}"
+    return f"{step}between {s.low} and {s.high}"
+
+
+def _check_text(s: Setting, value: object) -> None:
+    if s.kind == "optional_text" and value is None:
+        return
+    if not isinstance(value, str):
+        rule = "a text or null" if s.kind == "optional_text" else "a non-empty text"
+        raise BadInputError(f"{s.name} must be {rule}", field=s.name)
+    if s.kind == "text" and not value.strip():
+        raise BadInputError(f"{s.name} must be a non-empty text", field=s.name)
+    if s.high is not None and len(value) > s.high:
+        raise BadInputError(f"{s.name} must be at most {s.high} characters", field=s.name)
+
+
+def _check_choice(s: Setting, value: object) -> None:
+    if value not in s.choices:
+        raise BadInputError(f"{s.name} must be one of {', '.join(s.choices)}", field=s.name)
+
+
+def _check_declared(config: StudyConfig) -> None:
+    """The checks every setting's declaration implies (kind and bounds)."""
+    for name, s in SETTINGS.items():
+        value = getattr(config, name)
+        if s.kind == "int":
+            _check_int(s, value)
+        elif s.kind in ("text", "optional_text"):
+            _check_text(s, value)
+        elif s.kind == "choice":
+            _check_choice(s, value)
     if config.n_ratings and config.modes != 2:
-        raise BadInputError("rating items need k = 2 modes (validation weights of ŵ_1, ŵ_2)")
+        raise BadInputError(
+            "rating items need k = 2 modes (validation weights of ŵ_1, ŵ_2)", field="modes"
+        )
 
 
 def _check_transition_prior(config: StudyConfig) -> None:
     from app.core.model import transition_prior
 
-    G = config.transition_prior
-    if isinstance(G, str) and G not in ("uniform", "identity", "band"):
-        raise BadInputError("transition_prior must be uniform, identity, band or a k×k matrix")
+    G, where = config.transition_prior, "transition_prior"
+    if isinstance(G, str) and G not in TRANSITION_KINDS:
+        raise BadInputError(
+            "transition_prior must be uniform, identity, band or a k×k matrix", field=where
+        )
     if not isinstance(G, str):
         ok = isinstance(G, list) and all(
             isinstance(row, list) and all(_is_int(x) or isinstance(x, float) for x in row)
             for row in G
         )
         if not ok or not G:
-            raise BadInputError("transition_prior matrix must be a list of rows of numbers")
+            raise BadInputError(
+                "transition_prior matrix must be a list of rows of numbers", field=where
+            )
         if any(len(row) != len(G[0]) for row in G):
-            raise BadInputError("transition_prior matrix rows must all have the same length")
+            raise BadInputError(
+                "transition_prior matrix rows must all have the same length", field=where
+            )
     try:
         transition_prior(G, config.modes)
     except ValueError as exc:
-        raise BadInputError(f"transition_prior: {exc}") from exc
+        raise BadInputError(f"transition_prior: {exc}", field=where) from exc
 
 
-def _check_texts(config: StudyConfig) -> None:
-    for name in TEXT_FIELDS:
-        value = getattr(config, name)
-        if not isinstance(value, str) or not value.strip():
-            raise BadInputError(f"{name} must be a non-empty text")
-    for name in ("completion_code", "redirect_url"):
-        value = getattr(config, name)
-        if value is not None and not isinstance(value, str):
-            raise BadInputError(f"{name} must be a text or null")
+def _check_redirect(config: StudyConfig) -> None:
     if config.redirect_url and not _is_web_url(config.redirect_url):
-        raise BadInputError("redirect_url must start with https:// or http:// and name a host")
+        raise BadInputError(
+            "redirect_url must start with https:// or http:// and name a host",
+            field="redirect_url",
+        )
 
 
 def _is_web_url(url: str) -> bool:
@@ -180,48 +350,70 @@ def _is_web_url(url: str) -> bool:
 
 
 def _check_conditions(config: StudyConfig) -> None:
+    def bad(message: str) -> BadInputError:
+        return BadInputError(message, field="conditions")
+
     if not isinstance(config.conditions, list):
-        raise BadInputError("conditions must be a list")
+        raise bad("conditions must be a list")
     names = []
     for condition in config.conditions:
         if not isinstance(condition, dict) or not isinstance(condition.get("name"), str):
-            raise BadInputError('each condition must be an object with a "name"')
+            raise bad('each condition must be an object with a "name"')
         unknown = set(condition) - {"name", *CONDITION_OVERRIDES}
         if unknown:
             allowed = ", ".join(CONDITION_OVERRIDES)
-            raise BadInputError(f"condition keys {sorted(unknown)} unknown (allowed: {allowed})")
+            raise bad(f"condition keys {sorted(unknown)} unknown (allowed: {allowed})")
         if not condition["name"].strip() or len(condition["name"]) > 100:
-            raise BadInputError("a condition name must be 1-100 characters")
+            raise bad("a condition name must be 1-100 characters")
         names.append(condition["name"])
     if len(set(names)) != len(names):
-        raise BadInputError("condition names must be unique")
+        raise bad("condition names must be unique")
 
 
 def _check_prior_from(config: StudyConfig) -> None:
     source = config.prior_from
+
+    def bad(message: str) -> BadInputError:
+        return BadInputError(message, field="prior_from")
+
     if source is None:
         return
     if isinstance(source, list):
         if not source or not all(isinstance(x, str) for x in source):
-            raise BadInputError("prior_from as a list must hold participant ids")
+            raise bad("prior_from as a list must hold participant ids")
         return
     if not isinstance(source, dict) or not isinstance(source.get("study"), str):
-        raise BadInputError('prior_from must be {"study": slug, "min_queries": n} or a list')
+        raise bad('prior_from must be {"study": slug, "min_queries": n} or a list')
     if set(source) - {"study", "min_queries"}:
-        raise BadInputError('prior_from takes only "study" and "min_queries"')
+        raise bad('prior_from takes only "study" and "min_queries"')
     if not _is_int(source.get("min_queries", 1)) or source.get("min_queries", 1) < 1:
-        raise BadInputError("prior_from.min_queries must be an integer >= 1")
+        raise bad("prior_from.min_queries must be an integer >= 1")
 
 
 def check_config(config: StudyConfig) -> None:
-    """Raise BadInputError with a clear message unless ``config`` is usable."""
-    if config.acquisition not in ACQUISITIONS:
-        raise BadInputError(f"acquisition must be one of {', '.join(ACQUISITIONS)}")
-    _check_numbers(config)
+    """Raise BadInputError (naming the field) with a clear message unless ``config`` is usable."""
+    _check_declared(config)
     _check_transition_prior(config)
-    _check_texts(config)
+    _check_redirect(config)
     _check_conditions(config)
     _check_prior_from(config)
+
+
+def doc_table() -> str:
+    """The configuration table of docs/admin-api.md (checked against it by a test)."""
+    lines = [
+        "| key | kind | default | bounds | condition may override | meaning |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, s in SETTINGS.items():
+        if not s.editable:
+            continue
+        shown = "null" if s.default is None else f"`{json.dumps(s.default, ensure_ascii=False)}`"
+        if len(shown) > 40:
+            shown = "a text (`StudyConfig`)"
+        override = "yes" if s.override else ""
+        lines.append(f"| `{name}` | {s.kind} | {shown} | {s.bounds()} | {override} | {s.help} |")
+    return "\n".join(lines)
 
 
 def config_of(study: Study) -> StudyConfig:
@@ -252,25 +444,20 @@ def get_public_or_raise(*, session: Session, slug: str) -> Study:
 
 
 def get_or_raise(*, session: Session, slug: str, open_only: bool = True) -> Study:
-    """Return the (open) study with ``slug`` or raise NotFoundError."""
+    """Return the study with ``slug`` (``open_only``: only if open) or raise NotFoundError.
+
+    The one lookup: participants' routes use ``open_only``, the researcher's services not.
+    (Studies are created by ``app.study.admin.create_study`` only, whoever creates them.)
+    """
     study = get(session=session, slug=slug)
-    if study is None or (open_only and not study.is_open):
+    if study is None:
+        raise NotFoundError(f"no {'open ' if open_only else ''}study {slug!r}")
+    if open_only and study.status != "open":
         raise NotFoundError(f"no open study {slug!r}")
     return study
 
 
 def list_open(*, session: Session) -> list[Study]:
     """Return every open study, oldest first."""
-    return list(session.scalars(select(Study).where(Study.is_open).order_by(Study.id)))
-
-
-def create(*, session: Session, slug: str, name: str, config: StudyConfig) -> Study:
-    """Create a study (slug must be new)."""
-    if get(session=session, slug=slug) is not None:
-        raise BadInputError(f"study {slug!r} exists")
-    study = Study(
-        slug=slug, name=name, config=asdict(config.validate()), config_version=CONFIG_VERSION
-    )
-    session.add(study)
-    session.flush()
-    return study
+    stmt = select(Study).where(Study.status == "open").order_by(Study.id)
+    return list(session.scalars(stmt))

@@ -11,9 +11,10 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import StreamingResponse
 from sqlalchemy.orm import Session
 
-from app.study import admin, dryrun, exports
+from app.study import admin, exports, studies
 from app.study.errors import NotFoundError
 from app.study.models import Study
+from app.web import dryrun
 from app.web.admin_schemas import DryRunIn, StudyIn, StudyOut, StudyPatch
 from app.web.auth import require_admin
 from app.web.deps import SessionDep
@@ -28,7 +29,7 @@ def study_out(study: Study, counts: dict) -> StudyOut:
         slug=study.slug,
         name=study.name,
         status=study.status,
-        is_open=study.is_open,
+        is_open=study.status == "open",  # kept in the API; the table has status only
         config_version=study.config_version,
         config=study.config,
         counts=counts,
@@ -62,7 +63,7 @@ def create_study(body: StudyIn, request: Request, session: SessionDep) -> StudyO
 @router.get("/admin/studies/{slug}")
 def get_study(slug: str, session: SessionDep) -> StudyOut:
     """Return one study (any status) with its configuration and counts."""
-    return counted(admin.get_or_raise(session=session, slug=slug), session)
+    return counted(studies.get_or_raise(session=session, slug=slug, open_only=False), session)
 
 
 @router.patch("/studies/{slug}")
@@ -104,7 +105,7 @@ def export(
     if fmt not in exports.FORMATS:
         raise NotFoundError(f"unknown export format {fmt!r} (csv or json)")
     state = request.app.state
-    study = admin.get_or_raise(session=session, slug=slug)
+    study = studies.get_or_raise(session=session, slug=slug, open_only=False)
     job = exports.Export(sessions=state.sessions, resources=state.resources, study=study, kind=kind)
     rows = job.rows(exports.parse_simulated(simulated))
     session.commit()  # release SQLite's write lock: the rows are read in their own transactions

@@ -1,38 +1,36 @@
 """The dashboard's HTML forms: study form values ⇄ configuration dicts, and the calls of the
-admin services behind each form (create, edit, open/pause/close, delete, dry run)."""
+admin services behind each form (create, edit, open/pause/close, delete, dry run).
+
+The study form's fields are the settings declared in ``app.study.studies`` (``SETTINGS``: kind,
+label, help, bounds, fieldset); a service's error names its field (``StudyError.field``)."""
 
 from __future__ import annotations
 
-import re
 from dataclasses import asdict
 
 from fastapi import Request
 from sqlalchemy.orm import Session
 
-from app.study import admin, dashboard
+from app.study import admin, dashboard, studies
 from app.study.errors import BadInputError, StudyError
 from app.study.models import Study
-from app.study.studies import ACQUISITIONS, INT_FIELDS, StudyConfig, config_of
-from app.web import auth
+from app.study.studies import StudyConfig, config_of
+from app.web import auth, dryrun
 
-TEXT_FIELDS = (
-    "query_db",
-    "consent_title",
-    "consent_text",
-    "instructions_text",
-    "declined_text",
-)
-OPTIONAL_FIELDS = ("completion_code", "redirect_url")
-TRANSITION_KINDS = ("uniform", "identity", "band", "matrix")
+TRANSITION_KINDS = (*studies.TRANSITION_KINDS, "matrix")
 CONDITION_ROWS = 4
 DRY_RUN_USERS = ("oracle", "noisy")
-# Where a service's message belongs on the form: the first of these names it mentions.
-FIELD_NAMES = (
-    "slug", "name", "transition_prior", "prior_from", "conditions", "condition", "acquisition",
-    "planner_restarts", "screen_particles", "screen_candidates", "first_query_pool",
-    "practice_query", "example_query", "n_queries", "n_ratings", "samples",
-    "modes", "subqueries", "query_db", *TEXT_FIELDS[1:], *OPTIONAL_FIELDS,
-)  # fmt: skip
+# The form's fieldsets and the settings in each, in declaration order (studies.SETTINGS).
+GROUPS = (("model", "Model"), ("flow", "Flow and learning"), ("texts", "Texts and completion"))
+
+
+def _fields(*kinds: str) -> tuple[str, ...]:
+    return tuple(n for n, s in studies.SETTINGS.items() if s.kind in kinds and s.group)
+
+
+INT_FIELDS, TEXT_FIELDS = _fields("int"), _fields("text", "choice")
+OPTIONAL_FIELDS = _fields("optional_text")
+OVERRIDES = tuple(studies.SETTINGS[n] for n in studies.CONDITION_OVERRIDES)
 
 
 async def read_form(request: Request) -> dict[str, str]:
@@ -43,28 +41,17 @@ async def read_form(request: Request) -> dict[str, str]:
     return values
 
 
-def field_of(message: str) -> str | None:
-    """The form field a validation message is about (None: a message for the whole form)."""
-    if re.match(r"study '.*' exists", message):
-        return "slug"
-    for name in FIELD_NAMES:
-        if re.search(rf"(^|[^a-z_]){name}([^a-z_]|$)", message):
-            return "conditions" if name == "condition" else name
-    return None
-
-
 def form_values(study: Study | None) -> dict[str, str]:
     """The form's initial values: the study's configuration, or the defaults for a new one."""
     config = config_of(study) if study is not None else StudyConfig()
     data = asdict(config)
     values = {k: "" if data[k] is None else str(data[k]) for k in (*INT_FIELDS, *TEXT_FIELDS)}
     values.update({k: data[k] or "" for k in OPTIONAL_FIELDS})
-    values["acquisition"] = config.acquisition
     G = config.transition_prior
     values["transition_prior"] = G if isinstance(G, str) else "matrix"
     values["transition_matrix"] = "" if isinstance(G, str) else matrix_text(G)
     for i, condition in enumerate(config.conditions[:CONDITION_ROWS]):
-        for key in ("name", "acquisition", "n_queries", "samples"):
+        for key in ("name", *studies.CONDITION_OVERRIDES):
             values[f"condition_{key}_{i}"] = str(condition.get(key, ""))
     source = config.prior_from
     if isinstance(source, dict):
@@ -108,13 +95,14 @@ def _conditions(values: dict[str, str], errors: dict[str, str]) -> list[dict]:
         if not name:
             continue
         condition: dict = {"name": name}
-        if values.get(f"condition_acquisition_{i}"):
-            condition["acquisition"] = values[f"condition_acquisition_{i}"]
-        for key in ("n_queries", "samples"):
-            if values.get(f"condition_{key}_{i}", "").strip():
-                number = _int(values, f"condition_{key}_{i}", errors)
-                if number is not None:
-                    condition[key] = number
+        for s in OVERRIDES:
+            key = f"condition_{s.name}_{i}"
+            if not values.get(key, "").strip():
+                continue  # the study's value
+            if s.kind != "int":
+                condition[s.name] = values[key]
+            elif (number := _int(values, key, errors)) is not None:
+                condition[s.name] = number
         out.append(condition)
     if any(k.startswith("condition_") for k in errors):
         errors["conditions"] = "condition sizes must be whole numbers"
@@ -127,7 +115,6 @@ def config_from_form(values: dict[str, str]) -> tuple[dict, dict[str, str]]:
     config: dict = {k: _int(values, k, errors) for k in INT_FIELDS}
     config.update({k: values.get(k, "") for k in TEXT_FIELDS})
     config.update({k: values.get(k, "").strip() or None for k in OPTIONAL_FIELDS})
-    config["acquisition"] = values.get("acquisition", "")
     kind = values.get("transition_prior", "uniform")
     if kind == "matrix":
         config["transition_prior"] = _matrix(values.get("transition_matrix", ""), errors)
@@ -158,14 +145,18 @@ def form_context(
         "errors": errors or {},
         "message": message,
         "locked": locked,
-        "acquisitions": ACQUISITIONS,
+        "groups": [
+            (title, [s for s in studies.SETTINGS.values() if s.group == group])
+            for group, title in GROUPS
+        ],
+        "overrides": OVERRIDES,
         "transition_kinds": TRANSITION_KINDS,
         "condition_rows": range(CONDITION_ROWS),
     }
 
 
 def _failed(study: Study | None, values: dict, exc: StudyError, *, locked: bool = False) -> dict:
-    field = field_of(exc.detail)
+    field = exc.field  # the setting (or slug, name) the service's message is about
     errors = {field: exc.detail} if field else {}
     return form_context(study, values, errors, None if field else exc.detail, locked=locked)
 
@@ -191,7 +182,7 @@ def create_study(*, session: Session, form: dict[str, str], resources) -> str | 
 
 def update_study(*, session: Session, slug: str, form: dict[str, str], resources) -> str | dict:  # noqa: ANN001
     """Save an edited study: its slug, or the form context with the errors."""
-    study = admin.get_or_raise(session=session, slug=slug)
+    study = studies.get_or_raise(session=session, slug=slug, open_only=False)
     locked = admin.has_started(session=session, study=study)
     if "n_queries" not in form:  # the locked form sends only the name
         admin.update_study(session=session, slug=slug, resources=resources, name=form.get("name"))
@@ -212,7 +203,7 @@ def update_study(*, session: Session, slug: str, form: dict[str, str], resources
 
 def edit_context(*, session: Session, slug: str) -> dict:
     """The filled study form, marked locked once a real participant has started."""
-    study = admin.get_or_raise(session=session, slug=slug)
+    study = studies.get_or_raise(session=session, slug=slug, open_only=False)
     locked = admin.has_started(session=session, study=study)
     message = (
         "A participant has started this study, so its configuration can no longer change "
@@ -244,11 +235,10 @@ def studies_overview(*, session: Session) -> dict:
 
 def start_dry_run(*, session: Session, slug: str, n: int, user: str, request: Request) -> dict:
     """Start a dry run of ``n`` simulated participants; the job id and where to poll it."""
-    from app.study import dryrun
-
     admin.get_for_dry_run(session=session, slug=slug)
-    if not 1 <= n <= 50:
-        raise BadInputError("a dry run takes 1 to 50 simulated participants")
+    low, high = dryrun.DRY_RUN_SIZE
+    if not low <= n <= high:
+        raise BadInputError(f"a dry run takes {low} to {high} simulated participants")
     if user not in DRY_RUN_USERS:
         raise BadInputError(f"the simulated user must be one of {', '.join(DRY_RUN_USERS)}")
     app = request.app

@@ -13,7 +13,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, Form, Request
 from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Response
 
-from app.study import admin, analysis, dashboard
+from app.study import admin, analysis, dashboard, studies
 from app.web import admin_figures, admin_forms, auth
 from app.web.deps import SessionDep
 
@@ -201,7 +201,7 @@ def start_dry_run(
 @router.get("/studies/{slug}.json")
 def dashboard_json(slug: str, _: auth.AdminPageDep, session: SessionDep) -> dict:
     """The live dashboard of a study as JSON (polled by the page)."""
-    study = admin.get_or_raise(session=session, slug=slug)
+    study = studies.get_or_raise(session=session, slug=slug, open_only=False)
     return dashboard.study_dashboard(session=session, study=study)
 
 
@@ -210,13 +210,13 @@ def dashboard_page(
     request: Request, slug: str, _: auth.AdminPageDep, session: SessionDep
 ) -> HTMLResponse:
     """Render the live dashboard of a study."""
-    study = admin.get_or_raise(session=session, slug=slug)
+    study = studies.get_or_raise(session=session, slug=slug, open_only=False)
     context = dashboard.study_dashboard(session=session, study=study)
     return render(request, "admin/study.html", context)
 
 
 def _analysis(request: Request, session: SessionDep, slug: str, simulated: bool) -> dict:
-    study = admin.get_or_raise(session=session, slug=slug)
+    study = studies.get_or_raise(session=session, slug=slug, open_only=False)
     resources = request.app.state.resources
     return analysis.study_analysis(
         session=session, study=study, resources=resources, include_simulated=simulated

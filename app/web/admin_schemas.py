@@ -1,14 +1,16 @@
-"""Request and response bodies of the admin API (types and bounds; the study services check
-the rest: G row-stochastic, s equal to the query database's, samples a multiple of 4, ...)."""
+"""Request and response bodies of the admin API. A study's configuration (``StudyConfigIn``)
+is derived from the settings' declarations in ``app.study.studies`` (types and bounds); the
+study services check the rest (G row-stochastic, s equal to the query database's, ...)."""
 
 from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictInt, StringConstraints
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, StringConstraints, create_model
 
-Acquisition = Literal["information", "volume", "random"]
-Text = Annotated[str, StringConstraints(min_length=1, max_length=20_000)]
+from app.study.studies import SETTINGS, Setting
+from app.web.dryrun import DRY_RUN_SIZE
+
 Name = Annotated[str, StringConstraints(min_length=1, max_length=200, strip_whitespace=True)]
 Slug = Annotated[str, StringConstraints(pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$")]
 PositiveInt = Annotated[StrictInt, Field(ge=1)]
@@ -20,13 +22,25 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-class ConditionIn(Strict):
-    """A between-subject condition and what it overrides."""
-
-    name: Annotated[str, StringConstraints(min_length=1, max_length=100)]
-    acquisition: Acquisition | None = None
-    n_queries: PositiveInt | None = None
-    samples: PositiveInt | None = None
+def _setting_type(s: Setting, *, bounded: bool = True) -> object:
+    """The pydantic type of a study setting, from its declaration (``studies.SETTINGS``)."""
+    if s.kind == "int":
+        if not bounded:  # a condition's override: the service checks it, naming the condition
+            return StrictInt
+        return Annotated[StrictInt, Field(ge=s.low, le=s.high, multiple_of=s.multiple_of)]
+    if s.kind == "text":
+        return Annotated[str, StringConstraints(min_length=1, max_length=s.high)]
+    if s.kind == "optional_text":
+        return Annotated[str, StringConstraints(max_length=s.high)]
+    if s.kind == "choice":
+        return Literal[s.choices]
+    if s.kind == "transition_prior":
+        return Literal[s.choices] | list[list[float]]
+    if s.kind == "conditions":
+        return list[ConditionIn]
+    if s.kind == "prior_from":
+        return PriorFromIn | Annotated[list[str], Field(min_length=1)]
+    raise ValueError(f"setting {s.name} of kind {s.kind} has no API type")
 
 
 class PriorFromIn(Strict):
@@ -36,35 +50,45 @@ class PriorFromIn(Strict):
     min_queries: PositiveInt = 50
 
 
-class StudyConfigIn(Strict):
-    """A study's configuration; every key is optional (the defaults of ``StudyConfig``)."""
+class ConditionBase(Strict):
+    """A between-subject condition and what it overrides."""
 
-    modes: PositiveInt | None = None
-    subqueries: PositiveInt | None = None
-    transition_prior: Literal["uniform", "identity", "band"] | list[list[float]] | None = None
-    n_queries: PositiveInt | None = None
-    n_ratings: Annotated[StrictInt, Field(ge=0)] | None = None
-    acquisition: Acquisition | None = None
-    samples: PositiveInt | None = None
-    planner_restarts: PositiveInt | None = None
-    screen_particles: Annotated[StrictInt, Field(ge=0, le=100_000)] | None = None
-    screen_candidates: Annotated[StrictInt, Field(ge=1, le=100_000)] | None = None
-    first_query_pool: Annotated[StrictInt, Field(ge=1, le=1000)] | None = None
-    query_db: Text | None = None
-    practice_query: Annotated[StrictInt, Field(ge=0)] | None = None
-    example_query: Annotated[StrictInt, Field(ge=0)] | None = None
-    consent_title: Text | None = None
-    consent_text: Text | None = None
-    instructions_text: Text | None = None
-    declined_text: Text | None = None
-    completion_code: Annotated[str, StringConstraints(max_length=100)] | None = None
-    redirect_url: Annotated[str, StringConstraints(max_length=2000)] | None = None
-    conditions: list[ConditionIn] | None = None
-    prior_from: PriorFromIn | Annotated[list[str], Field(min_length=1)] | None = None
+    name: Annotated[str, StringConstraints(min_length=1, max_length=100)]
+
+
+# The keys a condition may override are the settings declared with override=True; their
+# bounds are the study's checks (so the message names the condition).
+ConditionIn = create_model(
+    "ConditionIn",
+    __base__=ConditionBase,
+    __doc__=ConditionBase.__doc__,
+    **{
+        name: (_setting_type(s, bounded=False) | None, None)
+        for name, s in SETTINGS.items()
+        if s.override
+    },
+)
+
+
+class StudyConfigBase(Strict):
+    """A study's configuration; every key is optional (the defaults of ``StudyConfig``)."""
 
     def changes(self) -> dict:
         """The keys the request set (null clears completion_code, redirect_url, prior_from)."""
         return self.model_dump(exclude_unset=True, exclude_none=False)
+
+
+# One field per editable setting, typed and bounded by its declaration in app/study/studies.py.
+StudyConfigIn = create_model(
+    "StudyConfigIn",
+    __base__=StudyConfigBase,
+    __doc__=StudyConfigBase.__doc__,
+    **{
+        name: (_setting_type(s) | None, Field(None, description=s.help))
+        for name, s in SETTINGS.items()
+        if s.editable
+    },
+)
 
 
 class StudyIn(Strict):
@@ -97,6 +121,6 @@ class StudyOut(BaseModel):
 class DryRunIn(Strict):
     """Start a dry run of simulated participants."""
 
-    n: Annotated[StrictInt, Field(ge=1, le=200)] = 5
+    n: Annotated[StrictInt, Field(ge=DRY_RUN_SIZE[0], le=DRY_RUN_SIZE[1])] = 5
     user: Literal["oracle", "noisy"] = "oracle"
     queries: PositiveInt | None = None

@@ -17,10 +17,10 @@ from fastapi.templating import Jinja2Templates
 from app.study import studies
 from app.study.background import BackgroundPlanner
 from app.study.db import make_engine, make_sessionmaker
-from app.study.resources import Resources
-from app.web import admin_api, admin_pages, api, errors, pages, security
+from app.study.learning.runtime import Resources
+from app.study.learning.turn import ParticipantLocks
+from app.web import admin_api, admin_pages, api, dryrun, errors, pages, security
 from app.web.auth import ensure_admin_token
-from app.web.deps import ParticipantLocks
 from app.web.settings import Settings
 
 
@@ -30,7 +30,9 @@ def create_app(settings: Settings) -> FastAPI:
     settings = replace(settings, admin_token=ensure_admin_token(settings))
     engine = make_engine(settings.database_url)
     resources = Resources(
-        selection_workers=settings.selection_workers, planner_workers=settings.planner_workers
+        selection_workers=settings.selection_workers,
+        planner_workers=settings.planner_workers,
+        query_db_policy=security.query_db_policy(settings),
     )
     sessions = make_sessionmaker(engine)
     locks = ParticipantLocks()
@@ -59,6 +61,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.state.planner = planner
     loader = jinja2.FileSystemLoader(settings.templates_dir)
     app.state.templates = Jinja2Templates(env=jinja2.Environment(loader=loader, autoescape=True))
+    app.state.templates.env.globals["dry_run_size"] = dryrun.DRY_RUN_SIZE  # the form's bounds
     Path(settings.static_dir).mkdir(parents=True, exist_ok=True)
     app.mount("/static", StaticFiles(directory=settings.static_dir), name="static")
     app.include_router(api.router)

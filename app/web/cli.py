@@ -81,33 +81,48 @@ def admin_token(settings: Settings | None = None) -> str:
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    """Create the demo study unless it exists; print the participant link and admin token."""
-    from app.study import studies
+    """Create the demo study unless it exists (open, through the API's checks:
+    ``admin.create_study``); print the participant link and admin token."""
+    from app.study import admin, studies
     from app.study.db import make_engine, make_sessionmaker, transaction
-    from app.study.studies import StudyConfig
+    from app.study.errors import StudyError
+    from app.study.learning.runtime import Resources
+    from app.web.security import query_db_policy
 
     settings = Settings.from_env()
     path = Path(args.query_db or settings.query_db)
-    checksum = ensure_query_db(path)
-    config = StudyConfig(
-        n_queries=args.queries,
-        n_ratings=args.ratings,
-        samples=args.samples,
-        acquisition=args.acquisition,
-        query_db=str(path.resolve()),
-        query_db_checksum=checksum,
-        redirect_url=args.redirect_url,
-        completion_code=args.completion_code,
-    )
+    ensure_query_db(path)
+    config = {
+        "n_queries": args.queries,
+        "n_ratings": args.ratings,
+        "samples": args.samples,
+        "acquisition": args.acquisition,
+        "query_db": str(path.resolve()),
+        "redirect_url": args.redirect_url,
+        "completion_code": args.completion_code,
+    }
     engine = make_engine(settings.database_url)
-    with transaction(make_sessionmaker(engine)) as session:
-        study = studies.get(session=session, slug=args.slug)
-        if study is None:
-            study = studies.create(session=session, slug=args.slug, name=args.name, config=config)
-            print(f"created study {args.slug!r}")
-        else:
-            print(f"study {args.slug!r} exists (unchanged)")
-    engine.dispose()
+    resources = Resources(query_db_policy=query_db_policy(settings))
+    try:
+        with transaction(make_sessionmaker(engine)) as session:
+            if studies.get(session=session, slug=args.slug) is None:
+                admin.create_study(
+                    session=session,
+                    slug=args.slug,
+                    name=args.name,
+                    config=config,
+                    resources=resources,
+                    open_now=True,
+                )
+                print(f"created study {args.slug!r}")
+            else:
+                print(f"study {args.slug!r} exists (unchanged)")
+    except StudyError as exc:
+        print(f"cannot create study {args.slug!r}: {exc.detail}")
+        return 2
+    finally:
+        resources.close()
+        engine.dispose()
     print(f"participant link: http://127.0.0.1:8000/s/{args.slug}")
     print(f"admin token: {admin_token(settings)}")
     return 0
@@ -120,7 +135,7 @@ def run_dry_run(args: argparse.Namespace) -> int:
     import httpx
     import numpy as np
 
-    from app.study import dryrun
+    from app.web import dryrun
 
     settings = Settings.from_env()
     truths = json.loads(Path(args.truths_file).read_text()) if args.truths_file else None

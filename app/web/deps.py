@@ -1,10 +1,9 @@
-"""Request dependencies: the per-request session, the authenticated participant, locks."""
+"""Request dependencies: the per-request session, the authenticated participant (a thin actor
+over ``app.study.learning.turn``)."""
 
 from __future__ import annotations
 
-import threading
-import weakref
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Annotated
@@ -12,35 +11,13 @@ from typing import Annotated
 from fastapi import Depends, Request
 from sqlalchemy.orm import Session
 
-from app.study import faults, learning, participants
-from app.study.db import participant_lock
+from app.study import faults, participants
+from app.study.learning import turn
+from app.study.learning.runtime import Resources
+from app.study.learning.turn import ParticipantLocks, Schedule
 from app.study.models import Participant
-from app.study.resources import Resources
-from app.study.state import get_state
 
 COOKIE_PREFIX = "rdyn_p_"
-MAX_FOLLOW_UPS = 4
-
-
-class ParticipantLocks:
-    """One lock per participant, so one participant's actions and updates run one at a time."""
-
-    def __init__(self) -> None:
-        self._locks: weakref.WeakValueDictionary[str, threading.Lock] = (
-            weakref.WeakValueDictionary()
-        )
-        self._guard = threading.Lock()
-
-    @contextmanager
-    def hold(self, participant_id: str) -> Iterator[None]:
-        """Hold the participant's lock for the duration of the block."""
-        with self._guard:
-            lock = self._locks.get(participant_id)
-            if lock is None:
-                lock = threading.Lock()
-                self._locks[participant_id] = lock
-        with lock:
-            yield
 
 
 WRITE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
@@ -76,51 +53,28 @@ def presented_tokens(request: Request) -> list[str]:
 
 @dataclass
 class Actor:
-    """The authenticated participant of a request, with the request's session."""
+    """The authenticated participant of a request, with the request's session: a thin handle
+    on ``learning.turn`` (the locks and the commit–work–apply loop live there)."""
 
     session: Session
     participant_id: str
     resources: Resources
     locks: ParticipantLocks
     # BackgroundPlanner.schedule: rating items are planned there, never in the request
-    background: Callable[..., None] | None = None
+    background: Schedule | None = None
 
     @contextmanager
     def turn(self) -> Iterator[Participant]:
-        """Take the participant's lock and yield a freshly loaded participant."""
-        with (
-            self.locks.hold(self.participant_id),
-            participant_lock(self.session, self.participant_id),
-        ):
-            self.session.expire_all()
-            yield self.session.get_one(Participant, self.participant_id)
+        """Take the participant's locks and yield a freshly loaded participant."""
+        with turn.locked(self.session, self.participant_id, self.locks.hold) as participant:
+            yield participant or self.session.get_one(Participant, self.participant_id)
 
     def settle(self) -> dict:
-        """Commit what was recorded, do any pending numerical work in its own transaction
-        (none is open while computing), and return the participant's state.
-
-        With a background planner, a rating item is never planned here: the participant's
-        due item is scheduled (urgent when they wait for it: the state says ``preparing``).
-        """
-        session, resources = self.session, self.resources
-        participant = session.get_one(Participant, self.participant_id)
-        background = self.background
-        for _ in range(MAX_FOLLOW_UPS):
-            session.commit()  # the answer is durable before any posterior work starts
-            if participant.phase == "rating" and background is not None:
-                break  # rating items: the background planner's (no snapshot read here)
-            work = learning.pending_work(session=session, participant=participant)
-            session.commit()
-            if work is None:
-                break
-            faults.point("answer:after_commit")  # committed; posterior work next
-            result = learning.compute(work=work, resources=resources)
-            learning.apply(session=session, participant=participant, result=result)
-        session.commit()
-        if participant.phase == "rating" and background is not None:
-            waiting = learning.waiting_for_item(session=session, participant=participant)
-            background(participant.id, urgent=waiting)
-        return get_state(session=session, resources=resources, participant=participant)
+        """Commit the action, do the pending numerical work, return the state (``Turn.settle``)."""
+        participant = self.session.get_one(Participant, self.participant_id)
+        return turn.Turn.of(self.session, participant, self.resources).settle(
+            background=self.background
+        )
 
 
 # scope="function": the session's exit (its commit) runs before the response is sent.

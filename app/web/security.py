@@ -21,7 +21,7 @@ from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 
-from app.study.admin import QueryDbPolicy
+from app.study.learning.runtime import QueryDbPolicy
 from app.web.settings import Settings
 
 CONTENT_SECURITY_POLICY = (
@@ -195,9 +195,9 @@ def query_db_policy(settings: Settings) -> QueryDbPolicy:
 
 
 def install(app: FastAPI, settings: Settings) -> None:
-    """Add the middlewares (outermost last: proxy headers, security headers, body limit), the
-    login limiter (``app.state.login_limiter``) and the query-database policy of the studies."""
-    app.state.resources.query_db_policy = query_db_policy(settings)
+    """Add the middlewares (outermost last: proxy headers, security headers, body limit) and the
+    login limiter (``app.state.login_limiter``); the query-database policy is given to
+    ``Resources`` by ``create_app`` (``query_db_policy``)."""
     app.state.login_limiter = LoginLimiter(
         max_failures=settings.login_max_failures, window_s=settings.login_window_seconds
     )

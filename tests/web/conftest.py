@@ -24,14 +24,30 @@ with warnings.catch_warnings():
     from fastapi.testclient import TestClient
 
 from app.driving.querydb import build_query_database
-from app.study import migrate, studies
+from app.study import admin, migrate
 from app.study.db import make_engine, make_sessionmaker, transaction
+from app.study.learning.runtime import Resources
 from app.study.models import Base
-from app.study.studies import StudyConfig
 from app.web.app import create_app
 from app.web.settings import Settings
 from tests.browser.harness import ROOT, _wait_until_up, free_port, rdyn
 from tests.web.helpers import ADMIN_TOKEN, SLUG
+
+
+def create_open_study(*, session, slug: str, name: str, config: dict) -> None:  # noqa: ANN001
+    """Create an open study through the API's path (``admin.create_study``: every check)."""
+    resources = Resources()
+    try:
+        admin.create_study(
+            session=session,
+            slug=slug,
+            name=name,
+            config=config,
+            resources=resources,
+            open_now=True,
+        )
+    finally:
+        resources.close()
 
 
 @pytest.fixture(scope="session")
@@ -175,9 +191,9 @@ def make_env(
         )
         engine = make_engine(url)
         defaults = dict(n_queries=2, n_ratings=1, samples=200, planner_restarts=1)
-        cfg = StudyConfig(query_db=str(query_db_path), **{**defaults, **config})
+        cfg = {"query_db": str(query_db_path), **defaults, **config}
         with transaction(make_sessionmaker(engine)) as session:
-            studies.create(session=session, slug=SLUG, name="Test study", config=cfg)
+            create_open_study(session=session, slug=SLUG, name="Test study", config=cfg)
         env = Env(create_app(settings), url, engine, [])
         made.append(env)
         return env

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import xml.etree.ElementTree as ET
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -11,8 +12,10 @@ import pytest
 from scipy import stats
 
 from app.study import analysis
-from app.web import charts
-from app.web.admin_forms import config_from_form, field_of
+from app.study.errors import BadInputError
+from app.study.studies import StudyConfig
+from app.web import admin_forms, charts
+from app.web.admin_forms import config_from_form
 
 SVG = "{http://www.w3.org/2000/svg}"
 
@@ -165,11 +168,25 @@ def test_study_form_parses_conditions_and_matrix_and_maps_messages() -> None:
     assert config["transition_prior"] == [[0.9, 0.1], [0.2, 0.8]]
     assert config["conditions"] == [{"name": "active"}, {"name": "random", "acquisition": "random"}]
     assert "conditions" in errors and config["prior_from"] is None
-    assert field_of("modes k must be between 1 and 6") == "modes"
-    assert field_of("transition_prior: G must be row-stochastic") == "transition_prior"
-    assert field_of("condition 'x': samples must be …") == "conditions"
-    assert field_of("study 'st' exists") == "slug"
-    assert field_of("something else entirely") is None
+
+
+@pytest.mark.parametrize(
+    ("changes", "field"),
+    [
+        ({"modes": 7}, "modes"),
+        ({"transition_prior": [[0.5, 0.6], [0.5, 0.5]]}, "transition_prior"),
+        ({"conditions": [{"name": "x", "samples": 10}]}, "conditions"),
+        ({"samples": 202}, "samples"),
+        ({"redirect_url": "ftp://x"}, "redirect_url"),
+    ],
+)
+def test_a_service_error_names_the_field_the_form_marks(changes, field) -> None:
+    """The form marks the field a study error carries (no parsing of its message)."""
+    with pytest.raises(BadInputError) as caught:
+        replace(StudyConfig(), **changes).validate()
+    assert caught.value.field == field
+    context = admin_forms._failed(None, {}, caught.value)
+    assert context["errors"] == {field: caught.value.detail} and context["message"] is None
 
 
 def test_rating_distribution_without_ratings_has_explicit_empty_summaries():

@@ -11,9 +11,9 @@ from sqlalchemy import select
 from app.study import learning
 from app.study.background import AHEAD, URGENT
 from app.study.db import make_sessionmaker
+from app.study.learning.runtime import Resources
 from app.study.models import Participant as ParticipantRow
 from app.study.models import RatingItem
-from app.study.resources import Resources
 from app.study.studies import participant_config
 from tests.web.helpers import Participant
 
@@ -44,7 +44,7 @@ def wait_idle(env, deadline: float) -> None:
         time.sleep(0.05)
 
 
-def planned_when_needed(env, participant_id: str, item_index: int) -> dict:
+def planned_when_needed(env, participant_id: str, item_index: int) -> learning.RatingItemRow:
     """Rating item ``item_index`` planned as the request path plans it (no item ahead)."""
     earlier = [item.db_query for item in items_of(env, participant_id)[:item_index]]
     with make_sessionmaker(env.engine)() as session:  # (one pooled connection: none nested)
@@ -61,8 +61,8 @@ def planned_when_needed(env, participant_id: str, item_index: int) -> dict:
             participant.seed,
             config,
             item_index,
-            learning._columns(final),
-            learning._exclude(config, chosen + earlier),
+            learning.SnapshotRow(**{c: getattr(final, c) for c in learning.SNAPSHOT_COLUMNS}),
+            learning.exclude_of(config, chosen + earlier),
         )
     return learning.plan_rating_item(work, Resources())
 
@@ -87,7 +87,9 @@ def test_the_next_item_is_ready_before_the_participant_answers(make_env):
     assert [i.answered_at for i in items] == [None, None]
     for item in items:  # ahead or not, an item is the one planned when needed, bit for bit
         expected = planned_when_needed(env, p.id, item.item_index)
-        assert {c: getattr(item, c) for c in ITEM_COLUMNS} == {c: expected[c] for c in ITEM_COLUMNS}
+        assert {c: getattr(item, c) for c in ITEM_COLUMNS} == {
+            c: getattr(expected, c) for c in ITEM_COLUMNS
+        }
     assert p.state()["step"]["item_index"] == 0  # the item ahead is not shown early
     early = {clip["id"]: 4 for clip in items[1].clips}  # the item ahead's real clip ids
     too_early = p.post("ratings", {"item_index": 1, "ratings": early, "rt_ms": 10})
@@ -139,7 +141,7 @@ def test_the_planner_process_plans_what_this_thread_plans(make_env):
     finally:
         resources.close()
     for column in ITEM_COLUMNS:
-        assert in_process[column] == in_thread[column] == again[column]
+        assert getattr(in_process, column) == getattr(in_thread, column) == getattr(again, column)
 
 
 def test_nothing_is_planned_ahead_of_the_last_item_or_after_the_study(make_env):
@@ -210,7 +212,7 @@ import operator, sys
 import numpy as np
 from app.core.acquisition import QuerySelector
 from app.core.model import ModelSpec
-from app.study.resources import Resources, one_blas_thread
+from app.study.learning.runtime import Resources, one_blas_thread
 
 resources = Resources(planner_workers=1)
 assert resources.plan(operator.is_, None) is False  # the planner process is up

@@ -9,9 +9,8 @@ from contextlib import contextmanager
 import numpy as np
 from sqlalchemy import select
 
-from app.study import posterior as post
 from app.study.db import make_sessionmaker
-from app.study.learning import SNAPSHOT_COLUMNS
+from app.study.learning import snapshots
 from app.study.models import PosteriorSnapshot, QuerySelection, ShownSubquery, Study
 from app.study.studies import StudyConfig
 from tests.web.helpers import Participant
@@ -198,7 +197,7 @@ def test_the_shared_prior_is_scored_once_and_selects_as_a_fresh_selection(env) -
     assert snaps[0].samples == snaps[1].samples and snaps[0].weights == snaps[1].weights
     resources = env.app.state.resources
     config = StudyConfig.from_json(rows_config(env))
-    samples, weights = post.decode_samples({c: getattr(snaps[0], c) for c in SNAPSHOT_COLUMNS})
+    samples, weights = snapshots.samples_of(snaps[0])
     theta, exclude = samples.astype(float), [config.practice_query, config.example_query]
     selector = resources.selector(config)  # pool 1: the best of the cached scores
     cached = selector.select(theta, weights, exclude=exclude, rng=rng(), shared=True)

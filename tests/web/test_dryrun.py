@@ -12,8 +12,8 @@ import pytest
 
 from app.core.model import ModelSpec, transition_prior
 from app.core.users import SimulatedUser
-from app.study import dryrun
 from app.study.models import Participant as ParticipantRow
+from app.web import dryrun
 from tests.web.helpers import ADMIN, ADMIN_TOKEN, SLUG, Participant
 
 

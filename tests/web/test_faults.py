@@ -22,12 +22,13 @@ from pathlib import Path
 import httpx
 import pytest
 
-from app.study import posterior as post
 from app.study import studies
 from app.study.db import make_engine, make_sessionmaker, transaction
-from app.study.resources import Resources, model_spec
+from app.study.learning import posterior as post
+from app.study.learning import snapshots
+from app.study.learning.runtime import Resources, model_spec
 from app.study.studies import StudyConfig
-from tests.web.conftest import Server
+from tests.web.conftest import Server, create_open_study
 from tests.web.helpers import SLUG
 
 N_QUERIES, SUBQUERIES, SAMPLES = 3, 2, 200
@@ -54,7 +55,12 @@ def make_study_db(path: Path, template: Path, query_db: Path, n_ratings: int) ->
     engine = make_engine(f"sqlite:///{path}")
     config = make_config(query_db, n_ratings)
     with transaction(make_sessionmaker(engine)) as session:
-        studies.create(session=session, slug=SLUG, name="Fault study", config=config)
+        create_open_study(
+            session=session,
+            slug=SLUG,
+            name="Fault study",
+            config={k: getattr(config, k) for k in studies.EDITABLE},
+        )
     engine.dispose()
     return config
 
@@ -210,9 +216,9 @@ def check_posterior(db_path: Path, pid: str, config: StudyConfig) -> None:
     assert stored, "no posterior stored"
     db, spec = Resources().query_db(config), model_spec(config)
     for n, samples, weights, state_arrays, state in stored:
-        again = post.encode_snapshot(*post.recompute(spec, db, seed, SAMPLES, answered[:n]), n)
-        assert samples == again["samples"] and weights == again["weights"], n
-        assert state_arrays == again["state_arrays"] and json.loads(state) == again["state"], n
+        again = snapshots.encode(*post.recompute(spec, db, seed, SAMPLES, answered[:n]), n)
+        assert samples == again.samples and weights == again.weights, n
+        assert state_arrays == again.state_arrays and json.loads(state) == again.state, n
 
 
 def session_of(db_path: Path, pid: str) -> dict:

@@ -10,12 +10,11 @@ from __future__ import annotations
 import numpy as np
 from sqlalchemy import select
 
-from app.study import posterior as post
 from app.study.db import make_sessionmaker
-from app.study.learning import SNAPSHOT_COLUMNS
+from app.study.learning import snapshots
+from app.study.learning.runtime import pick_from_pool
 from app.study.models import Participant as ParticipantRow
 from app.study.models import PosteriorSnapshot, QuerySelection, Study
-from app.study.resources import pick_from_pool
 from app.study.studies import StudyConfig
 from tests.web.helpers import Participant
 
@@ -32,7 +31,7 @@ def _prior_scores(env, participant_id: str) -> tuple[StudyConfig, np.ndarray]:  
     with make_sessionmaker(env.engine)() as session:
         config = StudyConfig.from_json(session.scalars(select(Study.config)).one())
     snap = next(s for s in _rows(env, PosteriorSnapshot, participant_id) if s.iteration == 0)
-    samples, weights = post.decode_samples({c: getattr(snap, c) for c in SNAPSHOT_COLUMNS})
+    samples, weights = snapshots.samples_of(snap)
     scores = env.app.state.resources.selector(config).selector.scores(
         samples.astype(float), weights
     )

@@ -37,3 +37,25 @@ def test_the_migrated_schema_matches_the_models(migrated_template):
         diff = compare_metadata(MigrationContext.configure(conn), Base.metadata)
     engine.dispose()
     assert diff == []
+
+
+def test_0004_drops_is_open_and_its_downgrade_restores_it_from_the_status(tmp_path):
+    path = tmp_path / "status.sqlite3"
+    url = f"sqlite:///{path}"
+    migrate.upgrade(url, "0003")
+    with sqlite3.connect(path) as conn:
+        for i, (status, is_open) in enumerate([("open", 1), ("paused", 0), ("draft", 0)]):
+            conn.execute(
+                "insert into studies (slug, name, is_open, status, config, config_version,"
+                " created_at) values (?, ?, ?, ?, '{}', 1, '2026-01-01')",
+                (f"s{i}", f"S{i}", is_open, status),
+            )
+    migrate.upgrade(url)
+    with sqlite3.connect(path) as conn:
+        columns = {row[1] for row in conn.execute("pragma table_info(studies)")}
+        assert "is_open" not in columns and "status" in columns
+        assert conn.execute("select count(*) from studies").fetchone()[0] == 3
+    migrate.downgrade(url, "0003")
+    with sqlite3.connect(path) as conn:
+        rows = conn.execute("select status, is_open from studies order by id").fetchall()
+    assert rows == [("open", 1), ("paused", 0), ("draft", 0)]

@@ -7,12 +7,13 @@ import threading
 import numpy as np
 from sqlalchemy import delete, select, update
 
-from app.study import posterior as post
 from app.study.db import make_sessionmaker
 from app.study.learning import answered_queries
+from app.study.learning import posterior as post
+from app.study.learning import snapshots as snapshot_rows
+from app.study.learning.runtime import Resources, model_spec
 from app.study.models import Participant as ParticipantRow
 from app.study.models import PosteriorSnapshot, QuerySelection
-from app.study.resources import Resources, model_spec
 from app.study.studies import StudyConfig
 from tests.web.helpers import Participant
 
@@ -23,7 +24,7 @@ def stored(env, model, participant_id: str, order):
         return list(session.scalars(stmt))
 
 
-def recomputed(env, participant_id: str, config: StudyConfig) -> list[dict]:
+def recomputed(env, participant_id: str, config: StudyConfig) -> list[snapshot_rows.SnapshotRow]:
     """The snapshots rebuilt from the stored answers and the seed alone, per iteration."""
     with make_sessionmaker(env.engine)() as session:
         seed = session.get_one(ParticipantRow, participant_id).seed
@@ -32,7 +33,7 @@ def recomputed(env, participant_id: str, config: StudyConfig) -> list[dict]:
     out = []
     for n in range(len(answered) + 1):
         smc, posterior = post.recompute(model_spec(config), db, seed, 200, answered[:n])
-        out.append(post.encode_snapshot(smc, posterior, n))
+        out.append(snapshot_rows.encode(smc, posterior, n))
     return out
 
 
@@ -57,7 +58,7 @@ def test_each_query_stores_its_selection_score_and_a_posterior_snapshot(make_env
     snapshots = stored(env, PosteriorSnapshot, p.id, PosteriorSnapshot.iteration)
     assert [s.iteration for s in snapshots] == [0, 1, 2, 3]
     for snap in snapshots:
-        samples, weights = post.decode_samples(snap.__dict__)
+        samples, weights = snapshot_rows.samples_of(snap)
         assert samples.shape == (200, 15) and samples.dtype == np.float32
         assert np.isclose(weights.sum(), 1.0)
         assert snap.diagnostics["sampler"] == "smc" and snap.seconds >= 0
@@ -71,8 +72,8 @@ def test_the_posterior_recomputed_from_the_answers_equals_the_stored_one(make_en
         p.answer_current(choice)
     snapshots = stored(env, PosteriorSnapshot, p.id, PosteriorSnapshot.iteration)
     for snap, again in zip(snapshots, recomputed(env, p.id, config_of(env)), strict=True):
-        assert snap.samples == again["samples"] and snap.weights == again["weights"]
-        assert snap.state_arrays == again["state_arrays"] and snap.state == again["state"]
+        assert snap.samples == again.samples and snap.weights == again.weights
+        assert snap.state_arrays == again.state_arrays and snap.state == again.state
 
 
 def test_a_lost_snapshot_is_rebuilt_and_sessions_with_one_seed_replay(make_env):
@@ -129,7 +130,7 @@ def test_a_double_submit_of_the_last_subquery_updates_once(make_env):
 def replayed_selection(env, participant_id: str, config: StudyConfig, iteration: int) -> int:
     """The query a selector built from the study's settings picks from the stored snapshot."""
     from app.core.acquisition import QuerySelector
-    from app.study.resources import screening
+    from app.study.learning.runtime import screening
 
     with make_sessionmaker(env.engine)() as session:
         seed = session.get_one(ParticipantRow, participant_id).seed
@@ -139,7 +140,7 @@ def replayed_selection(env, participant_id: str, config: StudyConfig, iteration:
     selector = QuerySelector(
         db.features, model_spec(config), "information", screen=screening(config)
     )
-    samples, weights = post.decode_samples(snap.__dict__)
+    samples, weights = snapshot_rows.samples_of(snap)
     exclude = sorted({*(c.db_query for c in chosen[:iteration]), 0, 1})
     rng = post.participant_rng(seed, post.PURPOSE_SELECT, iteration)
     return selector.select(samples.astype(float), weights, exclude=exclude, rng=rng).index
@@ -161,7 +162,7 @@ def test_selections_follow_the_studys_screening_setting(make_env):
         for iteration in (1, 2):
             assert chosen[iteration].db_query == replayed_selection(env, p.id, config, iteration)
         snap = stored(env, PosteriorSnapshot, p.id, PosteriorSnapshot.iteration)[1]
-        samples, weights = post.decode_samples(snap.__dict__)
+        samples, weights = snapshot_rows.samples_of(snap)
         choice = env.app.state.resources.select(  # the server's own selector, as it selects
             config, samples.astype(float), weights, exclude=[], rng=np.random.default_rng(0)
         )
@@ -171,7 +172,7 @@ def test_selections_follow_the_studys_screening_setting(make_env):
 def test_configs_stored_before_screening_keep_scoring_every_query():
     from dataclasses import asdict
 
-    from app.study.resources import screening
+    from app.study.learning.runtime import screening
 
     legacy = {k: v for k, v in asdict(StudyConfig()).items() if not k.startswith("screen_")}
     assert screening(StudyConfig.from_json(legacy)) is None

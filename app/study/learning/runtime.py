@@ -1,4 +1,6 @@
-"""Process-wide numerical resources: query databases, selectors and clips, built once."""
+"""Process-wide numerical resources: query databases, selectors, clips and the planner
+processes, built once per process. Caches and pools only: policies (where a study's query
+database may live) are passed in at construction."""
 
 from __future__ import annotations
 
@@ -20,7 +22,20 @@ from app.core.model import ModelSpec, transition_prior
 from app.core.parallel import exit_with_parent
 from app.driving.querydb import QueryDatabase
 from app.study.errors import NotFoundError
+from app.study.learning import posterior as post
+from app.study.learning import snapshots
 from app.study.studies import StudyConfig
+
+
+@dataclass(frozen=True)
+class QueryDbPolicy:
+    """Where a study's query database may live (None: anywhere) and its largest size."""
+
+    dirs: tuple[Path, ...] | None = None
+    max_bytes: int | None = None
+
+
+ANYWHERE = QueryDbPolicy()
 
 
 def model_spec(config: StudyConfig) -> ModelSpec:
@@ -173,8 +188,14 @@ class Resources:
     planner processes (rating items are planned there, off the server's GIL)."""
 
     def __init__(
-        self, *, selection_workers: int = 1, planner_workers: int = 0, clip_cache: int = 4096
+        self,
+        *,
+        selection_workers: int = 1,
+        planner_workers: int = 0,
+        clip_cache: int = 4096,
+        query_db_policy: QueryDbPolicy = ANYWHERE,
     ) -> None:
+        self.query_db_policy = query_db_policy  # checked by admin when a study is configured
         self.selection_workers = selection_workers
         self.planner_workers = planner_workers
         self._planner: ProcessPoolExecutor | None = None
@@ -231,12 +252,10 @@ class Resources:
     def warm_up(self, config: StudyConfig) -> None:
         """Build the study's selector (its worker processes start) and score the shared prior
         sample, so the first selection of every participant is ready before the first one."""
-        from app.study import posterior as post
-
         spec = model_spec(config)
         prior = post.study_prior(spec, config.prior)
         smc, posterior = post.recompute(spec, self.query_db(config), 0, config.samples, [], prior)
-        samples, weights = post.decode_samples(post.encode_snapshot(smc, posterior, 0))
+        samples, weights = snapshots.samples_of(snapshots.encode(smc, posterior, 0))
         rng = np.random.default_rng(0)  # as learning.compute sees it: float32 samples, stored
         self.select(config, samples.astype(float), weights, exclude=[], rng=rng, shared=True)
 

@@ -2,15 +2,17 @@
 
 ``pending_work`` reads (inside a transaction) what the participant's next step still needs:
 the posterior update and next selection after a completed query, or the planning of a rating
-item. ``compute`` does the numerical work on plain data; ``apply`` stores it idempotently (a
-second, identical application changes nothing).
+item. ``compute`` does the numerical work on plain, typed data (``UpdateWork``,
+``RatingWork``: no ORM object crosses it, so it can run in another process); ``apply`` stores
+its ``Result`` idempotently (a second, identical application changes nothing). The order they
+run in, and the locks around them, is ``turn.py``'s.
 """
 
 from __future__ import annotations
 
 import secrets
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 from sqlalchemy import func, select
@@ -19,7 +21,10 @@ from sqlalchemy.orm import Session
 from app.driving.dynamics import LANE_WIDTH, ROAD_EDGES, in_collision
 from app.driving.planner import OFFROAD_PENALTY, plan_validation, query_start, validation_weights
 from app.study import faults
-from app.study import posterior as post
+from app.study.learning import posterior as post
+from app.study.learning import snapshots
+from app.study.learning.runtime import Resources, model_spec
+from app.study.learning.snapshots import SnapshotRow
 from app.study.models import (
     Participant,
     PosteriorSnapshot,
@@ -28,20 +33,39 @@ from app.study.models import (
     ShownSubquery,
     utcnow,
 )
-from app.study.resources import Resources, model_spec
 from app.study.studies import StudyConfig, participant_config
 
-SNAPSHOT_COLUMNS = (
-    "iteration",
-    "n_samples",
-    "n_params",
-    "samples",
-    "weights",
-    "state_arrays",
-    "state",
-    "diagnostics",
-    "seconds",
-)
+
+@dataclass
+class SelectionRow:
+    """The stored columns of a QuerySelection (held equal to the table by a test)."""
+
+    query_index: int
+    db_query: int
+    acquisition: str
+    score: float | None
+    rank: int | None
+    seconds: float
+
+    def columns(self) -> dict:
+        """The column values, for ``QuerySelection(**row.columns())``."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass
+class RatingItemRow:
+    """The stored columns of a planned RatingItem (held equal to the table by a test)."""
+
+    item_index: int
+    db_query: int
+    demo_clip: dict
+    clips: list
+    variants: dict
+    seconds: float
+
+    def columns(self) -> dict:
+        """The column values, for ``RatingItem(**row.columns())``."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
 @dataclass
@@ -53,8 +77,8 @@ class UpdateWork:
     config: StudyConfig
     iteration: int
     answered: list[post.AnsweredQuery]
-    previous: dict | None  # snapshot columns at iteration - 1
-    current: dict | None  # snapshot columns at iteration, if already stored
+    previous: SnapshotRow | None  # the snapshot at iteration - 1
+    current: SnapshotRow | None  # the snapshot at iteration, if already stored
     exclude: list[int]
 
 
@@ -66,7 +90,7 @@ class RatingWork:
     seed: int
     config: StudyConfig
     item_index: int
-    final: dict  # snapshot columns after the last query
+    final: SnapshotRow  # the snapshot after the last query
     exclude: list[int]
 
 
@@ -74,25 +98,17 @@ class RatingWork:
 class Result:
     """Rows to store: a snapshot, a selection, a rating item (any may be None)."""
 
-    snapshot: dict | None = None
-    selection: dict | None = None
-    rating_item: dict | None = None
+    snapshot: SnapshotRow | None = None
+    selection: SelectionRow | None = None
+    rating_item: RatingItemRow | None = None
     iteration: int | None = None
-
-
-def _columns(snapshot: PosteriorSnapshot | None) -> dict | None:
-    return None if snapshot is None else {c: getattr(snapshot, c) for c in SNAPSHOT_COLUMNS}
 
 
 def snapshot_row(
     *, session: Session, participant_id: str, iteration: int
 ) -> PosteriorSnapshot | None:
     """Return the stored posterior snapshot after ``iteration`` queries, or None."""
-    stmt = select(PosteriorSnapshot).where(
-        PosteriorSnapshot.participant_id == participant_id,
-        PosteriorSnapshot.iteration == iteration,
-    )
-    return session.scalars(stmt).one_or_none()
+    return snapshots.get(session=session, participant_id=participant_id, iteration=iteration)
 
 
 def answered_queries(*, session: Session, participant_id: str, s: int) -> list[post.AnsweredQuery]:
@@ -120,20 +136,25 @@ def selections(*, session: Session, participant_id: str) -> list[QuerySelection]
     return list(session.scalars(stmt.order_by(QuerySelection.query_index)))
 
 
-def _exclude(config: StudyConfig, chosen: list[int]) -> list[int]:
+def exclude_of(config: StudyConfig, chosen: list[int]) -> list[int]:
     return sorted({*chosen, config.practice_query, config.example_query})
 
 
 def pending_work(
-    *, session: Session, participant: Participant, ahead: bool = False
+    *,
+    session: Session,
+    participant: Participant,
+    ahead: bool = False,
+    config: StudyConfig | None = None,
 ) -> UpdateWork | RatingWork | None:
     """Return the numerical work the participant's next step still needs, or None.
 
     ``ahead``: instead, the rating item after the one the participant is rating now, if it
     is still to be planned (prepared in the background while they rate, see
     ``app.study.background``); it is the same item, bit for bit, as one planned when needed.
+    ``config``: the participant's, parsed once per turn (default: parsed here).
     """
-    config = participant_config(participant)
+    config = config if config is not None else participant_config(participant)
     pid = participant.id
     if ahead:
         return _rating_work(session, participant, config, ahead=True)
@@ -144,15 +165,15 @@ def pending_work(
             return None
         previous = snapshot_row(session=session, participant_id=pid, iteration=n - 1)
         current = snapshot_row(session=session, participant_id=pid, iteration=n)
-        exclude = _exclude(config, [c.db_query for c in chosen])
+        exclude = exclude_of(config, [c.db_query for c in chosen])
         return UpdateWork(
             pid,
             participant.seed,
             config,
             n,
             answered,
-            _columns(previous),
-            _columns(current),
+            snapshots.row_of(previous),
+            snapshots.row_of(current),
             exclude,
         )
     return _rating_work(session, participant, config, ahead=False)
@@ -187,8 +208,8 @@ def _rating_work(
         return None
     final = snapshot_row(session=session, participant_id=pid, iteration=config.n_queries)
     chosen = [c.db_query for c in selections(session=session, participant_id=pid)]
-    exclude = _exclude(config, chosen + [item.db_query for item in done])
-    return RatingWork(pid, participant.seed, config, len(done), _columns(final), exclude)
+    exclude = exclude_of(config, chosen + [item.db_query for item in done])
+    return RatingWork(pid, participant.seed, config, len(done), snapshots.row_of(final), exclude)
 
 
 def compute(*, work: UpdateWork | RatingWork, resources: Resources) -> Result:
@@ -200,18 +221,18 @@ def compute(*, work: UpdateWork | RatingWork, resources: Resources) -> Result:
     db = resources.query_db(config)
     snapshot, prior = work.current, post.study_prior(spec, config.prior)
     if snapshot is None:
-        if work.previous is not None and work.previous["state"]["seen"] == work.iteration - 1:
-            state = post.decode_state(work.previous)
+        if work.previous is not None and work.previous.state["seen"] == work.iteration - 1:
+            state = snapshots.decode_state(work.previous)
             smc, posterior = post.advance(spec, db, state, work.answered, prior)
         else:  # first update, or a snapshot lost in a crash: rebuild from the answers
             smc, posterior = post.recompute(
                 spec, db, work.seed, config.samples, work.answered, prior
             )
-        snapshot = post.encode_snapshot(smc, posterior, work.iteration)
+        snapshot = snapshots.encode(smc, posterior, work.iteration)
     result = Result(snapshot=snapshot if work.current is None else None, iteration=work.iteration)
     if work.iteration < config.n_queries:
         t0 = time.perf_counter()
-        samples, weights = post.decode_samples(snapshot)
+        samples, weights = snapshots.samples_of(snapshot)
         rng = post.participant_rng(work.seed, post.PURPOSE_SELECT, work.iteration)
         choice = resources.select(  # the prior (iteration 0) is shared: scored once
             config,
@@ -223,14 +244,14 @@ def compute(*, work: UpdateWork | RatingWork, resources: Resources) -> Result:
         )
         faults.point("select:during")
         score = choice.score if np.isfinite(choice.score) else None
-        result.selection = {
-            "query_index": work.iteration,
-            "db_query": choice.index,
-            "acquisition": config.acquisition,
-            "score": score,
-            "rank": None if config.acquisition == "random" else getattr(choice, "rank", 0),
-            "seconds": time.perf_counter() - t0,
-        }
+        result.selection = SelectionRow(
+            query_index=work.iteration,
+            db_query=choice.index,
+            acquisition=config.acquisition,
+            score=score,
+            rank=None if config.acquisition == "random" else getattr(choice, "rank", 0),
+            seconds=time.perf_counter() - t0,
+        )
     return result
 
 
@@ -245,7 +266,7 @@ def _demo_query(db, allowed: np.ndarray, rng: np.random.Generator, tries: int = 
     return q
 
 
-def plan_rating_item(work: RatingWork, resources: Resources) -> dict:
+def plan_rating_item(work: RatingWork, resources: Resources) -> RatingItemRow:
     """The stored form of rating item ``work.item_index``: a q0 demo and the planned
     continuations of the five validation weights, shuffled, with opaque clip ids."""
     config, spec = work.config, model_spec(work.config)
@@ -266,34 +287,41 @@ def plan_rating_item(work: RatingWork, resources: Resources) -> dict:
         clip_id = rng.bytes(6).hex()
         clips.append({"id": clip_id, **plan.clip()})
         variants[clip_id] = {"variant": name, "w": [float(x) for x in weights[name]]}
-    return {
-        "item_index": work.item_index,
-        "db_query": q,
-        "demo_clip": resources.clip(config, q, 0),
-        "clips": clips,
-        "variants": variants,
-        "seconds": time.perf_counter() - t0,
-    }
+    return RatingItemRow(
+        item_index=work.item_index,
+        db_query=q,
+        demo_clip=resources.clip(config, q, 0),
+        clips=clips,
+        variants=variants,
+        seconds=time.perf_counter() - t0,
+    )
 
 
-def apply(*, session: Session, participant: Participant, result: Result) -> None:
+def apply(
+    *,
+    session: Session,
+    participant: Participant,
+    result: Result,
+    config: StudyConfig | None = None,
+) -> None:
     """Store computed rows unless already stored, and move the phase on when learning ends."""
-    pid, config = participant.id, participant_config(participant)
+    pid = participant.id
+    config = config if config is not None else participant_config(participant)
     if result.snapshot is not None and not snapshot_row(
-        session=session, participant_id=pid, iteration=result.snapshot["iteration"]
+        session=session, participant_id=pid, iteration=result.snapshot.iteration
     ):
-        session.add(PosteriorSnapshot(participant_id=pid, **result.snapshot))
+        session.add(PosteriorSnapshot(participant_id=pid, **result.snapshot.columns()))
     if result.selection is not None:
         _store_selection(session, participant, config, result.selection)
     if result.rating_item is not None:
         exists = session.scalars(
             select(RatingItem.id).where(
                 RatingItem.participant_id == pid,
-                RatingItem.item_index == result.rating_item["item_index"],
+                RatingItem.item_index == result.rating_item.item_index,
             )
         ).first()
         if exists is None:
-            session.add(RatingItem(participant_id=pid, **result.rating_item))
+            session.add(RatingItem(participant_id=pid, **result.rating_item.columns()))
     if participant.phase == "learning" and (result.iteration or 0) >= config.n_queries:
         if config.n_ratings:
             participant.phase = "rating"
@@ -310,17 +338,17 @@ def finish(participant: Participant, config: StudyConfig) -> None:
 
 
 def _store_selection(
-    session: Session, participant: Participant, config: StudyConfig, sel: dict
+    session: Session, participant: Participant, config: StudyConfig, sel: SelectionRow
 ) -> None:
     stmt = select(QuerySelection.id).where(
         QuerySelection.participant_id == participant.id,
-        QuerySelection.query_index == sel["query_index"],
+        QuerySelection.query_index == sel.query_index,
     )
     if session.scalars(stmt).first() is not None:
         return
     faults.point("posterior:after_store")  # the snapshot is flushed (autoflush)
-    session.add(QuerySelection(participant_id=participant.id, **sel))
-    session.add(new_subquery(participant, sel["query_index"], 1, sel["db_query"], 0))
+    session.add(QuerySelection(participant_id=participant.id, **sel.columns()))
+    session.add(new_subquery(participant, sel.query_index, 1, sel.db_query, 0))
 
 
 def new_subquery(

@@ -1,4 +1,4 @@
-"""A participant's posterior: seeded RNGs, SMC state (de)serialisation and recomputation.
+"""A participant's posterior: seeded RNGs, the study prior, the SMC and its recomputation.
 
 Every random draw of a participant comes from ``participant_rng(seed, purpose, *index)``, a
 NumPy Generator seeded by ``SeedSequence([seed, purpose, *index])``, so a session replays.
@@ -6,8 +6,6 @@ NumPy Generator seeded by ``SeedSequence([seed, purpose, *index])``, so a sessio
 
 from __future__ import annotations
 
-import io
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -18,6 +16,7 @@ from app.core.model import ModelSpec, unpack
 from app.core.priors import BoundedUniformPrior, GaussianPrior, Prior
 from app.core.samplers import Posterior, SequentialMonteCarlo
 from app.driving.querydb import QueryDatabase
+from app.study.learning import snapshots
 
 PURPOSE_SAMPLER, PURPOSE_SELECT, PURPOSE_SIDE, PURPOSE_RATING, PURPOSE_PRACTICE = 1, 2, 3, 4, 5
 PURPOSE_CONDITION = 6
@@ -104,56 +103,14 @@ def advance(
     answered: Sequence[AnsweredQuery],
     prior: Prior | None = None,
 ) -> tuple[SequentialMonteCarlo, Posterior]:
-    """Continue a stored sampler (``decode_state``) with the answered queries not yet seen."""
+    """Continue a stored sampler (``snapshots.decode_state``) with the answered queries not
+    yet seen."""
     prior = prior if prior is not None else BoundedUniformPrior(spec)
     smc = SequentialMonteCarlo.from_state(prior, state)
     return smc, smc.update(answer_data(spec, db, answered))
 
 
-def _finite(value: object) -> object:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    return value
-
-
-def encode_snapshot(smc: SequentialMonteCarlo, posterior: Posterior, iteration: int) -> dict:
-    """Column values of a PosteriorSnapshot for the sampler after ``iteration`` queries."""
-    state = smc.get_state()
-    buf = io.BytesIO()
-    np.savez(buf, particles=state["particles"], log_w=state["log_w"], loglik=state["loglik"])
-    samples = np.ascontiguousarray(posterior.samples, dtype="<f4")
-    return {
-        "iteration": iteration,
-        "n_samples": int(samples.shape[0]),
-        "n_params": int(samples.shape[1]),
-        "samples": samples.tobytes(),
-        "weights": np.ascontiguousarray(posterior.weights, dtype="<f8").tobytes(),
-        "state_arrays": buf.getvalue(),
-        "state": {"scale": state["scale"], "seen": state["seen"], "rng": state["rng"]},
-        "diagnostics": _finite(posterior.diagnostics.as_dict()),
-        "seconds": float(posterior.diagnostics.seconds),
-    }
-
-
-def decode_state(columns: dict) -> dict:
-    """The ``SequentialMonteCarlo.get_state()`` dict stored in snapshot columns."""
-    with np.load(io.BytesIO(columns["state_arrays"]), allow_pickle=False) as arrays:
-        out = {name: arrays[name].copy() for name in ("particles", "log_w", "loglik")}
-    return {**out, **columns["state"]}
-
-
-def decode_samples(columns: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Samples (M, P) float32 and normalised weights (M,) of snapshot columns."""
-    M, P = columns["n_samples"], columns["n_params"]
-    samples = np.frombuffer(columns["samples"], dtype="<f4").reshape(M, P)
-    return samples, np.frombuffer(columns["weights"], dtype="<f8")
-
-
-def mean_reward_weights(spec: ModelSpec, columns: dict) -> np.ndarray:
+def mean_reward_weights(spec: ModelSpec, row: snapshots.SnapshotRow) -> np.ndarray:
     """Posterior means ŵ_j of every mode's reward weights, (k, d)."""
-    samples, weights = decode_samples(columns)
-    mean = weights @ samples.astype(float)
-    w, _ = unpack(mean[None], spec.modes, spec.features)
+    w, _ = unpack(snapshots.weighted_mean(row)[None], spec.modes, spec.features)
     return w[0]

@@ -21,10 +21,14 @@ from app.core.metrics import alignment, parameter_labels
 from app.core.model import ModelSpec, choice_probabilities, transition_matrices
 from app.core.users import SimulatedUser, draw_ground_truth
 from app.study.errors import NotFoundError
-from app.study.resources import model_spec
+from app.study.learning.runtime import model_spec
 from app.study.studies import StudyConfig
 
 API = "/api/v1"
+# Simulated participants per dry run, in the API and the dashboard form alike (they used to
+# drift: 1-50 in the form, 1-200 in the API). 50: a dry run runs in the serving process, on
+# the cores real participants use, and 50 runs already show r per query with a usable spread.
+DRY_RUN_SIZE = (1, 50)
 
 
 class DryRunError(RuntimeError):

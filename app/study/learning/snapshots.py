@@ -1,0 +1,111 @@
+"""The one module that knows the ``PosteriorSnapshot`` layout: encode, decode, look up.
+
+``samples`` (M×P float32) and ``weights`` (M float64) are raw little-endian bytes;
+``state_arrays`` is an ``.npz`` of the SMC's float64 particles, log-weights and
+log-likelihoods, ``state`` the rest of the sampler state (scale, seen, RNG) as JSON. Every
+reader (learning, admin, dashboard, exports, analysis) decodes through ``samples_of``.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.core.samplers import Posterior, SequentialMonteCarlo
+from app.study.models import PosteriorSnapshot
+
+
+@dataclass
+class SnapshotRow:
+    """The stored columns of a PosteriorSnapshot (held equal to the table by a test)."""
+
+    iteration: int
+    n_samples: int
+    n_params: int
+    samples: bytes
+    weights: bytes
+    state_arrays: bytes
+    state: dict
+    diagnostics: dict
+    seconds: float
+
+    def columns(self) -> dict:
+        """The column values, for ``PosteriorSnapshot(**row.columns())``."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+SNAPSHOT_COLUMNS = tuple(f.name for f in fields(SnapshotRow))
+
+
+def row_of(snapshot: PosteriorSnapshot | None) -> SnapshotRow | None:
+    """The plain row of a stored snapshot (readable without a session), or None."""
+    if snapshot is None:
+        return None
+    return SnapshotRow(**{name: getattr(snapshot, name) for name in SNAPSHOT_COLUMNS})
+
+
+def get(*, session: Session, participant_id: str, iteration: int) -> PosteriorSnapshot | None:
+    """Return the stored posterior snapshot after ``iteration`` queries, or None."""
+    stmt = select(PosteriorSnapshot).where(
+        PosteriorSnapshot.participant_id == participant_id,
+        PosteriorSnapshot.iteration == iteration,
+    )
+    return session.scalars(stmt).one_or_none()
+
+
+def _finite(value: object) -> object:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    return value
+
+
+def encode(smc: SequentialMonteCarlo, posterior: Posterior, iteration: int) -> SnapshotRow:
+    """The snapshot row of the sampler after ``iteration`` queries."""
+    state = smc.get_state()
+    buf = io.BytesIO()
+    np.savez(buf, particles=state["particles"], log_w=state["log_w"], loglik=state["loglik"])
+    samples = np.ascontiguousarray(posterior.samples, dtype="<f4")
+    return SnapshotRow(
+        iteration=iteration,
+        n_samples=int(samples.shape[0]),
+        n_params=int(samples.shape[1]),
+        samples=samples.tobytes(),
+        weights=np.ascontiguousarray(posterior.weights, dtype="<f8").tobytes(),
+        state_arrays=buf.getvalue(),
+        state={"scale": state["scale"], "seen": state["seen"], "rng": state["rng"]},
+        diagnostics=_finite(posterior.diagnostics.as_dict()),
+        seconds=float(posterior.diagnostics.seconds),
+    )
+
+
+def _field(row: object, name: str) -> object:
+    return row[name] if isinstance(row, Mapping) else getattr(row, name)
+
+
+def decode_state(row: SnapshotRow | PosteriorSnapshot) -> dict:
+    """The ``SequentialMonteCarlo.get_state()`` dict stored in a snapshot."""
+    with np.load(io.BytesIO(row.state_arrays), allow_pickle=False) as arrays:
+        out = {name: arrays[name].copy() for name in ("particles", "log_w", "loglik")}
+    return {**out, **row.state}
+
+
+def samples_of(row: SnapshotRow | PosteriorSnapshot | Mapping) -> tuple[np.ndarray, np.ndarray]:
+    """Samples (M, P) float32 and normalised weights (M,) of a snapshot (a row, a stored
+    ``PosteriorSnapshot`` or a mapping of its columns)."""
+    M, P = _field(row, "n_samples"), _field(row, "n_params")
+    samples = np.frombuffer(_field(row, "samples"), dtype="<f4").reshape(M, P)
+    return samples, np.frombuffer(_field(row, "weights"), dtype="<f8")
+
+
+def weighted_mean(row: SnapshotRow | PosteriorSnapshot | Mapping) -> np.ndarray:
+    """The posterior mean (P,) of a snapshot, in float64."""
+    samples, weights = samples_of(row)
+    return weights @ samples.astype(float)

@@ -1,0 +1,154 @@
+"""A participant's turn: the locks, in their order, and the commit–work–apply loop.
+
+The one place that says in what order an action and its numerical follow-up run, used by the
+request path (``app.web.deps.Actor``) and by background planning (``app.study.background``):
+
+1. take the participant's per-process lock (``ParticipantLocks``: threads of one process queue
+   here), then the database-wide lock (``db.participant_lock``: PostgreSQL advisory lock; on
+   SQLite ``BEGIN IMMEDIATE`` serialises writers), and reload the participant;
+2. the action's own transaction is committed **before any posterior work**;
+3. ``steps.pending_work`` reads what the next step needs and commits; ``steps.compute`` runs
+   with no transaction open; ``steps.apply`` stores its rows in a new transaction (skipping
+   rows already there), and so on until nothing is pending.
+
+The participant's configuration is parsed once per turn (``Turn.config``).
+"""
+
+from __future__ import annotations
+
+import threading
+import weakref
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager
+from dataclasses import dataclass
+
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.study import faults
+from app.study.db import participant_lock
+from app.study.learning import steps
+from app.study.learning.runtime import Resources
+from app.study.models import Participant
+from app.study.state import get_state
+from app.study.studies import StudyConfig, participant_config
+
+MAX_FOLLOW_UPS = 4
+Hold = Callable[[str], AbstractContextManager[None]]
+# BackgroundPlanner.schedule: (participant id, urgent=...) -> None
+Schedule = Callable[..., None]
+
+
+class ParticipantLocks:
+    """One lock per participant, so one participant's actions and updates run one at a time."""
+
+    def __init__(self) -> None:
+        self._locks: weakref.WeakValueDictionary[str, threading.Lock] = (
+            weakref.WeakValueDictionary()
+        )
+        self._guard = threading.Lock()
+
+    @contextmanager
+    def hold(self, participant_id: str) -> Iterator[None]:
+        """Hold the participant's lock for the duration of the block."""
+        with self._guard:
+            lock = self._locks.get(participant_id)
+            if lock is None:
+                lock = threading.Lock()
+                self._locks[participant_id] = lock
+        with lock:
+            yield
+
+
+@contextmanager
+def locked(session: Session, participant_id: str, hold: Hold) -> Iterator[Participant | None]:
+    """Hold both of the participant's locks (per-process first, then the database's) and yield
+    the participant freshly loaded (None if deleted)."""
+    with hold(participant_id), participant_lock(session, participant_id):
+        session.expire_all()
+        yield session.get(Participant, participant_id)
+
+
+@dataclass
+class Turn:
+    """One participant's turn: their session, their configuration parsed once, the resources."""
+
+    session: Session
+    participant: Participant
+    resources: Resources
+    config: StudyConfig
+
+    @classmethod
+    def of(cls, session: Session, participant: Participant, resources: Resources) -> Turn:
+        """The turn of ``participant`` (its configuration parsed here, once)."""
+        return cls(session, participant, resources, participant_config(participant))
+
+    def pending(self, *, ahead: bool = False) -> steps.UpdateWork | steps.RatingWork | None:
+        """The numerical work the next step needs (``steps.pending_work``)."""
+        return steps.pending_work(
+            session=self.session, participant=self.participant, ahead=ahead, config=self.config
+        )
+
+    def apply(self, result: steps.Result) -> None:
+        """Store computed rows (``steps.apply``)."""
+        steps.apply(
+            session=self.session, participant=self.participant, result=result, config=self.config
+        )
+
+    def settle(self, *, background: Schedule | None = None) -> dict:
+        """Commit what was recorded, do any pending numerical work in its own transaction
+        (none is open while computing), and return the participant's state.
+
+        With a background planner (``background``), a rating item is never planned here: the
+        participant's due item is scheduled (urgent when they wait for it: ``preparing``).
+        """
+        session, participant = self.session, self.participant
+        for _ in range(MAX_FOLLOW_UPS):
+            session.commit()  # the answer is durable before any posterior work starts
+            if participant.phase == "rating" and background is not None:
+                break  # rating items: the background planner's (no snapshot read here)
+            work = self.pending()
+            session.commit()
+            if work is None:
+                break
+            faults.point("answer:after_commit")  # committed; posterior work next
+            self.apply(steps.compute(work=work, resources=self.resources))
+        session.commit()
+        if participant.phase == "rating" and background is not None:
+            waiting = steps.waiting_for_item(session=session, participant=participant)
+            background(participant.id, urgent=waiting)
+        return get_state(session=session, resources=self.resources, participant=participant)
+
+
+def prepare_rating_item(
+    *,
+    sessions: sessionmaker[Session],
+    resources: Resources,
+    hold: Hold,
+    participant_id: str,
+) -> bool | None:
+    """Plan and store the participant's due rating item off the request: the one they wait for
+    (returns True: urgent), else the one after it (False: ahead); None if nothing is due.
+
+    Read and plan without a lock (the item is a function of the seed, the final posterior and
+    the earlier items), then take both locks to store it unless the participant was deleted or
+    finished meanwhile (storing is idempotent).
+    """
+    with sessions() as session:
+        participant = session.get(Participant, participant_id)
+        work, urgent = None, None
+        if participant is not None:
+            turn = Turn.of(session, participant, resources)
+            work, urgent = turn.pending(), True
+            if not isinstance(work, steps.RatingWork):
+                work, urgent = turn.pending(ahead=True), False
+        session.commit()
+    if not isinstance(work, steps.RatingWork):
+        return None
+    result = steps.compute(work=work, resources=resources)
+    faults.point("planner:before_store")
+    with sessions() as session, locked(session, participant_id, hold) as participant:
+        if participant is None or participant.phase != "rating":  # deleted, or finished
+            return None
+        Turn.of(session, participant, resources).apply(result)
+        session.commit()
+    return urgent
