@@ -17,6 +17,9 @@ def build_parser() -> argparse.ArgumentParser:
     from app.driving import cli as driving_cli
 
     driving_cli.register(sub)
+    from app.reports import cli as reports_cli
+
+    reports_cli.register(sub)
     try:
         from app.web import cli as web_cli
     except ImportError:  # the study server is being built (issue 4)

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The paper's driving-world experiments (Section VI-D) on the default query database:
 # H1 active vs random (oracle users), H2 noisy users, H3 different mode likelihoods p(m=M1).
+# The database's quality report and contact sheet are written to OUT/querydb/.
 # Usage: scripts/driving_experiments.sh [TRUTHS] [OUT]
 set -euo pipefail
 export OPENBLAS_NUM_THREADS=1
@@ -28,7 +29,10 @@ run noisy-p0.5 --acquisition information --user noisy --queries 60 --mode-likeli
 run noisy-p0.7 --acquisition information --user noisy --queries 60 --mode-likelihood 0.7 &
 wait
 s() { "$rdyn" summarize "$@"; }
+"$rdyn" querydb-report "$db" --out "$out/querydb" >"$out/querydb.log" 2>&1 || echo "querydb-report failed, see $out/querydb.log"
 {
+  echo "Query database: $db ($(sed -n 's/.*"checksum": "\([0-9a-f]*\)".*/\1/p' "$out/querydb/querydb-report.json" | head -1))"
+  echo
   echo "## H1: active vs random, oracle users"
   s "$out"/oracle-*/ --at 10,20,40,60,100 --plot "$out/h1-oracle.png" \
     --title "driving world, oracle users, $truths truths (mean ± SE)"

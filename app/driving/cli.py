@@ -8,7 +8,8 @@ import time
 from pathlib import Path
 
 from app.driving.querydb import MIN_OPTION_DISTANCE, build_query_database
-from app.driving.sampling import RANDOM_FRACTION
+from app.driving.report import database_report, summary_lines
+from app.driving.sampling import DRIFT_FRACTION
 
 DEFAULT_OUT = "data/queries-s{S}-n{N}-seed{SEED}.npz"
 
@@ -31,10 +32,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help=f"near-duplicate threshold in scaled feature units (default {MIN_OPTION_DISTANCE})",
     )
     p.add_argument(
-        "--random-fraction",
+        "--drift-fraction",
         type=float,
-        default=RANDOM_FRACTION,
-        help=f"share of segments with uniform random controls (default {RANDOM_FRACTION})",
+        default=DRIFT_FRACTION,
+        help="probability that a segment in an outer lane is a labelled drift onto the "
+        f"shoulder (default {DRIFT_FRACTION})",
     )
     p.set_defaults(func=run_build_queries)
 
@@ -53,7 +55,7 @@ def run_build_queries(args: argparse.Namespace) -> int:
         args.subqueries,
         args.seed,
         min_option_distance=args.min_distance,
-        random_fraction=args.random_fraction,
+        drift_fraction=args.drift_fraction,
         progress=lambda msg: print(f"  {msg}", flush=True),
     )
     db.save(out)
@@ -62,4 +64,7 @@ def run_build_queries(args: argparse.Namespace) -> int:
     print(f"checksum: {db.checksum}")
     print(f"queries: {len(db)} ({db.n_nodes} segments each)")
     print(f"build time: {elapsed:.1f} s")
+    print("quality:")
+    for line in summary_lines(database_report(db)):
+        print(f"  {line}")
     return 0

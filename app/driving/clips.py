@@ -7,8 +7,11 @@ features are rounded to ``FEATURE_DECIMALS``.
 Keys: ``format`` ("rdyn-clip/1"), ``dt`` (s), ``steps``, ``t0`` (s, segment start time within its
 query), ``state_names`` ("x", "y", "theta", "v"), ``ego`` and ``env`` (lists of STEPS + 1 states,
 row 0 the start), ``road`` (lane width, lane centres, edges), ``car`` (length, width),
-``features`` (names, raw, scaled), ``scenario`` (environment-car family or None), and any
-extra keys the caller adds (e.g. query, node, label).
+``features`` (names, raw, scaled), ``scenario`` (environment-car family or None),
+``collision`` ({"any": bool, "steps": [state indices at which the two footprints overlap]},
+``dynamics.in_collision``; the player marks such clips), ``min_gap`` (smallest footprint gap,
+road units, 0 on overlap) and any extra keys the caller adds (e.g. query, node, label,
+manoeuvre).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from app.driving.dynamics import (
     STATE_NAMES,
 )
 from app.driving.features import FEATURE_NAMES
+from app.driving.quality import collision_steps, gaps
 
 CLIP_FORMAT = "rdyn-clip/1"
 DECIMALS = 4
@@ -73,6 +77,7 @@ def segment_clip(
     env_states = np.asarray(env_states, dtype=float)
     if ego_states.shape != env_states.shape or ego_states.shape[-1] != 4:
         raise ValueError("ego and environment states must both have shape (T, 4)")
+    hits = collision_steps(ego_states, env_states)
     clip = {
         "format": CLIP_FORMAT,
         "dt": DT,
@@ -89,6 +94,8 @@ def segment_clip(
             "scaled": _rounded(scaled, FEATURE_DECIMALS),
         },
         "scenario": scenario,
+        "collision": {"any": bool(hits), "steps": hits},
+        "min_gap": round(float(gaps(ego_states, env_states).min()), DECIMALS),
     }
     clip.update(extra or {})
     return clip

@@ -28,6 +28,10 @@ CONTROL_BOUNDS = (-1.0, 1.0)
 LANE_WIDTH = 0.17
 LANE_CENTRES = (-LANE_WIDTH, 0.0, LANE_WIDTH)
 ROAD_EDGES = (-2 * LANE_WIDTH, 2 * LANE_WIDTH)
+ASPHALT_HALF_WIDTH = 1.5 * LANE_WIDTH
+"""|x| of the outer lane lines: the asphalt; the shoulders lie between it and the road edges."""
+ROAD_HALF_WIDTH = 2 * LANE_WIDTH
+"""|x| of the road edges (the outer side of the shoulders)."""
 CAR_LENGTH = 0.15
 """Car size along its heading."""
 CAR_WIDTH = 0.075
@@ -127,3 +131,54 @@ def in_collision(a: np.ndarray, b: np.ndarray) -> np.ndarray:
             )
             separated |= np.abs(np.sum(d * axis, axis=-1)) > extent
     return ~separated
+
+
+def lateral_extent(theta: np.ndarray) -> np.ndarray:
+    """Half-width across the road (x) of a car footprint with heading θ (…,) → (…,)."""
+    theta = np.asarray(theta, dtype=float)
+    return 0.5 * CAR_LENGTH * np.abs(np.cos(theta)) + 0.5 * CAR_WIDTH * np.abs(np.sin(theta))
+
+
+def footprint_corners(state: np.ndarray) -> np.ndarray:
+    """Corners of cars' footprints, in order around the rectangle.
+
+    Args:
+        state: (..., 4) car states; only x, y, θ are used.
+
+    Returns:
+        (..., 4, 2) corner positions (x, y).
+    """
+    state = np.asarray(state, dtype=float)
+    c, s = np.cos(state[..., 2]), np.sin(state[..., 2])
+    along = np.array([1, 1, -1, -1]) * (CAR_LENGTH / 2)
+    across = np.array([1, -1, -1, 1]) * (CAR_WIDTH / 2)
+    x = state[..., 0, None] + along * c[..., None] - across * s[..., None]
+    y = state[..., 1, None] + along * s[..., None] + across * c[..., None]
+    return np.stack([x, y], axis=-1)
+
+
+def _corner_to_edges(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Smallest distance from any corner of p (..., 4, 2) to any edge of polygon q (..., 4, 2)."""
+    s0 = q[..., None, :, :]
+    d = np.roll(q, -1, axis=-2)[..., None, :, :] - s0
+    rel = p[..., :, None, :] - s0
+    t = np.clip(np.sum(rel * d, axis=-1) / np.sum(d * d, axis=-1), 0.0, 1.0)
+    return np.linalg.norm(rel - t[..., None] * d, axis=-1).min(axis=(-2, -1))
+
+
+def footprint_gap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance between two cars' footprints (road units); 0 where they overlap or touch.
+
+    For disjoint convex polygons the distance is attained between a corner of one and an edge
+    of the other, so it is the smallest of the 32 corner–edge distances.
+
+    Args:
+        a, b: (..., 4) car states (broadcast against each other).
+
+    Returns:
+        (...,) non-negative distances.
+    """
+    a, b = np.broadcast_arrays(np.asarray(a, dtype=float), np.asarray(b, dtype=float))
+    ca, cb = footprint_corners(a), footprint_corners(b)
+    gap = np.minimum(_corner_to_edges(ca, cb), _corner_to_edges(cb, ca))
+    return np.where(in_collision(a, b), 0.0, gap)

@@ -26,19 +26,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from app.driving.builder import Forest, descendants, grow
 from app.driving.clips import segment_clip
 from app.driving.dynamics import DT, INTERVALS, LANE_WIDTH, STEPS
 from app.driving.features import FEATURE_NAMES, feature_scaling, scale_features
-from app.driving.sampling import RANDOM_FRACTION, sample_controls
-from app.driving.scenarios import FAMILIES, PARAM_NAMES, Scenarios, sample_scenarios
+from app.driving.sampling import DRIFT_FRACTION, MANOEUVRES
+from app.driving.scenarios import FAMILIES, PARAM_NAMES, Scenarios, draw_scenarios, sample_scenarios
 from app.driving.tree import TreeResult, level, n_nodes, node_label, simulate_tree
 
 FILE_FORMAT = "rdyn-querydb"
-FILE_VERSION = 1
+FILE_VERSION = 2
+"""Version 2 (issue 10): behaviour-based segments with a manoeuvre label per node."""
 MIN_OPTION_DISTANCE = 0.5
 """Default near-duplicate threshold (scaled feature units)."""
 MAX_REDRAW_ROUNDS = 100
-_ARRAYS = ("family", "scenario_params", "ego_initial", "env_initial", "controls")
+_ARRAYS = ("family", "scenario_params", "ego_initial", "env_initial", "controls", "manoeuvre")
 _ARRAYS += ("raw_features", "feature_mean", "feature_std")
 
 
@@ -82,8 +84,9 @@ class QueryDatabase:
         scenario_params: (N, 4) environment-car parameters (``PARAM_NAMES``).
         ego_initial, env_initial: (N, 4) initial states (x, y, θ, v).
         controls: (N, nodes, INTERVALS, 2) float32 ego controls in heap order.
+        manoeuvre: (N, nodes) int8 ego manoeuvre of each node, index into ``MANOEUVRES``.
         raw_features: (N, nodes, d) raw features; feature_mean, feature_std: (d,) scaling.
-        subqueries, seed, min_option_distance, random_fraction: build settings.
+        subqueries, seed, min_option_distance, drift_fraction: build settings.
     """
 
     family: np.ndarray
@@ -91,13 +94,14 @@ class QueryDatabase:
     ego_initial: np.ndarray
     env_initial: np.ndarray
     controls: np.ndarray
+    manoeuvre: np.ndarray
     raw_features: np.ndarray
     feature_mean: np.ndarray
     feature_std: np.ndarray
     subqueries: int
     seed: int
     min_option_distance: float
-    random_fraction: float
+    drift_fraction: float
     feature_names: tuple[str, ...] = FEATURE_NAMES
     features: np.ndarray = field(init=False, repr=False)
     checksum: str = field(init=False)
@@ -135,7 +139,8 @@ class QueryDatabase:
             "subqueries": int(self.subqueries),
             "seed": int(self.seed),
             "min_option_distance": float(self.min_option_distance),
-            "random_fraction": float(self.random_fraction),
+            "drift_fraction": float(self.drift_fraction),
+            "manoeuvres": list(MANOEUVRES),
             "feature_names": list(self.feature_names),
             "families": list(FAMILIES),
             "param_names": list(PARAM_NAMES),
@@ -158,13 +163,18 @@ class QueryDatabase:
         """Read a database written by ``save``; raise ``QueryDatabaseError`` if it is unreadable,
         of another format, or its content does not match its stored checksum."""
         arrays, meta, stored = _read_npz(path)
-        if meta.get("format") != FILE_FORMAT or meta.get("version") != FILE_VERSION:
-            raise QueryDatabaseError(f"{path}: not a query database file of version {FILE_VERSION}")
+        if meta.get("format") != FILE_FORMAT:
+            raise QueryDatabaseError(f"{path}: not a query database file ({FILE_FORMAT})")
+        if meta.get("version") != FILE_VERSION:
+            raise QueryDatabaseError(
+                f"{path}: query database file version {meta.get('version')}, this code reads "
+                f"version {FILE_VERSION} only; rebuild it with `rdyn build-queries`"
+            )
         if content_checksum(arrays, meta) != stored:
             raise QueryDatabaseError(
                 f"{path}: checksum mismatch, the file is corrupted or was modified"
             )
-        keys = ("subqueries", "seed", "min_option_distance", "random_fraction")
+        keys = ("subqueries", "seed", "min_option_distance", "drift_fraction")
         db = cls(**arrays, **{k: meta[k] for k in keys}, feature_names=tuple(meta["feature_names"]))
         if db._metadata() != meta:
             raise QueryDatabaseError(
@@ -203,7 +213,12 @@ class QueryDatabase:
         ]
 
     def _clip(self, q: int, node: int, ego: np.ndarray, env: np.ndarray) -> dict:
-        extra = {"query": int(q), "node": int(node), "label": node_label(node)}
+        extra = {
+            "query": int(q),
+            "node": int(node),
+            "label": node_label(node),
+            "manoeuvre": MANOEUVRES[int(self.manoeuvre[q, node])],
+        }
         return segment_clip(
             ego,
             env,
@@ -236,13 +251,24 @@ def content_checksum(arrays: dict[str, np.ndarray], metadata: dict) -> str:
 
 
 def _read_npz(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict, str]:
-    """Arrays, metadata and stored checksum of a database file, or QueryDatabaseError."""
+    """Arrays, metadata and stored checksum of a database file, or QueryDatabaseError.
+
+    The format and version are checked before the arrays are read, so a file of another
+    version is refused with a message that says so.
+    """
     try:
         with np.load(path, allow_pickle=False) as npz:
-            arrays = {name: npz[name] for name in _ARRAYS}
             meta = json.loads(str(npz["metadata"]))
+            if not isinstance(meta, dict) or meta.get("format") != FILE_FORMAT:
+                raise QueryDatabaseError(f"{path}: not a query database file ({FILE_FORMAT})")
+            if meta.get("version") != FILE_VERSION:
+                raise QueryDatabaseError(
+                    f"{path}: query database file version {meta.get('version')}, this code "
+                    f"reads version {FILE_VERSION} only; rebuild it with `rdyn build-queries`"
+                )
+            arrays = {name: npz[name] for name in _ARRAYS}
             stored = str(npz["checksum"])
-    except FileNotFoundError:
+    except (FileNotFoundError, QueryDatabaseError):
         raise
     except Exception as exc:  # zip, zlib, KeyError, JSON or format errors all mean "unreadable"
         raise QueryDatabaseError(f"{path}: unreadable query database ({exc})") from exc
@@ -255,57 +281,72 @@ def build_query_database(
     seed: int = 0,
     *,
     min_option_distance: float = MIN_OPTION_DISTANCE,
-    random_fraction: float = RANDOM_FRACTION,
+    drift_fraction: float = DRIFT_FRACTION,
     progress: Callable[[str], None] | None = None,
 ) -> QueryDatabase:
-    """Build n random hierarchical queries with s = ``subqueries`` (deterministic for ``seed``).
+    """Build n hierarchical queries with s = ``subqueries`` (deterministic for ``seed``).
 
-    Scenarios come from ``sample_scenarios`` (families balanced, colliding starts redrawn),
-    ego controls from ``sample_controls``; near-duplicate sub-queries are redrawn (module
-    docstring). ``progress`` receives human-readable status lines.
+    Scenarios come from ``sample_scenarios`` (families balanced, close starts redrawn), ego
+    segments from the manoeuvre library (``app.driving.sampling``), each checked by
+    ``builder.acceptable`` and redrawn until it passes; a query with a node that cannot be
+    filled gets a new scenario. Near-duplicate sub-queries are then redrawn, with everything
+    below them (module docstring). ``progress`` receives human-readable status lines.
     """
     if n < 1 or subqueries < 1:
         raise ValueError("need n >= 1 queries and subqueries >= 1")
     say = progress or (lambda _msg: None)
     rng = np.random.default_rng(seed)
-    scen = sample_scenarios(n, rng)
-    controls = np.zeros((n, n_nodes(subqueries), INTERVALS, 2))
+    forest = Forest.empty(sample_scenarios(n, rng), subqueries)
     say(f"simulating {n} queries x {n_nodes(subqueries)} segments")
-    tree = simulate_tree(
-        scen, controls, subqueries, sampler=lambda s: sample_controls(s, rng, random_fraction)
-    )
-    _redraw_near_duplicates(
-        scen, controls, tree, subqueries, rng, min_option_distance, random_fraction, say
-    )
-    mean, std = feature_scaling(tree.raw)
+    _grow_all(forest, np.ones(forest.manoeuvre.shape, dtype=bool), rng, drift_fraction, say)
+    _redraw_near_duplicates(forest, rng, min_option_distance, drift_fraction, say)
+    mean, std = feature_scaling(forest.raw)
+    scen = forest.scen
     return QueryDatabase(
         scen.family.astype(np.int8),
         scen.params,
         scen.ego0,
         scen.env0,
-        controls.astype(np.float32),
-        tree.raw,
+        forest.controls.astype(np.float32),
+        forest.manoeuvre.astype(np.int8),
+        forest.raw,
         mean,
         std,
         subqueries,
         seed,
         min_option_distance,
-        random_fraction,
+        drift_fraction,
     )
 
 
-def _redraw_near_duplicates(scen, controls, tree, subqueries, rng, threshold, fraction, say):
-    """Redraw near-duplicate option pairs in place until none remains under the final scaling."""
+def _grow_all(forest: Forest, mask: np.ndarray, rng, drift: float, say) -> None:
+    """``grow`` the masked nodes; give failed queries new scenarios and regrow them whole."""
+    failed = grow(forest, mask, rng, drift)
     for round_ in range(1, MAX_REDRAW_ROUNDS + 1):
-        _, std = feature_scaling(tree.raw)
-        q, p = np.nonzero(near_duplicate_pairs(tree.raw, std, threshold))
-        if q.size == 0:
+        if not failed.any():
             return
-        say(f"redraw round {round_}: {q.size} near-duplicate sub-queries")
-        start = tree.ego_end[q, p]
-        for option in (1, 2):
-            controls[q, 2 * p + option] = sample_controls(start, rng, fraction)
-        rows = np.unique(q)
-        sub = simulate_tree(scen.take(rows), controls[rows], subqueries)
-        tree.raw[rows], tree.ego_end[rows], tree.env_end[rows] = sub.raw, sub.ego_end, sub.env_end
+        rows = np.flatnonzero(failed)
+        say(f"new scenario round {round_}: {rows.size} queries")
+        redo = draw_scenarios(forest.scen.family[rows], rng)
+        for name in ("params", "ego0", "env0"):
+            getattr(forest.scen, name)[rows] = getattr(redo, name)
+        whole = np.zeros(mask.shape, dtype=bool)
+        whole[rows] = True
+        failed = grow(forest, whole, rng, drift)
+    raise RuntimeError(f"queries still unfilled after {MAX_REDRAW_ROUNDS} rounds")
+
+
+def _redraw_near_duplicates(forest: Forest, rng, threshold: float, drift: float, say) -> None:
+    """Redraw near-duplicate option pairs and their subtrees until none remains under the
+    final scaling."""
+    below = descendants(forest.subqueries)
+    for round_ in range(1, MAX_REDRAW_ROUNDS + 1):
+        _, std = feature_scaling(forest.raw)
+        bad = near_duplicate_pairs(forest.raw, std, threshold)
+        if not bad.any():
+            return
+        say(f"redraw round {round_}: {int(bad.sum())} near-duplicate sub-queries")
+        parents = np.arange(bad.shape[1])
+        mask = (bad[:, :, None] & (below[2 * parents + 1] | below[2 * parents + 2])).any(axis=1)
+        _grow_all(forest, mask, rng, drift, say)
     raise RuntimeError(f"near-duplicates remain after {MAX_REDRAW_ROUNDS} redraw rounds")

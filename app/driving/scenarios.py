@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.driving.dynamics import DT, LANE_WIDTH, in_collision, nearest_lane
+from app.driving.dynamics import DT, LANE_WIDTH, footprint_gap, nearest_lane
 
 FAMILIES = ("cut_in", "slow_leader", "yielding", "tailgater", "overtaker")
 PARAM_NAMES = ("side", "gap", "speed", "speed_after")
@@ -47,7 +47,7 @@ PARAM_NAMES = ("side", "gap", "speed", "speed_after")
 # Uniform ranges. lane: E's start lane ("same" as the ego's or the "side" lane); dy: E's start
 # y minus the ego's; v0: E's start speed is its ``speed`` or the ego's start speed ("ego");
 # speed_after None means equal to speed. dy ranges reach into overlap on purpose: such
-# starts are rejected and redrawn.
+# starts (and any closer than START_CLEARANCE) are rejected and redrawn.
 FAMILY_SPECS: dict[str, dict] = {
     "cut_in": dict(lane="side", dy=(-0.35, 0.05), v0="speed", gap=(0.15, 0.35),
                    speed=(0.8, 1.0), speed_after=(0.2, 0.5)),
@@ -72,6 +72,8 @@ YIELD_AHEAD = 0.35
 MIN_FOLLOW_GAP = 0.17
 """Smallest centre distance E keeps behind the ego in its lane (car length 0.15)."""
 MAX_REJECTION_ROUNDS = 100
+START_CLEARANCE = 0.04
+"""Smallest footprint gap between the two cars in an initial state (road units)."""
 
 
 @dataclass(frozen=True)
@@ -137,13 +139,19 @@ def _draw(family: np.ndarray, rng: np.random.Generator) -> Scenarios:
 def sample_scenarios(n: int, rng: np.random.Generator) -> Scenarios:
     """Draw n scenarios, families balanced (each family n // 5 or n // 5 + 1 times, shuffled).
 
-    Initial states in which the two cars' footprints overlap (``in_collision``) are rejected
-    and redrawn.
+    Initial states in which the two cars' footprints are closer than ``START_CLEARANCE``
+    (overlap included) are rejected and redrawn.
     """
-    family = rng.permutation(np.arange(n) % len(FAMILIES))
+    return draw_scenarios(rng.permutation(np.arange(n) % len(FAMILIES)), rng)
+
+
+def draw_scenarios(family: np.ndarray, rng: np.random.Generator) -> Scenarios:
+    """Draw initial states and parameters for the given (n,) family indices, rejecting
+    starts closer than ``START_CLEARANCE``."""
+    family = np.asarray(family)
     scen = _draw(family, rng)
     for _ in range(MAX_REJECTION_ROUNDS):
-        bad = np.flatnonzero(in_collision(scen.ego0, scen.env0))
+        bad = np.flatnonzero(footprint_gap(scen.ego0, scen.env0) < START_CLEARANCE)
         if bad.size == 0:
             return scen
         redo = _draw(family[bad], rng)

@@ -1,8 +1,13 @@
 // SVG player for one driving clip (the JSON of app/driving/clips.py), seen from above.
 //
 // World coordinates: x across the road, y along it (+y is forward, drawn upwards). SVG's y
-// axis points down, so world (x, y) is drawn at (x, -y). The camera follows the ego car along
-// y: the ego car stays at a fixed height in the frame and the road moves past it.
+// axis points down, so world (x, y) is drawn at (x, -y). The camera keeps the road's axis: it
+// is centred on the road across it (never pans sideways, so the whole road, shoulders
+// included, is always in view) and follows the ego car along y only, so the ego car stays at
+// a fixed height in the frame and the road moves past it. Cars are drawn to scale (the clip's
+// car length × width) with a pointed bonnet showing their heading. A clip whose JSON flags a
+// collision ("collision": {"any": true, "steps": [...]}) gets a red "collision" badge and red
+// outlines on the cars at the overlapping steps.
 // No dependencies; exposes window.RDYN.ClipPlayer.
 
 (function () {
@@ -15,7 +20,7 @@
   // options on a phone, so the road stays large enough to read. AHEAD of it lies ahead of the car.
   const MAX_VIEW_HEIGHT = 1.7;
   const MIN_VIEW_HEIGHT = 1.0;
-  const MIN_VIEW_WIDTH = 0.8;
+  const MIN_VIEW_WIDTH = 0.8; // the road (edges at ±0.34) plus a margin of grass
   const MIN_PX_PER_UNIT = 220;
   const AHEAD = 0.62;
   const DASH = 0.12;
@@ -84,6 +89,7 @@
       const car = Object.assign({}, DEFAULT_CAR, this.clip.car || {});
       this.car = car;
       const root = htmlEl("div", "clip-player", this.container);
+      this.root = root;
       const svg = svgEl(
         "svg",
         {
@@ -101,6 +107,7 @@
       this.envCar = this.env ? this._drawCar("car car-env", car, null) : null;
       this.egoCar = this._drawCar("car car-ego", car, "you");
       this._drawOffscreenMarkers(svg);
+      this._drawCollisionBadge(svg);
 
       const bar = htmlEl("div", "clip-time", root);
       this.progress = htmlEl("div", "clip-progress", bar);
@@ -110,7 +117,6 @@
       this.progress.setAttribute("aria-valuemax", fmt(this.duration));
       this.progressFill = htmlEl("div", "clip-progress-fill", this.progress);
       this.timeText = htmlEl("span", "clip-seconds", bar);
-      this.root = root;
       this.svg = svg;
       this._setView(1.0, MAX_VIEW_HEIGHT);
       if (window.ResizeObserver) {
@@ -127,6 +133,7 @@
       const box = { x: -width / 2, y: -this.ahead, width, height };
       this.svg.setAttribute("viewBox", `${box.x} ${box.y} ${width} ${height}`);
       for (const [key, value] of Object.entries(box)) this.grass.setAttribute(key, String(value));
+      if (this.badge) this.badge.setAttribute("transform", `translate(${box.x + 0.02} ${box.y + 0.02})`);
       if (this.step !== undefined) this.seek(this.step);
     }
 
@@ -199,11 +206,53 @@
         height: W * 0.64,
         rx: W * 0.06,
       }, body);
+      // Pointed bonnet: the heading is visible even when the car is small.
+      svgEl("path", {
+        class: "car-heading",
+        d: `M ${L * 0.5} 0 L ${L * 0.3} ${-W * 0.3} L ${L * 0.3} ${W * 0.3} Z`,
+        fill: "#ffffff",
+        "fill-opacity": 0.85,
+      }, body);
+      const outline = svgEl("rect", {
+        class: "car-collision",
+        x: -L / 2 - 0.006,
+        y: -W / 2 - 0.006,
+        width: L + 0.012,
+        height: W + 0.012,
+        rx: W * 0.3,
+        fill: "none",
+        stroke: "#d62020",
+        "stroke-width": 0.012,
+        visibility: "hidden",
+      }, body);
       if (label) {
         const text = svgEl("text", { class: "car-label", x: 0, y: L / 2 + 0.05 }, g);
         text.textContent = label;
       }
-      return { group: g, body };
+      return { group: g, body, outline };
+    }
+
+    // "collision" badge (top left) for clips flagged as colliding in their JSON.
+    _drawCollisionBadge(svg) {
+      const info = this.clip.collision || {};
+      this.collisionSteps = new Set((info.steps || []).map(Number));
+      this.hasCollision = Boolean(info.any) || this.collisionSteps.size > 0;
+      this.badge = null;
+      if (!this.hasCollision) return;
+      this.root.classList.add("has-collision");
+      this.root.dataset.collision = "true";
+      const g = svgEl("g", { class: "collision-badge" }, svg);
+      svgEl("rect", { x: 0, y: 0, width: 0.3, height: 0.075, rx: 0.015, fill: "#d62020" }, g);
+      const text = svgEl("text", {
+        x: 0.15,
+        y: 0.052,
+        "text-anchor": "middle",
+        "font-size": 0.05,
+        "font-weight": "bold",
+        fill: "#ffffff",
+      }, g);
+      text.textContent = "collision";
+      this.badge = g;
     }
 
     // Chevrons at the top/bottom edge when the other car is out of the frame.
@@ -223,18 +272,19 @@
 
     // Draw the clip at fractional step s. World y is drawn at -y; the world group is shifted by
     // the camera so the ego car stays at the frame's origin along y. Across the road the camera
-    // stays centred on the road unless the ego car leaves the frame (off-road clips); then it
-    // pans just enough to keep the ego car in view.
+    // never moves: x = 0 (the road's axis) is always the middle of the frame.
     seek(s) {
       const ego = stateAt(this.ego, s);
       const cameraY = ego[1];
-      const reach = this.width / 2 - this.car.length;
-      const cameraX = Math.abs(ego[0]) <= reach ? 0 : ego[0] - Math.sign(ego[0]) * reach;
-      this.world.setAttribute("transform", `translate(${(-cameraX).toFixed(4)} ${cameraY.toFixed(4)})`);
+      const cameraX = 0;
+      this.world.setAttribute("transform", `translate(0 ${cameraY.toFixed(4)})`);
       this._placeCar(this.egoCar, ego);
+      const colliding = this.hasCollision && this.collisionSteps.has(Math.round(s));
+      this.egoCar.outline.setAttribute("visibility", colliding ? "visible" : "hidden");
       if (this.envCar) {
         const env = stateAt(this.env, s);
         this._placeCar(this.envCar, env);
+        this.envCar.outline.setAttribute("visibility", colliding ? "visible" : "hidden");
         const dy = env[1] - cameraY;
         const margin = this.car.length / 2;
         const ahead = dy - margin > this.ahead;

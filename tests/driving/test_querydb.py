@@ -164,3 +164,37 @@ def test_subqueries_three_gives_fifteen_nodes():
     db = build_query_database(10, subqueries=3, seed=0)
     assert db.features.shape == (10, 15, 5)
     assert not near_duplicate_pairs(db.raw_features, db.feature_std, MIN_OPTION_DISTANCE).any()
+
+
+def test_an_older_version_is_refused_with_a_clear_message(small_db, tmp_path):
+    small_db.save(tmp_path / "q.npz")
+    with np.load(tmp_path / "q.npz") as npz:
+        content = {k: npz[k] for k in npz.files if k != "manoeuvre"}
+    meta = json.loads(str(content["metadata"]))
+    meta["version"] = 1
+    content["metadata"] = np.array(json.dumps(meta, sort_keys=True))
+    np.savez_compressed(tmp_path / "v1.npz", **content)
+    with pytest.raises(QueryDatabaseError, match="version 1.*rebuild it with `rdyn build-queries`"):
+        QueryDatabase.load(tmp_path / "v1.npz")
+
+
+def test_manoeuvre_labels_round_trip(small_db, tmp_path):
+    from app.driving.sampling import MANOEUVRES
+
+    assert small_db.manoeuvre.shape == (40, 7) and small_db.manoeuvre.dtype == np.int8
+    assert small_db.manoeuvre.min() >= 0 and small_db.manoeuvre.max() < len(MANOEUVRES)
+    small_db.save(tmp_path / "q.npz")
+    loaded = QueryDatabase.load(tmp_path / "q.npz")
+    np.testing.assert_array_equal(loaded.manoeuvre, small_db.manoeuvre)
+    assert loaded.clip(1, 2)["manoeuvre"] == MANOEUVRES[small_db.manoeuvre[1, 2]]
+
+
+def test_resimulated_features_equal_the_stored_ones(small_db):
+    for q in (0, 17, 39):
+        tree = small_db.tree_states(q)
+        np.testing.assert_array_equal(tree.raw[0], small_db.raw_features[q])
+
+
+def test_web_test_signature_still_builds():
+    db = build_query_database(30, 2, 0)
+    assert len(db) == 30 and db.drift_fraction > 0

@@ -1,0 +1,1 @@
+"""Reports with figures (matplotlib) about the driving world; app.driving stays numpy-only."""
