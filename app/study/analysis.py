@@ -1,9 +1,11 @@
 """The user-study analysis of the paper's Section VII: pure functions on arrays, and a loader.
 
-- Fig. 5a: ŵ_1 and ŵ_2 (final posterior means) of every participant, per feature;
+- Fig. 5a: ŵ_1 … ŵ_k (final posterior means) of every participant, per feature;
 - Fig. 5b: the percentage difference of average reward between ŵ_1 and ŵ_2 per participant;
-- Fig. 6: ratings per trajectory kind (ŵ_1, ŵ_2, perturbed, random) with a within-subject
-  test: Friedman across the kinds, Wilcoxon signed-rank post-hoc pairs, Holm-corrected.
+- Fig. 6: ratings per trajectory kind (ŵ_1 … ŵ_k, perturbed, random: the paper's four for
+  k = 2) with a within-subject test: Friedman across the kinds present, Wilcoxon signed-rank
+  post-hoc pairs, Holm-corrected. For k ≥ 3 also pooled over the modes (ŵ, perturbed,
+  random), which every participant rates even when items show a subset of the modes.
 """
 
 from __future__ import annotations
@@ -24,14 +26,37 @@ from app.study.learning.runtime import Resources, model_spec
 from app.study.models import Participant, Rating, RatingItem, Study
 from app.study.studies import config_of, participant_config
 
-KINDS = ("ŵ1", "ŵ2", "perturbed", "random")
+MAX_MODES = 6  # StudyConfig.modes' bound
+
+
+def mode_kinds(modes: int) -> tuple[str, ...]:
+    """The rating kinds of a k-mode study: ŵ1 … ŵk, perturbed (every mode's pooled), random."""
+    return (*(f"ŵ{j}" for j in range(1, modes + 1)), "perturbed", "random")
+
+
+KINDS = mode_kinds(2)  # the paper's four
+POOLED_KINDS = ("ŵ", "perturbed", "random")  # every mode's ŵ_j pooled as well
+# A stored variant ("w3", "w3_perturbed", "random") → its kind, for every k.
 VARIANT_KIND = {
-    "w1": "ŵ1",
-    "w2": "ŵ2",
-    "w1_perturbed": "perturbed",
-    "w2_perturbed": "perturbed",
+    **{f"w{j}": f"ŵ{j}" for j in range(1, MAX_MODES + 1)},
+    **{f"w{j}_perturbed": "perturbed" for j in range(1, MAX_MODES + 1)},
     "random": "random",
 }
+POOLED_KIND = {**VARIANT_KIND, **{f"w{j}": "ŵ" for j in range(1, MAX_MODES + 1)}}
+
+
+def kinds_present(
+    ratings: list[tuple[str, str, float]], modes: int, *, pooled: bool = False
+) -> tuple[str, ...]:
+    """The kinds of a k-mode study that ``(participant, variant, value)`` rows rate, in
+    ``mode_kinds`` order (all of them when there is no rating yet)."""
+    kinds = POOLED_KINDS if pooled else mode_kinds(modes)
+    by = POOLED_KIND if pooled else VARIANT_KIND
+    seen = {by.get(variant, variant) for _, variant, _ in ratings}
+    present = tuple(kind for kind in kinds if kind in seen)
+    return present or kinds
+
+
 MIN_TEST_N = 5  # below this the Holm-corrected Wilcoxon pairs cannot reach p < 0.05
 
 
@@ -77,17 +102,22 @@ def percentage_difference(w1: np.ndarray, w2: np.ndarray, mean_features: np.ndar
 
 
 def kind_table(
-    ratings: list[tuple[str, str, float]], kinds: tuple[str, ...] = KINDS
+    ratings: list[tuple[str, str, float]],
+    kinds: tuple[str, ...] = KINDS,
+    *,
+    pooled: bool = False,
 ) -> tuple[list[str], np.ndarray]:
     """Participants × kinds table of mean ratings from ``(participant, variant, value)`` rows.
 
-    Variants map to kinds by ``VARIANT_KIND`` (both perturbed variants are "perturbed"); only
-    participants who rated every kind are kept (the test is within-subject). Returns the
-    participant ids and the (n, K) table.
+    Variants map to kinds by ``VARIANT_KIND`` (every mode's perturbed variant is "perturbed";
+    ``pooled``: by ``POOLED_KIND``, every ŵ_j is "ŵ" too); only participants who rated every
+    kind are kept (the test is within-subject). Returns the participant ids and the (n, K)
+    table.
     """
+    by = POOLED_KIND if pooled else VARIANT_KIND
     sums: dict[str, dict[str, list[float]]] = {}
     for pid, variant, value in ratings:
-        kind = VARIANT_KIND.get(variant, variant)
+        kind = by.get(variant, variant)
         if kind in kinds:
             sums.setdefault(pid, {}).setdefault(kind, []).append(float(value))
     ids = [pid for pid, by in sums.items() if all(k in by for k in kinds)]
@@ -253,8 +283,7 @@ def study_analysis(
     if config.modes >= 2 and len(ids):
         phi = resources.query_db(config).features.mean(axis=(0, 1))
         pct = [_finite(x) for x in percentage_difference(w[:, 0], w[:, 1], phi)]
-    rated_ids, table = kind_table(rating_rows(session=session, participants=people))
-    test = friedman_wilcoxon(table)
+    rows = rating_rows(session=session, participants=people)
     labels = {p.id: p.external_id or p.id[:8] for p in people}
     return {
         "study": {"slug": study.slug, "name": study.name},
@@ -267,9 +296,23 @@ def study_analysis(
             {"participant": labels[pid], "id": pid, "value": v}
             for pid, v in zip(ids, pct, strict=False)
         ],
-        "ratings": {
-            "n": len(rated_ids),
-            "distribution": rating_distribution(table),
-            "test": asdict(test),
-        },
+        "ratings": rating_analysis(rows, config.modes),
+        "pooled_ratings": rating_analysis(rows, config.modes, pooled=True)
+        if config.modes > 2
+        else None,
+    }
+
+
+def rating_analysis(
+    rows: list[tuple[str, str, float]], modes: int, *, pooled: bool = False
+) -> dict:
+    """Fig. 6 of a k-mode study as plain data: the kinds present, the participants who rated
+    all of them, each kind's distribution and the Friedman / Wilcoxon-Holm test."""
+    kinds = kinds_present(rows, modes, pooled=pooled)
+    rated_ids, table = kind_table(rows, kinds, pooled=pooled)
+    return {
+        "n": len(rated_ids),
+        "kinds": list(kinds),
+        "distribution": rating_distribution(table, kinds),
+        "test": asdict(friedman_wilcoxon(table, kinds)),
     }

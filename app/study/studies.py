@@ -98,7 +98,7 @@ class StudyConfig:
 
     modes: int = setting(
         2, kind="int", low=1, high=6, group="model", label="Modes k",
-        help="driving modes k learned; rating items need k = 2",
+        help="driving modes k learned",
     )  # fmt: skip
     subqueries: int = setting(
         2, kind="int", low=1, high=6, group="model", label="Sub-queries s",
@@ -124,6 +124,14 @@ class StudyConfig:
     samples: int = setting(
         1000, kind="int", low=4, high=100_000, multiple_of=4, override=True, short="samples",
         group="flow", label="Posterior samples M", help="posterior samples M (SMC populations)",
+    )  # fmt: skip
+    # A rating item shows ŵ_j and its perturbation for each of its modes, and one random
+    # vector: 2 r + 1 clips for r modes (the paper's five for k = 2); 0 = every mode.
+    rating_modes: int = setting(
+        0, kind="int", low=0, group="flow", label="Modes per rating item",
+        help="modes r whose clips (ŵ_j, perturbed) each rating item shows, 2 r + 1 clips; "
+        "0 = all k (the paper's design); 1..k-1 = a subset, drawn per item from the "
+        "participant's seed so their items cover the modes in turn",
     )  # fmt: skip
     planner_restarts: int = setting(
         2, kind="int", low=1, group="flow", label="Planner restarts",
@@ -302,9 +310,10 @@ def _check_declared(config: StudyConfig) -> None:
             _check_text(s, value)
         elif s.kind == "choice":
             _check_choice(s, value)
-    if config.n_ratings and config.modes != 2:
+    if config.rating_modes > config.modes:
         raise BadInputError(
-            "rating items need k = 2 modes (validation weights of ŵ_1, ŵ_2)", field="modes"
+            f"rating_modes must be 0 (all) or at most k = {config.modes} modes",
+            field="rating_modes",
         )
 
 

@@ -2,10 +2,20 @@
 
 from __future__ import annotations
 
+import re
+
 from app.web import charts
 from app.web.charts import BoxStats
 
-GROUP_LABELS = {"w1": "ŵ1", "w2": "ŵ2", "w3": "ŵ3", "alpha1": "α1", "alpha2": "α2"}
+_GROUP = re.compile(r"(w|alpha)(\d+)")
+_SYMBOL = {"w": "ŵ", "alpha": "α"}
+
+
+def group_label(group: str) -> str:
+    """The label of a posterior group or rating variant: "w3" → "ŵ3", "alpha2" → "α2", any
+    mode j; other names ("b1", "random") unchanged."""
+    found = _GROUP.fullmatch(group)
+    return f"{_SYMBOL[found[1]]}{found[2]}" if found else group
 
 
 def _box(summary: dict | None) -> BoxStats | None:
@@ -22,7 +32,7 @@ def participant_figures(context: dict) -> dict:
     figures: dict = {"marginals": None, "histograms": {}, "means": [], "diagnostics": None}
     marginals = context["marginals"]
     if marginals:
-        series = {GROUP_LABELS.get(g, g): [_box(c) for c in cs] for g, cs in marginals.items()}
+        series = {group_label(g): [_box(c) for c in cs] for g, cs in marginals.items()}
         figures["marginals"] = charts.box_plot(
             features,
             series,
@@ -31,11 +41,11 @@ def participant_figures(context: dict) -> dict:
             width=760,
         )
         for group, cells in marginals.items():
-            figures["histograms"][GROUP_LABELS.get(group, group)] = [
+            figures["histograms"][group_label(group)] = [
                 charts.histogram(
                     c["histogram"]["counts"],
                     c["histogram"]["edges"],
-                    title=f"{GROUP_LABELS.get(group, group)} · {c['feature']}",
+                    title=f"{group_label(group)} · {c['feature']}",
                     x_label=c["name"],
                     width=230,
                     height=150,
@@ -49,7 +59,7 @@ def participant_figures(context: dict) -> dict:
             if group == "iteration":
                 continue
             series = {f: [m[group][i] for m in means] for i, f in enumerate(features)}
-            label = GROUP_LABELS.get(group, group)
+            label = group_label(group)
             figures["means"].append(
                 charts.line_chart(
                     x, series, title=f"Posterior mean of {label}", x_label="queries answered",
@@ -72,7 +82,7 @@ def participant_figures(context: dict) -> dict:
 
 def analysis_figures(context: dict) -> dict:
     """Fig. 5a (ŵ per feature), Fig. 5b (percentage differences), Fig. 6 (ratings per kind)."""
-    figures: dict = {"weights": None, "percentage": None, "ratings": None, "rating_means": None}
+    figures: dict = {"weights": None, "percentage": None}
     weights = context["reward_weights"]
     if context["n_with_posterior"]:
         series = {name: [_box(b) for b in boxes] for name, boxes in weights["boxes"].items()}
@@ -80,7 +90,7 @@ def analysis_figures(context: dict) -> dict:
             context["features"],
             series,
             points=weights["points"],
-            title="ŵ1 and ŵ2 across participants per feature (Fig. 5a)",
+            title=f"{_modes_in_words(list(series))} across participants per feature (Fig. 5a)",
             y_label="weight",
             width=760,
             height=300,
@@ -94,21 +104,41 @@ def analysis_figures(context: dict) -> dict:
             y_label="%",
             width=max(360, 60 * len(pct) + 80),
         )
-    rows = context["ratings"]["distribution"]
-    if context["ratings"]["n"]:
-        figures["ratings"] = charts.box_plot(
-            [r["kind"] for r in rows],
-            {"rating": [_box(r.get("box")) for r in rows]},
-            points={"rating": [r["values"] for r in rows]},
-            title="Ratings per trajectory kind (Fig. 6), participant means",
-            y_label="rating (1-7)",
-            width=560,
-        )
-        figures["rating_means"] = charts.bar_chart(
-            [r["kind"] for r in rows],
-            [r.get("mean", float("nan")) for r in rows],
-            errors=[r.get("sd", 0.0) for r in rows],
-            title="Mean rating ± SD per kind",
-            y_label="rating (1-7)",
-        )
+    figures["ratings"], figures["rating_means"] = _rating_figures(context["ratings"])
+    pooled = context.get("pooled_ratings")
+    figures["pooled_ratings"], figures["pooled_rating_means"] = _rating_figures(
+        pooled, " (modes pooled)"
+    )
     return figures
+
+
+def _modes_in_words(names: list[str]) -> str:
+    """ "ŵ1", "ŵ1 and ŵ2", "ŵ1 … ŵ3": the learned modes a figure shows."""
+    if len(names) <= 2:
+        return " and ".join(names)
+    return f"{names[0]} … {names[-1]}"
+
+
+def _rating_figures(ratings: dict | None, suffix: str = "") -> tuple[str | None, str | None]:
+    """Fig. 6 for the kinds of ``ratings`` (box plot of participant means; mean ± SD)."""
+    if not ratings or not ratings["n"]:
+        return None, None
+    rows = ratings["distribution"]
+    kinds = [r["kind"] for r in rows]
+    boxes = charts.box_plot(
+        kinds,
+        {"rating": [_box(r.get("box")) for r in rows]},
+        points={"rating": [r["values"] for r in rows]},
+        title=f"Ratings per trajectory kind (Fig. 6){suffix}, participant means",
+        y_label="rating (1-7)",
+        width=max(560, 80 * len(kinds) + 120),
+    )
+    means = charts.bar_chart(
+        kinds,
+        [r.get("mean", float("nan")) for r in rows],
+        errors=[r.get("sd", 0.0) for r in rows],
+        title=f"Mean rating ± SD per kind{suffix}",
+        y_label="rating (1-7)",
+        width=max(480, 60 * len(kinds) + 80),
+    )
+    return boxes, means

@@ -1,13 +1,15 @@
 """Start the real study server and Chromium for the browser tests and the screenshot script.
 
 The server runs as a subprocess (`rdyn serve`) on a temporary SQLite file with a small query
-database and a ready study "test" (2 hierarchical queries, 1 rating item). Chromium is Debian's
+database and a ready study "test" (2 hierarchical queries, 1 rating item), and any further open
+studies asked for (``studies``: slug → configuration, e.g. k = 3 modes). Chromium is Debian's
 (`/usr/bin/chromium`), driven by Playwright with `executable_path`.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import socket
 import subprocess
@@ -35,6 +37,25 @@ STUDY = "test"
 LAPTOP = {"width": 1280, "height": 800}
 PHONE = {"width": 390, "height": 844}
 SERVER_START_TIMEOUT_S = 60
+# Create an open study through the API's checks (as `rdyn demo` does) with any configuration:
+# argv = slug, the configuration as JSON (its query_db filled in by study_server).
+CREATE_STUDY = """
+import json, sys
+from app.study import admin
+from app.study.db import make_engine, make_sessionmaker, transaction
+from app.study.learning.runtime import Resources
+from app.web.security import query_db_policy
+from app.web.settings import Settings
+
+settings = Settings.from_env()
+engine = make_engine(settings.database_url)
+resources = Resources(query_db_policy=query_db_policy(settings))
+with transaction(make_sessionmaker(engine)) as session:
+    admin.create_study(session=session, slug=sys.argv[1], name=sys.argv[1],
+                       config=json.loads(sys.argv[2]), resources=resources, open_now=True)
+resources.close()
+engine.dispose()
+"""
 
 
 def rdyn(*args: str) -> list[str]:
@@ -78,8 +99,11 @@ def _wait_until_up(url: str, process: subprocess.Popen, log: Path) -> None:
 
 
 @contextlib.contextmanager
-def study_server(tmp: Path, clip_speed: float = 20) -> Iterator[str]:
-    """Build a query database, migrate a temp SQLite file, create the study, serve; yield URL."""
+def study_server(
+    tmp: Path, clip_speed: float = 20, studies: dict[str, dict] | None = None
+) -> Iterator[str]:
+    """Build a query database, migrate a temp SQLite file, create the study "test" (and
+    ``studies``: slug → configuration overrides), serve; yield the URL."""
     tmp.mkdir(parents=True, exist_ok=True)
     log = tmp / "server.log"
     query_db = tmp / "q.npz"
@@ -88,6 +112,9 @@ def study_server(tmp: Path, clip_speed: float = 20) -> Iterator[str]:
     _run(rdyn("db", "upgrade"), env, log)
     demo = ["demo", "--slug", STUDY, "--queries", "2", "--ratings", "1", "--samples", "200"]
     _run(rdyn(*demo, "--query-db", str(query_db)), env, log)
+    for slug, config in (studies or {}).items():
+        config = {"query_db": str(query_db.resolve()), **config}
+        _run([sys.executable, "-c", CREATE_STUDY, slug, json.dumps(config)], env, log)
     port = free_port()
     serve_env = dict(env, RDYN_CLIP_SPEED=str(clip_speed), RDYN_SELECTION_WORKERS="1")
     with log.open("a") as out:

@@ -117,7 +117,7 @@ BAD_CONFIGS = [
     ({"transition_prior": "diagonal"}, "transition_prior"),
     ({"acquisition": "greedy"}, "acquisition"),
     ({"n_queries": 0}, "n_queries"),
-    ({"modes": 3}, "k = 2"),
+    ({"rating_modes": 3}, "rating_modes"),
     ({"query_db": "/no/such.npz"}, "no query database"),
     ({"conditions": [{"name": "a"}, {"name": "a"}]}, "unique"),
     ({"conditions": [{"name": "a", "samples": 10}]}, "condition 'a'"),

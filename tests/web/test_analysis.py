@@ -203,3 +203,124 @@ def test_rating_distribution_without_ratings_has_explicit_empty_summaries():
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(templates), autoescape=True)
     macros = env.get_template("admin/macros.html").module
     assert str(macros.num(rows[0]["mean"])).strip() == "–"
+
+
+# --- k = 3 modes: ŵ1 … ŵ3, every perturbed variant pooled, random (issue 16 item 3) ---------
+
+# 7 participants × 5 kinds (ŵ1, ŵ2, ŵ3, perturbed, random), made by hand.
+TABLE3 = np.array(
+    [
+        [6, 5, 6, 4, 2],
+        [7, 6, 5, 4, 1],
+        [5, 6, 6, 3, 3],
+        [6, 7, 5, 4, 2],
+        [7, 5, 6, 2, 1],
+        [5, 5, 4, 4, 3],
+        [6, 4, 7, 5, 2],
+    ],
+    dtype=float,
+)
+KINDS3 = ("ŵ1", "ŵ2", "ŵ3", "perturbed", "random")
+VARIANTS3 = ("w1", "w2", "w3", "perturbed", "random")
+
+
+def rows_of(table: np.ndarray) -> list[tuple[str, str, float]]:
+    """Rating rows that give ``table``: the perturbed column split over the three modes'
+    perturbed variants (mean preserved), the other kinds rated once."""
+    rows = []
+    for i, ratings in enumerate(table):
+        pid = f"p{i}"
+        for variant, value in zip(VARIANTS3, ratings, strict=True):
+            if variant == "perturbed":
+                rows += [(pid, f"w{j}_perturbed", value + d) for j, d in ((1, -1), (2, 0), (3, 1))]
+            else:
+                rows.append((pid, variant, value))
+    return rows
+
+
+def test_the_kinds_of_a_k_mode_study():
+    assert analysis.mode_kinds(2) == analysis.KINDS == ("ŵ1", "ŵ2", "perturbed", "random")
+    assert analysis.mode_kinds(3) == KINDS3
+    assert analysis.mode_kinds(1) == ("ŵ1", "perturbed", "random")
+    assert analysis.VARIANT_KIND["w6_perturbed"] == "perturbed"
+    assert analysis.VARIANT_KIND["w5"] == "ŵ5"
+
+
+def test_k3_kind_table_pools_the_three_perturbed_variants():
+    ids, table = analysis.kind_table(rows_of(TABLE3), KINDS3)
+    assert ids == [f"p{i}" for i in range(7)]
+    assert table.tolist() == TABLE3.tolist()
+    incomplete = [r for r in rows_of(TABLE3) if not (r[0] == "p0" and r[1] == "w3")]
+    ids, table = analysis.kind_table(incomplete, KINDS3)
+    assert ids == [f"p{i}" for i in range(1, 7)]  # p0 never rated ŵ3: not within-subject
+
+
+def test_k3_friedman_over_five_kinds_equals_scipy_with_holm_over_ten_pairs() -> None:
+    kinds = analysis.kinds_present(rows_of(TABLE3), 3)
+    assert kinds == KINDS3
+    result = analysis.friedman_wilcoxon(analysis.kind_table(rows_of(TABLE3), kinds)[1], kinds)
+    expected = stats.friedmanchisquare(*TABLE3.T)
+    assert result.n == 7 and result.kinds == list(KINDS3)
+    assert result.friedman_statistic == pytest.approx(expected.statistic)
+    assert result.friedman_p == pytest.approx(expected.pvalue)
+    pairs = list(itertools.combinations(range(5), 2))
+    assert [(p.a, p.b) for p in result.pairs] == [(KINDS3[i], KINDS3[j]) for i, j in pairs]
+    raw = [stats.wilcoxon(TABLE3[:, i], TABLE3[:, j]).pvalue for i, j in pairs]
+    assert [p.p for p in result.pairs] == pytest.approx(raw)
+    assert [p.p_holm for p in result.pairs] == pytest.approx(analysis.holm(raw))
+    assert min(p.p_holm for p in result.pairs) == pytest.approx(min(1.0, 10 * min(raw)))
+    assert result.friedman_p < 0.01
+
+
+def test_the_test_runs_over_the_kinds_present():
+    """Items showing a subset of the modes (``rating_modes``): only the kinds rated count."""
+    rows = [r for r in rows_of(TABLE3) if r[1] not in ("w2", "w2_perturbed")]
+    kinds = analysis.kinds_present(rows, 3)
+    assert kinds == ("ŵ1", "ŵ3", "perturbed", "random")
+    out = analysis.rating_analysis(rows, 3)
+    assert out["kinds"] == list(kinds) and out["n"] == 7
+    assert [r["kind"] for r in out["distribution"]] == list(kinds)
+    assert len(out["test"]["pairs"]) == 6
+    assert analysis.kinds_present([], 3) == KINDS3  # nothing rated yet: every kind, empty
+
+
+def test_pooled_kinds_keep_participants_who_rated_different_modes():
+    rows = [
+        ("a", "w1", 6), ("a", "w1_perturbed", 4), ("a", "random", 2),
+        ("b", "w3", 5), ("b", "w3", 7), ("b", "w3_perturbed", 3), ("b", "random", 1),
+    ]  # fmt: skip
+    assert analysis.kind_table(rows, KINDS3)[0] == []
+    assert analysis.kinds_present(rows, 3, pooled=True) == analysis.POOLED_KINDS
+    ids, table = analysis.kind_table(rows, analysis.POOLED_KINDS, pooled=True)
+    assert ids == ["a", "b"] and table.tolist() == [[6, 4, 2], [6, 3, 1]]
+    out = analysis.rating_analysis(rows, 3, pooled=True)
+    assert out["kinds"] == ["ŵ", "perturbed", "random"] and "needs ≥ 5" in out["test"]["message"]
+
+
+def test_k3_figures_label_every_mode() -> None:
+    from app.web import admin_figures
+
+    assert admin_figures.group_label("w3") == "ŵ3"
+    assert admin_figures.group_label("w6") == "ŵ6"
+    assert admin_figures.group_label("alpha4") == "α4"
+    assert admin_figures.group_label("random") == "random"
+    rows = rows_of(TABLE3)
+    box = analysis.box_summary(np.array([0.0, 1.0, 2.0]))
+    context = {
+        "features": ["a", "b"],
+        "n_with_posterior": 3,
+        "reward_weights": {
+            "boxes": {f"ŵ{j}": [box, box] for j in (1, 2, 3)},
+            "points": {f"ŵ{j}": [[0.0, 1.0, 2.0], [0.0, 1.0, 2.0]] for j in (1, 2, 3)},
+        },
+        "percentage_difference": [],
+        "ratings": analysis.rating_analysis(rows, 3),
+        "pooled_ratings": analysis.rating_analysis(rows, 3, pooled=True),
+    }
+    figures = admin_figures.analysis_figures(context)
+    assert "ŵ1 … ŵ3 across participants" in figures["weights"]
+    texts = [t.text for t in _parse(figures["ratings"]).iter(f"{SVG}text")]
+    assert all(kind in texts for kind in KINDS3)
+    pooled = [t.text for t in _parse(figures["pooled_ratings"]).iter(f"{SVG}text")]
+    assert all(kind in pooled for kind in analysis.POOLED_KINDS)
+    assert _parse(figures["rating_means"]) is not None and figures["percentage"] is None

@@ -19,7 +19,12 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.driving.dynamics import LANE_WIDTH, ROAD_EDGES, in_collision
-from app.driving.planner import OFFROAD_PENALTY, plan_validation, query_start, validation_weights
+from app.driving.planner import (
+    OFFROAD_PENALTY,
+    mode_validation_weights,
+    plan_validation,
+    query_start,
+)
 from app.study import faults
 from app.study.learning import posterior as post
 from app.study.learning import snapshots
@@ -266,16 +271,38 @@ def _demo_query(db, allowed: np.ndarray, rng: np.random.Generator, tries: int = 
     return q
 
 
+# The stream of a participant's rating-mode order (``rating_modes``): an index no rating item
+# has (items are < 100), so the item's own draws are those of a study showing every mode.
+RATING_MODES_STREAM = 1_000_000
+
+
+def rating_item_modes(config: StudyConfig, seed: int, item_index: int) -> list[int] | None:
+    """The 0-based modes whose clips rating item ``item_index`` shows, or None for all k.
+
+    With ``rating_modes`` r (0 < r < k) a participant's modes are put in an order drawn from
+    their seed, once; item i takes the r modes after the (i r)-th of it, cyclically, so every
+    mode comes up equally often over their items. Returned in mode order.
+    """
+    k, r = config.modes, config.rating_modes
+    if r in (0, k):
+        return None
+    order = post.participant_rng(seed, post.PURPOSE_RATING, RATING_MODES_STREAM).permutation(k)
+    return sorted(int(order[(item_index * r + t) % k]) for t in range(r))
+
+
 def plan_rating_item(work: RatingWork, resources: Resources) -> RatingItemRow:
     """The stored form of rating item ``work.item_index``: a q0 demo and the planned
-    continuations of the five validation weights, shuffled, with opaque clip ids."""
+    continuations of its validation weights (``mode_validation_weights``: ŵ_j and its
+    perturbation for each of the item's modes, and a random one; the paper's five for k = 2),
+    shuffled, with opaque clip ids."""
     config, spec = work.config, model_spec(work.config)
     db = resources.query_db(config)
     t0 = time.perf_counter()
     w_hat = post.mean_reward_weights(spec, work.final)
     rng = post.participant_rng(work.seed, post.PURPOSE_RATING, work.item_index)
     q = _demo_query(db, np.setdiff1d(np.arange(len(db)), work.exclude), rng)
-    weights = validation_weights(w_hat[0], w_hat[1], rng)
+    modes = rating_item_modes(config, work.seed, work.item_index)
+    weights = mode_validation_weights(list(w_hat), rng, modes=modes)
     plans = plan_validation(
         db, q, weights, rng, restarts=config.planner_restarts, offroad=OFFROAD_PENALTY
     )

@@ -1,0 +1,216 @@
+"""Rating items for any number of modes k (issue 16 item 3): k + k + 1 continuations of the
+learned ŵ_1 … ŵ_k (or a ``rating_modes`` subset), the paper's five for k = 2 draw for draw."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from sqlalchemy.orm import Session
+
+from app.driving.planner import HELD_FEATURES, validation_weights
+from app.study import learning, studies
+from app.study.errors import BadInputError
+from app.study.learning import posterior as post
+from app.study.learning import steps
+from app.study.learning.runtime import Resources, model_spec
+from app.study.models import Participant as ParticipantRow
+from app.study.studies import StudyConfig, config_of, participant_config
+from tests.web.helpers import ADMIN_TOKEN, Participant
+
+COLUMNS = ("item_index", "db_query", "demo_clip", "clips", "variants")
+FEATURES = ("road_boundary", "speed", "lane_centre", "proximity", "heading")
+
+
+class FakePlan:
+    """A planned segment's stand-in: its clip names the weights it was planned for."""
+
+    def __init__(self, w: np.ndarray, draw: float) -> None:
+        self.w, self.draw = w, draw
+
+    def clip(self) -> dict:
+        return {"w": [float(x) for x in self.w], "draw": self.draw}
+
+
+def fake_plan_validation(db, q, weights, rng, **_options) -> dict:  # noqa: ANN001
+    """One draw per continuation, as the planner's restarts draw from ``rng``."""
+    return {name: FakePlan(w, float(rng.random())) for name, w in weights.items()}
+
+
+@pytest.fixture
+def fake_planner(monkeypatch):  # noqa: ANN001, ANN201
+    monkeypatch.setattr(steps, "plan_validation", fake_plan_validation)
+
+
+def final_work(env, participant_id: str, item_index: int = 0, **changes) -> learning.RatingWork:  # noqa: ANN001
+    """The RatingWork of item ``item_index`` after the participant's last query."""
+    with Session(env.engine) as session:
+        participant = session.get_one(ParticipantRow, participant_id)
+        config = replace(participant_config(participant), **changes)
+        final = learning.snapshot_row(
+            session=session, participant_id=participant_id, iteration=config.n_queries
+        )
+        row = learning.SnapshotRow(**{c: getattr(final, c) for c in learning.SNAPSHOT_COLUMNS})
+        return learning.RatingWork(
+            participant_id, participant.seed, config, item_index, row, [0, 1]
+        )
+
+
+def learned(env) -> Participant:  # noqa: ANN001
+    """A participant through the study's N = 1 query (no rating items)."""
+    p = Participant(env.client())
+    p.to_learning()
+    for _ in range(env_subqueries(env)):
+        state = p.answer_current("A")
+    assert state["phase"] == "done", state
+    return p
+
+
+def logged_in(env):  # noqa: ANN001, ANN201
+    """A dashboard client logged in with the admin token."""
+    client = env.client()
+    client.get("/admin/login")
+    form = {"password": ADMIN_TOKEN, "csrf_token": client.cookies.get("rdyn_admin_login")}
+    assert client.post("/admin/login", data=form, follow_redirects=False).status_code == 303
+    return client
+
+
+def env_subqueries(env) -> int:  # noqa: ANN001
+    return 2  # the test query database's s
+
+
+def paper_item(work: learning.RatingWork, resources: Resources) -> learning.RatingItemRow:
+    """The k = 2 rating item as planned before any k was allowed (``validation_weights``)."""
+    config = work.config
+    db = resources.query_db(config)
+    w_hat = post.mean_reward_weights(model_spec(config), work.final)
+    rng = post.participant_rng(work.seed, post.PURPOSE_RATING, work.item_index)
+    q = steps._demo_query(db, np.setdiff1d(np.arange(len(db)), work.exclude), rng)
+    weights = validation_weights(w_hat[0], w_hat[1], rng)
+    plans = fake_plan_validation(db, q, weights, rng)
+    names = list(weights)
+    clips, variants = [], {}
+    for i in rng.permutation(len(names)):
+        name = names[int(i)]
+        clip_id = rng.bytes(6).hex()
+        clips.append({"id": clip_id, **plans[name].clip()})
+        variants[clip_id] = {"variant": name, "w": [float(x) for x in weights[name]]}
+    return learning.RatingItemRow(0, q, resources.clip(config, q, 0), clips, variants, 0.0)
+
+
+def test_a_k2_item_is_the_papers_five_bit_for_bit(make_env, fake_planner):
+    env = make_env(n_queries=1, n_ratings=0)
+    work = final_work(env, learned(env).id)
+    resources = Resources()
+    item = steps.plan_rating_item(work, resources)
+    expected = paper_item(work, resources)
+    assert {c: getattr(item, c) for c in COLUMNS} == {c: getattr(expected, c) for c in COLUMNS}
+    variants = sorted(v["variant"] for v in item.variants.values())
+    assert variants == ["random", "w1", "w1_perturbed", "w2", "w2_perturbed"]
+
+
+def test_a_k3_item_has_seven_continuations_of_the_learned_modes(make_env, fake_planner):
+    env = make_env(n_queries=1, n_ratings=0, modes=3, transition_prior="band")
+    work = final_work(env, learned(env).id)
+    item = steps.plan_rating_item(work, Resources())
+    by_variant = {v["variant"]: np.array(v["w"]) for v in item.variants.values()}
+    assert sorted(by_variant) == sorted(
+        ["w1", "w2", "w3", "w1_perturbed", "w2_perturbed", "w3_perturbed", "random"]
+    )
+    assert len(item.clips) == 7 and len({c["id"] for c in item.clips}) == 7
+    w_hat = post.mean_reward_weights(model_spec(work.config), work.final)
+    held = [FEATURES.index(name) for name in HELD_FEATURES]
+    for j in range(3):
+        assert by_variant[f"w{j + 1}"] == pytest.approx(w_hat[j])
+        perturbed = by_variant[f"w{j + 1}_perturbed"]
+        assert perturbed[held] == pytest.approx(w_hat[j][held])
+        assert not np.allclose(perturbed, w_hat[j])
+    for clip in item.clips:  # each clip was planned for its own variant's weights
+        assert clip["w"] == item.variants[clip["id"]]["w"]
+    again = steps.plan_rating_item(work, Resources())  # replayable from the seed
+    assert again.variants == item.variants and again.clips == item.clips
+
+
+def test_a_subset_of_modes_per_item_covers_the_modes_in_turn(make_env, fake_planner):
+    env = make_env(n_queries=1, n_ratings=0, modes=3, transition_prior="band")
+    p = learned(env)
+    seen = []
+    for index in range(3):
+        work = final_work(env, p.id, index, rating_modes=1, n_ratings=3)
+        item = steps.plan_rating_item(work, Resources())
+        names = sorted(v["variant"] for v in item.variants.values())
+        assert len(item.clips) == 3 and names[0] == "random"
+        (mode,) = {name[1] for name in names[1:]}
+        assert names[1:] == [f"w{mode}", f"w{mode}_perturbed"]
+        seen.append(int(mode))
+    assert sorted(seen) == [1, 2, 3]  # three items of one mode each: every mode once
+
+
+def test_rating_item_modes_is_balanced_seeded_and_none_for_all():
+    config = StudyConfig(modes=4, rating_modes=2, n_ratings=4)
+    items = [steps.rating_item_modes(config, 17, i) for i in range(4)]
+    assert all(len(m) == 2 and m == sorted(m) for m in items)
+    assert sorted(sum(items[:2], [])) == [0, 1, 2, 3]  # two items: each mode once
+    assert items == [steps.rating_item_modes(config, 17, i) for i in range(4)]
+    others = [[steps.rating_item_modes(config, seed, 0) for seed in range(20)]]
+    assert len({tuple(m) for m in others[0]}) > 1  # the order is the participant's
+    assert steps.rating_item_modes(replace(config, rating_modes=0), 17, 0) is None
+    assert steps.rating_item_modes(replace(config, rating_modes=4), 17, 0) is None
+
+
+@pytest.mark.parametrize("modes", [1, 3, 6])
+def test_rating_items_are_allowed_for_any_k(modes):
+    StudyConfig(modes=modes, n_ratings=3).validate()
+    StudyConfig(modes=modes, n_ratings=3, rating_modes=modes).validate()
+
+
+def test_rating_modes_above_k_names_the_field():
+    with pytest.raises(BadInputError) as caught:
+        StudyConfig(modes=3, rating_modes=4).validate()
+    assert caught.value.field == "rating_modes" and "k = 3" in caught.value.detail
+
+
+def test_a_k3_band_study_runs_through_ratings_and_the_analysis(make_env):
+    """k = 3, s = 2, band G with the real planner: every clip of the item rated, then the
+    analysis has the five kinds (ŵ1 … ŵ3, perturbed, random) and the pooled three."""
+    env = make_env(n_queries=1, n_ratings=1, modes=3, transition_prior="band")
+    p = Participant(env.client())
+    p.to_learning()
+    p.answer_current("A")
+    state = p.answer_current("B")
+    assert state["phase"] == "rating" and len(state["step"]["clips"]) == 7, state
+    assert p.rate_current(6)["phase"] == "done"
+    admin = logged_in(env)
+    analysis = admin.get("/admin/studies/test/analysis.json")
+    assert analysis.status_code == 200, analysis.text
+    ratings = analysis.json()["ratings"]
+    assert ratings["kinds"] == ["ŵ1", "ŵ2", "ŵ3", "perturbed", "random"]
+    assert ratings["n"] == 1 and all(r["mean"] == 6 for r in ratings["distribution"])
+    assert analysis.json()["pooled_ratings"]["kinds"] == ["ŵ", "perturbed", "random"]
+    page = admin.get("/admin/studies/test/analysis")
+    assert page.status_code == 200 and "ŵ3" in page.text and 'data-test="pooled"' in page.text
+
+
+def test_the_study_form_creates_a_k3_study_with_rating_items(make_env, query_db_path):
+    from app.web import admin_forms
+
+    env = make_env()
+    admin = logged_in(env)
+    page = admin.get("/admin/studies/new")
+    assert page.status_code == 200 and 'name="rating_modes"' in page.text
+    assert "need k = 2" not in page.text
+    csrf = page.text.split('name="csrf_token" value="', 1)[1].split('"', 1)[0]
+    form = {k: v for k, v in admin_forms.form_values(None).items() if v != ""}
+    form.update(
+        slug="k3", name="k = 3", modes="3", transition_prior="band", n_ratings="2",
+        rating_modes="2", samples="200", query_db=str(query_db_path), csrf_token=csrf,
+    )  # fmt: skip
+    created = admin.post("/admin/studies", data=form, follow_redirects=False)
+    assert created.status_code == 303, created.text
+    with Session(env.engine) as session:
+        config = config_of(studies.get(session=session, slug="k3"))
+    assert (config.modes, config.n_ratings, config.rating_modes) == (3, 2, 2)
+    form.update(slug="k3b", rating_modes="4")
+    refused = admin.post("/admin/studies", data=form, follow_redirects=False)
+    assert refused.status_code == 422 and "at most k = 3" in refused.text
