@@ -22,6 +22,7 @@ $(QUERY_DB): | $(STAMP)
 querydb: $(QUERY_DB)
 
 run: $(STAMP) $(QUERY_DB)
+	$(BIN)/python scripts/warm_numba.py
 	$(BIN)/rdyn db upgrade
 	$(BIN)/rdyn demo --query-db $(QUERY_DB)
 	$(BIN)/rdyn serve --host 127.0.0.1 --port 8000
@@ -37,6 +38,7 @@ format: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/python scripts/warm_numba.py
 	$(BIN)/python -m pytest
 
 bench: $(STAMP) $(QUERY_DB)
