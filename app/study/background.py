@@ -1,21 +1,20 @@
-"""Rating items planned in the background: never inside a request, the one a participant waits
-for first, the next one ahead while they rate.
+"""Rating items planned ahead in the background (opt-in: ``RDYN_BACKGROUND_PLANNING=true``).
 
-Planning a rating item (five continuations by L-BFGS-B) takes about a second of CPU, and many
-participants can reach the rating phase together, so no request waits for it. When learning
-ends (or an item is rated) the request returns at once: with the next item if it is stored
-already, else with the step ``preparing``, which the page polls. ``BackgroundPlanner`` keeps a
-priority queue of participants: *urgent* ones (someone is waiting for their current item)
-before *ahead* ones (item i + 1 while they rate item i). Its threads hand the numerical work to
-the planner process (``Resources.plan``; the read–plan–store order is
-``learning.turn.prepare_rating_item``'s), so the server's GIL stays free for requests, and
-each participant is planned by one thread at a time (no duplicated work).
+The item a participant needs now is planned in their request (``learning.turn.Turn.settle``:
+about 0.1-0.2 s of CPU with the compiled planner), so the last learning answer's response
+carries the first item. With this planner on, the item after it is planned *ahead* while the
+participant rates, so a rating answer finds the next item stored; and an item whose planning
+failed in the request is retried here first (*urgent*: the participant sees ``preparing``).
+``BackgroundPlanner`` keeps a priority queue of participants, urgent before ahead; its threads
+hand the numerical work to the planner process (``Resources.plan``; the read–plan–store order
+is ``learning.turn.prepare_rating_item``'s), and each participant is planned by one thread at a
+time. The queue is per process, so the default configuration runs without it (stateless: any
+number of server processes on one PostgreSQL, docs/deployment.md).
 
 Nothing depends on a job finishing: an item is a deterministic function of the participant's
 seed, final posterior and earlier items, so one planned ahead equals, bit for bit, one planned
 when needed; storing is idempotent under the participant's lock; and after a restart the next
-state request schedules whatever is still due.
-"""
+request plans whatever is still due."""
 
 from __future__ import annotations
 

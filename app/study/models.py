@@ -20,6 +20,7 @@ from sqlalchemy import (
     LargeBinary,
     MetaData,
     String,
+    Text,
     UniqueConstraint,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
@@ -232,3 +233,24 @@ class PracticeAnswer(Base):
     choice: Mapped[str] = mapped_column(String(1))
     rt_ms: Mapped[int] = mapped_column(Integer)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class DryRunJob(Base):
+    """A dry run started from the admin API or the dashboard: stored, so any server process can
+    report it and one that dies leaves it marked failed (its heartbeat stops)."""
+
+    __tablename__ = "dry_run_jobs"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    slug: Mapped[str] = mapped_column(String(80))
+    n: Mapped[int] = mapped_column(Integer)
+    user: Mapped[str] = mapped_column(String(20))
+    queries: Mapped[int | None] = mapped_column(Integer)
+    status: Mapped[str] = mapped_column(String(12), default="running")  # running, done, failed
+    done: Mapped[int] = mapped_column(Integer, default=0)
+    result: Mapped[dict | None] = mapped_column(JSON)
+    error: Mapped[str | None] = mapped_column(Text)
+    server: Mapped[str] = mapped_column(String(120))  # host:pid of the process running it
+    started_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    heartbeat_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))

@@ -136,11 +136,13 @@ def start_dry_run(slug: str, body: DryRunIn, request: Request, session: SessionD
     """Start a dry run of simulated participants in a background thread; return its job."""
     admin.get_for_dry_run(session=session, slug=slug)
     jobs = dryrun.jobs_of(request.app)
-    job = jobs.start(app=request.app, slug=slug, n=body.n, user=body.user, queries=body.queries)
+    job = jobs.start(
+        session=session, app=request.app, slug=slug, n=body.n, user=body.user, queries=body.queries
+    )
     return job.as_dict()
 
 
 @router.get("/dry-runs/{job_id}")
-def dry_run_status(job_id: str, request: Request) -> dict:
+def dry_run_status(job_id: str, request: Request, session: SessionDep) -> dict:
     """Return a dry run's status and, when finished, its result."""
-    return dryrun.jobs_of(request.app).get_or_raise(job_id).as_dict()
+    return dryrun.jobs_of(request.app).get_or_raise(job_id, session=session).as_dict()

@@ -242,5 +242,7 @@ def start_dry_run(*, session: Session, slug: str, n: int, user: str, request: Re
     if user not in DRY_RUN_USERS:
         raise BadInputError(f"the simulated user must be one of {', '.join(DRY_RUN_USERS)}")
     app = request.app
-    job = dryrun.jobs_of(app).start(app=app, slug=slug, n=n, user=user, queries=None)
+    job = dryrun.jobs_of(app).start(
+        session=session, app=app, slug=slug, n=n, user=user, queries=None
+    )
     return {"id": job.id, "status_url": f"/api/v1/dry-runs/{job.id}"}

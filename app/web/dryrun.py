@@ -9,19 +9,25 @@ r (eq. 12). ``client`` is any httpx-style client: a real server or the app in-pr
 
 from __future__ import annotations
 
+import os
+import socket
 import threading
 import time
 import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 
 import numpy as np
+from sqlalchemy.orm import Session, sessionmaker
 
 from app.core.metrics import alignment, parameter_labels
 from app.core.model import ModelSpec, choice_probabilities, transition_matrices
 from app.core.users import SimulatedUser, draw_ground_truth
+from app.study import models
 from app.study.errors import NotFoundError
 from app.study.learning.runtime import model_spec
+from app.study.models import utcnow
 from app.study.studies import StudyConfig
 
 API = "/api/v1"
@@ -260,9 +266,16 @@ def _run_one(
         state = sim.rate(state["step"])
 
 
+# A running job's thread stamps ``heartbeat_at`` this often; a running job whose heartbeat is
+# older than STALE_AFTER_S belongs to a server that died (or restarted): reading it says so.
+HEARTBEAT_S = 5.0
+STALE_AFTER_S = 60.0
+SERVER_RESTARTED = "failed: the server restarted"
+
+
 @dataclass
 class DryRunJob:
-    """A dry run started from the API, running in a background thread."""
+    """The JSON view of a stored dry-run job (``models.DryRunJob``)."""
 
     id: str
     slug: str
@@ -276,6 +289,15 @@ class DryRunJob:
     started: float = field(default_factory=time.time)
     finished: float | None = None
 
+    @classmethod
+    def of(cls, row: models.DryRunJob) -> DryRunJob:
+        """The view of a stored row."""
+        finished = None if row.finished_at is None else _aware(row.finished_at).timestamp()
+        return cls(
+            row.id, row.slug, row.n, row.user, row.queries, row.status, row.done, row.result,
+            row.error, _aware(row.started_at).timestamp(), finished,
+        )  # fmt: skip
+
     def as_dict(self) -> dict:
         """JSON view of the job."""
         keys = ("id", "slug", "n", "user", "queries", "status", "done", "result", "error")
@@ -283,22 +305,71 @@ class DryRunJob:
         return {**out, "started": self.started, "finished": self.finished}
 
 
+def _aware(moment: datetime) -> datetime:
+    """SQLite returns naive datetimes (stored as UTC)."""
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
+
+
+def server_name() -> str:
+    """The process running a job: host and pid (shown, and used to tell servers apart)."""
+    return f"{socket.gethostname()}:{os.getpid()}"[:120]
+
+
 class DryRunJobs:
-    """The dry runs of one app process."""
+    """Dry runs stored in the study database: started in a thread of the serving process,
+    reported by any process; a job whose process died reads as failed."""
 
-    def __init__(self) -> None:
-        self._jobs: dict[str, DryRunJob] = {}
-        self._lock = threading.Lock()
+    def __init__(self, sessions: sessionmaker[Session]) -> None:
+        self._sessions = sessions
 
-    def start(self, *, app, slug: str, n: int, user: str, queries: int | None) -> DryRunJob:  # noqa: ANN001
-        """Start a dry run against ``app`` in-process, in a daemon thread."""
-        job = DryRunJob(uuid.uuid4().hex[:12], slug, n, user, queries)
-        with self._lock:
-            self._jobs[job.id] = job
+    def start(
+        self,
+        *,
+        session: Session,
+        app,
+        slug: str,
+        n: int,
+        user: str,
+        queries: int | None,  # noqa: ANN001
+    ) -> DryRunJob:
+        """Add a new job to the request's ``session`` (committed with the request) and run it
+        against ``app`` in-process, in a daemon thread that starts once the job is stored."""
+        row = models.DryRunJob(
+            id=uuid.uuid4().hex[:12], slug=slug, n=n, user=user, queries=queries,
+            status="running", done=0, server=server_name(), started_at=utcnow(),
+            heartbeat_at=utcnow(),
+        )  # fmt: skip
+        session.add(row)
+        session.flush()
+        job = DryRunJob.of(row)
         threading.Thread(target=self._run, args=(app, job), daemon=True).start()
         return job
 
+    def _stored(self, job_id: str, timeout: float = 60.0) -> bool:
+        """Wait until the request that added the job has committed (False: it never did)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._sessions() as session:
+                if session.get(models.DryRunJob, job_id) is not None:
+                    return True
+            time.sleep(0.05)
+        return False
+
+    def _update(self, job_id: str, **values: object) -> None:
+        with self._sessions() as session:
+            row = session.get(models.DryRunJob, job_id)
+            if row is not None:
+                for key, value in values.items():
+                    setattr(row, key, value)
+                row.heartbeat_at = utcnow()
+                session.commit()
+
     def _run(self, app, job: DryRunJob) -> None:  # noqa: ANN001
+        if not self._stored(job.id):
+            return  # the request was rolled back: no job was acknowledged
+        stop = threading.Event()
+        beat = threading.Thread(target=self._beat, args=(job.id, stop), daemon=True)
+        beat.start()
         try:
             with in_process_client(app) as client:
                 report = run_dry_run(
@@ -309,20 +380,39 @@ class DryRunJobs:
                     user=job.user,
                     queries=job.queries,
                     rng=np.random.default_rng(),
-                    progress=lambda k: setattr(job, "done", k),
+                    progress=lambda k: self._update(job.id, done=k),
                 )
-            job.result, job.status = report.as_dict(), "done"
+            values = {"result": report.as_dict(), "status": "done"}
         except Exception as exc:  # noqa: BLE001 - reported to the researcher through the job
-            job.error, job.status = f"{type(exc).__name__}: {exc}", "failed"
-        job.finished = time.time()
+            values = {"error": f"{type(exc).__name__}: {exc}", "status": "failed"}
+        finally:
+            stop.set()
+        self._update(job.id, finished_at=utcnow(), **values)
 
-    def get_or_raise(self, job_id: str) -> DryRunJob:
-        """The job with ``job_id`` or NotFoundError."""
-        with self._lock:
-            job = self._jobs.get(job_id)
-        if job is None:
+    def _beat(self, job_id: str, stop: threading.Event) -> None:
+        while not stop.wait(HEARTBEAT_S):
+            try:
+                self._update(job_id)
+            except Exception:  # noqa: BLE001 - a missed beat; the next one may succeed
+                continue
+
+    def get_or_raise(self, job_id: str, *, session: Session | None = None) -> DryRunJob:
+        """The job with ``job_id`` or NotFoundError; a running job whose server stopped beating
+        is marked ``failed: the server restarted`` (in ``session``, the request's, flushed;
+        without one in a session of its own, committed)."""
+        if session is None:
+            with self._sessions() as own:
+                job = self.get_or_raise(job_id, session=own)
+                own.commit()
+                return job
+        row = session.get(models.DryRunJob, job_id)
+        if row is None:
             raise NotFoundError(f"no dry run {job_id!r}")
-        return job
+        age = (utcnow() - _aware(row.heartbeat_at)).total_seconds()
+        if row.status == "running" and age > STALE_AFTER_S:
+            row.status, row.error, row.finished_at = "failed", SERVER_RESTARTED, utcnow()
+            session.flush()
+        return DryRunJob.of(row)
 
 
 _JOBS_LOCK = threading.Lock()
@@ -371,7 +461,7 @@ def jobs_of(app) -> DryRunJobs:  # noqa: ANN001
     """The dry-run registry of ``app`` (created on first use)."""
     with _JOBS_LOCK:
         if getattr(app.state, "dry_runs", None) is None:
-            app.state.dry_runs = DryRunJobs()
+            app.state.dry_runs = DryRunJobs(app.state.sessions)
         return app.state.dry_runs
 
 

@@ -35,9 +35,10 @@ class Settings:
         1, "processes planning rating items (off the server's GIL); 0 = in the planning thread"
     )
     background_planning: bool = _setting(
-        True,
-        "plan rating items in the background (the page shows 'preparing' until ready; the "
-        "next item while the participant rates); false = in the request",
+        False,
+        "also plan the next rating item ahead, in a per-process background queue, while the "
+        "participant rates (the item they need now is always planned in the request); "
+        "false = stateless: nothing is planned outside a request",
     )
     clip_speed: float = _setting(
         1.0, "playback-speed factor rendered into the participant page (tests use e.g. 20)"

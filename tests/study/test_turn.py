@@ -133,21 +133,40 @@ def test_a_failed_computation_leaves_the_answer_and_the_next_turn_does_the_work(
     assert state["step"]["query_index"] == 1 and run.count(PosteriorSnapshot) == 2
 
 
-def test_rating_items_go_to_the_background_and_are_planned_there(make_env):
+def test_the_turn_plans_the_item_needed_now_and_the_background_the_one_ahead(make_env):
     env = make_env(n_queries=1, n_ratings=2)
     run = Runner(env)
     state = run.answer(run.to_learning(), background=True)
-    state = run.answer(state, background=True)  # learning ends: the item is scheduled, urgent
-    assert state["step"]["kind"] == "preparing" and run.scheduled == [(run.id, True)]
-    assert run.count(RatingItem) == 0
+    state = run.answer(state, background=True)  # learning ends: item 0 planned in this turn
+    assert state["step"]["kind"] == "rating" and state["step"]["item_index"] == 0
+    assert run.scheduled == [(run.id, False)] and run.count(RatingItem) == 1  # item 1: ahead
     prepare = dict(sessions=run.sessions, resources=run.resources, hold=run.locks.hold)
-    assert turn.prepare_rating_item(**prepare, participant_id=run.id) is True  # the one waited for
     assert turn.prepare_rating_item(**prepare, participant_id=run.id) is False  # the one ahead
     assert turn.prepare_rating_item(**prepare, participant_id=run.id) is None  # nothing due
     assert turn.prepare_rating_item(**prepare, participant_id="nobody") is None
     assert run.count(RatingItem) == 2
     state = run.act(lambda s, p: None, background=True)
     assert state["step"]["kind"] == "rating" and state["step"]["item_index"] == 0
+
+
+def test_a_failed_plan_says_preparing_and_is_scheduled_urgent(make_env, monkeypatch):
+    env = make_env(n_queries=1, n_ratings=1)
+    run = Runner(env)
+    state = run.answer(run.to_learning(), background=True)
+    real = steps.compute
+
+    def compute(*, work, resources):  # noqa: ANN001, ANN202
+        if isinstance(work, steps.RatingWork):
+            raise RuntimeError("planner crashed (test)")
+        return real(work=work, resources=resources)
+
+    monkeypatch.setattr(steps, "compute", compute)
+    state = run.answer(state, background=True)  # the answer is kept; the item is still due
+    assert state["step"]["kind"] == "preparing" and run.scheduled == [(run.id, True)]
+    assert run.count(RatingItem) == 0
+    monkeypatch.setattr(steps, "compute", real)
+    state = run.act(lambda s, p: None)  # what GET /state does
+    assert state["step"]["kind"] == "rating" and run.count(RatingItem) == 1
 
 
 def test_one_turn_parses_the_configuration_once(make_env, monkeypatch):

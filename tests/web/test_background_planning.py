@@ -1,11 +1,14 @@
-"""Rating items planned in the background (urgent ones first, the next one ahead), and the
-planner process."""
+"""Rating items: the one a participant needs planned in the request (the last learning answer's
+response carries the first item; ``preparing`` only when planning fails), the next one planned
+ahead when ``background_planning`` is on, and the planner process."""
 
 from __future__ import annotations
 
 import threading
 import time
+from functools import partial
 
+import pytest
 from sqlalchemy import select
 
 from app.study import learning
@@ -15,6 +18,8 @@ from app.study.learning.runtime import Resources
 from app.study.models import Participant as ParticipantRow
 from app.study.models import RatingItem
 from app.study.studies import participant_config
+from app.web.settings import Settings
+from tests.web import conftest
 from tests.web.helpers import Participant
 
 ITEM_COLUMNS = ("item_index", "db_query", "demo_clip", "clips", "variants")
@@ -22,6 +27,13 @@ ITEM_COLUMNS = ("item_index", "db_query", "demo_clip", "clips", "variants")
 # only turns a broken planner into a failure instead of a hung run; it is no expectation of
 # speed, so it is generous for a machine shared by several test runs (issue 11, item 10).
 HANG_S = 600.0
+
+
+@pytest.fixture
+def ahead_env(make_env, monkeypatch):  # noqa: ANN001, ANN201
+    """``make_env`` with ``background_planning`` on (the next item planned ahead)."""
+    monkeypatch.setattr(conftest, "Settings", partial(Settings, background_planning=True))
+    return make_env
 
 
 def items_of(env, participant_id: str) -> list[RatingItem]:
@@ -68,19 +80,19 @@ def planned_when_needed(env, participant_id: str, item_index: int) -> learning.R
 
 
 def finish_learning(env) -> Participant:
-    """A participant through the N = 1 query; the request ending learning returns at once,
-    with the rating item being planned in the background (state ``preparing``)."""
+    """A participant through the N = 1 query; the response to the last answer carries the
+    first rating item (planned in that request)."""
     p = Participant(env.client())
     p.to_learning()
     p.answer_current("A")
     state = p.answer_current("A")
-    assert state["phase"] == "rating" and state["step"]["kind"] in ("preparing", "rating")
-    assert p.state()["step"]["item_index"] == 0  # (state() reads again while preparing)
+    assert state["phase"] == "rating", state
+    assert state["step"]["kind"] == "rating" and state["step"]["item_index"] == 0, state
     return p
 
 
-def test_the_next_item_is_ready_before_the_participant_answers(make_env):
-    env = make_env(n_queries=1, n_ratings=3)
+def test_the_next_item_is_ready_before_the_participant_answers(ahead_env):
+    env = ahead_env(n_queries=1, n_ratings=3)
     p = finish_learning(env)
     wait_for_items(env, p.id, 2)  # item 1 is planned while item 0 is being rated
     items = items_of(env, p.id)
@@ -103,13 +115,13 @@ def test_the_next_item_is_ready_before_the_participant_answers(make_env):
     assert p.rate_current(4)["phase"] == "done"
     items = items_of(env, p.id)
     assert [i.item_index for i in items] == [0, 1, 2] and all(i.answered_at for i in items)
-    assert env.app.state.planner.prepared == {URGENT: 1, AHEAD: 2}
+    assert env.app.state.planner.prepared == {URGENT: 0, AHEAD: 2}
 
 
-def test_the_export_says_when_an_item_planned_ahead_was_shown(make_env):
+def test_the_export_says_when_an_item_planned_ahead_was_shown(ahead_env):
     from tests.web.helpers import ADMIN
 
-    env = make_env(n_queries=1, n_ratings=2)
+    env = ahead_env(n_queries=1, n_ratings=2)
     p = finish_learning(env)
     wait_for_items(env, p.id, 2)
     time.sleep(0.05)
@@ -123,8 +135,8 @@ def test_the_export_says_when_an_item_planned_ahead_was_shown(make_env):
     assert shown[1] == answered[0] and shown[0] < answered[0]
 
 
-def test_the_planner_process_plans_what_this_thread_plans(make_env):
-    env = make_env(n_queries=1, n_ratings=2)
+def test_the_planner_process_plans_what_this_thread_plans(ahead_env):
+    env = ahead_env(n_queries=1, n_ratings=2)
     p = finish_learning(env)
     wait_for_items(env, p.id, 2)
     with make_sessionmaker(env.engine)() as session:
@@ -144,8 +156,8 @@ def test_the_planner_process_plans_what_this_thread_plans(make_env):
         assert getattr(in_process, column) == getattr(in_thread, column) == getattr(again, column)
 
 
-def test_nothing_is_planned_ahead_of_the_last_item_or_after_the_study(make_env):
-    env = make_env(n_queries=1, n_ratings=1)
+def test_nothing_is_planned_ahead_of_the_last_item_or_after_the_study(ahead_env):
+    env = ahead_env(n_queries=1, n_ratings=1)
     p = finish_learning(env)
     wait_idle(env, time.monotonic() + HANG_S)
     planner = env.app.state.planner
@@ -153,58 +165,78 @@ def test_nothing_is_planned_ahead_of_the_last_item_or_after_the_study(make_env):
     assert p.rate_current(4)["phase"] == "done"
     assert planner.prepare(p.id) is None
     assert planner.prepare("no-such-participant") is None
-    assert len(items_of(env, p.id)) == 1 and planner.prepared == {URGENT: 1, AHEAD: 0}
+    assert len(items_of(env, p.id)) == 1 and planner.prepared == {URGENT: 0, AHEAD: 0}
 
 
-def test_waiting_participants_are_planned_before_items_ahead(make_env):
-    """Priority: everyone waiting for an item goes before any item ahead, also when a
-    participant polls while their own item is being planned (that poll must not lift their
-    item ahead over someone who starts waiting later)."""
-    from app.study.background import BackgroundPlanner
+def test_by_default_nothing_is_planned_outside_a_request(make_env):
+    """The default configuration has no background planner (no per-process queue): each item
+    is planned by the request that needs it (the last answer, then each rating)."""
+    env = make_env(n_queries=1, n_ratings=1)
+    assert env.app.state.planner is None
+    p = finish_learning(env)
+    assert len(items_of(env, p.id)) == 1
+    assert p.rate_current(4)["phase"] == "done"
 
-    env = make_env(n_queries=1, n_ratings=2)
-    planner: BackgroundPlanner = env.app.state.planner
-    order: list[tuple[str, int | None]] = []
-    gates = {}
-    real = planner.prepare
 
-    def traced(pid):  # noqa: ANN001, ANN202
-        if pid in gates:  # held until the test has arranged who waits behind this job
-            assert gates[pid].wait(HANG_S), "the test never released the planner"
-        kind = real(pid)
-        order.append((pid, kind))
-        return kind
+def test_every_item_comes_with_the_response_that_needs_it(make_env):
+    env = make_env(n_queries=1, n_ratings=3)
+    p = finish_learning(env)
+    for index in (1, 2):
+        assert len(items_of(env, p.id)) == index  # nothing planned ahead
+        state = p.rate_current(5)
+        assert state["step"]["kind"] == "rating" and state["step"]["item_index"] == index
+    assert p.rate_current(4)["phase"] == "done"
+    for item in items_of(env, p.id):
+        expected = planned_when_needed(env, p.id, item.item_index)
+        assert {c: getattr(item, c) for c in ITEM_COLUMNS} == {
+            c: getattr(expected, c) for c in ITEM_COLUMNS
+        }
 
-    def wait_running(pid: str) -> None:
-        deadline = time.monotonic() + HANG_S
-        while pid not in planner._running:  # noqa: SLF001
-            assert time.monotonic() < deadline, f"{pid}'s job never started"
-            time.sleep(0.01)
 
-    planner.prepare = traced
-    a, b, c = (Participant(env.client()) for _ in range(3))
-    gates = {a.id: threading.Event(), b.id: threading.Event()}
-    for p in (a, b, c):
-        p.to_learning()
-        p.answer_current("A")
-    a.answer_current("A")  # A waits for item 0; the planner thread holds A's job at the gate
-    wait_running(a.id)
-    assert a.get().json()["step"]["kind"] == "preparing"  # A polls while being planned
-    b.answer_current("A")  # B waits too
-    gates[a.id].set()
-    wait_running(b.id)  # A's item is stored; B's job is held
-    c.answer_current("A")  # C starts waiting only now
-    gates[b.id].set()
-    for p in (a, b, c):
-        wait_for_items(env, p.id, 2)
-    assert order == [
-        (a.id, URGENT),
-        (b.id, URGENT),
-        (c.id, URGENT),
-        (a.id, AHEAD),
-        (b.id, AHEAD),
-        (c.id, AHEAD),
-    ]
+def failing_once(resources: Resources) -> threading.Event:
+    """Make the next ``resources.plan`` raise; the returned event is set when it has."""
+    failed, real = threading.Event(), resources.plan
+
+    def plan(fn, work):  # noqa: ANN001, ANN202
+        if not failed.is_set():
+            failed.set()
+            raise RuntimeError("planner crashed (test)")
+        return real(fn, work)
+
+    resources.plan = plan
+    return failed
+
+
+def test_a_failed_plan_shows_preparing_and_the_next_poll_plans_it(make_env):
+    """Planning fails in the last answer's request: the answer is kept, the state says what is
+    being prepared, and the page's next poll plans the item."""
+    env = make_env(n_queries=1, n_ratings=1)
+    failed = failing_once(env.app.state.resources)
+    p = Participant(env.client())
+    p.to_learning()
+    p.answer_current("A")
+    state = p.answer_current("A")
+    assert failed.is_set()
+    assert state["phase"] == "rating" and state["progress"] == {"done": 0, "total": 1}
+    step = state["step"]
+    assert step["kind"] == "preparing" and step["what"] == "rating" and step["item_index"] == 0
+    assert "rating 1" in step["message"] and "a few seconds" in step["message"]
+    assert items_of(env, p.id) == []
+    state = p.get().json()
+    assert state["step"]["kind"] == "rating" and state["step"]["item_index"] == 0
+    assert p.rate_current(4)["phase"] == "done"
+
+
+def test_a_failed_plan_is_handed_to_the_background_planner(ahead_env):
+    env = ahead_env(n_queries=1, n_ratings=2)
+    failing_once(env.app.state.resources)
+    p = Participant(env.client())
+    p.to_learning()
+    p.answer_current("A")
+    assert p.answer_current("A")["step"]["kind"] == "preparing"
+    wait_for_items(env, p.id, 2)  # urgent (item 0), then ahead (item 1)
+    assert env.app.state.planner.prepared == {URGENT: 1, AHEAD: 1}
+    assert p.state()["step"]["item_index"] == 0
 
 
 CHILD = """
@@ -263,28 +295,3 @@ def _alive(pid: int) -> bool:
     # a zombie (exited, not yet reaped by init) counts as gone
     with open(f"/proc/{pid}/stat") as f:
         return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-
-
-def test_the_last_answer_says_the_first_item_is_being_prepared(make_env):
-    """Issue 11 item 9: the response to the last learning answer does not carry the first
-    rating item (it is planned in the background); it says what is being prepared."""
-    env = make_env(n_queries=1, n_ratings=2)
-    planner = env.app.state.planner
-    gate, real = threading.Event(), planner.prepare
-
-    def held(pid):  # noqa: ANN001, ANN202
-        assert gate.wait(HANG_S), "the test never released the planner"
-        return real(pid)
-
-    planner.prepare = held
-    p = Participant(env.client())
-    p.to_learning()
-    p.answer_current("A")
-    state = p.answer_current("A")
-    assert state["phase"] == "rating" and state["progress"] == {"done": 0, "total": 2}
-    step = state["step"]
-    assert step["kind"] == "preparing" and step["what"] == "rating" and step["item_index"] == 0
-    assert "rating 1" in step["message"] and "a few seconds" in step["message"]
-    assert p.get().json()["step"] == step  # the poll says the same until the item is stored
-    gate.set()
-    assert p.state()["step"]["kind"] == "rating"

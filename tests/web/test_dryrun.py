@@ -139,7 +139,12 @@ def test_dry_runs_leave_the_serving_app_running(make_env) -> None:  # noqa: ANN0
     job = client.post(f"/api/v1/studies/{SLUG}/dry-run", json={"n": 1, "queries": 1}, headers=ADMIN)
     assert job.status_code == 202, job.text
     assert _wait_for_job(client, job.json()["id"])["status"] == "done"
-    failing = dryrun.jobs_of(env.app).start(app=env.app, slug="nope", n=1, user="oracle", queries=1)
+    with env.app.state.sessions() as session:
+        jobs = dryrun.jobs_of(env.app)
+        failing = jobs.start(
+            session=session, app=env.app, slug="nope", n=1, user="oracle", queries=1
+        )
+        session.commit()
     assert _wait_for_job(client, failing.id)["status"] == "failed"
     participant = Participant(client)
     participant.to_learning()
@@ -184,3 +189,49 @@ def test_a_real_server_still_plans_rating_items_after_dry_runs(
         assert final["phase"] == "done"
     finally:
         person.close()
+
+
+def test_dry_run_jobs_are_stored_and_a_dead_servers_job_reads_as_failed(make_env) -> None:  # noqa: ANN001
+    """Jobs live in the database: another app on the same database (another server process)
+    reports a finished job, and a running job whose heartbeat stopped (its server died or
+    restarted) reads as ``failed: the server restarted``."""
+    from datetime import timedelta
+
+    from app.study.db import make_sessionmaker
+    from app.study.models import DryRunJob, utcnow
+    from app.web.app import create_app
+
+    env = make_env()
+    client = env.client()
+    job = client.post(f"/api/v1/studies/{SLUG}/dry-run", json={"n": 1, "queries": 1}, headers=ADMIN)
+    job_id = job.json()["id"]
+    for _ in range(600):
+        if client.get(f"/api/v1/dry-runs/{job_id}", headers=ADMIN).json()["status"] != "running":
+            break
+        time.sleep(0.1)
+    other = create_app(env.app.state.settings)  # a second process on the same database
+    with dryrun.in_process_client(other) as second:
+        status = second.get(f"/api/v1/dry-runs/{job_id}", headers=ADMIN).json()
+        assert status["status"] == "done" and status["result"]["mean_r"], status
+        with make_sessionmaker(env.engine)() as session:
+            stale = utcnow() - timedelta(seconds=dryrun.STALE_AFTER_S + 1)
+            session.add(
+                DryRunJob(
+                    id="deadbeef",
+                    slug=SLUG,
+                    n=3,
+                    user="oracle",
+                    queries=None,
+                    status="running",
+                    done=1,
+                    server="gone:1",
+                    started_at=stale,
+                    heartbeat_at=stale,
+                )  # fmt: skip
+            )
+            session.commit()
+        dead = second.get("/api/v1/dry-runs/deadbeef", headers=ADMIN).json()
+        assert dead["status"] == "failed" and dead["error"] == dryrun.SERVER_RESTARTED, dead
+        assert dead["done"] == 1 and dead["finished"] is not None
+        again = client.get("/api/v1/dry-runs/deadbeef", headers=ADMIN).json()
+        assert again["status"] == "failed"  # stored, not just shown

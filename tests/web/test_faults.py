@@ -404,11 +404,16 @@ def assert_same_as_an_uncrashed_twin(db_path: Path, server: Server, pid: str) ->
 
 
 def test_a_sigkill_while_an_item_is_planned_ahead_loses_nothing(
-    serve: Callable[..., Server], tmp_path: Path, migrated_template: Path, query_db_path: Path
+    serve: Callable[..., Server],
+    tmp_path: Path,
+    migrated_template: Path,
+    query_db_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """The server dies in the background planning of rating item 1 (planned, not stored) while
     the participant looks at item 0: after a restart they rate both, and the session equals
-    an uncrashed one."""
+    an uncrashed one. (Item 0 is planned in the request; planning ahead is opt-in.)"""
+    monkeypatch.setenv("RDYN_BACKGROUND_PLANNING", "true")
     db_path = tmp_path / "planner.sqlite3"
     make_study_db(db_path, migrated_template, query_db_path, n_ratings=2)
     server = serve(db_path, fault="planner:before_store", after=2)  # item 0 is stored first
@@ -419,7 +424,7 @@ def test_a_sigkill_while_an_item_is_planned_ahead_loses_nothing(
             try:
                 state = p.post(next_action(state))
                 if state["step"]["kind"] == "preparing":
-                    state = p.state()  # item 0 is planned (and stored) in the background
+                    state = p.state()  # (only if planning item 0 in the request failed)
             except httpx.TransportError:  # the kill came first
                 break
         assert server.process.wait(timeout=60) == -signal.SIGKILL

@@ -16,6 +16,7 @@ The participant's configuration is parsed once per turn (``Turn.config``).
 
 from __future__ import annotations
 
+import logging
 import threading
 import weakref
 from collections.abc import Callable, Iterator
@@ -31,6 +32,8 @@ from app.study.learning.runtime import Resources
 from app.study.models import Participant
 from app.study.state import get_state
 from app.study.studies import StudyConfig, participant_config
+
+log = logging.getLogger(__name__)
 
 MAX_FOLLOW_UPS = 4
 Hold = Callable[[str], AbstractContextManager[None]]
@@ -98,25 +101,43 @@ class Turn:
         """Commit what was recorded, do any pending numerical work in its own transaction
         (none is open while computing), and return the participant's state.
 
-        With a background planner (``background``), a rating item is never planned here: the
-        participant's due item is scheduled (urgent when they wait for it: ``preparing``).
+        A rating item the participant needs now is planned here, under their locks (about
+        0.1-0.2 s of CPU), so the response carries it. If planning fails the state says
+        ``preparing`` and the next state request (or ``background``, scheduled urgent) tries
+        again. With a background planner (``background``), the item after it is scheduled
+        to be planned ahead while the participant rates.
         """
         session, participant = self.session, self.participant
+        failed = False
         for _ in range(MAX_FOLLOW_UPS):
             session.commit()  # the answer is durable before any posterior work starts
-            if participant.phase == "rating" and background is not None:
-                break  # rating items: the background planner's (no snapshot read here)
             work = self.pending()
             session.commit()
             if work is None:
                 break
-            faults.point("answer:after_commit")  # committed; posterior work next
-            self.apply(steps.compute(work=work, resources=self.resources))
+            if isinstance(work, steps.RatingWork):
+                result = self._plan(work)
+                if result is None:
+                    failed = True
+                    break
+                faults.point("planner:before_store")  # planned, not stored
+            else:
+                faults.point("answer:after_commit")  # committed; posterior work next
+                result = steps.compute(work=work, resources=self.resources)
+            self.apply(result)
         session.commit()
         if participant.phase == "rating" and background is not None:
-            waiting = steps.waiting_for_item(session=session, participant=participant)
-            background(participant.id, urgent=waiting)
+            background(participant.id, urgent=failed)
         return get_state(session=session, resources=self.resources, participant=participant)
+
+    def _plan(self, work: steps.RatingWork) -> steps.Result | None:
+        """Plan a rating item; None (logged) when planning fails: the participant sees
+        ``preparing`` and the next state request tries again."""
+        try:
+            return steps.compute(work=work, resources=self.resources)
+        except Exception:  # noqa: BLE001 - the page polls; the work is still pending
+            log.exception("planning rating item %s failed", work.item_index)
+            return None
 
 
 def prepare_rating_item(

@@ -1,0 +1,195 @@
+"""Stateless scale-out: two ``rdyn serve`` processes on different ports share one PostgreSQL
+and nothing else. One participant's requests go alternately to both; their session (sub-queries,
+sides, selections, posteriors, rating items, ratings) equals that of a twin with the same seed
+and the same choices served by one server alone, and no rating item is stored twice.
+
+Needs a PostgreSQL server (``RDYN_TEST_PG_URL`` or ``RDYN_TEST_DATABASE_URL``, e.g. from
+``scripts/pg_test_server.sh start``); skipped without one, except under ``CI=true``.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+from sqlalchemy import text
+
+from app.study import studies
+from app.study.db import make_engine, make_sessionmaker, transaction
+from tests.browser.harness import ROOT, _wait_until_up, free_port, rdyn
+from tests.web.conftest import PG_URL_ENV, PgDatabases, Server, create_open_study
+from tests.web.helpers import ADMIN_TOKEN, SLUG
+from tests.web.test_faults import MAX_STEPS, make_config, next_action
+
+PG_SERVER_ENV = "RDYN_TEST_PG_URL"
+N_RATINGS = 2
+
+
+@pytest.fixture
+def pg_url(query_db_path: Path) -> Iterator[str]:
+    """A fresh migrated PostgreSQL database with the study ``test``; skip without a server."""
+    url = os.environ.get(PG_URL_ENV) or os.environ.get(PG_SERVER_ENV)
+    if not url:
+        reason = (
+            f"no PostgreSQL server: set {PG_SERVER_ENV} or {PG_URL_ENV} "
+            "(scripts/pg_test_server.sh start prints one)"
+        )
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"CI=true requires the PostgreSQL tests to run, but {reason}")
+        pytest.skip(reason)
+    databases = PgDatabases(url)
+    database = databases.create(migrated=True)
+    engine = make_engine(database)
+    config = make_config(query_db_path, n_ratings=N_RATINGS)
+    with transaction(make_sessionmaker(engine)) as session:
+        create_open_study(
+            session=session,
+            slug=SLUG,
+            name="Scale-out study",
+            config={k: getattr(config, k) for k in studies.EDITABLE},
+        )
+    engine.dispose()
+    try:
+        yield database
+    finally:
+        databases.drop(database)
+        databases.close()
+
+
+@pytest.fixture
+def serve_pg(tmp_path: Path) -> Iterator[Callable[[str], Server]]:
+    """``serve_pg(url)`` starts an ``rdyn serve`` on a free port on that database."""
+    started: list[Server] = []
+
+    def start(url: str) -> Server:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("RDYN_FAULT_")}
+        env.update(
+            DATABASE_URL=url,
+            RDYN_ENVIRONMENT="test",
+            RDYN_SECRET_KEY="not-a-placeholder",
+            RDYN_ADMIN_TOKEN=ADMIN_TOKEN,
+            RDYN_SELECTION_WORKERS="1",
+        )
+        env.pop("RDYN_BACKGROUND_PLANNING", None)  # the default: nothing outside a request
+        port = free_port()
+        log = tmp_path / f"server{len(started)}.log"
+        with log.open("w") as out:
+            process = subprocess.Popen(
+                rdyn("serve", "--host", "127.0.0.1", "--port", str(port)),
+                cwd=ROOT,
+                env=env,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+            )
+        server = Server(process, f"http://127.0.0.1:{port}")
+        started.append(server)
+        _wait_until_up(f"{server.url}/api/v1/studies/{SLUG}", process, log)
+        return server
+
+    yield start
+    for server in started:
+        if server.process.poll() is None:
+            server.process.terminate()
+        server.process.wait(timeout=60)
+
+
+class RoundRobin:
+    """A participant whose every request goes to the next server in turn."""
+
+    def __init__(self, servers: list[Server]) -> None:
+        self.clients = [httpx.Client(base_url=s.url, timeout=120) for s in servers]
+        self.sent = 0
+        response = self._next().post(f"/api/v1/studies/{SLUG}/participants", json={})
+        assert response.status_code == 201, response.text
+        self.id = response.json()["participant_id"]
+        self.headers = {"Authorization": f"Bearer {response.json()['token']}"}
+
+    def _next(self) -> httpx.Client:
+        client = self.clients[self.sent % len(self.clients)]
+        self.sent += 1
+        return client
+
+    def state(self) -> dict:
+        response = self._next().get("/api/v1/participant/state", headers=self.headers)
+        assert response.status_code == 200, response.text
+        return response.json()
+
+    def drive(self) -> list[str]:
+        """Answer with the fixed choices until done; the step kinds seen after each action."""
+        state, kinds = self.state(), []
+        for _ in range(MAX_STEPS):
+            if state["phase"] == "done":
+                return kinds
+            path, body = next_action(state)
+            response = self._next().post(
+                f"/api/v1/participant/{path}", json=body, headers=self.headers
+            )
+            assert response.status_code == 200, response.text
+            state = response.json()
+            kinds.append(state["step"]["kind"])
+        raise AssertionError(f"the participant did not finish in {MAX_STEPS} steps: {state}")
+
+    def close(self) -> None:
+        for client in self.clients:
+            client.close()
+
+
+def session_of(url: str, pid: str) -> dict:
+    """What a participant saw and stored, minus times and ids: comparable across participants."""
+    queries = {
+        "subqueries": "SELECT query_index, subquery, db_query, context_node, node_a, node_b,"
+        ' "left", choice FROM shown_subqueries WHERE participant_id = :p'
+        " ORDER BY query_index, subquery",
+        "selections": "SELECT query_index, db_query, rank FROM query_selections"
+        " WHERE participant_id = :p ORDER BY query_index",
+        "snapshots": "SELECT iteration, samples, weights, state_arrays FROM posterior_snapshots"
+        " WHERE participant_id = :p ORDER BY iteration",
+        "rating_items": "SELECT item_index, db_query, CAST(clips AS TEXT),"
+        " CAST(variants AS TEXT) FROM rating_items WHERE participant_id = :p ORDER BY item_index",
+        "ratings": "SELECT i.item_index, r.clip_id, r.variant, r.value FROM ratings r"
+        " JOIN rating_items i ON i.id = r.item_id WHERE i.participant_id = :p"
+        " ORDER BY i.item_index, r.clip_id",
+    }
+    engine = make_engine(url)
+    try:
+        with engine.connect() as conn:
+            return {
+                name: [tuple(row) for row in conn.execute(text(sql), {"p": pid})]
+                for name, sql in queries.items()
+            }
+    finally:
+        engine.dispose()
+
+
+def test_two_servers_on_one_postgresql_serve_one_participant_as_one_server_does(
+    pg_url: str, serve_pg: Callable[[str], Server]
+) -> None:
+    first, second = serve_pg(pg_url), serve_pg(pg_url)
+    p = RoundRobin([first, second])
+    twin = RoundRobin([first])
+    try:
+        engine = make_engine(pg_url)
+        with engine.begin() as conn:  # the twin: the same seed, before its first draw
+            seed = conn.execute(
+                text("SELECT seed FROM participants WHERE id = :p"), {"p": p.id}
+            ).scalar_one()
+            conn.execute(
+                text("UPDATE participants SET seed = :s WHERE id = :p"), {"s": seed, "p": twin.id}
+            )
+        engine.dispose()
+        kinds = p.drive()
+        assert "preparing" not in kinds  # every rating item came with the response needing it
+        twin.drive()
+        mine, theirs = session_of(pg_url, p.id), session_of(pg_url, twin.id)
+        assert len(mine["subqueries"]) > 0 and len(mine["rating_items"]) == N_RATINGS
+        assert len(mine["ratings"]) == N_RATINGS * 5
+        assert mine == theirs
+        assert p.sent >= 12  # join, state, consent, ..., 6 answers, 2 ratings: half to each
+        assert first.process.poll() is None and second.process.poll() is None
+    finally:
+        p.close()
+        twin.close()
