@@ -267,12 +267,18 @@ class Resources:
             if key in self._clips:
                 self._clips.move_to_end(key)
                 return self._clips[key]
-        clip = {"id": f"{db_query}:{node}", **db.clip(db_query, node)}
+        if not 0 <= int(node) < db.n_nodes:
+            raise IndexError(f"node {node} out of range [0, {db.n_nodes})")
+        # One re-simulation of the query gives every node's clip (a sub-query shows three, the
+        # next one three more of the same query), so all of them are kept at once.
+        clips = [{"id": f"{db_query}:{n}", **c} for n, c in enumerate(db.query_clips(db_query))]
         with self._lock:
-            self._clips[key] = clip
+            for n, each in enumerate(clips):
+                self._clips[(db.checksum, db_query, n)] = each
+                self._clips.move_to_end((db.checksum, db_query, n))
             while len(self._clips) > self._clip_cache:
                 self._clips.popitem(last=False)
-        return clip
+        return clips[node]
 
     def plan(self, fn: Callable[[Any, Resources], Any], work: Any) -> Any:
         """``fn(work, resources)`` in a planner process (``planner_workers`` ≥ 1, started on
