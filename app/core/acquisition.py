@@ -153,9 +153,7 @@ class QuerySelector:
         return self._best(scores, rng)
 
     def _best(self, scores: Array, rng: np.random.Generator, screened: int | None = None):
-        key = scores if self.method == "volume" else -scores
-        best = np.flatnonzero(key == np.nanmin(key))
-        idx = int(best[0] if best.size == 1 else rng.choice(best))
+        idx, _ = choose_query(scores, self.method, rng)
         return Selection(idx, float(scores[idx]), scores, screened)
 
     def _screened(
@@ -176,6 +174,30 @@ class QuerySelector:
         scores = np.full(self.features.shape[0], np.nan)
         scores[top] = self.scores(theta, weights, exact=exact, rows=top)
         return self._best(scores, rng, screened=int(top.size))
+
+
+def choose_query(
+    scores: Array, method: str, rng: np.random.Generator, pool: int = 1
+) -> tuple[int, int]:
+    """The one selection rule: the index and rank of the query chosen from scores (N,).
+
+    NaN marks a query that may not be chosen (asked already, or not rescored by a screened
+    selection). Larger is better, except for ``volume`` (eq. 11, smaller is better). With
+    ``pool`` 1 the best query, ties broken uniformly with ``rng`` (rank 0); with ``pool`` > 1
+    a query drawn uniformly with ``rng`` among the ``pool`` best (ties ordered by index), and
+    its rank among the eligible ones (0 = best): the study server draws each participant's
+    first query so from the shared prior's scores.
+    """
+    key = np.asarray(scores, dtype=float) if method == "volume" else -np.asarray(scores, float)
+    eligible = int(np.count_nonzero(~np.isnan(key)))
+    if eligible == 0:
+        raise ValueError("no query may be chosen")
+    if pool <= 1:
+        best = np.flatnonzero(key == np.nanmin(key))
+        return int(best[0] if best.size == 1 else rng.choice(best)), 0
+    ordered = np.lexsort((np.arange(key.size), np.where(np.isnan(key), np.inf, key)))
+    rank = int(rng.integers(min(pool, eligible)))
+    return int(ordered[rank]), rank
 
 
 def _normalised(weights: Array | None, M: int) -> Array:

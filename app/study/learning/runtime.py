@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from app.core.acquisition import QuerySelector, Screening, Selection
+from app.core.acquisition import QuerySelector, Screening, Selection, choose_query
 from app.core.model import ModelSpec, transition_prior
 from app.core.parallel import exit_with_parent
 from app.driving.querydb import QueryDatabase
@@ -147,17 +147,7 @@ def pick_from_pool(
         raise ValueError("every query in the database has been asked")
     scores = all_scores.copy()
     scores[excluded] = np.nan
-    key = scores if method == "volume" else -scores
-    key = np.where(np.isnan(key), np.inf, key)
-    allowed = int((~excluded).sum())
-    order = np.lexsort((np.arange(key.size), key))[:allowed]  # best first, index breaks ties
-    if pool <= 1:
-        best = order[key[order] == key[order[0]]]
-        rank = 0
-        idx = int(best[0] if best.size == 1 else rng.choice(best))
-    else:
-        rank = int(rng.integers(min(pool, allowed)))
-        idx = int(order[rank])
+    idx, rank = choose_query(scores, method, rng, pool)  # the core's one selection rule
     return PoolSelection(idx, float(scores[idx]), scores, rank=rank, pool=max(1, pool))
 
 
