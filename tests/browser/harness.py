@@ -138,6 +138,22 @@ def study_server(
             process.wait()
 
 
+@contextlib.contextmanager
+def admin_study_server(tmp: Path, admin_token: str) -> Iterator[tuple[str, Path]]:
+    """``study_server`` with RDYN_ADMIN_TOKEN set to ``admin_token`` (restored afterwards);
+    yields (url, query db path)."""
+    previous = os.environ.get("RDYN_ADMIN_TOKEN")
+    os.environ["RDYN_ADMIN_TOKEN"] = admin_token
+    try:
+        with study_server(tmp) as url:
+            yield url, tmp / "q.npz"
+    finally:
+        if previous is None:
+            os.environ.pop("RDYN_ADMIN_TOKEN", None)
+        else:
+            os.environ["RDYN_ADMIN_TOKEN"] = previous
+
+
 def launch_chromium(playwright):
     """Headless Debian Chromium through Playwright."""
     return playwright.chromium.launch(

@@ -20,17 +20,8 @@ SLUG = "pw-admin"
 @pytest.fixture(scope="module")
 def admin_server(browser, tmp_path_factory):
     """A server of its own with RDYN_ADMIN_TOKEN set; yields (url, query db path)."""
-    tmp = tmp_path_factory.mktemp("admin-server")
-    previous = os.environ.get("RDYN_ADMIN_TOKEN")
-    os.environ["RDYN_ADMIN_TOKEN"] = ADMIN_TOKEN
-    try:
-        with harness.study_server(tmp) as url:
-            yield url, tmp / "q.npz"
-    finally:
-        if previous is None:
-            os.environ.pop("RDYN_ADMIN_TOKEN", None)
-        else:
-            os.environ["RDYN_ADMIN_TOKEN"] = previous
+    with harness.admin_study_server(tmp_path_factory.mktemp("admin-server"), ADMIN_TOKEN) as served:
+        yield served
 
 
 def log_in(page, url: str) -> None:

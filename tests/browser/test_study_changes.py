@@ -5,7 +5,6 @@ ratings and "watched" marks (item 8); the wait for a rating item says what is ha
 
 from __future__ import annotations
 
-import os
 import re
 
 import httpx
@@ -23,17 +22,10 @@ ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 @pytest.fixture(scope="module")
 def server(browser, tmp_path_factory):
     """A server of its own with RDYN_ADMIN_TOKEN set; yields (url, query db path)."""
-    tmp = tmp_path_factory.mktemp("issue11-server")
-    previous = os.environ.get("RDYN_ADMIN_TOKEN")
-    os.environ["RDYN_ADMIN_TOKEN"] = ADMIN_TOKEN
-    try:
-        with harness.study_server(tmp) as url:
-            yield url, tmp / "q.npz"
-    finally:
-        if previous is None:
-            os.environ.pop("RDYN_ADMIN_TOKEN", None)
-        else:
-            os.environ["RDYN_ADMIN_TOKEN"] = previous
+    with harness.admin_study_server(
+        tmp_path_factory.mktemp("issue11-server"), ADMIN_TOKEN
+    ) as served:
+        yield served
 
 
 def admin(url: str, method: str, path: str, body: dict | None = None) -> dict:

@@ -222,6 +222,28 @@ class Server:
     url: str
 
 
+def launch_server(env: dict[str, str], log: Path) -> Server:
+    """Start ``rdyn serve`` with ``env`` on a free loopback port (output to ``log``) and wait
+    until it answers."""
+    port = free_port()
+    with log.open("w") as out:
+        process = subprocess.Popen(
+            rdyn("serve", "--host", "127.0.0.1", "--port", str(port)),
+            cwd=ROOT,
+            env=env,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
+    server = Server(process, f"http://127.0.0.1:{port}")
+    try:
+        _wait_until_up(f"{server.url}/api/v1/studies/{SLUG}", process, log)
+    except BaseException:
+        process.kill()
+        process.wait(timeout=30)
+        raise
+    return server
+
+
 @pytest.fixture
 def serve(tmp_path: Path) -> Iterator[Callable[..., Server]]:
     """``serve(db_path, fault=None, after=1)`` starts a server; every one is killed at the end."""
@@ -238,19 +260,8 @@ def serve(tmp_path: Path) -> Iterator[Callable[..., Server]]:
         )
         if fault is not None:
             env.update(RDYN_FAULT_POINT=fault, RDYN_FAULT_AFTER=str(after))
-        port = free_port()
-        log = tmp_path / f"server{len(started)}.log"
-        with log.open("w") as out:
-            process = subprocess.Popen(
-                rdyn("serve", "--host", "127.0.0.1", "--port", str(port)),
-                cwd=ROOT,
-                env=env,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-            )
-        server = Server(process, f"http://127.0.0.1:{port}")
+        server = launch_server(env, tmp_path / f"server{len(started)}.log")
         started.append(server)
-        _wait_until_up(f"{server.url}/api/v1/studies/{SLUG}", process, log)
         return server
 
     yield start

@@ -10,7 +10,6 @@ Needs a PostgreSQL server (``RDYN_TEST_PG_URL`` or ``RDYN_TEST_DATABASE_URL``, e
 from __future__ import annotations
 
 import os
-import subprocess
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -20,8 +19,7 @@ from sqlalchemy import text
 
 from app.study import studies
 from app.study.db import make_engine, make_sessionmaker, transaction
-from tests.browser.harness import ROOT, _wait_until_up, free_port, rdyn
-from tests.web.conftest import PG_URL_ENV, PgDatabases, Server, create_open_study
+from tests.web.conftest import PG_URL_ENV, PgDatabases, Server, create_open_study, launch_server
 from tests.web.helpers import ADMIN_TOKEN, SLUG
 from tests.web.test_faults import MAX_STEPS, make_config, next_action
 
@@ -75,19 +73,8 @@ def serve_pg(tmp_path: Path) -> Iterator[Callable[[str], Server]]:
             RDYN_SELECTION_WORKERS="1",
         )
         env.pop("RDYN_BACKGROUND_PLANNING", None)  # the default: nothing outside a request
-        port = free_port()
-        log = tmp_path / f"server{len(started)}.log"
-        with log.open("w") as out:
-            process = subprocess.Popen(
-                rdyn("serve", "--host", "127.0.0.1", "--port", str(port)),
-                cwd=ROOT,
-                env=env,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-            )
-        server = Server(process, f"http://127.0.0.1:{port}")
+        server = launch_server(env, tmp_path / f"server{len(started)}.log")
         started.append(server)
-        _wait_until_up(f"{server.url}/api/v1/studies/{SLUG}", process, log)
         return server
 
     yield start
