@@ -76,6 +76,14 @@ class Participant(Base):
     condition: Mapped[str | None] = mapped_column(String(100))
     config_version: Mapped[int | None] = mapped_column(Integer)  # the study's, when they joined
     simulated: Mapped[bool] = mapped_column(Boolean, default=False)  # a dry-run participant
+    # a pilot participant (stored, kept out of analysis and exports unless asked for)
+    pilot: Mapped[bool] = mapped_column(Boolean, default=False)
+    # an admin's preview (nothing real: never counted, never exported, does not lock the config)
+    preview: Mapped[bool] = mapped_column(Boolean, default=False)
+    # flags raised on the session (suspicious patterns, stuck): [{"flag", "detail", "at"}]
+    flags: Mapped[list] = mapped_column(JSON, default=list)
+    # when the participant entered their current step (monitoring: time in step, stuck)
+    step_started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
     phase: Mapped[str] = mapped_column(String(20), default="consent")
     seed: Mapped[int] = mapped_column(BigInteger)
     completion_code: Mapped[str | None] = mapped_column(String(100))
@@ -199,6 +207,7 @@ class RatingItem(Base):
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     answered_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
     rt_ms: Mapped[int | None] = mapped_column(Integer)
+    events: Mapped[list | None] = mapped_column(JSON)  # focus/blur/visibility, plays, watch times
 
     ratings: Mapped[list[Rating]] = relationship(back_populates="item", order_by="Rating.id")
 
@@ -254,3 +263,89 @@ class DryRunJob(Base):
     started_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     heartbeat_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+
+
+class StudyConfigVersion(Base):
+    """Every configuration a study has had: ``version`` is the study's ``config_version``,
+    ``changed`` the settings that differ from the version before (texts may change after the
+    study started; settings that affect learning may not)."""
+
+    __tablename__ = "study_config_versions"
+    __table_args__ = (UniqueConstraint("study_id", "version"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    version: Mapped[int] = mapped_column(Integer)
+    config: Mapped[dict] = mapped_column(JSON)
+    changed: Mapped[list] = mapped_column(JSON, default=list)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class Exclusion(Base):
+    """A participant excluded from a study's analysis and exports, and why (``rule`` is
+    ``manual`` or the rule that excluded them, e.g. ``attention_check``, ``timed_out``)."""
+
+    __tablename__ = "exclusions"
+    __table_args__ = (UniqueConstraint("participant_id"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    participant_id: Mapped[str] = mapped_column(ForeignKey("participants.id", ondelete="CASCADE"))
+    rule: Mapped[str] = mapped_column(String(40))
+    reason: Mapped[str] = mapped_column(Text)
+    created_by: Mapped[str] = mapped_column(String(40), default="admin")
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class CheckAnswer(Base):
+    """The answer to an attention check (placed among the queries) or a comprehension
+    question (after the instructions); never used for learning."""
+
+    __tablename__ = "check_answers"
+    __table_args__ = (UniqueConstraint("participant_id", "kind", "check_index"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    participant_id: Mapped[str] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True
+    )
+    kind: Mapped[str] = mapped_column(String(20))  # attention | comprehension
+    check_index: Mapped[int] = mapped_column(Integer)
+    after_query: Mapped[int | None] = mapped_column(Integer)  # attention: answered queries before
+    db_query: Mapped[int | None] = mapped_column(Integer)
+    shown: Mapped[dict] = mapped_column(JSON, default=dict)  # what was shown (nodes, left, options)
+    expected: Mapped[str] = mapped_column(String(40))
+    answer: Mapped[str | None] = mapped_column(String(40))
+    passed: Mapped[bool | None] = mapped_column(Boolean)
+    rt_ms: Mapped[int | None] = mapped_column(Integer)
+    events: Mapped[list | None] = mapped_column(JSON)
+    shown_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    answered_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+
+
+class WorkerHeartbeat(Base):
+    """A server process's or worker's last sign of life, for the monitoring page: ``role`` is
+    ``server``, ``planner`` or ``selection``; one row per (server, role)."""
+
+    __tablename__ = "worker_heartbeats"
+    __table_args__ = (UniqueConstraint("server", "role"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    server: Mapped[str] = mapped_column(String(120))  # host:pid
+    role: Mapped[str] = mapped_column(String(20))
+    alive_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    queue_length: Mapped[int] = mapped_column(Integer, default=0)
+    last_item_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    detail: Mapped[dict] = mapped_column(JSON, default=dict)
+
+
+class ServerError(Base):
+    """A request that failed with a server error (5xx), counted on the monitoring page."""
+
+    __tablename__ = "server_errors"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    study_slug: Mapped[str | None] = mapped_column(String(80), index=True)
+    path: Mapped[str] = mapped_column(String(500))
+    status: Mapped[int] = mapped_column(Integer)
+    detail: Mapped[str] = mapped_column(Text, default="")
+    at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

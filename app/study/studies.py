@@ -199,6 +199,10 @@ class StudyConfig:
         help="http(s) URL with a host (scheme in any case); {code} is filled in, e.g. "
         "https://app.prolific.com/submissions/complete?cc={code}",
     )  # fmt: skip
+    # --- recruitment and participant-facing texts (issue 12: app.study.recruitment) ---
+    # --- end of recruitment settings ---
+    # --- data quality: attention and comprehension checks, flags (issue 12: app.study.quality) ---
+    # --- end of data quality settings ---
     conditions: list = setting(
         factory=list, kind="conditions", group="conditions",
         help='[{"name", and overrides of the settings a condition may override}], unique names',
