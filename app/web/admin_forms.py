@@ -21,7 +21,13 @@ TRANSITION_KINDS = (*studies.TRANSITION_KINDS, "matrix")
 CONDITION_ROWS = 4
 DRY_RUN_USERS = ("oracle", "noisy")
 # The form's fieldsets and the settings in each, in declaration order (studies.SETTINGS).
-GROUPS = (("model", "Model"), ("flow", "Flow and learning"), ("texts", "Texts and completion"))
+GROUPS = (
+    ("model", "Model"),
+    ("flow", "Flow and learning"),
+    ("texts", "Texts and completion"),
+    ("recruitment", "Recruitment"),
+    ("quality", "Data quality"),
+)
 
 
 def _fields(*kinds: str) -> tuple[str, ...]:
