@@ -115,24 +115,29 @@ def _log_lik_factorised(theta: Array, data: AnswerData) -> Array:
     return np.log((T * p).sum(axis=-1)).sum(axis=1)
 
 
+_CLIP = 350.0  # half of float64's exp range: a product of two such terms stays finite
+
+
 def _log_lik_two_modes(theta: Array, data: AnswerData) -> Array:
     """k=2, rows-equal G (eq. 9): P = p σ(w_1·Δ) + (1−p) σ(w_2·Δ), p = σ(α·φ + b_1 + log G11/G12)
     (b_1 the mode-utility bias, 0 unless ``spec.mode_bias``).
 
     Written over one denominator with e_j = exp(−w_j·Δ), e_a = exp(−α·φ − b_1 − log G11/G12),
     which is exact in float64 on the prior's bounded support; matrix products keep it fast.
+    Each exponent is clipped to ±350 so that the product e_a (1 + e_1) stays finite (≤ e^700)
+    far outside the support too (|w·Δ| there is a few units, so nothing inside it changes).
     """
     spec = data.spec
     d, M = spec.features, theta.shape[0]
     bias = np.log(spec.G[0, 0] / spec.G[0, 1])
     delta = data.delta.reshape(-1, d)
     parent = data.parent.reshape(-1, d)
-    a1 = np.exp(np.clip(-(delta @ theta[:, :d].T), -700, 700)) + 1.0
-    a2 = np.exp(np.clip(-(delta @ theta[:, d : 2 * d].T), -700, 700)) + 1.0
+    a1 = np.exp(np.clip(-(delta @ theta[:, :d].T), -_CLIP, _CLIP)) + 1.0
+    a2 = np.exp(np.clip(-(delta @ theta[:, d : 2 * d].T), -_CLIP, _CLIP)) + 1.0
     exponent = -(parent @ theta[:, 2 * d : 3 * d].T) - bias
     if spec.mode_bias:
         exponent -= theta[:, 3 * d]
-    ea = np.exp(np.clip(exponent, -700, 700))
+    ea = np.exp(np.clip(exponent, -_CLIP, _CLIP))
     logp = np.log(a2 + ea * a1) - np.log1p(ea) - np.log(a1) - np.log(a2)
     return logp.reshape(len(data), spec.subqueries, M).sum(axis=1)
 
