@@ -138,7 +138,11 @@ def run_dry_run(args: argparse.Namespace) -> int:
     from app.web import dryrun
 
     settings = Settings.from_env()
-    truths = json.loads(Path(args.truths_file).read_text()) if args.truths_file else None
+    try:
+        truths = json.loads(Path(args.truths_file).read_text()) if args.truths_file else None
+    except (OSError, ValueError) as exc:
+        print(f"rdyn dry-run: cannot read --truths-file: {exc}")
+        return 2
     options = dict(
         slug=args.study,
         admin_token=admin_token(settings),
@@ -149,14 +153,18 @@ def run_dry_run(args: argparse.Namespace) -> int:
         rng=np.random.default_rng(args.seed),
         progress=lambda k: print(f"participant {k}/{args.n} done", flush=True),
     )
-    if args.base_url:
-        with httpx.Client(base_url=args.base_url, timeout=120) as client:
-            report = dryrun.run_dry_run(client, **options)
-    else:
-        from app.web.app import create_app
+    try:
+        if args.base_url:
+            with httpx.Client(base_url=args.base_url, timeout=120) as client:
+                report = dryrun.run_dry_run(client, **options)
+        else:
+            from app.web.app import create_app
 
-        with dryrun.in_process_client(create_app(settings), lifespan=True) as client:
-            report = dryrun.run_dry_run(client, **options)
+            with dryrun.in_process_client(create_app(settings), lifespan=True) as client:
+                report = dryrun.run_dry_run(client, **options)
+    except (dryrun.DryRunError, ValueError) as exc:  # bad input: a message, not a traceback
+        print(f"rdyn dry-run: {exc}")
+        return 2
     print(dryrun.summary(report))
     if args.plot:
         from app.experiments.report import plot_r

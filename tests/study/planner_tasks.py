@@ -1,0 +1,25 @@
+"""Planner tasks for ``test_runtime.py``, in a module of their own so that a planner process
+imports nothing else to run them (a spawned process imports the task's module)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def where(work: int, resources: object) -> tuple[int, int, int]:
+    """Where the task ran, a result of its input, and its resources' planner setting."""
+    return os.getpid(), work * 2, resources.planner_workers
+
+
+def die_once(marker: str, resources: object) -> int:  # noqa: ARG001
+    """Kill the process the first time (as a segfault or the OOM killer would), else its pid."""
+    if not Path(marker).exists():
+        Path(marker).write_text("died")
+        os._exit(1)
+    return os.getpid()
+
+
+def die_always(marker: str, resources: object) -> int:  # noqa: ARG001
+    """Kill every process that runs it."""
+    os._exit(1)

@@ -1,0 +1,373 @@
+"""Per-process resources of the learning turn (``app.study.learning.runtime``) without HTTP.
+
+The query databases are loaded once and checked against the study's checksum; the shared
+prior's scores are computed once per selector and reused; the first query is drawn from a
+pool of the best; clips are cached with a bound; rating items are planned in a planner
+process that is replaced when it dies. Real databases, selectors and processes throughout.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from app.core.acquisition import Screening
+from app.driving.querydb import QueryDatabase
+from app.study.errors import NotFoundError, StudyError
+from app.study.learning import RatingWork, plan_rating_item, snapshots
+from app.study.learning import posterior as post
+from app.study.learning.runtime import (
+    ANYWHERE,
+    SCORE_CACHE,
+    QueryDbPolicy,
+    Resources,
+    first_query_pool,
+    model_spec,
+    pick_from_pool,
+    screening,
+)
+from app.study.studies import StudyConfig
+from tests.study import planner_tasks
+
+M = 40
+
+
+@pytest.fixture(scope="module")
+def config(query_db_path: Path) -> StudyConfig:
+    """A small study on the shared query database (its checksum stored, as admin does)."""
+    checksum = QueryDatabase.load(query_db_path).checksum
+    return StudyConfig(
+        query_db=str(query_db_path),
+        query_db_checksum=checksum,
+        samples=M,
+        n_queries=2,
+        n_ratings=1,
+        planner_restarts=1,
+    )
+
+
+@pytest.fixture
+def resources():  # noqa: ANN201
+    """Resources of this process, closed after the test."""
+    made = Resources()
+    yield made
+    made.close()
+
+
+def prior_sample(config: StudyConfig, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The shared prior sample as ``steps.compute`` sees it (float32 samples, stored)."""
+    spec = model_spec(config)
+    row = snapshots.encode(*post.recompute(spec, None, seed, config.samples, []), 0)
+    samples, weights = snapshots.samples_of(row)
+    return samples.astype(float), weights
+
+
+# --- the study's model and selection settings ------------------------------------------------
+
+
+def test_the_model_spec_follows_the_studys_k_s_and_g() -> None:
+    spec = model_spec(StudyConfig(modes=3, subqueries=2, transition_prior="identity"))
+    assert (spec.modes, spec.features, spec.subqueries) == (3, 5, 2)
+    np.testing.assert_array_equal(spec.G, np.eye(3))
+    uniform = model_spec(StudyConfig(modes=2))
+    np.testing.assert_allclose(uniform.G, np.full((2, 2), 0.5))
+    np.testing.assert_allclose(uniform.G.sum(axis=1), 1.0)
+
+
+def test_screening_is_off_at_zero_particles_and_follows_the_settings() -> None:
+    assert screening(StudyConfig(screen_particles=0)) is None
+    assert screening(StudyConfig(screen_particles=64, screen_candidates=32)) == Screening(64, 32)
+
+
+def test_the_first_query_pool_is_at_least_one() -> None:
+    assert first_query_pool(StudyConfig(first_query_pool=16)) == 16
+    assert first_query_pool(StudyConfig(first_query_pool=1)) == 1
+    assert first_query_pool(replace(StudyConfig(), first_query_pool=0)) == 1
+    # configurations stored before the pool existed choose the best, as they did then
+    assert first_query_pool(StudyConfig.from_json({"samples": 100})) == 1
+
+
+def test_the_default_policy_allows_any_place_and_size() -> None:
+    assert QueryDbPolicy() == ANYWHERE and ANYWHERE.dirs is None and ANYWHERE.max_bytes is None
+    assert Resources().query_db_policy is ANYWHERE
+    policy = QueryDbPolicy((Path("/srv/data"),), 1000)
+    assert Resources(query_db_policy=policy).query_db_policy is policy
+
+
+# --- pick_from_pool: the first query drawn among the best ------------------------------------
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    scores=hnp.arrays(np.float64, st.integers(2, 40), elements=st.floats(-5, 5, width=32)),
+    method=st.sampled_from(["information", "volume"]),
+    pool=st.integers(0, 12),
+    seed=st.integers(0, 2**16),
+    data=st.data(),
+)
+def test_a_pooled_pick_is_an_allowed_query_among_the_pool_best(  # noqa: PLR0913
+    scores, method, pool, seed, data
+) -> None:  # noqa: ANN001
+    n = scores.shape[0]
+    exclude = data.draw(st.lists(st.integers(0, n - 1), max_size=n - 1, unique=True))
+    before = scores.copy()
+    choice = pick_from_pool(scores, method, exclude, np.random.default_rng(seed), pool)
+    np.testing.assert_array_equal(scores, before)  # the cached scores are not changed
+    assert choice.index not in exclude and 0 <= choice.index < n
+    assert choice.pool == max(1, pool) and choice.score == scores[choice.index]
+    assert np.all(np.isnan(choice.scores[exclude]))
+    allowed = np.setdiff1d(np.arange(n), exclude)
+    better = scores[allowed] if method == "information" else -scores[allowed]
+    target = better[np.searchsorted(allowed, choice.index)]
+    strictly_better = int(np.count_nonzero(better > target))
+    assert 0 <= choice.rank < min(max(1, pool), allowed.size)
+    assert strictly_better <= choice.rank  # no more than `rank` allowed queries beat it
+    if pool <= 1:
+        assert choice.rank == 0 and target == better.max()
+
+
+def test_a_pooled_pick_replays_from_the_participants_rng() -> None:
+    scores = np.linspace(0, 1, 50)
+    picks = {
+        pick_from_pool(scores, "information", [], np.random.default_rng(s), 8).index
+        for s in range(40)
+    }
+    assert picks <= set(range(42, 50)) and len(picks) > 3  # the 8 best, and not always one
+    again = [pick_from_pool(scores, "information", [], np.random.default_rng(3), 8) for _ in "ab"]
+    assert again[0].index == again[1].index and again[0].rank == again[1].rank
+
+
+def test_a_pick_with_every_query_excluded_is_refused() -> None:
+    with pytest.raises(ValueError, match="every query in the database has been asked"):
+        pick_from_pool(np.zeros(3), "information", [0, 1, 2], np.random.default_rng(0), 1)
+
+
+# --- query databases -------------------------------------------------------------------------
+
+
+def test_a_query_database_is_loaded_once_per_file(
+    config, resources, query_db_path, monkeypatch
+) -> None:  # noqa: ANN001
+    db = resources.query_db(config)
+    assert len(db) == 300 and db.checksum == config.query_db_checksum
+    assert resources.query_db(config) is db
+    monkeypatch.chdir(query_db_path.parent)  # a relative path to the same file: the same one
+    assert resources.query_db(replace(config, query_db=query_db_path.name)) is db
+
+
+def test_a_missing_query_database_is_a_clear_not_found(config, resources, tmp_path) -> None:  # noqa: ANN001
+    missing = str(tmp_path / "gone.npz")
+    with pytest.raises(NotFoundError, match="gone.npz is missing") as caught:
+        resources.query_db(replace(config, query_db=missing))
+    assert caught.value.status == 404 and isinstance(caught.value, StudyError)
+
+
+def test_a_query_database_that_differs_from_the_studys_is_refused(config, resources) -> None:  # noqa: ANN001
+    changed = replace(config, query_db_checksum="0" * 64)
+    with pytest.raises(NotFoundError, match="differs from the study's"):
+        resources.query_db(changed)
+    assert resources.query_db(config).checksum == config.query_db_checksum  # still usable
+    assert resources.query_db(replace(config, query_db_checksum="")) is resources.query_db(config)
+
+
+# --- selectors and the shared prior's scores -------------------------------------------------
+
+
+def test_one_selector_per_database_acquisition_and_model(config, resources) -> None:  # noqa: ANN001
+    selector = resources.selector(config)
+    assert resources.selector(config) is selector
+    assert resources.selector(replace(config, samples=2 * M)) is selector  # M is per call
+    assert resources.selector(replace(config, acquisition="volume")) is not selector
+    assert resources.selector(replace(config, transition_prior="identity")) is not selector
+    assert selector.selector.method == "information"
+
+
+def test_the_shared_priors_scores_are_computed_once_and_select_as_a_full_scoring(
+    config,
+    resources,  # noqa: ANN001
+) -> None:
+    theta, weights = prior_sample(config)
+    locked = resources.selector(config)
+    exclude = [0, 1]
+    first = locked.select(
+        theta, weights, exclude=exclude, rng=np.random.default_rng(5), shared=True
+    )
+    assert len(locked.scores) == 1
+    cached = next(iter(locked.scores.values()))
+    again = locked.select(
+        theta, weights, exclude=exclude, rng=np.random.default_rng(5), shared=True
+    )
+    assert len(locked.scores) == 1 and next(iter(locked.scores.values())) is cached
+    assert (again.index, again.rank) == (first.index, first.rank)
+    full = locked.selector.scores(theta, weights)
+    np.testing.assert_array_equal(cached, full)
+    fresh = pick_from_pool(full, "information", exclude, np.random.default_rng(5), 1)
+    assert first.index == fresh.index and first.index not in exclude
+    assert first.score == pytest.approx(np.nanmax(np.delete(full, exclude)))
+
+
+def test_scores_of_a_participants_own_posterior_are_not_kept(config, resources) -> None:  # noqa: ANN001
+    theta, weights = prior_sample(config)
+    locked = resources.selector(config)
+    rng = np.random.default_rng(0)
+    choice = locked.select(theta, weights, exclude=[3], rng=rng, shared=False, screen=None)
+    assert len(locked.scores) == 0 and choice.index != 3
+    full = locked.selector.scores(theta, weights)
+    full[3] = np.nan
+    assert choice.index == int(np.nanargmax(full))
+
+
+def test_the_score_cache_keeps_the_most_recent_posteriors_only(config, resources) -> None:  # noqa: ANN001
+    theta, weights = prior_sample(config)
+    locked = resources.selector(config)
+    for i in range(SCORE_CACHE + 3):
+        shifted = np.clip(theta + 1e-3 * i, -1, 1)
+        locked.select(shifted, weights, exclude=[], rng=np.random.default_rng(i), shared=True)
+    assert len(locked.scores) == SCORE_CACHE
+    newest = np.clip(theta + 1e-3 * (SCORE_CACHE + 2), -1, 1)
+    locked.select(newest, weights, exclude=[], rng=np.random.default_rng(0), shared=True)
+    assert len(locked.scores) == SCORE_CACHE  # a hit adds nothing
+
+
+def test_a_random_acquisition_keeps_no_scores_and_avoids_excluded_queries(
+    config, resources
+) -> None:  # noqa: ANN001
+    cfg = replace(config, acquisition="random")
+    theta, weights = prior_sample(cfg)
+    locked = resources.selector(cfg)
+    exclude = list(range(0, 300, 2))
+    picks = {
+        locked.select(
+            theta, weights, exclude=exclude, rng=np.random.default_rng(s), shared=True
+        ).index
+        for s in range(25)
+    }
+    assert len(locked.scores) == 0 and not picks & set(exclude) and len(picks) > 5
+
+
+def test_the_first_selection_is_drawn_from_the_studys_pool(config, resources) -> None:  # noqa: ANN001
+    cfg = replace(config, first_query_pool=10)
+    theta, weights = prior_sample(cfg)
+    full = resources.selector(cfg).selector.scores(theta, weights)
+    best10 = set(np.argsort(-full, kind="stable")[:10].tolist())
+    ranks = set()
+    for seed in range(30):
+        choice = resources.select(
+            cfg, theta, weights, exclude=[], rng=np.random.default_rng(seed), shared=True
+        )
+        assert choice.index in best10 and choice.pool == 10
+        ranks.add(choice.rank)
+    assert len(ranks) > 3 and max(ranks) < 10
+
+
+def test_warm_up_scores_the_shared_prior_a_first_selection_then_reuses(config, resources) -> None:  # noqa: ANN001
+    resources.warm_up(config)
+    locked = resources.selector(config)
+    assert len(locked.scores) == 1
+    theta, weights = prior_sample(config, seed=123)  # any participant: the same prior sample
+    resources.select(
+        config, theta, weights, exclude=[0, 1], rng=np.random.default_rng(1), shared=True
+    )
+    assert len(locked.scores) == 1
+
+
+def test_close_releases_the_selectors_and_new_ones_can_be_built(config) -> None:  # noqa: ANN001
+    made = Resources()
+    first = made.selector(config)
+    made.close()
+    second = made.selector(config)
+    assert second is not first
+    made.close()
+
+
+# --- clips -----------------------------------------------------------------------------------
+
+
+def test_a_clip_is_the_databases_with_its_id(config, resources) -> None:  # noqa: ANN001
+    db = resources.query_db(config)
+    clip = resources.clip(config, 12, 4)
+    assert clip == {"id": "12:4", **db.clip(12, 4)}
+    assert resources.clip(config, 12, 4) is clip
+    assert resources.clip(config, 12, 0) is resources.clip(
+        config, 12, 0
+    )  # one simulation: all nodes
+
+
+@pytest.mark.parametrize("node", [-1, 7, 100])
+def test_a_clip_of_a_node_outside_the_tree_is_refused(config, resources, node) -> None:  # noqa: ANN001
+    with pytest.raises(IndexError, match="out of range"):
+        resources.clip(config, 12, node)
+
+
+@pytest.mark.parametrize("query", [-1, 300, 10**6])
+def test_a_clip_of_a_query_outside_the_database_is_refused(config, resources, query) -> None:  # noqa: ANN001
+    with pytest.raises(IndexError, match="query index"):
+        resources.clip(config, query, 0)
+    assert resources.clip(config, 299, 0)["id"] == "299:0"  # the last one exists
+
+
+def test_the_clip_cache_is_bounded(config) -> None:  # noqa: ANN001
+    small = Resources(clip_cache=2)
+    try:
+        first = small.clip(config, 20, 0)  # all seven nodes computed, the last two kept
+        assert small.clip(config, 20, 6) is small.clip(config, 20, 6)
+        again = small.clip(config, 20, 0)
+        assert again == first and again is not first  # evicted, computed again
+    finally:
+        small.close()
+
+
+# --- planning (in this thread, or in a planner process) --------------------------------------
+
+
+def rating_work(config: StudyConfig, seed: int = 77) -> RatingWork:
+    """The work of a participant's first rating item after two answered queries."""
+    spec, db = model_spec(config), QueryDatabase.load(config.query_db)
+    answered = [post.AnsweredQuery(5, ["A", "B"]), post.AnsweredQuery(9, ["B", "B"])]
+    final = snapshots.encode(*post.recompute(spec, db, seed, config.samples, answered), 2)
+    return RatingWork("p", seed, config, 0, final, [0, 1, 5, 9])
+
+
+def test_planning_without_workers_runs_in_this_thread(config, resources) -> None:  # noqa: ANN001
+    assert resources.plan(planner_tasks.where, 21) == (os.getpid(), 42, 0)
+
+
+def test_a_dead_planner_process_is_replaced_once_then_the_failure_is_raised(tmp_path) -> None:  # noqa: ANN001
+    made = Resources(planner_workers=1)
+    try:
+        marker = tmp_path / "marker"
+        survivor = made.plan(planner_tasks.die_once, str(marker))  # the first process died
+        assert marker.exists() and survivor != os.getpid()  # the task ran again, elsewhere
+        pid, doubled, workers = made.plan(planner_tasks.where, 4)
+        assert (pid, doubled, workers) == (survivor, 8, 0)  # the new pool is kept
+        with pytest.raises(BrokenProcessPool):  # dies in the survivor and in its replacement
+            made.plan(planner_tasks.die_always, str(marker))
+    finally:
+        made.close()
+
+
+def test_a_rating_item_is_a_function_of_the_seed_and_the_final_posterior(config) -> None:  # noqa: ANN001
+    made = Resources()
+    try:
+        work = rating_work(config)
+        item = plan_rating_item(work, made)
+        assert item.item_index == 0 and item.db_query not in work.exclude
+        assert len(item.clips) == 2 * config.modes + 1 == len(item.variants)
+        assert {c["id"] for c in item.clips} == set(item.variants)
+        assert item.demo_clip["id"] == f"{item.db_query}:0"
+        names = sorted(v["variant"] for v in item.variants.values())
+        assert len(set(names)) == len(names)
+        again = plan_rating_item(work, made)
+        assert replace(again, seconds=0) == replace(item, seconds=0)
+        other = plan_rating_item(replace(work, seed=78), made)
+        assert other.clips != item.clips
+    finally:
+        made.close()
