@@ -6,8 +6,11 @@ thread:
    when the cache is missing), as wall time;
 2. one rating item (5 validation weights from two ŵ draws, restarts=2, the rating-clip
    penalty, from a q0 demo of the database): CPU time per item of the finite-difference
-   reference (``method="fd"``) and of the compiled exact-gradient planner, same items, same
-   seeds, interleaved — medians;
+   reference (``method="fd"``), of the compiled planner with forward-mode tangents
+   (``method="forward"``, the previous exact planner) and with the reverse-mode adjoint
+   (``method="exact"``, the default), same items, same seeds, interleaved — medians;
+2b. one objective + gradient evaluation (compiled, µs) by each exact mode, on the iterates
+   of those items' first run;
 3. simulating a whole query database's trees (``tree.simulate_tree`` over all queries, as the
    build does per round) with the numpy rollout and with the compiled ``rollout.env_segment``
    drop-in — medians;
@@ -18,6 +21,7 @@ Prints a table and writes results/bench_planner.json.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import statistics
@@ -76,18 +80,43 @@ def demos(db: QueryDatabase, n: int) -> list[int]:
     return out
 
 
+METHODS = ("fd", "forward", "exact")
+
+
 def bench_items(db: QueryDatabase, n_items: int) -> dict:
     rng = np.random.default_rng(0)
-    old, new = [], []
+    times: dict[str, list[float]] = {m: [] for m in METHODS}
     for q in demos(db, n_items):
         weights = validation_weights(ball(rng), ball(rng), rng)
         seed = int(rng.integers(1 << 30))
-        for method, out in (("fd", old), ("exact", new)):
-            out.append(cpu(lambda m=method, q=q, w=weights, s=seed: plan_validation(
+        for method in METHODS:
+            times[method].append(cpu(lambda m=method, q=q, w=weights, s=seed: plan_validation(
                 db, q, w, np.random.default_rng(s), restarts=2, offroad=OFFROAD_PENALTY,
                 method=m)))  # fmt: skip
-    return {"items": len(old), "fd_ms": med_ms(old), "exact_ms": med_ms(new),
-            "speedup": statistics.median(old) / statistics.median(new)}  # fmt: skip
+    med = {m: med_ms(v) for m, v in times.items()}
+    return {"items": len(times["fd"]), "fd_ms": med["fd"], "forward_ms": med["forward"],
+            "exact_ms": med["exact"], "per_item_ms": {m: [1000 * t for t in v]
+                                                      for m, v in times.items()},
+            "speedup": med["fd"] / med["exact"]}  # fmt: skip
+
+
+def bench_objective(db: QueryDatabase, repeats: int = 200) -> dict:
+    """CPU µs of one compiled objective + gradient (B = 10 candidates per call) by mode."""
+    ego, env = query_start(db, demos(db, 1)[0])
+    plan = compiled.segment_plans(env.state[None], ego[None], [env.family], env.params[None])
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(10, 5)) / db.feature_std
+    X = rng.uniform(-1, 1, (10, 10))
+    out = {}
+    for gradient in compiled.GRADIENTS:
+        obj = compiled.BatchObjective(ego, env.state, plan[0], A, A @ db.feature_mean,
+                                      OFFROAD_PENALTY, gradient=gradient)  # fmt: skip
+        call = functools.partial(obj.minimise_rows, np.arange(10), X, np.empty(10),
+                                 np.empty((10, 10)))  # fmt: skip
+        call()
+        t = [cpu(lambda c=call: [c() for _ in range(10)]) for _ in range(repeats // 10)]
+        out[f"{gradient}_us"] = statistics.median(t) / 100 * 1e6
+    return out
 
 
 def bench_trees(db: QueryDatabase, repeats: int) -> dict:
@@ -126,27 +155,37 @@ def main() -> None:
     ).stdout.split()  # fmt: skip
     with threadpool_limits(1):
         db = QueryDatabase.load(args.db) if args.db else build_query_database(2000, 2, 0)
-        plan_validation(db, 0, validation_weights(np.ones(5), np.ones(5), np.random.default_rng(0)),
-                        np.random.default_rng(0), restarts=2, offroad=OFFROAD_PENALTY)  # fmt: skip
+        for method in METHODS[1:]:  # load (or compile) the compiled paths before timing
+            plan_validation(db, 0, validation_weights(np.ones(5), np.ones(5),
+                            np.random.default_rng(0)), np.random.default_rng(0), restarts=2,
+                            offroad=OFFROAD_PENALTY, method=method)  # fmt: skip
+        load_before = os.getloadavg()
         items = bench_items(db, args.items)
+        objective = bench_objective(db)
         trees = bench_trees(db, args.repeats)
     result = {
-        "load_average": os.getloadavg(),
+        "load_average": {"before_items": load_before, "end": os.getloadavg()},
         "first_call": {"import_s": float(first[0]), "first_item_s": float(first[1])},
         "rating_item": items,
+        "objective_gradient": objective,
         "tree_simulation": trees,
     }
     rows = [
         ("first exact item, fresh process (wall)", f"{float(first[1]) * 1000:.0f} ms",
          f"import {float(first[0]) * 1000:.0f} ms"),
         (f"rating item, median CPU of {items['items']}", f"{items['fd_ms']:.0f} ms (fd)",
-         f"{items['exact_ms']:.1f} ms (exact), ×{items['speedup']:.0f}"),
+         f"{items['forward_ms']:.1f} ms (forward) / {items['exact_ms']:.1f} ms (exact, adjoint),"
+         f" ×{items['speedup']:.0f}"),
+        ("objective + gradient, one candidate", "",
+         f"{objective['forward_us']:.1f} µs (forward) / "
+         f"{objective['adjoint_us']:.1f} µs (adjoint)"),
         (f"simulate_tree, {trees['queries']} queries", f"{trees['numpy_ms']:.0f} ms (numpy)",
          f"{trees['compiled_ms']:.0f} ms (compiled)"),
         ("clip re-simulation (tree_states)", f"{trees['clip_numpy_ms']:.2f} ms (numpy)",
          f"{trees['clip_compiled_ms']:.2f} ms (compiled)"),
     ]  # fmt: skip
-    print(f"load average {os.getloadavg()[0]:.2f}; CPU 0 only, BLAS 1 thread")
+    print(f"load average {load_before[0]:.2f} (before the items), {os.getloadavg()[0]:.2f} (end);"
+          " CPU 0 only, BLAS 1 thread, CPU time (time.process_time)")  # fmt: skip
     for row in rows:
         print(f"{row[0]:<44} {row[1]:>22}  {row[2]}")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -3,13 +3,16 @@
 The planner maximises R(ξ) = w · φ_scaled(ξ) (the paper's linear reward, with the database's
 feature scaling), minus an optional feasibility penalty for rating clips, over the ego's
 INTERVALS × 2 control parameters within [−1, 1], with scipy's L-BFGS-B from several random
-starts (DESIGN.md section 2, "Validation trajectories"). Two gradient methods:
+starts (DESIGN.md section 2, "Validation trajectories"). Three gradient methods:
 
 - "exact" (default): objective and exact gradient from the compiled rollout
-  (``app.driving.rollout``), scipy's L-BFGS-B routine driven in reverse communication with all
-  runs in lockstep, one compiled batch per round (~0.1 s per rating item);
+  (``app.driving.rollout``) by a reverse-mode adjoint, scipy's L-BFGS-B routine driven in
+  reverse communication with all runs in lockstep, one compiled batch per round, written in
+  place into the runs' arrays;
+- "forward": the same with forward-mode tangents (the previous exact planner; kept to
+  compare, ``make bench``);
 - "fd" (the reference): central finite differences, all 2·10 + 1 rollouts of the numpy world
-  in one vectorised batch, runs in lockstep threads of ``scipy.optimize.minimize`` (~1.3 s).
+  in one vectorised batch, runs in lockstep threads of ``scipy.optimize.minimize``.
 
 The environment car is either reactive (an ``EnvCar``: it is re-simulated against every
 candidate ego trajectory, as in the query database) or a fixed (STEPS + 1, 4) state array.
@@ -40,7 +43,14 @@ from app.driving.dynamics import (
     rollout,
 )
 from app.driving.features import FEATURE_NAMES, raw_features, scale_features
-from app.driving.rollout import BatchObjective, feasibility, segment_plans, simulate_segments
+from app.driving.rollout import (
+    BatchObjective,
+    feasibility,
+    segment_plans,
+    simulate_plan,
+    simulate_segments,
+)
+from app.driving.rollout import clip_feasible as compiled_clip_feasible
 from app.driving.scenarios import FAMILIES, env_segment
 
 _FACTR = 2.2204460492503131e-09 / np.finfo(float).eps
@@ -247,45 +257,87 @@ def _minimise_all(starts: np.ndarray, W: np.ndarray, args: tuple, maxiter: int) 
     return results
 
 
-def _setulb_state(x0: np.ndarray, m: int = 10) -> dict:
-    """Work arrays of one scipy L-BFGS-B run (as ``scipy.optimize._lbfgsb_py`` makes them)."""
-    n = len(x0)
-    return dict(
-        x=np.clip(np.array(x0, dtype=np.float64), -1.0, 1.0),
-        low=np.full(n, -1.0), up=np.full(n, 1.0), nbd=np.full(n, 2, np.int32),
-        wa=np.zeros(2 * m * n + 5 * n + 11 * m * m + 8 * m), iwa=np.zeros(3 * n, np.int32),
-        task=np.zeros(2, np.int32), ln_task=np.zeros(2, np.int32), lsave=np.zeros(4, np.int32),
-        isave=np.zeros(44, np.int32), dsave=np.zeros(29), f=0.0, g=np.zeros(n), nit=0, nfev=0,
-    )  # fmt: skip
+class _Runs:
+    """Work arrays of R scipy L-BFGS-B runs (as ``scipy.optimize._lbfgsb_py`` makes them for
+    one), row i for run i: the iterates ``x`` (R, k), objectives ``f`` (R,) and gradients
+    ``g`` (R, k) are the arrays the evaluation writes into, so a lockstep round makes no
+    arrays; ``nit``, ``nfev`` count iterations and evaluations per run."""
 
+    def __init__(self, starts: np.ndarray, m: int = 10) -> None:
+        r, n = starts.shape
+        self.m = m
+        self.x = np.clip(np.array(starts, dtype=np.float64), -1.0, 1.0)
+        self.f, self.g = np.zeros(r), np.zeros((r, n))
+        self.low, self.up, self.nbd = np.full(n, -1.0), np.full(n, 1.0), np.full(n, 2, np.int32)
+        self.wa = np.zeros((r, 2 * m * n + 5 * n + 11 * m * m + 8 * m))
+        self.iwa = np.zeros((r, 3 * n), np.int32)
+        self.task, self.ln_task = np.zeros((r, 2), np.int32), np.zeros((r, 2), np.int32)
+        self.lsave, self.isave = np.zeros((r, 4), np.int32), np.zeros((r, 44), np.int32)
+        self.dsave = np.zeros((r, 29))
+        self.nit, self.nfev = [0] * r, [0] * r
+        self.restart_f = [np.inf] * r
+        self.best: list[tuple[np.ndarray, float] | None] = [None] * r
+        self.views = [
+            (self.x[i], self.g[i], self.wa[i], self.iwa[i], self.task[i], self.lsave[i],
+             self.isave[i], self.dsave[i], self.ln_task[i])
+            for i in range(r)
+        ]  # fmt: skip
 
-def _advance(run: dict, maxiter: int, m: int = 10) -> bool:
-    """Drive one L-BFGS-B run until it asks for f and g (True) or stops (False); the same
-    reverse-communication loop as scipy's ``_minimize_lbfgsb`` (maxls 20, its ftol/gtol)."""
-    while True:
-        _lbfgsb.setulb(
-            m, run["x"], run["low"], run["up"], run["nbd"], run["f"], run["g"], _FACTR, _PGTOL,
-            run["wa"], run["iwa"], run["task"], run["lsave"], run["isave"], run["dsave"], 20,
-            run["ln_task"],
-        )  # fmt: skip
-        task = run["task"]
-        if task[0] == 3:  # wants f and g at x
-            return True
-        if task[0] != 1:  # converged, or stopped
+    def fresh(self, i: int) -> None:
+        """Run i starts again from its x with empty memory (a new setulb state)."""
+        for a in (self.wa, self.iwa, self.task, self.ln_task, self.lsave, self.isave, self.dsave):
+            a[i] = 0
+        self.f[i], self.g[i] = 0.0, 0.0
+
+    def advance(self, i: int, maxiter: int) -> bool:
+        """Drive run i until it asks for f and g at x (True) or stops (False); the same
+        reverse-communication loop as scipy's ``_minimize_lbfgsb`` (maxls 20, its ftol/gtol)."""
+        x, g, wa, iwa, task, lsave, isave, dsave, ln_task = self.views[i]
+        m, low, up, nbd, f = self.m, self.low, self.up, self.nbd, float(self.f[i])
+        while True:
+            _setulb(m, x, low, up, nbd, f, g, _FACTR, _PGTOL, wa, iwa, task, lsave, isave, dsave,
+                    20, ln_task)  # fmt: skip
+            state = task[0]
+            if state == 3:  # wants f and g at x
+                return True
+            if state != 1:  # converged, or stopped
+                return False
+            self.nit[i] += 1  # a new iterate
+            if self.nit[i] >= maxiter:
+                task[0], task[1] = 5, 504
+
+    def restart(self, i: int, maxiter: int) -> bool:
+        """Start converged run i again from its x (see ``_lbfgsb_lockstep``); True if it now
+        waits for an evaluation."""
+        f = float(self.f[i])
+        improved = self.restart_f[i] - f > _RESTART_GAIN * max(1.0, abs(f))
+        if self.task[i, 0] != 4 or self.nit[i] >= maxiter or not improved:
             return False
-        run["nit"] += 1  # a new iterate
-        if run["nit"] >= maxiter:
-            task[0], task[1] = 5, 504
+        self.best[i], self.restart_f[i] = (self.x[i].copy(), f), f
+        self.fresh(i)
+        return self.advance(i, maxiter)
+
+    def results(self) -> list[tuple[np.ndarray, float]]:
+        """(x, f) of every run; a restarted run never ends worse than where it restarted."""
+        out = []
+        for i in range(len(self.x)):
+            best, f = self.best[i], float(self.f[i])
+            out.append(best if best is not None and best[1] < f else (self.x[i].copy(), f))
+        return out
+
+
+_setulb = _lbfgsb.setulb
 
 
 def _lbfgsb_lockstep(
     starts: np.ndarray, evaluate, maxiter: int, *, warm_restarts: bool = False
-) -> list[dict]:
+) -> _Runs:
     """scipy's L-BFGS-B from every start (R, k), all runs in lockstep: every round, the
-    objectives that the waiting runs ask for are computed in one ``evaluate(runs, X)`` call
-    (→ objective to minimise (B,), gradient (B, k)). Returns the runs' final states
-    (``x``, ``f``, ``nit``, ``nfev``); without ``warm_restarts`` each equals
-    ``minimize(method="L-BFGS-B")`` alone.
+    objectives that the waiting runs ask for are computed in one ``evaluate(rows, X, F, G)``
+    call (rows: int64 indices of the waiting runs; it writes the objective to minimise into
+    F[rows] and its gradient into G[rows], X, F, G being the runs' (R, k), (R,), (R, k)
+    arrays). Returns the runs (``results()``: x and f; ``nit``, ``nfev``); without
+    ``warm_restarts`` each equals ``minimize(method="L-BFGS-B")`` alone.
 
     With ``warm_restarts``, a run that stops on its convergence test before ``maxiter``
     iterations is started again from where it stopped (fresh curvature memory), within the
@@ -293,10 +345,18 @@ def _lbfgsb_lockstep(
     of this piecewise-smooth objective (E's clipped controls, the penalty's max over the
     separating axes) otherwise often stop on a kink where finite differences, which smooth
     it, carry on."""
-    runs = [_setulb_state(x0) for x0 in starts]
+    runs = _Runs(starts)
     # setulb's tiny BLAS calls cost ~15× more with a multi-threaded BLAS on a busy machine.
     with _blas_controller().limit(limits=1, user_api="blas"):
-        _run_lockstep(runs, evaluate, maxiter, warm_restarts)
+        waiting = [i for i in range(len(starts)) if runs.advance(i, maxiter)]
+        while waiting:
+            evaluate(np.array(waiting, dtype=np.int64), runs.x, runs.f, runs.g)
+            still = []
+            for i in waiting:
+                runs.nfev[i] += 1
+                if runs.advance(i, maxiter) or (warm_restarts and runs.restart(i, maxiter)):
+                    still.append(i)
+            waiting = still
     return runs
 
 
@@ -305,67 +365,40 @@ def _blas_controller() -> ThreadpoolController:
     return ThreadpoolController()
 
 
-def _restart(run: dict, maxiter: int) -> bool:
-    """Start a converged run again from its x (see ``_lbfgsb_lockstep``); True if it now
-    waits for an evaluation."""
-    improved = run.get("restart_f", np.inf) - run["f"] > _RESTART_GAIN * max(1.0, abs(run["f"]))
-    if run["task"][0] != 4 or run["nit"] >= maxiter or not improved:
-        return False
-    fresh = _setulb_state(run["x"])
-    fresh.update(nit=run["nit"], nfev=run["nfev"], restart_f=run["f"])
-    best = {k: run[k] for k in ("x", "f")}
-    run.clear()
-    run.update(fresh, best_x=best["x"].copy(), best_f=best["f"])
-    return _advance(run, maxiter)
-
-
 _RESTART_GAIN = 1e-6
 """A warm restart that improves the objective by less than this (relative) is the last."""
 
 
-def _run_lockstep(runs: list[dict], evaluate, maxiter: int, warm_restarts: bool) -> None:
-    waiting = [i for i, run in enumerate(runs) if _advance(run, maxiter)]
-    while waiting:
-        f, g = evaluate(np.array(waiting), np.stack([runs[i]["x"] for i in waiting]))
-        still = []
-        for j, i in enumerate(waiting):
-            run = runs[i]
-            run["f"], run["g"] = float(f[j]), np.array(g[j], dtype=np.float64)
-            run["nfev"] += 1
-            if _advance(run, maxiter) or (warm_restarts and _restart(run, maxiter)):
-                still.append(i)
-        waiting = still
-    for run in runs:  # a restart never ends worse than where it started
-        if "best_f" in run and run["best_f"] < run["f"]:
-            run["x"], run["f"] = run["best_x"], run["best_f"]
-
-
-def _minimise_exact(starts, W, args, maxiter) -> list[dict]:
-    """L-BFGS-B with exact gradients (compiled rollout) from every start (R, k), run r
-    maximising with weights W[r] (R, d); the runs' final states (see ``_lbfgsb_lockstep``)."""
+def _exact_objective(W, args, gradient: str) -> BatchObjective:
+    """The compiled objective of runs with weights W (R, d) (see ``_minimise_exact``)."""
     ego_state, env, mean, std, penalty = args
     A = W / std
     offsets = np.sum(A * mean, axis=1)
     if isinstance(env, EnvCar):
         plan = segment_plans(env.state[None], ego_state[None], [env.family], env.params[None])
-        objective = BatchObjective(ego_state, env.state, plan[0], A, offsets, penalty)
-    else:
-        fixed = np.asarray(env, dtype=float)
-        objective = BatchObjective(ego_state, fixed[0], np.zeros(11), A, offsets, penalty, fixed)
+        return BatchObjective(ego_state, env.state, plan[0], A, offsets, penalty,
+                              gradient=gradient)  # fmt: skip
+    fixed = np.asarray(env, dtype=float)
+    return BatchObjective(ego_state, fixed[0], np.zeros(11), A, offsets, penalty, fixed,
+                          gradient=gradient)  # fmt: skip
 
-    def evaluate(runs, X):
-        J, G = objective(runs, X)
-        return -J, -G
 
-    return _lbfgsb_lockstep(starts, evaluate, maxiter, warm_restarts=True)
+def _minimise_exact(starts, W, args, maxiter, gradient="adjoint", objective=None) -> list:
+    """L-BFGS-B with exact gradients (compiled rollout, ``gradient`` "adjoint" or "forward")
+    from every start (R, k), run r maximising with weights W[r] (R, d); (x, f to minimise)
+    of every run (see ``_lbfgsb_lockstep``)."""
+    objective = objective or _exact_objective(W, args, gradient)
+    runs = _lbfgsb_lockstep(starts, objective.minimise_rows, maxiter, warm_restarts=True)
+    return runs.results()
 
 
 EXACT_ITERATIONS = 2
 """The exact planner runs up to this many times ``maxiter`` L-BFGS-B iterations per start
 (most finite-difference runs stop at ``maxiter`` unconverged; exact iterations are cheap)."""
-METHODS = ("exact", "fd")
-"""Planner gradients: "exact" (compiled rollout, forward-mode tangents; default) or "fd"
-(the numpy rollout with central finite differences, the reference)."""
+METHODS = ("exact", "forward", "fd")
+"""Planner gradients: "exact" (compiled rollout, reverse-mode adjoint; default), "forward"
+(the same with forward-mode tangents, the previous exact planner, kept for comparison) or
+"fd" (the numpy rollout with central finite differences, the reference)."""
 
 
 def plan_continuations(
@@ -396,7 +429,8 @@ def plan_continuations(
         offroad: weight ρ of the feasibility penalty (``rollout.feasibility``: road edges less
             half a car width, heading beyond 25°, footprint clearance to the environment car
             below 0.01), e.g. ``OFFROAD_PENALTY`` for rating clips.
-        method: "exact" (compiled, exact gradients) or "fd" (finite differences, the reference).
+        method: "exact" (compiled, adjoint gradients), "forward" (compiled, forward-mode
+            gradients) or "fd" (finite differences, the reference); see ``METHODS``.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}")
@@ -408,14 +442,15 @@ def plan_continuations(
     if method == "fd":
         results = [(r.x, r.fun) for r in _minimise_all(starts, W_runs, args, maxiter)]
     else:
-        exact = _minimise_exact(starts, W_runs, args, EXACT_ITERATIONS * maxiter)
-        results = [(r["x"], r["f"]) for r in exact]
+        gradient = "adjoint" if method == "exact" else "forward"
+        results = _minimise_exact(starts, W_runs, args, EXACT_ITERATIONS * maxiter, gradient)
     runs = [results[j * restarts : (j + 1) * restarts] for j in range(len(W))]
-    controls = _best_controls(runs, ego_state, env, feasible_only=offroad > 0)
+    simulate = _simulator(ego_state, env)
+    controls, feasible = _best_controls(runs, simulate, feasible_only=offroad > 0)
     if offroad > 0:
-        for j in np.flatnonzero(~clip_feasible(*_simulate(controls, ego_state, env))):
-            controls[j] = _feasible_fallback(runs[j], W[j], args, maxiter, method)
-    return _segments(controls, W, ego_state, env, feature_mean, feature_std)
+        for j in np.flatnonzero(~feasible):
+            controls[j] = _feasible_fallback(runs[j], W[j], args, maxiter, method, simulate)
+    return _segments(controls, W, simulate, env, feature_mean, feature_std)
 
 
 SAFE_STARTS = np.array([np.tile([0.0, a], INTERVALS) for a in (1.0, 0.5, 0.0, -0.5, -1.0)])
@@ -435,30 +470,32 @@ def clip_feasible(ego: np.ndarray, env: np.ndarray) -> np.ndarray:
     return ok.all(axis=-1)
 
 
-def _best_controls(runs, ego_state, env, *, feasible_only: bool) -> np.ndarray:
-    """Controls (n, INTERVALS, 2) of each weight vector's best run (x, f to minimise); with
-    ``feasible_only``, the best feasible run where one is."""
-    out = []
-    for results in runs:
-        ranked = sorted(results, key=lambda res: res[1])
-        X = np.array([np.clip(x, -1.0, 1.0).reshape(INTERVALS, 2) for x, _ in ranked])
-        ok = clip_feasible(*_simulate(X, ego_state, env)) if feasible_only else [1]
-        out.append(X[int(np.argmax(ok))])
-    return np.array(out)
+def _best_controls(runs, simulate, *, feasible_only: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Controls (n, INTERVALS, 2) of each weight vector's best run (runs: n lists of equally
+    many (x, f to minimise)); with ``feasible_only``, the best feasible run where one is (all
+    candidates simulated in one compiled call). Also whether each choice is feasible (n,)."""
+    ranked = [sorted(results, key=lambda res: res[1]) for results in runs]
+    X = np.array([[np.clip(x, -1.0, 1.0).reshape(INTERVALS, 2) for x, _ in rk] for rk in ranked])
+    if not feasible_only:
+        return X[:, 0].copy(), np.ones(len(X), dtype=bool)
+    ok = compiled_clip_feasible(*simulate(X.reshape(-1, INTERVALS, 2))).reshape(X.shape[:2])
+    return X[np.arange(len(X)), np.argmax(ok, axis=1)], ok.any(axis=1)
 
 
-def _feasible_fallback(results, w, args, maxiter, method) -> np.ndarray:
+def _feasible_fallback(results, w, args, maxiter, method, simulate) -> np.ndarray:
     """Controls of the best feasible plan for w from ``SAFE_STARTS`` (and the starts
     themselves), or of the best run in ``results`` when none is feasible."""
     W = np.tile(w, (len(SAFE_STARTS), 1))
     if method == "fd":
         extra = [(r.x, r.fun) for r in _minimise_all(SAFE_STARTS, W, args, maxiter)]
+        ego_state, env, mean, std, penalty = args
+        start_f = -_rewards(SAFE_STARTS, W, ego_state, env, mean, std, penalty)
     else:
-        extra = [(r["x"], r["f"]) for r in _minimise_exact(SAFE_STARTS, W, args, maxiter)]
-    ego_state, env, mean, std, penalty = args
-    start_f = -_rewards(SAFE_STARTS, W, ego_state, env, mean, std, penalty)
+        objective = _exact_objective(W, args, "adjoint" if method == "exact" else "forward")
+        extra = _minimise_exact(SAFE_STARTS, W, args, maxiter, objective=objective)
+        start_f = -objective(np.arange(len(SAFE_STARTS)), SAFE_STARTS)[0]
     candidates = [*extra, *zip(SAFE_STARTS, start_f, strict=True), *results]
-    return _best_controls([candidates], ego_state, env, feasible_only=True)[0]
+    return _best_controls([candidates], simulate, feasible_only=True)[0][0]
 
 
 def plan_continuations_fd(ws: Sequence[np.ndarray], ego_state: np.ndarray, env: EnvModel,
@@ -495,20 +532,19 @@ def plan_continuation(
     )[0]
 
 
-def _simulate(controls, ego_state, env) -> tuple[np.ndarray, np.ndarray]:
-    """``simulate_continuations`` by the compiled rollout (equal to ~1e-15)."""
+def _simulator(ego_state: np.ndarray, env: EnvModel):
+    """controls (B, INTERVALS, 2) → (ego, env) states (B, STEPS + 1, 4) from ``ego_state``:
+    the compiled rollout with E's segment plan computed once (equal to
+    ``simulate_continuations`` to ~1e-15), or the numpy ego rollout beside a fixed E."""
     if not isinstance(env, EnvCar):
-        return simulate_continuations(controls, ego_state, env)
-    n = len(controls)
-    return simulate_segments(
-        np.tile(ego_state, (n, 1)), controls, np.tile(env.state, (n, 1)),
-        np.full(n, env.family), np.tile(env.params, (n, 1)),
-    )  # fmt: skip
+        return lambda controls: simulate_continuations(controls, ego_state, env)
+    plan = segment_plans(env.state[None], ego_state[None], [env.family], env.params[None])[0]
+    return lambda controls: simulate_plan(ego_state, env.state, plan, controls)
 
 
-def _segments(controls, W, ego_state, env, mean, std) -> list[PlannedSegment]:
+def _segments(controls, W, simulate, env, mean, std) -> list[PlannedSegment]:
     """PlannedSegments of controls (n, INTERVALS, 2), segment j scored with W[j]."""
-    ego, env_states = _simulate(controls, ego_state, env)
+    ego, env_states = simulate(controls)
     scenario = FAMILIES[env.family] if isinstance(env, EnvCar) else None
     raw = raw_features(ego, env_states)
     scaled = scale_features(raw, mean, std)

@@ -1,16 +1,21 @@
 """Compiled (numba) rollout of the ego car and the reactive environment car, with exact gradients.
 
-Three things, all on the same per-step code:
+All on the same per-step code:
 
 - :func:`simulate_segments` — ego ``dynamics.rollout`` plus ``scenarios.env_segment`` for a
   batch of segments, equal to the numpy pair to ~1e-12 (a test calls the live functions);
+  :func:`simulate_plan` the same from one start with E's plan known; :func:`clip_feasible`
+  the compiled rating-clip bounds check;
 - :func:`objective_and_gradient` — the planner's objective of a candidate's ten control
-  parameters, J(u) = w · φ_scaled(ξ(u)) − ρ · feasibility(ξ(u)), and its exact gradient by
-  forward-mode tangents through both cars (the environment car reacts to the ego, so its
-  states depend on u too); checked against finite differences in a test;
-- :func:`plan_runs` — a projected L-BFGS (box [−1, 1]) over many starts and weight vectors in
-  one compiled call (scipy's L-BFGS-B costs ~0.1 ms of Python per evaluation, more than the
-  ~20 µs an evaluation costs here; see docs/driving.md, "Planner").
+  parameters, J(u) = w · φ_scaled(ξ(u)) − ρ · feasibility(ξ(u)), and its exact gradient,
+  by default by reverse mode (:func:`_objective_adjoint`: one forward sweep storing the states
+  and E's control Jacobians, one backward sweep of the adjoint through both cars — the
+  environment car reacts to the ego, so its states depend on u too), or by forward-mode
+  tangents (:func:`_objective`, 10 directions); checked against each other and against
+  finite differences in tests (tests/driving/test_adjoint.py);
+- :class:`BatchObjective` — J and ∂J/∂u of the rows an L-BFGS-B round asks for, in one
+  compiled call, written in place (the planner's lockstep runs; see docs/driving.md,
+  "Planner").
 
 The environment car's law is mirrored from ``scenarios.env_segment`` (its constants are read
 from that module and its per-segment constants come from ``scenarios._segment_plan``); a test
@@ -105,7 +110,7 @@ def _comb(a, u, b, v):
     return (a * u[0] + b * v[0], a * u[1] + b * v[1], a * u[2] + b * v[2], a * u[3] + b * v[3])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")  # inlined: ~25% faster rollouts
 def _env_control(p, z, cs, grad, J):
     """The environment car's (steer, accel) at one step (``scenarios.env_segment``'s law).
 
@@ -131,17 +136,24 @@ def _env_control(p, z, cs, grad, J):
     vf_raw = fwd + _K_P * (gy - gap - ey)
     vf = _clip(vf_raw, 0.0, speed)
     di = gx - x_own
-    intent = _sig((_Y_INTENT - abs(di)) / 0.01)
-    na = _sig((_Y_AHEAD - (ey - gy)) / 0.05)
-    follow = pfollow + yields * intent * na
+    # Sigmoids whose factor is exactly 0 are skipped (same value and derivative, up to the
+    # sign of a zero): the yield terms when the plan does not yield, the closeness terms
+    # when E is not above its safe speed.
+    intent, na, follow = 0.0, 0.0, pfollow
+    if yields != 0.0:
+        intent = _sig((_Y_INTENT - abs(di)) / 0.01)
+        na = _sig((_Y_AHEAD - (ey - gy)) / 0.05)
+        follow = pfollow + yields * intent * na
     vt0 = speed + merged * (after - speed)
     vt = vt0 + follow * (vf - vt0)
-    c1 = _sig((0.12 - abs(dxe)) / 0.02)
-    c2 = _sig((gy - ey) / 0.02)
-    close = c1 * c2
     vs_raw = fwd + _K_P * (gy - ey - _MIN_GAP)
     vsafe = max(vs_raw, 0.0)
     excess = max(vt - vsafe, 0.0)
+    c1, c2, close = 0.0, 0.0, 0.0
+    if excess != 0.0:
+        c1 = _sig((0.12 - abs(dxe)) / 0.02)
+        c2 = _sig((gy - ey) / 0.02)
+        close = c1 * c2
     v_target = vt - close * excess
     v_eff = max(ev, 0.3)
     r = _K_X * (x_t - ex) / v_eff
@@ -152,55 +164,62 @@ def _env_control(p, z, cs, grad, J):
     accel = _clip(a_raw, -1.0, 1.0)
     if not grad:
         return steer, accel
-    sgn = 1.0 if dxe > 0 else (-1.0 if dxe < 0 else 0.0)
-    zero = (0.0, 0.0, 0.0, 0.0)
-    ds = (0.0, s * (1 - s) / 0.04, 0.0, 0.0)
-    dm2 = (-sgn * m2 * (1 - m2) / 0.01, 0.0, 0.0, 0.0)
-    dmer = ds if s >= m2 else dm2
-    dlane = (0.0, 0.0, 1.0, 0.0) if -_L < gx < _L else zero
-    dstart = dlane if from_ego > 0.5 else zero
-    dend = dlane if to_ego > 0.5 else zero
-    dslat = _comb(1.0 - latch, ds, latch, dmer)
-    dxt = _comb(end - start, dslat, 1.0 - s_lat, dstart)
-    dxt = _comb(1.0, dxt, s_lat, dend)
-    drel = (0.0, -_K_P, 0.0, 1.0)  # ∂(v sin θ + K_P (y − E_y))
-    dvf = drel if 0.0 < vf_raw < speed else zero
-    ki = -(1.0 if di > 0 else (-1.0 if di < 0 else 0.0)) * intent * (1 - intent) / 0.01
-    dfol = (0.0, -yields * intent * na * (1 - na) / 0.05, yields * na * ki, 0.0)
-    dvt0 = _comb(after - speed, dmer, 0.0, zero)
-    dvt = _comb(1.0 - follow, dvt0, vf - vt0, dfol)
-    dvt = _comb(1.0, dvt, follow, dvf)
-    dclose = (-sgn * c1 * (1 - c1) / 0.02 * c2, -c1 * c2 * (1 - c2) / 0.02, 0.0, 0.0)
-    dvs = drel if vs_raw > 0 else zero
-    dexc = _comb(1.0, dvt, -1.0, dvs) if vt - vsafe > 0 else zero
-    dvtar = _comb(1.0, dvt, -excess, dclose)
-    dvtar = _comb(1.0, dvtar, -close, dexc)
     # Directions (Δx, Δy, x, fwd) to z = (E_x, E_y, E_θ, E_v, x, y, θ, v).
     cth, sth = cs[2], cs[3]
     kr = _K_X / v_eff if -0.5 < r < 0.5 else 0.0
     kv = 1.0 if ev > 0.3 else 0.0
     ks = _K_TH / v_eff if -1.0 < q < 1.0 else 0.0
     ka = 1.0 + _K_V if -1.0 < a_raw < 1.0 else 0.0
-    for row in range(2):
-        d = (-ks * kr, -ks * kr, -ks * kr, -ks * kr) if row == 0 else (ka, ka, ka, ka)
-        src = dxt if row == 0 else dvtar
-        da, db, dg, df = d[0] * src[0], d[1] * src[1], d[2] * src[2], d[3] * src[3]
-        J[row, 0] = da
-        J[row, 1] = db
-        J[row, 4] = dg - da
-        J[row, 5] = -db
-        J[row, 6] = df * gv * cth
-        J[row, 7] = df * sth
-        J[row, 2] = 0.0
-        J[row, 3] = 0.0
-    # Direct terms: r = K_X (x* − E_x)/v_eff, q = K_θ (π/2 − rc − E_θ)/v_eff,
-    # a = (1 + K_V) v* − K_V E_v.
-    J[0, 0] += ks * kr
-    J[0, 2] = -ks
-    drc_dv = -kr / _K_X * r * kv
-    J[0, 3] = ks * (-drc_dv) - (q * kv / v_eff if ks != 0.0 else 0.0)
-    J[1, 3] = -_K_V if ka != 0.0 else 0.0
+    J[:, :] = 0.0
+    if ks == 0.0 and ka == 0.0:  # both controls clipped: no dependence on z
+        return steer, accel
+    sgn = 1.0 if dxe > 0 else (-1.0 if dxe < 0 else 0.0)
+    zero = (0.0, 0.0, 0.0, 0.0)
+    ds = (0.0, s * (1 - s) / 0.04, 0.0, 0.0)
+    dm2 = (-sgn * m2 * (1 - m2) / 0.01, 0.0, 0.0, 0.0)
+    dmer = ds if s >= m2 else dm2
+    if ks != 0.0:  # steer = clip(K_θ (π/2 − clip(K_X (x* − E_x)/v_eff) − E_θ)/v_eff)
+        dlane = (0.0, 0.0, 1.0, 0.0) if -_L < gx < _L else zero
+        dstart = dlane if from_ego > 0.5 else zero
+        dend = dlane if to_ego > 0.5 else zero
+        dslat = _comb(1.0 - latch, ds, latch, dmer)
+        dxt = _comb(end - start, dslat, 1.0 - s_lat, dstart)
+        dxt = _comb(1.0, dxt, s_lat, dend)
+        _jacobian_row(J, 0, -ks * kr, dxt, gv, cth, sth)
+        # Direct terms: r = K_X (x* − E_x)/v_eff, q = K_θ (π/2 − rc − E_θ)/v_eff.
+        J[0, 0] += ks * kr
+        J[0, 2] = -ks
+        drc_dv = -kr / _K_X * r * kv
+        J[0, 3] = ks * (-drc_dv) - q * kv / v_eff
+    if ka != 0.0:  # accel = clip((1 + K_V) v* − K_V E_v)
+        drel = (0.0, -_K_P, 0.0, 1.0)  # ∂(v sin θ + K_P (y − E_y))
+        dvf = drel if 0.0 < vf_raw < speed else zero
+        ki = -(1.0 if di > 0 else (-1.0 if di < 0 else 0.0)) * intent * (1 - intent) / 0.01
+        dfol = (0.0, -yields * intent * na * (1 - na) / 0.05, yields * na * ki, 0.0)
+        dvt0 = _comb(after - speed, dmer, 0.0, zero)
+        dvt = _comb(1.0 - follow, dvt0, vf - vt0, dfol)
+        dvt = _comb(1.0, dvt, follow, dvf)
+        dclose = (-sgn * c1 * (1 - c1) / 0.02 * c2, -c1 * c2 * (1 - c2) / 0.02, 0.0, 0.0)
+        dvs = drel if vs_raw > 0 else zero
+        dexc = _comb(1.0, dvt, -1.0, dvs) if vt - vsafe > 0 else zero
+        dvtar = _comb(1.0, dvt, -excess, dclose)
+        dvtar = _comb(1.0, dvtar, -close, dexc)
+        _jacobian_row(J, 1, ka, dvtar, gv, cth, sth)
+        J[1, 3] = -_K_V
     return steer, accel
+
+
+@njit(cache=True, inline="always")
+def _jacobian_row(J, row, d, src, gv, cth, sth):
+    """Row ``row`` of E's control Jacobian from the partials ``src`` over the directions
+    (E_x − x, E_y − y, x, v·sin θ), times the outer factor d."""
+    da, db, dg, df = d * src[0], d * src[1], d * src[2], d * src[3]
+    J[row, 0] = da
+    J[row, 1] = db
+    J[row, 4] = dg - da
+    J[row, 5] = -db
+    J[row, 6] = df * gv * cth
+    J[row, 7] = df * sth
 
 
 @njit(cache=True)
@@ -310,15 +329,37 @@ def env_segment(
     return out
 
 
-@njit(cache=True)
-def _state_value(A, rho, z, cs, g, gsep):
-    """Per-state term Σ_k A_k ψ_k(z) − ρ·feasibility(z) and its gradient g (8,) wrt z.
+_XI_MAX = 9.0
+"""|x|/L below which :func:`_road_and_lane` takes the two-exponential form (beyond it
+exp(16ξ)² could overflow where exp(−8ξ²) has underflowed)."""
+_E8, _E32 = math.exp(-8.0), math.exp(-32.0)
+_FIVE_CENTRES = (
+    SIGMA == LANE_WIDTH / 4
+    and _ROAD.tolist() == [-2 * _L, 2 * _L]
+    and _LANES.tolist() == [-_L, 0.0, _L]
+)
 
-    ψ are the five per-state features of ``features.state_features``; feasibility is
-    :func:`_feasibility` (skipped when ρ = 0); gsep is an (8,) scratch.
-    """
-    ex, ey, gx, gy, gv = z[0], z[1], z[4], z[5], z[7]
-    g[:] = 0.0
+
+@njit(cache=True, inline="always")
+def _road_and_lane(gx):
+    """Road-boundary and lane-centre Gaussian sums at x and their x-derivatives.
+
+    The five centres are kL (k = −2…2) and σ = L/4, so exp(−(x − kL)²/(2σ²)) =
+    exp(−8ξ²)·exp(16ξ)^k·exp(−8k²) with ξ = x/L: two exponentials instead of five (equal to
+    the direct sums to ~1e−14 relative; a test compares them), direct far off the road."""
+    xi = gx / _L
+    if _FIVE_CENTRES and abs(xi) < _XI_MAX:
+        a = math.exp(-8.0 * xi * xi)
+        b = math.exp(16.0 * xi)
+        ib = 1.0 / b
+        e2, em2 = a * (b * b) * _E32, a * (ib * ib) * _E32
+        e1, em1 = a * b * _E8, a * ib * _E8
+        k = -16.0 / _L
+        road = e2 + em2
+        droad = k * ((xi - 2.0) * e2 + (xi + 2.0) * em2)
+        lane = em1 + a + e1
+        dlane = k * ((xi + 1.0) * em1 + xi * a + (xi - 1.0) * e1)
+        return road, droad, lane, dlane
     road, droad, lane, dlane = 0.0, 0.0, 0.0, 0.0
     for c in _ROAD:
         e = math.exp(-((gx - c) ** 2) / _SIG2)
@@ -328,6 +369,19 @@ def _state_value(A, rho, z, cs, g, gsep):
         e = math.exp(-((gx - c) ** 2) / _SIG2)
         lane += e
         dlane += -2.0 * (gx - c) / _SIG2 * e
+    return road, droad, lane, dlane
+
+
+@njit(cache=True, inline="always")  # inlined: ~25% faster rollouts
+def _state_value(A, rho, z, cs, g, gsep):
+    """Per-state term Σ_k A_k ψ_k(z) − ρ·feasibility(z) and its gradient g (8,) wrt z.
+
+    ψ are the five per-state features of ``features.state_features``; feasibility is
+    :func:`_feasibility` (skipped when ρ = 0); gsep is an (8,) scratch.
+    """
+    ex, ey, gx, gy, gv = z[0], z[1], z[4], z[5], z[7]
+    g[:] = 0.0
+    road, droad, lane, dlane = _road_and_lane(gx)
     dx, dy = gx - ex, gy - ey
     c, s = cs[0], cs[1]
     a = dx * c + dy * s
@@ -351,7 +405,7 @@ def _state_value(A, rho, z, cs, g, gsep):
     return val
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")  # inlined: ~25% faster rollouts
 def _separation(z, cs, gsep):
     """Separating-axis clearance of the two footprints (max over the four edge normals of
     |d·n| − summed half extents; > 0 iff disjoint, as ``dynamics.in_collision``) and its
@@ -388,6 +442,13 @@ def _separation(z, cs, gsep):
     return best
 
 
+_SEP_FAR2 = 2.0 * (_HL + math.hypot(_HL, _HW) + SEPARATION_SOFT) ** 2 * (1.0 + 1e-9)
+"""Squared centre distance beyond which the separating-axis clearance exceeds
+``SEPARATION_SOFT``: the ego's two edge normals n₁, n₂ give max_k |d·n_k| ≥ |d|/√2, and on
+either the summed half extents are at most L/2 + √((L/2)² + (W/2)²), so :func:`_feasibility`
+skips the four-axis test there (the penalty is exactly 0 either way)."""
+
+
 @njit(cache=True, inline="always")
 def _hinge(over, scale):
     """Penalty of a violation ``over`` > 0 in units of ``scale`` and its derivative wrt
@@ -400,7 +461,7 @@ def _hinge(over, scale):
     return r * r + r - HUBER / 2, (2 * r + 1.0) / scale
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")  # inlined: ~25% faster rollouts
 def _feasibility(z, cs, g, rho, gsep):
     """Penalty of one state (road edges, heading, overlap; see ``ROAD_SOFT``,
     ``HEADING_SOFT``, ``SEPARATION_SOFT``, ``PENALTY_SCALES``); adds −ρ·its gradient wrt z
@@ -423,6 +484,9 @@ def _feasibility(z, cs, g, rho, gsep):
         p, dp = _hinge(over, PENALTY_SCALES[1])
         pen += p
         g[6] -= rho * dp * (1.0 if dh > 0 else -1.0)
+    dx, dy = z[0] - z[4], z[1] - z[5]
+    if dx * dx + dy * dy >= _SEP_FAR2:  # clearance > SEPARATION_SOFT for sure: no penalty
+        return pen
     over = SEPARATION_SOFT - _separation(z, cs, gsep)
     if over > 0:
         p, dp = _hinge(over, PENALTY_SCALES[2])
@@ -508,6 +572,99 @@ def _tangent_step(T, off, c, s, v, steer, ctl):
         T[off + 3, k] += DT * (ctl[1, k] - dv)
 
 
+class AdjointWorkspace:
+    """Scratch of :func:`_objective_adjoint` (one per thread of work): per step the states
+    ``Z`` (T, 8), cos/sin ``CS`` (T, 4), per-state gradients ``G`` (T, 8), E's control
+    Jacobians ``JE`` (T, 2, 8) and steer ``ST`` (T,), and ``V`` (3, 8) for the adjoints."""
+
+    def __init__(self) -> None:
+        n = STEPS + 1
+        self.Z, self.CS, self.G = np.zeros((n, 8)), np.zeros((n, 4)), np.zeros((n, 8))
+        self.JE, self.ST, self.V = np.zeros((n, 2, 8)), np.zeros(n), np.zeros((3, 8))
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """The arrays in :func:`_objective_adjoint`'s order."""
+        return self.Z, self.CS, self.G, self.JE, self.ST, self.V
+
+
+@njit(cache=True)
+def _objective_adjoint(u, ego0, env0, p, env_fixed, A, offset, rho, grad_out, Z, CS, G, JE, ST, V):
+    """J(u) as :func:`_objective` and ∂J/∂u (K,) into grad_out by reverse mode: a forward
+    sweep stores every step's states, the per-state gradient ∂ℓ/∂z and E's control Jacobian
+    ∂(steer, accel)/∂z; one backward sweep through the 50 Euler steps of both cars carries
+    the adjoint λ_t = ∂J/∂z_t (8,) and accumulates ∂J/∂u.
+
+    With z_{t+1} = f(z_t, u) and J = (1/(T+1)) Σ_t ℓ(z_t) − offset:
+    λ_T = ∇ℓ(z_T)/(T+1); λ_t = ∇ℓ(z_t)/(T+1) + (∂f/∂z_t)ᵀ λ_{t+1};
+    ∂J/∂u += (∂f/∂u)ᵀ λ_{t+1}, where ∂f/∂z_t includes E's reaction through its control
+    law (the Jacobian ``_env_control`` returns). Non-smooth points (clips, max, |·| exactly at
+    the kink) take the same one-sided derivative as the forward mode, so both agree there too.
+    Z, CS, G, JE, ST, V: :class:`AdjointWorkspace`.
+    """
+    gsep, lam = V[0], V[1]
+    reactive = env_fixed.shape[0] == 0
+    for i in range(4):
+        Z[0, i] = env0[i] if reactive else env_fixed[0, i]
+        Z[0, 4 + i] = ego0[i]
+    total = 0.0
+    for t in range(STEPS + 1):
+        z, cs = Z[t], CS[t]
+        _trig(z, cs)
+        total += _state_value(A, rho, z, cs, G[t], gsep)
+        if t == STEPS:
+            break
+        iv = t // STEPS_PER_INTERVAL
+        nxt = Z[t + 1]
+        if reactive:
+            steer, accel = _env_control(p, z, cs, True, JE[t])
+            ST[t] = steer
+            _euler(z[:4], cs[0], cs[1], steer, accel, nxt[:4])
+        else:
+            for i in range(4):
+                nxt[i] = env_fixed[t + 1, i]
+        _euler(z[4:], cs[2], cs[3], u[2 * iv], u[2 * iv + 1], nxt[4:])
+    inv = 1.0 / (STEPS + 1)
+    grad_out[:] = 0.0
+    l0, l1, l2, l3 = G[STEPS, 0] * inv, G[STEPS, 1] * inv, G[STEPS, 2] * inv, G[STEPS, 3] * inv
+    l4, l5, l6, l7 = G[STEPS, 4] * inv, G[STEPS, 5] * inv, G[STEPS, 6] * inv, G[STEPS, 7] * inv
+    for t in range(STEPS - 1, -1, -1):
+        iv = t // STEPS_PER_INTERVAL
+        # Ego: x' = x + DT v c, y' = y + DT v s, θ' = θ + DT v u_s, v' = v + DT (u_a − v).
+        c, s, v, us = CS[t, 2], CS[t, 3], Z[t, 7], u[2 * iv]
+        grad_out[2 * iv] += DT * v * l6
+        grad_out[2 * iv + 1] += DT * l7
+        m4, m5 = l4, l5
+        m6 = l6 + DT * v * (c * l5 - s * l4)
+        m7 = (1.0 - DT) * l7 + DT * (c * l4 + s * l5 + us * l6)
+        if reactive:
+            c, s, v, steer = CS[t, 0], CS[t, 1], Z[t, 3], ST[t]
+            m0, m1 = l0, l1
+            m2 = l2 + DT * v * (c * l1 - s * l0)
+            m3 = (1.0 - DT) * l3 + DT * (c * l0 + s * l1 + steer * l2)
+            a_s, a_a = DT * v * l2, DT * l3  # adjoints of E's steer and accel
+            Jt = JE[t]
+            m0 += a_s * Jt[0, 0] + a_a * Jt[1, 0]
+            m1 += a_s * Jt[0, 1] + a_a * Jt[1, 1]
+            m2 += a_s * Jt[0, 2] + a_a * Jt[1, 2]
+            m3 += a_s * Jt[0, 3] + a_a * Jt[1, 3]
+            m4 += a_s * Jt[0, 4] + a_a * Jt[1, 4]
+            m5 += a_s * Jt[0, 5] + a_a * Jt[1, 5]
+            m6 += a_s * Jt[0, 6] + a_a * Jt[1, 6]
+            m7 += a_s * Jt[0, 7] + a_a * Jt[1, 7]
+        else:  # a fixed E does not depend on u
+            m0, m1, m2, m3 = 0.0, 0.0, 0.0, 0.0
+        g = G[t]
+        l0, l1, l2, l3 = m0 + g[0] * inv, m1 + g[1] * inv, m2 + g[2] * inv, m3 + g[3] * inv
+        l4, l5, l6, l7 = m4 + g[4] * inv, m5 + g[5] * inv, m6 + g[6] * inv, m7 + g[7] * inv
+    lam[0], lam[1], lam[2], lam[3], lam[4], lam[5], lam[6], lam[7] = l0, l1, l2, l3, l4, l5, l6, l7
+    return total * inv - offset
+
+
+GRADIENTS = ("adjoint", "forward")
+"""How :class:`BatchObjective` differentiates: reverse mode (one backward sweep; default)
+or forward-mode tangents (10 directions; kept for comparison and as a cross-check)."""
+
+
 def objective_and_gradient(
     u: np.ndarray,
     ego0: np.ndarray,
@@ -517,20 +674,28 @@ def objective_and_gradient(
     offset: float,
     rho: float,
     env_fixed: np.ndarray | None = None,
+    gradient: str = "adjoint",
 ) -> tuple[float, np.ndarray]:
     """The planner's objective J(u) and its exact gradient (K,) for one candidate.
 
     J(u) = w·(φ(ξ(u)) − mean)/std − ρ·mean_t feasibility(ξ_t) with ``w_scaled`` = w/std (5,),
     ``offset`` = w_scaled·mean; u (K,) controls, ego0/env0 (4,), plan (11,) from
-    :func:`segment_plans`; ``env_fixed`` (STEPS + 1, 4) replaces the reactive car.
+    :func:`segment_plans`; ``env_fixed`` (STEPS + 1, 4) replaces the reactive car;
+    ``gradient``: "adjoint" (reverse mode) or "forward" (tangents), see ``GRADIENTS``.
     """
+    if gradient not in GRADIENTS:
+        raise ValueError(f"gradient must be one of {GRADIENTS}")
     grad = np.empty(_K)
     fixed = np.zeros((0, 4)) if env_fixed is None else np.ascontiguousarray(env_fixed, float)
-    value = _objective(
+    args = (
         np.ascontiguousarray(u, float), np.asarray(ego0, float), np.asarray(env0, float),
-        np.asarray(plan, float), fixed, np.asarray(w_scaled, float), float(offset),
-        float(rho), grad, _workspace(),
+        np.asarray(plan, float), fixed, np.asarray(w_scaled, float), float(offset), float(rho),
+        grad,
     )  # fmt: skip
+    if gradient == "adjoint":
+        value = _objective_adjoint(*args, *AdjointWorkspace().arrays())
+    else:
+        value = _objective(*args, _workspace())
     return value, grad
 
 
@@ -558,9 +723,19 @@ def _feasibility_rows(ego, env, out):
 
 
 @njit(cache=True)
-def _objectives(X, ego0, env0, p, env_fixed, A, offsets, rho, F, G, W):
-    for r in range(X.shape[0]):
-        F[r] = _objective(X[r], ego0, env0, p, env_fixed, A[r], offsets[r], rho, G[r], W)
+def _minimise_rows(rows, X, ego0, env0, p, env_fixed, A, offsets, rho, F, G, adjoint, W, Z, CS,
+                   GZ, JE, ST, V):  # fmt: skip
+    """F[r] = −J(X[r]), G[r] = −∂J/∂u for the rows ``rows``, row r with weights A[r]: the
+    minimisation form L-BFGS-B wants, written in place (no arrays made per call)."""
+    for r in rows:
+        if adjoint:
+            f = _objective_adjoint(X[r], ego0, env0, p, env_fixed, A[r], offsets[r], rho, G[r],
+                                   Z, CS, GZ, JE, ST, V)  # fmt: skip
+        else:
+            f = _objective(X[r], ego0, env0, p, env_fixed, A[r], offsets[r], rho, G[r], W)
+        F[r] = -f
+        for k in range(G.shape[1]):
+            G[r, k] = -G[r, k]
 
 
 class BatchObjective:
@@ -570,7 +745,8 @@ class BatchObjective:
     Args:
         ego0, env0: (4,) start states; plan: (11,) from :func:`segment_plans`;
         w_scaled: (R, 5) = w / std per run; offsets: (R,) = w_scaled · mean; rho: feasibility
-        weight; env_fixed: (STEPS + 1, 4) states replacing the reactive car, or None.
+        weight; env_fixed: (STEPS + 1, 4) states replacing the reactive car, or None;
+        gradient: one of ``GRADIENTS``.
     """
 
     def __init__(
@@ -582,7 +758,10 @@ class BatchObjective:
         offsets: np.ndarray,
         rho: float,
         env_fixed: np.ndarray | None = None,
+        gradient: str = "adjoint",
     ) -> None:
+        if gradient not in GRADIENTS:
+            raise ValueError(f"gradient must be one of {GRADIENTS}")
         self._args = (
             np.ascontiguousarray(ego0, dtype=float),
             np.ascontiguousarray(env0, dtype=float),
@@ -592,11 +771,89 @@ class BatchObjective:
         self._A = np.ascontiguousarray(w_scaled, dtype=float)
         self._offsets = np.ascontiguousarray(offsets, dtype=float)
         self._rho = float(rho)
+        self._adjoint = gradient == "adjoint"
         self._W = _workspace()
+        self._scratch = (self._W, *AdjointWorkspace().arrays())
 
     def __call__(self, runs: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(J (B,), ∂J/∂u (B, K)) at controls X (B, K) for runs ``runs`` (B,) (weight rows)."""
         X = np.ascontiguousarray(X, dtype=float)
         F, G = np.empty(len(X)), np.empty(X.shape)
-        _objectives(X, *self._args, self._A[runs], self._offsets[runs], self._rho, F, G, self._W)
-        return F, G
+        A, offsets = self._A[runs], self._offsets[runs]
+        _minimise_rows(np.arange(len(X)), X, *self._args, A, offsets, self._rho, F, G,
+                       self._adjoint, *self._scratch)  # fmt: skip
+        return -F, -G
+
+    def minimise_rows(self, rows: np.ndarray, X: np.ndarray, F: np.ndarray, G: np.ndarray) -> None:
+        """F[r] = −J(X[r]) and G[r] = −∂J/∂u there, for the rows ``rows`` (int64) of X (R, K),
+        row r scored with run r's weights; in place (the lockstep L-BFGS-B's evaluation)."""
+        _minimise_rows(rows, X, *self._args, self._A, self._offsets, self._rho, F, G,
+                       self._adjoint, *self._scratch)  # fmt: skip
+
+
+def simulate_plan(
+    ego0: np.ndarray, env0: np.ndarray, plan: np.ndarray, controls: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`simulate_segments` of B candidates from one start whose E plan (11,)
+    (:func:`segment_plans`) is already known: (ego_states, env_states), each (B, T, 4)."""
+    controls = np.ascontiguousarray(controls, dtype=float).reshape(-1, INTERVALS, 2)
+    b = len(controls)
+    ego = np.empty((b, STEPS + 1, 4))
+    env = np.empty((b, STEPS + 1, 4))
+    _simulate(np.ascontiguousarray(np.broadcast_to(ego0, (b, 4)), dtype=float), controls,
+              np.ascontiguousarray(np.broadcast_to(env0, (b, 4)), dtype=float),
+              np.ascontiguousarray(np.broadcast_to(plan, (b, len(PLAN_FIELDS))), dtype=float),
+              ego, env)  # fmt: skip
+    return ego, env
+
+
+_REACH_MAX = ROAD_EDGES[1]
+_QUARTER_PI = math.pi / 4
+
+
+@njit(cache=True, inline="always")
+def _overlap(a, b):
+    """``dynamics.in_collision`` of one ego state a (4,) and one E state b (4,), the same
+    arithmetic in the same order (touching counts as overlap)."""
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    ca, sa, cb, sb = math.cos(a[2]), math.sin(a[2]), math.cos(b[2]), math.sin(b[2])
+    frames = ((ca, sa, -sa, ca), (cb, sb, -sb, cb))  # (along, across) of a, then of b
+    for f in frames:
+        for k in range(2):
+            ax, ay = (f[0], f[1]) if k == 0 else (f[2], f[3])
+            extent = 0.0
+            for g in frames:
+                extent = extent + _HL * abs(g[0] * ax + g[1] * ay)
+                extent = extent + _HW * abs(g[2] * ax + g[3] * ay)
+            if abs(dx * ax + dy * ay) > extent:
+                return False
+    return True
+
+
+@njit(cache=True)
+def _clip_feasible_rows(ego, env, out):
+    for m in range(ego.shape[0]):
+        ok = True
+        for t in range(ego.shape[1]):
+            th = ego[m, t, 2]
+            reach = abs(ego[m, t, 0]) + _HL * abs(math.cos(th))
+            reach = reach + _HW * abs(math.sin(th))
+            heading = abs((th - _HALF_PI + math.pi) % (2 * math.pi) - math.pi)
+            if reach > _REACH_MAX or heading > _QUARTER_PI or _overlap(ego[m, t], env[m, t]):
+                ok = False
+                break
+        out[m] = ok
+
+
+def clip_feasible(ego: np.ndarray, env: np.ndarray) -> np.ndarray:
+    """Compiled ``planner.clip_feasible``: whether segments (..., T, 4) × 2 keep the ego's
+    footprint within the road edges, its heading within 45° of the road and clear of E
+    (``dynamics.in_collision``) in every state; (...,) bool. Equal to the numpy check but
+    for cos/sin rounding exactly at a bound (a test compares them)."""
+    ego, env = np.broadcast_arrays(np.asarray(ego, float), np.asarray(env, float))
+    shape = ego.shape[:-2]
+    flat_e = np.ascontiguousarray(ego.reshape(-1, *ego.shape[-2:]))
+    flat_n = np.ascontiguousarray(env.reshape(-1, *env.shape[-2:]))
+    out = np.empty(len(flat_e), dtype=np.bool_)
+    _clip_feasible_rows(flat_e, flat_n, out)
+    return out.reshape(shape)

@@ -210,7 +210,7 @@ def test_exact_planner_is_as_good_as_the_finite_difference_reference(quality_db)
     """Over 50 weight vectors (10 rating items, restarts=2, the rating-clip penalty, the same
     starts), the exact-gradient planner's objective is, summed, at least the finite-difference
     L-BFGS-B result's less 1%, and per vector within 1% of it or better for ≥ 95% of them
-    (seen: 49 of 50; 42% better by more than 1%)."""
+    (seen with the adjoint over 12 items: 59 of 60; 50% better by more than 1%)."""
     from app.driving.planner import OFFROAD_PENALTY, plan_validation
 
     new, ref = [], []
@@ -250,3 +250,29 @@ def test_rating_clips_stay_on_the_road_upright_and_clear(quality_db):
     # Reported in docs/driving.md ("Planner"): share beyond 30°, near-duplicate pairs.
     assert np.mean(np.array(heading) > np.pi / 6) <= 0.05
     assert dup / pairs <= 0.15
+
+
+def test_forward_mode_planner_and_unknown_methods(small_db):
+    """method="forward" (the previous exact planner, kept for the bench) plans the same item;
+    both plans' objectives (reward − ρ·feasibility) beat 100 random continuations'; an
+    unknown method is refused."""
+    from app.driving.planner import OFFROAD_PENALTY, plan_validation
+
+    rng = np.random.default_rng(9)
+    weights = validation_weights(rng.normal(size=5), rng.normal(size=5), rng)
+    kw = dict(restarts=2, offroad=OFFROAD_PENALTY)
+    fwd = plan_validation(small_db, 6, weights, np.random.default_rng(1), method="forward", **kw)
+    adj = plan_validation(small_db, 6, weights, np.random.default_rng(1), **kw)
+    ego_state, env = query_start(small_db, 6)
+    from app.driving.rollout import feasibility
+
+    rnd = np.random.default_rng(2).uniform(-1, 1, size=(100, INTERVALS, 2))
+    penalty = OFFROAD_PENALTY * feasibility(*simulate_continuations(rnd, ego_state, env))
+    for name, w in weights.items():
+        best = (continuation_rewards(w, rnd, ego_state, env, small_db.feature_mean,
+                                     small_db.feature_std) - penalty).max()  # fmt: skip
+        for plans in (fwd, adj):
+            assert plans[name].states.shape == (STEPS + 1, 4)
+            assert _objective(plans[name], w, OFFROAD_PENALTY) > best - 0.01 * abs(best)
+    with pytest.raises(ValueError, match="method"):
+        plan_validation(small_db, 6, weights, np.random.default_rng(1), method="reverse")

@@ -158,13 +158,14 @@ def test_lockstep_lbfgsb_equals_scipy_minimize(small_db):
         return -J, -G
 
     starts = rng.uniform(-1, 1, size=(4, 10))
-    runs = _lbfgsb_lockstep(starts, evaluate, maxiter=100)
-    for i, run in enumerate(runs):
+    runs = _lbfgsb_lockstep(starts, objective.minimise_rows, maxiter=100)
+    for i, (x, f) in enumerate(runs.results()):
         ref = minimize(lambda x, i=i: tuple(v[0] for v in evaluate([i], x[None])), starts[i],
                        jac=True, method="L-BFGS-B", bounds=[(-1, 1)] * 10,
                        options={"maxiter": 100})  # fmt: skip
-        np.testing.assert_array_equal(run["x"], ref.x)
-        assert (run["f"], run["nit"]) == (ref.fun, ref.nit)  # (scipy caches repeated points)
+        np.testing.assert_array_equal(x, ref.x)
+        assert (f, runs.nit[i]) == (ref.fun, ref.nit)  # (scipy caches repeated points)
+    assert len(set(runs.nfev)) > 1  # runs of different lengths were mixed in the rounds
 
 
 def test_env_segment_drop_in_equals_scenarios_env_segment():
@@ -177,3 +178,44 @@ def test_env_segment_drop_in_equals_scenarios_env_segment():
         rtol=0,
         atol=1e-10,
     )
+
+
+def test_compiled_clip_feasible_equals_the_planner_check():
+    """``rollout.clip_feasible`` (compiled) says what ``planner.clip_feasible`` (numpy,
+    ``dynamics.in_collision``) says on 3 000 segments of every family, feasible and not,
+    and on single states near each bound."""
+    from app.driving.planner import clip_feasible
+
+    rng = np.random.default_rng(7)
+    scen, ego0, env0 = _starts(rng, 3000)
+    ego, env = R.simulate_segments(ego0, _random_controls(rng, 3000), env0, scen.family,
+                                   scen.params)  # fmt: skip
+    ref = clip_feasible(ego, env)
+    assert 0.2 < ref.mean() < 0.95  # both outcomes are well represented
+    np.testing.assert_array_equal(R.clip_feasible(ego, env), ref)
+    n = 20000  # single states: road edge, heading and overlap bounds
+    heading = np.pi / 2 + rng.uniform(-1.0, 1.0, (2, n))
+    states = np.stack([rng.uniform(-0.3, 0.3, n), rng.uniform(-0.2, 0.2, n), heading[0],
+                       rng.uniform(0, 1, n)], -1)  # fmt: skip
+    others = np.stack([rng.uniform(-0.2, 0.2, n), rng.uniform(-0.2, 0.2, n), heading[1],
+                       rng.uniform(0, 1, n)], -1)  # fmt: skip
+    ref = clip_feasible(states[:, None], others[:, None])
+    assert 0.2 < ref.mean() < 0.8
+    np.testing.assert_array_equal(R.clip_feasible(states[:, None], others[:, None]), ref)
+    np.testing.assert_array_equal(R.clip_feasible(ego[:2], env[:2]).shape, (2,))
+
+
+def test_simulate_plan_equals_simulate_segments():
+    rng = np.random.default_rng(8)
+    scen, ego0, env0 = _starts(rng, 20)
+    for i in range(20):
+        plan = R.segment_plans(env0[i : i + 1], ego0[i : i + 1], scen.family[i : i + 1],
+                               scen.params[i : i + 1])[0]  # fmt: skip
+        controls = _random_controls(rng, 6)
+        got = R.simulate_plan(ego0[i], env0[i], plan, controls)
+        ref = R.simulate_segments(
+            np.tile(ego0[i], (6, 1)), controls, np.tile(env0[i], (6, 1)),
+            np.full(6, scen.family[i]), np.tile(scen.params[i], (6, 1)),
+        )  # fmt: skip
+        np.testing.assert_array_equal(got[0], ref[0])
+        np.testing.assert_array_equal(got[1], ref[1])
