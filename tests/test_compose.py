@@ -63,7 +63,7 @@ def test_both_services_have_healthchecks(compose: dict) -> None:
     pg_check = compose["services"]["postgres"]["healthcheck"]
     assert "pg_isready" in " ".join(pg_check["test"])
     app_check = compose["services"]["app"]["healthcheck"]
-    assert re.search(r"http://127\.0\.0\.1:8000/api/v1/studies", " ".join(app_check["test"]))
+    assert re.search(r"http://127\.0\.0\.1:8000/healthz", " ".join(app_check["test"]))
     for check in (pg_check, app_check):
         assert check["test"][0] in ("CMD", "CMD-SHELL")
         assert {"interval", "timeout", "retries"} <= set(check)

@@ -9,6 +9,7 @@ cars overlap.
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -122,11 +123,12 @@ def contact_sheet(
             )
     for ax in axes.ravel()[len(queries) * nodes :]:
         ax.axis("off")
-    fig.suptitle(
+    title = (
         f"{len(queries)} random queries of the query database (checksum {db.checksum[:12]}…): "
-        "ego blue, environment car orange, 0–5 s (darker = later)",
-        fontsize=7,
+        "ego blue, environment car orange, 0–5 s (darker = later)"
     )
+    # about 17 characters of 7 pt text per inch: wrap the title on narrow sheets (few columns)
+    fig.suptitle(textwrap.fill(title, max(20, int(columns * nodes * 0.45 * 17))), fontsize=7)
     fig.subplots_adjust(left=0.005, right=0.995, top=0.955, bottom=0.005, wspace=0.1, hspace=0.16)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

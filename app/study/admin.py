@@ -1,8 +1,11 @@
 """Researcher services: create, edit, open/pause/close studies; inspect and delete participants.
 
 A study's configuration can be edited only while no real participant has consented (simulated
-dry-run participants do not lock it); every edit increments ``config_version`` and each
-participant stores the version it joined with.
+dry-run, pilot and preview participants do not lock it); after that only the settings that do
+not affect learning (``EDITABLE_AFTER_START``: the texts, the public title, the target size,
+the quotas and the time limit) may change. Every create, clone and edit stores the whole
+configuration as a ``StudyConfigVersion`` (with the keys it changed) and increments
+``config_version``; each participant stores the version it joined with.
 """
 
 from __future__ import annotations
@@ -18,10 +21,13 @@ from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
 from app.core.priors import GaussianPrior
+from app.study.cohort import kind_clause, kind_of
 from app.study.errors import BadInputError, ConflictError, NotFoundError
 from app.study.learning import snapshot_row, snapshots
 from app.study.learning.runtime import QueryDbPolicy, Resources, model_spec
 from app.study.models import (
+    CheckAnswer,
+    Exclusion,
     Participant,
     ParticipantToken,
     PosteriorSnapshot,
@@ -31,9 +37,19 @@ from app.study.models import (
     RatingItem,
     ShownSubquery,
     Study,
+    StudyConfigVersion,
     utcnow,
 )
-from app.study.studies import CONFIG_VERSION, EDITABLE, StudyConfig, config_of, get_or_raise
+from app.study.quality import check_query_db as check_attention_db
+from app.study.recruitment import new_pilot_key
+from app.study.studies import (
+    CONFIG_VERSION,
+    EDITABLE,
+    SETTINGS,
+    StudyConfig,
+    config_of,
+    get_or_raise,
+)
 
 SLUG_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 ACTIONS = {"open": "open", "pause": "paused", "close": "closed"}
@@ -43,7 +59,24 @@ ALLOWED_FROM = {
     "close": ("draft", "open", "paused"),
 }
 ABANDONED_AFTER = timedelta(minutes=30)
+STATES = (
+    "started",
+    "in_progress",
+    "completed",
+    "declined",
+    "screened_out",
+    "timed_out",
+    "abandoned",
+)
 DEFAULT_PRIOR_MIN_QUERIES = 50
+# Settings that do not affect learning: they may change after participants started (a typo in
+# a text, a larger target); every change is a new StudyConfigVersion.
+# (the "texts" and "recruitment" groups: texts, public_title, target_size, quota, max_minutes,
+# stuck_minutes, ...)
+EDITABLE_AFTER_START = tuple(
+    name for name, s in SETTINGS.items() if s.group in ("texts", "recruitment")
+)
+CONDITION_KEYS_AFTER_START = tuple(k for k in EDITABLE_AFTER_START if SETTINGS[k].override)
 
 
 @dataclass
@@ -55,11 +88,14 @@ class StudySummary:
 
 
 def participant_state(participant: Participant) -> str:
-    """started, in_progress, completed, declined or abandoned (not seen for 30 min)."""
+    """started, in_progress, completed, declined, screened_out, timed_out or abandoned (not
+    seen for 30 min)."""
     if participant.phase == "done":
         return "completed"
     if participant.phase == "declined":
         return "declined"
+    if participant.phase in ("screened_out", "timed_out"):
+        return participant.phase  # ended early (kept, excluded by default)
     last_seen = participant.last_seen_at
     if last_seen.tzinfo is None:  # SQLite returns naive datetimes
         last_seen = last_seen.replace(tzinfo=utcnow().tzinfo)
@@ -69,12 +105,16 @@ def participant_state(participant: Participant) -> str:
 
 
 def counts(*, session: Session, study: Study) -> dict[str, dict[str, int]]:
-    """Participants of ``study`` by state, as ``{"real": {...}, "simulated": {...}}``."""
-    states = ("started", "in_progress", "completed", "declined", "abandoned")
-    out = {kind: dict.fromkeys(("total", *states), 0) for kind in ("real", "simulated")}
+    """Participants of ``study`` by state, as ``{"real": {...}, "simulated": {...}, "pilot":
+    {...}}`` (preview participants are never counted)."""
+    states = STATES
+    out = {kind: dict.fromkeys(("total", *states), 0) for kind in ("real", "simulated", "pilot")}
     stmt = select(Participant).where(Participant.study_id == study.id)
     for participant in session.scalars(stmt):
-        bucket = out["simulated" if participant.simulated else "real"]
+        kind = kind_of(participant)
+        if kind == "preview":
+            continue
+        bucket = out[kind]
         bucket[participant_state(participant)] += 1
         bucket["total"] += 1
     return out
@@ -87,10 +127,10 @@ def list_studies(*, session: Session) -> list[StudySummary]:
 
 
 def has_started(*, session: Session, study: Study) -> bool:
-    """Whether a real (not simulated) participant has consented to ``study``."""
+    """Whether a real participant (not simulated, pilot or preview) consented to ``study``."""
     stmt = select(func.count()).where(
         Participant.study_id == study.id,
-        Participant.simulated.is_(False),
+        kind_clause("real"),
         Participant.consented_at.is_not(None),
     )
     return bool(session.scalar(stmt))
@@ -156,6 +196,7 @@ def _checked_config(*, session: Session, data: dict, resources: Resources) -> St
             f"subqueries s = {config.subqueries} but the query database has s = {db.subqueries}",
             field="subqueries",
         )
+    check_attention_db(config, db)  # issue 12: attention checks need a suitable sub-query
     for name in ("practice_query", "example_query"):
         if not 0 <= getattr(config, name) < len(db):
             raise BadInputError(
@@ -242,7 +283,10 @@ def create_study(
         raise BadInputError("slug must be 1-64 lowercase letters, digits, '-' or '_'", field="slug")
     if session.scalars(select(Study.id).where(Study.slug == slug)).first() is not None:
         raise ConflictError(f"study {slug!r} exists", field="slug")
+    if not isinstance(name, str) or not name.strip():
+        raise BadInputError("name must not be empty", field="name")
     checked = _checked_config(session=session, data=config, resources=resources)
+    checked.pilot_key = new_pilot_key()
     study = Study(
         slug=slug,
         name=name,
@@ -252,7 +296,68 @@ def create_study(
     )
     session.add(study)
     session.flush()
+    _record_version(session=session, study=study, changed=[])
     return study
+
+
+def _record_version(*, session: Session, study: Study, changed: list[str]) -> None:
+    session.add(
+        StudyConfigVersion(
+            study_id=study.id,
+            version=study.config_version,
+            config=dict(study.config),
+            changed=changed,
+        )
+    )
+    session.flush()
+
+
+def clone_study(
+    *, session: Session, slug: str, new_slug: str, name: str, resources: Resources
+) -> Study:
+    """Create a draft copy of study ``slug`` as ``new_slug``: the same configuration (texts,
+    conditions), a new pilot key, no participants."""
+    source = get_or_raise(session=session, slug=slug, open_only=False)
+    config = {k: v for k, v in asdict(config_of(source)).items() if k in EDITABLE}
+    return create_study(
+        session=session, slug=new_slug, name=name, config=config, resources=resources
+    )
+
+
+def config_versions(*, session: Session, slug: str) -> list[StudyConfigVersion]:
+    """Every stored configuration of study ``slug``, oldest first."""
+    study = get_or_raise(session=session, slug=slug, open_only=False)
+    stmt = (
+        select(StudyConfigVersion)
+        .where(StudyConfigVersion.study_id == study.id)
+        .order_by(StudyConfigVersion.version)
+    )
+    return list(session.scalars(stmt))
+
+
+def changed_keys(before: dict, after: dict) -> list[str]:
+    """The configuration keys whose values differ, in declaration order."""
+    keys = [*SETTINGS, *sorted((set(before) | set(after)) - set(SETTINGS))]
+    return [k for k in keys if before.get(k) != after.get(k)]
+
+
+def _strip(conditions: list, keys: tuple[str, ...]) -> list:
+    return [{k: v for k, v in c.items() if k not in keys} for c in conditions]
+
+
+def locked_changes(before: dict, after: dict) -> list[str]:
+    """The changed keys that may not change once a participant started (conditions: unless
+    only their quotas changed)."""
+    locked = []
+    for key in changed_keys(before, after):
+        if key in EDITABLE_AFTER_START or not SETTINGS.get(key, SETTINGS["extra"]).editable:
+            continue
+        if key == "conditions":
+            old = _strip(before.get(key) or [], CONDITION_KEYS_AFTER_START)
+            if old == _strip(after.get(key) or [], CONDITION_KEYS_AFTER_START):
+                continue
+        locked.append(key)
+    return locked
 
 
 def update_study(
@@ -263,16 +368,30 @@ def update_study(
     name: str | None = None,
     config: dict | None = None,
 ) -> Study:
-    """Rename a study and/or change its configuration (merged key by key) before it started."""
+    """Rename a study and/or change its configuration (merged key by key): any setting before
+    a real participant started, after that only ``EDITABLE_AFTER_START`` (ConflictError
+    naming the locked keys); store the new version."""
     study = get_or_raise(session=session, slug=slug, open_only=False)
     if config:
-        if has_started(session=session, study=study):
-            raise ConflictError("the configuration cannot change after a participant started")
-        current = {k: v for k, v in asdict(config_of(study)).items() if k in EDITABLE}
+        old = config_of(study)
+        current = {k: v for k, v in asdict(old).items() if k in EDITABLE}
         merged = {**current, **config}
+        if has_started(session=session, study=study):
+            locked = locked_changes(current, {**current, **_normalised(config)})
+            if locked:
+                raise ConflictError(
+                    "the configuration cannot change after a participant started: "
+                    f"{', '.join(locked)} {'is' if len(locked) == 1 else 'are'} locked (only "
+                    "the texts, the public title and the recruitment settings may change)",
+                    field=locked[0],
+                )
         checked = _checked_config(session=session, data=merged, resources=resources)
+        checked.pilot_key = old.pilot_key or new_pilot_key()
+        checked.extra = old.extra
+        before = dict(study.config)
         study.config = asdict(checked)
         study.config_version += 1
+        _record_version(session=session, study=study, changed=changed_keys(before, study.config))
         session.execute(  # those who have not consented yet run the new version
             Participant.__table__.update()
             .where(Participant.study_id == study.id, Participant.consented_at.is_(None))
@@ -284,6 +403,18 @@ def update_study(
         study.name = name
     session.flush()
     return study
+
+
+def _normalised(config: dict) -> dict:
+    """A change as stored: a condition keeps only the keys it sets (the API sends the unset
+    overrides as null)."""
+    out = dict(config)
+    if isinstance(out.get("conditions"), list):
+        out["conditions"] = [
+            {k: v for k, v in c.items() if v is not None} if isinstance(c, dict) else c
+            for c in out["conditions"]
+        ]
+    return out
 
 
 def get_for_dry_run(*, session: Session, slug: str) -> Study:
@@ -358,6 +489,8 @@ def delete_participant(*, session: Session, participant_id: str) -> dict[str, in
     item_ids = select(RatingItem.id).where(RatingItem.participant_id == participant.id)
     deleted = {"ratings": _delete(session, delete(Rating).where(Rating.item_id.in_(item_ids)))}
     for model in (
+        Exclusion,
+        CheckAnswer,
         RatingItem,
         PosteriorSnapshot,
         ShownSubquery,

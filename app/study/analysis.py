@@ -12,18 +12,21 @@ from __future__ import annotations
 
 import itertools
 import math
+import statistics
 import warnings
 from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
 
 import numpy as np
 from scipy import stats
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.study.cohort import REAL, Cohort, cohort_filter
 from app.study.learning import posterior as post
 from app.study.learning import snapshot_row
 from app.study.learning.runtime import Resources, model_spec
-from app.study.models import Participant, Rating, RatingItem, Study
+from app.study.models import Participant, Rating, RatingItem, ShownSubquery, Study
 from app.study.studies import config_of, participant_config
 
 MAX_MODES = 6  # StudyConfig.modes' bound
@@ -222,20 +225,27 @@ def rating_distribution(table: np.ndarray, kinds: tuple[str, ...] = KINDS) -> li
 # --- loader: the study's data as arrays (the only part that touches the database) -------------
 
 
-def is_simulated_column():  # noqa: ANN201 - a SQLAlchemy column, or None before the migration
-    """``Participant.simulated`` when the model has it (dry-run participants), else None."""
-    return getattr(Participant, "simulated", None)
+def cohort_of(include_simulated: bool = False, cohort: Cohort | None = None) -> Cohort:
+    """``cohort``, or the pre-issue-12 flag: real participants (and simulated ones when
+    ``include_simulated``), exclusions respected."""
+    if cohort is not None:
+        return cohort
+    return Cohort(kinds=("real", "simulated")) if include_simulated else REAL
 
 
 def study_participants(
-    *, session: Session, study: Study, include_simulated: bool = False
+    *,
+    session: Session,
+    study: Study,
+    include_simulated: bool = False,
+    cohort: Cohort | None = None,
 ) -> list[Participant]:
-    """Return the study's participants, oldest first (real ones only unless asked)."""
-    stmt = select(Participant).where(Participant.study_id == study.id)
-    column = is_simulated_column()
-    if column is not None and not include_simulated:
-        stmt = stmt.where(column.is_not(True))
-    return list(session.scalars(stmt.order_by(Participant.created_at)))
+    """Return the study's participants of ``cohort`` (default: real, not excluded; see
+    ``cohort_of``), oldest first. Preview participants are never among them."""
+    stmt = select(Participant).where(
+        Participant.study_id == study.id, cohort_filter(cohort_of(include_simulated, cohort))
+    )
+    return list(session.scalars(stmt.order_by(Participant.created_at, Participant.id)))
 
 
 def final_reward_weights(
@@ -267,11 +277,18 @@ def rating_rows(*, session: Session, participants: list[Participant]) -> list[tu
 
 
 def study_analysis(
-    *, session: Session, study: Study, resources: Resources, include_simulated: bool = False
+    *,
+    session: Session,
+    study: Study,
+    resources: Resources,
+    include_simulated: bool = False,
+    cohort: Cohort | None = None,
 ) -> dict:
-    """Return the Section VII analysis of a study as plain data (the page's JSON twin)."""
+    """Return the Section VII analysis of a study as plain data (the page's JSON twin), for
+    ``cohort`` (default: real participants, exclusions respected), overall and per condition."""
     config = config_of(study)
-    people = study_participants(session=session, study=study, include_simulated=include_simulated)
+    cohort = cohort_of(include_simulated, cohort)
+    people = study_participants(session=session, study=study, cohort=cohort)
     ids, w = final_reward_weights(session=session, study=study, participants=people)
     names = list(resources.query_db(config).feature_names)
     weights = {
@@ -285,9 +302,11 @@ def study_analysis(
         pct = [_finite(x) for x in percentage_difference(w[:, 0], w[:, 1], phi)]
     rows = rating_rows(session=session, participants=people)
     labels = {p.id: p.external_id or p.id[:8] for p in people}
+    ratings = rating_analysis(rows, config.modes)
     return {
         "study": {"slug": study.slug, "name": study.name},
-        "include_simulated": include_simulated,
+        "include_simulated": "simulated" in cohort.kinds,
+        "cohort": {"kinds": list(cohort.kinds), "include_excluded": cohort.include_excluded},
         "features": names,
         "n_participants": len(people),
         "n_with_posterior": len(ids),
@@ -296,11 +315,92 @@ def study_analysis(
             {"participant": labels[pid], "id": pid, "value": v}
             for pid, v in zip(ids, pct, strict=False)
         ],
-        "ratings": rating_analysis(rows, config.modes),
+        "ratings": ratings,
         "pooled_ratings": rating_analysis(rows, config.modes, pooled=True)
         if config.modes > 2
         else None,
+        "by_condition": condition_results(
+            session=session,
+            people=people,
+            conditions=[c["name"] for c in config.conditions],
+            rows=rows,
+            kinds=tuple(ratings["kinds"]),
+            weights=dict(zip(ids, w.tolist(), strict=True)),
+        ),
     }
+
+
+def condition_results(
+    *,
+    session: Session,
+    people: list[Participant],
+    conditions: list[str],
+    rows: list[tuple[str, str, float]],
+    kinds: tuple[str, ...],
+    weights: dict[str, list],
+) -> list[dict]:
+    """Per between-subject condition (the configured ones, then any other stored; no
+    conditions: one group "(none)"): participants, completed, with a final posterior, the
+    mean ŵ_j, ratings per kind (participant means, complete cases) and the median times."""
+    names = conditions + sorted({p.condition or "" for p in people} - set(conditions))
+    out = []
+    for name in names or [""]:
+        mine = [p for p in people if (p.condition or "") == name]
+        ids = {p.id for p in mine}
+        rated_ids, table = kind_table([r for r in rows if r[0] in ids], kinds)
+        finals = [weights[p.id] for p in mine if p.id in weights]
+        totals = [
+            (_aware(p.finished_at) - _aware(p.created_at)).total_seconds()
+            for p in mine
+            if p.phase == "done" and p.finished_at is not None
+        ]
+        out.append(
+            {
+                "condition": name or "(none)",
+                "n_participants": len(mine),
+                "n_completed": sum(1 for p in mine if p.phase == "done"),
+                "n_with_posterior": len(finals),
+                "mean_reward_weights": np.mean(finals, axis=0).round(4).tolist()
+                if finals
+                else None,
+                "n_rated": len(rated_ids),
+                "ratings": rating_distribution(table, kinds),
+                "median_seconds_total": _median(totals),
+                "median_seconds_per_query": _median(query_durations(session, [p.id for p in mine])),
+            }
+        )
+    return out
+
+
+def query_durations(session: Session, ids: list[str]) -> list[float]:
+    """Seconds from showing sub-query 1 to the last answer of every fully answered query."""
+    if not ids:
+        return []
+    rows = session.execute(
+        select(
+            ShownSubquery.participant_id,
+            ShownSubquery.query_index,
+            ShownSubquery.shown_at,
+            ShownSubquery.answered_at,
+        ).where(ShownSubquery.participant_id.in_(ids))
+    ).all()
+    spans: dict[tuple, list] = {}
+    for pid, q, shown, answered in rows:
+        span = spans.setdefault((pid, q), [None, None, True])
+        span[0] = shown if span[0] is None else min(span[0], shown)
+        span[2] = span[2] and answered is not None
+        if answered is not None:
+            span[1] = answered if span[1] is None else max(span[1], answered)
+    return [(b - a).total_seconds() for a, b, done in spans.values() if done and b is not None]
+
+
+def _median(values: list[float]) -> float | None:
+    return statistics.median(values) if values else None
+
+
+def _aware(moment: datetime) -> datetime:
+    """``moment`` with UTC attached when the backend returned it naive (SQLite)."""
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
 
 
 def rating_analysis(

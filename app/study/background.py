@@ -22,6 +22,7 @@ import heapq
 import itertools
 import logging
 import threading
+from datetime import UTC, datetime
 
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -52,6 +53,7 @@ class BackgroundPlanner:
         self._seq = itertools.count()
         self._closed = False
         self.prepared = {URGENT: 0, AHEAD: 0}  # items stored, by kind (tests, the log)
+        self.last_prepared_at: datetime | None = None  # when the last item was stored (UTC)
         self._threads = [
             threading.Thread(target=self._work, name=f"rdyn-planner-{i}", daemon=True)
             for i in range(max(1, threads))
@@ -121,7 +123,18 @@ class BackgroundPlanner:
         kind = URGENT if urgent else AHEAD
         with self._cond:
             self.prepared[kind] += 1
+            self.last_prepared_at = datetime.now(UTC)
         return kind
+
+    def queue_length(self) -> int:
+        """Participants queued or being planned now (the monitoring heartbeat)."""
+        with self._cond:
+            return len(self._queued) + len(self._running)
+
+    def prepared_counts(self) -> dict[str, int]:
+        """Items stored so far, urgent and ahead."""
+        with self._cond:
+            return {"urgent": self.prepared[URGENT], "ahead": self.prepared[AHEAD]}
 
     def idle(self) -> bool:
         """True when nothing is queued or running."""

@@ -10,11 +10,13 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.study import admin, analysis
+from app.study import admin, analysis, monitoring
+from app.study.cohort import Cohort, cohort_filter, kind_of
 from app.study.errors import NotFoundError
 from app.study.learning import snapshots
 from app.study.learning.runtime import Resources, model_spec
 from app.study.models import (
+    Exclusion,
     Participant,
     PosteriorSnapshot,
     RatingItem,
@@ -23,8 +25,10 @@ from app.study.models import (
 )
 from app.study.studies import StudyConfig, config_of, participant_config
 
-STATES = ("started", "in_progress", "completed", "declined", "abandoned")
-EXPORTS = ("participants", "subqueries", "ratings", "posteriors")
+STATES = admin.STATES  # started … completed, declined, screened_out, timed_out, abandoned
+EXPORTS = ("participants", "subqueries", "ratings", "posteriors")  # long format
+MORE_EXPORTS = ("summary", "events")  # one row per participant; the per-trial event log
+GROUPS = ("real", "pilot", "simulated")  # the dashboard's panels (preview: never shown)
 
 
 def _utc(t: datetime | None) -> datetime | None:
@@ -32,7 +36,8 @@ def _utc(t: datetime | None) -> datetime | None:
 
 
 def participant_state(participant: Participant, now: datetime) -> str:  # noqa: ARG001
-    """started / in_progress / completed / declined / abandoned (30 min idle, not finished)."""
+    """started / in_progress / completed / declined / screened_out / timed_out / abandoned (30
+    min idle, not finished)."""
     return admin.participant_state(participant)
 
 
@@ -49,31 +54,14 @@ def conditions_of(config: StudyConfig) -> list[str]:
 
 def _query_durations(session: Session, ids: list[str]) -> list[float]:
     """Seconds from showing sub-query 1 to the last answer of every fully answered query."""
-    if not ids:
-        return []
-    rows = session.execute(
-        select(
-            ShownSubquery.participant_id,
-            ShownSubquery.query_index,
-            ShownSubquery.shown_at,
-            ShownSubquery.answered_at,
-        ).where(ShownSubquery.participant_id.in_(ids))
-    ).all()
-    spans: dict[tuple, list] = {}
-    for pid, q, shown, answered in rows:
-        span = spans.setdefault((pid, q), [None, None, True])
-        span[0] = shown if span[0] is None else min(span[0], shown)
-        span[2] = span[2] and answered is not None
-        if answered is not None:
-            span[1] = answered if span[1] is None else max(span[1], answered)
-    return [(b - a).total_seconds() for a, b, done in spans.values() if done and b is not None]
+    return analysis.query_durations(session, ids)
 
 
 def _median(values: list[float]) -> float | None:
     return statistics.median(values) if values else None
 
 
-def _participant_row(p: Participant, now: datetime) -> dict:
+def _participant_row(p: Participant, now: datetime, exclusion: Exclusion | None = None) -> dict:
     return {
         "id": p.id,
         "external_id": p.external_id,
@@ -81,6 +69,12 @@ def _participant_row(p: Participant, now: datetime) -> dict:
         "phase": p.phase,
         "state": participant_state(p, now),
         "simulated": is_simulated(p),
+        "kind": kind_of(p),
+        "pilot": kind_of(p) == "pilot",
+        "excluded": exclusion is not None,
+        "exclusion": None
+        if exclusion is None
+        else {"rule": exclusion.rule, "reason": exclusion.reason, "by": exclusion.created_by},
         "created_at": _utc(p.created_at).isoformat(),
         "last_seen_at": _utc(p.last_seen_at).isoformat(),
         "last_seen_minutes": round((now - _utc(p.last_seen_at)).total_seconds() / 60, 1),
@@ -88,25 +82,32 @@ def _participant_row(p: Participant, now: datetime) -> dict:
     }
 
 
-def _group_summary(session: Session, people: list[Participant], now: datetime) -> dict:
-    rows = [_participant_row(p, now) for p in people]
+def _group_summary(
+    session: Session, people: list[Participant], now: datetime, exclusions: dict
+) -> dict:
+    """Counts by state, median times and the rows of one group (the median times are over
+    the participants not excluded)."""
+    rows = [_participant_row(p, now, exclusions.get(p.id)) for p in people]
     counts = {state: sum(1 for r in rows if r["state"] == state) for state in STATES}
+    counted = [p for p in people if p.id not in exclusions]
     totals = [
         (_utc(p.finished_at) - _utc(p.created_at)).total_seconds()
-        for p in people
+        for p in counted
         if p.phase == "done" and p.finished_at is not None
     ]
     return {
         "counts": counts,
         "total": len(rows),
-        "median_seconds_per_query": _median(_query_durations(session, [p.id for p in people])),
+        "excluded": sum(1 for r in rows if r["excluded"]),
+        "median_seconds_per_query": _median(_query_durations(session, [p.id for p in counted])),
         "median_seconds_total": _median(totals),
         "participants": rows,
     }
 
 
 def condition_balance(config: StudyConfig, rows: list[dict]) -> list[dict]:
-    """Per condition: completed, active (started or in progress) and all participants."""
+    """Per condition: completed, active (started or in progress) and all participants of
+    ``rows`` (the dashboard passes the real participants who are not excluded)."""
     names = conditions_of(config) + sorted(
         {r["condition"] or "" for r in rows} - set(conditions_of(config))
     )
@@ -126,26 +127,95 @@ def condition_balance(config: StudyConfig, rows: list[dict]) -> list[dict]:
     return out
 
 
-def study_dashboard(*, session: Session, study: Study, now: datetime | None = None) -> dict:
-    """Return the live dashboard of a study: real and simulated participants, separately."""
+def study_dashboard(
+    *,
+    session: Session,
+    study: Study,
+    now: datetime | None = None,
+    cohort: Cohort | None = None,
+) -> dict:
+    """Return the live dashboard of a study: real, pilot and simulated participants apart
+    (preview never), the excluded ones marked, the condition balance of the real ones not
+    excluded, the export links (with the ``cohort``'s query) and the monitoring."""
     now = now or datetime.now(UTC)
+    _mark_timed_out(session, study, now)
     config = config_of(study)
-    people = analysis.study_participants(session=session, study=study, include_simulated=True)
-    real = _group_summary(session, [p for p in people if not is_simulated(p)], now)
-    simulated = _group_summary(session, [p for p in people if is_simulated(p)], now)
-    base = f"/api/v1/studies/{study.slug}/export"
+    everyone = Cohort(kinds=GROUPS, include_excluded=True)
+    people = list(
+        session.scalars(
+            select(Participant)
+            .where(Participant.study_id == study.id, cohort_filter(everyone))
+            .order_by(Participant.created_at, Participant.id)
+        )
+    )
+    exclusions = {
+        e.participant_id: e
+        for e in session.scalars(select(Exclusion).where(Exclusion.study_id == study.id))
+    }
+    groups = {
+        kind: _group_summary(session, [p for p in people if kind_of(p) == kind], now, exclusions)
+        for kind in GROUPS
+    }
+    counted = [r for r in groups["real"]["participants"] if not r["excluded"]]
     return {
         "study": _study_summary(study, config),
         "generated_at": now.isoformat(),
-        "real": real,
-        "simulated": simulated,
-        "conditions": condition_balance(config, real["participants"]),
-        "exports": [
-            {"name": f"{name}.{fmt}", "url": f"{base}/{name}.{fmt}"}
-            for name in EXPORTS
-            for fmt in ("csv", "json")
-        ],
+        **groups,
+        "conditions": condition_balance(config, counted),
+        "exports": export_links(study.slug, cohort),
+        "more_exports": more_export_links(study.slug, cohort),
+        "monitoring": monitoring.study_monitoring(session=session, study=study, now=now),
     }
+
+
+def export_links(slug: str, cohort: Cohort | None = None, kinds=EXPORTS) -> list[dict]:  # noqa: ANN001
+    """The CSV and JSON links of the export ``kinds`` of a study, each with the query of
+    ``cohort`` when it is not the default."""
+    query = cohort_query(cohort)
+    base = f"/api/v1/studies/{slug}/export"
+    return [
+        {"name": f"{name}.{fmt}", "url": f"{base}/{name}.{fmt}{query}"}
+        for name in kinds
+        for fmt in ("csv", "json")
+    ]
+
+
+def more_export_links(slug: str, cohort: Cohort | None = None) -> list[dict]:
+    """The summary and events exports and the Psych-DS ZIP of a study."""
+    query = cohort_query(cohort)
+    base = f"/api/v1/admin/studies/{slug}/export"
+    links = [
+        {"name": f"{name}.{fmt}", "url": f"{base}/{name}.{fmt}{query}"}
+        for name in MORE_EXPORTS
+        for fmt in ("csv", "json")
+    ]
+    return [*links, {"name": "psychds.zip", "url": f"{base}/psychds.zip{query}"}]
+
+
+def cohort_query(cohort: Cohort | None) -> str:
+    """The query string that selects ``cohort`` (empty for the default: real, excluded out)."""
+    if cohort is None:
+        return ""
+    kinds = set(cohort.kinds)
+    parts = []
+    for kind in ("simulated", "pilot"):
+        if kind in kinds:
+            parts.append(f"{kind}={'all' if 'real' in kinds else 'true'}")
+    if cohort.include_excluded:
+        parts.append("excluded=true")
+    return ("?" + "&".join(parts)) if parts else ""
+
+
+def _mark_timed_out(session: Session, study: Study, now: datetime) -> None:
+    """Let the recruitment rules mark sessions over the time limit (helper module; optional)."""
+    try:
+        from app.study import recruitment
+    except ImportError:  # pragma: no cover - before the recruitment module exists
+        return
+    mark = getattr(recruitment, "mark_timed_out", None)
+    if mark is not None:
+        mark(session=session, study=study, now=now)
+        session.flush()
 
 
 def _study_summary(study: Study, config: StudyConfig) -> dict:
@@ -300,7 +370,9 @@ def participant_detail(
     chosen = next((s for s in snapshots if s.iteration == iteration), None)
     means = [{"iteration": s.iteration, **_means(spec, s)} for s in snapshots]
     return {
-        "participant": _participant_row(participant, datetime.now(UTC)),
+        "participant": _participant_row(
+            participant, datetime.now(UTC), _exclusion_of(session, participant)
+        ),
         "study": {"slug": study.slug, "name": study.name, "n_queries": config.n_queries},
         "features": features,
         "answers": _answers(session, participant.id),
@@ -312,6 +384,12 @@ def participant_detail(
         "diagnostics": _diagnostics(snapshots),
         "ratings": _ratings(session, participant.id),
     }
+
+
+def _exclusion_of(session: Session, participant: Participant) -> Exclusion | None:
+    return session.scalars(
+        select(Exclusion).where(Exclusion.participant_id == participant.id)
+    ).first()
 
 
 def _means(spec, snapshot: PosteriorSnapshot) -> dict:  # noqa: ANN001

@@ -20,20 +20,25 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.driving.querydb import QueryDatabase
 from app.study import admin
+from app.study.cohort import REAL, Cohort, cohort_filter, kind_of
 from app.study.errors import BadInputError, NotFoundError
 from app.study.learning import snapshots
 from app.study.learning.runtime import Resources, model_spec
 from app.study.models import (
+    CheckAnswer,
+    Exclusion,
     Participant,
     PosteriorSnapshot,
     QuerySelection,
+    Rating,
     RatingItem,
     ShownSubquery,
     Study,
 )
 from app.study.studies import config_of
 
-KINDS = ("participants", "subqueries", "ratings", "posteriors")
+KINDS = ("participants", "subqueries", "ratings", "posteriors", "events", "summary")
+LONG_KINDS = KINDS[:4]  # the dashboard's long-format exports, as before issue 12
 FORMATS = ("csv", "json")
 PAGE = 50
 RECRUITER_KEYS = ("PROLIFIC_PID", "STUDY_ID", "SESSION_ID", "workerId", "assignmentId", "hitId")
@@ -45,6 +50,8 @@ PARTICIPANT_COLUMNS = [
     *RECRUITER_KEYS,
     "condition",
     "simulated",
+    "kind",
+    "excluded",
 ]
 
 
@@ -54,6 +61,11 @@ def parse_simulated(value: str) -> bool | None:
     if value not in choices:
         raise BadInputError(f"simulated must be true, false or all, not {value[:50]!r}")
     return choices[value]
+
+
+def parse_cohort(simulated: str = "false", pilot: str = "false", excluded: str = "false") -> Cohort:
+    """The cohort of an export's query parameters (``Cohort.parse``; a bad value: 422)."""
+    return Cohort.parse(simulated=simulated, pilot=pilot, excluded=excluded)
 
 
 class Export:
@@ -109,8 +121,39 @@ class Export:
                 "diagnostics",
                 "created_at",
             ],
+            "events": list(EVENT_COLUMNS),
+            "summary": self._summary_columns(),
         }[self.kind]
         return PARTICIPANT_COLUMNS + extra
+
+    def variants(self) -> list[str]:
+        """The rating variants a k-mode study's items can show, in order."""
+        k = self.config.modes
+        return (
+            [f"w{j}" for j in range(1, k + 1)]
+            + [f"w{j}_perturbed" for j in range(1, k + 1)]
+            + ["random"]
+        )
+
+    def _summary_columns(self) -> list[str]:
+        return [
+            "phase",
+            "state",
+            "started_at",
+            "consented_at",
+            "finished_at",
+            "total_seconds",
+            "queries_answered",
+            "posterior_iteration",
+            *[f"mean_{p}" for p in self.params],
+            *[f"sd_{p}" for p in self.params],
+            *[f"rating_mean_{v}" for v in self.variants()],
+            "checks_passed",
+            "checks_failed",
+            "flags",
+            "exclusion_rule",
+            "exclusion_reason",
+        ]
 
     def _subquery_columns(self) -> list[str]:
         clips = []
@@ -135,26 +178,30 @@ class Export:
             *[f"after_{p}" for p in self.params],
         ]
 
-    def rows(self, simulated: bool | None = False) -> Iterator[dict]:
-        """Every row, participant by participant, oldest first (a short transaction per page)."""
+    def rows(self, cohort: Cohort | bool | None = REAL) -> Iterator[dict]:
+        """Every row of the ``cohort``'s participants, oldest first (a short transaction per
+        page). A bool or None is the pre-issue-12 ``simulated`` filter (False: real only,
+        True: simulated only, None: both)."""
+        cohort = _as_cohort(cohort)
         after: tuple | None = None
         while True:
             with self.sessions() as session:
-                stmt = select(Participant).where(Participant.study_id == self.study_id)
-                if simulated is not None:
-                    stmt = stmt.where(Participant.simulated.is_(simulated))
+                stmt = select(Participant).where(
+                    Participant.study_id == self.study_id, cohort_filter(cohort)
+                )
                 if after is not None:
                     stmt = stmt.where(tuple_(Participant.created_at, Participant.id) > after)
                 order = (Participant.created_at, Participant.id)
                 page = list(session.scalars(stmt.order_by(*order).limit(PAGE)))
-                chunk = [row for p in page for row in self._rows_of(session, p)]
+                exclusions = _exclusions(session, [p.id for p in page])
+                chunk = [row for p in page for row in self._rows_of(session, p, exclusions)]
                 session.rollback()
             yield from chunk
             if len(page) < PAGE:
                 return
             after = (page[-1].created_at, page[-1].id)
 
-    def _rows_of(self, session: Session, p: Participant) -> list[dict]:
+    def _rows_of(self, session: Session, p: Participant, exclusions: dict) -> list[dict]:
         base = {
             "study": self.slug,
             "config_version": p.config_version,
@@ -163,8 +210,12 @@ class Export:
             **{key: (p.params or {}).get(key) for key in RECRUITER_KEYS},
             "condition": p.condition,
             "simulated": p.simulated,
+            "kind": kind_of(p),
+            "excluded": p.id in exclusions,
         }
-        return getattr(self, f"_{self.kind}")(session, p, base)
+        return getattr(self, f"_{self.kind}")(
+            session, p, {**base, "_exclusion": exclusions.get(p.id)}
+        )
 
     def _participants(self, session: Session, p: Participant, base: dict) -> list[dict]:
         answered = session.scalars(
@@ -199,11 +250,6 @@ class Export:
         named = {f"{role}_{f}": float(v) for f, v in zip(self.features, values, strict=True)}
         return {f"{role}_clip": f"{q}:{node}", **named}
 
-    def _summary(self, prefix: str, mean: np.ndarray | None) -> dict:
-        if mean is None:
-            return {f"{prefix}_{p}": None for p in self.params}
-        return {f"{prefix}_{p}": float(v) for p, v in zip(self.params, mean, strict=True)}
-
     def _subqueries(self, session: Session, p: Participant, base: dict) -> list[dict]:
         means = self._means(session, p)
         chosen = {
@@ -237,8 +283,8 @@ class Export:
                     "acquisition": sel.acquisition if sel else None,
                     "selection_score": sel.score if sel else None,
                     "selection_seconds": sel.seconds if sel else None,
-                    **self._summary("before", means.get(r.query_index)),
-                    **self._summary("after", means.get(r.query_index + 1)),
+                    **self._stats("before", means.get(r.query_index)),
+                    **self._stats("after", means.get(r.query_index + 1)),
                 }
             )
         return out
@@ -282,18 +328,134 @@ class Export:
                 "iteration": snap.iteration,
                 "n_samples": snap.n_samples,
                 "seconds": snap.seconds,
-                **self._summary("mean", mean),
-                **self._summary("sd", sd),
+                **self._stats("mean", mean),
+                **self._stats("sd", sd),
                 "diagnostics": snap.diagnostics,
                 "created_at": snap.created_at,
             }
             out.append({**base, **row})
         return out
 
+    def _events(self, session: Session, p: Participant, base: dict) -> list[dict]:
+        trials: list[tuple[str, int, int | None, list | None]] = []
+        stmt = select(ShownSubquery).where(ShownSubquery.participant_id == p.id)
+        for r in session.scalars(stmt.order_by(ShownSubquery.query_index, ShownSubquery.subquery)):
+            trials.append(("subquery", r.query_index, r.subquery, r.events))
+        checks = select(CheckAnswer).where(CheckAnswer.participant_id == p.id)
+        for c in session.scalars(checks.order_by(CheckAnswer.kind, CheckAnswer.check_index)):
+            trials.append((c.kind, c.check_index, None, c.events))
+        items = select(RatingItem).where(RatingItem.participant_id == p.id)
+        for item in session.scalars(items.order_by(RatingItem.item_index)):
+            trials.append(("rating", item.item_index, None, item.events))
+        return [
+            {**base, **event_row(kind, index, sub, i, event)}
+            for kind, index, sub, events in trials
+            for i, event in enumerate(events or [])
+        ]
+
+    def _summary(self, session: Session, p: Participant, base: dict) -> list[dict]:
+        [row] = self._participants(session, p, base)
+        final = session.scalars(
+            select(PosteriorSnapshot)
+            .where(PosteriorSnapshot.participant_id == p.id)
+            .order_by(PosteriorSnapshot.iteration.desc())
+            .limit(1)
+        ).first()
+        mean = sd = None
+        if final is not None:
+            samples, weights = snapshots.samples_of(final)
+            x = samples.astype(float)
+            mean = weights @ x
+            sd = np.sqrt(np.maximum(weights @ (x - mean) ** 2, 0.0))
+        checks = session.scalars(
+            select(CheckAnswer.passed).where(CheckAnswer.participant_id == p.id)
+        ).all()
+        exclusion: Exclusion | None = base.get("_exclusion")
+        started, finished = p.created_at, p.finished_at
+        total = None if finished is None else (_aware(finished) - _aware(started)).total_seconds()
+        summary = {
+            "started_at": started,
+            "total_seconds": total,
+            "posterior_iteration": None if final is None else final.iteration,
+            **self._stats("mean", mean),
+            **self._stats("sd", sd),
+            **self._rating_means(session, p),
+            "checks_passed": sum(1 for c in checks if c is True),
+            "checks_failed": sum(1 for c in checks if c is False),
+            "flags": sorted({str(f.get("flag")) for f in (p.flags or []) if isinstance(f, dict)}),
+            "exclusion_rule": exclusion.rule if exclusion else None,
+            "exclusion_reason": exclusion.reason if exclusion else None,
+        }
+        return [{**row, **summary}]
+
+    def _stats(self, prefix: str, values: np.ndarray | None) -> dict:
+        if values is None:
+            return {f"{prefix}_{p}": None for p in self.params}
+        return {f"{prefix}_{p}": float(v) for p, v in zip(self.params, values, strict=True)}
+
+    def _rating_means(self, session: Session, p: Participant) -> dict:
+        stmt = (
+            select(Rating.variant, Rating.value)
+            .join(RatingItem, Rating.item_id == RatingItem.id)
+            .where(RatingItem.participant_id == p.id)
+        )
+        values: dict[str, list[int]] = {}
+        for variant, value in session.execute(stmt):
+            values.setdefault(variant, []).append(value)
+        return {
+            f"rating_mean_{v}": float(np.mean(values[v])) if v in values else None
+            for v in self.variants()
+        }
+
+
+EVENT_COLUMNS = (
+    "trial_kind",
+    "trial_index",
+    "subquery",
+    "event_index",
+    "event_type",
+    "t_ms",
+    "extra",
+)
+EVENT_TIME_KEYS = ("t_ms", "t")
+
+
+def event_row(kind: str, index: int, subquery: int | None, i: int, event: object) -> dict:
+    """One row of the events log: the trial (kind, index, sub-query), the event's place in
+    it, its type, its time in ms since the trial was shown, and any other fields as JSON."""
+    data = dict(event) if isinstance(event, dict) else {"value": event}
+    kind_of_event = data.pop("type", None)
+    t_ms = next((data.pop(k) for k in EVENT_TIME_KEYS if k in data), None)
+    return {
+        "trial_kind": kind,
+        "trial_index": index,
+        "subquery": subquery,
+        "event_index": i,
+        "event_type": None if kind_of_event is None else str(kind_of_event),
+        "t_ms": t_ms if isinstance(t_ms, (int, float)) and not isinstance(t_ms, bool) else None,
+        "extra": json.dumps(data, sort_keys=True) if data else None,
+    }
+
+
+def _exclusions(session: Session, ids: list[str]) -> dict[str, Exclusion]:
+    """The exclusion of each of ``ids`` that has one."""
+    if not ids:
+        return {}
+    rows = session.scalars(select(Exclusion).where(Exclusion.participant_id.in_(ids)))
+    return {row.participant_id: row for row in rows}
+
+
+def _as_cohort(cohort: Cohort | bool | None) -> Cohort:
+    if isinstance(cohort, Cohort):
+        return cohort
+    if cohort is None:
+        return Cohort(kinds=("real", "simulated"))
+    return Cohort(kinds=("simulated",)) if cohort else REAL
+
 
 def _plain(value: object) -> object:
     if isinstance(value, datetime):
-        return value.isoformat()
+        return _aware(value).isoformat()  # ISO 8601 with its zone (+00:00), also from SQLite
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value

@@ -12,11 +12,12 @@ import json
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.study import faults
+from app.study import exclusions, faults, quality
 from app.study.errors import BadInputError, ConflictError, OutOfTurnError
 from app.study.learning import finish, new_subquery
 from app.study.learning import posterior as post
 from app.study.models import (
+    CheckAnswer,
     Participant,
     PracticeAnswer,
     Rating,
@@ -24,9 +25,18 @@ from app.study.models import (
     ShownSubquery,
     utcnow,
 )
-from app.study.studies import participant_config
+from app.study.studies import StudyConfig, participant_config
 
 MAX_EVENTS_BYTES = 64_000
+ENDED = ("screened_out", "timed_out")  # sessions that ended early: no action changes them
+
+
+def check_events(events: list | None) -> None:
+    """Raise BadInputError if a trial's events are too large to store."""
+    if events is not None and len(json.dumps(events)) > MAX_EVENTS_BYTES:
+        raise BadInputError(
+            f"events must serialise to at most {MAX_EVENTS_BYTES} bytes", field="events"
+        )
 
 
 def _phase_error(participant: Participant, action: str) -> OutOfTurnError:
@@ -54,16 +64,27 @@ def practice_left(participant: Participant) -> str:
 
 
 def advance(
-    *, session: Session, participant: Participant, choice: str | None, rt_ms: int | None
+    *,
+    session: Session,
+    participant: Participant,
+    choice: str | None,
+    rt_ms: int | None,
+    events: list | None = None,
 ) -> None:
-    """Leave the instructions (no choice) or the practice sub-query (with a choice)."""
+    """Leave the instructions (no choice) or the practice sub-query (with a choice and, from
+    the page, the trial's events)."""
+    check_events(events)
     phase = participant.phase
-    if phase in ("consent", "declined"):
+    if phase in ("consent", "declined", *ENDED):
         raise _phase_error(participant, "advancing")
     if phase == "instructions":
         if choice is not None:
             raise OutOfTurnError(
                 "the practice question is not shown yet; send {} to leave instructions"
+            )
+        if participant_config(participant).comprehension_check == "on":
+            raise OutOfTurnError(
+                "answer the comprehension questions first (POST /participant/comprehension)"
             )
         participant.phase = "practice"
     elif choice is None and phase == "practice":
@@ -82,6 +103,7 @@ def advance(
                 left=practice_left(participant),
                 choice=choice,
                 rt_ms=rt_ms if rt_ms is not None else 0,
+                events=events,
             )
         )
         participant.phase = "learning"
@@ -135,14 +157,24 @@ def answer(
         raise OutOfTurnError(
             f"sub-query {query_index}/{subquery} is not the current one (current: {where})"
         )
-    if events is not None and len(json.dumps(events)) > MAX_EVENTS_BYTES:
-        raise BadInputError(f"events must serialise to at most {MAX_EVENTS_BYTES} bytes")
+    config = participant_config(participant)
+    if config.attention_checks:
+        done = answered_query_count(
+            session=session, participant_id=participant.id, s=config.subqueries
+        )
+        due = quality.due_attention_index(
+            session=session, participant=participant, config=config, done=done
+        )
+        if due is not None:
+            raise OutOfTurnError(f"attention check {due} is due before the next sub-query")
+    check_events(events)
     row.choice, row.rt_ms, row.replays, row.events = choice, rt_ms, replays, events
     row.answered_at = utcnow()
-    if subquery < participant_config(participant).subqueries:
+    if subquery < config.subqueries:
         chosen = row.node_a if choice == "A" else row.node_b
         session.add(new_subquery(participant, query_index, subquery + 1, row.db_query, chosen))
     session.flush()
+    refresh_flags(session=session, participant=participant, config=config)
     faults.point("answer:before_commit")
 
 
@@ -159,6 +191,7 @@ def rate(
     item_index: int,
     ratings: dict[str, int],
     rt_ms: int,
+    events: list | None = None,
 ) -> None:
     """Record the ratings of the current rating item; finish the study after the last one."""
     items = {
@@ -180,6 +213,8 @@ def rate(
     ids = {clip["id"] for clip in item.clips}
     if set(ratings) != ids:
         raise BadInputError("rate every clip of the item exactly once, by its id")
+    check_events(events)
+    item.events = events
     for clip_id, value in ratings.items():
         variant = item.variants[clip_id]["variant"]
         session.add(Rating(item_id=item.id, clip_id=clip_id, variant=variant, value=value))
@@ -188,6 +223,7 @@ def rate(
     if item_index + 1 >= config.n_ratings:
         finish(participant, config)
     session.flush()
+    refresh_flags(session=session, participant=participant, config=config)
     faults.point("rating:before_commit")
 
 
@@ -199,3 +235,167 @@ def answered_query_count(*, session: Session, participant_id: str, s: int) -> in
         ShownSubquery.choice.is_not(None),
     )
     return int(session.scalar(stmt) or 0)
+
+
+# --- data quality: checks, screening out, flags (app.study.quality) -------------------------
+
+
+def screen_out(
+    *, session: Session, participant: Participant, config: StudyConfig, kind: str, reason: str
+) -> None:
+    """Apply the failure rule of a check of ``kind`` (attention or comprehension):
+    ``screen_out`` ends the session (phase ``screened_out``), ``flag`` lets it go on with a
+    flag; either way the participant is excluded by the check's rule."""
+    rule = quality.CHECK_RULES[kind]
+    how = config.attention_fail if kind == "attention" else config.comprehension_fail
+    if how == "screen_out":
+        participant.phase = "screened_out"
+        participant.finished_at = utcnow()
+    else:
+        quality.add_flag(participant, rule, reason)
+    exclusions.exclude_by_rule(session=session, participant=participant, rule=rule, reason=reason)
+
+
+def answer_check(
+    *,
+    session: Session,
+    db: object,
+    participant: Participant,
+    check_index: int,
+    choice: str,
+    rt_ms: int,
+    events: list | None,
+) -> None:
+    """Record the answer to the due attention check (``db``: the study's query database, for
+    the check's content); a wrong one applies ``attention_fail``."""
+    stmt = select(CheckAnswer).where(
+        CheckAnswer.participant_id == participant.id,
+        CheckAnswer.kind == "attention",
+        CheckAnswer.check_index == check_index,
+    )
+    row = session.scalars(stmt).one_or_none()
+    if row is not None and row.answer is not None:
+        if row.answer != choice:
+            raise ConflictError(f"attention check {check_index} was answered {row.answer}")
+        return
+    if participant.phase != "learning":
+        raise _phase_error(participant, "answering an attention check")
+    config = participant_config(participant)
+    done = answered_query_count(session=session, participant_id=participant.id, s=config.subqueries)
+    due = quality.due_attention_index(
+        session=session, participant=participant, config=config, done=done
+    )
+    if due != check_index:
+        raise OutOfTurnError(
+            f"attention check {check_index} is not the current one (current: {due})"
+        )
+    check_events(events)
+    row = quality.shown_attention_check(
+        session=session, db=db, participant=participant, config=config, index=check_index
+    )
+    row.answer, row.passed = choice, choice == row.expected
+    row.rt_ms, row.events, row.answered_at = rt_ms, events, utcnow()
+    if not row.passed:
+        reason = (
+            f"attention check {check_index + 1} (after {row.after_query} queries): answered "
+            f"{choice}, the car that leaves the road is {row.expected}"
+        )
+        screen_out(
+            session=session, participant=participant, config=config, kind="attention", reason=reason
+        )
+    session.flush()
+    refresh_flags(session=session, participant=participant, config=config)
+
+
+def comprehension_attempts(*, session: Session, participant_id: str) -> int:
+    """How many attempts at the comprehension questions the participant has made."""
+    rows = quality.answered_checks(
+        session=session, participant_id=participant_id, kind="comprehension"
+    )
+    return len({r.shown.get("attempt") for r in rows})
+
+
+def answer_comprehension(
+    *,
+    session: Session,
+    participant: Participant,
+    attempt: int,
+    answers: dict[str, str],
+    rt_ms: int,
+    events: list | None,
+) -> None:
+    """Record one attempt at the comprehension questions: all right → the practice; wrong →
+    the instructions again (with hints) while attempts remain, else ``comprehension_fail``."""
+    config = participant_config(participant)
+    made = comprehension_attempts(session=session, participant_id=participant.id)
+    if attempt < made:
+        rows = quality.answered_checks(
+            session=session, participant_id=participant.id, kind="comprehension"
+        )
+        given = {r.shown["question"]: r.answer for r in rows if r.shown.get("attempt") == attempt}
+        if given != answers:
+            raise ConflictError(f"comprehension attempt {attempt} was answered differently")
+        return
+    if participant.phase != "instructions" or config.comprehension_check != "on":
+        raise _phase_error(participant, "answering the comprehension questions")
+    if attempt != made:
+        raise OutOfTurnError(f"comprehension attempt {attempt} is not the current one ({made})")
+    quality.check_comprehension_answers(answers)
+    check_events(events)
+    shown = {q["id"]: q for q in quality.comprehension_questions(participant.seed, attempt)}
+    wrong = []
+    for i, q in enumerate(quality.COMPREHENSION):
+        passed = answers[q.id] == q.correct
+        wrong += [] if passed else [q.id]
+        session.add(
+            CheckAnswer(
+                participant_id=participant.id,
+                kind="comprehension",
+                check_index=attempt * len(quality.COMPREHENSION) + i,
+                shown={"attempt": attempt, "question": q.id, **shown[q.id]},
+                expected=q.correct,
+                answer=answers[q.id],
+                passed=passed,
+                rt_ms=rt_ms,
+                events=events if i == 0 else None,  # one page: its events once
+                answered_at=utcnow(),
+            )
+        )
+    if not wrong:
+        participant.phase = "practice"
+    elif attempt + 1 >= config.comprehension_attempts:
+        reason = f"comprehension check: {', '.join(wrong)} wrong in all {attempt + 1} attempts"
+        screen_out(
+            session=session,
+            participant=participant,
+            config=config,
+            kind="comprehension",
+            reason=reason,
+        )
+        if participant.phase == "instructions":  # flagged: the session goes on
+            participant.phase = "practice"
+    session.flush()
+
+
+def refresh_flags(*, session: Session, participant: Participant, config: StudyConfig) -> None:
+    """Recompute the participant's suspicious-pattern flags (``quality.compute_flags``) from
+    their answers and trial events; with ``flags_exclude`` = yes a new flag excludes them."""
+    stmt = select(ShownSubquery).where(ShownSubquery.participant_id == participant.id)
+    answers = list(session.scalars(stmt))
+    items = rating_items(session=session, participant_id=participant.id)
+    checks = session.scalars(
+        select(CheckAnswer.events).where(CheckAnswer.participant_id == participant.id)
+    )
+    trials = [a.events for a in answers] + [i.events for i in items] + list(checks)
+    raised = quality.compute_flags(answers=answers, trial_events=trials, config=config)
+    fresh = quality.set_flags(participant, raised, rules=quality.FLAG_RULES)
+    if config.flags_exclude == "yes":
+        for flag in raised:
+            if flag["flag"] in fresh:
+                exclusions.exclude_by_rule(
+                    session=session,
+                    participant=participant,
+                    rule=flag["flag"],
+                    reason=flag["detail"],
+                )
+    session.flush()

@@ -241,6 +241,7 @@ class PracticeAnswer(Base):
     left: Mapped[str] = mapped_column(String(1))
     choice: Mapped[str] = mapped_column(String(1))
     rt_ms: Mapped[int] = mapped_column(Integer)
+    events: Mapped[list | None] = mapped_column(JSON)  # focus/blur/visibility, plays, watch times
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
 

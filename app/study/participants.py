@@ -1,26 +1,35 @@
-"""Participant identity: create or resume from a study link, tokens, authentication."""
+"""Participant identity: create or resume from a study link, tokens, authentication.
+
+Who may join: an open study takes real newcomers until it is full (``recruitment``); a pilot
+(the pilot link's key) may join a draft, open or paused study; an admin's preview
+(``start_preview``) any study but a closed one. Everyone already in a study may resume it
+while it is not closed.
+"""
 
 from __future__ import annotations
 
 import hashlib
 import secrets
+from datetime import UTC, datetime, timedelta
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.study import conditions
-from app.study.errors import StudyError, UnauthorisedError
+from app.study import admin, conditions, recruitment
+from app.study.errors import (
+    BadInputError,
+    ConflictError,
+    NotFoundError,
+    StudyError,
+    UnauthorisedError,
+)
 from app.study.learning import posterior as post
 from app.study.models import Participant, ParticipantToken, Study, utcnow
+from app.study.studies import CLOSED_TEXT, PAUSED_TEXT, config_of
 
 EXTERNAL_ID_KEYS = ("PROLIFIC_PID", "workerId")
-PAUSED_MESSAGE = (
-    "This study is paused and is not taking new participants right now. Please come back later."
-)
-CLOSED_MESSAGE = (
-    "This study has closed. Please return it on the site you came from (e.g. Prolific), "
-    "or contact the researchers."
-)
+PAUSED_MESSAGE = PAUSED_TEXT  # the defaults of the study's paused_text and closed_text
+CLOSED_MESSAGE = CLOSED_TEXT
 
 
 class StudyPausedError(StudyError):
@@ -28,8 +37,8 @@ class StudyPausedError(StudyError):
 
     status = 403
 
-    def __init__(self) -> None:
-        super().__init__(PAUSED_MESSAGE)
+    def __init__(self, message: str = PAUSED_MESSAGE) -> None:
+        super().__init__(message)
 
 
 class StudyClosedError(StudyError):
@@ -37,19 +46,67 @@ class StudyClosedError(StudyError):
 
     status = 410
 
-    def __init__(self) -> None:
-        super().__init__(CLOSED_MESSAGE)
+    def __init__(self, message: str = CLOSED_MESSAGE) -> None:
+        super().__init__(message)
 
 
-def check_page_open(*, session: Session, study: Study, cookie_token: str | None) -> None:
-    """Raise unless the study page may be shown: open, or paused to one of its participants
-    (by the study's cookie); StudyClosedError for a closed study."""
+def not_found(study: Study) -> NotFoundError:
+    """The error of a study participants may not know of (a draft)."""
+    return NotFoundError(f"no study {study.slug!r}")
+
+
+def cookie_participant(
+    *, session: Session, study: Study, cookie_token: str | None
+) -> Participant | None:
+    """The participant of ``study`` holding the study's cookie, or None."""
+    known = get_by_token(session=session, token=cookie_token) if cookie_token else None
+    return known if known is not None and known.study_id == study.id else None
+
+
+def by_external_id(
+    *, session: Session, study: Study, external_id: str | None
+) -> Participant | None:
+    """The participant of ``study`` with the recruiter id ``external_id``, or None."""
+    external_id = (external_id or "").strip() or None
+    if external_id is None:
+        return None
+    stmt = select(Participant).where(
+        Participant.study_id == study.id, Participant.external_id == external_id
+    )
+    return session.scalars(stmt).one_or_none()
+
+
+def check_newcomer(*, session: Session, study: Study, pilot: bool = False) -> None:
+    """Raise unless a newcomer may join ``study`` now (a pilot: unless closed or a draft
+    without the key; a real one: open and not full), with the study's participant text."""
+    config = config_of(study)
     if study.status == "closed":
-        raise StudyClosedError()
-    if study.status == "paused":
-        known = get_by_token(session=session, token=cookie_token) if cookie_token else None
-        if known is None or known.study_id != study.id:
-            raise StudyPausedError()
+        raise StudyClosedError(config.closed_text)
+    if pilot:
+        return
+    if study.status == "draft":
+        raise not_found(study)
+    if study.status != "open":
+        raise StudyPausedError(config.paused_text)
+    recruitment.check_admission(session=session, study=study)
+
+
+def check_page_open(
+    *, session: Session, study: Study, cookie_token: str | None, pilot: bool = False
+) -> Participant | None:
+    """Raise unless the study page may be shown to this visitor; return the cookie's
+    participant of the study, if any.
+
+    Closed: StudyClosedError for everyone. Otherwise one of the study's participants (by the
+    study's cookie) sees it; a newcomer as ``check_newcomer`` says (paused: StudyPausedError;
+    full: StudyFullError; a draft: not found, unless ``pilot``).
+    """
+    if study.status == "closed":
+        raise StudyClosedError(config_of(study).closed_text)
+    known = cookie_participant(session=session, study=study, cookie_token=cookie_token)
+    if known is None:
+        check_newcomer(session=session, study=study, pilot=pilot)
+    return known
 
 
 def hash_token(token: str) -> str:
@@ -83,52 +140,92 @@ def create_or_resume(
     user_agent: str | None,
     cookie_token: str | None,
     simulated: bool = False,
+    pilot: bool = False,
 ) -> tuple[Participant, str, bool]:
     """Return (participant, token, created): resume by external id or cookie, else create.
 
-    Only an open study takes new participants; a paused one resumes those already in it
-    (StudyPausedError for anyone else); a closed one refuses everyone (StudyClosedError).
+    Only an open study that is not full takes new real participants; a pilot (``pilot``: the
+    caller checked the pilot key) may also join a draft or paused one; a paused study resumes
+    those already in it (StudyPausedError for anyone else); a draft resumes only its pilot and
+    preview participants; a closed one refuses everyone (StudyClosedError). Sessions past the
+    time limit are marked timed out first (``recruitment.mark_timed_out``).
     """
     if study.status == "closed":
-        raise StudyClosedError()
+        raise StudyClosedError(config_of(study).closed_text)
+    recruitment.mark_timed_out(session=session, study=study)
     external_id = (external_id or "").strip() or None
-    from_cookie = get_by_token(session=session, token=cookie_token) if cookie_token else None
-    if from_cookie is not None and from_cookie.study_id != study.id:
-        from_cookie = None
+    from_cookie = cookie_participant(session=session, study=study, cookie_token=cookie_token)
     existing = None
     if external_id is not None:
-        stmt = select(Participant).where(
-            Participant.study_id == study.id, Participant.external_id == external_id
-        )
-        existing = session.scalars(stmt).one_or_none()
+        existing = by_external_id(session=session, study=study, external_id=external_id)
     elif from_cookie is not None:
         existing = from_cookie
+    if (
+        existing is not None
+        and study.status == "draft"
+        and not (existing.pilot or existing.preview)
+    ):
+        existing = None  # a draft knows only its pilots and previews
+        if not pilot:
+            raise not_found(study)
     if existing is not None:
         existing.last_seen_at = utcnow()
         same = from_cookie is not None and from_cookie.id == existing.id
         token = cookie_token if same else issue_token(session=session, participant=existing)
         session.flush()
         return existing, token, False
-    if study.status != "open":
-        raise StudyPausedError()
+    check_newcomer(
+        session=session, study=study, pilot=pilot or simulated and study.status == "open"
+    )
+    participant = new_participant(
+        session=session,
+        study=study,
+        external_id=external_id,
+        params=params,
+        user_agent=user_agent,
+        simulated=simulated,
+        pilot=pilot,
+    )
+    token = issue_token(session=session, participant=participant)
+    session.flush()
+    return participant, token, True
+
+
+def new_participant(
+    *,
+    session: Session,
+    study: Study,
+    external_id: str | None = None,
+    params: dict | None = None,
+    user_agent: str | None = None,
+    simulated: bool = False,
+    pilot: bool = False,
+    preview: bool = False,
+    condition: str | None = None,
+) -> Participant:
+    """Add a participant (in ``condition``, else one assigned among those of their kind)."""
     seed = secrets.randbits(62)
     rng = post.participant_rng(seed, post.PURPOSE_CONDITION)
+    kind = "preview" if preview else "simulated" if simulated else "pilot" if pilot else "real"
+    if condition is None:
+        condition = conditions.assign(session=session, study=study, rng=rng, kind=kind)
     participant = Participant(
         study_id=study.id,
         external_id=external_id,
-        params=params,
+        params=params or {},
         user_agent=(user_agent or "")[:500] or None,
         phase="consent",
         seed=seed,
         config_version=study.config_version,
         simulated=simulated,
-        condition=conditions.assign(session=session, study=study, rng=rng, simulated=simulated),
+        pilot=pilot,
+        preview=preview,
+        condition=condition,
+        step_started_at=utcnow(),
     )
     session.add(participant)
     session.flush()
-    token = issue_token(session=session, participant=participant)
-    session.flush()
-    return participant, token, True
+    return participant
 
 
 def authenticate(*, session: Session, tokens: list[str]) -> Participant:
@@ -141,3 +238,44 @@ def authenticate(*, session: Session, tokens: list[str]) -> Participant:
     participant = next(iter(found.values()))
     participant.last_seen_at = utcnow()
     return participant
+
+
+PREVIEW_KEPT = timedelta(hours=24)
+PREVIEW_OWNER = "preview_of"  # the params key naming the admin session that made a preview
+
+
+def start_preview(
+    *, session: Session, study: Study, owner: str, condition: str | None = None
+) -> tuple[Participant, str]:
+    """Create an admin's preview participant of ``study`` (draft, open or paused) and its
+    token; delete the same admin session's earlier previews of the study and every preview
+    older than a day. ``condition``: the condition to walk (default: assigned as usual)."""
+    if study.status == "closed":
+        raise ConflictError(f"a closed study cannot be previewed; {study.slug!r} is closed")
+    names = [c["name"] for c in config_of(study).conditions]
+    if condition is not None and condition not in names:
+        allowed = ", ".join(names) or "none: the study has no conditions"
+        raise BadInputError(
+            f"unknown condition {condition!r} (conditions: {allowed})", field="condition"
+        )
+    owner_digest = hash_token(owner)[:16]
+    stale = select(Participant).where(Participant.preview.is_(True))
+    cutoff = utcnow() - PREVIEW_KEPT
+    for old in list(session.scalars(stale)):
+        mine = old.study_id == study.id and (old.params or {}).get(PREVIEW_OWNER) == owner_digest
+        if mine or _aware(old.created_at) < cutoff:
+            admin.delete_participant(session=session, participant_id=old.id)
+    participant = new_participant(
+        session=session,
+        study=study,
+        params={PREVIEW_OWNER: owner_digest},
+        preview=True,
+        condition=condition,
+    )
+    token = issue_token(session=session, participant=participant)
+    session.flush()
+    return participant, token
+
+
+def _aware(moment: datetime) -> datetime:
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)

@@ -4,7 +4,14 @@ from __future__ import annotations
 
 from sqlalchemy.orm import Session
 
-from app.study.flow import answered_query_count, current_subquery, practice_left, rating_items
+from app.study import quality
+from app.study.flow import (
+    answered_query_count,
+    comprehension_attempts,
+    current_subquery,
+    practice_left,
+    rating_items,
+)
 from app.study.learning.runtime import Resources
 from app.study.models import Participant
 from app.study.studies import StudyConfig, participant_config
@@ -28,16 +35,24 @@ def get_state(*, session: Session, resources: Resources, participant: Participan
     done = answered_query_count(session=session, participant_id=participant.id, s=config.subqueries)
     step: dict
     if phase == "consent":
-        step = {"kind": "consent", "title": config.consent_title, "text": config.consent_text}
+        from app.study.recruitment import consent_text  # issue 12: {minutes} filled in
+
+        text = consent_text(session=session, participant=participant, config=config)
+        step = {"kind": "consent", "title": config.consent_title, "text": text}
     elif phase == "declined":
         step = {"kind": "declined", "text": config.declined_text}
     elif phase == "instructions":
         example = resources.clip(config, config.example_query, 0)
         step = {"kind": "instructions", "text": config.instructions_text, "example": example}
+        if config.comprehension_check == "on":
+            step["comprehension"] = _comprehension(session, config, participant)
     elif phase == "practice":
         step = _practice_step(resources, config, participant)
     elif phase == "learning":
-        step = _subquery_step(session, resources, config, participant)
+        step = _attention_step(session, resources, config, participant, done)
+        step = step or _subquery_step(session, resources, config, participant)
+    elif phase == "screened_out":
+        step = screened_out_step(config)
     elif phase == "rating":
         step, done, total = _rating_step(session, participant)
         total = config.n_ratings
@@ -105,3 +120,55 @@ def _rating_step(session: Session, participant: Participant) -> tuple[dict, int,
         "scale": {"min": 1, "max": 7},
     }
     return step, rated, len(items)
+
+
+def screened_out_step(config: StudyConfig) -> dict:
+    """The page of a participant screened out by a check: thanks, the screen-out code and
+    the recruiter's link (``screen_out_url`` with ``{code}`` filled in), never a rejection."""
+    code = config.screen_out_code
+    url = config.screen_out_url.replace("{code}", code or "") if config.screen_out_url else None
+    return {"kind": "screened_out", "text": config.screened_out_text, "code": code, "url": url}
+
+
+def _attention_step(
+    session: Session, resources: Resources, config: StudyConfig, participant: Participant, done: int
+) -> dict | None:
+    """The due attention check (its row is stored when first shown), or None."""
+    index = quality.due_attention_index(
+        session=session, participant=participant, config=config, done=done
+    )
+    if index is None:
+        return None
+    db = resources.query_db(config)
+    row = quality.shown_attention_check(
+        session=session, db=db, participant=participant, config=config, index=index
+    )
+    shown = row.shown
+    return {
+        "kind": "check",
+        "check_index": index,
+        "question": shown["question"],
+        "note": quality.ROAD_NOTE,
+        "context": resources.clip(config, row.db_query, shown["context"]),
+        "options": {o: resources.clip(config, row.db_query, n) for o, n in shown["nodes"].items()},
+        "left": shown["left"],
+    }
+
+
+def _comprehension(session: Session, config: StudyConfig, participant: Participant) -> dict:
+    """The comprehension questions of the next attempt, and the hints of the last one's
+    wrong answers."""
+    attempt = comprehension_attempts(session=session, participant_id=participant.id)
+    rows = quality.answered_checks(
+        session=session, participant_id=participant.id, kind="comprehension"
+    )
+    wrong = {
+        r.shown["question"] for r in rows if r.shown.get("attempt") == attempt - 1 and not r.passed
+    }
+    hints = [q.hint for q in quality.COMPREHENSION if q.id in wrong]
+    return {
+        "attempt": attempt,
+        "attempts": config.comprehension_attempts,
+        "questions": quality.comprehension_questions(participant.seed, attempt),
+        "hints": hints,
+    }

@@ -17,13 +17,36 @@ CONFIG_VERSION = 1
 CONSENT_TEXT = (
     "You are invited to take part in a research study on how people judge driving. You will "
     "watch short animations of a car on a road and say which of two continuations you prefer, "
-    "then rate a few more. It takes about 15 minutes. Your answers are stored without your "
+    "then rate a few more. It takes about {minutes} minutes. Your answers are stored without your "
     "name; you may stop at any time. Do you agree to take part?"
+)
+# Participant-facing texts of issue 12 (app.study.recruitment); {minutes} in the consent text
+# is filled with the time estimate.
+PUBLIC_TITLE = "How people judge driving"
+PAUSED_TEXT = (
+    "This study is paused and is not taking new participants right now. Please come back later."
+)
+CLOSED_TEXT = (
+    "This study has closed. Please return it on the site you came from (e.g. Prolific), "
+    "or contact the researchers."
+)
+FULL_TEXT = (
+    "This study has all the participants it needs and is not taking new ones. Thank you for "
+    "your interest; please return it on the site you came from (e.g. Prolific)."
+)
+TIMED_OUT_TEXT = (
+    "The time for this study has run out, so your session has ended. Please return it on the "
+    "site you came from (e.g. Prolific), or contact the researchers."
 )
 INSTRUCTIONS_TEXT = (
     "Each question first shows what happened so far, then two ways the marked car could "
     "continue, side by side. Watch both to the end (you may replay them), then choose the one "
     "you would rather be driven in. After your choice you see two continuations of it."
+)
+SCREENED_OUT_TEXT = (
+    "Thank you for your time. Your answers to a check question mean this study is not a good "
+    "fit, so it ends here. Please RETURN the study on Prolific (do not submit it): you will "
+    "not be rejected."
 )
 ACQUISITIONS = METHODS  # the core's list: one list of acquisitions
 TRANSITION_KINDS = ("uniform", "identity", "band")  # or a k×k matrix
@@ -199,9 +222,113 @@ class StudyConfig:
         help="http(s) URL with a host (scheme in any case); {code} is filled in, e.g. "
         "https://app.prolific.com/submissions/complete?cc={code}",
     )  # fmt: skip
+    # --- monitoring (issue 12: app.study.monitoring) ---
+    stuck_minutes: int = setting(
+        10, kind="int", low=1, high=1440, group="recruitment", label="Stuck after (minutes)",
+        help="the monitoring page flags a participant as stuck after this many minutes without "
+        "progress while their page still polls",
+    )  # fmt: skip
     # --- recruitment and participant-facing texts (issue 12: app.study.recruitment) ---
+    public_title: str = setting(
+        PUBLIC_TITLE, kind="text", high=200, group="texts", label="Public title",
+        help="the title participants see (pages, the participant API, the browser tab); the "
+        "study's name is internal and never shown to them",
+    )  # fmt: skip
+    paused_text: str = setting(
+        PAUSED_TEXT, kind="text", high=MAX_TEXT, group="texts", rows=2,
+        label="Text while paused", help="shown to newcomers while the study is paused",
+    )  # fmt: skip
+    closed_text: str = setting(
+        CLOSED_TEXT, kind="text", high=MAX_TEXT, group="texts", rows=2,
+        label="Text once closed", help="shown to everyone once the study has closed",
+    )  # fmt: skip
+    full_text: str = setting(
+        FULL_TEXT, kind="text", high=MAX_TEXT, group="texts", rows=2, label="Text when full",
+        help="shown to newcomers once the target size or every quota is reached",
+    )  # fmt: skip
+    timed_out_text: str = setting(
+        TIMED_OUT_TEXT, kind="text", high=MAX_TEXT, group="texts", rows=2,
+        label="Text after the time limit", help="shown to a participant whose session timed out",
+    )  # fmt: skip
+    target_size: int = setting(
+        0, kind="int", low=0, high=100_000, group="recruitment", label="Target sample size",
+        help="real completions after which no newcomer is admitted (in-progress participants "
+        "active in the last 30 min hold a place); 0 = no target",
+    )  # fmt: skip
+    quota: int = setting(
+        0, kind="int", low=0, high=100_000, override=True, short="quota", group="recruitment",
+        label="Quota per condition",
+        help="real completions (and active participants) after which a condition takes no "
+        "newcomer; 0 = none; each condition may set its own",
+    )  # fmt: skip
+    max_minutes: int = setting(
+        120, kind="int", low=0, high=10_080, group="recruitment", label="Time limit (minutes)",
+        help="minutes after joining after which an unfinished session is marked timed out "
+        "(kept, excluded by default); 0 = no limit",
+    )  # fmt: skip
+    pilot_key: str = setting(
+        "", kind="internal",
+        help="the secret of the pilot link /s/{slug}?pilot=KEY, made when the study is created",
+    )  # fmt: skip
     # --- end of recruitment settings ---
     # --- data quality: attention and comprehension checks, flags (issue 12: app.study.quality) ---
+    attention_checks: int = setting(
+        0, kind="int", low=0, high=10, group="quality", label="Attention checks",
+        help="attention checks among the queries (0 = none): a sub-query whose one option "
+        "leaves the road, asked objectively; placed after query floor((i+1)·N/(c+1)), "
+        "never before the first or after the last; never used for learning",
+    )  # fmt: skip
+    attention_fail: str = setting(
+        "screen_out", kind="choice", choices=("screen_out", "flag"), group="quality",
+        label="On a failed attention check",
+        help="screen_out: the session ends with the screen-out code (excluded); flag: it "
+        "goes on, flagged and excluded",
+    )  # fmt: skip
+    comprehension_check: str = setting(
+        "off", kind="choice", choices=("off", "on"), group="quality",
+        label="Comprehension check", help="multiple-choice questions about the task after "
+        "the instructions (before the practice)",
+    )  # fmt: skip
+    comprehension_attempts: int = setting(
+        2, kind="int", low=1, high=5, group="quality", label="Comprehension attempts",
+        help="attempts at the comprehension questions (the instructions are shown again "
+        "with a hint after a wrong answer)",
+    )  # fmt: skip
+    comprehension_fail: str = setting(
+        "screen_out", kind="choice", choices=("screen_out", "flag"), group="quality",
+        label="On a failed comprehension check",
+        help="screen_out: the session ends with the screen-out code (excluded); flag: it "
+        "goes on, flagged and excluded",
+    )  # fmt: skip
+    screened_out_text: str = setting(
+        SCREENED_OUT_TEXT, kind="text", high=MAX_TEXT, group="texts", rows=3,
+        label="Text when screened out",
+        help="shown to a participant screened out by a check (with the screen-out code)",
+    )  # fmt: skip
+    screen_out_code: str | None = setting(
+        None, kind="optional_text", high=100, group="texts", label="Screen-out code",
+        help="the recruiter's screen-out (return) code shown when screened out",
+    )  # fmt: skip
+    screen_out_url: str | None = setting(
+        None, kind="optional_text", high=2000, group="texts", label="Screen-out URL",
+        help="http(s) URL with a host; {code} is filled in with the screen-out code, e.g. "
+        "https://app.prolific.com/submissions/complete?cc={code}",
+    )  # fmt: skip
+    flag_same_side_share: int = setting(
+        95, kind="int", low=50, high=100, group="quality", label="Same-side flag (%)",
+        help="flag same_side when at least this percentage of the sub-query answers (6 or "
+        "more) are on the same screen side",
+    )  # fmt: skip
+    flag_hidden_seconds: int = setting(
+        30, kind="int", low=1, high=86_400, group="quality", label="Hidden-tab flag (s)",
+        help="flag hidden_tab when the page was hidden longer than this in total during trials",
+    )  # fmt: skip
+    flags_exclude: str = setting(
+        "no", kind="choice", choices=("no", "yes"), group="quality",
+        label="Flags exclude",
+        help="yes: a suspicious-pattern flag (same_side, too_fast, hidden_tab) also creates "
+        "an exclusion; no: flags are only shown",
+    )  # fmt: skip
     # --- end of data quality settings ---
     conditions: list = setting(
         factory=list, kind="conditions", group="conditions",
@@ -255,6 +382,8 @@ class StudyConfig:
             known["screen_particles"] = 0  # stored before screening existed: as it ran then
         if "samples" in data and "first_query_pool" not in data:
             known["first_query_pool"] = 1  # stored before the pool existed: the best, as then
+        if "samples" in data and "max_minutes" not in data:
+            known["max_minutes"] = 0  # stored before the time limit existed: none, as then
         extra = {k: v for k, v in data.items() if k not in cls.__dataclass_fields__}
         config = cls(**known)
         config.extra.update(extra)
@@ -403,13 +532,41 @@ def _check_prior_from(config: StudyConfig) -> None:
         raise bad("prior_from.min_queries must be an integer >= 1")
 
 
+def _check_recruitment(config: StudyConfig) -> None:
+    """The quotas of every condition must be able to reach the target size."""
+    if not config.target_size or not isinstance(config.conditions, list) or not config.conditions:
+        return
+    quotas = [c.get("quota", config.quota) if isinstance(c, dict) else 0 for c in config.conditions]
+    if all(_is_int(q) and q > 0 for q in quotas) and sum(quotas) < config.target_size:
+        raise BadInputError(
+            f"the quotas of the conditions add up to {sum(quotas)}, below target_size = "
+            f"{config.target_size}: the target could never be reached",
+            field="quota",
+        )
+
+
+def _check_quality(config: StudyConfig) -> None:
+    if config.screen_out_url and not _is_web_url(config.screen_out_url):
+        raise BadInputError(
+            "screen_out_url must start with https:// or http:// and name a host",
+            field="screen_out_url",
+        )
+    if config.attention_checks and config.n_queries < 2:
+        raise BadInputError(
+            "attention_checks need n_queries >= 2 (a check sits between two queries)",
+            field="attention_checks",
+        )
+
+
 def check_config(config: StudyConfig) -> None:
     """Raise BadInputError (naming the field) with a clear message unless ``config`` is usable."""
     _check_declared(config)
     _check_transition_prior(config)
     _check_redirect(config)
+    _check_quality(config)
     _check_conditions(config)
     _check_prior_from(config)
+    _check_recruitment(config)
 
 
 def doc_table() -> str:

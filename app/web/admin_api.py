@@ -11,11 +11,18 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import StreamingResponse
 from sqlalchemy.orm import Session
 
-from app.study import admin, exports, studies
+from app.study import admin, exports, monitoring, psychds, studies
 from app.study.errors import NotFoundError
 from app.study.models import Study
 from app.web import dryrun
-from app.web.admin_schemas import DryRunIn, StudyIn, StudyOut, StudyPatch
+from app.web.admin_schemas import (
+    CohortDep,
+    DryRunIn,
+    MonitoringCohortDep,
+    StudyIn,
+    StudyOut,
+    StudyPatch,
+)
 from app.web.auth import require_admin
 from app.web.deps import SessionDep
 
@@ -92,26 +99,57 @@ for _action in admin.ACTIONS:
     _status_route(_action)
 
 
-@router.get("/studies/{slug}/export/{filename}")
-def export(
-    slug: str,
-    filename: str,
-    request: Request,
-    session: SessionDep,
-    simulated: str = Query("false", description="false (real only), true or all"),
+@router.get(
+    "/admin/studies/{slug}/export/psychds.zip",
+    responses={200: {"content": {"application/zip": {"schema": {"type": "string"}}}}},
+)
+def export_psychds(
+    slug: str, request: Request, session: SessionDep, cohort: CohortDep
 ) -> StreamingResponse:
-    """Stream one long-format export (``participants|subqueries|ratings|posteriors.csv|json``)."""
+    """Download every export of the cohort as one Psych-DS dataset (ZIP)."""
+    state = request.app.state
+    study = studies.get_or_raise(session=session, slug=slug, open_only=False)
+    body = psychds.build(
+        session=session,
+        sessions=state.sessions,
+        resources=state.resources,
+        study=study,
+        cohort=cohort,
+    )
+    name = f"study-{psychds.keyword(slug)}_psychds.zip"
+    headers = {"Content-Disposition": f'attachment; filename="{name}"'}
+    return StreamingResponse(body, media_type="application/zip", headers=headers)
+
+
+EXPORT_TYPES = {"text/csv": {"schema": {"type": "string"}}, "application/json": {}}
+
+
+@router.get("/studies/{slug}/export/{filename}", responses={200: {"content": EXPORT_TYPES}})
+@router.get("/admin/studies/{slug}/export/{filename}", responses={200: {"content": EXPORT_TYPES}})
+def export(
+    slug: str, filename: str, request: Request, session: SessionDep, cohort: CohortDep
+) -> StreamingResponse:
+    """Stream one export (``participants|subqueries|ratings|posteriors|events|summary`` as
+    ``.csv`` or ``.json``) of the cohort (default: real participants, exclusions respected)."""
     kind, _, fmt = filename.partition(".")
     if fmt not in exports.FORMATS:
         raise NotFoundError(f"unknown export format {fmt!r} (csv or json)")
     state = request.app.state
     study = studies.get_or_raise(session=session, slug=slug, open_only=False)
     job = exports.Export(sessions=state.sessions, resources=state.resources, study=study, kind=kind)
-    rows = job.rows(exports.parse_simulated(simulated))
+    rows = job.rows(cohort)
     session.commit()  # release SQLite's write lock: the rows are read in their own transactions
     body = (exports.csv_lines if fmt == "csv" else exports.json_chunks)(job.columns(), rows)
     headers = {"Content-Disposition": f'attachment; filename="{slug}-{filename}"'}
     return StreamingResponse(body, media_type=MEDIA[fmt], headers=headers)
+
+
+@router.get("/admin/studies/{slug}/monitoring")
+def study_monitoring(slug: str, session: SessionDep, cohort: MonitoringCohortDep) -> dict:
+    """Return a study's monitoring: time in step and stuck participants, the funnel, worker
+    health and server errors (default: real participants, the excluded ones included)."""
+    study = studies.get_or_raise(session=session, slug=slug, open_only=False)
+    return monitoring.study_monitoring(session=session, study=study, cohort=cohort)
 
 
 @router.get("/participants/{participant_id}/posterior")

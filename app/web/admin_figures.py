@@ -105,6 +105,7 @@ def analysis_figures(context: dict) -> dict:
             width=max(360, 60 * len(pct) + 80),
         )
     figures["ratings"], figures["rating_means"] = _rating_figures(context["ratings"])
+    figures["condition_ratings"] = condition_rating_figure(context)
     pooled = context.get("pooled_ratings")
     figures["pooled_ratings"], figures["pooled_rating_means"] = _rating_figures(
         pooled, " (modes pooled)"
@@ -142,3 +143,19 @@ def _rating_figures(ratings: dict | None, suffix: str = "") -> tuple[str | None,
         width=max(480, 60 * len(kinds) + 80),
     )
     return boxes, means
+
+
+def condition_rating_figure(context: dict) -> str | None:
+    """Participant-mean ratings per kind, one box series per condition (two or more)."""
+    groups = [c for c in context.get("by_condition") or [] if c["n_rated"]]
+    if len(groups) < 2:
+        return None
+    kinds = context["ratings"]["kinds"]
+    return charts.box_plot(
+        kinds,
+        {c["condition"]: [_box(r.get("box")) for r in c["ratings"]] for c in groups},
+        points={c["condition"]: [r["values"] for r in c["ratings"]] for c in groups},
+        title="Ratings per trajectory kind and condition, participant means",
+        y_label="rating (1-7)",
+        width=max(560, 110 * len(kinds) + 160),
+    )

@@ -151,6 +151,8 @@ def form_context(
         "errors": errors or {},
         "message": message,
         "locked": locked,
+        # once a participant started, only these stay editable (admin.EDITABLE_AFTER_START)
+        "after_start": admin.EDITABLE_AFTER_START,
         "groups": [
             (title, [s for s in studies.SETTINGS.values() if s.group == group])
             for group, title in GROUPS
@@ -190,13 +192,16 @@ def update_study(*, session: Session, slug: str, form: dict[str, str], resources
     """Save an edited study: its slug, or the form context with the errors."""
     study = studies.get_or_raise(session=session, slug=slug, open_only=False)
     locked = admin.has_started(session=session, study=study)
-    if "n_queries" not in form:  # the locked form sends only the name
-        admin.update_study(session=session, slug=slug, resources=resources, name=form.get("name"))
-        return slug
+    if locked:  # the locked fields are disabled (not sent): they keep the study's values
+        form = {**form_values(study), **form}
     config, errors = config_from_form(form)
+    if locked:  # send only what may change (a form round trip may reformat e.g. a matrix G)
+        kept = (*admin.EDITABLE_AFTER_START, "conditions")
+        config = {k: v for k, v in config.items() if k in kept}
     form = {**form, "slug": slug}
     if errors:
-        return form_context(study, form, errors, "Please correct the marked fields.")
+        message = "Please correct the marked fields."
+        return form_context(study, form, errors, message, locked=locked)
     try:
         admin.update_study(
             session=session, slug=slug, resources=resources, name=form.get("name"), config=config
@@ -212,8 +217,10 @@ def edit_context(*, session: Session, slug: str) -> dict:
     study = studies.get_or_raise(session=session, slug=slug, open_only=False)
     locked = admin.has_started(session=session, study=study)
     message = (
-        "A participant has started this study, so its configuration can no longer change "
-        "(only its name). Create a new study for a changed design."
+        "A participant has started this study, so the settings that affect learning are "
+        "locked. Its name, texts, public title and recruitment settings (target size, quotas, "
+        "time limit) may still change (each change is stored as a new configuration "
+        "version). Clone the study for a changed design."
         if locked
         else None
     )

@@ -13,8 +13,10 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, Form, Request
 from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Response
 
-from app.study import admin, analysis, dashboard, studies
+from app.study import admin, analysis, dashboard, recruitment, studies
+from app.study.cohort import Cohort
 from app.web import admin_figures, admin_forms, auth
+from app.web.admin_schemas import CohortDep
 from app.web.deps import SessionDep
 
 router = APIRouter(prefix="/admin", tags=["admin pages"], include_in_schema=False)
@@ -198,45 +200,54 @@ def start_dry_run(
 # --- dashboard, participants, analysis -----------------------------------------------------
 
 
-@router.get("/studies/{slug}.json")
-def dashboard_json(slug: str, _: auth.AdminPageDep, session: SessionDep) -> dict:
-    """The live dashboard of a study as JSON (polled by the page)."""
+def _dashboard(request: Request, session: SessionDep, slug: str, cohort: Cohort) -> dict:
+    """The study page's context, for the page and its JSON twin alike (add keys here)."""
     study = studies.get_or_raise(session=session, slug=slug, open_only=False)
-    return dashboard.study_dashboard(session=session, study=study)
+    context = dashboard.study_dashboard(session=session, study=study, cohort=cohort)
+    context["recruitment"] = recruitment.recruitment_info(session, study, str(request.base_url))
+    return context
+
+
+@router.get("/studies/{slug}.json")
+def dashboard_json(
+    request: Request, slug: str, _: auth.AdminPageDep, session: SessionDep, cohort: CohortDep
+) -> dict:
+    """The live dashboard of a study as JSON (polled by the page)."""
+    return _dashboard(request, session, slug, cohort)
 
 
 @router.get("/studies/{slug}", response_class=HTMLResponse)
 def dashboard_page(
-    request: Request, slug: str, _: auth.AdminPageDep, session: SessionDep
+    request: Request, slug: str, _: auth.AdminPageDep, session: SessionDep, cohort: CohortDep
 ) -> HTMLResponse:
     """Render the live dashboard of a study."""
-    study = studies.get_or_raise(session=session, slug=slug, open_only=False)
-    context = dashboard.study_dashboard(session=session, study=study)
+    context = _dashboard(request, session, slug, cohort)
     return render(request, "admin/study.html", context)
 
 
-def _analysis(request: Request, session: SessionDep, slug: str, simulated: bool) -> dict:
+def _analysis(request: Request, session: SessionDep, slug: str, cohort: Cohort) -> dict:
     study = studies.get_or_raise(session=session, slug=slug, open_only=False)
     resources = request.app.state.resources
-    return analysis.study_analysis(
-        session=session, study=study, resources=resources, include_simulated=simulated
+    context = analysis.study_analysis(
+        session=session, study=study, resources=resources, cohort=cohort
     )
+    return {**context, "query": dashboard.cohort_query(cohort)}  # the page's links keep it
 
 
 @router.get("/studies/{slug}/analysis.json")
 def analysis_json(
-    request: Request, slug: str, _: auth.AdminPageDep, session: SessionDep, simulated: bool = False
+    request: Request, slug: str, _: auth.AdminPageDep, session: SessionDep, cohort: CohortDep
 ) -> dict:
-    """The study-wide analysis (Section VII) as JSON."""
-    return _analysis(request, session, slug, simulated)
+    """The study-wide analysis (Section VII), overall and per condition, as JSON."""
+    return _analysis(request, session, slug, cohort)
 
 
 @router.get("/studies/{slug}/analysis", response_class=HTMLResponse)
 def analysis_page(
-    request: Request, slug: str, _: auth.AdminPageDep, session: SessionDep, simulated: bool = False
+    request: Request, slug: str, _: auth.AdminPageDep, session: SessionDep, cohort: CohortDep
 ) -> HTMLResponse:
     """Render the study-wide analysis with its figures and tests."""
-    context = _analysis(request, session, slug, simulated)
+    context = _analysis(request, session, slug, cohort)
     figures = admin_figures.analysis_figures(context)
     return render(request, "admin/analysis.html", {**context, "figures": figures})
 

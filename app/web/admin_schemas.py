@@ -6,8 +6,10 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
+from fastapi import Depends, Query
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, StringConstraints, create_model
 
+from app.study.cohort import Cohort
 from app.study.studies import SETTINGS, Setting
 from app.web.dryrun import DRY_RUN_SIZE
 
@@ -124,3 +126,28 @@ class DryRunIn(Strict):
     n: Annotated[StrictInt, Field(ge=DRY_RUN_SIZE[0], le=DRY_RUN_SIZE[1])] = 5
     user: Literal["oracle", "noisy"] = "oracle"
     queries: PositiveInt | None = None
+
+
+def cohort_query(
+    simulated: str = Query("false", description="false (left out), true (only them) or all"),
+    pilot: str = Query("false", description="false (left out), true (only them) or all"),
+    excluded: str = Query("false", description="false (respected) or true (included)"),
+) -> Cohort:
+    """The cohort of a request's query parameters (``Cohort.parse``; a bad value: 422)."""
+    return Cohort.parse(simulated=simulated, pilot=pilot, excluded=excluded)
+
+
+CohortDep = Annotated[Cohort, Depends(cohort_query)]
+
+
+def monitoring_cohort_query(
+    simulated: str = Query("false", description="false (left out), true (only them) or all"),
+    pilot: str = Query("false", description="false (left out), true (only them) or all"),
+    excluded: str = Query("true", description="true (included, the default) or false"),
+) -> Cohort:
+    """The monitoring page's cohort: as ``cohort_query`` but the excluded ones included by
+    default (screened-out and timed-out participants always have an exclusion)."""
+    return Cohort.parse(simulated=simulated, pilot=pilot, excluded=excluded)
+
+
+MonitoringCohortDep = Annotated[Cohort, Depends(monitoring_cohort_query)]

@@ -4,25 +4,56 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request, Response
 
-from app.study import flow, participants, studies
+from app.study import flow, participants, recruitment, studies
+from app.study.errors import NotFoundError
+from app.study.models import Study
 from app.web.auth import require_admin
 from app.web.deps import COOKIE_PREFIX, ActorDep, SessionDep
-from app.web.schemas import AdvanceIn, AnswerIn, ConsentIn, ParticipantIn, ParticipantOut, RatingIn
+from app.web.schemas import (
+    AdvanceIn,
+    AnswerIn,
+    CheckIn,
+    ComprehensionIn,
+    ConsentIn,
+    ParticipantIn,
+    ParticipantOut,
+    RatingIn,
+)
 
 router = APIRouter(prefix="/api/v1")
 
 
 @router.get("/studies")
-def list_studies(session: SessionDep) -> list[dict]:
-    """List the open studies (the JSON twin of the index page)."""
-    return [{"slug": s.slug, "name": s.name} for s in studies.list_open(session=session)]
+def list_studies(request: Request, session: SessionDep) -> list[dict]:
+    """List the open studies by public title (the JSON twin of the index page); 404 unless
+    the server's ``public_index`` is on."""
+    if not request.app.state.settings.public_index:
+        raise NotFoundError(PUBLIC_INDEX_OFF)
+    return [public_view(s) for s in studies.list_open(session=session)]
 
 
 @router.get("/studies/{slug}")
 def get_study(slug: str, session: SessionDep) -> dict:
-    """Return one open study (the JSON twin of the participant page)."""
-    study = studies.get_or_raise(session=session, slug=slug)
-    return {"slug": study.slug, "name": study.name}
+    """Return one open study by its public title (the JSON twin of the participant page)."""
+    return public_view(studies.get_or_raise(session=session, slug=slug))
+
+
+PUBLIC_INDEX_OFF = (
+    "there is no public list of studies; open the study link you were given (RDYN_PUBLIC_INDEX)"
+)
+
+
+def public_view(study: Study) -> dict:
+    """What participants may know of a study: its slug and public title (never its name)."""
+    return {"slug": study.slug, "title": studies.config_of(study).public_title}
+
+
+def _pilot_key(body: ParticipantIn) -> str | None:
+    """The pilot key of a join: the body's, else the page's ``?pilot=`` (taken out of the
+    stored params: it is a secret)."""
+    from_page = body.params.pop("pilot", None)
+    key = body.pilot_key or from_page
+    return None if key in (None, "") else str(key)
 
 
 @router.post("/studies/{slug}/participants", response_model=ParticipantOut)
@@ -37,7 +68,12 @@ def join_study(
     simulated = body.simulated or request.headers.get("x-rdyn-simulated") == "1"
     if simulated:
         require_admin(request)  # only a dry run (with the admin token) marks data simulated
-    study = studies.get_public_or_raise(session=session, slug=slug)
+    study = studies.get(session=session, slug=slug)
+    if study is None:
+        raise NotFoundError(f"no study {slug!r}")
+    key = _pilot_key(body)
+    if key is not None and not recruitment.pilot_key_matches(study, key):
+        raise recruitment.PilotKeyError()
     cookie = COOKIE_PREFIX + slug
     participant, token, created = participants.create_or_resume(
         session=session,
@@ -47,6 +83,7 @@ def join_study(
         user_agent=request.headers.get("user-agent"),
         cookie_token=request.cookies.get(cookie),
         simulated=simulated,
+        pilot=key is not None,
     )
     response.status_code = 201 if created else 200
     secure = request.app.state.settings.cookie_secure or request.url.scheme == "https"
@@ -76,7 +113,11 @@ def advance(actor: ActorDep, body: AdvanceIn | None = None) -> dict:
     rt_ms = None if body.rt_ms is None else round(body.rt_ms)
     with actor.turn() as participant:
         flow.advance(
-            session=actor.session, participant=participant, choice=body.choice, rt_ms=rt_ms
+            session=actor.session,
+            participant=participant,
+            choice=body.choice,
+            rt_ms=rt_ms,
+            events=body.events,
         )
         return actor.settle()
 
@@ -108,5 +149,38 @@ def rate(body: RatingIn, actor: ActorDep) -> dict:
             item_index=body.item_index,
             ratings=body.ratings,
             rt_ms=round(body.rt_ms),
+            events=body.events,
+        )
+        return actor.settle()
+
+
+@router.post("/participant/checks")
+def answer_check(body: CheckIn, actor: ActorDep) -> dict:
+    """Record the answer to the due attention check and return the new state."""
+    with actor.turn() as participant:
+        db = actor.resources.query_db(studies.participant_config(participant))
+        flow.answer_check(
+            session=actor.session,
+            db=db,
+            participant=participant,
+            check_index=body.check_index,
+            choice=body.choice,
+            rt_ms=round(body.rt_ms),
+            events=body.events,
+        )
+        return actor.settle()
+
+
+@router.post("/participant/comprehension")
+def answer_comprehension(body: ComprehensionIn, actor: ActorDep) -> dict:
+    """Record one attempt at the comprehension questions and return the new state."""
+    with actor.turn() as participant:
+        flow.answer_comprehension(
+            session=actor.session,
+            participant=participant,
+            attempt=body.attempt,
+            answers=body.answers,
+            rt_ms=round(body.rt_ms),
+            events=body.events,
         )
         return actor.settle()

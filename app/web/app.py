@@ -14,12 +14,13 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 
-from app.study import studies
+from app.study import monitoring, studies
 from app.study.background import BackgroundPlanner
 from app.study.db import make_engine, make_sessionmaker
 from app.study.learning.runtime import Resources
 from app.study.learning.turn import ParticipantLocks
-from app.web import admin_api, admin_pages, api, dryrun, errors, pages, security
+from app.web import admin_api, admin_pages, admin_study_ops, api, dryrun, errors, pages, security
+from app.web.admin_quality import router as quality_router
 from app.web.auth import ensure_admin_token
 from app.web.settings import Settings
 
@@ -46,7 +47,16 @@ def create_app(settings: Settings) -> FastAPI:
         # the sync routes' threadpool (anyio's default: 40 threads, too few for 200 participants)
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.threads
         await run_in_threadpool(warm_up, app)
+        # this process's heartbeat rows (the monitoring page's worker health)
+        heartbeat = monitoring.HeartbeatWriter(
+            sessions,
+            lambda: monitoring.process_report(
+                resources, planner, {"busy_503": errors.busy_responses()}
+            ),
+        )
+        await run_in_threadpool(heartbeat.start)  # the first beat before the first request
         yield
+        heartbeat.close()
         if planner is not None:
             planner.close()
         resources.close()
@@ -68,6 +78,8 @@ def create_app(settings: Settings) -> FastAPI:
     app.include_router(admin_api.router)
     app.include_router(pages.router)
     app.include_router(admin_pages.router)
+    app.include_router(quality_router)  # issue 12: exclusions, flags, check pass rates
+    app.include_router(admin_study_ops.router)
     errors.install(app)
     security.install(app, settings)
     return app

@@ -1,5 +1,7 @@
 """Request dependencies: the per-request session, the authenticated participant (a thin actor
-over ``app.study.learning.turn``)."""
+over ``app.study.learning.turn``). Each participant request first marks the study's sessions
+past the time limit timed out (``recruitment.mark_timed_out``); a timed-out participant's
+requests are 410 with the study's ``timed_out_text``."""
 
 from __future__ import annotations
 
@@ -11,11 +13,12 @@ from typing import Annotated
 from fastapi import Depends, Request
 from sqlalchemy.orm import Session
 
-from app.study import faults, participants
+from app.study import faults, participants, recruitment
 from app.study.learning import turn
 from app.study.learning.runtime import Resources
 from app.study.learning.turn import ParticipantLocks, Schedule
 from app.study.models import Participant
+from app.study.studies import config_of
 
 COOKIE_PREFIX = "rdyn_p_"
 
@@ -84,7 +87,10 @@ SessionDep = Annotated[Session, Depends(get_session, scope="function")]
 def current_actor(request: Request, session: SessionDep) -> Actor:
     """Authenticate the request's participant (Bearer token or cookie) or raise 401."""
     participant = participants.authenticate(session=session, tokens=presented_tokens(request))
+    recruitment.mark_timed_out(session=session, study=participant.study)  # lazily, issue 12
     session.commit()  # never wait for a participant lock while holding the SQLite write lock
+    if participant.phase == "timed_out":  # the session is over: say so with the study's text
+        raise recruitment.SessionTimedOutError(config_of(participant.study).timed_out_text)
     state = request.app.state
     planner = getattr(state, "planner", None)
     background = None if planner is None else planner.schedule

@@ -9,6 +9,7 @@ r (eq. 12). ``client`` is any httpx-style client: a real server or the app in-pr
 
 from __future__ import annotations
 
+import itertools
 import os
 import socket
 import threading
@@ -24,7 +25,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.core.metrics import alignment, parameter_labels
 from app.core.model import ModelSpec, choice_probabilities, transition_matrices
 from app.core.users import SimulatedUser, draw_ground_truth
-from app.study import models
+from app.study import models, quality
 from app.study.errors import NotFoundError
 from app.study.learning.runtime import model_spec
 from app.study.models import utcnow
@@ -35,6 +36,9 @@ API = "/api/v1"
 # drift: 1-50 in the form, 1-200 in the API). 50: a dry run runs in the serving process, on
 # the cores real participants use, and 50 runs already show r per query with a usable spread.
 DRY_RUN_SIZE = (1, 50)
+
+
+CHECK_ACCURACY = 0.97  # the noisy user's chance of answering a check question right
 
 
 class DryRunError(RuntimeError):
@@ -70,22 +74,49 @@ class DryRunReport:
     rows: list[dict] = field(default_factory=list)  # participant, iteration, r_<label>...
     answer_seconds: list[float] = field(default_factory=list)
     participant_ids: list[str] = field(default_factory=list)
+    answer_participants: list[int] = field(default_factory=list)  # whose answer each time is
+    conditions: list[str | None] = field(default_factory=list)  # each participant's condition
 
-    def mean_r(self) -> list[dict]:
-        """Mean r across participants per query count."""
+    def mean_r(self, participants: set[int] | None = None) -> list[dict]:
+        """Mean r across participants (all, or those in ``participants``) per query count."""
+        rows = [r for r in self.rows if participants is None or r["participant"] in participants]
         out = []
-        for it in sorted({row["iteration"] for row in self.rows}):
-            group = [row for row in self.rows if row["iteration"] == it]
+        for it in sorted({row["iteration"] for row in rows}):
+            group = [row for row in rows if row["iteration"] == it]
             means = {f"r_{v}": float(np.mean([g[f"r_{v}"] for g in group])) for v in self.labels}
             out.append({"iteration": it, "participants": len(group), **means})
         return out
 
-    def timing(self) -> dict[str, float | None]:
-        """Median and 90th percentile of the time per answer (s)."""
-        if not self.answer_seconds:
+    def timing(self, participants: set[int] | None = None) -> dict[str, float | None]:
+        """Median and 90th percentile of the time per answer (s), of all participants or of
+        those in ``participants``."""
+        xs = np.asarray(
+            [
+                t
+                for t, i in itertools.zip_longest(self.answer_seconds, self.answer_participants)
+                if participants is None or i in participants
+            ]
+        )
+        if not xs.size:
             return {"median": None, "p90": None, "n": 0}
-        xs = np.asarray(self.answer_seconds)
         return {"median": float(np.median(xs)), "p90": float(np.quantile(xs, 0.9)), "n": xs.size}
+
+    def by_condition(self) -> list[dict]:
+        """Mean r per query count and the time per answer of each condition's participants
+        (one group "(none)" when the study has no conditions)."""
+        names = sorted({c or "" for c in self.conditions})
+        out = []
+        for name in names:
+            mine = {i for i, c in enumerate(self.conditions) if (c or "") == name}
+            out.append(
+                {
+                    "condition": name or "(none)",
+                    "participants": len(mine),
+                    "mean_r": self.mean_r(mine),
+                    "timing": self.timing(mine),
+                }
+            )
+        return out
 
     def table(self) -> str:
         """A Markdown table of mean r per query count, and the answer times."""
@@ -100,6 +131,17 @@ class DryRunReport:
                 f"\ntime per answer: median {t['median'] * 1000:.0f} ms, "
                 f"p90 {t['p90'] * 1000:.0f} ms ({t['n']} answers)"
             )
+        groups = self.by_condition()
+        if len(groups) > 1:
+            for group in groups:
+                last = group["mean_r"][-1] if group["mean_r"] else None
+                cells = (
+                    ", ".join(f"r {v} {last[f'r_{v}']:.3f}" for v in self.labels) if last else ""
+                )
+                lines.append(
+                    f"condition {group['condition']}: {group['participants']} participants"
+                    + (f", after {last['iteration']} queries {cells}" if last else "")
+                )
         return "\n".join(lines)
 
     def as_dict(self) -> dict:
@@ -112,6 +154,8 @@ class DryRunReport:
             "rows": self.rows,
             "timing": self.timing(),
             "participant_ids": self.participant_ids,
+            "conditions": self.conditions,
+            "by_condition": self.by_condition(),
         }
 
 
@@ -150,11 +194,43 @@ class SimulatedSession:
         return _ok(self.client.get(f"{API}/participant/state", headers=self.headers), "state")
 
     def start(self) -> dict:
-        """Consent, leave the instructions, answer the practice at random; the learning state."""
-        self.post("consent", {"agree": True})
-        self.post("advance", {})
+        """Consent, leave the instructions (answering any comprehension questions), answer the
+        practice at random; the learning state (or the screened-out one)."""
+        state = self.post("consent", {"agree": True})
+        while state["phase"] == "instructions" and "comprehension" in state["step"]:
+            state = self.comprehend(state["step"]["comprehension"])
+        if state["phase"] == "instructions":
+            state = self.post("advance", {})
+        if state["phase"] != "practice":
+            return state
         choice = "A" if self.user.rng.random() < 0.5 else "B"
         return self.post("advance", {"choice": choice, "rt_ms": 1000})
+
+    def right(self) -> bool:
+        """Whether this answer to a check is right: always for the oracle, with probability
+        ``CHECK_ACCURACY`` for the noisy user."""
+        return self.user.kind == "oracle" or self.user.rng.random() < CHECK_ACCURACY
+
+    def comprehend(self, comprehension: dict) -> dict:
+        """Answer one attempt at the comprehension questions (``quality.COMPREHENSION``)."""
+        correct = {q.id: q.correct for q in quality.COMPREHENSION}
+        answers = {}
+        for q in comprehension["questions"]:
+            wrong = [o["id"] for o in q["options"] if o["id"] != correct[q["id"]]]
+            answers[q["id"]] = correct[q["id"]] if self.right() else wrong[0]
+        body = {"attempt": comprehension["attempt"], "answers": answers, "rt_ms": 5000}
+        return self.post("comprehension", body)
+
+    def check(self, step: dict) -> dict:
+        """Answer an attention check: the option whose car leaves the road (or collides)."""
+
+        def odd(clip: dict) -> bool:
+            return clip.get("manoeuvre") == "drift_shoulder" or clip["collision"]["any"]
+
+        expected = "A" if odd(step["options"]["A"]) else "B"
+        choice = expected if self.right() else ("B" if expected == "A" else "A")
+        body = {"check_index": step["check_index"], "choice": choice, "rt_ms": 1500}
+        return self.post("checks", body)
 
     def answer(self, step: dict) -> tuple[dict, float]:
         """Answer the shown sub-query as the user model would; (new state, seconds)."""
@@ -224,7 +300,22 @@ def run_dry_run(
         _run_one(sim, truth, spec, queries, report, i)
         if progress is not None:
             progress(i + 1)
+    report.conditions = participant_conditions(client, slug, admin_headers, report.participant_ids)
     return report
+
+
+def participant_conditions(
+    client,  # noqa: ANN001
+    slug: str,
+    admin_headers: dict,
+    ids: list[str],
+) -> list[str | None]:
+    """The condition of each of the simulated participants ``ids`` (the participants export)."""
+    url = f"{API}/studies/{slug}/export/participants.json"
+    params = {"simulated": "true", "excluded": "true"}
+    rows = _ok(client.get(url, params=params, headers=admin_headers), url)
+    by_id = {row["participant_id"]: row["condition"] for row in rows}
+    return [by_id.get(pid) for pid in ids]
 
 
 def _record_r(
@@ -244,15 +335,21 @@ def _run_one(
     i: int,
 ) -> None:
     state = sim.start()
+    if state["phase"] != "learning":
+        return  # screened out by the comprehension check
     total = state["progress"]["total"]
     limit = total if queries is None else min(queries, total)
     _record_r(sim, truth, spec, 0, report, i)
-    while state["phase"] == "learning" and state["step"]["kind"] == "subquery":
+    while state["phase"] == "learning" and state["step"]["kind"] in ("subquery", "check"):
         step = state["step"]
+        if step["kind"] == "check":  # an attention check: never part of the learning
+            state = sim.check(step)
+            continue
         if step["query_index"] >= limit:
             return  # stopped early on purpose (--queries below the study's N)
         state, seconds = sim.answer(step)
         report.answer_seconds.append(seconds)
+        report.answer_participants.append(i)
         if step["subquery"] == spec.subqueries:
             _record_r(sim, truth, spec, step["query_index"] + 1, report, i)
     deadline = time.monotonic() + 600

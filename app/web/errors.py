@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response
@@ -9,11 +11,18 @@ from jinja2 import TemplateNotFound
 from sqlalchemy import exc as sa_exc
 from starlette.exceptions import HTTPException
 
+from app.study import monitoring
 from app.study.errors import StudyError
+
+INTERNAL_MESSAGE = "Internal server error"
+MAX_PENDING_RECORDS = 16  # an error storm must not start a thread per request
+_pending = threading.BoundedSemaphore(MAX_PENDING_RECORDS)
 
 
 def _wants_json(request: Request) -> bool:
-    return request.url.path.startswith("/api/")
+    """The API and the pages' JSON twins (``….json``) answer errors as JSON."""
+    path = request.url.path
+    return path.startswith("/api/") or path.endswith(".json")
 
 
 BUSY_MESSAGE = "The server is busy; please retry"
@@ -43,6 +52,41 @@ def error_response(
         )
     except TemplateNotFound:
         return PlainTextResponse(f"{status}: {message}", status_code=status, headers=headers)
+
+
+_busy = {"responses": 0}
+_busy_lock = threading.Lock()
+
+
+def _count_busy() -> None:
+    with _busy_lock:
+        _busy["responses"] += 1
+
+
+def busy_responses() -> int:
+    """503 answers of this process because the database was locked or unavailable."""
+    with _busy_lock:
+        return _busy["responses"]
+
+
+def record_server_error(request: Request, status: int, detail: str) -> None:
+    """Count a 5xx response on the monitoring page: a ``ServerError`` row written by a thread
+    in a session of its own, so neither a slow nor a broken database can delay or hide the
+    error being answered (best effort: dropped when many are pending)."""
+    sessions = getattr(request.app.state, "sessions", None)
+    if sessions is None or not _pending.acquire(blocking=False):
+        return
+    params = request.scope.get("path_params") or {}
+    slug = params.get("slug") if isinstance(params.get("slug"), str) else None
+
+    def write() -> None:
+        try:
+            path = request.url.path
+            monitoring.record_error(sessions, path=path, status=status, detail=detail, slug=slug)
+        finally:
+            _pending.release()
+
+    threading.Thread(target=write, name="rdyn-server-error", daemon=True).start()
 
 
 def _validation_message(exc: RequestValidationError) -> str:
@@ -84,6 +128,10 @@ def install(app: FastAPI) -> None:
 
     def _unavailable(request: Request, _exc: Exception) -> Response:
         # The session dependency has already rolled the request's transaction back.
+        # Counted in this process only (the heartbeat reports it): writing a row into the
+        # database that is busy or down would wait on it, and would write in a request that
+        # must change nothing.
+        _count_busy()
         headers = {"Retry-After": str(BUSY_RETRY_AFTER_S)}
         return error_response(request, 503, BUSY_MESSAGE, headers)
 
@@ -96,12 +144,21 @@ def install(app: FastAPI) -> None:
         # session dependency has rolled back, so nothing of the request is stored.
         return error_response(request, 422, UNSTORABLE_MESSAGE)
 
+    @app.exception_handler(Exception)
+    def _internal(request: Request, exc: Exception) -> Response:
+        # Starlette's ServerErrorMiddleware calls this for any unhandled exception (and
+        # re-raises it for the server's log afterwards).
+        record_server_error(request, 500, f"{type(exc).__name__}: {exc}"[:2000])
+        return error_response(request, 500, INTERNAL_MESSAGE)
+
     @app.exception_handler(RequestValidationError)
     def _validation(request: Request, exc: RequestValidationError) -> Response:
         return error_response(request, 422, _validation_message(exc))
 
     @app.exception_handler(HTTPException)
     def _http(request: Request, exc: HTTPException) -> Response:
+        if exc.status_code >= 500:
+            record_server_error(request, exc.status_code, str(exc.detail))
         if _wants_json(request) or exc.status_code < 400:
             return JSONResponse({"detail": exc.detail}, exc.status_code, headers=exc.headers)
         return error_response(request, exc.status_code, str(exc.detail))

@@ -12,6 +12,9 @@ Choice = Literal["A", "B"]
 MAX_INDEX = 1_000_000
 Millis = Annotated[float, Field(ge=0, le=86_400_000)]
 Param = Annotated[str, StringConstraints(max_length=500)] | StrictInt | float | StrictBool | None
+# a trial's focus/blur/visibility changes, plays, replays and watch times (size bounded again
+# by flow.MAX_EVENTS_BYTES)
+Events = Annotated[list[Any], Field(max_length=2000)] | None
 
 
 class ParticipantIn(BaseModel):
@@ -22,6 +25,8 @@ class ParticipantIn(BaseModel):
         dict[Annotated[str, StringConstraints(max_length=100)], Param], Field(max_length=50)
     ] = Field(default_factory=dict)
     simulated: StrictBool = False  # a dry-run participant; needs the admin token
+    # the pilot link's key (issue 12); the page's ?pilot=KEY in params is read as well
+    pilot_key: Annotated[str, StringConstraints(max_length=200)] | None = None
 
 
 class ParticipantOut(BaseModel):
@@ -42,6 +47,7 @@ class AdvanceIn(BaseModel):
 
     choice: Choice | None = None
     rt_ms: Millis | None = None
+    events: Events = None  # the practice trial's events (focus/blur, plays, watch times)
 
 
 class AnswerIn(BaseModel):
@@ -52,7 +58,7 @@ class AnswerIn(BaseModel):
     choice: Choice
     rt_ms: Millis
     replays: Annotated[StrictInt, Field(ge=0, le=100_000)] | None = None
-    events: Annotated[list[Any], Field(max_length=2000)] | None = None
+    events: Events = None
 
 
 class RatingIn(BaseModel):
@@ -67,3 +73,28 @@ class RatingIn(BaseModel):
         Field(min_length=1, max_length=20),
     ]
     rt_ms: Millis
+    events: Events = None
+
+
+class CheckIn(BaseModel):
+    """The answer to an attention check: which option ("A" = node 2p+1) leaves the road."""
+
+    check_index: Annotated[StrictInt, Field(ge=0, le=MAX_INDEX)]
+    choice: Choice
+    rt_ms: Millis
+    events: Events = None
+
+
+class ComprehensionIn(BaseModel):
+    """One attempt at the comprehension questions: question id → chosen option id."""
+
+    attempt: Annotated[StrictInt, Field(ge=0, le=MAX_INDEX)]
+    answers: Annotated[
+        dict[
+            Annotated[str, StringConstraints(max_length=40)],
+            Annotated[str, StringConstraints(max_length=40)],
+        ],
+        Field(max_length=20),
+    ]
+    rt_ms: Millis
+    events: Events = None

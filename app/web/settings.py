@@ -76,6 +76,11 @@ class Settings:
         "",
         "comma-separated proxy addresses whose X-Forwarded-Proto/-For are trusted; empty: none",
     )
+    public_index: bool = _setting(
+        False,
+        "list the open studies (by public title) on / and GET /api/v1/studies; off: / is a "
+        "neutral page and the API list is 404 (participants come by their study link)",
+    )
     login_max_failures: int = _setting(5, "failed admin logins per client address per window")
     login_window_seconds: int = _setting(300, "window (s) of the admin login rate limit")
 

@@ -145,6 +145,9 @@ def upgrade() -> None:
     with op.batch_alter_table("rating_items", schema=None) as batch_op:
         batch_op.add_column(sa.Column("events", sa.JSON(), nullable=True))
 
+    with op.batch_alter_table("practice_answers", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("events", sa.JSON(), nullable=True))
+
     # every existing study's current configuration is its first stored version
     studies = sa.table(
         "studies",
@@ -183,6 +186,9 @@ def upgrade() -> None:
 
 def downgrade() -> None:
     """Revert this revision."""
+    with op.batch_alter_table("practice_answers", schema=None) as batch_op:
+        batch_op.drop_column("events")
+
     with op.batch_alter_table("rating_items", schema=None) as batch_op:
         batch_op.drop_column("events")
 

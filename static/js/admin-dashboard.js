@@ -1,5 +1,6 @@
-// Live study dashboard: polls the page's JSON twin (body[data-json]) and redraws the counts and
-// participant tables; runs a dry run (POST, then polls the job) and shows its r table.
+// Live study dashboard: polls the page's JSON twin (body[data-json]) and redraws the counts, the
+// participant tables (real, pilot, simulated) and the monitoring panel; runs a dry run (POST,
+// then polls the job) and shows its r table.
 (function () {
   "use strict";
 
@@ -31,22 +32,98 @@
     if (!body) return;
     body.replaceChildren();
     if (!group.participants.length) {
-      el("td", { colspan: 6, class: "muted" }, el("tr", {}, body), "None yet.");
+      el("td", { colspan: 7, class: "muted" }, el("tr", {}, body), "None yet.");
       return;
     }
     for (const p of group.participants) {
-      const tr = el("tr", { "data-state": p.state }, body);
+      const attrs = { "data-state": p.state };
+      if (p.excluded) attrs["data-excluded"] = p.exclusion.rule;
+      const tr = el("tr", attrs, body);
       const who = el("td", {}, tr);
       el("a", { href: `/admin/participants/${encodeURIComponent(p.id)}` }, who, p.external_id || p.id.slice(0, 8));
       if (p.simulated) {
         who.append(" ");
         el("span", { class: "tag tag-simulated" }, who, "simulated");
       }
+      if (p.pilot) {
+        who.append(" ");
+        el("span", { class: "tag tag-pilot" }, who, "pilot");
+      }
       el("td", {}, tr, p.condition || "–");
       el("span", { class: `state state-${p.state}` }, el("td", {}, tr), p.state.replace("_", " "));
       el("td", {}, tr, p.phase);
       el("td", {}, tr, `${p.last_seen_minutes} min ago`);
       el("time", { datetime: p.created_at }, el("td", {}, tr), `${p.created_at.slice(0, 16).replace("T", " ")} UTC`);
+      const excluded = el("td", {}, tr);
+      if (p.excluded) {
+        const rule = p.exclusion.rule;
+        el("span", { class: "state state-declined tag-excluded", title: `${rule}: ${p.exclusion.reason}` }, excluded,
+          `excluded: ${rule.replaceAll("_", " ")}`);
+      } else {
+        excluded.textContent = "–";
+      }
+    }
+  }
+
+  function status(parent, cls, text) {
+    el("span", { class: `state ${cls}` }, parent, text);
+  }
+
+  function renderMonitoring(m) {
+    const panel = document.getElementById("monitoring");
+    if (!panel || !m) return;
+    const stuck = panel.querySelector('[data-stat="n_stuck"]');
+    if (stuck) stuck.textContent = String(m.n_stuck);
+    const active = panel.querySelector("table.monitoring-table tbody");
+    active.replaceChildren();
+    if (!m.active.length) el("td", { colspan: 7, class: "muted" }, el("tr", {}, active), "Nobody is in the study right now.");
+    for (const a of m.active) {
+      const tr = el("tr", { "data-stuck": a.stuck ? "true" : "false" }, active);
+      el("a", { href: `/admin/participants/${encodeURIComponent(a.id)}` }, el("td", {}, tr), a.external_id || a.id.slice(0, 8));
+      for (const v of [a.kind, a.condition || "–", a.step, seconds(a.seconds_in_step), `${seconds(a.seconds_since_seen)} ago`]) {
+        el("td", {}, tr, v);
+      }
+      const cell = el("td", {}, tr);
+      if (a.stuck) status(cell, "state-abandoned", "stuck");
+      else if (a.polling) status(cell, "state-in_progress", "on the page");
+      else status(cell, "", "idle");
+    }
+    const total = panel.querySelector('[data-funnel="total"]');
+    if (total) total.textContent = String(m.funnel.total);
+    const funnel = panel.querySelector("table.funnel-table tbody");
+    funnel.replaceChildren();
+    for (const s of m.funnel.steps) {
+      const tr = el("tr", { "data-step": s.step }, funnel);
+      el("td", {}, tr, s.step);
+      el("td", {}, tr, s.reached);
+      const share = el("td", {}, tr);
+      const pct = `${Math.round(100 * s.fraction)} %`;
+      el("progress", { max: Math.max(m.funnel.total, 1), value: s.reached }, share, pct);
+      share.append(` ${pct}`);
+    }
+    for (const [o, n] of Object.entries(m.funnel.outcomes)) {
+      const span = panel.querySelector(`[data-outcome="${o}"]`);
+      if (span) span.textContent = String(n);
+    }
+    const workers = panel.querySelector("table.workers-table tbody");
+    workers.replaceChildren();
+    if (!m.workers.length) el("td", { colspan: 6, class: "muted" }, el("tr", {}, workers), "No heartbeat yet.");
+    for (const w of m.workers) {
+      const tr = el("tr", { "data-alive": w.alive ? "true" : "false" }, workers);
+      el("td", {}, tr, w.server);
+      el("td", {}, tr, w.role);
+      const alive = el("td", {}, tr);
+      if (w.alive) status(alive, "state-completed", "alive");
+      else status(alive, "state-declined", "not seen");
+      el("td", {}, tr, w.queue_length);
+      const last = el("td", {}, tr);
+      if (w.last_item_at) el("time", { datetime: w.last_item_at }, last, `${w.last_item_at.slice(11, 19)} UTC`);
+      else last.textContent = "–";
+      el("td", {}, tr, `${seconds(w.seconds_since_seen)} ago`);
+    }
+    for (const key of ["study_last_24h", "study_total", "last_24h", "total"]) {
+      const span = panel.querySelector(`[data-errors="${key}"]`);
+      if (span) span.textContent = String(m.errors[key]);
     }
   }
 
@@ -65,11 +142,13 @@
       const response = await fetch(url, { headers: { Accept: "application/json" }, credentials: "same-origin" });
       if (!response.ok) throw new Error(`HTTP ${response.status}`);
       const data = await response.json();
-      renderCounts("real", data.real);
-      renderCounts("simulated", data.simulated);
-      renderParticipants("real", data.real);
-      renderParticipants("simulated", data.simulated);
+      for (const kind of ["real", "pilot", "simulated"]) {
+        if (!data[kind]) continue;
+        renderCounts(kind, data[kind]);
+        renderParticipants(kind, data[kind]);
+      }
       renderConditions(data.conditions);
+      renderMonitoring(data.monitoring);
       document.getElementById("refresh-note").textContent = `Updated ${data.generated_at.slice(11, 19)} UTC`;
     } catch (error) {
       document.getElementById("refresh-note").textContent = `Could not refresh (${error.message}); retrying.`;
@@ -91,6 +170,27 @@
     if (t && t.n) {
       el("p", { class: "muted" }, parent,
         `Server time per answer: median ${(t.median * 1000).toFixed(0)} ms, p90 ${(t.p90 * 1000).toFixed(0)} ms (${t.n} answers).`);
+    }
+    const groups = result.by_condition || [];
+    if (groups.length > 1) conditionTables(result, groups, parent);
+  }
+
+  function conditionTables(result, groups, parent) {
+    el("h3", {}, parent, "Per condition");
+    const table = el("table", { class: "data-table r-condition-table" }, parent);
+    const head = el("tr", {}, el("thead", {}, table));
+    for (const h of ["condition", "participants", "queries", ...result.labels.map((l) => `r ${l}`), "median time / answer"]) {
+      el("th", {}, head, h);
+    }
+    const body = el("tbody", {}, table);
+    for (const g of groups) {
+      const median = g.timing && g.timing.n ? `${(g.timing.median * 1000).toFixed(0)} ms` : "–";
+      for (const row of g.mean_r) {
+        const tr = el("tr", { "data-condition": g.condition }, body);
+        for (const v of [g.condition, row.participants, row.iteration]) el("td", {}, tr, v);
+        for (const l of result.labels) el("td", {}, tr, Number(row[`r_${l}`]).toFixed(3));
+        el("td", {}, tr, median);
+      }
     }
   }
 

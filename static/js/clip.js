@@ -310,6 +310,8 @@
       this.stop();
       this.plays += 1;
       this.playing = true;
+      // clipstart / clipstopped / clipended: the trial log counts plays and watch time
+      this.container.dispatchEvent(new CustomEvent("clipstart", { bubbles: true }));
       this.root.classList.add("is-playing");
       this.root.classList.remove("has-ended");
       const start = startTime === undefined ? performance.now() : startTime;
@@ -340,6 +342,8 @@
         this.endedCount += 1;
         this.root.classList.add("has-ended");
         this.container.dispatchEvent(new CustomEvent("clipended", { bubbles: true }));
+      } else {
+        this.container.dispatchEvent(new CustomEvent("clipstopped", { bubbles: true }));
       }
       const resolve = this._resolve;
       this._resolve = null;

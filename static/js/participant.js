@@ -82,7 +82,8 @@
 
   function stepKey(state) {
     const s = state.step || {};
-    return JSON.stringify([state.phase, s.kind, s.query_index, s.subquery, s.item_index]);
+    const attempt = s.comprehension ? s.comprehension.attempt : undefined;
+    return JSON.stringify([state.phase, s.kind, s.query_index, s.subquery, s.item_index, s.check_index, attempt]);
   }
 
   function renderProgress(state) {
@@ -95,6 +96,8 @@
       text = `Rating ${step.item_index + 1} of ${p.total}`;
     } else if (step.kind === "practice") {
       text = "Practice question";
+    } else if (step.kind === "check") {
+      text = "Check question";
     }
     progressEl.hidden = text === null;
     if (text === null) return;

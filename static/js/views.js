@@ -82,6 +82,80 @@
     return { destroy() {} };
   }
 
+  // ---- the per-trial event log ------------------------------------------------------------
+  //
+  // Every trial (sub-query, check, comprehension page, rating item) logs, with t_ms since it
+  // was shown: "shown" (with the clip speed), focus / blur, page visibility ("hidden" /
+  // "visible"), each clip's "play" / "replay" / "ended" / "stopped", and the view's own steps
+  // ("unlock", "choose", ...). finish() adds one "watched" entry per clip: the milliseconds it
+  // was playing while the page was visible, and its plays. Sent as the answer's `events`.
+  const MAX_EVENTS = 1500;
+
+  function trialLog(ctx) {
+    const t0 = performance.now();
+    const events = [];
+    const clips = new Map();
+    const now = () => Math.round(performance.now() - t0);
+    const log = (type, extra) => {
+      if (events.length < MAX_EVENTS) events.push(Object.assign({ type, t_ms: now() }, extra));
+    };
+    const settle = (c) => {
+      if (c.since !== null) c.ms += performance.now() - c.since;
+      c.since = null;
+    };
+    const onVisibility = () => {
+      log(document.hidden ? "hidden" : "visible");
+      for (const c of clips.values()) {
+        if (document.hidden) settle(c);
+        else if (c.playing) c.since = performance.now();
+      }
+    };
+    const onFocus = () => log("focus");
+    const onBlur = () => log("blur");
+    document.addEventListener("visibilitychange", onVisibility);
+    window.addEventListener("focus", onFocus);
+    window.addEventListener("blur", onBlur);
+    log("shown", { speed: (ctx && ctx.clipSpeed) || 1, visible: !document.hidden });
+
+    function watch(player, name) {
+      const c = { ms: 0, since: null, playing: false, plays: 0 };
+      clips.set(name, c);
+      const box = player.container;
+      box.addEventListener("clipstart", () => {
+        c.plays += 1;
+        c.playing = true;
+        c.since = document.hidden ? null : performance.now();
+        log(c.plays > 1 ? "replay" : "play", { clip: name });
+      });
+      const end = (type) => () => {
+        settle(c);
+        c.playing = false;
+        log(type, { clip: name });
+      };
+      box.addEventListener("clipended", end("ended"));
+      box.addEventListener("clipstopped", end("stopped"));
+    }
+
+    // The events to send: the log so far and the watch time of every clip (not consumed, so a
+    // retried answer sends them again).
+    function finish() {
+      const watched = [];
+      for (const [name, c] of clips) {
+        settle(c);
+        if (c.playing && !document.hidden) c.since = performance.now();
+        watched.push({ type: "watched", clip: name, ms: Math.round(c.ms), plays: c.plays });
+      }
+      return events.concat(watched);
+    }
+
+    function destroy() {
+      document.removeEventListener("visibilitychange", onVisibility);
+      window.removeEventListener("focus", onFocus);
+      window.removeEventListener("blur", onBlur);
+    }
+    return { log, watch, finish, destroy };
+  }
+
   // ---- consent, instructions, done, declined -------------------------------------------------
 
   function consent(app, step, ctx) {
@@ -104,13 +178,27 @@
     return view;
   }
 
+  // The instructions with the example clip. With a comprehension check (step.comprehension)
+  // the button leads to its questions instead of the practice; after a wrong answer the
+  // instructions come back with the hints of the questions answered wrongly.
   function instructions(app, step, ctx) {
-    const next = button("Start the practice question", "button-primary", {
+    const comp = step.comprehension || null;
+    const label = comp ? "Continue to the questions" : "Start the practice question";
+    const next = button(label, "button-primary", {
       "data-action": "continue",
       disabled: Boolean(step.example),
     });
-    const children = [el("h1", { text: "Instructions" }), richText(step.text), legend()];
+    const children = [el("h1", { text: "Instructions" })];
+    if (comp && comp.hints && comp.hints.length) {
+      children.push(
+        el("div", { class: "banner banner-warning comprehension-hints", role: "alert" }, [
+          el("span", { text: `Not quite. Please read the instructions again. ${comp.hints.join(" ")}` }),
+        ]),
+      );
+    }
+    children.push(richText(step.text), legend());
     let player = null;
+    let questions = null;
     if (step.example) {
       const { card, player: p } = clipCard(step.example, "Example clip", ctx.clipSpeed, "example-card");
       player = p;
@@ -130,18 +218,103 @@
       replay.addEventListener("click", play);
       play();
     }
+    const section = el("section", { class: "panel panel-wide", "data-step-kind": "instructions" });
     next.addEventListener("click", () => {
       next.disabled = true;
-      ctx.act("POST", "/participant/advance", {});
+      if (!comp) {
+        ctx.act("POST", "/participant/advance", {});
+        return;
+      }
+      if (player) player.stop();
+      questions = comprehension(section, comp, ctx);
     });
     children.push(el("div", { class: "actions" }, [next]));
-    app.appendChild(el("section", { class: "panel panel-wide" }, children));
+    for (const child of children) section.appendChild(child);
+    app.appendChild(section);
     return {
       destroy() {
         if (player) player.stop();
+        if (questions) questions.destroy();
       },
       enable() {
-        next.disabled = false;
+        if (questions) questions.enable();
+        else next.disabled = false;
+      },
+    };
+  }
+
+  // The comprehension questions (one attempt): radio options in the server's (shuffled) order;
+  // the answers go to POST /participant/comprehension.
+  function comprehension(section, comp, ctx) {
+    const trial = trialLog(ctx);
+    const shownAt = performance.now();
+    const submit = button("Check my answers", "button-primary", { "data-action": "submit-comprehension", disabled: true });
+    const status = statusLine();
+    let sent = false;
+    const sets = comp.questions.map((q, i) => {
+      const choices = q.options.map((o) => {
+        const id = `comp-${i}-${o.id}`;
+        const input = el("input", { type: "radio", name: `comp-${q.id}`, value: o.id, id });
+        input.addEventListener("change", () => {
+          trial.log("answer", { question: q.id, option: o.id });
+          update();
+        });
+        const choiceLabel = el("label", { class: "comprehension-choice", for: id }, [input, el("span", { text: ` ${o.text}` })]);
+        // one option per line (CSSOM styles: the page's CSP allows no style attributes)
+        Object.assign(choiceLabel.style, { display: "block", margin: "0.45rem 0", cursor: "pointer" });
+        return choiceLabel;
+      });
+      const set = el("fieldset", { class: "comprehension-question", "data-question": q.id }, [
+        el("legend", { text: `${i + 1}. ${q.text}` }),
+        ...choices,
+      ]);
+      Object.assign(set.style, { border: "1px solid #d4d8e0", borderRadius: "8px", margin: "0 0 1rem", padding: "0.5rem 1rem" });
+      return set;
+    });
+    const answers = () => {
+      const out = {};
+      for (const q of comp.questions) {
+        const checked = section.querySelector(`input[name="comp-${q.id}"]:checked`);
+        if (checked) out[q.id] = checked.value;
+      }
+      return out;
+    };
+    function update() {
+      const missing = comp.questions.length - Object.keys(answers()).length;
+      submit.disabled = sent || missing > 0;
+      status.textContent = missing ? `Answer ${missing} more question${missing > 1 ? "s" : ""}.` : "";
+    }
+    submit.addEventListener("click", () => {
+      if (sent) return;
+      sent = true;
+      submit.disabled = true;
+      trial.log("submit");
+      ctx.act("POST", "/participant/comprehension", {
+        attempt: comp.attempt,
+        answers: answers(),
+        rt_ms: Math.round(performance.now() - shownAt),
+        events: trial.finish(),
+      });
+    });
+    const left = comp.attempts - comp.attempt;
+    section.replaceChildren(
+      el("h1", { text: "A few questions about the task" }),
+      el("p", {
+        class: "hint",
+        text: `Please answer these questions about the instructions (${left} attempt${left > 1 ? "s" : ""} left).`,
+      }),
+      ...sets,
+      el("div", { class: "actions" }, [submit, status]),
+    );
+    section.dataset.stepKind = "comprehension";
+    section.dataset.attempt = String(comp.attempt);
+    window.scrollTo(0, 0);
+    update();
+    return {
+      destroy: trial.destroy,
+      enable() {
+        sent = false;
+        update();
       },
     };
   }
@@ -193,6 +366,32 @@
     return view;
   }
 
+  // Screened out by a check: thanks, the screen-out code and a link back to the recruiter;
+  // never a rejection (the text asks the participant to return the study).
+  function screenedOut(app, step) {
+    const children = [el("h1", { text: "Thank you" }), richText(step.text)];
+    if (step.code) {
+      const code = el("code", { class: "screen-out-code", text: step.code });
+      const copy = button("Copy code", "button-secondary button-small", { "data-action": "copy" });
+      copy.addEventListener("click", async () => {
+        try {
+          await navigator.clipboard.writeText(step.code);
+          copy.textContent = "Copied";
+        } catch (err) {
+          copy.textContent = "Select the code to copy it";
+        }
+      });
+      children.push(el("p", { text: "Your code:" }), el("div", { class: "code-row" }, [code, copy]));
+    }
+    const target = step.url ? safeRedirect(step.url) : null;
+    if (target) {
+      children.push(el("div", { class: "actions" }, [el("a", { href: target, class: "button button-primary", text: "Back to the recruitment site" })]));
+    }
+    const view = simpleView(app, children);
+    app.firstElementChild.dataset.stepKind = "screened_out";
+    return view;
+  }
+
   function declined(app, step) {
     return simpleView(app, [
       el("h1", { text: "Thank you" }),
@@ -204,9 +403,9 @@
   // ---- A/B sub-queries (practice and learning) ------------------------------------------------
 
   function choice(app, step, ctx, submit) {
-    const t0 = performance.now();
-    const events = [];
-    const log = (type, extra) => events.push(Object.assign({ type, t_ms: Math.round(performance.now() - t0) }, extra));
+    const trial = trialLog(ctx);
+    const log = trial.log;
+    const isCheck = step.kind === "check";
     const order = step.left === "B" ? ["B", "A"] : ["A", "B"];
     const status = statusLine();
     let unlockedAt = null;
@@ -217,6 +416,7 @@
     const context = clipCard(step.context, "What happened so far", ctx.clipSpeed, "context-card");
     const replayContext = button("Replay", "button-secondary button-small", { "data-action": "replay-context" });
     context.card.appendChild(el("div", { class: "card-controls" }, [replayContext]));
+    trial.watch(context.player, "context");
 
     const options = order.map((option, i) => {
       const label = i === 0 ? "A" : "B";
@@ -229,6 +429,7 @@
       });
       c.card.dataset.option = option;
       c.card.dataset.side = side;
+      trial.watch(c.player, option);
       c.card.appendChild(el("div", { class: "card-controls" }, [choose]));
       return Object.assign(c, { option, label, side, choose });
     });
@@ -246,7 +447,7 @@
       log("unlock");
       section.classList.add("is-unlocked");
       options.forEach((o) => (o.choose.disabled = false));
-      status.textContent = "Which car would you rather ride in? Choose A or B.";
+      status.textContent = isCheck ? `${step.question} Choose A or B.` : "Which car would you rather ride in? Choose A or B.";
     };
     const narrow = window.matchMedia("(max-width: 760px)");
     const playOptions = async () => {
@@ -295,7 +496,7 @@
       log("choose", { option: o.option, side: o.side, via });
       status.textContent = "Saving your answer…";
       slowNote = setTimeout(() => (status.textContent = "Preparing your next clips…"), 1500);
-      submit({ choice: o.option, rt_ms: Math.round(performance.now() - unlockedAt), replays, events });
+      submit({ choice: o.option, rt_ms: Math.round(performance.now() - unlockedAt), replays, events: trial.finish() });
     }
     for (const o of options) {
       o.choose.addEventListener("click", () => choose(o, "button"));
@@ -304,7 +505,8 @@
       });
     }
 
-    const heading = step.kind === "practice" ? "Practice: which car would you rather ride in?" : "Which car would you rather ride in?";
+    const HEADINGS = { practice: "Practice: which car would you rather ride in?", check: step.question };
+    const heading = HEADINGS[step.kind] || "Which car would you rather ride in?";
     const section = el(
       "section",
       {
@@ -313,6 +515,7 @@
         "data-query-index": step.query_index,
         "data-subquery": step.subquery,
         "data-left": step.left,
+        "data-check-index": isCheck ? step.check_index : null,
       },
       [
         el("div", { class: "query-head" }, [
@@ -320,6 +523,7 @@
           step.kind === "practice"
             ? el("p", { class: "practice-note", text: "This is a practice question; its answer is not used." })
             : null,
+          isCheck ? el("p", { class: "practice-note check-note", text: step.note || "" }) : null,
           el("p", {
             class: "hint",
             text: "First watch what happened so far, then the two ways it could go on. The choice unlocks when both have played.",
@@ -336,6 +540,7 @@
       destroy() {
         clearTimeout(slowNote);
         stopAll();
+        trial.destroy();
       },
       enable() {
         clearTimeout(slowNote);
@@ -348,8 +553,14 @@
     };
   }
 
+  function check(app, step, ctx) {
+    return choice(app, step, ctx, (a) =>
+      ctx.act("POST", "/participant/checks", { check_index: step.check_index, choice: a.choice, rt_ms: a.rt_ms, events: a.events }),
+    );
+  }
+
   function practice(app, step, ctx) {
-    return choice(app, step, ctx, (a) => ctx.act("POST", "/participant/advance", { choice: a.choice, rt_ms: a.rt_ms }));
+    return choice(app, step, ctx, (a) => ctx.act("POST", "/participant/advance", { choice: a.choice, rt_ms: a.rt_ms, events: a.events }));
   }
 
   function subquery(app, step, ctx) {
@@ -415,15 +626,18 @@
     let sequence = 0;
     let sent = false;
 
+    const trial = trialLog(ctx);
     const demo = clipCard(step.demo, "What happened so far", ctx.clipSpeed, "context-card");
     const replayDemo = button("Replay", "button-secondary button-small", { "data-action": "replay-demo" });
     demo.card.appendChild(el("div", { class: "card-controls" }, [replayDemo]));
+    trial.watch(demo.player, "demo");
 
     const items = step.clips.map((clip, i) => {
       const c = clipCard(clip, `Car ${i + 1}`, ctx.clipSpeed, "rating-card");
       const play = button("Play", "button-secondary button-small", { "data-action": "play" });
       const badge = el("span", { class: "watched-badge", text: "Not watched yet" });
       c.card.dataset.ratingId = String(clip.id);
+      trial.watch(c.player, String(clip.id));
       c.card.appendChild(el("div", { class: "card-controls" }, [play, badge]));
       c.card.appendChild(scale(i, `Car ${i + 1}: ${prompt}`, min, max, update));
       return Object.assign(c, { id: String(clip.id), play, badge });
@@ -515,7 +729,8 @@
       submitButton.disabled = true;
       stopAll();
       status.textContent = "Saving your ratings…";
-      const body = { item_index: step.item_index, ratings: ratings(), rt_ms: Math.max(0, Date.now() - started) };
+      trial.log("submit");
+      const body = { item_index: step.item_index, ratings: ratings(), rt_ms: Math.max(0, Date.now() - started), events: trial.finish() };
       ctx.act("POST", "/participant/ratings", body).then((ok) => {
         if (ok) ratingStore.clear(step);
       });
@@ -539,7 +754,10 @@
     update();
     playSequence(resumed ? items.filter((i) => !i.player.watched) : all);
     return {
-      destroy: stopAll,
+      destroy() {
+        stopAll();
+        trial.destroy();
+      },
       enable() {
         sent = false;
         update();
@@ -586,5 +804,5 @@
     return view;
   }
 
-  window.RDYN.views = { consent, instructions, practice, subquery, rating, done, declined, preparing };
+  window.RDYN.views = { consent, instructions, practice, subquery, check, rating, done, declined, screened_out: screenedOut, preparing };
 })();

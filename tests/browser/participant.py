@@ -33,16 +33,17 @@ CURRENT_JS = """() => {
 class Participant:
     """One participant on one page; `pid` is their Prolific id."""
 
-    def __init__(self, page: Page, base_url: str, pid: str | None = None):
+    def __init__(self, page: Page, base_url: str, pid: str | None = None, slug: str = STUDY):
         self.page = page
         self.base_url = base_url
+        self.slug = slug
         self.pid = pid or f"pw-{uuid.uuid4().hex[:12]}"
         self.errors: list[str] = []
         page.on("pageerror", lambda error: self.errors.append(str(error)))
 
     def open(self) -> None:
         """Follow the recruiter's study link."""
-        url = f"{self.base_url}/s/{STUDY}?PROLIFIC_PID={self.pid}&STUDY_ID=st1&SESSION_ID=se1"
+        url = f"{self.base_url}/s/{self.slug}?PROLIFIC_PID={self.pid}&STUDY_ID=st1&SESSION_ID=se1"
         self.page.goto(url)
 
     def agree(self) -> None:
@@ -112,5 +113,37 @@ class Participant:
 
     def completion_code(self) -> str:
         code = self.page.locator(".completion-code")
+        expect(code).to_be_visible(timeout=STEP_TIMEOUT_MS)
+        return code.inner_text()
+
+    # --- data-quality steps (issue 12): comprehension questions, attention checks ---
+
+    def to_comprehension(self) -> None:
+        """Watch the example clip and go on to the comprehension questions."""
+        go = self.page.get_by_role("button", name="Continue to the questions")
+        expect(go).to_be_enabled(timeout=STEP_TIMEOUT_MS)
+        go.click()
+        self.page.wait_for_selector("section[data-step-kind=comprehension]")
+
+    def answer_comprehension(self, answers: dict[str, str]) -> None:
+        """Tick one option id per question id and send the answers; wait for the next step."""
+        for question, option in answers.items():
+            self.page.locator(f"input[name=comp-{question}][value={option}]").check()
+        send = self.page.get_by_role("button", name="Check my answers")
+        expect(send).to_be_enabled()
+        self.mark_stale()
+        send.click()
+        self.wait_for_next_step()
+
+    def choose_option(self, option: str) -> dict:
+        """Choose tree option ``option`` ("A" = node 2p+1) wherever it is drawn; wait for the
+        next step. Returns the step answered."""
+        step = self.wait_for_choice()
+        side = next(o["side"] for o in step["options"] if o["option"] == option)
+        return self.choose("A" if side == "left" else "B")
+
+    def screen_out_code(self) -> str:
+        """The code on the screened-out page."""
+        code = self.page.locator(".screen-out-code")
         expect(code).to_be_visible(timeout=STEP_TIMEOUT_MS)
         return code.inner_text()

@@ -10,7 +10,9 @@ from app.study.learning import RatingItemRow, SelectionRow, SnapshotRow
 from app.study.models import PosteriorSnapshot, QuerySelection, RatingItem
 
 # Columns the database or a later action fills, not the computed row.
-NOT_COMPUTED = {"id", "participant_id", "created_at", "selected_at", "answered_at", "rt_ms"}
+NOT_COMPUTED = {
+    "id", "participant_id", "created_at", "selected_at", "answered_at", "rt_ms", "events"
+}  # fmt: skip
 
 
 @pytest.mark.parametrize(

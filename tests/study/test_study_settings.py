@@ -59,7 +59,8 @@ def test_the_api_schema_has_each_editable_setting_with_its_bounds():
 def test_the_form_shows_each_setting_of_its_fieldset_and_parses_it_back():
     context = admin_forms.form_context(None, None)
     shown = [s.name for _, group in context["groups"] for s in group]
-    on_form = [n for n, s in SETTINGS.items() if s.group in ("model", "flow", "texts")]
+    groups = [group for group, _ in admin_forms.GROUPS]  # model, flow, texts, recruitment, ...
+    on_form = [n for group in groups for n, s in SETTINGS.items() if s.group == group]
     assert shown == on_form
     values = admin_forms.form_values(None)
     config, errors = admin_forms.config_from_form(values)

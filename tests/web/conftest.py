@@ -164,12 +164,17 @@ class Env:
             return int(session.scalar(select(func.count()).select_from(model)))
 
     def counts(self) -> dict[str, int]:
-        """Row counts of every table."""
+        """Row counts of every table of study data (not the servers' own monitoring rows)."""
         return {m.__tablename__: self.count(m) for m in _models()}
 
 
+# written by the servers themselves (heartbeats every few seconds, 5xx responses), not data
+OPERATIONAL_TABLES = ("worker_heartbeats", "server_errors")
+
+
 def _models() -> list[type[Base]]:
-    return [mapper.class_ for mapper in Base.registry.mappers]
+    mappers = Base.registry.mappers
+    return [m.class_ for m in mappers if m.class_.__tablename__ not in OPERATIONAL_TABLES]
 
 
 @pytest.fixture

@@ -66,8 +66,11 @@ def test_every_admin_route_refuses_without_the_admin_token(env, credential: str)
     assert env.counts() == before
 
 
-def test_public_listing_still_works(env) -> None:  # noqa: ANN001
-    assert env.client().get("/api/v1/studies").json() == [{"slug": SLUG, "name": "Test study"}]
+def test_public_listing_is_off_by_default(env) -> None:  # noqa: ANN001
+    listed = env.client().get("/api/v1/studies")  # issue 12: RDYN_PUBLIC_INDEX, off by default
+    assert listed.status_code == 404 and "study link" in listed.json()["detail"]
+    one = env.client().get(f"/api/v1/studies/{SLUG}").json()  # by public title, never the name
+    assert one == {"slug": SLUG, "title": "How people judge driving"}
 
 
 def new_study(env, query_db_path, slug: str = "s2", **config: object):  # noqa: ANN001, ANN201
@@ -193,7 +196,7 @@ def test_write_responses_carry_the_counts(env, query_db_path) -> None:  # noqa: 
     for response in responses:
         assert response.status_code in (200, 201), response.text
         counts = response.json()["counts"]
-        assert set(counts) == {"real", "simulated"}, response.text
+        assert set(counts) == {"real", "simulated", "pilot"}, response.text
     assert responses[0].json()["counts"]["real"]["total"] == 0
     assert responses[-1].json()["counts"]["real"]["total"] == 1
 

@@ -207,4 +207,5 @@ def test_an_unknown_simulated_filter_is_422(env) -> None:  # noqa: ANN001
     url = f"/api/v1/studies/{SLUG}/export/participants.json"
     response = env.client().get(url, params={"simulated": "maybe"}, headers=ADMIN)
     assert response.status_code == 422, response.text
-    assert "true, false or all" in response.json()["detail"]
+    detail = response.json()["detail"]  # the cohort's message (app.study.cohort.Cohort.parse)
+    assert detail.startswith("simulated must be") and "true, false, all" in detail

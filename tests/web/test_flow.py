@@ -132,7 +132,7 @@ def test_declining_consent_ends_politely_and_stores_nothing_more(env):
 def test_pages_render_the_study_and_unknown_slugs_are_404(env):
     client = env.client()
     index = client.get("/")
-    assert index.status_code == 200 and "/s/test" in index.text
+    assert index.status_code == 200 and "/s/test" not in index.text  # no public index: issue 12
     page = client.get("/s/test?PROLIFIC_PID=abc")
     assert page.status_code == 200
     assert 'data-study-slug="test"' in page.text and 'data-api="/api/v1"' in page.text
@@ -141,9 +141,32 @@ def test_pages_render_the_study_and_unknown_slugs_are_404(env):
     assert missing.status_code == 404 and "nope" in missing.text
     api_missing = client.post("/api/v1/studies/nope/participants", json={})
     assert api_missing.status_code == 404 and api_missing.json()["detail"]
-    assert client.get("/api/v1/studies").json() == [{"slug": "test", "name": "Test study"}]
+    assert client.get("/api/v1/studies").status_code == 404  # test_recruitment.py: the index on
 
 
 def test_study_config_round_trips_unknown_keys():
     config = StudyConfig.from_json({"n_queries": 3, "future_key": 1})
     assert config.n_queries == 3 and config.extra == {"future_key": 1}
+
+
+def test_healthz_says_ok_when_the_database_answers(env) -> None:  # noqa: ANN001
+    response = env.client().get("/healthz")
+    assert response.status_code == 200
+    assert response.json() == {"status": "ok"}
+
+
+def test_the_practice_trial_stores_its_events_and_refuses_oversized_ones(env) -> None:  # noqa: ANN001
+    from app.study.models import PracticeAnswer
+
+    p = Participant(env.client(), "practice-events")
+    p.ok("consent", {"agree": True})
+    p.ok("advance", {})
+    huge = [{"type": "blur", "t_ms": i, "pad": "x" * 40} for i in range(2000)]
+    before = env.counts()
+    refused = p.post("advance", {"choice": "A", "rt_ms": 900, "events": huge})
+    assert refused.status_code == 422 and "events" in refused.text
+    assert env.counts() == before and p.state()["phase"] == "practice"
+    events = [{"type": "blur", "t_ms": 120}, {"type": "focus", "t_ms": 480}]
+    assert p.ok("advance", {"choice": "B", "rt_ms": 900, "events": events})["phase"] == "learning"
+    (row,) = rows(env, PracticeAnswer, participant_id=p.id)
+    assert (row.choice, row.rt_ms, row.events) == ("B", 900, events)

@@ -502,6 +502,6 @@ def test_an_unavailable_database_is_a_503(env, tmp_path) -> None:  # noqa: ANN00
     app = create_app(settings)
     gone.rmdir()
     with TestClient(app) as client:
-        response = client.get("/api/v1/studies")
+        response = client.get(f"/api/v1/studies/{SLUG}")  # the list is off by default (issue 12)
         assert response.status_code == 503, response.text
         assert response.json() == {"detail": "The server is busy; please retry"}

@@ -8,10 +8,12 @@ import hashlib
 import multiprocessing as mp
 import threading
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -194,6 +196,9 @@ class Resources:
         self._clips: OrderedDict[tuple, dict] = OrderedDict()
         self._clip_cache = clip_cache
         self._lock = threading.Lock()
+        # read-only activity counters for the monitoring heartbeat (app.study.monitoring)
+        self._activity = {"selections_in_flight": 0, "plans_in_flight": 0}
+        self._last: dict[str, datetime | None] = {"selection": None, "plan": None}
 
     def query_db(self, config: StudyConfig) -> QueryDatabase:
         """The study's query database, loaded once and checked against the stored checksum."""
@@ -229,15 +234,39 @@ class Resources:
         """Select the next query for a study (``shared``: see LockedSelector.select; the
         study's ``first_query_pool`` is the pool)."""
         selector = self.selector(config)
-        return selector.select(
-            theta,
-            weights,
-            exclude=exclude,
-            rng=rng,
-            shared=shared,
-            screen=screening(config),
-            pool=first_query_pool(config),
-        )
+        with self._counted("selections_in_flight", "selection"):
+            return selector.select(
+                theta,
+                weights,
+                exclude=exclude,
+                rng=rng,
+                shared=shared,
+                screen=screening(config),
+                pool=first_query_pool(config),
+            )
+
+    @contextmanager
+    def _counted(self, counter: str, last: str) -> Iterator[None]:
+        """Count the work in flight under ``counter``; on success stamp ``last``'s time."""
+        with self._lock:
+            self._activity[counter] += 1
+        try:
+            yield
+            with self._lock:
+                self._last[last] = datetime.now(UTC)
+        finally:
+            with self._lock:
+                self._activity[counter] -= 1
+
+    def activity(self) -> dict:
+        """Selections and plans waiting or running in this process now, and when the last
+        one of each finished (UTC, None before the first)."""
+        with self._lock:
+            return {
+                **self._activity,
+                "last_selection_at": self._last["selection"],
+                "last_plan_at": self._last["plan"],
+            }
 
     def warm_up(self, config: StudyConfig) -> None:
         """Build the study's selector (its worker processes start) and score the shared prior
@@ -274,6 +303,10 @@ class Resources:
         """``fn(work, resources)`` in a planner process (``planner_workers`` ≥ 1, started on
         first use; a process that died is replaced and the work run again) or in this thread
         (0). ``fn`` must be a module-level function and ``work`` picklable."""
+        with self._counted("plans_in_flight", "plan"):
+            return self._plan(fn, work)
+
+    def _plan(self, fn: Callable[[Any, Resources], Any], work: Any) -> Any:
         if self.planner_workers < 1:
             return fn(work, self)
         for attempt in range(2):

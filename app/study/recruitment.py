@@ -1,0 +1,282 @@
+"""Recruitment: the pilot key, admission (target size and quotas), the time limit, the time
+estimate of the consent page and the recruitment panel's links.
+
+Only real participants count toward the target size and the quotas (``app.study.cohort``:
+excluded ones do not count, so excluding a participant frees a place); pilot, preview and
+simulated participants never do. A place is *held* by every real participant active in the
+last 30 minutes who has not finished yet: a newcomer is admitted while completions plus active
+participants are below the target (and below the quota of some condition), so the study
+overshoots by no more than the participants who were active together when the last place went.
+"""
+
+from __future__ import annotations
+
+import hmac
+import math
+import secrets
+import statistics
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from urllib.parse import quote
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.driving.dynamics import DT, STEPS
+from app.study import conditions
+from app.study.cohort import REAL, cohort_filter
+from app.study.errors import StudyError
+from app.study.models import Exclusion, Participant, Study, utcnow
+from app.study.studies import StudyConfig, config_of
+
+CLIP_SECONDS = STEPS * DT  # one segment's clip at normal speed
+DECISION_SECONDS = 5.0  # choosing between two watched options
+RATING_SECONDS = 4.0  # one 1-7 rating
+READING_SECONDS = 90.0  # consent and instructions
+SELECTION_SECONDS = 1.0  # waiting for the next query
+MIN_MEASURED = 3  # real completions before the measured median replaces the estimate
+PILOT_KEY_BYTES = 18
+PROLIFIC_PARAMS = (
+    "PROLIFIC_PID={{%PROLIFIC_PID%}}&STUDY_ID={{%STUDY_ID%}}&SESSION_ID={{%SESSION_ID%}}"
+)
+MTURK_PARAMS = ("assignmentId", "hitId", "workerId", "turkSubmitTo")
+
+
+class StudyFullError(StudyError):
+    """A newcomer arrived once the target size (or every condition's quota) was reached."""
+
+    status = 403
+
+
+class SessionTimedOutError(StudyError):
+    """The participant's session passed the study's time limit (``max_minutes``)."""
+
+    status = 410
+
+
+class PilotKeyError(StudyError):
+    """The pilot link's key is not the study's."""
+
+    status = 403
+
+    def __init__(self) -> None:
+        super().__init__(
+            "This pilot link is not valid (its key is wrong or outdated). Ask the researchers "
+            "for the current pilot link."
+        )
+
+
+def new_pilot_key() -> str:
+    """A random secret for a study's pilot link."""
+    return secrets.token_urlsafe(PILOT_KEY_BYTES)
+
+
+def pilot_key_matches(study: Study, key: str | None) -> bool:
+    """Whether ``key`` is the study's pilot key (constant-time; a study without one: never)."""
+    expected = config_of(study).pilot_key
+    return bool(expected and key) and hmac.compare_digest(str(key).encode(), expected.encode())
+
+
+# --- admission -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Admission:
+    """How full a study is: real completions and active participants, overall and per
+    condition, against the target size and the quotas."""
+
+    target_size: int
+    completed: int
+    active: int
+    per_condition: list[dict]
+
+    @property
+    def target_reached(self) -> bool:
+        """Whether completions plus places held reached the target size (0: never)."""
+        return bool(self.target_size) and self.completed + self.active >= self.target_size
+
+    @property
+    def quotas_reached(self) -> bool:
+        """Whether every condition has a quota and reached it (no conditions: never)."""
+        rows = self.per_condition
+        return bool(rows) and all(r["quota"] and r["completed"] + r["active"] >= r["quota"]
+                                  for r in rows)  # fmt: skip
+
+    @property
+    def full(self) -> bool:
+        """Whether a newcomer is refused."""
+        return self.target_reached or self.quotas_reached
+
+    def as_dict(self) -> dict:
+        """The JSON view (the recruitment panel's progress)."""
+        return {
+            "target_size": self.target_size,
+            "completed": self.completed,
+            "active": self.active,
+            "full": self.full,
+            "conditions": self.per_condition,
+        }
+
+
+def admission(*, session: Session, study: Study, now: datetime | None = None) -> Admission:
+    """The study's real completions and held places against its target and quotas."""
+    found = conditions.occupancy(session=session, study=study, kind="real", now=now)
+    limits = conditions.quotas(study)
+    per_condition = [
+        {"condition": name, "quota": quota, **found.get(name, {"completed": 0, "active": 0})}
+        for name, quota in limits.items()
+    ]
+    return Admission(
+        target_size=config_of(study).target_size,
+        completed=sum(v["completed"] for v in found.values()),
+        active=sum(v["active"] for v in found.values()),
+        per_condition=per_condition,
+    )
+
+
+def check_admission(*, session: Session, study: Study) -> None:
+    """Raise StudyFullError (with the study's ``full_text``) unless a real newcomer may join."""
+    if admission(session=session, study=study).full:
+        raise StudyFullError(config_of(study).full_text)
+
+
+# --- the time limit --------------------------------------------------------------------------
+
+
+def mark_timed_out(*, session: Session, study: Study, now: datetime | None = None) -> int:
+    """Mark every unfinished session of ``study`` older than ``max_minutes`` timed out (phase
+    ``timed_out``, an Exclusion with rule ``timed_out``; kept); return how many.
+
+    Called lazily: on a participant's request, on join and by the dashboard. Preview
+    participants are left alone (they are deleted after a day).
+    """
+    limit = config_of(study).max_minutes
+    if not limit:
+        return 0
+    now = now or utcnow()
+    stmt = select(Participant).where(
+        Participant.study_id == study.id,
+        Participant.preview.is_(False),
+        Participant.phase.not_in(conditions.ENDED_PHASES),
+        Participant.created_at < now - timedelta(minutes=limit),
+    )
+    marked = 0
+    for participant in session.scalars(stmt):
+        participant.phase = "timed_out"
+        if session.scalar(select(Exclusion.id).where(Exclusion.participant_id == participant.id)):
+            marked += 1
+            continue  # already excluded (e.g. by hand): that reason stays
+        session.add(
+            Exclusion(
+                study_id=study.id,
+                participant_id=participant.id,
+                rule="timed_out",
+                reason=f"not finished within the time limit of {limit} minutes",
+                created_by="rule",
+            )
+        )
+        marked += 1
+    if marked:
+        session.flush()
+    return marked
+
+
+# --- the time estimate -----------------------------------------------------------------------
+
+
+def estimated_seconds(config: StudyConfig) -> float:
+    """Seconds the configuration takes: reading, the example and practice, N × s sub-queries
+    (a context and two options, then a decision), and the rating items (a demo and 2 r + 1
+    clips, each rated)."""
+    subquery = 3 * CLIP_SECONDS + DECISION_SECONDS
+    learning = config.n_queries * (config.subqueries * subquery + SELECTION_SECONDS)
+    modes = config.rating_modes or config.modes
+    clips = 2 * modes + 1
+    rating = CLIP_SECONDS + clips * (CLIP_SECONDS + RATING_SECONDS)
+    return READING_SECONDS + CLIP_SECONDS + subquery + learning + config.n_ratings * rating
+
+
+def time_estimate_minutes(config: StudyConfig, measured: float | None = None) -> int:
+    """Whole minutes (at least 1, rounded up) the study takes: the measured median total
+    seconds of completions when given, else the configuration's estimate."""
+    seconds = measured if measured is not None else estimated_seconds(config)
+    return max(1, math.ceil(seconds / 60))
+
+
+def _aware(moment: datetime) -> datetime:
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=utcnow().tzinfo)
+
+
+def measured_median_seconds(
+    *, session: Session, study: Study, condition: str | None = None
+) -> float | None:
+    """The median total time (joining to finishing) of the real completions of ``study`` (of
+    ``condition`` when given), or None below three completions."""
+    stmt = select(Participant.created_at, Participant.finished_at).where(
+        Participant.study_id == study.id,
+        cohort_filter(REAL),
+        Participant.phase == "done",
+        Participant.finished_at.is_not(None),
+    )
+    if condition is not None:
+        stmt = stmt.where(Participant.condition == condition)
+    totals = [(_aware(end) - _aware(start)).total_seconds() for start, end in session.execute(stmt)]
+    return statistics.median(totals) if len(totals) >= MIN_MEASURED else None
+
+
+def time_estimate(*, session: Session, study: Study, condition: str | None = None) -> dict:
+    """``{"minutes", "source"}``: measured (median of real completions) or configured."""
+    config = config_of(study).for_condition(condition)
+    measured = measured_median_seconds(session=session, study=study, condition=condition)
+    return {
+        "minutes": time_estimate_minutes(config, measured),
+        "source": "configuration" if measured is None else "measured median",
+    }
+
+
+def consent_text(*, session: Session, participant: Participant, config: StudyConfig) -> str:
+    """The consent text with ``{minutes}`` filled in from the time estimate."""
+    if "{minutes}" not in config.consent_text:
+        return config.consent_text
+    study = participant.study
+    estimate = time_estimate(session=session, study=study, condition=participant.condition)
+    return config.consent_text.replace("{minutes}", str(estimate["minutes"]))
+
+
+# --- the recruitment panel -------------------------------------------------------------------
+
+
+def participant_url(base_url: str, study: Study) -> str:
+    """The study link without recruiter parameters."""
+    return f"{base_url.rstrip('/')}/s/{quote(study.slug)}"
+
+
+def recruitment_info(session: Session, study: Study, base_url: str) -> dict:
+    """Everything the recruitment panel shows: the links to paste into Prolific and MTurk,
+    the completion and screen-out codes to paste back, the pilot and preview links, the
+    target and quota progress, the time limit and the time estimate."""
+    config = config_of(study)
+    link = participant_url(base_url, study)
+    slug = quote(study.slug)
+    return {
+        "slug": study.slug,
+        "status": study.status,
+        "public_title": config.public_title,
+        "participant_url": link,
+        "prolific_url": f"{link}?{PROLIFIC_PARAMS}",
+        "mturk": {
+            "external_question_url": link,
+            "appended": list(MTURK_PARAMS),
+            "example_url": f"{link}?workerId=WORKER_ID&assignmentId=ASSIGNMENT_ID&hitId=HIT_ID",
+        },
+        "completion_code": config.completion_code,
+        "redirect_url": config.redirect_url,
+        "screen_out_code": getattr(config, "screen_out_code", None),
+        "pilot_url": f"{link}?pilot={quote(config.pilot_key)}" if config.pilot_key else None,
+        "preview_url": f"/admin/studies/{slug}/preview",
+        "clone_url": f"/admin/studies/{slug}/clone",
+        "conditions": [c["name"] for c in config.conditions],
+        "admission": admission(session=session, study=study).as_dict(),
+        "max_minutes": config.max_minutes,
+        "time_estimate": time_estimate(session=session, study=study),
+    }

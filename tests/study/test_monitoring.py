@@ -1,0 +1,264 @@
+"""The monitoring services (``app.study.monitoring``) called directly: the funnel's levels per
+phase and progress, time in step and the stuck rule, worker health by heartbeat age, the
+heartbeat writer on a real database with real ``Resources`` and ``BackgroundPlanner``, the
+activity counters, best-effort error records, the cohort query of the export links and the
+dry run's per-condition results."""
+
+from __future__ import annotations
+
+import threading
+from datetime import UTC, datetime, timedelta
+
+import pytest
+from sqlalchemy import func, select
+
+from app.study import dashboard, monitoring
+from app.study.background import BackgroundPlanner
+from app.study.cohort import Cohort
+from app.study.db import make_engine, make_sessionmaker
+from app.study.learning.runtime import Resources
+from app.study.learning.turn import ParticipantLocks
+from app.study.models import Participant, WorkerHeartbeat
+from app.study.studies import StudyConfig
+from app.web.dryrun import DryRunReport
+
+NOW = datetime(2026, 12, 17, 12, 0, tzinfo=UTC)
+N = 3  # queries in these examples
+
+
+def person(phase: str, **values: object) -> Participant:
+    base = dict(created_at=NOW - timedelta(minutes=30), last_seen_at=NOW, consented_at=None)
+    return Participant(phase=phase, **{**base, **values})
+
+
+def progress(**values: object) -> monitoring.Progress:
+    out = monitoring.Progress()
+    for key, value in values.items():
+        setattr(out, key, value)
+    return out
+
+
+def test_funnel_steps_name_every_query_and_rating() -> None:
+    steps = monitoring.funnel_steps(2, 1)
+    assert steps == [
+        "joined", "consented", "instructions", "practice", "query 1", "query 2", "rating 1", "done",
+    ]  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("phase", "consented", "made", "level"),
+    [
+        ("consent", False, {}, 1),
+        ("declined", False, {}, 1),
+        ("instructions", True, {}, 3),
+        ("practice", True, {}, 4),
+        ("learning", True, {"practice": True, "queries_shown": 1}, 5),
+        ("learning", True, {"practice": True, "queries_shown": 3}, 7),
+        ("rating", True, {"queries_shown": 3}, 8),
+        ("rating", True, {"queries_shown": 3, "items_answered": 1, "items_stored": 2}, 9),
+        ("timed_out", True, {"practice": True, "queries_shown": 2}, 6),
+        ("screened_out", True, {}, 3),
+        ("done", True, {}, 10**6),
+    ],
+)
+def test_how_far_a_participant_reached(phase, consented, made, level) -> None:  # noqa: ANN001
+    p = person(phase, consented_at=NOW if consented else None)
+    assert monitoring.reached(p, progress(**made), N) == level
+
+
+def test_current_step_in_words() -> None:
+    assert monitoring.current_step(person("learning"), progress(current_query=(1, 2))) == (
+        "query 2.2"
+    )
+    assert monitoring.current_step(person("learning"), progress(queries_shown=2)) == "query 3"
+    assert monitoring.current_step(person("rating"), progress(items_answered=1)) == "rating 2"
+    assert monitoring.current_step(person("timed_out"), progress()) == "timed out"
+
+
+def test_stuck_needs_no_progress_for_the_time_and_a_page_that_still_polls() -> None:
+    after = timedelta(minutes=10)
+    stalled = progress(last_progress=NOW - timedelta(minutes=11))
+    row = monitoring.participant_monitoring(person("learning"), stalled, now=NOW, stuck_after=after)
+    assert row["stuck"] and row["polling"] and row["seconds_in_step"] == 660
+    gone = person("learning", last_seen_at=NOW - timedelta(minutes=11))
+    row = monitoring.participant_monitoring(gone, stalled, now=NOW, stuck_after=after)
+    assert not row["stuck"] and not row["polling"]
+    recent = progress(last_progress=NOW - timedelta(minutes=9))
+    row = monitoring.participant_monitoring(person("learning"), recent, now=NOW, stuck_after=after)
+    assert row["polling"] and not row["stuck"]
+    # the request that made the progress is not polling
+    just = person("learning", last_seen_at=NOW - timedelta(minutes=11, seconds=-1))
+    row = monitoring.participant_monitoring(just, stalled, now=NOW, stuck_after=after)
+    assert not row["polling"] and not row["stuck"]
+    # no progress row at all: the time since joining
+    fresh = person("consent", created_at=NOW - timedelta(seconds=30))
+    row = monitoring.participant_monitoring(fresh, progress(), now=NOW, stuck_after=after)
+    assert row["seconds_in_step"] == 30 and row["step"] == "consent"
+
+
+@pytest.fixture
+def sessions(env):  # noqa: ANN001, ANN201
+    return make_sessionmaker(env.engine)
+
+
+def test_a_server_unseen_for_more_than_three_beats_is_not_alive(sessions) -> None:  # noqa: ANN001
+    now = datetime.now(UTC)
+    interval = monitoring.HEARTBEAT_SECONDS
+    with sessions() as session:
+        for name, age in (
+            ("fresh:1", 1.0),
+            ("edge:2", 3 * interval - 1),
+            ("gone:3", 3 * interval + 1),
+        ):
+            session.add(
+                WorkerHeartbeat(
+                    server=name, role="selection", alive_at=now - timedelta(seconds=age)
+                )
+            )
+        session.commit()
+        health = {w["server"]: w for w in monitoring.worker_health(session, now=now)}
+    assert health["fresh:1"]["alive"] and health["edge:2"]["alive"]
+    assert not health["gone:3"]["alive"]
+    assert health["gone:3"]["alive_at"].endswith("+00:00")
+
+
+def test_the_heartbeat_writer_upserts_one_row_per_role(sessions) -> None:  # noqa: ANN001
+    resources = Resources(planner_workers=0)
+    planner = BackgroundPlanner(sessions, resources, ParticipantLocks().hold, threads=1)
+    try:
+        writer = monitoring.HeartbeatWriter(
+            sessions, lambda: monitoring.process_report(resources, planner), server="test:1"
+        )
+        writer.beat()
+        writer.beat()
+        with sessions() as session:
+            rows = session.scalars(select(WorkerHeartbeat)).all()
+            assert sorted(r.role for r in rows) == ["planner", "selection", "server"]
+            planner_row = next(r for r in rows if r.role == "planner")
+            assert planner_row.detail["background"] is True
+            assert planner_row.detail["prepared"] == {"urgent": 0, "ahead": 0}
+            assert planner_row.queue_length == 0 and planner_row.last_item_at is None
+        writer.start()  # the thread beats at once, then every interval; close stops it
+        writer.close()
+        assert writer.beats >= 3
+    finally:
+        planner.close()
+        resources.close()
+
+
+def _inside(work: tuple, resources: Resources) -> dict:
+    """Planned "work": what the counters say while it runs (module level: picklable)."""
+    if work == "fail":
+        raise RuntimeError("planning failed")
+    return resources.activity()
+
+
+def test_the_activity_counters_count_work_in_flight() -> None:
+    resources = Resources(planner_workers=0)
+    try:
+        before = resources.activity()
+        assert before["plans_in_flight"] == 0 and before["last_plan_at"] is None
+        during = resources.plan(_inside, "ok")
+        assert during["plans_in_flight"] == 1
+        after = resources.activity()
+        assert after["plans_in_flight"] == 0 and after["last_plan_at"] is not None
+        stamp = after["last_plan_at"]
+        with pytest.raises(RuntimeError):
+            resources.plan(_inside, "fail")
+        failed = resources.activity()
+        assert failed["plans_in_flight"] == 0 and failed["last_plan_at"] == stamp
+    finally:
+        resources.close()
+
+
+def test_recording_an_error_is_best_effort(sessions, tmp_path) -> None:  # noqa: ANN001
+    assert monitoring.record_error(sessions, path="/x", status=500, detail="boom", slug="test")
+    with sessions() as session:
+        counts = monitoring.error_counts(session, slug="test", now=datetime.now(UTC))
+    assert counts["study_total"] == 1 and counts["latest"][0]["detail"] == "boom"
+    empty = make_engine(f"sqlite:///{tmp_path / 'empty.sqlite3'}")  # no tables: it fails
+    try:
+        failing = make_sessionmaker(empty)
+        assert (
+            monitoring.record_error(failing, path="/x", status=500, detail="", slug=None) is False
+        )
+    finally:
+        empty.dispose()
+
+
+def test_the_export_links_carry_the_cohort() -> None:
+    assert dashboard.cohort_query(None) == ""
+    assert dashboard.cohort_query(Cohort()) == ""
+    assert dashboard.cohort_query(Cohort(kinds=("pilot",))) == "?pilot=true"
+    assert dashboard.cohort_query(Cohort(kinds=("real", "simulated"), include_excluded=True)) == (
+        "?simulated=all&excluded=true"
+    )
+    for query in ("?simulated=true&pilot=true", "?simulated=all&pilot=all"):
+        params = dict(part.split("=") for part in query[1:].split("&"))
+        assert dashboard.cohort_query(Cohort.parse(**params)) == query
+    links = dashboard.more_export_links("s1", Cohort(kinds=("pilot",)))
+    assert links[-1] == {
+        "name": "psychds.zip",
+        "url": "/api/v1/admin/studies/s1/export/psychds.zip?pilot=true",
+    }
+
+
+def test_the_dry_run_splits_r_and_time_by_condition() -> None:
+    report = DryRunReport("s", "oracle", ["w1"])
+    for i, r in enumerate((0.2, 0.4, 0.9)):
+        report.rows.append({"participant": i, "iteration": 1, "r_w1": r})
+    report.answer_seconds = [0.1, 0.3, 0.5]
+    report.answer_participants = [0, 1, 2]
+    report.conditions = ["a", "a", "b"]
+    groups = {g["condition"]: g for g in report.as_dict()["by_condition"]}
+    assert groups["a"]["participants"] == 2 and groups["b"]["participants"] == 1
+    assert groups["a"]["mean_r"][0]["r_w1"] == pytest.approx(0.3)
+    assert groups["b"]["mean_r"][0]["r_w1"] == pytest.approx(0.9)
+    assert groups["a"]["timing"]["median"] == pytest.approx(0.2)
+    assert groups["b"]["timing"]["n"] == 1
+    assert "condition a: 2 participants" in report.table()
+    report.conditions = [None, None, None]
+    assert [g["condition"] for g in report.by_condition()] == ["(none)"]
+
+
+def test_threads_never_duplicate_a_heartbeat_row(sessions) -> None:  # noqa: ANN001
+    writers = [
+        monitoring.HeartbeatWriter(sessions, lambda: {"server": {}}, server="same:1")
+        for _ in range(4)
+    ]
+    threads = [threading.Thread(target=w.beat) for w in writers]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    with sessions() as session:
+        n = session.scalar(select(func.count()).select_from(WorkerHeartbeat))
+    assert n == 1
+
+
+def test_the_funnel_runs_to_the_longest_condition_and_counts_outcomes() -> None:
+    config = StudyConfig(n_queries=2, n_ratings=1, conditions=[{"name": "a", "n_queries": 4}])
+    people = [
+        person("done", id="d", consented_at=NOW),
+        person("learning", id="l", consented_at=NOW),
+        person("screened_out", id="s", consented_at=NOW),
+        person("timed_out", id="t", consented_at=NOW),
+        person("declined", id="x"),
+    ]
+    made = {
+        "d": progress(),
+        "l": progress(practice=True, queries_shown=3),
+        "s": progress(),
+        "t": progress(practice=True, queries_shown=1),
+        "x": progress(),
+    }
+    result = monitoring.funnel(people, made, config)
+    reached = {s["step"]: s["reached"] for s in result["steps"]}
+    assert list(reached)[4:] == ["query 1", "query 2", "query 3", "query 4", "rating 1", "done"]
+    assert reached["joined"] == 5 and reached["consented"] == 4
+    assert reached["practice"] == 3 and reached["query 1"] == 3 and reached["query 3"] == 2
+    assert reached["query 4"] == 1 and reached["done"] == 1
+    assert result["outcomes"] == {"declined": 1, "screened_out": 1, "timed_out": 1}
+    assert result["steps"][0]["fraction"] == 1.0 and result["total"] == 5
+    empty = monitoring.funnel([], {}, config)
+    assert all(s["reached"] == 0 and s["fraction"] == 0.0 for s in empty["steps"])
