@@ -32,9 +32,10 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.driving.dynamics import DT, STEPS
+from app.driving.dynamics import ASPHALT_HALF_WIDTH, DT, STEPS, lateral_extent
 from app.driving.querydb import QueryDatabase
 from app.driving.sampling import MANOEUVRES
+from app.driving.tree import simulate_tree
 from app.study.errors import BadInputError
 from app.study.learning import posterior as post
 from app.study.models import CheckAnswer, Participant, ShownSubquery, utcnow
@@ -44,11 +45,16 @@ PURPOSE_ATTENTION = 101  # participant_rng purposes of the checks (apart from le
 PURPOSE_COMPREHENSION = 102
 LANE_KEEPING = ("keep_lane", "speed_up", "brake", "follow")
 """Manoeuvres that keep the lane: the other option of an attention check."""
-ROAD_QUESTION = "Which car leaves the road?"
+ROAD_QUESTION = "Which car drives over the edge line onto the shoulder?"
 ROAD_NOTE = (
-    "This is a check question: look at your car (blue) in A and B and say which one drives "
-    "off the lanes onto the shoulder."
+    "This is a check question: watch your car (blue) in A and B. In one of them it crosses "
+    "the red-and-white edge line of the road onto the grey shoulder; choose that one."
 )
+# A drift is only a fair check when a person can see it: the drifting car's body crosses the
+# edge of the lanes by at least this much (road units; the car is CAR_WIDTH = 0.075 wide, so
+# over a quarter of it), and the other option's car stays this far inside the edge.
+MIN_CROSSING = 0.02
+MIN_INSIDE = 0.02
 CLIP_MS = STEPS * DT * 1000.0  # a clip's length at normal speed (5 s)
 MIN_SIDE_ANSWERS = 6
 MIN_FAST_ANSWERS = 3
@@ -80,14 +86,44 @@ class CheckPair:
 def _pairs_of(checksum: str, db: QueryDatabase) -> tuple[CheckPair, ...]:  # noqa: ARG001
     drift = MANOEUVRES.index("drift_shoulder")
     keep = np.isin(db.manoeuvre, [MANOEUVRES.index(m) for m in LANE_KEEPING])
-    pairs = []
+    labelled = []
     for p in range((db.n_nodes - 1) // 2):
         a, b = db.manoeuvre[:, 2 * p + 1], db.manoeuvre[:, 2 * p + 2]
         for q in np.flatnonzero((a == drift) & keep[:, 2 * p + 2]):
-            pairs.append(CheckPair(int(q), p, "A"))
+            labelled.append(CheckPair(int(q), p, "A"))
         for q in np.flatnonzero((b == drift) & keep[:, 2 * p + 1]):
-            pairs.append(CheckPair(int(q), p, "B"))
-    return tuple(sorted(pairs, key=lambda c: (c.db_query, c.context)))
+            labelled.append(CheckPair(int(q), p, "B"))
+    ordered = sorted(labelled, key=lambda c: (c.db_query, c.context))
+    if not ordered:
+        return ()
+    visible = _visible(db, ordered)
+    return tuple(c for c, ok in zip(ordered, visible, strict=True) if ok)
+
+
+def _signed_outside(states: np.ndarray) -> np.ndarray:
+    """How far each state's footprint reaches beyond the edge of the lanes (negative: inside)."""
+    return np.abs(states[..., 0]) + lateral_extent(states[..., 2]) - ASPHALT_HALF_WIDTH
+
+
+def _visible(db: QueryDatabase, pairs: list[CheckPair]) -> np.ndarray:
+    """Whether each pair's drift is plain to see: the drifting car's body crosses the edge of
+    the lanes by MIN_CROSSING and the other car stays MIN_INSIDE inside it. The trajectories
+    are re-simulated from the database as the clips are, all queries in one batch."""
+    queries = np.array([c.db_query for c in pairs])
+    tree = simulate_tree(
+        db.scenarios.take(queries),
+        db.controls[queries].astype(np.float64),
+        db.subqueries,
+        keep_states=True,
+    )
+    ok = np.zeros(len(pairs), dtype=bool)
+    for i, c in enumerate(pairs):
+        drifting = 2 * c.context + (1 if c.expected == "A" else 2)
+        other = 2 * c.context + (2 if c.expected == "A" else 1)
+        crossing = _signed_outside(tree.ego_states[i, drifting]).max()
+        inside = -_signed_outside(tree.ego_states[i, other]).max()
+        ok[i] = crossing >= MIN_CROSSING and inside >= MIN_INSIDE
+    return ok
 
 
 def check_pairs(db: QueryDatabase) -> tuple[CheckPair, ...]:
@@ -101,8 +137,9 @@ def check_query_db(config: StudyConfig, db: QueryDatabase) -> None:
     has no sub-query to build them from."""
     if config.attention_checks and not check_pairs(db):
         raise BadInputError(
-            "attention_checks: the query database has no sub-query whose one option leaves "
-            "the road and the other keeps its lane (no labelled drift_shoulder manoeuvre); "
+            "attention_checks: the query database has no sub-query whose one option visibly "
+            "leaves the lanes for the shoulder and the other keeps its lane (a labelled "
+            "drift_shoulder manoeuvre crossing the edge by a quarter of the car's width); "
             "set attention_checks to 0 or use a driving query database",
             field="attention_checks",
         )

@@ -200,3 +200,31 @@ def test_quality_settings_are_checked_naming_the_field() -> None:
         assert caught.value.field == field, bad
     ok = StudyConfig(screen_out_url="HTTPS://app.prolific.com/submissions/complete?cc={code}")
     assert ok.validate() is ok
+
+
+def test_every_check_drift_is_plain_to_see_and_the_rest_are_left_out(db) -> None:  # noqa: ANN001
+    """A check's drifting car crosses the edge of the lanes by a quarter of its width or more
+    (footprint, from the re-simulated segment as the clip shows it) and the other car stays
+    inside; labelled drifts that barely touch the line are not used as checks."""
+    from app.driving.dynamics import ASPHALT_HALF_WIDTH, lateral_extent
+
+    def beyond(states) -> float:  # noqa: ANN001
+        return float((np.abs(states[:, 0]) + lateral_extent(states[:, 2])).max())
+
+    pairs = set(quality.check_pairs(db))
+    drift = MANOEUVRES.index("drift_shoulder")
+    keeping = [MANOEUVRES.index(m) for m in quality.LANE_KEEPING]
+    for q in range(len(db)):
+        for context in range((db.n_nodes - 1) // 2):
+            for expected, odd, other in (("A", 1, 2), ("B", 2, 1)):
+                a, b = 2 * context + odd, 2 * context + other
+                if db.manoeuvre[q, a] != drift or db.manoeuvre[q, b] not in keeping:
+                    continue
+                ego_a, _ = db.segment_states(q, a)
+                ego_b, _ = db.segment_states(q, b)
+                visible = (
+                    beyond(ego_a) - ASPHALT_HALF_WIDTH >= quality.MIN_CROSSING
+                    and ASPHALT_HALF_WIDTH - beyond(ego_b) >= quality.MIN_INSIDE
+                )
+                assert (quality.CheckPair(q, context, expected) in pairs) == visible
+    assert pairs and quality.MIN_CROSSING >= 0.25 * 0.075

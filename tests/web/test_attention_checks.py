@@ -212,7 +212,7 @@ def test_saving_checks_without_a_suitable_query_database_is_a_422(
     }
     response = client.post("/api/v1/studies", json=body, headers=ADMIN)
     assert response.status_code == 422, response.text
-    assert "attention_checks" in response.text and "leaves the road" in response.text
+    assert "attention_checks" in response.text and "leaves" in response.text
     body["config"]["attention_checks"] = 0
     assert client.post("/api/v1/studies", json=body, headers=ADMIN).status_code == 201
     body = {
