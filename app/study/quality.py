@@ -444,8 +444,9 @@ def add_flag(participant: Participant, flag: str, detail: str) -> None:
 
 
 def study_summary(*, session: Session, study: object) -> dict:
-    """Flagged sessions with their flags and the check pass rates of a study's participants
-    (every kind but preview; excluded ones included, since a failed check excludes).
+    """Flagged sessions with their flags (every kind but preview, each with its kind) and the
+    check pass rates of the study's real participants (pilot and simulated ones would blur
+    them; excluded ones are included, since a failed check excludes).
 
     ``checks.attention``: per check index, answered and passed; ``checks.comprehension``:
     participants who answered, passed at the first attempt, passed at all.
@@ -469,7 +470,8 @@ def study_summary(*, session: Session, study: object) -> dict:
     ]
     rows = session.scalars(
         select(CheckAnswer).where(
-            CheckAnswer.participant_id.in_(list(people)), CheckAnswer.answer.is_not(None)
+            CheckAnswer.participant_id.in_([i for i, p in people.items() if kind_of(p) == "real"]),
+            CheckAnswer.answer.is_not(None),
         )
     )
     attention: dict[int, dict] = {}

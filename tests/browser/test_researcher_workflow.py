@@ -243,6 +243,9 @@ def test_the_researcher_runs_an_online_study_from_pilot_to_export(new_page, serv
     expect(exclusions).to_contain_text("reported a technical problem")
     expect(exclusions).to_contain_text("attention_check")
     page.screenshot(path=artifacts / "workflow-dashboard.png", full_page=True)
+    quality = page.request.get(f"{url}/api/v1/admin/studies/{SLUG}/quality").json()
+    (check,) = quality["checks"]["attention"]  # the real participants' only: not the pilots'
+    assert (check["answered"], check["passed"]) == (5, 4)
 
     # --- the Psych-DS ZIP agrees with the dashboard ---
     page.goto(study_page)
