@@ -284,3 +284,59 @@ def test_paper_experiments_script_takes_truths_and_seed(tmp_path):
     assert "## smc-information" in (out / "diagnosis.md").read_text()
     meta = json.loads((out / "smc-random" / "config.json").read_text())
     assert meta["seed"] == 5 and meta["truths"] == 2 and meta["mode_bias"] == 1
+
+
+def test_driving_experiments_script_takes_truths_seed_and_out(tmp_path):
+    """scripts/driving_experiments.sh TRUTHS SEED OUT at test size: summaries with per-truth
+    curves, a diagnosis report, and every run on the given seed and truth count."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    db = tmp_path / "q.npz"
+    assert main(["build-queries", "--n", "120", "--seed", "3", "--out", str(db)]) == 0
+    env = {**os.environ, "QUERIES": "3", "SAMPLES": "100", "JOBS": "1", "DB": str(db)}
+    env |= {"RDYN": str(Path(sys.executable).parent / "rdyn")}
+    out = tmp_path / "driving"
+    subprocess.run(
+        ["bash", str(root / "scripts/driving_experiments.sh"), "2", "4", str(out)],
+        cwd=root,
+        env=env,
+        check=True,
+        capture_output=True,
+        timeout=900,
+    )
+    summary = (out / "summary.md").read_text()
+    assert "Seed 4, 2 truths, 3 queries (H3: 3), M = 100" in summary
+    assert "| oracle-information | w1 | 2 |" in summary and "| noisy-p0.7 | alpha1 | 2 |" in summary
+    for name in ("h1-oracle", "h2-noisy", "h3-mode-likelihood"):
+        assert (out / f"{name}-truths.png").stat().st_size > 5_000
+    diagnosis = (out / "diagnosis.md").read_text()
+    assert "## oracle-information" in diagnosis and "## noisy-p0.3" in diagnosis
+    for run in ("oracle-random", "noisy-p0.5"):
+        meta = json.loads((out / run / "config.json").read_text())
+        assert meta["seed"] == 4 and meta["truths"] == 2 and meta["samples"] == 100
+        assert (out / run / "diagnosis.json").exists()
+
+
+def test_mode_jumps_and_alpha_targeting_run_and_are_recorded(tmp_path):
+    """--mode-jumps and --target auto at test size: recorded in config.json and per row."""
+    out = tmp_path / "jumps"
+    args = ["simulate", "--queries", "4", "--truths", "1", "--samples", "200", "--quiet"]
+    args += ["--database-size", "150", "--mode-jumps", "--target", "alpha", "--out", str(out)]
+    assert main(args) == 0
+    meta = json.loads((out / "config.json").read_text())
+    assert meta["mode_jumps"] == 1 and meta["alpha_target"] == "alpha"
+    assert meta["alpha_groups"] == 8 and meta["alpha_ratio"] == 0.5
+    rows = read(out / "results.csv")
+    assert [r["target"] for r in rows] == ["", "alpha", "alpha", "alpha", "alpha"]
+    assert all(int(r["mode_jumps"]) >= 0 for r in rows)
+    with pytest.raises(SystemExit, match="needs --sampler smc"):
+        main(args[:-1] + [str(tmp_path / "mh"), "--sampler", "mh"])
+    with pytest.raises(SystemExit, match="groups >= 2"):
+        main(args[:-1] + [str(tmp_path / "g"), "--alpha-groups", "1"])
+    with pytest.raises(SystemExit, match="ratio > 0"):
+        main(args[:-1] + [str(tmp_path / "r"), "--target", "auto", "--alpha-ratio", "0"])
+    assert not (tmp_path / "mh").exists() and not (tmp_path / "r").exists()  # nothing written

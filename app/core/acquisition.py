@@ -27,8 +27,11 @@ from app.core.parallel import ParallelKernel
 from app.core.samplers import systematic_resample
 
 METHODS = ("volume", "information", "random")
+TARGETS = ("all", "alpha", "auto")  # what information gain is about (see QuerySelector)
 __all__ = [
     "METHODS",
+    "TARGETS",
+    "AlphaTargeting",
     "FusedKernel",
     "QuerySelector",
     "Screening",
@@ -68,12 +71,37 @@ class Screening:
             raise ValueError("screening needs particles >= 1 and candidates >= 1")
 
 
+@dataclass(frozen=True)
+class AlphaTargeting:
+    """Information gain about the mode dynamics (α and the biases) only, for ``information``.
+
+    ``target`` "all" (the default everywhere): I(answer; θ). "alpha": I(answer; g(α)), where
+    g puts the posterior samples into ``groups`` clusters by their α (and biases) with
+    weighted k-means, so w is marginalised within each cluster; by the chain rule
+    I(a; g) = I(a; θ) − Σ_g π_g I_g(a; θ), with I_g the information gain on cluster g's
+    samples alone, so the fused kernel computes it in 1 + ``groups`` passes of total size 2M.
+    "auto": "alpha" once w is known relative to α — the mean posterior variance of w's
+    coordinates is below ``ratio`` × that of α's — and "all" before.
+    """
+
+    target: str = "all"
+    groups: int = 8
+    ratio: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.target not in TARGETS:
+            raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
+        if self.groups < 2 or not self.ratio > 0:
+            raise ValueError("alpha targeting needs groups >= 2 and ratio > 0")
+
+
 class QuerySelector:
     """Chooses the next query from a fixed database with a given acquisition method.
 
     features: (N, 2**(s+1) − 1, d). Scores come from the fused float32 kernel (on ``workers``
     processes when > 1); ``exact=True`` in :meth:`scores` / :meth:`select` uses the float64
-    forward recursion instead.
+    forward recursion instead. ``targeting`` (information gain only; default: about every
+    parameter, the paper's) can aim the selection at α, see :class:`AlphaTargeting`.
     """
 
     def __init__(
@@ -85,6 +113,7 @@ class QuerySelector:
         workers: int = 1,
         screen: Screening | None = None,
         worker_setup: Callable[[], None] | None = None,
+        targeting: AlphaTargeting | None = None,
     ) -> None:
         if method not in METHODS:
             raise ValueError(f"acquisition must be one of {METHODS}, got {method!r}")
@@ -93,6 +122,8 @@ class QuerySelector:
             raise ValueError(f"features must be (N, {expected[0]}, {expected[1]})")
         self.features, self.spec, self.method = np.asarray(features, dtype=float), spec, method
         self.threads, self.screen = threads, screen
+        self.targeting = targeting if targeting is not None else AlphaTargeting()
+        self.last_target = "all"  # what the last select() scored information about
         fast = method != "random"  # the fused kernel covers every k, s and G
         self.kernel: FusedKernel | ParallelKernel | None = None
         if fast and workers > 1:
@@ -145,12 +176,50 @@ class QuerySelector:
             idx = int(rng.choice(np.flatnonzero(~excluded)))
             return Selection(idx, float("nan"), np.full(N, np.nan))
         M = theta.shape[0]
+        alpha = self._alpha_targeted(theta, _normalised(weights, M))
+        self.last_target = "alpha" if alpha else "all"
         screen = self.screen if isinstance(screen, str) else screen
         if screen is not None and screen.particles < M and screen.candidates < (~excluded).sum():
-            return self._screened(theta, _normalised(weights, M), excluded, rng, exact, screen)
-        scores = self.scores(theta, weights, exact=exact)
+            normalised = _normalised(weights, M)
+            return self._screened(theta, normalised, excluded, rng, exact, screen, alpha)
+        if alpha:
+            scores = self.alpha_scores(theta, weights, rng, exact=exact)
+        else:
+            scores = self.scores(theta, weights, exact=exact)
         scores[excluded] = np.nan
         return self._best(scores, rng)
+
+    def _alpha_targeted(self, theta: Array, weights: Array) -> bool:
+        t = self.targeting
+        if self.method != "information" or self.spec.modes < 2 or t.target == "all":
+            return False
+        if t.target == "alpha":
+            return True
+        kd = self.spec.modes * self.spec.features
+        mean = weights @ theta
+        var = weights @ (theta - mean) ** 2
+        return float(var[:kd].mean()) < t.ratio * float(var[kd:].mean())
+
+    def alpha_scores(
+        self,
+        theta: Array,
+        weights: Array | None,
+        rng: np.random.Generator,
+        *,
+        exact: bool = False,
+        rows: Array | None = None,
+    ) -> Array:
+        """I(answer; α-cluster) of every query (or of ``rows``), see :class:`AlphaTargeting`."""
+        weights = _normalised(weights, theta.shape[0])
+        labels = alpha_clusters(theta, weights, self.spec, self.targeting.groups, rng)
+        total = self.scores(theta, weights, exact=exact, rows=rows)
+        for g in np.unique(labels):
+            members = labels == g
+            share = float(weights[members].sum())
+            if members.sum() < 2 or share <= 0:
+                continue  # one sample: no information within the cluster
+            total -= share * self.scores(theta[members], weights[members], exact=exact, rows=rows)
+        return total
 
     def _best(self, scores: Array, rng: np.random.Generator, screened: int | None = None):
         idx, _ = choose_query(scores, self.method, rng)
@@ -164,15 +233,22 @@ class QuerySelector:
         rng: np.random.Generator,
         exact: bool,
         screen: Screening,
+        alpha: bool = False,
     ) -> Selection:
         draws = theta[systematic_resample(weights, rng, screen.particles)]
-        coarse = self.scores(draws, None, exact=exact)
+        if alpha:
+            coarse = self.alpha_scores(draws, None, rng, exact=exact)
+        else:
+            coarse = self.scores(draws, None, exact=exact)
         key = coarse if self.method == "volume" else -coarse
         key[excluded] = np.inf
         top = np.argpartition(key, screen.candidates - 1)[: screen.candidates]
         top.sort()
         scores = np.full(self.features.shape[0], np.nan)
-        scores[top] = self.scores(theta, weights, exact=exact, rows=top)
+        if alpha:
+            scores[top] = self.alpha_scores(theta, weights, rng, exact=exact, rows=top)
+        else:
+            scores[top] = self.scores(theta, weights, exact=exact, rows=top)
         return self._best(scores, rng, screened=int(top.size))
 
 
@@ -198,6 +274,32 @@ def choose_query(
     ordered = np.lexsort((np.arange(key.size), np.where(np.isnan(key), np.inf, key)))
     rank = int(rng.integers(min(pool, eligible)))
     return int(ordered[rank]), rank
+
+
+def alpha_clusters(
+    theta: Array, weights: Array, spec: ModelSpec, groups: int, rng: np.random.Generator
+) -> Array:
+    """Cluster labels (M,) of the samples by their α (and mode biases): weighted k-means
+    (k-means++ start from ``rng``, 20 Lloyd steps) with at most ``groups`` clusters."""
+    x = np.asarray(theta, dtype=float)[:, spec.modes * spec.features :]
+    w = np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    groups = int(min(groups, np.count_nonzero(w > 0)))
+    centres = [x[rng.choice(x.shape[0], p=w)]]
+    for _ in range(1, groups):
+        d2 = np.min([np.sum((x - c) ** 2, axis=1) for c in centres], axis=0) * w
+        if d2.sum() <= 0:
+            break
+        centres.append(x[rng.choice(x.shape[0], p=d2 / d2.sum())])
+    c = np.array(centres)
+    labels = np.zeros(x.shape[0], dtype=np.intp)
+    for _ in range(20):
+        labels = np.argmin(((x[:, None, :] - c[None]) ** 2).sum(axis=2), axis=1)
+        for g in range(c.shape[0]):
+            mass = w[labels == g].sum()
+            if mass > 0:
+                c[g] = w[labels == g] @ x[labels == g] / mass
+    return labels
 
 
 def _normalised(weights: Array | None, M: int) -> Array:

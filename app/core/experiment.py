@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from app.core.acquisition import QuerySelector, Screening
+from app.core.acquisition import AlphaTargeting, QuerySelector, Screening
 from app.core.likelihood import AnswerData
 from app.core.metrics import alignment
 from app.core.model import Array, ModelSpec, mode_biases
@@ -37,6 +37,7 @@ class ExperimentConfig:
     threads: int = 2
     sampler_options: dict = field(default_factory=dict)
     screen: Screening | None = None  # two-stage selection (None: score every query on all M)
+    targeting: AlphaTargeting | None = None  # information gain about α only (None: about θ)
 
 
 def random_feature_database(
@@ -85,13 +86,18 @@ def run_truth(
     prior = prior or BoundedUniformPrior(spec)
     sampler = make_sampler(config.sampler, prior, config.samples, rng, **config.sampler_options)
     selector = QuerySelector(
-        features, spec, config.acquisition, threads=config.threads, screen=config.screen
+        features,
+        spec,
+        config.acquisition,
+        threads=config.threads,
+        screen=config.screen,
+        targeting=config.targeting,
     )
     user = SimulatedUser(truth, spec, config.user, rng)
     data = AnswerData(spec)
     posterior = sampler.update(data)
     rows = [_row(truth_index, 0, posterior, truth, spec, float("nan"), 0.0, 0.0, -1)]
-    rows[0]["elapsed_seconds"] = time.perf_counter() - start
+    rows[0] |= {"target": "", "mode_jumps": 0, "elapsed_seconds": time.perf_counter() - start}
     asked: list[int] = []
     for it in range(1, config.queries + 1):
         t0 = time.perf_counter()
@@ -104,6 +110,8 @@ def run_truth(
         row = _row(
             truth_index, it, posterior, truth, spec, choice.score, t1 - t0, t2 - t1, choice.index
         )
+        row["target"] = selector.last_target
+        row["mode_jumps"] = int(posterior.diagnostics.extra.get("jumps", 0))
         row["elapsed_seconds"] = time.perf_counter() - start
         rows.append(row)
         if progress is not None:

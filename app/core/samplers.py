@@ -25,7 +25,7 @@ from app.core.diagnostics import (
     weight_ess,
 )
 from app.core.likelihood import AnswerData, log_likelihood, log_likelihood_per_query
-from app.core.model import Array
+from app.core.model import Array, ModelSpec
 from app.core.priors import Prior
 
 
@@ -145,7 +145,9 @@ class SequentialMonteCarlo:
     query's likelihood enters through temperatures 0 < λ_1 < ... < 1 chosen so that every
     population's weight ESS stays above ``ess_threshold``·size; after each such step the
     population is resampled and moved by random-walk MH with its own covariance (scaled
-    adaptively), for as many steps as needed for ~90% of particles to have moved.
+    adaptively), for as many steps as needed for ~90% of particles to have moved. With
+    ``mode_jumps`` each move stage ends with one MH step proposing a mode jump (w_i ↔ w_j,
+    see :func:`jump_kinds`), which a random walk cannot make once the modes are apart.
     """
 
     name = "smc"
@@ -159,6 +161,7 @@ class SequentialMonteCarlo:
         ess_threshold: float = 0.5,
         min_moves: int = 2,
         max_moves: int = 20,
+        mode_jumps: bool = False,
         rng: np.random.Generator,
     ) -> None:
         if n_particles % populations:
@@ -168,12 +171,13 @@ class SequentialMonteCarlo:
         self.prior, self.rng = prior, rng
         self.M, self.pops, self.threshold = n_particles, populations, ess_threshold
         self.min_moves, self.max_moves = min_moves, max_moves
+        self.mode_jumps = bool(mode_jumps) and prior.spec.modes > 1
         self.particles = prior.sample(rng, n_particles)
         self.log_w = np.zeros(n_particles)
         self.loglik = np.zeros(n_particles)  # log-likelihood of the data absorbed so far
         self.scale = 2.38 / np.sqrt(self.particles.shape[1])
         self.seen = 0
-        self._stats = {"accepted": 0, "proposed": 0, "moves": 0, "stages": 0}
+        self._stats = {"accepted": 0, "proposed": 0, "moves": 0, "stages": 0, "jumps": 0}
 
     def get_state(self) -> dict:
         """Everything needed to continue this sampler later (arrays, floats and the RNG state).
@@ -227,6 +231,20 @@ class SequentialMonteCarlo:
         self.loglik += self._move(data, 1.0, ll_last)
         return self.posterior(time.perf_counter() - t0)
 
+    def jump(self, data: AnswerData) -> int:
+        """One mode-jump MH step of every particle on the full posterior of ``data`` (all of
+        it absorbed; see :func:`mode_jump`), whether or not ``mode_jumps`` is on; returns the
+        number of particles that jumped."""
+        if len(data) != self.seen or self.seen == 0:
+            raise ValueError("jump needs the data the sampler has absorbed (at least one)")
+        before = self._stats["jumps"]
+        last = data.subset(slice(len(data) - 1, len(data)))
+        ll_last = log_likelihood(self.particles, last)
+        self.loglik -= ll_last
+        ll_last = self._jump(data, 1.0, ll_last, self.prior.log_prob(self.particles))
+        self.loglik += ll_last
+        return self._stats["jumps"] - before
+
     def posterior(self, seconds: float = 0.0) -> Posterior:
         """The current particles, weights and diagnostics."""
         w = np.exp(self.log_w - self.log_w.max())
@@ -243,6 +261,7 @@ class SequentialMonteCarlo:
                 "stages": st["stages"],
                 "unique": int(np.unique(self.particles, axis=0).shape[0]),
                 "scale": float(self.scale),
+                "jumps": st["jumps"],
             },
         )
         return Posterior(self.particles.copy(), w, diag)
@@ -328,7 +347,35 @@ class SequentialMonteCarlo:
         self._stats["accepted"] += acc_total
         self._stats["proposed"] += steps * self.M
         self._stats["moves"] += steps
+        if self.mode_jumps:
+            ll_new = self._jump(data, lam, ll_new, log_prior)
         return ll_new
+
+    def _jump(self, data: AnswerData, lam: float, ll_new: Array, log_prior: Array) -> Array:
+        """One mode-jump MH step for every particle (see :func:`mode_jump`); returns ll_new.
+
+        The proposal is a deterministic, volume-preserving involution drawn independently of
+        the particle, so the acceptance ratio is the tempered posterior ratio alone and the
+        step leaves the tempered posterior invariant.
+        """
+        spec = self.prior.spec
+        kind = self.rng.integers(len(jump_kinds(spec)), size=self.M)
+        prop = mode_jump(self.particles, spec, kind)
+        lp_prop = self.prior.log_prob(prop)
+        ok = np.isfinite(lp_prop)
+        ll_old_p = np.full(self.M, -np.inf)
+        ll_new_p = np.full(self.M, -np.inf)
+        if np.any(ok):
+            per_query = log_likelihood_per_query(prop[ok], data)
+            ll_old_p[ok] = per_query[:-1].sum(axis=0)
+            ll_new_p[ok] = per_query[-1]
+        cur = log_prior + self.loglik + lam * ll_new
+        new_lp = lp_prop + ll_old_p + lam * ll_new_p
+        accept = np.log(self.rng.random(self.M)) < new_lp - cur
+        self.particles[accept] = prop[accept]
+        log_prior[accept], self.loglik[accept] = lp_prop[accept], ll_old_p[accept]
+        self._stats["jumps"] += int(accept.sum())
+        return np.where(accept, ll_new_p, ll_new)
 
     def _adapt_scale(self, rate: float) -> None:
         # Keep the random-walk acceptance in a useful band (about 0.2-0.4).
@@ -343,6 +390,46 @@ class SequentialMonteCarlo:
             idx = systematic_resample(w / w.sum(), np.random.default_rng(p), size)
             draws[p] = self.particles[p * size : (p + 1) * size][idx]
         return float(np.max(rhat(draws)))
+
+
+def jump_kinds(spec: ModelSpec) -> list[tuple[int, int, bool]]:
+    """The mode-jump involutions of :func:`mode_jump` for ``spec``: (i, j, reflect).
+
+    For every pair of modes i < j: swap w_i and w_j (``reflect`` False). For k = 2 also the
+    label swap reflected through the label order (``reflect`` True): w_1 ↔ w_2 with α's
+    components after the first and the bias negated. Relabelling the modes leaves the
+    likelihood unchanged but breaks the order α_1[0] > 0, so this is the relabelled twin of
+    flipping the sign of α_1[0] alone: it reaches the other side of the order constraint, which
+    a random walk crosses only through α_1[0] ≈ 0.
+    """
+    k = spec.modes
+    kinds = [(i, j, False) for i in range(k) for j in range(i + 1, k)]
+    if k == 2:
+        kinds.append((0, 1, True))
+    return kinds
+
+
+def mode_jump(theta: Array, spec: ModelSpec, kind: Array) -> Array:
+    """Apply the involution ``jump_kinds(spec)[kind[m]]`` to every particle θ_m (M, P).
+
+    Each is linear with determinant ±1 and its own inverse, so an MH step proposing it
+    (chosen independently of θ) accepts with the posterior ratio alone.
+    """
+    k, d = spec.modes, spec.features
+    out = np.array(theta, dtype=float, copy=True)
+    kind = np.broadcast_to(np.asarray(kind), (out.shape[0],))
+    for n, (i, j, reflect) in enumerate(jump_kinds(spec)):
+        rows = kind == n
+        if not np.any(rows):
+            continue
+        sub = out[rows]
+        wi, wj = sub[:, i * d : (i + 1) * d].copy(), sub[:, j * d : (j + 1) * d].copy()
+        sub[:, i * d : (i + 1) * d], sub[:, j * d : (j + 1) * d] = wj, wi
+        if reflect:  # k = 2: α = [α0, α_rest] → [α0, −α_rest], b → −b
+            sub[:, k * d + 1 : (2 * k - 1) * d] *= -1.0
+            sub[:, (2 * k - 1) * d :] *= -1.0
+        out[rows] = sub
+    return out
 
 
 def _concat(old: AnswerData, new: AnswerData) -> AnswerData:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.core.acquisition import METHODS, Screening
+from app.core.acquisition import METHODS, TARGETS, AlphaTargeting, Screening
 from app.core.experiment import (
     SAMPLERS,
     ExperimentConfig,
@@ -75,6 +75,32 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="PARTICLES:CANDIDATES",
         help="two-stage selection: screen every query on PARTICLES posterior draws, rescore "
         "the best CANDIDATES on all samples (e.g. 128:256; default: score everything)",
+    )
+    p.add_argument(
+        "--mode-jumps",
+        action="store_true",
+        help="smc: after every move stage, one MH step proposing a swap of two modes' w "
+        "(k = 2: also the label swap reflected through the label order)",
+    )
+    p.add_argument(
+        "--target",
+        choices=TARGETS,
+        default="all",
+        help="information gain about every parameter (all, the paper's), about α only "
+        "(alpha), or about α once w's posterior variance is below --alpha-ratio × α's (auto)",
+    )
+    p.add_argument(
+        "--alpha-groups",
+        type=int,
+        default=8,
+        help="--target alpha/auto: clusters of posterior samples by α (default 8)",
+    )
+    p.add_argument(
+        "--alpha-ratio",
+        type=float,
+        default=0.5,
+        help="--target auto: switch to α once w's mean posterior variance is below this "
+        "times α's (default 0.5)",
     )
     p.add_argument(
         "--out",
@@ -199,6 +225,12 @@ def simulate(args: argparse.Namespace) -> int:
         raise SystemExit(str(exc)) from exc
     truths = _truths(args, features, spec)
     n_truths = len(truths)
+    if args.mode_jumps and args.sampler != "smc":
+        raise SystemExit("--mode-jumps needs --sampler smc")
+    try:
+        targeting = AlphaTargeting(args.target, args.alpha_groups, args.alpha_ratio)
+    except ValueError as exc:
+        raise SystemExit(f"--target/--alpha-groups: {exc}") from exc
     config = ExperimentConfig(
         acquisition=args.acquisition,
         sampler=args.sampler,
@@ -209,6 +241,8 @@ def simulate(args: argparse.Namespace) -> int:
         seed=args.seed,
         threads=args.threads,
         screen=_parse_screen(args.screen),
+        sampler_options={"mode_jumps": True} if args.mode_jumps else {},
+        targeting=targeting,
     )
     start = time.perf_counter()
     progress = None if args.quiet else _progress(config, start)
@@ -238,6 +272,10 @@ def simulate(args: argparse.Namespace) -> int:
         "mode_likelihood": "" if args.mode_likelihood is None else args.mode_likelihood,
         "screen": args.screen or "",
         "mode_bias": int(spec.mode_bias),
+        "mode_jumps": int(args.mode_jumps),
+        "alpha_target": args.target,
+        "alpha_groups": args.alpha_groups,
+        "alpha_ratio": args.alpha_ratio,
     }
     out: Path = args.out
     report.write_csv(out / "results.csv", rows, extra)

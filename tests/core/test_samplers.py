@@ -51,19 +51,22 @@ def problem():
 
 def make(name, prior, seed):
     rng = np.random.default_rng(seed)
-    if name == "smc":
-        return SequentialMonteCarlo(prior, n_particles=4000, populations=4, rng=rng)
+    if name in ("smc", "smc-jumps"):
+        jumps = name == "smc-jumps"
+        return SequentialMonteCarlo(
+            prior, n_particles=4000, populations=4, mode_jumps=jumps, rng=rng
+        )
     return MetropolisHastings(
         prior, n_samples=4000, chains=100, burn_in=1000, thin=25, step=0.3, rng=rng
     )
 
 
-@pytest.mark.parametrize("name", ["smc", "mh"])
+@pytest.mark.parametrize("name", ["smc", "smc-jumps", "mh"])
 def test_sampler_matches_importance_sampling_reference(problem, name):
     # The reference itself is precise: its ESS is in the tens of thousands.
     assert problem["is_ess"] > 20_000
     sampler = make(name, problem["prior"], seed=1)
-    if name == "smc":  # the SMC sampler sees the answers one by one, as in a study
+    if name != "mh":  # the SMC sampler sees the answers one by one, as in a study
         for q in range(1, len(problem["data"]) + 1):
             post = sampler.update(problem["data"].subset(slice(0, q)))
     else:
@@ -78,7 +81,7 @@ def test_sampler_matches_importance_sampling_reference(problem, name):
     np.testing.assert_array_less(np.abs(q - problem["quantiles"]), np.outer(2.5 * tol, [1, 1, 1]))
     d = post.diagnostics
     # SMC populations agree closely; the paper's MH still shows its slow mixing after 2000 steps.
-    assert d.rhat < {"smc": 1.05, "mh": 1.2}[name]
+    assert d.rhat < {"smc": 1.05, "smc-jumps": 1.05, "mh": 1.2}[name]
     assert d.ess > 200
     if name == "mh":
         assert 0.15 < d.acceptance < 0.5  # the adapted step lands near the 0.3 target
