@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -43,6 +44,13 @@ class Echo:
         await send({"type": "http.response.body", "body": body})
 
 
+def run_async(coroutine) -> None:  # noqa: ANN001
+    """Run ``coroutine`` to its end in a thread of its own: the browser tests' Playwright keeps
+    an event loop running in the main thread for the whole session, where asyncio.run refuses."""
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pool.submit(asyncio.run, coroutine).result()
+
+
 def call(
     app, *, method: str = "POST", path: str = "/api/v1/x", chunks=(b"",), headers=(), scheme="http"
 ) -> dict:  # noqa: ANN001, E501
@@ -66,7 +74,7 @@ def call(
     async def send(message: dict) -> None:
         sent.append(message)
 
-    asyncio.run(app(scope, receive, send))
+    run_async(app(scope, receive, send))
     start = next(m for m in sent if m["type"] == "http.response.start")
     body = b"".join(m.get("body", b"") for m in sent if m["type"] == "http.response.body")
     return {
@@ -144,7 +152,7 @@ def test_non_http_scopes_pass_through_the_body_limit_and_the_headers() -> None:
     async def ignore(message: dict) -> None:  # noqa: ARG001
         return None
 
-    asyncio.run(app({"type": "lifespan"}, nothing, ignore))
+    run_async(app({"type": "lifespan"}, nothing, ignore))
     assert echo.scopes == [{"type": "lifespan"}]
 
 
