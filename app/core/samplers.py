@@ -324,20 +324,7 @@ class SequentialMonteCarlo:
         while steps < self.max_moves:
             z = self.rng.standard_normal((self.pops, size, P))
             prop = self.particles + self.scale * np.einsum("pij,psj->psi", chol, z).reshape(-1, P)
-            lp_prop = self.prior.log_prob(prop)
-            ok = np.isfinite(lp_prop)
-            ll_old_p = np.full(self.M, -np.inf)
-            ll_new_p = np.full(self.M, -np.inf)
-            if np.any(ok):
-                per_query = log_likelihood_per_query(prop[ok], data)
-                ll_old_p[ok] = per_query[:-1].sum(axis=0)
-                ll_new_p[ok] = per_query[-1]
-            cur = log_prior + self.loglik + lam * ll_new
-            new_lp = lp_prop + ll_old_p + lam * ll_new_p
-            accept = np.log(self.rng.random(self.M)) < new_lp - cur
-            self.particles[accept] = prop[accept]
-            log_prior[accept], self.loglik[accept] = lp_prop[accept], ll_old_p[accept]
-            ll_new = np.where(accept, ll_new_p, ll_new)
+            accept, ll_new = self._metropolis(prop, data, lam, ll_new, log_prior)
             not_moved &= ~accept
             steps += 1
             acc_total += int(accept.sum())
@@ -361,6 +348,18 @@ class SequentialMonteCarlo:
         spec = self.prior.spec
         kind = self.rng.integers(len(jump_kinds(spec)), size=self.M)
         prop = mode_jump(self.particles, spec, kind)
+        accept, ll_new = self._metropolis(prop, data, lam, ll_new, log_prior)
+        self._stats["jumps"] += int(accept.sum())
+        return ll_new
+
+    def _metropolis(
+        self, prop: Array, data: AnswerData, lam: float, ll_new: Array, log_prior: Array
+    ) -> tuple[Array, Array]:
+        """Accept or reject ``prop`` for every particle under the tempered posterior (prior ×
+        earlier answers × the newest answer's likelihood to the power ``lam``), updating the
+        particles, ``log_prior`` and the log-likelihoods in place; returns (accepted, ll_new).
+        The proposals must be symmetric (a random walk) or involutions, so the ratio is the
+        posterior's alone."""
         lp_prop = self.prior.log_prob(prop)
         ok = np.isfinite(lp_prop)
         ll_old_p = np.full(self.M, -np.inf)
@@ -374,8 +373,7 @@ class SequentialMonteCarlo:
         accept = np.log(self.rng.random(self.M)) < new_lp - cur
         self.particles[accept] = prop[accept]
         log_prior[accept], self.loglik[accept] = lp_prop[accept], ll_old_p[accept]
-        self._stats["jumps"] += int(accept.sum())
-        return np.where(accept, ll_new_p, ll_new)
+        return accept, np.where(accept, ll_new_p, ll_new)
 
     def _adapt_scale(self, rate: float) -> None:
         # Keep the random-walk acceptance in a useful band (about 0.2-0.4).
