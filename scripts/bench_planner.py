@@ -6,9 +6,11 @@ thread:
    when the cache is missing), as wall time;
 2. one rating item (5 validation weights from two ŵ draws, restarts=2, the rating-clip
    penalty, from a q0 demo of the database): CPU time per item of the finite-difference
-   reference (``method="fd"``), of the compiled planner with forward-mode tangents
-   (``method="forward"``, the previous exact planner) and with the reverse-mode adjoint
-   (``method="exact"``, the default), same items, same seeds, interleaved — medians;
+   reference (``method="fd"``, the planner the issue started from), of the compiled
+   objective with forward-mode tangents under scipy's L-BFGS-B (``method="forward"``), with
+   the reverse-mode adjoint under scipy's L-BFGS-B (``method="scipy"``, the previous
+   default) and under the compiled L-BFGS-B (``method="exact"``, the default), same items,
+   same seeds, interleaved — medians;
 2b. one objective + gradient evaluation (compiled, µs) by each exact mode, on the iterates
    of those items' first run;
 3. simulating a whole query database's trees (``tree.simulate_tree`` over all queries, as the
@@ -80,7 +82,7 @@ def demos(db: QueryDatabase, n: int) -> list[int]:
     return out
 
 
-METHODS = ("fd", "forward", "exact")
+METHODS = ("fd", "forward", "scipy", "exact")
 
 
 def bench_items(db: QueryDatabase, n_items: int) -> dict:
@@ -95,7 +97,8 @@ def bench_items(db: QueryDatabase, n_items: int) -> dict:
                 method=m)))  # fmt: skip
     med = {m: med_ms(v) for m, v in times.items()}
     return {"items": len(times["fd"]), "fd_ms": med["fd"], "forward_ms": med["forward"],
-            "exact_ms": med["exact"], "per_item_ms": {m: [1000 * t for t in v]
+            "scipy_ms": med["scipy"], "exact_ms": med["exact"],
+            "per_item_ms": {m: [1000 * t for t in v]
                                                       for m, v in times.items()},
             "speedup": med["fd"] / med["exact"]}  # fmt: skip
 
@@ -174,8 +177,9 @@ def main() -> None:
         ("first exact item, fresh process (wall)", f"{float(first[1]) * 1000:.0f} ms",
          f"import {float(first[0]) * 1000:.0f} ms"),
         (f"rating item, median CPU of {items['items']}", f"{items['fd_ms']:.0f} ms (fd)",
-         f"{items['forward_ms']:.1f} ms (forward) / {items['exact_ms']:.1f} ms (exact, adjoint),"
-         f" ×{items['speedup']:.0f}"),
+         f"{items['forward_ms']:.1f} (forward) / {items['scipy_ms']:.1f} (adjoint, scipy) / "
+         f"{items['exact_ms']:.1f} ms (exact: adjoint, compiled L-BFGS-B), "
+         f"×{items['speedup']:.0f}"),
         ("objective + gradient, one candidate", "",
          f"{objective['forward_us']:.1f} µs (forward) / "
          f"{objective['adjoint_us']:.1f} µs (adjoint)"),

@@ -6,11 +6,12 @@ INTERVALS × 2 control parameters within [−1, 1], with scipy's L-BFGS-B from s
 starts (DESIGN.md section 2, "Validation trajectories"). Three gradient methods:
 
 - "exact" (default): objective and exact gradient from the compiled rollout
-  (``app.driving.rollout``) by a reverse-mode adjoint, scipy's L-BFGS-B routine driven in
-  reverse communication with all runs in lockstep, one compiled batch per round, written in
-  place into the runs' arrays;
-- "forward": the same with forward-mode tangents (the previous exact planner; kept to
-  compare, ``make bench``);
+  (``app.driving.rollout``) by a reverse-mode adjoint, minimised by the compiled L-BFGS-B
+  (``rollout.BatchObjective.minimise``: every run of an item in one compiled call, no Python
+  per iteration; it reproduces scipy's iterates, see docs/driving.md, "Planner");
+- "scipy": the same gradients with scipy's L-BFGS-B routine driven in reverse communication,
+  all runs in lockstep, one compiled batch per round (the previous default);
+- "forward": forward-mode tangents with scipy's routine (the first exact planner);
 - "fd" (the reference): central finite differences, all 2·10 + 1 rollouts of the numpy world
   in one vectorised batch, runs in lockstep threads of ``scipy.optimize.minimize``.
 
@@ -383,11 +384,17 @@ def _exact_objective(W, args, gradient: str) -> BatchObjective:
                           gradient=gradient)  # fmt: skip
 
 
-def _minimise_exact(starts, W, args, maxiter, gradient="adjoint", objective=None) -> list:
+def _minimise_exact(starts, W, args, maxiter, gradient="adjoint", objective=None, *,
+                    compiled: bool = True) -> list:  # fmt: skip
     """L-BFGS-B with exact gradients (compiled rollout, ``gradient`` "adjoint" or "forward")
     from every start (R, k), run r maximising with weights W[r] (R, d); (x, f to minimise)
-    of every run (see ``_lbfgsb_lockstep``)."""
+    of every run. ``compiled`` (adjoint only): the compiled L-BFGS-B
+    (``BatchObjective.minimise``), otherwise scipy's driven in lockstep
+    (``_lbfgsb_lockstep``); both with warm restarts."""
     objective = objective or _exact_objective(W, args, gradient)
+    if compiled:
+        X, F, _ = objective.minimise(starts, maxiter)
+        return list(zip(X, F, strict=True))
     runs = _lbfgsb_lockstep(starts, objective.minimise_rows, maxiter, warm_restarts=True)
     return runs.results()
 
@@ -395,10 +402,18 @@ def _minimise_exact(starts, W, args, maxiter, gradient="adjoint", objective=None
 EXACT_ITERATIONS = 2
 """The exact planner runs up to this many times ``maxiter`` L-BFGS-B iterations per start
 (most finite-difference runs stop at ``maxiter`` unconverged; exact iterations are cheap)."""
-METHODS = ("exact", "forward", "fd")
-"""Planner gradients: "exact" (compiled rollout, reverse-mode adjoint; default), "forward"
-(the same with forward-mode tangents, the previous exact planner, kept for comparison) or
-"fd" (the numpy rollout with central finite differences, the reference)."""
+METHODS = ("exact", "scipy", "forward", "fd")
+"""Planners: "exact" (default: the compiled rollout's reverse-mode adjoint gradients and the
+compiled L-BFGS-B, ``rollout.BatchObjective.minimise``, one call per item), "scipy" (the
+same gradients, scipy's L-BFGS-B routine driven in lockstep from Python: the previous
+default, whose iterates the compiled one reproduces), "forward" (forward-mode tangents with
+scipy's routine, the first exact planner) or "fd" (the numpy rollout with central finite
+differences, the reference); all but "fd" kept for comparison (``make bench``)."""
+
+
+def _gradient_and_driver(method: str) -> tuple[str, bool]:
+    """(gradient mode, compiled driver) of an exact ``method``."""
+    return ("forward", False) if method == "forward" else ("adjoint", method == "exact")
 
 
 def plan_continuations(
@@ -442,8 +457,9 @@ def plan_continuations(
     if method == "fd":
         results = [(r.x, r.fun) for r in _minimise_all(starts, W_runs, args, maxiter)]
     else:
-        gradient = "adjoint" if method == "exact" else "forward"
-        results = _minimise_exact(starts, W_runs, args, EXACT_ITERATIONS * maxiter, gradient)
+        gradient, compiled = _gradient_and_driver(method)
+        results = _minimise_exact(starts, W_runs, args, EXACT_ITERATIONS * maxiter, gradient,
+                                  compiled=compiled)  # fmt: skip
     runs = [results[j * restarts : (j + 1) * restarts] for j in range(len(W))]
     simulate = _simulator(ego_state, env)
     controls, feasible = _best_controls(runs, simulate, feasible_only=offroad > 0)
@@ -491,8 +507,10 @@ def _feasible_fallback(results, w, args, maxiter, method, simulate) -> np.ndarra
         ego_state, env, mean, std, penalty = args
         start_f = -_rewards(SAFE_STARTS, W, ego_state, env, mean, std, penalty)
     else:
-        objective = _exact_objective(W, args, "adjoint" if method == "exact" else "forward")
-        extra = _minimise_exact(SAFE_STARTS, W, args, maxiter, objective=objective)
+        gradient, compiled = _gradient_and_driver(method)
+        objective = _exact_objective(W, args, gradient)
+        extra = _minimise_exact(SAFE_STARTS, W, args, maxiter, objective=objective,
+                                compiled=compiled)  # fmt: skip
         start_f = -objective(np.arange(len(SAFE_STARTS)), SAFE_STARTS)[0]
     candidates = [*extra, *zip(SAFE_STARTS, start_f, strict=True), *results]
     return _best_controls([candidates], simulate, feasible_only=True)[0][0]

@@ -14,8 +14,9 @@ All on the same per-step code:
   tangents (:func:`_objective`, 10 directions); checked against each other and against
   finite differences in tests (tests/driving/test_adjoint.py);
 - :class:`BatchObjective` — J and ∂J/∂u of the rows an L-BFGS-B round asks for, in one
-  compiled call, written in place (the planner's lockstep runs; see docs/driving.md,
-  "Planner").
+  compiled call, written in place (scipy's routine in lockstep), and ``minimise``: the whole
+  minimisation of every run in one compiled call (:func:`_bfgsb`, L-BFGS-B with the
+  Moré–Thuente line search; see docs/driving.md, "Planner").
 
 The environment car's law is mirrored from ``scenarios.env_segment`` (its constants are read
 from that module and its per-segment constants come from ``scenarios._segment_plan``); a test
@@ -74,6 +75,11 @@ _K_X, _K_TH, _K_V, _K_P = _sc.K_X, _sc.K_THETA, _sc.K_V, _sc.K_P
 _Y_INTENT, _Y_AHEAD, _MIN_GAP = _sc.YIELD_INTENT, _sc.YIELD_AHEAD, _sc.MIN_FOLLOW_GAP
 _HALF_PI = math.pi / 2
 _K = 2 * INTERVALS
+_FAST = {"reassoc", "contract", "nsz", "arcp"}
+"""LLVM fast-math flags of the adjoint objective (≈ 25 % faster, same value to ~1e-15
+relative): reassociation, fused multiply-add, no signed zeros, reciprocals; not the flags
+that assume no inf or NaN. Every kernel uses numpy's error model (no zero-division checks:
+no divisor in them can be 0)."""
 
 
 def segment_plans(
@@ -93,24 +99,24 @@ def segment_plans(
     return np.stack([np.asarray(getattr(plan, f), dtype=float) for f in PLAN_FIELDS], axis=-1)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _sig(z):
     # = 0.5·(1 + tanh(z/2)) as scenarios._sigmoid (to rounding); exp is ~3× cheaper here.
     return 1.0 / (1.0 + math.exp(-z))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _clip(a, lo, hi):
     return min(max(a, lo), hi)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _comb(a, u, b, v):
     """a·u + b·v for 4-tuples u, v of partial derivatives."""
     return (a * u[0] + b * v[0], a * u[1] + b * v[1], a * u[2] + b * v[2], a * u[3] + b * v[3])
 
 
-@njit(cache=True, inline="always")  # inlined: ~25% faster rollouts
+@njit(cache=True, error_model="numpy", inline="always")  # inlined: ~25% faster rollouts
 def _env_control(p, z, cs, grad, J):
     """The environment car's (steer, accel) at one step (``scenarios.env_segment``'s law).
 
@@ -209,7 +215,7 @@ def _env_control(p, z, cs, grad, J):
     return steer, accel
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _jacobian_row(J, row, d, src, gv, cth, sth):
     """Row ``row`` of E's control Jacobian from the partials ``src`` over the directions
     (E_x − x, E_y − y, x, v·sin θ), times the outer factor d."""
@@ -222,7 +228,7 @@ def _jacobian_row(J, row, d, src, gv, cth, sth):
     J[row, 7] = df * sth
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _simulate(ego0, controls, env0, plans, ego_out, env_out):
     """Fill ego_out, env_out (M, T, 4) from starts (M, 4), controls (M, K, 2), plans (M, 11)."""
     J = np.empty((2, 8))
@@ -244,14 +250,14 @@ def _simulate(ego0, controls, env0, plans, ego_out, env_out):
             _euler(env_out[m, t], cs[0], cs[1], steer, accel, env_out[m, t + 1])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _trig(z, cs):
     """cs (4,) = cos, sin of the environment car's and the ego's heading in z (8,)."""
     cs[0], cs[1] = math.cos(z[2]), math.sin(z[2])
     cs[2], cs[3] = math.cos(z[6]), math.sin(z[6])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _euler(s, c, sn, steer, accel, out):
     """One explicit Euler step of ``dynamics.step`` from s (4,) with c, sn = cos θ, sin θ."""
     x, y, th, v = s[0], s[1], s[2], s[3]
@@ -290,7 +296,7 @@ def simulate_segments(
     return ego, env
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _env_only(env0, ego, plans, env_out):
     """Fill env_out (M, T, 4) reacting to given ego states (M, T, 4)."""
     J = np.empty((2, 8))
@@ -340,7 +346,7 @@ _FIVE_CENTRES = (
 )
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _road_and_lane(gx):
     """Road-boundary and lane-centre Gaussian sums at x and their x-derivatives.
 
@@ -372,7 +378,7 @@ def _road_and_lane(gx):
     return road, droad, lane, dlane
 
 
-@njit(cache=True, inline="always")  # inlined: ~25% faster rollouts
+@njit(cache=True, error_model="numpy", inline="always")  # inlined: ~25% faster rollouts
 def _state_value(A, rho, z, cs, g, gsep):
     """Per-state term Σ_k A_k ψ_k(z) − ρ·feasibility(z) and its gradient g (8,) wrt z.
 
@@ -405,7 +411,7 @@ def _state_value(A, rho, z, cs, g, gsep):
     return val
 
 
-@njit(cache=True, inline="always")  # inlined: ~25% faster rollouts
+@njit(cache=True, error_model="numpy", inline="always")  # inlined: ~25% faster rollouts
 def _separation(z, cs, gsep):
     """Separating-axis clearance of the two footprints (max over the four edge normals of
     |d·n| − summed half extents; > 0 iff disjoint, as ``dynamics.in_collision``) and its
@@ -449,7 +455,7 @@ either the summed half extents are at most L/2 + √((L/2)² + (W/2)²), so :fun
 skips the four-axis test there (the penalty is exactly 0 either way)."""
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _hinge(over, scale):
     """Penalty of a violation ``over`` > 0 in units of ``scale`` and its derivative wrt
     ``over``: r² plus a Huber term (r²/(2δ) below δ = ``HUBER``, r − δ/2 above), so the slope
@@ -461,7 +467,7 @@ def _hinge(over, scale):
     return r * r + r - HUBER / 2, (2 * r + 1.0) / scale
 
 
-@njit(cache=True, inline="always")  # inlined: ~25% faster rollouts
+@njit(cache=True, error_model="numpy", inline="always")  # inlined: ~25% faster rollouts
 def _feasibility(z, cs, g, rho, gsep):
     """Penalty of one state (road edges, heading, overlap; see ``ROAD_SOFT``,
     ``HEADING_SOFT``, ``SEPARATION_SOFT``, ``PENALTY_SCALES``); adds −ρ·its gradient wrt z
@@ -504,7 +510,7 @@ def _workspace() -> np.ndarray:
     return np.zeros((_W_ROWS, max(8, _K)))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _objective(u, ego0, env0, p, env_fixed, A, offset, rho, grad_out, W):
     """J(u) = mean_t [Σ_k A_k ψ_k − ρ·feasibility](state t) − offset, and ∂J/∂u (K,) into
     grad_out, by forward-mode tangents through both cars.
@@ -560,7 +566,7 @@ def _objective(u, ego0, env0, p, env_fixed, A, offset, rho, grad_out, W):
     return total * inv - offset
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _tangent_step(T, off, c, s, v, steer, ctl):
     """Tangents (rows off..off+3 of T) through one Euler step of a car at heading th, speed v
     under ``steer`` (c, s = cos θ, sin θ); ctl (2, K) are the tangents of (steer, accel)."""
@@ -587,7 +593,7 @@ class AdjointWorkspace:
         return self.Z, self.CS, self.G, self.JE, self.ST, self.V
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", fastmath=_FAST)
 def _objective_adjoint(u, ego0, env0, p, env_fixed, A, offset, rho, grad_out, Z, CS, G, JE, ST, V):
     """J(u) as :func:`_objective` and ∂J/∂u (K,) into grad_out by reverse mode: a forward
     sweep stores every step's states, the per-state gradient ∂ℓ/∂z and E's control Jacobian
@@ -712,7 +718,7 @@ def feasibility(ego: np.ndarray, env: np.ndarray) -> np.ndarray:
     return out.reshape(ego.shape[:-1]).mean(axis=-1)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _feasibility_rows(ego, env, out):
     z, g, gsep, cs = np.empty(8), np.empty(8), np.empty(8), np.empty(4)
     for i in range(len(ego)):
@@ -722,7 +728,7 @@ def _feasibility_rows(ego, env, out):
         out[i] = _feasibility(z, cs, g, 1.0, gsep)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _minimise_rows(rows, X, ego0, env0, p, env_fixed, A, offsets, rho, F, G, adjoint, W, Z, CS,
                    GZ, JE, ST, V):  # fmt: skip
     """F[r] = −J(X[r]), G[r] = −∂J/∂u for the rows ``rows``, row r with weights A[r]: the
@@ -784,6 +790,24 @@ class BatchObjective:
                        self._adjoint, *self._scratch)  # fmt: skip
         return -F, -G
 
+    def minimise(
+        self,
+        X0: np.ndarray,
+        maxiter: int,
+        *,
+        memory: int = 10,
+        ftol: float = 2.2e-9,
+        pgtol: float = 1e-5,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Minimise −J of run r (weight row r) from X0[r] (R, K) over [−1, 1]^K, all runs in
+        one compiled call (:func:`_bfgsb`, L-BFGS-B with scipy's defaults: memory 10, ftol,
+        pgtol): (x (R, K), −J (R,), (iterations, evaluations) (R, 2))."""
+        X0 = np.ascontiguousarray(X0, dtype=float)
+        X, F, stats = np.empty(X0.shape), np.empty(len(X0)), np.zeros((len(X0), 2), np.int64)
+        _bfgsb(X0, int(maxiter), int(memory), float(ftol), float(pgtol), *self._args, self._A,
+               self._offsets, self._rho, X, F, stats, *self._scratch[1:])  # fmt: skip
+        return X, F, stats
+
     def minimise_rows(self, rows: np.ndarray, X: np.ndarray, F: np.ndarray, G: np.ndarray) -> None:
         """F[r] = −J(X[r]) and G[r] = −∂J/∂u there, for the rows ``rows`` (int64) of X (R, K),
         row r scored with run r's weights; in place (the lockstep L-BFGS-B's evaluation)."""
@@ -811,7 +835,7 @@ _REACH_MAX = ROAD_EDGES[1]
 _QUARTER_PI = math.pi / 4
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _overlap(a, b):
     """``dynamics.in_collision`` of one ego state a (4,) and one E state b (4,), the same
     arithmetic in the same order (touching counts as overlap)."""
@@ -830,7 +854,7 @@ def _overlap(a, b):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _clip_feasible_rows(ego, env, out):
     for m in range(ego.shape[0]):
         ok = True
@@ -857,3 +881,447 @@ def clip_feasible(ego: np.ndarray, env: np.ndarray) -> np.ndarray:
     out = np.empty(len(flat_e), dtype=np.bool_)
     _clip_feasible_rows(flat_e, flat_n, out)
     return out.reshape(shape)
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FAST)
+def _eval_min(x, ego0, env0, p, env_fixed, a, offset, rho, g, Z, CS, GZ, JE, ST, V):
+    """F = −J(x) and g = −∂J/∂x (the minimisation form) by the adjoint."""
+    f = -_objective_adjoint(x, ego0, env0, p, env_fixed, a, offset, rho, g, Z, CS, GZ, JE, ST, V)
+    for k in range(g.shape[0]):
+        g[k] = -g[k]
+    return f
+
+
+_C1, _C2 = 1e-3, 0.9
+"""Sufficient-decrease and curvature constants of the line search (L-BFGS-B's ftol, gtol)."""
+_MAX_EVALS_PER_SEARCH = 20
+
+
+@njit(cache=True, error_model="numpy")
+def _cauchy_point(x, g, B, xc, d, z, Bz):
+    """The generalised Cauchy point xc of the quadratic model g·(y − x) + ½ (y − x)ᵀB(y − x)
+    along the projected steepest-descent path P(x − t g) in the box [−1, 1]^n: its first
+    local minimiser, segment by segment between the breakpoints (Nocedal & Wright §16.7)."""
+    n = x.shape[0]
+    brk = np.empty(n)
+    for k in range(n):
+        if g[k] < 0.0:
+            brk[k] = (x[k] - 1.0) / g[k]
+        elif g[k] > 0.0:
+            brk[k] = (x[k] + 1.0) / g[k]
+        else:
+            brk[k] = np.inf
+        d[k] = -g[k] if brk[k] > 0.0 else 0.0
+        z[k] = 0.0
+    order = np.argsort(brk)
+    t_old, j = 0.0, 0
+    while j < n and brk[order[j]] <= 0.0:
+        j += 1
+    while True:
+        for a in range(n):
+            acc = 0.0
+            for b in range(n):
+                acc += B[a, b] * z[b]
+            Bz[a] = acc
+        f1, f2 = 0.0, 0.0
+        for a in range(n):
+            if d[a] != 0.0:
+                f1 += (g[a] + Bz[a]) * d[a]
+                acc = 0.0
+                for b in range(n):
+                    acc += B[a, b] * d[b]
+                f2 += d[a] * acc
+        t_next = brk[order[j]] if j < n else np.inf
+        if f1 >= 0.0:  # the model rises from here on: stop at t_old
+            break
+        dt = t_next - t_old
+        if f2 > 0.0 and -f1 / f2 < dt:
+            tau = -f1 / f2
+            for a in range(n):
+                z[a] += tau * d[a]
+            break
+        if j >= n:  # f2 ≤ 0 with no breakpoint left cannot happen in a box; stay safe
+            break
+        for a in range(n):
+            z[a] += dt * d[a]
+        t_old = t_next
+        while j < n and brk[order[j]] <= t_next:
+            k = order[j]
+            z[k] = (1.0 if g[k] < 0.0 else -1.0) - x[k]  # exactly at its bound
+            d[k] = 0.0
+            j += 1
+    for k in range(n):
+        xc[k] = min(max(x[k] + z[k], -1.0), 1.0)
+
+
+@njit(cache=True, error_model="numpy")
+def _subspace_step(x, g, B, xc, xbar, r, L, idx):
+    """xbar: the minimiser of the model over the variables free at the Cauchy point xc
+    (the others held), B_FF Δ = −(g + B(xc − x))_F by Cholesky, then projected into the box
+    and, when that is no descent direction, truncated to the box instead (Morales & Nocedal
+    2011). False if B_FF is not positive definite."""
+    n = x.shape[0]
+    m = 0
+    for k in range(n):
+        xbar[k] = xc[k]
+        if -1.0 < xc[k] < 1.0:
+            idx[m] = k
+            m += 1
+    if m == 0:
+        return True
+    for a in range(m):
+        ka = idx[a]
+        acc = g[ka]
+        for b in range(n):
+            acc += B[ka, b] * (xc[b] - x[b])
+        r[a] = -acc
+    for a in range(m):  # Cholesky of B_FF into L (lower)
+        for b in range(a + 1):
+            acc = B[idx[a], idx[b]]
+            for c in range(b):
+                acc -= L[a, c] * L[b, c]
+            if a == b:
+                if acc <= 0.0:
+                    return False
+                L[a, a] = math.sqrt(acc)
+            else:
+                L[a, b] = acc / L[b, b]
+    for a in range(m):  # forward, then backward substitution: r ← B_FF⁻¹ r
+        acc = r[a]
+        for c in range(a):
+            acc -= L[a, c] * r[c]
+        r[a] = acc / L[a, a]
+    for a in range(m - 1, -1, -1):
+        acc = r[a]
+        for c in range(a + 1, m):
+            acc -= L[c, a] * r[c]
+        r[a] = acc / L[a, a]
+    slope = 0.0
+    for a in range(m):
+        k = idx[a]
+        xbar[k] = min(max(xc[k] + r[a], -1.0), 1.0)
+    for k in range(n):
+        slope += g[k] * (xbar[k] - x[k])
+    if slope < 0.0:
+        return True
+    alpha = 1.0
+    for a in range(m):
+        k = idx[a]
+        if r[a] > 0.0:
+            alpha = min(alpha, (1.0 - xc[k]) / r[a])
+        elif r[a] < 0.0:
+            alpha = min(alpha, (-1.0 - xc[k]) / r[a])
+    for a in range(m):
+        k = idx[a]
+        xbar[k] = min(max(xc[k] + alpha * r[a], -1.0), 1.0)
+    return True
+
+
+_LS_SLOTS = 15
+_XTOL = 0.1
+"""The line search is Moré and Thuente's (1994), as MINPACK-2's dcsrch, which L-BFGS-B calls
+with ftol = ``_C1``, gtol = ``_C2``, xtol = 0.1 and stpmin = 0. Its state is the vector
+``ls`` (_LS_SLOTS,): brackt, stage, finit, ginit, gtest, width, width1, stx, fx, gx, sty,
+fy, gy, stmin, stmax."""
+
+
+@njit(cache=True, error_model="numpy")
+def _search_start(ls, stp, f, g, stpmax):
+    """Start a search with trial step ``stp`` from value f and slope g < 0: (stp, 0)."""
+    ls[0], ls[1], ls[2], ls[3], ls[4] = 0.0, 1.0, f, g, _C1 * g
+    ls[5], ls[6] = stpmax, stpmax / 0.5
+    ls[7], ls[8], ls[9] = 0.0, f, g
+    ls[10], ls[11], ls[12] = 0.0, f, g
+    ls[13], ls[14] = 0.0, stp + 4.0 * stp
+    return stp, 0
+
+
+@njit(cache=True, error_model="numpy")
+def _search_step(ls, stp, f, g, stpmax):
+    """Take the value f and slope g at trial ``stp``: (next trial, 0) or (stp, 1) when the
+    strong Wolfe conditions hold, (stp, 2) on a stop that L-BFGS-B also accepts as the step
+    (the interval below xtol, rounding, or the cap reached with decrease)."""
+    brackt, stage = ls[0] > 0.5, ls[1]
+    finit, ginit, gtest = ls[2], ls[3], ls[4]
+    stx, fx, gx, sty, fy, gy, stmin, stmax = (
+        ls[7],
+        ls[8],
+        ls[9],
+        ls[10],
+        ls[11],
+        ls[12],
+        ls[13],
+        ls[14],
+    )
+    ftest = finit + stp * gtest
+    if stage == 1.0 and f <= ftest and g >= 0.0:
+        stage = 2.0
+    if f <= ftest and abs(g) <= _C2 * -ginit:
+        return stp, 1
+    if brackt and (stp <= stmin or stp >= stmax):
+        return stp, 2
+    if brackt and stmax - stmin <= _XTOL * stmax:
+        return stp, 2
+    if stp == stpmax and f <= ftest and g <= gtest:
+        return stp, 2
+    if stage == 1.0 and f <= fx and f > ftest:  # the modified function ψ = f − stp·gtest
+        stx, fxm, gxm, sty, fym, gym, stp, brackt = _dcstep(
+            stx, fx - stx * gtest, gx - gtest, sty, fy - sty * gtest, gy - gtest, stp,
+            f - stp * gtest, g - gtest, brackt, stmin, stmax)  # fmt: skip
+        fx, fy, gx, gy = fxm + stx * gtest, fym + sty * gtest, gxm + gtest, gym + gtest
+    else:
+        stx, fx, gx, sty, fy, gy, stp, brackt = _dcstep(stx, fx, gx, sty, fy, gy, stp, f, g,
+                                                        brackt, stmin, stmax)  # fmt: skip
+    width, width1 = ls[5], ls[6]
+    if brackt:
+        if abs(sty - stx) >= 0.66 * width1:
+            stp = stx + 0.5 * (sty - stx)
+        width1 = width
+        width = abs(sty - stx)
+        stmin, stmax = min(stx, sty), max(stx, sty)
+    else:
+        stmin = stp + 1.1 * (stp - stx)
+        stmax = stp + 4.0 * (stp - stx)
+    stp = min(max(stp, 0.0), stpmax)
+    if brackt and (stp <= stmin or stp >= stmax or stmax - stmin <= _XTOL * stmax):
+        stp = stx
+    ls[0], ls[1], ls[5], ls[6] = 1.0 if brackt else 0.0, stage, width, width1
+    ls[7], ls[8], ls[9], ls[10], ls[11], ls[12], ls[13], ls[14] = (
+        stx,
+        fx,
+        gx,
+        sty,
+        fy,
+        gy,
+        stmin,
+        stmax,
+    )
+    return stp, 0
+
+
+@njit(cache=True, error_model="numpy")
+def _dcstep(stx, fx, dx, sty, fy, dy, stp, fp, dp, brackt, stpmin, stpmax):
+    """One safeguarded step of the Moré–Thuente search: the new interval of uncertainty
+    (stx, sty) with the values and slopes at its ends, and the next trial step, by cubic and
+    quadratic interpolation of the best point stx and the trial stp (their four cases)."""
+    sgnd = dp * (dx / abs(dx)) if dx != 0.0 else 0.0
+    if fp > fx:  # higher value: the minimum is bracketed
+        theta = 3.0 * (fx - fp) / (stp - stx) + dx + dp
+        sm = max(abs(theta), abs(dx), abs(dp))
+        gamma = sm * math.sqrt(max(0.0, (theta / sm) ** 2 - (dx / sm) * (dp / sm)))
+        if stp < stx:
+            gamma = -gamma
+        pp = (gamma - dx) + theta
+        qq = ((gamma - dx) + gamma) + dp
+        stpc = stx + pp / qq * (stp - stx)
+        stpq = stx + ((dx / ((fx - fp) / (stp - stx) + dx)) / 2.0) * (stp - stx)
+        stpf = stpc if abs(stpc - stx) <= abs(stpq - stx) else stpc + (stpq - stpc) / 2.0
+        brackt = True
+    elif sgnd < 0.0:  # slopes of opposite sign: bracketed
+        theta = 3.0 * (fx - fp) / (stp - stx) + dx + dp
+        sm = max(abs(theta), abs(dx), abs(dp))
+        gamma = sm * math.sqrt(max(0.0, (theta / sm) ** 2 - (dx / sm) * (dp / sm)))
+        if stp > stx:
+            gamma = -gamma
+        pp = (gamma - dp) + theta
+        qq = ((gamma - dp) + gamma) + dx
+        stpc = stp + pp / qq * (stx - stp)
+        stpq = stp + (dp / (dp - dx)) * (stx - stp)
+        stpf = stpc if abs(stpc - stp) > abs(stpq - stp) else stpq
+        brackt = True
+    elif abs(dp) < abs(dx):  # same sign, the slope decreases in magnitude
+        theta = 3.0 * (fx - fp) / (stp - stx) + dx + dp
+        sm = max(abs(theta), abs(dx), abs(dp))
+        gamma = sm * math.sqrt(max(0.0, (theta / sm) ** 2 - (dx / sm) * (dp / sm)))
+        if stp > stx:
+            gamma = -gamma
+        pp = (gamma - dp) + theta
+        qq = (gamma + (dx - dp)) + gamma
+        r = pp / qq
+        if r < 0.0 and gamma != 0.0:
+            stpc = stp + r * (stx - stp)
+        elif stp > stx:
+            stpc = stpmax
+        else:
+            stpc = stpmin
+        stpq = stp + (dp / (dp - dx)) * (stx - stp)
+        if brackt:
+            stpf = stpc if abs(stpc - stp) < abs(stpq - stp) else stpq
+            if stp > stx:
+                stpf = min(stp + 0.66 * (sty - stp), stpf)
+            else:
+                stpf = max(stp + 0.66 * (sty - stp), stpf)
+        else:
+            stpf = stpc if abs(stpc - stp) > abs(stpq - stp) else stpq
+            stpf = min(max(stpf, stpmin), stpmax)
+    else:  # same sign, the slope does not decrease
+        if brackt:
+            theta = 3.0 * (fp - fy) / (sty - stp) + dy + dp
+            sm = max(abs(theta), abs(dy), abs(dp))
+            gamma = sm * math.sqrt(max(0.0, (theta / sm) ** 2 - (dy / sm) * (dp / sm)))
+            if stp > sty:
+                gamma = -gamma
+            pp = (gamma - dp) + theta
+            qq = ((gamma - dp) + gamma) + dy
+            stpf = stp + pp / qq * (sty - stp)
+        elif stp > stx:
+            stpf = stpmax
+        else:
+            stpf = stpmin
+    if fp > fx:
+        sty, fy, dy = stp, fp, dp
+    else:
+        if sgnd < 0.0:
+            sty, fy, dy = stx, fx, dx
+        stx, fx, dx = stp, fp, dp
+    return stx, fx, dx, sty, fy, dy, stpf, brackt
+
+
+@njit(cache=True, error_model="numpy")
+def _lbfgs_matrix(B, S, Y, stored, head, memory, Bs):
+    """B (n, n) = the limited-memory BFGS matrix of the last ``stored`` pairs (s, y) of the
+    ring S, Y (next slot ``head``): θI with θ = yᵀy/sᵀy of the newest pair, then the BFGS
+    update by each pair from the oldest on (the matrix L-BFGS-B's compact form represents);
+    the identity when no pair is stored."""
+    n = B.shape[0]
+    theta = 1.0
+    if stored > 0:
+        i = (head - 1) % memory
+        sy, yy = 0.0, 0.0
+        for k in range(n):
+            sy += S[i, k] * Y[i, k]
+            yy += Y[i, k] * Y[i, k]
+        theta = yy / sy
+    for a in range(n):
+        for b in range(n):
+            B[a, b] = theta if a == b else 0.0
+    for j in range(stored):
+        i = (head - stored + j) % memory
+        sy, sBs = 0.0, 0.0
+        for a in range(n):
+            acc = 0.0
+            for b in range(n):
+                acc += B[a, b] * S[i, b]
+            Bs[a] = acc
+            sBs += S[i, a] * acc
+            sy += S[i, a] * Y[i, a]
+        if sBs <= 0.0 or sy <= 0.0:
+            continue
+        for a in range(n):
+            for b in range(n):
+                B[a, b] += Y[i, a] * Y[i, b] / sy - Bs[a] * Bs[b] / sBs
+
+
+@njit(cache=True, error_model="numpy")
+def _bfgsb(X0, maxiter, memory, ftol, pgtol, ego0, env0, p, env_fixed, A, offsets, rho, Xout, Fout,
+           stats, Z, CS, GZ, JE, ST, V):  # fmt: skip
+    """Minimise F_r(x) = −J(x) (run r's weights) over the box [−1, 1]^K from every start X0[r],
+    all compiled: the L-BFGS-B iteration of Byrd, Lu, Nocedal and Zhu (1995) as scipy runs it
+    (generalised Cauchy point, subspace minimisation over the free variables, projected or
+    else truncated to the box, Moré–Thuente's search for the strong Wolfe conditions up to
+    the largest step in the box, 20 evaluations at most), with the limited-memory matrix of
+    the last ``memory`` pairs formed densely (:func:`_lbfgs_matrix`; K = 10 variables, so a
+    K × K matrix is cheaper than the compact form). Its iterates equal scipy's to rounding
+    (tests/driving/test_rollout.py). A run that stops on its decrease test (relative
+    decrease ≤ ftol) before ``maxiter`` iterations starts again from where it is with empty
+    memory, and stops when the restart's first step does not decrease more (the warm
+    restarts of ``planner._lbfgsb_lockstep``); it stops on a projected gradient ≤ pgtol, or
+    on a failed search with empty memory. Writes Xout (R, K), Fout (R,), stats (R, 2) =
+    (iterations, evaluations)."""
+    R, n = X0.shape
+    B = np.empty((n, n))
+    L = np.zeros((n, n))
+    S, Y = np.zeros((memory, n)), np.zeros((memory, n))
+    x, g, xc, xbar, d = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    xt, gt = np.empty(n), np.empty(n)
+    z, Bz, r_, Bs = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    idx = np.empty(n, dtype=np.int64)
+    ls = np.zeros(_LS_SLOTS)
+    for r in range(R):
+        a, off = A[r], offsets[r]
+        for k in range(n):
+            x[k] = min(max(X0[r, k], -1.0), 1.0)
+        f = _eval_min(x, ego0, env0, p, env_fixed, a, off, rho, g, Z, CS, GZ, JE, ST, V)
+        nfev, it, fresh, stalled, stored, head = 1, 0, True, False, 0, 0
+        while it < maxiter:
+            if fresh:
+                stored = 0
+            _lbfgs_matrix(B, S, Y, stored, head, memory, Bs)
+            pg = 0.0
+            for k in range(n):
+                pg = max(pg, abs(min(max(x[k] - g[k], -1.0), 1.0) - x[k]))
+            if pg <= pgtol:
+                break
+            _cauchy_point(x, g, B, xc, d, z, Bz)
+            if not _subspace_step(x, g, B, xc, xbar, r_, L, idx):
+                for k in range(n):
+                    xbar[k] = xc[k]
+            slope, dn = 0.0, 0.0
+            for k in range(n):
+                d[k] = xbar[k] - x[k]
+                slope += g[k] * d[k]
+                dn += d[k] * d[k]
+            if not slope < 0.0:
+                if fresh:
+                    break
+                fresh = True
+                continue
+            # Line search on φ(t) = F(x + t d), t ∈ (0, 1] (x + t d stays in the box).
+            # Steps beyond 1 stay in the box up to stpmax (L-BFGS-B's cap; 1 on a first
+            # iteration, as all variables are boxed).
+            stpmax = 1.0
+            if not fresh:
+                stpmax = 1e10
+                for k in range(n):
+                    if d[k] > 0.0:
+                        stpmax = min(stpmax, (1.0 - x[k]) / d[k])
+                    elif d[k] < 0.0:
+                        stpmax = min(stpmax, (-1.0 - x[k]) / d[k])
+                stpmax = max(stpmax, 1.0)
+            ls[:] = 0.0
+            step, state = _search_start(ls, 1.0, f, slope, stpmax)
+            ft, st = f, slope
+            for _ in range(_MAX_EVALS_PER_SEARCH):
+                for k in range(n):
+                    xt[k] = min(max(x[k] + step * d[k], -1.0), 1.0)
+                ft = _eval_min(xt, ego0, env0, p, env_fixed, a, off, rho, gt, Z, CS, GZ, JE,
+                               ST, V)  # fmt: skip
+                nfev += 1
+                st = 0.0
+                for k in range(n):
+                    st += gt[k] * d[k]
+                step, state = _search_step(ls, step, ft, st, stpmax)
+                if state != 0:
+                    break
+            if state == 0 or ft > f:  # no acceptable step within the evaluations
+                if fresh:
+                    break
+                fresh = True
+                continue
+            it += 1
+            sy, yy = 0.0, 0.0
+            for k in range(n):
+                z[k] = xt[k] - x[k]
+                Bz[k] = gt[k] - g[k]
+                sy += z[k] * Bz[k]
+                yy += Bz[k] * Bz[k]
+            small = (f - ft) <= ftol * max(abs(f), abs(ft), 1.0)
+            for k in range(n):
+                x[k], g[k] = xt[k], gt[k]
+            f = ft
+            if sy > 2.2e-16 * yy:  # keep the pair (s, y) = (z, Bz)
+                for k in range(n):
+                    S[head, k], Y[head, k] = z[k], Bz[k]
+                head = (head + 1) % memory
+                stored = min(stored + 1, memory)
+                fresh = False
+            if small:
+                if stalled:
+                    break
+                fresh, stalled = True, True
+            else:
+                stalled = False
+        for k in range(n):
+            Xout[r, k] = x[k]
+        Fout[r] = f
+        stats[r, 0], stats[r, 1] = it, nfev

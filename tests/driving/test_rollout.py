@@ -168,6 +168,62 @@ def test_lockstep_lbfgsb_equals_scipy_minimize(small_db):
     assert len(set(runs.nfev)) > 1  # runs of different lengths were mixed in the rounds
 
 
+@pytest.mark.parametrize("rho", [0.0, 50.0])
+def test_compiled_lbfgsb_reproduces_scipys_iterates(small_db, rho):
+    """The compiled L-BFGS-B (``BatchObjective.minimise``: Cauchy point, subspace step,
+    Moré–Thuente search, all in numba) takes scipy's steps: after 1 and 3 iterations its
+    iterates, values and iteration counts equal those of scipy's routine driven in lockstep
+    on the same objective and starts, to rounding; after 8 and 30, where rounding (a dense
+    matrix against scipy's compact form) can send a run elsewhere, most runs still agree
+    and the sum is as good. With and without the rating-clip penalty, over starts of which
+    some begin far off the road (huge first gradients)."""
+    from app.driving.planner import _lbfgsb_lockstep, query_start
+
+    rng = np.random.default_rng(7)
+    for q in (2, 6):
+        ego_state, env = query_start(small_db, q)
+        plan = R.segment_plans(env.state[None], ego_state[None], [env.family],
+                               env.params[None])[0]  # fmt: skip
+        A = rng.normal(size=(6, 5)) / small_db.feature_std
+        objective = R.BatchObjective(ego_state, env.state, plan, A, A @ small_db.feature_mean,
+                                     rho)  # fmt: skip
+        starts = rng.uniform(-1, 1, size=(6, 10))
+        for maxiter in (1, 3, 8, 30):
+            X, F, stats = objective.minimise(starts, maxiter)
+            runs = _lbfgsb_lockstep(starts, objective.minimise_rows, maxiter, warm_restarts=True)
+            ref_x, ref_f = (np.array(v) for v in zip(*runs.results(), strict=True))
+            if maxiter <= 3:  # the same steps to rounding
+                np.testing.assert_allclose(F, ref_f, rtol=1e-7, atol=1e-9)
+                np.testing.assert_allclose(X, ref_x, rtol=0, atol=1e-6)
+                np.testing.assert_array_equal(stats[:, 0], runs.nit)
+                # scipy evaluates a warm restart's start point again; the compiled one keeps it.
+                assert np.all(stats[:, 1] <= runs.nfev)
+                assert np.all(stats[:, 1] >= np.array(runs.nfev) - 2)
+            else:  # rounding (dense matrix vs compact form) may send a run elsewhere later
+                assert np.mean(np.isclose(F, ref_f, rtol=1e-6)) >= 0.5
+                assert F.sum() <= ref_f.sum() + 0.01 * np.abs(ref_f).sum()
+            assert np.all(np.abs(X) <= 1.0)
+
+
+def test_compiled_lbfgsb_never_ends_worse_than_its_start(small_db):
+    """Over many random starts and weights, every run of the compiled L-BFGS-B ends inside the
+    box with an objective at least as good as at its start, and far better on average."""
+    from app.driving.planner import query_start
+
+    rng = np.random.default_rng(8)
+    ego_state, env = query_start(small_db, 3)
+    plan = R.segment_plans(env.state[None], ego_state[None], [env.family], env.params[None])[0]
+    A = rng.normal(size=(40, 5)) / small_db.feature_std
+    objective = R.BatchObjective(ego_state, env.state, plan, A, A @ small_db.feature_mean, 50.0)
+    starts = rng.uniform(-1.5, 1.5, size=(40, 10))  # some outside the box: clipped first
+    X, F, stats = objective.minimise(starts, 200)
+    J0 = objective(np.arange(40), np.clip(starts, -1, 1))[0]
+    assert np.all(np.abs(X) <= 1.0)
+    assert np.all(F <= -J0 + 1e-12)
+    assert np.mean(-F - J0) > 0.1 * np.mean(np.abs(J0))
+    assert np.all(stats[:, 1] >= stats[:, 0] + 1) and np.all(stats[:, 0] <= 200)
+
+
 def test_env_segment_drop_in_equals_scenarios_env_segment():
     rng = np.random.default_rng(6)
     scen, ego0, env0 = _starts(rng, 500)
