@@ -38,8 +38,10 @@ from threadpoolctl import threadpool_limits
 
 from app.driving import rollout as compiled
 from app.driving import tree
+from app.driving.dynamics import rollout
 from app.driving.planner import OFFROAD_PENALTY, plan_validation, query_start, validation_weights
 from app.driving.querydb import QueryDatabase, build_query_database
+from app.driving.scenarios import env_segment
 
 FIRST_CALL = """
 import time
@@ -122,6 +124,13 @@ def bench_objective(db: QueryDatabase, repeats: int = 200) -> dict:
     return out
 
 
+def numpy_segments(ego0, controls, env0, family, params):  # noqa: ANN001, ANN201
+    """The numpy pair the compiled ``rollout.simulate_segments`` replaced in the build and
+    the clip re-simulation (``dynamics.rollout`` + ``scenarios.env_segment``)."""
+    ego = rollout(ego0, controls)
+    return ego, env_segment(env0, ego, family, params)
+
+
 def bench_trees(db: QueryDatabase, repeats: int) -> dict:
     controls = db.controls.astype(np.float64)
     scen = db.scenarios
@@ -132,12 +141,12 @@ def bench_trees(db: QueryDatabase, repeats: int) -> dict:
     def one():
         return db.tree_states(len(db) // 2)
 
-    old = [cpu(run) for _ in range(repeats)]
-    old_clip = [cpu(one) for _ in range(5 * repeats)]
-    with mock.patch.object(tree, "env_segment", compiled.env_segment):
-        run()  # warm
-        new = [cpu(run) for _ in range(repeats)]
-        new_clip = [cpu(one) for _ in range(5 * repeats)]
+    with mock.patch.object(tree, "_simulate", numpy_segments):
+        old = [cpu(run) for _ in range(repeats)]
+        old_clip = [cpu(one) for _ in range(5 * repeats)]
+    run()  # warm
+    new = [cpu(run) for _ in range(repeats)]
+    new_clip = [cpu(one) for _ in range(5 * repeats)]
     return {"queries": len(db), "numpy_ms": med_ms(old), "compiled_ms": med_ms(new),
             "clip_numpy_ms": med_ms(old_clip), "clip_compiled_ms": med_ms(new_clip)}  # fmt: skip
 

@@ -3,7 +3,8 @@
 The builder of ``app.driving.querydb`` keeps every query's per-node controls, manoeuvre
 labels, raw features and end states in a ``Forest`` and fills the nodes level by level
 (``grow``): each node's manoeuvre starts at its parent's last ego and environment-car
-states (``sampling.sample_segments``), is simulated exactly as ``tree.simulate_tree`` does,
+states (``sampling.sample_segments``), is simulated exactly as ``tree.simulate_tree`` does
+(the compiled ``rollout.simulate_segments``),
 and is accepted only if (``acceptable``):
 
 - the ego car's footprint stays on the asphalt, or, for a labelled ``drift_shoulder``
@@ -25,11 +26,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.driving.dynamics import INTERVALS, rollout
+from app.driving.dynamics import INTERVALS
 from app.driving.features import raw_features
 from app.driving.quality import segment_quality
+from app.driving.rollout import simulate_segments
 from app.driving.sampling import MANOEUVRES, sample_segments
-from app.driving.scenarios import Scenarios, env_segment
+from app.driving.scenarios import Scenarios
 from app.driving.tree import level_nodes, n_nodes
 
 MIN_CLEARANCE = 0.01
@@ -136,8 +138,7 @@ def _attempt(forest, q, node, ego0, env0, avoid, pending, rng, drift) -> np.ndar
     manoeuvre, controls = sample_segments(
         ego0[pending], env0[pending], family, params, rng, drift, avoid[pending]
     )
-    ego = rollout(ego0[pending], controls)
-    env = env_segment(env0[pending], ego, family, params)
+    ego, env = simulate_segments(ego0[pending], controls, env0[pending], family, params)
     ok = acceptable(ego, env, manoeuvre)
     qa, na = qs[ok], ns[ok]
     forest.controls[qa, na] = controls[ok]

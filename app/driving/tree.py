@@ -5,8 +5,9 @@ Nodes are in heap order: node 0 is q0; the two options continuing node p are nod
 at level ⌊log2(n + 1)⌋ (q0 is level 0, sub-query i is level i).
 
 Every node's ego segment starts at its parent's last ego state, and its environment-car segment
-(``scenarios.env_segment``, reacting to that node's ego states) at the parent's last
-environment-car state.
+(``scenarios.env_segment``'s law, reacting to that node's ego states) at the parent's last
+environment-car state; both cars are simulated by the compiled ``rollout.simulate_segments``
+(equal to ``dynamics.rollout`` + ``scenarios.env_segment`` to ~1e-12).
 """
 
 from __future__ import annotations
@@ -16,9 +17,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.driving.dynamics import STEPS_PER_INTERVAL, rollout
+from app.driving.dynamics import STEPS_PER_INTERVAL
 from app.driving.features import raw_features
-from app.driving.scenarios import Scenarios, env_segment
+from app.driving.rollout import simulate_segments
+from app.driving.scenarios import Scenarios
+
+_simulate = simulate_segments
+"""(ego0, controls, env0, family, params) -> (ego, env) states of a batch of segments; the
+bench replaces it with the numpy pair to compare (scripts/bench_planner.py)."""
 
 
 def n_nodes(subqueries: int) -> int:
@@ -115,8 +121,9 @@ def simulate_tree(
             controls[:, idx] = drawn
         family = np.repeat(scen.family, len(idx))
         params = np.repeat(scen.params, len(idx), axis=0)
-        ego = rollout(ego0, controls[:, idx].reshape(-1, *controls.shape[-2:]))
-        env = env_segment(env0, ego, family, params)
+        ego, env = _simulate(
+            ego0, controls[:, idx].reshape(-1, *controls.shape[-2:]), env0, family, params
+        )
         shape = (m, len(idx))
         raw[:, idx] = raw_features(ego, env).reshape(*shape, -1)
         ego_end[:, idx] = ego[:, -1].reshape(*shape, 4)
