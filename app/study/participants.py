@@ -236,8 +236,20 @@ def authenticate(*, session: Session, tokens: list[str]) -> Participant:
     if len(found) > 1:
         raise UnauthorisedError("several participant tokens; send one as 'Authorization: Bearer'")
     participant = next(iter(found.values()))
-    participant.last_seen_at = utcnow()
+    now = utcnow()
+    seen = participant.last_seen_at
+    if seen is None or (now - _aware(seen)).total_seconds() >= LAST_SEEN_RESOLUTION_S:
+        participant.last_seen_at = now  # at most one write per participant per resolution
     return participant
+
+
+LAST_SEEN_RESOLUTION_S = 10.0
+"""``last_seen_at`` is rewritten when it is at least this old, so a participant's reads do
+not each write their row (monitoring's windows are minutes; polls come every 1-5 s)."""
+
+
+def _aware(value: datetime) -> datetime:
+    return value if value.tzinfo is not None else value.replace(tzinfo=UTC)
 
 
 PREVIEW_KEPT = timedelta(hours=24)

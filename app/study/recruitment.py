@@ -15,8 +15,9 @@ import hmac
 import math
 import secrets
 import statistics
+import time
 from dataclasses import dataclass
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
 from urllib.parse import quote
 
 from sqlalchemy import select
@@ -179,6 +180,31 @@ def mark_timed_out(*, session: Session, study: Study, now: datetime | None = Non
     if marked:
         session.flush()
     return marked
+
+
+STUDY_SWEEP_S = 10.0
+"""A participant's request sweeps their study's late sessions at most this often per process
+(the limit is in minutes; the requester is checked on every request)."""
+_last_sweep: dict[str, float] = {}
+
+
+def mark_timed_out_lazily(*, session: Session, participant: Participant) -> int:
+    """:func:`mark_timed_out` on a participant's request: the whole study when this process
+    has not swept it for ``STUDY_SWEEP_S``, otherwise only when the requester is late (so a
+    late participant is never served, and the study's query runs a few times a minute)."""
+    study = participant.study
+    now = time.monotonic()
+    if now - _last_sweep.get(study.id, -math.inf) >= STUDY_SWEEP_S:
+        _last_sweep[study.id] = now
+        return mark_timed_out(session=session, study=study)
+    limit = config_of(study).max_minutes
+    if not limit or participant.phase in conditions.ENDED_PHASES or participant.preview:
+        return 0
+    created = participant.created_at
+    created = created if created.tzinfo is not None else created.replace(tzinfo=UTC)
+    if created >= utcnow() - timedelta(minutes=limit):
+        return 0
+    return mark_timed_out(session=session, study=study)
 
 
 # --- the time estimate -----------------------------------------------------------------------

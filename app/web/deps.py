@@ -1,7 +1,8 @@
 """Request dependencies: the per-request session, the authenticated participant (a thin actor
-over ``app.study.learning.turn``). Each participant request first marks the study's sessions
-past the time limit timed out (``recruitment.mark_timed_out``); a timed-out participant's
-requests are 410 with the study's ``timed_out_text``."""
+over ``app.study.learning.turn``). Each participant request marks the participant timed out
+when past the time limit, and the study's other late sessions at most every few seconds per
+process (``recruitment.mark_timed_out_lazily``); a timed-out participant's requests are 410
+with the study's ``timed_out_text``."""
 
 from __future__ import annotations
 
@@ -87,7 +88,7 @@ SessionDep = Annotated[Session, Depends(get_session, scope="function")]
 def current_actor(request: Request, session: SessionDep) -> Actor:
     """Authenticate the request's participant (Bearer token or cookie) or raise 401."""
     participant = participants.authenticate(session=session, tokens=presented_tokens(request))
-    recruitment.mark_timed_out(session=session, study=participant.study)  # lazily, issue 12
+    recruitment.mark_timed_out_lazily(session=session, participant=participant)  # issue 12
     session.commit()  # never wait for a participant lock while holding the SQLite write lock
     if participant.phase == "timed_out":  # the session is over: say so with the study's text
         raise recruitment.SessionTimedOutError(config_of(participant.study).timed_out_text)

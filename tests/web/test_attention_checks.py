@@ -164,7 +164,7 @@ def test_flag_rule_lets_the_session_go_on_flagged_and_excluded(make_env) -> None
 def test_participants_see_different_checks_drawn_from_their_seed(make_env) -> None:  # noqa: ANN001
     env = make_env(attention_checks=1)
     seen = set()
-    for i in range(6):
+    for i in range(12):  # the test database has 3 visible drift pairs, so 6 (pair, side)s
         p = Participant(env.client(), f"pid-{i}")
         p.to_learning()
         step = answer_query(p)["step"]

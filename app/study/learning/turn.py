@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.study import faults
+from app.study import faults, flow
 from app.study.db import participant_lock
 from app.study.learning import steps
 from app.study.learning.runtime import Resources
@@ -108,10 +108,12 @@ class Turn:
         to be planned ahead while the participant rates.
         """
         session, participant = self.session, self.participant
-        failed = False
+        failed, shown = False, None
         for _ in range(MAX_FOLLOW_UPS):
             session.commit()  # the answer is durable before any posterior work starts
             work = self.pending()
+            if work is None:
+                shown = self._shown_query()
             session.commit()
             if work is None:
                 break
@@ -126,9 +128,21 @@ class Turn:
                 result = steps.compute(work=work, resources=self.resources)
             self.apply(result)
         session.commit()
+        if shown is not None:  # simulated with no transaction open (see _shown_query)
+            self.resources.clip(self.config, shown, 0)  # caches every node of the query
         if participant.phase == "rating" and background is not None:
             background(participant.id, urgent=failed)
         return get_state(session=session, resources=self.resources, participant=participant)
+
+    def _shown_query(self) -> int | None:
+        """The database query whose clips the state will show (learning), read in the same
+        transaction as the pending work: its clips are simulated after the commit, because
+        on SQLite every transaction holds the one write lock, so the state read that follows
+        finds them cached instead of simulating while holding it."""
+        if self.participant.phase != "learning":
+            return None
+        row = flow.current_subquery(session=self.session, participant_id=self.participant.id)
+        return None if row is None else row.db_query
 
     def _plan(self, work: steps.RatingWork) -> steps.Result | None:
         """Plan a rating item; None (logged) when planning fails: the participant sees
