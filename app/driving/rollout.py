@@ -1099,6 +1099,17 @@ def _search_step(ls, stp, f, g, stpmax):
     return stp, 0
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _cubic(f1, f2, t1, t2, d1, d2, negate):
+    """θ and γ of the cubic through (t1, f1, slope d1) and (t2, f2, slope d2) that
+    :func:`_dcstep` interpolates with (γ's sign flipped when ``negate``), scaled against
+    overflow as MINPACK-2 does."""
+    theta = 3.0 * (f1 - f2) / (t2 - t1) + d1 + d2
+    sm = max(abs(theta), abs(d1), abs(d2))
+    gamma = sm * math.sqrt(max(0.0, (theta / sm) ** 2 - (d1 / sm) * (d2 / sm)))
+    return theta, -gamma if negate else gamma
+
+
 @njit(cache=True, error_model="numpy")
 def _dcstep(stx, fx, dx, sty, fy, dy, stp, fp, dp, brackt, stpmin, stpmax):
     """One safeguarded step of the Moré–Thuente search: the new interval of uncertainty
@@ -1106,11 +1117,7 @@ def _dcstep(stx, fx, dx, sty, fy, dy, stp, fp, dp, brackt, stpmin, stpmax):
     quadratic interpolation of the best point stx and the trial stp (their four cases)."""
     sgnd = dp * (dx / abs(dx)) if dx != 0.0 else 0.0
     if fp > fx:  # higher value: the minimum is bracketed
-        theta = 3.0 * (fx - fp) / (stp - stx) + dx + dp
-        sm = max(abs(theta), abs(dx), abs(dp))
-        gamma = sm * math.sqrt(max(0.0, (theta / sm) ** 2 - (dx / sm) * (dp / sm)))
-        if stp < stx:
-            gamma = -gamma
+        theta, gamma = _cubic(fx, fp, stx, stp, dx, dp, stp < stx)
         pp = (gamma - dx) + theta
         qq = ((gamma - dx) + gamma) + dp
         stpc = stx + pp / qq * (stp - stx)
@@ -1118,11 +1125,7 @@ def _dcstep(stx, fx, dx, sty, fy, dy, stp, fp, dp, brackt, stpmin, stpmax):
         stpf = stpc if abs(stpc - stx) <= abs(stpq - stx) else stpc + (stpq - stpc) / 2.0
         brackt = True
     elif sgnd < 0.0:  # slopes of opposite sign: bracketed
-        theta = 3.0 * (fx - fp) / (stp - stx) + dx + dp
-        sm = max(abs(theta), abs(dx), abs(dp))
-        gamma = sm * math.sqrt(max(0.0, (theta / sm) ** 2 - (dx / sm) * (dp / sm)))
-        if stp > stx:
-            gamma = -gamma
+        theta, gamma = _cubic(fx, fp, stx, stp, dx, dp, stp > stx)
         pp = (gamma - dp) + theta
         qq = ((gamma - dp) + gamma) + dx
         stpc = stp + pp / qq * (stx - stp)
@@ -1130,11 +1133,7 @@ def _dcstep(stx, fx, dx, sty, fy, dy, stp, fp, dp, brackt, stpmin, stpmax):
         stpf = stpc if abs(stpc - stp) > abs(stpq - stp) else stpq
         brackt = True
     elif abs(dp) < abs(dx):  # same sign, the slope decreases in magnitude
-        theta = 3.0 * (fx - fp) / (stp - stx) + dx + dp
-        sm = max(abs(theta), abs(dx), abs(dp))
-        gamma = sm * math.sqrt(max(0.0, (theta / sm) ** 2 - (dx / sm) * (dp / sm)))
-        if stp > stx:
-            gamma = -gamma
+        theta, gamma = _cubic(fx, fp, stx, stp, dx, dp, stp > stx)
         pp = (gamma - dp) + theta
         qq = (gamma + (dx - dp)) + gamma
         r = pp / qq
@@ -1156,11 +1155,7 @@ def _dcstep(stx, fx, dx, sty, fy, dy, stp, fp, dp, brackt, stpmin, stpmax):
             stpf = min(max(stpf, stpmin), stpmax)
     else:  # same sign, the slope does not decrease
         if brackt:
-            theta = 3.0 * (fp - fy) / (sty - stp) + dy + dp
-            sm = max(abs(theta), abs(dy), abs(dp))
-            gamma = sm * math.sqrt(max(0.0, (theta / sm) ** 2 - (dy / sm) * (dp / sm)))
-            if stp > sty:
-                gamma = -gamma
+            theta, gamma = _cubic(fp, fy, stp, sty, dy, dp, stp > sty)
             pp = (gamma - dp) + theta
             qq = ((gamma - dp) + gamma) + dy
             stpf = stp + pp / qq * (sty - stp)
