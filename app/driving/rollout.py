@@ -75,11 +75,27 @@ _K_X, _K_TH, _K_V, _K_P = _sc.K_X, _sc.K_THETA, _sc.K_V, _sc.K_P
 _Y_INTENT, _Y_AHEAD, _MIN_GAP = _sc.YIELD_INTENT, _sc.YIELD_AHEAD, _sc.MIN_FOLLOW_GAP
 _HALF_PI = math.pi / 2
 _K = 2 * INTERVALS
-_FAST = {"reassoc", "contract", "nsz", "arcp"}
-"""LLVM fast-math flags of the adjoint objective (≈ 25 % faster, same value to ~1e-15
-relative): reassociation, fused multiply-add, no signed zeros, reciprocals; not the flags
-that assume no inf or NaN. Every kernel uses numpy's error model (no zero-division checks:
-no divisor in them can be 0)."""
+_FAST = False
+"""No LLVM fast-math flags in any kernel (strict IEEE arithmetic), on purpose. With them
+(reassociation, contraction, reciprocals) a rating item was 10-30 % faster, but the last
+bits then depended on how the code had been compiled: the planner compiled in one process
+and loaded from numba's cache in another rounded differently (how exactly is not pinned
+down; inlining the objective into the optimiser made it worse), and a 200-iteration
+L-BFGS-B run turns a last bit into another local optimum. A server that had just compiled
+the planner and its planner process then planned different clips for one rating item (CI,
+2026-12-17; with an empty cache about three in four of 40 items differed). Strict
+arithmetic gives the same bits either way (tests/web/test_background_planning.py). Every
+kernel uses numpy's error model (no zero-division checks: no divisor in them can be 0).
+
+A read-only array is typed differently by numba (another specialisation). Everything the
+kernels get from a caller goes through :func:`_owned` (a writeable C copy), so one
+specialisation runs whether the inputs are a database's arrays or unpickled copies."""
+
+
+def _owned(a: object, dtype: type = float) -> np.ndarray:
+    """A writeable C-contiguous copy of ``a`` (the one array type the objective kernels are
+    compiled for; see ``_FAST``)."""
+    return np.array(a, dtype=dtype, order="C", copy=True)
 
 
 def segment_plans(
@@ -692,11 +708,10 @@ def objective_and_gradient(
     if gradient not in GRADIENTS:
         raise ValueError(f"gradient must be one of {GRADIENTS}")
     grad = np.empty(_K)
-    fixed = np.zeros((0, 4)) if env_fixed is None else np.ascontiguousarray(env_fixed, float)
+    fixed = np.zeros((0, 4)) if env_fixed is None else _owned(env_fixed)
     args = (
-        np.ascontiguousarray(u, float), np.asarray(ego0, float), np.asarray(env0, float),
-        np.asarray(plan, float), fixed, np.asarray(w_scaled, float), float(offset), float(rho),
-        grad,
+        _owned(u), _owned(ego0), _owned(env0), _owned(plan), fixed, _owned(w_scaled),
+        float(offset), float(rho), grad,
     )  # fmt: skip
     if gradient == "adjoint":
         value = _objective_adjoint(*args, *AdjointWorkspace().arrays())
@@ -769,13 +784,13 @@ class BatchObjective:
         if gradient not in GRADIENTS:
             raise ValueError(f"gradient must be one of {GRADIENTS}")
         self._args = (
-            np.ascontiguousarray(ego0, dtype=float),
-            np.ascontiguousarray(env0, dtype=float),
-            np.ascontiguousarray(plan, dtype=float),
-            np.zeros((0, 4)) if env_fixed is None else np.ascontiguousarray(env_fixed, float),
+            _owned(ego0),
+            _owned(env0),
+            _owned(plan),
+            np.zeros((0, 4)) if env_fixed is None else _owned(env_fixed),
         )
-        self._A = np.ascontiguousarray(w_scaled, dtype=float)
-        self._offsets = np.ascontiguousarray(offsets, dtype=float)
+        self._A = _owned(w_scaled)
+        self._offsets = _owned(offsets)
         self._rho = float(rho)
         self._adjoint = gradient == "adjoint"
         self._W = _workspace()
@@ -783,7 +798,7 @@ class BatchObjective:
 
     def __call__(self, runs: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(J (B,), ∂J/∂u (B, K)) at controls X (B, K) for runs ``runs`` (B,) (weight rows)."""
-        X = np.ascontiguousarray(X, dtype=float)
+        X = _owned(X)
         F, G = np.empty(len(X)), np.empty(X.shape)
         A, offsets = self._A[runs], self._offsets[runs]
         _minimise_rows(np.arange(len(X)), X, *self._args, A, offsets, self._rho, F, G,
@@ -802,7 +817,7 @@ class BatchObjective:
         """Minimise −J of run r (weight row r) from X0[r] (R, K) over [−1, 1]^K, all runs in
         one compiled call (:func:`_bfgsb`, L-BFGS-B with scipy's defaults: memory 10, ftol,
         pgtol): (x (R, K), −J (R,), (iterations, evaluations) (R, 2))."""
-        X0 = np.ascontiguousarray(X0, dtype=float)
+        X0 = _owned(X0)
         X, F, stats = np.empty(X0.shape), np.empty(len(X0)), np.zeros((len(X0), 2), np.int64)
         _bfgsb(X0, int(maxiter), int(memory), float(ftol), float(pgtol), *self._args, self._A,
                self._offsets, self._rho, X, F, stats, *self._scratch[1:])  # fmt: skip

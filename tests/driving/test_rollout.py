@@ -224,6 +224,47 @@ def test_compiled_lbfgsb_never_ends_worse_than_its_start(small_db):
     assert np.all(stats[:, 1] >= stats[:, 0] + 1) and np.all(stats[:, 0] <= 200)
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.flags.writeable = False
+    return a
+
+
+def test_a_planner_run_gives_the_same_bits_from_read_only_inputs(small_db):
+    """The fast-math kernels round by how numba types their inputs (a read-only array is
+    another specialisation), and a long L-BFGS-B run amplifies that: the server plans from
+    the query database's read-only arrays, a planner process from unpickled writeable copies,
+    and both must store the same rating clips (CI caught them differing). Every run, value
+    and gradient is bit-for-bit the same whichever kind of array the caller passes."""
+    from app.driving.planner import query_start
+
+    rng = np.random.default_rng(11)
+    for q in (1, 4, 9):
+        ego_state, env = query_start(small_db, q)
+        plan = R.segment_plans(env.state[None], ego_state[None], [env.family],
+                               env.params[None])[0]  # fmt: skip
+        A = rng.normal(size=(5, 5)) / small_db.feature_std
+        offsets = A @ small_db.feature_mean
+        starts = rng.uniform(-1, 1, size=(5, 10))
+        args = (ego_state, env.state, plan, A, offsets)
+        plain = R.BatchObjective(*(np.array(a, dtype=float) for a in args), 50.0)
+        frozen = R.BatchObjective(*(_frozen(a) for a in args), 50.0)
+        X, F, stats = plain.minimise(starts, 200)
+        Xf, Ff, statsf = frozen.minimise(_frozen(starts), 200)
+        np.testing.assert_array_equal(X, Xf)
+        np.testing.assert_array_equal(F, Ff)
+        np.testing.assert_array_equal(stats, statsf)
+        for one, other in zip(plain(np.arange(5), starts), frozen(np.arange(5), _frozen(starts)),
+                              strict=True):  # fmt: skip
+            np.testing.assert_array_equal(one, other)
+        value, grad = R.objective_and_gradient(starts[0], *args[:3], A[0], offsets[0], 50.0)
+        value_f, grad_f = R.objective_and_gradient(
+            _frozen(starts[0]), *(_frozen(a) for a in args[:3]), _frozen(A[0]), offsets[0], 50.0
+        )
+        assert value == value_f
+        np.testing.assert_array_equal(grad, grad_f)
+
+
 def test_env_segment_drop_in_equals_scenarios_env_segment():
     rng = np.random.default_rng(6)
     scen, ego0, env0 = _starts(rng, 500)

@@ -4,6 +4,7 @@ ahead when ``background_planning`` is on, and the planner process."""
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from functools import partial
@@ -145,15 +146,24 @@ def test_the_planner_process_plans_what_this_thread_plans(ahead_env):
         session.commit()
         work = learning.pending_work(session=session, participant=participant, ahead=True)
     assert isinstance(work, learning.RatingWork) and work.item_index == 1
-    in_thread = Resources().plan(learning.plan_rating_item, work)
+    # Other seeds: other demo queries and weights, so more items where a last bit could send
+    # an optimisation elsewhere (CI found a kernel compiled here and the same one loaded from
+    # numba's cache in the planner process rounding differently; see rollout._FAST).
+    works = [work, *(dataclasses.replace(work, seed=work.seed + i) for i in range(1, 8))]
+    local = Resources()
+    in_thread = [local.plan(learning.plan_rating_item, w) for w in works]
     resources = Resources(planner_workers=1)
     try:
-        in_process = resources.plan(learning.plan_rating_item, work)
+        in_process = [resources.plan(learning.plan_rating_item, w) for w in works]
         again = resources.plan(learning.plan_rating_item, work)  # the same process, reused
     finally:
         resources.close()
+    assert len({item.db_query for item in in_thread}) > 1  # the seeds make other items
+    for mine, theirs in zip(in_thread, in_process, strict=True):
+        for column in ITEM_COLUMNS:
+            assert getattr(theirs, column) == getattr(mine, column), column
     for column in ITEM_COLUMNS:
-        assert getattr(in_process, column) == getattr(in_thread, column) == getattr(again, column)
+        assert getattr(again, column) == getattr(in_thread[0], column)
 
 
 def test_nothing_is_planned_ahead_of_the_last_item_or_after_the_study(ahead_env):
