@@ -16,7 +16,9 @@ thread:
 3. simulating a whole query database's trees (``tree.simulate_tree`` over all queries, as the
    build does per round) with the numpy rollout and with the compiled ``rollout.env_segment``
    drop-in — medians;
-4. one clip re-simulation (``db.tree_states`` of one query) both ways — medians.
+4. one clip re-simulation (``db.tree_states`` of one query) both ways — medians;
+5. a query's clips (``db.query_clips``: re-simulation and the 7 clips' JSON) with the numpy
+   footprint checks and with the compiled ``rollout.contacts`` — median per query.
 Prints a table and writes results/bench_planner.json.
 """
 
@@ -36,10 +38,11 @@ from unittest import mock
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from app.driving import clips, tree
 from app.driving import rollout as compiled
-from app.driving import tree
-from app.driving.dynamics import rollout
+from app.driving.dynamics import in_collision, rollout
 from app.driving.planner import OFFROAD_PENALTY, plan_validation, query_start, validation_weights
+from app.driving.quality import gaps
 from app.driving.querydb import QueryDatabase, build_query_database
 from app.driving.scenarios import env_segment
 
@@ -151,6 +154,26 @@ def bench_trees(db: QueryDatabase, repeats: int) -> dict:
             "clip_numpy_ms": med_ms(old_clip), "clip_compiled_ms": med_ms(new_clip)}  # fmt: skip
 
 
+def numpy_contacts(ego, env):  # noqa: ANN001, ANN201
+    """The numpy footprint checks the compiled ``rollout.contacts`` replaced in the clips."""
+    return in_collision(ego, env), gaps(ego, env)
+
+
+def bench_query_clips(db: QueryDatabase, repeats: int) -> dict:
+    queries = np.linspace(0, len(db) - 1, 20).astype(int)
+
+    def run():
+        for q in queries:
+            db.query_clips(int(q))
+
+    with mock.patch.object(clips, "contacts", numpy_contacts):
+        old = [cpu(run) for _ in range(repeats)]
+    run()  # warm
+    new = [cpu(run) for _ in range(repeats)]
+    n = len(queries)
+    return {"queries": n, "numpy_ms": med_ms(old) / n, "compiled_ms": med_ms(new) / n}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--db", help="query database .npz (default: build n=2000, seed 0)")
@@ -175,12 +198,14 @@ def main() -> None:
         items = bench_items(db, args.items)
         objective = bench_objective(db)
         trees = bench_trees(db, args.repeats)
+        query_clips = bench_query_clips(db, args.repeats)
     result = {
         "load_average": {"before_items": load_before, "end": os.getloadavg()},
         "first_call": {"import_s": float(first[0]), "first_item_s": float(first[1])},
         "rating_item": items,
         "objective_gradient": objective,
         "tree_simulation": trees,
+        "query_clips": query_clips,
     }
     rows = [
         ("first exact item, fresh process (wall)", f"{float(first[1]) * 1000:.0f} ms",
@@ -196,6 +221,8 @@ def main() -> None:
          f"{trees['compiled_ms']:.0f} ms (compiled)"),
         ("clip re-simulation (tree_states)", f"{trees['clip_numpy_ms']:.2f} ms (numpy)",
          f"{trees['clip_compiled_ms']:.2f} ms (compiled)"),
+        ("a query's clips (query_clips, footprint checks)", f"{query_clips['numpy_ms']:.2f} ms "
+         "(numpy)", f"{query_clips['compiled_ms']:.2f} ms (compiled contacts)"),
     ]  # fmt: skip
     print(f"load average {load_before[0]:.2f} (before the items), {os.getloadavg()[0]:.2f} (end);"
           " CPU 0 only, BLAS 1 thread, CPU time (time.process_time)")  # fmt: skip

@@ -30,7 +30,7 @@ from app.driving.dynamics import (
     STATE_NAMES,
 )
 from app.driving.features import FEATURE_NAMES
-from app.driving.quality import collision_steps, gaps
+from app.driving.rollout import contacts
 
 CLIP_FORMAT = "rdyn-clip/1"
 DECIMALS = 4
@@ -77,7 +77,8 @@ def segment_clip(
     env_states = np.asarray(env_states, dtype=float)
     if ego_states.shape != env_states.shape or ego_states.shape[-1] != 4:
         raise ValueError("ego and environment states must both have shape (T, 4)")
-    hits = collision_steps(ego_states, env_states)
+    overlap, gap = contacts(ego_states, env_states)  # compiled (quality.gaps' values)
+    hits = [int(i) for i in np.flatnonzero(overlap)]
     clip = {
         "format": CLIP_FORMAT,
         "dt": DT,
@@ -95,7 +96,7 @@ def segment_clip(
         },
         "scenario": scenario,
         "collision": {"any": bool(hits), "steps": hits},
-        "min_gap": round(float(gaps(ego_states, env_states).min()), DECIMALS),
+        "min_gap": round(float(gap.min()), DECIMALS),
     }
     clip.update(extra or {})
     return clip

@@ -225,7 +225,7 @@ class QueryDatabase:
             self.raw_features[q, node],
             self.features[q, node],
             feature_names=self.feature_names,
-            scenario=str(self.scenario_families[q]),
+            scenario=FAMILIES[int(self.family[q])],
             t0=level(node) * STEPS * DT,
             extra=extra,
         )

@@ -316,3 +316,26 @@ def test_simulate_plan_equals_simulate_segments():
         )  # fmt: skip
         np.testing.assert_array_equal(got[0], ref[0])
         np.testing.assert_array_equal(got[1], ref[1])
+
+
+def test_compiled_contacts_equal_the_numpy_footprint_checks():
+    """``rollout.contacts`` (the clips' collision flags and minimum gap) equals
+    ``dynamics.in_collision`` and ``quality.gaps`` over states from overlapping to far
+    apart, at every heading."""
+    from app.driving.quality import gaps
+
+    rng = np.random.default_rng(12)
+    n = 4000
+    ego = np.column_stack([rng.uniform(-0.3, 0.3, n), rng.uniform(0, 2, n),
+                           rng.uniform(-np.pi, np.pi, n), rng.uniform(0, 1, n)])  # fmt: skip
+    offset = rng.normal(0, 0.12, (n, 2)) * rng.choice([0.3, 1.0, 3.0], (n, 1))
+    env = ego.copy()
+    env[:, :2] += offset
+    env[:, 2] = rng.uniform(-np.pi, np.pi, n)
+    hits, gap = R.contacts(ego, env)
+    reference = in_collision(ego, env)
+    assert 0.1 < reference.mean() < 0.9  # both kinds of states are there
+    np.testing.assert_array_equal(hits, reference)
+    np.testing.assert_allclose(gap, gaps(ego, env), rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="shape"):
+        R.contacts(ego, env[:-1])
