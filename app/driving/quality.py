@@ -87,11 +87,6 @@ def segment_quality(ego: np.ndarray, env: np.ndarray | None = None) -> dict[str,
     return out
 
 
-def collision_steps(ego: np.ndarray, env: np.ndarray) -> list[int]:
-    """Indices of the states (T, 4) × 2 at which the two footprints overlap."""
-    return [int(i) for i in np.flatnonzero(in_collision(ego, env))]
-
-
 def quantiles(values: np.ndarray, qs=(0.0, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)) -> dict:
     """Named quantiles {"q0": …, "q1": …, "q50": …, …} of a flat array (empty → {})."""
     values = np.asarray(values, dtype=float).ravel()

@@ -32,6 +32,7 @@ import math
 import numpy as np
 from numba import njit
 
+from app.driving import quality as _quality
 from app.driving import scenarios as _sc
 from app.driving.dynamics import (
     CAR_LENGTH,
@@ -92,10 +93,10 @@ kernels get from a caller goes through :func:`_owned` (a writeable C copy), so o
 specialisation runs whether the inputs are a database's arrays or unpickled copies."""
 
 
-def _owned(a: object, dtype: type = float) -> np.ndarray:
-    """A writeable C-contiguous copy of ``a`` (the one array type the objective kernels are
-    compiled for; see ``_FAST``)."""
-    return np.array(a, dtype=dtype, order="C", copy=True)
+def _owned(a: object) -> np.ndarray:
+    """A writeable C-contiguous float copy of ``a`` (the one array type the objective kernels
+    are compiled for; see ``_FAST``)."""
+    return np.array(a, dtype=float, order="C", copy=True)
 
 
 def segment_plans(
@@ -1337,7 +1338,7 @@ def _bfgsb(X0, maxiter, memory, ftol, pgtol, ego0, env0, p, env_fixed, A, offset
         stats[r, 0], stats[r, 1] = it, nfev
 
 
-_FAR = math.hypot(CAR_LENGTH, CAR_WIDTH) + 0.1  # as quality._FAR
+_FAR = _quality._FAR  # the centre distance beyond which quality.gaps does not look closer
 _CORNER_ALONG = np.array([1.0, 1.0, -1.0, -1.0]) * _HL
 _CORNER_ACROSS = np.array([1.0, -1.0, -1.0, 1.0]) * _HW
 
