@@ -59,6 +59,9 @@ def main() -> int:
         help="uniform, identity or band (default uniform)",
     )
     parser.add_argument("--query-db", type=Path, default=QUERY_DB, help="s = 2 query database")
+    parser.add_argument(
+        "--prior-bound", type=int, default=5, help="the study's prior_bound (default 5; 1 = before)"
+    )
     args = parser.parse_args()
     query_db = args.query_db.resolve()
     ensure_query_db(query_db)
@@ -74,6 +77,7 @@ def main() -> int:
             "samples": SAMPLES,
             "acquisition": "information",
             "query_db": str(query_db),
+            "prior_bound": args.prior_bound,
         }
         resources = Resources()  # the API's validated path (it reads the query database)
         with transaction(make_sessionmaker(engine)) as session:
@@ -102,7 +106,7 @@ def main() -> int:
         engine.dispose()
     print(
         f"study server benchmark: k={args.modes}, s=2, G {args.transition_prior}, {QUERIES} "
-        f"queries, M={SAMPLES}, information gain, 2 workers"
+        f"queries, M={SAMPLES}, information gain, 2 workers, prior bound {args.prior_bound}"
     )
     print(f"  learning starts (prior + first selection): {start * 1000:.0f} ms")
     for name, values in (

@@ -5,7 +5,8 @@
 # Usage: scripts/driving_experiments.sh [TRUTHS] [SEED] [OUT]   (defaults: 30 truths, seed 2,
 # results/driving; two runs at a time, one thread each)
 # Environment (for test-sized runs): QUERIES (100; the H3 runs use 60 or QUERIES if smaller),
-# SAMPLES (1000), MODE_BIAS=1 adds --mode-bias, DB (data/queries-s2-n10000-seed0.npz),
+# SAMPLES (1000), MODE_BIAS=1 adds --mode-bias, PRIOR_BOUND=B passes --prior-bound B (default 5;
+# 1 = runs before issue 15), DB (data/queries-s2-n10000-seed0.npz),
 # RDYN (.venv/bin/rdyn), JOBS (2: runs at a time; 1 runs them one after another).
 # Writes OUT/summary.md (mean ± SE, worst truth, wall times), OUT/h*.png (means),
 # OUT/h*-truths.png (one thin line per truth, mean bold) and OUT/diagnosis.md for the truths
@@ -23,6 +24,7 @@ db=${DB:-data/queries-s2-n10000-seed0.npz}
 rdyn=${RDYN:-.venv/bin/rdyn}
 bias=()
 [ "${MODE_BIAS:-0}" = 1 ] && bias=(--mode-bias)
+[ -n "${PRIOR_BOUND:-}" ] && bias+=(--prior-bound "$PRIOR_BOUND")
 [ -f "$db" ] || "$rdyn" build-queries --n 10000 --subqueries 2 --seed 0 --out "$db"
 mkdir -p "$out"
 run() {  # name, then simulate options
@@ -63,7 +65,8 @@ done
 s() { "$rdyn" summarize "$@"; }
 "$rdyn" querydb-report "$db" --out "$out/querydb" >"$out/querydb.log" 2>&1 || echo "querydb-report failed, see $out/querydb.log"
 note="$truths truths, seed $seed"
-[ ${#bias[@]} -gt 0 ] && note="$note, mode bias"
+[ "${MODE_BIAS:-0}" = 1 ] && note="$note, mode bias"
+[ -n "${PRIOR_BOUND:-}" ] && note="$note, prior bound $PRIOR_BOUND"
 {
   echo "Query database: $db ($(sed -n 's/.*"checksum": "\([0-9a-f]*\)".*/\1/p' "$out/querydb/querydb-report.json" 2>/dev/null | head -1))"
   echo "Seed $seed, $truths truths, $queries queries (H3: $h3_queries), M = $samples"

@@ -4,7 +4,8 @@
 # Usage: scripts/paper_experiments.sh [TRUTHS] [SEED] [OUT]   (defaults: 30 truths, seed 1,
 # results/paper; two runs at a time, one thread each)
 # Environment (for test-sized runs): QUERIES (100), DATABASE_SIZE (10000), SAMPLES (1000),
-# SAMPLERS ("smc mh"), MODE_BIAS=1 adds --mode-bias, RDYN (.venv/bin/rdyn).
+# SAMPLERS ("smc mh"), MODE_BIAS=1 adds --mode-bias, PRIOR_BOUND=B passes --prior-bound B
+# (default 5; 1 = runs before issue 15), RDYN (.venv/bin/rdyn).
 # Writes OUT/summary.md (mean ± SE, worst truth, wall times), OUT/comparison.png (means) and
 # OUT/truths.png (one thin line per truth, mean bold), and OUT/diagnosis.md for the truths
 # whose final r stays below 0.3.
@@ -19,6 +20,7 @@ samples=${SAMPLES:-1000}
 samplers=${SAMPLERS:-smc mh}
 bias=()
 [ "${MODE_BIAS:-0}" = 1 ] && bias=(--mode-bias)
+[ -n "${PRIOR_BOUND:-}" ] && bias+=(--prior-bound "$PRIOR_BOUND")
 rdyn=${RDYN:-.venv/bin/rdyn}
 mkdir -p "$out"
 run() {
@@ -36,7 +38,8 @@ done
 checkpoints=$(printf '%s\n' 10 20 40 60 100 | awk -v q="$queries" '$1 <= q' | paste -sd, -)
 [ -n "$checkpoints" ] || checkpoints=$queries
 title="random features, k=2 s=2 d=5, oracle users, $truths truths, seed $seed"
-[ ${#bias[@]} -gt 0 ] && title="$title, mode bias"
+[ "${MODE_BIAS:-0}" = 1 ] && title="$title, mode bias"
+[ -n "${PRIOR_BOUND:-}" ] && title="$title, prior bound $PRIOR_BOUND"
 {
   echo "Seed $seed, $truths truths, $queries queries, database $dbsize, M = $samples"
   echo

@@ -106,6 +106,8 @@ def test_ground_truths_from_a_json_file(tmp_path):
         (["--transition-prior", "[[0.5, 0.6], [0.5, 0.5]]"], "row-stochastic"),
         (["--screen", "128"], "PARTICLES:CANDIDATES"),
         (["--screen", "0:10"], "PARTICLES:CANDIDATES"),
+        (["--prior-bound", "0"], "prior-bound must be a positive number"),
+        (["--prior-bound", "nan"], "prior-bound must be a positive number"),
     ],
 )
 def test_bad_input_is_refused_with_a_clear_message(tmp_path, extra, message):
@@ -340,3 +342,22 @@ def test_mode_jumps_and_alpha_targeting_run_and_are_recorded(tmp_path):
     with pytest.raises(SystemExit, match="ratio > 0"):
         main(args[:-1] + [str(tmp_path / "r"), "--target", "auto", "--alpha-ratio", "0"])
     assert not (tmp_path / "mh").exists() and not (tmp_path / "r").exists()  # nothing written
+
+
+def test_the_prior_bound_is_used_and_recorded(tmp_path):
+    """--prior-bound B: every kept posterior sample has ‖w_j‖, ‖α‖ ≤ B, and config.json says
+    B (the default, priors.DEFAULT_BOUND, when not given; rdyn diagnose reads it back)."""
+    from app.core.priors import DEFAULT_BOUND
+
+    base = ["simulate", "--queries", "3", "--truths", "2", "--samples", "200", "--quiet"]
+    base += ["--database-size", "200", "--acquisition", "random"]
+    for bound, name in ((2.0, "two"), (None, "default")):
+        extra = [] if bound is None else ["--prior-bound", str(bound)]
+        assert main([*base, *extra, "--out", str(tmp_path / name)]) == 0
+        meta = json.loads((tmp_path / name / "config.json").read_text())
+        expect = DEFAULT_BOUND if bound is None else bound
+        assert meta["prior_bound"] == expect
+        samples = np.load(tmp_path / name / "posterior.npz")["samples"].astype(float)
+        norms = np.linalg.norm(samples.reshape(2, 200, 3, 5), axis=-1)
+        assert norms.max() <= expect * (1 + 1e-6) and norms.max() > 0.8 * expect
+    assert main(["diagnose", str(tmp_path / "two"), "--all"]) == 0

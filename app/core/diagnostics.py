@@ -22,7 +22,7 @@ from app.core.model import (
     transition_matrices,
     unpack,
 )
-from app.core.priors import BoundedUniformPrior
+from app.core.priors import PAPER_BOUND, BoundedUniformPrior
 
 
 @dataclass
@@ -167,6 +167,7 @@ def diagnose_truth(
     *,
     user: str = "oracle",
     prior_samples: Array | None = None,
+    prior_bound: float = PAPER_BOUND,
     thresholds: DiagnosisThresholds | None = None,
     max_queries: int = 5000,
 ) -> TruthDiagnosis:
@@ -187,7 +188,8 @@ def diagnose_truth(
     * ``mode collapse``: in the posterior samples the modes' w nearly coincide (mean cos ≥
       ``collapse_cos``) although the true modes differ;
     * ``alpha at prior``: the posterior spread of α (and b) is still ``stuck_spread`` or more
-      of the prior's (``prior_samples`` (n, P), default 20 000 draws of the bounded prior).
+      of the prior's (``prior_samples`` (n, P), default 20 000 draws of the bounded prior with
+      norm bound ``prior_bound``, the run's).
     """
     th = thresholds or DiagnosisThresholds()
     samples, truth = np.asarray(samples, dtype=float), np.asarray(truth, dtype=float)
@@ -203,7 +205,7 @@ def diagnose_truth(
         posterior_cos_w=cos_s,
         posterior_mean_cos_w=cos_m,
         posterior_concentration=concentration,
-        alpha_spread=_alpha_spread(samples, wts, spec, prior_samples),
+        alpha_spread=_alpha_spread(samples, wts, spec, prior_samples, prior_bound),
         **_truth_on_database(truth, spec, features, max_queries, user),
     )
     if k > 1:
@@ -310,13 +312,15 @@ def _truth_on_database(
     }
 
 
-def _alpha_spread(samples: Array, wts: Array, spec: ModelSpec, prior: Array | None) -> float:
+def _alpha_spread(
+    samples: Array, wts: Array, spec: ModelSpec, prior: Array | None, bound: float
+) -> float:
     """Mean over α's (and b's) entries of the posterior sd divided by the prior's."""
     lo = spec.modes * spec.features
     if spec.n_params == lo:
         return 0.0
     if prior is None:
-        prior = BoundedUniformPrior(spec).sample(np.random.default_rng(0), 20_000)
+        prior = BoundedUniformPrior(spec, bound).sample(np.random.default_rng(0), 20_000)
     post = samples[:, lo:]
     mean = wts @ post
     post_sd = np.sqrt(wts @ (post - mean) ** 2)

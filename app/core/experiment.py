@@ -16,7 +16,7 @@ from app.core.acquisition import AlphaTargeting, QuerySelector, Screening
 from app.core.likelihood import AnswerData
 from app.core.metrics import alignment
 from app.core.model import Array, ModelSpec, mode_biases
-from app.core.priors import BoundedUniformPrior, Prior
+from app.core.priors import DEFAULT_BOUND, BoundedUniformPrior, Prior
 from app.core.samplers import MetropolisHastings, Posterior, SequentialMonteCarlo
 from app.core.users import SimulatedUser, draw_ground_truth
 
@@ -38,6 +38,7 @@ class ExperimentConfig:
     sampler_options: dict = field(default_factory=dict)
     screen: Screening | None = None  # two-stage selection (None: score every query on all M)
     targeting: AlphaTargeting | None = None  # information gain about α only (None: about θ)
+    prior_bound: float = DEFAULT_BOUND  # ||w_j||, ||α_j|| ≤ this (priors.PAPER_BOUND: 1)
 
 
 def random_feature_database(
@@ -83,7 +84,7 @@ def run_truth(
     ``finished`` is called with the last posterior and the asked queries.
     """
     start = time.perf_counter()
-    prior = prior or BoundedUniformPrior(spec)
+    prior = prior or BoundedUniformPrior(spec, bound=config.prior_bound)
     sampler = make_sampler(config.sampler, prior, config.samples, rng, **config.sampler_options)
     selector = QuerySelector(
         features,

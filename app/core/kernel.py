@@ -34,10 +34,10 @@ and skipped.
 Exactness in float32 (exp overflows past 88): σ's exponent is clipped at 80 only when it could
 pass it (the pair path clips its three exponents at 80/3, as its denominator multiplies them);
 the transition exponents |α_j·φ + b_j| are bounded by ‖α_j‖‖φ‖ + |b_j|, and while that bound
-is ≤ 80 every Z lies in [e^−80/k, k e^80], so nothing over- or underflows. Beyond it (far
-outside the prior's support, ‖α_j‖ ≤ 1, |b_j| ≤ 3) the kernel falls back to the exact path for
-that call. The pair path subtracts b_1 + log G11/G12 per sample (one pass) instead of the
-constant log G11/G12.
+is ≤ 80 every Z lies in [e^−80/k, k e^80], so nothing over- or underflows. Queries beyond it
+(parent nodes of large ‖φ‖, e.g. 33 of the driving database's 10 000 with ‖α_j‖ ≤ 5) take the
+exact path, the others stay on the fused one. The pair path subtracts b_1 + log G11/G12 per
+sample (one pass) instead of the constant log G11/G12.
 """
 
 from __future__ import annotations
@@ -147,7 +147,9 @@ class FusedKernel:
         self.row = [float(x) for x in H[0]]
         self.initial = spec.initial.astype(np.float32)[:, None, None]
         self.max_delta = max(float(np.linalg.norm(x, axis=-1).max(initial=0)) for x in self.delta)
-        self.max_parent = max(float(np.linalg.norm(x, axis=-1).max(initial=0)) for x in self.parent)
+        # Largest ‖φ‖ of each query's parent nodes (N,), and over the database.
+        self.parent_norm = np.max([np.linalg.norm(x, axis=-1).max(axis=1) for x in self.parent], 0)
+        self.max_parent = float(self.parent_norm.max(initial=0))
 
     @property
     def path(self) -> str:
@@ -172,9 +174,20 @@ class FusedKernel:
             raise ValueError(f"unknown scored method {method!r}")
         theta = np.asarray(theta, dtype=float)
         prm = self._params(theta, weights)
-        if prm is None:  # transition exponents could overflow float32: the exact path
-            feats = self.features if rows is None else self.features[np.asarray(rows, np.intp)]
-            return exact_scores(feats, theta, np.asarray(weights, float), self.spec, method)
+        if prm is None:  # transition exponents could overflow float32 on some queries
+            return self._split_scores(theta, weights, method, chunk, threads, rows)
+        return self._fused(theta, prm, method, chunk, threads, rows)
+
+    def _fused(
+        self,
+        theta: Array,
+        prm: _Params,
+        method: str,
+        chunk: int | None,
+        threads: int,
+        rows: Array | None,
+    ) -> Array:
+        """The fused float32 scores of ``rows`` (None: every query) with parameters ``prm``."""
         delta, parent = self.delta, self.parent
         if rows is not None:
             rows = np.asarray(rows, dtype=np.intp)
@@ -203,12 +216,44 @@ class FusedKernel:
             run(starts)
         return out
 
+    def _split_scores(
+        self,
+        theta: Array,
+        weights: Array,
+        method: str,
+        chunk: int | None,
+        threads: int,
+        rows: Array | None,
+    ) -> Array:
+        """Scores when the transition bound ‖α_j‖‖φ‖ + |b_j| passes ``EXP_LIMIT`` on some
+        queries: those (whose parent nodes have large ‖φ‖) take the exact path, the others
+        the fused one (a query's score does not depend on which others are scored with it)."""
+        rows = np.arange(len(self.parent_norm)) if rows is None else np.asarray(rows, np.intp)
+        _, alpha = unpack(theta, self.spec.modes, self.spec.features)
+        c = mode_biases(theta, self.spec)
+        top = 0.0 if c is None else float(np.abs(c).max(initial=0.0))
+        safe = self.parent_norm[rows] * _max_norm(alpha) + top <= EXP_LIMIT
+        out = np.empty(len(rows))
+        if np.any(~safe):
+            feats = self.features[rows[~safe]]
+            out[~safe] = exact_scores(feats, theta, np.asarray(weights, float), self.spec, method)
+        if np.any(safe):
+            prm = self._params(theta, weights, float(self.parent_norm[rows[safe]].max()))
+            out[safe] = self._fused(theta, prm, method, chunk, threads, rows[safe])
+        return out
+
     def _default_chunk(self, M: int) -> int:
         s, k = self.spec.subqueries, self.spec.modes
         per_query = (2**s - 1 if self.pair else k * 2 ** (s - 1)) * M
         return int(np.clip(CHUNK_ELEMENTS // per_query, 8, 4096))
 
-    def _params(self, theta: Array, weights: Array) -> _Params | None:
+    def _params(
+        self, theta: Array, weights: Array, max_parent: float | None = None
+    ) -> _Params | None:
+        """The kernel's float32 parameters, or None when a transition exponent could pass
+        ``EXP_LIMIT`` on a query whose parent ‖φ‖ is up to ``max_parent`` (default: the
+        database's largest)."""
+        max_parent = self.max_parent if max_parent is None else max_parent
         k, d = self.spec.modes, self.spec.features
         w, alpha = unpack(theta, k, d)
         as32 = lambda m: np.ascontiguousarray(m.T, dtype=np.float32)  # noqa: E731
@@ -221,7 +266,7 @@ class FusedKernel:
             mats = [as32(-w[:, 0]), as32(-w[:, 1]), as32(-alpha[:, 0])]
             shift = None if c is None else [np.asarray(c[:, 0] + self.bias, dtype=np.float32)]
             return _Params(mats, [], wt, bound + top + abs(self.bias) > EXP_LIMIT, shift)
-        if self.moving and self.max_parent * _max_norm(alpha) + top > EXP_LIMIT:
+        if self.moving and max_parent * _max_norm(alpha) + top > EXP_LIMIT:
             return None
         neg_w = [as32(-w[:, j]) for j in range(k)]
         alphas = [as32(alpha[:, j]) for j in range(k - 1)]

@@ -1,8 +1,15 @@
 """Priors over reward-dynamics parameters.
 
-Both priors share the support of the paper: ||w_j|| ≤ 1, ||α_j|| ≤ 1 (our bound; the paper
-bounds the norms without giving a value) and the label-switching order
-β_{1,1} > β_{2,1} > ... > β_{k,1}; with β_k = 0 this is α_1[0] > α_2[0] > ... > α_{k-1}[0] > 0.
+Both priors share the support of the paper: ||w_j|| ≤ B, ||α_j|| ≤ B (the paper bounds the
+norms without giving a value) and the label-switching order β_{1,1} > β_{2,1} > ... > β_{k,1};
+with β_k = 0 this is α_1[0] > α_2[0] > ... > α_{k-1}[0] > 0.
+
+The bound B sets how sharp a user the model can represent: with B = 1 (``PAPER_BOUND``, this
+project's value until issue 15, and the classes' default) and features of unit scale, no
+hypothesis answers more surely than σ(|Δφ|) ≈ 0.7–0.85 or switches modes more surely than
+σ(|φ|), so a consistent user's answers carry little evidence and α stays near its prior.
+Ground truths with N(0, 1) entries have ‖w‖ ≈ 2.1 and ‖α‖ ≈ 3.0. ``DEFAULT_BOUND`` (5) is what
+simulations and new studies use (docs/core.md, "Prior bound", has the comparison).
 
 With the mode-utility bias (``ModelSpec.mode_bias``) each b_j is uniform on
 [−bias_bound, bias_bound] (default :data:`BIAS_BOUND` = 3), independently of w and α; the label
@@ -20,6 +27,8 @@ from app.core.model import Array, ModelSpec, pack, unpack
 # |b_j| ≤ 3 lets one mode be chosen with probability up to σ(3) ≈ 0.95 where α·φ = 0 (the
 # paper's H3 user, in one mode 80% of the time, needs b ≈ log 4 ≈ 1.4 or more).
 BIAS_BOUND = 3.0
+PAPER_BOUND = 1.0  # ||w_j||, ||α_j|| ≤ 1: the bound every run used before issue 15
+DEFAULT_BOUND = 5.0  # simulations' and new studies' bound (see the module docstring)
 
 
 class Prior(Protocol):
@@ -37,7 +46,7 @@ class Prior(Protocol):
 
 
 def in_support(
-    theta: Array, spec: ModelSpec, bound: float = 1.0, bias_bound: float = BIAS_BOUND
+    theta: Array, spec: ModelSpec, bound: float = PAPER_BOUND, bias_bound: float = BIAS_BOUND
 ) -> Array:
     """Boolean (M,) for theta (M, P): norms within ``bound``, the label-switching order holds,
     and (with ``spec.mode_bias``) every |b_j| ≤ ``bias_bound``."""
@@ -53,6 +62,11 @@ def in_support(
     return ok
 
 
+def _check_bound(bound: float) -> None:
+    if not (np.isfinite(bound) and bound > 0):
+        raise ValueError(f"the prior's norm bound must be a positive number, got {bound!r}")
+
+
 def uniform_ball(rng: np.random.Generator, shape: tuple[int, ...], d: int, radius: float) -> Array:
     """Uniform draws from the d-ball of ``radius``: array of ``shape + (d,)``."""
     x = rng.standard_normal(shape + (d,))
@@ -63,7 +77,10 @@ def uniform_ball(rng: np.random.Generator, shape: tuple[int, ...], d: int, radiu
 class BoundedUniformPrior:
     """The paper's prior: uniform over the support described in the module docstring."""
 
-    def __init__(self, spec: ModelSpec, bound: float = 1.0, bias_bound: float = BIAS_BOUND) -> None:
+    def __init__(
+        self, spec: ModelSpec, bound: float = PAPER_BOUND, bias_bound: float = BIAS_BOUND
+    ) -> None:
+        _check_bound(bound)
         self.spec = spec
         self.bound = bound
         self.bias_bound = bias_bound
@@ -102,9 +119,10 @@ class GaussianPrior:
         spec: ModelSpec,
         mean: Array,
         cov: Array,
-        bound: float = 1.0,
+        bound: float = PAPER_BOUND,
         bias_bound: float = BIAS_BOUND,
     ) -> None:
+        _check_bound(bound)
         P = spec.n_params
         mean, cov = np.asarray(mean, dtype=float), np.asarray(cov, dtype=float)
         if mean.shape != (P,) or cov.shape != (P, P):
@@ -115,12 +133,17 @@ class GaussianPrior:
 
     @classmethod
     def from_samples(
-        cls, spec: ModelSpec, samples: Array, inflate: float = 1.0, jitter: float = 1e-4
+        cls,
+        spec: ModelSpec,
+        samples: Array,
+        inflate: float = 1.0,
+        jitter: float = 1e-4,
+        bound: float = PAPER_BOUND,
     ) -> GaussianPrior:
         """Fit mean and covariance to samples (M, P); ``inflate`` scales the covariance."""
         samples = np.asarray(samples, dtype=float)
         cov = np.cov(samples, rowvar=False) * inflate + jitter * np.eye(samples.shape[1])
-        return cls(spec, samples.mean(axis=0), cov)
+        return cls(spec, samples.mean(axis=0), cov, bound=bound)
 
     def log_prob(self, theta: Array) -> Array:
         """Gaussian log density (unnormalised) inside the support, −inf outside."""

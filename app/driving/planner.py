@@ -622,6 +622,17 @@ def query_start(db, query_index: int) -> tuple[np.ndarray, EnvCar]:
     return ego[0, -1], EnvCar(env[0, -1], family, params)
 
 
+def unit_scale(w_hats: np.ndarray) -> np.ndarray:
+    """ŵ_j (k, d) divided by max(1, max_j ‖ŵ_j‖): the rating clips' feasibility penalty
+    ``OFFROAD_PENALTY`` is weighed against rewards of ‖w‖ ≤ 1 (the unit prior bound it was
+    tuned with), so posterior means under a wider prior bound (``priors.DEFAULT_BOUND``) are
+    brought back to that scale. Directions are kept, and means already in the unit ball are
+    returned unchanged (bit for bit), so studies with bound 1 plan exactly as before."""
+    w_hats = np.asarray(w_hats, dtype=float)
+    top = float(np.max(np.linalg.norm(w_hats, axis=-1)))
+    return w_hats if top <= 1.0 else w_hats / top
+
+
 def validation_weights(
     w_hat_1: np.ndarray,
     w_hat_2: np.ndarray,

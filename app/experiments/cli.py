@@ -19,6 +19,7 @@ from app.core.experiment import (
     run_experiment,
 )
 from app.core.model import Array, ModelSpec, transition_prior
+from app.core.priors import DEFAULT_BOUND, PAPER_BOUND
 from app.core.samplers import Posterior
 from app.core.users import canonical_truth, mode_one_likelihood, truth_with_mode_likelihood
 from app.experiments import report
@@ -57,6 +58,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="k >= 2: a constant feature in the mode utilities (b_j, uniform on [-3, 3]), so a "
         "user can prefer one mode whatever the trajectory (the paper's H3)",
+    )
+    p.add_argument(
+        "--prior-bound",
+        type=float,
+        default=DEFAULT_BOUND,
+        help=f"the prior's bound on every ||w_j|| and ||alpha_j|| (default {DEFAULT_BOUND:g}; "
+        f"{PAPER_BOUND:g} = the value of runs before issue 15; docs/core.md, 'Prior bound')",
     )
     p.add_argument("--queries", type=int, default=100, help="queries per simulated user")
     p.add_argument("--database-size", type=int, default=10000, help="random-feature queries")
@@ -219,6 +227,8 @@ def _parse_screen(text: str | None) -> Screening | None:
 
 def simulate(args: argparse.Namespace) -> int:
     """Run the experiment, then write results.csv, r.png and config.json into --out."""
+    if not (np.isfinite(args.prior_bound) and args.prior_bound > 0):
+        raise SystemExit(f"--prior-bound must be a positive number, got {args.prior_bound}")
     try:
         features, spec, info = _features(args)
     except ValueError as exc:
@@ -243,6 +253,7 @@ def simulate(args: argparse.Namespace) -> int:
         screen=_parse_screen(args.screen),
         sampler_options={"mode_jumps": True} if args.mode_jumps else {},
         targeting=targeting,
+        prior_bound=args.prior_bound,
     )
     start = time.perf_counter()
     progress = None if args.quiet else _progress(config, start)
@@ -276,6 +287,7 @@ def simulate(args: argparse.Namespace) -> int:
         "alpha_target": args.target,
         "alpha_groups": args.alpha_groups,
         "alpha_ratio": args.alpha_ratio,
+        "prior_bound": args.prior_bound,
     }
     out: Path = args.out
     report.write_csv(out / "results.csv", rows, extra)

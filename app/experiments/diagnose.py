@@ -12,6 +12,7 @@ import numpy as np
 
 from app.core.diagnostics import TruthDiagnosis, diagnose_truth
 from app.core.model import Array, ModelSpec
+from app.core.priors import PAPER_BOUND
 from app.experiments import report
 
 
@@ -69,7 +70,13 @@ def diagnose_run(run: Path, below: float = 0.3, every: bool = False) -> list[dic
         if not every and r_min >= below:
             continue
         diag = diagnose_truth(
-            samples.astype(float), weights, truth, spec, features, user=meta["user"]
+            samples.astype(float),
+            weights,
+            truth,
+            spec,
+            features,
+            user=meta["user"],
+            prior_bound=float(meta.get("prior_bound", PAPER_BOUND)),  # runs before: 1
         )
         out.append({"truth": t, "queries": last, "r_min": r_min, **_record(diag)})
     return out

@@ -228,7 +228,7 @@ def fit_prior(*, session: Session, config: StudyConfig) -> dict:
         idx = rng.choice(len(weights), size=len(weights), p=weights / weights.sum())
         pooled.append(samples[idx].astype(float))
         ids.append(participant_id)
-    prior = GaussianPrior.from_samples(spec, np.concatenate(pooled))
+    prior = GaussianPrior.from_samples(spec, np.concatenate(pooled), bound=config.prior_bound)
     try:
         prior.sample(np.random.default_rng(0), 16)
     except RuntimeError as exc:

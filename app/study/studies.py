@@ -334,6 +334,14 @@ class StudyConfig:
         factory=list, kind="conditions", group="conditions",
         help='[{"name", and overrides of the settings a condition may override}], unique names',
     )  # fmt: skip
+    # The prior's bound B on every ||w_j|| and ||α_j|| (app.core.priors): how sure an answer
+    # or a mode switch the model can express on the standardised driving features.
+    prior_bound: int = setting(
+        5, kind="int", low=1, high=20, group="model", label="Prior norm bound B",
+        help="the prior's bound B on every mode's ‖w_j‖ and ‖α_j‖ (1: the value this tool "
+        "used before, kept by configurations stored before this setting; 5 learns "
+        "consistent participants much faster, docs/core.md)",
+    )  # fmt: skip
     prior_from: dict | list | None = setting(
         None, kind="prior_from", group="prior",
         help='{"study": slug, "min_queries": 50} or a list of participant ids',
@@ -382,6 +390,8 @@ class StudyConfig:
             known["screen_particles"] = 0  # stored before screening existed: as it ran then
         if "samples" in data and "first_query_pool" not in data:
             known["first_query_pool"] = 1  # stored before the pool existed: the best, as then
+        if "samples" in data and "prior_bound" not in data:
+            known["prior_bound"] = 1  # stored before the bound was a setting: 1, as then
         if "samples" in data and "max_minutes" not in data:
             known["max_minutes"] = 0  # stored before the time limit existed: none, as then
         extra = {k: v for k, v in data.items() if k not in cls.__dataclass_fields__}

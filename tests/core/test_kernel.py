@@ -175,3 +175,30 @@ def test_mode_bias_through_workers_selector_and_the_exact_fallback():
         assert np.all(np.isfinite(fast))
         exact_k = exact_scores(feats_k, th, wt, spec_k, "volume")
         np.testing.assert_allclose(fast, exact_k, rtol=1e-3, atol=1e-5)
+
+
+@pytest.mark.parametrize("k, G", [(3, "band"), (2, "identity-ish")])
+def test_queries_past_the_transition_bound_alone_take_the_exact_path(k, G):
+    """A wide prior (‖α_j‖ up to 5) on a database with a few parent nodes of large ‖φ‖ (as the
+    driving database has): the forward path cannot take those queries in float32, so they
+    alone are scored exactly and every score still equals the exact one."""
+    from app.core.priors import BoundedUniformPrior
+
+    rng = np.random.default_rng(12)
+    if G == "band":
+        spec = ModelSpec.create(k, 3, 2, transition_prior("band", k))
+    else:
+        spec = ModelSpec.create(k, 3, 2, np.array([[0.8, 0.2], [0.3, 0.7]]))
+    feats = rng.uniform(-1, 1, size=(120, 7, 3))
+    feats[[5, 17, 90], 0] *= 30.0  # q0 of three queries: ‖φ‖ ≈ 30, 30 · 5 > 80
+    theta = BoundedUniformPrior(spec, bound=5.0).sample(rng, 80)
+    weights = rng.random(80)
+    weights /= weights.sum()
+    kernel = FusedKernel(feats, spec)
+    assert kernel.path == "forward" and kernel._params(theta, weights) is None
+    for method in ("information", "volume"):
+        exact = exact_scores(feats, theta, weights, spec, method)
+        fast = kernel.scores(theta, weights, method)
+        np.testing.assert_allclose(fast, exact, rtol=RTOL, atol=ATOL)
+        rows = np.array([90, 3, 17, 44])
+        np.testing.assert_allclose(kernel.scores(theta, weights, method, rows=rows), fast[rows])

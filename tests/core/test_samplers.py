@@ -227,3 +227,60 @@ def test_smc_with_mode_bias_matches_importance_sampling_reference():
     tol = 5 * ref_sd / np.sqrt(500)
     np.testing.assert_array_less(np.abs(post.mean() - ref_mean), tol)
     assert ref_sd[-1] < 0.9 * np.sqrt(3.0)  # the answers moved b from its prior (sd √3)
+
+
+@pytest.mark.parametrize("bound", [0.5, 5.0])
+def test_uniform_prior_with_a_bound_is_uniform_on_its_ball(bound):
+    """The norm bound B (issue 15): draws fill the B-ball uniformly and keep the label order."""
+    from scipy import stats
+
+    spec = ModelSpec.create(2, 3, 2)
+    prior = BoundedUniformPrior(spec, bound=bound)
+    draws = prior.sample(np.random.default_rng(3), 20000)
+    assert np.all(in_support(draws, spec, bound=bound))
+    assert np.all(np.isfinite(prior.log_prob(draws)))
+    radius = np.linalg.norm(draws[:, 3:6], axis=1) / bound
+    assert stats.kstest(radius**3, "uniform").pvalue > 1e-3
+    # A point just outside the ball is outside the support; inside a larger bound it is in.
+    out = draws[:1].copy()
+    out[0, :3] = [bound * 1.01, 0.0, 0.0]
+    assert prior.log_prob(out)[0] == -np.inf
+    assert np.isfinite(BoundedUniformPrior(spec, bound=bound * 1.02).log_prob(out)[0])
+    assert np.all(draws[:, 6] > 0)  # the label order α_1[0] > 0
+
+
+@pytest.mark.parametrize("bound", [0.0, -1.0, float("nan"), float("inf")])
+def test_priors_refuse_a_bound_that_is_not_positive(bound):
+    spec = ModelSpec.create(2, 2, 2)
+    with pytest.raises(ValueError, match="norm bound"):
+        BoundedUniformPrior(spec, bound=bound)
+    with pytest.raises(ValueError, match="norm bound"):
+        GaussianPrior(spec, np.zeros(spec.n_params), np.eye(spec.n_params), bound=bound)
+
+
+def test_smc_with_a_wide_bound_matches_importance_sampling_reference():
+    """With B = 4 and a consistent (oracle) user of ‖w‖ ≈ 3, the posterior reaches norms the
+    unit bound cannot (the reason for the wider default) and SMC still matches an
+    importance-sampling reference (300 000 prior draws)."""
+    rng = np.random.default_rng(41)
+    spec = ModelSpec.create(2, 2, 2)
+    truth = pack(np.array([[[2.4, 1.2], [-1.5, 2.5]]]), np.array([[[2.0, -1.5]]]))[0]
+    features = rng.uniform(-1, 1, size=(12, 7, 2))
+    user = SimulatedUser(truth, spec, "oracle", rng)
+    data = AnswerData(spec).append(features, np.array([user.answer(q) for q in features]))
+    prior = BoundedUniformPrior(spec, bound=4.0)
+    draws = prior.sample(np.random.default_rng(9), 300_000)
+    logw = np.concatenate([log_likelihood(c, data) for c in np.array_split(draws, 6)])
+    w = np.exp(logw - logw.max())
+    w /= w.sum()
+    assert 1.0 / np.sum(w * w) > 1000  # the reference is precise enough (ESS ≈ 1 900)
+    ref_mean = w @ draws
+    ref_sd = np.sqrt(w @ (draws - ref_mean) ** 2)
+    smc = SequentialMonteCarlo(prior, n_particles=2000, populations=4, rng=np.random.default_rng(3))
+    for q in range(1, len(data) + 1):
+        post = smc.update(data.subset(slice(0, q)))
+    assert np.all(in_support(post.samples, spec, bound=4.0))
+    tol = 5 * ref_sd / np.sqrt(500)
+    np.testing.assert_array_less(np.abs(post.mean() - ref_mean), tol)
+    norms = np.linalg.norm(post.resampled(np.random.default_rng(0))[:, :2], axis=1)
+    assert np.median(norms) > 1.5  # far outside what B = 1 allows

@@ -276,3 +276,17 @@ def test_forward_mode_planner_and_unknown_methods(small_db):
             assert _objective(plans[name], w, OFFROAD_PENALTY) > best - 0.01 * abs(best)
     with pytest.raises(ValueError, match="method"):
         plan_validation(small_db, 6, weights, np.random.default_rng(1), method="reverse")
+
+
+def test_unit_scale_keeps_means_in_the_unit_ball_and_brings_wider_ones_back():
+    """Rating clips' penalty is tuned for ‖w‖ ≤ 1: ŵ from a wider prior bound is scaled by
+    its largest norm (directions kept); means already inside are returned unchanged."""
+    from app.driving.planner import unit_scale
+
+    inside = np.array([[0.3, -0.4, 0.1, 0.0, 0.2], [0.0, 0.9, 0.0, 0.1, -0.2]])
+    assert unit_scale(inside) is inside
+    wide = np.array([[1.5, -2.0, 0.5, 0.0, 1.0], [0.0, 0.6, 0.0, 0.2, -0.4]])
+    scaled = unit_scale(wide)
+    norms = np.linalg.norm(scaled, axis=1)
+    assert norms.max() == pytest.approx(1.0)
+    np.testing.assert_allclose(scaled * np.linalg.norm(wide[0]), wide)

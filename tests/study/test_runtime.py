@@ -65,7 +65,8 @@ def resources():  # noqa: ANN201
 def prior_sample(config: StudyConfig, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """The shared prior sample as ``steps.compute`` sees it (float32 samples, stored)."""
     spec = model_spec(config)
-    row = snapshots.encode(*post.recompute(spec, None, seed, config.samples, []), 0)
+    prior = post.study_prior(spec, config.prior, config.prior_bound)
+    row = snapshots.encode(*post.recompute(spec, None, seed, config.samples, [], prior), 0)
     samples, weights = snapshots.samples_of(row)
     return samples.astype(float), weights
 
@@ -371,3 +372,16 @@ def test_a_rating_item_is_a_function_of_the_seed_and_the_final_posterior(config)
         assert other.clips != item.clips
     finally:
         made.close()
+
+
+def test_the_prior_bound_setting_defaults_to_five_and_old_configs_keep_one() -> None:
+    from app.study.errors import BadInputError
+    from app.study.studies import check_config
+
+    assert StudyConfig().prior_bound == 5
+    # configurations stored before the setting existed ran with the unit bound: they keep it
+    assert StudyConfig.from_json({"samples": 100}).prior_bound == 1
+    assert StudyConfig.from_json({"samples": 100, "prior_bound": 3}).prior_bound == 3
+    for bad in (0, 21, 2.5, "5", True):
+        with pytest.raises(BadInputError, match="prior_bound"):
+            check_config(replace(StudyConfig(), prior_bound=bad))

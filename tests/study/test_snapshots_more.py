@@ -232,6 +232,20 @@ def test_the_study_prior_is_the_papers_unless_a_gaussian_is_given() -> None:
         post.study_prior(spec, {"mean": [0.0] * (P - 1), "cov": np.eye(P).tolist()})
 
 
+def test_the_study_prior_takes_the_studys_norm_bound() -> None:
+    """``prior_bound`` reaches both priors: draws fill the B-ball, and B = 1 is the default."""
+    spec, P = _SPEC, _SPEC.n_params
+    assert post.study_prior(spec, None).bound == 1.0
+    wide = post.study_prior(spec, None, 5)
+    draws = wide.sample(np.random.default_rng(0), 2000)
+    norms = np.linalg.norm(draws[:, : spec.features], axis=1)
+    assert norms.max() <= 5.0 and norms.max() > 4.5
+    gaussian = {"mean": [0.0] * P, "cov": (np.eye(P) * 4.0).tolist()}
+    g = post.study_prior(spec, gaussian, 5)
+    assert isinstance(g, GaussianPrior) and g.bound == 5
+    assert np.linalg.norm(g.sample(np.random.default_rng(1), 500)[:, :2], axis=1).max() > 1.0
+
+
 def test_every_participant_starts_from_the_same_prior_sample_with_their_own_rng() -> None:
     a, b = post.new_sampler(_SPEC, 1, M), post.new_sampler(_SPEC, 2, M)
     np.testing.assert_array_equal(a.particles, b.particles)  # the shared prior sample

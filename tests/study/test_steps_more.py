@@ -279,9 +279,13 @@ def test_a_rating_item_shows_the_estimate_its_perturbation_and_a_random_one(make
     w_hat = post.mean_reward_weights(model_spec(config), snapshots.row_of(final))
     by_name = {v["variant"]: np.array(v["w"]) for v in item.variants.values()}
     assert set(by_name) == {"w1", "w2", "w1_perturbed", "w2_perturbed", "random"}
-    for j in range(config.modes):  # the estimate of each mode is shown as it is
-        np.testing.assert_allclose(by_name[f"w{j + 1}"], w_hat[j])
-        assert not np.allclose(by_name[f"w{j + 1}_perturbed"], w_hat[j])
+    # The estimate of each mode is shown as it is, brought into the unit ball the rating
+    # clips' penalty is tuned for (one factor for all modes; prior_bound 5 lets ‖ŵ_j‖ pass 1).
+    top = max(1.0, float(np.linalg.norm(w_hat, axis=1).max()))
+    assert config.prior_bound == 5
+    for j in range(config.modes):
+        np.testing.assert_allclose(by_name[f"w{j + 1}"], w_hat[j] / top)
+        assert not np.allclose(by_name[f"w{j + 1}_perturbed"], w_hat[j] / top)
     db = lab.resources.query_db(config)
     ego, env = query_start(db, item.db_query)  # the demo ends on the road, clear of the car
     assert abs(ego[0]) < ROAD_EDGES[1] - LANE_WIDTH / 2 and not in_collision(ego, env.state)

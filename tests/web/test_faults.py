@@ -215,8 +215,9 @@ def check_posterior(db_path: Path, pid: str, config: StudyConfig) -> None:
     )
     assert stored, "no posterior stored"
     db, spec = Resources().query_db(config), model_spec(config)
+    prior = post.study_prior(spec, config.prior, config.prior_bound)
     for n, samples, weights, state_arrays, state in stored:
-        again = snapshots.encode(*post.recompute(spec, db, seed, SAMPLES, answered[:n]), n)
+        again = snapshots.encode(*post.recompute(spec, db, seed, SAMPLES, answered[:n], prior), n)
         assert samples == again.samples and weights == again.weights, n
         assert state_arrays == again.state_arrays and json.loads(state) == again.state, n
 

@@ -30,9 +30,10 @@ def recomputed(env, participant_id: str, config: StudyConfig) -> list[snapshot_r
         seed = session.get_one(ParticipantRow, participant_id).seed
         answered = answered_queries(session=session, participant_id=participant_id, s=2)
     db = Resources().query_db(config)
-    out = []
+    out, spec = [], model_spec(config)
+    prior = post.study_prior(spec, config.prior, config.prior_bound)
     for n in range(len(answered) + 1):
-        smc, posterior = post.recompute(model_spec(config), db, seed, 200, answered[:n])
+        smc, posterior = post.recompute(spec, db, seed, 200, answered[:n], prior)
         out.append(snapshot_rows.encode(smc, posterior, n))
     return out
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from app.core.likelihood import AnswerData
 from app.core.model import ModelSpec, unpack
-from app.core.priors import BoundedUniformPrior, GaussianPrior, Prior
+from app.core.priors import PAPER_BOUND, BoundedUniformPrior, GaussianPrior, Prior
 from app.core.samplers import Posterior, SequentialMonteCarlo
 from app.driving.querydb import QueryDatabase
 from app.study.learning import snapshots
@@ -49,12 +49,14 @@ def answer_data(
     return data
 
 
-def study_prior(spec: ModelSpec, gaussian: dict | None) -> Prior:
+def study_prior(spec: ModelSpec, gaussian: dict | None, bound: float = PAPER_BOUND) -> Prior:
     """The paper's bounded uniform prior, or the Gaussian fitted to earlier participants'
-    posteriors (``{"mean": (P,), "cov": (P, P)}``, the user study's jump-start prior)."""
+    posteriors (``{"mean": (P,), "cov": (P, P)}``, the user study's jump-start prior), both on
+    norms ≤ ``bound`` (the study's ``prior_bound``)."""
     if not gaussian:
-        return BoundedUniformPrior(spec)
-    return GaussianPrior(spec, np.asarray(gaussian["mean"]), np.asarray(gaussian["cov"]))
+        return BoundedUniformPrior(spec, bound=bound)
+    mean, cov = np.asarray(gaussian["mean"]), np.asarray(gaussian["cov"])
+    return GaussianPrior(spec, mean, cov, bound=bound)
 
 
 def new_sampler(

@@ -272,7 +272,7 @@ class Resources:
         """Build the study's selector (its worker processes start) and score the shared prior
         sample, so the first selection of every participant is ready before the first one."""
         spec = model_spec(config)
-        prior = post.study_prior(spec, config.prior)
+        prior = post.study_prior(spec, config.prior, config.prior_bound)
         smc, posterior = post.recompute(spec, self.query_db(config), 0, config.samples, [], prior)
         samples, weights = snapshots.samples_of(snapshots.encode(smc, posterior, 0))
         rng = np.random.default_rng(0)  # as learning.compute sees it: float32 samples, stored

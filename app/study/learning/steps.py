@@ -24,6 +24,7 @@ from app.driving.planner import (
     mode_validation_weights,
     plan_validation,
     query_start,
+    unit_scale,
 )
 from app.study import faults
 from app.study.learning import posterior as post
@@ -224,7 +225,7 @@ def compute(*, work: UpdateWork | RatingWork, resources: Resources) -> Result:
         return Result(rating_item=resources.plan(plan_rating_item, work))
     config, spec = work.config, model_spec(work.config)
     db = resources.query_db(config)
-    snapshot, prior = work.current, post.study_prior(spec, config.prior)
+    snapshot, prior = work.current, post.study_prior(spec, config.prior, config.prior_bound)
     if snapshot is None:
         if work.previous is not None and work.previous.state["seen"] == work.iteration - 1:
             state = snapshots.decode_state(work.previous)
@@ -298,7 +299,7 @@ def plan_rating_item(work: RatingWork, resources: Resources) -> RatingItemRow:
     config, spec = work.config, model_spec(work.config)
     db = resources.query_db(config)
     t0 = time.perf_counter()
-    w_hat = post.mean_reward_weights(spec, work.final)
+    w_hat = unit_scale(post.mean_reward_weights(spec, work.final))  # penalty's scale
     rng = post.participant_rng(work.seed, post.PURPOSE_RATING, work.item_index)
     q = _demo_query(db, np.setdiff1d(np.arange(len(db)), work.exclude), rng)
     modes = rating_item_modes(config, work.seed, work.item_index)
