@@ -115,6 +115,7 @@ def test_prior_from_earlier_participants(env, query_db_path) -> None:  # noqa: A
     start = client.get(
         f"/api/v1/participants/{newcomer.id}/posterior?iteration=0", headers=ADMIN
     ).json()
-    mean = np.asarray(start["mean"])
-    assert np.abs(mean - np.asarray(prior["mean"])).max() < 0.25  # not the uniform prior's ~0
-    assert np.abs(np.asarray(prior["mean"])).max() > 0.1
+    mean, fitted = np.asarray(start["mean"]), np.asarray(prior["mean"])
+    se = np.sqrt(np.diag(np.asarray(prior["cov"])) / 200)  # of a mean of 200 draws
+    assert np.all(np.abs(mean - fitted) < 5 * se + 0.02)  # drawn from the fitted Gaussian
+    assert np.abs(fitted / se).max() > 8  # and that is not the uniform prior's mean ~0

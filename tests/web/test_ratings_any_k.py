@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from sqlalchemy.orm import Session
 
-from app.driving.planner import HELD_FEATURES, validation_weights
+from app.driving.planner import HELD_FEATURES, unit_scale, validation_weights
 from app.study import learning, studies
 from app.study.errors import BadInputError
 from app.study.learning import posterior as post
@@ -81,10 +81,11 @@ def env_subqueries(env) -> int:  # noqa: ANN001
 
 
 def paper_item(work: learning.RatingWork, resources: Resources) -> learning.RatingItemRow:
-    """The k = 2 rating item as planned before any k was allowed (``validation_weights``)."""
+    """The k = 2 rating item as planned before any k was allowed (``validation_weights``), from
+    ŵ brought into the unit ball (``unit_scale``; the penalty's scale, issue 15)."""
     config = work.config
     db = resources.query_db(config)
-    w_hat = post.mean_reward_weights(model_spec(config), work.final)
+    w_hat = unit_scale(post.mean_reward_weights(model_spec(config), work.final))
     rng = post.participant_rng(work.seed, post.PURPOSE_RATING, work.item_index)
     q = steps._demo_query(db, np.setdiff1d(np.arange(len(db)), work.exclude), rng)
     weights = validation_weights(w_hat[0], w_hat[1], rng)
@@ -119,7 +120,7 @@ def test_a_k3_item_has_seven_continuations_of_the_learned_modes(make_env, fake_p
         ["w1", "w2", "w3", "w1_perturbed", "w2_perturbed", "w3_perturbed", "random"]
     )
     assert len(item.clips) == 7 and len({c["id"] for c in item.clips}) == 7
-    w_hat = post.mean_reward_weights(model_spec(work.config), work.final)
+    w_hat = unit_scale(post.mean_reward_weights(model_spec(work.config), work.final))
     held = [FEATURES.index(name) for name in HELD_FEATURES]
     for j in range(3):
         assert by_variant[f"w{j + 1}"] == pytest.approx(w_hat[j])
