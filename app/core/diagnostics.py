@@ -114,6 +114,7 @@ class DiagnosisThresholds:
     min_mode_share: float = 0.05  # a true mode used less than this is never observed
     collapse_cos: float = 0.9  # mean cos(w_i, w_j) over posterior samples: collapsed
     switch_margin: float = 0.3  # relabelled truth's mean r(w) better by this: label switching
+    weak_label_gap: float = 0.05  # k = 2: truth_label_gap below this: weak label order
     mixed_concentration: float = 0.5  # mixed labellings need every ‖E[w_j]‖ ≥ this × E‖w_j‖
     stuck_spread: float = 0.8  # posterior sd / prior sd of α (and b) at or above: at the prior
 
@@ -129,6 +130,7 @@ class TruthDiagnosis:
     truth_disagreement: float  # smallest share of database sub-queries two true modes disagree on
     truth_choice_gap: float  # smallest mean |σ(w_i*·Δφ) − σ(w_j*·Δφ)| over the database
     truth_mode_share: list[float]  # how often each true mode is in use on the database
+    truth_label_gap: float  # k = 2: how much the database's transitions depend on α_1[0]'s sign
     posterior_cos_w: float  # largest mean over samples of cos(w_i, w_j)
     posterior_mean_cos_w: float  # largest cos(E[w_i], E[w_j])
     posterior_concentration: float  # smallest ‖E[w_j]‖ / E‖w_j‖ (≈ 0 near the prior)
@@ -185,6 +187,12 @@ def diagnose_truth(
       ``switch_margin`` (the posterior learned the modes, under each other's names), or the
       posterior mixes both labellings (posterior means alike and not shrunk to 0 — each
       ‖E[w_j]‖ ≥ 0.5 E‖w_j‖ — while in the samples the modes differ);
+    * ``weak label order`` (k = 2): flipping the sign of the truth's α_1[0] — the mirror image of
+      the truth under the label order α_1[0] > 0, with its modes renamed — changes the more
+      probable mode after fewer than ``weak_label_gap`` of the database's transitions (for
+      ``user="noisy"``: changes the mode probabilities by less than that on average). The
+      answers then say little about which mode is mode 1: the label order names the modes of
+      this truth only weakly (it stays identifiable; the finding explains label switching);
     * ``mode collapse``: in the posterior samples the modes' w nearly coincide (mean cos ≥
       ``collapse_cos``) although the true modes differ;
     * ``alpha at prior``: the posterior spread of α (and b) is still ``stuck_spread`` or more
@@ -260,6 +268,8 @@ def _findings(diag: TruthDiagnosis, th: DiagnosisThresholds, user: str) -> list[
     )
     if gain >= th.switch_margin or mixed:
         out.append("label switching")
+    if diag.truth_label_gap < th.weak_label_gap:
+        out.append("weak label order")
     if diag.posterior_cos_w >= th.collapse_cos and diag.truth_cos_w < th.collapse_cos:
         out.append("mode collapse")
     if diag.alpha_spread >= th.stuck_spread:
@@ -298,18 +308,33 @@ def _truth_on_database(
     )
     p = sigmoid(util)
     gap = min((float(np.mean(np.abs(p[:, i] - p[:, j]))) for i, j in pairs), default=1.0)
-    T = transition_matrices(phi, mode_utilities(alpha), spec.G, mode_biases(theta, spec))[:, 0]
-    marginal = np.einsum("j,njl->nl", spec.initial, T)  # (n, k): P(mode) after φ from π
+    marginal = _mode_marginal(phi, alpha, spec, mode_biases(theta, spec))
     if user == "oracle":
         share = np.mean(np.argmax(marginal, axis=1)[:, None] == np.arange(k), axis=0)
     else:
         share = marginal.mean(axis=0)
+    label_gap = float("inf")
+    if k == 2:  # the mirror image under the label order, in the truth's names: −α_1[0]
+        flipped = alpha.copy()
+        flipped[..., 0] *= -1.0
+        other = _mode_marginal(phi, flipped, spec, mode_biases(theta, spec))
+        if user == "oracle":
+            label_gap = float(np.mean(np.argmax(marginal, 1) != np.argmax(other, 1)))
+        else:
+            label_gap = float(np.mean(np.abs(marginal[:, 0] - other[:, 0])))
     return {
         "truth_cos_w": cos_w,
         "truth_disagreement": disagree,
         "truth_choice_gap": gap,
         "truth_mode_share": [float(x) for x in share],
+        "truth_label_gap": label_gap,
     }
+
+
+def _mode_marginal(phi: Array, alpha: Array, spec: ModelSpec, bias: Array | None) -> Array:
+    """(n, k): the probability of each mode after parent features φ (n, d), from π."""
+    T = transition_matrices(phi, mode_utilities(alpha), spec.G, bias)[:, 0]
+    return np.einsum("j,njl->nl", spec.initial, T)
 
 
 def _alpha_spread(

@@ -93,6 +93,7 @@ def _record(diag: TruthDiagnosis) -> dict:
         "truth_disagreement": diag.truth_disagreement,
         "truth_choice_gap": diag.truth_choice_gap,
         "truth_mode_share": diag.truth_mode_share,
+        "truth_label_gap": diag.truth_label_gap if np.isfinite(diag.truth_label_gap) else None,
         "posterior_cos_w": diag.posterior_cos_w,
         "posterior_mean_cos_w": diag.posterior_mean_cos_w,
         "posterior_concentration": diag.posterior_concentration,
@@ -104,17 +105,19 @@ def table(records: list[dict]) -> str:
     """A Markdown table of diagnosed truths."""
     lines = [
         "| truth | r (w…, α…) | relabelled r | verdict | cos(w1*, w2*) | disagree | mode share "
-        "| post. cos(w) | α spread |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| label gap | post. cos(w) | α spread |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for rec in records:
         r = ", ".join(f"{v:.2f}" for v in rec["r"].values())
         rr = ", ".join(f"{v:.2f}" for v in rec["r_relabelled"].values())
         share = ", ".join(f"{v:.2f}" for v in rec["truth_mode_share"])
         verdict = "; ".join(rec["findings"]) or "none"
+        gap = rec.get("truth_label_gap")
+        gap = "—" if gap is None else f"{gap:.3f}"
         lines.append(
             f"| {rec['truth']} | {r} | {rr} | {verdict} | {rec['truth_cos_w']:.2f} | "
-            f"{rec['truth_disagreement']:.2f} | {share} | {rec['posterior_cos_w']:.2f} | "
+            f"{rec['truth_disagreement']:.2f} | {share} | {gap} | {rec['posterior_cos_w']:.2f} | "
             f"{rec['alpha_spread']:.2f} |"
         )
     return "\n".join(lines)

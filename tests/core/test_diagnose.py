@@ -74,6 +74,33 @@ def test_unidentifiable_truths_are_reported_as_such(database):
     assert noisy.truth_mode_share[1] < 0.05 and noisy.verdict == "unidentifiable"
 
 
+@pytest.mark.parametrize("user", ["oracle", "noisy"])
+def test_a_weak_label_order_is_found(database, user):
+    # α_1[0] (all that names the modes) tiny next to the rest of α_1: flipping its sign hardly
+    # changes which mode follows a trajectory, so the answers hardly say which mode is mode 1.
+    weak = pack(W[None], np.array([[[0.02, 0.8, 0.0]]]))[0]
+    swapped = relabel(weak, SPEC, (1, 0))
+    diag = diagnose(around(swapped), truth=weak, features=database, user=user)
+    assert diag.truth_label_gap < 0.05
+    assert diag.findings[:2] == ["label switching", "weak label order"]
+    strong = diagnose(around(swapped), features=database, user=user)  # TRUTH: α_1[0] = 1
+    assert strong.truth_label_gap > 0.2 and "weak label order" not in strong.findings
+    # The gap is the share of transitions whose more probable mode the sign flip changes.
+    phi = database[:, :3].reshape(-1, 3)
+    u = phi @ np.array([0.02, 0.8, 0.0])
+    flipped = phi @ np.array([-0.02, 0.8, 0.0])
+    if user == "oracle":
+        assert diag.truth_label_gap == pytest.approx(np.mean((u > 0) != (flipped > 0)))
+
+
+def test_the_label_gap_is_for_two_modes_only(database):
+    rng = np.random.default_rng(4)
+    spec = ModelSpec.create(3, 3, 2)
+    truth = pack(rng.normal(size=(1, 3, 3)), np.array([[[0.01, 1, 0], [0.005, -1, 0]]]))[0]
+    diag = diagnose(around(truth), truth=truth, spec=spec, features=database)
+    assert diag.truth_label_gap == float("inf") and "weak label order" not in diag.findings
+
+
 @pytest.mark.parametrize("bias", [False, True])
 def test_relabelling_keeps_every_probability(bias):
     rng = np.random.default_rng(3)
