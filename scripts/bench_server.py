@@ -62,6 +62,12 @@ def main() -> int:
     parser.add_argument(
         "--prior-bound", type=int, default=5, help="the study's prior_bound (default 5; 1 = before)"
     )
+    parser.add_argument(
+        "--mode-jumps",
+        choices=("yes", "no"),
+        default="yes",
+        help="the study's mode_jumps (default yes; no = before issue 15's default)",
+    )
     args = parser.parse_args()
     query_db = args.query_db.resolve()
     ensure_query_db(query_db)
@@ -78,6 +84,7 @@ def main() -> int:
             "acquisition": "information",
             "query_db": str(query_db),
             "prior_bound": args.prior_bound,
+            "mode_jumps": args.mode_jumps,
         }
         resources = Resources()  # the API's validated path (it reads the query database)
         with transaction(make_sessionmaker(engine)) as session:
@@ -106,7 +113,8 @@ def main() -> int:
         engine.dispose()
     print(
         f"study server benchmark: k={args.modes}, s=2, G {args.transition_prior}, {QUERIES} "
-        f"queries, M={SAMPLES}, information gain, 2 workers, prior bound {args.prior_bound}"
+        f"queries, M={SAMPLES}, information gain, 2 workers, prior bound {args.prior_bound}, "
+        f"mode jumps {args.mode_jumps}"
     )
     print(f"  learning starts (prior + first selection): {start * 1000:.0f} ms")
     for name, values in (

@@ -6,7 +6,8 @@
 # results/driving; two runs at a time, one thread each)
 # Environment (for test-sized runs): QUERIES (100; the H3 runs use 60 or QUERIES if smaller),
 # SAMPLES (1000), MODE_BIAS=1 adds --mode-bias, PRIOR_BOUND=B passes --prior-bound B (default 5;
-# 1 = runs before issue 15), DB (data/queries-s2-n10000-seed0.npz),
+# 1 = runs before issue 15), MODE_JUMPS=0 passes --no-mode-jumps (on by default since issue 15),
+# DB (data/queries-s2-n10000-seed0.npz),
 # RDYN (.venv/bin/rdyn), JOBS (2: runs at a time; 1 runs them one after another).
 # Writes OUT/summary.md (mean ± SE, worst truth, wall times), OUT/h*.png (means),
 # OUT/h*-truths.png (one thin line per truth, mean bold) and OUT/diagnosis.md for the truths
@@ -25,6 +26,7 @@ rdyn=${RDYN:-.venv/bin/rdyn}
 bias=()
 [ "${MODE_BIAS:-0}" = 1 ] && bias=(--mode-bias)
 [ -n "${PRIOR_BOUND:-}" ] && bias+=(--prior-bound "$PRIOR_BOUND")
+[ "${MODE_JUMPS:-1}" = 0 ] && bias+=(--no-mode-jumps)
 [ -f "$db" ] || "$rdyn" build-queries --n 10000 --subqueries 2 --seed 0 --out "$db"
 mkdir -p "$out"
 run() {  # name, then simulate options
@@ -67,6 +69,7 @@ s() { "$rdyn" summarize "$@"; }
 note="$truths truths, seed $seed"
 [ "${MODE_BIAS:-0}" = 1 ] && note="$note, mode bias"
 [ -n "${PRIOR_BOUND:-}" ] && note="$note, prior bound $PRIOR_BOUND"
+[ "${MODE_JUMPS:-1}" = 0 ] && note="$note, no mode jumps"
 {
   echo "Query database: $db ($(sed -n 's/.*"checksum": "\([0-9a-f]*\)".*/\1/p' "$out/querydb/querydb-report.json" 2>/dev/null | head -1))"
   echo "Seed $seed, $truths truths, $queries queries (H3: $h3_queries), M = $samples"

@@ -5,7 +5,8 @@
 # results/paper; two runs at a time, one thread each)
 # Environment (for test-sized runs): QUERIES (100), DATABASE_SIZE (10000), SAMPLES (1000),
 # SAMPLERS ("smc mh"), MODE_BIAS=1 adds --mode-bias, PRIOR_BOUND=B passes --prior-bound B
-# (default 5; 1 = runs before issue 15), RDYN (.venv/bin/rdyn).
+# (default 5; 1 = runs before issue 15), MODE_JUMPS=0 passes --no-mode-jumps (the SMC's
+# mode jumps are on by default since issue 15), RDYN (.venv/bin/rdyn).
 # Writes OUT/summary.md (mean ± SE, worst truth, wall times), OUT/comparison.png (means) and
 # OUT/truths.png (one thin line per truth, mean bold), and OUT/diagnosis.md for the truths
 # whose final r stays below 0.3.
@@ -21,6 +22,7 @@ samplers=${SAMPLERS:-smc mh}
 bias=()
 [ "${MODE_BIAS:-0}" = 1 ] && bias=(--mode-bias)
 [ -n "${PRIOR_BOUND:-}" ] && bias+=(--prior-bound "$PRIOR_BOUND")
+[ "${MODE_JUMPS:-1}" = 0 ] && bias+=(--no-mode-jumps)
 rdyn=${RDYN:-.venv/bin/rdyn}
 mkdir -p "$out"
 run() {
@@ -40,6 +42,7 @@ checkpoints=$(printf '%s\n' 10 20 40 60 100 | awk -v q="$queries" '$1 <= q' | pa
 title="random features, k=2 s=2 d=5, oracle users, $truths truths, seed $seed"
 [ "${MODE_BIAS:-0}" = 1 ] && title="$title, mode bias"
 [ -n "${PRIOR_BOUND:-}" ] && title="$title, prior bound $PRIOR_BOUND"
+[ "${MODE_JUMPS:-1}" = 0 ] && title="$title, no mode jumps"
 {
   echo "Seed $seed, $truths truths, $queries queries, database $dbsize, M = $samples"
   echo

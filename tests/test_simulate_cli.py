@@ -323,6 +323,18 @@ def test_driving_experiments_script_takes_truths_seed_and_out(tmp_path):
         assert (out / run / "diagnosis.json").exists()
 
 
+def test_mode_jumps_are_the_smc_default_and_can_be_turned_off(tmp_path):
+    """Without the flag the SMC jumps (issue 15) and the MH does not; --no-mode-jumps turns
+    them off; config.json says which ran."""
+    base = ["simulate", "--queries", "2", "--truths", "1", "--samples", "200", "--quiet"]
+    base += ["--database-size", "100"]
+    cases = {"default": [], "off": ["--no-mode-jumps"], "mh": ["--sampler", "mh"]}
+    for name, extra in cases.items():
+        assert main([*base, *extra, "--out", str(tmp_path / name)]) == 0
+    recorded = {n: json.loads((tmp_path / n / "config.json").read_text()) for n in cases}
+    assert {n: m["mode_jumps"] for n, m in recorded.items()} == {"default": 1, "off": 0, "mh": 0}
+
+
 def test_mode_jumps_and_alpha_targeting_run_and_are_recorded(tmp_path):
     """--mode-jumps and --target auto at test size: recorded in config.json and per row."""
     out = tmp_path / "jumps"

@@ -86,9 +86,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--mode-jumps",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=None,
         help="smc: after every move stage, one MH step proposing a swap of two modes' w "
-        "(k = 2: also the label swap reflected through the label order)",
+        "(k = 2: also the label swap reflected through the label order); on by default "
+        "with --sampler smc, --no-mode-jumps for random-walk moves only (runs before "
+        "issue 15's mode-jump default)",
     )
     p.add_argument(
         "--target",
@@ -237,6 +240,8 @@ def simulate(args: argparse.Namespace) -> int:
     n_truths = len(truths)
     if args.mode_jumps and args.sampler != "smc":
         raise SystemExit("--mode-jumps needs --sampler smc")
+    if args.mode_jumps is None:  # the default: on for the SMC, the MH has no such move
+        args.mode_jumps = args.sampler == "smc"
     try:
         targeting = AlphaTargeting(args.target, args.alpha_groups, args.alpha_ratio)
     except ValueError as exc:

@@ -342,6 +342,15 @@ class StudyConfig:
         "used before, kept by configurations stored before this setting; 5 learns "
         "consistent participants much faster, docs/core.md)",
     )  # fmt: skip
+    # The SMC's mode-jump moves (app.core.samplers.mode_jump): the posterior keeps both
+    # labellings of the modes where the answers allow both, instead of sticking to one.
+    mode_jumps: str = setting(
+        "yes", kind="choice", choices=("no", "yes"), group="model", label="Mode-jump moves",
+        help="yes: every SMC move stage ends with one Metropolis step proposing to swap two "
+        "modes (k = 2: also the swap reflected through the label order), so a participant's "
+        "modes are not learned under each other's names; no: random-walk moves only (as "
+        "configurations stored before this setting ran)",
+    )  # fmt: skip
     prior_from: dict | list | None = setting(
         None, kind="prior_from", group="prior",
         help='{"study": slug, "min_queries": 50} or a list of participant ids',
@@ -392,6 +401,8 @@ class StudyConfig:
             known["first_query_pool"] = 1  # stored before the pool existed: the best, as then
         if "samples" in data and "prior_bound" not in data:
             known["prior_bound"] = 1  # stored before the bound was a setting: 1, as then
+        if "samples" in data and "mode_jumps" not in data:
+            known["mode_jumps"] = "no"  # stored before the setting existed: no jumps, as then
         if "samples" in data and "max_minutes" not in data:
             known["max_minutes"] = 0  # stored before the time limit existed: none, as then
         extra = {k: v for k, v in data.items() if k not in cls.__dataclass_fields__}

@@ -36,7 +36,9 @@ CHROMIUM_ARGS = [
 STUDY = "test"
 LAPTOP = {"width": 1280, "height": 800}
 PHONE = {"width": 390, "height": 844}
-SERVER_START_TIMEOUT_S = 60
+# The wait ends as soon as the server answers or exits; the limit only catches a hung start
+# (a busy machine can take a minute or more to import, migrate and start the workers).
+SERVER_START_TIMEOUT_S = float(os.environ.get("RDYN_SERVER_START_TIMEOUT_S", "300"))
 # Create an open study through the API's checks (as `rdyn demo` does) with any configuration:
 # argv = slug, the configuration as JSON (its query_db filled in by study_server).
 CREATE_STUDY = """
@@ -95,7 +97,7 @@ def _wait_until_up(url: str, process: subprocess.Popen, log: Path) -> None:
         except (urllib.error.URLError, ConnectionError, TimeoutError):
             pass
         time.sleep(0.2)
-    raise RuntimeError(f"rdyn serve did not answer {url} in {SERVER_START_TIMEOUT_S} s")
+    raise RuntimeError(f"rdyn serve did not answer {url} in {SERVER_START_TIMEOUT_S:.0f} s")
 
 
 @contextlib.contextmanager

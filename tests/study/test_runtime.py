@@ -385,3 +385,16 @@ def test_the_prior_bound_setting_defaults_to_five_and_old_configs_keep_one() -> 
     for bad in (0, 21, 2.5, "5", True):
         with pytest.raises(BadInputError, match="prior_bound"):
             check_config(replace(StudyConfig(), prior_bound=bad))
+
+
+def test_mode_jumps_default_to_yes_and_old_configs_keep_no() -> None:
+    from app.study.errors import BadInputError
+    from app.study.studies import check_config
+
+    assert StudyConfig().mode_jumps == "yes"
+    # configurations stored before the setting existed ran without jumps: they keep that
+    assert StudyConfig.from_json({"samples": 100}).mode_jumps == "no"
+    assert StudyConfig.from_json({"samples": 100, "mode_jumps": "yes"}).mode_jumps == "yes"
+    for bad in ("maybe", True, 1, None):
+        with pytest.raises(BadInputError, match="mode_jumps"):
+            check_config(replace(StudyConfig(), mode_jumps=bad))

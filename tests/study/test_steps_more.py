@@ -422,3 +422,28 @@ def test_rating_work_is_plain_data(make_lab) -> None:  # noqa: ANN001
     assert isinstance(work, RatingWork) and work.final.iteration == 1
     copy = pickle.loads(pickle.dumps(work))
     assert copy == work and not isinstance(work.final, PosteriorSnapshot)
+
+
+@pytest.mark.parametrize("jumps", ["yes", "no"])
+def test_the_mode_jumps_setting_reaches_the_sampler(make_lab, jumps) -> None:  # noqa: ANN001
+    # Three queries answered so the SMC resamples and moves; with "yes" each move stage ends
+    # with a mode-jump step (counted in the snapshot's diagnostics), with "no" there is none.
+    # A continued sampler and one rebuilt from the answers agree either way.
+    lab = make_lab(n_queries=4, n_ratings=0, mode_jumps=jumps)
+    pid = lab.join()
+    lab.settle(pid)
+    moved = jumped = 0
+    for choices in ("AB", "BA", "AA"):
+        lab.answer_query(pid, choices)
+        with lab.sessions() as session:
+            work = pending_work(session=session, participant=session.get_one(Participant, pid))
+        assert work.config.mode_jumps == jumps
+        continued = compute(work=work, resources=lab.resources)
+        rebuilt = compute(work=replace(work, previous=None), resources=lab.resources)
+        assert rebuilt.snapshot.samples == continued.snapshot.samples
+        diagnostics = continued.snapshot.diagnostics
+        moved += diagnostics["smc_stages"]
+        jumped += diagnostics.get("smc_jumps", 0)
+        lab.settle(pid)
+    assert moved > 0
+    assert (jumped > 0) == (jumps == "yes")

@@ -217,7 +217,9 @@ def check_posterior(db_path: Path, pid: str, config: StudyConfig) -> None:
     db, spec = Resources().query_db(config), model_spec(config)
     prior = post.study_prior(spec, config.prior, config.prior_bound)
     for n, samples, weights, state_arrays, state in stored:
-        again = snapshots.encode(*post.recompute(spec, db, seed, SAMPLES, answered[:n], prior), n)
+        jumps = config.mode_jumps == "yes"
+        rebuilt = post.recompute(spec, db, seed, SAMPLES, answered[:n], prior, mode_jumps=jumps)
+        again = snapshots.encode(*rebuilt, n)
         assert samples == again.samples and weights == again.weights, n
         assert state_arrays == again.state_arrays and json.loads(state) == again.state, n
 

@@ -33,7 +33,9 @@ def recomputed(env, participant_id: str, config: StudyConfig) -> list[snapshot_r
     out, spec = [], model_spec(config)
     prior = post.study_prior(spec, config.prior, config.prior_bound)
     for n in range(len(answered) + 1):
-        smc, posterior = post.recompute(spec, db, seed, 200, answered[:n], prior)
+        smc, posterior = post.recompute(
+            spec, db, seed, 200, answered[:n], prior, mode_jumps=config.mode_jumps == "yes"
+        )
         out.append(snapshot_rows.encode(smc, posterior, n))
     return out
 

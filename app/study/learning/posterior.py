@@ -60,14 +60,22 @@ def study_prior(spec: ModelSpec, gaussian: dict | None, bound: float = PAPER_BOU
 
 
 def new_sampler(
-    spec: ModelSpec, seed: int, samples: int, prior: Prior | None = None
+    spec: ModelSpec,
+    seed: int,
+    samples: int,
+    prior: Prior | None = None,
+    *,
+    mode_jumps: bool = False,
 ) -> SequentialMonteCarlo:
     """A fresh SMC over ``prior`` (default: the paper's): the initial particles are the shared
     prior sample (``shared_prior_rng``), every later draw (resampling, moves) comes from the
     participant's seed. So every participant of a study starts from the same prior posterior and
-    its scores are computed once (``Resources`` caches them); sessions still replay exactly."""
+    its scores are computed once (``Resources`` caches them); sessions still replay exactly.
+    ``mode_jumps``: the study's ``mode_jumps`` setting (the SMC's mode-jump moves)."""
     prior = prior if prior is not None else BoundedUniformPrior(spec)
-    smc = SequentialMonteCarlo(prior, n_particles=samples, rng=shared_prior_rng(samples))
+    smc = SequentialMonteCarlo(
+        prior, n_particles=samples, rng=shared_prior_rng(samples), mode_jumps=mode_jumps
+    )
     smc.rng = participant_rng(seed, PURPOSE_SAMPLER)
     return smc
 
@@ -84,6 +92,8 @@ def recompute(
     samples: int,
     answered: Sequence[AnsweredQuery],
     prior: Prior | None = None,
+    *,
+    mode_jumps: bool = False,
 ) -> tuple[SequentialMonteCarlo, Posterior]:
     """Rebuild the posterior after ``answered`` from the prior and the seed alone.
 
@@ -91,7 +101,7 @@ def recompute(
     particles equal those of the live session; the last update is done on its own so the
     diagnostics are those of the last query too.
     """
-    smc = new_sampler(spec, seed, samples, prior)
+    smc = new_sampler(spec, seed, samples, prior, mode_jumps=mode_jumps)
     data = answer_data(spec, db, answered)
     if len(data) > 1:
         smc.update(data.subset(slice(0, len(data) - 1)))
@@ -104,11 +114,13 @@ def advance(
     state: dict,
     answered: Sequence[AnsweredQuery],
     prior: Prior | None = None,
+    *,
+    mode_jumps: bool = False,
 ) -> tuple[SequentialMonteCarlo, Posterior]:
     """Continue a stored sampler (``snapshots.decode_state``) with the answered queries not
-    yet seen."""
+    yet seen (``mode_jumps`` as when it was made)."""
     prior = prior if prior is not None else BoundedUniformPrior(spec)
-    smc = SequentialMonteCarlo.from_state(prior, state)
+    smc = SequentialMonteCarlo.from_state(prior, state, mode_jumps=mode_jumps)
     return smc, smc.update(answer_data(spec, db, answered))
 
 

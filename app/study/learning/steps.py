@@ -226,13 +226,14 @@ def compute(*, work: UpdateWork | RatingWork, resources: Resources) -> Result:
     config, spec = work.config, model_spec(work.config)
     db = resources.query_db(config)
     snapshot, prior = work.current, post.study_prior(spec, config.prior, config.prior_bound)
+    jumps = config.mode_jumps == "yes"
     if snapshot is None:
         if work.previous is not None and work.previous.state["seen"] == work.iteration - 1:
             state = snapshots.decode_state(work.previous)
-            smc, posterior = post.advance(spec, db, state, work.answered, prior)
+            smc, posterior = post.advance(spec, db, state, work.answered, prior, mode_jumps=jumps)
         else:  # first update, or a snapshot lost in a crash: rebuild from the answers
             smc, posterior = post.recompute(
-                spec, db, work.seed, config.samples, work.answered, prior
+                spec, db, work.seed, config.samples, work.answered, prior, mode_jumps=jumps
             )
         snapshot = snapshots.encode(smc, posterior, work.iteration)
     result = Result(snapshot=snapshot if work.current is None else None, iteration=work.iteration)
