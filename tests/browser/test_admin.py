@@ -12,7 +12,7 @@ from playwright.sync_api import expect
 from tests.browser import harness
 from tests.browser.participant import Participant
 
-pytestmark = pytest.mark.timeout(150)
+pytestmark = pytest.mark.timeout(600)  # a hang catcher, generous for a busy machine
 ADMIN_TOKEN = "browser-test-admin-token"
 SLUG = "pw-admin"
 

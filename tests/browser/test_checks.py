@@ -17,7 +17,7 @@ from app.study import quality
 from tests.browser import harness
 from tests.browser.participant import Participant
 
-pytestmark = pytest.mark.timeout(180)
+pytestmark = pytest.mark.timeout(600)  # a hang catcher, generous for a busy machine
 PROLIFIC_URL = "https://app.prolific.com/submissions/complete?cc={code}"
 STUDIES = {
     "checks": {

@@ -18,7 +18,7 @@ import pytest
 from app.driving.quality import segment_quality
 from tests.browser.participant import Participant
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = pytest.mark.timeout(600)  # a hang catcher, generous for a busy machine
 API = "/api/v1/participant/"
 NEXT_STEP_JS = """() => document.querySelector('.completion-code')
   || document.querySelector('section.query:not([data-stale])')

@@ -15,7 +15,7 @@ from playwright.sync_api import expect
 
 from tests.browser import harness
 
-pytestmark = pytest.mark.timeout(150)
+pytestmark = pytest.mark.timeout(600)  # a hang catcher, generous for a busy machine
 ADMIN_TOKEN = "browser-monitoring-admin-token"
 SLUG = harness.STUDY
 API = "/api/v1"

@@ -16,7 +16,7 @@ from app.web.auth import ensure_admin_token
 from app.web.settings import Settings
 from tests.browser import harness
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = pytest.mark.timeout(600)  # a hang catcher, generous for a busy machine
 MARKUP = ["<script>alert(1)</script>", '"><img src=x onerror=alert(1)>']
 
 

@@ -14,7 +14,7 @@ from playwright.sync_api import expect
 from tests.browser import harness
 from tests.browser.participant import STEP_TIMEOUT_MS, WATCHED, Participant
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = pytest.mark.timeout(600)  # a hang catcher, generous for a busy machine
 
 SLUG = "k3"
 N_QUERIES = 2

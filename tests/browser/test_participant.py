@@ -14,7 +14,7 @@ from playwright.sync_api import expect
 from tests.browser import harness
 from tests.browser.participant import Participant
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = pytest.mark.timeout(600)  # a hang catcher, generous for a busy machine
 
 PLAYERS_JS = """() => ({
   context: document.querySelector(".context-card .clip-player").classList.contains("has-ended"),

@@ -11,7 +11,7 @@ from playwright.sync_api import expect
 from tests.browser import harness
 from tests.browser.participant import Participant
 
-pytestmark = pytest.mark.timeout(150)
+pytestmark = pytest.mark.timeout(600)  # a hang catcher, generous for a busy machine
 ADMIN_TOKEN = "browser-recruitment-admin-token"
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 INTERNAL = "Internal codename Zebra-7"

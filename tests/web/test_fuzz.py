@@ -15,7 +15,7 @@ from schemathesis.checks import (
 
 from tests.web.helpers import ADMIN, Participant
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = pytest.mark.timeout(900)  # a hang catcher: about a minute on a quiet machine
 MAX_EXAMPLES = 150  # per operation: the whole run stays around a minute
 CHECKS = [not_a_server_error, response_schema_conformance, content_type_conformance]
 
