@@ -308,7 +308,8 @@ def _truth_on_database(
     )
     p = sigmoid(util)
     gap = min((float(np.mean(np.abs(p[:, i] - p[:, j]))) for i, j in pairs), default=1.0)
-    marginal = _mode_marginal(phi, alpha, spec, mode_biases(theta, spec))
+    bias = mode_biases(theta, spec)
+    marginal = _mode_marginal(phi, alpha, spec, bias)
     if user == "oracle":
         share = np.mean(np.argmax(marginal, axis=1)[:, None] == np.arange(k), axis=0)
     else:
@@ -317,7 +318,7 @@ def _truth_on_database(
     if k == 2:  # the mirror image under the label order, in the truth's names: −α_1[0]
         flipped = alpha.copy()
         flipped[..., 0] *= -1.0
-        other = _mode_marginal(phi, flipped, spec, mode_biases(theta, spec))
+        other = _mode_marginal(phi, flipped, spec, bias)
         if user == "oracle":
             label_gap = float(np.mean(np.argmax(marginal, 1) != np.argmax(other, 1)))
         else:
