@@ -2,6 +2,7 @@
 
 import csv
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -232,6 +233,31 @@ def test_learning_quality_machinery_end_to_end(tmp_path, capsys, bias):
     assert "worst truth" in text and "| information | w1 | 3 |" in text and ", #" in text
     assert "| random | 3 |" in text and "elapsed" in text  # the wall-time table
     assert curves.stat().st_size > 10_000
+    # The paired lead over random, against a hand computation from the two CSVs.
+    assert main(["summarize", *runs, "--at", "2,5", "--against", runs[1]]) == 0
+    text = capsys.readouterr().out
+    rand = {
+        (r["truth"], r["iteration"]): float(r["r_alpha1"])
+        for r in read(tmp_path / "random" / "results.csv")
+    }
+    diffs = [float(r["r_alpha1"]) - rand[(r["truth"], "5")] for r in rows if r["iteration"] == "5"]
+    mean = sum(diffs) / 3
+    se = (sum((d - mean) ** 2 for d in diffs) / 2 / 3) ** 0.5
+    ahead = sum(d > 0 for d in diffs)
+    assert "lead over random, paired by truth" in text
+    lead = text.split("lead over random")[1].split("| run | truths |")[0].splitlines()
+    row = next(x for x in lead if x.startswith("| information | alpha1 | 3 |"))
+    assert row.endswith(f"| {mean:+.2f} ± {se:.2f} ({ahead}/3) |")
+    assert not any(x.startswith("| random |") for x in lead)  # the baseline is not led over
+    # Other truths cannot be paired: refused with a clear message.
+    other = tmp_path / "other"
+    shutil.copytree(tmp_path / "random", other)
+    with np.load(other / "posterior.npz") as post:
+        kept = {k: post[k] for k in post.files}
+    kept["truths"] = kept["truths"] + 1.0
+    np.savez(other / "posterior.npz", **kept)
+    with pytest.raises(SystemExit, match="not run on the same truths"):
+        main(["summarize", runs[0], "--against", str(other)])
     assert main(["diagnose", str(tmp_path / "information"), "--all"]) == 0
     records = json.loads((tmp_path / "information" / "diagnosis.json").read_text())
     assert [r["truth"] for r in records] == [0, 1, 2]

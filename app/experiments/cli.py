@@ -135,6 +135,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="leave out truths that `rdyn diagnose` found unidentifiable (listed either way)",
     )
+    q.add_argument(
+        "--against",
+        type=Path,
+        help="also print each run's lead over this run (a result folder on the same truths), "
+        "paired by truth, with its paired standard error",
+    )
     q.set_defaults(func=summarize)
 
     from app.experiments import diagnose
@@ -358,13 +364,16 @@ def summarize(args: argparse.Namespace) -> int:
     """Print a Markdown table of several runs and optionally plot them together."""
     runs = {}
     for path in args.runs:
-        csv_path = path / "results.csv" if path.is_dir() else path
-        if csv_path.suffix != ".csv" or not csv_path.exists():
-            raise SystemExit(f"no results CSV at {csv_path}")
+        csv_path = _results_csv(path)
         runs[csv_path.parent.name] = report.read_csv(csv_path)
     notes = _diagnosis_notes(args.runs, runs, args.exclude_unidentifiable)
     checkpoints = [int(c) for c in args.at.split(",") if c.strip()]
+    baseline = _baseline(args.against, args.runs) if args.against else None
     print(report.summary_table(runs, checkpoints))
+    if baseline:
+        others = {n: rows for n, rows in runs.items() if n != baseline[0]}
+        print()
+        print(report.lead_table(others or runs, baseline, checkpoints))
     print()
     print(report.wall_time_table(runs))
     if notes:
@@ -377,6 +386,48 @@ def summarize(args: argparse.Namespace) -> int:
         report.plot_truth_curves(runs, args.curves, args.title)
         print(f"wrote {args.curves}")
     return 0
+
+
+def _results_csv(path: Path) -> Path:
+    csv_path = path / "results.csv" if path.is_dir() else path
+    if csv_path.suffix != ".csv" or not csv_path.exists():
+        raise SystemExit(f"no results CSV at {csv_path}")
+    return csv_path
+
+
+def _baseline(path: Path, runs: list[Path]) -> tuple[str, list[dict]]:
+    """The ``--against`` run, refused unless every run has the same ground truths as it (the
+    truths in posterior.npz where both runs kept them, else the same seed and truth count)."""
+    base_csv = _results_csv(path)
+    base_truths = _run_truths(base_csv.parent)
+    for run in runs:
+        folder = _results_csv(run).parent
+        truths = _run_truths(folder)
+        if base_truths[0] is not None and truths[0] is not None:
+            same = base_truths[0].shape == truths[0].shape and np.array_equal(
+                base_truths[0], truths[0]
+            )
+        else:
+            same = base_truths[1] == truths[1]
+        if not same:
+            raise SystemExit(
+                f"--against: {folder} and {base_csv.parent} were not run on the same truths; "
+                "a paired lead needs the same seed, truth count and truths file"
+            )
+    return base_csv.parent.name, report.read_csv(base_csv)
+
+
+def _run_truths(folder: Path) -> tuple[Array | None, tuple | None]:
+    """A run's truths (posterior.npz) if kept, and (seed, truths) from config.json."""
+    truths = None
+    if (folder / "posterior.npz").exists():
+        with np.load(folder / "posterior.npz") as post:
+            truths = post["truths"]
+    key = None
+    if (folder / "config.json").exists():
+        config = json.loads((folder / "config.json").read_text())
+        key = (config.get("seed"), config.get("truths"), config.get("truths_file"))
+    return truths, key
 
 
 def _diagnosis_notes(paths: list[Path], runs: dict[str, list[dict]], exclude: bool) -> list[str]:

@@ -120,6 +120,50 @@ def summary_table(runs: dict[str, Sequence[dict]], checkpoints: Sequence[int]) -
     return "\n".join(lines)
 
 
+def lead_table(
+    runs: dict[str, Sequence[dict]],
+    baseline: tuple[str, Sequence[dict]],
+    checkpoints: Sequence[int],
+) -> str:
+    """A Markdown table of each run's lead over ``baseline`` (name, rows), paired by truth:
+    at each checkpoint the mean of r(run) − r(baseline) over the truths both have there, its
+    paired standard error and, in brackets, how many truths the run is ahead on.
+
+    Pairing by truth index is only meaningful for runs on the same truths; the caller checks.
+    """
+    base_name, base_rows = baseline
+    base = {(int(r["truth"]), int(r["iteration"])): r for r in base_rows}
+    head = "| run | r of | pairs | " + " | ".join(f"{c} queries" for c in checkpoints) + " |"
+    lines = [
+        f"lead over {base_name}, paired by truth: mean r(run) − r({base_name}) ± paired SE "
+        "(truths ahead / pairs)",
+        "",
+        head,
+        "|" + "---|" * (len(checkpoints) + 3),
+    ]
+    for name, rows in runs.items():
+        shared = [c for c in r_columns(rows) if c in base_rows[0]]
+        for col in shared:
+            cells, pairs = [], 0
+            for c in checkpoints:
+                diffs = [
+                    float(r[col]) - float(base[(int(r["truth"]), c)][col])
+                    for r in rows
+                    if int(r["iteration"]) == c and (int(r["truth"]), c) in base
+                ]
+                if not diffs:
+                    cells.append("–")
+                    continue
+                n = len(diffs)
+                pairs = max(pairs, n)
+                mean = sum(diffs) / n
+                var = sum((d - mean) ** 2 for d in diffs) / (n - 1) if n > 1 else 0.0
+                ahead = sum(d > 0 for d in diffs)
+                cells.append(f"{mean:+.2f} ± {math.sqrt(var / n):.2f} ({ahead}/{n})")
+            lines.append(f"| {name} | {col[2:]} | {pairs} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def wall_times(rows: Sequence[dict]) -> dict[str, float | int | str]:
     """Wall time of one run: truths, total seconds, seconds per truth and per query.
 
