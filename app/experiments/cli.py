@@ -412,7 +412,7 @@ def _baseline(path: Path, runs: list[Path]) -> tuple[str, list[dict]]:
         if not same:
             raise SystemExit(
                 f"--against: {folder} and {base_csv.parent} were not run on the same truths; "
-                "a paired lead needs the same seed, truth count and truths file"
+                "a paired lead needs runs on the same truths (the same seed and truth count)"
             )
     return base_csv.parent.name, report.read_csv(base_csv)
 
@@ -426,7 +426,7 @@ def _run_truths(folder: Path) -> tuple[Array | None, tuple | None]:
     key = None
     if (folder / "config.json").exists():
         config = json.loads((folder / "config.json").read_text())
-        key = (config.get("seed"), config.get("truths"), config.get("truths_file"))
+        key = (config.get("seed"), config.get("truths"))
     return truths, key
 
 

@@ -49,13 +49,15 @@ def mean_se_by_iteration(rows: Iterable[dict], column: str) -> dict[int, tuple[f
     groups: dict[int, list[float]] = defaultdict(list)
     for row in rows:
         groups[int(row["iteration"])].append(float(row[column]))
-    out = {}
-    for it, vals in sorted(groups.items()):
-        n = len(vals)
-        mean = sum(vals) / n
-        var = sum((v - mean) ** 2 for v in vals) / (n - 1) if n > 1 else 0.0
-        out[it] = (mean, math.sqrt(var / n), n)
-    return out
+    return {it: (*mean_se(vals), len(vals)) for it, vals in sorted(groups.items())}
+
+
+def mean_se(values: Sequence[float]) -> tuple[float, float]:
+    """The mean of ``values`` and its standard error (0 for a single value)."""
+    n = len(values)
+    mean = sum(values) / n
+    var = sum((v - mean) ** 2 for v in values) / (n - 1) if n > 1 else 0.0
+    return mean, math.sqrt(var / n)
 
 
 def plot_r(rows: Sequence[dict], path: Path, title: str) -> None:
@@ -154,12 +156,10 @@ def lead_table(
                 if not diffs:
                     cells.append("–")
                     continue
-                n = len(diffs)
-                pairs = max(pairs, n)
-                mean = sum(diffs) / n
-                var = sum((d - mean) ** 2 for d in diffs) / (n - 1) if n > 1 else 0.0
+                pairs = max(pairs, len(diffs))
+                mean, se = mean_se(diffs)
                 ahead = sum(d > 0 for d in diffs)
-                cells.append(f"{mean:+.2f} ± {math.sqrt(var / n):.2f} ({ahead}/{n})")
+                cells.append(f"{mean:+.2f} ± {se:.2f} ({ahead}/{len(diffs)})")
             lines.append(f"| {name} | {col[2:]} | {pairs} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
