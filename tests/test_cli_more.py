@@ -41,6 +41,7 @@ def database(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     monkeypatch.setenv("RDYN_ADMIN_TOKEN", TOKEN)
     monkeypatch.setenv("RDYN_SELECTION_WORKERS", "1")
     monkeypatch.setenv("RDYN_PLANNER_WORKERS", "0")
+    monkeypatch.setenv("RDYN_LEARNING_WORKERS", "0")
     return path
 
 

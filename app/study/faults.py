@@ -23,6 +23,13 @@ FAULT_AFTER = int(os.environ.get("RDYN_FAULT_AFTER", "1") or "1")
 
 _hits = 0
 _guard = threading.Lock()
+_parent_too: list[int] = []  # in a learning process: the server's pid, killed first
+
+
+def kill_parent_too() -> None:
+    """In a worker process (the learning processes): a fault point here kills the parent, the
+    server, first, as if the work had run in the server's own thread."""
+    _parent_too[:] = [os.getppid()]
 
 
 def point(name: str) -> None:
@@ -33,4 +40,6 @@ def point(name: str) -> None:
     with _guard:
         _hits += 1
         if _hits >= FAULT_AFTER:
+            for pid in _parent_too:
+                os.kill(pid, signal.SIGKILL)
             os.kill(os.getpid(), signal.SIGKILL)

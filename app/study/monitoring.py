@@ -362,7 +362,10 @@ def process_report(resources, planner=None, server: dict | None = None) -> dict[
         "selection": {
             "queue_length": stats["selections_in_flight"],
             "last_item_at": stats["last_selection_at"],
-            "detail": {"workers": resources.selection_workers},
+            "detail": {
+                "workers": resources.selection_workers,
+                "learning_workers": resources.learning_workers,
+            },
         },
         "planner": {"queue_length": planner_queue, "last_item_at": last_plan, "detail": detail},
     }

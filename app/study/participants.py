@@ -13,7 +13,7 @@ import secrets
 from datetime import UTC, datetime, timedelta
 
 from sqlalchemy import select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, joinedload
 
 from app.study import admin, conditions, recruitment
 from app.study.errors import (
@@ -127,6 +127,7 @@ def get_by_token(*, session: Session, token: str) -> Participant | None:
         select(Participant)
         .join(ParticipantToken, ParticipantToken.participant_id == Participant.id)
         .where(ParticipantToken.token_hash == hash_token(token))
+        .options(joinedload(Participant.study))  # every request reads its study next
     )
     return session.scalars(stmt).one_or_none()
 

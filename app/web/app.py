@@ -33,6 +33,7 @@ def create_app(settings: Settings) -> FastAPI:
     resources = Resources(
         selection_workers=settings.selection_workers,
         planner_workers=settings.planner_workers,
+        learning_workers=settings.learning_workers,
         query_db_policy=security.query_db_policy(settings),
     )
     sessions = make_sessionmaker(engine)

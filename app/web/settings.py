@@ -28,8 +28,15 @@ class Settings:
     query_db: str = _setting(
         "data/queries-s2-n10000-seed0.npz", "query database file used by `rdyn demo` by default"
     )
+    learning_workers: int = _setting(
+        2,
+        "processes doing answers' posterior updates and query selections (each one whole, "
+        "several participants' at once, off the server's GIL); 0 = in the request's thread",
+    )
     selection_workers: int = _setting(
-        2, "worker processes scoring queries per (query db, acquisition); 1 = in-process"
+        2,
+        "with learning_workers = 0 only: processes sharing one query selection's scoring "
+        "per (query db, acquisition); 1 = in-process",
     )
     planner_workers: int = _setting(
         1, "processes planning rating items (off the server's GIL); 0 = in the planning thread"
@@ -106,8 +113,8 @@ class Settings:
             )
         if self.threads < 1:
             raise ValueError("threads must be >= 1")
-        if self.planner_workers < 0:
-            raise ValueError("planner_workers must be >= 0")
+        if self.planner_workers < 0 or self.learning_workers < 0:
+            raise ValueError("planner_workers and learning_workers must be >= 0")
         if self.selection_workers < 1 or self.clip_speed <= 0:
             raise ValueError("selection_workers must be >= 1 and clip_speed > 0")
         limits = (self.max_body_bytes, self.max_admin_body_bytes, self.max_query_db_bytes)

@@ -118,7 +118,9 @@ def study_server(
         config = {"query_db": str(query_db.resolve()), **config}
         _run([sys.executable, "-c", CREATE_STUDY, slug, json.dumps(config)], env, log)
     port = free_port()
-    serve_env = dict(env, RDYN_CLIP_SPEED=str(clip_speed), RDYN_SELECTION_WORKERS="1")
+    serve_env = dict(
+        env, RDYN_CLIP_SPEED=str(clip_speed), RDYN_SELECTION_WORKERS="1", RDYN_LEARNING_WORKERS="1"
+    )
     with log.open("a") as out:
         process = subprocess.Popen(
             rdyn("serve", "--host", "127.0.0.1", "--port", str(port)),

@@ -23,3 +23,8 @@ def die_once(marker: str, resources: object) -> int:  # noqa: ARG001
 def die_always(marker: str, resources: object) -> int:  # noqa: ARG001
     """Kill every process that runs it."""
     os._exit(1)
+
+
+def pid_of() -> int:
+    """The process's pid (``ProcessSlots.broadcast`` reaches each process once)."""
+    return os.getpid()

@@ -398,3 +398,29 @@ def test_mode_jumps_default_to_yes_and_old_configs_keep_no() -> None:
     for bad in ("maybe", True, 1, None):
         with pytest.raises(BadInputError, match="mode_jumps"):
             check_config(replace(StudyConfig(), mode_jumps=bad))
+
+
+def test_learning_processes_run_work_in_the_least_busy_process_and_replace_a_dead_one(
+    tmp_path,  # noqa: ANN001
+) -> None:
+    made = Resources(learning_workers=2)
+    try:
+        pid, doubled, workers = made.learn(planner_tasks.where, 5)
+        assert pid != os.getpid() and doubled == 10 and workers == 0  # in-process there
+        assert made.activity()["selections_in_flight"] == 0  # counted while running
+        pids = set(made._learning.broadcast(planner_tasks.pid_of))  # every process once
+        assert len(pids) == 2 and os.getpid() not in pids
+        marker = tmp_path / "marker"
+        survivor = made.learn(planner_tasks.die_once, str(marker))  # its process died
+        assert marker.exists() and survivor != os.getpid()
+        assert len(set(made._learning.broadcast(planner_tasks.pid_of))) == 2  # replaced
+        with pytest.raises(BrokenProcessPool):  # dies in a process and in its replacement
+            made.learn(planner_tasks.die_always, str(marker))
+        assert made.learn(planner_tasks.where, 1)[1] == 2  # still serving
+    finally:
+        made.close()
+
+
+def test_without_learning_processes_the_work_runs_in_this_thread() -> None:
+    made = Resources()
+    assert made.learn(planner_tasks.where, 3) == (os.getpid(), 6, 0)

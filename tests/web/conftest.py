@@ -191,6 +191,7 @@ def make_env(
             secret_key="not-a-placeholder",
             database_url=url,
             selection_workers=1,
+            learning_workers=0,  # in-thread; test_learning_workers.py covers the processes
             planner_workers=0,  # in-thread; test_background_planning.py covers the planner process
             admin_token=ADMIN_TOKEN,
         )
@@ -261,7 +262,10 @@ def serve(tmp_path: Path) -> Iterator[Callable[..., Server]]:
             RDYN_ENVIRONMENT="test",
             RDYN_SECRET_KEY="not-a-placeholder",
             RDYN_ADMIN_TOKEN=ADMIN_TOKEN,
-            RDYN_SELECTION_WORKERS="1",  # in-process: a SIGKILL leaves no orphaned workers
+            RDYN_SELECTION_WORKERS="1",
+            # one learning process: updates and selections run there (the default's path), and
+            # a fault point's n-th hit counts in one process as it would in the server's thread
+            RDYN_LEARNING_WORKERS="1",
         )
         if fault is not None:
             env.update(RDYN_FAULT_POINT=fault, RDYN_FAULT_AFTER=str(after))

@@ -71,6 +71,7 @@ def serve_pg(tmp_path: Path) -> Iterator[Callable[[str], Server]]:
             RDYN_SECRET_KEY="not-a-placeholder",
             RDYN_ADMIN_TOKEN=ADMIN_TOKEN,
             RDYN_SELECTION_WORKERS="1",
+            RDYN_LEARNING_WORKERS="1",
         )
         env.pop("RDYN_BACKGROUND_PLANNING", None)  # the default: nothing outside a request
         server = launch_server(env, tmp_path / f"server{len(started)}.log")

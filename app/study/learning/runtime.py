@@ -23,6 +23,7 @@ from app.core.acquisition import QuerySelector, Screening, Selection, choose_que
 from app.core.model import ModelSpec, transition_prior
 from app.core.parallel import exit_with_parent
 from app.driving.querydb import QueryDatabase
+from app.study import faults
 from app.study.errors import NotFoundError
 from app.study.learning import posterior as post
 from app.study.learning import snapshots
@@ -169,29 +170,127 @@ def one_blas_thread() -> None:
 
 
 def _plan_in_worker(fn: Callable[[Any, Resources], Any], work: Any) -> Any:
-    """Run ``fn(work, resources)`` in a planner process, with that process's own resources."""
+    """Run ``fn(work, resources)`` in a planner or learning process, with that process's own
+    resources (everything in-process: no further worker processes)."""
     if "resources" not in _WORKER_RESOURCES:
         _WORKER_RESOURCES["resources"] = Resources(planner_workers=0)
     return fn(work, _WORKER_RESOURCES["resources"])
 
 
+def _warm_in_worker(config: StudyConfig) -> None:
+    """Warm a learning process up for a study (its selector, the shared prior's scores)."""
+    _plan_in_worker(lambda cfg, res: res.warm_up(cfg), config)
+
+
+def learning_worker_setup() -> None:
+    """Run first in every learning process: exit with the server, one BLAS thread (as the
+    selection workers), and fault points that kill the server too (a crash test's SIGKILL
+    "during selection" means the server's, wherever the selection runs)."""
+    exit_with_parent()
+    one_blas_thread()
+    faults.kill_parent_too()
+
+
+class ProcessSlots:
+    """``n`` worker processes, each its own single-process executor, so a job goes to the
+    least busy one and a call can reach every process (``broadcast``: warm-up). A process
+    that died is replaced and the job run once more (jobs are pure functions of their input).
+    Started on first use."""
+
+    def __init__(self, n: int, initializer: Callable[[], None]) -> None:
+        self._initializer = initializer
+        self._slots: list[ProcessPoolExecutor | None] = [None] * n
+        self._busy = [0] * n
+        self._lock = threading.Lock()
+
+    def _executor(self, i: int) -> ProcessPoolExecutor:
+        # under self._lock
+        ex = self._slots[i]
+        if ex is None:
+            ex = ProcessPoolExecutor(
+                max_workers=1, mp_context=mp.get_context("spawn"), initializer=self._initializer
+            )
+            self._slots[i] = ex
+        return ex
+
+    def _run_on(self, i: int | None, fn: Callable[..., Any], *args: Any) -> Any:
+        for attempt in range(2):
+            with self._lock:
+                slot = self._busy.index(min(self._busy)) if i is None else i
+                self._busy[slot] += 1
+                ex = self._executor(slot)
+            try:
+                return ex.submit(fn, *args).result()
+            except BrokenProcessPool:
+                with self._lock:
+                    if self._slots[slot] is ex:
+                        self._slots[slot] = None
+                ex.shutdown(wait=False, cancel_futures=True)
+                if attempt:
+                    raise
+            finally:
+                with self._lock:
+                    self._busy[slot] -= 1
+        raise AssertionError("unreachable")
+
+    def run(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """``fn(*args)`` in the least busy process; its result (or its exception)."""
+        return self._run_on(None, fn, *args)
+
+    def broadcast(self, fn: Callable[..., Any], *args: Any) -> list[Any]:
+        """``fn(*args)`` once in every process (in parallel), their results in order."""
+        results: list[Any] = [None] * len(self._slots)
+        errors: list[BaseException] = []
+
+        def one(i: int) -> None:
+            try:
+                results[i] = self._run_on(i, fn, *args)
+            except BaseException as exc:  # noqa: BLE001 - re-raised below
+                errors.append(exc)
+
+        threads = [threading.Thread(target=one, args=(i,)) for i in range(len(self._slots))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        if errors:
+            raise errors[0]
+        return results
+
+    def close(self) -> None:
+        """Stop the processes."""
+        with self._lock:
+            slots, self._slots = self._slots, [None] * len(self._slots)
+        for ex in slots:
+            if ex is not None:
+                ex.shutdown(wait=True, cancel_futures=True)
+
+
 class Resources:
-    """Query databases and selectors per (path, acquisition), an LRU cache of clips, and the
-    planner processes (rating items are planned there, off the server's GIL)."""
+    """Query databases and selectors per (path, acquisition), an LRU cache of clips, the
+    learning processes (``learning_workers`` ≥ 1: an answer's posterior update and query
+    selection run there, off the server's GIL, several participants' at once) and the planner
+    processes (rating items are planned there)."""
 
     def __init__(
         self,
         *,
         selection_workers: int = 1,
         planner_workers: int = 0,
+        learning_workers: int = 0,
         clip_cache: int = 4096,
         query_db_policy: QueryDbPolicy = ANYWHERE,
     ) -> None:
         self.query_db_policy = query_db_policy  # checked by admin when a study is configured
         self.selection_workers = selection_workers
         self.planner_workers = planner_workers
+        self.learning_workers = learning_workers
+        self._learning = (
+            ProcessSlots(learning_workers, learning_worker_setup) if learning_workers > 0 else None
+        )
         self._planner: ProcessPoolExecutor | None = None
         self._dbs: dict[str, QueryDatabase] = {}
+        self._paths: dict[str, str] = {}
         self._selectors: dict[tuple, LockedSelector] = {}
         self._clips: OrderedDict[tuple, dict] = OrderedDict()
         self._clip_cache = clip_cache
@@ -202,7 +301,12 @@ class Resources:
 
     def query_db(self, config: StudyConfig) -> QueryDatabase:
         """The study's query database, loaded once and checked against the stored checksum."""
-        key = str(Path(config.query_db).resolve())
+        with self._lock:  # the resolved path of each configured one, found once per process
+            key = self._paths.get(config.query_db)
+        if key is None:
+            key = str(Path(config.query_db).resolve())
+            with self._lock:
+                self._paths[config.query_db] = key
         with self._lock:
             if key not in self._dbs:
                 if not Path(key).exists():
@@ -270,7 +374,11 @@ class Resources:
 
     def warm_up(self, config: StudyConfig) -> None:
         """Build the study's selector (its worker processes start) and score the shared prior
-        sample, so the first selection of every participant is ready before the first one."""
+        sample, so the first selection of every participant is ready before the first one
+        (in every learning process, if any)."""
+        if self._learning is not None:
+            self._learning.broadcast(_warm_in_worker, config)
+            return
         spec = model_spec(config)
         prior = post.study_prior(spec, config.prior, config.prior_bound)
         smc, posterior = post.recompute(spec, self.query_db(config), 0, config.samples, [], prior)
@@ -298,6 +406,16 @@ class Resources:
             while len(self._clips) > self._clip_cache:
                 self._clips.popitem(last=False)
         return clips[node]
+
+    def learn(self, fn: Callable[[Any, Resources], Any], work: Any) -> Any:
+        """``fn(work, resources)`` (an answer's posterior update and selection) in the least
+        busy learning process (``learning_workers`` ≥ 1; a process that died is replaced and
+        the work run again) or in this thread (0). ``fn`` must be a module-level function and
+        ``work`` picklable; the result is the same either way."""
+        with self._counted("selections_in_flight", "selection"):
+            if self._learning is None:
+                return fn(work, self)
+            return self._learning.run(_plan_in_worker, fn, work)
 
     def plan(self, fn: Callable[[Any, Resources], Any], work: Any) -> Any:
         """``fn(work, resources)`` in a planner process (``planner_workers`` ≥ 1, started on
@@ -333,7 +451,9 @@ class Resources:
             return self._planner
 
     def close(self) -> None:
-        """Stop selector and planner worker processes."""
+        """Stop selector, learning and planner worker processes."""
+        if self._learning is not None:
+            self._learning.close()
         with self._lock:
             for sel in self._selectors.values():
                 sel.selector.close()

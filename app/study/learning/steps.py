@@ -223,6 +223,13 @@ def compute(*, work: UpdateWork | RatingWork, resources: Resources) -> Result:
     ``resources.plan`` (a planner process, or this thread)."""
     if isinstance(work, RatingWork):
         return Result(rating_item=resources.plan(plan_rating_item, work))
+    return resources.learn(compute_update, work)
+
+
+def compute_update(work: UpdateWork, resources: Resources) -> Result:
+    """An answer's numerical work: the posterior update (unless its snapshot is stored) and
+    the next query's selection. A pure function of ``work``, run in a learning process
+    (``Resources.learn``) or in the request's thread."""
     config, spec = work.config, model_spec(work.config)
     db = resources.query_db(config)
     snapshot, prior = work.current, post.study_prior(spec, config.prior, config.prior_bound)

@@ -7,9 +7,10 @@ request path (``app.web.deps.Actor``) and by background planning (``app.study.ba
    here), then the database-wide lock (``db.participant_lock``: PostgreSQL advisory lock; on
    SQLite ``BEGIN IMMEDIATE`` serialises writers), and reload the participant;
 2. the action's own transaction is committed **before any posterior work**;
-3. ``steps.pending_work`` reads what the next step needs and commits; ``steps.compute`` runs
-   with no transaction open; ``steps.apply`` stores its rows in a new transaction (skipping
-   rows already there), and so on until nothing is pending.
+3. ``steps.pending_work`` reads what the next step needs in the action's transaction; if
+   there is work, that transaction commits, ``steps.compute`` runs with no transaction open
+   and ``steps.apply`` stores its rows in a new transaction (skipping rows already there),
+   and so on until nothing is pending; the state is read in the last of these transactions.
 
 The participant's configuration is parsed once per turn (``Turn.config``).
 """
@@ -23,9 +24,9 @@ from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass
 
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.orm import Session, joinedload, sessionmaker
 
-from app.study import faults, flow
+from app.study import faults
 from app.study.db import participant_lock
 from app.study.learning import steps
 from app.study.learning.runtime import Resources
@@ -68,7 +69,8 @@ def locked(session: Session, participant_id: str, hold: Hold) -> Iterator[Partic
     the participant freshly loaded (None if deleted)."""
     with hold(participant_id), participant_lock(session, participant_id):
         session.expire_all()
-        yield session.get(Participant, participant_id)
+        # with its study (the configuration): one statement, not a lazy load after it
+        yield session.get(Participant, participant_id, options=[joinedload(Participant.study)])
 
 
 @dataclass
@@ -98,8 +100,14 @@ class Turn:
         )
 
     def settle(self, *, background: Schedule | None = None) -> dict:
-        """Commit what was recorded, do any pending numerical work in its own transaction
-        (none is open while computing), and return the participant's state.
+        """Check for pending numerical work, do it with no transaction open (the action is
+        committed first), and return the participant's state, committed.
+
+        The pending check and the state share the transaction of the action (or of the
+        last stored result): a request that needs no numerical work is one transaction
+        after authentication. A selected query's clips are simulated right after the
+        computation, also with no transaction open (on SQLite every transaction holds the
+        one write lock), so the state finds them cached.
 
         A rating item the participant needs now is planned here, under their locks (about
         0.1-0.2 s of CPU), so the response carries it. If planning fails the state says
@@ -108,15 +116,12 @@ class Turn:
         to be planned ahead while the participant rates.
         """
         session, participant = self.session, self.participant
-        failed, shown = False, None
+        failed = False
         for _ in range(MAX_FOLLOW_UPS):
-            session.commit()  # the answer is durable before any posterior work starts
             work = self.pending()
             if work is None:
-                shown = self._shown_query()
-            session.commit()
-            if work is None:
                 break
+            session.commit()  # the answer is durable before any posterior work starts
             if isinstance(work, steps.RatingWork):
                 result = self._plan(work)
                 if result is None:
@@ -126,23 +131,15 @@ class Turn:
             else:
                 faults.point("answer:after_commit")  # committed; posterior work next
                 result = steps.compute(work=work, resources=self.resources)
+                if result.selection is not None:  # its clips, before the lock (see above)
+                    self.resources.clip(self.config, result.selection.db_query, 0)
             self.apply(result)
-        session.commit()
-        if shown is not None:  # simulated with no transaction open (see _shown_query)
-            self.resources.clip(self.config, shown, 0)  # caches every node of the query
-        if participant.phase == "rating" and background is not None:
+        state = get_state(session=session, resources=self.resources, participant=participant)
+        rating = participant.phase == "rating"
+        session.commit()  # under the participant's locks, before the response
+        if rating and background is not None:
             background(participant.id, urgent=failed)
-        return get_state(session=session, resources=self.resources, participant=participant)
-
-    def _shown_query(self) -> int | None:
-        """The database query whose clips the state will show (learning), read in the same
-        transaction as the pending work: its clips are simulated after the commit, because
-        on SQLite every transaction holds the one write lock, so the state read that follows
-        finds them cached instead of simulating while holding it."""
-        if self.participant.phase != "learning":
-            return None
-        row = flow.current_subquery(session=self.session, participant_id=self.participant.id)
-        return None if row is None else row.db_query
+        return state
 
     def _plan(self, work: steps.RatingWork) -> steps.Result | None:
         """Plan a rating item; None (logged) when planning fails: the participant sees

@@ -1,0 +1,71 @@
+"""Learning processes (``RDYN_LEARNING_WORKERS``): an answer's posterior update and query
+selection run in a worker process, off the server's GIL. Served that way, a participant's
+session (sub-queries, sides, selections, posteriors bit for bit, rating items, ratings) equals
+a twin's with the same seed and choices served by a server that computes in the request's
+thread, both on one SQLite file."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from sqlalchemy import text
+
+from app.study.db import make_engine
+from tests.web.conftest import launch_server
+from tests.web.helpers import ADMIN_TOKEN
+from tests.web.test_faults import make_study_db
+from tests.web.test_scale_out import RoundRobin, session_of
+
+N_RATINGS = 1
+
+
+def _env(db_path: Path, learning_workers: int) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RDYN_FAULT_")}
+    env.pop("RDYN_BACKGROUND_PLANNING", None)
+    env.update(
+        DATABASE_URL=f"sqlite:///{db_path}",
+        RDYN_ENVIRONMENT="test",
+        RDYN_SECRET_KEY="not-a-placeholder",
+        RDYN_ADMIN_TOKEN=ADMIN_TOKEN,
+        RDYN_SELECTION_WORKERS="1",
+        RDYN_LEARNING_WORKERS=str(learning_workers),
+    )
+    return env
+
+
+def test_a_session_served_by_learning_processes_equals_one_computed_in_the_request_thread(
+    tmp_path: Path, migrated_template: Path, query_db_path: Path
+) -> None:
+    db_path = tmp_path / "study.sqlite3"
+    make_study_db(db_path, migrated_template, query_db_path, N_RATINGS)
+    servers = [
+        launch_server(_env(db_path, 2), tmp_path / "workers.log"),
+        launch_server(_env(db_path, 0), tmp_path / "thread.log"),
+    ]
+    p, twin = RoundRobin(servers[:1]), RoundRobin(servers[1:])
+    try:
+        url = f"sqlite:///{db_path}"
+        engine = make_engine(url)
+        with engine.begin() as conn:  # the twin: the same seed, before its first draw
+            seed = conn.execute(
+                text("SELECT seed FROM participants WHERE id = :p"), {"p": p.id}
+            ).scalar_one()
+            conn.execute(
+                text("UPDATE participants SET seed = :s WHERE id = :p"), {"s": seed, "p": twin.id}
+            )
+        engine.dispose()
+        p.drive()
+        twin.drive()
+        mine, theirs = session_of(url, p.id), session_of(url, twin.id)
+        assert len(mine["snapshots"]) >= 3 and len(mine["selections"]) >= 3
+        assert len(mine["rating_items"]) == N_RATINGS
+        assert mine == theirs
+        log = (tmp_path / "workers.log").read_text()
+        assert all(s.process.poll() is None for s in servers), log
+    finally:
+        p.close()
+        twin.close()
+        for server in servers:
+            server.process.terminate()
+            server.process.wait(timeout=60)
