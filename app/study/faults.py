@@ -41,5 +41,6 @@ def point(name: str) -> None:
         _hits += 1
         if _hits >= FAULT_AFTER:
             for pid in _parent_too:
-                os.kill(pid, signal.SIGKILL)
+                if os.getppid() == pid:  # still our parent (not a pid reused after its death)
+                    os.kill(pid, signal.SIGKILL)
             os.kill(os.getpid(), signal.SIGKILL)

@@ -28,3 +28,12 @@ def die_always(marker: str, resources: object) -> int:  # noqa: ARG001
 def pid_of() -> int:
     """The process's pid (``ProcessSlots.broadcast`` reaches each process once)."""
     return os.getpid()
+
+
+def wait_for(marker: str, resources: object) -> int:  # noqa: ARG001
+    """Wait until ``marker`` exists (the test's signal), then return the pid."""
+    import time
+
+    while not Path(marker).exists():
+        time.sleep(0.01)
+    return os.getpid()

@@ -9,6 +9,8 @@ process that is replaced when it dies. Real databases, selectors and processes t
 from __future__ import annotations
 
 import os
+import threading
+import time
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import replace
 from pathlib import Path
@@ -407,7 +409,19 @@ def test_learning_processes_run_work_in_the_least_busy_process_and_replace_a_dea
     try:
         pid, doubled, workers = made.learn(planner_tasks.where, 5)
         assert pid != os.getpid() and doubled == 10 and workers == 0  # in-process there
-        assert made.activity()["selections_in_flight"] == 0  # counted while running
+        assert made.activity()["selections_in_flight"] == 0
+        # a job that waits for a file keeps one process busy: the next job goes to the other
+        release, held = tmp_path / "release", []
+        waiting = threading.Thread(
+            target=lambda: held.append(made.learn(planner_tasks.wait_for, str(release)))
+        )
+        waiting.start()
+        while made.activity()["selections_in_flight"] < 1:  # counted while it runs
+            time.sleep(0.01)
+        other = made.learn(planner_tasks.where, 2)[0]
+        release.write_text("go")
+        waiting.join()
+        assert held[0] != other  # the two jobs ran in the two processes at once
         pids = set(made._learning.broadcast(planner_tasks.pid_of))  # every process once
         assert len(pids) == 2 and os.getpid() not in pids
         marker = tmp_path / "marker"
@@ -419,6 +433,8 @@ def test_learning_processes_run_work_in_the_least_busy_process_and_replace_a_dea
         assert made.learn(planner_tasks.where, 1)[1] == 2  # still serving
     finally:
         made.close()
+    with pytest.raises(RuntimeError, match="closed"):  # no process starts after close()
+        made.learn(planner_tasks.where, 1)
 
 
 def test_without_learning_processes_the_work_runs_in_this_thread() -> None:

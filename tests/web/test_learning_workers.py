@@ -34,6 +34,20 @@ def _env(db_path: Path, learning_workers: int) -> dict[str, str]:
     return env
 
 
+def spawned_children(pid: int) -> list[int]:
+    """The multiprocessing-spawned child processes of ``pid`` (from /proc)."""
+    children = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except (OSError, ValueError, IndexError):
+            continue  # gone meanwhile
+        if ppid == pid and b"spawn_main" in cmdline:
+            children.append(int(stat.parent.name))
+    return children
+
+
 def test_a_session_served_by_learning_processes_equals_one_computed_in_the_request_thread(
     tmp_path: Path, migrated_template: Path, query_db_path: Path
 ) -> None:
@@ -43,6 +57,10 @@ def test_a_session_served_by_learning_processes_equals_one_computed_in_the_reque
         launch_server(_env(db_path, 2), tmp_path / "workers.log"),
         launch_server(_env(db_path, 0), tmp_path / "thread.log"),
     ]
+    # the learning processes started with the server (warmed up for the open study); the
+    # other server computes in its request threads and has no child process yet
+    assert len(spawned_children(servers[0].process.pid)) == 2
+    assert spawned_children(servers[1].process.pid) == []
     p, twin = RoundRobin(servers[:1]), RoundRobin(servers[1:])
     try:
         url = f"sqlite:///{db_path}"

@@ -202,9 +202,12 @@ class ProcessSlots:
         self._slots: list[ProcessPoolExecutor | None] = [None] * n
         self._busy = [0] * n
         self._lock = threading.Lock()
+        self._closed = False
 
     def _executor(self, i: int) -> ProcessPoolExecutor:
         # under self._lock
+        if self._closed:
+            raise RuntimeError("the learning processes are closed")
         ex = self._slots[i]
         if ex is None:
             ex = ProcessPoolExecutor(
@@ -217,8 +220,8 @@ class ProcessSlots:
         for attempt in range(2):
             with self._lock:
                 slot = self._busy.index(min(self._busy)) if i is None else i
-                self._busy[slot] += 1
                 ex = self._executor(slot)
+                self._busy[slot] += 1
             try:
                 return ex.submit(fn, *args).result()
             except BrokenProcessPool:
@@ -260,6 +263,7 @@ class ProcessSlots:
     def close(self) -> None:
         """Stop the processes."""
         with self._lock:
+            self._closed = True
             slots, self._slots = self._slots, [None] * len(self._slots)
         for ex in slots:
             if ex is not None:
@@ -377,6 +381,7 @@ class Resources:
         sample, so the first selection of every participant is ready before the first one
         (in every learning process, if any)."""
         if self._learning is not None:
+            self.query_db(config)  # this process's clips read it too
             self._learning.broadcast(_warm_in_worker, config)
             return
         spec = model_spec(config)
@@ -385,6 +390,12 @@ class Resources:
         samples, weights = snapshots.samples_of(snapshots.encode(smc, posterior, 0))
         rng = np.random.default_rng(0)  # as learning.compute sees it: float32 samples, stored
         self.select(config, samples.astype(float), weights, exclude=[], rng=rng, shared=True)
+
+    def clips_cached(self, config: StudyConfig, db_query: int) -> bool:
+        """Whether the clips of ``db_query`` are in this process's cache."""
+        key = (self.query_db(config).checksum, db_query, 0)
+        with self._lock:
+            return key in self._clips
 
     def clip(self, config: StudyConfig, db_query: int, node: int) -> dict:
         """The JSON clip of one node of a database query, with its id ``"{query}:{node}"``."""
@@ -412,9 +423,10 @@ class Resources:
         busy learning process (``learning_workers`` ≥ 1; a process that died is replaced and
         the work run again) or in this thread (0). ``fn`` must be a module-level function and
         ``work`` picklable; the result is the same either way."""
+        if self._learning is None:
+            return fn(work, self)  # its selection is counted by ``select``
+        # counted as the heartbeat's "selection" work: an update and (mostly) a selection
         with self._counted("selections_in_flight", "selection"):
-            if self._learning is None:
-                return fn(work, self)
             return self._learning.run(_plan_in_worker, fn, work)
 
     def plan(self, fn: Callable[[Any, Resources], Any], work: Any) -> Any:

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 from sqlalchemy.orm import Session, joinedload, sessionmaker
 
-from app.study import faults
+from app.study import faults, flow
 from app.study.db import participant_lock
 from app.study.learning import steps
 from app.study.learning.runtime import Resources
@@ -70,7 +70,12 @@ def locked(session: Session, participant_id: str, hold: Hold) -> Iterator[Partic
     with hold(participant_id), participant_lock(session, participant_id):
         session.expire_all()
         # with its study (the configuration): one statement, not a lazy load after it
-        yield session.get(Participant, participant_id, options=[joinedload(Participant.study)])
+        yield session.get(
+            Participant,
+            participant_id,
+            options=[joinedload(Participant.study)],
+            populate_existing=True,  # the options apply to an object already in the session
+        )
 
 
 @dataclass
@@ -107,7 +112,8 @@ class Turn:
         last stored result): a request that needs no numerical work is one transaction
         after authentication. A selected query's clips are simulated right after the
         computation, also with no transaction open (on SQLite every transaction holds the
-        one write lock), so the state finds them cached.
+        one write lock), so the state finds them cached; shown clips not cached (after a
+        restart, in another process) are simulated after a commit, too.
 
         A rating item the participant needs now is planned here, under their locks (about
         0.1-0.2 s of CPU), so the response carries it. If planning fails the state says
@@ -120,6 +126,7 @@ class Turn:
         for _ in range(MAX_FOLLOW_UPS):
             work = self.pending()
             if work is None:
+                self._simulate_shown_clips()
                 break
             session.commit()  # the answer is durable before any posterior work starts
             if isinstance(work, steps.RatingWork):
@@ -140,6 +147,18 @@ class Turn:
         if rating and background is not None:
             background(participant.id, urgent=failed)
         return state
+
+    def _simulate_shown_clips(self) -> None:
+        """If the clips of the query the state shows (learning) are not cached (a restart,
+        another process, an eviction), commit and simulate them with no transaction open,
+        so the state read does not simulate while holding SQLite's one write lock."""
+        if self.participant.phase != "learning":
+            return
+        row = flow.current_subquery(session=self.session, participant_id=self.participant.id)
+        if row is None or self.resources.clips_cached(self.config, row.db_query):
+            return
+        self.session.commit()
+        self.resources.clip(self.config, row.db_query, 0)  # caches every node of the query
 
     def _plan(self, work: steps.RatingWork) -> steps.Result | None:
         """Plan a rating item; None (logged) when planning fails: the participant sees
