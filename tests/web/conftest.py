@@ -250,23 +250,30 @@ def launch_server(env: dict[str, str], log: Path) -> Server:
     return server
 
 
+def server_env(database_url: str, *, learning_workers: int) -> dict[str, str]:
+    """The environment of a test ``rdyn serve``: this one's minus fault points, a test
+    secret and admin token, in-process selection, ``learning_workers`` learning processes."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RDYN_FAULT_")}
+    env.update(
+        DATABASE_URL=database_url,
+        RDYN_ENVIRONMENT="test",
+        RDYN_SECRET_KEY="not-a-placeholder",
+        RDYN_ADMIN_TOKEN=ADMIN_TOKEN,
+        RDYN_SELECTION_WORKERS="1",
+        RDYN_LEARNING_WORKERS=str(learning_workers),
+    )
+    return env
+
+
 @pytest.fixture
 def serve(tmp_path: Path) -> Iterator[Callable[..., Server]]:
     """``serve(db_path, fault=None, after=1)`` starts a server; every one is killed at the end."""
     started: list[Server] = []
 
     def start(db_path: Path, fault: str | None = None, after: int = 1) -> Server:
-        env = {k: v for k, v in os.environ.items() if not k.startswith("RDYN_FAULT_")}
-        env.update(
-            DATABASE_URL=f"sqlite:///{db_path}",
-            RDYN_ENVIRONMENT="test",
-            RDYN_SECRET_KEY="not-a-placeholder",
-            RDYN_ADMIN_TOKEN=ADMIN_TOKEN,
-            RDYN_SELECTION_WORKERS="1",
-            # one learning process: updates and selections run there (the default's path), and
-            # a fault point's n-th hit counts in one process as it would in the server's thread
-            RDYN_LEARNING_WORKERS="1",
-        )
+        # one learning process: updates and selections run there (the default's path), and a
+        # fault point's n-th hit counts in one process as it would in the server's thread
+        env = server_env(f"sqlite:///{db_path}", learning_workers=1)
         if fault is not None:
             env.update(RDYN_FAULT_POINT=fault, RDYN_FAULT_AFTER=str(after))
         server = launch_server(env, tmp_path / f"server{len(started)}.log")

@@ -6,31 +6,18 @@ thread, both on one SQLite file."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
-from sqlalchemy import text
-
-from app.study.db import make_engine
-from tests.web.conftest import launch_server
-from tests.web.helpers import ADMIN_TOKEN
+from tests.web.conftest import launch_server, server_env
 from tests.web.test_faults import make_study_db
-from tests.web.test_scale_out import RoundRobin, session_of
+from tests.web.test_scale_out import RoundRobin, copy_seed, session_of
 
 N_RATINGS = 1
 
 
 def _env(db_path: Path, learning_workers: int) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("RDYN_FAULT_")}
+    env = server_env(f"sqlite:///{db_path}", learning_workers=learning_workers)
     env.pop("RDYN_BACKGROUND_PLANNING", None)
-    env.update(
-        DATABASE_URL=f"sqlite:///{db_path}",
-        RDYN_ENVIRONMENT="test",
-        RDYN_SECRET_KEY="not-a-placeholder",
-        RDYN_ADMIN_TOKEN=ADMIN_TOKEN,
-        RDYN_SELECTION_WORKERS="1",
-        RDYN_LEARNING_WORKERS=str(learning_workers),
-    )
     return env
 
 
@@ -64,15 +51,7 @@ def test_a_session_served_by_learning_processes_equals_one_computed_in_the_reque
     p, twin = RoundRobin(servers[:1]), RoundRobin(servers[1:])
     try:
         url = f"sqlite:///{db_path}"
-        engine = make_engine(url)
-        with engine.begin() as conn:  # the twin: the same seed, before its first draw
-            seed = conn.execute(
-                text("SELECT seed FROM participants WHERE id = :p"), {"p": p.id}
-            ).scalar_one()
-            conn.execute(
-                text("UPDATE participants SET seed = :s WHERE id = :p"), {"s": seed, "p": twin.id}
-            )
-        engine.dispose()
+        copy_seed(url, p.id, twin.id)  # the twin: the same seed, before its first draw
         p.drive()
         twin.drive()
         mine, theirs = session_of(url, p.id), session_of(url, twin.id)

@@ -19,8 +19,15 @@ from sqlalchemy import text
 
 from app.study import studies
 from app.study.db import make_engine, make_sessionmaker, transaction
-from tests.web.conftest import PG_URL_ENV, PgDatabases, Server, create_open_study, launch_server
-from tests.web.helpers import ADMIN_TOKEN, SLUG
+from tests.web.conftest import (
+    PG_URL_ENV,
+    PgDatabases,
+    Server,
+    create_open_study,
+    launch_server,
+    server_env,
+)
+from tests.web.helpers import SLUG
 from tests.web.test_faults import MAX_STEPS, make_config, next_action
 
 PG_SERVER_ENV = "RDYN_TEST_PG_URL"
@@ -64,15 +71,7 @@ def serve_pg(tmp_path: Path) -> Iterator[Callable[[str], Server]]:
     started: list[Server] = []
 
     def start(url: str) -> Server:
-        env = {k: v for k, v in os.environ.items() if not k.startswith("RDYN_FAULT_")}
-        env.update(
-            DATABASE_URL=url,
-            RDYN_ENVIRONMENT="test",
-            RDYN_SECRET_KEY="not-a-placeholder",
-            RDYN_ADMIN_TOKEN=ADMIN_TOKEN,
-            RDYN_SELECTION_WORKERS="1",
-            RDYN_LEARNING_WORKERS="1",
-        )
+        env = server_env(url, learning_workers=1)
         env.pop("RDYN_BACKGROUND_PLANNING", None)  # the default: nothing outside a request
         server = launch_server(env, tmp_path / f"server{len(started)}.log")
         started.append(server)
@@ -126,6 +125,21 @@ class RoundRobin:
             client.close()
 
 
+def copy_seed(url: str, source: str, twin: str) -> None:
+    """Give ``twin`` the seed of ``source`` (before either's first draw)."""
+    engine = make_engine(url)
+    try:
+        with engine.begin() as conn:
+            seed = conn.execute(
+                text("SELECT seed FROM participants WHERE id = :p"), {"p": source}
+            ).scalar_one()
+            conn.execute(
+                text("UPDATE participants SET seed = :s WHERE id = :p"), {"s": seed, "p": twin}
+            )
+    finally:
+        engine.dispose()
+
+
 def session_of(url: str, pid: str) -> dict:
     """What a participant saw and stored, minus times and ids: comparable across participants."""
     queries = {
@@ -160,15 +174,7 @@ def test_two_servers_on_one_postgresql_serve_one_participant_as_one_server_does(
     p = RoundRobin([first, second])
     twin = RoundRobin([first])
     try:
-        engine = make_engine(pg_url)
-        with engine.begin() as conn:  # the twin: the same seed, before its first draw
-            seed = conn.execute(
-                text("SELECT seed FROM participants WHERE id = :p"), {"p": p.id}
-            ).scalar_one()
-            conn.execute(
-                text("UPDATE participants SET seed = :s WHERE id = :p"), {"s": seed, "p": twin.id}
-            )
-        engine.dispose()
+        copy_seed(pg_url, p.id, twin.id)
         kinds = p.drive()
         assert "preparing" not in kinds  # every rating item came with the response needing it
         twin.drive()
