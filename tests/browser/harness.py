@@ -118,8 +118,10 @@ def study_server(
         config = {"query_db": str(query_db.resolve()), **config}
         _run([sys.executable, "-c", CREATE_STUDY, slug, json.dumps(config)], env, log)
     port = free_port()
+    # in the request's thread: the learning processes are tested by the fault, twin and
+    # scale-out tests; here they would only add a process start per server to CI's time
     serve_env = dict(
-        env, RDYN_CLIP_SPEED=str(clip_speed), RDYN_SELECTION_WORKERS="1", RDYN_LEARNING_WORKERS="1"
+        env, RDYN_CLIP_SPEED=str(clip_speed), RDYN_SELECTION_WORKERS="1", RDYN_LEARNING_WORKERS="0"
     )
     with log.open("a") as out:
         process = subprocess.Popen(
