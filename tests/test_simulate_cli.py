@@ -271,6 +271,31 @@ def test_learning_quality_machinery_end_to_end(tmp_path, capsys, bias):
     assert "- information: diagnosed truths (rdyn diagnose): #0 " in capsys.readouterr().out
     assert main(["diagnose", str(tmp_path / "information"), "--below", "-2"]) == 0
     assert "no truth" in capsys.readouterr().out
+    # r up to naming: a column per parameter, the same as diagnose's, tabulated instead of r
+    # with --up-to-naming; a run without the columns is refused.
+    for row in rows:
+        assert {"rn_w1", "rn_w2", "rn_alpha1"} <= set(row) and -1 <= float(row["rn_w1"]) <= 1
+    assert main(["diagnose", str(tmp_path / "information"), "--all"]) == 0
+    text = capsys.readouterr().out
+    assert "r up to naming" in text and "learned up to the naming of their modes" in text
+    records = json.loads((tmp_path / "information" / "diagnosis.json").read_text())
+    last = {int(r["truth"]): r for r in rows if int(r["iteration"]) == 5}
+    for rec in records:
+        for c in ("w1", "w2", "alpha1"):
+            assert rec["r_up_to_naming"][c] == pytest.approx(float(last[rec["truth"]][f"rn_{c}"]))
+    assert main(["summarize", *runs, "--at", "5", "--up-to-naming", "--against", runs[1]]) == 0
+    named = capsys.readouterr().out
+    mean_rn = np.mean([float(r["rn_w1"]) for r in last.values()])
+    assert f"{mean_rn:.2f}" in named.split("| information | w1 |")[1].split("\n")[0]
+    old = tmp_path / "old"
+    old.mkdir()
+    with (tmp_path / "random" / "results.csv").open(newline="") as f:
+        table = list(csv.reader(f))
+    keep = [i for i, c in enumerate(table[0]) if not c.startswith("rn_")]
+    with (old / "results.csv").open("w", newline="") as f:
+        csv.writer(f).writerows([[row[i] for i in keep] for row in table])
+    with pytest.raises(SystemExit, match="no r up to naming"):
+        main(["summarize", str(old), "--up-to-naming"])
 
 
 def test_mode_bias_needs_two_modes_and_reads_truth_biases(tmp_path):

@@ -114,6 +114,7 @@ class DiagnosisThresholds:
     min_mode_share: float = 0.05  # a true mode used less than this is never observed
     collapse_cos: float = 0.9  # mean cos(w_i, w_j) over posterior samples: collapsed
     switch_margin: float = 0.3  # relabelled truth's mean r(w) better by this: label switching
+    named_r: float = 0.5  # every r up to naming at least this: learned up to naming
     weak_label_gap: float = 0.05  # k = 2: truth_label_gap below this: weak label order
     mixed_concentration: float = 0.5  # mixed labellings need every ‖E[w_j]‖ ≥ this × E‖w_j‖
     stuck_spread: float = 0.8  # posterior sd / prior sd of α (and b) at or above: at the prior
@@ -125,6 +126,9 @@ class TruthDiagnosis:
 
     r: dict[str, float]  # r (eq. 12) as learned
     r_relabelled: dict[str, float]  # r against the truth with its modes relabelled (best one)
+    # r once every sample takes one naming of its modes (align_naming), against the truth's
+    # best relabelling: how well the modes were learned whatever they are called
+    r_up_to_naming: dict[str, float]
     relabelling: tuple[int, ...]  # that relabelling: learned mode j ↔ true mode relabelling[j]
     truth_cos_w: float  # largest cos(w_i*, w_j*) over pairs of true modes
     truth_disagreement: float  # smallest share of database sub-queries two true modes disagree on
@@ -149,15 +153,49 @@ def relabel(theta: Array, spec: ModelSpec, order: tuple[int, ...]) -> Array:
     β and the mode biases are re-referenced to the new last mode (β_k = 0, b_k = 0), so the
     model's probabilities are unchanged; the label order of the prior may not hold.
     """
-    theta = np.asarray(theta, dtype=float)[None]
+    return relabel_samples(np.asarray(theta, dtype=float)[None], spec, order)[0]
+
+
+def relabel_samples(theta: Array, spec: ModelSpec, order: tuple[int, ...]) -> Array:
+    """:func:`relabel` of every row of ``theta`` (M, P)."""
+    theta = np.asarray(theta, dtype=float)
+    pick = list(order)
     w, alpha = unpack(theta, spec.modes, spec.features)
-    beta = mode_utilities(alpha)[0][list(order)]
-    out_w, out_a = w[:, list(order)], (beta[:-1] - beta[-1])[None]
+    beta = mode_utilities(alpha)[:, pick]
+    out_w, out_a = w[:, pick], beta[:, :-1] - beta[:, -1:]
     c = mode_biases(theta, spec)
     if c is None:
-        return pack(out_w, out_a)[0]
-    c = c[0][list(order)]
-    return pack(out_w, out_a, (c[:-1] - c[-1])[None])[0]
+        return pack(out_w, out_a)
+    c = c[:, pick]
+    return pack(out_w, out_a, c[:, :-1] - c[:, -1:])
+
+
+def align_naming(samples: Array, weights: Array, spec: ModelSpec, rounds: int = 20) -> Array:
+    """The samples (M, P) with each one's modes renamed to agree with the others: a truth-free
+    relabelling, as for label switching in mixture models.
+
+    Each sample takes the relabelling of its modes (:func:`relabel_samples`) nearest, in
+    Euclidean distance over θ, to a pivot: first the highest-weight sample, then the weighted
+    mean of the aligned samples, until the assignment stops changing (at most ``rounds``).
+    A posterior holding both namings of the same two modes becomes one holding one naming;
+    the probabilities of every sample are unchanged where G is the same under the renaming
+    (rows-equal G, e.g. uniform).
+    """
+    samples = np.asarray(samples, dtype=float)
+    wts = np.asarray(weights, dtype=float) / np.sum(weights)
+    if spec.modes == 1:
+        return samples
+    orders = list(itertools.permutations(range(spec.modes)))
+    variants = np.stack([relabel_samples(samples, spec, o) for o in orders])  # (O, M, P)
+    pivot, pick = samples[int(np.argmax(wts))], None
+    rows = np.arange(samples.shape[0])
+    for _ in range(rounds):
+        nearest = np.argmin(np.sum((variants - pivot) ** 2, axis=-1), axis=0)  # (M,)
+        if pick is not None and np.array_equal(nearest, pick):
+            break
+        pick = nearest
+        pivot = wts @ variants[pick, rows]
+    return variants[pick, rows]
 
 
 def diagnose_truth(
@@ -193,6 +231,11 @@ def diagnose_truth(
       ``user="noisy"``: changes the mode probabilities by less than that on average). The
       answers then say little about which mode is mode 1: the label order names the modes of
       this truth only weakly (it stays identifiable; the finding explains label switching);
+    * ``learned up to naming``: once every sample takes one naming of its modes
+      (:func:`align_naming`, no truth involved) and the truth its best relabelling, every r
+      is at least ``named_r`` and the mean r(w) is ``switch_margin`` better than as learned:
+      the modes were learned, what the answers leave open is only which one is called mode 1
+      (``r_up_to_naming``);
     * ``mode collapse``: in the posterior samples the modes' w nearly coincide (mean cos ≥
       ``collapse_cos``) although the true modes differ;
     * ``alpha at prior``: the posterior spread of α (and b) is still ``stuck_spread`` or more
@@ -205,10 +248,12 @@ def diagnose_truth(
     k = spec.modes
     r = alignment(samples, truth, spec, wts)
     best, r_best = _best_relabelling(samples, wts, truth, spec, r)
+    r_named = r_up_to_naming(samples, wts, truth, spec)
     cos_s, cos_m, concentration = _posterior_modes(samples, wts, spec)
     diag = TruthDiagnosis(
         r=r,
         r_relabelled=r_best,
+        r_up_to_naming=r_named,
         relabelling=best,
         posterior_cos_w=cos_s,
         posterior_mean_cos_w=cos_m,
@@ -219,6 +264,16 @@ def diagnose_truth(
     if k > 1:
         diag.findings = _findings(diag, th, user)
     return diag
+
+
+def r_up_to_naming(samples: Array, weights: Array, truth: Array, spec: ModelSpec) -> dict:
+    """r (eq. 12) once the samples take one naming of their modes (:func:`align_naming`,
+    truth-free) and the truth the relabelling of its modes that fits them best (highest mean
+    r(w)): how well the modes were learned, whatever each is called."""
+    wts = np.asarray(weights, dtype=float) / np.sum(weights)
+    aligned = align_naming(samples, wts, spec)
+    _, r = _best_relabelling(aligned, wts, truth, spec, alignment(aligned, truth, spec, wts))
+    return r
 
 
 def _best_relabelling(
@@ -270,6 +325,9 @@ def _findings(diag: TruthDiagnosis, th: DiagnosisThresholds, user: str) -> list[
         out.append("label switching")
     if diag.truth_label_gap < th.weak_label_gap:
         out.append("weak label order")
+    named_gain = np.mean([diag.r_up_to_naming[c] - diag.r[c] for c in w_cols])
+    if named_gain >= th.switch_margin and min(diag.r_up_to_naming.values()) >= th.named_r:
+        out.append("learned up to naming")
     if diag.posterior_cos_w >= th.collapse_cos and diag.truth_cos_w < th.collapse_cos:
         out.append("mode collapse")
     if diag.alpha_spread >= th.stuck_spread:

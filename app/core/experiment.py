@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from app.core.acquisition import AlphaTargeting, QuerySelector, Screening
+from app.core.diagnostics import r_up_to_naming
 from app.core.likelihood import AnswerData
 from app.core.metrics import alignment
 from app.core.model import Array, ModelSpec, mode_biases
@@ -134,6 +135,7 @@ def _row(
     query: int,
 ) -> dict:
     r = alignment(posterior.samples, truth, spec, posterior.weights)
+    named = r_up_to_naming(posterior.samples, posterior.weights, truth, spec)
     diag = posterior.diagnostics
     bias = {}
     if spec.mode_bias:
@@ -146,6 +148,7 @@ def _row(
         "iteration": iteration,
         **{f"r_{k}": v for k, v in r.items()},
         **bias,
+        **{f"rn_{k}": v for k, v in named.items()},  # r up to naming
         "query": query,
         "score": score,
         "acceptance": diag.acceptance,

@@ -136,6 +136,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="leave out truths that `rdyn diagnose` found unidentifiable (listed either way)",
     )
     q.add_argument(
+        "--up-to-naming",
+        action="store_true",
+        help="tabulate r up to the naming of the modes (the rn_* columns: every sample takes one "
+        "naming of its modes, the truth its best relabelling) instead of r",
+    )
+    q.add_argument(
         "--against",
         type=Path,
         help="also print each run's lead over this run (a result folder on the same truths), "
@@ -366,9 +372,13 @@ def summarize(args: argparse.Namespace) -> int:
     for path in args.runs:
         csv_path = _results_csv(path)
         runs[csv_path.parent.name] = report.read_csv(csv_path)
+        if getattr(args, "up_to_naming", False):
+            runs[csv_path.parent.name] = _up_to_naming(runs[csv_path.parent.name], csv_path)
     notes = _diagnosis_notes(args.runs, runs, args.exclude_unidentifiable)
     checkpoints = [int(c) for c in args.at.split(",") if c.strip()]
     baseline = _baseline(args.against, args.runs) if args.against else None
+    if baseline and getattr(args, "up_to_naming", False):
+        baseline = (baseline[0], _up_to_naming(baseline[1], args.against))
     print(report.summary_table(runs, checkpoints))
     if baseline:
         others = {n: rows for n, rows in runs.items() if n != baseline[0]}
@@ -386,6 +396,17 @@ def summarize(args: argparse.Namespace) -> int:
         report.plot_truth_curves(runs, args.curves, args.title)
         print(f"wrote {args.curves}")
     return 0
+
+
+def _up_to_naming(rows: list[dict], source: Path) -> list[dict]:
+    """Rows whose r_* columns hold r up to naming (the rn_* columns)."""
+    if not rows or not any(k.startswith("rn_") for k in rows[0]):
+        raise SystemExit(f"{source} has no r up to naming (rn_* columns): rerun the simulation")
+    out = []
+    for row in rows:
+        kept = {k: v for k, v in row.items() if not k.startswith(("r_", "rn_"))}
+        out.append({**kept, **{"r_" + k[3:]: v for k, v in row.items() if k.startswith("rn_")}})
+    return out
 
 
 def _results_csv(path: Path) -> Path:

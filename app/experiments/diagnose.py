@@ -88,6 +88,7 @@ def _record(diag: TruthDiagnosis) -> dict:
         "findings": diag.findings,
         "r": diag.r,
         "r_relabelled": diag.r_relabelled,
+        "r_up_to_naming": diag.r_up_to_naming,
         "relabelling": list(diag.relabelling),
         "truth_cos_w": diag.truth_cos_w,
         "truth_disagreement": diag.truth_disagreement,
@@ -104,22 +105,47 @@ def _record(diag: TruthDiagnosis) -> dict:
 def table(records: list[dict]) -> str:
     """A Markdown table of diagnosed truths."""
     lines = [
-        "| truth | r (w…, α…) | relabelled r | verdict | cos(w1*, w2*) | disagree | mode share "
-        "| label gap | post. cos(w) | α spread |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| truth | r (w…, α…) | relabelled r | r up to naming | verdict | cos(w1*, w2*) | disagree "
+        "| mode share | label gap | post. cos(w) | α spread |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for rec in records:
         r = ", ".join(f"{v:.2f}" for v in rec["r"].values())
         rr = ", ".join(f"{v:.2f}" for v in rec["r_relabelled"].values())
+        rn = ", ".join(f"{v:.2f}" for v in rec["r_up_to_naming"].values())
         share = ", ".join(f"{v:.2f}" for v in rec["truth_mode_share"])
         verdict = "; ".join(rec["findings"]) or "none"
         gap = rec.get("truth_label_gap")
         gap = "—" if gap is None else f"{gap:.3f}"
         lines.append(
-            f"| {rec['truth']} | {r} | {rr} | {verdict} | {rec['truth_cos_w']:.2f} | "
+            f"| {rec['truth']} | {r} | {rr} | {rn} | {verdict} | {rec['truth_cos_w']:.2f} | "
             f"{rec['truth_disagreement']:.2f} | {share} | {gap} | {rec['posterior_cos_w']:.2f} | "
             f"{rec['alpha_spread']:.2f} |"
         )
+    return "\n".join(lines)
+
+
+def summary(records: list[dict], below: float) -> str:
+    """How many diagnosed truths are unidentifiable, learned up to the naming of their modes
+    (every r up to naming at least ``below``), or missed otherwise."""
+    bad = [rec["truth"] for rec in records if rec["verdict"] == "unidentifiable"]
+    low = [rec for rec in records if rec["r_min"] < below and rec["verdict"] != "unidentifiable"]
+    named = [rec["truth"] for rec in low if min(rec["r_up_to_naming"].values()) >= below]
+    missed = [rec["truth"] for rec in low if rec["truth"] not in named]
+    ids = lambda xs: ", ".join(f"#{t}" for t in xs) or "none"  # noqa: E731
+    lines = [
+        f"{len(records)} truth(s) diagnosed; {len(bad)} unidentifiable on this database "
+        f"({ids(bad)})",
+        f"below r = {below:g} as learned and not unidentifiable: {len(low)}; learned up to the "
+        f"naming of their modes (every r up to naming >= {below:g}): {len(named)} ({ids(named)}); "
+        f"missed: {len(missed)} ({ids(missed)})",
+    ]
+    if len(records) > 1:
+        cols = list(records[0]["r_up_to_naming"])
+        means = ", ".join(
+            f"{c} {np.mean([rec['r_up_to_naming'][c] for rec in records]):.2f}" for c in cols
+        )
+        lines.append(f"mean r up to naming over these {len(records)} truths: {means}")
     return "\n".join(lines)
 
 
@@ -131,7 +157,6 @@ def diagnose(args: argparse.Namespace) -> int:
         print(f"no truth of {args.run} ends with an r below {args.below}")
     else:
         print(table(records))
-        bad = sum(rec["verdict"] == "unidentifiable" for rec in records)
-        print(f"\n{len(records)} truth(s) diagnosed, {bad} unidentifiable on this database")
+        print("\n" + summary(records, args.below))
     print(f"wrote {args.run / 'diagnosis.json'}")
     return 0

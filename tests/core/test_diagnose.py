@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from app.core.diagnostics import diagnose_truth, relabel
+from app.core.diagnostics import align_naming, diagnose_truth, relabel, relabel_samples
 from app.core.model import ModelSpec, answer_probabilities, pack
 from app.core.priors import BoundedUniformPrior
 
@@ -126,3 +126,53 @@ def _permuted(spec, order):
         spec.initial[idx],
         spec.mode_bias,
     )
+
+
+def test_a_posterior_holding_both_namings_is_learned_up_to_naming(database):
+    # A weak label order: the posterior holds the truth and its mirror image with the modes
+    # renamed about half and half, so r (eq. 12) is ~0.5 for w and ~0 for α, but every sample
+    # is one of the two namings of the right modes.
+    weak = pack(W[None], np.array([[[0.02, 0.8, 0.0]]]))[0]
+    swapped = relabel(weak, SPEC, (1, 0))
+    mixed = np.vstack([around(weak, n=220, seed=2), around(swapped, n=180, seed=3)])
+    diag = diagnose(mixed, truth=weak, features=database)
+    assert 0.3 < diag.r["w1"] < 0.7 and abs(diag.r["alpha1"]) < 0.4
+    assert min(diag.r_up_to_naming.values()) > 0.95
+    assert "learned up to naming" in diag.findings and "label switching" in diag.findings
+    # Aligned, every sample has one naming: that of the sample it starts from (the heaviest).
+    centre = {
+        "weak": weak / np.abs(weak).max() * 0.5,
+        "swapped": swapped / np.abs(swapped).max() * 0.5,
+    }
+    for first, naming, renamed in ((0, "weak", 180), (300, "swapped", 220)):
+        wts = np.ones(len(mixed))
+        wts[first] = 5.0
+        aligned = align_naming(mixed, wts, SPEC)
+        other = "swapped" if naming == "weak" else "weak"
+        dist = {n: np.linalg.norm(aligned - c, axis=1) for n, c in centre.items()}
+        assert np.all(dist[naming] < dist[other])
+        changed = np.linalg.norm(aligned - mixed, axis=1) > 1e-12
+        assert changed.sum() == renamed
+        np.testing.assert_allclose(relabel_samples(aligned[changed], SPEC, (1, 0)), mixed[changed])
+
+
+def test_naming_does_not_rescue_a_posterior_that_missed_the_modes(database):
+    # Modes learned wrong (here: both near the prior's centre with random directions):
+    # aligning the naming cannot make them right.
+    rng = np.random.default_rng(7)
+    wrong = rng.normal(size=(400, SPEC.n_params)) * 0.3
+    diag = diagnose(wrong, features=database)
+    assert max(diag.r_up_to_naming[c] for c in ("w1", "w2")) < 0.5
+    assert "learned up to naming" not in diag.findings
+    # A well-learned truth keeps its r: one naming already.
+    good = diagnose(around(TRUTH), features=database)
+    assert good.r_up_to_naming == pytest.approx(good.r, abs=1e-12)
+
+
+def test_relabel_samples_is_relabel_row_by_row():
+    rng = np.random.default_rng(8)
+    spec = ModelSpec.create(3, 2, 2, mode_bias=True)
+    theta = rng.normal(size=(5, spec.n_params))
+    for order in [(1, 0, 2), (2, 0, 1)]:
+        rows = np.array([relabel(t, spec, order) for t in theta])
+        np.testing.assert_array_equal(relabel_samples(theta, spec, order), rows)
