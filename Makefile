@@ -44,6 +44,7 @@ test: $(STAMP)
 bench: $(STAMP) $(QUERY_DB)
 	$(BIN)/python scripts/bench_core.py
 	@if [ -f scripts/bench_server.py ]; then $(BIN)/python scripts/bench_server.py; fi
+	$(BIN)/python scripts/bench_learning_job.py
 	$(BIN)/python scripts/bench_planner.py --db $(QUERY_DB)
 
 # The API tests against a throw-away PostgreSQL server on loopback (stopped afterwards).

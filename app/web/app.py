@@ -35,6 +35,7 @@ def create_app(settings: Settings) -> FastAPI:
         planner_workers=settings.planner_workers,
         learning_workers=settings.learning_workers,
         query_db_policy=security.query_db_policy(settings),
+        job_timeout=settings.job_timeout or None,
     )
     sessions = make_sessionmaker(engine)
     locks = ParticipantLocks()

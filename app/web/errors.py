@@ -13,6 +13,7 @@ from starlette.exceptions import HTTPException
 
 from app.study import monitoring
 from app.study.errors import StudyError
+from app.study.learning.runtime import JobTimeoutError
 
 INTERNAL_MESSAGE = "Internal server error"
 MAX_PENDING_RECORDS = 16  # an error storm must not start a thread per request
@@ -31,6 +32,7 @@ BUSY_RETRY_AFTER_S = 2
 # The database is locked, down or out of connections: a retry will likely succeed. (Integrity
 # errors are not here: they are a conflict, not a busy server.)
 UNAVAILABLE = (
+    JobTimeoutError,  # a learning or planner process hung and was replaced; the work is pending
     sa_exc.OperationalError,
     sa_exc.InterfaceError,
     sa_exc.DisconnectionError,

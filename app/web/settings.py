@@ -41,6 +41,12 @@ class Settings:
     planner_workers: int = _setting(
         1, "processes planning rating items (off the server's GIL); 0 = in the planning thread"
     )
+    job_timeout: float = _setting(
+        300.0,
+        "seconds one job (an update and selection, or a rating item) may take in a learning or "
+        "planner process before that process is stopped and replaced; the request gets 503 "
+        "and is resent, the work stays pending; 0 = no limit",
+    )
     background_planning: bool = _setting(
         False,
         "also plan the next rating item ahead, in a per-process background queue, while the "
@@ -115,6 +121,8 @@ class Settings:
             raise ValueError("threads must be >= 1")
         if self.planner_workers < 0 or self.learning_workers < 0:
             raise ValueError("planner_workers and learning_workers must be >= 0")
+        if not self.job_timeout >= 0:  # NaN too
+            raise ValueError("job_timeout must be >= 0 (0: no limit)")
         if self.selection_workers < 1 or self.clip_speed <= 0:
             raise ValueError("selection_workers must be >= 1 and clip_speed > 0")
         limits = (self.max_body_bytes, self.max_admin_body_bytes, self.max_query_db_bytes)

@@ -29,6 +29,7 @@ from app.study.learning import posterior as post
 from app.study.learning.runtime import (
     ANYWHERE,
     SCORE_CACHE,
+    JobTimeoutError,
     QueryDbPolicy,
     Resources,
     first_query_pool,
@@ -435,6 +436,41 @@ def test_learning_processes_run_work_in_the_least_busy_process_and_replace_a_dea
         made.close()
     with pytest.raises(RuntimeError, match="closed"):  # no process starts after close()
         made.learn(planner_tasks.where, 1)
+
+
+@pytest.mark.parametrize("kind", ["learning", "planner"])
+def test_a_job_over_the_timeout_stops_its_process_and_the_next_job_gets_a_new_one(
+    tmp_path,  # noqa: ANN001
+    kind: str,
+) -> None:
+    made = Resources(learning_workers=1, planner_workers=1)
+    run, slots = (made.learn, made._learning) if kind == "learning" else (made.plan, made._planner)
+    try:
+        first = run(planner_tasks.where, 1)[0]  # started with no limit
+        assert slots.pids() == [first]
+        slots.timeout = 0.5  # the job below waits for a file nobody writes: it hangs
+        with pytest.raises(JobTimeoutError, match="stopped"):
+            run(planner_tasks.wait_for, str(tmp_path / "never"))
+        assert slots.pids() == []
+        for _ in range(6000):  # the stopped process is reaped (a condition, polled)
+            if not _alive(first):
+                break
+            time.sleep(0.01)
+        assert not _alive(first)
+        slots.timeout = None
+        pid, doubled, _ = run(planner_tasks.where, 2)
+        assert pid not in (first, os.getpid()) and doubled == 4 and slots.pids() == [pid]
+        assert made.activity()["selections_in_flight"] == made.activity()["plans_in_flight"] == 0
+    finally:
+        made.close()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
 
 
 def test_without_learning_processes_the_work_runs_in_this_thread() -> None:

@@ -12,7 +12,7 @@ import subprocess
 import uuid
 import warnings
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pytest
@@ -184,7 +184,8 @@ def make_env(
     """Build an app whose database has one study ``test`` configured by keyword overrides."""
     made: list[Env] = []
 
-    def build(**config: object) -> Env:
+    def build(server: dict | None = None, **config: object) -> Env:
+        """``server``: Settings overrides (e.g. learning processes); ``config``: the study's."""
         url = fresh_database(tmp_path / f"study{len(made)}.sqlite3")
         settings = Settings(
             environment="test",
@@ -195,6 +196,7 @@ def make_env(
             planner_workers=0,  # in-thread; test_background_planning.py covers the planner process
             admin_token=ADMIN_TOKEN,
         )
+        settings = replace(settings, **(server or {}))
         engine = make_engine(url)
         defaults = dict(n_queries=2, n_ratings=1, samples=200, planner_restarts=1)
         cfg = {"query_db": str(query_db_path), **defaults, **config}

@@ -262,7 +262,7 @@ spec = ModelSpec.create(2, 5, 2)
 feats = np.random.default_rng(0).uniform(-1, 1, size=(64, 7, 5))
 selector = QuerySelector(feats, spec, "information", workers=2, worker_setup=one_blas_thread)
 selector.scores(np.zeros((8, spec.n_params)))  # the selection workers are up
-pids = [*resources._planner._processes, *selector.kernel._pool._processes]
+pids = [*resources._planner.pids(), *selector.kernel._pool._processes]
 print(" ".join(map(str, pids)), flush=True)
 sys.stdin.read()  # wait to be killed
 """

@@ -5,11 +5,13 @@ database may live) are passed in at construction."""
 from __future__ import annotations
 
 import hashlib
+import logging
 import multiprocessing as mp
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import CancelledError, ProcessPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -39,6 +41,7 @@ class QueryDbPolicy:
 
 
 ANYWHERE = QueryDbPolicy()
+log = logging.getLogger(__name__)
 
 
 def model_spec(config: StudyConfig) -> ModelSpec:
@@ -191,23 +194,33 @@ def learning_worker_setup() -> None:
     faults.kill_parent_too()
 
 
+class JobTimeoutError(RuntimeError):
+    """A job of a worker process took longer than its ``timeout``: the process was stopped and
+    replaced, the job is not retried (its work is still pending; the request answers 503)."""
+
+
 class ProcessSlots:
     """``n`` worker processes, each its own single-process executor, so a job goes to the
     least busy one and a call can reach every process (``broadcast``: warm-up). A process
     that died is replaced and the job run once more (jobs are pure functions of their input).
-    Started on first use."""
+    A job that takes longer than ``timeout`` seconds (None: no limit) has its process
+    stopped and replaced and raises :class:`JobTimeoutError`, so a hung process cannot hold the
+    requests waiting for it (and their participants' locks) for ever. Started on first use."""
 
-    def __init__(self, n: int, initializer: Callable[[], None]) -> None:
+    def __init__(
+        self, n: int, initializer: Callable[[], None], timeout: float | None = None
+    ) -> None:
         self._initializer = initializer
         self._slots: list[ProcessPoolExecutor | None] = [None] * n
         self._busy = [0] * n
         self._lock = threading.Lock()
         self._closed = False
+        self.timeout = timeout
 
     def _executor(self, i: int) -> ProcessPoolExecutor:
         # under self._lock
         if self._closed:
-            raise RuntimeError("the learning processes are closed")
+            raise RuntimeError("the worker processes are closed")
         ex = self._slots[i]
         if ex is None:
             ex = ProcessPoolExecutor(
@@ -216,6 +229,17 @@ class ProcessSlots:
             self._slots[i] = ex
         return ex
 
+    def _retire(self, slot: int, ex: ProcessPoolExecutor, *, kill: bool) -> None:
+        """Take ``ex`` out of ``slot`` (a new process starts on its next job); ``kill``: stop
+        its process first (it is hung, or too slow)."""
+        with self._lock:
+            if self._slots[slot] is ex:
+                self._slots[slot] = None
+        if kill:
+            for proc in list(_processes_of(ex)):
+                proc.kill()
+        ex.shutdown(wait=False, cancel_futures=True)
+
     def _run_on(self, i: int | None, fn: Callable[..., Any], *args: Any) -> Any:
         for attempt in range(2):
             with self._lock:
@@ -223,18 +247,27 @@ class ProcessSlots:
                 ex = self._executor(slot)
                 self._busy[slot] += 1
             try:
-                return ex.submit(fn, *args).result()
-            except BrokenProcessPool:
-                with self._lock:
-                    if self._slots[slot] is ex:
-                        self._slots[slot] = None
-                ex.shutdown(wait=False, cancel_futures=True)
+                return ex.submit(fn, *args).result(timeout=self.timeout)
+            except FutureTimeout:
+                log.error("a job of %s ran over %s s: its process is stopped", fn, self.timeout)
+                self._retire(slot, ex, kill=True)
+                raise JobTimeoutError(
+                    f"a worker process took over {self.timeout:g} s for one job; it was "
+                    "stopped and is replaced"
+                ) from None
+            except (BrokenProcessPool, CancelledError):  # its process died (or was stopped)
+                self._retire(slot, ex, kill=False)
                 if attempt:
                     raise
             finally:
                 with self._lock:
                     self._busy[slot] -= 1
         raise AssertionError("unreachable")
+
+    def pids(self) -> list[int]:
+        """The pids of the processes started now."""
+        with self._lock:
+            return [pid for ex in self._slots if ex is not None for pid in _pids_of(ex)]
 
     def run(self, fn: Callable[..., Any], *args: Any) -> Any:
         """``fn(*args)`` in the least busy process; its result (or its exception)."""
@@ -270,6 +303,16 @@ class ProcessSlots:
                 ex.shutdown(wait=True, cancel_futures=True)
 
 
+def _processes_of(ex: ProcessPoolExecutor) -> list[Any]:
+    """The processes of an executor (``multiprocessing.Process``), from its private table:
+    the standard library offers no other way to stop a hung worker."""
+    return list((getattr(ex, "_processes", None) or {}).values())
+
+
+def _pids_of(ex: ProcessPoolExecutor) -> list[int]:
+    return [p.pid for p in _processes_of(ex) if p.pid is not None]
+
+
 class Resources:
     """Query databases and selectors per (path, acquisition), an LRU cache of clips, the
     learning processes (``learning_workers`` ≥ 1: an answer's posterior update and query
@@ -284,15 +327,23 @@ class Resources:
         learning_workers: int = 0,
         clip_cache: int = 4096,
         query_db_policy: QueryDbPolicy = ANYWHERE,
+        job_timeout: float | None = None,
     ) -> None:
         self.query_db_policy = query_db_policy  # checked by admin when a study is configured
         self.selection_workers = selection_workers
         self.planner_workers = planner_workers
         self.learning_workers = learning_workers
+        # job_timeout: seconds one job may take in a learning or planner process (None: none)
         self._learning = (
-            ProcessSlots(learning_workers, learning_worker_setup) if learning_workers > 0 else None
+            ProcessSlots(learning_workers, learning_worker_setup, job_timeout)
+            if learning_workers > 0
+            else None
         )
-        self._planner: ProcessPoolExecutor | None = None
+        self._planner = (
+            ProcessSlots(planner_workers, exit_with_parent, job_timeout)
+            if planner_workers > 0
+            else None
+        )
         self._dbs: dict[str, QueryDatabase] = {}
         self._paths: dict[str, str] = {}
         self._selectors: dict[tuple, LockedSelector] = {}
@@ -437,30 +488,9 @@ class Resources:
             return self._plan(fn, work)
 
     def _plan(self, fn: Callable[[Any, Resources], Any], work: Any) -> Any:
-        if self.planner_workers < 1:
+        if self._planner is None:
             return fn(work, self)
-        for attempt in range(2):
-            pool = self._planner_pool()
-            try:
-                return pool.submit(_plan_in_worker, fn, work).result()
-            except BrokenProcessPool:
-                with self._lock:
-                    if self._planner is pool:
-                        self._planner = None
-                pool.shutdown(wait=False, cancel_futures=True)
-                if attempt:
-                    raise
-        raise AssertionError("unreachable")
-
-    def _planner_pool(self) -> ProcessPoolExecutor:
-        with self._lock:
-            if self._planner is None:
-                self._planner = ProcessPoolExecutor(
-                    max_workers=self.planner_workers,
-                    mp_context=mp.get_context("spawn"),
-                    initializer=exit_with_parent,
-                )
-            return self._planner
+        return self._planner.run(_plan_in_worker, fn, work)
 
     def close(self) -> None:
         """Stop selector, learning and planner worker processes."""
@@ -470,6 +500,9 @@ class Resources:
             for sel in self._selectors.values():
                 sel.selector.close()
             self._selectors.clear()
-            planner, self._planner = self._planner, None
-        if planner is not None:
-            planner.shutdown(wait=True, cancel_futures=True)
+        if self._planner is not None:  # stopped; as before, a later plan starts a new one
+            planner, self._planner = (
+                self._planner,
+                ProcessSlots(self.planner_workers, exit_with_parent, self._planner.timeout),
+            )
+            planner.close()
