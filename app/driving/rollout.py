@@ -76,21 +76,19 @@ _K_X, _K_TH, _K_V, _K_P = _sc.K_X, _sc.K_THETA, _sc.K_V, _sc.K_P
 _Y_INTENT, _Y_AHEAD, _MIN_GAP = _sc.YIELD_INTENT, _sc.YIELD_AHEAD, _sc.MIN_FOLLOW_GAP
 _HALF_PI = math.pi / 2
 _K = 2 * INTERVALS
-_FAST = False
-"""No LLVM fast-math flags in any kernel (strict IEEE arithmetic), on purpose. With them
-(reassociation, contraction, reciprocals) a rating item was 10-30 % faster, but the last
-bits then depended on how the code had been compiled: the planner compiled in one process
-and loaded from numba's cache in another rounded differently (how exactly is not pinned
-down; inlining the objective into the optimiser made it worse), and a 200-iteration
-L-BFGS-B run turns a last bit into another local optimum. A server that had just compiled
-the planner and its planner process then planned different clips for one rating item (CI,
-2026-12-17; with an empty cache about three in four of 40 items differed). Strict
-arithmetic gives the same bits either way (tests/web/test_background_planning.py). Every
-kernel uses numpy's error model (no zero-division checks: no divisor in them can be 0).
-
-A read-only array is typed differently by numba (another specialisation). Everything the
-kernels get from a caller goes through :func:`_owned` (a writeable C copy), so one
-specialisation runs whether the inputs are a database's arrays or unpickled copies."""
+_FAST = {"contract"}
+"""LLVM fast-math flags of the two objective kernels: only ``contract`` (fused multiply-add),
+about 20 % off a rating item (2026-12-18, interleaved runs on one core: 110-118 ms against
+139-147 ms strict). Not ``reassoc``: with reassociation (as until 2026-12-17, with ``nsz``
+and ``arcp``) a planner process planned other clips than the server for the same rating
+item (CI, 2026-12-17; with an empty numba cache about three in four of 40 items differed).
+Reassociation lets LLVM reorder sums (one way for the order to change at run time: a
+vectorised loop split into a scalar prologue and a vector body by the arrays' alignment;
+the exact cause was not pinned down), and a 200-iteration L-BFGS-B run turns a last bit into
+another local optimum. Without it (``contract`` alone, or with ``nsz`` and ``arcp``, both
+tried with an empty cache) the server and a planner process plan every item bit for bit the
+same, compiled or loaded from the cache (tests/web/test_background_planning.py). Every
+kernel uses numpy's error model (no zero-division checks: no divisor in them can be 0)."""
 
 
 def _owned(a: object) -> np.ndarray:
