@@ -10,7 +10,7 @@ rating items (rated at random after ``--rating-pause`` seconds each). Every part
 its state once per sub-query (as a reload would). The run stops after ``--max-seconds``.
 
 Prints p50/p95/p99 latency of answer and rating POSTs and state GETs, errors by status, the
-server process tree's CPU, and checks in the database that every acknowledged answer is stored
+server process tree's CPU and the load generator's own, and checks in the database that every acknowledged answer is stored
 exactly once (and as many rated items as acknowledged). Everything stays on loopback.
 Timings are of this machine at this moment.
 """
@@ -361,6 +361,11 @@ def report(args, tally: Tally, wall: float, cpu: float, checks: dict, url: str) 
     if args.ratings:
         print(f"rating items answered: {tally.rated} / {args.participants * args.ratings}")
     print(f"server CPU: {cpu:.1f} s over {wall:.0f} s = {100 * cpu / wall:.0f}% of one core")
+    gen = getattr(args, "generator_cpu", None)
+    if gen is not None:  # on the same cores: what the machine had left for the server
+        print(
+            f"load generator CPU (this process): {gen:.1f} s = {100 * gen / wall:.0f}% of one core"
+        )
     print("answers: " + ", ".join(f"{k} {v}" for k, v in checks.items()))
     ok = checks["missing"] == checks["stored more than once"] == checks["choice differs"] == 0
     ok = ok and checks["rated items stored"] >= tally.rated
@@ -389,9 +394,10 @@ def main(argv: list[str] | None = None) -> int:
         server = start_server(env, port, args.workers, log)
         try:
             wait_ready(base, args.slug, server)
-            cpu0 = tree_cpu_seconds(server.pid)
+            cpu0, own0 = tree_cpu_seconds(server.pid), time.process_time()
             tally, wall = asyncio.run(drive(base, args))
             cpu = tree_cpu_seconds(server.pid) - cpu0
+            args.generator_cpu = time.process_time() - own0  # this process: the participants
         except BaseException:
             sys.stderr.write(log.read_text(errors="replace")[-4000:])
             raise
