@@ -32,8 +32,8 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore")
     from fastapi.testclient import TestClient
 
-from app.study import admin, migrate  # noqa: E402
-from app.study.db import make_engine, make_sessionmaker, transaction  # noqa: E402
+from bench_study import open_study  # noqa: E402
+
 from app.study.learning import posterior as post  # noqa: E402
 from app.study.learning import runtime, steps  # noqa: E402
 from app.web.app import create_app  # noqa: E402
@@ -70,8 +70,6 @@ def main(argv: list[str] | None = None) -> int:
     timed(runtime.Resources, "select", "query selection", cpu)
     with tempfile.TemporaryDirectory(prefix="rdyn-job-") as tmp:
         url = f"sqlite:///{tmp}/bench.sqlite3"
-        migrate.upgrade(url)
-        engine = make_engine(url)
         config = {
             "n_queries": args.queries,
             "n_ratings": 0,
@@ -79,18 +77,7 @@ def main(argv: list[str] | None = None) -> int:
             "acquisition": "information",
             "query_db": str(QUERY_DB),
         }
-        made = runtime.Resources()
-        with transaction(make_sessionmaker(engine)) as session:
-            admin.create_study(
-                session=session,
-                slug="bench",
-                name="Bench",
-                config=config,
-                resources=made,
-                open_now=True,
-            )
-        made.close()
-        engine.dispose()
+        open_study(url, config)
         settings = Settings(
             environment="test",
             secret_key="bench-not-a-placeholder",

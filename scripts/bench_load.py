@@ -10,8 +10,9 @@ rating items (rated at random after ``--rating-pause`` seconds each). Every part
 its state once per sub-query (as a reload would). The run stops after ``--max-seconds``.
 
 Prints p50/p95/p99 latency of answer and rating POSTs and state GETs, errors by status, the
-server process tree's CPU and the load generator's own, and checks in the database that every acknowledged answer is stored
-exactly once (and as many rated items as acknowledged). Everything stays on loopback.
+server process tree's CPU and the load generator's own, and checks in the database that
+every acknowledged answer is stored exactly once (and as many rated items as acknowledged).
+Everything stays on loopback.
 Timings are of this machine at this moment.
 """
 

@@ -34,9 +34,9 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore")
     from fastapi.testclient import TestClient
 
-from app.study import admin, migrate  # noqa: E402
-from app.study.db import make_engine, make_sessionmaker, transaction  # noqa: E402
-from app.study.learning.runtime import Resources  # noqa: E402
+from bench_study import open_study  # noqa: E402
+
+from app.study.db import make_engine, make_sessionmaker  # noqa: E402
 from app.study.models import PosteriorSnapshot, QuerySelection  # noqa: E402
 from app.web.app import create_app  # noqa: E402
 from app.web.cli import ensure_query_db  # noqa: E402
@@ -73,8 +73,6 @@ def main() -> int:
     ensure_query_db(query_db)
     with tempfile.TemporaryDirectory() as tmp:
         url = f"sqlite:///{tmp}/bench.sqlite3"
-        migrate.upgrade(url)
-        engine = make_engine(url)
         config = {
             "modes": args.modes,
             "transition_prior": args.transition_prior,
@@ -86,18 +84,7 @@ def main() -> int:
             "prior_bound": args.prior_bound,
             "mode_jumps": args.mode_jumps,
         }
-        resources = Resources()  # the API's validated path (it reads the query database)
-        with transaction(make_sessionmaker(engine)) as session:
-            admin.create_study(
-                session=session,
-                slug="bench",
-                name="Bench",
-                config=config,
-                resources=resources,
-                open_now=True,
-            )
-        resources.close()
-        engine.dispose()
+        open_study(url, config)
         settings = Settings(
             environment="test",
             secret_key="not-a-placeholder",

@@ -38,6 +38,7 @@ from app.study.learning.runtime import (
     screening,
 )
 from app.study.studies import StudyConfig
+from tests.processes import gone
 from tests.study import planner_tasks
 
 M = 40
@@ -452,25 +453,13 @@ def test_a_job_over_the_timeout_stops_its_process_and_the_next_job_gets_a_new_on
         with pytest.raises(JobTimeoutError, match="stopped"):
             run(planner_tasks.wait_for, str(tmp_path / "never"))
         assert slots.pids() == []
-        for _ in range(6000):  # the stopped process is reaped (a condition, polled)
-            if not _alive(first):
-                break
-            time.sleep(0.01)
-        assert not _alive(first)
+        assert gone(first)  # stopped (and reaped)
         slots.timeout = None
         pid, doubled, _ = run(planner_tasks.where, 2)
         assert pid not in (first, os.getpid()) and doubled == 4 and slots.pids() == [pid]
         assert made.activity()["selections_in_flight"] == made.activity()["plans_in_flight"] == 0
     finally:
         made.close()
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
 
 
 def test_without_learning_processes_the_work_runs_in_this_thread() -> None:

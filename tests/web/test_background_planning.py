@@ -20,6 +20,7 @@ from app.study.models import Participant as ParticipantRow
 from app.study.models import RatingItem
 from app.study.studies import participant_config
 from app.web.settings import Settings
+from tests.processes import alive
 from tests.web import conftest
 from tests.web.helpers import Participant
 
@@ -283,25 +284,13 @@ def test_worker_processes_exit_when_the_server_is_killed():
     )
     try:
         pids = [int(p) for p in child.stdout.readline().split()]
-        assert len(pids) == 3 and all(_alive(pid) for pid in pids)
+        assert len(pids) == 3 and all(alive(pid) for pid in pids)
         os.kill(child.pid, signal.SIGKILL)
         child.wait(timeout=10)
         deadline = time.monotonic() + 15
-        while any(_alive(pid) for pid in pids):
+        while any(alive(pid) for pid in pids):
             assert time.monotonic() < deadline, "a worker outlived its killed parent"
             time.sleep(0.1)
     finally:
         if child.poll() is None:
             child.kill()
-
-
-def _alive(pid: int) -> bool:
-    import os
-
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    # a zombie (exited, not yet reaped by init) counts as gone
-    with open(f"/proc/{pid}/stat") as f:
-        return f.read().rsplit(")", 1)[1].split()[0] != "Z"

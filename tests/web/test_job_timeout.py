@@ -4,21 +4,12 @@ computes the pending work in a new process (``RDYN_JOB_TIMEOUT``, ``ProcessSlots
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from sqlalchemy import select
 
 from app.study.db import make_sessionmaker
 from app.study.models import QuerySelection, ShownSubquery
+from tests.processes import gone
 from tests.web.conftest import SLUG
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
 
 
 def test_a_learning_job_over_the_timeout_is_a_503_and_the_resent_answer_goes_on(make_env) -> None:  # noqa: ANN001
@@ -43,7 +34,7 @@ def test_a_learning_job_over_the_timeout_is_a_503_and_the_resent_answer_goes_on(
     assert busy.status_code == 503 and busy.headers["Retry-After"]
     assert "retry" in busy.json()["detail"]
     assert slots.pids() == []  # retired; the next job starts a new process
-    assert _wait_dead(before)
+    assert gone(before)
     with make_sessionmaker(env.engine)() as session:
         rows = session.scalars(select(ShownSubquery).order_by(ShownSubquery.subquery)).all()
         assert [(r.subquery, r.choice) for r in rows] == [(1, "A"), (2, "B")]
@@ -59,14 +50,3 @@ def test_a_learning_job_over_the_timeout_is_a_503_and_the_resent_answer_goes_on(
     with make_sessionmaker(env.engine)() as session:
         assert len(session.scalars(select(ShownSubquery)).all()) == 3
         assert len(session.scalars(select(QuerySelection)).all()) == 2
-
-
-def _wait_dead(pid: int) -> bool:
-    """The stopped process is gone once the executor has reaped it (a condition, polled)."""
-    import time
-
-    for _ in range(6000):  # gives up after about a minute on a stuck machine
-        if not _alive(pid):
-            return True
-        time.sleep(0.01)
-    return False
