@@ -174,12 +174,14 @@ def align_naming(samples: Array, weights: Array, spec: ModelSpec, rounds: int = 
     """The samples (M, P) with each one's modes renamed to agree with the others: a truth-free
     relabelling, as for label switching in mixture models.
 
-    Each sample takes the relabelling of its modes (:func:`relabel_samples`) nearest, in
-    Euclidean distance over θ, to a pivot: first the highest-weight sample, then the weighted
-    mean of the aligned samples, until the assignment stops changing (at most ``rounds``).
-    A posterior holding both namings of the same two modes becomes one holding one naming;
-    the probabilities of every sample are unchanged where G is the same under the renaming
-    (rows-equal G, e.g. uniform).
+    Each sample takes the relabelling of its modes (:func:`relabel_samples`) nearest to a
+    pivot, first the highest-weight sample, then the weighted mean of the aligned samples,
+    until the assignment stops changing (at most ``rounds``). Distances are Euclidean over a
+    view in which renaming the modes only permutes rows: w_j, β_j − mean(β) and b_j − mean(b)
+    per mode (α_j = β_j − β_k itself re-references every mode to the last one). A posterior
+    holding both namings of the same modes becomes one holding one naming; every sample's
+    probabilities are unchanged where G and π are the same under the renaming (rows-equal G
+    and uniform π, e.g. the default).
     """
     samples = np.asarray(samples, dtype=float)
     wts = np.asarray(weights, dtype=float) / np.sum(weights)
@@ -187,15 +189,28 @@ def align_naming(samples: Array, weights: Array, spec: ModelSpec, rounds: int = 
         return samples
     orders = list(itertools.permutations(range(spec.modes)))
     variants = np.stack([relabel_samples(samples, spec, o) for o in orders])  # (O, M, P)
-    pivot, pick = samples[int(np.argmax(wts))], None
+    views = np.stack([_naming_view(v, spec) for v in variants])  # (O, M, V)
     rows = np.arange(samples.shape[0])
+    pivot, pick = views[0, int(np.argmax(wts))], None
     for _ in range(rounds):
-        nearest = np.argmin(np.sum((variants - pivot) ** 2, axis=-1), axis=0)  # (M,)
+        nearest = np.argmin(np.sum((views - pivot) ** 2, axis=-1), axis=0)  # (M,)
         if pick is not None and np.array_equal(nearest, pick):
             break
         pick = nearest
-        pivot = wts @ variants[pick, rows]
+        pivot = wts @ views[pick, rows]
     return variants[pick, rows]
+
+
+def _naming_view(theta: Array, spec: ModelSpec) -> Array:
+    """Per sample (M, V): every mode's w_j, β_j − mean_j β and (with the bias) b_j − mean_j b,
+    mode by mode, so that renaming the modes permutes blocks and changes no distance."""
+    w, alpha = unpack(theta, spec.modes, spec.features)
+    beta = mode_utilities(alpha)
+    parts = [w, beta - beta.mean(axis=1, keepdims=True)]
+    c = mode_biases(theta, spec)
+    if c is not None:
+        parts.append((c - c.mean(axis=1, keepdims=True))[:, :, None])
+    return np.concatenate(parts, axis=2).reshape(theta.shape[0], -1)
 
 
 def diagnose_truth(
@@ -233,7 +248,8 @@ def diagnose_truth(
       this truth only weakly (it stays identifiable; the finding explains label switching);
     * ``learned up to naming``: once every sample takes one naming of its modes
       (:func:`align_naming`, no truth involved) and the truth its best relabelling, every r
-      is at least ``named_r`` and the mean r(w) is ``switch_margin`` better than as learned:
+      is at least ``named_r`` and the mean r (w and α) is ``switch_margin`` better than as
+      learned:
       the modes were learned, what the answers leave open is only which one is called mode 1
       (``r_up_to_naming``);
     * ``mode collapse``: in the posterior samples the modes' w nearly coincide (mean cos ≥
@@ -325,7 +341,7 @@ def _findings(diag: TruthDiagnosis, th: DiagnosisThresholds, user: str) -> list[
         out.append("label switching")
     if diag.truth_label_gap < th.weak_label_gap:
         out.append("weak label order")
-    named_gain = np.mean([diag.r_up_to_naming[c] - diag.r[c] for c in w_cols])
+    named_gain = np.mean([diag.r_up_to_naming[c] - diag.r[c] for c in diag.r])  # w and α
     if named_gain >= th.switch_margin and min(diag.r_up_to_naming.values()) >= th.named_r:
         out.append("learned up to naming")
     if diag.posterior_cos_w >= th.collapse_cos and diag.truth_cos_w < th.collapse_cos:

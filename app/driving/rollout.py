@@ -78,10 +78,11 @@ _HALF_PI = math.pi / 2
 _K = 2 * INTERVALS
 _FAST = {"contract"}
 """LLVM fast-math flags of the two objective kernels: only ``contract`` (fused multiply-add),
-about 20 % off a rating item (2026-12-18, interleaved runs on one core: 110-118 ms against
-139-147 ms strict). Not ``reassoc``: with reassociation (as until 2026-12-17, with ``nsz``
-and ``arcp``) a planner process planned other clips than the server for the same rating
-item (CI, 2026-12-17; with an empty numba cache about three in four of 40 items differed).
+about 20-25 % off a rating item (2026-12-18, interleaved runs on one core: 92-109 ms against
+127-143 ms strict on a quiet host, 110-118 against 139-147 ms with the other core busy).
+Not ``reassoc``: with reassociation (as until 2026-12-17, with ``nsz`` and ``arcp``) a
+planner process planned other clips than the server for the same rating item (CI,
+2026-12-17; with an empty numba cache about three in four of 40 items differed).
 Reassociation lets LLVM reorder sums (one way for the order to change at run time: a
 vectorised loop split into a scalar prologue and a vector body by the arrays' alignment;
 the exact cause was not pinned down), and a 200-iteration L-BFGS-B run turns a last bit into

@@ -125,20 +125,23 @@ def table(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _ids(truths: list[int]) -> str:
+    return ", ".join(f"#{t}" for t in truths) or "none"
+
+
 def summary(records: list[dict], below: float) -> str:
     """How many diagnosed truths are unidentifiable, learned up to the naming of their modes
-    (every r up to naming at least ``below``), or missed otherwise."""
+    (the finding of that name), or missed otherwise."""
     bad = [rec["truth"] for rec in records if rec["verdict"] == "unidentifiable"]
     low = [rec for rec in records if rec["r_min"] < below and rec["verdict"] != "unidentifiable"]
-    named = [rec["truth"] for rec in low if min(rec["r_up_to_naming"].values()) >= below]
+    named = [rec["truth"] for rec in low if "learned up to naming" in rec["findings"]]
     missed = [rec["truth"] for rec in low if rec["truth"] not in named]
-    ids = lambda xs: ", ".join(f"#{t}" for t in xs) or "none"  # noqa: E731
     lines = [
         f"{len(records)} truth(s) diagnosed; {len(bad)} unidentifiable on this database "
-        f"({ids(bad)})",
+        f"({_ids(bad)})",
         f"below r = {below:g} as learned and not unidentifiable: {len(low)}; learned up to the "
-        f"naming of their modes (every r up to naming >= {below:g}): {len(named)} ({ids(named)}); "
-        f"missed: {len(missed)} ({ids(missed)})",
+        f"naming of their modes (finding 'learned up to naming'): {len(named)} ({_ids(named)}); "
+        f"missed: {len(missed)} ({_ids(missed)})",
     ]
     if len(records) > 1:
         cols = list(records[0]["r_up_to_naming"])

@@ -32,7 +32,7 @@ BUSY_RETRY_AFTER_S = 2
 # The database is locked, down or out of connections: a retry will likely succeed. (Integrity
 # errors are not here: they are a conflict, not a busy server.)
 UNAVAILABLE = (
-    JobTimeoutError,  # a learning or planner process hung and was replaced; the work is pending
+    JobTimeoutError,  # a learning process hung and was replaced; the update is still pending
     sa_exc.OperationalError,
     sa_exc.InterfaceError,
     sa_exc.DisconnectionError,

@@ -43,9 +43,10 @@ class Settings:
     )
     job_timeout: float = _setting(
         300.0,
-        "seconds one job (an update and selection, or a rating item) may take in a learning or "
-        "planner process before that process is stopped and replaced; the request gets 503 "
-        "and is resent, the work stays pending; 0 = no limit",
+        "seconds one job (an update and selection, or a rating item) may run in a learning or "
+        "planner process before that process is killed and replaced; an update's request "
+        "gets 503 and is resent, a rating item shows 'preparing' and is planned again at the "
+        "next poll; a job that timed out twice is not run again (500, logged); 0 = no limit",
     )
     background_planning: bool = _setting(
         False,

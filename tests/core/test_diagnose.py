@@ -176,3 +176,27 @@ def test_relabel_samples_is_relabel_row_by_row():
     for order in [(1, 0, 2), (2, 0, 1)]:
         rows = np.array([relabel(t, spec, order) for t in theta])
         np.testing.assert_array_equal(relabel_samples(theta, spec, order), rows)
+
+
+def test_three_modes_in_several_namings_are_aligned_to_one(database):
+    # k = 3 with the mode bias: a posterior holding three namings of the same modes (thirds).
+    spec = ModelSpec.create(3, 3, 2, mode_bias=True)
+    rng = np.random.default_rng(9)
+    truth = pack(rng.normal(size=(1, 3, 3)), rng.normal(size=(1, 2, 3)), [[0.5, -0.3]])[0]
+    parts = [
+        around(relabel(truth, spec, order), n=150, sd=0.02, seed=i)
+        for i, order in enumerate([(0, 1, 2), (2, 0, 1), (1, 2, 0)])
+    ]
+    mixed = np.vstack(parts)
+    aligned = align_naming(mixed, np.ones(len(mixed)), spec)
+    # one naming: every aligned sample is near the first aligned one (samples sd 0.02)
+    assert np.max(np.linalg.norm(aligned - aligned[0], axis=1)) < 0.5
+    # the renaming is a relabelling of each sample (the model's probabilities unchanged)
+    for x, y in zip(aligned[::37], mixed[::37], strict=True):
+        assert any(
+            np.allclose(relabel(y, spec, order), x)
+            for order in [(0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0)]
+        )
+    diag = diagnose(mixed, truth=truth, spec=spec, features=database)
+    assert min(diag.r_up_to_naming.values()) > 0.9  # noise sd 0.02 on a short w3: 0.94
+    assert max(diag.r[c] for c in ("w1", "w2", "w3")) < 0.75  # as learned: the namings mixed

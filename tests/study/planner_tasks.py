@@ -37,3 +37,8 @@ def wait_for(marker: str, resources: object) -> int:  # noqa: ARG001
     while not Path(marker).exists():
         time.sleep(0.01)
     return os.getpid()
+
+
+def own_timeout(work: int, resources: object) -> int:  # noqa: ARG001
+    """A job that raises TimeoutError itself (not a hang): the error is the job's result."""
+    raise TimeoutError(f"the job's own timeout ({work})")

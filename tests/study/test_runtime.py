@@ -14,6 +14,7 @@ import time
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -28,8 +29,11 @@ from app.study.learning import RatingWork, plan_rating_item, snapshots
 from app.study.learning import posterior as post
 from app.study.learning.runtime import (
     ANYWHERE,
+    HUNG_AFTER,
     SCORE_CACHE,
+    JobHungError,
     JobTimeoutError,
+    ProcessSlots,
     QueryDbPolicy,
     Resources,
     first_query_pool,
@@ -446,20 +450,69 @@ def test_a_job_over_the_timeout_stops_its_process_and_the_next_job_gets_a_new_on
 ) -> None:
     made = Resources(learning_workers=1, planner_workers=1)
     run, slots = (made.learn, made._learning) if kind == "learning" else (made.plan, made._planner)
+    never = str(tmp_path / "never")  # wait_for waits for a file nobody writes: it hangs
     try:
         first = run(planner_tasks.where, 1)[0]  # started with no limit
         assert slots.pids() == [first]
-        slots.timeout = 0.5  # the job below waits for a file nobody writes: it hangs
+        slots.timeout = 2.0  # counted from when the process takes the job, not its start
+        # A job queued behind the hung one waits for the slot and is not affected: it runs
+        # in the replacement process once the hung one is stopped.
+        behind: list = []
+        queued = threading.Thread(target=lambda: behind.append(run(planner_tasks.where, 3)))
         with pytest.raises(JobTimeoutError, match="stopped"):
-            run(planner_tasks.wait_for, str(tmp_path / "never"))
-        assert slots.pids() == []
-        assert gone(first)  # stopped (and reaped)
+            waiter = threading.Timer(0.2, queued.start)  # while the hung job runs
+            waiter.start()
+            run(planner_tasks.wait_for, never)
+        waiter.join()
+        queued.join()
+        assert behind and behind[0][0] not in (first, os.getpid()) and behind[0][1] == 6
+        assert gone(first)  # killed
+        assert slots.pids() == [behind[0][0]]
+        # A job's own TimeoutError is its result, not a hang: the process stays.
+        with pytest.raises(TimeoutError, match="own timeout"):
+            run(planner_tasks.own_timeout, 1)
+        assert slots.pids() == [behind[0][0]]
         slots.timeout = None
         pid, doubled, _ = run(planner_tasks.where, 2)
-        assert pid not in (first, os.getpid()) and doubled == 4 and slots.pids() == [pid]
+        assert pid == behind[0][0] and doubled == 4
         assert made.activity()["selections_in_flight"] == made.activity()["plans_in_flight"] == 0
     finally:
         made.close()
+
+
+def test_a_job_that_timed_out_twice_is_refused_and_close_kills_a_hung_process(tmp_path) -> None:  # noqa: ANN001
+    slots = ProcessSlots(1, int, timeout=1.0)
+    never = str(tmp_path / "never")
+    try:
+        for _ in range(HUNG_AFTER):
+            with pytest.raises(JobTimeoutError):
+                slots.run(planner_tasks.wait_for, never, None, key=("p", 3))
+        with pytest.raises(JobHungError, match="not run again"):
+            slots.run(planner_tasks.wait_for, never, None, key=("p", 3))
+        assert slots.pids() == []  # refused without starting a process
+        others = slots.run(planner_tasks.where, 2, SimpleNamespace(planner_workers=0), key=("p", 4))
+        assert others[1] == 4  # other jobs still run
+        # close() with a job hanging: the process is killed after the grace period.
+        slots.timeout = None
+        ended: list[BaseException] = []
+
+        def hang() -> None:
+            try:
+                slots.run(planner_tasks.wait_for, never, None)
+            except (BrokenProcessPool, RuntimeError) as exc:  # killed, then closed
+                ended.append(exc)
+
+        hung = threading.Thread(target=hang)
+        hung.start()
+        while not slots.pids() or slots._busy[0] == 0:
+            time.sleep(0.01)
+        (pid,) = slots.pids()
+        slots.close(grace=0.5)
+        assert gone(pid)
+        hung.join()
+        assert len(ended) == 1  # the waiting request got an error, it did not hang
+    finally:
+        slots.close(grace=0.5)
 
 
 def test_without_learning_processes_the_work_runs_in_this_thread() -> None:

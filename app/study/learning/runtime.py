@@ -7,11 +7,11 @@ from __future__ import annotations
 import hashlib
 import logging
 import multiprocessing as mp
+import os
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
-from concurrent.futures import CancelledError, ProcessPoolExecutor
-from concurrent.futures import TimeoutError as FutureTimeout
+from concurrent.futures import CancelledError, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -196,37 +196,64 @@ def learning_worker_setup() -> None:
 
 class JobTimeoutError(RuntimeError):
     """A job of a worker process took longer than its ``timeout``: the process was stopped and
-    replaced, the job is not retried (its work is still pending; the request answers 503)."""
+    replaced, the job is not retried (its work is still pending; the request answers 503 and
+    the page resends)."""
+
+
+class JobHungError(RuntimeError):
+    """The same job (same ``key``) already timed out ``HUNG_AFTER`` times: it is not run again
+    (a pure function that hung twice on one input would hang again); the request is a 500,
+    recorded for the monitoring page, instead of a 503 the page would resend for ever."""
+
+
+HUNG_AFTER = 2  # timeouts of one job (by key) after which it is refused
+_HUNG_KEYS = 1024  # keys of timed-out jobs remembered (oldest forgotten first)
+CLOSE_GRACE_S = 10.0  # close(): a worker still busy after this is killed
 
 
 class ProcessSlots:
-    """``n`` worker processes, each its own single-process executor, so a job goes to the
-    least busy one and a call can reach every process (``broadcast``: warm-up). A process
-    that died is replaced and the job run once more (jobs are pure functions of their input).
-    A job that takes longer than ``timeout`` seconds (None: no limit) has its process
-    stopped and replaced and raises :class:`JobTimeoutError`, so a hung process cannot hold the
-    requests waiting for it (and their participants' locks) for ever. Started on first use."""
+    """``n`` worker processes, each its own single-process executor running one job at a
+    time, so a job goes to the least busy one and a call can reach every process
+    (``broadcast``: warm-up). A process that died is replaced and the job run once more (jobs
+    are pure functions of their input). A job whose run (from the moment its process takes
+    it, a started process) exceeds ``timeout`` seconds (None: no limit) has its process
+    killed and replaced and raises :class:`JobTimeoutError`, so a hung process cannot hold
+    the requests waiting for it (and their participants' locks) for ever; jobs waiting for
+    the slot are not affected. A job ``key`` that timed out ``HUNG_AFTER`` times raises
+    :class:`JobHungError` without running. Started on first use."""
 
     def __init__(
         self, n: int, initializer: Callable[[], None], timeout: float | None = None
     ) -> None:
         self._initializer = initializer
         self._slots: list[ProcessPoolExecutor | None] = [None] * n
-        self._busy = [0] * n
+        self._gates = [threading.Lock() for _ in range(n)]  # one job per process at a time
+        self._busy = [0] * n  # jobs running or waiting for the gate, per slot
         self._lock = threading.Lock()
         self._closed = False
+        self._timeouts: OrderedDict[Any, int] = OrderedDict()
         self.timeout = timeout
 
     def _executor(self, i: int) -> ProcessPoolExecutor:
-        # under self._lock
-        if self._closed:
-            raise RuntimeError("the worker processes are closed")
-        ex = self._slots[i]
-        if ex is None:
-            ex = ProcessPoolExecutor(
-                max_workers=1, mp_context=mp.get_context("spawn"), initializer=self._initializer
-            )
-            self._slots[i] = ex
+        """Slot ``i``'s executor, its process started (under slot ``i``'s gate)."""
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("the worker processes are closed")
+            ex = self._slots[i]
+            fresh = ex is None
+            if ex is None:
+                ex = ProcessPoolExecutor(
+                    max_workers=1,
+                    mp_context=mp.get_context("spawn"),
+                    initializer=self._initializer,
+                )
+                self._slots[i] = ex
+        if fresh:  # start the process, its initializer and imports outside any job's limit
+            try:
+                ex.submit(_process_ready).result()
+            except (BrokenProcessPool, CancelledError):
+                self._retire(i, ex, kill=False)
+                raise
         return ex
 
     def _retire(self, slot: int, ex: ProcessPoolExecutor, *, kill: bool) -> None:
@@ -236,42 +263,71 @@ class ProcessSlots:
             if self._slots[slot] is ex:
                 self._slots[slot] = None
         if kill:
-            for proc in list(_processes_of(ex)):
+            for proc in _processes_of(ex):
                 proc.kill()
         ex.shutdown(wait=False, cancel_futures=True)
 
-    def _run_on(self, i: int | None, fn: Callable[..., Any], *args: Any) -> Any:
-        for attempt in range(2):
+    def _run_on(self, i: int | None, fn: Callable[..., Any], *args: Any, key: Any = None) -> Any:  # noqa: ANN401
+        with self._lock:
+            if key is not None and self._timeouts.get(key, 0) >= HUNG_AFTER:
+                raise JobHungError(
+                    f"this job timed out {HUNG_AFTER} times (over {self.timeout:g} s each); "
+                    "it is not run again"
+                )
+            slot = self._busy.index(min(self._busy)) if i is None else i
+            self._busy[slot] += 1
+        try:
+            with self._gates[slot]:
+                return self._run_gated(slot, fn, args, key)
+        finally:
             with self._lock:
-                slot = self._busy.index(min(self._busy)) if i is None else i
-                ex = self._executor(slot)
-                self._busy[slot] += 1
+                self._busy[slot] -= 1
+
+    def _run_gated(self, slot: int, fn: Callable[..., Any], args: tuple, key: Any) -> Any:  # noqa: ANN401
+        for attempt in range(2):
             try:
-                return ex.submit(fn, *args).result(timeout=self.timeout)
-            except FutureTimeout:
-                log.error("a job of %s ran over %s s: its process is stopped", fn, self.timeout)
-                self._retire(slot, ex, kill=True)
-                raise JobTimeoutError(
-                    f"a worker process took over {self.timeout:g} s for one job; it was "
-                    "stopped and is replaced"
-                ) from None
+                ex = self._executor(slot)
+            except (BrokenProcessPool, CancelledError):  # it died starting: retired
+                if attempt:
+                    raise
+                continue
+            try:
+                future = ex.submit(fn, *args)
+                done, _ = wait([future], timeout=self.timeout)
+                if not done:
+                    self._timed_out(slot, ex, fn, key)
+                return future.result()  # its own exceptions (a TimeoutError too) as raised
             except (BrokenProcessPool, CancelledError):  # its process died (or was stopped)
                 self._retire(slot, ex, kill=False)
                 if attempt:
                     raise
-            finally:
-                with self._lock:
-                    self._busy[slot] -= 1
         raise AssertionError("unreachable")
+
+    def _timed_out(
+        self, slot: int, ex: ProcessPoolExecutor, fn: Callable[..., Any], key: Any
+    ) -> None:  # noqa: ANN401
+        log.error("a job of %s ran over %s s: its process is stopped", fn, self.timeout)
+        self._retire(slot, ex, kill=True)
+        if key is not None:
+            with self._lock:
+                self._timeouts[key] = self._timeouts.get(key, 0) + 1
+                self._timeouts.move_to_end(key)
+                while len(self._timeouts) > _HUNG_KEYS:
+                    self._timeouts.popitem(last=False)
+        raise JobTimeoutError(
+            f"a worker process took over {self.timeout:g} s for one job; it was stopped and "
+            "is replaced"
+        )
 
     def pids(self) -> list[int]:
         """The pids of the processes started now."""
         with self._lock:
             return [pid for ex in self._slots if ex is not None for pid in _pids_of(ex)]
 
-    def run(self, fn: Callable[..., Any], *args: Any) -> Any:
-        """``fn(*args)`` in the least busy process; its result (or its exception)."""
-        return self._run_on(None, fn, *args)
+    def run(self, fn: Callable[..., Any], *args: Any, key: Any = None) -> Any:  # noqa: ANN401
+        """``fn(*args)`` in the least busy process; its result (or its exception). ``key``
+        names the job for :class:`JobHungError` (None: never refused)."""
+        return self._run_on(None, fn, *args, key=key)
 
     def broadcast(self, fn: Callable[..., Any], *args: Any) -> list[Any]:
         """``fn(*args)`` once in every process (in parallel), their results in order."""
@@ -293,14 +349,36 @@ class ProcessSlots:
             raise errors[0]
         return results
 
-    def close(self) -> None:
-        """Stop the processes."""
+    def close(self, grace: float = CLOSE_GRACE_S) -> None:
+        """Stop the processes: each finishes its job within ``grace`` seconds or is killed."""
         with self._lock:
             self._closed = True
             slots, self._slots = self._slots, [None] * len(self._slots)
         for ex in slots:
-            if ex is not None:
-                ex.shutdown(wait=True, cancel_futures=True)
+            if ex is None:
+                continue
+            procs = _processes_of(ex)
+            ex.shutdown(wait=False, cancel_futures=True)
+            for proc in procs:
+                proc.join(grace)
+                if proc.is_alive():
+                    proc.kill()
+                    proc.join(grace)
+
+
+def _process_ready() -> int:
+    """A new worker's first call: unpickling it imports this module (numpy, the core, the
+    planner's compiled functions), so a job's time limit counts the job only."""
+    return os.getpid()
+
+
+def _job_key(work: Any) -> tuple | None:  # noqa: ANN401
+    """What names a job for :class:`JobHungError`: the participant and the iteration (an
+    update) or the item (a rating item); None for other work."""
+    pid = getattr(work, "participant_id", None)
+    if pid is None:
+        return None
+    return (type(work).__name__, pid, getattr(work, "iteration", getattr(work, "item_index", None)))
 
 
 def _processes_of(ex: ProcessPoolExecutor) -> list[Any]:
@@ -478,7 +556,7 @@ class Resources:
             return fn(work, self)  # its selection is counted by ``select``
         # counted as the heartbeat's "selection" work: an update and (mostly) a selection
         with self._counted("selections_in_flight", "selection"):
-            return self._learning.run(_plan_in_worker, fn, work)
+            return self._learning.run(_plan_in_worker, fn, work, key=_job_key(work))
 
     def plan(self, fn: Callable[[Any, Resources], Any], work: Any) -> Any:
         """``fn(work, resources)`` in a planner process (``planner_workers`` ≥ 1, started on
@@ -488,21 +566,26 @@ class Resources:
             return self._plan(fn, work)
 
     def _plan(self, fn: Callable[[Any, Resources], Any], work: Any) -> Any:
-        if self._planner is None:
+        planner = self._planner
+        if planner is None:
             return fn(work, self)
-        return self._planner.run(_plan_in_worker, fn, work)
+        return planner.run(_plan_in_worker, fn, work, key=_job_key(work))
 
     def close(self) -> None:
-        """Stop selector, learning and planner worker processes."""
+        """Stop selector, learning and planner worker processes (each learning or planner
+        process finishes its job within ``CLOSE_GRACE_S`` or is killed). Learning work is
+        refused afterwards; a later plan starts new planner processes, as it always did."""
         if self._learning is not None:
             self._learning.close()
         with self._lock:
             for sel in self._selectors.values():
                 sel.selector.close()
             self._selectors.clear()
-        if self._planner is not None:  # stopped; as before, a later plan starts a new one
-            planner, self._planner = (
-                self._planner,
-                ProcessSlots(self.planner_workers, exit_with_parent, self._planner.timeout),
-            )
+        with self._lock:  # stopped; as before, a later plan starts new planner processes
+            planner = self._planner
+            if planner is not None:
+                self._planner = ProcessSlots(
+                    self.planner_workers, exit_with_parent, planner.timeout
+                )
+        if planner is not None:
             planner.close()
