@@ -20,12 +20,20 @@ def _unavailable(reason: str) -> None:
     pytest.skip(reason)
 
 
+# Playwright's assertions wait for their condition 5 s by default, a deadline for a quiet
+# machine: the first test of a CI run failed on it while the PostgreSQL pass started on the
+# other core. Actions already wait 15 s (new_page); assertions wait as long. A passing
+# assertion returns as soon as its condition holds, so this costs nothing when all is well.
+EXPECT_TIMEOUT_MS = 30_000
+
+
 @pytest.fixture(scope="session")
 def playwright_sync():
     try:
-        from playwright.sync_api import sync_playwright
+        from playwright.sync_api import expect, sync_playwright
     except ImportError:
         _unavailable("the playwright package is not installed")
+    expect.set_options(timeout=EXPECT_TIMEOUT_MS)
     if not harness.CHROMIUM.exists():
         _unavailable(f"Chromium not found at {harness.CHROMIUM} (apt-get install chromium)")
     with sync_playwright() as playwright:

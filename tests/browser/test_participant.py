@@ -96,13 +96,13 @@ def test_choice_stays_locked_until_both_options_have_ended(new_page, base_url, a
     page.locator(".option-card .clip-svg").first.click()
     page.screenshot(path=artifacts / "subquery-locked.png")
 
-    page.wait_for_selector(".context-card .clip-player.has-ended", timeout=10_000)
-    page.wait_for_selector(".options.is-active", timeout=5_000)
+    page.wait_for_selector(".context-card .clip-player.has-ended", timeout=30_000)
+    page.wait_for_selector(".options.is-active", timeout=30_000)
     state = page.evaluate(PLAYERS_JS)
     assert not all(o["ended"] for o in state["options"]), state
     assert all(o["disabled"] for o in state["options"]), state
 
-    expect(p.choose_button("A")).to_be_enabled(timeout=10_000)
+    expect(p.choose_button("A")).to_be_enabled(timeout=30_000)
     state = page.evaluate(PLAYERS_JS)
     assert all(o["ended"] and not o["disabled"] for o in state["options"]), state
     assert all(o["seconds"].startswith("5.0 s") for o in state["options"]), state
@@ -193,7 +193,7 @@ def test_answer_survives_network_errors_and_503(new_page, base_url, artifacts):
     p.mark_stale()
     p.choose_button("A").click()
     banner = page.locator("#banner")
-    expect(banner).to_contain_text("Reconnecting", timeout=5_000)
+    expect(banner).to_contain_text("Reconnecting", timeout=30_000)
     page.screenshot(path=artifacts / "reconnecting.png")
     p.wait_for_next_step()
     expect(banner).to_be_hidden()
@@ -228,7 +228,7 @@ def test_a_step_still_being_prepared_is_shown_and_polled(new_page, base_url, art
     page.route(re.compile(r"/participant/state$"), still_preparing)
     page.reload()
     expect(page.locator("[data-step-kind=preparing]")).to_contain_text(
-        "Preparing your next clips", timeout=10_000
+        "Preparing your next clips", timeout=30_000
     )
     page.screenshot(path=artifacts / "preparing.png")
     assert p.wait_for_choice("subquery") == step  # after two polls, the real step

@@ -107,8 +107,8 @@ def test_reloading_a_rating_item_keeps_the_ratings_and_watched_marks(new_page, s
     page.reload()
     page.wait_for_selector("section.rating", timeout=STEP_TIMEOUT_MS)
     cards = page.locator(".rating-card")
-    for i in range(n):  # at once, without playing anything again
-        expect(cards.nth(i)).to_have_class(WATCHED, timeout=1_000)
+    for i in range(n):  # at once, without playing anything again (a clip plays for 5 s)
+        expect(cards.nth(i)).to_have_class(WATCHED, timeout=3_000)
     for i in range(n - 1):
         expect(cards.nth(i).locator(f"#rating-{i}-{i % 7 + 1}")).to_be_checked()
     expect(page.locator(".query-actions .status")).to_have_text("To continue, rate 1 more car.")
@@ -151,7 +151,7 @@ def test_the_wait_for_a_rating_item_says_what_is_happening(new_page, server, art
     p.choose("B")
     box = page.locator("[data-step-kind=preparing]")
     expect(box).to_contain_text(message)
-    expect(box.locator(".preparing-elapsed")).to_contain_text("Working on it for", timeout=10_000)
+    expect(box.locator(".preparing-elapsed")).to_contain_text("Working on it for", timeout=30_000)
     page.screenshot(path=artifacts / "preparing-message.png")
     page.wait_for_selector("section.rating", timeout=STEP_TIMEOUT_MS)
     assert p.errors == []

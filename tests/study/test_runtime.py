@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import replace
 from pathlib import Path
@@ -40,6 +41,7 @@ from app.study.learning.runtime import (
     model_spec,
     pick_from_pool,
     screening,
+    settled,
 )
 from app.study.studies import StudyConfig
 from tests.processes import gone
@@ -513,6 +515,24 @@ def test_a_job_that_timed_out_twice_is_refused_and_close_kills_a_hung_process(tm
         assert len(ended) == 1  # the waiting request got an error, it did not hang
     finally:
         slots.close(grace=0.5)
+
+
+def test_a_job_cancelled_by_an_executors_shutdown_counts_assettled() -> None:
+    """The hang CI hit: close() shut an executor down (cancel_futures) between a job's submit
+    and its start. Such a future is cancelled but never "notified", so
+    ``concurrent.futures.wait`` does not return for it; the slots' wait must."""
+    release = threading.Event()
+    pool = ThreadPoolExecutor(max_workers=1)
+    try:
+        pool.submit(release.wait)  # holds the only thread
+        queued = pool.submit(int)  # not started yet
+        pool.shutdown(wait=False, cancel_futures=True)
+        assert queued.cancelled()
+        assert not wait([queued], timeout=0.2)[0]  # the standard library's wait misses it
+        assert settled(queued, None)  # returns at once (a hang here is the bug)
+        assert not settled(Future(), 0.05)  # one that never ends is not, within its timeout
+    finally:
+        release.set()
 
 
 def test_without_learning_processes_the_work_runs_in_this_thread() -> None:

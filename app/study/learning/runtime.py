@@ -11,7 +11,7 @@ import os
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
-from concurrent.futures import CancelledError, ProcessPoolExecutor, wait
+from concurrent.futures import CancelledError, Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -293,8 +293,7 @@ class ProcessSlots:
                 continue
             try:
                 future = ex.submit(fn, *args)
-                done, _ = wait([future], timeout=self.timeout)
-                if not done:
+                if not settled(future, self.timeout):
                     self._timed_out(slot, ex, fn, key)
                 return future.result()  # its own exceptions (a TimeoutError too) as raised
             except (BrokenProcessPool, CancelledError):  # its process died (or was stopped)
@@ -364,6 +363,17 @@ class ProcessSlots:
                 if proc.is_alive():
                     proc.kill()
                     proc.join(grace)
+
+
+def settled(future: Future, timeout: float | None) -> bool:
+    """Whether ``future`` finished, failed or was cancelled within ``timeout`` seconds (None:
+    waits until it does). Not ``concurrent.futures.wait``: a future that an executor's
+    ``shutdown(cancel_futures=True)`` cancels is never "notified", so ``wait`` would not return
+    for it (with no timeout: never; seen as a hung test when close() raced a submit). A done
+    callback runs on every way a future ends, cancel() included."""
+    ended = threading.Event()
+    future.add_done_callback(lambda _f: ended.set())
+    return ended.wait(timeout)
 
 
 def _process_ready() -> int:
