@@ -168,3 +168,13 @@ def test_a_single_parameter_comparison_still_plots(tmp_path: Path) -> None:
     path = tmp_path / "one.png"
     report.plot_comparison({"only": rows}, path, "one parameter")
     assert path.read_bytes().startswith(PNG)
+
+
+def test_the_per_truth_plot_names_what_r_is(tmp_path: Path, monkeypatch) -> None:  # noqa: ANN001
+    closed = []
+    monkeypatch.setattr(report.plt, "close", closed.append)  # keep the figure to read it
+    runs = {"info": rows_of({0: [0.0, 0.5, 0.8]})}
+    report.plot_truth_curves(runs, tmp_path / "a.png", "")
+    report.plot_truth_curves(runs, tmp_path / "b.png", "", "r up to naming")
+    labels = [fig.axes[0].get_ylabel() for fig in closed]
+    assert labels == ["r (eq. 12)", "r up to naming"]

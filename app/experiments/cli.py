@@ -393,7 +393,9 @@ def summarize(args: argparse.Namespace) -> int:
         report.plot_comparison(runs, args.plot, args.title)
         print(f"wrote {args.plot}")
     if args.curves:
-        report.plot_truth_curves(runs, args.curves, args.title)
+        named = getattr(args, "up_to_naming", False)
+        ylabel = "r up to naming" if named else "r (eq. 12)"
+        report.plot_truth_curves(runs, args.curves, args.title, ylabel)
         print(f"wrote {args.curves}")
     return 0
 

@@ -206,9 +206,11 @@ def wall_time_table(runs: dict[str, Sequence[dict]]) -> str:
     return "\n".join(lines)
 
 
-def plot_truth_curves(runs: dict[str, Sequence[dict]], path: Path, title: str) -> None:
+def plot_truth_curves(
+    runs: dict[str, Sequence[dict]], path: Path, title: str, ylabel: str = "r (eq. 12)"
+) -> None:
     """Per-truth r curves so the spread shows: one panel per run and parameter, a thin line per
-    truth and the mean in bold."""
+    truth and the mean in bold; ``ylabel`` names what r is (e.g. r up to naming)."""
     names = list(runs)
     cols = r_columns(runs[names[0]])
     fig, axes = plt.subplots(
@@ -233,7 +235,7 @@ def plot_truth_curves(runs: dict[str, Sequence[dict]], path: Path, title: str) -
             ax.plot(list(stats), [v[0] for v in stats.values()], color="black", lw=2.2)
             ax.set_title(f"{name}: r({col[2:]})", fontsize=8)
             ax.grid(alpha=0.3)
-        row_axes[0].set_ylabel("r (eq. 12)")
+        row_axes[0].set_ylabel(ylabel)
     for ax in axes[-1]:
         ax.set_xlabel("number of queries")
     axes[0][0].set_ylim(-1.0, 1.0)

@@ -496,6 +496,8 @@ def test_a_job_that_timed_out_twice_is_refused_and_close_kills_a_hung_process(tm
         assert others[1] == 4  # other jobs still run
         # close() with a job hanging: the process is killed after the grace period.
         slots.timeout = None
+        with pytest.raises(JobHungError, match="not run again"):  # still refused, no limit set
+            slots.run(planner_tasks.wait_for, never, None, key=("p", 3))
         ended: list[BaseException] = []
 
         def hang() -> None:

@@ -270,10 +270,7 @@ class ProcessSlots:
     def _run_on(self, i: int | None, fn: Callable[..., Any], *args: Any, key: Any = None) -> Any:  # noqa: ANN401
         with self._lock:
             if key is not None and self._timeouts.get(key, 0) >= HUNG_AFTER:
-                raise JobHungError(
-                    f"this job timed out {HUNG_AFTER} times (over {self.timeout:g} s each); "
-                    "it is not run again"
-                )
+                raise JobHungError(f"this job timed out {HUNG_AFTER} times; it is not run again")
             slot = self._busy.index(min(self._busy)) if i is None else i
             self._busy[slot] += 1
         try:
