@@ -424,3 +424,23 @@ def test_the_prior_bound_is_used_and_recorded(tmp_path):
         norms = np.linalg.norm(samples.reshape(2, 200, 3, 5), axis=-1)
         assert norms.max() <= expect * (1 + 1e-6) and norms.max() > 0.8 * expect
     assert main(["diagnose", str(tmp_path / "two"), "--all"]) == 0
+
+
+def test_runs_in_folders_of_the_same_name_keep_apart(tmp_path, capsys):
+    """`rdyn summarize a/ig b/ig`: two rows each, named by as much of their paths as differs
+    (before, the second run replaced the first under the name "ig")."""
+    from app.experiments.cli import run_names
+
+    first = tmp_path / "a" / "ig"
+    args = ["simulate", "--queries", "4", "--truths", "2", "--samples", "200", "--quiet"]
+    main([*args, "--database-size", "300", "--out", str(first)])
+    second = tmp_path / "b" / "ig"
+    shutil.copytree(first, second)
+    capsys.readouterr()
+    assert main(["summarize", str(first), str(second), "--at", "4"]) == 0
+    table = capsys.readouterr().out
+    assert "| a/ig | w1 |" in table and "| b/ig | w1 |" in table
+    names = run_names([first, second, tmp_path / "c" / "random", first])
+    assert sorted(names.values()) == ["a/ig", "b/ig", "random"]
+    with pytest.raises(SystemExit, match="given twice"):
+        main(["summarize", str(first), str(first / "results.csv"), "--at", "4"])

@@ -369,14 +369,19 @@ def _progress(config: ExperimentConfig, start: float):
 def summarize(args: argparse.Namespace) -> int:
     """Print a Markdown table of several runs and optionally plot them together."""
     runs = {}
+    against = [args.against] if args.against else []
+    names = run_names([_results_csv(p).parent for p in [*args.runs, *against]])
     for path in args.runs:
         csv_path = _results_csv(path)
-        runs[csv_path.parent.name] = report.read_csv(csv_path)
+        name = names[csv_path.parent.resolve()]
+        if name in runs:
+            raise SystemExit(f"{csv_path.parent} is given twice")
+        runs[name] = report.read_csv(csv_path)
         if getattr(args, "up_to_naming", False):
-            runs[csv_path.parent.name] = _up_to_naming(runs[csv_path.parent.name], csv_path)
-    notes = _diagnosis_notes(args.runs, runs, args.exclude_unidentifiable)
+            runs[name] = _up_to_naming(runs[name], csv_path)
+    notes = _diagnosis_notes(args.runs, runs, args.exclude_unidentifiable, names)
     checkpoints = [int(c) for c in args.at.split(",") if c.strip()]
-    baseline = _baseline(args.against, args.runs) if args.against else None
+    baseline = _baseline(args.against, args.runs, names) if args.against else None
     if baseline and getattr(args, "up_to_naming", False):
         baseline = (baseline[0], _up_to_naming(baseline[1], args.against))
     print(report.summary_table(runs, checkpoints))
@@ -418,7 +423,25 @@ def _results_csv(path: Path) -> Path:
     return csv_path
 
 
-def _baseline(path: Path, runs: list[Path]) -> tuple[str, list[dict]]:
+def run_names(folders: list[Path]) -> dict[Path, str]:
+    """A name per run folder (keyed by its resolved path) for the tables: the folder's name,
+    or, where two runs' folders have the same name (``a/ig`` and ``b/ig``), as many of their
+    last path parts as tell them apart."""
+    paths = list(dict.fromkeys(f.resolve() for f in folders))
+    names: dict[Path, str] = {}
+    for path in paths:
+        depth = 1
+        while True:
+            name = "/".join(path.parts[-depth:])
+            clash = [p for p in paths if p != path and "/".join(p.parts[-depth:]) == name]
+            if not clash or depth >= len(path.parts):
+                names[path] = name
+                break
+            depth += 1
+    return names
+
+
+def _baseline(path: Path, runs: list[Path], names: dict[Path, str]) -> tuple[str, list[dict]]:
     """The ``--against`` run, refused unless every run has the same ground truths as it (the
     truths in posterior.npz where both runs kept them, else the same seed and truth count)."""
     base_csv = _results_csv(path)
@@ -437,7 +460,7 @@ def _baseline(path: Path, runs: list[Path]) -> tuple[str, list[dict]]:
                 f"--against: {folder} and {base_csv.parent} were not run on the same truths; "
                 "a paired lead needs runs on the same truths (the same seed and truth count)"
             )
-    return base_csv.parent.name, report.read_csv(base_csv)
+    return names[base_csv.parent.resolve()], report.read_csv(base_csv)
 
 
 def _run_truths(folder: Path) -> tuple[Array | None, tuple | None]:
@@ -453,7 +476,9 @@ def _run_truths(folder: Path) -> tuple[Array | None, tuple | None]:
     return truths, key
 
 
-def _diagnosis_notes(paths: list[Path], runs: dict[str, list[dict]], exclude: bool) -> list[str]:
+def _diagnosis_notes(
+    paths: list[Path], runs: dict[str, list[dict]], exclude: bool, names: dict[Path, str]
+) -> list[str]:
     """One line per run with a diagnosis.json (from ``rdyn diagnose``) naming the diagnosed
     truths and their verdicts; with ``exclude``, unidentifiable truths' rows are dropped."""
     notes = []
@@ -462,12 +487,13 @@ def _diagnosis_notes(paths: list[Path], runs: dict[str, list[dict]], exclude: bo
         diag = folder / "diagnosis.json"
         if not diag.exists():
             continue
+        name = names[folder.resolve()]
         records = json.loads(diag.read_text())
         bad = {rec["truth"] for rec in records if rec["verdict"] == "unidentifiable"}
         listed = ", ".join(f"#{rec['truth']} {rec['verdict']}" for rec in records) or "none"
-        note = f"- {folder.name}: diagnosed truths (rdyn diagnose): {listed}"
+        note = f"- {name}: diagnosed truths (rdyn diagnose): {listed}"
         if exclude and bad:
-            runs[folder.name] = [r for r in runs[folder.name] if int(r["truth"]) not in bad]
+            runs[name] = [r for r in runs[name] if int(r["truth"]) not in bad]
             note += f"; {len(bad)} unidentifiable left out of the tables"
         notes.append(note)
     return notes
