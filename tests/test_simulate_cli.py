@@ -440,7 +440,16 @@ def test_runs_in_folders_of_the_same_name_keep_apart(tmp_path, capsys):
     assert main(["summarize", str(first), str(second), "--at", "4"]) == 0
     table = capsys.readouterr().out
     assert "| a/ig | w1 |" in table and "| b/ig | w1 |" in table
-    names = run_names([first, second, tmp_path / "c" / "random", first])
+    csvs = [first / "results.csv", second / "results.csv", tmp_path / "c" / "random" / "x.csv"]
+    names = run_names([*csvs, first / "results.csv"])
     assert sorted(names.values()) == ["a/ig", "b/ig", "random"]
+    # two CSVs in one folder are told apart by their file names; a symlink keeps its name
+    (tmp_path / "latest").symlink_to(first)
+    two = [first / "results.csv", first / "other.csv", tmp_path / "latest" / "results.csv"]
+    assert list(run_names(two).values()) == ["ig/results.csv", "ig/other.csv"]
+    assert list(run_names([tmp_path / "latest" / "results.csv"]).values()) == ["latest"]
+    shutil.copy(first / "results.csv", first / "other.csv")
+    assert main(["summarize", str(first / "results.csv"), str(first / "other.csv")]) == 0
+    assert "| ig/other.csv | w1 |" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="given twice"):
         main(["summarize", str(first), str(first / "results.csv"), "--at", "4"])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -370,12 +371,12 @@ def summarize(args: argparse.Namespace) -> int:
     """Print a Markdown table of several runs and optionally plot them together."""
     runs = {}
     against = [args.against] if args.against else []
-    names = run_names([_results_csv(p).parent for p in [*args.runs, *against]])
+    names = run_names([_results_csv(p) for p in [*args.runs, *against]])
     for path in args.runs:
         csv_path = _results_csv(path)
-        name = names[csv_path.parent.resolve()]
+        name = names[csv_path.resolve()]
         if name in runs:
-            raise SystemExit(f"{csv_path.parent} is given twice")
+            raise SystemExit(f"{csv_path} is given twice")
         runs[name] = report.read_csv(csv_path)
         if getattr(args, "up_to_naming", False):
             runs[name] = _up_to_naming(runs[name], csv_path)
@@ -423,21 +424,27 @@ def _results_csv(path: Path) -> Path:
     return csv_path
 
 
-def run_names(folders: list[Path]) -> dict[Path, str]:
-    """A name per run folder (keyed by its resolved path) for the tables: the folder's name,
-    or, where two runs' folders have the same name (``a/ig`` and ``b/ig``), as many of their
-    last path parts as tell them apart."""
-    paths = list(dict.fromkeys(f.resolve() for f in folders))
+def run_names(csvs: list[Path]) -> dict[Path, str]:
+    """A name per run for the tables, keyed by its results CSV's resolved path: the run's
+    folder name as given (a symlink keeps its own name), the CSV's file name added where two
+    CSVs share a folder, and as many of the last path parts as tell runs apart where two have
+    the same name (``a/ig`` and ``b/ig``)."""
+    shown: dict[Path, tuple[str, ...]] = {}
+    for csv_path in csvs:
+        key = csv_path.resolve()
+        if key not in shown:
+            shown[key] = Path(os.path.abspath(csv_path)).parts
+    folders = [parts[:-1] for parts in shown.values()]
+    shared = {key: folders.count(parts[:-1]) > 1 for key, parts in shown.items()}
+    parts_of = {key: parts if shared[key] else parts[:-1] for key, parts in shown.items()}
     names: dict[Path, str] = {}
-    for path in paths:
-        depth = 1
-        while True:
-            name = "/".join(path.parts[-depth:])
-            clash = [p for p in paths if p != path and "/".join(p.parts[-depth:]) == name]
-            if not clash or depth >= len(path.parts):
-                names[path] = name
+    for key, parts in parts_of.items():
+        for depth in range(2 if shared[key] else 1, len(parts) + 1):  # folder/file at least
+            name = "/".join(parts[-depth:])
+            others = ("/".join(p[-depth:]) for k, p in parts_of.items() if k != key)
+            if name not in others:
                 break
-            depth += 1
+        names[key] = name
     return names
 
 
@@ -460,7 +467,7 @@ def _baseline(path: Path, runs: list[Path], names: dict[Path, str]) -> tuple[str
                 f"--against: {folder} and {base_csv.parent} were not run on the same truths; "
                 "a paired lead needs runs on the same truths (the same seed and truth count)"
             )
-    return names[base_csv.parent.resolve()], report.read_csv(base_csv)
+    return names[base_csv.resolve()], report.read_csv(base_csv)
 
 
 def _run_truths(folder: Path) -> tuple[Array | None, tuple | None]:
@@ -487,7 +494,7 @@ def _diagnosis_notes(
         diag = folder / "diagnosis.json"
         if not diag.exists():
             continue
-        name = names[folder.resolve()]
+        name = names[_results_csv(path).resolve()]
         records = json.loads(diag.read_text())
         bad = {rec["truth"] for rec in records if rec["verdict"] == "unidentifiable"}
         listed = ", ".join(f"#{rec['truth']} {rec['verdict']}" for rec in records) or "none"

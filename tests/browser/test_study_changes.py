@@ -18,6 +18,18 @@ pytestmark = pytest.mark.timeout(600)  # a hang catcher, generous for a busy mac
 ADMIN_TOKEN = "browser-issue11-admin-token"
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 
+# Counts clips starting to play (clip.js adds "is-playing" to a player when it starts).
+COUNT_PLAYS_JS = """
+window.__clipPlays = 0;
+new MutationObserver((changes) => {
+  for (const c of changes) {
+    if (c.target.classList && c.target.classList.contains("is-playing")
+        && !(c.oldValue || "").split(" ").includes("is-playing")) window.__clipPlays += 1;
+  }
+}).observe(document, {subtree: true, attributes: true, attributeFilter: ["class"],
+                      attributeOldValue: true});
+"""
+
 
 @pytest.fixture(scope="module")
 def server(browser, tmp_path_factory):
@@ -104,11 +116,18 @@ def test_reloading_a_rating_item_keeps_the_ratings_and_watched_marks(new_page, s
         expect(cards.nth(i)).to_have_class(WATCHED, timeout=20_000)
     for i in range(n - 1):  # every car but the last rated, then the page is reloaded
         cards.nth(i).locator(f"label[for=rating-{i}-{i % 7 + 1}]").click()
+    page.add_init_script(COUNT_PLAYS_JS)  # from the reload on: count clips starting to play
     page.reload()
     page.wait_for_selector("section.rating", timeout=STEP_TIMEOUT_MS)
     cards = page.locator(".rating-card")
-    for i in range(n):  # at once, without playing anything again (a clip plays for 5 s)
-        expect(cards.nth(i)).to_have_class(WATCHED, timeout=3_000)
+    for i in range(n):
+        expect(cards.nth(i)).to_have_class(WATCHED)
+    # Watched without playing anything again (clips run at 20x here, so a replay of all of
+    # them would also end within seconds: what is checked is that none started).
+    assert page.evaluate("window.__clipPlays") == 0
+    cards.nth(0).get_by_role("button", name="Play").click()  # the count sees a replay
+    page.wait_for_function("window.__clipPlays >= 1")
+    expect(cards.nth(0)).to_have_class(WATCHED)
     for i in range(n - 1):
         expect(cards.nth(i).locator(f"#rating-{i}-{i % 7 + 1}")).to_be_checked()
     expect(page.locator(".query-actions .status")).to_have_text("To continue, rate 1 more car.")

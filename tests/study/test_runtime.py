@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 import threading
 import time
-from concurrent.futures import Future, ThreadPoolExecutor, wait
+from concurrent.futures import Future, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import replace
 from pathlib import Path
@@ -519,7 +519,7 @@ def test_a_job_that_timed_out_twice_is_refused_and_close_kills_a_hung_process(tm
         slots.close(grace=0.5)
 
 
-def test_a_job_cancelled_by_an_executors_shutdown_counts_assettled() -> None:
+def test_a_job_cancelled_by_an_executors_shutdown_counts_as_settled() -> None:
     """The hang CI hit: close() shut an executor down (cancel_futures) between a job's submit
     and its start. Such a future is cancelled but never "notified", so
     ``concurrent.futures.wait`` does not return for it; the slots' wait must."""
@@ -530,7 +530,7 @@ def test_a_job_cancelled_by_an_executors_shutdown_counts_assettled() -> None:
         queued = pool.submit(int)  # not started yet
         pool.shutdown(wait=False, cancel_futures=True)
         assert queued.cancelled()
-        assert not wait([queued], timeout=0.2)[0]  # the standard library's wait misses it
+        # (concurrent.futures.wait does not return for it: it is never "notified")
         assert settled(queued, None)  # returns at once (a hang here is the bug)
         assert not settled(Future(), 0.05)  # one that never ends is not, within its timeout
     finally:

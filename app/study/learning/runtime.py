@@ -289,9 +289,9 @@ class ProcessSlots:
                     raise
                 continue
             try:
-                future = ex.submit(fn, *args)
-                if not settled(future, self.timeout):
-                    self._timed_out(slot, ex, fn, key)
+                future, limit = ex.submit(fn, *args), self.timeout  # read once
+                if not settled(future, limit):
+                    self._timed_out(slot, ex, fn, key, limit)
                 return future.result()  # its own exceptions (a TimeoutError too) as raised
             except (BrokenProcessPool, CancelledError):  # its process died (or was stopped)
                 self._retire(slot, ex, kill=False)
@@ -300,9 +300,9 @@ class ProcessSlots:
         raise AssertionError("unreachable")
 
     def _timed_out(
-        self, slot: int, ex: ProcessPoolExecutor, fn: Callable[..., Any], key: Any
+        self, slot: int, ex: ProcessPoolExecutor, fn: Callable[..., Any], key: Any, limit: float
     ) -> None:  # noqa: ANN401
-        log.error("a job of %s ran over %s s: its process is stopped", fn, self.timeout)
+        log.error("a job of %s ran over %s s: its process is stopped", fn, limit)
         self._retire(slot, ex, kill=True)
         if key is not None:
             with self._lock:
@@ -311,8 +311,7 @@ class ProcessSlots:
                 while len(self._timeouts) > _HUNG_KEYS:
                     self._timeouts.popitem(last=False)
         raise JobTimeoutError(
-            f"a worker process took over {self.timeout:g} s for one job; it was stopped and "
-            "is replaced"
+            f"a worker process took over {limit:g} s for one job; it was stopped and is replaced"
         )
 
     def pids(self) -> list[int]:
