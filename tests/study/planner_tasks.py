@@ -4,6 +4,7 @@ imports nothing else to run them (a spawned process imports the task's module)."
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 
 
@@ -42,3 +43,8 @@ def wait_for(marker: str, resources: object) -> int:  # noqa: ARG001
 def own_timeout(work: int, resources: object) -> int:  # noqa: ARG001
     """A job that raises TimeoutError itself (not a hang): the error is the job's result."""
     raise TimeoutError(f"the job's own timeout ({work})")
+
+
+def slow_start() -> None:
+    """A worker initializer that takes a while (a process still starting when closed)."""
+    time.sleep(3)

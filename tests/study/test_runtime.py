@@ -519,6 +519,26 @@ def test_a_job_that_timed_out_twice_is_refused_and_close_kills_a_hung_process(tm
         slots.close(grace=0.5)
 
 
+def test_close_while_a_process_starts_stops_it_and_the_waiting_job_gets_an_error() -> None:
+    slots = ProcessSlots(1, planner_tasks.slow_start)  # its start takes 3 s
+    ended: list[str] = []
+
+    def job() -> None:
+        try:
+            slots.run(planner_tasks.where, 1, None)
+        except RuntimeError as exc:  # closed
+            ended.append(str(exc))
+
+    waiting = threading.Thread(target=job)
+    waiting.start()
+    while not slots.pids():  # the process exists, its initializer still running
+        time.sleep(0.001)
+    (pid,) = slots.pids()
+    slots.close(grace=0.5)
+    waiting.join()
+    assert gone(pid) and len(ended) == 1 and "closed" in ended[0]
+
+
 def test_a_job_cancelled_by_an_executors_shutdown_counts_as_settled() -> None:
     """The hang CI hit: close() shut an executor down (cancel_futures) between a job's submit
     and its start. Such a future is cancelled but never "notified", so

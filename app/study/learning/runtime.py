@@ -352,9 +352,12 @@ class ProcessSlots:
         for ex in slots:
             if ex is None:
                 continue
-            procs = _processes_of(ex)
+            # The executor's own table, not a copy: a process a racing job started before the
+            # shutdown is in it too (shutdown drops the executor's reference to it, and no
+            # process starts after shutdown).
+            table = getattr(ex, "_processes", None)
             ex.shutdown(wait=False, cancel_futures=True)
-            for proc in procs:
+            for proc in list((table if table is not None else {}).values()):
                 proc.join(grace)
                 if proc.is_alive():
                     proc.kill()
