@@ -370,6 +370,7 @@ def _progress(config: ExperimentConfig, start: float):
 def summarize(args: argparse.Namespace) -> int:
     """Print a Markdown table of several runs and optionally plot them together."""
     runs = {}
+    named = getattr(args, "up_to_naming", False)  # r up to the naming of the modes
     against = [args.against] if args.against else []
     names = run_names([_results_csv(p) for p in [*args.runs, *against]])
     for path in args.runs:
@@ -378,12 +379,12 @@ def summarize(args: argparse.Namespace) -> int:
         if name in runs:
             raise SystemExit(f"{csv_path} is given twice")
         runs[name] = report.read_csv(csv_path)
-        if getattr(args, "up_to_naming", False):
+        if named:
             runs[name] = _up_to_naming(runs[name], csv_path)
     notes = _diagnosis_notes(args.runs, runs, args.exclude_unidentifiable, names)
     checkpoints = [int(c) for c in args.at.split(",") if c.strip()]
     baseline = _baseline(args.against, args.runs, names) if args.against else None
-    if baseline and getattr(args, "up_to_naming", False):
+    if baseline and named:
         baseline = (baseline[0], _up_to_naming(baseline[1], args.against))
     print(report.summary_table(runs, checkpoints))
     if baseline:
@@ -399,7 +400,6 @@ def summarize(args: argparse.Namespace) -> int:
         report.plot_comparison(runs, args.plot, args.title)
         print(f"wrote {args.plot}")
     if args.curves:
-        named = getattr(args, "up_to_naming", False)
         ylabel = "r up to naming" if named else "r (eq. 12)"
         report.plot_truth_curves(runs, args.curves, args.title, ylabel)
         print(f"wrote {args.curves}")

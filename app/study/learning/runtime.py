@@ -355,9 +355,9 @@ class ProcessSlots:
             # The executor's own table, not a copy: a process a racing job started before the
             # shutdown is in it too (shutdown drops the executor's reference to it, and no
             # process starts after shutdown).
-            table = getattr(ex, "_processes", None)
+            table = _process_table(ex)
             ex.shutdown(wait=False, cancel_futures=True)
-            for proc in list((table if table is not None else {}).values()):
+            for proc in list(table.values()):
                 proc.join(grace)
                 if proc.is_alive():
                     proc.kill()
@@ -390,10 +390,17 @@ def _job_key(work: Any) -> tuple | None:  # noqa: ANN401
     return (type(work).__name__, pid, getattr(work, "iteration", getattr(work, "item_index", None)))
 
 
+def _process_table(ex: ProcessPoolExecutor) -> dict[int, Any]:
+    """An executor's private table of its processes (pid → ``multiprocessing.Process``), the
+    object itself ({} once shut down): the standard library offers no other way to stop a hung
+    worker."""
+    table = getattr(ex, "_processes", None)
+    return table if table is not None else {}
+
+
 def _processes_of(ex: ProcessPoolExecutor) -> list[Any]:
-    """The processes of an executor (``multiprocessing.Process``), from its private table:
-    the standard library offers no other way to stop a hung worker."""
-    return list((getattr(ex, "_processes", None) or {}).values())
+    """The processes of an executor now (see :func:`_process_table`)."""
+    return list(_process_table(ex).values())
 
 
 def _pids_of(ex: ProcessPoolExecutor) -> list[int]:
