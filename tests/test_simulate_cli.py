@@ -283,6 +283,11 @@ def test_learning_quality_machinery_end_to_end(tmp_path, capsys, bias):
     for rec in records:
         for c in ("w1", "w2", "alpha1"):
             assert rec["r_up_to_naming"][c] == pytest.approx(float(last[rec["truth"]][f"rn_{c}"]))
+        # the naming: its entropy (at most ln 2 for two modes) and the best query's information
+        assert 0.0 <= rec["naming_entropy"] <= np.log(2) + 1e-9
+        assert 0.0 <= rec["naming_median_information"] <= rec["naming_best_information"]
+        assert rec["naming_best_information"] <= rec["naming_entropy"] + 1e-6
+        assert sum(rec["naming_shares"]) == pytest.approx(1.0)
     assert main(["summarize", *runs, "--at", "5", "--up-to-naming", "--against", runs[1]]) == 0
     named = capsys.readouterr().out
     mean_rn = np.mean([float(r["rn_w1"]) for r in last.values()])
@@ -405,6 +410,25 @@ def test_mode_jumps_and_alpha_targeting_run_and_are_recorded(tmp_path):
     with pytest.raises(SystemExit, match="ratio > 0"):
         main(args[:-1] + [str(tmp_path / "r"), "--target", "auto", "--alpha-ratio", "0"])
     assert not (tmp_path / "mh").exists() and not (tmp_path / "r").exists()  # nothing written
+
+
+def test_naming_targeting_runs_and_is_recorded(tmp_path):
+    """--target naming at test size: the settings in config.json, the target per row (the
+    naming only once the modes are learned up to it, so "all" or "naming"); bad settings are
+    refused before anything is written."""
+    out = tmp_path / "naming"
+    args = ["simulate", "--queries", "6", "--truths", "1", "--samples", "200", "--quiet"]
+    args += ["--database-size", "150", "--target", "naming", "--naming-weight", "5"]
+    assert main([*args, "--naming-concentration", "0.01", "--out", str(out)]) == 0
+    meta = json.loads((out / "config.json").read_text())
+    assert meta["alpha_target"] == "naming" and meta["naming_weight"] == 5.0
+    assert meta["naming_concentration"] == 0.01
+    targets = [r["target"] for r in read(out / "results.csv")]
+    assert targets[0] == "" and set(targets[1:]) <= {"all", "naming"} and "naming" in targets
+    for bad in (["--naming-weight", "0"], ["--naming-concentration", "2"]):
+        with pytest.raises(SystemExit, match="naming targeting needs"):
+            main([*args, *bad, "--out", str(tmp_path / "bad")])
+    assert not (tmp_path / "bad").exists()
 
 
 def test_the_prior_bound_is_used_and_recorded(tmp_path):

@@ -21,13 +21,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.core.diagnostics import aligned_concentration, naming_groups
 from app.core.kernel import FusedKernel, exact_scores, scores_from_probabilities
 from app.core.model import Array, ModelSpec
 from app.core.parallel import ParallelKernel
 from app.core.samplers import systematic_resample
 
 METHODS = ("volume", "information", "random")
-TARGETS = ("all", "alpha", "auto")  # what information gain is about (see QuerySelector)
+TARGETS = ("all", "alpha", "auto", "naming")  # what information gain is about (QuerySelector)
 __all__ = [
     "METHODS",
     "TARGETS",
@@ -82,17 +83,27 @@ class AlphaTargeting:
     samples alone, so the fused kernel computes it in 1 + ``groups`` passes of total size 2M.
     "auto": "alpha" once w is known relative to α — the mean posterior variance of w's
     coordinates is below ``ratio`` × that of α's — and "all" before.
+    "naming" (k ≥ 2): I(answer; θ) + ``naming_weight`` × I(answer; g), with g the naming of
+    the modes each sample holds (:func:`app.core.diagnostics.naming_groups`), once the modes
+    are learned up to their naming — with the samples renamed to one naming
+    (:func:`~app.core.diagnostics.align_naming`) every mode's ‖E[w_j]‖ / E‖w_j‖ is at least
+    ``concentration`` — and the posterior holds more than one naming; "all" otherwise. By the
+    chain rule I(a; g) = I(a; θ) − Σ_g π_g I_g(a; θ) (1 + the number of namings held passes).
     """
 
     target: str = "all"
     groups: int = 8
     ratio: float = 0.5
+    naming_weight: float = 10.0
+    concentration: float = 0.8
 
     def __post_init__(self) -> None:
         if self.target not in TARGETS:
             raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
         if self.groups < 2 or not self.ratio > 0:
             raise ValueError("alpha targeting needs groups >= 2 and ratio > 0")
+        if not self.naming_weight > 0 or not 0 < self.concentration <= 1:
+            raise ValueError("naming targeting needs naming_weight > 0 and 0 < concentration <= 1")
 
 
 class QuerySelector:
@@ -176,29 +187,73 @@ class QuerySelector:
             idx = int(rng.choice(np.flatnonzero(~excluded)))
             return Selection(idx, float("nan"), np.full(N, np.nan))
         M = theta.shape[0]
-        alpha = self._alpha_targeted(theta, _normalised(weights, M))
-        self.last_target = "alpha" if alpha else "all"
+        target = self._target(theta, _normalised(weights, M))
+        self.last_target = target
         screen = self.screen if isinstance(screen, str) else screen
         if screen is not None and screen.particles < M and screen.candidates < (~excluded).sum():
             normalised = _normalised(weights, M)
-            return self._screened(theta, normalised, excluded, rng, exact, screen, alpha)
-        if alpha:
-            scores = self.alpha_scores(theta, weights, rng, exact=exact)
-        else:
-            scores = self.scores(theta, weights, exact=exact)
+            return self._screened(theta, normalised, excluded, rng, exact, screen, target)
+        scores = self._targeted_scores(theta, weights, target, rng, exact)
         scores[excluded] = np.nan
         return self._best(scores, rng)
 
-    def _alpha_targeted(self, theta: Array, weights: Array) -> bool:
+    def _target(self, theta: Array, weights: Array) -> str:
+        """What this selection's information gain is about: "all", "alpha" or "naming"."""
         t = self.targeting
         if self.method != "information" or self.spec.modes < 2 or t.target == "all":
-            return False
+            return "all"
         if t.target == "alpha":
-            return True
+            return "alpha"
+        if t.target == "naming":
+            return "naming" if self._naming_open(theta, weights) else "all"
         kd = self.spec.modes * self.spec.features
         mean = weights @ theta
         var = weights @ (theta - mean) ** 2
-        return float(var[:kd].mean()) < t.ratio * float(var[kd:].mean())
+        return "alpha" if float(var[:kd].mean()) < t.ratio * float(var[kd:].mean()) else "all"
+
+    def _naming_open(self, theta: Array, weights: Array) -> bool:
+        """The modes are learned up to their naming and the posterior holds several namings."""
+        groups = naming_groups(theta, weights, self.spec)
+        if np.unique(groups).size < 2:
+            return False
+        return aligned_concentration(theta, weights, self.spec) >= self.targeting.concentration
+
+    def _targeted_scores(
+        self,
+        theta: Array,
+        weights: Array | None,
+        target: str,
+        rng: np.random.Generator,
+        exact: bool,
+        rows: Array | None = None,
+    ) -> Array:
+        if target == "alpha":
+            return self.alpha_scores(theta, weights, rng, exact=exact, rows=rows)
+        if target == "naming":
+            return self.naming_scores(theta, weights, exact=exact, rows=rows)
+        return self.scores(theta, weights, exact=exact, rows=rows)
+
+    def naming_scores(
+        self,
+        theta: Array,
+        weights: Array | None,
+        *,
+        exact: bool = False,
+        rows: Array | None = None,
+    ) -> Array:
+        """I(answer; θ) + naming_weight × I(answer; naming) of every query (or of ``rows``),
+        see :class:`AlphaTargeting`."""
+        weights = _normalised(weights, theta.shape[0])
+        groups = naming_groups(theta, weights, self.spec)
+        total = self.scores(theta, weights, exact=exact, rows=rows)
+        within = np.zeros_like(total)
+        for g in np.unique(groups):
+            members = groups == g
+            share = float(weights[members].sum())
+            if members.sum() < 2 or share <= 0:
+                continue  # one sample: no information within the group
+            within += share * self.scores(theta[members], weights[members], exact=exact, rows=rows)
+        return total + self.targeting.naming_weight * (total - within)
 
     def alpha_scores(
         self,
@@ -233,22 +288,16 @@ class QuerySelector:
         rng: np.random.Generator,
         exact: bool,
         screen: Screening,
-        alpha: bool = False,
+        target: str = "all",
     ) -> Selection:
         draws = theta[systematic_resample(weights, rng, screen.particles)]
-        if alpha:
-            coarse = self.alpha_scores(draws, None, rng, exact=exact)
-        else:
-            coarse = self.scores(draws, None, exact=exact)
+        coarse = self._targeted_scores(draws, None, target, rng, exact)
         key = coarse if self.method == "volume" else -coarse
         key[excluded] = np.inf
         top = np.argpartition(key, screen.candidates - 1)[: screen.candidates]
         top.sort()
         scores = np.full(self.features.shape[0], np.nan)
-        if alpha:
-            scores[top] = self.alpha_scores(theta, weights, rng, exact=exact, rows=top)
-        else:
-            scores[top] = self.scores(theta, weights, exact=exact, rows=top)
+        scores[top] = self._targeted_scores(theta, weights, target, rng, exact, rows=top)
         return self._best(scores, rng, screened=int(top.size))
 
 

@@ -7,10 +7,12 @@ Formulas follow Gelman et al., Bayesian Data Analysis (3rd ed.), section 11.4-11
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from app.core.kernel import FusedKernel, exact_scores
 from app.core.metrics import alignment
 from app.core.model import (
     Array,
@@ -139,6 +141,8 @@ class TruthDiagnosis:
     posterior_mean_cos_w: float  # largest cos(E[w_i], E[w_j])
     posterior_concentration: float  # smallest ‖E[w_j]‖ / E‖w_j‖ (≈ 0 near the prior)
     alpha_spread: float  # mean posterior sd / prior sd over α's (and b's) entries
+    # k ≥ 2: how open the naming of the modes still is and what one query could say about it
+    naming: NamingInformation | None = None
     findings: list[str] = field(default_factory=list)
 
     @property
@@ -184,9 +188,34 @@ def align_naming(samples: Array, weights: Array, spec: ModelSpec, rounds: int = 
     and uniform π, e.g. the default).
     """
     samples = np.asarray(samples, dtype=float)
-    wts = np.asarray(weights, dtype=float) / np.sum(weights)
     if spec.modes == 1:
         return samples
+    variants, pick = _naming_pick(samples, weights, spec, rounds)
+    return variants[pick, np.arange(samples.shape[0])]
+
+
+def naming_groups(samples: Array, weights: Array, spec: ModelSpec, rounds: int = 20) -> Array:
+    """(M,): which renaming of its modes :func:`align_naming` gives each sample (0: none, the
+    order of ``itertools.permutations``); samples of the same group name their modes alike."""
+    samples = np.asarray(samples, dtype=float)
+    if spec.modes == 1:
+        return np.zeros(samples.shape[0], dtype=np.intp)
+    return _naming_pick(samples, weights, spec, rounds)[1]
+
+
+def aligned_concentration(samples: Array, weights: Array, spec: ModelSpec) -> float:
+    """The smallest ‖E[w_j]‖ / E‖w_j‖ over the modes once the samples take one naming
+    (:func:`align_naming`): near 1 when every mode's w is learned up to its naming, near 0 for
+    a posterior still spread like the prior."""
+    wts = np.asarray(weights, dtype=float) / np.sum(weights)
+    return _posterior_modes(align_naming(samples, wts, spec), wts, spec)[2]
+
+
+def _naming_pick(
+    samples: Array, weights: Array, spec: ModelSpec, rounds: int
+) -> tuple[Array, Array]:
+    """Every renaming of every sample (O, M, P) and the one :func:`align_naming` picks (M,)."""
+    wts = np.asarray(weights, dtype=float) / np.sum(weights)
     orders = list(itertools.permutations(range(spec.modes)))
     variants = np.stack([relabel_samples(samples, spec, o) for o in orders])  # (O, M, P)
     views = np.stack([_naming_view(v, spec) for v in variants])  # (O, M, V)
@@ -198,7 +227,80 @@ def align_naming(samples: Array, weights: Array, spec: ModelSpec, rounds: int = 
             break
         pick = nearest
         pivot = wts @ views[pick, rows]
-    return variants[pick, rows]
+    return variants, pick
+
+
+ROUNDING_NATS = 1e-12  # information below this is float64 rounding: counted as 0
+FLOAT32_NATS = 1e-5  # ... float32 rounding (the fused kernel), likewise
+
+
+@dataclass(frozen=True)
+class NamingInformation:
+    """How open the naming of the modes still is, and how much one query could settle it.
+
+    The posterior's samples fall into groups by the renaming :func:`align_naming` gives them
+    (:func:`naming_groups`): samples of one group call the same learned mode "mode 1". With
+    g that group, ``entropy`` is H(g) (ln 2 ≈ 0.69 nats when the posterior holds two namings
+    equally, 0 when it holds one) and ``best`` / ``median`` the largest and the median over the
+    database's queries of I(answer; g), exactly: H(Σ_g π_g p_g) − Σ_g π_g H(p_g), with p_g the
+    answer distribution of group g (below the scorer's rounding, ``ROUNDING_NATS`` or
+    ``FLOAT32_NATS``, counted as 0).
+    """
+
+    entropy: float  # nats
+    best: float  # nats, the most informative query of the database about the naming
+    median: float  # nats
+    shares: list[float]  # posterior mass of each group (renaming order)
+
+    @property
+    def queries_at_best_rate(self) -> float:
+        """``entropy`` / ``best``: how many queries as informative as the best one it would take
+        to settle the naming (inf when no query says anything about it)."""
+        if self.entropy <= 0:
+            return 0.0
+        return self.entropy / self.best if self.best > 0 else float("inf")
+
+
+def naming_information(
+    samples: Array,
+    weights: Array,
+    spec: ModelSpec,
+    features: Array,
+    *,
+    max_queries: int | None = None,
+    exact: bool = False,
+) -> NamingInformation:
+    """:class:`NamingInformation` of a posterior (samples (M, P), weights (M,)) on the database
+    ``features`` (N, 2**(s+1) − 1, d), all of it or every ``N // max_queries``-th query.
+
+    By the chain rule I(a; g) = I(a; θ) − Σ_g π_g I(a; θ | g), each term scored by the fused
+    float32 kernel of the query selection (``exact``: the float64 forward recursion).
+    """
+    samples = np.asarray(samples, dtype=float)
+    wts = np.asarray(weights, dtype=float) / np.sum(weights)
+    groups = naming_groups(samples, wts, spec)
+    ids = [g for g in np.unique(groups) if wts[groups == g].sum() > 0]
+    pi = np.array([wts[groups == g].sum() for g in ids])
+    shares = [float(wts[groups == g].sum() / pi.sum()) for g in range(math.factorial(spec.modes))]
+    if len(ids) < 2:
+        return NamingInformation(0.0, 0.0, 0.0, shares)
+    pi = pi / pi.sum()
+    entropy = float(-np.sum(pi * np.log(pi)))
+    step = 1 if max_queries is None else max(1, features.shape[0] // max_queries)
+    feats = np.asarray(features[::step], dtype=float)
+    kernel = None if exact else FusedKernel(feats, spec)
+
+    def information(theta: Array, w: Array) -> Array:
+        if kernel is None:
+            return exact_scores(feats, theta, w, spec, "information")
+        return kernel.scores(theta, w, "information")
+
+    info = information(samples, wts)
+    for g, p in zip(ids, pi, strict=True):
+        members = groups == g
+        info -= p * information(samples[members], wts[members] / p)
+    info[info < (ROUNDING_NATS if exact else FLOAT32_NATS)] = 0.0  # the groups answer alike
+    return NamingInformation(entropy, float(info.max()), float(np.median(info)), shares)
 
 
 def _naming_view(theta: Array, spec: ModelSpec) -> Array:
@@ -251,7 +353,8 @@ def diagnose_truth(
       is at least ``named_r`` and the mean r (w and α) is ``switch_margin`` better than as
       learned:
       the modes were learned, what the answers leave open is only which one is called mode 1
-      (``r_up_to_naming``);
+      (``r_up_to_naming``; ``naming`` says how open that still is and how much the database's
+      most informative query could say about it, :func:`naming_information`);
     * ``mode collapse``: in the posterior samples the modes' w nearly coincide (mean cos ≥
       ``collapse_cos``) although the true modes differ;
     * ``alpha at prior``: the posterior spread of α (and b) is still ``stuck_spread`` or more
@@ -278,6 +381,7 @@ def diagnose_truth(
         **_truth_on_database(truth, spec, features, max_queries, user),
     )
     if k > 1:
+        diag.naming = naming_information(samples, wts, spec, features, max_queries=max_queries)
         diag.findings = _findings(diag, th, user)
     return diag
 

@@ -99,7 +99,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         choices=TARGETS,
         default="all",
         help="information gain about every parameter (all, the paper's), about α only "
-        "(alpha), or about α once w's posterior variance is below --alpha-ratio × α's (auto)",
+        "(alpha), about α once w's posterior variance is below --alpha-ratio × α's (auto), "
+        "or about every parameter plus --naming-weight × about the naming of the modes once "
+        "they are learned up to it and the posterior holds several namings (naming)",
     )
     p.add_argument(
         "--alpha-groups",
@@ -113,6 +115,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=0.5,
         help="--target auto: switch to α once w's mean posterior variance is below this "
         "times α's (default 0.5)",
+    )
+    p.add_argument(
+        "--naming-weight",
+        type=float,
+        default=10.0,
+        help="--target naming: the weight of I(answer; naming) added to I(answer; θ) (default 10)",
+    )
+    p.add_argument(
+        "--naming-concentration",
+        type=float,
+        default=0.8,
+        help="--target naming: aim at the naming once, with the samples renamed to one naming, "
+        "every mode's ||E w_j|| / E||w_j|| is at least this (default 0.8)",
     )
     p.add_argument(
         "--out",
@@ -256,9 +271,15 @@ def simulate(args: argparse.Namespace) -> int:
     if args.mode_jumps is None:  # the default: on for the SMC, the MH has no such move
         args.mode_jumps = args.sampler == "smc"
     try:
-        targeting = AlphaTargeting(args.target, args.alpha_groups, args.alpha_ratio)
+        targeting = AlphaTargeting(
+            args.target,
+            args.alpha_groups,
+            args.alpha_ratio,
+            args.naming_weight,
+            args.naming_concentration,
+        )
     except ValueError as exc:
-        raise SystemExit(f"--target/--alpha-groups: {exc}") from exc
+        raise SystemExit(f"--target/--alpha-groups/--naming-*: {exc}") from exc
     config = ExperimentConfig(
         acquisition=args.acquisition,
         sampler=args.sampler,
@@ -305,6 +326,8 @@ def simulate(args: argparse.Namespace) -> int:
         "alpha_target": args.target,
         "alpha_groups": args.alpha_groups,
         "alpha_ratio": args.alpha_ratio,
+        "naming_weight": args.naming_weight,
+        "naming_concentration": args.naming_concentration,
         "prior_bound": args.prior_bound,
     }
     out: Path = args.out

@@ -99,15 +99,37 @@ def _record(diag: TruthDiagnosis) -> dict:
         "posterior_mean_cos_w": diag.posterior_mean_cos_w,
         "posterior_concentration": diag.posterior_concentration,
         "alpha_spread": diag.alpha_spread,
+        **_naming_record(diag),
     }
+
+
+def _naming_record(diag: TruthDiagnosis) -> dict:
+    """The naming's entropy and the database's most informative query about it (k ≥ 2)."""
+    n = diag.naming
+    if n is None:
+        return {}
+    rate = n.queries_at_best_rate
+    return {
+        "naming_entropy": n.entropy,
+        "naming_best_information": n.best,
+        "naming_median_information": n.median,
+        "naming_shares": n.shares,
+        "naming_queries_at_best_rate": rate if np.isfinite(rate) else None,
+    }
+
+
+def _naming_cell(rec: dict) -> str:
+    if "naming_entropy" not in rec:
+        return "—"
+    return f"{rec['naming_entropy']:.2f} / {rec['naming_best_information']:.3f}"
 
 
 def table(records: list[dict]) -> str:
     """A Markdown table of diagnosed truths."""
     lines = [
         "| truth | r (w…, α…) | relabelled r | r up to naming | verdict | cos(w1*, w2*) | disagree "
-        "| mode share | label gap | post. cos(w) | α spread |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| mode share | label gap | post. cos(w) | α spread | naming H / best I (nats) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for rec in records:
         r = ", ".join(f"{v:.2f}" for v in rec["r"].values())
@@ -120,7 +142,7 @@ def table(records: list[dict]) -> str:
         lines.append(
             f"| {rec['truth']} | {r} | {rr} | {rn} | {verdict} | {rec['truth_cos_w']:.2f} | "
             f"{rec['truth_disagreement']:.2f} | {share} | {gap} | {rec['posterior_cos_w']:.2f} | "
-            f"{rec['alpha_spread']:.2f} |"
+            f"{rec['alpha_spread']:.2f} | {_naming_cell(rec)} |"
         )
     return "\n".join(lines)
 
@@ -143,6 +165,16 @@ def summary(records: list[dict], below: float) -> str:
         f"naming of their modes (finding 'learned up to naming'): {len(named)} ({_ids(named)}); "
         f"missed: {len(missed)} ({_ids(missed)})",
     ]
+    for rec in low:
+        if rec["truth"] in named and rec.get("naming_entropy", 0.0) > 0.0:
+            rate = rec["naming_queries_at_best_rate"]
+            rate = "no query tells anything about it" if rate is None else f"≈ {rate:.0f} queries"
+            lines.append(
+                f"#{rec['truth']}: the naming is still open, H = {rec['naming_entropy']:.2f} nats "
+                f"(ln 2 = 0.69: both namings alike); the database's most informative query about "
+                f"it tells {rec['naming_best_information']:.3f} nats (median "
+                f"{rec['naming_median_information']:.4f}): at the best query's rate {rate}"
+            )
     if len(records) > 1:
         cols = list(records[0]["r_up_to_naming"])
         means = ", ".join(

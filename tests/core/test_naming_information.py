@@ -1,0 +1,127 @@
+"""How open the naming of the modes is, and what one query can say about it
+(app/core/diagnostics.py: naming_groups, naming_information), against a brute-force sum."""
+
+import math
+
+import numpy as np
+import pytest
+
+from app.core.diagnostics import (
+    diagnose_truth,
+    naming_groups,
+    naming_information,
+    relabel,
+    relabel_samples,
+)
+from app.core.model import ModelSpec, answer_probabilities, pack
+
+SPEC = ModelSpec.create(2, 3, 2)
+W = np.array([[3.0, 0.0, 0.5], [0.0, 3.0, -0.5]])
+
+
+def truth_with(a0: float) -> np.ndarray:
+    """A k = 2 truth whose label order α₁[0] > 0 names the modes with strength a0."""
+    return pack(W[None], np.array([[[a0, 0.8, 0.0]]]))[0]
+
+
+def mirror(theta: np.ndarray) -> np.ndarray:
+    """The other naming under the label order: α₁[0]'s sign flipped, the modes renamed back."""
+    flipped = theta.copy()
+    flipped[2 * 3] *= -1.0  # α₁[0] follows w₁ and w₂ (3 features each)
+    return relabel(flipped, SPEC, (1, 0))
+
+
+def around(theta, n, seed, sd=0.05):
+    rng = np.random.default_rng(seed)
+    return theta + sd * rng.standard_normal((n, theta.size))
+
+
+@pytest.fixture(scope="module")
+def database():
+    return np.random.default_rng(0).uniform(-1, 1, size=(300, 7, 3))
+
+
+def brute_force(samples, weights, groups, features):
+    """I(answer; group) per query, summed answer by answer with math.log."""
+    P = answer_probabilities(features, samples, SPEC)  # (N, M, A)
+    wts = weights / weights.sum()
+    out = []
+    for n in range(features.shape[0]):
+        info = 0.0
+        for g in np.unique(groups):
+            pi_g = wts[groups == g].sum()
+            for a in range(P.shape[2]):
+                p_ag = float(wts[groups == g] @ P[n, groups == g, a]) / pi_g
+                p_a = float(wts @ P[n, :, a])
+                if p_ag > 0:
+                    info += pi_g * p_ag * math.log(p_ag / p_a)
+        out.append(info)
+    return np.array(out)
+
+
+def test_two_namings_of_the_same_modes_cannot_be_told_apart(database):
+    # Every sample beside its exact relabelling: the model's probabilities are the same for
+    # both, so no query says anything about which naming holds, and both are equally likely.
+    base = around(truth_with(1.0), 200, seed=1)
+    samples = np.vstack([base, relabel_samples(base, SPEC, (1, 0))])
+    for exact in (True, False):
+        info = naming_information(samples, np.ones(400), SPEC, database, exact=exact)
+        assert info.entropy == pytest.approx(math.log(2), abs=1e-12)
+        assert info.shares == pytest.approx([0.5, 0.5])
+        assert info.best == 0.0 and info.queries_at_best_rate == math.inf
+
+
+def test_information_about_the_naming_matches_a_brute_force_sum(database):
+    truth = truth_with(0.6)
+    samples = np.vstack([around(truth, 120, seed=2), around(mirror(truth), 80, seed=3)])
+    weights = np.random.default_rng(4).uniform(0.5, 1.5, 200)
+    groups = naming_groups(samples, weights, SPEC)
+    assert set(groups[:120]) == {int(groups[0])} and set(groups[120:]) == {1 - int(groups[0])}
+    expected = brute_force(samples, weights, groups, database)
+    info = naming_information(samples, weights, SPEC, database, exact=True)
+    assert info.best == pytest.approx(expected.max(), rel=1e-9)
+    assert info.median == pytest.approx(float(np.median(expected)), rel=1e-9)
+    fused = naming_information(samples, weights, SPEC, database)  # float32, the default
+    assert fused.best == pytest.approx(expected.max(), abs=1e-4)
+    assert fused.median == pytest.approx(float(np.median(expected)), abs=1e-4)
+    every_third = naming_information(samples, weights, SPEC, database, max_queries=100, exact=True)
+    assert every_third.best == pytest.approx(expected[::3].max(), rel=1e-9)
+    share = weights[:120].sum() / weights.sum()
+    assert info.entropy == pytest.approx(
+        -(share * math.log(share)) - (1 - share) * math.log(1 - share)
+    )
+    assert info.queries_at_best_rate == pytest.approx(info.entropy / info.best)
+
+
+def test_a_weak_label_order_leaves_every_query_nearly_uninformative(database):
+    # The smaller the truth's α₁[0], the less its two namings differ on any query.
+    def best(a0):
+        truth = truth_with(a0)
+        samples = np.vstack(
+            [around(truth, 150, seed=5, sd=0.0), around(mirror(truth), 150, 6, 0.0)]
+        )
+        return naming_information(samples, np.ones(300), SPEC, database, exact=True).best
+
+    strong, weak = best(1.5), best(0.05)
+    assert 0 < weak < strong / 20
+    assert best(0.0) < 1e-12  # α₁[0] = 0: the mirror is the same hypothesis renamed
+
+
+def test_one_naming_leaves_nothing_open(database):
+    samples = around(truth_with(1.0), 300, seed=7)
+    info = naming_information(samples, np.ones(300), SPEC, database)
+    assert info.entropy == 0.0 and info.best == 0.0 and info.queries_at_best_rate == 0.0
+    assert info.shares == [1.0, 0.0]
+
+
+def test_the_diagnosis_carries_the_naming_for_two_modes_only(database):
+    truth = truth_with(0.05)
+    mixed = np.vstack([around(truth, 150, seed=8), around(mirror(truth), 150, seed=9)])
+    diag = diagnose_truth(mixed, np.ones(300), truth, SPEC, database)
+    assert diag.naming is not None and diag.naming.entropy > 0.6
+    assert diag.naming.queries_at_best_rate > 10
+    single = ModelSpec.create(1, 3, 2)
+    one = pack(W[:1][None], np.zeros((1, 0, 3)))[0]
+    assert (
+        diagnose_truth(around(one, 50, seed=10), np.ones(50), one, single, database).naming is None
+    )
