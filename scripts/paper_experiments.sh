@@ -6,7 +6,8 @@
 # Environment (for test-sized runs): QUERIES (100), DATABASE_SIZE (10000), SAMPLES (1000),
 # SAMPLERS ("smc mh"), MODE_BIAS=1 adds --mode-bias, PRIOR_BOUND=B passes --prior-bound B
 # (default 5; 1 = runs before issue 15), MODE_JUMPS=0 passes --no-mode-jumps (the SMC's
-# mode jumps are on by default since issue 15), RDYN (.venv/bin/rdyn).
+# mode jumps are on by default since issue 15), TARGET=T passes --target T (information gain's
+# target: all, alpha, auto or naming; the other acquisitions ignore it), RDYN (.venv/bin/rdyn).
 # Writes OUT/summary.md (mean ± SE, worst truth, wall times), OUT/comparison.png (means) and
 # OUT/truths.png (one thin line per truth, mean bold), and OUT/diagnosis.md for the truths
 # whose final r stays below 0.3.
@@ -23,6 +24,7 @@ bias=()
 [ "${MODE_BIAS:-0}" = 1 ] && bias=(--mode-bias)
 [ -n "${PRIOR_BOUND:-}" ] && bias+=(--prior-bound "$PRIOR_BOUND")
 [ "${MODE_JUMPS:-1}" = 0 ] && bias+=(--no-mode-jumps)
+[ -n "${TARGET:-}" ] && bias+=(--target "$TARGET")
 rdyn=${RDYN:-.venv/bin/rdyn}
 mkdir -p "$out"
 run() {
@@ -43,8 +45,9 @@ title="random features, k=2 s=2 d=5, oracle users, $truths truths, seed $seed"
 [ "${MODE_BIAS:-0}" = 1 ] && title="$title, mode bias"
 [ -n "${PRIOR_BOUND:-}" ] && title="$title, prior bound $PRIOR_BOUND"
 [ "${MODE_JUMPS:-1}" = 0 ] && title="$title, no mode jumps"
+[ -n "${TARGET:-}" ] && title="$title, target $TARGET"
 {
-  echo "Seed $seed, $truths truths, $queries queries, database $dbsize, M = $samples"
+  echo "Seed $seed, $truths truths, $queries queries, database $dbsize, M = $samples${TARGET:+, target of information gain: $TARGET}"
   echo
   "$rdyn" summarize "${dirs[@]}" --at "$checkpoints" --plot "$out/comparison.png" \
     --curves "$out/truths.png" --title "$title (mean ± SE)"

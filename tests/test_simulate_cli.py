@@ -327,6 +327,7 @@ def test_paper_experiments_script_takes_truths_and_seed(tmp_path):
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "QUERIES": "3", "DATABASE_SIZE": "150", "SAMPLES": "100"}
     env |= {"SAMPLERS": "smc", "MODE_BIAS": "1", "RDYN": str(Path(sys.executable).parent / "rdyn")}
+    env["TARGET"] = "naming"
     out = tmp_path / "paper"
     subprocess.run(
         ["bash", str(root / "scripts/paper_experiments.sh"), "2", "5", str(out)],
@@ -342,6 +343,7 @@ def test_paper_experiments_script_takes_truths_and_seed(tmp_path):
     assert "## smc-information" in (out / "diagnosis.md").read_text()
     meta = json.loads((out / "smc-random" / "config.json").read_text())
     assert meta["seed"] == 5 and meta["truths"] == 2 and meta["mode_bias"] == 1
+    assert meta["alpha_target"] == "naming" and "target of information gain: naming" in summary
 
 
 def test_driving_experiments_script_takes_truths_seed_and_out(tmp_path):
