@@ -16,6 +16,7 @@ worker processes (:mod:`app.core.parallel`); the float64 forward recursion of
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
@@ -74,7 +75,8 @@ class Screening:
 
 @dataclass(frozen=True)
 class AlphaTargeting:
-    """Information gain about the mode dynamics (α and the biases) only, for ``information``.
+    """What information gain (``information``) is about: every parameter, the mode dynamics
+    (α and the biases) only, or every parameter with the naming of the modes weighted up.
 
     ``target`` "all" (the default everywhere): I(answer; θ). "alpha": I(answer; g(α)), where
     g puts the posterior samples into ``groups`` clusters by their α (and biases) with
@@ -102,7 +104,7 @@ class AlphaTargeting:
             raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
         if self.groups < 2 or not self.ratio > 0:
             raise ValueError("alpha targeting needs groups >= 2 and ratio > 0")
-        if not self.naming_weight > 0 or not 0 < self.concentration <= 1:
+        if not (0 < self.naming_weight < math.inf) or not 0 < self.concentration <= 1:
             raise ValueError("naming targeting needs naming_weight > 0 and 0 < concentration <= 1")
 
 
@@ -112,7 +114,8 @@ class QuerySelector:
     features: (N, 2**(s+1) − 1, d). Scores come from the fused float32 kernel (on ``workers``
     processes when > 1); ``exact=True`` in :meth:`scores` / :meth:`select` uses the float64
     forward recursion instead. ``targeting`` (information gain only; default: about every
-    parameter, the paper's) can aim the selection at α, see :class:`AlphaTargeting`.
+    parameter, the paper's) can aim the selection at α or at the naming of the modes, see
+    :class:`AlphaTargeting`.
     """
 
     def __init__(
@@ -214,7 +217,7 @@ class QuerySelector:
     def _naming_open(self, theta: Array, weights: Array) -> bool:
         """The modes are learned up to their naming and the posterior holds several namings."""
         groups = naming_groups(theta, weights, self.spec)
-        if np.unique(groups).size < 2:
+        if np.unique(groups[weights > 0]).size < 2:
             return False
         return aligned_concentration(theta, weights, self.spec) >= self.targeting.concentration
 
@@ -226,11 +229,12 @@ class QuerySelector:
         rng: np.random.Generator,
         exact: bool,
         rows: Array | None = None,
+        groups: Array | None = None,
     ) -> Array:
         if target == "alpha":
             return self.alpha_scores(theta, weights, rng, exact=exact, rows=rows)
         if target == "naming":
-            return self.naming_scores(theta, weights, exact=exact, rows=rows)
+            return self.naming_scores(theta, weights, exact=exact, rows=rows, groups=groups)
         return self.scores(theta, weights, exact=exact, rows=rows)
 
     def naming_scores(
@@ -240,11 +244,14 @@ class QuerySelector:
         *,
         exact: bool = False,
         rows: Array | None = None,
+        groups: Array | None = None,
     ) -> Array:
         """I(answer; θ) + naming_weight × I(answer; naming) of every query (or of ``rows``),
-        see :class:`AlphaTargeting`."""
+        see :class:`AlphaTargeting`; ``groups`` (M,): each sample's naming
+        (:func:`~app.core.diagnostics.naming_groups` of these samples by default)."""
         weights = _normalised(weights, theta.shape[0])
-        groups = naming_groups(theta, weights, self.spec)
+        if groups is None:
+            groups = naming_groups(theta, weights, self.spec)
         total = self.scores(theta, weights, exact=exact, rows=rows)
         within = np.zeros_like(total)
         for g in np.unique(groups):
@@ -290,8 +297,13 @@ class QuerySelector:
         screen: Screening,
         target: str = "all",
     ) -> Selection:
-        draws = theta[systematic_resample(weights, rng, screen.particles)]
-        coarse = self._targeted_scores(draws, None, target, rng, exact)
+        picked = systematic_resample(weights, rng, screen.particles)
+        draws = theta[picked]
+        # Each draw keeps the naming it has in the whole posterior (a naming holding less than
+        # about 1/particles of the mass may get no draw: then the screening ranks by I(a; θ)
+        # alone, and the rescoring on all the samples still weighs the naming up).
+        groups = naming_groups(theta, weights, self.spec)[picked] if target == "naming" else None
+        coarse = self._targeted_scores(draws, None, target, rng, exact, groups=groups)
         key = coarse if self.method == "volume" else -coarse
         key[excluded] = np.inf
         top = np.argpartition(key, screen.candidates - 1)[: screen.candidates]

@@ -242,7 +242,7 @@ class NamingInformation:
     (:func:`naming_groups`): samples of one group call the same learned mode "mode 1". With
     g that group, ``entropy`` is H(g) (ln 2 ≈ 0.69 nats when the posterior holds two namings
     equally, 0 when it holds one) and ``best`` / ``median`` the largest and the median over the
-    database's queries of I(answer; g), exactly: H(Σ_g π_g p_g) − Σ_g π_g H(p_g), with p_g the
+    database's queries of I(answer; g) = H(Σ_g π_g p_g) − Σ_g π_g H(p_g), with p_g the
     answer distribution of group g (below the scorer's rounding, ``ROUNDING_NATS`` or
     ``FLOAT32_NATS``, counted as 0).
     """

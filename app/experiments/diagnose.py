@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -171,7 +172,8 @@ def summary(records: list[dict], below: float) -> str:
             rate = "no query tells anything about it" if rate is None else f"≈ {rate:.0f} queries"
             lines.append(
                 f"#{rec['truth']}: the naming is still open, H = {rec['naming_entropy']:.2f} nats "
-                f"(ln 2 = 0.69: both namings alike); the database's most informative query about "
+                f"(ln {len(rec['naming_shares'])} = {math.log(len(rec['naming_shares'])):.2f}: "
+                f"all namings alike); the database's most informative query about "
                 f"it tells {rec['naming_best_information']:.3f} nats (median "
                 f"{rec['naming_median_information']:.4f}): at the best query's rate {rate}"
             )

@@ -125,3 +125,15 @@ def test_the_diagnosis_carries_the_naming_for_two_modes_only(database):
     assert (
         diagnose_truth(around(one, 50, seed=10), np.ones(50), one, single, database).naming is None
     )
+
+
+def test_small_but_real_information_survives_the_float32_rounding_floor(database):
+    # α₁[0] = 0.04: the best query tells ~2e-4 nats, 20x the float32 floor; the fused kernel
+    # must report it (not round it to 0) and agree with the float64 recursion.
+    truth = truth_with(0.04)
+    samples = np.vstack([around(truth, 150, seed=5, sd=0.0), around(mirror(truth), 150, 6, 0.0)])
+    exact = naming_information(samples, np.ones(300), SPEC, database, exact=True)
+    fused = naming_information(samples, np.ones(300), SPEC, database)
+    assert 1e-4 < exact.best < 1e-3
+    assert fused.best == pytest.approx(exact.best, abs=3e-6)
+    assert fused.median == pytest.approx(exact.median, abs=3e-6) and fused.median > 0

@@ -10,6 +10,7 @@ from app.core.acquisition import AlphaTargeting, QuerySelector, Screening
 from app.core.diagnostics import aligned_concentration, naming_groups, relabel
 from app.core.model import ModelSpec, answer_probabilities, pack
 from app.core.priors import BoundedUniformPrior
+from app.core.samplers import systematic_resample
 
 SPEC = ModelSpec.create(2, 3, 2)
 W = np.array([[3.0, 0.0, 0.5], [0.0, 3.0, -0.5]])
@@ -115,6 +116,35 @@ def test_the_screened_path_targets_the_naming_too(feats):
     assert rescored.size == 20 and choice.index in rescored
     exact = named.naming_scores(samples, weights, exact=True, rows=rescored)
     np.testing.assert_allclose(choice.scores[rescored], exact)
+
+
+def test_the_screening_stage_ranks_by_the_naming_target_with_the_posteriors_namings(feats):
+    # One candidate: the choice is the screening stage's best. It must be the best of the
+    # naming scores of the draws, each draw keeping its naming in the whole posterior — not
+    # the best of plain information gain on the draws (which differs on this posterior).
+    samples, weights = both_namings(sd=0.6)
+    named = QuerySelector(
+        feats, SPEC, "information", screen=Screening(64, 1), targeting=AlphaTargeting("naming")
+    )
+    choice = named.select(samples, weights, rng=np.random.default_rng(7), exact=True)
+    wts = weights / weights.sum()
+    picked = systematic_resample(wts, np.random.default_rng(7), 64)
+    groups = naming_groups(samples, wts, SPEC)[picked]
+    draws = samples[picked]
+    coarse = named.naming_scores(draws, None, exact=True, groups=groups)
+    plain = named.scores(draws, None, exact=True)
+    assert named.last_target == "naming" and choice.index == int(np.argmax(coarse))
+    assert int(np.argmax(plain)) != choice.index
+
+
+def test_a_naming_without_weight_does_not_switch_the_target_on(feats):
+    samples, weights = both_namings()
+    weights[150:] = 0.0  # the mirror naming's samples carry no weight
+    named = QuerySelector(feats, SPEC, "information", targeting=AlphaTargeting("naming"))
+    plain = QuerySelector(feats, SPEC, "information")
+    b = named.select(samples, weights, rng=np.random.default_rng(3))
+    a = plain.select(samples, weights, rng=np.random.default_rng(3))
+    assert named.last_target == "all" and b.index == a.index
 
 
 @pytest.mark.parametrize(
