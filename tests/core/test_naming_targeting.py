@@ -148,7 +148,14 @@ def test_a_naming_without_weight_does_not_switch_the_target_on(feats):
 
 
 @pytest.mark.parametrize(
-    "bad", [{"naming_weight": 0.0}, {"concentration": 0.0}, {"concentration": 1.5}]
+    "bad",
+    [
+        {"naming_weight": 0.0},
+        {"naming_weight": math.inf},
+        {"naming_weight": math.nan},
+        {"concentration": 0.0},
+        {"concentration": 1.5},
+    ],
 )
 def test_bad_naming_settings_are_refused(bad):
     with pytest.raises(ValueError, match="naming targeting"):
