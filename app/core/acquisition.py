@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.core.diagnostics import aligned_concentration, naming_groups
+from app.core.diagnostics import mode_concentration, naming_alignment, naming_groups
 from app.core.kernel import FusedKernel, exact_scores, scores_from_probabilities
 from app.core.model import Array, ModelSpec
 from app.core.parallel import ParallelKernel
@@ -190,36 +190,42 @@ class QuerySelector:
             idx = int(rng.choice(np.flatnonzero(~excluded)))
             return Selection(idx, float("nan"), np.full(N, np.nan))
         M = theta.shape[0]
-        target = self._target(theta, _normalised(weights, M))
+        target, groups = self._target(theta, _normalised(weights, M))
         self.last_target = target
         screen = self.screen if isinstance(screen, str) else screen
         if screen is not None and screen.particles < M and screen.candidates < (~excluded).sum():
             normalised = _normalised(weights, M)
-            return self._screened(theta, normalised, excluded, rng, exact, screen, target)
-        scores = self._targeted_scores(theta, weights, target, rng, exact)
+            return self._screened(theta, normalised, excluded, rng, exact, screen, target, groups)
+        scores = self._targeted_scores(theta, weights, target, rng, exact, groups=groups)
         scores[excluded] = np.nan
         return self._best(scores, rng)
 
-    def _target(self, theta: Array, weights: Array) -> str:
-        """What this selection's information gain is about: "all", "alpha" or "naming"."""
+    def _target(self, theta: Array, weights: Array) -> tuple[str, Array | None]:
+        """What this selection's information gain is about: "all", "alpha" or "naming" (with
+        each sample's naming, :func:`~app.core.diagnostics.naming_groups`)."""
         t = self.targeting
         if self.method != "information" or self.spec.modes < 2 or t.target == "all":
-            return "all"
+            return "all", None
         if t.target == "alpha":
-            return "alpha"
+            return "alpha", None
         if t.target == "naming":
-            return "naming" if self._naming_open(theta, weights) else "all"
+            groups = self._open_naming(theta, weights)
+            return ("all", None) if groups is None else ("naming", groups)
         kd = self.spec.modes * self.spec.features
         mean = weights @ theta
         var = weights @ (theta - mean) ** 2
-        return "alpha" if float(var[:kd].mean()) < t.ratio * float(var[kd:].mean()) else "all"
+        alpha = float(var[:kd].mean()) < t.ratio * float(var[kd:].mean())
+        return ("alpha" if alpha else "all"), None
 
-    def _naming_open(self, theta: Array, weights: Array) -> bool:
-        """The modes are learned up to their naming and the posterior holds several namings."""
-        groups = naming_groups(theta, weights, self.spec)
+    def _open_naming(self, theta: Array, weights: Array) -> Array | None:
+        """Each sample's naming when the modes are learned up to their naming and the
+        posterior holds several namings with weight; None otherwise."""
+        aligned, groups = naming_alignment(theta, weights, self.spec)
         if np.unique(groups[weights > 0]).size < 2:
-            return False
-        return aligned_concentration(theta, weights, self.spec) >= self.targeting.concentration
+            return None
+        if mode_concentration(aligned, weights, self.spec) < self.targeting.concentration:
+            return None
+        return groups
 
     def _targeted_scores(
         self,
@@ -296,20 +302,21 @@ class QuerySelector:
         exact: bool,
         screen: Screening,
         target: str = "all",
+        groups: Array | None = None,
     ) -> Selection:
         picked = systematic_resample(weights, rng, screen.particles)
         draws = theta[picked]
         # Each draw keeps the naming it has in the whole posterior (a naming holding less than
         # about 1/particles of the mass may get no draw: then the screening ranks by I(a; θ)
         # alone, and the rescoring on all the samples still weighs the naming up).
-        groups = naming_groups(theta, weights, self.spec)[picked] if target == "naming" else None
-        coarse = self._targeted_scores(draws, None, target, rng, exact, groups=groups)
+        drawn = None if groups is None else groups[picked]
+        coarse = self._targeted_scores(draws, None, target, rng, exact, groups=drawn)
         key = coarse if self.method == "volume" else -coarse
         key[excluded] = np.inf
         top = np.argpartition(key, screen.candidates - 1)[: screen.candidates]
         top.sort()
         scores = np.full(self.features.shape[0], np.nan)
-        scores[top] = self._targeted_scores(theta, weights, target, rng, exact, rows=top)
+        scores[top] = self._targeted_scores(theta, weights, target, rng, exact, top, groups)
         return self._best(scores, rng, screened=int(top.size))
 
 

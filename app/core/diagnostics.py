@@ -190,25 +190,39 @@ def align_naming(samples: Array, weights: Array, spec: ModelSpec, rounds: int = 
     samples = np.asarray(samples, dtype=float)
     if spec.modes == 1:
         return samples
+    return naming_alignment(samples, weights, spec, rounds)[0]
+
+
+def naming_alignment(
+    samples: Array, weights: Array, spec: ModelSpec, rounds: int = 20
+) -> tuple[Array, Array]:
+    """:func:`align_naming`'s samples (M, P) and which renaming of its modes each got (M,; 0:
+    none, the order of ``itertools.permutations``): samples of one group name their modes
+    alike."""
+    samples = np.asarray(samples, dtype=float)
+    if spec.modes == 1:
+        return samples, np.zeros(samples.shape[0], dtype=np.intp)
     variants, pick = _naming_pick(samples, weights, spec, rounds)
-    return variants[pick, np.arange(samples.shape[0])]
+    return variants[pick, np.arange(samples.shape[0])], pick
 
 
 def naming_groups(samples: Array, weights: Array, spec: ModelSpec, rounds: int = 20) -> Array:
-    """(M,): which renaming of its modes :func:`align_naming` gives each sample (0: none, the
-    order of ``itertools.permutations``); samples of the same group name their modes alike."""
-    samples = np.asarray(samples, dtype=float)
-    if spec.modes == 1:
-        return np.zeros(samples.shape[0], dtype=np.intp)
-    return _naming_pick(samples, weights, spec, rounds)[1]
+    """(M,): which renaming of its modes :func:`align_naming` gives each sample (see
+    :func:`naming_alignment`)."""
+    return naming_alignment(samples, weights, spec, rounds)[1]
+
+
+def mode_concentration(samples: Array, weights: Array, spec: ModelSpec) -> float:
+    """The smallest ‖E[w_j]‖ / E‖w_j‖ over the modes of the samples as they are named."""
+    wts = np.asarray(weights, dtype=float) / np.sum(weights)
+    return _posterior_modes(np.asarray(samples, dtype=float), wts, spec)[2]
 
 
 def aligned_concentration(samples: Array, weights: Array, spec: ModelSpec) -> float:
-    """The smallest ‖E[w_j]‖ / E‖w_j‖ over the modes once the samples take one naming
-    (:func:`align_naming`): near 1 when every mode's w is learned up to its naming, near 0 for
-    a posterior still spread like the prior."""
-    wts = np.asarray(weights, dtype=float) / np.sum(weights)
-    return _posterior_modes(align_naming(samples, wts, spec), wts, spec)[2]
+    """:func:`mode_concentration` once the samples take one naming (:func:`align_naming`): near
+    1 when every mode's w is learned up to its naming, near 0 for a posterior still spread like
+    the prior."""
+    return mode_concentration(align_naming(samples, weights, spec), weights, spec)
 
 
 def _naming_pick(
