@@ -298,7 +298,7 @@ def answer_check(
     if not row.passed:
         reason = (
             f"attention check {check_index + 1} (after {row.after_query} queries): answered "
-            f"{choice}, the car that leaves the road is {row.expected}"
+            f"{choice}, the car that drives onto the shoulder is {row.expected}"
         )
         screen_out(
             session=session, participant=participant, config=config, kind="attention", reason=reason

@@ -3,7 +3,7 @@
 Who may join: an open study takes real newcomers until it is full (``recruitment``); a pilot
 (the pilot link's key) may join a draft, open or paused study; an admin's preview
 (``start_preview``) any study but a closed one. Everyone already in a study may resume it
-while it is not closed.
+while it is not closed; after it closed, those who finished still see their code.
 """
 
 from __future__ import annotations
@@ -41,8 +41,13 @@ class StudyPausedError(StudyError):
         super().__init__(message)
 
 
+FINISHED_PHASES = ("done", "screened_out")
+"""Phases whose page holds a code for the recruiter: shown even after the study closed."""
+
+
 class StudyClosedError(StudyError):
-    """The study has closed: nobody joins or resumes through the study link."""
+    """The study has closed: nobody joins or resumes through the study link (but those who
+    finished still see their completion or screen-out code)."""
 
     status = 410
 
@@ -97,13 +102,16 @@ def check_page_open(
     """Raise unless the study page may be shown to this visitor; return the cookie's
     participant of the study, if any.
 
-    Closed: StudyClosedError for everyone. Otherwise one of the study's participants (by the
-    study's cookie) sees it; a newcomer as ``check_newcomer`` says (paused: StudyPausedError;
-    full: StudyFullError; a draft: not found, unless ``pilot``).
+    Closed: StudyClosedError for everyone but a participant who finished (``FINISHED_PHASES``:
+    their page shows their code). Otherwise one of the study's participants (by the study's
+    cookie) sees it; a newcomer as ``check_newcomer`` says (paused: StudyPausedError; full:
+    StudyFullError; a draft: not found, unless ``pilot``).
     """
-    if study.status == "closed":
-        raise StudyClosedError(config_of(study).closed_text)
     known = cookie_participant(session=session, study=study, cookie_token=cookie_token)
+    if study.status == "closed":
+        if known is not None and known.phase in FINISHED_PHASES:
+            return known
+        raise StudyClosedError(config_of(study).closed_text)
     if known is None:
         check_newcomer(session=session, study=study, pilot=pilot)
     return known
@@ -148,12 +156,10 @@ def create_or_resume(
     Only an open study that is not full takes new real participants; a pilot (``pilot``: the
     caller checked the pilot key) may also join a draft or paused one; a paused study resumes
     those already in it (StudyPausedError for anyone else); a draft resumes only its pilot and
-    preview participants; a closed one refuses everyone (StudyClosedError). Sessions past the
-    time limit are marked timed out first (``recruitment.mark_timed_out``).
+    preview participants; a closed one refuses everyone (StudyClosedError) but those who
+    finished (``FINISHED_PHASES``), who resume to their code. Sessions past the time limit are
+    marked timed out first (``recruitment.mark_timed_out``).
     """
-    if study.status == "closed":
-        raise StudyClosedError(config_of(study).closed_text)
-    recruitment.mark_timed_out(session=session, study=study)
     external_id = (external_id or "").strip() or None
     from_cookie = cookie_participant(session=session, study=study, cookie_token=cookie_token)
     existing = None
@@ -161,6 +167,11 @@ def create_or_resume(
         existing = by_external_id(session=session, study=study, external_id=external_id)
     elif from_cookie is not None:
         existing = from_cookie
+    if study.status == "closed":
+        if existing is None or existing.phase not in FINISHED_PHASES:
+            raise StudyClosedError(config_of(study).closed_text)
+    else:
+        recruitment.mark_timed_out(session=session, study=study)
     if (
         existing is not None
         and study.status == "draft"

@@ -5,13 +5,16 @@ suspicious-pattern flags of a session (issue 12, item 4).
 queries: check i (0-based) is shown after ``⌊(i+1)·N/(c+1)⌋`` answered queries, clamped to
 1..N−1 (never before the first query, never after the last), so the placement is a function of
 the configuration only (several checks may share a place when c ≥ N). A check is a sub-query
-of the query database whose one option leaves the road (its labelled manoeuvre is
-``drift_shoulder``) while the other keeps its lane (``LANE_KEEPING``); the participant is asked
-"Which car leaves the road?" and the expected answer is the drifting option. The database
-sub-query of each check is drawn from the participant's seed (a permutation of every suitable
-pair, so participants see different checks where the database allows), and so is its screen
-side. A check is a ``CheckAnswer`` row, never a ``ShownSubquery``: it never enters the
-likelihood or the posterior.
+of the query database whose one option is a labelled ``drift_shoulder`` while the other keeps
+its lane (``LANE_KEEPING``). The database's drifts are mild (a third of the car over the line
+for a moment), so a check shows its drifting option re-planned as a deep drift
+(``app.driving.checkdrift``): over half of the car on the grey shoulder, past the solid white
+line, for a second or more, inside the red dashed road edge. The participant is asked
+``ROAD_QUESTION`` and the expected answer is the drifting option. The database sub-query of
+each check is drawn from the participant's seed (a permutation of every suitable pair, so
+participants see different checks where the database allows), and so is its screen side. A
+check is a ``CheckAnswer`` row, never a ``ShownSubquery``: it never enters the likelihood or
+the posterior.
 
 **Comprehension check.** Built-in multiple-choice questions about the task (``COMPREHENSION``),
 options shuffled per participant and attempt; a wrong answer shows the instructions again with
@@ -32,10 +35,14 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.driving import checkdrift
+from app.driving.clips import segment_clip
 from app.driving.dynamics import ASPHALT_HALF_WIDTH, DT, STEPS, lateral_extent
+from app.driving.features import scale_features
 from app.driving.querydb import QueryDatabase
 from app.driving.sampling import MANOEUVRES
-from app.driving.tree import simulate_tree
+from app.driving.scenarios import FAMILIES
+from app.driving.tree import level, node_label
 from app.study.errors import BadInputError
 from app.study.learning import posterior as post
 from app.study.models import CheckAnswer, Participant, ShownSubquery, utcnow
@@ -45,15 +52,14 @@ PURPOSE_ATTENTION = 101  # participant_rng purposes of the checks (apart from le
 PURPOSE_COMPREHENSION = 102
 LANE_KEEPING = ("keep_lane", "speed_up", "brake", "follow")
 """Manoeuvres that keep the lane: the other option of an attention check."""
-ROAD_QUESTION = "Which car drives over the edge line onto the shoulder?"
+ROAD_QUESTION = "Which car drives over the solid white line onto the grey shoulder?"
 ROAD_NOTE = (
-    "This is a check question: watch your car (blue) in A and B. In one of them it crosses "
-    "the red-and-white edge line of the road onto the grey shoulder; choose that one."
+    "This is a check question: watch your car (blue) in A and B. The dark grey road has a "
+    "solid white line along each side; beyond it lies a light grey strip, the shoulder, which "
+    "ends at a red dashed line. In one of A and B your car drives over the solid white line "
+    "until more than half of it is on the light grey shoulder, then comes back; choose that one."
 )
-# A drift is only a fair check when a person can see it: the drifting car's body crosses the
-# edge of the lanes by at least this much (road units; the car is CAR_WIDTH = 0.075 wide, so
-# over a quarter of it), and the other option's car stays this far inside the edge.
-MIN_CROSSING = 0.02
+# The other option's car stays this far (road units) inside the solid white outer lane line.
 MIN_INSIDE = 0.02
 CLIP_MS = STEPS * DT * 1000.0  # a clip's length at normal speed (5 s)
 MIN_SIDE_ANSWERS = 6
@@ -75,7 +81,7 @@ def attention_placements(n_queries: int, checks: int) -> list[int]:
 @dataclass(frozen=True)
 class CheckPair:
     """A database sub-query fit for an attention check: query, context node and the option
-    ("A" = node 2p+1, "B" = 2p+2) that leaves the road."""
+    ("A" = node 2p+1, "B" = 2p+2) that drives onto the shoulder."""
 
     db_query: int
     context: int
@@ -105,30 +111,66 @@ def _signed_outside(states: np.ndarray) -> np.ndarray:
     return np.abs(states[..., 0]) + lateral_extent(states[..., 2]) - ASPHALT_HALF_WIDTH
 
 
-def _visible(db: QueryDatabase, pairs: list[CheckPair]) -> np.ndarray:
-    """Whether each pair's drift is plain to see: the drifting car's body crosses the edge of
-    the lanes by MIN_CROSSING and the other car stays MIN_INSIDE inside it. The trajectories
-    are re-simulated from the database as the clips are, all queries in one batch."""
+def _nodes(pair: CheckPair) -> tuple[int, int]:
+    """(drifting node, lane-keeping node) of a check pair."""
+    first, second = 2 * pair.context + 1, 2 * pair.context + 2
+    return (first, second) if pair.expected == "A" else (second, first)
+
+
+def _check_tree(db: QueryDatabase, pairs: list[CheckPair]):  # noqa: ANN202
+    nodes = np.array([_nodes(c)[0] for c in pairs])
     queries = np.array([c.db_query for c in pairs])
-    tree = simulate_tree(
-        db.scenarios.take(queries),
-        db.controls[queries].astype(np.float64),
-        db.subqueries,
-        keep_states=True,
-    )
+    return checkdrift.check_trees(db, queries, np.array([c.context for c in pairs]), nodes)
+
+
+def _visible(db: QueryDatabase, pairs: list[CheckPair]) -> np.ndarray:
+    """Whether each pair makes a fair check: its re-planned deep drift is plain to see
+    (``checkdrift.plain_drift``) and the other car stays MIN_INSIDE inside the lanes. The
+    trajectories are simulated as the clips are, all queries in one batch."""
+    tree = _check_tree(db, pairs)
     ok = np.zeros(len(pairs), dtype=bool)
     for i, c in enumerate(pairs):
-        drifting = 2 * c.context + (1 if c.expected == "A" else 2)
-        other = 2 * c.context + (2 if c.expected == "A" else 1)
-        crossing = _signed_outside(tree.ego_states[i, drifting]).max()
+        drifting, other = _nodes(c)
+        plain = checkdrift.plain_drift(tree.ego_states[i, drifting], tree.env_states[i, drifting])
         inside = -_signed_outside(tree.ego_states[i, other]).max()
-        ok[i] = crossing >= MIN_CROSSING and inside >= MIN_INSIDE
+        ok[i] = bool(plain) and inside >= MIN_INSIDE
     return ok
 
 
+@lru_cache(maxsize=256)
+def _drift_clip(checksum: str, db: QueryDatabase, pair: CheckPair) -> dict:  # noqa: ARG001
+    drifting, _ = _nodes(pair)
+    tree = _check_tree(db, [pair])
+    raw = tree.raw[0, drifting]
+    extra = {
+        "id": f"{pair.db_query}:{drifting}:check",
+        "query": pair.db_query,
+        "node": drifting,
+        "label": node_label(drifting),
+        "manoeuvre": "drift_shoulder",
+        "check_drift": True,
+    }
+    return segment_clip(
+        tree.ego_states[0, drifting],
+        tree.env_states[0, drifting],
+        raw,
+        scale_features(raw, db.feature_mean, db.feature_std),
+        feature_names=db.feature_names,
+        scenario=FAMILIES[int(db.family[pair.db_query])],
+        t0=level(drifting) * STEPS * DT,
+        extra=extra,
+    )
+
+
+def check_drift_clip(db: QueryDatabase, db_query: int, context: int, expected: str) -> dict:
+    """The clip an attention check shows for its drifting option (``expected``): the deep
+    drift re-planned from the end of ``context`` (``app.driving.checkdrift``)."""
+    return _drift_clip(db.checksum, db, CheckPair(int(db_query), int(context), expected))
+
+
 def check_pairs(db: QueryDatabase) -> tuple[CheckPair, ...]:
-    """Every sub-query of ``db`` whose one option drifts off the road and the other keeps its
-    lane, in database order."""
+    """Every sub-query of ``db`` whose one option is a labelled drift that makes a plain
+    check drift and the other keeps its lane, in database order."""
     return _pairs_of(db.checksum, db)
 
 
@@ -137,9 +179,9 @@ def check_query_db(config: StudyConfig, db: QueryDatabase) -> None:
     has no sub-query to build them from."""
     if config.attention_checks and not check_pairs(db):
         raise BadInputError(
-            "attention_checks: the query database has no sub-query whose one option visibly "
-            "leaves the lanes for the shoulder and the other keeps its lane (a labelled "
-            "drift_shoulder manoeuvre crossing the edge by a quarter of the car's width); "
+            "attention_checks: the query database has no sub-query whose one option is a "
+            "labelled drift_shoulder manoeuvre (re-planned as a deep drift with over half of "
+            "the car on the shoulder for a second) and the other keeps its lane; "
             "set attention_checks to 0 or use a driving query database",
             field="attention_checks",
         )

@@ -144,13 +144,17 @@ def _attention_step(
         session=session, db=db, participant=participant, config=config, index=index
     )
     shown = row.shown
+    options = {o: resources.clip(config, row.db_query, n) for o, n in shown["nodes"].items()}
+    options[row.expected] = quality.check_drift_clip(
+        db, row.db_query, shown["context"], row.expected
+    )
     return {
         "kind": "check",
         "check_index": index,
         "question": shown["question"],
         "note": quality.ROAD_NOTE,
         "context": resources.clip(config, row.db_query, shown["context"]),
-        "options": {o: resources.clip(config, row.db_query, n) for o, n in shown["nodes"].items()},
+        "options": options,
         "left": shown["left"],
     }
 

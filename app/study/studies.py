@@ -275,7 +275,8 @@ class StudyConfig:
     attention_checks: int = setting(
         0, kind="int", low=0, high=10, group="quality", label="Attention checks",
         help="attention checks among the queries (0 = none): a sub-query whose one option "
-        "leaves the road, asked objectively; placed after query floor((i+1)·N/(c+1)), "
+        "drives onto the grey shoulder (over half the car past the solid white line), asked "
+        "objectively; placed after query floor((i+1)·N/(c+1)), "
         "never before the first or after the last; never used for learning",
     )  # fmt: skip
     attention_fail: str = setting(

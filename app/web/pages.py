@@ -50,9 +50,10 @@ def participant_page(slug: str, request: Request, session: SessionDep) -> HTMLRe
     """Render the participant page of a study (recruiter parameters are read by the JS).
 
     The study's participants (by cookie, or by the recruiter id of the link) see it unless it
-    closed or their session timed out; a newcomer only if the study is open and not full, or
-    with a valid pilot link (``?pilot=KEY``) while it is not closed. Everyone else gets a
-    participant-facing page (``study_unavailable.html``) with the study's text for it.
+    closed (those who finished see their code even then) or their session timed out; a
+    newcomer only if the study is open and not full, or with a valid pilot link
+    (``?pilot=KEY``) while it is not closed. Everyone else gets a participant-facing page
+    (``study_unavailable.html``) with the study's text for it.
     """
     study = studies.get(session=session, slug=slug)
     if study is None:
@@ -73,7 +74,9 @@ def participant_page(slug: str, request: Request, session: SessionDep) -> HTMLRe
             status = "paused" if isinstance(exc, participants.StudyPausedError) else "full"
             return _unavailable(request, study, status, exc)
     except participants.StudyClosedError as exc:
-        return _unavailable(request, study, "closed", exc)
+        known = _by_recruiter_id(session, study, request)
+        if known is None or known.phase not in participants.FINISHED_PHASES:
+            return _unavailable(request, study, "closed", exc)
     if known is not None and known.phase == "timed_out":
         text = studies.config_of(study).timed_out_text
         return _unavailable(request, study, "timed_out", recruitment.SessionTimedOutError(text))

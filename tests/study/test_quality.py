@@ -203,28 +203,35 @@ def test_quality_settings_are_checked_naming_the_field() -> None:
 
 
 def test_every_check_drift_is_plain_to_see_and_the_rest_are_left_out(db) -> None:  # noqa: ANN001
-    """A check's drifting car crosses the edge of the lanes by a quarter of its width or more
-    (footprint, from the re-simulated segment as the clip shows it) and the other car stays
-    inside; labelled drifts that barely touch the line are not used as checks."""
-    from app.driving.dynamics import ASPHALT_HALF_WIDTH, lateral_extent
-
-    def beyond(states) -> float:  # noqa: ANN001
-        return float((np.abs(states[:, 0]) + lateral_extent(states[:, 2])).max())
+    """A check pair is a labelled drift against a lane-keeping option whose re-planned deep
+    drift (the clip the check shows) has over half of the car on the shoulder for a second,
+    inside the road edge, and whose other car stays inside the lanes; the rest are left out."""
+    from app.driving import checkdrift
+    from app.driving.dynamics import ASPHALT_HALF_WIDTH, ROAD_HALF_WIDTH, lateral_extent
 
     pairs = set(quality.check_pairs(db))
     drift = MANOEUVRES.index("drift_shoulder")
     keeping = [MANOEUVRES.index(m) for m in quality.LANE_KEEPING]
+    labelled = 0
     for q in range(len(db)):
         for context in range((db.n_nodes - 1) // 2):
             for expected, odd, other in (("A", 1, 2), ("B", 2, 1)):
                 a, b = 2 * context + odd, 2 * context + other
                 if db.manoeuvre[q, a] != drift or db.manoeuvre[q, b] not in keeping:
                     continue
-                ego_a, _ = db.segment_states(q, a)
+                labelled += 1
+                clip = quality.check_drift_clip(db, q, context, expected)
+                ego = np.array(clip["ego"])
+                half = lateral_extent(ego[:, 2])
+                share = np.clip(np.abs(ego[:, 0]) + half - ASPHALT_HALF_WIDTH, 0, 2 * half)
                 ego_b, _ = db.segment_states(q, b)
-                visible = (
-                    beyond(ego_a) - ASPHALT_HALF_WIDTH >= quality.MIN_CROSSING
-                    and ASPHALT_HALF_WIDTH - beyond(ego_b) >= quality.MIN_INSIDE
+                keeps = (np.abs(ego_b[:, 0]) + lateral_extent(ego_b[:, 2])).max()
+                fair = (
+                    (share / (2 * half) >= 0.5).sum() >= 10
+                    and (np.abs(ego[:, 0]) + half).max() <= ROAD_HALF_WIDTH + 1e-6
+                    and not clip["collision"]["any"]
+                    and ASPHALT_HALF_WIDTH - keeps >= quality.MIN_INSIDE
                 )
-                assert (quality.CheckPair(q, context, expected) in pairs) == visible
-    assert pairs and quality.MIN_CROSSING >= 0.25 * 0.075
+                assert (quality.CheckPair(q, context, expected) in pairs) == fair
+    assert pairs and labelled > len(pairs) - 1
+    assert checkdrift.MIN_SHARE >= 0.5 and checkdrift.MIN_STEPS >= 10

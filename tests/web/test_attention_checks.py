@@ -70,11 +70,13 @@ def test_a_check_is_shown_after_its_query_and_blocks_the_next_subquery(make_env)
     assert state["phase"] == "learning" and step["kind"] == "check"
     assert step["check_index"] == 0 and step["question"] == quality.ROAD_QUESTION
     assert step["left"] in "AB" and set(step["options"]) == {"A", "B"}
-    db_query, node = map(int, step["options"]["A"]["id"].split(":"))
-    assert step["options"]["B"]["id"] == f"{db_query}:{node + 1}"
-    assert step["context"]["id"] == f"{db_query}:{(node - 1) // 2}"
-    manoeuvres = {o: c["manoeuvre"] for o, c in step["options"].items()}
     expected = expected_of(env, p.id)
+    db_query, node = map(int, step["options"]["A"]["id"].split(":")[:2])
+    assert step["options"]["B"]["id"].startswith(f"{db_query}:{node + 1}")
+    assert step["context"]["id"] == f"{db_query}:{(node - 1) // 2}"
+    # the drifting option is the check's deep drift, the other the database's clip
+    assert step["options"][expected]["id"].endswith(":check")
+    manoeuvres = {o: c["manoeuvre"] for o, c in step["options"].items()}
     assert manoeuvres[expected] == "drift_shoulder"
     assert manoeuvres["B" if expected == "A" else "A"] in quality.LANE_KEEPING
     (row,) = rows(env, CheckAnswer, participant_id=p.id)
@@ -212,7 +214,7 @@ def test_saving_checks_without_a_suitable_query_database_is_a_422(
     }
     response = client.post("/api/v1/studies", json=body, headers=ADMIN)
     assert response.status_code == 422, response.text
-    assert "attention_checks" in response.text and "leaves" in response.text
+    assert "attention_checks" in response.text and "drift_shoulder" in response.text
     body["config"]["attention_checks"] = 0
     assert client.post("/api/v1/studies", json=body, headers=ADMIN).status_code == 201
     body = {
