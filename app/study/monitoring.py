@@ -1,11 +1,14 @@
-"""Monitoring a running study: time in the current step, stuck participants, the health of the
-planner and selection workers, server errors and a drop-off funnel (issue 12, item 5).
+"""Monitoring a running study: time in the current step, idle and stuck participants, slow
+rating items, the health of the planner and selection workers, server errors and a drop-off
+funnel (issue 12, item 5; issue 27, item 3).
 
 Everything is derived from stored data, so any server process reports the same: a
-participant's progress from their answers (sub-queries, rating items, checks, consent), the
-workers' health from the ``WorkerHeartbeat`` rows that every server process writes
-(``HeartbeatWriter``, started in the app's lifespan) and the errors from ``ServerError`` rows
-(written by the web layer's 5xx handler).
+participant's progress from their answers (sub-queries, rating items, checks, consent), whether
+their page is still open from ``last_seen_at`` (every participant request stamps it, the page's
+heartbeat ``POST /participant/heartbeat`` included), the workers' health from the
+``WorkerHeartbeat`` rows that every server process writes (``HeartbeatWriter``, started in the
+app's lifespan) and the errors from ``ServerError`` rows (written by the web layer's 5xx
+handler).
 """
 
 from __future__ import annotations
@@ -42,7 +45,12 @@ MISSED_BEATS = 3  # a server not seen for more than this many heartbeats is show
 TERMINAL_PHASES = ("done", "declined", "screened_out", "timed_out")
 OUTCOMES = ("declined", "screened_out", "timed_out")
 ROLES = ("server", "selection", "planner")
-POLL_TOLERANCE_S = 2.0  # a request this soon after progress is that progress, not polling
+# The participant page beats every RDYN_PAGE_HEARTBEAT_SECONDS (default 20, at most 30: app.web.
+# settings.PAGE_HEARTBEAT_MAX_SECONDS) while it is open and visible; a participant with no
+# request for 3 beats of the longest period is idle: the page is closed or hidden.
+IDLE_AFTER_S = 90.0
+SLOW_ITEM_SECONDS = 2.0  # a rating item whose planning took longer is listed as slow
+SLOW_ITEMS_LISTED = 20  # the monitoring page lists this many of them, slowest first
 # The cohort of the monitoring page: real participants, the excluded ones included (a
 # screened-out or timed-out participant always has an exclusion; monitoring is about them too).
 MONITORING_COHORT = Cohort(kinds=("real",), include_excluded=True)
@@ -73,8 +81,11 @@ class Progress:
         self.current_query: tuple[int, int] | None = None  # unanswered (query, sub-query)
         self.items_answered = 0
         self.items_stored = 0
+        self.queries_answered = 0  # hierarchical queries with an answered sub-query
+        self.pending_check: int | None = None  # an attention check shown and not answered
         self.practice = False
         self.last_progress: datetime | None = None
+        self.slow_items: list[tuple[int, float]] = []  # (item_index, planning seconds)
 
     def saw(self, moment: datetime | None) -> None:
         """Take ``moment`` as a sign of progress (the latest one counts)."""
@@ -109,16 +120,24 @@ def progress_of(session: Session, people: list[Participant]) -> dict[str, Progre
         mine.saw(answered)
         if answered is None:
             mine.current_query = (q, sub)
+        else:
+            mine.queries_answered = max(mine.queries_answered, q + 1)
     items = session.execute(
-        select(RatingItem.participant_id, RatingItem.created_at, RatingItem.answered_at).where(
-            RatingItem.participant_id.in_(ids)
-        )
+        select(
+            RatingItem.participant_id,
+            RatingItem.item_index,
+            RatingItem.seconds,
+            RatingItem.created_at,
+            RatingItem.answered_at,
+        ).where(RatingItem.participant_id.in_(ids))
     )
-    for pid, created, answered in items:
+    for pid, index, seconds, created, answered in items:
         out[pid].items_stored += 1
         out[pid].items_answered += answered is not None
         out[pid].saw(created)
         out[pid].saw(answered)
+        if (seconds or 0.0) > SLOW_ITEM_SECONDS:
+            out[pid].slow_items.append((index, float(seconds)))
     practice = session.execute(
         select(PracticeAnswer.participant_id, PracticeAnswer.created_at).where(
             PracticeAnswer.participant_id.in_(ids)
@@ -128,19 +147,40 @@ def progress_of(session: Session, people: list[Participant]) -> dict[str, Progre
         out[pid].practice = True
         out[pid].saw(created)
     checks = session.execute(
-        select(CheckAnswer.participant_id, CheckAnswer.shown_at, CheckAnswer.answered_at).where(
-            CheckAnswer.participant_id.in_(ids)
-        )
+        select(
+            CheckAnswer.participant_id,
+            CheckAnswer.kind,
+            CheckAnswer.check_index,
+            CheckAnswer.shown_at,
+            CheckAnswer.answered_at,
+        ).where(CheckAnswer.participant_id.in_(ids))
     )
-    for pid, shown, answered in checks:
+    for pid, kind, index, shown, answered in checks:
         out[pid].saw(shown)
         out[pid].saw(answered)
+        if kind == "attention" and answered is None:
+            pending = out[pid].pending_check
+            out[pid].pending_check = index if pending is None else min(pending, index)
+    for mine in out.values():
+        mine.slow_items.sort()
     return out
+
+
+def queries_reached(p: Participant, progress: Progress) -> int:
+    """How many hierarchical queries were shown to the participant: those with an answer, and
+    the unanswered one unless an attention check stands before it (the next query is stored
+    when the previous one is answered, before a check due there is shown) or the session
+    ended at a check (screened out)."""
+    if p.phase == "screened_out" or progress.pending_check is not None:
+        return progress.queries_answered
+    return progress.queries_shown
 
 
 def current_step(p: Participant, progress: Progress) -> str:
     """The participant's step in words: ``consent``, ``practice``, ``query 3.2``, ``rating 1``."""
     if p.phase == "learning":
+        if progress.pending_check is not None:
+            return f"attention check {progress.pending_check + 1}"
         if progress.current_query is not None:
             q, sub = progress.current_query
             return f"query {q + 1}.{sub}"
@@ -151,16 +191,20 @@ def current_step(p: Participant, progress: Progress) -> str:
 
 
 def participant_monitoring(
-    p: Participant, progress: Progress, *, now: datetime, stuck_after: timedelta
+    p: Participant,
+    progress: Progress,
+    *,
+    now: datetime,
+    stuck_after: timedelta,
+    idle_after: timedelta = timedelta(seconds=IDLE_AFTER_S),
 ) -> dict:
-    """One active participant's row: step, time in it, last seen, polling and stuck."""
+    """One active participant's row: step, time in it, last seen, alive or idle, stuck (alive
+    with no progress for ``stuck_after``, in any step) and their slow rating items."""
     since = progress.last_progress or _aware(p.created_at)
     in_step = max((now - since).total_seconds(), 0.0)
     seen = max((now - _aware(p.last_seen_at)).total_seconds(), 0.0)
-    # still polling: the page made a request after their last progress (a request that made
-    # progress stamps both within moments), within the window
-    after_progress = (_aware(p.last_seen_at) - since).total_seconds() > POLL_TOLERANCE_S
-    polling = after_progress and seen <= stuck_after.total_seconds()
+    # the page is open: a request (its heartbeat or any other) within the idle window
+    alive = seen <= idle_after.total_seconds()
     return {
         "id": p.id,
         "external_id": p.external_id,
@@ -172,8 +216,31 @@ def participant_monitoring(
         "seconds_in_step": round(in_step, 1),
         "last_seen_at": _iso(p.last_seen_at),
         "seconds_since_seen": round(seen, 1),
-        "polling": polling,
-        "stuck": polling and in_step >= stuck_after.total_seconds(),
+        "alive": alive,
+        "idle": not alive,
+        "stuck": alive and in_step >= stuck_after.total_seconds(),
+        "slow_items": len(progress.slow_items),
+    }
+
+
+def slow_items(people: list[Participant], progress: dict[str, Progress]) -> dict:
+    """The rating items whose planning took more than ``SLOW_ITEM_SECONDS`` (stored
+    ``seconds``): their count and the ``SLOW_ITEMS_LISTED`` slowest."""
+    rows = [
+        {
+            "participant_id": p.id,
+            "external_id": p.external_id,
+            "item_index": index,
+            "seconds": round(seconds, 2),
+        }
+        for p in people
+        for index, seconds in progress[p.id].slow_items
+    ]
+    rows.sort(key=lambda row: -row["seconds"])
+    return {
+        "slow_item_seconds": SLOW_ITEM_SECONDS,
+        "n_slow_items": len(rows),
+        "slow_items": rows[:SLOW_ITEMS_LISTED],
     }
 
 
@@ -200,10 +267,11 @@ def reached(p: Participant, progress: Progress, n_queries: int) -> int:
     level = 1
     if p.consented_at is not None or p.phase in ("instructions", "practice", "learning", "rating"):
         level = 3  # consent leads straight to the instructions
-    if progress.practice or p.phase == "practice" or progress.queries_shown:
+    queries = queries_reached(p, progress)
+    if progress.practice or p.phase == "practice" or queries:
         level = 4
-    if progress.queries_shown:
-        level = 4 + min(progress.queries_shown, n_queries)
+    if queries:
+        level = 4 + min(queries, n_queries)
     items = progress.items_answered + (
         p.phase == "rating" or progress.items_stored > progress.items_answered
     )
@@ -306,8 +374,8 @@ def study_monitoring(
     cohort: Cohort = MONITORING_COHORT,
     now: datetime | None = None,
 ) -> dict:
-    """Return a study's monitoring: active participants (time in step, stuck), the funnel,
-    worker health and error counts."""
+    """Return a study's monitoring: active participants (time in step, idle, stuck), slow
+    rating items, the funnel, worker health and error counts."""
     now = now or utcnow()
     config = config_of(study)
     stuck_minutes = int(getattr(config, "stuck_minutes", 10) or 10)
@@ -329,8 +397,11 @@ def study_monitoring(
         "generated_at": now.isoformat(),
         "cohort": {"kinds": list(cohort.kinds), "include_excluded": cohort.include_excluded},
         "stuck_minutes": stuck_minutes,
+        "idle_after_seconds": IDLE_AFTER_S,
         "active": active,
         "n_stuck": sum(1 for row in active if row["stuck"]),
+        "n_idle": sum(1 for row in active if row["idle"]),
+        **slow_items(people, progress),
         "funnel": funnel(people, progress, config),
         "workers": worker_health(session, now=now),
         "heartbeat_seconds": HEARTBEAT_SECONDS,

@@ -98,6 +98,13 @@ def read_state(actor: ActorDep) -> dict:
         return actor.settle()
 
 
+@router.post("/participant/heartbeat", status_code=204)
+def heartbeat(actor: ActorDep) -> Response:  # noqa: ARG001 - authenticating is the work
+    """Say the participant's page is still open: authenticating the request stamps
+    ``last_seen_at`` (one UPDATE, at most every 10 s); no state, no numerical work."""
+    return Response(status_code=204)
+
+
 @router.post("/participant/consent")
 def give_consent(body: ConsentIn, actor: ActorDep) -> dict:
     """Record consent or its refusal and return the new state."""

@@ -8,6 +8,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 PLACEHOLDER_SECRET = "dev-insecure-change-me"
+# monitoring's idle window (app.study.monitoring.IDLE_AFTER_S, 90 s) is 3 beats of this
+PAGE_HEARTBEAT_MAX_SECONDS = 30.0
 
 
 def _setting(default: object, help: str, env: str | None = None) -> object:  # noqa: A002
@@ -56,6 +58,11 @@ class Settings:
     )
     clip_speed: float = _setting(
         1.0, "playback-speed factor rendered into the participant page (tests use e.g. 20)"
+    )
+    page_heartbeat_seconds: float = _setting(
+        20.0,
+        "seconds between the participant page's heartbeats while it is open and visible "
+        "(0 < s <= 30); monitoring shows a participant without a request for 90 s as idle",
     )
     secret_key: str = _setting(
         PLACEHOLDER_SECRET, "secret for signed data; set outside development"
@@ -126,6 +133,10 @@ class Settings:
             raise ValueError("job_timeout must be >= 0 (0: no limit)")
         if self.selection_workers < 1 or self.clip_speed <= 0:
             raise ValueError("selection_workers must be >= 1 and clip_speed > 0")
+        if not 0 < self.page_heartbeat_seconds <= PAGE_HEARTBEAT_MAX_SECONDS:  # NaN too
+            raise ValueError(
+                f"page_heartbeat_seconds must be > 0 and <= {PAGE_HEARTBEAT_MAX_SECONDS:g}"
+            )
         limits = (self.max_body_bytes, self.max_admin_body_bytes, self.max_query_db_bytes)
         if min(limits) < 1 or self.login_max_failures < 1 or self.login_window_seconds < 1:
             raise ValueError("size limits and the login rate limit must be positive")

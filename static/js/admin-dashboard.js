@@ -72,21 +72,41 @@
   function renderMonitoring(m) {
     const panel = document.getElementById("monitoring");
     if (!panel || !m) return;
-    const stuck = panel.querySelector('[data-stat="n_stuck"]');
-    if (stuck) stuck.textContent = String(m.n_stuck);
+    for (const key of ["n_stuck", "n_idle", "n_slow_items"]) {
+      const span = panel.querySelector(`[data-stat="${key}"]`);
+      if (span) span.textContent = String(m[key]);
+    }
     const active = panel.querySelector("table.monitoring-table tbody");
     active.replaceChildren();
     if (!m.active.length) el("td", { colspan: 7, class: "muted" }, el("tr", {}, active), "Nobody is in the study right now.");
     for (const a of m.active) {
-      const tr = el("tr", { "data-stuck": a.stuck ? "true" : "false" }, active);
+      const tr = el("tr", { "data-stuck": a.stuck ? "true" : "false", "data-status": a.stuck ? "stuck" : a.alive ? "alive" : "idle" }, active);
       el("a", { href: `/admin/participants/${encodeURIComponent(a.id)}` }, el("td", {}, tr), a.external_id || a.id.slice(0, 8));
       for (const v of [a.kind, a.condition || "–", a.step, seconds(a.seconds_in_step), `${seconds(a.seconds_since_seen)} ago`]) {
         el("td", {}, tr, v);
       }
       const cell = el("td", {}, tr);
       if (a.stuck) status(cell, "state-abandoned", "stuck");
-      else if (a.polling) status(cell, "state-in_progress", "on the page");
+      else if (a.alive) status(cell, "state-in_progress", "on the page");
       else status(cell, "", "idle");
+      if (a.slow_items) {
+        cell.append(" ");
+        el("span", { class: "state state-declined", "data-slow-items": a.slow_items }, cell, `${a.slow_items} slow item${a.slow_items > 1 ? "s" : ""}`);
+      }
+    }
+    const slow = panel.querySelector("table.slow-items-table tbody");
+    if (slow) {
+      slow.replaceChildren();
+      if (!m.slow_items.length) {
+        el("td", { colspan: 3, class: "muted" }, el("tr", {}, slow), `None: every rating item was planned within ${m.slow_item_seconds} s.`);
+      }
+      for (const item of m.slow_items) {
+        const tr = el("tr", { "data-item": item.item_index }, slow);
+        const who = el("td", {}, tr);
+        el("a", { href: `/admin/participants/${encodeURIComponent(item.participant_id)}` }, who, item.external_id || item.participant_id.slice(0, 8));
+        el("td", {}, tr, item.item_index + 1);
+        el("td", {}, tr, seconds(item.seconds));
+      }
     }
     const total = panel.querySelector('[data-funnel="total"]');
     if (total) total.textContent = String(m.funnel.total);

@@ -18,9 +18,10 @@ from app.study.cohort import Cohort
 from app.study.db import make_engine, make_sessionmaker
 from app.study.learning.runtime import Resources
 from app.study.learning.turn import ParticipantLocks
-from app.study.models import Participant, WorkerHeartbeat
+from app.study.models import Participant, RatingItem, Study, WorkerHeartbeat
 from app.study.studies import StudyConfig
 from app.web.dryrun import DryRunReport
+from app.web.settings import PAGE_HEARTBEAT_MAX_SECONDS
 
 NOW = datetime(2026, 12, 17, 12, 0, tzinfo=UTC)
 N = 3  # queries in these examples
@@ -75,25 +76,69 @@ def test_current_step_in_words() -> None:
     assert monitoring.current_step(person("timed_out"), progress()) == "timed out"
 
 
-def test_stuck_needs_no_progress_for_the_time_and_a_page_that_still_polls() -> None:
-    after = timedelta(minutes=10)
-    stalled = progress(last_progress=NOW - timedelta(minutes=11))
-    row = monitoring.participant_monitoring(person("learning"), stalled, now=NOW, stuck_after=after)
-    assert row["stuck"] and row["polling"] and row["seconds_in_step"] == 660
-    gone = person("learning", last_seen_at=NOW - timedelta(minutes=11))
-    row = monitoring.participant_monitoring(gone, stalled, now=NOW, stuck_after=after)
-    assert not row["stuck"] and not row["polling"]
-    recent = progress(last_progress=NOW - timedelta(minutes=9))
-    row = monitoring.participant_monitoring(person("learning"), recent, now=NOW, stuck_after=after)
-    assert row["polling"] and not row["stuck"]
-    # the request that made the progress is not polling
-    just = person("learning", last_seen_at=NOW - timedelta(minutes=11, seconds=-1))
-    row = monitoring.participant_monitoring(just, stalled, now=NOW, stuck_after=after)
-    assert not row["polling"] and not row["stuck"]
-    # no progress row at all: the time since joining
+def row_of(p: Participant, made: monitoring.Progress, minutes: float = 10) -> dict:
+    return monitoring.participant_monitoring(
+        p, made, now=NOW, stuck_after=timedelta(minutes=minutes)
+    )
+
+
+def test_a_page_that_made_no_request_for_the_idle_window_is_idle() -> None:
+    # watching a clip: the last request was the one that showed it, 80 s ago (no polling)
+    watching = person("learning", last_seen_at=NOW - timedelta(seconds=80))
+    row = row_of(watching, progress(last_progress=NOW - timedelta(seconds=80)))
+    assert row["alive"] and not row["idle"] and not row["stuck"]
+    gone = person("learning", last_seen_at=NOW - timedelta(seconds=91))
+    row = row_of(gone, progress(last_progress=NOW - timedelta(seconds=91)))
+    assert row["idle"] and not row["alive"] and not row["stuck"]
+    assert monitoring.IDLE_AFTER_S >= 3 * PAGE_HEARTBEAT_MAX_SECONDS  # 3 beats of the slowest
+
+
+@pytest.mark.parametrize(
+    ("phase", "made", "step"),
+    [
+        ("consent", {}, "consent"),
+        ("instructions", {}, "instructions"),
+        ("practice", {}, "practice"),
+        ("learning", {"queries_shown": 1, "current_query": (0, 1)}, "query 1.1"),
+        ("learning", {"queries_shown": 2, "queries_answered": 1, "pending_check": 0},
+         "attention check 1"),
+        ("rating", {"queries_shown": 2, "queries_answered": 2, "items_stored": 1}, "rating 1"),
+    ],
+)  # fmt: skip
+def test_stuck_is_an_open_page_without_progress_in_any_step(phase, made, step) -> None:  # noqa: ANN001
+    stalled = progress(last_progress=NOW - timedelta(minutes=11), **made)
+    beating = person(phase, last_seen_at=NOW - timedelta(seconds=20))  # its heartbeat
+    row = row_of(beating, stalled)
+    assert row["step"] == step
+    assert row["stuck"] and row["alive"] and row["seconds_in_step"] == 660
+    # the same stall with the page gone for 5 minutes (within stuck_minutes): idle, not stuck
+    gone = person(phase, last_seen_at=NOW - timedelta(minutes=5))
+    row = row_of(gone, stalled)
+    assert row["idle"] and not row["stuck"]
+    # progress 9 minutes ago: alive, not stuck yet
+    row = row_of(beating, progress(last_progress=NOW - timedelta(minutes=9), **made))
+    assert row["alive"] and not row["stuck"]
+
+
+def test_time_in_step_without_progress_rows_counts_from_joining() -> None:
     fresh = person("consent", created_at=NOW - timedelta(seconds=30))
-    row = monitoring.participant_monitoring(fresh, progress(), now=NOW, stuck_after=after)
-    assert row["seconds_in_step"] == 30 and row["step"] == "consent"
+    row = row_of(fresh, progress())
+    assert row["seconds_in_step"] == 30 and row["step"] == "consent" and row["alive"]
+
+
+def test_a_screened_out_participant_never_reached_the_query_after_the_check() -> None:
+    # the check after query 2 was failed; query 3 had been stored (selected) before the check
+    made = {"practice": True, "queries_shown": 3, "queries_answered": 2, "current_query": (2, 1)}
+    out = person("screened_out", consented_at=NOW)
+    assert monitoring.reached(out, progress(**made), N) == 4 + 2  # query 2, not query 3
+    # on the check now: the same
+    on_check = person("learning", consented_at=NOW)
+    assert monitoring.reached(on_check, progress(pending_check=0, **made), N) == 4 + 2
+    # the check passed: query 3 is on screen
+    assert monitoring.reached(on_check, progress(**made), N) == 4 + 3
+    # screened out by the comprehension check before any query (the first one stored)
+    early = person("screened_out", consented_at=NOW)
+    assert monitoring.reached(early, progress(queries_shown=1), N) == 3
 
 
 @pytest.fixture
@@ -120,6 +165,44 @@ def test_a_server_unseen_for_more_than_three_beats_is_not_alive(sessions) -> Non
     assert health["fresh:1"]["alive"] and health["edge:2"]["alive"]
     assert not health["gone:3"]["alive"]
     assert health["gone:3"]["alive_at"].endswith("+00:00")
+
+
+def test_rating_items_planned_in_more_than_two_seconds_are_listed_as_slow(sessions) -> None:  # noqa: ANN001
+    with sessions() as session:
+        study = session.scalars(select(Study)).one()
+        rows = {}
+        for name, phase in (("P-slow", "rating"), ("P-fast", "rating"), ("P-done", "done")):
+            rows[name] = Participant(study_id=study.id, seed=1, phase=phase, external_id=name)
+            session.add(rows[name])
+        session.flush()
+        for name, index, seconds in (
+            ("P-slow", 0, 34.3),
+            ("P-slow", 1, 2.5),
+            ("P-fast", 0, 0.73),
+            ("P-fast", 1, 2.0),  # at the limit: not slow
+            ("P-done", 0, 4.9),
+        ):
+            session.add(
+                RatingItem(
+                    participant_id=rows[name].id,
+                    item_index=index,
+                    db_query=0,
+                    demo_clip={},
+                    clips=[],
+                    variants={},
+                    seconds=seconds,
+                )
+            )
+        session.commit()
+        data = monitoring.study_monitoring(session=session, study=study)
+    assert data["slow_item_seconds"] == 2.0 and data["n_slow_items"] == 3
+    assert [(r["external_id"], r["item_index"], r["seconds"]) for r in data["slow_items"]] == [
+        ("P-slow", 0, 34.3),
+        ("P-done", 0, 4.9),
+        ("P-slow", 1, 2.5),
+    ]
+    active = {row["external_id"]: row for row in data["active"]}
+    assert active["P-slow"]["slow_items"] == 2 and active["P-fast"]["slow_items"] == 0
 
 
 def test_the_heartbeat_writer_upserts_one_row_per_role(sessions) -> None:  # noqa: ANN001

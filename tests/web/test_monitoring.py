@@ -96,10 +96,10 @@ def test_time_in_step_stuck_and_the_funnel(make_env) -> None:  # noqa: ANN001
     active = {row["external_id"]: row for row in data["active"]}
     assert set(active) == {"P-stalled", "P-left", "P-joined"}
     assert active["P-stalled"]["step"] == "query 1.2"
-    assert active["P-stalled"]["stuck"] is True and active["P-stalled"]["polling"] is True
+    assert active["P-stalled"]["stuck"] is True and active["P-stalled"]["alive"] is True
     assert active["P-stalled"]["seconds_in_step"] >= 19 * 60
     assert active["P-left"]["step"] == "query 1.1"
-    assert active["P-left"]["stuck"] is False and active["P-left"]["polling"] is False
+    assert active["P-left"]["stuck"] is False and active["P-left"]["idle"] is True
     assert active["P-joined"]["step"] == "consent" and active["P-joined"]["stuck"] is False
     assert active["P-joined"]["seconds_in_step"] < 120
     assert data["n_stuck"] == 1 and data["stuck_minutes"] == 5
