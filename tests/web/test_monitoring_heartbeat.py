@@ -2,7 +2,7 @@
 ``POST /participant/heartbeat`` stamps the participant's last-seen time and nothing else, is
 refused (401, nothing changed) without a valid token, and keeps a participant watching a clip
 "alive" in monitoring; a screened-out participant is not counted in the funnel at the query
-stored before their failed check."""
+stored before their failed check; a slow rating item is flagged on the monitoring panel."""
 
 from __future__ import annotations
 
@@ -11,10 +11,11 @@ from datetime import datetime, timedelta
 from sqlalchemy import select, update
 
 from app.study.db import make_sessionmaker
-from app.study.models import CheckAnswer, ShownSubquery, utcnow
+from app.study.models import CheckAnswer, RatingItem, ShownSubquery, utcnow
 from app.study.models import Participant as ParticipantRow
 from tests.web.helpers import ADMIN, SLUG, Participant
 from tests.web.test_attention_checks import answer_query, check_body, expected_of
+from tests.web.test_cohorts import logged_in
 
 HEARTBEAT = "/api/v1/participant/heartbeat"
 MONITORING = f"/api/v1/admin/studies/{SLUG}/monitoring"
@@ -119,3 +120,28 @@ def test_the_funnel_stops_a_screened_out_participant_at_the_failed_check(make_en
     assert data["funnel"]["outcomes"]["screened_out"] == 1
     funnel_on_check = {s["step"]: s["reached"] for s in on_check["funnel"]["steps"]}
     assert funnel_on_check["query 2"] == 0
+
+
+def test_a_slow_rating_item_is_flagged_on_the_monitoring_panel(env) -> None:  # noqa: ANN001
+    p = Participant(env.client(), "P-rating")
+    p.to_learning()
+    for _ in range(4):
+        p.answer_current("A")
+    step = p.state()["step"]
+    assert step["kind"] == "rating"
+    with make_sessionmaker(env.engine)() as session:  # as the 34.3 s item of issue 27
+        session.execute(
+            update(RatingItem).where(RatingItem.participant_id == p.id).values(seconds=34.3)
+        )
+        session.commit()
+    data = env.client().get(MONITORING, headers=ADMIN).json()
+    assert data["n_slow_items"] == 1
+    assert data["slow_items"] == [
+        {"participant_id": p.id, "external_id": "P-rating", "item_index": 0, "seconds": 34.3}
+    ]
+    (row,) = data["active"]
+    assert row["slow_items"] == 1 and row["step"] == "rating 1"
+    page = logged_in(env).get(f"/admin/studies/{SLUG}").text
+    assert '<span data-stat="n_slow_items">1</span> slow rating items' in page
+    assert 'data-slow-items="1">1 slow item</span>' in page
+    assert '<tr data-item="0">' in page and "34.3 s" in page
