@@ -306,3 +306,76 @@ def recruitment_info(session: Session, study: Study, base_url: str) -> dict:
         "max_minutes": config.max_minutes,
         "time_estimate": time_estimate(session=session, study=study),
     }
+
+
+# --- what to do on the recruiter's site (the end pages, issue 27) ----------------------------
+
+
+def recruiter_of(participant: Participant) -> str | None:
+    """Where the participant came from, by the link's parameters: ``"prolific"``
+    (``PROLIFIC_PID``), ``"mturk"`` (``workerId``) or None (a plain link)."""
+    params = participant.params if isinstance(participant.params, dict) else {}
+    if params.get("PROLIFIC_PID"):
+        return "prolific"
+    if params.get("workerId"):
+        return "mturk"
+    return None
+
+
+SCREENED_OUT_INSTRUCTIONS = {
+    ("prolific", True): (
+        "Submit the study on Prolific with this screen-out code: enter it where Prolific asks "
+        "for a completion code{button}. It tells Prolific you were screened out, not that you "
+        "failed: you will not be rejected."
+    ),
+    ("prolific", False): (
+        "Return the study on Prolific (the 'Return' button, or 'Stop without completing'): "
+        "you will not be rejected."
+    ),
+    ("mturk", True): "Paste this code into the HIT on Mechanical Turk and submit the HIT.",
+    ("mturk", False): "Return the HIT on Mechanical Turk: you will not be rejected.",
+    (None, True): "Keep this code: the researchers may ask you for it. You may close this page.",
+    (None, False): "You may close this page.",
+}
+DONE_INSTRUCTIONS = {
+    ("prolific", True): (
+        "Prolific opens in a few seconds with this code filled in, which submits the study. "
+        "If it does not, enter the code on Prolific where it asks for a completion code."
+    ),
+    ("prolific", False): (
+        "Submit the study on Prolific with this completion code: enter it where Prolific asks "
+        "for a completion code."
+    ),
+    ("mturk", True): "You are taken back to Mechanical Turk in a few seconds to submit the HIT.",
+    ("mturk", False): "Paste this code into the HIT on Mechanical Turk and submit the HIT.",
+    (None, True): "You are taken back to the site you came from in a few seconds.",
+    (None, False): "Keep this code: the researchers may ask you for it. You may close this page.",
+}
+DECLINED_INSTRUCTIONS = {
+    "prolific": (
+        "Please return the study on Prolific (the 'Return' button, or 'Stop without "
+        "completing') so that your place goes to someone else; you will not be rejected."
+    ),
+    "mturk": "Please return the HIT on Mechanical Turk so that it goes to someone else.",
+    None: "You can close this page now.",
+}
+
+
+def screened_out_instruction(recruiter: str | None, *, code: str | None, url: str | None) -> str:
+    """The one thing a screened-out participant does next on their recruiter's site: submit
+    the screen-out code where there is one (Prolific's screened-out completion code), else
+    return the study."""
+    text = SCREENED_OUT_INSTRUCTIONS[(recruiter, bool(code))]
+    return text.replace(
+        "{button}", ", or use the button below, which does it for you" if url else ""
+    )
+
+
+def done_instruction(recruiter: str | None, *, redirect: bool) -> str:
+    """What a participant who finished does next with their completion code."""
+    return DONE_INSTRUCTIONS[(recruiter, redirect)]
+
+
+def declined_instruction(recruiter: str | None) -> str:
+    """What a participant who declined consent does next."""
+    return DECLINED_INSTRUCTIONS[recruiter]

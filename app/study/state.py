@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from sqlalchemy.orm import Session
 
-from app.study import quality
+from app.study import quality, recruitment
 from app.study.flow import (
     answered_query_count,
     comprehension_attempts,
@@ -35,12 +35,11 @@ def get_state(*, session: Session, resources: Resources, participant: Participan
     done = answered_query_count(session=session, participant_id=participant.id, s=config.subqueries)
     step: dict
     if phase == "consent":
-        from app.study.recruitment import consent_text  # issue 12: {minutes} filled in
-
-        text = consent_text(session=session, participant=participant, config=config)
+        text = recruitment.consent_text(session=session, participant=participant, config=config)
         step = {"kind": "consent", "title": config.consent_title, "text": text}
     elif phase == "declined":
-        step = {"kind": "declined", "text": config.declined_text}
+        instruction = recruitment.declined_instruction(recruitment.recruiter_of(participant))
+        step = {"kind": "declined", "text": config.declined_text, "instruction": instruction}
     elif phase == "instructions":
         example = resources.clip(config, config.example_query, 0)
         step = {"kind": "instructions", "text": config.instructions_text, "example": example}
@@ -52,15 +51,18 @@ def get_state(*, session: Session, resources: Resources, participant: Participan
         step = _attention_step(session, resources, config, participant, done)
         step = step or _subquery_step(session, resources, config, participant)
     elif phase == "screened_out":
-        step = screened_out_step(config)
+        step = screened_out_step(config, participant)
     elif phase == "rating":
         step, done, total = _rating_step(session, participant)
         total = config.n_ratings
     else:
+        url = redirect_url(config, participant.completion_code)
+        recruiter = recruitment.recruiter_of(participant)
         step = {
             "kind": "done",
             "completion_code": participant.completion_code,
-            "redirect_url": redirect_url(config, participant.completion_code),
+            "redirect_url": url,
+            "instruction": recruitment.done_instruction(recruiter, redirect=url is not None),
         }
     return {"phase": phase, "progress": {"done": done, "total": total}, "step": step}
 
@@ -122,12 +124,23 @@ def _rating_step(session: Session, participant: Participant) -> tuple[dict, int,
     return step, rated, len(items)
 
 
-def screened_out_step(config: StudyConfig) -> dict:
-    """The page of a participant screened out by a check: thanks, the screen-out code and
-    the recruiter's link (``screen_out_url`` with ``{code}`` filled in), never a rejection."""
+def screened_out_step(config: StudyConfig, participant: Participant) -> dict:
+    """The page of a participant screened out by a check: thanks, the screen-out code, the
+    recruiter's link (``screen_out_url`` with ``{code}`` filled in) and one instruction for
+    the participant's recruiter (submit the code, or return the study without one), never a
+    rejection."""
     code = config.screen_out_code
     url = config.screen_out_url.replace("{code}", code or "") if config.screen_out_url else None
-    return {"kind": "screened_out", "text": config.screened_out_text, "code": code, "url": url}
+    recruiter = recruitment.recruiter_of(participant)
+    instruction = recruitment.screened_out_instruction(recruiter, code=code, url=url)
+    return {
+        "kind": "screened_out",
+        "text": config.screened_out_text,
+        "code": code,
+        "url": url,
+        "recruiter": recruiter,
+        "instruction": instruction,
+    }
 
 
 def _attention_step(

@@ -45,9 +45,8 @@ INSTRUCTIONS_TEXT = (
 )
 SCREENED_OUT_TEXT = (
     "Thank you for your time. Your answers to a check question mean this study is not a good "
-    "fit, so it ends here. Please RETURN the study on Prolific (do not submit it): you will "
-    "not be rejected."
-)
+    "fit, so it ends here."
+)  # what to do next on the recruiter's site follows it (recruitment.screened_out_instruction)
 ACQUISITIONS = METHODS  # the core's list: one list of acquisitions
 TRANSITION_KINDS = ("uniform", "identity", "band")  # or a k×k matrix
 MAX_TEXT = 20_000
@@ -209,7 +208,7 @@ class StudyConfig:
         label="Instructions", help="shown with the example clip",
     )  # fmt: skip
     declined_text: str = setting(
-        "Thank you. You chose not to take part; you may close this page.", kind="text",
+        "Thank you. You chose not to take part.", kind="text",
         high=MAX_TEXT, group="texts", rows=2, label="Text after declining",
         help="shown after declining",
     )  # fmt: skip

@@ -343,6 +343,7 @@
       });
       children.push(el("p", { text: "Your completion code:" }), el("div", { class: "code-row" }, [code, copy]));
     }
+    if (step.instruction) children.push(el("p", { class: "next-step", text: step.instruction }));
     let timer = null;
     const target = step.redirect_url ? safeRedirect(step.redirect_url) : null;
     if (target) {
@@ -367,9 +368,11 @@
   }
 
   // Screened out by a check: thanks, the screen-out code and a link back to the recruiter;
-  // never a rejection (the text asks the participant to return the study).
+  // never a rejection. step.instruction says the one thing to do on the recruiter's site
+  // (submit the code where there is one, else return the study).
   function screenedOut(app, step) {
     const children = [el("h1", { text: "Thank you" }), richText(step.text)];
+    const next = step.instruction ? el("p", { class: "next-step", text: step.instruction }) : null;
     if (step.code) {
       const code = el("code", { class: "screen-out-code", text: step.code });
       const copy = button("Copy code", "button-secondary button-small", { "data-action": "copy" });
@@ -381,11 +384,13 @@
           copy.textContent = "Select the code to copy it";
         }
       });
-      children.push(el("p", { text: "Your code:" }), el("div", { class: "code-row" }, [code, copy]));
+      children.push(el("p", { text: "Your screen-out code:" }), el("div", { class: "code-row" }, [code, copy]));
     }
+    if (next) children.push(next);
     const target = step.url ? safeRedirect(step.url) : null;
     if (target) {
-      children.push(el("div", { class: "actions" }, [el("a", { href: target, class: "button button-primary", text: "Back to the recruitment site" })]));
+      const label = step.code && step.recruiter === "prolific" ? "Submit the code on Prolific" : "Back to the recruitment site";
+      children.push(el("div", { class: "actions" }, [el("a", { href: target, class: "button button-primary", text: label })]));
     }
     const view = simpleView(app, children);
     app.firstElementChild.dataset.stepKind = "screened_out";
@@ -396,7 +401,7 @@
     return simpleView(app, [
       el("h1", { text: "Thank you" }),
       richText(step.text || "You chose not to take part. Nothing more is stored."),
-      el("p", { text: "You can close this page now." }),
+      el("p", { class: "next-step", text: step.instruction || "You can close this page now." }),
     ]);
   }
 

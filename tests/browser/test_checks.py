@@ -84,9 +84,11 @@ def test_a_failed_attention_check_shows_the_screen_out_page(new_page, server, ar
     wrong = "B" if expected_answer(db, p.pid) == "A" else "A"
     p.choose_option(wrong)
     assert p.screen_out_code() == "SCRN42"
-    link = page.get_by_role("link", name="Back to the recruitment site")
+    link = page.get_by_role("link", name="Submit the code on Prolific")
     expect(link).to_have_attribute("href", PROLIFIC_URL.format(code="SCRN42"))
-    expect(page.locator("#app")).to_contain_text("RETURN the study")
+    # one instruction: a code is submitted on Prolific, so nothing says "return"
+    expect(page.locator("#app")).to_contain_text("Submit the study on Prolific with this")
+    expect(page.locator("#app")).not_to_contain_text("return", ignore_case=True)
     expect(page.locator("#app")).not_to_contain_text("checks")  # the internal name
     page.screenshot(path=artifacts / "screened-out.png", full_page=True)
     page.reload()

@@ -189,7 +189,8 @@ def test_the_researcher_runs_an_online_study_from_pilot_to_export(new_page, serv
     to_learning(p1)
     finish(p1, db, pass_check=False)
     assert p1.screen_out_code().strip() == SCREEN_OUT
-    expect(p1.page.locator("#app")).to_contain_text("return the study", ignore_case=True)
+    expect(p1.page.locator("#app")).to_contain_text("Submit the study on Prolific")
+    expect(p1.page.locator("#app")).not_to_contain_text("return", ignore_case=True)
 
     # --- P2 completes; P3 stalls (flagged stuck while the page polls), then finishes ---
     p2 = Participant(new_page(), url, pid="P2", slug=SLUG)

@@ -131,7 +131,8 @@ def test_a_failed_check_screens_out_with_the_code_and_link(make_env) -> None:  #
     shown = state["step"]
     assert shown["kind"] == "screened_out" and shown["code"] == "SCRN01"
     assert shown["url"] == "https://app.prolific.com/submissions/complete?cc=SCRN01"
-    assert "RETURN" in shown["text"] and "reject" in shown["text"]
+    assert "return" not in shown["text"].lower()  # what to do next is the instruction's
+    assert shown["recruiter"] is None and "Keep this code" in shown["instruction"]
     assert "Test study" not in str(state)  # the internal name is never shown
     (exclusion,) = rows(env, Exclusion, participant_id=p.id)
     assert exclusion.rule == "attention_check" and wrong in exclusion.reason
