@@ -10,12 +10,13 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.study import admin, analysis, monitoring
+from app.study import admin, analysis, exports, flow, monitoring
 from app.study.cohort import Cohort, cohort_filter, kind_of
 from app.study.errors import NotFoundError
 from app.study.learning import snapshots
 from app.study.learning.runtime import Resources, model_spec
 from app.study.models import (
+    CheckAnswer,
     Exclusion,
     Participant,
     PosteriorSnapshot,
@@ -27,7 +28,7 @@ from app.study.studies import StudyConfig, config_of, participant_config
 
 STATES = admin.STATES  # started … completed, declined, screened_out, timed_out, abandoned
 EXPORTS = ("participants", "subqueries", "ratings", "posteriors")  # long format
-MORE_EXPORTS = ("summary", "events")  # one row per participant; the per-trial event log
+MORE_EXPORTS = ("summary", "events", "checks")  # per participant; per event; per check shown
 GROUPS = ("real", "pilot", "simulated")  # the dashboard's panels (preview: never shown)
 
 
@@ -270,7 +271,8 @@ def _answers(session: Session, participant_id: str) -> list[dict]:
             "context_node": r.context_node,
             "nodes": {"A": r.node_a, "B": r.node_b},
             "left": r.left,
-            "choice": r.choice,
+            "choice": r.choice,  # the tree option (A = node 2p+1): the model's
+            "choice_on_screen": r.choice and flow.screen_label(r.choice, r.left),
             "side_chosen": None
             if r.choice is None
             else ("left" if r.choice == r.left else "right"),
@@ -383,7 +385,23 @@ def participant_detail(
         "posterior_means": means,
         "diagnostics": _diagnostics(snapshots),
         "ratings": _ratings(session, participant.id),
+        "checks": _checks(session, participant.id),
     }
+
+
+def _checks(session: Session, participant_id: str) -> list[dict]:
+    """The participant's attention checks and comprehension questions as shown and answered
+    (the rows of the checks export)."""
+    stmt = select(CheckAnswer).where(CheckAnswer.participant_id == participant_id)
+    rows = session.scalars(stmt.order_by(CheckAnswer.kind, CheckAnswer.check_index))
+    return [
+        {**exports.check_row(c), "shown_at": _iso(c.shown_at), "answered_at": _iso(c.answered_at)}
+        for c in rows
+    ]
+
+
+def _iso(t: datetime | None) -> str | None:
+    return None if t is None else _utc(t).isoformat()
 
 
 def _exclusion_of(session: Session, participant: Participant) -> Exclusion | None:

@@ -11,6 +11,7 @@ import csv
 import io
 import json
 import math
+import re
 from collections.abc import Iterator
 from datetime import UTC, datetime
 
@@ -22,6 +23,7 @@ from app.driving.querydb import QueryDatabase
 from app.study import admin
 from app.study.cohort import REAL, Cohort, cohort_filter, kind_of
 from app.study.errors import BadInputError, NotFoundError
+from app.study.flow import screen_label
 from app.study.learning import snapshots
 from app.study.learning.runtime import Resources, model_spec
 from app.study.models import (
@@ -35,9 +37,9 @@ from app.study.models import (
     ShownSubquery,
     Study,
 )
-from app.study.studies import config_of
+from app.study.studies import config_of, participant_config
 
-KINDS = ("participants", "subqueries", "ratings", "posteriors", "events", "summary")
+KINDS = ("participants", "subqueries", "ratings", "posteriors", "events", "summary", "checks")
 LONG_KINDS = KINDS[:4]  # the dashboard's long-format exports, as before issue 12
 FORMATS = ("csv", "json")
 PAGE = 50
@@ -82,7 +84,7 @@ class Export:
         self.spec = model_spec(self.config)
         self.db: QueryDatabase = resources.query_db(self.config)
         self.features = list(self.db.feature_names)
-        self.params = self.spec.parameter_names()
+        self.params = named_parameters(self.spec.parameter_names(), self.features)
 
     def columns(self) -> list[str]:
         """The column names of this export, in order."""
@@ -123,6 +125,7 @@ class Export:
             ],
             "events": list(EVENT_COLUMNS),
             "summary": self._summary_columns(),
+            "checks": list(CHECK_COLUMNS),
         }[self.kind]
         return PARTICIPANT_COLUMNS + extra
 
@@ -150,6 +153,7 @@ class Export:
             *[f"rating_mean_{v}" for v in self.variants()],
             "checks_passed",
             "checks_failed",
+            "comprehension_attempts",
             "flags",
             "exclusion_rule",
             "exclusion_reason",
@@ -166,6 +170,7 @@ class Export:
             *clips,
             "left",
             "choice",
+            "choice_on_screen",
             "chosen_clip",
             "rt_ms",
             "replays",
@@ -275,6 +280,7 @@ class Export:
                     **self._clip("b", r.db_query, r.node_b),
                     "left": r.left,
                     "choice": r.choice,
+                    "choice_on_screen": r.choice and screen_label(r.choice, r.left),
                     "chosen_clip": None if node is None else f"{r.db_query}:{node}",
                     "rt_ms": r.rt_ms,
                     "replays": r.replays,
@@ -367,9 +373,8 @@ class Export:
             x = samples.astype(float)
             mean = weights @ x
             sd = np.sqrt(np.maximum(weights @ (x - mean) ** 2, 0.0))
-        checks = session.scalars(
-            select(CheckAnswer.passed).where(CheckAnswer.participant_id == p.id)
-        ).all()
+        allowed = participant_config(p).comprehension_attempts
+        checks = check_tally(session=session, participant_id=p.id, allowed_attempts=allowed)
         exclusion: Exclusion | None = base.get("_exclusion")
         started, finished = p.created_at, p.finished_at
         total = None if finished is None else (_aware(finished) - _aware(started)).total_seconds()
@@ -380,13 +385,17 @@ class Export:
             **self._stats("mean", mean),
             **self._stats("sd", sd),
             **self._rating_means(session, p),
-            "checks_passed": sum(1 for c in checks if c is True),
-            "checks_failed": sum(1 for c in checks if c is False),
+            **checks,
             "flags": sorted({str(f.get("flag")) for f in (p.flags or []) if isinstance(f, dict)}),
             "exclusion_rule": exclusion.rule if exclusion else None,
             "exclusion_reason": exclusion.reason if exclusion else None,
         }
         return [{**row, **summary}]
+
+    def _checks(self, session: Session, p: Participant, base: dict) -> list[dict]:
+        stmt = select(CheckAnswer).where(CheckAnswer.participant_id == p.id)
+        rows = session.scalars(stmt.order_by(CheckAnswer.kind, CheckAnswer.check_index))
+        return [{**base, **check_row(c)} for c in rows]
 
     def _stats(self, prefix: str, values: np.ndarray | None) -> dict:
         if values is None:
@@ -406,6 +415,97 @@ class Export:
             f"rating_mean_{v}": float(np.mean(values[v])) if v in values else None
             for v in self.variants()
         }
+
+
+CHECK_COLUMNS = (
+    "check_kind",
+    "check_index",
+    "attempt",
+    "after_query",
+    "db_query",
+    "context_node",
+    "question",
+    "left",
+    "expected",
+    "expected_on_screen",
+    "answer",
+    "answer_on_screen",
+    "correct",
+    "rt_ms",
+    "shown_at",
+    "answered_at",
+)
+
+
+def check_row(c: CheckAnswer) -> dict:
+    """One row of the checks table: an attention check or a comprehension question as shown,
+    what was expected and answered (an attention check's options both as the tree option and
+    as labelled on screen), whether it was right, and when."""
+    shown = c.shown or {}
+    attention = c.kind == "attention"
+    left = shown.get("left") if attention else None
+
+    def on_screen(option: str | None) -> str | None:
+        return None if option is None or left not in ("A", "B") else screen_label(option, left)
+
+    return {
+        "check_kind": c.kind,
+        "check_index": c.check_index,
+        "attempt": 0 if attention else shown.get("attempt"),
+        "after_query": c.after_query,
+        "db_query": c.db_query,
+        "context_node": shown.get("context") if attention else None,
+        "question": shown.get("question"),
+        "left": left,
+        "expected": c.expected,
+        "expected_on_screen": on_screen(c.expected) if attention else None,
+        "answer": c.answer,
+        "answer_on_screen": on_screen(c.answer) if attention else None,
+        "correct": c.passed,
+        "rt_ms": c.rt_ms,
+        "shown_at": c.shown_at,
+        "answered_at": c.answered_at,
+    }
+
+
+def check_tally(*, session: Session, participant_id: str, allowed_attempts: int) -> dict:
+    """``checks_passed`` / ``checks_failed`` count checks, not questions × attempts: each
+    answered attention check once (it has no retry); the comprehension check once, passed
+    when an attempt had every question right, failed when ``allowed_attempts`` attempts were
+    made without one (a retry still open: neither). ``comprehension_attempts``: attempts
+    made (0: none)."""
+    rows = session.scalars(
+        select(CheckAnswer).where(
+            CheckAnswer.participant_id == participant_id, CheckAnswer.answer.is_not(None)
+        )
+    ).all()
+    attention = [bool(r.passed) for r in rows if r.kind == "attention"]
+    attempts: dict[int, list[bool]] = {}
+    for r in rows:
+        if r.kind == "comprehension":
+            attempts.setdefault(int((r.shown or {}).get("attempt", 0)), []).append(bool(r.passed))
+    passed = any(all(v) for v in attempts.values())
+    failed = bool(attempts) and not passed and len(attempts) >= allowed_attempts
+    return {
+        "checks_passed": attention.count(True) + int(passed),
+        "checks_failed": attention.count(False) + int(failed),
+        "comprehension_attempts": len(attempts),
+    }
+
+
+def named_parameters(names: list[str], features: list[str]) -> list[str]:
+    """The model's parameter names with each feature index replaced by the feature's name
+    (``w1[0]`` → ``w1[road_boundary]``, ``alpha1[4]`` → ``alpha1[heading]``); the index stays
+    when the query database's names are not usable (missing, repeated or with brackets)."""
+    usable = len(set(features)) == len(features) and all(
+        f and not set(f) & set("[]") for f in features
+    )
+
+    def name(found: re.Match) -> str:
+        i = int(found[1])
+        return f"[{features[i]}]" if usable and i < len(features) else found[0]
+
+    return [re.sub(r"\[(\d+)\]$", name, n) for n in names]
 
 
 EVENT_COLUMNS = (

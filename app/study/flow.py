@@ -63,6 +63,12 @@ def practice_left(participant: Participant) -> str:
     return post.CHOICES[int(rng.integers(2))]
 
 
+def screen_label(option: str, left: str) -> str:
+    """Return the label on screen ("A" on the left, "B" on the right) of tree ``option``
+    ("A" = node 2p+1) when tree option ``left`` was drawn on the left."""
+    return "A" if option == left else "B"
+
+
 def advance(
     *,
     session: Session,
@@ -296,9 +302,10 @@ def answer_check(
     row.answer, row.passed = choice, choice == row.expected
     row.rt_ms, row.events, row.answered_at = rt_ms, events, utcnow()
     if not row.passed:
+        clicked, expected = (screen_label(o, row.shown["left"]) for o in (choice, row.expected))
         reason = (
-            f"attention check {check_index + 1} (after {row.after_query} queries): answered "
-            f"{choice}, the car that drives onto the shoulder is {row.expected}"
+            f"attention check {check_index + 1} (after {row.after_query} queries): clicked "
+            f"{clicked} on screen, the car that drives onto the shoulder is {expected} on screen"
         )
         screen_out(
             session=session, participant=participant, config=config, kind="attention", reason=reason

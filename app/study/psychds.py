@@ -5,7 +5,7 @@ config version under ``config/``, and ``codebook.md``.
 
 Psych-DS keyword values are alphanumeric: the study's slug becomes its letters and digits
 (``demo-study_2`` → ``demostudy2``; a slug with none becomes ``study``), and the export kinds
-already are (participants, subqueries, ratings, posteriors, events, summary). The rules this
+already are (participants, subqueries, ratings, posteriors, events, summary, checks). The rules this
 package follows are written down in docs/dashboard.md and checked by tests/web/test_psychds.py.
 """
 
@@ -67,8 +67,21 @@ COLUMNS: dict[str, tuple[str, str | None]] = {
     "query_index": ("the hierarchical query's index (0 = the first)", None),
     "subquery": ("the sub-query within its query (1 = the first)", None),
     "db_query": ("the query's index in the study's query database", None),
-    "left": ("which option (A or B) was shown on the left", None),
-    "choice": ("the option chosen (A or B)", None),
+    "left": (
+        "the tree option (A = node 2p+1, B = node 2p+2 of context node p) drawn on the left, "
+        "which the participant saw labelled A; the right one was labelled B",
+        None,
+    ),
+    "choice": (
+        "the option chosen as the model's tree option (A = node 2p+1, B = node 2p+2), the "
+        "answer learning uses; not the label on screen (see choice_on_screen)",
+        None,
+    ),
+    "choice_on_screen": (
+        "the label the participant clicked on screen: A (the left option) or B (the right "
+        "one); equals choice when left is A",
+        None,
+    ),
     "chosen_clip": ("the chosen clip as query:node", None),
     "rt_ms": ("response time from showing the trial to the answer", "ms"),
     "replays": ("how often the participant replayed the clips", "replays"),
@@ -93,8 +106,40 @@ COLUMNS: dict[str, tuple[str, str | None]] = {
     "t_ms": ("time of the event since the trial was shown", "ms"),
     "extra": ("the event's other fields as JSON", None),
     "posterior_iteration": ("the iteration of the final posterior summarised", None),
-    "checks_passed": ("attention and comprehension checks passed", "checks"),
-    "checks_failed": ("attention and comprehension checks failed", "checks"),
+    "checks_passed": (
+        "checks passed: each attention check answered right, plus 1 when an attempt at the "
+        "comprehension check had every question right (questions and attempts are not counted)",
+        "checks",
+    ),
+    "checks_failed": (
+        "checks failed: each attention check answered wrong, plus 1 when every allowed "
+        "attempt at the comprehension check had a wrong answer (a retry still open: not counted)",
+        "checks",
+    ),
+    "comprehension_attempts": ("attempts at the comprehension questions made", "attempts"),
+    "check_kind": ("attention (a check among the queries) or comprehension (a question)", None),
+    "check_index": (
+        "attention: the check's number (0 = first); comprehension: attempt × questions + the "
+        "question's place",
+        None,
+    ),
+    "attempt": ("the attempt (0 = first; an attention check has one attempt)", None),
+    "after_query": ("attention: queries answered before the check was shown", "queries"),
+    "context_node": ("attention: the context node p of the check's sub-query", None),
+    "question": ("attention: the question shown; comprehension: the question's id", None),
+    "expected": (
+        "the right answer: for attention the tree option (A = node 2p+1, B = node 2p+2) that "
+        "drifts onto the shoulder; for comprehension the correct option's id",
+        None,
+    ),
+    "expected_on_screen": ("attention: the label (A left, B right) of the right answer", None),
+    "answer": (
+        "the answer given: for attention the tree option chosen (as expected); for "
+        "comprehension the chosen option's id; empty while unanswered",
+        None,
+    ),
+    "answer_on_screen": ("attention: the label the participant clicked (A left, B right)", None),
+    "correct": ("True when the answer equals expected (empty while unanswered)", None),
     "flags": ("flags raised on the session (suspicious patterns) as a JSON list", None),
     "exclusion_rule": ("why the participant is excluded: manual or the rule", None),
     "exclusion_reason": ("the exclusion's reason text", None),
@@ -113,12 +158,13 @@ def data_file_name(slug: str, kind: str) -> str:
 
 
 def _parameter(name: str) -> str:
-    """ "w1[0]" → "reward weight w1, feature 0"; "alpha1[2]" → "mode utility α1, feature 2"."""
-    found = re.fullmatch(r"(w|alpha)(\d+)\[(\d+)\]", name)
+    """ "w1[speed]" → "reward weight w1 of feature speed"; "alpha1[2]" → "mode utility α1 of
+    feature 2" (a database without feature names keeps the index)."""
+    found = re.fullmatch(r"(w|alpha)(\d+)\[([^\]]+)\]", name)
     if not found:
         return name
     what = "reward weight w" if found[1] == "w" else "mode utility α"
-    return f"{what}{found[2]}, feature {found[3]}"
+    return f"{what}{found[2]} of feature {found[3]}"
 
 
 def describe(column: str, features: list[str]) -> tuple[str, str | None] | None:

@@ -96,9 +96,9 @@ def check_subqueries(env, study, fmt: str) -> None:  # noqa: ANN001
         assert (int(row["rt_ms"]) if row["rt_ms"] not in ("", None) else None) == shown.rt_ms
         assert row["acquisition"] == "information"
         assert float(row["a_speed"]) == pytest.approx(float(row["a_speed"]))
-        assert row["before_w1[0]"] not in ("", None)
+        assert row["before_w1[road_boundary]"] not in ("", None)
         if shown.choice is not None and shown.subquery == 2:
-            assert row["after_w1[0]"] not in ("", None)
+            assert row["after_w1[road_boundary]"] not in ("", None)
     assert not db_rows
     assert {r["PROLIFIC_PID"] for r in rows} == {"P-done", "P-half"}
 
@@ -119,7 +119,7 @@ def check_participants_ratings_posteriors(env, study) -> None:  # noqa: ANN001
     assert sorted((p["participant_id"], int(p["iteration"])) for p in posteriors) == sorted(
         (s.participant_id, s.iteration) for s in snaps
     )
-    assert "mean_alpha1[4]" in posteriors[0]
+    assert "mean_alpha1[heading]" in posteriors[0]
 
 
 def check_simulated_filter(env, study) -> None:  # noqa: ANN001

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
+from app.driving.features import FEATURE_NAMES
 from app.study import exports
 from app.study.cohort import Cohort
 from app.study.db import make_sessionmaker
@@ -73,7 +74,7 @@ def test_the_summary_has_one_row_per_participant_with_the_final_posterior(env, s
     [row] = rows
     with make_sessionmaker(env.engine)() as session:
         config = config_of(session.scalars(select(Study).where(Study.slug == SLUG)).one())
-        names = model_spec(config).parameter_names()
+        names = exports.named_parameters(model_spec(config).parameter_names(), FEATURE_NAMES)
         snap = session.scalars(
             select(PosteriorSnapshot).where(
                 PosteriorSnapshot.participant_id == study["done"].id,
@@ -92,7 +93,7 @@ def test_the_summary_has_one_row_per_participant_with_the_final_posterior(env, s
     assert row["posterior_iteration"] == config.n_queries
     assert [row[f"mean_{n}"] for n in names] == pytest.approx(mean.tolist())
     assert [row[f"sd_{n}"] for n in names] == pytest.approx(sd.tolist())
-    assert "mean_w1[0]" in row and "sd_alpha1[4]" in row
+    assert "mean_w1[road_boundary]" in row and "sd_alpha1[heading]" in row
     for variant, value in ratings:
         assert row[f"rating_mean_{variant}"] == value == 6
     assert {"rating_mean_w1", "rating_mean_w2_perturbed", "rating_mean_random"} <= set(row)
@@ -114,7 +115,7 @@ def test_excluded_rows_and_csv_agree_with_json(env, study) -> None:  # noqa: ANN
     table = fetch(env, "summary.csv", excluded="true")
     assert [r["participant_id"] for r in table] == [r["participant_id"] for r in rows]
     for text_row, json_row in zip(table, rows, strict=True):
-        assert float(text_row["mean_w1[0]"]) == pytest.approx(json_row["mean_w1[0]"])
+        assert float(text_row["mean_w1[speed]"]) == pytest.approx(json_row["mean_w1[speed]"])
         assert text_row["flags"] == json.dumps(json_row["flags"])
         assert text_row["started_at"] == json_row["started_at"]
     # the long-format exports carry the zone too (SQLite returns naive datetimes)
