@@ -22,7 +22,14 @@ from sqlalchemy.orm import Session
 
 from app.core.priors import GaussianPrior
 from app.study.cohort import kind_clause, kind_of
-from app.study.errors import BadInputError, ConflictError, NotFoundError
+from app.study.errors import (
+    BadInputError,
+    ConflictError,
+    FieldError,
+    InvalidFieldsError,
+    NotFoundError,
+    StudyError,
+)
 from app.study.learning import snapshot_row, snapshots
 from app.study.learning.runtime import QueryDbPolicy, Resources, model_spec
 from app.study.models import (
@@ -48,6 +55,7 @@ from app.study.studies import (
     SETTINGS,
     StudyConfig,
     config_of,
+    field_error,
     get_or_raise,
 )
 
@@ -174,37 +182,71 @@ def check_query_db_file(path: str, policy: QueryDbPolicy) -> None:
         )
 
 
-def _checked_config(*, session: Session, data: dict, resources: Resources) -> StudyConfig:
+def _checked_config(
+    *,
+    session: Session,
+    data: dict,
+    resources: Resources,
+    errors: list[FieldError] | tuple[FieldError, ...] = (),
+) -> StudyConfig:
+    """The checked configuration of ``data``, or InvalidFieldsError listing every problem
+    (``errors``: those already found in the other inputs, e.g. the slug)."""
     unknown = set(data) - set(EDITABLE)
     if unknown:
         raise BadInputError(f"unknown configuration keys: {', '.join(sorted(unknown))}")
-    config = StudyConfig(**data).validate()
-    if not isinstance(config.query_db, str):
-        raise BadInputError(
-            "query_db must be a text (the path of a query database)", field="query_db"
-        )
-    check_query_db_file(config.query_db, resources.query_db_policy)
+    config = StudyConfig(**data)
+    found = list(errors)
+    try:
+        config.validate()
+    except InvalidFieldsError as exc:
+        found += exc.errors
+    bad = {e.field for e in found}
+    if "query_db" not in bad:
+        found += _query_db_errors(config=config, resources=resources, bad=bad)
+    if found and all(e.conflict for e in found):  # only e.g. a taken slug: 409, not 422
+        raise ConflictError(found[0].problem, field=found[0].field)
+    if found:
+        raise InvalidFieldsError(found)
+    try:
+        config.prior = fit_prior(session=session, config=config) if config.prior_from else None
+    except BadInputError as exc:
+        raise InvalidFieldsError([_field_error_of(exc)]) from exc
+    return config
+
+
+def _field_error_of(exc: StudyError) -> FieldError:
+    """A service's error about one field as a FieldError (its "field: " prefix dropped)."""
+    field = exc.field or ""
+    problem = exc.detail.removeprefix(f"{field}: ") if field else exc.detail
+    return field_error(field, problem, conflict=isinstance(exc, ConflictError))
+
+
+def _query_db_errors(*, config: StudyConfig, resources: Resources, bad: set[str]) -> list:
+    """The problems of the query database and of the settings that must agree with it (the
+    database's checksum is recorded in ``config``)."""
     config.query_db_checksum = ""
     try:
+        check_query_db_file(config.query_db, resources.query_db_policy)
         db = resources.query_db(config)
+    except BadInputError as exc:
+        return [_field_error_of(exc)]
     except Exception as exc:  # noqa: BLE001 - any unreadable file is the researcher's input
-        raise BadInputError(
-            f"query_db: cannot read {config.query_db}: {exc}", field="query_db"
-        ) from exc
-    if db.subqueries != config.subqueries:
-        raise BadInputError(
-            f"subqueries s = {config.subqueries} but the query database has s = {db.subqueries}",
-            field="subqueries",
-        )
-    check_attention_db(config, db)  # issue 12: attention checks need a suitable sub-query
+        return [field_error("query_db", f"cannot read {config.query_db}: {exc}")]
+    errors = []
+    if "subqueries" not in bad and db.subqueries != config.subqueries:
+        problem = f"s = {config.subqueries} but the query database has s = {db.subqueries}"
+        errors.append(field_error("subqueries", problem))
+    if not bad & {"attention_checks", "n_queries"}:
+        try:
+            check_attention_db(config, db)  # issue 12: attention checks need a suitable sub-query
+        except BadInputError as exc:
+            errors.append(_field_error_of(exc))
     for name in ("practice_query", "example_query"):
-        if not 0 <= getattr(config, name) < len(db):
-            raise BadInputError(
-                f"{name} must be a query of the database (0..{len(db) - 1})", field=name
-            )
+        if name not in bad and not 0 <= getattr(config, name) < len(db):
+            problem = f"must be a query of the database (0..{len(db) - 1})"
+            errors.append(field_error(name, problem))
     config.query_db_checksum = db.checksum
-    config.prior = fit_prior(session=session, config=config) if config.prior_from else None
-    return config
+    return errors
 
 
 def fit_prior(*, session: Session, config: StudyConfig) -> dict:
@@ -279,13 +321,14 @@ def create_study(
     """Create a draft study (closed to participants until opened) from a config dict; with
     ``open_now``, open it at once (the CLI demo, the tests' factories, the benchmarks: the
     same checks as the API's)."""
+    errors = []
     if not SLUG_RE.match(slug):
-        raise BadInputError("slug must be 1-64 lowercase letters, digits, '-' or '_'", field="slug")
-    if session.scalars(select(Study.id).where(Study.slug == slug)).first() is not None:
-        raise ConflictError(f"study {slug!r} exists", field="slug")
+        errors.append(field_error("slug", "must be 1-64 lowercase letters, digits, '-' or '_'"))
+    elif session.scalars(select(Study.id).where(Study.slug == slug)).first() is not None:
+        errors.append(field_error("slug", f"a study {slug!r} exists", conflict=True))
     if not isinstance(name, str) or not name.strip():
-        raise BadInputError("name must not be empty", field="name")
-    checked = _checked_config(session=session, data=config, resources=resources)
+        errors.append(field_error("name", "must not be empty"))
+    checked = _checked_config(session=session, data=config, resources=resources, errors=errors)
     checked.pilot_key = new_pilot_key()
     study = Study(
         slug=slug,
@@ -372,6 +415,11 @@ def update_study(
     a real participant started, after that only ``EDITABLE_AFTER_START`` (ConflictError
     naming the locked keys); store the new version."""
     study = get_or_raise(session=session, slug=slug, open_only=False)
+    errors = (
+        [field_error("name", "must not be empty")] if name is not None and not name.strip() else []
+    )
+    if errors and not config:
+        raise InvalidFieldsError(errors)
     if config:
         old = config_of(study)
         current = {k: v for k, v in asdict(old).items() if k in EDITABLE}
@@ -385,7 +433,7 @@ def update_study(
                     "the texts, the public title and the recruitment settings may change)",
                     field=locked[0],
                 )
-        checked = _checked_config(session=session, data=merged, resources=resources)
+        checked = _checked_config(session=session, data=merged, resources=resources, errors=errors)
         checked.pilot_key = old.pilot_key or new_pilot_key()
         checked.extra = old.extra
         before = dict(study.config)
@@ -398,8 +446,6 @@ def update_study(
             .values(config_version=study.config_version)
         )
     if name is not None:
-        if not name.strip():
-            raise BadInputError("name must not be empty", field="name")
         study.name = name
     session.flush()
     return study

@@ -10,7 +10,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.core.acquisition import METHODS
-from app.study.errors import BadInputError, NotFoundError
+from app.study.errors import FieldError, InvalidFieldsError, NotFoundError
 from app.study.models import Participant, Study
 
 CONFIG_VERSION = 1
@@ -331,7 +331,7 @@ class StudyConfig:
     )  # fmt: skip
     # --- end of data quality settings ---
     conditions: list = setting(
-        factory=list, kind="conditions", group="conditions",
+        factory=list, kind="conditions", group="conditions", label="Between-subject conditions",
         help='[{"name", and overrides of the settings a condition may override}], unique names',
     )  # fmt: skip
     # The prior's bound B on every ||w_j|| and ||α_j|| (app.core.priors): how sure an answer
@@ -352,7 +352,7 @@ class StudyConfig:
         "configurations stored before this setting ran)",
     )  # fmt: skip
     prior_from: dict | list | None = setting(
-        None, kind="prior_from", group="prior",
+        None, kind="prior_from", group="prior", label="Prior from study",
         help='{"study": slug, "min_queries": 50} or a list of participant ids',
     )  # fmt: skip
     prior: dict | None = setting(
@@ -372,16 +372,25 @@ class StudyConfig:
         return out
 
     def validate(self) -> StudyConfig:
-        """Raise BadInputError unless every value is usable; return self."""
-        check_config(self)
+        """Raise InvalidFieldsError listing every unusable value (not only the first); return
+        self."""
+        errors = config_errors(self)
+        if not any(e.field == "conditions" for e in errors):
+            errors += self._condition_errors(errors)
+        if errors:
+            raise InvalidFieldsError(errors)
+        return self
+
+    def _condition_errors(self, study_errors: list[FieldError]) -> list[FieldError]:
+        """What each condition's overrides make unusable (beyond the study's own errors)."""
+        out = []
         for condition in self.conditions:
             overrides = {k: v for k, v in condition.items() if k != "name"}
-            try:
-                check_config(replace(self, conditions=[], **overrides))
-            except BadInputError as exc:
-                message = f"condition {condition['name']!r}: {exc.detail}"
-                raise BadInputError(message, field="conditions") from exc
-        return self
+            for e in config_errors(replace(self, conditions=[], **overrides)):
+                if e.field in overrides or e not in study_errors:
+                    problem = f"condition {condition['name']!r}, {e.label}: {e.problem}"
+                    out.append(field_error("conditions", problem))
+        return out
 
     def for_condition(self, name: str | None) -> StudyConfig:
         """This config with the overrides of between-subject condition ``name`` applied."""
@@ -418,92 +427,117 @@ INT_FIELDS = tuple(name for name, s in SETTINGS.items() if s.kind == "int")
 TEXT_FIELDS = tuple(name for name, s in SETTINGS.items() if s.kind == "text")
 
 
+LABELS = {"slug": "Slug", "name": "Name"}  # a study's inputs that are not settings
+
+
+def label_of(name: str) -> str:
+    """Return the label people know input ``name`` by (a setting's form label, else its name)."""
+    s = SETTINGS.get(name)
+    return (s.label if s is not None else LABELS.get(name, "")) or name
+
+
+def field_error(name: str, problem: str, *, conflict: bool = False) -> FieldError:
+    """Return a FieldError about input ``name``, labelled."""
+    return FieldError(name, label_of(name), problem, conflict)
+
+
 def _is_int(value: object) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
-def _check_int(s: Setting, value: object) -> None:
+def _int_problem(s: Setting, value: object) -> str | None:
     if not _is_int(value):
-        raise BadInputError(f"{s.name} must be an integer", field=s.name)
+        return "must be a whole number"
     low, high = s.low if s.low is not None else value, s.high if s.high is not None else value
     if value < low or value > high or (s.multiple_of and value % s.multiple_of):
-        raise BadInputError(f"{s.name} must be {_int_rule(s)}", field=s.name)
+        return f"must be {_int_rule(s)}"
+    return None
 
 
 def _int_rule(s: Setting) -> str:
     step = f"a multiple of {s.multiple_of} " if s.multiple_of else ""
     if s.high is None:
-        return f"{step or 'an integer '}>= {s.low}"
+        return f"{step or 'a whole number '}≥ {s.low}"
     return f"{step}between {s.low} and {s.high}"
 
 
-def _check_text(s: Setting, value: object) -> None:
+def _text_problem(s: Setting, value: object) -> str | None:
     if s.kind == "optional_text" and value is None:
-        return
+        return None
     if not isinstance(value, str):
-        rule = "a text or null" if s.kind == "optional_text" else "a non-empty text"
-        raise BadInputError(f"{s.name} must be {rule}", field=s.name)
+        return "must be a text or empty" if s.kind == "optional_text" else "must be a text"
     if s.kind == "text" and not value.strip():
-        raise BadInputError(f"{s.name} must be a non-empty text", field=s.name)
+        return "must not be empty"
     if s.high is not None and len(value) > s.high:
-        raise BadInputError(f"{s.name} must be at most {s.high} characters", field=s.name)
+        return f"must be at most {s.high} characters"
+    return None
 
 
-def _check_choice(s: Setting, value: object) -> None:
-    if value not in s.choices:
-        raise BadInputError(f"{s.name} must be one of {', '.join(s.choices)}", field=s.name)
+def _choice_problem(s: Setting, value: object) -> str | None:
+    return None if value in s.choices else f"must be one of {', '.join(s.choices)}"
 
 
-def _check_declared(config: StudyConfig) -> None:
-    """The checks every setting's declaration implies (kind and bounds)."""
+PROBLEMS = {"int": _int_problem, "text": _text_problem, "optional_text": _text_problem}
+PROBLEMS["choice"] = _choice_problem
+
+
+def _declared_errors(config: StudyConfig) -> list[FieldError]:
+    """The errors every setting's declaration implies (kind and bounds), one per setting."""
+    errors = []
     for name, s in SETTINGS.items():
-        value = getattr(config, name)
-        if s.kind == "int":
-            _check_int(s, value)
-        elif s.kind in ("text", "optional_text"):
-            _check_text(s, value)
-        elif s.kind == "choice":
-            _check_choice(s, value)
-    if config.rating_modes > config.modes:
-        raise BadInputError(
-            f"rating_modes must be 0 (all) or at most k = {config.modes} modes",
-            field="rating_modes",
-        )
+        check = PROBLEMS.get(s.kind)
+        problem = check(s, getattr(config, name)) if check else None
+        if problem:
+            errors.append(field_error(name, problem))
+    return errors
 
 
-def _check_transition_prior(config: StudyConfig) -> None:
+# The checks across settings below run only on settings that passed their own (``bad``: the
+# settings already in error), so every error found is reported, and each once.
+
+
+def _rating_modes_errors(config: StudyConfig, bad: set[str]) -> list[FieldError]:
+    if bad & {"modes", "rating_modes"} or config.rating_modes <= config.modes:
+        return []
+    problem = f"must be 0 (all) or at most k = {config.modes} (the number of modes)"
+    return [field_error("rating_modes", problem)]
+
+
+def _transition_prior_errors(config: StudyConfig, bad: set[str]) -> list[FieldError]:
     from app.core.model import transition_prior
 
-    G, where = config.transition_prior, "transition_prior"
-    if isinstance(G, str) and G not in TRANSITION_KINDS:
-        raise BadInputError(
-            "transition_prior must be uniform, identity, band or a k×k matrix", field=where
-        )
-    if not isinstance(G, str):
+    G = config.transition_prior
+
+    def error(problem: str) -> list[FieldError]:
+        return [field_error("transition_prior", problem)]
+
+    if isinstance(G, str):
+        if G not in TRANSITION_KINDS:
+            return error("must be uniform, identity, band or a k×k matrix")
+    else:
         ok = isinstance(G, list) and all(
             isinstance(row, list) and all(_is_int(x) or isinstance(x, float) for x in row)
             for row in G
         )
         if not ok or not G:
-            raise BadInputError(
-                "transition_prior matrix must be a list of rows of numbers", field=where
-            )
+            return error("the matrix must be rows of numbers, one row per line")
         if any(len(row) != len(G[0]) for row in G):
-            raise BadInputError(
-                "transition_prior matrix rows must all have the same length", field=where
-            )
+            return error("the matrix rows must all have the same length")
+    if "modes" in bad:
+        return []
     try:
         transition_prior(G, config.modes)
     except ValueError as exc:
-        raise BadInputError(f"transition_prior: {exc}", field=where) from exc
+        return error(str(exc))
+    return []
 
 
-def _check_redirect(config: StudyConfig) -> None:
-    if config.redirect_url and not _is_web_url(config.redirect_url):
-        raise BadInputError(
-            "redirect_url must start with https:// or http:// and name a host",
-            field="redirect_url",
-        )
+def _url_errors(config: StudyConfig, bad: set[str]) -> list[FieldError]:
+    return [
+        field_error(name, "must start with https:// or http:// and name a host")
+        for name in ("redirect_url", "screen_out_url")
+        if name not in bad and getattr(config, name) and not _is_web_url(getattr(config, name))
+    ]
 
 
 def _is_web_url(url: str) -> bool:
@@ -512,82 +546,101 @@ def _is_web_url(url: str) -> bool:
     return parts.scheme.lower() in ("http", "https") and bool(parts.netloc)
 
 
-def _check_conditions(config: StudyConfig) -> None:
-    def bad(message: str) -> BadInputError:
-        return BadInputError(message, field="conditions")
+def _attention_errors(config: StudyConfig, bad: set[str]) -> list[FieldError]:
+    if bad & {"attention_checks", "n_queries"} or not config.attention_checks:
+        return []
+    if config.n_queries >= 2:
+        return []
+    problem = f"need {label_of('n_queries')} of at least 2 (a check sits between two queries)"
+    return [field_error("attention_checks", problem)]
 
-    if not isinstance(config.conditions, list):
-        raise bad("conditions must be a list")
-    names = []
-    for condition in config.conditions:
+
+def _condition_problems(conditions: object) -> list[str]:
+    if not isinstance(conditions, list):
+        return ["must be a list"]
+    problems, names = [], []
+    for condition in conditions:
         if not isinstance(condition, dict) or not isinstance(condition.get("name"), str):
-            raise bad('each condition must be an object with a "name"')
+            problems.append('each condition must be an object with a "name"')
+            continue
         unknown = set(condition) - {"name", *CONDITION_OVERRIDES}
         if unknown:
             allowed = ", ".join(CONDITION_OVERRIDES)
-            raise bad(f"condition keys {sorted(unknown)} unknown (allowed: {allowed})")
+            problems.append(f"condition keys {sorted(unknown)} unknown (allowed: {allowed})")
         if not condition["name"].strip() or len(condition["name"]) > 100:
-            raise bad("a condition name must be 1-100 characters")
+            problems.append("a condition name must be 1-100 characters")
         names.append(condition["name"])
     if len(set(names)) != len(names):
-        raise bad("condition names must be unique")
+        problems.append("condition names must be unique")
+    return problems
 
 
-def _check_prior_from(config: StudyConfig) -> None:
-    source = config.prior_from
+def _conditions_errors(config: StudyConfig, bad: set[str]) -> list[FieldError]:
+    return [field_error("conditions", p) for p in _condition_problems(config.conditions)]
 
-    def bad(message: str) -> BadInputError:
-        return BadInputError(message, field="prior_from")
 
+def _prior_from_problem(source: object) -> str | None:
     if source is None:
-        return
+        return None
     if isinstance(source, list):
         if not source or not all(isinstance(x, str) for x in source):
-            raise bad("prior_from as a list must hold participant ids")
-        return
+            return "as a list, must hold participant ids"
+        return None
     if not isinstance(source, dict) or not isinstance(source.get("study"), str):
-        raise bad('prior_from must be {"study": slug, "min_queries": n} or a list')
+        return 'must be {"study": slug, "min_queries": n} or a list of participant ids'
     if set(source) - {"study", "min_queries"}:
-        raise bad('prior_from takes only "study" and "min_queries"')
+        return 'takes only "study" and "min_queries"'
     if not _is_int(source.get("min_queries", 1)) or source.get("min_queries", 1) < 1:
-        raise bad("prior_from.min_queries must be an integer >= 1")
+        return "the minimum number of queries must be a whole number ≥ 1"
+    return None
 
 
-def _check_recruitment(config: StudyConfig) -> None:
+def _prior_from_errors(config: StudyConfig, bad: set[str]) -> list[FieldError]:
+    problem = _prior_from_problem(config.prior_from)
+    return [field_error("prior_from", problem)] if problem else []
+
+
+def _recruitment_errors(config: StudyConfig, bad: set[str]) -> list[FieldError]:
     """The quotas of every condition must be able to reach the target size."""
-    if not config.target_size or not isinstance(config.conditions, list) or not config.conditions:
-        return
+    if bad & {"target_size", "quota", "conditions"} or not config.target_size:
+        return []
+    if not config.conditions:
+        return []
     quotas = [c.get("quota", config.quota) if isinstance(c, dict) else 0 for c in config.conditions]
     if all(_is_int(q) and q > 0 for q in quotas) and sum(quotas) < config.target_size:
-        raise BadInputError(
-            f"the quotas of the conditions add up to {sum(quotas)}, below target_size = "
-            f"{config.target_size}: the target could never be reached",
-            field="quota",
+        problem = (
+            f"the quotas of the conditions add up to {sum(quotas)}, below the "
+            f"{label_of('target_size').lower()} of {config.target_size}: the target could "
+            "never be reached"
         )
+        return [field_error("quota", problem)]
+    return []
 
 
-def _check_quality(config: StudyConfig) -> None:
-    if config.screen_out_url and not _is_web_url(config.screen_out_url):
-        raise BadInputError(
-            "screen_out_url must start with https:// or http:// and name a host",
-            field="screen_out_url",
-        )
-    if config.attention_checks and config.n_queries < 2:
-        raise BadInputError(
-            "attention_checks need n_queries >= 2 (a check sits between two queries)",
-            field="attention_checks",
-        )
+CROSS_CHECKS = (
+    _rating_modes_errors,
+    _transition_prior_errors,
+    _url_errors,
+    _attention_errors,
+    _conditions_errors,
+    _prior_from_errors,
+    _recruitment_errors,
+)
+
+
+def config_errors(config: StudyConfig) -> list[FieldError]:
+    """Every problem of ``config`` (not only the first), each naming its field and label."""
+    errors = _declared_errors(config)
+    for check in CROSS_CHECKS:
+        errors += check(config, {e.field for e in errors})
+    return errors
 
 
 def check_config(config: StudyConfig) -> None:
-    """Raise BadInputError (naming the field) with a clear message unless ``config`` is usable."""
-    _check_declared(config)
-    _check_transition_prior(config)
-    _check_redirect(config)
-    _check_quality(config)
-    _check_conditions(config)
-    _check_prior_from(config)
-    _check_recruitment(config)
+    """Raise InvalidFieldsError listing every problem unless ``config`` is usable."""
+    errors = config_errors(config)
+    if errors:
+        raise InvalidFieldsError(errors)
 
 
 def doc_table() -> str:

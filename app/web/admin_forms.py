@@ -2,7 +2,9 @@
 admin services behind each form (create, edit, open/pause/close, delete, dry run).
 
 The study form's fields are the settings declared in ``app.study.studies`` (``SETTINGS``: kind,
-label, help, bounds, fieldset); a service's error names its field (``StudyError.field``)."""
+label, help, bounds, fieldset); the service checks every field at once and its error lists
+each problem with its field (``InvalidFieldsError.errors``), shown beside the field and in a
+summary at the top of the form."""
 
 from __future__ import annotations
 
@@ -12,7 +14,7 @@ from fastapi import Request
 from sqlalchemy.orm import Session
 
 from app.study import admin, dashboard, studies
-from app.study.errors import BadInputError, StudyError
+from app.study.errors import BadInputError, FieldError, InvalidFieldsError, StudyError
 from app.study.models import Study
 from app.study.studies import StudyConfig, config_of
 from app.web import auth, dryrun
@@ -73,28 +75,29 @@ def matrix_text(G: list[list[float]]) -> str:
     return "\n".join(" ".join(f"{x:g}" for x in row) for row in G)
 
 
-def _int(values: dict[str, str], key: str, errors: dict[str, str]) -> int | None:
+def _int(values: dict[str, str], key: str) -> int | str:
+    """The number typed in field ``key``, or the text as typed (the checks name it)."""
     raw = values.get(key, "").strip()
     try:
         return int(raw)
     except ValueError:
-        errors[key] = f"{key} must be a whole number"
-        return None
+        return raw
 
 
-def _matrix(raw: str, errors: dict[str, str]) -> list[list[float]] | None:
+def _number(text: str) -> float | str:
     try:
-        rows = [[float(x) for x in line.replace(",", " ").split()] for line in raw.splitlines()]
+        return float(text)
     except ValueError:
-        errors["transition_prior"] = "the matrix must hold numbers, one row per line"
-        return None
-    rows = [row for row in rows if row]
-    if not rows:
-        errors["transition_prior"] = "enter the k×k matrix G, one row per line"
-    return rows
+        return text
 
 
-def _conditions(values: dict[str, str], errors: dict[str, str]) -> list[dict]:
+def _matrix(raw: str) -> list[list[float | str]]:
+    """The rows of matrix G as typed (a non-number stays text: the checks name it)."""
+    rows = [[_number(x) for x in line.replace(",", " ").split()] for line in raw.splitlines()]
+    return [row for row in rows if row]
+
+
+def _conditions(values: dict[str, str]) -> list[dict]:
     out = []
     for i in range(CONDITION_ROWS):
         name = values.get(f"condition_name_{i}", "").strip()
@@ -105,35 +108,57 @@ def _conditions(values: dict[str, str], errors: dict[str, str]) -> list[dict]:
             key = f"condition_{s.name}_{i}"
             if not values.get(key, "").strip():
                 continue  # the study's value
-            if s.kind != "int":
-                condition[s.name] = values[key]
-            elif (number := _int(values, key, errors)) is not None:
-                condition[s.name] = number
+            condition[s.name] = values[key] if s.kind != "int" else _int(values, key)
         out.append(condition)
-    if any(k.startswith("condition_") for k in errors):
-        errors["conditions"] = "condition sizes must be whole numbers"
     return out
 
 
-def config_from_form(values: dict[str, str]) -> tuple[dict, dict[str, str]]:
-    """The configuration dict of a submitted form and the per-field parse errors."""
-    errors: dict[str, str] = {}
-    config: dict = {k: _int(values, k, errors) for k in INT_FIELDS}
+def config_from_form(values: dict[str, str]) -> dict:
+    """The configuration dict of a submitted form, values as typed where they do not parse
+    (the study service checks every field at once and names each one that is wrong)."""
+    config: dict = {k: _int(values, k) for k in INT_FIELDS}
     config.update({k: values.get(k, "") for k in TEXT_FIELDS})
     config.update({k: values.get(k, "").strip() or None for k in OPTIONAL_FIELDS})
     kind = values.get("transition_prior", "uniform")
     if kind == "matrix":
-        config["transition_prior"] = _matrix(values.get("transition_matrix", ""), errors)
+        config["transition_prior"] = _matrix(values.get("transition_matrix", ""))
     else:
         config["transition_prior"] = kind
-    config["conditions"] = _conditions(values, errors)
+    config["conditions"] = _conditions(values)
     source = values.get("prior_from_study", "").strip()
     config["prior_from"] = None
     if source:
         config["prior_from"] = {"study": source}
         if values.get("prior_from_min_queries", "").strip():
-            config["prior_from"]["min_queries"] = _int(values, "prior_from_min_queries", errors)
-    return config, errors
+            config["prior_from"]["min_queries"] = _int(values, "prior_from_min_queries")
+    return config
+
+
+# Where each input is on the form, in the order of the form (the error summary's links).
+FORM_ORDER = (
+    "slug",
+    "name",
+    *(n for group in ("model", "flow") for n, s in studies.SETTINGS.items() if s.group == group),
+    "prior_from",
+    "conditions",
+    *(n for group, _ in GROUPS[2:] for n, s in studies.SETTINGS.items() if s.group == group),
+)
+ANCHORS = {"prior_from": "f-prior_from_study", "conditions": "f-conditions"}
+
+
+def error_summary(errors: dict[str, str]) -> list[dict[str, str]]:
+    """The form's errors in the order of the form: each field's label, problem and anchor."""
+    rank = {name: i for i, name in enumerate(FORM_ORDER)}
+    ordered = sorted(errors, key=lambda name: rank.get(name, len(rank)))
+    return [
+        {
+            "field": name,
+            "label": studies.label_of(name),
+            "problem": errors[name],
+            "anchor": ANCHORS.get(name, f"f-{name}"),
+        }
+        for name in ordered
+    ]
 
 
 def form_context(
@@ -149,6 +174,7 @@ def form_context(
         "study": None if study is None else {"slug": study.slug, "name": study.name},
         "values": values if values is not None else form_values(study),
         "errors": errors or {},
+        "error_summary": error_summary(errors or {}),
         "message": message,
         "locked": locked,
         # once a participant started, only these stay editable (admin.EDITABLE_AFTER_START)
@@ -164,16 +190,22 @@ def form_context(
 
 
 def _failed(study: Study | None, values: dict, exc: StudyError, *, locked: bool = False) -> dict:
-    field = exc.field  # the setting (or slug, name) the service's message is about
-    errors = {field: exc.detail} if field else {}
-    return form_context(study, values, errors, None if field else exc.detail, locked=locked)
+    """The form again with every error the service found, each beside its field."""
+    if isinstance(exc, InvalidFieldsError):
+        found = list(exc.errors)
+    elif exc.field:  # one error about one input (e.g. a locked setting)
+        found = [FieldError(exc.field, studies.label_of(exc.field), exc.detail)]
+    else:
+        return form_context(study, values, {}, exc.detail, locked=locked)
+    errors: dict[str, str] = {}
+    for e in found:
+        errors[e.field] = f"{errors[e.field]}; {e.problem}" if e.field in errors else e.problem
+    return form_context(study, values, errors, None, locked=locked)
 
 
 def create_study(*, session: Session, form: dict[str, str], resources) -> str | dict:  # noqa: ANN001
     """Create a draft study from the form: its slug, or the form context with the errors."""
-    config, errors = config_from_form(form)
-    if errors:
-        return form_context(None, form, errors, "Please correct the marked fields.")
+    config = config_from_form(form)
     try:
         study = admin.create_study(
             session=session,
@@ -194,14 +226,11 @@ def update_study(*, session: Session, slug: str, form: dict[str, str], resources
     locked = admin.has_started(session=session, study=study)
     if locked:  # the locked fields are disabled (not sent): they keep the study's values
         form = {**form_values(study), **form}
-    config, errors = config_from_form(form)
+    config = config_from_form(form)
     if locked:  # send only what may change (a form round trip may reformat e.g. a matrix G)
         kept = (*admin.EDITABLE_AFTER_START, "conditions")
         config = {k: v for k, v in config.items() if k in kept}
     form = {**form, "slug": slug}
-    if errors:
-        message = "Please correct the marked fields."
-        return form_context(study, form, errors, message, locked=locked)
     try:
         admin.update_study(
             session=session, slug=slug, resources=resources, name=form.get("name"), config=config

@@ -11,8 +11,8 @@ from jinja2 import TemplateNotFound
 from sqlalchemy import exc as sa_exc
 from starlette.exceptions import HTTPException
 
-from app.study import monitoring
-from app.study.errors import StudyError
+from app.study import monitoring, studies
+from app.study.errors import InvalidFieldsError, StudyError
 from app.study.learning.runtime import JobTimeoutError
 
 INTERNAL_MESSAGE = "Internal server error"
@@ -99,16 +99,56 @@ def _validation_message(exc: RequestValidationError) -> str:
     return "invalid request: " + "; ".join(parts)
 
 
+def _field_errors(exc: StudyError) -> list[dict[str, str]]:
+    """A service's error as ``{"field", "label", "message"}`` per invalid field."""
+    if isinstance(exc, InvalidFieldsError):
+        return [e.as_json() for e in exc.errors]
+    return [{"field": exc.field, "label": studies.label_of(exc.field), "message": exc.detail}]
+
+
+def _validation_errors(exc: RequestValidationError) -> list[dict[str, str]]:
+    """Each problem of a request body as ``{"field", "label", "message"}``: a study setting
+    (``config.<name>``, a condition's keys under ``conditions``) named by its form label."""
+    out = []
+    for err in exc.errors():
+        loc = [str(x) for x in err.get("loc", ()) if x != "body"]
+        if len(loc) >= 2 and loc[0] == "config" and loc[1] in studies.SETTINGS:
+            field, rest = loc[1], loc[2:] if loc[1] in ("conditions", "prior_from") else []
+        else:
+            field, rest = ".".join(loc) or "body", []
+        message = err.get("msg", "invalid")
+        where = ".".join(rest)
+        out.append(
+            {
+                "field": field,
+                "label": studies.label_of(field),
+                "message": f"{where}: {message}" if where else message,
+            }
+        )
+    return out
+
+
 ERROR_SCHEMA = {
     "title": "Error",
     "type": "object",
-    "properties": {"detail": {"type": "string", "title": "Detail"}},
+    "properties": {
+        "detail": {"type": "string", "title": "Detail"},
+        "errors": {
+            "type": "array",
+            "title": "Errors",
+            "description": "every invalid field at once (a study's form label as label)",
+            "items": {
+                "type": "object",
+                "properties": {k: {"type": "string"} for k in ("field", "label", "message")},
+            },
+        },
+    },
     "required": ["detail"],
 }
 
 
 def _openapi_with_string_errors(app: FastAPI) -> None:
-    """Make the documented 422 body what ``_validation`` returns: ``{"detail": "<message>"}``."""
+    """Make the documented 422 body what ``_validation`` returns: ``{"detail", "errors"}``."""
     default = app.openapi
 
     def openapi() -> dict:
@@ -126,6 +166,9 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(StudyError)
     def _study_error(request: Request, exc: StudyError) -> Response:
+        if exc.field and _wants_json(request):  # the API lists the invalid fields
+            body = {"detail": exc.detail, "errors": _field_errors(exc)}
+            return JSONResponse(body, status_code=exc.status)
         return error_response(request, exc.status, exc.detail)
 
     def _unavailable(request: Request, _exc: Exception) -> Response:
@@ -155,6 +198,9 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     def _validation(request: Request, exc: RequestValidationError) -> Response:
+        if _wants_json(request):
+            body = {"detail": _validation_message(exc), "errors": _validation_errors(exc)}
+            return JSONResponse(body, status_code=422)
         return error_response(request, 422, _validation_message(exc))
 
     @app.exception_handler(HTTPException)

@@ -8,6 +8,12 @@
     if (!window.confirm(form.dataset.confirm)) event.preventDefault();
   });
 
+  // A form shown again with errors: move the focus to its summary (read out, in view).
+  document.addEventListener("DOMContentLoaded", () => {
+    const summary = document.getElementById("error-summary");
+    if (summary) summary.focus();
+  });
+
   // Small DOM helper shared by the admin scripts.
   function el(name, attrs, parent, text) {
     const node = document.createElement(name);

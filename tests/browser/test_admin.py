@@ -49,7 +49,7 @@ def create_study(page, query_db: str) -> None:
     page.get_by_label("Condition 2 acquisition").select_option("random")
     page.get_by_role("button", name="Create study").click()
     error = page.locator(".field.has-error .field-error")
-    expect(error).to_contain_text("samples must be a multiple of 4")
+    expect(error).to_contain_text("Must be a multiple of 4")
     expect(page.get_by_label("Condition 2 name")).to_have_value("random")  # values kept
     page.get_by_label("Posterior samples M").fill("200")
     page.get_by_role("button", name="Create study").click()

@@ -63,8 +63,7 @@ def test_the_form_shows_each_setting_of_its_fieldset_and_parses_it_back():
     on_form = [n for group in groups for n, s in SETTINGS.items() if s.group == group]
     assert shown == on_form
     values = admin_forms.form_values(None)
-    config, errors = admin_forms.config_from_form(values)
-    assert errors == {}
+    config = admin_forms.config_from_form(values)
     defaults = StudyConfig()
     assert {k: config[k] for k in on_form} == {k: getattr(defaults, k) for k in on_form}
 

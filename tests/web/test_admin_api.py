@@ -113,7 +113,7 @@ def test_create_list_get_open_pause_close(env, query_db_path) -> None:  # noqa: 
 
 BAD_CONFIGS = [
     ({"modes": 0}, "modes"),
-    ({"subqueries": 3}, "subqueries s = 3"),
+    ({"subqueries": 3}, "s = 3 but the query database has s = 2"),
     ({"samples": 201}, "multiple of 4"),
     ({"transition_prior": [[0.5, 0.6], [0.5, 0.5]]}, "row-stochastic"),
     ({"transition_prior": [[1.0]]}, "2x2"),

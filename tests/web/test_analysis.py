@@ -164,10 +164,16 @@ def test_study_form_parses_conditions_and_matrix_and_maps_messages() -> None:
         "condition_name_1": "random", "condition_acquisition_1": "random",
         "condition_n_queries_1": "x",
     }  # fmt: skip
-    config, errors = config_from_form(values)
+    config = config_from_form(values)
     assert config["transition_prior"] == [[0.9, 0.1], [0.2, 0.8]]
-    assert config["conditions"] == [{"name": "active"}, {"name": "random", "acquisition": "random"}]
-    assert "conditions" in errors and config["prior_from"] is None
+    assert config["conditions"] == [
+        {"name": "active"},
+        {"name": "random", "acquisition": "random", "n_queries": "x"},  # as typed: checked later
+    ]
+    assert config["prior_from"] is None
+    with pytest.raises(BadInputError) as caught:
+        StudyConfig(**{k: config[k] for k in ("conditions", "transition_prior")}).validate()
+    assert caught.value.field == "conditions" and "Hierarchical queries N" in caught.value.detail
 
 
 @pytest.mark.parametrize(
@@ -186,7 +192,8 @@ def test_a_service_error_names_the_field_the_form_marks(changes, field) -> None:
         replace(StudyConfig(), **changes).validate()
     assert caught.value.field == field
     context = admin_forms._failed(None, {}, caught.value)
-    assert context["errors"] == {field: caught.value.detail} and context["message"] is None
+    (problem,) = [e.problem for e in caught.value.errors]
+    assert context["errors"] == {field: problem} and context["message"] is None
 
 
 def test_rating_distribution_without_ratings_has_explicit_empty_summaries():
