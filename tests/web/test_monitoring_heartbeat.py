@@ -8,11 +8,13 @@ from __future__ import annotations
 
 from datetime import datetime, timedelta
 
+import pytest
 from sqlalchemy import select, update
 
 from app.study.db import make_sessionmaker
 from app.study.models import CheckAnswer, RatingItem, ShownSubquery, utcnow
 from app.study.models import Participant as ParticipantRow
+from app.web.settings import Settings
 from tests.web.helpers import ADMIN, SLUG, Participant
 from tests.web.test_attention_checks import answer_query, check_body, expected_of
 from tests.web.test_cohorts import logged_in
@@ -145,3 +147,13 @@ def test_a_slow_rating_item_is_flagged_on_the_monitoring_panel(env) -> None:  # 
     assert '<span data-stat="n_slow_items">1</span> slow rating items' in page
     assert 'data-slow-items="1">1 slow item</span>' in page
     assert '<tr data-item="0">' in page and "34.3 s" in page
+
+
+def test_the_heartbeat_period_is_a_setting_rendered_into_the_page(make_env) -> None:  # noqa: ANN001
+    assert Settings.from_env({}).page_heartbeat_seconds == 20.0
+    for bad in ("0", "-1", "31", "nan"):
+        with pytest.raises(ValueError, match="page_heartbeat_seconds"):
+            Settings.from_env({"RDYN_PAGE_HEARTBEAT_SECONDS": bad})
+    env = make_env(server={"page_heartbeat_seconds": 5.0})
+    page = env.client().get(f"/s/{SLUG}").text
+    assert '<script src="/static/js/heartbeat.js" data-seconds="5.0" defer></script>' in page
