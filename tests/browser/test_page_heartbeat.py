@@ -1,8 +1,8 @@
 """The participant page's heartbeat in real Chromium (issue 27, item 3): a page left open on a
 query clip keeps its participant "on the page" in the study page's monitoring panel (and
-"stuck" once it has made no progress for stuck_minutes), while a participant whose page was
-closed is "idle". The server beats every second here (RDYN_PAGE_HEARTBEAT_SECONDS=1) so the
-test waits for conditions, not for a 20 s period."""
+"stuck" once it has made no progress for stuck_minutes), while a participant who makes no
+request any more is "idle". Pages beat every second here (RDYN_PAGE_HEARTBEAT_SECONDS=1), so
+the test waits for conditions, not for a 20 s period."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import os
 import sqlite3
 from datetime import UTC, datetime, timedelta
 
+import httpx
 import pytest
 from playwright.sync_api import expect
 
@@ -77,12 +78,17 @@ def test_a_page_left_open_on_a_clip_is_not_idle(new_page, served, artifacts):  #
     watching.wait_for_choice("practice")
     watching.choose("A")
     watching.wait_for_choice("subquery")  # query 1.1 on screen; the page now only watches
-    closed_page = new_page()
-    closed = Participant(closed_page, url, "P-closed")
-    closed.open()
-    closed.agree()
-    expect(closed_page.get_by_role("heading", name="Instructions")).to_be_visible()
-    closed_page.close()
+    # one who left: joined and consented, then no request any more (a closed page's last
+    # beat, sent as it hides, could land after the backdating below, so no page here)
+    with httpx.Client(base_url=url, timeout=60) as client:
+        joined = client.post(
+            f"/api/v1/studies/{harness.STUDY}/participants",
+            json={"external_id": "P-closed", "params": {}},
+        )
+        assert joined.status_code == 201, joined.text
+        headers = {"Authorization": f"Bearer {joined.json()['token']}"}
+        consent = client.post("/api/v1/participant/consent", json={"agree": True}, headers=headers)
+        assert consent.status_code == 200, consent.text
     watcher, gone = participant_id(db, "P-watching"), participant_id(db, "P-closed")
     for pid in (watcher, gone):
         backdate_last_seen(db, pid, 10)  # their last request was 10 minutes ago
