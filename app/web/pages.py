@@ -7,7 +7,7 @@ name; the start page lists studies only when the server's ``public_index`` is on
 from __future__ import annotations
 
 from fastapi import APIRouter, Request
-from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse
 from sqlalchemy import text
 from sqlalchemy.orm import Session
 
@@ -25,6 +25,12 @@ def healthz(session: SessionDep) -> JSONResponse:
     (a failing database is the 503 of the session dependency)."""
     session.execute(text("SELECT 1"))
     return JSONResponse({"status": "ok"})
+
+
+@router.get("/favicon.ico", include_in_schema=False)
+def favicon() -> RedirectResponse:
+    """Send browsers that ask for /favicon.ico to the site's SVG icon (pages link it too)."""
+    return RedirectResponse("/static/favicon.svg", status_code=301)
 
 
 API_BASE = "/api/v1"

@@ -2,7 +2,8 @@
 //
 // Every request is retried on network errors and on 502/503/504 with exponential backoff
 // (0.5, 1, 2, 4 … s, capped at 30 s), for as long as the page is open, while a
-// "Reconnecting…" banner shows, so an answer the participant gave is never lost. The answer
+// "Reconnecting…" banner shows, so an answer the participant gave is never lost; when the
+// browser says it is back online (the `online` event) the waiting retry goes at once. The answer
 // endpoints are idempotent on the server, so a retry after a lost response is applied once.
 // Exposes window.RDYN.Api and window.RDYN.ApiError.
 
@@ -20,8 +21,17 @@
     }
   }
 
-  function sleep(ms) {
-    return new Promise((resolve) => setTimeout(resolve, ms));
+  // Wait ms, or less if the browser comes back online meanwhile (then retrying is worth it now).
+  function waitToRetry(ms) {
+    return new Promise((resolve) => {
+      const done = () => {
+        clearTimeout(timer);
+        window.removeEventListener("online", done);
+        resolve();
+      };
+      const timer = setTimeout(done, ms);
+      window.addEventListener("online", done);
+    });
   }
 
   // FastAPI puts a string in `detail`, or a list of {loc, msg} for a malformed body.
@@ -75,7 +85,7 @@
           return { status: response.status, data };
         }
         this.banner.reconnecting(true, attempt);
-        await sleep(delay);
+        await waitToRetry(delay);
         delay = Math.min(delay * 2, MAX_DELAY_MS);
       }
     }

@@ -27,6 +27,8 @@
   const GAP = 0.12;
   const DEFAULT_ROAD = { lane_width: 0.17, lane_centres: [-0.17, 0, 0.17], edges: [-0.34, 0.34] };
   const DEFAULT_CAR = { length: 0.15, width: 0.075 };
+  const LABEL_W = 0.1; // the "you" label's box (font-size 0.05 in app.css), with a margin
+  const LABEL_H = 0.06;
 
   function svgEl(name, attrs, parent) {
     const el = document.createElementNS(SVG_NS, name);
@@ -225,11 +227,45 @@
         "stroke-width": 0.012,
         visibility: "hidden",
       }, body);
+      let text = null;
       if (label) {
-        const text = svgEl("text", { class: "car-label", x: 0, y: L / 2 + 0.05 }, g);
+        text = svgEl("text", { class: "car-label", x: 0, y: L / 2 + 0.05 }, g);
         text.textContent = label;
       }
-      return { group: g, body, outline };
+      return { group: g, body, outline, label: text };
+    }
+
+    // Put the ego's label where it does not cover the other car: behind the ego car (below),
+    // else ahead of it, else beside it on the side away from the other car. Offsets are in
+    // the car group's frame (SVG y down); the label is LABEL_W × LABEL_H, anchored top-centre.
+    _placeLabel(ego, env) {
+      const text = this.egoCar.label;
+      if (!text) return;
+      const L = this.car.length;
+      const W = this.car.width;
+      const spots = [
+        [0, L / 2 + 0.05],
+        [0, -L / 2 - 0.05 - LABEL_H],
+      ];
+      if (env) {
+        const away = env[0] >= ego[0] ? -1 : 1;
+        spots.push([away * (W / 2 + 0.02 + LABEL_W / 2), -LABEL_H / 2]);
+      }
+      let chosen = spots[0];
+      if (env) {
+        const half = (s) => [
+          (L / 2) * Math.abs(Math.cos(s[2])) + (W / 2) * Math.abs(Math.sin(s[2])),
+          (L / 2) * Math.abs(Math.sin(s[2])) + (W / 2) * Math.abs(Math.cos(s[2])),
+        ];
+        const [hx, hy] = half(env).map((h) => h + 0.012); // the outline stroke and a gap
+        const ex = env[0] - ego[0];
+        const ey = -(env[1] - ego[1]); // SVG y of the other car relative to the ego
+        const clear = ([x, y]) =>
+          x + LABEL_W / 2 < ex - hx || x - LABEL_W / 2 > ex + hx || y + LABEL_H < ey - hy || y > ey + hy;
+        chosen = spots.find(clear) || spots[spots.length - 1];
+      }
+      text.setAttribute("x", chosen[0].toFixed(4));
+      text.setAttribute("y", chosen[1].toFixed(4));
     }
 
     // "collision" badge (top left) for clips flagged as colliding in their JSON.
@@ -281,6 +317,7 @@
       this._placeCar(this.egoCar, ego);
       const colliding = this.hasCollision && this.collisionSteps.has(Math.round(s));
       this.egoCar.outline.setAttribute("visibility", colliding ? "visible" : "hidden");
+      this._placeLabel(ego, this.envCar ? stateAt(this.env, s) : null);
       if (this.envCar) {
         const env = stateAt(this.env, s);
         this._placeCar(this.envCar, env);

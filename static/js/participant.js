@@ -28,6 +28,18 @@
 
   let view = null; // the current view: {destroy()}
   let renderedKey = null;
+  // A reload restarts the step's clips: the first trial shown after it logs a "reload" event.
+  const navigation = (performance.getEntriesByType && performance.getEntriesByType("navigation")[0]) || null;
+  let reloaded = Boolean(navigation && navigation.type === "reload");
+  // Leaving (Back, closing the tab) while a session is in progress asks first; the end pages
+  // and the consent page do not.
+  const NO_WARNING = new Set(["consent", "declined", "done", "screened_out", "timed_out"]);
+  let inProgress = false;
+  window.addEventListener("beforeunload", (event) => {
+    if (!inProgress) return;
+    event.preventDefault();
+    event.returnValue = ""; // older browsers need a value to ask
+  });
 
   function showBanner(text, kind, action) {
     bannerEl.replaceChildren();
@@ -121,6 +133,8 @@
     renderedKey = key;
     const step = state.step || { kind: state.phase };
     body.dataset.phase = state.phase;
+    inProgress = !NO_WARNING.has(state.phase) && !NO_WARNING.has(step.kind);
+    body.dataset.leaveWarning = inProgress ? "on" : "off";
     renderProgress(state);
     app.replaceChildren();
     const make = views[step.kind];
@@ -129,7 +143,8 @@
       view = null;
       return;
     }
-    view = make(app, step, { act, clipSpeed, state });
+    view = make(app, step, { act, clipSpeed, state, reloaded });
+    reloaded = false;
     window.scrollTo(0, 0);
   }
 

@@ -116,6 +116,7 @@
     window.addEventListener("focus", onFocus);
     window.addEventListener("blur", onBlur);
     log("shown", { speed: (ctx && ctx.clipSpeed) || 1, visible: !document.hidden });
+    if (ctx && ctx.reloaded) log("reload"); // the page was reloaded: its clips started again
 
     function watch(player, name) {
       const c = { ms: 0, since: null, playing: false, plays: 0 };
