@@ -61,10 +61,13 @@ from app.study.studies import (
 
 SLUG_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 ACTIONS = {"open": "open", "pause": "paused", "close": "closed"}
+_DONE = {"open": "opened", "pause": "paused", "close": "closed"}
+# The status each action may start from: a draft (only pilot and preview participants, no
+# public link) is opened, never paused or closed; a closed study stays closed.
 ALLOWED_FROM = {
     "open": ("draft", "paused"),
     "pause": ("open",),
-    "close": ("draft", "open", "paused"),
+    "close": ("open", "paused"),
 }
 ABANDONED_AFTER = timedelta(minutes=30)
 STATES = (
@@ -476,14 +479,22 @@ def get_for_dry_run(*, session: Session, slug: str) -> Study:
 
 
 def set_status(*, session: Session, slug: str, action: str) -> Study:
-    """Open, pause or close a study (a closed study stays closed)."""
+    """Open, pause or close a study (a draft can only be opened; a closed study stays
+    closed)."""
     if action not in ACTIONS:
         raise NotFoundError(f"unknown study action {action!r} (open, pause, close)")
     study = get_or_raise(session=session, slug=slug, open_only=False)
+def allowed_actions(status: str) -> list[str]:
+    """The actions (open, pause, close) a study with ``status`` may take, in that order."""
+    return [action for action, sources in ALLOWED_FROM.items() if status in sources]
+
+
     if study.status == ACTIONS[action]:
         return study
     if study.status not in ALLOWED_FROM[action]:
-        raise ConflictError(f"cannot {action} a study that is {study.status}")
+        allowed = " or ".join(_DONE[a] for a in allowed_actions(study.status))
+        can = f"it can only be {allowed}" if allowed else "it stays closed"
+        raise ConflictError(f"cannot {action} a study that is {study.status}: {can}")
     study.status = ACTIONS[action]
     session.flush()
     return study

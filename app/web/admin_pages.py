@@ -205,6 +205,7 @@ def _dashboard(request: Request, session: SessionDep, slug: str, cohort: Cohort)
     study = studies.get_or_raise(session=session, slug=slug, open_only=False)
     context = dashboard.study_dashboard(session=session, study=study, cohort=cohort)
     context["recruitment"] = recruitment.recruitment_info(session, study, str(request.base_url))
+    context["actions"] = admin.allowed_actions(study.status)  # the status buttons shown
     return context
 
 

@@ -101,13 +101,25 @@ class _Frame:
         return out
 
 
+TITLE_SIZE = 13  # px, bold
+# A generous average advance of a bold sans-serif glyph (DejaVu Sans Bold, the widest common
+# fallback, averages about 0.62 em over titles' letters, digits and spaces).
+TITLE_EM_PER_CHAR = 0.64
+
+
+def fitted_width(width: int, title: str) -> int:
+    """``width``, widened if needed so the title (drawn from the left margin) fits in it."""
+    needed = MARGIN["left"] + TITLE_EM_PER_CHAR * TITLE_SIZE * len(title) + MARGIN["right"]
+    return max(width, math.ceil(needed))
+
+
 def _svg(width: int, height: int, title: str, body: Sequence[str]) -> str:
     head = (
         f'<svg xmlns="http://www.w3.org/2000/svg" class="chart" viewBox="0 0 {width} {height}" '
         f'width="{width}" height="{height}" role="img" aria-label="{_e(title)}">'
         f"<title>{_e(title)}</title>"
-        f'<text x="{MARGIN["left"]}" y="16" font-size="13" font-weight="600" fill="#1d2430" '
-        f"{FONT}>{_e(title)}</text>"
+        f'<text x="{MARGIN["left"]}" y="16" font-size="{TITLE_SIZE}" font-weight="600" '
+        f'fill="#1d2430" {FONT}>{_e(title)}</text>'
     )
     return head + "".join(body) + "</svg>"
 
@@ -151,6 +163,7 @@ def histogram(
     height: int = 200,
 ) -> str:
     """Bars of ``counts`` (length B) over bins ``edges`` (length B + 1)."""
+    width = fitted_width(width, title)
     if len(edges) != len(counts) + 1:
         raise ValueError("histogram needs len(edges) == len(counts) + 1")
     frame = _Frame(width, height, 0.0, max([*counts, 0.0]) or 1.0)
@@ -195,6 +208,7 @@ def box_plot(
     ``series[name][c]`` is the box of series ``name`` in category ``c`` (None = no data);
     ``points[name][c]`` the raw values drawn as a strip over it (offsets are deterministic).
     """
+    width = fitted_width(width, title)
     names = list(series)
     values = [v for boxes in series.values() for b in boxes if b for v in (b.low, b.high)]
     values += [v for pts in (points or {}).values() for group in pts for v in group]
@@ -250,6 +264,7 @@ def bar_chart(
     height: int = 240,
 ) -> str:
     """One bar per label (negative values go down from 0), with optional ± error bars."""
+    width = fitted_width(width, title)
     errs = list(errors) if errors is not None else [0.0] * len(values)
     finite = [(v, e) for v, e in zip(values, errs, strict=True) if math.isfinite(v)]
     lo = min([0.0, *(v - abs(e) for v, e in finite)])
@@ -296,6 +311,7 @@ def line_chart(
     height: int = 220,
 ) -> str:
     """One polyline (with dots) per series over the shared ``x`` values; None = a gap."""
+    width = fitted_width(width, title)
     ys = [v for vals in series.values() for v in vals if v is not None and math.isfinite(v)]
     lo, hi = min(ys, default=0.0), max(ys, default=1.0)
     frame = _Frame(width, height, lo, hi, legend=len(series) > 1)

@@ -189,7 +189,7 @@
     const t = result.timing;
     if (t && t.n) {
       el("p", { class: "muted" }, parent,
-        `Server time per answer: median ${(t.median * 1000).toFixed(0)} ms, p90 ${(t.p90 * 1000).toFixed(0)} ms (${t.n} answers).`);
+        `Server time per answer: median ${(t.median * 1000).toFixed(0)} ms, p90 ${(t.p90 * 1000).toFixed(0)} ms (${window.RDYN_ADMIN.count(t.n, "answer")}).`);
     }
     const groups = result.by_condition || [];
     if (groups.length > 1) conditionTables(result, groups, parent);
@@ -220,10 +220,10 @@
     if (!response.ok) throw new Error(job.detail || `HTTP ${response.status}`);
     status.replaceChildren();
     if (job.status === "running") {
-      el("p", { "data-job": "running" }, status, `Dry run running: ${job.done} of ${job.n} simulated participants done…`);
+      el("p", { "data-job": "running" }, status, `Dry run running: ${job.done} of ${window.RDYN_ADMIN.count(job.n, "simulated participant")} done…`);
       window.setTimeout(() => pollJob(url, status).catch((e) => fail(status, e)), JOB_POLL_MS);
     } else if (job.status === "done") {
-      el("p", { "data-job": "done" }, status, `Dry run done: ${job.n} ${job.user} participants. Mean r against the ground truths:`);
+      el("p", { "data-job": "done" }, status, `Dry run done: ${window.RDYN_ADMIN.count(job.n, `${job.user} participant`)}. Mean r against the ground truths:`);
       rTable(job.result, status);
     } else {
       el("p", { class: "form-error", "data-job": "failed" }, status, `Dry run failed: ${job.error}`);

@@ -23,5 +23,10 @@
     return node;
   }
 
-  window.RDYN_ADMIN = Object.assign(window.RDYN_ADMIN || {}, { el });
+  // "1 participant", "2 participants": a count with its noun in the right number.
+  function count(n, one, many) {
+    return `${n} ${Number(n) === 1 ? one : many || `${one}s`}`;
+  }
+
+  window.RDYN_ADMIN = Object.assign(window.RDYN_ADMIN || {}, { el, count });
 })();

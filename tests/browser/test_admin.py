@@ -106,7 +106,7 @@ def test_researcher_runs_a_study_from_the_dashboard(new_page, admin_server, arti
     expect(page.locator("table.diagnostics-table tbody tr")).to_have_count(2)  # prior + 1
     expect(page.locator("table.ratings-table tbody tr")).to_have_count(5)
     page.locator("table.answers-table button[data-clip-node]").nth(1).click()
-    expect(page.locator("#clip-viewer .clip-player")).to_have_class(
+    expect(page.locator("#clip-viewer .clip-player").first).to_have_class(
         harness_re("has-ended"), timeout=20_000
     )
     page.screenshot(path=artifacts / "admin-participant.png", full_page=True)
