@@ -41,9 +41,10 @@ from threadpoolctl import threadpool_limits
 from app.driving import clips, tree
 from app.driving import rollout as compiled
 from app.driving.dynamics import in_collision, rollout
-from app.driving.planner import OFFROAD_PENALTY, plan_validation, query_start, validation_weights
+from app.driving.planner import OFFROAD_PENALTY, plan_validation, query_start
 from app.driving.quality import gaps
 from app.driving.querydb import QueryDatabase, build_query_database
+from app.driving.rating import validation_weights
 from app.driving.scenarios import env_segment
 
 FIRST_CALL = """

@@ -21,24 +21,23 @@ failed, and the caller redraws its scenario and all its nodes.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from app.driving.dynamics import INTERVALS
 from app.driving.features import raw_features
-from app.driving.quality import segment_quality
+from app.driving.quality import (
+    MAX_ACCEPTED_HEADING,
+    MAX_ENV_HEADING,
+    MIN_CLEARANCE,
+    segment_quality,
+)
 from app.driving.rollout import simulate_segments
 from app.driving.sampling import MANOEUVRES, sample_segments
 from app.driving.scenarios import Scenarios
 from app.driving.tree import level_nodes, n_nodes
 
-MIN_CLEARANCE = 0.01
-"""Smallest footprint gap (road units; a lane is 0.17) the two cars keep in every state."""
-MAX_ACCEPTED_HEADING = math.radians(25.0)
-"""Largest ego heading deviation from the road direction in an accepted segment."""
-MAX_ENV_HEADING = math.radians(45.0)
 MAX_SEGMENT_ATTEMPTS = 15
 _DRIFT = MANOEUVRES.index("drift_shoulder")
 

@@ -32,26 +32,19 @@ from scipy.optimize import _lbfgsb, minimize
 from threadpoolctl import ThreadpoolController
 
 from app.driving.clips import segment_clip
-from app.driving.dynamics import (
-    CAR_LENGTH,
-    CAR_WIDTH,
-    DT,
-    INTERVALS,
-    LANE_WIDTH,
-    ROAD_EDGES,
-    STEPS,
-    in_collision,
-    rollout,
-)
-from app.driving.features import FEATURE_NAMES, raw_features, scale_features
+from app.driving.dynamics import CONTROL_BOUNDS, DT, INTERVALS, STEPS, rollout
+from app.driving.features import raw_features, scale_features
+from app.driving.quality import rating_clip_ok
 from app.driving.rollout import (
+    RATING_ACCEL,
     BatchObjective,
     feasibility,
+    parameters_of,
+    physical_controls,
     segment_plans,
     simulate_plan,
     simulate_segments,
 )
-from app.driving.rollout import clip_feasible as compiled_clip_feasible
 from app.driving.scenarios import FAMILIES, env_segment
 
 _FACTR = 2.2204460492503131e-09 / np.finfo(float).eps
@@ -59,16 +52,13 @@ _PGTOL = 1e-5
 """scipy L-BFGS-B's default ftol (as factr) and gtol, which ``minimize`` passes."""
 FD_STEP = 1e-6
 """Central finite-difference step on the controls."""
-HELD_FEATURES = ("road_boundary", "proximity")
-"""Components of ŵ_j kept fixed in the perturbed weights (staying on the road, collisions)."""
-PERTURB_SCALE = 0.5
-RANDOM_SCALE = 2.0
 OFFROAD_PENALTY = 50.0
 """Weight ρ of the optional feasibility term for rating clips (``rollout.feasibility``: the ego
-footprint near the road edges, heading beyond 25°, clearance to the environment car below
-0.01; issue 10 item 5), with a feasible-clip fallback (``SAFE_STARTS``). Not a reward feature:
-road_boundary is 0 far off the road, so a plain w·φ optimum can leave the road entirely. The
-study server plans rating clips with it; the default planner is the paper's plain argmax."""
+footprint near the outer lane lines, heading beyond 20°, clearance to the environment car
+below 0.02; issue 10 item 5, issue 27), with a feasible-clip fallback (``SAFE_ACCELS``). Not a
+reward feature: road_boundary peaks on the road edges and is 0 far off the road, so a plain
+w·φ optimum can ride the shoulder or leave the road entirely. The study server plans rating
+clips with it (and ``rollout.RATING_ACCEL``); the default planner is the paper's argmax."""
 
 
 @dataclass(frozen=True)
@@ -140,31 +130,26 @@ def continuation_rewards(
     return scaled @ np.asarray(w, dtype=float)
 
 
-def offroad_penalty(ego: np.ndarray) -> np.ndarray:
-    """Mean squared distance (in lane widths) of the ego centre beyond the road edges: (B,)."""
-    beyond = np.maximum(np.abs(ego[..., 0]) - ROAD_EDGES[1], 0.0) / LANE_WIDTH
-    return np.mean(beyond**2, axis=-1)
-
-
-def _rewards(batch, W, ego_state, env, mean, std, penalty) -> np.ndarray:
-    """Reward − penalty·feasibility of controls ``batch`` (B, 2·INTERVALS), row b scored with
-    W[b]; row by row (sum of products, no BLAS), so a row's value does not depend on the
-    batch it is in."""
-    ego, env_states = simulate_continuations(batch.reshape(-1, INTERVALS, 2), ego_state, env)
+def _rewards(batch, W, ego_state, env, mean, std, penalty, accel) -> np.ndarray:
+    """Reward − penalty·feasibility of parameters ``batch`` (B, 2·INTERVALS) (accelerations
+    mapped onto ``accel``), row b scored with W[b]; row by row (sum of products, no BLAS), so
+    a row's value does not depend on the batch it is in."""
+    controls = physical_controls(batch, accel)
+    ego, env_states = simulate_continuations(controls, ego_state, env)
     r = np.sum(scale_features(raw_features(ego, env_states), mean, std) * W, axis=1)
     if penalty:
         r = r - penalty * feasibility(ego, env_states)
     return r
 
 
-def _objectives(X, W, ego_state, env, mean, std, penalty):
+def _objectives(X, W, ego_state, env, mean, std, penalty, accel):
     """Negative objectives (B,) and their central-difference gradients (B, k) at controls
     X (B, k) for reward weights W (B, d): all B·(2k + 1) rollouts in one batch."""
     B, k = X.shape
     steps = FD_STEP * np.eye(k)
     batch = np.concatenate([X[:, None], X[:, None] + steps, X[:, None] - steps], axis=1)
     W_rows = np.repeat(W, 2 * k + 1, axis=0)
-    r = _rewards(batch.reshape(-1, k), W_rows, ego_state, env, mean, std, penalty)
+    r = _rewards(batch.reshape(-1, k), W_rows, ego_state, env, mean, std, penalty, accel)
     r = r.reshape(B, 2 * k + 1)
     return -r[:, 0], -(r[:, 1 : k + 1] - r[:, k + 1 :]) / (2 * FD_STEP)
 
@@ -218,10 +203,9 @@ class _Lockstep:
 def _minimise_all(starts: np.ndarray, W: np.ndarray, args: tuple, maxiter: int) -> list:
     """L-BFGS-B from every start (R, k), run r maximising with weights W[r]; the results."""
     bounds = [(-1.0, 1.0)] * starts.shape[1]
-    ego_state, env, mean, std, penalty = args
 
     def evaluate(runs, X):
-        return _objectives(X, W[runs], ego_state, env, mean, std, penalty)
+        return _objectives(X, W[runs], *args)
 
     def lbfgs(fun, x0, fun_args=()):  # noqa: ANN001, ANN202
         return minimize(
@@ -372,16 +356,16 @@ _RESTART_GAIN = 1e-6
 
 def _exact_objective(W, args, gradient: str) -> BatchObjective:
     """The compiled objective of runs with weights W (R, d) (see ``_minimise_exact``)."""
-    ego_state, env, mean, std, penalty = args
+    ego_state, env, mean, std, penalty, accel = args
     A = W / std
     offsets = np.sum(A * mean, axis=1)
     if isinstance(env, EnvCar):
         plan = segment_plans(env.state[None], ego_state[None], [env.family], env.params[None])
         return BatchObjective(ego_state, env.state, plan[0], A, offsets, penalty,
-                              gradient=gradient)  # fmt: skip
+                              gradient=gradient, accel=accel)  # fmt: skip
     fixed = np.asarray(env, dtype=float)
     return BatchObjective(ego_state, fixed[0], np.zeros(11), A, offsets, penalty, fixed,
-                          gradient=gradient)  # fmt: skip
+                          gradient=gradient, accel=accel)  # fmt: skip
 
 
 def _minimise_exact(starts, W, args, maxiter, gradient="adjoint", objective=None, *,
@@ -428,10 +412,11 @@ def plan_continuations(
     maxiter: int = 100,
     offroad: float = 0.0,
     method: str = "exact",
+    accel: tuple[float, float] | None = None,
 ) -> list[PlannedSegment]:
     """The ego segment from ``ego_state`` that locally maximises w · φ_scaled (minus
     ``offroad`` × the feasibility penalty of rating clips, when ``offroad`` > 0), for every w
-    of ``ws``: scipy L-BFGS-B from ``restarts`` starts per w, all runs in lockstep.
+    of ``ws``: L-BFGS-B from ``restarts`` starts per w, all runs in lockstep.
 
     Args:
         ws: reward weight vectors (d,) on the scaled features.
@@ -446,12 +431,22 @@ def plan_continuations(
             below 0.01), e.g. ``OFFROAD_PENALTY`` for rating clips.
         method: "exact" (compiled, adjoint gradients), "forward" (compiled, forward-mode
             gradients) or "fd" (finite differences, the reference); see ``METHODS``.
+        accel: bounds of the acceleration controls; None: ``rollout.RATING_ACCEL`` (never
+            reverse) for rating clips (``offroad`` > 0), the control box otherwise. The
+            optimiser's parameters stay in [−1, 1] (``rollout.physical_controls``), so the
+            control box plans exactly as the paper's argmax did.
+
+    With ``offroad`` > 0 each w's plan is its best run that passes
+    ``quality.rating_clip_ok`` (the query database's bar), else the best passing plan from
+    ``SAFE_ACCELS``, else its best run (the caller checks and replans).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}")
     W = np.array([np.asarray(w, dtype=float) for w in ws])
     ego_state = np.asarray(ego_state, dtype=float)
-    args = (ego_state, env, feature_mean, feature_std, offroad)
+    if accel is None:
+        accel = RATING_ACCEL if offroad > 0 else CONTROL_BOUNDS
+    args = (ego_state, env, feature_mean, feature_std, offroad, accel)
     starts = rng.uniform(-1.0, 1.0, size=(len(W), restarts, 2 * INTERVALS))
     starts, W_runs = starts.reshape(-1, 2 * INTERVALS), np.repeat(W, restarts, 0)
     if method == "fd":
@@ -462,64 +457,56 @@ def plan_continuations(
                                   compiled=compiled)  # fmt: skip
     runs = [results[j * restarts : (j + 1) * restarts] for j in range(len(W))]
     simulate = _simulator(ego_state, env)
-    controls, feasible = _best_controls(runs, simulate, feasible_only=offroad > 0)
+    controls, feasible = _best_controls(runs, simulate, accel, feasible_only=offroad > 0)
     if offroad > 0:
         for j in np.flatnonzero(~feasible):
             controls[j] = _feasible_fallback(runs[j], W[j], args, maxiter, method, simulate)
     return _segments(controls, W, simulate, env, feature_mean, feature_std)
 
 
-SAFE_STARTS = np.array([np.tile([0.0, a], INTERVALS) for a in (1.0, 0.5, 0.0, -0.5, -1.0)])
-"""Extra starts (straight on, several constant accelerations) tried only for a rating clip
-whose restarts all end infeasible (e.g. braking in front of a tailgater)."""
+SAFE_ACCELS = (1.0, 0.75, 0.5, 0.25, 0.0, -0.5, -1.0)
+"""Constant accelerations of the extra starts (straight on) tried only for a rating clip whose
+restarts all fail the checks (e.g. braking in front of a tailgater), within the planner's
+acceleration bounds."""
 
 
-def clip_feasible(ego: np.ndarray, env: np.ndarray) -> np.ndarray:
-    """Whether segments (..., T, 4) × 2 meet the rating-clip bounds in every state: the ego's
-    footprint within the road edges, heading within 45° of the road, no overlap with E."""
-    ego, env = np.asarray(ego, dtype=float), np.asarray(env, dtype=float)
-    theta = ego[..., 2]
-    reach = np.abs(ego[..., 0]) + CAR_LENGTH / 2 * np.abs(np.cos(theta))
-    reach = reach + CAR_WIDTH / 2 * np.abs(np.sin(theta))
-    heading = np.abs((theta - np.pi / 2 + np.pi) % (2 * np.pi) - np.pi)
-    ok = (reach <= ROAD_EDGES[1]) & (heading <= np.pi / 4) & ~in_collision(ego, env)
-    return ok.all(axis=-1)
+def safe_starts(accel: tuple[float, float]) -> np.ndarray:
+    """Optimiser parameters (n, 2·INTERVALS) of the ``SAFE_ACCELS`` starts within ``accel``."""
+    levels = sorted({float(np.clip(a, *accel)) for a in SAFE_ACCELS}, reverse=True)
+    controls = np.array([np.tile([0.0, a], (INTERVALS, 1)) for a in levels])
+    return parameters_of(controls, accel)
 
 
-def _best_controls(runs, simulate, *, feasible_only: bool) -> tuple[np.ndarray, np.ndarray]:
+def _best_controls(runs, simulate, accel, *, feasible_only: bool) -> tuple[np.ndarray, np.ndarray]:
     """Controls (n, INTERVALS, 2) of each weight vector's best run (runs: n lists of equally
-    many (x, f to minimise)); with ``feasible_only``, the best feasible run where one is (all
-    candidates simulated in one compiled call). Also whether each choice is feasible (n,)."""
+    many (parameters, f to minimise)); with ``feasible_only``, the best run passing
+    ``quality.rating_clip_ok`` where one does (all candidates simulated in one compiled call).
+    Also whether each choice passes (n,)."""
     ranked = [sorted(results, key=lambda res: res[1]) for results in runs]
-    X = np.array([[np.clip(x, -1.0, 1.0).reshape(INTERVALS, 2) for x, _ in rk] for rk in ranked])
+    X = physical_controls(np.array([[x for x, _ in rk] for rk in ranked]), accel)
     if not feasible_only:
         return X[:, 0].copy(), np.ones(len(X), dtype=bool)
-    ok = compiled_clip_feasible(*simulate(X.reshape(-1, INTERVALS, 2))).reshape(X.shape[:2])
+    ok = rating_clip_ok(*simulate(X.reshape(-1, INTERVALS, 2))).reshape(X.shape[:2])
     return X[np.arange(len(X)), np.argmax(ok, axis=1)], ok.any(axis=1)
 
 
 def _feasible_fallback(results, w, args, maxiter, method, simulate) -> np.ndarray:
-    """Controls of the best feasible plan for w from ``SAFE_STARTS`` (and the starts
-    themselves), or of the best run in ``results`` when none is feasible."""
-    W = np.tile(w, (len(SAFE_STARTS), 1))
+    """Controls of the best passing plan for w from ``safe_starts`` (and the starts
+    themselves), or of the best run in ``results`` when none passes."""
+    accel = args[-1]
+    starts = safe_starts(accel)
+    W = np.tile(w, (len(starts), 1))
     if method == "fd":
-        extra = [(r.x, r.fun) for r in _minimise_all(SAFE_STARTS, W, args, maxiter)]
-        ego_state, env, mean, std, penalty = args
-        start_f = -_rewards(SAFE_STARTS, W, ego_state, env, mean, std, penalty)
+        extra = [(r.x, r.fun) for r in _minimise_all(starts, W, args, maxiter)]
+        start_f = -_rewards(starts, W, *args)
     else:
         gradient, compiled = _gradient_and_driver(method)
         objective = _exact_objective(W, args, gradient)
-        extra = _minimise_exact(SAFE_STARTS, W, args, maxiter, objective=objective,
+        extra = _minimise_exact(starts, W, args, maxiter, objective=objective,
                                 compiled=compiled)  # fmt: skip
-        start_f = -objective(np.arange(len(SAFE_STARTS)), SAFE_STARTS)[0]
-    candidates = [*extra, *zip(SAFE_STARTS, start_f, strict=True), *results]
-    return _best_controls([candidates], simulate, feasible_only=True)[0][0]
-
-
-def plan_continuations_fd(ws: Sequence[np.ndarray], ego_state: np.ndarray, env: EnvModel,
-                          **kwargs) -> list[PlannedSegment]:  # fmt: skip
-    """:func:`plan_continuations` with finite-difference gradients (the reference planner)."""
-    return plan_continuations(ws, ego_state, env, **kwargs, method="fd")
+        start_f = -objective(np.arange(len(starts)), starts)[0]
+    candidates = [*extra, *zip(starts, start_f, strict=True), *results]
+    return _best_controls([candidates], simulate, accel, feasible_only=True)[0][0]
 
 
 def plan_continuation(
@@ -534,6 +521,7 @@ def plan_continuation(
     maxiter: int = 100,
     offroad: float = 0.0,
     method: str = "exact",
+    accel: tuple[float, float] | None = None,
 ) -> PlannedSegment:
     """One w of :func:`plan_continuations` (its restarts still run in lockstep)."""
     return plan_continuations(
@@ -547,6 +535,7 @@ def plan_continuation(
         maxiter=maxiter,
         offroad=offroad,
         method=method,
+        accel=accel,
     )[0]
 
 
@@ -620,73 +609,6 @@ def query_start(db, query_index: int) -> tuple[np.ndarray, EnvCar]:
         db.env_initial[q : q + 1], db.family[q : q + 1], params[None],
     )  # fmt: skip
     return ego[0, -1], EnvCar(env[0, -1], family, params)
-
-
-def unit_scale(w_hats: np.ndarray) -> np.ndarray:
-    """ŵ_j (k, d) divided by max(1, max_j ‖ŵ_j‖): the rating clips' feasibility penalty
-    ``OFFROAD_PENALTY`` is weighed against rewards of ‖w‖ ≤ 1 (the unit prior bound it was
-    tuned with), so posterior means under a wider prior bound (``priors.DEFAULT_BOUND``) are
-    brought back to that scale. Directions are kept, and means already in the unit ball are
-    returned unchanged (bit for bit), so studies with bound 1 plan exactly as before."""
-    w_hats = np.asarray(w_hats, dtype=float)
-    top = float(np.max(np.linalg.norm(w_hats, axis=-1)))
-    return w_hats if top <= 1.0 else w_hats / top
-
-
-def validation_weights(
-    w_hat_1: np.ndarray,
-    w_hat_2: np.ndarray,
-    rng: np.random.Generator,
-    *,
-    random_centre: int | None = None,
-) -> dict[str, np.ndarray]:
-    """The five reward vectors of one rating question (the paper's user study, section V-E).
-
-    - "w1", "w2": copies of ŵ_1, ŵ_2 (posterior means);
-    - "w1_perturbed", "w2_perturbed": w^p_j ~ N(ŵ_j, (0.5 |ŵ_j|)²) elementwise, except the
-      road-boundary and proximity (collision) components, held at ŵ_j's values;
-    - "random": w_r ~ N(ŵ_j, (2 |ŵ_j|)²) elementwise (no component held), centred on ŵ_j for
-      j = ``random_centre`` (0 → ŵ_1, 1 → ŵ_2), or j uniformly at random when None.
-    No vector is normalised: the planner's argmax does not depend on the scale of w.
-    Draw order (for reproducibility): w1_perturbed, w2_perturbed, the centre, random.
-    """
-    return mode_validation_weights([w_hat_1, w_hat_2], rng, random_centre=random_centre)
-
-
-def mode_validation_weights(
-    w_hats: Sequence[np.ndarray],
-    rng: np.random.Generator,
-    *,
-    random_centre: int | None = None,
-    modes: Sequence[int] | None = None,
-) -> dict[str, np.ndarray]:
-    """The paper's rating-question design generalised to k learned modes: k + k + 1 vectors.
-
-    "w{j}" = ŵ_j and "w{j}_perturbed" (as in :func:`validation_weights`) for every mode j of
-    ``modes`` (default all, 0-based indices into ``w_hats``; a subset keeps items short for
-    large k), then one "random" vector centred on ŵ_c for c = ``random_centre`` or drawn
-    uniformly among ``modes``. For k = 2 and all modes this is exactly
-    :func:`validation_weights`, draw for draw (perturbations in mode order, the centre, the
-    random vector).
-
-    Args:
-        w_hats: k reward-weight vectors (d,) (posterior means ŵ_1 … ŵ_k).
-        rng: the generator all draws come from.
-    """
-    hats = [np.asarray(w, dtype=float) for w in w_hats]
-    chosen = list(range(len(hats))) if modes is None else [int(j) for j in modes]
-    if not chosen or any(not 0 <= j < len(hats) for j in chosen) or len(set(chosen)) < len(chosen):
-        raise ValueError(f"modes must be distinct indices in [0, {len(hats)})")
-    held = [FEATURE_NAMES.index(name) for name in HELD_FEATURES]
-    out = {f"w{j + 1}": hats[j].copy() for j in chosen}
-    for j in chosen:
-        w = rng.normal(hats[j], PERTURB_SCALE * np.abs(hats[j]))
-        w[held] = hats[j][held]
-        out[f"w{j + 1}_perturbed"] = w
-    drawn = random_centre is None
-    centre = chosen[int(rng.integers(len(chosen)))] if drawn else int(random_centre)
-    out["random"] = rng.normal(hats[centre], RANDOM_SCALE * np.abs(hats[centre]))
-    return out
 
 
 def plan_validation(

@@ -29,6 +29,13 @@ from app.driving.dynamics import (
     lateral_extent,
 )
 
+MIN_CLEARANCE = 0.01
+"""Smallest footprint gap (road units; a lane is 0.17) the two cars keep in every state of an
+accepted segment (the query database's and rating clips' bar)."""
+MAX_ACCEPTED_HEADING = math.radians(25.0)
+"""Largest ego heading deviation from the road direction in an accepted segment."""
+MAX_ENV_HEADING = math.radians(45.0)
+"""Largest environment-car heading deviation in an accepted segment."""
 HEADING_LIMITS = (math.radians(30.0), math.radians(45.0))
 """Heading deviations reported as shares of segments that exceed them."""
 _FAR = math.hypot(CAR_LENGTH, CAR_WIDTH) + 0.1  # centre distance beyond which the gap is > 0.1
@@ -134,3 +141,31 @@ def summary(quality: dict[str, np.ndarray], allowed_off_asphalt: np.ndarray | No
             (np.asarray(quality["env_max_heading"]) > HEADING_LIMITS[0]).mean()
         )
     return out
+
+
+RATING_CHECKS = ("on_asphalt", "heading", "clearance", "forward", "env_on_road", "env_heading")
+"""What every planned rating clip must pass (issue 27), the query database's bar for a segment
+without a labelled drift plus never reversing: the ego's footprint on the asphalt, its heading
+within ``MAX_ACCEPTED_HEADING`` of the road, a footprint gap of at least ``MIN_CLEARANCE`` to
+the other car, speed ≥ 0 throughout; the other car on the road, within ``MAX_ENV_HEADING``."""
+
+
+def rating_clip_checks(ego: np.ndarray, env: np.ndarray) -> dict[str, np.ndarray]:
+    """Each of ``RATING_CHECKS`` per segment, (...,) bool, for ego and environment-car states
+    (..., T, 4) × 2."""
+    ego = np.asarray(ego, dtype=float)
+    q = segment_quality(ego, env)
+    return {
+        "on_asphalt": q["on_asphalt"],
+        "heading": q["max_heading"] <= MAX_ACCEPTED_HEADING,
+        "clearance": q["min_gap"] >= MIN_CLEARANCE,
+        "forward": ego[..., 3].min(axis=-1) >= 0.0,
+        "env_on_road": q["env_on_road"],
+        "env_heading": q["env_max_heading"] <= MAX_ENV_HEADING,
+    }
+
+
+def rating_clip_ok(ego: np.ndarray, env: np.ndarray) -> np.ndarray:
+    """Whether segments (..., T, 4) × 2 pass every one of ``RATING_CHECKS``: (...,) bool."""
+    checks = rating_clip_checks(ego, env)
+    return np.logical_and.reduce([checks[name] for name in RATING_CHECKS])

@@ -4,8 +4,7 @@ All on the same per-step code:
 
 - :func:`simulate_segments` — ego ``dynamics.rollout`` plus ``scenarios.env_segment`` for a
   batch of segments, equal to the numpy pair to ~1e-12 (a test calls the live functions);
-  :func:`simulate_plan` the same from one start with E's plan known; :func:`clip_feasible`
-  the compiled rating-clip bounds check;
+  :func:`simulate_plan` the same from one start with E's plan known;
 - :func:`objective_and_gradient` — the planner's objective of a candidate's ten control
   parameters, J(u) = w · φ_scaled(ξ(u)) − ρ · feasibility(ξ(u)), and its exact gradient,
   by default by reverse mode (:func:`_objective_adjoint`: one forward sweep storing the states
@@ -35,8 +34,10 @@ from numba import njit
 from app.driving import quality as _quality
 from app.driving import scenarios as _sc
 from app.driving.dynamics import (
+    ASPHALT_HALF_WIDTH,
     CAR_LENGTH,
     CAR_WIDTH,
+    CONTROL_BOUNDS,
     DT,
     INTERVALS,
     LANE_CENTRES,
@@ -54,14 +55,17 @@ PLAN_FIELDS = (
 """Columns of :func:`segment_plans` (the fields of ``scenarios._SegmentPlan``)."""
 
 # Feasibility of rating clips (DESIGN.md 2; issue 10 item 5), all per state.
-ROAD_SOFT = ROAD_EDGES[1] - 0.01
-"""The road penalty starts when the ego's footprint reaches this |x| (0.01 inside the road
-edges, where ``quality`` counts a car off the road)."""
-HEADING_SOFT = math.radians(25.0)
-"""|θ − π/2| beyond which the heading penalty starts (plausible: within ~30°)."""
-SEPARATION_SOFT = 0.01
+ROAD_SOFT = ASPHALT_HALF_WIDTH - 0.01
+"""The road penalty starts when the ego's footprint reaches this |x|: 0.01 inside the outer
+lane lines, where a rating clip leaves the asphalt (``quality.rating_clip_checks``: the query
+database's bar; until 2026-12-25 the road edges, so a positive road-boundary weight parked the
+car on the shoulder)."""
+HEADING_SOFT = math.radians(20.0)
+"""|θ − π/2| beyond which the heading penalty starts, 5° inside the checks' 25°."""
+SEPARATION_SOFT = 0.02
 """Separating-axis clearance (road units) between the two footprints below which the overlap
-penalty starts; the footprints overlap at clearance ≤ 0 (``dynamics.in_collision``)."""
+penalty starts, twice the checks' 0.01 footprint gap (the separating-axis clearance is at most
+the gap); the footprints overlap at clearance ≤ 0 (``dynamics.in_collision``)."""
 HUBER = 0.25
 PENALTY_SCALES = (0.01, 0.05, 0.01)
 """Violations are measured in these units (road, rad, road): r = violation / scale and the
@@ -90,6 +94,41 @@ another local optimum. Without it (``contract`` alone, or with ``nsz`` and ``arc
 tried with an empty cache) the server and a planner process plan every item bit for bit the
 same, compiled or loaded from the cache (tests/web/test_background_planning.py). Every
 kernel uses numpy's error model (no zero-division checks: no divisor in them can be 0)."""
+
+
+RATING_ACCEL = (0.0, 1.0)
+"""Acceleration bounds of rating clips: u_a ≥ 0 keeps v ≥ 0 from any v ≥ 0 (v' = u_a − v, so
+Euler's v_{t+1} = (1 − DT) v_t + DT u_a), so a planned clip never reverses, whatever w's
+speed weight; friction alone still brakes (v halves in ~0.7 s)."""
+
+
+def accel_map(bounds: tuple[float, float]) -> np.ndarray:
+    """(a0, a1) with a0 + a1·u ∈ [lo, hi] for u ∈ [−1, 1]: the planner's acceleration
+    parameter u_a (the optimiser's box is [−1, 1]) mapped onto ``bounds`` (lo, hi). For the
+    control box itself, (0, 1): the identity, bit for bit."""
+    lo, hi = (float(b) for b in bounds)
+    if not CONTROL_BOUNDS[0] <= lo < hi <= CONTROL_BOUNDS[1]:
+        raise ValueError(f"acceleration bounds must satisfy {CONTROL_BOUNDS[0]} <= lo < hi <= "
+                         f"{CONTROL_BOUNDS[1]}, got {bounds}")  # fmt: skip
+    return np.array([(lo + hi) / 2, (hi - lo) / 2])
+
+
+def physical_controls(X: np.ndarray, bounds: tuple[float, float]) -> np.ndarray:
+    """Controls (..., INTERVALS, 2) of optimiser parameters X (..., 2·INTERVALS) in [−1, 1]
+    (clipped), the acceleration mapped onto ``bounds`` (:func:`accel_map`)."""
+    a0, a1 = accel_map(bounds)
+    out = np.clip(np.asarray(X, dtype=float), -1.0, 1.0).reshape(*np.shape(X)[:-1], INTERVALS, 2)
+    out[..., 1] = a0 + a1 * out[..., 1]
+    return out
+
+
+def parameters_of(controls: np.ndarray, bounds: tuple[float, float]) -> np.ndarray:
+    """Optimiser parameters (..., 2·INTERVALS) of controls (..., INTERVALS, 2): the inverse of
+    :func:`physical_controls` (accelerations outside ``bounds`` are clipped into them)."""
+    a0, a1 = accel_map(bounds)
+    out = np.array(controls, dtype=float)
+    out[..., 1] = (np.clip(out[..., 1], *bounds) - a0) / a1
+    return out.reshape(*out.shape[:-2], 2 * INTERVALS)
 
 
 def _owned(a: object) -> np.ndarray:
@@ -527,13 +566,14 @@ def _workspace() -> np.ndarray:
 
 
 @njit(cache=True, error_model="numpy")
-def _objective(u, ego0, env0, p, env_fixed, A, offset, rho, grad_out, W):
+def _objective(u, ego0, env0, p, env_fixed, A, offset, rho, acc, grad_out, W):
     """J(u) = mean_t [Σ_k A_k ψ_k − ρ·feasibility](state t) − offset, and ∂J/∂u (K,) into
     grad_out, by forward-mode tangents through both cars.
 
     u: (K,) controls (steer, accel per interval); ego0, env0: (4,) starts; p: (11,) plan;
     env_fixed: (T, 4) environment states to use instead of the reactive car, or (0, 4);
-    A: (5,) = w / std; offset = A · mean; W: :func:`_workspace`.
+    A: (5,) = w / std; offset = A · mean; acc: (2,) = (a0, a1), the ego's acceleration is
+    a0 + a1·u_a (:func:`accel_map`); W: :func:`_workspace`.
     """
     z, gz, gsep, cs = W[0, :8], W[1, :8], W[2, :8], W[17, :4]
     J, T = W[3:5, :8], W[5:13, :_K]
@@ -557,7 +597,7 @@ def _objective(u, ego0, env0, p, env_fixed, A, offset, rho, grad_out, W):
         if t == STEPS:
             break
         iv = t // STEPS_PER_INTERVAL
-        us, ua = u[2 * iv], u[2 * iv + 1]
+        us, ua = u[2 * iv], acc[0] + acc[1] * u[2 * iv + 1]
         if reactive:
             steer, accel = _env_control(p, z, cs, True, J)
             # E's control tangents first: the state tangents below are updated in place.
@@ -573,7 +613,7 @@ def _objective(u, ego0, env0, p, env_fixed, A, offset, rho, grad_out, W):
             n[:] = env_fixed[t + 1]
         ctl[:] = 0.0
         ctl[0, 2 * iv] = 1.0
-        ctl[1, 2 * iv + 1] = 1.0
+        ctl[1, 2 * iv + 1] = acc[1]
         _tangent_step(T, 4, cs[2], cs[3], e[3], us, ctl)
         _euler(z[4:], cs[2], cs[3], us, ua, e)
     inv = 1.0 / (STEPS + 1)
@@ -610,7 +650,8 @@ class AdjointWorkspace:
 
 
 @njit(cache=True, error_model="numpy", fastmath=_FAST)
-def _objective_adjoint(u, ego0, env0, p, env_fixed, A, offset, rho, grad_out, Z, CS, G, JE, ST, V):
+def _objective_adjoint(u, ego0, env0, p, env_fixed, A, offset, rho, acc, grad_out, Z, CS, G, JE,
+                       ST, V):  # fmt: skip
     """J(u) as :func:`_objective` and ∂J/∂u (K,) into grad_out by reverse mode: a forward
     sweep stores every step's states, the per-state gradient ∂ℓ/∂z and E's control Jacobian
     ∂(steer, accel)/∂z; one backward sweep through the 50 Euler steps of both cars carries
@@ -644,7 +685,7 @@ def _objective_adjoint(u, ego0, env0, p, env_fixed, A, offset, rho, grad_out, Z,
         else:
             for i in range(4):
                 nxt[i] = env_fixed[t + 1, i]
-        _euler(z[4:], cs[2], cs[3], u[2 * iv], u[2 * iv + 1], nxt[4:])
+        _euler(z[4:], cs[2], cs[3], u[2 * iv], acc[0] + acc[1] * u[2 * iv + 1], nxt[4:])
     inv = 1.0 / (STEPS + 1)
     grad_out[:] = 0.0
     l0, l1, l2, l3 = G[STEPS, 0] * inv, G[STEPS, 1] * inv, G[STEPS, 2] * inv, G[STEPS, 3] * inv
@@ -654,7 +695,7 @@ def _objective_adjoint(u, ego0, env0, p, env_fixed, A, offset, rho, grad_out, Z,
         # Ego: x' = x + DT v c, y' = y + DT v s, θ' = θ + DT v u_s, v' = v + DT (u_a − v).
         c, s, v, us = CS[t, 2], CS[t, 3], Z[t, 7], u[2 * iv]
         grad_out[2 * iv] += DT * v * l6
-        grad_out[2 * iv + 1] += DT * l7
+        grad_out[2 * iv + 1] += DT * acc[1] * l7
         m4, m5 = l4, l5
         m6 = l6 + DT * v * (c * l5 - s * l4)
         m7 = (1.0 - DT) * l7 + DT * (c * l4 + s * l5 + us * l6)
@@ -697,13 +738,16 @@ def objective_and_gradient(
     rho: float,
     env_fixed: np.ndarray | None = None,
     gradient: str = "adjoint",
+    accel: tuple[float, float] = CONTROL_BOUNDS,
 ) -> tuple[float, np.ndarray]:
     """The planner's objective J(u) and its exact gradient (K,) for one candidate.
 
     J(u) = w·(φ(ξ(u)) − mean)/std − ρ·mean_t feasibility(ξ_t) with ``w_scaled`` = w/std (5,),
     ``offset`` = w_scaled·mean; u (K,) controls, ego0/env0 (4,), plan (11,) from
     :func:`segment_plans`; ``env_fixed`` (STEPS + 1, 4) replaces the reactive car;
-    ``gradient``: "adjoint" (reverse mode) or "forward" (tangents), see ``GRADIENTS``.
+    ``gradient``: "adjoint" (reverse mode) or "forward" (tangents), see ``GRADIENTS``;
+    ``accel``: the bounds the acceleration parameters u_a ∈ [−1, 1] are mapped onto
+    (:func:`accel_map`).
     """
     if gradient not in GRADIENTS:
         raise ValueError(f"gradient must be one of {GRADIENTS}")
@@ -711,7 +755,7 @@ def objective_and_gradient(
     fixed = np.zeros((0, 4)) if env_fixed is None else _owned(env_fixed)
     args = (
         _owned(u), _owned(ego0), _owned(env0), _owned(plan), fixed, _owned(w_scaled),
-        float(offset), float(rho), grad,
+        float(offset), float(rho), accel_map(accel), grad,
     )  # fmt: skip
     if gradient == "adjoint":
         value = _objective_adjoint(*args, *AdjointWorkspace().arrays())
@@ -744,16 +788,16 @@ def _feasibility_rows(ego, env, out):
 
 
 @njit(cache=True, error_model="numpy")
-def _minimise_rows(rows, X, ego0, env0, p, env_fixed, A, offsets, rho, F, G, adjoint, W, Z, CS,
-                   GZ, JE, ST, V):  # fmt: skip
+def _minimise_rows(rows, X, ego0, env0, p, env_fixed, A, offsets, rho, acc, F, G, adjoint, W, Z,
+                   CS, GZ, JE, ST, V):  # fmt: skip
     """F[r] = −J(X[r]), G[r] = −∂J/∂u for the rows ``rows``, row r with weights A[r]: the
     minimisation form L-BFGS-B wants, written in place (no arrays made per call)."""
     for r in rows:
         if adjoint:
-            f = _objective_adjoint(X[r], ego0, env0, p, env_fixed, A[r], offsets[r], rho, G[r],
-                                   Z, CS, GZ, JE, ST, V)  # fmt: skip
+            f = _objective_adjoint(X[r], ego0, env0, p, env_fixed, A[r], offsets[r], rho, acc,
+                                   G[r], Z, CS, GZ, JE, ST, V)  # fmt: skip
         else:
-            f = _objective(X[r], ego0, env0, p, env_fixed, A[r], offsets[r], rho, G[r], W)
+            f = _objective(X[r], ego0, env0, p, env_fixed, A[r], offsets[r], rho, acc, G[r], W)
         F[r] = -f
         for k in range(G.shape[1]):
             G[r, k] = -G[r, k]
@@ -767,7 +811,8 @@ class BatchObjective:
         ego0, env0: (4,) start states; plan: (11,) from :func:`segment_plans`;
         w_scaled: (R, 5) = w / std per run; offsets: (R,) = w_scaled · mean; rho: feasibility
         weight; env_fixed: (STEPS + 1, 4) states replacing the reactive car, or None;
-        gradient: one of ``GRADIENTS``.
+        gradient: one of ``GRADIENTS``; accel: the acceleration bounds the parameters
+        u_a ∈ [−1, 1] stand for (:func:`accel_map`; rating clips: ``RATING_ACCEL``).
     """
 
     def __init__(
@@ -780,6 +825,7 @@ class BatchObjective:
         rho: float,
         env_fixed: np.ndarray | None = None,
         gradient: str = "adjoint",
+        accel: tuple[float, float] = CONTROL_BOUNDS,
     ) -> None:
         if gradient not in GRADIENTS:
             raise ValueError(f"gradient must be one of {GRADIENTS}")
@@ -792,6 +838,7 @@ class BatchObjective:
         self._A = _owned(w_scaled)
         self._offsets = _owned(offsets)
         self._rho = float(rho)
+        self._acc = accel_map(accel)
         self._adjoint = gradient == "adjoint"
         self._W = _workspace()
         self._scratch = (self._W, *AdjointWorkspace().arrays())
@@ -801,7 +848,7 @@ class BatchObjective:
         X = _owned(X)
         F, G = np.empty(len(X)), np.empty(X.shape)
         A, offsets = self._A[runs], self._offsets[runs]
-        _minimise_rows(np.arange(len(X)), X, *self._args, A, offsets, self._rho, F, G,
+        _minimise_rows(np.arange(len(X)), X, *self._args, A, offsets, self._rho, self._acc, F, G,
                        self._adjoint, *self._scratch)  # fmt: skip
         return -F, -G
 
@@ -820,13 +867,13 @@ class BatchObjective:
         X0 = _owned(X0)
         X, F, stats = np.empty(X0.shape), np.empty(len(X0)), np.zeros((len(X0), 2), np.int64)
         _bfgsb(X0, int(maxiter), int(memory), float(ftol), float(pgtol), *self._args, self._A,
-               self._offsets, self._rho, X, F, stats, *self._scratch[1:])  # fmt: skip
+               self._offsets, self._rho, self._acc, X, F, stats, *self._scratch[1:])  # fmt: skip
         return X, F, stats
 
     def minimise_rows(self, rows: np.ndarray, X: np.ndarray, F: np.ndarray, G: np.ndarray) -> None:
         """F[r] = −J(X[r]) and G[r] = −∂J/∂u there, for the rows ``rows`` (int64) of X (R, K),
         row r scored with run r's weights; in place (the lockstep L-BFGS-B's evaluation)."""
-        _minimise_rows(rows, X, *self._args, self._A, self._offsets, self._rho, F, G,
+        _minimise_rows(rows, X, *self._args, self._A, self._offsets, self._rho, self._acc, F, G,
                        self._adjoint, *self._scratch)  # fmt: skip
 
 
@@ -846,62 +893,11 @@ def simulate_plan(
     return ego, env
 
 
-_REACH_MAX = ROAD_EDGES[1]
-_QUARTER_PI = math.pi / 4
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _overlap(a, b):
-    """``dynamics.in_collision`` of one ego state a (4,) and one E state b (4,), the same
-    arithmetic in the same order (touching counts as overlap)."""
-    dx, dy = b[0] - a[0], b[1] - a[1]
-    ca, sa, cb, sb = math.cos(a[2]), math.sin(a[2]), math.cos(b[2]), math.sin(b[2])
-    frames = ((ca, sa, -sa, ca), (cb, sb, -sb, cb))  # (along, across) of a, then of b
-    for f in frames:
-        for k in range(2):
-            ax, ay = (f[0], f[1]) if k == 0 else (f[2], f[3])
-            extent = 0.0
-            for g in frames:
-                extent = extent + _HL * abs(g[0] * ax + g[1] * ay)
-                extent = extent + _HW * abs(g[2] * ax + g[3] * ay)
-            if abs(dx * ax + dy * ay) > extent:
-                return False
-    return True
-
-
-@njit(cache=True, error_model="numpy")
-def _clip_feasible_rows(ego, env, out):
-    for m in range(ego.shape[0]):
-        ok = True
-        for t in range(ego.shape[1]):
-            th = ego[m, t, 2]
-            reach = abs(ego[m, t, 0]) + _HL * abs(math.cos(th))
-            reach = reach + _HW * abs(math.sin(th))
-            heading = abs((th - _HALF_PI + math.pi) % (2 * math.pi) - math.pi)
-            if reach > _REACH_MAX or heading > _QUARTER_PI or _overlap(ego[m, t], env[m, t]):
-                ok = False
-                break
-        out[m] = ok
-
-
-def clip_feasible(ego: np.ndarray, env: np.ndarray) -> np.ndarray:
-    """Compiled ``planner.clip_feasible``: whether segments (..., T, 4) × 2 keep the ego's
-    footprint within the road edges, its heading within 45° of the road and clear of E
-    (``dynamics.in_collision``) in every state; (...,) bool. Equal to the numpy check but
-    for cos/sin rounding exactly at a bound (a test compares them)."""
-    ego, env = np.broadcast_arrays(np.asarray(ego, float), np.asarray(env, float))
-    shape = ego.shape[:-2]
-    flat_e = np.ascontiguousarray(ego.reshape(-1, *ego.shape[-2:]))
-    flat_n = np.ascontiguousarray(env.reshape(-1, *env.shape[-2:]))
-    out = np.empty(len(flat_e), dtype=np.bool_)
-    _clip_feasible_rows(flat_e, flat_n, out)
-    return out.reshape(shape)
-
-
 @njit(cache=True, error_model="numpy", fastmath=_FAST)
-def _eval_min(x, ego0, env0, p, env_fixed, a, offset, rho, g, Z, CS, GZ, JE, ST, V):
+def _eval_min(x, ego0, env0, p, env_fixed, a, offset, rho, acc, g, Z, CS, GZ, JE, ST, V):
     """F = −J(x) and g = −∂J/∂x (the minimisation form) by the adjoint."""
-    f = -_objective_adjoint(x, ego0, env0, p, env_fixed, a, offset, rho, g, Z, CS, GZ, JE, ST, V)
+    f = -_objective_adjoint(x, ego0, env0, p, env_fixed, a, offset, rho, acc, g, Z, CS, GZ, JE,
+                            ST, V)  # fmt: skip
     for k in range(g.shape[0]):
         g[k] = -g[k]
     return f
@@ -1223,8 +1219,8 @@ def _lbfgs_matrix(B, S, Y, stored, head, memory, Bs):
 
 
 @njit(cache=True, error_model="numpy")
-def _bfgsb(X0, maxiter, memory, ftol, pgtol, ego0, env0, p, env_fixed, A, offsets, rho, Xout, Fout,
-           stats, Z, CS, GZ, JE, ST, V):  # fmt: skip
+def _bfgsb(X0, maxiter, memory, ftol, pgtol, ego0, env0, p, env_fixed, A, offsets, rho, acc, Xout,
+           Fout, stats, Z, CS, GZ, JE, ST, V):  # fmt: skip
     """Minimise F_r(x) = −J(x) (run r's weights) over the box [−1, 1]^K from every start X0[r],
     all compiled: the L-BFGS-B iteration of Byrd, Lu, Nocedal and Zhu (1995) as scipy runs it
     (generalised Cauchy point, subspace minimisation over the free variables, projected or
@@ -1251,7 +1247,7 @@ def _bfgsb(X0, maxiter, memory, ftol, pgtol, ego0, env0, p, env_fixed, A, offset
         a, off = A[r], offsets[r]
         for k in range(n):
             x[k] = min(max(X0[r, k], -1.0), 1.0)
-        f = _eval_min(x, ego0, env0, p, env_fixed, a, off, rho, g, Z, CS, GZ, JE, ST, V)
+        f = _eval_min(x, ego0, env0, p, env_fixed, a, off, rho, acc, g, Z, CS, GZ, JE, ST, V)
         nfev, it, fresh, stalled, stored, head = 1, 0, True, False, 0, 0
         while it < maxiter:
             if fresh:
@@ -1294,7 +1290,7 @@ def _bfgsb(X0, maxiter, memory, ftol, pgtol, ego0, env0, p, env_fixed, A, offset
             for _ in range(_MAX_EVALS_PER_SEARCH):
                 for k in range(n):
                     xt[k] = min(max(x[k] + step * d[k], -1.0), 1.0)
-                ft = _eval_min(xt, ego0, env0, p, env_fixed, a, off, rho, gt, Z, CS, GZ, JE,
+                ft = _eval_min(xt, ego0, env0, p, env_fixed, a, off, rho, acc, gt, Z, CS, GZ, JE,
                                ST, V)  # fmt: skip
                 nfev += 1
                 st = 0.0

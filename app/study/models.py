@@ -188,7 +188,9 @@ class RatingItem(Base):
     """One validation question: a q0 demo and planned continuations, in the order shown.
 
     ``clips`` is the list of continuation clips with their opaque ``id``; ``variants`` maps
-    each opaque id to ``{"variant": name, "w": [...]}`` and is never sent to the browser.
+    each opaque id to ``{"variant": name, "w": [...]}`` and is never sent to the browser;
+    ``planning`` is what planning did (``app.driving.rating.plan_rating_item``'s record: the
+    checks, vectors redrawn, demos tried, whether every clip passed; None before 0007).
     """
 
     __tablename__ = "rating_items"
@@ -204,6 +206,7 @@ class RatingItem(Base):
     clips: Mapped[list] = mapped_column(JSON)
     variants: Mapped[dict] = mapped_column(JSON)
     seconds: Mapped[float] = mapped_column(Float, default=0.0)
+    planning: Mapped[dict | None] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     answered_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
     rt_ms: Mapped[int | None] = mapped_column(Integer)

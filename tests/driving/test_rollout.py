@@ -277,31 +277,6 @@ def test_env_segment_drop_in_equals_scenarios_env_segment():
     )
 
 
-def test_compiled_clip_feasible_equals_the_planner_check():
-    """``rollout.clip_feasible`` (compiled) says what ``planner.clip_feasible`` (numpy,
-    ``dynamics.in_collision``) says on 3 000 segments of every family, feasible and not,
-    and on single states near each bound."""
-    from app.driving.planner import clip_feasible
-
-    rng = np.random.default_rng(7)
-    scen, ego0, env0 = _starts(rng, 3000)
-    ego, env = R.simulate_segments(ego0, _random_controls(rng, 3000), env0, scen.family,
-                                   scen.params)  # fmt: skip
-    ref = clip_feasible(ego, env)
-    assert 0.2 < ref.mean() < 0.95  # both outcomes are well represented
-    np.testing.assert_array_equal(R.clip_feasible(ego, env), ref)
-    n = 20000  # single states: road edge, heading and overlap bounds
-    heading = np.pi / 2 + rng.uniform(-1.0, 1.0, (2, n))
-    states = np.stack([rng.uniform(-0.3, 0.3, n), rng.uniform(-0.2, 0.2, n), heading[0],
-                       rng.uniform(0, 1, n)], -1)  # fmt: skip
-    others = np.stack([rng.uniform(-0.2, 0.2, n), rng.uniform(-0.2, 0.2, n), heading[1],
-                       rng.uniform(0, 1, n)], -1)  # fmt: skip
-    ref = clip_feasible(states[:, None], others[:, None])
-    assert 0.2 < ref.mean() < 0.8
-    np.testing.assert_array_equal(R.clip_feasible(states[:, None], others[:, None]), ref)
-    np.testing.assert_array_equal(R.clip_feasible(ego[:2], env[:2]).shape, (2,))
-
-
 def test_simulate_plan_equals_simulate_segments():
     rng = np.random.default_rng(8)
     scen, ego0, env0 = _starts(rng, 20)

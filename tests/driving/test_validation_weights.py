@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from app.driving.features import FEATURE_NAMES
-from app.driving.planner import HELD_FEATURES, mode_validation_weights, validation_weights
+from app.driving.rating import HELD_FEATURES, mode_validation_weights, validation_weights
 
 
 def _hats(k: int, seed: int = 0) -> list[np.ndarray]:

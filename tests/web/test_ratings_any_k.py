@@ -1,5 +1,6 @@
 """Rating items for any number of modes k (issue 16 item 3): k + k + 1 continuations of the
-learned ŵ_1 … ŵ_k (or a ``rating_modes`` subset), the paper's five for k = 2 draw for draw."""
+learned ŵ_1 … ŵ_k (or a ``rating_modes`` subset), the paper's five for k = 2, planned with the
+real planner and checked (issue 27 item 1: ``app.driving.rating``)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ import numpy as np
 import pytest
 from sqlalchemy.orm import Session
 
-from app.driving.planner import HELD_FEATURES, unit_scale, validation_weights
+from app.driving.quality import RATING_CHECKS, rating_clip_ok
+from app.driving.rating import HELD_FEATURES, plan_rating_item, unit_scale
 from app.study import learning, studies
 from app.study.errors import BadInputError
 from app.study.learning import posterior as post
@@ -21,26 +23,6 @@ from tests.web.helpers import ADMIN_TOKEN, Participant
 
 COLUMNS = ("item_index", "db_query", "demo_clip", "clips", "variants")
 FEATURES = ("road_boundary", "speed", "lane_centre", "proximity", "heading")
-
-
-class FakePlan:
-    """A planned segment's stand-in: its clip names the weights it was planned for."""
-
-    def __init__(self, w: np.ndarray, draw: float) -> None:
-        self.w, self.draw = w, draw
-
-    def clip(self) -> dict:
-        return {"w": [float(x) for x in self.w], "draw": self.draw}
-
-
-def fake_plan_validation(db, q, weights, rng, **_options) -> dict:  # noqa: ANN001
-    """One draw per continuation, as the planner's restarts draw from ``rng``."""
-    return {name: FakePlan(w, float(rng.random())) for name, w in weights.items()}
-
-
-@pytest.fixture
-def fake_planner(monkeypatch):  # noqa: ANN001, ANN201
-    monkeypatch.setattr(steps, "plan_validation", fake_plan_validation)
 
 
 def final_work(env, participant_id: str, item_index: int = 0, **changes) -> learning.RatingWork:  # noqa: ANN001
@@ -80,38 +62,37 @@ def env_subqueries(env) -> int:  # noqa: ANN001
     return 2  # the test query database's s
 
 
-def paper_item(work: learning.RatingWork, resources: Resources) -> learning.RatingItemRow:
-    """The k = 2 rating item as planned before any k was allowed (``validation_weights``), from
-    ŵ brought into the unit ball (``unit_scale``; the penalty's scale, issue 15)."""
-    config = work.config
-    db = resources.query_db(config)
-    w_hat = unit_scale(post.mean_reward_weights(model_spec(config), work.final))
-    rng = post.participant_rng(work.seed, post.PURPOSE_RATING, work.item_index)
-    q = steps._demo_query(db, np.setdiff1d(np.arange(len(db)), work.exclude), rng)
-    weights = validation_weights(w_hat[0], w_hat[1], rng)
-    plans = fake_plan_validation(db, q, weights, rng)
-    names = list(weights)
-    clips, variants = [], {}
-    for i in rng.permutation(len(names)):
-        name = names[int(i)]
-        clip_id = rng.bytes(6).hex()
-        clips.append({"id": clip_id, **plans[name].clip()})
-        variants[clip_id] = {"variant": name, "w": [float(x) for x in weights[name]]}
-    return learning.RatingItemRow(0, q, resources.clip(config, q, 0), clips, variants, 0.0)
-
-
-def test_a_k2_item_is_the_papers_five_bit_for_bit(make_env, fake_planner):
+def test_a_k2_item_is_the_papers_five_as_the_driving_world_plans_it(make_env):
+    """The stored item is ``app.driving.rating.plan_rating_item`` of the unit-scaled ŵ from
+    the participant's rating stream, shuffled: the five variants, ŵ_1 and ŵ_2 as learned,
+    each clip the plan of its own variant, every plan passing the checks, and the record of
+    what planning did stored with it."""
     env = make_env(n_queries=1, n_ratings=0)
     work = final_work(env, learned(env).id)
     resources = Resources()
     item = steps.plan_rating_item(work, resources)
-    expected = paper_item(work, resources)
-    assert {c: getattr(item, c) for c in COLUMNS} == {c: getattr(expected, c) for c in COLUMNS}
-    variants = sorted(v["variant"] for v in item.variants.values())
-    assert variants == ["random", "w1", "w1_perturbed", "w2", "w2_perturbed"]
+    db = resources.query_db(work.config)
+    w_hat = unit_scale(post.mean_reward_weights(model_spec(work.config), work.final))
+    rng = post.participant_rng(work.seed, post.PURPOSE_RATING, work.item_index)
+    allowed = np.setdiff1d(np.arange(len(db)), work.exclude)
+    restarts = work.config.planner_restarts
+    expected = plan_rating_item(db, list(w_hat), rng, allowed=allowed, restarts=restarts)
+    assert item.db_query == expected.db_query and item.planning == expected.record
+    by_variant = {v["variant"]: v["w"] for v in item.variants.values()}
+    assert sorted(by_variant) == ["random", "w1", "w1_perturbed", "w2", "w2_perturbed"]
+    assert by_variant["w1"] == pytest.approx(w_hat[0]) and by_variant["w2"] == pytest.approx(
+        w_hat[1]
+    )
+    for clip in item.clips:
+        name = item.variants[clip["id"]]["variant"]
+        assert by_variant[name] == pytest.approx(expected.weights[name])
+        assert clip == {"id": clip["id"], **expected.plans[name].clip()}
+    for plan in expected.plans.values():
+        assert rating_clip_ok(plan.states, plan.env_states)
+    assert item.planning["checks"] == list(RATING_CHECKS) and item.planning["attempts"]
 
 
-def test_a_k3_item_has_seven_continuations_of_the_learned_modes(make_env, fake_planner):
+def test_a_k3_item_has_seven_continuations_of_the_learned_modes(make_env):
     env = make_env(n_queries=1, n_ratings=0, modes=3, transition_prior="band")
     work = final_work(env, learned(env).id)
     item = steps.plan_rating_item(work, Resources())
@@ -127,13 +108,11 @@ def test_a_k3_item_has_seven_continuations_of_the_learned_modes(make_env, fake_p
         perturbed = by_variant[f"w{j + 1}_perturbed"]
         assert perturbed[held] == pytest.approx(w_hat[j][held])
         assert not np.allclose(perturbed, w_hat[j])
-    for clip in item.clips:  # each clip was planned for its own variant's weights
-        assert clip["w"] == item.variants[clip["id"]]["w"]
     again = steps.plan_rating_item(work, Resources())  # replayable from the seed
     assert again.variants == item.variants and again.clips == item.clips
 
 
-def test_a_subset_of_modes_per_item_covers_the_modes_in_turn(make_env, fake_planner):
+def test_a_subset_of_modes_per_item_covers_the_modes_in_turn(make_env):
     env = make_env(n_queries=1, n_ratings=0, modes=3, transition_prior="band")
     p = learned(env)
     seen = []

@@ -18,14 +18,8 @@ import numpy as np
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.driving.dynamics import LANE_WIDTH, ROAD_EDGES, in_collision
-from app.driving.planner import (
-    OFFROAD_PENALTY,
-    mode_validation_weights,
-    plan_validation,
-    query_start,
-    unit_scale,
-)
+from app.driving.rating import plan_rating_item as plan_item
+from app.driving.rating import unit_scale
 from app.study import faults
 from app.study.learning import posterior as post
 from app.study.learning import snapshots
@@ -68,6 +62,7 @@ class RatingItemRow:
     clips: list
     variants: dict
     seconds: float
+    planning: dict | None = None
 
     def columns(self) -> dict:
         """The column values, for ``RatingItem(**row.columns())``."""
@@ -269,17 +264,6 @@ def compute_update(work: UpdateWork, resources: Resources) -> Result:
     return result
 
 
-def _demo_query(db, allowed: np.ndarray, rng: np.random.Generator, tries: int = 100) -> int:
-    """A random demo whose q0 ends with the ego car on the road, clear of the other car."""
-    q = int(rng.choice(allowed))
-    for _ in range(tries):
-        ego, env = query_start(db, q)
-        if abs(ego[0]) < ROAD_EDGES[1] - LANE_WIDTH / 2 and not in_collision(ego, env.state):
-            return q
-        q = int(rng.choice(allowed))
-    return q
-
-
 # The stream of a participant's rating-mode order (``rating_modes``): an index no rating item
 # has (items are < 100), so the item's own draws are those of a study showing every mode.
 RATING_MODES_STREAM = 1_000_000
@@ -301,20 +285,20 @@ def rating_item_modes(config: StudyConfig, seed: int, item_index: int) -> list[i
 
 def plan_rating_item(work: RatingWork, resources: Resources) -> RatingItemRow:
     """The stored form of rating item ``work.item_index``: a q0 demo and the planned
-    continuations of its validation weights (``mode_validation_weights``: ŵ_j and its
-    perturbation for each of the item's modes, and a random one; the paper's five for k = 2),
-    shuffled, with opaque clip ids."""
+    continuations of its validation weights (``app.driving.rating.plan_rating_item``: ŵ_j and
+    its perturbation for each of the item's modes, and a random one, the paper's five for
+    k = 2, every clip checked and repaired), shuffled, with opaque clip ids and the record of
+    what planning did."""
     config, spec = work.config, model_spec(work.config)
     db = resources.query_db(config)
     t0 = time.perf_counter()
     w_hat = unit_scale(post.mean_reward_weights(spec, work.final))  # penalty's scale
     rng = post.participant_rng(work.seed, post.PURPOSE_RATING, work.item_index)
-    q = _demo_query(db, np.setdiff1d(np.arange(len(db)), work.exclude), rng)
     modes = rating_item_modes(config, work.seed, work.item_index)
-    weights = mode_validation_weights(list(w_hat), rng, modes=modes)
-    plans = plan_validation(
-        db, q, weights, rng, restarts=config.planner_restarts, offroad=OFFROAD_PENALTY
-    )
+    allowed = np.setdiff1d(np.arange(len(db)), work.exclude)
+    item = plan_item(db, list(w_hat), rng, allowed=allowed, modes=modes,
+                     restarts=config.planner_restarts)  # fmt: skip
+    q, weights, plans = item.db_query, item.weights, item.plans
     names = list(weights)
     clips, variants = [], {}
     for i in rng.permutation(len(names)):
@@ -330,6 +314,7 @@ def plan_rating_item(work: RatingWork, resources: Resources) -> RatingItemRow:
         clips=clips,
         variants=variants,
         seconds=time.perf_counter() - t0,
+        planning=item.record,
     )
 
 
