@@ -229,8 +229,9 @@ def plan_rating_item(
         modes: the modes shown (:func:`mode_validation_weights`); restarts: per vector.
 
     Returns the plan with ``record``: per demo tried, its query, the vectors redrawn (count by
-    name; the n-th redraw is WIDEN^n wider), ŵ_j replanned, and what still failed; ``passed`` (every check, no near-identical
-    pair), ``min_distance`` (closest pair of the item) and ``checks`` (the check names).
+    name; the n-th redraw is WIDEN^n wider), ŵ_j replanned, and what still failed;
+    ``passed`` (every check, no near-identical pair), ``min_distance`` (closest pair of the
+    item) and ``checks`` (the check names).
     """
     attempts, best = [], None
     for _ in range(MAX_DEMOS):

@@ -36,6 +36,7 @@ def create_app(settings: Settings) -> FastAPI:
         learning_workers=settings.learning_workers,
         query_db_policy=security.query_db_policy(settings),
         job_timeout=settings.job_timeout or None,
+        step_deadline=settings.step_deadline,
     )
     sessions = make_sessionmaker(engine)
     locks = ParticipantLocks()

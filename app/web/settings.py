@@ -50,6 +50,12 @@ class Settings:
         "gets 503 and is resent, a rating item shows 'preparing' and is planned again at the "
         "next poll; a job that timed out twice is not run again (500, logged); 0 = no limit",
     )
+    step_deadline: float = _setting(
+        2.0,
+        "seconds a request waits for its numerical step (an answer's update and selection, a "
+        "rating item) before it answers 'preparing' (the page says so and polls; the step goes "
+        "on and the poll stores it); 0 = wait until the step is done",
+    )
     background_planning: bool = _setting(
         False,
         "also plan the next rating item ahead, in a per-process background queue, while the "
@@ -131,6 +137,8 @@ class Settings:
             raise ValueError("planner_workers and learning_workers must be >= 0")
         if not self.job_timeout >= 0:  # NaN too
             raise ValueError("job_timeout must be >= 0 (0: no limit)")
+        if not 0 <= self.step_deadline < float("inf"):  # NaN too
+            raise ValueError("step_deadline must be a number of seconds >= 0 (0: no deadline)")
         if self.selection_workers < 1 or self.clip_speed <= 0:
             raise ValueError("selection_workers must be >= 1 and clip_speed > 0")
         if not 0 < self.page_heartbeat_seconds <= PAGE_HEARTBEAT_MAX_SECONDS:  # NaN too

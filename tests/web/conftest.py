@@ -194,6 +194,7 @@ def make_env(
             selection_workers=1,
             learning_workers=0,  # in-thread; test_learning_workers.py covers the processes
             planner_workers=0,  # in-thread; test_background_planning.py covers the planner process
+            step_deadline=0.0,  # requests wait for their steps; test_step_deadline.py covers it
             admin_token=ADMIN_TOKEN,
         )
         settings = replace(settings, **(server or {}))
@@ -263,6 +264,7 @@ def server_env(database_url: str, *, learning_workers: int) -> dict[str, str]:
         RDYN_ADMIN_TOKEN=ADMIN_TOKEN,
         RDYN_SELECTION_WORKERS="1",
         RDYN_LEARNING_WORKERS=str(learning_workers),
+        RDYN_STEP_DEADLINE="0",  # responses carry their steps, whatever the machine's load
     )
     return env
 

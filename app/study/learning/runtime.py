@@ -29,6 +29,7 @@ from app.study import faults
 from app.study.errors import NotFoundError
 from app.study.learning import posterior as post
 from app.study.learning import snapshots
+from app.study.learning.inflight import InFlight
 from app.study.studies import StudyConfig
 
 
@@ -422,11 +423,16 @@ class Resources:
         clip_cache: int = 4096,
         query_db_policy: QueryDbPolicy = ANYWHERE,
         job_timeout: float | None = None,
+        step_deadline: float = 0.0,
     ) -> None:
         self.query_db_policy = query_db_policy  # checked by admin when a study is configured
         self.selection_workers = selection_workers
         self.planner_workers = planner_workers
         self.learning_workers = learning_workers
+        # step_deadline: seconds a request waits for its numerical step before it answers with
+        # the state as it is ("preparing"); 0 = until the step is done (``learning.inflight``)
+        self.step_deadline = step_deadline
+        self.in_flight = InFlight()
         # job_timeout: seconds one job may take in a learning or planner process (None: none)
         self._learning = (
             ProcessSlots(learning_workers, learning_worker_setup, job_timeout)
@@ -591,6 +597,8 @@ class Resources:
         """Stop selector, learning and planner worker processes (each learning or planner
         process finishes its job within ``CLOSE_GRACE_S`` or is killed). Learning work is
         refused afterwards; a later plan starts new planner processes, as it always did."""
+        self.in_flight.close()
+        self.in_flight = InFlight()  # as the planner below: usable again after a close
         if self._learning is not None:
             self._learning.close()
         with self._lock:

@@ -105,6 +105,14 @@ class Result:
     iteration: int | None = None
 
 
+def work_key(work: UpdateWork | RatingWork) -> tuple:
+    """What names a step of a participant: its kind, the participant and the iteration (an
+    update) or the item (a rating item); the same work of a later request has the same key."""
+    if isinstance(work, RatingWork):
+        return ("rating", work.participant_id, work.item_index)
+    return ("update", work.participant_id, work.iteration)
+
+
 def snapshot_row(
     *, session: Session, participant_id: str, iteration: int
 ) -> PosteriorSnapshot | None:

@@ -120,6 +120,10 @@ class Turn:
         ``preparing`` and the next state request (or ``background``, scheduled urgent) tries
         again. With a background planner (``background``), the item after it is scheduled
         to be planned ahead while the participant rates.
+
+        A step not done within the resources' ``step_deadline`` goes on in the background
+        (``learning.inflight``): the state is returned as it is (``preparing``: the page says
+        so and polls) and the poll that finds the step done stores it.
         """
         session, participant = self.session, self.participant
         failed = False
@@ -130,16 +134,18 @@ class Turn:
                 break
             session.commit()  # the answer is durable before any posterior work starts
             if isinstance(work, steps.RatingWork):
-                result = self._plan(work)
+                done, result = self._plan(work)
+                if not done:
+                    break
                 if result is None:
                     failed = True
                     break
                 faults.point("planner:before_store")  # planned, not stored
             else:
                 faults.point("answer:after_commit")  # committed; posterior work next
-                result = steps.compute(work=work, resources=self.resources)
-                if result.selection is not None:  # its clips, before the lock (see above)
-                    self.resources.clip(self.config, result.selection.db_query, 0)
+                done, result = self._step(work, self._update)
+                if not done:
+                    break
             self.apply(result)
         state = get_state(session=session, resources=self.resources, participant=participant)
         rating = participant.phase == "rating"
@@ -160,14 +166,32 @@ class Turn:
         self.session.commit()
         self.resources.clip(self.config, row.db_query, 0)  # caches every node of the query
 
-    def _plan(self, work: steps.RatingWork) -> steps.Result | None:
-        """Plan a rating item; None (logged) when planning fails: the participant sees
-        ``preparing`` and the next state request tries again."""
+    def _update(self, work: steps.UpdateWork) -> steps.Result:
+        """An answer's update and selection, and the selected query's clips (simulated here,
+        with no transaction open, so the state finds them cached)."""
+        result = steps.compute(work=work, resources=self.resources)
+        if result.selection is not None:
+            self.resources.clip(self.config, result.selection.db_query, 0)
+        return result
+
+    def _plan(self, work: steps.RatingWork) -> tuple[bool, steps.Result | None]:
+        """Plan a rating item (see ``_step``); the result None (logged) when planning fails:
+        the participant sees ``preparing`` and the next state request tries again."""
         try:
-            return steps.compute(work=work, resources=self.resources)
+            return self._step(work, lambda w: steps.compute(work=w, resources=self.resources))
         except Exception:  # noqa: BLE001 - the page polls; the work is still pending
             log.exception("planning rating item %s failed", work.item_index)
-            return None
+            return True, None
+
+    def _step(self, work, compute) -> tuple[bool, steps.Result | None]:  # noqa: ANN001
+        """(True, compute(work)), here when the resources have no ``step_deadline``, else in
+        a thread of ``resources.in_flight`` waited for up to the deadline: (False, None) if
+        it is still running then (the next request for the same work takes its result)."""
+        deadline = self.resources.step_deadline
+        if not deadline:
+            return True, compute(work)
+        key = steps.work_key(work)
+        return self.resources.in_flight.wait(key, lambda: compute(work), deadline)
 
 
 def prepare_rating_item(

@@ -1,0 +1,128 @@
+"""No silent waits (issue 27 item 2): a request waits for its numerical step up to
+``step_deadline`` and otherwise answers "preparing" while the step goes on; the poll that finds
+it done stores it, and nothing is computed twice or lost."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app.study.learning.inflight import InFlight
+from app.study.models import PosteriorSnapshot, RatingItem, ShownSubquery
+from app.web.settings import Settings
+from tests.web.helpers import Participant
+
+
+def test_a_step_runs_once_and_its_result_waits_for_the_next_request():
+    steps = InFlight(threads=2)
+    gate, calls = threading.Event(), []
+
+    def compute():
+        calls.append(1)
+        gate.wait(60)
+        return "item"
+
+    try:
+        assert steps.wait("k", compute, 0.01) == (False, None)
+        assert steps.wait("k", compute, 0.01) == (False, None)  # the same step, not a second
+        assert steps.running() == 1
+        gate.set()
+        assert steps.wait("k", compute, 60) == (True, "item")
+        assert calls == [1] and steps.running() == 0
+        assert steps.wait("k", lambda: "again", 60) == (True, "again")  # taken: a new step
+    finally:
+        gate.set()
+        steps.close()
+
+
+def test_a_step_that_raised_is_forgotten_and_raises_where_it_is_waited_for():
+    steps = InFlight(threads=1)
+
+    def broken():
+        raise RuntimeError("planner failed")
+
+    try:
+        with pytest.raises(RuntimeError, match="planner failed"):
+            steps.wait("k", broken, 60)
+        assert steps.running() == 0
+        assert steps.wait("k", lambda: 1, 60) == (True, 1)
+    finally:
+        steps.close()
+
+
+def answered(env) -> int:  # noqa: ANN001
+    """Answers stored (sub-queries with a choice)."""
+    with Session(env.engine) as session:
+        stmt = select(func.count()).where(ShownSubquery.choice.is_not(None))
+        return int(session.scalar(stmt))
+
+
+def gated(resources, name: str) -> threading.Event:  # noqa: ANN001
+    """Hold every ``resources.<name>`` call (the real one runs once the event is set)."""
+    gate, real = threading.Event(), getattr(resources, name)
+
+    def held(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        assert gate.wait(120), "the test never opened the gate"
+        return real(*args, **kwargs)
+
+    setattr(resources, name, held)
+    return gate
+
+
+def test_a_slow_rating_item_answers_preparing_and_the_poll_stores_it(make_env):
+    env = make_env(server={"step_deadline": 0.2}, n_queries=1, n_ratings=1)
+    resources = env.app.state.resources
+    gate = gated(resources, "plan")
+    p = Participant(env.client())
+    p.to_learning()
+    p.answer_current("A")
+    last = p.answer_current("B")  # the update is quick; the item waits behind the gate
+    assert last["phase"] == "rating" and last["step"]["kind"] == "preparing", last
+    assert last["step"]["what"] == "rating" and last["step"]["message"]
+    assert p.get().json()["step"]["kind"] == "preparing"  # still held: the poll says so too
+    assert env.count(RatingItem) == 0 and answered(env) == 2  # no answer waits on it
+    gate.set()
+    state = p.state()  # polls as the page does, until the step is stored
+    assert state["step"]["kind"] == "rating" and len(state["step"]["clips"]) == 5
+    assert env.count(RatingItem) == 1 and resources.in_flight.running() == 0
+    assert p.rate_current(5)["phase"] == "done"
+
+
+def test_a_slow_update_answers_preparing_and_keeps_the_answer(make_env):
+    env = make_env(server={"step_deadline": 0.2}, n_queries=2, n_ratings=0)
+    resources = env.app.state.resources
+    p = Participant(env.client())
+    p.to_learning()
+    p.answer_current("A")
+    gate = gated(resources, "learn")
+    state = p.answer_current("A")  # query 1 is complete: its update is held
+    assert state["phase"] == "learning" and state["step"]["kind"] == "preparing", state
+    assert state["step"]["what"] == "query"
+    assert answered(env) == 2 and env.count(PosteriorSnapshot) == 1  # the prior only
+    gate.set()
+    step = p.state()["step"]
+    assert (step["kind"], step["query_index"], step["subquery"]) == (
+        "subquery",
+        1,
+        1,
+    )  # the second query (0-based)
+    assert env.count(PosteriorSnapshot) == 2
+
+
+def test_without_a_deadline_the_response_carries_the_step(make_env):
+    env = make_env(n_queries=1, n_ratings=1)  # step_deadline=0: wait until done
+    p = Participant(env.client())
+    p.to_learning()
+    p.answer_current("A")
+    state = p.answer_current("B")
+    assert state["step"]["kind"] == "rating" and len(state["step"]["clips"]) == 5
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf")])
+def test_a_bad_step_deadline_is_refused(bad):
+    with pytest.raises(ValueError, match="step_deadline"):
+        Settings(step_deadline=bad).validated()
+    assert Settings().step_deadline == 2.0
