@@ -21,7 +21,7 @@ from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
 from app.core.priors import GaussianPrior
-from app.study.cohort import kind_clause, kind_of
+from app.study.cohort import is_completed, is_excluded_clause, kind_clause, kind_of
 from app.study.errors import (
     BadInputError,
     ConflictError,
@@ -117,16 +117,21 @@ def participant_state(participant: Participant) -> str:
 
 def counts(*, session: Session, study: Study) -> dict[str, dict[str, int]]:
     """Participants of ``study`` by state, as ``{"real": {...}, "simulated": {...}, "pilot":
-    {...}}`` (preview participants are never counted)."""
-    states = STATES
+    {...}}`` (preview participants are never counted). ``completed`` is
+    ``cohort.is_completed``'s (finished, not excluded); ``completed_excluded`` counts the
+    finished participants who are excluded."""
+    states = (*STATES, "completed_excluded")
     out = {kind: dict.fromkeys(("total", *states), 0) for kind in ("real", "simulated", "pilot")}
-    stmt = select(Participant).where(Participant.study_id == study.id)
-    for participant in session.scalars(stmt):
+    stmt = select(Participant, is_excluded_clause()).where(Participant.study_id == study.id)
+    for participant, excluded in session.execute(stmt):
         kind = kind_of(participant)
         if kind == "preview":
             continue
         bucket = out[kind]
-        bucket[participant_state(participant)] += 1
+        state = participant_state(participant)
+        if state == "completed" and not is_completed(participant, excluded=bool(excluded)):
+            state = "completed_excluded"
+        bucket[state] += 1
         bucket["total"] += 1
     return out
 

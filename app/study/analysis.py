@@ -22,11 +22,11 @@ from scipy import stats
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.study.cohort import REAL, Cohort, cohort_filter
+from app.study.cohort import REAL, Cohort, cohort_filter, completion_counts, is_completed
 from app.study.learning import posterior as post
 from app.study.learning import snapshot_row
 from app.study.learning.runtime import Resources, model_spec
-from app.study.models import Participant, Rating, RatingItem, ShownSubquery, Study
+from app.study.models import Exclusion, Participant, Rating, RatingItem, ShownSubquery, Study
 from app.study.studies import config_of, participant_config
 
 MAX_MODES = 6  # StudyConfig.modes' bound
@@ -303,12 +303,14 @@ def study_analysis(
     rows = rating_rows(session=session, participants=people)
     labels = {p.id: p.external_id or p.id[:8] for p in people}
     ratings = rating_analysis(rows, config.modes)
+    counting = {"session": session, "study_id": study.id, "kinds": cohort.kinds}
     return {
         "study": {"slug": study.slug, "name": study.name},
         "include_simulated": "simulated" in cohort.kinds,
         "cohort": {"kinds": list(cohort.kinds), "include_excluded": cohort.include_excluded},
         "features": names,
         "n_participants": len(people),
+        **{f"n_{k}": v for k, v in completion_counts(**counting).items()},
         "n_with_posterior": len(ids),
         "reward_weights": {"boxes": weights, "points": points},
         "percentage_difference": [
@@ -343,6 +345,7 @@ def condition_results(
     conditions: one group "(none)"): participants, completed, with a final posterior, the
     mean ŵ_j, ratings per kind (participant means, complete cases) and the median times."""
     names = conditions + sorted({p.condition or "" for p in people} - set(conditions))
+    excluded = excluded_ids(session, [p.id for p in people])
     out = []
     for name in names or [""]:
         mine = [p for p in people if (p.condition or "") == name]
@@ -358,7 +361,7 @@ def condition_results(
             {
                 "condition": name or "(none)",
                 "n_participants": len(mine),
-                "n_completed": sum(1 for p in mine if p.phase == "done"),
+                "n_completed": sum(1 for p in mine if is_completed(p, excluded=p.id in excluded)),
                 "n_with_posterior": len(finals),
                 "mean_reward_weights": np.mean(finals, axis=0).round(4).tolist()
                 if finals
@@ -370,6 +373,14 @@ def condition_results(
             }
         )
     return out
+
+
+def excluded_ids(session: Session, ids: list[str]) -> set[str]:
+    """Which of the participants ``ids`` are excluded."""
+    if not ids:
+        return set()
+    stmt = select(Exclusion.participant_id).where(Exclusion.participant_id.in_(ids))
+    return set(session.scalars(stmt))
 
 
 def query_durations(session: Session, ids: list[str]) -> list[float]:

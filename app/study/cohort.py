@@ -6,13 +6,18 @@ the study: never counted, never exported). Independently, a participant may be *
 ``Exclusion`` row (manual, or by a rule: a failed attention or comprehension check, a timed-out
 session, a flag rule) keeps them out of the analysis and the exports unless asked for; the row
 stores why. Everything that lists participants for results goes through ``cohort_filter``.
+
+*Completed* has one meaning everywhere (dashboard, target line, analysis, exports, studies
+list): finished (phase ``done``) and not excluded — ``is_completed`` / ``completed_clause``. A
+finished participant who is excluded is counted apart, as "excluded", never as completed.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from sqlalchemy import ColumnElement, and_, exists, or_, select
+from sqlalchemy import ColumnElement, and_, exists, func, or_, select
+from sqlalchemy.orm import Session
 
 from app.study.errors import BadInputError
 from app.study.models import Exclusion, Participant
@@ -103,3 +108,28 @@ def cohort_filter(cohort: Cohort = REAL) -> ColumnElement[bool]:
     if not cohort.include_excluded:
         clause = and_(clause, ~is_excluded_clause())
     return clause
+
+
+def is_completed(participant: Participant, *, excluded: bool) -> bool:
+    """Whether ``participant`` counts as completed: finished and not ``excluded``."""
+    return participant.phase == "done" and not excluded
+
+
+def completed_clause() -> ColumnElement[bool]:
+    """The SQL condition that a participant counts as completed (finished, not excluded)."""
+    return and_(Participant.phase == "done", ~is_excluded_clause())
+
+
+def completion_counts(
+    *, session: Session, study_id: int, kinds: tuple[str, ...] = ("real",)
+) -> dict[str, int]:
+    """``{"completed", "completed_excluded"}`` of the study's participants of ``kinds``: the
+    completed ones (finished, not excluded) and the finished ones who are excluded."""
+    of_kinds = and_(Participant.study_id == study_id, or_(*(kind_clause(k) for k in kinds)))
+
+    def count(clause: ColumnElement[bool]) -> int:
+        stmt = select(func.count(Participant.id)).where(of_kinds, clause)
+        return int(session.scalar(stmt) or 0)
+
+    finished_excluded = and_(Participant.phase == "done", is_excluded_clause())
+    return {"completed": count(completed_clause()), "completed_excluded": count(finished_excluded)}

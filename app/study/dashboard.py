@@ -10,8 +10,8 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.study import admin, analysis, exports, flow, monitoring
-from app.study.cohort import Cohort, cohort_filter, kind_of
+from app.study import admin, analysis, exports, flow, monitoring, recruitment
+from app.study.cohort import Cohort, cohort_filter, is_completed, kind_of
 from app.study.errors import NotFoundError
 from app.study.learning import snapshots
 from app.study.learning.runtime import Resources, model_spec
@@ -87,9 +87,13 @@ def _group_summary(
     session: Session, people: list[Participant], now: datetime, exclusions: dict
 ) -> dict:
     """Counts by state, median times and the rows of one group (the median times are over
-    the participants not excluded)."""
+    the participants not excluded). ``completed`` is ``cohort.is_completed``'s (finished, not
+    excluded); ``completed_excluded`` the finished participants who are excluded."""
     rows = [_participant_row(p, now, exclusions.get(p.id)) for p in people]
     counts = {state: sum(1 for r in rows if r["state"] == state) for state in STATES}
+    counts["completed"] = sum(1 for p in people if is_completed(p, excluded=p.id in exclusions))
+    finished_excluded = [p for p in people if p.phase == "done" and p.id in exclusions]
+    counts["completed_excluded"] = len(finished_excluded)
     counted = [p for p in people if p.id not in exclusions]
     totals = [
         (_utc(p.finished_at) - _utc(p.created_at)).total_seconds()
@@ -116,7 +120,7 @@ def condition_balance(config: StudyConfig, rows: list[dict]) -> list[dict]:
     for name in names:
         mine = [r for r in rows if (r["condition"] or "") == name]
         active = sum(1 for r in mine if r["state"] in ("started", "in_progress"))
-        completed = sum(1 for r in mine if r["state"] == "completed")
+        completed = sum(1 for r in mine if r["state"] == "completed" and not r["excluded"])
         out.append(
             {
                 "condition": name or "(none)",
@@ -163,6 +167,10 @@ def study_dashboard(
         "generated_at": now.isoformat(),
         **groups,
         "conditions": condition_balance(config, counted),
+        "target": {  # the recruitment panel's target line, redrawn by the page
+            **recruitment.admission(session=session, study=study, now=now).as_dict(),
+            "completed_excluded": groups["real"]["counts"]["completed_excluded"],
+        },
         "exports": export_links(study.slug, cohort),
         "more_exports": more_export_links(study.slug, cohort),
         "monitoring": monitoring.study_monitoring(session=session, study=study, now=now),

@@ -12,6 +12,7 @@ from __future__ import annotations
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.study import recruitment
 from app.study.cohort import kind_of
 from app.study.errors import BadInputError, ConflictError, NotFoundError
 from app.study.models import Exclusion, Participant, Study
@@ -63,7 +64,8 @@ def create(
     *, session: Session, study: Study, participant_id: str, reason: str, created_by: str = "admin"
 ) -> dict:
     """Exclude a participant of ``study`` by hand (rule ``manual``) with a reason; 409 if
-    they are already excluded."""
+    they are already excluded. The result's ``recruitment`` says whether this reopened a
+    recruitment place (``recruitment_effect``)."""
     reason = (reason or "").strip()
     if not reason:
         raise BadInputError("reason must be a non-empty text", field="reason")
@@ -77,6 +79,7 @@ def create(
             f"{existing.reason}); re-include them first",
             field="participant_id",
         )
+    before = recruitment.admission(session=session, study=study)
     row = Exclusion(
         study_id=study.id,
         participant_id=participant.id,
@@ -86,7 +89,46 @@ def create(
     )
     session.add(row)
     session.flush()
-    return as_dict(row, participant)
+    after = recruitment.admission(session=session, study=study)
+    label = participant.external_id or participant.id
+    effect = recruitment_effect(before=before.as_dict(), after=after.as_dict(), label=label)
+    return {**as_dict(row, participant), "recruitment": effect}
+
+
+def recruitment_effect(*, before: dict, after: dict, label: str) -> dict:
+    """What an exclusion did to recruitment, from the admission views (``Admission.as_dict``)
+    before and after it: only a real participant who completed or holds a place (active in
+    the last 30 min) counts toward the target size and the quotas, so excluding one reopens
+    a place when the study has a target size or a quota."""
+    freed = (before["completed"] + before["active"]) - (after["completed"] + after["active"])
+    limited = bool(after["target_size"]) or any(c["quota"] for c in after["conditions"])
+    done = f"{after['completed']} completed"
+    if after["target_size"]:
+        done = f"{after['completed']} / {after['target_size']} completed"
+    if freed > 0 and limited:
+        message = (
+            f"Excluded {label}. This reopens a recruitment place: they no longer count toward "
+            f"the target ({done}, {after['active']} active), so one more participant can "
+            "join; re-including them takes the place back."
+        )
+    elif freed > 0:
+        message = (
+            f"Excluded {label}. They no longer count as completed or active ({done}); the "
+            "study has no target size or quota, so no place reopens."
+        )
+    else:
+        message = (
+            f"Excluded {label}. No recruitment place changes: only real participants who "
+            "completed or are active hold one."
+        )
+    return {
+        "reopens_place": freed > 0 and limited,
+        "completed_before": before["completed"],
+        "completed": after["completed"],
+        "active": after["active"],
+        "target_size": after["target_size"],
+        "message": message,
+    }
 
 
 def delete(*, session: Session, study: Study, participant_id: str) -> None:

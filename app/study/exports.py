@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.driving.querydb import QueryDatabase
 from app.study import admin
-from app.study.cohort import REAL, Cohort, cohort_filter, kind_of
+from app.study.cohort import REAL, Cohort, cohort_filter, is_completed, kind_of
 from app.study.errors import BadInputError, NotFoundError
 from app.study.flow import screen_label
 from app.study.learning import snapshots
@@ -92,6 +92,7 @@ class Export:
             "participants": [
                 "phase",
                 "state",
+                "completed",
                 "seed",
                 "user_agent",
                 "completion_code",
@@ -142,6 +143,7 @@ class Export:
         return [
             "phase",
             "state",
+            "completed",
             "started_at",
             "consented_at",
             "finished_at",
@@ -232,6 +234,7 @@ class Export:
         row = {
             "phase": p.phase,
             "state": admin.participant_state(p),
+            "completed": is_completed(p, excluded=base["excluded"]),
             "seed": p.seed,
             "user_agent": p.user_agent,
             "completion_code": p.completion_code,

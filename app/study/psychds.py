@@ -53,7 +53,16 @@ COLUMNS: dict[str, tuple[str, str | None]] = {
         "declined, screened_out or timed_out",
         None,
     ),
-    "state": ("started, in_progress, completed, declined or abandoned (30 min idle)", None),
+    "state": (
+        "started, in_progress, completed (finished; see completed), declined, screened_out, "
+        "timed_out or abandoned (30 min idle)",
+        None,
+    ),
+    "completed": (
+        "True when the participant finished and is not excluded: the study's one definition "
+        "of completed (dashboard, target size, analysis)",
+        None,
+    ),
     "seed": ("the participant's random seed (replays the session)", None),
     "user_agent": ("the browser's User-Agent when joining", None),
     "completion_code": ("the completion code shown at the end", None),

@@ -21,6 +21,12 @@
       const dd = box.querySelector(`[data-count="${state}"]`);
       if (dd) dd.textContent = String(group.counts[state]);
     }
+    const note = box.querySelector('[data-count-note="completed_excluded"]');
+    if (note) {
+      const n = group.counts.completed_excluded || 0;
+      note.textContent = `(${n} excluded)`;
+      note.hidden = !n;
+    }
     for (const key of ["median_seconds_per_query", "median_seconds_total"]) {
       const dd = box.querySelector(`[data-stat="${key}"]`);
       if (dd) dd.textContent = seconds(group[key]);
@@ -157,6 +163,32 @@
     }
   }
 
+  // The recruitment panel's target line (templates/admin/_recruitment.html): completions
+  // (finished, not excluded), the finished-but-excluded beside them, places held, full.
+  function renderTarget(target) {
+    const line = document.querySelector("p.target-progress");
+    if (!line || !target) return;
+    const set = (key, text, shown) => {
+      const span = line.querySelector(`[data-target="${key}"]`);
+      if (!span) return;
+      if (text !== null) span.textContent = text;
+      span.hidden = !shown;
+    };
+    const completed = document.getElementById("target-completed");
+    if (completed) completed.textContent = String(target.completed);
+    set("completed_excluded", ` (${target.completed_excluded} excluded)`, target.completed_excluded > 0);
+    set("active", String(target.active), true);
+    set("full", null, target.full);
+    line.dataset.full = target.full ? "true" : "false";
+    const quotas = document.querySelector("table.quota-table tbody");
+    if (!quotas) return;
+    quotas.replaceChildren();
+    for (const c of target.conditions) {
+      const tr = el("tr", {}, quotas);
+      for (const v of [c.condition, c.completed, c.active, c.quota || "none"]) el("td", {}, tr, v);
+    }
+  }
+
   async function refresh(url) {
     try {
       const response = await fetch(url, { headers: { Accept: "application/json" }, credentials: "same-origin" });
@@ -168,6 +200,7 @@
         renderParticipants(kind, data[kind]);
       }
       renderConditions(data.conditions);
+      renderTarget(data.target);
       renderMonitoring(data.monitoring);
       document.getElementById("refresh-note").textContent = `Updated ${data.generated_at.slice(11, 19)} UTC`;
     } catch (error) {

@@ -143,8 +143,9 @@
     const form = event.target;
     const body = { participant_id: form.participant_id.value.trim(), reason: form.reason.value };
     try {
-      await call("POST", root.dataset.exclusionsUrl, body);
-      message.textContent = `Excluded ${body.participant_id}.`;
+      const done = await call("POST", root.dataset.exclusionsUrl, body);
+      // the server says whether this reopened a recruitment place (target size, quotas)
+      message.textContent = (done && done.recruitment && done.recruitment.message) || `Excluded ${body.participant_id}.`;
       form.reset();
     } catch (err) {
       message.textContent = err.message;

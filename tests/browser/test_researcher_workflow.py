@@ -243,6 +243,19 @@ def test_the_researcher_runs_an_online_study_from_pilot_to_export(new_page, serv
     exclusions = page.locator("#quality table.exclusions-table")
     expect(exclusions).to_contain_text("reported a technical problem")
     expect(exclusions).to_contain_text("attention_check")
+    # the result says the exclusion reopened a place; completed is finished and not excluded
+    message = page.locator("#quality [data-part=message]")
+    expect(message).to_contain_text("reopens a recruitment place")
+    expect(message).to_contain_text("3 / 4 completed")
+    note = page.locator('dl.counts[data-group="real"] [data-count-note="completed_excluded"]')
+    expect(note).to_have_text("(1 excluded)", timeout=15_000)  # the next poll of the JSON twin
+    expect(page.locator('dl.counts[data-group="real"] [data-count="completed"]')).to_have_text("3")
+    target = page.locator("p.target-progress")
+    expect(target).to_contain_text("Completions 3 (1 excluded) / 4 target")
+    expect(target.locator('[data-target="full"]')).to_be_hidden()  # the place reopened
+    p4_condition = real["P4"]["condition"]
+    quota_row = page.locator("table.quota-table tr", has_text=p4_condition)
+    expect(quota_row.locator("td").nth(1)).to_have_text("1")  # P4's condition: 2 → 1
     page.screenshot(path=artifacts / "workflow-dashboard.png", full_page=True)
     quality = page.request.get(f"{url}/api/v1/admin/studies/{SLUG}/quality").json()
     (check,) = quality["checks"]["attention"]  # the real participants' only: not the pilots'
