@@ -101,6 +101,9 @@ def test_researcher_runs_a_study_from_the_dashboard(new_page, admin_server, arti
     row.get_by_role("link").click()
     expect(page.get_by_role("heading", name=f"Participant {pid}")).to_be_visible()
     expect(page.locator("table.answers-table tbody tr")).to_have_count(2)
+    clicked = page.locator("table.answers-table tbody td[data-test=clicked]")
+    expect(clicked).to_have_text(["A (left)", "B (right)"])  # as the participant clicked
+    page.locator("table.answers-table").screenshot(path=artifacts / "admin-answers.png")
     expect(page.locator("#posterior svg.chart").first).to_be_visible()
     expect(page.locator("table.mean-table")).to_contain_text("lane_centre")
     expect(page.locator("table.diagnostics-table tbody tr")).to_have_count(2)  # prior + 1
