@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.driving.dynamics import CAR_WIDTH, LANE_WIDTH, ROAD_EDGES, in_collision
+from app.driving.dynamics import CAR_LENGTH, LANE_WIDTH, ROAD_EDGES, in_collision
 from app.driving.features import FEATURE_NAMES
 from app.driving.planner import OFFROAD_PENALTY, PlannedSegment, plan_validation, query_start
 from app.driving.quality import RATING_CHECKS, rating_clip_checks
@@ -27,9 +27,10 @@ HELD_FEATURES = ("road_boundary", "proximity")
 """Components of ŵ_j kept fixed in the perturbed weights (staying on the road, collisions)."""
 PERTURB_SCALE = 0.5
 RANDOM_SCALE = 2.0
-DUPLICATE_DISTANCE = CAR_WIDTH
-"""Two continuations whose ego cars are never farther apart than this (road units: one car
-width, 0.44 of a lane) are near-identical: a person sees the same clip twice."""
+DUPLICATE_DISTANCE = CAR_LENGTH
+"""Two continuations whose ego cars are never a car length apart (0.15 road units, 0.9 of a
+lane) are near-identical: a person sees the same clip twice (with one car width, 0.075, clips
+that ended half a lane apart still looked alike, frame by frame in Chromium)."""
 MAX_REDRAWS = 6
 """Rounds of redrawing (each redraws every failing or duplicated drawn vector once)."""
 WIDEN = 1.5

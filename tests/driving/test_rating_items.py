@@ -129,7 +129,7 @@ def test_every_rating_clip_passes_the_bar_over_170_weight_vectors(default_settin
     stays on the asphalt, within 25°, 0.01 clear of the other car and never reverses; no
     drawn vector (perturbed, random) plans a clip near-identical to another one's (only two
     learned modes that plan alike may remain, recorded), at least 90% of items have no
-    near-identical pair at all (2026-12-25: 29 of 31), and every item's record says truly
+    near-identical pair at all (2026-12-25: 30 of 31), and every item's record says truly
     whether it passed and which demos were tried."""
     items = _audit(default_settings_db, 24, 2, seed=27) + _audit(default_settings_db, 7, 3, 28)
     vectors = sum(len(item.plans) for item in items)

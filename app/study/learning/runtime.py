@@ -25,6 +25,7 @@ from app.core.acquisition import QuerySelector, Screening, Selection, choose_que
 from app.core.model import ModelSpec, transition_prior
 from app.core.parallel import exit_with_parent
 from app.driving.querydb import QueryDatabase
+from app.driving.warm import warm_up as warm_driving
 from app.study import faults
 from app.study.errors import NotFoundError
 from app.study.learning import posterior as post
@@ -184,6 +185,11 @@ def _plan_in_worker(fn: Callable[[Any, Resources], Any], work: Any) -> Any:
 def _warm_in_worker(config: StudyConfig) -> None:
     """Warm a learning process up for a study (its selector, the shared prior's scores)."""
     _plan_in_worker(lambda cfg, res: res.warm_up(cfg), config)
+
+
+def _warm_planner(config: StudyConfig) -> None:
+    """Warm a planner process up for a study: its query database and the compiled planner."""
+    _plan_in_worker(lambda cfg, res: (warm_driving(), res.query_db(cfg)), config)
 
 
 def learning_worker_setup() -> None:
@@ -444,6 +450,7 @@ class Resources:
             if planner_workers > 0
             else None
         )
+        self._driving_warm = False
         self._dbs: dict[str, QueryDatabase] = {}
         self._paths: dict[str, str] = {}
         self._selectors: dict[tuple, LockedSelector] = {}
@@ -530,7 +537,14 @@ class Resources:
     def warm_up(self, config: StudyConfig) -> None:
         """Build the study's selector (its worker processes start) and score the shared prior
         sample, so the first selection of every participant is ready before the first one
-        (in every learning process, if any)."""
+        (in every learning process, if any); start the planner processes with the study's
+        query database, and load the compiled driving world here and in them
+        (``app.driving.warm``: clips and rating items, issue 27 item 2)."""
+        if not self._driving_warm:
+            warm_driving()
+            self._driving_warm = True
+        if self._planner is not None:
+            self._planner.broadcast(_warm_planner, config)
         if self._learning is not None:
             self.query_db(config)  # this process's clips read it too
             self._learning.broadcast(_warm_in_worker, config)
