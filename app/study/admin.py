@@ -483,17 +483,17 @@ def get_for_dry_run(*, session: Session, slug: str) -> Study:
     return study
 
 
+def allowed_actions(status: str) -> list[str]:
+    """The actions (open, pause, close) a study with ``status`` may take, in that order."""
+    return [action for action, sources in ALLOWED_FROM.items() if status in sources]
+
+
 def set_status(*, session: Session, slug: str, action: str) -> Study:
     """Open, pause or close a study (a draft can only be opened; a closed study stays
     closed)."""
     if action not in ACTIONS:
         raise NotFoundError(f"unknown study action {action!r} (open, pause, close)")
     study = get_or_raise(session=session, slug=slug, open_only=False)
-def allowed_actions(status: str) -> list[str]:
-    """The actions (open, pause, close) a study with ``status`` may take, in that order."""
-    return [action for action, sources in ALLOWED_FROM.items() if status in sources]
-
-
     if study.status == ACTIONS[action]:
         return study
     if study.status not in ALLOWED_FROM[action]:
