@@ -43,7 +43,7 @@ INSTRUCTIONS_TEXT = (
     "side by side. Watch both to the end (you may replay them), then choose the one you would "
     "rather be driven in. After your choice you see two continuations of it.\n\n"
     "What the clips show, seen from above:\n\n"
-    "- Your car is the blue one labelled \"you\"; the orange car is another driver.\n"
+    '- Your car is the blue one labelled "you"; the orange car is another driver.\n'
     "- The view follows your car: it stays at the same height in the picture and the road "
     "moves past it, so a car that falls behind moves down.\n"
     "- The dark grey road has three lanes with dashed white lines between them and a solid "
