@@ -16,6 +16,7 @@ Definitions (road units, radians):
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -23,11 +24,13 @@ from app.driving.dynamics import (
     ASPHALT_HALF_WIDTH,
     CAR_LENGTH,
     CAR_WIDTH,
+    LANE_WIDTH,
     ROAD_HALF_WIDTH,
     footprint_gap,
     in_collision,
     lateral_extent,
 )
+from app.driving.sampling import MANOEUVRES
 
 MIN_CLEARANCE = 0.01
 """Smallest footprint gap (road units; a lane is 0.17) the two cars keep in every state of an
@@ -169,3 +172,23 @@ def rating_clip_ok(ego: np.ndarray, env: np.ndarray) -> np.ndarray:
     """Whether segments (..., T, 4) × 2 pass every one of ``RATING_CHECKS``: (...,) bool."""
     checks = rating_clip_checks(ego, env)
     return np.logical_and.reduce([checks[name] for name in RATING_CHECKS])
+
+
+CLEAR_CHOICE_SHIFT = 0.75 * LANE_WIDTH
+"""How far apart across the road (at some moment) the two options of a clear choice drive."""
+
+
+def clear_choice_query(db, *, skip: Sequence[int] = ()) -> int:  # noqa: ANN001
+    """The first query of ``db`` (a ``QueryDatabase``; not in ``skip``) whose first sub-query's
+    two options are a choice a person sees at once (issue 27 item 11: the practice query):
+    neither drifts, and at some moment they are ``CLEAR_CHOICE_SHIFT`` (3/4 of a lane) apart
+    across the road — a lane change against keeping the lane, not two speeds. Query 0 if none
+    is (a database without lane changes)."""
+    drift = MANOEUVRES.index("drift_shoulder")
+    for q in range(len(db)):
+        if q in skip or drift in (int(db.manoeuvre[q, 1]), int(db.manoeuvre[q, 2])):
+            continue
+        ego = db.tree_states(q).ego_states[0]
+        if np.max(np.abs(ego[1, :, 0] - ego[2, :, 0])) >= CLEAR_CHOICE_SHIFT:
+            return q
+    return 0

@@ -21,6 +21,7 @@ from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
 from app.core.priors import GaussianPrior
+from app.driving.quality import clear_choice_query
 from app.study.cohort import is_completed, is_excluded_clause, kind_clause, kind_of
 from app.study.errors import (
     BadInputError,
@@ -50,6 +51,7 @@ from app.study.models import (
 from app.study.quality import check_query_db as check_attention_db
 from app.study.recruitment import new_pilot_key
 from app.study.studies import (
+    AUTO_PRACTICE,
     CONFIG_VERSION,
     EDITABLE,
     SETTINGS,
@@ -249,6 +251,9 @@ def _query_db_errors(*, config: StudyConfig, resources: Resources, bad: set[str]
             check_attention_db(config, db)  # issue 12: attention checks need a suitable sub-query
         except BadInputError as exc:
             errors.append(_field_error_of(exc))
+    if "practice_query" not in bad and config.practice_query == AUTO_PRACTICE:
+        skip = [config.example_query] if "example_query" not in bad else []
+        config.practice_query = clear_choice_query(db, skip=skip)
     for name in ("practice_query", "example_query"):
         if name not in bad and not 0 <= getattr(config, name) < len(db):
             problem = f"must be a query of the database (0..{len(db) - 1})"

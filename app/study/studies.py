@@ -59,6 +59,7 @@ SCREENED_OUT_TEXT = (
 ACQUISITIONS = METHODS  # the core's list: one list of acquisitions
 TRANSITION_KINDS = ("uniform", "identity", "band")  # or a k×k matrix
 MAX_TEXT = 20_000
+AUTO_PRACTICE = -1  # practice_query: chosen when the study is saved (admin, issue 27)
 # The kinds of setting: how it is checked, typed in the API and shown on the form.
 KINDS = (
     "int",  # an integer within [low, high] (high None: no upper bound), a multiple_of
@@ -197,8 +198,10 @@ class StudyConfig:
         "", kind="internal", help="the query database's checksum, stored when the study is saved"
     )
     practice_query: int = setting(
-        0, kind="int", low=0, group="flow", label="Practice query",
-        help="database index of the practice question",
+        AUTO_PRACTICE, kind="int", low=AUTO_PRACTICE, group="flow", label="Practice query",
+        help="database index of the practice question; -1 = chosen when the study is saved: the "
+        "first query whose two options clearly differ (a lane change against keeping the "
+        "lane, not two speeds)",
     )  # fmt: skip
     example_query: int = setting(
         1, kind="int", low=0, group="flow", label="Example query",
@@ -421,6 +424,8 @@ class StudyConfig:
             known["prior_bound"] = 1  # stored before the bound was a setting: 1, as then
         if "samples" in data and "mode_jumps" not in data:
             known["mode_jumps"] = "no"  # stored before the setting existed: no jumps, as then
+        if "samples" in data and "practice_query" not in data:
+            known["practice_query"] = 0  # stored before "chosen when saved": query 0, as then
         if "samples" in data and "max_minutes" not in data:
             known["max_minutes"] = 0  # stored before the time limit existed: none, as then
         extra = {k: v for k, v in data.items() if k not in cls.__dataclass_fields__}
