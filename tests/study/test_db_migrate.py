@@ -32,7 +32,7 @@ from app.study.db import (
 from app.study.models import Base, Participant, Study
 
 ROOT = Path(__file__).resolve().parents[2]
-REVISIONS = ["0001", "0002", "0003", "0004", "0005", "0006"]
+REVISIONS = ["0001", "0002", "0003", "0004", "0005", "0006", "0007"]
 
 
 def _tables(path: Path) -> set[str]:

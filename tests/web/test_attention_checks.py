@@ -224,7 +224,7 @@ def test_saving_checks_without_a_suitable_query_database_is_a_422(
         "config": {"query_db": str(query_db_path), "attention_checks": 1, "n_queries": 1},
     }
     response = client.post("/api/v1/studies", json=body, headers=ADMIN)
-    assert response.status_code == 422 and "n_queries >= 2" in response.text
+    assert response.status_code == 422 and "Hierarchical queries N of at least 2" in response.text
     with (
         pytest.raises(BadInputError) as caught,
         transaction(make_sessionmaker(env.engine)) as session,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from sqlalchemy import select
 
+from app.study import recruitment
 from app.study.models import (
     Participant as ParticipantRow,
 )
@@ -86,6 +87,7 @@ def test_whole_participant_from_link_to_completion_code(make_env):
         "kind": "done",
         "completion_code": "C0DE42",
         "redirect_url": "https://example.org/done?cc=C0DE42",
+        "instruction": recruitment.DONE_INSTRUCTIONS[("prolific", True)],  # came from Prolific
     }
     (row,) = rows(env, ParticipantRow, id=p.id)
     assert row.params == PROLIFIC and row.external_id == "pid-1"

@@ -44,10 +44,11 @@ def test_a_session_served_by_learning_processes_equals_one_computed_in_the_reque
         launch_server(_env(db_path, 2), tmp_path / "workers.log"),
         launch_server(_env(db_path, 0), tmp_path / "thread.log"),
     ]
-    # the learning processes started with the server (warmed up for the open study); the
-    # other server computes in its request threads and has no child process yet
-    assert len(spawned_children(servers[0].process.pid)) == 2
-    assert spawned_children(servers[1].process.pid) == []
+    # the learning processes and the planner process started with the server (warmed up for
+    # the open study, issue 27); the other server computes updates in its request threads
+    # and has only its planner process
+    assert len(spawned_children(servers[0].process.pid)) == 2 + 1
+    assert len(spawned_children(servers[1].process.pid)) == 1
     p, twin = RoundRobin(servers[:1]), RoundRobin(servers[1:])
     try:
         url = f"sqlite:///{db_path}"
