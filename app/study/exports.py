@@ -114,6 +114,10 @@ class Export:
                 "rt_ms",
                 "shown_at",
                 "answered_at",
+                "planning_seconds",
+                "item_passed",
+                "item_redraws",
+                "item_demos",
             ],
             "posteriors": [
                 "iteration",
@@ -308,6 +312,7 @@ class Export:
                 shown_at = previous_answer
             previous_answer = item.answered_at
             position = {clip["id"]: i for i, clip in enumerate(item.clips)}
+            planning = _planning_columns(item)
             for rating in item.ratings:
                 w = item.variants.get(rating.clip_id, {}).get("w") or [None] * len(self.features)
                 row = {
@@ -321,6 +326,7 @@ class Export:
                     "rt_ms": item.rt_ms,
                     "shown_at": shown_at,
                     "answered_at": item.answered_at,
+                    **planning,
                 }
                 out.append({**base, **row})
         return out
@@ -587,6 +593,19 @@ def csv_lines(columns: list[str], rows: Iterator[dict]) -> Iterator[str]:
 
 
 FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+
+
+def _planning_columns(item: RatingItem) -> dict:
+    """What planning a rating item did (its ``planning`` record; None before migration 0007)."""
+    record = item.planning or {}
+    attempts = record.get("attempts") or []
+    redraws = sum(sum(a.get("redrawn", {}).values()) for a in attempts)
+    return {
+        "planning_seconds": item.seconds,
+        "item_passed": record.get("passed"),
+        "item_redraws": redraws if record else None,
+        "item_demos": len(attempts) if record else None,
+    }
 
 
 def spreadsheet_safe(value: object) -> object:

@@ -104,6 +104,19 @@ COLUMNS: dict[str, tuple[str, str | None]] = {
     "position": ("the clip's position among the item's clips (0 = first shown)", None),
     "variant": ("what the clip was planned for: wj, wj_perturbed or random", None),
     "rating": ("the rating, 1 (not at all) to 7 (very much)", "points on a 1-7 scale"),
+    "planning_seconds": ("server time to plan the rating item", "s"),
+    "item_passed": (
+        "whether every clip of the item passed the rating-clip checks (on the asphalt, within "
+        "25 degrees, 0.01 clear of the other car, never reversing) and no two clips were near-"
+        "identical (never a car length apart); empty for items planned before these checks",
+        None,
+    ),
+    "item_redraws": (
+        "how many drawn vectors (perturbed, random) were drawn again to pass the checks or to "
+        "differ from the other clips, over the demos tried",
+        "redraws",
+    ),
+    "item_demos": ("how many demos (q0 starts) planning tried for the item", "demos"),
     "iteration": ("queries answered when the posterior was computed (0 = the prior)", None),
     "n_samples": ("posterior samples M", "samples"),
     "seconds": ("server time to compute the posterior", "s"),

@@ -19,7 +19,7 @@ from app.study.learning import steps
 from app.study.learning.runtime import Resources, model_spec
 from app.study.models import Participant as ParticipantRow
 from app.study.studies import StudyConfig, config_of, participant_config
-from tests.web.helpers import ADMIN_TOKEN, Participant
+from tests.web.helpers import ADMIN, ADMIN_TOKEN, Participant
 
 COLUMNS = ("item_index", "db_query", "demo_clip", "clips", "variants")
 FEATURES = ("road_boundary", "speed", "lane_centre", "proximity", "heading")
@@ -194,3 +194,28 @@ def test_the_study_form_creates_a_k3_study_with_rating_items(make_env, query_db_
     form.update(slug="k3b", rating_modes="4")
     refused = admin.post("/admin/studies", data=form, follow_redirects=False)
     assert refused.status_code == 422 and "at most k = 3" in refused.text
+
+
+def test_the_ratings_export_says_what_planning_did(make_env):
+    """Every rating row carries its item's planning time and record (issue 27 item 1): whether
+    every clip passed, how many vectors were redrawn, how many demos were tried."""
+    import json
+
+    from app.study.models import RatingItem
+
+    env = make_env(n_queries=1, n_ratings=1)
+    p = Participant(env.client())
+    p.to_learning()
+    p.answer_current("A")
+    p.answer_current("B")
+    assert p.rate_current(5)["phase"] == "done"
+    url = "/api/v1/studies/test/export/ratings.json"
+    rows = json.loads(env.client().get(url, headers=ADMIN).text)
+    with Session(env.engine) as session:
+        (item,) = session.query(RatingItem).all()
+        record, seconds = item.planning, item.seconds
+    redraws = sum(sum(a["redrawn"].values()) for a in record["attempts"])
+    assert len(rows) == 5
+    for row in rows:
+        assert row["item_passed"] is record["passed"] and row["item_redraws"] == redraws
+        assert row["item_demos"] == len(record["attempts"]) and row["planning_seconds"] == seconds
