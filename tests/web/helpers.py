@@ -11,6 +11,16 @@ ADMIN_TOKEN = "test-admin-token"
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 
 
+def logged_in(env):  # noqa: ANN001, ANN201
+    """A client of ``env`` with an admin session (the /admin pages take the cookie, not the
+    token)."""
+    client = env.client()
+    client.get("/admin/login")
+    form = {"password": ADMIN_TOKEN, "csrf_token": client.cookies.get("rdyn_admin_login")}
+    assert client.post("/admin/login", data=form, follow_redirects=False).status_code == 303
+    return client
+
+
 class Participant:
     """A participant driving the API through one client with a bearer token."""
 

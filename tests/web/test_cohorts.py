@@ -13,16 +13,7 @@ from app.study.db import make_sessionmaker
 from app.study.models import Exclusion, Study
 from app.study.models import Participant as ParticipantRow
 from app.web import dryrun
-from tests.web.helpers import ADMIN, ADMIN_TOKEN, SLUG, Participant
-
-
-def logged_in(env):  # noqa: ANN001, ANN201
-    """A client with an admin session (the /admin pages take the cookie, not the token)."""
-    client = env.client()
-    client.get("/admin/login")
-    form = {"password": ADMIN_TOKEN, "csrf_token": client.cookies.get("rdyn_admin_login")}
-    assert client.post("/admin/login", data=form, follow_redirects=False).status_code == 303
-    return client
+from tests.web.helpers import ADMIN, ADMIN_TOKEN, SLUG, Participant, logged_in
 
 
 def _set(env, pid: str, **values: object) -> None:  # noqa: ANN001

@@ -9,18 +9,9 @@ import io
 
 import pytest
 
-from tests.web.helpers import ADMIN, ADMIN_TOKEN, SLUG, Participant
+from tests.web.helpers import ADMIN, SLUG, Participant, logged_in
 
 BASE = f"/api/v1/admin/studies/{SLUG}"
-
-
-def logged_in(env):  # noqa: ANN001, ANN201
-    """A client with an admin session (the /admin pages take the cookie, not the token)."""
-    client = env.client()
-    client.get("/admin/login")
-    form = {"password": ADMIN_TOKEN, "csrf_token": client.cookies.get("rdyn_admin_login")}
-    assert client.post("/admin/login", data=form, follow_redirects=False).status_code == 303
-    return client
 
 
 def complete(p: Participant) -> None:

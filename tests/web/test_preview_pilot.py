@@ -11,18 +11,9 @@ from sqlalchemy import select, update
 from app.study.db import make_sessionmaker
 from app.study.models import Participant as ParticipantRow
 from app.study.models import Study, StudyConfigVersion, utcnow
-from tests.web.helpers import ADMIN, ADMIN_TOKEN, SLUG
+from tests.web.helpers import ADMIN, SLUG, logged_in
 
 INTERNAL = "Internal codename Zebra-7"
-
-
-def logged_in(env):  # noqa: ANN001, ANN201
-    """A dashboard client logged in with the admin token."""
-    client = env.client()
-    client.get("/admin/login")
-    form = {"password": ADMIN_TOKEN, "csrf_token": client.cookies.get("rdyn_admin_login")}
-    assert client.post("/admin/login", data=form, follow_redirects=False).status_code == 303
-    return client
 
 
 def csrf_of(client, path: str) -> str:  # noqa: ANN001

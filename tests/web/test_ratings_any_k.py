@@ -19,7 +19,7 @@ from app.study.learning import steps
 from app.study.learning.runtime import Resources, model_spec
 from app.study.models import Participant as ParticipantRow
 from app.study.studies import StudyConfig, config_of, participant_config
-from tests.web.helpers import ADMIN, ADMIN_TOKEN, Participant
+from tests.web.helpers import ADMIN, Participant, logged_in
 
 COLUMNS = ("item_index", "db_query", "demo_clip", "clips", "variants")
 FEATURES = ("road_boundary", "speed", "lane_centre", "proximity", "heading")
@@ -47,15 +47,6 @@ def learned(env) -> Participant:  # noqa: ANN001
         state = p.answer_current("A")
     assert state["phase"] == "done", state
     return p
-
-
-def logged_in(env):  # noqa: ANN001, ANN201
-    """A dashboard client logged in with the admin token."""
-    client = env.client()
-    client.get("/admin/login")
-    form = {"password": ADMIN_TOKEN, "csrf_token": client.cookies.get("rdyn_admin_login")}
-    assert client.post("/admin/login", data=form, follow_redirects=False).status_code == 303
-    return client
 
 
 def env_subqueries(env) -> int:  # noqa: ANN001

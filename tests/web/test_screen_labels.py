@@ -12,16 +12,7 @@ from sqlalchemy import select, update
 from app.study.db import make_sessionmaker
 from app.study.flow import screen_label
 from app.study.models import CheckAnswer, Exclusion, ShownSubquery
-from tests.web.helpers import ADMIN, ADMIN_TOKEN, SLUG, Participant
-
-
-def logged_in(env):  # noqa: ANN001, ANN201
-    """A client with an admin session (the /admin pages take the cookie, not the token)."""
-    client = env.client()
-    client.get("/admin/login")
-    form = {"password": ADMIN_TOKEN, "csrf_token": client.cookies.get("rdyn_admin_login")}
-    assert client.post("/admin/login", data=form, follow_redirects=False).status_code == 303
-    return client
+from tests.web.helpers import ADMIN, SLUG, Participant, logged_in
 
 
 def set_left(env, model, participant_id: str, left: str) -> None:  # noqa: ANN001
