@@ -241,7 +241,9 @@ def test_the_dashboard_lists_flags_and_exclusions_and_excludes_by_hand(
     row = section.locator(f".exclusions-table tr[data-participant='{manual_id}']")
     expect(row).to_contain_text("said they were distracted")
     expect(row).to_contain_text("manual")
-    expect(section.locator("[data-part=message]")).to_have_text(f"Excluded {manual_id}.")
+    message = section.locator("[data-part=message]")  # the server's word on recruitment
+    expect(message).to_contain_text("Excluded pw-manual. They no longer count as completed")
+    expect(message).to_contain_text("no place reopens")
     page.screenshot(path=artifacts / "dashboard-quality.png", full_page=True)
     section.get_by_label("Participant id").fill(manual_id)
     section.get_by_label("Reason").fill("twice")
