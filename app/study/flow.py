@@ -304,7 +304,8 @@ def answer_check(
     if not row.passed:
         clicked, expected = (screen_label(o, row.shown["left"]) for o in (choice, row.expected))
         reason = (
-            f"attention check {check_index + 1} (after {row.after_query} queries): clicked "
+            f"attention check {check_index + 1} (after {row.after_query} "
+            f"quer{'y' if row.after_query == 1 else 'ies'}): clicked "
             f"{clicked} on screen, the car that drives onto the shoulder is {expected} on screen"
         )
         screen_out(

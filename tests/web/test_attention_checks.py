@@ -158,7 +158,7 @@ def test_flag_rule_lets_the_session_go_on_flagged_and_excluded(make_env) -> None
     assert state["phase"] == "learning" and state["step"]["kind"] == "subquery"
     (row,) = rows(env, ParticipantRow, id=p.id)
     assert [f["flag"] for f in row.flags] == ["attention_check"]
-    assert row.flags[0]["at"] and "after 1 queries" in row.flags[0]["detail"]
+    assert row.flags[0]["at"] and "after 1 query)" in row.flags[0]["detail"]
     (exclusion,) = rows(env, Exclusion, participant_id=p.id)
     assert exclusion.rule == "attention_check"
     assert answer_query(p)["phase"] == "rating"
