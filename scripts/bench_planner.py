@@ -10,7 +10,9 @@ thread:
    objective with forward-mode tangents under scipy's L-BFGS-B (``method="forward"``), with
    the reverse-mode adjoint under scipy's L-BFGS-B (``method="scipy"``, the previous
    default) and under the compiled L-BFGS-B (``method="exact"``, the default), same items,
-   same seeds, interleaved — medians;
+   same seeds, interleaved — medians; and the server's whole rating item
+   (``rating.plan_rating_item``: the demo, the checks and their repairs, issue 27) for the
+   same ŵ pairs;
 2b. one objective + gradient evaluation (compiled, µs) by each exact mode, on the iterates
    of those items' first run;
 3. simulating a whole query database's trees (``tree.simulate_tree`` over all queries, as the
@@ -44,7 +46,7 @@ from app.driving.dynamics import in_collision, rollout
 from app.driving.planner import OFFROAD_PENALTY, plan_validation, query_start
 from app.driving.quality import gaps
 from app.driving.querydb import QueryDatabase, build_query_database
-from app.driving.rating import validation_weights
+from app.driving.rating import plan_rating_item, validation_weights
 from app.driving.scenarios import env_segment
 
 FIRST_CALL = """
@@ -94,6 +96,7 @@ METHODS = ("fd", "forward", "scipy", "exact")
 def bench_items(db: QueryDatabase, n_items: int) -> dict:
     rng = np.random.default_rng(0)
     times: dict[str, list[float]] = {m: [] for m in METHODS}
+    server: list[float] = []
     for q in demos(db, n_items):
         weights = validation_weights(ball(rng), ball(rng), rng)
         seed = int(rng.integers(1 << 30))
@@ -101,12 +104,15 @@ def bench_items(db: QueryDatabase, n_items: int) -> dict:
             times[method].append(cpu(lambda m=method, q=q, w=weights, s=seed: plan_validation(
                 db, q, w, np.random.default_rng(s), restarts=2, offroad=OFFROAD_PENALTY,
                 method=m)))  # fmt: skip
+        hats = [weights["w1"], weights["w2"]]
+        server.append(cpu(lambda h=hats, s=seed: plan_rating_item(
+            db, h, np.random.default_rng(s), allowed=np.arange(len(db)), restarts=2)))  # fmt: skip
     med = {m: med_ms(v) for m, v in times.items()}
     return {"items": len(times["fd"]), "fd_ms": med["fd"], "forward_ms": med["forward"],
             "scipy_ms": med["scipy"], "exact_ms": med["exact"],
             "per_item_ms": {m: [1000 * t for t in v]
                                                       for m, v in times.items()},
-            "speedup": med["fd"] / med["exact"]}  # fmt: skip
+            "speedup": med["fd"] / med["exact"], "server_item_ms": med_ms(server)}  # fmt: skip
 
 
 def bench_objective(db: QueryDatabase, repeats: int = 200) -> dict:
@@ -215,6 +221,8 @@ def main() -> None:
          f"{items['forward_ms']:.1f} (forward) / {items['scipy_ms']:.1f} (adjoint, scipy) / "
          f"{items['exact_ms']:.1f} ms (exact: adjoint, compiled L-BFGS-B), "
          f"×{items['speedup']:.0f}"),
+        ("server's item (plan_rating_item, repairs)", "",
+         f"{items['server_item_ms']:.1f} ms (demo, checks, redraws)"),
         ("objective + gradient, one candidate", "",
          f"{objective['forward_us']:.1f} µs (forward) / "
          f"{objective['adjoint_us']:.1f} µs (adjoint)"),
