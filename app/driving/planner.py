@@ -426,9 +426,9 @@ def plan_continuations(
         rng: draws the uniform starting controls, (len(ws), restarts, 2·INTERVALS) in that
             order (deterministic for a seed).
         maxiter: L-BFGS-B iteration limit per start.
-        offroad: weight ρ of the feasibility penalty (``rollout.feasibility``: road edges less
-            half a car width, heading beyond 25°, footprint clearance to the environment car
-            below 0.01), e.g. ``OFFROAD_PENALTY`` for rating clips.
+        offroad: weight ρ of the feasibility penalty (``rollout.feasibility``: the footprint
+            past the outer lane lines less 0.01, heading beyond 20°, separating-axis clearance
+            to the environment car below 0.02), e.g. ``OFFROAD_PENALTY`` for rating clips.
         method: "exact" (compiled, adjoint gradients), "forward" (compiled, forward-mode
             gradients) or "fd" (finite differences, the reference); see ``METHODS``.
         accel: bounds of the acceleration controls; None: ``rollout.RATING_ACCEL`` (never
@@ -491,8 +491,8 @@ def _best_controls(runs, simulate, accel, *, feasible_only: bool) -> tuple[np.nd
 
 
 def _feasible_fallback(results, w, args, maxiter, method, simulate) -> np.ndarray:
-    """Controls of the best passing plan for w from ``safe_starts`` (and the starts
-    themselves), or of the best run in ``results`` when none passes."""
+    """Controls of the best passing plan for w among the runs from ``safe_starts``, those
+    starts themselves and ``results``; of the best of them all when none passes."""
     accel = args[-1]
     starts = safe_starts(accel)
     W = np.tile(w, (len(starts), 1))

@@ -5,6 +5,8 @@ it done stores it, and nothing is computed twice or lost."""
 from __future__ import annotations
 
 import threading
+import time
+from concurrent import futures
 
 import pytest
 from sqlalchemy import func, select
@@ -126,3 +128,84 @@ def test_a_bad_step_deadline_is_refused(bad):
     with pytest.raises(ValueError, match="step_deadline"):
         Settings(step_deadline=bad).validated()
     assert Settings().step_deadline == 2.0
+
+
+def test_the_deadline_is_the_requests_not_each_steps():
+    """A request that spent its deadline on one step does not wait a fresh one for the next
+    (the last answer: update and selection, then the first rating item)."""
+    from app.study.learning import steps
+    from app.study.learning.runtime import Resources
+    from app.study.learning.turn import Turn
+    from app.study.studies import StudyConfig
+
+    resources = Resources(step_deadline=600.0)
+    turn = Turn(None, None, resources, StudyConfig(), deadline_at=time.monotonic() - 1.0)
+    work = steps.RatingWork("p", 1, StudyConfig(), 0, None, [])
+    gate, returned, out = threading.Event(), threading.Event(), []
+
+    def step():
+        out.append(turn._step(work, lambda _w: gate.wait(60) and "item"))
+        returned.set()
+
+    try:
+        threading.Thread(target=step, daemon=True).start()
+        assert returned.wait(60), "the step waited a fresh deadline"
+        assert out == [(False, None)]  # still running: the request answers 'preparing'
+        gate.set()
+        assert resources.in_flight.wait(steps.work_key(work), lambda: "again", 60) == (True, "item")
+    finally:
+        gate.set()
+        resources.close()
+
+
+def test_a_late_item_is_planned_once_with_background_planning(make_env):
+    env = make_env(server={"step_deadline": 0.2, "background_planning": True}, n_queries=1,
+                   n_ratings=1)  # fmt: skip
+    resources = env.app.state.resources
+    calls, gate, real = [], threading.Event(), resources.plan
+
+    def plan(fn, work):  # noqa: ANN001, ANN202
+        calls.append(work.item_index)
+        assert gate.wait(120), "the test never opened the gate"
+        return real(fn, work)
+
+    resources.plan = plan
+    p = Participant(env.client())
+    p.to_learning()
+    p.answer_current("A")
+    assert p.answer_current("B")["step"]["kind"] == "preparing"  # the background joins it
+    gate.set()
+    assert p.state()["step"]["kind"] == "rating"
+    assert calls.count(0) == 1, calls
+
+
+def test_an_untaken_result_is_dropped_after_its_step_ended_but_never_the_one_asked_for(
+    monkeypatch,
+):
+    from app.study.learning import inflight
+
+    monkeypatch.setattr(inflight, "FORGET_AFTER_S", -1.0)  # every untaken result is stale
+    steps, calls = InFlight(threads=2), []
+
+    def compute(value):
+        calls.append(value)
+        return value
+
+    try:
+        gate = threading.Event()
+        assert steps.wait("a", lambda: gate.wait(60) and compute("a"), 0.0) == (False, None)
+        gate.set()
+        # the poll for "a" takes its result, however long ago the step started or ended
+        assert steps.wait("a", lambda: compute("again"), 60) == (True, "a")
+        b_gate = threading.Event()
+        assert steps.wait("b", lambda: b_gate.wait(60) and compute("b"), 0.0) == (False, None)
+        b_gate.set()
+        futures.wait([steps._steps["b"]], timeout=60)  # "b" ended; nobody takes it
+        held = threading.Event()
+        assert steps.wait("c", lambda: held.wait(60) and compute("c"), 0.0) == (False, None)
+        assert steps.running() == 1  # "b" was dropped by that wait; "c" runs
+        held.set()
+        assert steps.wait("c", lambda: compute("c3"), 60) == (True, "c")
+        assert calls == ["a", "b", "c"]
+    finally:
+        steps.close()

@@ -18,7 +18,7 @@ from concurrent.futures import Future, ThreadPoolExecutor, wait
 from typing import Any
 
 FORGET_AFTER_S = 600.0
-"""A finished step whose result nobody took is dropped after this many seconds."""
+"""A finished step whose result nobody took is dropped this many seconds after it finished."""
 
 
 class InFlight:
@@ -28,40 +28,57 @@ class InFlight:
     def __init__(self, threads: int = 64) -> None:
         self._pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="rdyn-step")
         self._lock = threading.Lock()
-        self._steps: dict[Hashable, tuple[Future, float]] = {}
+        self._steps: dict[Hashable, Future] = {}
+        self._finished: dict[Future, float] = {}  # when each step ended (monotonic)
 
-    def wait(self, key: Hashable, compute: Callable[[], Any], timeout: float) -> tuple[bool, Any]:
+    def wait(
+        self, key: Hashable, compute: Callable[[], Any], timeout: float | None
+    ) -> tuple[bool, Any]:
         """(True, ``compute()``'s result) if the step of ``key`` (started now unless running)
-        ends within ``timeout`` seconds, else (False, None) and it goes on; a step that
-        raised is forgotten and its exception raised here."""
+        ends within ``timeout`` seconds (None: however long it takes), else (False, None) and
+        it goes on; a step that raised is forgotten and its exception raised here; a step
+        cancelled by ``close`` counts as not done."""
         with self._lock:
-            self._forget_stale()
-            entry = self._steps.get(key)
-            if entry is None:
-                entry = (self._pool.submit(compute), time.monotonic())
-                self._steps[key] = entry
-        future = entry[0]
+            self._forget_stale(keep=key)
+            future = self._steps.get(key)
+            started = future is None
+            if started:
+                future = self._pool.submit(compute)
+                self._steps[key] = future
+        if started:  # outside the lock: a step already done runs the callback here
+            future.add_done_callback(self._ended)
         wait([future], timeout=timeout)
-        if not future.done():
+        if not future.done() or future.cancelled():
             return False, None
         with self._lock:
-            if self._steps.get(key) is entry:
+            if self._steps.get(key) is future:
                 del self._steps[key]
+            self._finished.pop(future, None)
         return True, future.result()
+
+    def _ended(self, future: Future) -> None:
+        with self._lock:
+            if future in self._steps.values():
+                self._finished[future] = time.monotonic()
 
     def running(self) -> int:
         """Steps started and not yet taken (running, or done and waiting for their poll)."""
         with self._lock:
             return len(self._steps)
 
-    def _forget_stale(self) -> None:
+    def _forget_stale(self, keep: Hashable) -> None:
+        """Drop results nobody took within ``FORGET_AFTER_S`` of their step's end (never the
+        one of ``keep``, which is being waited for)."""
         now = time.monotonic()
-        for key, (future, started) in list(self._steps.items()):
-            if future.done() and now - started > FORGET_AFTER_S:
+        for key, future in list(self._steps.items()):
+            ended = self._finished.get(future)
+            if key != keep and ended is not None and now - ended > FORGET_AFTER_S:
                 del self._steps[key]
+                del self._finished[future]
 
     def close(self) -> None:
         """Stop taking steps; running ones finish (their results are not stored)."""
         with self._lock:
             self._steps.clear()
+            self._finished.clear()
         self._pool.shutdown(wait=False, cancel_futures=True)

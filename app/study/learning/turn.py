@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 import weakref
 from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager, contextmanager
@@ -86,6 +87,7 @@ class Turn:
     participant: Participant
     resources: Resources
     config: StudyConfig
+    deadline_at: float | None = None  # monotonic end of ``settle``'s waiting (step_deadline)
 
     @classmethod
     def of(cls, session: Session, participant: Participant, resources: Resources) -> Turn:
@@ -121,12 +123,15 @@ class Turn:
         again. With a background planner (``background``), the item after it is scheduled
         to be planned ahead while the participant rates.
 
-        A step not done within the resources' ``step_deadline`` goes on in the background
-        (``learning.inflight``): the state is returned as it is (``preparing``: the page says
-        so and polls) and the poll that finds the step done stores it.
+        Steps not done within the resources' ``step_deadline`` (for the request as a whole,
+        not per step) go on in the background (``learning.inflight``): the state is returned
+        as it is (``preparing``: the page says so and polls) and the poll that finds the step
+        done stores it.
         """
         session, participant = self.session, self.participant
         failed = False
+        deadline = self.resources.step_deadline
+        self.deadline_at = time.monotonic() + deadline if deadline else None
         for _ in range(MAX_FOLLOW_UPS):
             work = self.pending()
             if work is None:
@@ -185,13 +190,14 @@ class Turn:
 
     def _step(self, work, compute) -> tuple[bool, steps.Result | None]:  # noqa: ANN001
         """(True, compute(work)), here when the resources have no ``step_deadline``, else in
-        a thread of ``resources.in_flight`` waited for up to the deadline: (False, None) if
-        it is still running then (the next request for the same work takes its result)."""
-        deadline = self.resources.step_deadline
-        if not deadline:
+        a thread of ``resources.in_flight`` waited for until the request's deadline (set by
+        ``settle``): (False, None) if it is still running then (the next request for the same
+        work takes its result)."""
+        if self.deadline_at is None:
             return True, compute(work)
         key = steps.work_key(work)
-        return self.resources.in_flight.wait(key, lambda: compute(work), deadline)
+        remaining = max(0.0, self.deadline_at - time.monotonic())
+        return self.resources.in_flight.wait(key, lambda: compute(work), remaining)
 
 
 def prepare_rating_item(
@@ -219,7 +225,12 @@ def prepare_rating_item(
         session.commit()
     if not isinstance(work, steps.RatingWork):
         return None
-    result = steps.compute(work=work, resources=resources)
+    # through the request's registry: an item a request is still planning is not planned twice
+    _, result = resources.in_flight.wait(
+        steps.work_key(work), lambda: steps.compute(work=work, resources=resources), None
+    )
+    if result is None:  # cancelled by a close
+        return None
     faults.point("planner:before_store")
     with sessions() as session, locked(session, participant_id, hold) as participant:
         if participant is None or participant.phase != "rating":  # deleted, or finished
