@@ -3,8 +3,9 @@
 The item a participant needs now is planned in their request (``learning.turn.Turn.settle``:
 about 0.1-0.2 s of CPU with the compiled planner), so the last learning answer's response
 carries the first item (or, past ``RDYN_STEP_DEADLINE``, in a thread of
-``learning.inflight``, whose step this planner joins instead of planning it again). With this planner on, the item after it is planned *ahead* while the
-participant rates, so a rating answer finds the next item stored; and an item whose planning
+``learning.inflight``, whose step this planner joins instead of planning it again). With
+this planner on, the item after it is planned *ahead* while the participant rates, so a
+rating answer finds the next item stored; and an item whose planning
 failed in the request is retried here first (*urgent*: the participant sees ``preparing``).
 ``BackgroundPlanner`` keeps a priority queue of participants, urgent before ahead; its threads
 hand the numerical work to the planner process (``Resources.plan``; the read–plan–store order
