@@ -10,8 +10,9 @@ and is accepted only if (``acceptable``):
 - the ego car's footprint stays on the asphalt, or, for a labelled ``drift_shoulder``
   segment, on the road (shoulder included) and back on the asphalt at the segment's end;
 - the ego's heading stays within ``MAX_ACCEPTED_HEADING`` of the road direction;
-- the two cars' footprints keep at least ``MIN_CLEARANCE`` apart in every state (so they
-  never overlap or touch);
+- the two cars' footprints keep at least ``Forest.min_clearance`` apart in every state
+  (``rdyn build-queries --min-clearance``; ``MIN_CLEARANCE`` = 0.01 by default), so they never
+  overlap or touch;
 - the environment car stays on the road within 45° of the road direction.
 
 A rejected node is redrawn (a new manoeuvre) from the same start, up to
@@ -52,6 +53,7 @@ class Forest:
     raw: np.ndarray  # (n, nodes, 5)
     ego_end: np.ndarray  # (n, nodes, 4)
     env_end: np.ndarray  # (n, nodes, 4)
+    min_clearance: float = MIN_CLEARANCE  # the footprint gap every accepted segment keeps
 
     @classmethod
     def empty(cls, scen: Scenarios, subqueries: int) -> Forest:
@@ -70,15 +72,18 @@ class Forest:
         return (self.controls.shape[1] + 1).bit_length() - 2
 
 
-def acceptable(ego: np.ndarray, env: np.ndarray, manoeuvre: np.ndarray) -> np.ndarray:
-    """Which segments (m, T, 4) × 2 pass the checks in the module docstring, (m,) bool."""
+def acceptable(
+    ego: np.ndarray, env: np.ndarray, manoeuvre: np.ndarray, min_clearance: float = MIN_CLEARANCE
+) -> np.ndarray:
+    """Which segments (m, T, 4) × 2 pass the checks in the module docstring, (m,) bool, the
+    cars' footprints at least ``min_clearance`` apart."""
     q = segment_quality(ego, env)
     drift = np.asarray(manoeuvre) == _DRIFT
     road = np.where(drift, q["on_road"] & q["ends_on_asphalt"], q["on_asphalt"])
     return (
         road
         & (q["max_heading"] <= MAX_ACCEPTED_HEADING)
-        & (q["min_gap"] >= MIN_CLEARANCE)
+        & (q["min_gap"] >= min_clearance)
         & q["env_on_road"]
         & (q["env_max_heading"] <= MAX_ENV_HEADING)
     )
@@ -138,7 +143,7 @@ def _attempt(forest, q, node, ego0, env0, avoid, pending, rng, drift) -> np.ndar
         ego0[pending], env0[pending], family, params, rng, drift, avoid[pending]
     )
     ego, env = simulate_segments(ego0[pending], controls, env0[pending], family, params)
-    ok = acceptable(ego, env, manoeuvre)
+    ok = acceptable(ego, env, manoeuvre, forest.min_clearance)
     qa, na = qs[ok], ns[ok]
     forest.controls[qa, na] = controls[ok]
     forest.manoeuvre[qa, na] = manoeuvre[ok]

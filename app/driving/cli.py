@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from app.driving.querydb import MIN_OPTION_DISTANCE, build_query_database
+from app.driving.querydb import MIN_OPTION_DISTANCE, QUERY_CLEARANCE, build_query_database
 from app.driving.report import database_report, summary_lines
 from app.driving.sampling import DRIFT_FRACTION
 
@@ -38,6 +38,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="probability that a segment in an outer lane is a labelled drift onto the "
         f"shoulder (default {DRIFT_FRACTION})",
     )
+    p.add_argument(
+        "--min-clearance",
+        type=float,
+        default=QUERY_CLEARANCE,
+        help=f"footprint gap the two cars keep in every segment (default {QUERY_CLEARANCE}, "
+        "the databases built so far, checksum included; 0.03 keeps the cars visibly apart)",
+    )
     p.set_defaults(func=run_build_queries)
 
 
@@ -45,6 +52,9 @@ def run_build_queries(args: argparse.Namespace) -> int:
     """Build the database described by ``args``, save it and report; return the exit code."""
     if args.n < 1 or args.subqueries < 1:
         print("error: --n and --subqueries must be at least 1", file=sys.stderr)
+        return 2
+    if not 0 <= args.min_clearance < 1:
+        print("error: --min-clearance must be in [0, 1) road units", file=sys.stderr)
         return 2
     out = Path(args.out or DEFAULT_OUT.format(S=args.subqueries, N=args.n, SEED=args.seed))
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -56,6 +66,7 @@ def run_build_queries(args: argparse.Namespace) -> int:
         args.seed,
         min_option_distance=args.min_distance,
         drift_fraction=args.drift_fraction,
+        min_clearance=args.min_clearance,
         progress=lambda msg: print(f"  {msg}", flush=True),
     )
     db.save(out)

@@ -37,6 +37,14 @@ from app.driving.tree import TreeResult, level, n_nodes, node_label, simulate_tr
 FILE_FORMAT = "rdyn-querydb"
 FILE_VERSION = 2
 """Version 2 (issue 10): behaviour-based segments with a manoeuvre label per node."""
+LEGACY_CLEARANCE = 0.01
+"""The footprint gap of databases built before ``min_clearance`` was a setting."""
+QUERY_CLEARANCE = LEGACY_CLEARANCE
+"""The footprint gap (road units) the two cars keep in every segment of a new database, by
+default still 0.01: with it 2.9 % of the default database's segments and 14 % of its queries
+come closer than 0.03, which looks like touching (issue 27); 0.03 builds as fast and leaves
+none, but it changes the default database, so the default moves once the driving experiments
+are measured on it (``rdyn build-queries --min-clearance 0.03`` builds such a database now)."""
 MIN_OPTION_DISTANCE = 0.5
 """Default near-duplicate threshold (scaled feature units)."""
 MAX_REDRAW_ROUNDS = 100
@@ -86,7 +94,10 @@ class QueryDatabase:
         controls: (N, nodes, INTERVALS, 2) float32 ego controls in heap order.
         manoeuvre: (N, nodes) int8 ego manoeuvre of each node, index into ``MANOEUVRES``.
         raw_features: (N, nodes, d) raw features; feature_mean, feature_std: (d,) scaling.
-        subqueries, seed, min_option_distance, drift_fraction: build settings.
+        subqueries, seed, min_option_distance, drift_fraction, min_clearance: build settings
+            (``min_clearance``: the footprint gap between the cars every segment keeps;
+            files built before it was a setting have 0.01, and a database built with 0.01
+            has their metadata and checksum).
     """
 
     family: np.ndarray
@@ -102,6 +113,7 @@ class QueryDatabase:
     seed: int
     min_option_distance: float
     drift_fraction: float
+    min_clearance: float = LEGACY_CLEARANCE
     feature_names: tuple[str, ...] = FEATURE_NAMES
     features: np.ndarray = field(init=False, repr=False)
     checksum: str = field(init=False)
@@ -132,6 +144,13 @@ class QueryDatabase:
     def _arrays(self) -> dict[str, np.ndarray]:
         return {name: getattr(self, name) for name in _ARRAYS}
 
+    def _clearance_metadata(self) -> dict:
+        """``min_clearance`` in the metadata unless it is the legacy 0.01 (so those files,
+        and databases rebuilt with 0.01, keep their checksum)."""
+        if float(self.min_clearance) == LEGACY_CLEARANCE:
+            return {}
+        return {"min_clearance": float(self.min_clearance)}
+
     def _metadata(self) -> dict:
         return {
             "format": FILE_FORMAT,
@@ -140,6 +159,7 @@ class QueryDatabase:
             "seed": int(self.seed),
             "min_option_distance": float(self.min_option_distance),
             "drift_fraction": float(self.drift_fraction),
+            **self._clearance_metadata(),
             "manoeuvres": list(MANOEUVRES),
             "feature_names": list(self.feature_names),
             "families": list(FAMILIES),
@@ -175,7 +195,8 @@ class QueryDatabase:
                 f"{path}: checksum mismatch, the file is corrupted or was modified"
             )
         keys = ("subqueries", "seed", "min_option_distance", "drift_fraction")
-        db = cls(**arrays, **{k: meta[k] for k in keys}, feature_names=tuple(meta["feature_names"]))
+        db = cls(**arrays, **{k: meta[k] for k in keys}, feature_names=tuple(meta["feature_names"]),
+                 min_clearance=meta.get("min_clearance", LEGACY_CLEARANCE))  # fmt: skip
         if db._metadata() != meta:
             raise QueryDatabaseError(
                 f"{path}: built for other driving-world constants or features than this code"
@@ -282,6 +303,7 @@ def build_query_database(
     *,
     min_option_distance: float = MIN_OPTION_DISTANCE,
     drift_fraction: float = DRIFT_FRACTION,
+    min_clearance: float = QUERY_CLEARANCE,
     progress: Callable[[str], None] | None = None,
 ) -> QueryDatabase:
     """Build n hierarchical queries with s = ``subqueries`` (deterministic for ``seed``).
@@ -296,7 +318,10 @@ def build_query_database(
         raise ValueError("need n >= 1 queries and subqueries >= 1")
     say = progress or (lambda _msg: None)
     rng = np.random.default_rng(seed)
+    if not 0 <= min_clearance < 1:
+        raise ValueError("min_clearance must be in [0, 1) road units")
     forest = Forest.empty(sample_scenarios(n, rng), subqueries)
+    forest.min_clearance = float(min_clearance)
     say(f"simulating {n} queries x {n_nodes(subqueries)} segments")
     _grow_all(forest, np.ones(forest.manoeuvre.shape, dtype=bool), rng, drift_fraction, say)
     _redraw_near_duplicates(forest, rng, min_option_distance, drift_fraction, say)
@@ -316,6 +341,7 @@ def build_query_database(
         seed,
         min_option_distance,
         drift_fraction,
+        min_clearance=float(min_clearance),
     )
 
 

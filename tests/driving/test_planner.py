@@ -248,6 +248,7 @@ def test_forward_mode_planner_and_unknown_methods(small_db):
     from app.driving.rollout import feasibility
 
     rnd = np.random.default_rng(2).uniform(-1, 1, size=(100, INTERVALS, 2))
+    rnd[..., 1] = (rnd[..., 1] + 1) / 2  # within the rating clips' accelerations, [0, 1]
     penalty = OFFROAD_PENALTY * feasibility(*simulate_continuations(rnd, ego_state, env))
     for name, w in weights.items():
         best = (continuation_rewards(w, rnd, ego_state, env, small_db.feature_mean,
