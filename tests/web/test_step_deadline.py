@@ -34,9 +34,22 @@ def test_a_step_runs_once_and_its_result_waits_for_the_next_request():
         gate.set()
         assert steps.wait("k", compute, 60) == (True, "item")
         assert calls == [1] and steps.running() == 0
-        assert steps.wait("k", lambda: "again", 60) == (True, "again")  # taken: a new step
+        # taken a moment ago: a late joiner (the background planner) gets it, not a new step
+        assert steps.wait("k", lambda: "again", 60) == (True, "item") and calls == [1]
     finally:
         gate.set()
+        steps.close()
+
+
+def test_a_result_taken_longer_ago_than_the_grace_is_computed_again(monkeypatch):
+    from app.study.learning import inflight
+
+    monkeypatch.setattr(inflight, "TAKEN_GRACE_S", -1.0)
+    steps = InFlight(threads=1)
+    try:
+        assert steps.wait("k", lambda: "item", 60) == (True, "item")
+        assert steps.wait("k", lambda: "again", 60) == (True, "again")
+    finally:
         steps.close()
 
 

@@ -17,6 +17,11 @@ from collections.abc import Callable, Hashable
 from concurrent.futures import Future, ThreadPoolExecutor, wait
 from typing import Any
 
+TAKEN_GRACE_S = 30.0
+"""A result taken by one request is still handed, without computing it again, to whoever asks
+for the same step within this many seconds (e.g. the background planner, which read the item
+as due just before a poll stored it); the step of a key is deterministic, so this is the same
+result."""
 FORGET_AFTER_S = 600.0
 """A finished step whose result nobody took is dropped this many seconds after it finished."""
 
@@ -30,6 +35,7 @@ class InFlight:
         self._lock = threading.Lock()
         self._steps: dict[Hashable, Future] = {}
         self._finished: dict[Future, float] = {}  # when each step ended (monotonic)
+        self._taken: dict[Hashable, tuple[Future, float]] = {}  # recently taken results
 
     def wait(
         self, key: Hashable, compute: Callable[[], Any], timeout: float | None
@@ -41,6 +47,8 @@ class InFlight:
         with self._lock:
             self._forget_stale(keep=key)
             future = self._steps.get(key)
+            if future is None and key in self._taken:  # taken a moment ago: the same result
+                return True, self._taken[key][0].result()
             started = future is None
             if started:
                 future = self._pool.submit(compute)
@@ -54,6 +62,8 @@ class InFlight:
             if self._steps.get(key) is future:
                 del self._steps[key]
             self._finished.pop(future, None)
+            if future.exception() is None:
+                self._taken[key] = (future, time.monotonic())
         return True, future.result()
 
     def _ended(self, future: Future) -> None:
@@ -70,6 +80,9 @@ class InFlight:
         """Drop results nobody took within ``FORGET_AFTER_S`` of their step's end (never the
         one of ``keep``, which is being waited for)."""
         now = time.monotonic()
+        for key, (_, taken) in list(self._taken.items()):
+            if now - taken > TAKEN_GRACE_S:
+                del self._taken[key]
         for key, future in list(self._steps.items()):
             ended = self._finished.get(future)
             if key != keep and ended is not None and now - ended > FORGET_AFTER_S:
@@ -81,4 +94,5 @@ class InFlight:
         with self._lock:
             self._steps.clear()
             self._finished.clear()
+            self._taken.clear()
         self._pool.shutdown(wait=False, cancel_futures=True)
