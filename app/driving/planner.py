@@ -622,7 +622,13 @@ def plan_validation(
     method: str = "exact",
 ) -> dict[str, PlannedSegment]:
     """Plan the continuation of a query's q0 demo for each named weight vector (all runs in
-    lockstep, see :func:`plan_continuations`)."""
-    start, ws = query_start(db, query_index), list(weights.values())
-    plans = _plan_from(db, start, ws, rng, restarts, offroad, method)
-    return dict(zip(weights, plans, strict=True))
+    lockstep, see :func:`plan_continuations`). Equal vectors are planned once and share the
+    plan (with different starts they could land in different optima of one reward)."""
+    start, distinct, of = query_start(db, query_index), [], {}
+    for name, w in weights.items():
+        same = [i for i, u in enumerate(distinct) if np.array_equal(u, w)]
+        of[name] = same[0] if same else len(distinct)
+        if not same:
+            distinct.append(np.asarray(w))
+    plans = _plan_from(db, start, distinct, rng, restarts, offroad, method)
+    return {name: plans[i] for name, i in of.items()}

@@ -39,12 +39,11 @@ FILE_VERSION = 2
 """Version 2 (issue 10): behaviour-based segments with a manoeuvre label per node."""
 LEGACY_CLEARANCE = 0.01
 """The footprint gap of databases built before ``min_clearance`` was a setting."""
-QUERY_CLEARANCE = LEGACY_CLEARANCE
-"""The footprint gap (road units) the two cars keep in every segment of a new database, by
-default still 0.01: with it 2.9 % of the default database's segments and 14 % of its queries
-come closer than 0.03, which looks like touching (issue 27); 0.03 builds as fast and leaves
-none, but it changes the default database, so the default moves once the driving experiments
-are measured on it (``rdyn build-queries --min-clearance 0.03`` builds such a database now)."""
+QUERY_CLEARANCE = 0.03
+"""The footprint gap (road units) the two cars keep in every segment of a new database. With
+the legacy 0.01, 2.9 % of the default database's segments and 14 % of its queries came closer
+than 0.03, which looks like touching on screen (issue 27); 0.03 builds as fast and leaves none.
+``rdyn build-queries --min-clearance 0.01`` rebuilds a legacy database."""
 MIN_OPTION_DISTANCE = 0.5
 """Default near-duplicate threshold (scaled feature units)."""
 MAX_REDRAW_ROUNDS = 100

@@ -39,8 +39,9 @@ saturated plan (full speed in lane, a stop) is the same for every nearby w, so t
 vectors that plan a visibly different clip lie a little farther out."""
 MAX_WIDEN = RANDOM_SCALE / PERTURB_SCALE
 """A perturbation is never drawn wider than the random vector (4 × its spread)."""
-MAX_DEMOS = 3
-"""Demos tried per item when a learned ŵ_j fails a check or two modes plan alike."""
+MAX_DEMOS = 5
+"""Demos tried per item while a check fails or two clips look alike (5: with 3, one item of 31
+in the test over 169 vectors kept two look-alike drawn clips on the 0.03 database)."""
 REPLAN_RESTARTS = 4
 """A learned ŵ_j that fails a check is replanned with this many times the restarts."""
 
@@ -183,16 +184,24 @@ class _Review:
     def problems(self) -> int:
         return len(self.failed) + len(self.duplicates)
 
-    def to_redraw(self) -> list[str]:
-        """Drawn vectors to draw again: failing ones, and one of each near-identical pair
-        (the random vector first, then a perturbation: a learned ŵ_j is never redrawn)."""
+    def drawn_problems(self) -> int:
+        """Problems a redraw could fix: a failing drawn vector, a pair with a drawn one."""
+        pairs = sum(1 for a, b, _ in self.duplicates if _drawn(a) or _drawn(b))
+        return sum(1 for n in self.failed if _drawn(n)) + pairs
+
+    def to_redraw(self, redrawn: dict[str, int]) -> list[str]:
+        """Drawn vectors to draw again: failing ones, and one of each near-identical pair (a
+        learned ŵ_j is never redrawn; of two drawn ones the one redrawn less often so far, the
+        random vector first on a tie: redrawing one side alone can land on the same clip)."""
         out = [n for n in self.failed if _drawn(n)]
         for a, b, _ in self.duplicates:
-            if a in out or b in out:
+            if a in out or b in out or not (_drawn(a) or _drawn(b)):
                 continue
-            pick = b if _drawn(b) and (b == "random" or not _drawn(a)) else a
-            if _drawn(pick):
-                out.append(pick)
+            if _drawn(a) and _drawn(b):
+                pick = min((b, a), key=lambda n: (redrawn.get(n, 0), n != "random"))
+            else:
+                pick = a if _drawn(a) else b
+            out.append(pick)
         return out
 
     def record(self) -> dict:
@@ -242,7 +251,7 @@ def plan_rating_item(
         review, redrawn, replanned = _repair(db, q, w_hats, centre, weights, plans, rng, restarts)
         attempts.append({"db_query": q, "redrawn": redrawn, "replanned": replanned,
                          **review.record()})  # fmt: skip
-        if best is None or review.problems() < best[3].problems():
+        if best is None or _rank(review) < _rank(best[3]):
             best = (q, weights, plans, review)
         if review.ok:
             break
@@ -260,6 +269,12 @@ def plan_rating_item(
     return RatingPlan(q, weights, plans, record)
 
 
+def _rank(review: _Review) -> tuple[int, int]:
+    """Which demo's item to keep: fewest problems a redraw should have fixed (drawn vectors),
+    then fewest in all (two learned modes that plan alike are the learning's, not planning's)."""
+    return review.drawn_problems(), review.problems()
+
+
 def _repair(db, q, w_hats, centre, weights, plans, rng, restarts):  # noqa: ANN001, ANN202
     """Redraw failing or duplicated drawn vectors and replan failing ŵ_j once, in place;
     (the last review, redraw counts by name, the ŵ_j replanned)."""
@@ -269,7 +284,7 @@ def _repair(db, q, w_hats, centre, weights, plans, rng, restarts):  # noqa: ANN0
     review = _Review.of(plans)
     for _ in range(MAX_REDRAWS):
         fixed = [n for n in review.failed if not _drawn(n) and n not in replanned]
-        again = review.to_redraw()
+        again = review.to_redraw(redrawn)
         if not again and not fixed:
             break
         for name in again:

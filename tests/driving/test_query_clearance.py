@@ -28,9 +28,9 @@ def gaps(db: QueryDatabase) -> np.ndarray:
     return np.array(out)
 
 
-def test_a_database_built_with_0_03_keeps_the_cars_apart_and_says_so(tmp_path):
-    db = build_query_database(40, 2, 11, min_clearance=0.03)
-    assert db.min_clearance == 0.03 and QUERY_CLEARANCE == LEGACY_CLEARANCE
+def test_a_new_database_keeps_the_cars_0_03_apart_and_says_so(tmp_path):
+    db = build_query_database(40, 2, 11)
+    assert db.min_clearance == QUERY_CLEARANCE == 0.03
     assert gaps(db).min() >= 0.03
     db.save(tmp_path / "q.npz")
     with zipfile.ZipFile(tmp_path / "q.npz") as z:
@@ -45,9 +45,9 @@ def test_the_legacy_clearance_builds_the_old_database_and_old_files_load(tmp_pat
     same queries as before and the same checksum (on 2026-12-25 the default database rebuilt
     with 0.01 had the checksum of the file built before, ``ebbc4c8d…``). Some segment comes
     closer than 0.03."""
-    old = build_query_database(40, 2, 11)
+    old = build_query_database(40, 2, 11, min_clearance=LEGACY_CLEARANCE)
     assert old.min_clearance == LEGACY_CLEARANCE and "min_clearance" not in old._metadata()
-    assert gaps(old).min() < 0.03 <= gaps(build_query_database(40, 2, 11, min_clearance=0.03)).min()
+    assert gaps(old).min() < 0.03 <= gaps(build_query_database(40, 2, 11)).min()
     old.save(tmp_path / "old.npz")
     loaded = QueryDatabase.load(tmp_path / "old.npz")
     assert loaded.min_clearance == LEGACY_CLEARANCE and loaded.checksum == old.checksum

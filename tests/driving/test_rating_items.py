@@ -129,8 +129,8 @@ def test_every_rating_clip_passes_the_bar_over_170_weight_vectors(default_settin
     stays on the asphalt, within 25°, 0.01 clear of the other car and never reverses; no
     drawn vector (perturbed, random) plans a clip near-identical to another one's (only two
     learned modes that plan alike may remain, recorded), at least 90% of items have no
-    near-identical pair at all (2026-12-25: 30 of 31), and every item's record says truly
-    whether it passed and which demos were tried."""
+    near-identical pair at all (2026-12-25, the 0.03 database: 28 of 31), and every item's
+    record says truly whether it passed and which demos were tried."""
     items = _audit(default_settings_db, 24, 2, seed=27) + _audit(default_settings_db, 7, 3, 28)
     vectors = sum(len(item.plans) for item in items)
     assert vectors >= 169
@@ -176,3 +176,28 @@ def test_two_identical_modes_are_recorded_not_hidden(default_settings_db):
     for name in item.plans:
         np.testing.assert_array_equal(again.plans[name].states, item.plans[name].states)
         np.testing.assert_array_equal(again.weights[name], item.weights[name])
+
+
+def test_equal_vectors_are_planned_once(default_settings_db):
+    """Two names with one vector share one plan (with different starts one reward could land
+    in two optima, and two identical learned modes would look different)."""
+    from app.driving.planner import plan_validation
+
+    w = unit_scale(np.array([[-0.5, -1.0, 1.0, -1.0, 0.0]]))[0]
+    other = unit_scale(np.array([[0.2, -1.0, -1.0, -1.0, 0.5]]))[0]
+    plans = plan_validation(default_settings_db, 7, {"a": w, "b": other, "c": w.copy()},
+                            np.random.default_rng(0), restarts=2, offroad=OFFROAD_PENALTY)  # fmt: skip
+    assert plans["a"] is plans["c"] and plans["a"] is not plans["b"]
+
+
+def test_of_two_look_alike_drawn_vectors_the_less_redrawn_is_drawn_again():
+    from app.driving.rating import _Review
+
+    review = _Review(failed={}, duplicates=[("w1_perturbed", "w2_perturbed", 0.01)])
+    assert review.to_redraw({}) == ["w2_perturbed"]
+    assert review.to_redraw({"w2_perturbed": 2, "w1_perturbed": 1}) == ["w1_perturbed"]
+    assert _Review({}, [("w2_perturbed", "random", 0.0)]).to_redraw({}) == ["random"]
+    assert _Review({}, [("w1", "w2", 0.0)]).to_redraw({}) == []  # learned modes stay
+    assert _Review({}, [("w1", "w2_perturbed", 0.0)]).to_redraw({"w2_perturbed": 9}) == [
+        "w2_perturbed"
+    ]

@@ -45,7 +45,7 @@ def answered(*pairs: tuple[int, str]) -> list[post.AnsweredQuery]:
 
 ANSWERS = answered((5, "AB"), (17, "BB"), (42, "AA"))
 # eight answers: the fifth makes the SMC resample and move (its RNG is used)
-LONG = ANSWERS + answered((60, "AB"), (61, "BA"), (70, "BB"), (80, "AA"), (90, "AB"))
+LONG = ANSWERS + answered((60, "BB"), (61, "BA"), (70, "BA"), (80, "AB"), (90, "AB"))
 _SPEC = model_spec(StudyConfig())
 
 

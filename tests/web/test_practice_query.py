@@ -40,7 +40,7 @@ def test_a_new_study_gets_a_practice_whose_options_visibly_differ(env, tmp_path)
     saved study's practice is a later query whose options drive apart across the road."""
     from app.driving.querydb import build_query_database
 
-    db = build_query_database(60, 2, 4)
+    db = build_query_database(60, 2, 5)
     path = tmp_path / "q60.npz"
     db.save(path)
     zero = db.tree_states(0).ego_states[0]
