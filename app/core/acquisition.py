@@ -22,9 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.core.diagnostics import mode_concentration, naming_alignment, naming_groups
 from app.core.kernel import FusedKernel, exact_scores, scores_from_probabilities
 from app.core.model import Array, ModelSpec
+from app.core.naming import mode_concentration, naming_alignment, naming_groups
 from app.core.parallel import ParallelKernel
 from app.core.samplers import systematic_resample
 
@@ -86,9 +86,9 @@ class AlphaTargeting:
     "auto": "alpha" once w is known relative to α — the mean posterior variance of w's
     coordinates is below ``ratio`` × that of α's — and "all" before.
     "naming" (k ≥ 2): I(answer; θ) + ``naming_weight`` × I(answer; g), with g the naming of
-    the modes each sample holds (:func:`app.core.diagnostics.naming_groups`), once the modes
+    the modes each sample holds (:func:`app.core.naming.naming_groups`), once the modes
     are learned up to their naming — with the samples renamed to one naming
-    (:func:`~app.core.diagnostics.align_naming`) every mode's ‖E[w_j]‖ / E‖w_j‖ is at least
+    (:func:`~app.core.naming.align_naming`) every mode's ‖E[w_j]‖ / E‖w_j‖ is at least
     ``concentration`` — and the posterior holds more than one naming; "all" otherwise. By the
     chain rule I(a; g) = I(a; θ) − Σ_g π_g I_g(a; θ) (1 + the number of namings held passes).
     """
@@ -202,7 +202,7 @@ class QuerySelector:
 
     def _target(self, theta: Array, weights: Array) -> tuple[str, Array | None]:
         """What this selection's information gain is about: "all", "alpha" or "naming" (with
-        each sample's naming, :func:`~app.core.diagnostics.naming_groups`)."""
+        each sample's naming, :func:`~app.core.naming.naming_groups`)."""
         t = self.targeting
         if self.method != "information" or self.spec.modes < 2 or t.target == "all":
             return "all", None
@@ -254,7 +254,7 @@ class QuerySelector:
     ) -> Array:
         """I(answer; θ) + naming_weight × I(answer; naming) of every query (or of ``rows``),
         see :class:`AlphaTargeting`; ``groups`` (M,): each sample's naming
-        (:func:`~app.core.diagnostics.naming_groups` of these samples by default)."""
+        (:func:`~app.core.naming.naming_groups` of these samples by default)."""
         weights = _normalised(weights, theta.shape[0])
         if groups is None:
             groups = naming_groups(theta, weights, self.spec)

@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from app.core.acquisition import AlphaTargeting, QuerySelector, Screening
-from app.core.diagnostics import r_up_to_naming
 from app.core.likelihood import AnswerData
 from app.core.metrics import alignment
 from app.core.model import Array, ModelSpec, mode_biases
+from app.core.naming import r_up_to_naming
 from app.core.priors import DEFAULT_BOUND, BoundedUniformPrior, Prior
 from app.core.samplers import MetropolisHastings, Posterior, SequentialMonteCarlo
 from app.core.users import SimulatedUser, draw_ground_truth

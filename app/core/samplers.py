@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.core.diagnostics import (
+from app.core.convergence import (
     Diagnostics,
     effective_sample_size,
     rhat,

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from app.core.diagnostics import TruthDiagnosis, diagnose_truth
 from app.core.model import Array, ModelSpec
 from app.core.priors import PAPER_BOUND
 from app.experiments import report
+from app.experiments.truths import TruthDiagnosis, diagnose_truth
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -1,11 +1,12 @@
-"""The learning-failure diagnosis (app/core/diagnostics.py) on constructed posteriors."""
+"""The learning-failure diagnosis (app/experiments/truths.py) on constructed posteriors."""
 
 import numpy as np
 import pytest
 
-from app.core.diagnostics import align_naming, diagnose_truth, relabel, relabel_samples
 from app.core.model import ModelSpec, answer_probabilities, pack
+from app.core.naming import align_naming, relabel, relabel_samples
 from app.core.priors import BoundedUniformPrior
+from app.experiments.truths import diagnose_truth
 
 SPEC = ModelSpec.create(2, 3, 2)
 W = np.array([[3.0, 0.0, 0.5], [0.0, 3.0, -0.5]])

@@ -8,14 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.core.diagnostics import (
-    Diagnostics,
-    effective_sample_size,
-    relabel,
-    rhat,
-    split_rhat,
-    weight_ess,
-)
+from app.core.convergence import Diagnostics, effective_sample_size, rhat, split_rhat, weight_ess
 from app.core.experiment import (
     ExperimentConfig,
     ground_truths,
@@ -26,6 +19,7 @@ from app.core.experiment import (
 )
 from app.core.metrics import alignment, parameter_labels
 from app.core.model import ModelSpec, answer_probabilities, pack, transition_prior
+from app.core.naming import relabel
 from app.core.priors import (
     BIAS_BOUND,
     BoundedUniformPrior,
@@ -430,7 +424,7 @@ def test_mode_likelihood_truth_by_rescaling_alpha_keeps_its_direction():
 
 
 def test_diagnosis_of_a_one_mode_truth_has_no_findings():
-    from app.core.diagnostics import diagnose_truth
+    from app.experiments.truths import diagnose_truth
 
     rng = np.random.default_rng(14)
     spec = ModelSpec.create(1, 3, 2)
@@ -458,7 +452,7 @@ def test_oracle_user_breaks_exact_ties_at_random():
 
 
 def test_diagnosis_measures_of_the_truth_by_brute_force_and_custom_thresholds():
-    from app.core.diagnostics import DiagnosisThresholds, diagnose_truth
+    from app.experiments.truths import DiagnosisThresholds, diagnose_truth
 
     rng = np.random.default_rng(16)
     spec = ModelSpec.create(2, 2, 2)

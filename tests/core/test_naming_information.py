@@ -1,19 +1,14 @@
 """How open the naming of the modes is, and what one query can say about it
-(app/core/diagnostics.py: naming_groups, naming_information), against a brute-force sum."""
+(app/core/naming.py: naming_groups, naming_information), against a brute-force sum."""
 
 import math
 
 import numpy as np
 import pytest
 
-from app.core.diagnostics import (
-    diagnose_truth,
-    naming_groups,
-    naming_information,
-    relabel,
-    relabel_samples,
-)
 from app.core.model import ModelSpec, answer_probabilities, pack
+from app.core.naming import naming_groups, naming_information, relabel, relabel_samples
+from app.experiments.truths import diagnose_truth
 
 SPEC = ModelSpec.create(2, 3, 2)
 W = np.array([[3.0, 0.0, 0.5], [0.0, 3.0, -0.5]])

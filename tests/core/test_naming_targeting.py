@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from app.core.acquisition import AlphaTargeting, QuerySelector, Screening
-from app.core.diagnostics import aligned_concentration, naming_groups, relabel
 from app.core.model import ModelSpec, answer_probabilities, pack
+from app.core.naming import aligned_concentration, naming_groups, relabel
 from app.core.priors import BoundedUniformPrior
 from app.core.samplers import systematic_resample
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from app.core.diagnostics import effective_sample_size, rhat, split_rhat, weight_ess
+from app.core.convergence import effective_sample_size, rhat, split_rhat, weight_ess
 from app.core.likelihood import AnswerData, log_likelihood
 from app.core.model import ModelSpec, pack
 from app.core.priors import BoundedUniformPrior, GaussianPrior, in_support

@@ -17,7 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from app.core.diagnostics import Diagnostics
+from app.core.convergence import Diagnostics
 from app.core.model import unpack
 from app.core.priors import BoundedUniformPrior, GaussianPrior
 from app.core.samplers import Posterior
