@@ -16,14 +16,13 @@ from app.core.experiment import (
     SAMPLERS,
     ExperimentConfig,
     ground_truths,
-    random_feature_database,
     run_experiment,
 )
-from app.core.model import Array, ModelSpec, transition_prior
+from app.core.model import Array, ModelSpec
 from app.core.priors import DEFAULT_BOUND, PAPER_BOUND
 from app.core.samplers import Posterior
 from app.core.users import canonical_truth, mode_one_likelihood, truth_with_mode_likelihood
-from app.experiments import report
+from app.experiments import diagnose, report, worlds
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -164,9 +163,6 @@ def register(sub: argparse._SubParsersAction) -> None:
         "paired by truth, with its paired standard error",
     )
     q.set_defaults(func=summarize)
-
-    from app.experiments import diagnose
-
     diagnose.register(sub)
 
 
@@ -194,28 +190,6 @@ def load_truths(path: Path, spec: ModelSpec) -> list[Array]:
     return truths
 
 
-def _features(args: argparse.Namespace) -> tuple[Array, ModelSpec, dict]:
-    """The query database and the model spec of a run (also used by ``rdyn diagnose``)."""
-    bias = bool(getattr(args, "mode_bias", False))
-    if args.world == "random":
-        G = transition_prior(_parse_g(args.transition_prior), args.modes)
-        spec = ModelSpec.create(args.modes, args.features, args.subqueries, G, mode_bias=bias)
-        rng = np.random.default_rng([args.seed, 7])
-        feats = random_feature_database(args.database_size, spec, rng)
-        return feats, spec, {"database": f"random-uniform[-1,1] n={args.database_size}"}
-    if args.database is None or not args.database.exists():
-        raise SystemExit(
-            "--world driving needs --database PATH of a query database; build one with "
-            "`rdyn build-queries --n 10000 --subqueries 2 --seed 0`"
-        )
-    from app.driving.querydb import QueryDatabase  # the world is only needed here
-
-    db = QueryDatabase.load(args.database)
-    G = transition_prior(_parse_g(args.transition_prior), args.modes)
-    spec = ModelSpec.create(args.modes, db.features.shape[2], db.subqueries, G, mode_bias=bias)
-    return db.features, spec, {"database": f"{args.database} sha256={db.checksum[:12]}"}
-
-
 def _truths(args: argparse.Namespace, features: Array, spec: ModelSpec) -> list[Array]:
     """Ground truths from --truths-file, or drawn (N(0, 1); --mode-likelihood adjusts α)."""
     if args.truths_file:
@@ -235,15 +209,6 @@ def _truths(args: argparse.Namespace, features: Array, spec: ModelSpec) -> list[
         raise SystemExit(str(exc)) from exc
 
 
-def _parse_g(text: str) -> str | Array:
-    if text in ("uniform", "identity", "band"):
-        return text
-    try:
-        return np.asarray(json.loads(text), dtype=float)
-    except (json.JSONDecodeError, ValueError) as exc:
-        raise SystemExit(f"--transition-prior: not a name or a JSON matrix: {text}") from exc
-
-
 def _parse_screen(text: str | None) -> Screening | None:
     if not text:
         return None
@@ -261,7 +226,7 @@ def simulate(args: argparse.Namespace) -> int:
     if not (np.isfinite(args.prior_bound) and args.prior_bound > 0):
         raise SystemExit(f"--prior-bound must be a positive number, got {args.prior_bound}")
     try:
-        features, spec, info = _features(args)
+        features, spec, info = worlds.load_world(args)
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
     truths = _truths(args, features, spec)

@@ -13,7 +13,7 @@ import numpy as np
 
 from app.core.model import Array, ModelSpec
 from app.core.priors import PAPER_BOUND
-from app.experiments import report
+from app.experiments import report, worlds
 from app.experiments.truths import TruthDiagnosis, diagnose_truth
 
 
@@ -33,8 +33,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def rebuild(run: Path) -> tuple[Array, ModelSpec, dict]:
     """The run's query database and model spec, rebuilt from its config.json."""
-    from app.experiments.cli import _features
-
     meta = json.loads((run / "config.json").read_text())
     if "database_size" not in meta:
         raise SystemExit(f"{run}: config.json predates `rdyn diagnose`; rerun the simulation")
@@ -49,7 +47,7 @@ def rebuild(run: Path) -> tuple[Array, ModelSpec, dict]:
         seed=meta["seed"],
         mode_bias=bool(meta.get("mode_bias", 0)),
     )
-    features, spec, _ = _features(args)
+    features, spec, _ = worlds.load_world(args)
     return features, spec, meta
 
 

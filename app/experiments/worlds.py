@@ -1,0 +1,46 @@
+"""The world of a simulation run: its query database and model spec, from the options of
+``rdyn simulate`` (:mod:`app.experiments.cli`) or those ``rdyn diagnose`` rebuilds from a run's
+config.json (:mod:`app.experiments.diagnose`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+from app.core.experiment import random_feature_database
+from app.core.model import Array, ModelSpec, transition_prior
+
+
+def load_world(args: argparse.Namespace) -> tuple[Array, ModelSpec, dict]:
+    """The query database (N, 2**(s+1) − 1, d), the model spec and a description of the
+    database of a run: ``rdyn simulate``'s options, or those ``rdyn diagnose`` reads back from
+    the run's config.json."""
+    bias = bool(getattr(args, "mode_bias", False))
+    if args.world == "random":
+        G = transition_prior(_parse_g(args.transition_prior), args.modes)
+        spec = ModelSpec.create(args.modes, args.features, args.subqueries, G, mode_bias=bias)
+        rng = np.random.default_rng([args.seed, 7])
+        feats = random_feature_database(args.database_size, spec, rng)
+        return feats, spec, {"database": f"random-uniform[-1,1] n={args.database_size}"}
+    if args.database is None or not args.database.exists():
+        raise SystemExit(
+            "--world driving needs --database PATH of a query database; build one with "
+            "`rdyn build-queries --n 10000 --subqueries 2 --seed 0`"
+        )
+    from app.driving.querydb import QueryDatabase  # the world is only needed here
+
+    db = QueryDatabase.load(args.database)
+    G = transition_prior(_parse_g(args.transition_prior), args.modes)
+    spec = ModelSpec.create(args.modes, db.features.shape[2], db.subqueries, G, mode_bias=bias)
+    return db.features, spec, {"database": f"{args.database} sha256={db.checksum[:12]}"}
+
+
+def _parse_g(text: str) -> str | Array:
+    if text in ("uniform", "identity", "band"):
+        return text
+    try:
+        return np.asarray(json.loads(text), dtype=float)
+    except (json.JSONDecodeError, ValueError) as exc:
+        raise SystemExit(f"--transition-prior: not a name or a JSON matrix: {text}") from exc
