@@ -2,17 +2,36 @@
 
 import csv
 import json
+import os
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from app.cli import main
 
+ROOT = Path(__file__).resolve().parents[1]
+
 
 def read(path):
     with path.open(newline="") as fh:
         return list(csv.DictReader(fh))
+
+
+def run_script(script: str, args: list[str], env: dict[str, str], timeout: int) -> None:
+    """Run ``scripts/<script> ARGS`` with the environment plus ``env`` and the venv's rdyn."""
+    rdyn = str(Path(sys.executable).parent / "rdyn")
+    subprocess.run(
+        ["bash", str(ROOT / "scripts" / script), *args],
+        cwd=ROOT,
+        env={**os.environ, "RDYN": rdyn, **env},
+        check=True,
+        capture_output=True,
+        timeout=timeout,
+    )
 
 
 def test_single_mode_sanity_reaches_r_08(tmp_path, capsys):
@@ -319,24 +338,10 @@ def test_mode_bias_needs_two_modes_and_reads_truth_biases(tmp_path):
 
 def test_paper_experiments_script_takes_truths_and_seed(tmp_path):
     """scripts/paper_experiments.sh TRUTHS SEED OUT at test size (env overrides)."""
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
-    env = {**os.environ, "QUERIES": "3", "DATABASE_SIZE": "150", "SAMPLES": "100"}
-    env |= {"SAMPLERS": "smc", "MODE_BIAS": "1", "RDYN": str(Path(sys.executable).parent / "rdyn")}
-    env["TARGET"] = "naming"
+    env = {"QUERIES": "3", "DATABASE_SIZE": "150", "SAMPLES": "100"}
+    env |= {"SAMPLERS": "smc", "MODE_BIAS": "1", "TARGET": "naming"}
     out = tmp_path / "paper"
-    subprocess.run(
-        ["bash", str(root / "scripts/paper_experiments.sh"), "2", "5", str(out)],
-        cwd=root,
-        env=env,
-        check=True,
-        capture_output=True,
-        timeout=600,
-    )
+    run_script("paper_experiments.sh", ["2", "5", str(out)], env, timeout=600)
     summary = (out / "summary.md").read_text()
     assert "Seed 5, 2 truths, 3 queries" in summary and "| smc-information | w1 | 2 |" in summary
     assert "alpha1_b" in summary and (out / "truths.png").exists()
@@ -349,25 +354,11 @@ def test_paper_experiments_script_takes_truths_and_seed(tmp_path):
 def test_driving_experiments_script_takes_truths_seed_and_out(tmp_path):
     """scripts/driving_experiments.sh TRUTHS SEED OUT at test size: summaries with per-truth
     curves, a diagnosis report, and every run on the given seed and truth count."""
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
     db = tmp_path / "q.npz"
     assert main(["build-queries", "--n", "120", "--seed", "3", "--out", str(db)]) == 0
-    env = {**os.environ, "QUERIES": "3", "SAMPLES": "100", "JOBS": "1", "DB": str(db)}
-    env |= {"RDYN": str(Path(sys.executable).parent / "rdyn")}
+    env = {"QUERIES": "3", "SAMPLES": "100", "JOBS": "1", "DB": str(db)}
     out = tmp_path / "driving"
-    subprocess.run(
-        ["bash", str(root / "scripts/driving_experiments.sh"), "2", "4", str(out)],
-        cwd=root,
-        env=env,
-        check=True,
-        capture_output=True,
-        timeout=900,
-    )
+    run_script("driving_experiments.sh", ["2", "4", str(out)], env, timeout=900)
     summary = (out / "summary.md").read_text()
     assert "Seed 4, 2 truths, 3 queries (H3: 3), M = 100" in summary
     assert "| oracle-information | w1 | 2 |" in summary and "| noisy-p0.7 | alpha1 | 2 |" in summary

@@ -1,4 +1,4 @@
-"""More tests of app.core.likelihood: AnswerData's input checks, the path reduction, and the
+"""Tests of app.core.likelihood: AnswerData's input checks, the path reduction, and the
 three likelihood paths (two modes, rows-equal G, general G) against the answer probabilities."""
 
 from __future__ import annotations
