@@ -19,7 +19,6 @@ from app.core.experiment import (
 )
 from app.core.metrics import alignment, parameter_labels
 from app.core.model import ModelSpec, answer_probabilities, pack, transition_prior
-from app.core.naming import relabel
 from app.core.priors import (
     BIAS_BOUND,
     BoundedUniformPrior,
@@ -265,19 +264,6 @@ def test_diagnostics_as_dict_prefixes_the_extras_with_the_sampler():
     }
 
 
-def test_relabel_identity_and_inverse():
-    rng = np.random.default_rng(4)
-    spec = ModelSpec.create(3, 2, 2, transition_prior("band", 3), mode_bias=True)
-    theta = rng.normal(size=spec.n_params)
-    np.testing.assert_allclose(relabel(theta, spec, (0, 1, 2)), theta)
-    order = (2, 0, 1)
-    inverse = tuple(int(i) for i in np.argsort(order))
-    there = relabel(theta, spec, order)
-    np.testing.assert_allclose(relabel(there, spec, inverse), theta, atol=1e-12)
-    # Mode j of the result is mode order[j]: w moves with it.
-    np.testing.assert_allclose(there[:2], theta[4:6])
-
-
 # --- Users --------------------------------------------------------------------------------
 
 
@@ -423,22 +409,6 @@ def test_mode_likelihood_truth_by_rescaling_alpha_keeps_its_direction():
         assert truth[6] > 0.0 and np.linalg.norm(truth[6:]) > 0.0
 
 
-def test_diagnosis_of_a_one_mode_truth_has_no_findings():
-    from app.experiments.truths import diagnose_truth
-
-    rng = np.random.default_rng(14)
-    spec = ModelSpec.create(1, 3, 2)
-    truth = np.array([0.6, -0.3, 0.2])
-    samples = truth + 0.01 * rng.normal(size=(200, 3))
-    feats = rng.uniform(-1, 1, size=(300, 7, 3))
-    diag = diagnose_truth(samples, np.ones(200), truth, spec, feats)
-    assert diag.findings == [] and diag.verdict == "none"
-    assert diag.alpha_spread == 0.0  # no α to spread
-    assert diag.r["w1"] == pytest.approx(1.0, abs=1e-3)
-    assert diag.relabelling == (0,)
-    assert diag.truth_mode_share == [1.0]
-
-
 def test_oracle_user_breaks_exact_ties_at_random():
     """Identical options are a tie for the oracle: it picks each about half of the time."""
     spec = ModelSpec.create(1, 2, 1)
@@ -449,34 +419,3 @@ def test_oracle_user_breaks_exact_ties_at_random():
     # A clear preference is never broken.
     q[2] = [0.0, 0.5]
     assert {int(user.answer(q)[0]) for _ in range(50)} == {0}
-
-
-def test_diagnosis_measures_of_the_truth_by_brute_force_and_custom_thresholds():
-    from app.experiments.truths import DiagnosisThresholds, diagnose_truth
-
-    rng = np.random.default_rng(16)
-    spec = ModelSpec.create(2, 2, 2)
-    w = np.array([[1.0, 0.2], [0.3, 1.0]])
-    truth = pack(w[None], np.array([[[0.8, 0.1]]]))[0]
-    feats = rng.uniform(-1, 1, size=(100, 7, 2))
-    samples = truth * 0.5 + 0.02 * rng.normal(size=(300, 6))
-    diag = diagnose_truth(samples, np.ones(300), truth, spec, feats, max_queries=10)
-    used = feats[::10]  # every 10th query of 100 when at most 10 are used
-    disagree = np.mean(
-        [
-            (w[0] @ (q[2 * n + 1] - q[2 * n + 2]) > 0) != (w[1] @ (q[2 * n + 1] - q[2 * n + 2]) > 0)
-            for q in used
-            for n in range(3)
-        ]
-    )
-    assert diag.truth_disagreement == pytest.approx(disagree)
-    cos = w[0] @ w[1] / (np.linalg.norm(w[0]) * np.linalg.norm(w[1]))
-    assert diag.truth_cos_w == pytest.approx(cos)
-    assert sum(diag.truth_mode_share) == pytest.approx(1.0)
-    assert "unidentifiable" not in diag.findings
-    # Stricter thresholds call the same modes alike.
-    strict = DiagnosisThresholds(same_modes_cos=cos - 0.01)
-    again = diagnose_truth(
-        samples, np.ones(300), truth, spec, feats, max_queries=10, thresholds=strict
-    )
-    assert again.verdict == "unidentifiable"

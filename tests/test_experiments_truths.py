@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from app.core.model import ModelSpec, answer_probabilities, pack
+from app.core.model import ModelSpec, pack
 from app.core.naming import align_naming, relabel, relabel_samples
 from app.core.priors import BoundedUniformPrior
-from app.experiments.truths import diagnose_truth
+from app.experiments.truths import DiagnosisThresholds, diagnose_truth
 
 SPEC = ModelSpec.create(2, 3, 2)
 W = np.array([[3.0, 0.0, 0.5], [0.0, 3.0, -0.5]])
@@ -102,33 +102,6 @@ def test_the_label_gap_is_for_two_modes_only(database):
     assert diag.truth_label_gap == float("inf") and "weak label order" not in diag.findings
 
 
-@pytest.mark.parametrize("bias", [False, True])
-def test_relabelling_keeps_every_probability(bias):
-    rng = np.random.default_rng(3)
-    spec = ModelSpec.create(3, 2, 2, rng.dirichlet(np.ones(3), size=3), mode_bias=bias)
-    theta = rng.normal(size=spec.n_params)
-    q = rng.normal(size=(4, 7, 2))
-    for order in [(1, 0, 2), (2, 0, 1), (0, 1, 2)]:
-        np.testing.assert_allclose(
-            answer_probabilities(q, relabel(theta, spec, order)[None], _permuted(spec, order)),
-            answer_probabilities(q, theta[None], spec),
-            rtol=1e-10,
-        )
-
-
-def _permuted(spec, order):
-    """The same model with its modes renamed: G and π permuted alike."""
-    idx = list(order)
-    return ModelSpec.create(
-        spec.modes,
-        spec.features,
-        spec.subqueries,
-        spec.G[np.ix_(idx, idx)],
-        spec.initial[idx],
-        spec.mode_bias,
-    )
-
-
 def test_a_posterior_holding_both_namings_is_learned_up_to_naming(database):
     # A weak label order: the posterior holds the truth and its mirror image with the modes
     # renamed about half and half, so r (eq. 12) is ~0.5 for w and ~0 for α, but every sample
@@ -170,15 +143,6 @@ def test_naming_does_not_rescue_a_posterior_that_missed_the_modes(database):
     assert good.r_up_to_naming == pytest.approx(good.r, abs=1e-12)
 
 
-def test_relabel_samples_is_relabel_row_by_row():
-    rng = np.random.default_rng(8)
-    spec = ModelSpec.create(3, 2, 2, mode_bias=True)
-    theta = rng.normal(size=(5, spec.n_params))
-    for order in [(1, 0, 2), (2, 0, 1)]:
-        rows = np.array([relabel(t, spec, order) for t in theta])
-        np.testing.assert_array_equal(relabel_samples(theta, spec, order), rows)
-
-
 def test_three_modes_in_several_namings_are_aligned_to_one(database):
     # k = 3 with the mode bias: a posterior holding three namings of the same modes (thirds).
     spec = ModelSpec.create(3, 3, 2, mode_bias=True)
@@ -201,3 +165,46 @@ def test_three_modes_in_several_namings_are_aligned_to_one(database):
     diag = diagnose(mixed, truth=truth, spec=spec, features=database)
     assert min(diag.r_up_to_naming.values()) > 0.9  # noise sd 0.02 on a short w3: 0.94
     assert max(diag.r[c] for c in ("w1", "w2", "w3")) < 0.75  # as learned: the namings mixed
+
+
+def test_diagnosis_of_a_one_mode_truth_has_no_findings():
+    rng = np.random.default_rng(14)
+    spec = ModelSpec.create(1, 3, 2)
+    truth = np.array([0.6, -0.3, 0.2])
+    samples = truth + 0.01 * rng.normal(size=(200, 3))
+    feats = rng.uniform(-1, 1, size=(300, 7, 3))
+    diag = diagnose_truth(samples, np.ones(200), truth, spec, feats)
+    assert diag.findings == [] and diag.verdict == "none"
+    assert diag.alpha_spread == 0.0  # no α to spread
+    assert diag.r["w1"] == pytest.approx(1.0, abs=1e-3)
+    assert diag.relabelling == (0,)
+    assert diag.truth_mode_share == [1.0]
+
+
+def test_diagnosis_measures_of_the_truth_by_brute_force_and_custom_thresholds():
+    rng = np.random.default_rng(16)
+    spec = ModelSpec.create(2, 2, 2)
+    w = np.array([[1.0, 0.2], [0.3, 1.0]])
+    truth = pack(w[None], np.array([[[0.8, 0.1]]]))[0]
+    feats = rng.uniform(-1, 1, size=(100, 7, 2))
+    samples = truth * 0.5 + 0.02 * rng.normal(size=(300, 6))
+    diag = diagnose_truth(samples, np.ones(300), truth, spec, feats, max_queries=10)
+    used = feats[::10]  # every 10th query of 100 when at most 10 are used
+    disagree = np.mean(
+        [
+            (w[0] @ (q[2 * n + 1] - q[2 * n + 2]) > 0) != (w[1] @ (q[2 * n + 1] - q[2 * n + 2]) > 0)
+            for q in used
+            for n in range(3)
+        ]
+    )
+    assert diag.truth_disagreement == pytest.approx(disagree)
+    cos = w[0] @ w[1] / (np.linalg.norm(w[0]) * np.linalg.norm(w[1]))
+    assert diag.truth_cos_w == pytest.approx(cos)
+    assert sum(diag.truth_mode_share) == pytest.approx(1.0)
+    assert "unidentifiable" not in diag.findings
+    # Stricter thresholds call the same modes alike.
+    strict = DiagnosisThresholds(same_modes_cos=cos - 0.01)
+    again = diagnose_truth(
+        samples, np.ones(300), truth, spec, feats, max_queries=10, thresholds=strict
+    )
+    assert again.verdict == "unidentifiable"

@@ -1,12 +1,13 @@
-"""How open the naming of the modes is, and what one query can say about it
-(app/core/naming.py: naming_groups, naming_information), against a brute-force sum."""
+"""The naming of the modes (app/core/naming.py): relabelling keeps every probability, and how
+open the naming is and what one query can say about it (naming_groups, naming_information),
+against a brute-force sum."""
 
 import math
 
 import numpy as np
 import pytest
 
-from app.core.model import ModelSpec, answer_probabilities, pack
+from app.core.model import ModelSpec, answer_probabilities, pack, transition_prior
 from app.core.naming import naming_groups, naming_information, relabel, relabel_samples
 from app.experiments.truths import diagnose_truth
 
@@ -132,3 +133,55 @@ def test_small_but_real_information_survives_the_float32_rounding_floor(database
     assert 1e-4 < exact.best < 1e-3
     assert fused.best == pytest.approx(exact.best, abs=3e-6)
     assert fused.median == pytest.approx(exact.median, abs=3e-6) and fused.median > 0
+
+
+# --- Relabelling ---------------------------------------------------------------------------
+
+
+def test_relabel_identity_and_inverse():
+    rng = np.random.default_rng(4)
+    spec = ModelSpec.create(3, 2, 2, transition_prior("band", 3), mode_bias=True)
+    theta = rng.normal(size=spec.n_params)
+    np.testing.assert_allclose(relabel(theta, spec, (0, 1, 2)), theta)
+    order = (2, 0, 1)
+    inverse = tuple(int(i) for i in np.argsort(order))
+    there = relabel(theta, spec, order)
+    np.testing.assert_allclose(relabel(there, spec, inverse), theta, atol=1e-12)
+    # Mode j of the result is mode order[j]: w moves with it.
+    np.testing.assert_allclose(there[:2], theta[4:6])
+
+
+@pytest.mark.parametrize("bias", [False, True])
+def test_relabelling_keeps_every_probability(bias):
+    rng = np.random.default_rng(3)
+    spec = ModelSpec.create(3, 2, 2, rng.dirichlet(np.ones(3), size=3), mode_bias=bias)
+    theta = rng.normal(size=spec.n_params)
+    q = rng.normal(size=(4, 7, 2))
+    for order in [(1, 0, 2), (2, 0, 1), (0, 1, 2)]:
+        np.testing.assert_allclose(
+            answer_probabilities(q, relabel(theta, spec, order)[None], _permuted(spec, order)),
+            answer_probabilities(q, theta[None], spec),
+            rtol=1e-10,
+        )
+
+
+def _permuted(spec, order):
+    """The same model with its modes renamed: G and π permuted alike."""
+    idx = list(order)
+    return ModelSpec.create(
+        spec.modes,
+        spec.features,
+        spec.subqueries,
+        spec.G[np.ix_(idx, idx)],
+        spec.initial[idx],
+        spec.mode_bias,
+    )
+
+
+def test_relabel_samples_is_relabel_row_by_row():
+    rng = np.random.default_rng(8)
+    spec = ModelSpec.create(3, 2, 2, mode_bias=True)
+    theta = rng.normal(size=(5, spec.n_params))
+    for order in [(1, 0, 2), (2, 0, 1)]:
+        rows = np.array([relabel(t, spec, order) for t in theta])
+        np.testing.assert_array_equal(relabel_samples(theta, spec, order), rows)
