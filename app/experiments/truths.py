@@ -107,12 +107,12 @@ def diagnose_truth(
       answers then say little about which mode is mode 1: the label order names the modes of
       this truth only weakly (it stays identifiable; the finding explains label switching);
     * ``learned up to naming``: once every sample takes one naming of its modes
-      (:func:`align_naming`, no truth involved) and the truth its best relabelling, every r
-      is at least ``named_r`` and the mean r (w and α) is ``switch_margin`` better than as
-      learned:
-      the modes were learned, what the answers leave open is only which one is called mode 1
-      (``r_up_to_naming``; ``naming`` says how open that still is and how much the database's
-      most informative query could say about it, :func:`naming_information`);
+      (:func:`~app.core.naming.align_naming`, no truth involved) and the truth its best
+      relabelling, every r is at least ``named_r`` and the mean r (w and α) is
+      ``switch_margin`` better than as learned: the modes were learned, what the answers
+      leave open is only which one is called mode 1 (``r_up_to_naming``; ``naming`` says how
+      open that still is and how much the database's most informative query could say about
+      it, :func:`~app.core.naming.naming_information`);
     * ``mode collapse``: in the posterior samples the modes' w nearly coincide (mean cos ≥
       ``collapse_cos``) although the true modes differ;
     * ``alpha at prior``: the posterior spread of α (and b) is still ``stuck_spread`` or more
