@@ -116,11 +116,13 @@ CASES = [
     ("three modes, band", 3, "band", False),
     ("three modes, band, bias", 3, "band", True),
     ("one mode", 1, "uniform", False),
+    ("two modes, random G, bias", 2, np.random.default_rng(2).dirichlet(np.ones(2), size=2), True),
+    ("three modes, random G", 3, np.random.default_rng(3).dirichlet(np.ones(3), size=3), False),
 ]
 
 
 @pytest.mark.parametrize("name, k, G, bias", CASES, ids=[c[0] for c in CASES])
-@pytest.mark.parametrize("s", [1, 3])
+@pytest.mark.parametrize("s", [1, 2, 3])
 def test_every_likelihood_path_equals_the_log_answer_probability(name, k, G, bias, s):
     spec = ModelSpec.create(k, 3, s, transition_prior(G, k), mode_bias=bias)
     feats, answers = _answered(spec, 9, 7 * s + k)
@@ -128,7 +130,7 @@ def test_every_likelihood_path_equals_the_log_answer_probability(name, k, G, bia
     got = log_likelihood_per_query(theta, AnswerData(spec).append(feats, answers))
     P = answer_probabilities(feats, theta, spec)  # (Q, M, 2**s)
     expected = np.log(P[np.arange(9), :, answer_index(answers)])
-    np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(got, expected, rtol=1e-10, atol=1e-12)
 
 
 def _log_sigmoid(x: np.ndarray) -> np.ndarray:

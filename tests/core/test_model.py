@@ -12,7 +12,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.core.likelihood import AnswerData, log_likelihood_per_query
 from app.core.model import (
     ModelSpec,
     answer_index,
@@ -187,22 +186,6 @@ def test_factorised_path_covers_any_rows_equal_G():
     band = ModelSpec.create(3, 2, 2, transition_prior("band", 3))
     with pytest.raises(ValueError, match="rows are all equal"):
         answer_probabilities_factorised(np.zeros((1, 7, 2)), np.zeros((1, band.n_params)), band)
-
-
-@pytest.mark.parametrize("G", ["uniform", "band", "random"])
-@pytest.mark.parametrize("k, bias", [(1, False), (2, False), (3, False), (2, True), (3, True)])
-def test_log_likelihood_matches_probability_of_the_answers(G, k, bias):
-    rng = np.random.default_rng(k)
-    Gm = random_G(rng, k) if G == "random" else transition_prior(G, k)
-    spec = ModelSpec.create(k, 3, 2, Gm, mode_bias=bias)
-    features = rng.normal(size=(8, 7, 3))
-    answers = rng.integers(0, 2, size=(8, 2))
-    theta = rng.normal(size=(5, spec.n_params))
-    data = AnswerData(spec).append(features, answers)
-    ll = log_likelihood_per_query(theta, data)
-    P = answer_probabilities(features, theta, spec)
-    expected = np.log(P[np.arange(8), :, answer_index(answers)])
-    np.testing.assert_allclose(ll, expected, rtol=1e-10)
 
 
 @settings(max_examples=40, deadline=None)
