@@ -41,7 +41,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from app.driving import clips, tree
-from app.driving import rollout as compiled
+from app.driving.compiled import world as compiled
 from app.driving.dynamics import in_collision, rollout
 from app.driving.planner import OFFROAD_PENALTY, plan_validation, query_start
 from app.driving.quality import gaps

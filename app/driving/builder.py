@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.driving.compiled.world import simulate_segments
 from app.driving.dynamics import INTERVALS
 from app.driving.features import raw_features
 from app.driving.quality import (
@@ -34,7 +35,6 @@ from app.driving.quality import (
     MIN_CLEARANCE,
     segment_quality,
 )
-from app.driving.rollout import simulate_segments
 from app.driving.sampling import MANOEUVRES, sample_segments
 from app.driving.scenarios import Scenarios
 from app.driving.tree import level_nodes, n_nodes

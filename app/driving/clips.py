@@ -20,6 +20,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from app.driving.compiled.world import contacts
 from app.driving.dynamics import (
     CAR_LENGTH,
     CAR_WIDTH,
@@ -30,7 +31,6 @@ from app.driving.dynamics import (
     STATE_NAMES,
 )
 from app.driving.features import FEATURE_NAMES
-from app.driving.rollout import contacts
 
 CLIP_FORMAT = "rdyn-clip/1"
 DECIMALS = 4

@@ -32,10 +32,7 @@ from scipy.optimize import _lbfgsb, minimize
 from threadpoolctl import ThreadpoolController
 
 from app.driving.clips import segment_clip
-from app.driving.dynamics import CONTROL_BOUNDS, DT, INTERVALS, STEPS, rollout
-from app.driving.features import raw_features, scale_features
-from app.driving.quality import rating_clip_ok
-from app.driving.rollout import (
+from app.driving.compiled.world import (
     RATING_ACCEL,
     BatchObjective,
     feasibility,
@@ -45,6 +42,9 @@ from app.driving.rollout import (
     simulate_plan,
     simulate_segments,
 )
+from app.driving.dynamics import CONTROL_BOUNDS, DT, INTERVALS, STEPS, rollout
+from app.driving.features import raw_features, scale_features
+from app.driving.quality import rating_clip_ok
 from app.driving.scenarios import FAMILIES, env_segment
 
 _FACTR = 2.2204460492503131e-09 / np.finfo(float).eps

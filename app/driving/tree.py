@@ -17,9 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.driving.compiled.world import simulate_segments
 from app.driving.dynamics import STEPS_PER_INTERVAL
 from app.driving.features import raw_features
-from app.driving.rollout import simulate_segments
 from app.driving.scenarios import Scenarios
 
 _simulate = simulate_segments

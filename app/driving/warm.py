@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from app.driving import rollout
+from app.driving.compiled import world as rollout
 from app.driving.planner import EnvCar, plan_continuations
 
 

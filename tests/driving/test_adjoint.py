@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.driving import rollout as R  # noqa: N812
+from app.driving.compiled import world as R  # noqa: N812
 from app.driving.dynamics import INTERVALS, STEPS
 from app.driving.features import raw_features
 from app.driving.scenarios import FAMILIES, sample_scenarios

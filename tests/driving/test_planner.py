@@ -126,8 +126,8 @@ def test_random_weights_are_wide_and_centred_on_one_of_the_two():
 
 def test_lockstep_runs_equal_runs_one_at_a_time(small_db):
     """The batched lockstep L-BFGS-B gives every run exactly what it gives alone."""
+    from app.driving.compiled.world import RATING_ACCEL
     from app.driving.planner import OFFROAD_PENALTY, _minimise_all, query_start
-    from app.driving.rollout import RATING_ACCEL
 
     rng = np.random.default_rng(8)
     ego_state, env = query_start(small_db, 3)
@@ -195,7 +195,7 @@ def _rating_items(db, n_items: int, seed: int):
 
 
 def _objective(seg, w, rho):
-    from app.driving.rollout import feasibility
+    from app.driving.compiled.world import feasibility
 
     return seg.reward - rho * float(feasibility(seg.states, seg.env_states))
 
@@ -245,7 +245,7 @@ def test_forward_mode_planner_and_unknown_methods(small_db):
     fwd = plan_validation(small_db, 6, weights, np.random.default_rng(1), method="forward", **kw)
     adj = plan_validation(small_db, 6, weights, np.random.default_rng(1), **kw)
     ego_state, env = query_start(small_db, 6)
-    from app.driving.rollout import feasibility
+    from app.driving.compiled.world import feasibility
 
     rnd = np.random.default_rng(2).uniform(-1, 1, size=(100, INTERVALS, 2))
     rnd[..., 1] = (rnd[..., 1] + 1) / 2  # within the rating clips' accelerations, [0, 1]

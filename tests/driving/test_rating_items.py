@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from app.driving.compiled.world import RATING_ACCEL, accel_map, parameters_of, physical_controls
 from app.driving.dynamics import (
     ASPHALT_HALF_WIDTH,
     CAR_LENGTH,
@@ -26,7 +27,6 @@ from app.driving.rating import (
     plan_rating_item,
     unit_scale,
 )
-from app.driving.rollout import RATING_ACCEL, accel_map, parameters_of, physical_controls
 
 SPEED, ROAD = FEATURE_NAMES.index("speed"), FEATURE_NAMES.index("road_boundary")
 

@@ -9,7 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from app.driving import rollout
+from app.driving.compiled import world as rollout
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -18,7 +18,8 @@ ROOT = Path(__file__).resolve().parents[2]
 CHECK = """
 import inspect, json
 from numba.core.registry import CPUDispatcher
-from app.driving import rollout, warm
+from app.driving import warm
+from app.driving.compiled import world as rollout
 warm.warm_up()
 jitted = {n: f for n, f in vars(rollout).items() if isinstance(f, CPUDispatcher)}
 def called(fn):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from app.driving import rollout as R  # noqa: N812
+from app.driving.compiled import world as R  # noqa: N812
 from app.driving.dynamics import INTERVALS, STEPS, in_collision, rollout
 from app.driving.features import raw_features
 from app.driving.scenarios import FAMILIES, env_segment, sample_scenarios
