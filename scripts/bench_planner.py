@@ -5,22 +5,23 @@ thread:
 1. the first exact-planner item in a fresh process (numba's on-disk cache loaded, or compiled
    when the cache is missing), as wall time;
 2. one rating item (5 validation weights from two ŵ draws, restarts=2, the rating-clip
-   penalty, from a q0 demo of the database): CPU time per item of the finite-difference
-   reference (``method="fd"``, the planner the issue started from), of the compiled
-   objective with forward-mode tangents under scipy's L-BFGS-B (``method="forward"``), with
-   the reverse-mode adjoint under scipy's L-BFGS-B (``method="scipy"``, the previous
-   default) and under the compiled L-BFGS-B (``method="exact"``, the default), same items,
+   penalty, from a q0 demo of the database): CPU time per item of the planners of
+   ``app.driving.reference``: the finite-difference reference (``method="fd"``, the planner
+   the issue started from), the compiled objective with forward-mode tangents under scipy's
+   L-BFGS-B (``method="forward"``), with the reverse-mode adjoint under scipy's L-BFGS-B
+   (``method="scipy"``, the previous default) and under the compiled L-BFGS-B
+   (``method="exact"``, production's ``planner.COMPILED``), same items,
    same seeds, interleaved — medians; and the server's whole rating item
    (``rating.plan_rating_item``: the demo, the checks and their repairs, issue 27) for the
    same ŵ pairs;
 2b. one objective + gradient evaluation (compiled, µs) by each exact mode, on the iterates
    of those items' first run;
 3. simulating a whole query database's trees (``tree.simulate_tree`` over all queries, as the
-   build does per round) with the numpy rollout and with the compiled ``rollout.env_segment``
-   drop-in — medians;
+   build does per round) with the numpy rollout and with the compiled
+   ``compiled.world.env_segment`` drop-in — medians;
 4. one clip re-simulation (``db.tree_states`` of one query) both ways — medians;
 5. a query's clips (``db.query_clips``: re-simulation and the 7 clips' JSON) with the numpy
-   footprint checks and with the compiled ``rollout.contacts`` — median per query.
+   footprint checks and with the compiled ``compiled.contacts`` — median per query.
 Prints a table and writes results/bench_planner.json.
 """
 
@@ -41,12 +42,15 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from app.driving import clips, tree
-from app.driving.compiled import world as compiled
+from app.driving.compiled.batch import BatchObjective
+from app.driving.compiled.objective import GRADIENTS
+from app.driving.compiled.world import segment_plans
 from app.driving.dynamics import in_collision, rollout
-from app.driving.planner import OFFROAD_PENALTY, plan_validation, query_start
+from app.driving.planner import OFFROAD_PENALTY, query_start
 from app.driving.quality import gaps
 from app.driving.querydb import QueryDatabase, build_query_database
 from app.driving.rating import plan_rating_item, validation_weights
+from app.driving.reference import plan_validation
 from app.driving.scenarios import env_segment
 
 FIRST_CALL = """
@@ -79,6 +83,10 @@ def med_ms(values: list[float]) -> float:
     return 1000 * statistics.median(values)
 
 
+METHODS = ("fd", "forward", "scipy", "exact")
+"""``reference.METHODS`` in the bench's order (the reference first, production last)."""
+
+
 def demos(db: QueryDatabase, n: int) -> list[int]:
     out = []
     for q in range(len(db)):
@@ -88,9 +96,6 @@ def demos(db: QueryDatabase, n: int) -> list[int]:
         if len(out) == n:
             break
     return out
-
-
-METHODS = ("fd", "forward", "scipy", "exact")
 
 
 def bench_items(db: QueryDatabase, n_items: int) -> dict:
@@ -118,14 +123,14 @@ def bench_items(db: QueryDatabase, n_items: int) -> dict:
 def bench_objective(db: QueryDatabase, repeats: int = 200) -> dict:
     """CPU µs of one compiled objective + gradient (B = 10 candidates per call) by mode."""
     ego, env = query_start(db, demos(db, 1)[0])
-    plan = compiled.segment_plans(env.state[None], ego[None], [env.family], env.params[None])
+    plan = segment_plans(env.state[None], ego[None], [env.family], env.params[None])
     rng = np.random.default_rng(1)
     A = rng.normal(size=(10, 5)) / db.feature_std
     X = rng.uniform(-1, 1, (10, 10))
     out = {}
-    for gradient in compiled.GRADIENTS:
-        obj = compiled.BatchObjective(ego, env.state, plan[0], A, A @ db.feature_mean,
-                                      OFFROAD_PENALTY, gradient=gradient)  # fmt: skip
+    for gradient in GRADIENTS:
+        obj = BatchObjective(ego, env.state, plan[0], A, A @ db.feature_mean, OFFROAD_PENALTY,
+                             gradient=gradient)  # fmt: skip
         call = functools.partial(obj.minimise_rows, np.arange(10), X, np.empty(10),
                                  np.empty((10, 10)))  # fmt: skip
         call()
@@ -135,8 +140,8 @@ def bench_objective(db: QueryDatabase, repeats: int = 200) -> dict:
 
 
 def numpy_segments(ego0, controls, env0, family, params):  # noqa: ANN001, ANN201
-    """The numpy pair the compiled ``rollout.simulate_segments`` replaced in the build and
-    the clip re-simulation (``dynamics.rollout`` + ``scenarios.env_segment``)."""
+    """The numpy pair the compiled ``compiled.world.simulate_segments`` replaced in the build
+    and the clip re-simulation (``dynamics.rollout`` + ``scenarios.env_segment``)."""
     ego = rollout(ego0, controls)
     return ego, env_segment(env0, ego, family, params)
 
@@ -162,7 +167,7 @@ def bench_trees(db: QueryDatabase, repeats: int) -> dict:
 
 
 def numpy_contacts(ego, env):  # noqa: ANN001, ANN201
-    """The numpy footprint checks the compiled ``rollout.contacts`` replaced in the clips."""
+    """The numpy footprint checks the compiled ``compiled.contacts`` replaced in the clips."""
     return in_collision(ego, env), gaps(ego, env)
 
 

@@ -4,7 +4,7 @@ The builder of ``app.driving.querydb`` keeps every query's per-node controls, ma
 labels, raw features and end states in a ``Forest`` and fills the nodes level by level
 (``grow``): each node's manoeuvre starts at its parent's last ego and environment-car
 states (``sampling.sample_segments``), is simulated exactly as ``tree.simulate_tree`` does
-(the compiled ``rollout.simulate_segments``),
+(the compiled ``compiled.world.simulate_segments``),
 and is accepted only if (``acceptable``):
 
 - the ego car's footprint stays on the asphalt, or, for a labelled ``drift_shoulder``

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from app.driving.compiled.world import contacts
+from app.driving.compiled.contacts import contacts
 from app.driving.dynamics import (
     CAR_LENGTH,
     CAR_WIDTH,

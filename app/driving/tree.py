@@ -6,7 +6,7 @@ at level ⌊log2(n + 1)⌋ (q0 is level 0, sub-query i is level i).
 
 Every node's ego segment starts at its parent's last ego state, and its environment-car segment
 (``scenarios.env_segment``'s law, reacting to that node's ego states) at the parent's last
-environment-car state; both cars are simulated by the compiled ``rollout.simulate_segments``
+environment-car state; both cars are simulated by the compiled ``compiled.world.simulate_segments``
 (equal to ``dynamics.rollout`` + ``scenarios.env_segment`` to ~1e-12).
 """
 

@@ -3,7 +3,7 @@
 numba compiles a function on its first call, or loads it from its cache beside the sources
 (``app/driving/__pycache__``). A compile takes seconds to a minute; even a load from the cache
 costs a new process about a second. ``warm_up`` calls every compiled entry point of
-``app.driving.rollout`` once, on the argument types production uses: ``make run`` and
+``app.driving.compiled`` once, on the argument types production uses: ``make run`` and
 ``make test`` call it through ``scripts/warm_numba.py`` (so the cache is full), and the server
 calls it in itself and in its planner processes at start-up (``Resources.warm_up``), so no
 participant's request pays either. Before issue 27 the planner's fallback path
@@ -17,7 +17,10 @@ import time
 
 import numpy as np
 
-from app.driving.compiled import world as rollout
+from app.driving.compiled.batch import BatchObjective
+from app.driving.compiled.contacts import contacts
+from app.driving.compiled.objective import GRADIENTS, objective_and_gradient
+from app.driving.compiled.world import RATING_ACCEL, env_segment, segment_plans, simulate_segments
 from app.driving.planner import EnvCar, plan_continuations
 
 
@@ -34,20 +37,19 @@ def warm_up() -> float:
                            offroad=offroad)  # fmt: skip
     controls = np.zeros((2, 5, 2))
     family, params = np.zeros(2, dtype=np.int64), np.tile(env.params, (2, 1))
-    ego_states, env_states = rollout.simulate_segments(
+    ego_states, env_states = simulate_segments(
         np.tile(ego, (2, 1)), controls, np.tile(env.state, (2, 1)), family, params
     )
-    rollout.env_segment(np.tile(env.state, (2, 1)), ego_states, family, params)
-    plan = rollout.segment_plans(env.state[None], ego[None], [env.family], env.params[None])[0]
+    env_segment(np.tile(env.state, (2, 1)), ego_states, family, params)
+    plan = segment_plans(env.state[None], ego[None], [env.family], env.params[None])[0]
     W = np.array(ws)
-    for gradient in rollout.GRADIENTS:  # the rating clips' fallback scores its starts so
-        objective = rollout.BatchObjective(
+    for gradient in GRADIENTS:  # the rating clips' fallback scores its starts so
+        objective = BatchObjective(
             ego, env.state, plan, W, np.zeros(2), 50.0, gradient=gradient,
-            accel=rollout.RATING_ACCEL,
+            accel=RATING_ACCEL,
         )  # fmt: skip
         objective(np.arange(2), np.zeros((2, 2 * 5)))
-        rollout.objective_and_gradient(np.zeros(2 * 5), ego, env.state, plan, W[0], 0.0, 50.0,
-                                       gradient=gradient)  # fmt: skip
-    rollout.contacts(ego_states[0], env_states[0])  # every clip's collision flags and gap
-    rollout.feasibility(ego_states, env_states)
+        objective_and_gradient(np.zeros(2 * 5), ego, env.state, plan, W[0], 0.0, 50.0,
+                               gradient=gradient)  # fmt: skip
+    contacts(ego_states[0], env_states[0])  # every clip's collision flags and gap
     return time.perf_counter() - t0

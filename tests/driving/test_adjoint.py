@@ -1,4 +1,4 @@
-"""The reverse-mode (adjoint) gradient of the planner's objective (app/driving/rollout.py)
+"""The reverse-mode (adjoint) gradient of the planner's objective (compiled/objective.py)
 against the forward-mode tangents and against central finite differences.
 
 The objective is piecewise smooth: E's control law clips its steer and acceleration and
@@ -14,9 +14,23 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.driving.compiled import world as R  # noqa: N812
+from app.driving.compiled.batch import BatchObjective
+from app.driving.compiled.objective import objective_and_gradient
+from app.driving.compiled.world import (
+    _FIVE_CENTRES,
+    _SEP_FAR2,
+    HEADING_SOFT,
+    ROAD_SOFT,
+    SEPARATION_SOFT,
+    _env_control,
+    _road_and_lane,
+    _separation,
+    segment_plans,
+    simulate_segments,
+)
 from app.driving.dynamics import INTERVALS, STEPS
 from app.driving.features import raw_features
+from app.driving.reference import feasibility
 from app.driving.scenarios import FAMILIES, sample_scenarios
 
 H = 1e-6
@@ -33,7 +47,7 @@ def _cases(seed: int, n: int):
     env0[:, 1] += rng.normal(0.0, 0.1, n)
     env0[:, 2] += rng.normal(0.0, 0.1, n)
     env0[:, 3] = np.clip(env0[:, 3] + rng.normal(0.0, 0.2, n), -1.0, 1.0)
-    plans = R.segment_plans(env0, ego0, scen.family, scen.params)
+    plans = segment_plans(env0, ego0, scen.family, scen.params)
     u = rng.uniform(-1.0, 1.0, size=(n, 2 * INTERVALS))
     smooth = rng.normal(0.0, 0.15, (n, 1, 2)) + rng.normal(0.0, 0.05, (n, INTERVALS, 2))
     smooth[..., 1] += rng.uniform(-0.5, 1.0, (n, 1))
@@ -45,7 +59,7 @@ def _cases(seed: int, n: int):
 
 
 def _f(u, ego0, env0, plan, A, offset, rho, fixed=None, gradient="adjoint"):
-    return R.objective_and_gradient(u, ego0, env0, plan, A, offset, rho, fixed, gradient)
+    return objective_and_gradient(u, ego0, env0, plan, A, offset, rho, fixed, gradient)
 
 
 def _fd(fun, u):
@@ -118,7 +132,7 @@ def test_the_checked_candidates_reach_every_branch():
     acceleration clipped and free (a row of E's control Jacobian is 0 exactly when its
     control is clipped), the road and heading penalties and the overlap penalty active."""
     scen, ego0, env0, plans, u, A, offsets = _cases(70, 400)
-    ego, env = R.simulate_segments(ego0, u.reshape(-1, INTERVALS, 2), env0, scen.family,
+    ego, env = simulate_segments(ego0, u.reshape(-1, INTERVALS, 2), env0, scen.family,
                                    scen.params)  # fmt: skip
     steer_clipped = steer_free = accel_clipped = accel_free = 0
     J = np.empty((2, 8))
@@ -126,7 +140,7 @@ def test_the_checked_candidates_reach_every_branch():
         for t in range(STEPS):
             z = np.concatenate([env[i, t], ego[i, t]])
             cs = np.array([np.cos(z[2]), np.sin(z[2]), np.cos(z[6]), np.sin(z[6])])
-            steer, accel = R._env_control(plans[i], z, cs, True, J)
+            steer, accel = _env_control(plans[i], z, cs, True, J)
             steer_clipped += abs(steer) == 1.0
             steer_free += abs(steer) < 1.0 and np.any(J[0] != 0)
             accel_clipped += abs(accel) == 1.0
@@ -134,16 +148,16 @@ def test_the_checked_candidates_reach_every_branch():
     assert min(steer_clipped, steer_free, accel_clipped, accel_free) > 20
     theta = ego[..., 2]
     reach = np.abs(ego[..., 0]) + 0.075 * np.abs(np.cos(theta)) + 0.0375 * np.abs(np.sin(theta))
-    assert np.mean(np.any(reach > R.ROAD_SOFT, axis=1)) > 0.1
-    assert np.mean(np.any(np.abs(theta - np.pi / 2) > R.HEADING_SOFT, axis=1)) > 0.1
-    sep = np.array([[_separation(np.concatenate([n, e])) for n, e in zip(env[i], ego[i],
+    assert np.mean(np.any(reach > ROAD_SOFT, axis=1)) > 0.1
+    assert np.mean(np.any(np.abs(theta - np.pi / 2) > HEADING_SOFT, axis=1)) > 0.1
+    sep = np.array([[_clearance(np.concatenate([n, e])) for n, e in zip(env[i], ego[i],
                      strict=True)] for i in range(0, len(u), 4)])  # fmt: skip
-    assert np.mean(np.any(sep < R.SEPARATION_SOFT, axis=1)) > 0.05
+    assert np.mean(np.any(sep < SEPARATION_SOFT, axis=1)) > 0.05
 
 
-def _separation(z: np.ndarray) -> float:
+def _clearance(z: np.ndarray) -> float:
     cs = np.array([np.cos(z[2]), np.sin(z[2]), np.cos(z[6]), np.sin(z[6])])
-    return R._separation(z, cs, np.empty(8))
+    return _separation(z, cs, np.empty(8))
 
 
 def test_far_apart_cars_skip_the_overlap_test_exactly():
@@ -152,13 +166,13 @@ def test_far_apart_cars_skip_the_overlap_test_exactly():
     penalty is exactly 0)."""
     rng = np.random.default_rng(12)
     n = 20000
-    radius = np.sqrt(R._SEP_FAR2) * (1.0 + rng.uniform(0.0, 1e-3, n))
+    radius = np.sqrt(_SEP_FAR2) * (1.0 + rng.uniform(0.0, 1e-3, n))
     angle = rng.uniform(0.0, 2 * np.pi, n)
     z = np.zeros((n, 8))
     z[:, 0], z[:, 1] = radius * np.cos(angle), radius * np.sin(angle)
     z[:, 2], z[:, 6] = rng.uniform(0.0, 2 * np.pi, n), rng.uniform(0.0, 2 * np.pi, n)
-    clearance = np.array([_separation(row) for row in z])
-    assert clearance.min() > R.SEPARATION_SOFT
+    clearance = np.array([_clearance(row) for row in z])
+    assert clearance.min() > SEPARATION_SOFT
 
 
 def test_two_exponential_road_and_lane_sums_equal_the_features():
@@ -167,9 +181,9 @@ def test_two_exponential_road_and_lane_sums_equal_the_features():
     from app.driving.dynamics import LANE_CENTRES, ROAD_EDGES
     from app.driving.features import _gaussian_sum
 
-    assert R._FIVE_CENTRES
+    assert _FIVE_CENTRES
     x = np.concatenate([np.linspace(-2.0, 2.0, 4001), [-1.53, 1.53, 0.0, 0.34, -0.34, 5.0]])
-    out = np.array([R._road_and_lane(v) for v in x])
+    out = np.array([_road_and_lane(v) for v in x])
     np.testing.assert_allclose(out[:, 0], _gaussian_sum(x, ROAD_EDGES), rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(out[:, 2], _gaussian_sum(x, LANE_CENTRES), rtol=1e-12, atol=1e-15)
     h = 1e-7
@@ -181,17 +195,17 @@ def test_two_exponential_road_and_lane_sums_equal_the_features():
 def test_objective_value_is_the_reward_of_the_numpy_world():
     """The adjoint's value is w·φ_scaled − ρ·feasibility of the numpy features."""
     scen, ego0, env0, plans, u, A, offsets = _cases(13, 60)
-    ego, env = R.simulate_segments(ego0, u.reshape(-1, INTERVALS, 2), env0, scen.family,
+    ego, env = simulate_segments(ego0, u.reshape(-1, INTERVALS, 2), env0, scen.family,
                                    scen.params)  # fmt: skip
-    ref = np.sum(raw_features(ego, env) * A, axis=1) - offsets - 50.0 * R.feasibility(ego, env)
+    ref = np.sum(raw_features(ego, env) * A, axis=1) - offsets - 50.0 * feasibility(ego, env)
     got = [_f(u[i], ego0[i], env0[i], plans[i], A[i], offsets[i], 50.0)[0] for i in range(60)]
     np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-9)
 
 
 def test_unknown_gradient_mode_is_refused():
     with pytest.raises(ValueError, match="gradient"):
-        R.objective_and_gradient(np.zeros(10), np.zeros(4), np.zeros(4), np.zeros(11),
+        objective_and_gradient(np.zeros(10), np.zeros(4), np.zeros(4), np.zeros(11),
                                  np.ones(5), 0.0, 0.0, gradient="reverse")  # fmt: skip
     with pytest.raises(ValueError, match="gradient"):
-        R.BatchObjective(np.zeros(4), np.zeros(4), np.zeros(11), np.ones((1, 5)), np.zeros(1),
+        BatchObjective(np.zeros(4), np.zeros(4), np.zeros(11), np.ones((1, 5)), np.zeros(1),
                          0.0, gradient="numeric")  # fmt: skip

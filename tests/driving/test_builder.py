@@ -1,15 +1,13 @@
-"""The query-tree builder's acceptance checks and growth (app.driving.builder), and more of the
-query database: checksums, refused files, build settings and progress (app.driving.querydb)."""
+"""The query-tree builder (app.driving.builder): its acceptance checks, the forest's shape and
+growth, regrowing a subtree, and the tree's levels."""
 
 from __future__ import annotations
 
-import json
 import math
 
 import numpy as np
 import pytest
 
-from app.driving import querydb
 from app.driving.builder import (
     MAX_ACCEPTED_HEADING,
     MIN_CLEARANCE,
@@ -27,19 +25,8 @@ from app.driving.dynamics import (
     ROAD_HALF_WIDTH,
     STEPS,
 )
-from app.driving.features import raw_features
-from app.driving.querydb import (
-    FILE_FORMAT,
-    FILE_VERSION,
-    QueryDatabase,
-    QueryDatabaseError,
-    build_query_database,
-    content_checksum,
-    near_duplicate_pairs,
-    option_distance,
-)
 from app.driving.sampling import MANOEUVRES
-from app.driving.scenarios import FAMILIES, sample_scenarios
+from app.driving.scenarios import sample_scenarios
 from app.driving.tree import level_nodes, n_nodes, parent, simulate_tree
 
 KEEP, DRIFT = MANOEUVRES.index("keep_lane"), MANOEUVRES.index("drift_shoulder")
@@ -205,178 +192,3 @@ def test_regrowing_a_subtree_leaves_the_other_nodes_alone(grown):
 def test_level_nodes_partition_the_tree():
     nodes = [n for lvl in range(4) for n in level_nodes(lvl)]
     assert nodes == list(range(n_nodes(3)))
-
-
-# --- Near-duplicates and distances -------------------------------------------------------
-
-
-def test_option_distance_known_value():
-    std = np.array([1.0, 2.0, 0.5])
-    a, b = np.array([1.0, 2.0, 3.0]), np.array([1.0, 0.0, 2.0])
-    assert option_distance(a, b, std) == pytest.approx(math.hypot(1.0, 2.0))
-    # Symmetric and zero for identical options, batched over leading axes.
-    batch = option_distance(np.stack([a, b]), np.stack([b, b]), std)
-    assert batch.tolist() == pytest.approx([math.hypot(1.0, 2.0), 0.0])
-
-
-def test_near_duplicate_pairs_by_hand():
-    std = np.ones(2)
-    raw = np.zeros((2, 7, 2))
-    raw[:, 1], raw[:, 2] = [0.0, 0.0], [1.0, 0.0]  # distance 1
-    raw[:, 3], raw[:, 4] = [0.0, 0.0], [0.3, 0.4]  # distance 0.5
-    raw[:, 5], raw[:, 6] = [0.0, 0.0], [0.0, 0.1]  # distance 0.1
-    raw[1, 6] = [0.0, 2.0]
-    bad = near_duplicate_pairs(raw, std, 0.5)
-    assert bad.tolist() == [[False, False, True], [False, False, False]]
-    assert near_duplicate_pairs(raw, std, 0.51).tolist() == [
-        [False, True, True],
-        [False, True, False],
-    ]
-
-
-# --- Checksums and refused files ----------------------------------------------------------
-
-
-def test_content_checksum_depends_on_every_part():
-    arrays = {"a": np.arange(4, dtype=np.int64), "b": np.ones((2, 2))}
-    meta = {"format": "x", "version": 1}
-    base = content_checksum(arrays, meta)
-    assert base == content_checksum(dict(reversed(list(arrays.items()))), dict(meta))
-    variants = [
-        ({"a": np.arange(4, dtype=np.int32), "b": arrays["b"]}, meta),  # dtype
-        ({"a": arrays["a"].reshape(2, 2), "b": arrays["b"]}, meta),  # shape
-        ({"c": arrays["a"], "b": arrays["b"]}, meta),  # name
-        ({"a": arrays["a"], "b": arrays["b"] * 2}, meta),  # bytes
-        (arrays, {"format": "x", "version": 2}),  # metadata
-    ]
-    sums = {content_checksum(a, m) for a, m in variants}
-    assert len(sums) == len(variants) and base not in sums
-    assert len(base) == 64 and set(base) <= set("0123456789abcdef")
-
-
-def _rewrite(src, dst, **changes):
-    """Copy a database file, replacing arrays or metadata and re-signing it consistently."""
-    with np.load(src, allow_pickle=False) as npz:
-        arrays = {name: npz[name] for name in querydb._ARRAYS}
-        meta = json.loads(str(npz["metadata"]))
-    meta.update(changes.pop("meta", {}))
-    arrays.update(changes)
-    checksum = content_checksum(arrays, meta)
-    np.savez(dst, **arrays, metadata=np.array(json.dumps(meta)), checksum=np.array(checksum))
-
-
-@pytest.fixture(scope="module")
-def saved(small_db, tmp_path_factory):
-    path = tmp_path_factory.mktemp("db") / "q.npz"
-    small_db.save(path)
-    return path
-
-
-def test_a_consistently_signed_file_of_other_constants_is_refused(saved, tmp_path):
-    bad = tmp_path / "lanes.npz"
-    _rewrite(saved, bad, meta={"lane_width": 0.2})
-    with pytest.raises(QueryDatabaseError, match="other driving-world constants or features"):
-        QueryDatabase.load(bad)
-    ok = tmp_path / "same.npz"
-    _rewrite(saved, ok)
-    assert QueryDatabase.load(ok).checksum == QueryDatabase.load(saved).checksum
-
-
-def test_a_file_with_other_family_names_is_refused(saved, tmp_path):
-    bad = tmp_path / "names.npz"
-    _rewrite(saved, bad, meta={"families": list(reversed(FAMILIES))})
-    with pytest.raises(QueryDatabaseError, match="other driving-world constants"):
-        QueryDatabase.load(bad)
-
-
-@pytest.mark.parametrize("metadata", ['["not", "a", "dict"]', '{"format": "other"}'])
-def test_metadata_of_another_format_is_refused(tmp_path, metadata):
-    path = tmp_path / "other.npz"
-    np.savez(path, metadata=np.array(metadata), checksum=np.array("0"))
-    with pytest.raises(QueryDatabaseError, match=f"not a query database file \\({FILE_FORMAT}\\)"):
-        QueryDatabase.load(path)
-
-
-def test_a_file_missing_an_array_is_unreadable(saved, tmp_path):
-    with np.load(saved, allow_pickle=False) as npz:
-        keep = {k: npz[k] for k in npz.files if k != "controls"}
-    path = tmp_path / "partial.npz"
-    np.savez(path, **keep)
-    with pytest.raises(QueryDatabaseError, match="unreadable query database"):
-        QueryDatabase.load(path)
-
-
-def test_a_missing_file_raises_file_not_found(tmp_path):
-    with pytest.raises(FileNotFoundError):
-        QueryDatabase.load(tmp_path / "nowhere.npz")
-
-
-def test_the_file_records_format_version_and_settings(saved, small_db):
-    with np.load(saved, allow_pickle=False) as npz:
-        meta = json.loads(str(npz["metadata"]))
-        assert str(npz["checksum"]) == small_db.checksum
-    assert meta["format"] == FILE_FORMAT and meta["version"] == FILE_VERSION
-    assert meta["subqueries"] == 2 and meta["seed"] == 11
-    assert meta["manoeuvres"] == list(MANOEUVRES) and meta["families"] == list(FAMILIES)
-    assert meta["steps"] == STEPS and meta["intervals"] == INTERVALS and meta["dt"] == DT
-
-
-# --- Building ------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("n, s", [(0, 2), (3, 0), (-1, 1)])
-def test_build_refuses_empty_databases(n, s):
-    with pytest.raises(ValueError, match="need n >= 1 queries and subqueries >= 1"):
-        build_query_database(n, subqueries=s)
-
-
-def test_build_reports_progress_and_records_its_settings():
-    messages: list[str] = []
-    db = build_query_database(
-        6,
-        subqueries=1,
-        seed=5,
-        min_option_distance=0.3,
-        drift_fraction=0.2,
-        progress=messages.append,
-    )
-    assert messages[0] == "simulating 6 queries x 3 segments"
-    assert all(isinstance(m, str) for m in messages)
-    assert (db.seed, db.subqueries, db.min_option_distance, db.drift_fraction) == (5, 1, 0.3, 0.2)
-    assert len(db) == 6 and db.n_nodes == 3
-    # The settings are part of the checksum.
-    other = build_query_database(
-        6, subqueries=1, seed=5, min_option_distance=0.3, drift_fraction=0.0
-    )
-    assert other.checksum != db.checksum
-
-
-def test_an_unreachable_distance_gives_up_with_a_clear_error(monkeypatch):
-    monkeypatch.setattr(querydb, "MAX_REDRAW_ROUNDS", 2)
-    messages: list[str] = []
-    with pytest.raises(RuntimeError, match="near-duplicates remain after 2 redraw rounds"):
-        build_query_database(
-            3, subqueries=1, seed=0, min_option_distance=1e6, progress=messages.append
-        )
-    redraws = [m for m in messages if m.startswith("redraw round")]
-    assert redraws == [
-        "redraw round 1: 3 near-duplicate sub-queries",
-        "redraw round 2: 3 near-duplicate sub-queries",
-    ]
-
-
-def test_database_views(small_db):
-    assert list(small_db.scenario_families) == [FAMILIES[f] for f in small_db.family]
-    scen = small_db.scenarios
-    assert len(scen) == len(small_db)
-    np.testing.assert_array_equal(scen.ego0, small_db.ego_initial)
-    np.testing.assert_array_equal(scen.params, small_db.scenario_params)
-    ego, env = small_db.segment_states(3, 6)
-    tree = small_db.tree_states(3)
-    np.testing.assert_array_equal(ego, tree.ego_states[0, 6])
-    np.testing.assert_array_equal(env, tree.env_states[0, 6])
-    np.testing.assert_allclose(raw_features(ego, env), small_db.raw_features[3, 6], atol=1e-12)
-    with pytest.raises(IndexError, match=r"node 7 out of range \[0, 7\)"):
-        small_db.segment_states(0, 7)
-    with pytest.raises(IndexError, match=r"query index -1 out of range \[0, 40\)"):
-        small_db.tree_states(-1)

@@ -7,15 +7,9 @@ import pytest
 
 from app.driving.dynamics import INTERVALS, STEPS
 from app.driving.features import FEATURE_NAMES
-from app.driving.planner import (
-    EnvCar,
-    continuation_rewards,
-    plan_continuation,
-    plan_for_query,
-    query_start,
-    simulate_continuations,
-)
+from app.driving.planner import EnvCar, plan_continuations, plan_for_query, query_start
 from app.driving.rating import validation_weights
+from app.driving.reference import continuation_rewards, feasibility, simulate_continuations
 
 # Reward: stay near v = 1 (negative weight on (v − 1)²) and away from the road edges.
 W_FAST_ON_ROAD = np.array([-1.0, -1.0, 0.0, 0.0, 0.0])
@@ -71,10 +65,10 @@ def test_planner_with_a_fixed_environment_trajectory():
     ego_state = np.array([0.0, 0.0, np.pi / 2, 0.5])
     env_states = np.tile([0.17, 0.5, np.pi / 2, 0.0], (STEPS + 1, 1))  # parked car, next lane
     mean, std = np.zeros(5), np.ones(5)
-    seg = plan_continuation(
-        W_FAST_ON_ROAD, ego_state, env_states, feature_mean=mean, feature_std=std,
+    seg = plan_continuations(
+        [W_FAST_ON_ROAD], ego_state, env_states, feature_mean=mean, feature_std=std,
         rng=np.random.default_rng(0), restarts=2,
-    )  # fmt: skip
+    )[0]  # fmt: skip
     np.testing.assert_array_equal(seg.env_states, env_states)
     rnd = np.random.default_rng(1).uniform(-1, 1, size=(200, INTERVALS, 2))
     assert (
@@ -127,7 +121,8 @@ def test_random_weights_are_wide_and_centred_on_one_of_the_two():
 def test_lockstep_runs_equal_runs_one_at_a_time(small_db):
     """The batched lockstep L-BFGS-B gives every run exactly what it gives alone."""
     from app.driving.compiled.world import RATING_ACCEL
-    from app.driving.planner import OFFROAD_PENALTY, _minimise_all, query_start
+    from app.driving.planner import OFFROAD_PENALTY
+    from app.driving.reference import _minimise_all
 
     rng = np.random.default_rng(8)
     ego_state, env = query_start(small_db, 3)
@@ -195,8 +190,6 @@ def _rating_items(db, n_items: int, seed: int):
 
 
 def _objective(seg, w, rho):
-    from app.driving.compiled.world import feasibility
-
     return seg.reward - rho * float(feasibility(seg.states, seg.env_states))
 
 
@@ -216,12 +209,13 @@ def test_exact_planner_is_as_good_as_the_finite_difference_reference(quality_db)
     (2026-12-25, with the asphalt bar of issue 27: 86% within or better, 28% better, 14%
     worse; local optima of a kinked objective from two starts, summed +3.5%)."""
     from app.driving.planner import OFFROAD_PENALTY, plan_validation
+    from app.driving.reference import plan_validation as reference_plan
 
     new, ref = [], []
     for q, weights, rng in _rating_items(quality_db, 10, seed=21):
         seed = int(rng.integers(1 << 30))
         kw = dict(restarts=2, offroad=OFFROAD_PENALTY)
-        fd = plan_validation(quality_db, q, weights, np.random.default_rng(seed), method="fd", **kw)
+        fd = reference_plan(quality_db, q, weights, np.random.default_rng(seed), method="fd", **kw)
         ex = plan_validation(quality_db, q, weights, np.random.default_rng(seed), **kw)
         for name, w in weights.items():
             ref.append(_objective(fd[name], w, OFFROAD_PENALTY))
@@ -238,15 +232,14 @@ def test_forward_mode_planner_and_unknown_methods(small_db):
     both plans' objectives (reward − ρ·feasibility) beat 100 random continuations'; an
     unknown method is refused."""
     from app.driving.planner import OFFROAD_PENALTY, plan_validation
+    from app.driving.reference import plan_validation as reference_plan
 
     rng = np.random.default_rng(9)
     weights = validation_weights(rng.normal(size=5), rng.normal(size=5), rng)
     kw = dict(restarts=2, offroad=OFFROAD_PENALTY)
-    fwd = plan_validation(small_db, 6, weights, np.random.default_rng(1), method="forward", **kw)
+    fwd = reference_plan(small_db, 6, weights, np.random.default_rng(1), method="forward", **kw)
     adj = plan_validation(small_db, 6, weights, np.random.default_rng(1), **kw)
     ego_state, env = query_start(small_db, 6)
-    from app.driving.compiled.world import feasibility
-
     rnd = np.random.default_rng(2).uniform(-1, 1, size=(100, INTERVALS, 2))
     rnd[..., 1] = (rnd[..., 1] + 1) / 2  # within the rating clips' accelerations, [0, 1]
     penalty = OFFROAD_PENALTY * feasibility(*simulate_continuations(rnd, ego_state, env))
@@ -257,7 +250,7 @@ def test_forward_mode_planner_and_unknown_methods(small_db):
             assert plans[name].states.shape == (STEPS + 1, 4)
             assert _objective(plans[name], w, OFFROAD_PENALTY) > best - 0.01 * abs(best)
     with pytest.raises(ValueError, match="method"):
-        plan_validation(small_db, 6, weights, np.random.default_rng(1), method="reverse")
+        reference_plan(small_db, 6, weights, np.random.default_rng(1), method="reverse")
 
 
 def test_unit_scale_keeps_means_in_the_unit_ball_and_brings_wider_ones_back():
@@ -272,3 +265,18 @@ def test_unit_scale_keeps_means_in_the_unit_ball_and_brings_wider_ones_back():
     norms = np.linalg.norm(scaled, axis=1)
     assert norms.max() == pytest.approx(1.0)
     np.testing.assert_allclose(scaled * np.linalg.norm(wide[0]), wide)
+
+
+def test_only_tests_and_the_bench_use_the_reference_planners():
+    """``app.driving.reference`` is a labelled reference: no module of ``app/`` imports it
+    (lazy imports included), and the production planner has no method selection."""
+    import inspect
+
+    import app.driving.planner as planner
+    from tests.test_layering import ROOT, imported_modules
+
+    users = [path.relative_to(ROOT).as_posix() for path in sorted((ROOT / "app").rglob("*.py"))
+             if "app.driving.reference" in imported_modules(path)]  # fmt: skip
+    assert users == []
+    for plan in (planner.plan_continuations, planner.plan_validation, planner.plan_for_query):
+        assert "method" not in inspect.signature(plan).parameters

@@ -186,7 +186,8 @@ def test_equal_vectors_are_planned_once(default_settings_db):
     w = unit_scale(np.array([[-0.5, -1.0, 1.0, -1.0, 0.0]]))[0]
     other = unit_scale(np.array([[0.2, -1.0, -1.0, -1.0, 0.5]]))[0]
     plans = plan_validation(default_settings_db, 7, {"a": w, "b": other, "c": w.copy()},
-                            np.random.default_rng(0), restarts=2, offroad=OFFROAD_PENALTY)  # fmt: skip
+                            np.random.default_rng(0), restarts=2,
+                            offroad=OFFROAD_PENALTY)  # fmt: skip
     assert plans["a"] is plans["c"] and plans["a"] is not plans["b"]
 
 

@@ -149,7 +149,7 @@ def test_the_planner_process_plans_what_this_thread_plans(ahead_env):
     assert isinstance(work, learning.RatingWork) and work.item_index == 1
     # Other seeds: other demo queries and weights, so more items where a last bit could send
     # an optimisation elsewhere (CI found a kernel compiled here and the same one loaded from
-    # numba's cache in the planner process rounding differently; see rollout._FAST).
+    # numba's cache in the planner process rounding differently; see compiled.objective._FAST).
     works = [work, *(dataclasses.replace(work, seed=work.seed + i) for i in range(1, 8))]
     local = Resources()
     in_thread = [local.plan(learning.plan_rating_item, w) for w in works]
