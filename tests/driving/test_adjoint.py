@@ -31,7 +31,8 @@ from app.driving.compiled.world import (
 from app.driving.dynamics import INTERVALS, STEPS
 from app.driving.features import raw_features
 from app.driving.reference import feasibility
-from app.driving.scenarios import FAMILIES, sample_scenarios
+from app.driving.scenarios import FAMILIES
+from tests.driving.helpers import jittered_starts, random_controls
 
 H = 1e-6
 
@@ -41,17 +42,9 @@ def _cases(seed: int, n: int):
     reaction branches are reached), half uniform and half smooth controls, random weights
     and scalings."""
     rng = np.random.default_rng(seed)
-    scen = sample_scenarios(n, rng)
-    ego0, env0 = scen.ego0.copy(), scen.env0.copy()
-    env0[:, 0] += rng.normal(0.0, 0.05, n)
-    env0[:, 1] += rng.normal(0.0, 0.1, n)
-    env0[:, 2] += rng.normal(0.0, 0.1, n)
-    env0[:, 3] = np.clip(env0[:, 3] + rng.normal(0.0, 0.2, n), -1.0, 1.0)
+    scen, ego0, env0 = jittered_starts(rng, n)
     plans = segment_plans(env0, ego0, scen.family, scen.params)
-    u = rng.uniform(-1.0, 1.0, size=(n, 2 * INTERVALS))
-    smooth = rng.normal(0.0, 0.15, (n, 1, 2)) + rng.normal(0.0, 0.05, (n, INTERVALS, 2))
-    smooth[..., 1] += rng.uniform(-0.5, 1.0, (n, 1))
-    u[n // 2 :] = np.clip(smooth[n // 2 :].reshape(-1, 2 * INTERVALS), -1.0, 1.0)
+    u = random_controls(rng, n).reshape(n, 2 * INTERVALS)
     mean, std = rng.uniform(0.0, 1.0, (n, 5)), rng.uniform(0.003, 0.5, (n, 5))
     A = rng.normal(size=(n, 5)) / std
     offsets = np.sum(A * mean, axis=1)

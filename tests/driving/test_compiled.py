@@ -24,37 +24,17 @@ from app.driving.dynamics import INTERVALS, STEPS, in_collision, rollout
 from app.driving.features import raw_features
 from app.driving.reference import feasibility
 from app.driving.scenarios import FAMILIES, env_segment, sample_scenarios
-
-
-def _random_controls(rng: np.random.Generator, n: int) -> np.ndarray:
-    """Half uniform controls, half smooth 'driving' ones (gentle steer, varied throttle)."""
-    u = rng.uniform(-1.0, 1.0, size=(n, INTERVALS, 2))
-    smooth = rng.normal(0.0, 0.15, size=(n, 1, 2)) + rng.normal(0.0, 0.05, size=(n, INTERVALS, 2))
-    smooth[..., 1] += rng.uniform(-0.5, 1.0, size=(n, 1))
-    u[n // 2 :] = np.clip(smooth[n // 2 :], -1.0, 1.0)
-    return u
-
-
-def _starts(rng: np.random.Generator, n: int):
-    """Scenarios of every family with jittered start states, so that every branch of the law
-    (cut in done or not, yielding, following, clipped controls) is reached."""
-    scen = sample_scenarios(n, rng)
-    ego0, env0 = scen.ego0.copy(), scen.env0.copy()
-    env0[:, 0] += rng.normal(0.0, 0.05, n)
-    env0[:, 1] += rng.normal(0.0, 0.1, n)
-    env0[:, 2] += rng.normal(0.0, 0.1, n)
-    env0[:, 3] = np.clip(env0[:, 3] + rng.normal(0.0, 0.2, n), -1.0, 1.0)
-    return scen, ego0, env0
+from tests.driving.helpers import jittered_starts, random_controls
 
 
 def test_simulate_segments_equals_rollout_and_env_segment():
     """The compiled environment car is the live ``scenarios.env_segment`` law (any family),
     over three chained segments (later segments start from reacted states)."""
     rng = np.random.default_rng(0)
-    scen, ego0, env0 = _starts(rng, 1000)
+    scen, ego0, env0 = jittered_starts(rng, 1000)
     assert set(scen.family) == set(range(len(FAMILIES)))
     for _ in range(3):
-        controls = _random_controls(rng, len(ego0))
+        controls = random_controls(rng, len(ego0))
         ego, env = simulate_segments(ego0, controls, env0, scen.family, scen.params)
         ego_ref = rollout(ego0, controls)
         env_ref = env_segment(env0, ego_ref, scen.family, scen.params)
@@ -84,14 +64,14 @@ def test_objective_value_and_gradient(rho):
     """J equals w·φ_scaled − ρ·feasibility of the numpy rollout and features, and its
     forward-mode gradient equals central finite differences of J."""
     rng = np.random.default_rng(2)
-    scen, ego0, env0 = _starts(rng, 40)
+    scen, ego0, env0 = jittered_starts(rng, 40)
     mean = rng.uniform(0.0, 1.0, 5)
     std = rng.uniform(0.03, 0.5, 5)
     plans = segment_plans(env0, ego0, scen.family, scen.params)
     for i in range(len(ego0)):
         w = rng.normal(size=5)
         A = w / std
-        u = _random_controls(rng, 1)[0].ravel()
+        u = random_controls(rng, 1)[0].ravel()
         f, g = objective_and_gradient(u, ego0[i], env0[i], plans[i], A, A @ mean, rho)
         ref = _objective_reference(u, ego0[i], env0[i], scen.family[i], scen.params[i], w,
                                    mean, std, rho)  # fmt: skip
@@ -283,8 +263,8 @@ def test_a_planner_run_gives_the_same_bits_from_read_only_inputs(small_db):
 
 def test_env_segment_drop_in_equals_scenarios_env_segment():
     rng = np.random.default_rng(6)
-    scen, ego0, env0 = _starts(rng, 500)
-    ego = rollout(ego0, _random_controls(rng, 500))
+    scen, ego0, env0 = jittered_starts(rng, 500)
+    ego = rollout(ego0, random_controls(rng, 500))
     np.testing.assert_allclose(
         compiled_env_segment(env0, ego, scen.family, scen.params),
         env_segment(env0, ego, scen.family, scen.params),
@@ -295,11 +275,11 @@ def test_env_segment_drop_in_equals_scenarios_env_segment():
 
 def test_simulate_plan_equals_simulate_segments():
     rng = np.random.default_rng(8)
-    scen, ego0, env0 = _starts(rng, 20)
+    scen, ego0, env0 = jittered_starts(rng, 20)
     for i in range(20):
         plan = segment_plans(env0[i : i + 1], ego0[i : i + 1], scen.family[i : i + 1],
                                scen.params[i : i + 1])[0]  # fmt: skip
-        controls = _random_controls(rng, 6)
+        controls = random_controls(rng, 6)
         got = simulate_plan(ego0[i], env0[i], plan, controls)
         ref = simulate_segments(
             np.tile(ego0[i], (6, 1)), controls, np.tile(env0[i], (6, 1)),

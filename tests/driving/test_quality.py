@@ -13,6 +13,7 @@ from app.driving.dynamics import CAR_LENGTH, CAR_WIDTH, footprint_gap, in_collis
 from app.driving.quality import gaps, heading_deviation, segment_quality, summary
 from app.driving.report import database_quality, database_report, markdown, summary_lines
 from app.driving.sampling import MANOEUVRES
+from tests.driving.helpers import random_poses
 
 DRIFT = MANOEUVRES.index("drift_shoulder")
 
@@ -35,12 +36,7 @@ def test_footprint_gap_known_values():
 
 def test_gap_is_zero_exactly_where_footprints_overlap():
     rng = np.random.default_rng(0)
-    a = np.column_stack(
-        [rng.uniform(-0.2, 0.2, (500, 2)), rng.uniform(0, 2 * np.pi, 500), np.zeros(500)]
-    )
-    b = np.column_stack(
-        [rng.uniform(-0.2, 0.2, (500, 2)), rng.uniform(0, 2 * np.pi, 500), np.zeros(500)]
-    )
+    a, b = random_poses(rng, 500, 0.2), random_poses(rng, 500, 0.2)
     g = gaps(a, b)
     np.testing.assert_array_equal(g == 0.0, in_collision(a, b))
     near = g < 0.1

@@ -39,6 +39,7 @@ from app.driving.report import (
 )
 from app.driving.sampling import MANOEUVRES
 from app.driving.scenarios import FAMILIES
+from tests.driving.helpers import random_poses
 
 
 @pytest.fixture(scope="module")
@@ -216,12 +217,7 @@ def test_gaps_are_exact_below_a_tenth_and_a_lower_bound_beyond():
     """``gaps`` promises the footprint gap where it is below 0.1 and otherwise a value of at
     least 0.1 that never exceeds the true gap (so thresholds below 0.1 are decided exactly)."""
     rng = np.random.default_rng(12)
-    a = np.column_stack(
-        [rng.uniform(-0.5, 0.5, (3000, 2)), rng.uniform(0, 2 * np.pi, 3000), np.zeros(3000)]
-    )
-    b = np.column_stack(
-        [rng.uniform(-0.5, 0.5, (3000, 2)), rng.uniform(0, 2 * np.pi, 3000), np.zeros(3000)]
-    )
+    a, b = random_poses(rng, 3000, 0.5), random_poses(rng, 3000, 0.5)
     exact = footprint_gap(a, b)
     got = gaps(a, b)
     near = exact < 0.1
