@@ -1,7 +1,7 @@
 """Compile (or load from numba's cache) every compiled function of the driving world.
 
 numba compiles on first use and caches the machine code beside the sources
-(``app/driving/__pycache__``). The first compile takes about a minute on a busy 2-core
+(``app/driving/compiled/__pycache__``). The first compile takes about a minute on a busy 2-core
 machine; ``make run`` and ``make test`` call this once so that no participant request, and no
 test with a timeout, pays it (``app.driving.warm``). Usage:
 ``.venv/bin/python scripts/warm_numba.py``.

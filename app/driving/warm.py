@@ -1,7 +1,7 @@
 """Load (or compile) every compiled function of the driving world before it is needed.
 
 numba compiles a function on its first call, or loads it from its cache beside the sources
-(``app/driving/__pycache__``). A compile takes seconds to a minute; even a load from the cache
+(``app/driving/compiled/__pycache__``). A compile takes seconds to a minute; a load from the cache
 costs a new process about a second. ``warm_up`` calls every compiled entry point of
 ``app.driving.compiled`` once, on the argument types production uses: ``make run`` and
 ``make test`` call it through ``scripts/warm_numba.py`` (so the cache is full), and the server
