@@ -17,16 +17,17 @@ replaced, kept to check it against and to measure it by:
 - :func:`feasibility` (the per-state penalty of whole trajectories) and
   :func:`continuation_rewards` (w · φ_scaled of the numpy world) to score plans with.
 
-:func:`plan_continuations` and :func:`plan_validation` are the planner's with a ``method``
-(one of ``METHODS``): each method is an optimiser plugged into the production planner, so
-the starts, the choice of the best run and the rating clips' fallback are the production's.
+:func:`plan_validation` is the planner's with a ``method`` (one of ``METHODS``): each method
+is an optimiser (:func:`optimiser`) plugged into the production planner's functions
+(``optimiser=``), so the starts, the choice of the best run and the rating clips' fallback
+are the production's.
 """
 
 from __future__ import annotations
 
 import functools
 import threading
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 
 import numpy as np
 from numba import njit
@@ -34,6 +35,7 @@ from scipy.optimize import _lbfgsb, minimize
 from threadpoolctl import ThreadpoolController
 
 from app.driving import planner
+from app.driving.compiled.batch import BatchObjective
 from app.driving.compiled.world import _feasibility, _trig, physical_controls
 from app.driving.dynamics import rollout
 from app.driving.features import raw_features, scale_features
@@ -334,7 +336,7 @@ class ScipyLockstep(CompiledLBFGSB):
     def __init__(self, gradient: str) -> None:
         self.gradient = gradient
 
-    def objective(self, W: np.ndarray, args: tuple):  # noqa: ANN201
+    def objective(self, W: np.ndarray, args: tuple) -> BatchObjective:
         return planner.batch_objective(W, args, gradient=self.gradient)
 
     def runs(self, starts: np.ndarray, W: np.ndarray, args: tuple, maxiter: int) -> list:
@@ -372,14 +374,6 @@ def optimiser(method: str) -> planner.Optimiser:
     if method not in OPTIMISERS:
         raise ValueError(f"method must be one of {METHODS}")
     return OPTIMISERS[method]
-
-
-def plan_continuations(
-    ws: Sequence[np.ndarray], ego_state: np.ndarray, env: EnvModel, *, method: str = "exact",
-    **options: object,
-) -> list[PlannedSegment]:  # fmt: skip
-    """``planner.plan_continuations`` by the planner ``method`` (same ``options``)."""
-    return planner.plan_continuations(ws, ego_state, env, optimiser=optimiser(method), **options)
 
 
 def plan_validation(
