@@ -3,9 +3,10 @@
 
 from __future__ import annotations
 
-from app.study import admin, migrate
+from app.study import migrate
 from app.study.db import make_engine, make_sessionmaker, transaction
 from app.study.learning.runtime import Resources
+from app.study.research import admin
 
 
 def open_study(url: str, config: dict, slug: str = "bench") -> None:

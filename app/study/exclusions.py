@@ -12,10 +12,10 @@ from __future__ import annotations
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.study import recruitment
 from app.study.cohort import kind_of
 from app.study.errors import BadInputError, ConflictError, NotFoundError
 from app.study.models import Exclusion, Participant, Study
+from app.study.session import recruitment
 
 MAX_REASON = 2000
 RULE_CREATOR = "rule"  # created_by of an automatic exclusion

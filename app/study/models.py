@@ -47,7 +47,7 @@ class Base(DeclarativeBase):
 
 
 class Study(Base):
-    """A configured study; ``config`` holds the model, flow and texts (see ``studies.py``)."""
+    """A configured study; ``config`` holds the model, flow and texts (see ``config.py``)."""
 
     __tablename__ = "studies"
 

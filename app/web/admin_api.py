@@ -11,9 +11,10 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import StreamingResponse
 from sqlalchemy.orm import Session
 
-from app.study import admin, exports, monitoring, psychds, studies
+from app.study import studies
 from app.study.errors import NotFoundError
 from app.study.models import Study
+from app.study.research import admin, exports, monitoring, psychds
 from app.web import dryrun
 from app.web.admin_schemas import (
     CohortDep,

@@ -13,16 +13,24 @@ from dataclasses import asdict
 from fastapi import Request
 from sqlalchemy.orm import Session
 
-from app.study import admin, dashboard, studies
+from app.study import studies
+from app.study.config import (
+    CONDITION_OVERRIDES,
+    SETTINGS,
+    TRANSITION_KINDS,
+    StudyConfig,
+    config_of,
+    label_of,
+)
 from app.study.errors import BadInputError, FieldError, InvalidFieldsError, StudyError
 from app.study.models import Study
-from app.study.studies import StudyConfig, config_of
+from app.study.research import admin, dashboard
 from app.web import auth, dryrun
 
-TRANSITION_KINDS = (*studies.TRANSITION_KINDS, "matrix")
+TRANSITION_KINDS = (*TRANSITION_KINDS, "matrix")
 CONDITION_ROWS = 4
 DRY_RUN_USERS = ("oracle", "noisy")
-# The form's fieldsets and the settings in each, in declaration order (studies.SETTINGS).
+# The form's fieldsets and the settings in each, in declaration order (SETTINGS).
 GROUPS = (
     ("model", "Model"),
     ("flow", "Flow and learning"),
@@ -33,12 +41,12 @@ GROUPS = (
 
 
 def _fields(*kinds: str) -> tuple[str, ...]:
-    return tuple(n for n, s in studies.SETTINGS.items() if s.kind in kinds and s.group)
+    return tuple(n for n, s in SETTINGS.items() if s.kind in kinds and s.group)
 
 
 INT_FIELDS, TEXT_FIELDS = _fields("int"), _fields("text", "choice")
 OPTIONAL_FIELDS = _fields("optional_text")
-OVERRIDES = tuple(studies.SETTINGS[n] for n in studies.CONDITION_OVERRIDES)
+OVERRIDES = tuple(SETTINGS[n] for n in CONDITION_OVERRIDES)
 
 
 async def read_form(request: Request) -> dict[str, str]:
@@ -59,7 +67,7 @@ def form_values(study: Study | None) -> dict[str, str]:
     values["transition_prior"] = G if isinstance(G, str) else "matrix"
     values["transition_matrix"] = "" if isinstance(G, str) else matrix_text(G)
     for i, condition in enumerate(config.conditions[:CONDITION_ROWS]):
-        for key in ("name", *studies.CONDITION_OVERRIDES):
+        for key in ("name", *CONDITION_OVERRIDES):
             values[f"condition_{key}_{i}"] = str(condition.get(key, ""))
     source = config.prior_from
     if isinstance(source, dict):
@@ -138,10 +146,10 @@ def config_from_form(values: dict[str, str]) -> dict:
 FORM_ORDER = (
     "slug",
     "name",
-    *(n for group in ("model", "flow") for n, s in studies.SETTINGS.items() if s.group == group),
+    *(n for group in ("model", "flow") for n, s in SETTINGS.items() if s.group == group),
     "prior_from",
     "conditions",
-    *(n for group, _ in GROUPS[2:] for n, s in studies.SETTINGS.items() if s.group == group),
+    *(n for group, _ in GROUPS[2:] for n, s in SETTINGS.items() if s.group == group),
 )
 ANCHORS = {"prior_from": "f-prior_from_study", "conditions": "f-conditions"}
 
@@ -153,7 +161,7 @@ def error_summary(errors: dict[str, str]) -> list[dict[str, str]]:
     return [
         {
             "field": name,
-            "label": studies.label_of(name),
+            "label": label_of(name),
             "problem": errors[name],
             "anchor": ANCHORS.get(name, f"f-{name}"),
         }
@@ -180,8 +188,7 @@ def form_context(
         # once a participant started, only these stay editable (admin.EDITABLE_AFTER_START)
         "after_start": admin.EDITABLE_AFTER_START,
         "groups": [
-            (title, [s for s in studies.SETTINGS.values() if s.group == group])
-            for group, title in GROUPS
+            (title, [s for s in SETTINGS.values() if s.group == group]) for group, title in GROUPS
         ],
         "overrides": OVERRIDES,
         "transition_kinds": TRANSITION_KINDS,
@@ -194,7 +201,7 @@ def _failed(study: Study | None, values: dict, exc: StudyError, *, locked: bool 
     if isinstance(exc, InvalidFieldsError):
         found = list(exc.errors)
     elif exc.field:  # one error about one input (e.g. a locked setting)
-        found = [FieldError(exc.field, studies.label_of(exc.field), exc.detail)]
+        found = [FieldError(exc.field, label_of(exc.field), exc.detail)]
     else:
         return form_context(study, values, {}, exc.detail, locked=locked)
     errors: dict[str, str] = {}

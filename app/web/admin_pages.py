@@ -13,8 +13,10 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, Form, Request
 from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Response
 
-from app.study import admin, analysis, dashboard, recruitment, studies
+from app.study import studies
 from app.study.cohort import Cohort
+from app.study.research import admin, analysis, dashboard
+from app.study.session import recruitment
 from app.web import admin_figures, admin_forms, auth
 from app.web.admin_schemas import CohortDep
 from app.web.deps import SessionDep

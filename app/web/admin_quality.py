@@ -9,7 +9,8 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, Response
 from pydantic import BaseModel, StringConstraints
 
-from app.study import exclusions, quality, studies
+from app.study import exclusions, studies
+from app.study.research import quality
 from app.web.auth import require_admin
 from app.web.deps import SessionDep
 

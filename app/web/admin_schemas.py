@@ -10,7 +10,7 @@ from fastapi import Depends, Query
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, StringConstraints, create_model
 
 from app.study.cohort import Cohort
-from app.study.studies import SETTINGS, Setting
+from app.study.config import SETTINGS, Setting
 from app.web.dryrun import DRY_RUN_SIZE
 
 Name = Annotated[str, StringConstraints(min_length=1, max_length=200, strip_whitespace=True)]
@@ -25,7 +25,7 @@ class Strict(BaseModel):
 
 
 def _setting_type(s: Setting, *, bounded: bool = True) -> object:
-    """The pydantic type of a study setting, from its declaration (``studies.SETTINGS``)."""
+    """The pydantic type of a study setting, from its declaration (``SETTINGS``)."""
     if s.kind == "int":
         if not bounded:  # a condition's override: the service checks it, naming the condition
             return StrictInt
@@ -80,7 +80,7 @@ class StudyConfigBase(Strict):
         return self.model_dump(exclude_unset=True, exclude_none=False)
 
 
-# One field per editable setting, typed and bounded by its declaration in app/study/studies.py.
+# One field per editable setting, typed and bounded by its declaration in app/study/config.py.
 StudyConfigIn = create_model(
     "StudyConfigIn",
     __base__=StudyConfigBase,

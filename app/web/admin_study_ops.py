@@ -10,8 +10,10 @@ from fastapi import APIRouter, Depends, Form, Request
 from fastapi.responses import RedirectResponse
 from pydantic import BaseModel, ConfigDict
 
-from app.study import admin, participants, recruitment, studies
+from app.study import studies
 from app.study.models import StudyConfigVersion
+from app.study.research import admin
+from app.study.session import participants, recruitment
 from app.web import auth
 from app.web.admin_api import counted
 from app.web.admin_schemas import Name, Slug, StudyOut

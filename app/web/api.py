@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request, Response
 
-from app.study import flow, participants, recruitment, studies
+from app.study import studies
+from app.study.config import config_of, participant_config
 from app.study.errors import NotFoundError
 from app.study.models import Study
+from app.study.session import flow, participants, recruitment
 from app.web.auth import require_admin
 from app.web.deps import COOKIE_PREFIX, ActorDep, SessionDep
 from app.web.schemas import (
@@ -45,7 +47,7 @@ PUBLIC_INDEX_OFF = (
 
 def public_view(study: Study) -> dict:
     """What participants may know of a study: its slug and public title (never its name)."""
-    return {"slug": study.slug, "title": studies.config_of(study).public_title}
+    return {"slug": study.slug, "title": config_of(study).public_title}
 
 
 def _pilot_key(body: ParticipantIn) -> str | None:
@@ -165,7 +167,7 @@ def rate(body: RatingIn, actor: ActorDep) -> dict:
 def answer_check(body: CheckIn, actor: ActorDep) -> dict:
     """Record the answer to the due attention check and return the new state."""
     with actor.turn() as participant:
-        db = actor.resources.query_db(studies.participant_config(participant))
+        db = actor.resources.query_db(participant_config(participant))
         flow.answer_check(
             session=actor.session,
             db=db,

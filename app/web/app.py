@@ -14,11 +14,13 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 
-from app.study import monitoring, studies
-from app.study.background import BackgroundPlanner
+from app.study import studies
+from app.study.config import config_of
 from app.study.db import make_engine, make_sessionmaker
 from app.study.learning.runtime import Resources
-from app.study.learning.turn import ParticipantLocks
+from app.study.research import monitoring
+from app.study.session.background import BackgroundPlanner
+from app.study.session.turn import ParticipantLocks
 from app.web import admin_api, admin_pages, admin_study_ops, api, dryrun, errors, pages, security
 from app.web.admin_quality import router as quality_router
 from app.web.auth import ensure_admin_token
@@ -92,7 +94,7 @@ def warm_up(app: FastAPI) -> None:
     """Load the query databases and start the selectors of every open study (best effort)."""
     try:
         with app.state.sessions() as session:
-            configs = [studies.config_of(s) for s in studies.list_open(session=session)]
+            configs = [config_of(s) for s in studies.list_open(session=session)]
     except Exception:  # noqa: BLE001 - e.g. a database not migrated yet; requests will say so
         return
     for config in configs:

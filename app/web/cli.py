@@ -83,10 +83,11 @@ def admin_token(settings: Settings | None = None) -> str:
 def run_demo(args: argparse.Namespace) -> int:
     """Create the demo study unless it exists (open, through the API's checks:
     ``admin.create_study``); print the participant link and admin token."""
-    from app.study import admin, studies
+    from app.study import studies
     from app.study.db import make_engine, make_sessionmaker, transaction
     from app.study.errors import StudyError
     from app.study.learning.runtime import Resources
+    from app.study.research import admin
     from app.web.security import query_db_policy
 
     settings = Settings.from_env()

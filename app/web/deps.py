@@ -1,5 +1,5 @@
 """Request dependencies: the per-request session, the authenticated participant (a thin actor
-over ``app.study.learning.turn``). Each participant request marks the participant timed out
+over ``app.study.session.turn``). Each participant request marks the participant timed out
 when past the time limit, and the study's other late sessions at most every few seconds per
 process (``recruitment.mark_timed_out_lazily``); a timed-out participant's requests are 410
 with the study's ``timed_out_text``."""
@@ -14,12 +14,12 @@ from typing import Annotated
 from fastapi import Depends, Request
 from sqlalchemy.orm import Session
 
-from app.study import faults, participants, recruitment
-from app.study.learning import turn
+from app.study import faults
+from app.study.config import config_of
 from app.study.learning.runtime import Resources
-from app.study.learning.turn import ParticipantLocks, Schedule
 from app.study.models import Participant
-from app.study.studies import config_of
+from app.study.session import participants, recruitment, turn
+from app.study.session.turn import ParticipantLocks, Schedule
 
 COOKIE_PREFIX = "rdyn_p_"
 
@@ -58,7 +58,7 @@ def presented_tokens(request: Request) -> list[str]:
 @dataclass
 class Actor:
     """The authenticated participant of a request, with the request's session: a thin handle
-    on ``learning.turn`` (the locks and the commit–work–apply loop live there)."""
+    on ``session.turn`` (the locks and the commit–work–apply loop live there)."""
 
     session: Session
     participant_id: str

@@ -25,11 +25,12 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.core.metrics import alignment, parameter_labels
 from app.core.model import ModelSpec, choice_probabilities, transition_matrices
 from app.core.users import SimulatedUser, draw_ground_truth
-from app.study import models, quality
+from app.study import models
+from app.study.config import StudyConfig
 from app.study.errors import NotFoundError
 from app.study.learning.runtime import model_spec
 from app.study.models import utcnow
-from app.study.studies import StudyConfig
+from app.study.session import checks
 
 API = "/api/v1"
 # Simulated participants per dry run, in the API and the dashboard form alike (they used to
@@ -212,8 +213,8 @@ class SimulatedSession:
         return self.user.kind == "oracle" or self.user.rng.random() < CHECK_ACCURACY
 
     def comprehend(self, comprehension: dict) -> dict:
-        """Answer one attempt at the comprehension questions (``quality.COMPREHENSION``)."""
-        correct = {q.id: q.correct for q in quality.COMPREHENSION}
+        """Answer one attempt at the comprehension questions (``checks.COMPREHENSION``)."""
+        correct = {q.id: q.correct for q in checks.COMPREHENSION}
         answers = {}
         for q in comprehension["questions"]:
             wrong = [o["id"] for o in q["options"] if o["id"] != correct[q["id"]]]

@@ -11,9 +11,10 @@ from jinja2 import TemplateNotFound
 from sqlalchemy import exc as sa_exc
 from starlette.exceptions import HTTPException
 
-from app.study import monitoring, studies
+from app.study.config import SETTINGS, label_of
 from app.study.errors import InvalidFieldsError, StudyError
 from app.study.learning.runtime import JobTimeoutError
+from app.study.research import monitoring
 
 INTERNAL_MESSAGE = "Internal server error"
 MAX_PENDING_RECORDS = 16  # an error storm must not start a thread per request
@@ -103,7 +104,7 @@ def _field_errors(exc: StudyError) -> list[dict[str, str]]:
     """A service's error as ``{"field", "label", "message"}`` per invalid field."""
     if isinstance(exc, InvalidFieldsError):
         return [e.as_json() for e in exc.errors]
-    return [{"field": exc.field, "label": studies.label_of(exc.field), "message": exc.detail}]
+    return [{"field": exc.field, "label": label_of(exc.field), "message": exc.detail}]
 
 
 def _validation_errors(exc: RequestValidationError) -> list[dict[str, str]]:
@@ -112,7 +113,7 @@ def _validation_errors(exc: RequestValidationError) -> list[dict[str, str]]:
     out = []
     for err in exc.errors():
         loc = [str(x) for x in err.get("loc", ()) if x != "body"]
-        if len(loc) >= 2 and loc[0] == "config" and loc[1] in studies.SETTINGS:
+        if len(loc) >= 2 and loc[0] == "config" and loc[1] in SETTINGS:
             field, rest = loc[1], loc[2:] if loc[1] in ("conditions", "prior_from") else []
         else:
             field, rest = ".".join(loc) or "body", []
@@ -121,7 +122,7 @@ def _validation_errors(exc: RequestValidationError) -> list[dict[str, str]]:
         out.append(
             {
                 "field": field,
-                "label": studies.label_of(field),
+                "label": label_of(field),
                 "message": f"{where}: {message}" if where else message,
             }
         )

@@ -11,9 +11,11 @@ from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse
 from sqlalchemy import text
 from sqlalchemy.orm import Session
 
-from app.study import participants, recruitment, studies
+from app.study import studies
+from app.study.config import config_of
 from app.study.errors import NotFoundError, StudyError
 from app.study.models import Participant, Study
+from app.study.session import participants, recruitment
 from app.web.deps import COOKIE_PREFIX, SessionDep
 
 router = APIRouter()
@@ -45,7 +47,7 @@ def index(request: Request, session: SessionDep) -> HTMLResponse:
     listed = None
     if request.app.state.settings.public_index:
         listed = [
-            {"slug": s.slug, "title": studies.config_of(s).public_title}
+            {"slug": s.slug, "title": config_of(s).public_title}
             for s in studies.list_open(session=session)
         ]
     return request.app.state.templates.TemplateResponse(request, "index.html", {"studies": listed})
@@ -84,7 +86,7 @@ def participant_page(slug: str, request: Request, session: SessionDep) -> HTMLRe
         if known is None or known.phase not in participants.FINISHED_PHASES:
             return _unavailable(request, study, "closed", exc)
     if known is not None and known.phase == "timed_out":
-        text = studies.config_of(study).timed_out_text
+        text = config_of(study).timed_out_text
         return _unavailable(request, study, "timed_out", recruitment.SessionTimedOutError(text))
     return _page(request, study, known, pilot=key is not None)
 
@@ -98,7 +100,7 @@ def _page(
     elif pilot or (known is not None and known.pilot):
         banner = PILOT_BANNER
     context = {
-        "study": {"slug": study.slug, "title": studies.config_of(study).public_title},
+        "study": {"slug": study.slug, "title": config_of(study).public_title},
         "api_base": API_BASE,
         "clip_speed": request.app.state.settings.clip_speed,
         "mode_banner": banner,
@@ -125,7 +127,7 @@ def _unavailable(request: Request, study: Study, status: str, exc: StudyError) -
     context = {
         "study": {
             "slug": study.slug,
-            "title": studies.config_of(study).public_title,
+            "title": config_of(study).public_title,
             "status": status,
         },
         "message": exc.detail,

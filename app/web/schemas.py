@@ -1,4 +1,4 @@
-"""Request bodies of the participant API (responses are the state dicts of app.study.state)."""
+"""Request bodies of the participant API (responses: the state dicts of app.study.session.state)."""
 
 from __future__ import annotations
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 PLACEHOLDER_SECRET = "dev-insecure-change-me"
-# monitoring's idle window (app.study.monitoring.IDLE_AFTER_S, 90 s) is 3 beats of this
+# monitoring's idle window (app.study.research.monitoring.IDLE_AFTER_S, 90 s) is 3 beats of this
 PAGE_HEARTBEAT_MAX_SECONDS = 30.0
 
 

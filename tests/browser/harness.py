@@ -43,7 +43,7 @@ SERVER_START_TIMEOUT_S = float(os.environ.get("RDYN_SERVER_START_TIMEOUT_S", "30
 # argv = slug, the configuration as JSON (its query_db filled in by study_server).
 CREATE_STUDY = """
 import json, sys
-from app.study import admin
+from app.study.research import admin
 from app.study.db import make_engine, make_sessionmaker, transaction
 from app.study.learning.runtime import Resources
 from app.web.security import query_db_policy

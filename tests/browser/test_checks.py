@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import expect
 
-from app.study import quality
+from app.study.session import checks
 from tests.browser import harness
 from tests.browser.participant import Participant
 
@@ -31,7 +31,7 @@ STUDIES = {
     "comp": {"n_queries": 1, "n_ratings": 0, "samples": 200, "comprehension_check": "on"},
 }
 ADMIN_TOKEN = "browser-checks-admin-token"
-RIGHT = {q.id: q.correct for q in quality.COMPREHENSION}
+RIGHT = {q.id: q.correct for q in checks.COMPREHENSION}
 WRONG = {**RIGHT, "replay": "no"}
 
 
@@ -78,7 +78,7 @@ def test_a_failed_attention_check_shows_the_screen_out_page(new_page, server, ar
     p.choose("B")
     step = p.wait_for_choice("check")
     assert step["kind"] == "check"
-    expect(page.get_by_role("heading", name=quality.ROAD_QUESTION)).to_be_visible()
+    expect(page.get_by_role("heading", name=checks.ROAD_QUESTION)).to_be_visible()
     expect(page.locator(".study-progress-text")).to_have_text("Check question")
     page.screenshot(path=artifacts / "attention-check.png", full_page=True)
     wrong = "B" if expected_answer(db, p.pid) == "A" else "A"
@@ -159,12 +159,12 @@ def test_comprehension_check_then_a_trial_logs_its_events(new_page, server, arti
     p.open()
     p.agree()
     p.to_comprehension()
-    assert page.locator(".comprehension-question").count() == len(quality.COMPREHENSION)
+    assert page.locator(".comprehension-question").count() == len(checks.COMPREHENSION)
     page.screenshot(path=artifacts / "comprehension.png", full_page=True)
     p.answer_comprehension(WRONG)
     hints = page.locator(".comprehension-hints")
     expect(hints).to_be_visible()
-    expect(hints).to_contain_text(next(q.hint for q in quality.COMPREHENSION if q.id == "replay"))
+    expect(hints).to_contain_text(next(q.hint for q in checks.COMPREHENSION if q.id == "replay"))
     expect(page.get_by_role("heading", name="Instructions")).to_be_visible()
     page.screenshot(path=artifacts / "comprehension-hint.png", full_page=True)
     p.to_comprehension()
@@ -200,7 +200,7 @@ def test_comprehension_check_then_a_trial_logs_its_events(new_page, server, arti
         "ON p.id = c.participant_id WHERE p.external_id = ? ORDER BY c.check_index",
         p.pid,
     )
-    n = len(quality.COMPREHENSION)
+    n = len(checks.COMPREHENSION)
     assert [passed for _, passed in attempts] == [1] * (n - 1) + [0] + [1] * n
     assert not p.errors
 
@@ -244,7 +244,7 @@ def test_the_dashboard_lists_flags_and_exclusions_and_excludes_by_hand(
     message = section.locator("[data-part=message]")  # the server's word on recruitment
     expect(message).to_contain_text("Excluded pw-manual. They no longer count as completed")
     expect(message).to_contain_text("no place reopens")
-    page.screenshot(path=artifacts / "dashboard-quality.png", full_page=True)
+    page.screenshot(path=artifacts / "dashboard-checks.png", full_page=True)
     section.get_by_label("Participant id").fill(manual_id)
     section.get_by_label("Reason").fill("twice")
     section.get_by_role("button", name="Exclude").click()

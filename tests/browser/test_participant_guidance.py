@@ -10,7 +10,7 @@ import json
 import pytest
 from playwright.sync_api import expect
 
-from app.study.studies import INSTRUCTIONS_TEXT
+from app.study.config import INSTRUCTIONS_TEXT
 from tests.browser.participant import Participant
 
 pytestmark = pytest.mark.timeout(600)

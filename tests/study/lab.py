@@ -12,6 +12,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.study import studies
+from app.study.config import participant_config
 from app.study.db import make_engine, make_sessionmaker, transaction
 from app.study.learning import Result, apply, compute, new_subquery, pending_work
 from app.study.learning.runtime import Resources
@@ -69,7 +70,7 @@ class Lab:
             ).first()
             assert row is not None, "no sub-query is open"
             row.choice, row.answered_at, row.rt_ms = choice, utcnow(), 100
-            config = studies.participant_config(participant)
+            config = participant_config(participant)
             if row.subquery < config.subqueries:
                 chosen = row.node_a if choice == "A" else row.node_b
                 session.add(

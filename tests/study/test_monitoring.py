@@ -1,5 +1,5 @@
-"""The monitoring services (``app.study.monitoring``) called directly: the funnel's levels per
-phase and progress, time in step and the stuck rule, worker health by heartbeat age, the
+"""The monitoring services (``app.study.research.monitoring``) called directly: the funnel's
+levels per phase and progress, time in step and the stuck rule, worker health by heartbeat age, the
 heartbeat writer on a real database with real ``Resources`` and ``BackgroundPlanner``, the
 activity counters, best-effort error records, the cohort query of the export links and the
 dry run's per-condition results."""
@@ -12,14 +12,14 @@ from datetime import UTC, datetime, timedelta
 import pytest
 from sqlalchemy import func, select
 
-from app.study import dashboard, monitoring
-from app.study.background import BackgroundPlanner
 from app.study.cohort import Cohort
+from app.study.config import StudyConfig
 from app.study.db import make_engine, make_sessionmaker
 from app.study.learning.runtime import Resources
-from app.study.learning.turn import ParticipantLocks
 from app.study.models import Participant, RatingItem, Study, WorkerHeartbeat
-from app.study.studies import StudyConfig
+from app.study.research import dashboard, monitoring
+from app.study.session.background import BackgroundPlanner
+from app.study.session.turn import ParticipantLocks
 from app.web.dryrun import DryRunReport
 from app.web.settings import PAGE_HEARTBEAT_MAX_SECONDS
 

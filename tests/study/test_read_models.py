@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
-from app.study import analysis, dashboard, studies
+from app.study import studies
 from app.study.db import make_sessionmaker
 from app.study.learning import snapshots
 from app.study.learning.runtime import Resources
 from app.study.models import Participant, PosteriorSnapshot
+from app.study.research import analysis, dashboard
 from app.web import dryrun
 from tests.web.helpers import ADMIN_TOKEN, SLUG
 

@@ -9,12 +9,14 @@ from datetime import timedelta
 import pytest
 from sqlalchemy import select
 
-from app.study import admin, conditions, participants, recruitment, studies
+from app.study import studies
+from app.study.config import StudyConfig
 from app.study.db import make_sessionmaker, transaction
 from app.study.errors import BadInputError, ConflictError
 from app.study.learning.runtime import Resources
 from app.study.models import Exclusion, StudyConfigVersion, utcnow
-from app.study.studies import StudyConfig
+from app.study.research import admin
+from app.study.session import conditions, participants, recruitment
 from tests.web.helpers import SLUG
 
 

@@ -25,6 +25,7 @@ from hypothesis.extra import numpy as hnp
 
 from app.core.acquisition import Screening
 from app.driving.querydb import QueryDatabase
+from app.study.config import StudyConfig
 from app.study.errors import NotFoundError, StudyError
 from app.study.learning import RatingWork, plan_rating_item, snapshots
 from app.study.learning import posterior as post
@@ -43,7 +44,6 @@ from app.study.learning.runtime import (
     screening,
     settled,
 )
-from app.study.studies import StudyConfig
 from tests.processes import gone
 from tests.study import planner_tasks
 
@@ -385,8 +385,8 @@ def test_a_rating_item_is_a_function_of_the_seed_and_the_final_posterior(config)
 
 
 def test_the_prior_bound_setting_defaults_to_five_and_old_configs_keep_one() -> None:
+    from app.study.config import check_config
     from app.study.errors import BadInputError
-    from app.study.studies import check_config
 
     assert StudyConfig().prior_bound == 5
     # configurations stored before the setting existed ran with the unit bound: they keep it
@@ -398,8 +398,8 @@ def test_the_prior_bound_setting_defaults_to_five_and_old_configs_keep_one() -> 
 
 
 def test_mode_jumps_default_to_yes_and_old_configs_keep_no() -> None:
+    from app.study.config import check_config
     from app.study.errors import BadInputError
-    from app.study.studies import check_config
 
     assert StudyConfig().mode_jumps == "yes"
     # configurations stored before the setting existed ran without jumps: they keep that

@@ -22,11 +22,12 @@ from app.core.model import unpack
 from app.core.priors import BoundedUniformPrior, GaussianPrior
 from app.core.samplers import Posterior
 from app.driving.querydb import QueryDatabase
+from app.study import seeds
+from app.study.config import StudyConfig
 from app.study.learning import SNAPSHOT_COLUMNS, SnapshotRow, snapshots
 from app.study.learning import posterior as post
 from app.study.learning.runtime import model_spec
 from app.study.models import PosteriorSnapshot
-from app.study.studies import StudyConfig
 
 M = 40  # posterior samples: a multiple of the SMC's four populations
 
@@ -178,25 +179,25 @@ def test_encoding_keeps_any_samples_and_weights_exactly(samples, data) -> None: 
 
 def test_each_seed_purpose_and_index_has_its_own_reproducible_stream() -> None:
     def draw(*key: int) -> list[float]:
-        return post.participant_rng(*key).random(4).tolist()
+        return seeds.participant_rng(*key).random(4).tolist()
 
-    assert draw(5, post.PURPOSE_SELECT, 3) == draw(5, post.PURPOSE_SELECT, 3)
+    assert draw(5, seeds.PURPOSE_SELECT, 3) == draw(5, seeds.PURPOSE_SELECT, 3)
     streams = [
-        draw(5, post.PURPOSE_SELECT, 3),
-        draw(6, post.PURPOSE_SELECT, 3),
-        draw(5, post.PURPOSE_SIDE, 3),
-        draw(5, post.PURPOSE_SELECT, 4),
-        draw(5, post.PURPOSE_SAMPLER),
+        draw(5, seeds.PURPOSE_SELECT, 3),
+        draw(6, seeds.PURPOSE_SELECT, 3),
+        draw(5, seeds.PURPOSE_SIDE, 3),
+        draw(5, seeds.PURPOSE_SELECT, 4),
+        draw(5, seeds.PURPOSE_SAMPLER),
     ]
     assert len({tuple(s) for s in streams}) == len(streams)
     purposes = [
-        post.PURPOSE_SAMPLER,
-        post.PURPOSE_SELECT,
-        post.PURPOSE_SIDE,
-        post.PURPOSE_RATING,
-        post.PURPOSE_PRACTICE,
-        post.PURPOSE_CONDITION,
-        post.PURPOSE_PRIOR,
+        seeds.PURPOSE_SAMPLER,
+        seeds.PURPOSE_SELECT,
+        seeds.PURPOSE_SIDE,
+        seeds.PURPOSE_RATING,
+        seeds.PURPOSE_PRACTICE,
+        seeds.PURPOSE_CONDITION,
+        seeds.PURPOSE_PRIOR,
     ]
     assert len({tuple(draw(5, p)) for p in purposes}) == 7  # no two purposes share a stream
 

@@ -20,7 +20,7 @@ from sqlalchemy import delete, select
 
 from app.driving.dynamics import LANE_WIDTH, ROAD_EDGES, in_collision
 from app.driving.planner import query_start
-from app.study import studies
+from app.study.config import StudyConfig, participant_config
 from app.study.db import transaction
 from app.study.learning import (
     RatingItemRow,
@@ -49,7 +49,6 @@ from app.study.models import (
     RatingItem,
     ShownSubquery,
 )
-from app.study.studies import StudyConfig
 from tests.study.lab import Lab, make_lab_fixture  # noqa: F401 - the make_lab fixture
 
 # --- a participant driven by the steps alone -------------------------------------------------
@@ -72,7 +71,7 @@ def test_the_steps_alone_take_a_participant_from_the_prior_to_a_rating_item(make
     assert lab.count(RatingItem, pid) == 1
     with lab.sessions() as session:
         chosen = [s.db_query for s in selections(session=session, participant_id=pid)]
-        config = studies.participant_config(session.get_one(Participant, pid))
+        config = participant_config(session.get_one(Participant, pid))
         assert len(set(chosen)) == 2
         assert not {config.practice_query, config.example_query} & set(chosen)
         item = session.scalars(select(RatingItem).where(RatingItem.participant_id == pid)).one()
@@ -271,7 +270,7 @@ def test_a_rating_item_shows_the_estimate_its_perturbation_and_a_random_one(make
     with lab.sessions() as session:
         item = session.scalars(select(RatingItem).where(RatingItem.participant_id == pid)).one()
         final = snapshot_row(session=session, participant_id=pid, iteration=1)
-        config = studies.participant_config(session.get_one(Participant, pid))
+        config = participant_config(session.get_one(Participant, pid))
     assert len(item.clips) == 2 * config.modes + 1
     assert {clip["id"] for clip in item.clips} == set(item.variants)
     assert all(re.fullmatch(r"[0-9a-f]{12}", clip["id"]) for clip in item.clips)

@@ -1,4 +1,4 @@
-"""Each study setting is declared once (``StudyConfig``'s fields, ``studies.SETTINGS``); the
+"""Each study setting is declared once (``StudyConfig``'s fields, ``SETTINGS``); the
 checks, the API schema, the form and the doc table are derived from it or held equal here."""
 
 from __future__ import annotations
@@ -10,9 +10,16 @@ from pathlib import Path
 import pytest
 
 from app.core.acquisition import METHODS
-from app.study import studies
+from app.study.config import (
+    ACQUISITIONS,
+    CONDITION_OVERRIDES,
+    EDITABLE,
+    KINDS,
+    SETTINGS,
+    StudyConfig,
+    doc_table,
+)
 from app.study.errors import BadInputError
-from app.study.studies import SETTINGS, StudyConfig
 from app.web import admin_forms, admin_schemas
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -22,13 +29,13 @@ INTS = [s for s in SETTINGS.values() if s.kind == "int"]
 def test_every_field_is_declared_with_help_and_a_known_kind():
     assert list(SETTINGS) == list(StudyConfig.__dataclass_fields__)
     for s in SETTINGS.values():
-        assert s.kind in studies.KINDS and s.help, s.name
+        assert s.kind in KINDS and s.help, s.name
         assert not s.editable or s.group or s.kind in ("conditions", "prior_from"), s.name
         assert s.default == getattr(StudyConfig(), s.name)
 
 
 def test_one_list_of_acquisitions_from_the_core():
-    assert SETTINGS["acquisition"].choices == METHODS == studies.ACQUISITIONS
+    assert SETTINGS["acquisition"].choices == METHODS == ACQUISITIONS
 
 
 @pytest.mark.parametrize("s", INTS, ids=lambda s: s.name)
@@ -47,13 +54,13 @@ def test_the_checks_hold_each_integer_to_its_bounds(s):
 
 def test_the_api_schema_has_each_editable_setting_with_its_bounds():
     schema = admin_schemas.StudyConfigIn.model_json_schema()
-    assert set(schema["properties"]) == set(studies.EDITABLE)
+    assert set(schema["properties"]) == set(EDITABLE)
     for s in INTS:
         (typed,) = [t for t in schema["properties"][s.name]["anyOf"] if t["type"] != "null"]
         assert typed.get("minimum") == s.low and typed.get("maximum") == s.high, s.name
         assert typed.get("multipleOf") == s.multiple_of, s.name
     condition = admin_schemas.ConditionIn.model_json_schema()["properties"]
-    assert set(condition) == {"name", *studies.CONDITION_OVERRIDES}
+    assert set(condition) == {"name", *CONDITION_OVERRIDES}
 
 
 def test_the_form_shows_each_setting_of_its_fieldset_and_parses_it_back():
@@ -87,7 +94,7 @@ def test_the_form_template_renders_every_setting_with_its_bounds():
 
 def test_the_docs_table_is_the_declared_one():
     doc = (ROOT / "docs" / "admin-api.md").read_text()
-    assert studies.doc_table() in doc, "regenerate the table: studies.doc_table()"
+    assert doc_table() in doc, "regenerate the table: doc_table()"
 
 
 def test_dry_run_sizes_agree_between_the_api_and_the_form():

@@ -1,6 +1,6 @@
 """A participant's turn run without HTTP: the function every fault test is really about.
 
-``learning.turn`` takes both locks, commits the action before any posterior work, computes with
+``session.turn`` takes both locks, commits the action before any posterior work, computes with
 no transaction open and stores the result; the request path (``web.deps.Actor``) and the
 background planner are thin callers of it.
 """
@@ -12,12 +12,13 @@ from collections.abc import Callable
 import pytest
 from sqlalchemy import func, select
 
-from app.study import flow, participants, studies
+from app.study import studies
 from app.study.db import make_sessionmaker
-from app.study.learning import steps, turn
+from app.study.learning import steps
 from app.study.learning.runtime import Resources
 from app.study.models import PosteriorSnapshot, QuerySelection, RatingItem
 from app.study.models import ShownSubquery as Row
+from app.study.session import flow, participants, turn
 from tests.web.helpers import SLUG
 
 

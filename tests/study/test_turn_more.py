@@ -17,8 +17,8 @@ import pytest
 from sqlalchemy import delete, func, select
 
 from app.study.db import transaction
-from app.study.learning import turn
 from app.study.models import Participant, RatingItem
+from app.study.session import turn
 from tests.study.lab import Lab, make_lab_fixture  # noqa: F401 - the make_lab fixture
 
 WAIT_S = 30.0  # generous: the machine may be loaded; a pass never waits this long

@@ -24,10 +24,11 @@ with warnings.catch_warnings():
     from fastapi.testclient import TestClient
 
 from app.driving.querydb import build_query_database
-from app.study import admin, migrate
+from app.study import migrate
 from app.study.db import make_engine, make_sessionmaker, transaction
 from app.study.learning.runtime import Resources
 from app.study.models import Base
+from app.study.research import admin
 from app.web.app import create_app
 from app.web.settings import Settings
 from tests.browser.harness import ROOT, _wait_until_up, free_port, rdyn

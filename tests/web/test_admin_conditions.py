@@ -9,10 +9,10 @@ from datetime import timedelta
 import numpy as np
 from sqlalchemy import select, update
 
-from app.study import conditions
 from app.study.db import make_sessionmaker, transaction
 from app.study.models import Participant as ParticipantRow
 from app.study.models import QuerySelection, Study, utcnow
+from app.study.session import conditions
 from tests.web.helpers import ADMIN, SLUG, Participant
 
 ARMS = [

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from app.study import analysis
+from app.study.config import StudyConfig
 from app.study.errors import BadInputError
-from app.study.studies import StudyConfig
+from app.study.research import analysis
 from app.web import admin_forms, charts
 from app.web.admin_forms import config_from_form
 

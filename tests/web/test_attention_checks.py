@@ -6,12 +6,12 @@ import pytest
 from sqlalchemy import select, update
 
 from app.driving.querydb import build_query_database
-from app.study import quality
+from app.study.config import StudyConfig
 from app.study.db import make_sessionmaker, transaction
 from app.study.errors import BadInputError
 from app.study.models import CheckAnswer, Exclusion, PosteriorSnapshot, ShownSubquery
 from app.study.models import Participant as ParticipantRow
-from app.study.studies import StudyConfig
+from app.study.session import checks
 from tests.web.conftest import create_open_study
 from tests.web.helpers import ADMIN, Participant
 
@@ -53,12 +53,12 @@ def expected_of(env, participant_id: str, index: int = 0) -> str:  # noqa: ANN00
 
 
 def test_placement_is_even_and_inside_the_queries() -> None:
-    assert quality.attention_placements(10, 0) == []
-    assert quality.attention_placements(10, 1) == [5]
-    assert quality.attention_placements(10, 3) == [2, 5, 7]
-    assert quality.attention_placements(2, 1) == [1]
-    assert quality.attention_placements(3, 4) == [1, 1, 1, 2]  # more checks than gaps: shared
-    assert quality.attention_placements(1, 2) == []
+    assert checks.attention_placements(10, 0) == []
+    assert checks.attention_placements(10, 1) == [5]
+    assert checks.attention_placements(10, 3) == [2, 5, 7]
+    assert checks.attention_placements(2, 1) == [1]
+    assert checks.attention_placements(3, 4) == [1, 1, 1, 2]  # more checks than gaps: shared
+    assert checks.attention_placements(1, 2) == []
 
 
 def test_a_check_is_shown_after_its_query_and_blocks_the_next_subquery(make_env) -> None:  # noqa: ANN001
@@ -68,7 +68,7 @@ def test_a_check_is_shown_after_its_query_and_blocks_the_next_subquery(make_env)
     state = answer_query(p)
     step = state["step"]
     assert state["phase"] == "learning" and step["kind"] == "check"
-    assert step["check_index"] == 0 and step["question"] == quality.ROAD_QUESTION
+    assert step["check_index"] == 0 and step["question"] == checks.ROAD_QUESTION
     assert step["left"] in "AB" and set(step["options"]) == {"A", "B"}
     expected = expected_of(env, p.id)
     db_query, node = map(int, step["options"]["A"]["id"].split(":")[:2])
@@ -78,7 +78,7 @@ def test_a_check_is_shown_after_its_query_and_blocks_the_next_subquery(make_env)
     assert step["options"][expected]["id"].endswith(":check")
     manoeuvres = {o: c["manoeuvre"] for o, c in step["options"].items()}
     assert manoeuvres[expected] == "drift_shoulder"
-    assert manoeuvres["B" if expected == "A" else "A"] in quality.LANE_KEEPING
+    assert manoeuvres["B" if expected == "A" else "A"] in checks.LANE_KEEPING
     (row,) = rows(env, CheckAnswer, participant_id=p.id)
     assert (row.after_query, row.db_query, row.answer) == (1, db_query, None)
     assert row.shown["left"] == step["left"] and row.shown["question"] == step["question"]
@@ -178,8 +178,8 @@ def test_participants_see_different_checks_drawn_from_their_seed(make_env) -> No
 def test_a_check_never_enters_the_posterior(make_env) -> None:  # noqa: ANN001
     """The posterior after N queries is bit for bit that of a twin without checks."""
     samples = []
-    for checks in (2, 0):
-        env = make_env(attention_checks=checks, n_queries=3)
+    for count in (2, 0):
+        env = make_env(attention_checks=count, n_queries=3)
         p = Participant(env.client(), "twin")
         with transaction(make_sessionmaker(env.engine)) as session:
             session.execute(
@@ -192,7 +192,7 @@ def test_a_check_never_enters_the_posterior(make_env) -> None:  # noqa: ANN001
                 expected = expected_of(env, p.id, state["step"]["check_index"])
                 state = p.ok("checks", check_body(state["step"], expected))
         assert state["phase"] == "rating"
-        assert len(rows(env, CheckAnswer, participant_id=p.id)) == checks
+        assert len(rows(env, CheckAnswer, participant_id=p.id)) == count
         (snap,) = rows(env, PosteriorSnapshot, participant_id=p.id, iteration=3)
         answers = rows(env, ShownSubquery, participant_id=p.id)
         samples.append((snap.samples, snap.weights, [(a.db_query, a.choice) for a in answers]))
@@ -263,7 +263,7 @@ def test_dry_runs_answer_the_checks(make_env) -> None:  # noqa: ANN001
     assert sorted({r["iteration"] for r in report.rows}) == [0, 1, 2, 3]
     people = rows(env, ParticipantRow)
     assert [p.phase for p in people] == ["done", "done"]
-    checks = rows(env, CheckAnswer)
-    attention = [c for c in checks if c.kind == "attention"]
-    assert len(attention) == 4 and all(c.passed for c in checks)
+    shown = rows(env, CheckAnswer)
+    attention = [c for c in shown if c.kind == "attention"]
+    assert len(attention) == 4 and all(c.passed for c in shown)
     assert not rows(env, Exclusion)

@@ -13,12 +13,12 @@ import pytest
 from sqlalchemy import select
 
 from app.study import learning
-from app.study.background import AHEAD, URGENT
+from app.study.config import participant_config
 from app.study.db import make_sessionmaker
 from app.study.learning.runtime import Resources
 from app.study.models import Participant as ParticipantRow
 from app.study.models import RatingItem
-from app.study.studies import participant_config
+from app.study.session.background import AHEAD, URGENT
 from app.web.settings import Settings
 from tests.processes import alive
 from tests.web import conftest

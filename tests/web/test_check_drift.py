@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.study import quality
+from app.study.session import checks
 from tests.web.helpers import Participant
 
 CSS = Path(__file__).resolve().parents[2] / "static" / "css" / "app.css"
@@ -47,9 +47,9 @@ def test_the_check_drift_puts_over_half_the_car_on_the_shoulder_for_a_second(mak
     assert outer.max() <= red + 1e-6  # never over the red dashed road edge onto the grass
     assert not step["options"][expected]["collision"]["any"]
     keep_outer, _ = footprint(step["options"][other])
-    assert keep_outer.max() <= white - quality.MIN_INSIDE + 1e-6  # the other stays in its lane
+    assert keep_outer.max() <= white - checks.MIN_INSIDE + 1e-6  # the other stays in its lane
     # the question and the note name what is drawn
-    assert step["question"] == quality.ROAD_QUESTION and step["note"] == quality.ROAD_NOTE
+    assert step["question"] == checks.ROAD_QUESTION and step["note"] == checks.ROAD_NOTE
     for words in (
         "solid white line",
         "light grey",

@@ -12,13 +12,14 @@ import zipfile
 from sqlalchemy import select
 
 from app.driving.features import FEATURE_NAMES
-from app.study import exports, psychds, quality
 from app.study.db import make_sessionmaker
-from app.study.flow import screen_label
 from app.study.models import CheckAnswer
+from app.study.research import exports, psychds
+from app.study.session import checks
+from app.study.session.flow import screen_label
 from tests.web.helpers import ADMIN, SLUG, Participant
 
-RIGHT = {q.id: q.correct for q in quality.COMPREHENSION}
+RIGHT = {q.id: q.correct for q in checks.COMPREHENSION}
 ONE_WRONG = {**RIGHT, "choose": "fastest"}
 
 
@@ -124,17 +125,17 @@ def test_the_checks_table_has_one_row_per_check_shown(make_env) -> None:  # noqa
     assert {r["participant_id"] for r in rows} == {p.id}
     attention = [r for r in rows if r["check_kind"] == "attention"]
     comprehension_rows = [r for r in rows if r["check_kind"] == "comprehension"]
-    assert len(comprehension_rows) == 2 * len(quality.COMPREHENSION)
+    assert len(comprehension_rows) == 2 * len(checks.COMPREHENSION)
     assert [
         (r["attempt"], r["question"], r["answer"], r["correct"]) for r in comprehension_rows
     ] == [
         (a, q.id, answers[q.id], answers[q.id] == q.correct)
         for a, answers in enumerate((ONE_WRONG, RIGHT))
-        for q in quality.COMPREHENSION
+        for q in checks.COMPREHENSION
     ]
     (a,) = attention
     assert a["check_index"] == 0 and a["attempt"] == 0 and a["after_query"] == 1
-    assert a["question"] == quality.ROAD_QUESTION and a["left"] == check["left"]
+    assert a["question"] == checks.ROAD_QUESTION and a["left"] == check["left"]
     assert (a["expected"], a["answer"], a["correct"]) == (check["expected"], check["choice"], True)
     assert a["expected_on_screen"] == screen_label(check["expected"], check["left"])
     assert a["answer_on_screen"] == screen_label(check["choice"], check["left"])

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 from sqlalchemy import select
 
-from app.study import quality
 from app.study.db import make_sessionmaker
 from app.study.models import CheckAnswer, Exclusion
 from app.study.models import Participant as ParticipantRow
+from app.study.session import checks
 from tests.web.helpers import Participant
 
-RIGHT = {q.id: q.correct for q in quality.COMPREHENSION}
+RIGHT = {q.id: q.correct for q in checks.COMPREHENSION}
 WRONG = {**RIGHT, "choose": "fastest"}
 
 
@@ -38,8 +38,8 @@ def test_right_answers_lead_to_the_practice(make_env) -> None:  # noqa: ANN001
     assert step["kind"] == "instructions"
     comp = step["comprehension"]
     assert (comp["attempt"], comp["attempts"], comp["hints"]) == (0, 2, [])
-    assert [q["id"] for q in comp["questions"]] == [q.id for q in quality.COMPREHENSION]
-    for shown, q in zip(comp["questions"], quality.COMPREHENSION, strict=True):
+    assert [q["id"] for q in comp["questions"]] == [q.id for q in checks.COMPREHENSION]
+    for shown, q in zip(comp["questions"], checks.COMPREHENSION, strict=True):
         assert sorted(o["id"] for o in shown["options"]) == sorted(dict(q.options))
         assert shown["text"] == q.text and "correct" not in str(shown)
     # the instructions cannot be left without the questions
@@ -49,7 +49,7 @@ def test_right_answers_lead_to_the_practice(make_env) -> None:  # noqa: ANN001
     assert state["phase"] == "practice"
     stored = rows(env, CheckAnswer, participant_id=p.id, kind="comprehension")
     assert [(r.check_index, r.answer, r.passed) for r in stored] == [
-        (i, q.correct, True) for i, q in enumerate(quality.COMPREHENSION)
+        (i, q.correct, True) for i, q in enumerate(checks.COMPREHENSION)
     ]
     assert stored[0].shown["attempt"] == 0 and stored[0].shown["options"]
     assert stored[0].events == [{"type": "blur", "t_ms": 5}] and stored[0].rt_ms == 4000
@@ -67,7 +67,7 @@ def test_a_wrong_answer_shows_the_instructions_again_with_a_hint(make_env) -> No
     assert state["phase"] == "instructions" and state["step"]["text"]
     comp = state["step"]["comprehension"]
     assert comp["attempt"] == 1
-    assert comp["hints"] == [next(q.hint for q in quality.COMPREHENSION if q.id == "choose")]
+    assert comp["hints"] == [next(q.hint for q in checks.COMPREHENSION if q.id == "choose")]
     attempt(p, 0, RIGHT, status=409)  # attempt 0 was answered otherwise
     attempt(p, 2, RIGHT, status=409)  # not the current attempt
     state = attempt(p, 1, RIGHT)
@@ -122,8 +122,8 @@ def test_without_the_check_there_are_no_questions(env) -> None:  # noqa: ANN001
 
 def test_options_are_shuffled_per_participant() -> None:
     orders = {
-        tuple(o["id"] for q in quality.comprehension_questions(seed, 0) for o in q["options"])
+        tuple(o["id"] for q in checks.comprehension_questions(seed, 0) for o in q["options"])
         for seed in range(12)
     }
     assert len(orders) > 3
-    assert quality.comprehension_questions(7, 0) == quality.comprehension_questions(7, 0)
+    assert checks.comprehension_questions(7, 0) == checks.comprehension_questions(7, 0)

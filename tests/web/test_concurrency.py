@@ -9,10 +9,10 @@ from contextlib import contextmanager
 import numpy as np
 from sqlalchemy import select
 
+from app.study.config import StudyConfig
 from app.study.db import make_sessionmaker
 from app.study.learning import snapshots
 from app.study.models import PosteriorSnapshot, QuerySelection, ShownSubquery, Study
-from app.study.studies import StudyConfig
 from tests.web.helpers import Participant
 
 S = StudyConfig(query_db="unused").subqueries

@@ -22,12 +22,11 @@ from pathlib import Path
 import httpx
 import pytest
 
-from app.study import studies
+from app.study.config import EDITABLE, StudyConfig
 from app.study.db import make_engine, make_sessionmaker, transaction
 from app.study.learning import posterior as post
 from app.study.learning import snapshots
 from app.study.learning.runtime import Resources, model_spec
-from app.study.studies import StudyConfig
 from tests.web.conftest import Server, create_open_study
 from tests.web.helpers import SLUG
 
@@ -59,7 +58,7 @@ def make_study_db(path: Path, template: Path, query_db: Path, n_ratings: int) ->
             session=session,
             slug=SLUG,
             name="Fault study",
-            config={k: getattr(config, k) for k in studies.EDITABLE},
+            config={k: getattr(config, k) for k in EDITABLE},
         )
     engine.dispose()
     return config

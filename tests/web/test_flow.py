@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from sqlalchemy import select
 
-from app.study import recruitment
+from app.study.config import StudyConfig
 from app.study.models import (
     Participant as ParticipantRow,
 )
@@ -16,7 +16,7 @@ from app.study.models import (
     RatingItem,
     ShownSubquery,
 )
-from app.study.studies import StudyConfig
+from app.study.session import recruitment
 from tests.web.helpers import Participant
 
 PROLIFIC = {"PROLIFIC_PID": "pid-1", "STUDY_ID": "st-9", "SESSION_ID": "se-3"}

@@ -7,6 +7,8 @@ import threading
 import numpy as np
 from sqlalchemy import delete, select, update
 
+from app.study import seeds
+from app.study.config import StudyConfig
 from app.study.db import make_sessionmaker
 from app.study.learning import answered_queries
 from app.study.learning import posterior as post
@@ -14,7 +16,6 @@ from app.study.learning import snapshots as snapshot_rows
 from app.study.learning.runtime import Resources, model_spec
 from app.study.models import Participant as ParticipantRow
 from app.study.models import PosteriorSnapshot, QuerySelection
-from app.study.studies import StudyConfig
 from tests.web.helpers import Participant
 
 
@@ -145,7 +146,7 @@ def replayed_selection(env, participant_id: str, config: StudyConfig, iteration:
     )
     samples, weights = snapshot_rows.samples_of(snap)
     exclude = sorted({*(c.db_query for c in chosen[:iteration]), 0, 1})
-    rng = post.participant_rng(seed, post.PURPOSE_SELECT, iteration)
+    rng = seeds.participant_rng(seed, seeds.PURPOSE_SELECT, iteration)
     return selector.select(samples.astype(float), weights, exclude=exclude, rng=rng).index
 
 

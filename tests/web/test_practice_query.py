@@ -11,8 +11,8 @@ from sqlalchemy.orm import Session
 from app.driving.quality import CLEAR_CHOICE_SHIFT, clear_choice_query
 from app.driving.querydb import QueryDatabase
 from app.driving.sampling import MANOEUVRES
+from app.study.config import AUTO_PRACTICE, StudyConfig, config_of
 from app.study.models import Study
-from app.study.studies import AUTO_PRACTICE, StudyConfig, config_of
 from tests.web.helpers import ADMIN
 
 

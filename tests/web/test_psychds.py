@@ -15,10 +15,10 @@ import zipfile
 import pytest
 from sqlalchemy import select
 
-from app.study import psychds
 from app.study.db import make_sessionmaker
 from app.study.models import Participant as ParticipantRow
 from app.study.models import Study, StudyConfigVersion
+from app.study.research import psychds
 from tests.web.helpers import ADMIN, SLUG, Participant
 
 DATA_RE = re.compile(r"^data/study-[a-zA-Z0-9]+_[a-zA-Z0-9]+_data\.csv$")

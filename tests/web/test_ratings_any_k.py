@@ -12,13 +12,13 @@ from sqlalchemy.orm import Session
 
 from app.driving.quality import RATING_CHECKS, rating_clip_ok
 from app.driving.rating import HELD_FEATURES, plan_rating_item, unit_scale
-from app.study import learning, studies
+from app.study import learning, seeds, studies
+from app.study.config import StudyConfig, config_of, participant_config
 from app.study.errors import BadInputError
 from app.study.learning import posterior as post
 from app.study.learning import steps
 from app.study.learning.runtime import Resources, model_spec
 from app.study.models import Participant as ParticipantRow
-from app.study.studies import StudyConfig, config_of, participant_config
 from tests.web.helpers import ADMIN, Participant, logged_in
 
 COLUMNS = ("item_index", "db_query", "demo_clip", "clips", "variants")
@@ -64,7 +64,7 @@ def test_a_k2_item_is_the_papers_five_as_the_driving_world_plans_it(make_env):
     item = steps.plan_rating_item(work, resources)
     db = resources.query_db(work.config)
     w_hat = unit_scale(post.mean_reward_weights(model_spec(work.config), work.final))
-    rng = post.participant_rng(work.seed, post.PURPOSE_RATING, work.item_index)
+    rng = seeds.participant_rng(work.seed, seeds.PURPOSE_RATING, work.item_index)
     allowed = np.setdiff1d(np.arange(len(db)), work.exclude)
     restarts = work.config.planner_restarts
     expected = plan_rating_item(db, list(w_hat), rng, allowed=allowed, restarts=restarts)

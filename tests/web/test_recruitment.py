@@ -9,11 +9,11 @@ from datetime import timedelta
 from fastapi.testclient import TestClient
 from sqlalchemy import select, update
 
-from app.study import recruitment
+from app.study.config import StudyConfig
 from app.study.db import make_sessionmaker
 from app.study.models import Exclusion, utcnow
 from app.study.models import Participant as ParticipantRow
-from app.study.studies import StudyConfig
+from app.study.session import recruitment
 from app.web.app import create_app
 from tests.web.helpers import ADMIN, SLUG, Participant
 from tests.web.test_preview_pilot import INTERNAL, logged_in, stored

@@ -17,7 +17,7 @@ import httpx
 import pytest
 from sqlalchemy import text
 
-from app.study import studies
+from app.study.config import EDITABLE
 from app.study.db import make_engine, make_sessionmaker, transaction
 from tests.web.conftest import (
     PG_URL_ENV,
@@ -55,7 +55,7 @@ def pg_url(query_db_path: Path) -> Iterator[str]:
             session=session,
             slug=SLUG,
             name="Scale-out study",
-            config={k: getattr(config, k) for k in studies.EDITABLE},
+            config={k: getattr(config, k) for k in EDITABLE},
         )
     engine.dispose()
     try:

@@ -10,8 +10,8 @@ import io
 from sqlalchemy import select, update
 
 from app.study.db import make_sessionmaker
-from app.study.flow import screen_label
 from app.study.models import CheckAnswer, Exclusion, ShownSubquery
+from app.study.session.flow import screen_label
 from tests.web.helpers import ADMIN, SLUG, Participant, logged_in
 
 

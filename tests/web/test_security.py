@@ -16,8 +16,8 @@ import pytest
 from sqlalchemy import event
 from sqlalchemy.exc import OperationalError
 
-from app.study import participants
 from app.study.db import make_engine, make_sessionmaker
+from app.study.session import participants
 from app.web import security
 from app.web.app import create_app
 from app.web.settings import ROOT

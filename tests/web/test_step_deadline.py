@@ -146,10 +146,10 @@ def test_a_bad_step_deadline_is_refused(bad):
 def test_the_deadline_is_the_requests_not_each_steps():
     """A request that spent its deadline on one step does not wait a fresh one for the next
     (the last answer: update and selection, then the first rating item)."""
+    from app.study.config import StudyConfig
     from app.study.learning import steps
     from app.study.learning.runtime import Resources
-    from app.study.learning.turn import Turn
-    from app.study.studies import StudyConfig
+    from app.study.session.turn import Turn
 
     resources = Resources(step_deadline=600.0)
     turn = Turn(None, None, resources, StudyConfig(), deadline_at=time.monotonic() - 1.0)

@@ -7,7 +7,7 @@ import re
 
 import pytest
 
-from app.study import admin
+from app.study.research import admin
 from tests.web.helpers import ADMIN
 from tests.web.test_preview_pilot import draft, logged_in
 

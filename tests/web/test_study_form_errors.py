@@ -7,9 +7,9 @@ import re
 
 import pytest
 
+from app.study.config import StudyConfig
 from app.study.errors import InvalidFieldsError
 from app.study.models import Study
-from app.study.studies import StudyConfig
 from app.web import admin_forms
 from tests.web.helpers import ADMIN, SLUG
 from tests.web.test_preview_pilot import csrf_of, logged_in

@@ -13,14 +13,14 @@ import pytest
 from sqlalchemy import select
 
 from app.driving.features import FEATURE_NAMES
-from app.study import exports
 from app.study.cohort import Cohort
+from app.study.config import config_of
 from app.study.db import make_sessionmaker
 from app.study.learning import snapshots
 from app.study.learning.runtime import model_spec
 from app.study.models import CheckAnswer, Exclusion, PosteriorSnapshot, Rating, RatingItem, Study
 from app.study.models import Participant as ParticipantRow
-from app.study.studies import config_of
+from app.study.research import exports
 from tests.web.helpers import ADMIN, SLUG, Participant
 
 

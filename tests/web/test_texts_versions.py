@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import re
 
-from app.study.admin import EDITABLE_AFTER_START
+from app.study.research.admin import EDITABLE_AFTER_START
 from tests.web.helpers import ADMIN, SLUG, Participant
 from tests.web.test_preview_pilot import csrf_of, logged_in, stored
 

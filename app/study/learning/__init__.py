@@ -1,15 +1,16 @@
-"""The participant's learning turn: answer → posterior → next query or rating item.
+"""The participant's learning steps: answer → posterior → next query or rating item.
 
 | module | holds |
 |---|---|
-| ``turn.py`` | the turn: both locks in order, the commit–work–apply loop (request and background) |
 | ``steps.py`` | pending / compute / apply, on typed rows (no ORM object crosses ``compute``) |
 | ``snapshots.py`` | the PosteriorSnapshot layout: encode, decode, ``samples_of(row)`` |
-| ``posterior.py`` | seeded RNGs, the study prior, the SMC and its recomputation from answers |
+| ``posterior.py`` | the study prior, the SMC and its recomputation from answers |
 | ``runtime.py`` | per-process caches and pools: query databases, selectors, clips, planners |
+| ``inflight.py`` | the steps in flight past a request's deadline |
 
-The package exports the steps; import ``turn`` as ``app.study.learning.turn`` (it reads the
-state, whose module imports the steps).
+The package exports the steps; the turn that runs them (both locks in order, the
+commit–work–apply loop) is ``app.study.session.turn``, above them: nothing here imports the
+session or the researcher's side.
 """
 
 from app.study.learning.snapshots import SNAPSHOT_COLUMNS, SnapshotRow

@@ -1,8 +1,5 @@
-"""A participant's posterior: seeded RNGs, the study prior, the SMC and its recomputation.
-
-Every random draw of a participant comes from ``participant_rng(seed, purpose, *index)``, a
-NumPy Generator seeded by ``SeedSequence([seed, purpose, *index])``, so a session replays.
-"""
+"""A participant's posterior: the study prior, the SMC and its recomputation (its random
+draws from ``app.study.seeds``)."""
 
 from __future__ import annotations
 
@@ -17,16 +14,7 @@ from app.core.priors import PAPER_BOUND, BoundedUniformPrior, GaussianPrior, Pri
 from app.core.samplers import Posterior, SequentialMonteCarlo
 from app.driving.querydb import QueryDatabase
 from app.study.learning import snapshots
-
-PURPOSE_SAMPLER, PURPOSE_SELECT, PURPOSE_SIDE, PURPOSE_RATING, PURPOSE_PRACTICE = 1, 2, 3, 4, 5
-PURPOSE_CONDITION = 6
-PURPOSE_PRIOR = 7  # the prior sample, shared by every participant (not seeded by theirs)
-CHOICES = ("A", "B")
-
-
-def participant_rng(seed: int, purpose: int, *index: int) -> np.random.Generator:
-    """The Generator of one purpose (and iteration) of one participant."""
-    return np.random.default_rng(np.random.SeedSequence([seed, purpose, *index]))
+from app.study.seeds import CHOICES, PURPOSE_PRIOR, PURPOSE_SAMPLER, participant_rng
 
 
 @dataclass

@@ -27,11 +27,11 @@ from app.core.parallel import exit_with_parent
 from app.driving.querydb import QueryDatabase
 from app.driving.warm import warm_up as warm_driving
 from app.study import faults
+from app.study.config import StudyConfig
 from app.study.errors import NotFoundError
 from app.study.learning import posterior as post
 from app.study.learning import snapshots
 from app.study.learning.inflight import InFlight
-from app.study.studies import StudyConfig
 
 
 @dataclass(frozen=True)
@@ -457,7 +457,7 @@ class Resources:
         self._clips: OrderedDict[tuple, dict] = OrderedDict()
         self._clip_cache = clip_cache
         self._lock = threading.Lock()
-        # read-only activity counters for the monitoring heartbeat (app.study.monitoring)
+        # read-only activity counters for the monitoring heartbeat (app.study.research.monitoring)
         self._activity = {"selections_in_flight": 0, "plans_in_flight": 0}
         self._last: dict[str, datetime | None] = {"selection": None, "plan": None}
 

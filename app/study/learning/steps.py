@@ -20,7 +20,8 @@ from sqlalchemy.orm import Session
 
 from app.driving.rating import plan_rating_item as plan_item
 from app.driving.rating import unit_scale
-from app.study import faults
+from app.study import faults, seeds
+from app.study.config import StudyConfig, participant_config
 from app.study.learning import posterior as post
 from app.study.learning import snapshots
 from app.study.learning.runtime import Resources, model_spec
@@ -33,7 +34,6 @@ from app.study.models import (
     ShownSubquery,
     utcnow,
 )
-from app.study.studies import StudyConfig, participant_config
 
 
 @dataclass
@@ -160,7 +160,7 @@ def pending_work(
 
     ``ahead``: instead, the rating item after the one the participant is rating now, if it
     is still to be planned (prepared in the background while they rate, see
-    ``app.study.background``); it is the same item, bit for bit, as one planned when needed.
+    ``app.study.session.background``); it is the same item, bit for bit, as one planned when needed.
     ``config``: the participant's, parsed once per turn (default: parsed here).
     """
     config = config if config is not None else participant_config(participant)
@@ -250,7 +250,7 @@ def compute_update(work: UpdateWork, resources: Resources) -> Result:
     if work.iteration < config.n_queries:
         t0 = time.perf_counter()
         samples, weights = snapshots.samples_of(snapshot)
-        rng = post.participant_rng(work.seed, post.PURPOSE_SELECT, work.iteration)
+        rng = seeds.participant_rng(work.seed, seeds.PURPOSE_SELECT, work.iteration)
         choice = resources.select(  # the prior (iteration 0) is shared: scored once
             config,
             samples.astype(float),
@@ -287,7 +287,7 @@ def rating_item_modes(config: StudyConfig, seed: int, item_index: int) -> list[i
     k, r = config.modes, config.rating_modes
     if r in (0, k):
         return None
-    order = post.participant_rng(seed, post.PURPOSE_RATING, RATING_MODES_STREAM).permutation(k)
+    order = seeds.participant_rng(seed, seeds.PURPOSE_RATING, RATING_MODES_STREAM).permutation(k)
     return sorted(int(order[(item_index * r + t) % k]) for t in range(r))
 
 
@@ -301,7 +301,7 @@ def plan_rating_item(work: RatingWork, resources: Resources) -> RatingItemRow:
     db = resources.query_db(config)
     t0 = time.perf_counter()
     w_hat = unit_scale(post.mean_reward_weights(spec, work.final))  # penalty's scale
-    rng = post.participant_rng(work.seed, post.PURPOSE_RATING, work.item_index)
+    rng = seeds.participant_rng(work.seed, seeds.PURPOSE_RATING, work.item_index)
     modes = rating_item_modes(config, work.seed, work.item_index)
     allowed = np.setdiff1d(np.arange(len(db)), work.exclude)
     item = plan_item(db, list(w_hat), rng, allowed=allowed, modes=modes,
@@ -384,7 +384,7 @@ def new_subquery(
     participant: Participant, query_index: int, subquery: int, db_query: int, context: int
 ) -> ShownSubquery:
     """The row of sub-query ``subquery`` continuing node ``context`` (side drawn from the seed)."""
-    rng = post.participant_rng(participant.seed, post.PURPOSE_SIDE, query_index, subquery)
+    rng = seeds.participant_rng(participant.seed, seeds.PURPOSE_SIDE, query_index, subquery)
     return ShownSubquery(
         participant_id=participant.id,
         query_index=query_index,
@@ -393,6 +393,6 @@ def new_subquery(
         context_node=context,
         node_a=2 * context + 1,
         node_b=2 * context + 2,
-        left=post.CHOICES[int(rng.integers(2))],
+        left=seeds.CHOICES[int(rng.integers(2))],
         shown_at=utcnow(),
     )

@@ -21,10 +21,10 @@ from datetime import UTC, datetime
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.study import exports
 from app.study.cohort import Cohort
 from app.study.learning.runtime import Resources
 from app.study.models import Study, StudyConfigVersion
+from app.study.research import exports
 
 SCHEMA_VERSION = "Psych-DS 0.1.0"
 DATA_FILE_RE = re.compile(r"^study-[a-zA-Z0-9]+_[a-zA-Z0-9]+_data\.csv$")

@@ -12,10 +12,11 @@ import hashlib
 import secrets
 from datetime import UTC, datetime, timedelta
 
-from sqlalchemy import select
+from sqlalchemy import delete, select
 from sqlalchemy.orm import Session, joinedload
 
-from app.study import admin, conditions, recruitment
+from app.study import seeds
+from app.study.config import CLOSED_TEXT, PAUSED_TEXT, config_of
 from app.study.errors import (
     BadInputError,
     ConflictError,
@@ -23,9 +24,21 @@ from app.study.errors import (
     StudyError,
     UnauthorisedError,
 )
-from app.study.learning import posterior as post
-from app.study.models import Participant, ParticipantToken, Study, utcnow
-from app.study.studies import CLOSED_TEXT, PAUSED_TEXT, config_of
+from app.study.models import (
+    CheckAnswer,
+    Exclusion,
+    Participant,
+    ParticipantToken,
+    PosteriorSnapshot,
+    PracticeAnswer,
+    QuerySelection,
+    Rating,
+    RatingItem,
+    ShownSubquery,
+    Study,
+    utcnow,
+)
+from app.study.session import conditions, recruitment
 
 EXTERNAL_ID_KEYS = ("PROLIFIC_PID", "workerId")
 PAUSED_MESSAGE = PAUSED_TEXT  # the defaults of the study's paused_text and closed_text
@@ -217,7 +230,7 @@ def new_participant(
 ) -> Participant:
     """Add a participant (in ``condition``, else one assigned among those of their kind)."""
     seed = secrets.randbits(62)
-    rng = post.participant_rng(seed, post.PURPOSE_CONDITION)
+    rng = seeds.participant_rng(seed, seeds.PURPOSE_CONDITION)
     kind = "preview" if preview else "simulated" if simulated else "pilot" if pilot else "real"
     if condition is None:
         condition = conditions.assign(session=session, study=study, rng=rng, kind=kind)
@@ -288,7 +301,7 @@ def start_preview(
     for old in list(session.scalars(stale)):
         mine = old.study_id == study.id and (old.params or {}).get(PREVIEW_OWNER) == owner_digest
         if mine or _aware(old.created_at) < cutoff:
-            admin.delete_participant(session=session, participant_id=old.id)
+            delete_participant(session=session, participant_id=old.id)
     participant = new_participant(
         session=session,
         study=study,
@@ -303,3 +316,38 @@ def start_preview(
 
 def _aware(moment: datetime) -> datetime:
     return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
+
+
+def get_participant_or_raise(*, session: Session, participant_id: str) -> Participant:
+    """Return the participant with ``participant_id`` or raise NotFoundError."""
+    participant = session.get(Participant, participant_id)
+    if participant is None:
+        raise NotFoundError(f"no participant {participant_id!r}")
+    return participant
+
+
+def delete_participant(*, session: Session, participant_id: str) -> dict[str, int]:
+    """Delete every row of a participant (GDPR erasure); return the rows deleted per table."""
+    participant = get_participant_or_raise(session=session, participant_id=participant_id)
+    item_ids = select(RatingItem.id).where(RatingItem.participant_id == participant.id)
+    deleted = {"ratings": _delete(session, delete(Rating).where(Rating.item_id.in_(item_ids)))}
+    for model in (
+        Exclusion,
+        CheckAnswer,
+        RatingItem,
+        PosteriorSnapshot,
+        ShownSubquery,
+        QuerySelection,
+        PracticeAnswer,
+        ParticipantToken,
+    ):
+        stmt = delete(model).where(model.participant_id == participant.id)
+        deleted[model.__tablename__] = _delete(session, stmt)
+    session.delete(participant)
+    session.flush()
+    deleted["participants"] = 1
+    return deleted
+
+
+def _delete(session: Session, stmt) -> int:  # noqa: ANN001
+    return int(session.execute(stmt).rowcount or 0)

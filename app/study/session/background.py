@@ -1,6 +1,6 @@
 """Rating items planned ahead in the background (opt-in: ``RDYN_BACKGROUND_PLANNING=true``).
 
-The item a participant needs now is planned in their request (``learning.turn.Turn.settle``:
+The item a participant needs now is planned in their request (``session.turn.Turn.settle``:
 about 0.1-0.2 s of CPU with the compiled planner), so the last learning answer's response
 carries the first item (or, past ``RDYN_STEP_DEADLINE``, in a thread of
 ``learning.inflight``, whose step this planner joins instead of planning it again). With
@@ -9,7 +9,7 @@ rating answer finds the next item stored; and an item whose planning
 failed in the request is retried here first (*urgent*: the participant sees ``preparing``).
 ``BackgroundPlanner`` keeps a priority queue of participants, urgent before ahead; its threads
 hand the numerical work to the planner process (``Resources.plan``; the read–plan–store order
-is ``learning.turn.prepare_rating_item``'s), and each participant is planned by one thread at a
+is ``session.turn.prepare_rating_item``'s), and each participant is planned by one thread at a
 time. The queue is per process, so the default configuration runs without it (stateless: any
 number of server processes on one PostgreSQL, docs/deployment.md).
 
@@ -28,8 +28,8 @@ from datetime import UTC, datetime
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.study.learning import turn
 from app.study.learning.runtime import Resources
+from app.study.session import turn
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """A participant's turn: the locks, in their order, and the commit–work–apply loop.
 
 The one place that says in what order an action and its numerical follow-up run, used by the
-request path (``app.web.deps.Actor``) and by background planning (``app.study.background``):
+request path (``app.web.deps.Actor``) and by background planning (``app.study.session.background``):
 
 1. take the participant's per-process lock (``ParticipantLocks``: threads of one process queue
    here), then the database-wide lock (``db.participant_lock``: PostgreSQL advisory lock; on
@@ -27,13 +27,14 @@ from dataclasses import dataclass
 
 from sqlalchemy.orm import Session, joinedload, sessionmaker
 
-from app.study import faults, flow
+from app.study import faults
+from app.study.config import StudyConfig, participant_config
 from app.study.db import participant_lock
 from app.study.learning import steps
 from app.study.learning.runtime import Resources
 from app.study.models import Participant
-from app.study.state import get_state
-from app.study.studies import StudyConfig, participant_config
+from app.study.session import flow
+from app.study.session.state import get_state
 
 log = logging.getLogger(__name__)
 

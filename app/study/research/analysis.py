@@ -23,11 +23,11 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.study.cohort import REAL, Cohort, cohort_filter, completion_counts, is_completed
+from app.study.config import config_of, participant_config
 from app.study.learning import posterior as post
 from app.study.learning import snapshot_row
 from app.study.learning.runtime import Resources, model_spec
 from app.study.models import Exclusion, Participant, Rating, RatingItem, ShownSubquery, Study
-from app.study.studies import config_of, participant_config
 
 MAX_MODES = 6  # StudyConfig.modes' bound
 

@@ -12,10 +12,10 @@ import json
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.study import exclusions, faults, quality
+from app.study import exclusions, faults, seeds
+from app.study.config import StudyConfig, participant_config
 from app.study.errors import BadInputError, ConflictError, OutOfTurnError
 from app.study.learning import finish, new_subquery
-from app.study.learning import posterior as post
 from app.study.models import (
     CheckAnswer,
     Participant,
@@ -25,7 +25,7 @@ from app.study.models import (
     ShownSubquery,
     utcnow,
 )
-from app.study.studies import StudyConfig, participant_config
+from app.study.session import checks
 
 MAX_EVENTS_BYTES = 64_000
 ENDED = ("screened_out", "timed_out")  # sessions that ended early: no action changes them
@@ -59,8 +59,8 @@ def consent(*, session: Session, participant: Participant, agree: bool) -> None:
 
 def practice_left(participant: Participant) -> str:
     """The side on which option A of the practice sub-query is drawn."""
-    rng = post.participant_rng(participant.seed, post.PURPOSE_PRACTICE)
-    return post.CHOICES[int(rng.integers(2))]
+    rng = seeds.participant_rng(participant.seed, seeds.PURPOSE_PRACTICE)
+    return seeds.CHOICES[int(rng.integers(2))]
 
 
 def screen_label(option: str, left: str) -> str:
@@ -168,7 +168,7 @@ def answer(
         done = answered_query_count(
             session=session, participant_id=participant.id, s=config.subqueries
         )
-        due = quality.due_attention_index(
+        due = checks.due_attention_index(
             session=session, participant=participant, config=config, done=done
         )
         if due is not None:
@@ -243,7 +243,7 @@ def answered_query_count(*, session: Session, participant_id: str, s: int) -> in
     return int(session.scalar(stmt) or 0)
 
 
-# --- data quality: checks, screening out, flags (app.study.quality) -------------------------
+# --- data quality: checks, screening out, flags (app.study.session.checks) ---------------
 
 
 def screen_out(
@@ -252,13 +252,13 @@ def screen_out(
     """Apply the failure rule of a check of ``kind`` (attention or comprehension):
     ``screen_out`` ends the session (phase ``screened_out``), ``flag`` lets it go on with a
     flag; either way the participant is excluded by the check's rule."""
-    rule = quality.CHECK_RULES[kind]
+    rule = checks.CHECK_RULES[kind]
     how = config.attention_fail if kind == "attention" else config.comprehension_fail
     if how == "screen_out":
         participant.phase = "screened_out"
         participant.finished_at = utcnow()
     else:
-        quality.add_flag(participant, rule, reason)
+        checks.add_flag(participant, rule, reason)
     exclusions.exclude_by_rule(session=session, participant=participant, rule=rule, reason=reason)
 
 
@@ -288,7 +288,7 @@ def answer_check(
         raise _phase_error(participant, "answering an attention check")
     config = participant_config(participant)
     done = answered_query_count(session=session, participant_id=participant.id, s=config.subqueries)
-    due = quality.due_attention_index(
+    due = checks.due_attention_index(
         session=session, participant=participant, config=config, done=done
     )
     if due != check_index:
@@ -296,7 +296,7 @@ def answer_check(
             f"attention check {check_index} is not the current one (current: {due})"
         )
     check_events(events)
-    row = quality.shown_attention_check(
+    row = checks.shown_attention_check(
         session=session, db=db, participant=participant, config=config, index=check_index
     )
     row.answer, row.passed = choice, choice == row.expected
@@ -317,7 +317,7 @@ def answer_check(
 
 def comprehension_attempts(*, session: Session, participant_id: str) -> int:
     """How many attempts at the comprehension questions the participant has made."""
-    rows = quality.answered_checks(
+    rows = checks.answered_checks(
         session=session, participant_id=participant_id, kind="comprehension"
     )
     return len({r.shown.get("attempt") for r in rows})
@@ -337,7 +337,7 @@ def answer_comprehension(
     config = participant_config(participant)
     made = comprehension_attempts(session=session, participant_id=participant.id)
     if attempt < made:
-        rows = quality.answered_checks(
+        rows = checks.answered_checks(
             session=session, participant_id=participant.id, kind="comprehension"
         )
         given = {r.shown["question"]: r.answer for r in rows if r.shown.get("attempt") == attempt}
@@ -348,18 +348,18 @@ def answer_comprehension(
         raise _phase_error(participant, "answering the comprehension questions")
     if attempt != made:
         raise OutOfTurnError(f"comprehension attempt {attempt} is not the current one ({made})")
-    quality.check_comprehension_answers(answers)
+    checks.check_comprehension_answers(answers)
     check_events(events)
-    shown = {q["id"]: q for q in quality.comprehension_questions(participant.seed, attempt)}
+    shown = {q["id"]: q for q in checks.comprehension_questions(participant.seed, attempt)}
     wrong = []
-    for i, q in enumerate(quality.COMPREHENSION):
+    for i, q in enumerate(checks.COMPREHENSION):
         passed = answers[q.id] == q.correct
         wrong += [] if passed else [q.id]
         session.add(
             CheckAnswer(
                 participant_id=participant.id,
                 kind="comprehension",
-                check_index=attempt * len(quality.COMPREHENSION) + i,
+                check_index=attempt * len(checks.COMPREHENSION) + i,
                 shown={"attempt": attempt, "question": q.id, **shown[q.id]},
                 expected=q.correct,
                 answer=answers[q.id],
@@ -386,17 +386,17 @@ def answer_comprehension(
 
 
 def refresh_flags(*, session: Session, participant: Participant, config: StudyConfig) -> None:
-    """Recompute the participant's suspicious-pattern flags (``quality.compute_flags``) from
+    """Recompute the participant's suspicious-pattern flags (``checks.compute_flags``) from
     their answers and trial events; with ``flags_exclude`` = yes a new flag excludes them."""
     stmt = select(ShownSubquery).where(ShownSubquery.participant_id == participant.id)
     answers = list(session.scalars(stmt))
     items = rating_items(session=session, participant_id=participant.id)
-    checks = session.scalars(
+    check_trials = session.scalars(
         select(CheckAnswer.events).where(CheckAnswer.participant_id == participant.id)
     )
-    trials = [a.events for a in answers] + [i.events for i in items] + list(checks)
-    raised = quality.compute_flags(answers=answers, trial_events=trials, config=config)
-    fresh = quality.set_flags(participant, raised, rules=quality.FLAG_RULES)
+    trials = [a.events for a in answers] + [i.events for i in items] + list(check_trials)
+    raised = checks.compute_flags(answers=answers, trial_events=trials, config=config)
+    fresh = checks.set_flags(participant, raised, rules=checks.FLAG_RULES)
     if config.flags_exclude == "yes":
         for flag in raised:
             if flag["flag"] in fresh:

@@ -43,13 +43,11 @@ from app.driving.querydb import QueryDatabase
 from app.driving.sampling import MANOEUVRES
 from app.driving.scenarios import FAMILIES
 from app.driving.tree import level, node_label
+from app.study import seeds
+from app.study.config import StudyConfig
 from app.study.errors import BadInputError
-from app.study.learning import posterior as post
 from app.study.models import CheckAnswer, Participant, ShownSubquery, utcnow
-from app.study.studies import StudyConfig
 
-PURPOSE_ATTENTION = 101  # participant_rng purposes of the checks (apart from learning's)
-PURPOSE_COMPREHENSION = 102
 LANE_KEEPING = ("keep_lane", "speed_up", "brake", "follow")
 """Manoeuvres that keep the lane: the other option of an attention check."""
 ROAD_QUESTION = "Which car drives over the solid white line onto the grey shoulder?"
@@ -191,14 +189,14 @@ def attention_content(db: QueryDatabase, seed: int, check_index: int) -> dict:
     """What attention check ``check_index`` of the participant with ``seed`` shows:
     ``{"db_query", "context", "nodes", "left", "question", "expected"}``."""
     pairs = check_pairs(db)
-    order = post.participant_rng(seed, PURPOSE_ATTENTION).permutation(len(pairs))
+    order = seeds.participant_rng(seed, seeds.PURPOSE_ATTENTION).permutation(len(pairs))
     pair = pairs[int(order[check_index % len(pairs)])]
-    side = post.participant_rng(seed, PURPOSE_ATTENTION, check_index + 1).integers(2)
+    side = seeds.participant_rng(seed, seeds.PURPOSE_ATTENTION, check_index + 1).integers(2)
     return {
         "db_query": pair.db_query,
         "context": pair.context,
         "nodes": {"A": 2 * pair.context + 1, "B": 2 * pair.context + 2},
-        "left": post.CHOICES[int(side)],
+        "left": seeds.CHOICES[int(side)],
         "question": ROAD_QUESTION,
         "expected": pair.expected,
     }
@@ -314,7 +312,7 @@ COMPREHENSION = (
 def comprehension_questions(seed: int, attempt: int) -> list[dict]:
     """The questions as shown on attempt ``attempt`` (options shuffled per participant and
     attempt): ``[{"id", "text", "options": [{"id", "text"}]}]``."""
-    rng = post.participant_rng(seed, PURPOSE_COMPREHENSION, attempt)
+    rng = seeds.participant_rng(seed, seeds.PURPOSE_COMPREHENSION, attempt)
     out = []
     for q in COMPREHENSION:
         order = rng.permutation(len(q.options))
@@ -480,66 +478,3 @@ def add_flag(participant: Participant, flag: str, detail: str) -> None:
         *(participant.flags or []),
         {"flag": flag, "detail": detail, "at": utcnow().isoformat()},
     ]
-
-
-# --- the study's data-quality summary (dashboard and its JSON twin) ---------------------------
-
-
-def study_summary(*, session: Session, study: object) -> dict:
-    """Flagged sessions with their flags (every kind but preview, each with its kind) and the
-    check pass rates of the study's real participants (pilot and simulated ones would blur
-    them; excluded ones are included, since a failed check excludes).
-
-    ``checks.attention``: per check index, answered and passed; ``checks.comprehension``:
-    participants who answered, passed at the first attempt, passed at all.
-    """
-    from app.study.cohort import kind_of  # the study layer's one rule of who is what
-
-    stmt = select(Participant).where(
-        Participant.study_id == study.id, Participant.preview.is_(False)
-    )
-    people = {p.id: p for p in session.scalars(stmt.order_by(Participant.created_at))}
-    flagged = [
-        {
-            "participant_id": p.id,
-            "external_id": p.external_id,
-            "kind": kind_of(p),
-            "phase": p.phase,
-            "flags": [f for f in p.flags or [] if isinstance(f, dict)],
-        }
-        for p in people.values()
-        if p.flags
-    ]
-    rows = session.scalars(
-        select(CheckAnswer).where(
-            CheckAnswer.participant_id.in_([i for i, p in people.items() if kind_of(p) == "real"]),
-            CheckAnswer.answer.is_not(None),
-        )
-    )
-    attention: dict[int, dict] = {}
-    comprehension: dict[str, dict] = {}
-    for row in rows:
-        if row.kind == "attention":
-            entry = attention.setdefault(row.check_index, {"answered": 0, "passed": 0})
-            entry["answered"] += 1
-            entry["passed"] += int(bool(row.passed))
-        else:
-            entry = comprehension.setdefault(row.participant_id, {})
-            entry.setdefault(row.shown.get("attempt", 0), []).append(bool(row.passed))
-    first = sum(1 for a in comprehension.values() if all(a.get(0, [False])))
-    ever = sum(1 for a in comprehension.values() if any(all(v) for v in a.values()))
-    return {
-        "flagged": flagged,
-        "checks": {
-            "attention": [
-                {"check_index": i, **v, "pass_rate": v["passed"] / v["answered"]}
-                for i, v in sorted(attention.items())
-            ],
-            "comprehension": {
-                "answered": len(comprehension),
-                "passed_first_attempt": first,
-                "passed": ever,
-                "pass_rate": ever / len(comprehension) if comprehension else None,
-            },
-        },
-    }

@@ -4,17 +4,17 @@ from __future__ import annotations
 
 from sqlalchemy.orm import Session
 
-from app.study import quality, recruitment
-from app.study.flow import (
+from app.study.config import StudyConfig, participant_config
+from app.study.learning.runtime import Resources
+from app.study.models import Participant
+from app.study.session import checks, recruitment
+from app.study.session.flow import (
     answered_query_count,
     comprehension_attempts,
     current_subquery,
     practice_left,
     rating_items,
 )
-from app.study.learning.runtime import Resources
-from app.study.models import Participant
-from app.study.studies import StudyConfig, participant_config
 
 RATING_PROMPT = "I would like to ride this car."
 
@@ -147,25 +147,25 @@ def _attention_step(
     session: Session, resources: Resources, config: StudyConfig, participant: Participant, done: int
 ) -> dict | None:
     """The due attention check (its row is stored when first shown), or None."""
-    index = quality.due_attention_index(
+    index = checks.due_attention_index(
         session=session, participant=participant, config=config, done=done
     )
     if index is None:
         return None
     db = resources.query_db(config)
-    row = quality.shown_attention_check(
+    row = checks.shown_attention_check(
         session=session, db=db, participant=participant, config=config, index=index
     )
     shown = row.shown
     options = {o: resources.clip(config, row.db_query, n) for o, n in shown["nodes"].items()}
-    options[row.expected] = quality.check_drift_clip(
+    options[row.expected] = checks.check_drift_clip(
         db, row.db_query, shown["context"], row.expected
     )
     return {
         "kind": "check",
         "check_index": index,
         "question": shown["question"],
-        "note": quality.ROAD_NOTE,
+        "note": checks.ROAD_NOTE,
         "context": resources.clip(config, row.db_query, shown["context"]),
         "options": options,
         "left": shown["left"],
@@ -176,16 +176,16 @@ def _comprehension(session: Session, config: StudyConfig, participant: Participa
     """The comprehension questions of the next attempt, and the hints of the last one's
     wrong answers."""
     attempt = comprehension_attempts(session=session, participant_id=participant.id)
-    rows = quality.answered_checks(
+    rows = checks.answered_checks(
         session=session, participant_id=participant.id, kind="comprehension"
     )
     wrong = {
         r.shown["question"] for r in rows if r.shown.get("attempt") == attempt - 1 and not r.passed
     }
-    hints = [q.hint for q in quality.COMPREHENSION if q.id in wrong]
+    hints = [q.hint for q in checks.COMPREHENSION if q.id in wrong]
     return {
         "attempt": attempt,
         "attempts": config.comprehension_attempts,
-        "questions": quality.comprehension_questions(participant.seed, attempt),
+        "questions": checks.comprehension_questions(participant.seed, attempt),
         "hints": hints,
     }

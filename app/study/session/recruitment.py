@@ -24,11 +24,11 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.driving.dynamics import DT, STEPS
-from app.study import conditions
 from app.study.cohort import REAL, cohort_filter
+from app.study.config import StudyConfig, config_of
 from app.study.errors import StudyError
 from app.study.models import Exclusion, Participant, Study, utcnow
-from app.study.studies import StudyConfig, config_of
+from app.study.session import conditions
 
 CLIP_SECONDS = STEPS * DT  # one segment's clip at normal speed
 DECISION_SECONDS = 5.0  # choosing between two watched options

@@ -17,12 +17,21 @@ from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
-from sqlalchemy import delete, func, select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.core.priors import GaussianPrior
 from app.driving.quality import clear_choice_query
 from app.study.cohort import is_completed, is_excluded_clause, kind_clause, kind_of
+from app.study.config import (
+    AUTO_PRACTICE,
+    CONFIG_VERSION,
+    EDITABLE,
+    SETTINGS,
+    StudyConfig,
+    config_of,
+    field_error,
+)
 from app.study.errors import (
     BadInputError,
     ConflictError,
@@ -34,32 +43,16 @@ from app.study.errors import (
 from app.study.learning import snapshot_row, snapshots
 from app.study.learning.runtime import QueryDbPolicy, Resources, model_spec
 from app.study.models import (
-    CheckAnswer,
-    Exclusion,
     Participant,
-    ParticipantToken,
     PosteriorSnapshot,
-    PracticeAnswer,
-    QuerySelection,
-    Rating,
-    RatingItem,
-    ShownSubquery,
     Study,
     StudyConfigVersion,
     utcnow,
 )
-from app.study.quality import check_query_db as check_attention_db
-from app.study.recruitment import new_pilot_key
-from app.study.studies import (
-    AUTO_PRACTICE,
-    CONFIG_VERSION,
-    EDITABLE,
-    SETTINGS,
-    StudyConfig,
-    config_of,
-    field_error,
-    get_or_raise,
-)
+from app.study.session.checks import check_query_db as check_attention_db
+from app.study.session.participants import get_participant_or_raise
+from app.study.session.recruitment import new_pilot_key
+from app.study.studies import get_or_raise
 
 SLUG_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 ACTIONS = {"open": "open", "pause": "paused", "close": "closed"}
@@ -510,14 +503,6 @@ def set_status(*, session: Session, slug: str, action: str) -> Study:
     return study
 
 
-def get_participant_or_raise(*, session: Session, participant_id: str) -> Participant:
-    """Return the participant with ``participant_id`` or raise NotFoundError."""
-    participant = session.get(Participant, participant_id)
-    if participant is None:
-        raise NotFoundError(f"no participant {participant_id!r}")
-    return participant
-
-
 def participant_posterior(
     *, session: Session, participant_id: str, iteration: int | None = None
 ) -> dict:
@@ -548,30 +533,3 @@ def participant_posterior(
         "diagnostics": row.diagnostics,
         "seconds": row.seconds,
     }
-
-
-def delete_participant(*, session: Session, participant_id: str) -> dict[str, int]:
-    """Delete every row of a participant (GDPR erasure); return the rows deleted per table."""
-    participant = get_participant_or_raise(session=session, participant_id=participant_id)
-    item_ids = select(RatingItem.id).where(RatingItem.participant_id == participant.id)
-    deleted = {"ratings": _delete(session, delete(Rating).where(Rating.item_id.in_(item_ids)))}
-    for model in (
-        Exclusion,
-        CheckAnswer,
-        RatingItem,
-        PosteriorSnapshot,
-        ShownSubquery,
-        QuerySelection,
-        PracticeAnswer,
-        ParticipantToken,
-    ):
-        stmt = delete(model).where(model.participant_id == participant.id)
-        deleted[model.__tablename__] = _delete(session, stmt)
-    session.delete(participant)
-    session.flush()
-    deleted["participants"] = 1
-    return deleted
-
-
-def _delete(session: Session, stmt) -> int:  # noqa: ANN001
-    return int(session.execute(stmt).rowcount or 0)

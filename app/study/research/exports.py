@@ -20,10 +20,9 @@ from sqlalchemy import select, tuple_
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.driving.querydb import QueryDatabase
-from app.study import admin
 from app.study.cohort import REAL, Cohort, cohort_filter, is_completed, kind_of
+from app.study.config import config_of, participant_config
 from app.study.errors import BadInputError, NotFoundError
-from app.study.flow import screen_label
 from app.study.learning import snapshots
 from app.study.learning.runtime import Resources, model_spec
 from app.study.models import (
@@ -37,7 +36,8 @@ from app.study.models import (
     ShownSubquery,
     Study,
 )
-from app.study.studies import config_of, participant_config
+from app.study.research import admin
+from app.study.session.flow import screen_label
 
 KINDS = ("participants", "subqueries", "ratings", "posteriors", "events", "summary", "checks")
 LONG_KINDS = KINDS[:4]  # the dashboard's long-format exports, as before issue 12

@@ -10,8 +10,8 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.study import admin, analysis, exports, flow, monitoring, recruitment
 from app.study.cohort import Cohort, cohort_filter, is_completed, kind_of
+from app.study.config import StudyConfig, config_of, participant_config
 from app.study.errors import NotFoundError
 from app.study.learning import snapshots
 from app.study.learning.runtime import Resources, model_spec
@@ -24,7 +24,8 @@ from app.study.models import (
     ShownSubquery,
     Study,
 )
-from app.study.studies import StudyConfig, config_of, participant_config
+from app.study.research import admin, analysis, exports, monitoring
+from app.study.session import flow, recruitment
 
 STATES = admin.STATES  # started … completed, declined, screened_out, timed_out, abandoned
 EXPORTS = ("participants", "subqueries", "ratings", "posteriors")  # long format
@@ -218,7 +219,7 @@ def cohort_query(cohort: Cohort | None) -> str:
 def _mark_timed_out(session: Session, study: Study, now: datetime) -> None:
     """Let the recruitment rules mark sessions over the time limit (helper module; optional)."""
     try:
-        from app.study import recruitment
+        from app.study.session import recruitment
     except ImportError:  # pragma: no cover - before the recruitment module exists
         return
     mark = getattr(recruitment, "mark_timed_out", None)

@@ -25,6 +25,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.study.cohort import Cohort, cohort_filter, kind_of
+from app.study.config import config_of
 from app.study.models import (
     CheckAnswer,
     Participant,
@@ -36,7 +37,6 @@ from app.study.models import (
     WorkerHeartbeat,
     utcnow,
 )
-from app.study.studies import config_of
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,1 @@
+"""The participant's session: the flow, its state, joining, checks and the turn."""
