@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     cpu: dict[str, list[float]] = defaultdict(list)
     timed(steps, "compute_update", "whole job (update + selection)", cpu)
     timed(post, "advance", "SMC update", cpu)
-    timed(runtime.Resources, "select", "query selection", cpu)
+    timed(runtime.LearningRuntime, "select", "query selection", cpu)
     with tempfile.TemporaryDirectory(prefix="rdyn-job-") as tmp:
         url = f"sqlite:///{tmp}/bench.sqlite3"
         config = {

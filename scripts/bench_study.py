@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from app.study import migrate
 from app.study.db import make_engine, make_sessionmaker, transaction
-from app.study.learning.runtime import Resources
+from app.study.learning.runtime import LearningRuntime
 from app.study.research import admin
 
 
@@ -14,7 +14,7 @@ def open_study(url: str, config: dict, slug: str = "bench") -> None:
     through the API's validated path (it reads the query database)."""
     migrate.upgrade(url)
     engine = make_engine(url)
-    resources = Resources()
+    resources = LearningRuntime()
     try:
         with transaction(make_sessionmaker(engine)) as session:
             admin.create_study(

@@ -5,7 +5,7 @@ numba compiles a function on its first call, or loads it from its cache beside t
 costs a new process about a second. ``warm_up`` calls every compiled entry point of
 ``app.driving.rollout`` once, on the argument types production uses: ``make run`` and
 ``make test`` call it through ``scripts/warm_numba.py`` (so the cache is full), and the server
-calls it in itself and in its planner processes at start-up (``Resources.warm_up``), so no
+calls it in itself and in its planner processes at start-up (``LearningRuntime.warm_up``), so no
 participant's request pays either. Before issue 27 the planner's fallback path
 (``BatchObjective.__call__``) and the clips' ``contacts`` were left out: the first rating
 item that needed the fallback after an install compiled it inside a request (8-34 s).

@@ -7,7 +7,8 @@ import json
 from dataclasses import MISSING, dataclass, field, fields, replace
 from urllib.parse import urlsplit
 
-from app.core.acquisition import METHODS
+from app.core.acquisition import METHODS, Screening
+from app.core.model import ModelSpec, transition_prior
 from app.study.errors import FieldError, InvalidFieldsError
 from app.study.models import Participant, Study
 
@@ -410,6 +411,22 @@ class StudyConfig:
                 return replace(self, **overrides)
         return self
 
+    def model_spec(self) -> ModelSpec:
+        """The ModelSpec of the study (d = 5 driving features)."""
+        G = transition_prior(self.transition_prior, self.modes)
+        return ModelSpec.create(self.modes, 5, self.subqueries, G)
+
+    def screening(self) -> Screening | None:
+        """The two-stage selection, or None to score every query on every sample."""
+        if self.screen_particles <= 0:
+            return None
+        return Screening(self.screen_particles, self.screen_candidates)
+
+    def first_query_pool_size(self) -> int:
+        """How many of the best queries under the shared prior the first query is drawn
+        from (``first_query_pool``; 1 when unset)."""
+        return int(self.first_query_pool or 1)
+
     @classmethod
     def from_json(cls, data: dict) -> StudyConfig:
         """Rebuild a config stored by ``asdict``; unknown keys are kept in ``extra``."""
@@ -516,8 +533,6 @@ def _rating_modes_errors(config: StudyConfig, bad: set[str]) -> list[FieldError]
 
 
 def _transition_prior_errors(config: StudyConfig, bad: set[str]) -> list[FieldError]:
-    from app.core.model import transition_prior
-
     G = config.transition_prior
 
     def error(problem: str) -> list[FieldError]:

@@ -15,6 +15,7 @@ from app.study import studies
 from app.study.errors import NotFoundError
 from app.study.models import Study
 from app.study.research import admin, exports, monitoring, psychds
+from app.study.session import participants
 from app.web import dryrun
 from app.web.admin_schemas import (
     CohortDep,
@@ -166,7 +167,7 @@ def participant_posterior(
 @router.delete("/participants/{participant_id}")
 def delete_participant(participant_id: str, session: SessionDep) -> dict:
     """Delete all of a participant's data (GDPR erasure)."""
-    deleted = admin.delete_participant(session=session, participant_id=participant_id)
+    deleted = participants.delete_participant(session=session, participant_id=participant_id)
     return {"deleted": deleted}
 
 

@@ -16,7 +16,7 @@ from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Resp
 from app.study import studies
 from app.study.cohort import Cohort
 from app.study.research import admin, analysis, dashboard
-from app.study.session import recruitment
+from app.study.session import participants, recruitment
 from app.web import admin_figures, admin_forms, auth
 from app.web.admin_schemas import CohortDep
 from app.web.deps import SessionDep
@@ -256,7 +256,7 @@ def analysis_page(
 
 
 def _participant(request: Request, session: SessionDep, pid: str, iteration: int | None) -> dict:
-    participant = admin.get_participant_or_raise(session=session, participant_id=pid)
+    participant = participants.get_participant_or_raise(session=session, participant_id=pid)
     return dashboard.participant_detail(
         session=session,
         participant=participant,
@@ -299,7 +299,7 @@ def participant_clip(
     request: Request, pid: str, db_query: int, node: int, _: auth.AdminPageDep, session: SessionDep
 ) -> dict:
     """The clip of one node of a query the participant was shown (for replay)."""
-    participant = admin.get_participant_or_raise(session=session, participant_id=pid)
+    participant = participants.get_participant_or_raise(session=session, participant_id=pid)
     return dashboard.shown_clip(
         session=session,
         participant=participant,
@@ -319,7 +319,7 @@ def delete_participant(
 ) -> RedirectResponse:
     """Delete all of a participant's data (GDPR) and go back to their study."""
     auth.verify_csrf(request, csrf_token)
-    participant = admin.get_participant_or_raise(session=session, participant_id=pid)
+    participant = participants.get_participant_or_raise(session=session, participant_id=pid)
     slug = participant.study.slug
-    admin.delete_participant(session=session, participant_id=pid)
+    participants.delete_participant(session=session, participant_id=pid)
     return RedirectResponse(f"/admin/studies/{slug}?deleted=1", status_code=303)

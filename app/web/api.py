@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request, Response
 
 from app.study import studies
-from app.study.config import config_of, participant_config
+from app.study.config import config_of
 from app.study.errors import NotFoundError
 from app.study.models import Study
 from app.study.session import flow, participants, recruitment
@@ -96,8 +96,7 @@ def join_study(
 @router.get("/participant/state")
 def read_state(actor: ActorDep) -> dict:
     """Return the participant's phase, progress and pending step."""
-    with actor.turn():
-        return actor.settle()
+    return actor.act()
 
 
 @router.post("/participant/heartbeat", status_code=204)
@@ -110,9 +109,7 @@ def heartbeat(actor: ActorDep) -> Response:  # noqa: ARG001 - authenticating is 
 @router.post("/participant/consent")
 def give_consent(body: ConsentIn, actor: ActorDep) -> dict:
     """Record consent or its refusal and return the new state."""
-    with actor.turn() as participant:
-        flow.consent(session=actor.session, participant=participant, agree=body.agree)
-        return actor.settle()
+    return actor.act(flow.consent, agree=body.agree)
 
 
 @router.post("/participant/advance")
@@ -120,76 +117,55 @@ def advance(actor: ActorDep, body: AdvanceIn | None = None) -> dict:
     """Leave the instructions or the practice sub-query and return the new state."""
     body = body or AdvanceIn()
     rt_ms = None if body.rt_ms is None else round(body.rt_ms)
-    with actor.turn() as participant:
-        flow.advance(
-            session=actor.session,
-            participant=participant,
-            choice=body.choice,
-            rt_ms=rt_ms,
-            events=body.events,
-        )
-        return actor.settle()
+    return actor.act(flow.advance, choice=body.choice, rt_ms=rt_ms, events=body.events)
 
 
 @router.post("/participant/answers")
 def answer(body: AnswerIn, actor: ActorDep) -> dict:
     """Record the answer to the current sub-query and return the new state."""
-    with actor.turn() as participant:
-        flow.answer(
-            session=actor.session,
-            participant=participant,
-            query_index=body.query_index,
-            subquery=body.subquery,
-            choice=body.choice,
-            rt_ms=round(body.rt_ms),
-            replays=body.replays,
-            events=body.events,
-        )
-        return actor.settle()
+    return actor.act(
+        flow.answer,
+        query_index=body.query_index,
+        subquery=body.subquery,
+        choice=body.choice,
+        rt_ms=round(body.rt_ms),
+        replays=body.replays,
+        events=body.events,
+    )
 
 
 @router.post("/participant/ratings")
 def rate(body: RatingIn, actor: ActorDep) -> dict:
     """Record the ratings of the current rating item and return the new state."""
-    with actor.turn() as participant:
-        flow.rate(
-            session=actor.session,
-            participant=participant,
-            item_index=body.item_index,
-            ratings=body.ratings,
-            rt_ms=round(body.rt_ms),
-            events=body.events,
-        )
-        return actor.settle()
+    return actor.act(
+        flow.rate,
+        item_index=body.item_index,
+        ratings=body.ratings,
+        rt_ms=round(body.rt_ms),
+        events=body.events,
+    )
 
 
 @router.post("/participant/checks")
 def answer_check(body: CheckIn, actor: ActorDep) -> dict:
     """Record the answer to the due attention check and return the new state."""
-    with actor.turn() as participant:
-        db = actor.resources.query_db(participant_config(participant))
-        flow.answer_check(
-            session=actor.session,
-            db=db,
-            participant=participant,
-            check_index=body.check_index,
-            choice=body.choice,
-            rt_ms=round(body.rt_ms),
-            events=body.events,
-        )
-        return actor.settle()
+    return actor.act(
+        flow.answer_check,
+        db=actor.resources.query_db(actor.config),  # the check's content
+        check_index=body.check_index,
+        choice=body.choice,
+        rt_ms=round(body.rt_ms),
+        events=body.events,
+    )
 
 
 @router.post("/participant/comprehension")
 def answer_comprehension(body: ComprehensionIn, actor: ActorDep) -> dict:
     """Record one attempt at the comprehension questions and return the new state."""
-    with actor.turn() as participant:
-        flow.answer_comprehension(
-            session=actor.session,
-            participant=participant,
-            attempt=body.attempt,
-            answers=body.answers,
-            rt_ms=round(body.rt_ms),
-            events=body.events,
-        )
-        return actor.settle()
+    return actor.act(
+        flow.answer_comprehension,
+        attempt=body.attempt,
+        answers=body.answers,
+        rt_ms=round(body.rt_ms),
+        events=body.events,
+    )

@@ -13,14 +13,14 @@ from fastapi import FastAPI
 from fastapi.concurrency import run_in_threadpool
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
+from sqlalchemy.orm import Session, sessionmaker
 
 from app.study import studies
 from app.study.config import config_of
 from app.study.db import make_engine, make_sessionmaker
-from app.study.learning.runtime import Resources
+from app.study.learning.runtime import LearningRuntime
 from app.study.research import monitoring
-from app.study.session.background import BackgroundPlanner
-from app.study.session.turn import ParticipantLocks
+from app.study.session import background
 from app.web import admin_api, admin_pages, admin_study_ops, api, dryrun, errors, pages, security
 from app.web.admin_quality import router as quality_router
 from app.web.auth import ensure_admin_token
@@ -28,24 +28,12 @@ from app.web.settings import Settings
 
 
 def create_app(settings: Settings) -> FastAPI:
-    """Build the app for ``settings``: database, numerical resources, routers, error pages."""
+    """Build the app for ``settings``: database, learning runtime, routers, error pages."""
     settings = settings.validated()
     settings = replace(settings, admin_token=ensure_admin_token(settings))
     engine = make_engine(settings.database_url)
-    resources = Resources(
-        selection_workers=settings.selection_workers,
-        planner_workers=settings.planner_workers,
-        learning_workers=settings.learning_workers,
-        query_db_policy=security.query_db_policy(settings),
-        job_timeout=settings.job_timeout or None,
-        step_deadline=settings.step_deadline,
-    )
     sessions = make_sessionmaker(engine)
-    locks = ParticipantLocks()
-    planner = None
-    if settings.background_planning:
-        threads = max(1, settings.planner_workers)
-        planner = BackgroundPlanner(sessions, resources, locks.hold, threads=threads)
+    resources = learning_runtime(settings, sessions)
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
@@ -55,39 +43,59 @@ def create_app(settings: Settings) -> FastAPI:
         # this process's heartbeat rows (the monitoring page's worker health)
         heartbeat = monitoring.HeartbeatWriter(
             sessions,
-            lambda: monitoring.process_report(
-                resources, planner, {"busy_503": errors.busy_responses()}
-            ),
+            lambda: monitoring.process_report(resources, {"busy_503": errors.busy_responses()}),
         )
         await run_in_threadpool(heartbeat.start)  # the first beat before the first request
         yield
         heartbeat.close()
-        if planner is not None:
-            planner.close()
-        resources.close()
+        resources.close()  # its background planner first
         engine.dispose()
 
     app = FastAPI(title="Reward Dynamics Lab", lifespan=lifespan)
-    app.state.settings = settings
-    app.state.engine = engine
-    app.state.sessions = sessions
+    app.state.settings, app.state.engine, app.state.sessions = settings, engine, sessions
     app.state.resources = resources
-    app.state.locks = locks
-    app.state.planner = planner
-    loader = jinja2.FileSystemLoader(settings.templates_dir)
-    app.state.templates = Jinja2Templates(env=jinja2.Environment(loader=loader, autoescape=True))
-    app.state.templates.env.globals["dry_run_size"] = dryrun.DRY_RUN_SIZE  # the form's bounds
+    app.state.templates = templates(settings)
     Path(settings.static_dir).mkdir(parents=True, exist_ok=True)
     app.mount("/static", StaticFiles(directory=settings.static_dir), name="static")
-    app.include_router(api.router)
-    app.include_router(admin_api.router)
-    app.include_router(pages.router)
-    app.include_router(admin_pages.router)
-    app.include_router(quality_router)  # issue 12: exclusions, flags, check pass rates
-    app.include_router(admin_study_ops.router)
+    for router in ROUTERS:
+        app.include_router(router)
     errors.install(app)
     security.install(app, settings)
     return app
+
+
+# participant API and pages, the admin API and pages, quality (issue 12), study operations
+ROUTERS = (
+    api.router,
+    admin_api.router,
+    pages.router,
+    admin_pages.router,
+    quality_router,
+    admin_study_ops.router,
+)
+
+
+def learning_runtime(settings: Settings, sessions: sessionmaker[Session]) -> LearningRuntime:
+    """The process's learning runtime for ``settings``, planning ahead if configured."""
+    resources = LearningRuntime(
+        selection_workers=settings.selection_workers,
+        planner_workers=settings.planner_workers,
+        learning_workers=settings.learning_workers,
+        query_db_policy=security.query_db_policy(settings),
+        job_timeout=settings.job_timeout or None,
+        step_deadline=settings.step_deadline,
+    )
+    if settings.background_planning:
+        background.start(resources, sessions, threads=max(1, settings.planner_workers))
+    return resources
+
+
+def templates(settings: Settings) -> Jinja2Templates:
+    """The pages' templates (autoescaped), with the dry-run form's bounds."""
+    loader = jinja2.FileSystemLoader(settings.templates_dir)
+    out = Jinja2Templates(env=jinja2.Environment(loader=loader, autoescape=True))
+    out.env.globals["dry_run_size"] = dryrun.DRY_RUN_SIZE  # the form's bounds
+    return out
 
 
 def warm_up(app: FastAPI) -> None:

@@ -86,7 +86,7 @@ def run_demo(args: argparse.Namespace) -> int:
     from app.study import studies
     from app.study.db import make_engine, make_sessionmaker, transaction
     from app.study.errors import StudyError
-    from app.study.learning.runtime import Resources
+    from app.study.learning.runtime import LearningRuntime
     from app.study.research import admin
     from app.web.security import query_db_policy
 
@@ -103,7 +103,7 @@ def run_demo(args: argparse.Namespace) -> int:
         "completion_code": args.completion_code,
     }
     engine = make_engine(settings.database_url)
-    resources = Resources(query_db_policy=query_db_policy(settings))
+    resources = LearningRuntime(query_db_policy=query_db_policy(settings))
     try:
         with transaction(make_sessionmaker(engine)) as session:
             if studies.get(session=session, slug=args.slug) is None:

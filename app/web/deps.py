@@ -1,13 +1,12 @@
 """Request dependencies: the per-request session, the authenticated participant (a thin actor
-over ``app.study.session.turn``). Each participant request marks the participant timed out
-when past the time limit, and the study's other late sessions at most every few seconds per
-process (``recruitment.mark_timed_out_lazily``); a timed-out participant's requests are 410
-with the study's ``timed_out_text``."""
+over ``app.study.session.turn.Turn.act``). Each participant request marks the participant
+timed out when past the time limit, and the study's other late sessions at most every few
+seconds per process (``recruitment.mark_timed_out_lazily``); a timed-out participant's
+requests are 410 with the study's ``timed_out_text``."""
 
 from __future__ import annotations
 
 from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -15,11 +14,10 @@ from fastapi import Depends, Request
 from sqlalchemy.orm import Session
 
 from app.study import faults
-from app.study.config import config_of
-from app.study.learning.runtime import Resources
-from app.study.models import Participant
-from app.study.session import participants, recruitment, turn
-from app.study.session.turn import ParticipantLocks, Schedule
+from app.study.config import StudyConfig, participant_config
+from app.study.learning.runtime import LearningRuntime
+from app.study.session import participants, recruitment
+from app.study.session.turn import Action, Turn
 
 COOKIE_PREFIX = "rdyn_p_"
 
@@ -57,27 +55,19 @@ def presented_tokens(request: Request) -> list[str]:
 
 @dataclass
 class Actor:
-    """The authenticated participant of a request, with the request's session: a thin handle
-    on ``session.turn`` (the locks and the commit–work–apply loop live there)."""
+    """The authenticated participant of a request, with the request's session and their
+    configuration (parsed once per request): a thin handle on ``Turn.act`` (the locks and the
+    commit–work–apply loop live in ``app.study.session.turn``)."""
 
     session: Session
     participant_id: str
-    resources: Resources
-    locks: ParticipantLocks
-    # BackgroundPlanner.schedule: rating items are planned there, never in the request
-    background: Schedule | None = None
+    resources: LearningRuntime
+    config: StudyConfig
 
-    @contextmanager
-    def turn(self) -> Iterator[Participant]:
-        """Take the participant's locks and yield a freshly loaded participant."""
-        with turn.locked(self.session, self.participant_id, self.locks.hold) as participant:
-            yield participant or self.session.get_one(Participant, self.participant_id)
-
-    def settle(self) -> dict:
-        """Commit the action, do the pending numerical work, return the state (``Turn.settle``)."""
-        participant = self.session.get_one(Participant, self.participant_id)
-        return turn.Turn.of(self.session, participant, self.resources).settle(
-            background=self.background
+    def act(self, action: Action | None = None, /, **fields: object) -> dict:
+        """Run ``action`` (a ``flow`` action; None: read the state) and return the state."""
+        return Turn.act(
+            self.session, self.participant_id, self.resources, action, config=self.config, **fields
         )
 
 
@@ -88,14 +78,12 @@ SessionDep = Annotated[Session, Depends(get_session, scope="function")]
 def current_actor(request: Request, session: SessionDep) -> Actor:
     """Authenticate the request's participant (Bearer token or cookie) or raise 401."""
     participant = participants.authenticate(session=session, tokens=presented_tokens(request))
-    recruitment.mark_timed_out_lazily(session=session, participant=participant)  # issue 12
+    config = participant_config(participant)  # the request's one parse of the configuration
+    recruitment.mark_timed_out_lazily(session=session, participant=participant, config=config)
     session.commit()  # never wait for a participant lock while holding the SQLite write lock
     if participant.phase == "timed_out":  # the session is over: say so with the study's text
-        raise recruitment.SessionTimedOutError(config_of(participant.study).timed_out_text)
-    state = request.app.state
-    planner = getattr(state, "planner", None)
-    background = None if planner is None else planner.schedule
-    return Actor(session, participant.id, state.resources, state.locks, background)
+        raise recruitment.SessionTimedOutError(config.timed_out_text)
+    return Actor(session, participant.id, request.app.state.resources, config)
 
 
 ActorDep = Annotated[Actor, Depends(current_actor)]

@@ -28,7 +28,6 @@ from app.core.users import SimulatedUser, draw_ground_truth
 from app.study import models
 from app.study.config import StudyConfig
 from app.study.errors import NotFoundError
-from app.study.learning.runtime import model_spec
 from app.study.models import utcnow
 from app.study.session import checks
 
@@ -269,7 +268,7 @@ class SimulatedSession:
 def study_spec(client, slug: str, admin_headers: dict) -> ModelSpec:  # noqa: ANN001
     """The model of a study, read from the admin API."""
     data = _ok(client.get(f"{API}/admin/studies/{slug}", headers=admin_headers), "study")
-    return model_spec(StudyConfig.from_json(data["config"]))
+    return StudyConfig.from_json(data["config"]).model_spec()
 
 
 def run_dry_run(

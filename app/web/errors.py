@@ -13,7 +13,7 @@ from starlette.exceptions import HTTPException
 
 from app.study.config import SETTINGS, label_of
 from app.study.errors import InvalidFieldsError, StudyError
-from app.study.learning.runtime import JobTimeoutError
+from app.study.learning.workers import JobTimeoutError
 from app.study.research import monitoring
 
 INTERNAL_MESSAGE = "Internal server error"

@@ -197,7 +197,7 @@ def query_db_policy(settings: Settings) -> QueryDbPolicy:
 def install(app: FastAPI, settings: Settings) -> None:
     """Add the middlewares (outermost last: proxy headers, security headers, body limit) and the
     login limiter (``app.state.login_limiter``); the query-database policy is given to
-    ``Resources`` by ``create_app`` (``query_db_policy``)."""
+    ``LearningRuntime`` by ``create_app`` (``query_db_policy``)."""
     app.state.login_limiter = LoginLimiter(
         max_failures=settings.login_max_failures, window_s=settings.login_window_seconds
     )

@@ -45,13 +45,13 @@ CREATE_STUDY = """
 import json, sys
 from app.study.research import admin
 from app.study.db import make_engine, make_sessionmaker, transaction
-from app.study.learning.runtime import Resources
+from app.study.learning.runtime import LearningRuntime
 from app.web.security import query_db_policy
 from app.web.settings import Settings
 
 settings = Settings.from_env()
 engine = make_engine(settings.database_url)
-resources = Resources(query_db_policy=query_db_policy(settings))
+resources = LearningRuntime(query_db_policy=query_db_policy(settings))
 with transaction(make_sessionmaker(engine)) as session:
     admin.create_study(session=session, slug=sys.argv[1], name=sys.argv[1],
                        config=json.loads(sys.argv[2]), resources=resources, open_now=True)

@@ -1,10 +1,12 @@
 """A study on a fresh migrated database whose participants are driven by the learning steps
 alone (``pending_work`` → ``compute`` → ``apply``) and the ORM, for the study-level tests of
-``app.study.learning`` (``test_steps_more.py``, ``test_turn_more.py``)."""
+``app.study.learning`` (``test_steps.py``, ``test_turn_locks.py``); ``settle`` is
+``Turn.settle`` itself."""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -15,17 +17,30 @@ from app.study import studies
 from app.study.config import participant_config
 from app.study.db import make_engine, make_sessionmaker, transaction
 from app.study.learning import Result, apply, compute, new_subquery, pending_work
-from app.study.learning.runtime import Resources
+from app.study.learning.runtime import LearningRuntime
 from app.study.models import Participant, RatingItem, ShownSubquery, utcnow
+from app.study.session.turn import Turn
 from tests.web.conftest import create_open_study
 
 M = 40  # posterior samples of the lab's studies
 
 
+@dataclass
+class CountedTurn(Turn):
+    """The production turn, counting the results it stores."""
+
+    applied: int = 0
+
+    def apply(self, result: Result) -> None:
+        """Store ``result`` (``Turn.apply``) and count it."""
+        super().apply(result)
+        self.applied += 1
+
+
 class Lab:
     """One study on a fresh migrated database, its participants driven by the steps."""
 
-    def __init__(self, sessions: sessionmaker[Session], resources: Resources) -> None:
+    def __init__(self, sessions: sessionmaker[Session], resources: LearningRuntime) -> None:
         self.sessions = sessions
         self.resources = resources
 
@@ -52,12 +67,11 @@ class Lab:
             return result
 
     def settle(self, pid: str) -> int:
-        """Rounds until nothing is pending (as ``Turn.settle`` runs them); how many ran."""
-        rounds = 0
-        while self.step(pid) is not None:
-            rounds += 1
-            assert rounds < 10, "the steps never settled"
-        return rounds
+        """``Turn.settle``: rounds until nothing is pending; how many results it stored."""
+        with self.sessions() as session:
+            turn = CountedTurn.of(session, session.get_one(Participant, pid), self.resources)
+            turn.settle()
+            return turn.applied
 
     def answer(self, pid: str, choice: str = "A") -> ShownSubquery:
         """Answer the participant's open sub-query as the flow does (the next one shown)."""
@@ -119,7 +133,7 @@ def make_lab_fixture(
         )
         with transaction(sessions) as session:
             create_open_study(session=session, slug="steps", name="Steps", config={**cfg, **config})
-        lab = Lab(sessions, Resources())
+        lab = Lab(sessions, LearningRuntime())
         made.append(lab)
         return lab
 

@@ -1,6 +1,6 @@
 """The monitoring services (``app.study.research.monitoring``) called directly: the funnel's
 levels per phase and progress, time in step and the stuck rule, worker health by heartbeat age, the
-heartbeat writer on a real database with real ``Resources`` and ``BackgroundPlanner``, the
+heartbeat writer on a real database with real ``LearningRuntime`` and ``BackgroundPlanner``, the
 activity counters, best-effort error records, the cohort query of the export links and the
 dry run's per-condition results."""
 
@@ -15,11 +15,10 @@ from sqlalchemy import func, select
 from app.study.cohort import Cohort
 from app.study.config import StudyConfig
 from app.study.db import make_engine, make_sessionmaker
-from app.study.learning.runtime import Resources
+from app.study.learning.runtime import LearningRuntime
 from app.study.models import Participant, RatingItem, Study, WorkerHeartbeat
 from app.study.research import dashboard, monitoring
-from app.study.session.background import BackgroundPlanner
-from app.study.session.turn import ParticipantLocks
+from app.study.session import background
 from app.web.dryrun import DryRunReport
 from app.web.settings import PAGE_HEARTBEAT_MAX_SECONDS
 
@@ -206,11 +205,11 @@ def test_rating_items_planned_in_more_than_two_seconds_are_listed_as_slow(sessio
 
 
 def test_the_heartbeat_writer_upserts_one_row_per_role(sessions) -> None:  # noqa: ANN001
-    resources = Resources(planner_workers=0)
-    planner = BackgroundPlanner(sessions, resources, ParticipantLocks().hold, threads=1)
+    resources = LearningRuntime(planner_workers=0)
+    background.start(resources, sessions, threads=1)
     try:
         writer = monitoring.HeartbeatWriter(
-            sessions, lambda: monitoring.process_report(resources, planner), server="test:1"
+            sessions, lambda: monitoring.process_report(resources), server="test:1"
         )
         writer.beat()
         writer.beat()
@@ -225,11 +224,10 @@ def test_the_heartbeat_writer_upserts_one_row_per_role(sessions) -> None:  # noq
         writer.close()
         assert writer.beats >= 3
     finally:
-        planner.close()
-        resources.close()
+        resources.close()  # its background planner too
 
 
-def _inside(work: tuple, resources: Resources) -> dict:
+def _inside(work: tuple, resources: LearningRuntime) -> dict:
     """Planned "work": what the counters say while it runs (module level: picklable)."""
     if work == "fail":
         raise RuntimeError("planning failed")
@@ -237,7 +235,7 @@ def _inside(work: tuple, resources: Resources) -> dict:
 
 
 def test_the_activity_counters_count_work_in_flight() -> None:
-    resources = Resources(planner_workers=0)
+    resources = LearningRuntime(planner_workers=0)
     try:
         before = resources.activity()
         assert before["plans_in_flight"] == 0 and before["last_plan_at"] is None

@@ -10,7 +10,7 @@ from sqlalchemy import select
 from app.study import studies
 from app.study.db import make_sessionmaker
 from app.study.learning import snapshots
-from app.study.learning.runtime import Resources
+from app.study.learning.runtime import LearningRuntime
 from app.study.models import Participant, PosteriorSnapshot
 from app.study.research import analysis, dashboard
 from app.web import dryrun
@@ -31,7 +31,7 @@ def finished(make_env):  # noqa: ANN001, ANN201
         user="oracle",
         rng=np.random.default_rng(0),
     )
-    resources = Resources()
+    resources = LearningRuntime()
     with make_sessionmaker(env.engine)() as session:
         yield session, studies.get_or_raise(session=session, slug=SLUG), resources
     resources.close()

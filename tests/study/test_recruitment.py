@@ -13,7 +13,7 @@ from app.study import studies
 from app.study.config import StudyConfig
 from app.study.db import make_sessionmaker, transaction
 from app.study.errors import BadInputError, ConflictError
-from app.study.learning.runtime import Resources
+from app.study.learning.runtime import LearningRuntime
 from app.study.models import Exclusion, StudyConfigVersion, utcnow
 from app.study.research import admin
 from app.study.session import conditions, participants, recruitment
@@ -215,7 +215,7 @@ def test_pilot_and_preview_participants_do_not_lock_the_configuration(env) -> No
 def test_after_the_start_only_texts_and_recruitment_change_and_each_is_versioned(
     env,  # noqa: ANN001
 ) -> None:
-    resources = Resources()
+    resources = LearningRuntime()
     try:
         with transaction(sessions(env)) as session:
             set_config(session, conditions=[{"name": "a"}, {"name": "b", "samples": 100}])
@@ -252,7 +252,7 @@ def test_after_the_start_only_texts_and_recruitment_change_and_each_is_versioned
 
 
 def test_a_clone_has_the_configuration_a_new_pilot_key_and_no_participants(env) -> None:  # noqa: ANN001
-    resources = Resources()
+    resources = LearningRuntime()
     try:
         with transaction(sessions(env)) as session:
             original = study_of(session)

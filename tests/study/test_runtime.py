@@ -29,19 +29,13 @@ from app.study.config import StudyConfig
 from app.study.errors import NotFoundError, StudyError
 from app.study.learning import RatingWork, plan_rating_item, snapshots
 from app.study.learning import posterior as post
-from app.study.learning.runtime import (
-    ANYWHERE,
+from app.study.learning.runtime import ANYWHERE, LearningRuntime, QueryDbPolicy
+from app.study.learning.selection import SCORE_CACHE, pick_from_pool
+from app.study.learning.workers import (
     HUNG_AFTER,
-    SCORE_CACHE,
     JobHungError,
     JobTimeoutError,
     ProcessSlots,
-    QueryDbPolicy,
-    Resources,
-    first_query_pool,
-    model_spec,
-    pick_from_pool,
-    screening,
     settled,
 )
 from tests.processes import gone
@@ -66,15 +60,15 @@ def config(query_db_path: Path) -> StudyConfig:
 
 @pytest.fixture
 def resources():  # noqa: ANN201
-    """Resources of this process, closed after the test."""
-    made = Resources()
+    """LearningRuntime of this process, closed after the test."""
+    made = LearningRuntime()
     yield made
     made.close()
 
 
 def prior_sample(config: StudyConfig, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """The shared prior sample as ``steps.compute`` sees it (float32 samples, stored)."""
-    spec = model_spec(config)
+    spec = config.model_spec()
     prior = post.study_prior(spec, config.prior, config.prior_bound)
     row = snapshots.encode(*post.recompute(spec, None, seed, config.samples, [], prior), 0)
     samples, weights = snapshots.samples_of(row)
@@ -85,32 +79,32 @@ def prior_sample(config: StudyConfig, seed: int = 0) -> tuple[np.ndarray, np.nda
 
 
 def test_the_model_spec_follows_the_studys_k_s_and_g() -> None:
-    spec = model_spec(StudyConfig(modes=3, subqueries=2, transition_prior="identity"))
+    spec = StudyConfig(modes=3, subqueries=2, transition_prior="identity").model_spec()
     assert (spec.modes, spec.features, spec.subqueries) == (3, 5, 2)
     np.testing.assert_array_equal(spec.G, np.eye(3))
-    uniform = model_spec(StudyConfig(modes=2))
+    uniform = StudyConfig(modes=2).model_spec()
     np.testing.assert_allclose(uniform.G, np.full((2, 2), 0.5))
     np.testing.assert_allclose(uniform.G.sum(axis=1), 1.0)
 
 
 def test_screening_is_off_at_zero_particles_and_follows_the_settings() -> None:
-    assert screening(StudyConfig(screen_particles=0)) is None
-    assert screening(StudyConfig(screen_particles=64, screen_candidates=32)) == Screening(64, 32)
+    assert StudyConfig(screen_particles=0).screening() is None
+    assert StudyConfig(screen_particles=64, screen_candidates=32).screening() == Screening(64, 32)
 
 
 def test_the_first_query_pool_is_at_least_one() -> None:
-    assert first_query_pool(StudyConfig(first_query_pool=16)) == 16
-    assert first_query_pool(StudyConfig(first_query_pool=1)) == 1
-    assert first_query_pool(replace(StudyConfig(), first_query_pool=0)) == 1
+    assert StudyConfig(first_query_pool=16).first_query_pool_size() == 16
+    assert StudyConfig(first_query_pool=1).first_query_pool_size() == 1
+    assert replace(StudyConfig(), first_query_pool=0).first_query_pool_size() == 1
     # configurations stored before the pool existed choose the best, as they did then
-    assert first_query_pool(StudyConfig.from_json({"samples": 100})) == 1
+    assert StudyConfig.from_json({"samples": 100}).first_query_pool_size() == 1
 
 
 def test_the_default_policy_allows_any_place_and_size() -> None:
     assert QueryDbPolicy() == ANYWHERE and ANYWHERE.dirs is None and ANYWHERE.max_bytes is None
-    assert Resources().query_db_policy is ANYWHERE
+    assert LearningRuntime().query_db_policy is ANYWHERE
     policy = QueryDbPolicy((Path("/srv/data"),), 1000)
-    assert Resources(query_db_policy=policy).query_db_policy is policy
+    assert LearningRuntime(query_db_policy=policy).query_db_policy is policy
 
 
 # --- pick_from_pool: the first query drawn among the best ------------------------------------
@@ -291,7 +285,7 @@ def test_warm_up_scores_the_shared_prior_a_first_selection_then_reuses(config, r
 
 
 def test_close_releases_the_selectors_and_new_ones_can_be_built(config) -> None:  # noqa: ANN001
-    made = Resources()
+    made = LearningRuntime()
     first = made.selector(config)
     made.close()
     second = made.selector(config)
@@ -326,7 +320,7 @@ def test_a_clip_of_a_query_outside_the_database_is_refused(config, resources, qu
 
 
 def test_the_clip_cache_is_bounded(config) -> None:  # noqa: ANN001
-    small = Resources(clip_cache=2)
+    small = LearningRuntime(clip_cache=2)
     try:
         first = small.clip(config, 20, 0)  # all seven nodes computed, the last two kept
         assert small.clip(config, 20, 6) is small.clip(config, 20, 6)
@@ -341,7 +335,7 @@ def test_the_clip_cache_is_bounded(config) -> None:  # noqa: ANN001
 
 def rating_work(config: StudyConfig, seed: int = 77) -> RatingWork:
     """The work of a participant's first rating item after two answered queries."""
-    spec, db = model_spec(config), QueryDatabase.load(config.query_db)
+    spec, db = config.model_spec(), QueryDatabase.load(config.query_db)
     answered = [post.AnsweredQuery(5, ["A", "B"]), post.AnsweredQuery(9, ["B", "B"])]
     final = snapshots.encode(*post.recompute(spec, db, seed, config.samples, answered), 2)
     return RatingWork("p", seed, config, 0, final, [0, 1, 5, 9])
@@ -352,7 +346,7 @@ def test_planning_without_workers_runs_in_this_thread(config, resources) -> None
 
 
 def test_a_dead_planner_process_is_replaced_once_then_the_failure_is_raised(tmp_path) -> None:  # noqa: ANN001
-    made = Resources(planner_workers=1)
+    made = LearningRuntime(planner_workers=1)
     try:
         marker = tmp_path / "marker"
         survivor = made.plan(planner_tasks.die_once, str(marker))  # the first process died
@@ -366,7 +360,7 @@ def test_a_dead_planner_process_is_replaced_once_then_the_failure_is_raised(tmp_
 
 
 def test_a_rating_item_is_a_function_of_the_seed_and_the_final_posterior(config) -> None:  # noqa: ANN001
-    made = Resources()
+    made = LearningRuntime()
     try:
         work = rating_work(config)
         item = plan_rating_item(work, made)
@@ -413,7 +407,7 @@ def test_mode_jumps_default_to_yes_and_old_configs_keep_no() -> None:
 def test_learning_processes_run_work_in_the_least_busy_process_and_replace_a_dead_one(
     tmp_path,  # noqa: ANN001
 ) -> None:
-    made = Resources(learning_workers=2)
+    made = LearningRuntime(learning_workers=2)
     try:
         pid, doubled, workers = made.learn(planner_tasks.where, 5)
         assert pid != os.getpid() and doubled == 10 and workers == 0  # in-process there
@@ -450,7 +444,7 @@ def test_a_job_over_the_timeout_stops_its_process_and_the_next_job_gets_a_new_on
     tmp_path,  # noqa: ANN001
     kind: str,
 ) -> None:
-    made = Resources(learning_workers=1, planner_workers=1)
+    made = LearningRuntime(learning_workers=1, planner_workers=1)
     run, slots = (made.learn, made._learning) if kind == "learning" else (made.plan, made._planner)
     never = str(tmp_path / "never")  # wait_for waits for a file nobody writes: it hangs
     try:
@@ -558,5 +552,5 @@ def test_a_job_cancelled_by_an_executors_shutdown_counts_as_settled() -> None:
 
 
 def test_without_learning_processes_the_work_runs_in_this_thread() -> None:
-    made = Resources()
+    made = LearningRuntime()
     assert made.learn(planner_tasks.where, 3) == (os.getpid(), 6, 0)

@@ -7,19 +7,19 @@ background planner are thin callers of it.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import pytest
 from sqlalchemy import func, select
 
 from app.study import studies
+from app.study.config import StudyConfig
 from app.study.db import make_sessionmaker
 from app.study.learning import steps
-from app.study.learning.runtime import Resources
+from app.study.learning.runtime import LearningRuntime
 from app.study.models import PosteriorSnapshot, QuerySelection, RatingItem
 from app.study.models import ShownSubquery as Row
 from app.study.session import flow, participants, turn
-from tests.web.helpers import SLUG
+from app.study.session.turn import Action
+from tests.web.helpers import SLUG, Participant
 
 
 class Runner:
@@ -27,8 +27,7 @@ class Runner:
 
     def __init__(self, env) -> None:  # noqa: ANN001
         self.sessions = make_sessionmaker(env.engine)
-        self.resources = Resources()
-        self.locks = turn.ParticipantLocks()
+        self.resources = LearningRuntime()
         self.scheduled: list[tuple[str, bool]] = []
         with self.sessions() as session:
             study = studies.get_or_raise(session=session, slug=SLUG)
@@ -44,37 +43,35 @@ class Runner:
             assert created
             self.id = participant.id
 
-    def act(self, action: Callable, *, background: bool = False) -> dict:
-        """``action(session, participant)`` then ``Turn.settle``, under both locks."""
-        schedule = (
-            (lambda pid, urgent: self.scheduled.append((pid, urgent))) if background else None
-        )
-        with self.sessions() as session, turn.locked(session, self.id, self.locks.hold) as p:
-            action(session, p)
-            return turn.Turn.of(session, p, self.resources).settle(background=schedule)
+    def act(self, action: Action | None = None, *, background: bool = False, **fields) -> dict:  # noqa: ANN003
+        """``Turn.act``: ``action`` (None: read the state) then ``Turn.settle``, under both
+        locks; ``background``: what the turn schedules is recorded in ``scheduled``."""
+        self.resources.background = self if background else None
+        with self.sessions() as session:
+            return turn.Turn.act(session, self.id, self.resources, action, **fields)
+
+    def schedule(self, participant_id: str, *, urgent: bool) -> None:
+        """The background planner's ``schedule``, recorded."""
+        self.scheduled.append((participant_id, urgent))
 
     def to_learning(self) -> dict:
-        self.act(lambda s, p: flow.consent(session=s, participant=p, agree=True))
-        self.act(lambda s, p: flow.advance(session=s, participant=p, choice=None, rt_ms=None))
-        return self.act(lambda s, p: flow.advance(session=s, participant=p, choice="A", rt_ms=9))
+        self.act(flow.consent, agree=True)
+        self.act(flow.advance, choice=None, rt_ms=None)
+        return self.act(flow.advance, choice="A", rt_ms=9)
 
     def answer(self, state: dict, choice: str = "A", **kw: object) -> dict:
         step = state["step"]
         assert step["kind"] == "subquery", step
-
-        def action(session, participant) -> None:  # noqa: ANN001
-            flow.answer(
-                session=session,
-                participant=participant,
-                query_index=step["query_index"],
-                subquery=step["subquery"],
-                choice=choice,
-                rt_ms=100,
-                replays=0,
-                events=None,
-            )
-
-        return self.act(action, **kw)
+        return self.act(
+            flow.answer,
+            query_index=step["query_index"],
+            subquery=step["subquery"],
+            choice=choice,
+            rt_ms=100,
+            replays=0,
+            events=None,
+            **kw,
+        )
 
     def count(self, model) -> int:  # noqa: ANN001
         with self.sessions() as session:
@@ -130,7 +127,7 @@ def test_a_failed_computation_leaves_the_answer_and_the_next_turn_does_the_work(
         run.answer(state)
     assert run.count(PosteriorSnapshot) == 1  # the update is still due
     monkeypatch.setattr(steps, "compute", real)
-    state = run.act(lambda s, p: None)  # what GET /state does
+    state = run.act()  # what GET /state does
     assert state["step"]["query_index"] == 1 and run.count(PosteriorSnapshot) == 2
 
 
@@ -141,12 +138,12 @@ def test_the_turn_plans_the_item_needed_now_and_the_background_the_one_ahead(mak
     state = run.answer(state, background=True)  # learning ends: item 0 planned in this turn
     assert state["step"]["kind"] == "rating" and state["step"]["item_index"] == 0
     assert run.scheduled == [(run.id, False)] and run.count(RatingItem) == 1  # item 1: ahead
-    prepare = dict(sessions=run.sessions, resources=run.resources, hold=run.locks.hold)
+    prepare = dict(sessions=run.sessions, resources=run.resources, hold=run.resources.locks.hold)
     assert turn.prepare_rating_item(**prepare, participant_id=run.id) is False  # the one ahead
     assert turn.prepare_rating_item(**prepare, participant_id=run.id) is None  # nothing due
     assert turn.prepare_rating_item(**prepare, participant_id="nobody") is None
     assert run.count(RatingItem) == 2
-    state = run.act(lambda s, p: None, background=True)
+    state = run.act(background=True)
     assert state["step"]["kind"] == "rating" and state["step"]["item_index"] == 0
 
 
@@ -166,7 +163,7 @@ def test_a_failed_plan_says_preparing_and_is_scheduled_urgent(make_env, monkeypa
     assert state["step"]["kind"] == "preparing" and run.scheduled == [(run.id, True)]
     assert run.count(RatingItem) == 0
     monkeypatch.setattr(steps, "compute", real)
-    state = run.act(lambda s, p: None)  # what GET /state does
+    state = run.act()  # what GET /state does
     assert state["step"]["kind"] == "rating" and run.count(RatingItem) == 1
 
 
@@ -180,3 +177,22 @@ def test_one_turn_parses_the_configuration_once(make_env, monkeypatch):
     monkeypatch.setattr(steps, "participant_config", lambda p: pytest.fail("parsed again"))
     run.answer(state)  # pending, update + selection, apply, the follow-up check: one parse
     assert calls == [run.id]
+
+
+def test_one_answer_request_parses_the_configuration_once(make_env, monkeypatch):
+    """``POST /participant/answers`` (authentication, the time limit, the answer, the update
+    and selection, the follow-up check, the state) parses the configuration once."""
+    env = make_env(n_queries=2, n_ratings=0, max_minutes=60)
+    assert env.app.state.resources.background is None  # no other thread parses meanwhile
+    p = Participant(env.client(), "parse-once")
+    step = p.to_learning()["step"]
+    calls, real = [], StudyConfig.from_json.__func__
+    monkeypatch.setattr(
+        StudyConfig, "from_json", classmethod(lambda cls, data: calls.append(1) or real(cls, data))
+    )
+    body = {"query_index": step["query_index"], "subquery": step["subquery"], "choice": "A"}
+    state = p.ok("answers", {**body, "rt_ms": 900})
+    assert state["step"]["kind"] == "subquery" and state["step"]["subquery"] == 2
+    assert calls == [1]
+    p.ok("answers", {**body, "subquery": 2, "rt_ms": 900})  # the query's last: an update
+    assert calls == [1, 1]

@@ -26,7 +26,7 @@ with warnings.catch_warnings():
 from app.driving.querydb import build_query_database
 from app.study import migrate
 from app.study.db import make_engine, make_sessionmaker, transaction
-from app.study.learning.runtime import Resources
+from app.study.learning.runtime import LearningRuntime
 from app.study.models import Base
 from app.study.research import admin
 from app.web.app import create_app
@@ -37,7 +37,7 @@ from tests.web.helpers import ADMIN_TOKEN, SLUG
 
 def create_open_study(*, session, slug: str, name: str, config: dict) -> None:  # noqa: ANN001
     """Create an open study through the API's path (``admin.create_study``: every check)."""
-    resources = Resources()
+    resources = LearningRuntime()
     try:
         admin.create_study(
             session=session,

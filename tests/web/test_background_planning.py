@@ -15,7 +15,7 @@ from sqlalchemy import select
 from app.study import learning
 from app.study.config import participant_config
 from app.study.db import make_sessionmaker
-from app.study.learning.runtime import Resources
+from app.study.learning.runtime import LearningRuntime
 from app.study.models import Participant as ParticipantRow
 from app.study.models import RatingItem
 from app.study.session.background import AHEAD, URGENT
@@ -53,7 +53,7 @@ def wait_for_items(env, participant_id: str, count: int, timeout: float = HANG_S
 
 
 def wait_idle(env, deadline: float) -> None:
-    while not env.app.state.planner.idle():  # its transaction has ended too
+    while not env.app.state.resources.background.idle():  # its transaction has ended too
         assert time.monotonic() < deadline
         time.sleep(0.05)
 
@@ -78,7 +78,7 @@ def planned_when_needed(env, participant_id: str, item_index: int) -> learning.R
             learning.SnapshotRow(**{c: getattr(final, c) for c in learning.SNAPSHOT_COLUMNS}),
             learning.exclude_of(config, chosen + earlier),
         )
-    return learning.plan_rating_item(work, Resources())
+    return learning.plan_rating_item(work, LearningRuntime())
 
 
 def finish_learning(env) -> Participant:
@@ -117,7 +117,7 @@ def test_the_next_item_is_ready_before_the_participant_answers(ahead_env):
     assert p.rate_current(4)["phase"] == "done"
     items = items_of(env, p.id)
     assert [i.item_index for i in items] == [0, 1, 2] and all(i.answered_at for i in items)
-    assert env.app.state.planner.prepared == {URGENT: 0, AHEAD: 2}
+    assert env.app.state.resources.background.prepared == {URGENT: 0, AHEAD: 2}
 
 
 def test_the_export_says_when_an_item_planned_ahead_was_shown(ahead_env):
@@ -151,9 +151,9 @@ def test_the_planner_process_plans_what_this_thread_plans(ahead_env):
     # an optimisation elsewhere (CI found a kernel compiled here and the same one loaded from
     # numba's cache in the planner process rounding differently; see rollout._FAST).
     works = [work, *(dataclasses.replace(work, seed=work.seed + i) for i in range(1, 8))]
-    local = Resources()
+    local = LearningRuntime()
     in_thread = [local.plan(learning.plan_rating_item, w) for w in works]
-    resources = Resources(planner_workers=1)
+    resources = LearningRuntime(planner_workers=1)
     try:
         in_process = [resources.plan(learning.plan_rating_item, w) for w in works]
         again = resources.plan(learning.plan_rating_item, work)  # the same process, reused
@@ -171,7 +171,7 @@ def test_nothing_is_planned_ahead_of_the_last_item_or_after_the_study(ahead_env)
     env = ahead_env(n_queries=1, n_ratings=1)
     p = finish_learning(env)
     wait_idle(env, time.monotonic() + HANG_S)
-    planner = env.app.state.planner
+    planner = env.app.state.resources.background
     assert planner.prepare(p.id) is None  # one item in all: nothing ahead
     assert p.rate_current(4)["phase"] == "done"
     assert planner.prepare(p.id) is None
@@ -183,7 +183,7 @@ def test_by_default_nothing_is_planned_outside_a_request(make_env):
     """The default configuration has no background planner (no per-process queue): each item
     is planned by the request that needs it (the last answer, then each rating)."""
     env = make_env(n_queries=1, n_ratings=1)
-    assert env.app.state.planner is None
+    assert env.app.state.resources.background is None
     p = finish_learning(env)
     assert len(items_of(env, p.id)) == 1
     assert p.rate_current(4)["phase"] == "done"
@@ -204,7 +204,7 @@ def test_every_item_comes_with_the_response_that_needs_it(make_env):
         }
 
 
-def failing_once(resources: Resources) -> threading.Event:
+def failing_once(resources: LearningRuntime) -> threading.Event:
     """Make the next ``resources.plan`` raise; the returned event is set when it has."""
     failed, real = threading.Event(), resources.plan
 
@@ -246,7 +246,7 @@ def test_a_failed_plan_is_handed_to_the_background_planner(ahead_env):
     p.answer_current("A")
     assert p.answer_current("A")["step"]["kind"] == "preparing"
     wait_for_items(env, p.id, 2)  # urgent (item 0), then ahead (item 1)
-    assert env.app.state.planner.prepared == {URGENT: 1, AHEAD: 1}
+    assert env.app.state.resources.background.prepared == {URGENT: 1, AHEAD: 1}
     assert p.state()["step"]["item_index"] == 0
 
 
@@ -255,9 +255,10 @@ import operator, sys
 import numpy as np
 from app.core.acquisition import QuerySelector
 from app.core.model import ModelSpec
-from app.study.learning.runtime import Resources, one_blas_thread
+from app.study.learning.runtime import LearningRuntime
+from app.study.learning.workers import one_blas_thread
 
-resources = Resources(planner_workers=1)
+resources = LearningRuntime(planner_workers=1)
 assert resources.plan(operator.is_, None) is False  # the planner process is up
 spec = ModelSpec.create(2, 5, 2)
 feats = np.random.default_rng(0).uniform(-1, 1, size=(64, 7, 5))

@@ -110,7 +110,7 @@ def test_a_resend_after_a_timeout_is_applied_once(env) -> None:  # noqa: ANN001
 
 
 class BlockedSelection:
-    """Wraps ``Resources.select``: a non-shared selection (a query-ending answer's) announces
+    """Wraps ``LearningRuntime.select``: a non-shared selection (a query-ending answer's) announces
     itself and waits until released; counts how many run at once."""
 
     def __init__(self, resources) -> None:  # noqa: ANN001
@@ -159,7 +159,7 @@ def test_one_participants_posterior_updates_are_serialised(env) -> None:  # noqa
     p = Participant(env.client(), "serial")
     step = to_last_subquery(p)
     blocked = BlockedSelection(env.app.state.resources)
-    locks = env.app.state.locks
+    locks = env.app.state.resources.locks
     hold, arrived = locks.hold, threading.Event()
     calls = []
 

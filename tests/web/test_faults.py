@@ -26,7 +26,7 @@ from app.study.config import EDITABLE, StudyConfig
 from app.study.db import make_engine, make_sessionmaker, transaction
 from app.study.learning import posterior as post
 from app.study.learning import snapshots
-from app.study.learning.runtime import Resources, model_spec
+from app.study.learning.runtime import LearningRuntime
 from tests.web.conftest import Server, create_open_study
 from tests.web.helpers import SLUG
 
@@ -213,7 +213,7 @@ def check_posterior(db_path: Path, pid: str, config: StudyConfig) -> None:
         pid,
     )
     assert stored, "no posterior stored"
-    db, spec = Resources().query_db(config), model_spec(config)
+    db, spec = LearningRuntime().query_db(config), config.model_spec()
     prior = post.study_prior(spec, config.prior, config.prior_bound)
     for n, samples, weights, state_arrays, state in stored:
         jumps = config.mode_jumps == "yes"

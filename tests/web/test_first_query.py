@@ -13,7 +13,7 @@ from sqlalchemy import select
 from app.study.config import StudyConfig
 from app.study.db import make_sessionmaker
 from app.study.learning import snapshots
-from app.study.learning.runtime import pick_from_pool
+from app.study.learning.selection import pick_from_pool
 from app.study.models import Participant as ParticipantRow
 from app.study.models import PosteriorSnapshot, QuerySelection, Study
 from tests.web.helpers import Participant

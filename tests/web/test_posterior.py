@@ -13,7 +13,7 @@ from app.study.db import make_sessionmaker
 from app.study.learning import answered_queries
 from app.study.learning import posterior as post
 from app.study.learning import snapshots as snapshot_rows
-from app.study.learning.runtime import Resources, model_spec
+from app.study.learning.runtime import LearningRuntime
 from app.study.models import Participant as ParticipantRow
 from app.study.models import PosteriorSnapshot, QuerySelection
 from tests.web.helpers import Participant
@@ -30,8 +30,8 @@ def recomputed(env, participant_id: str, config: StudyConfig) -> list[snapshot_r
     with make_sessionmaker(env.engine)() as session:
         seed = session.get_one(ParticipantRow, participant_id).seed
         answered = answered_queries(session=session, participant_id=participant_id, s=2)
-    db = Resources().query_db(config)
-    out, spec = [], model_spec(config)
+    db = LearningRuntime().query_db(config)
+    out, spec = [], config.model_spec()
     prior = post.study_prior(spec, config.prior, config.prior_bound)
     for n in range(len(answered) + 1):
         smc, posterior = post.recompute(
@@ -134,15 +134,16 @@ def test_a_double_submit_of_the_last_subquery_updates_once(make_env):
 def replayed_selection(env, participant_id: str, config: StudyConfig, iteration: int) -> int:
     """The query a selector built from the study's settings picks from the stored snapshot."""
     from app.core.acquisition import QuerySelector
-    from app.study.learning.runtime import screening
+
+    pass
 
     with make_sessionmaker(env.engine)() as session:
         seed = session.get_one(ParticipantRow, participant_id).seed
     snap = stored(env, PosteriorSnapshot, participant_id, PosteriorSnapshot.iteration)[iteration]
     chosen = stored(env, QuerySelection, participant_id, QuerySelection.query_index)
-    db = Resources().query_db(config)
+    db = LearningRuntime().query_db(config)
     selector = QuerySelector(
-        db.features, model_spec(config), "information", screen=screening(config)
+        db.features, config.model_spec(), "information", screen=config.screening()
     )
     samples, weights = snapshot_rows.samples_of(snap)
     exclude = sorted({*(c.db_query for c in chosen[:iteration]), 0, 1})
@@ -176,10 +177,10 @@ def test_selections_follow_the_studys_screening_setting(make_env):
 def test_configs_stored_before_screening_keep_scoring_every_query():
     from dataclasses import asdict
 
-    from app.study.learning.runtime import screening
+    pass
 
     legacy = {k: v for k, v in asdict(StudyConfig()).items() if not k.startswith("screen_")}
-    assert screening(StudyConfig.from_json(legacy)) is None
+    assert StudyConfig.from_json(legacy).screening() is None
     current = StudyConfig.from_json(asdict(StudyConfig()))
     assert (current.screen_particles, current.screen_candidates) == (128, 256)
-    assert screening(current).particles == 128
+    assert current.screening().particles == 128

@@ -17,7 +17,7 @@ from app.study.config import StudyConfig, config_of, participant_config
 from app.study.errors import BadInputError
 from app.study.learning import posterior as post
 from app.study.learning import steps
-from app.study.learning.runtime import Resources, model_spec
+from app.study.learning.runtime import LearningRuntime
 from app.study.models import Participant as ParticipantRow
 from tests.web.helpers import ADMIN, Participant, logged_in
 
@@ -60,10 +60,10 @@ def test_a_k2_item_is_the_papers_five_as_the_driving_world_plans_it(make_env):
     what planning did stored with it."""
     env = make_env(n_queries=1, n_ratings=0)
     work = final_work(env, learned(env).id)
-    resources = Resources()
+    resources = LearningRuntime()
     item = steps.plan_rating_item(work, resources)
     db = resources.query_db(work.config)
-    w_hat = unit_scale(post.mean_reward_weights(model_spec(work.config), work.final))
+    w_hat = unit_scale(post.mean_reward_weights(work.config.model_spec(), work.final))
     rng = seeds.participant_rng(work.seed, seeds.PURPOSE_RATING, work.item_index)
     allowed = np.setdiff1d(np.arange(len(db)), work.exclude)
     restarts = work.config.planner_restarts
@@ -86,20 +86,20 @@ def test_a_k2_item_is_the_papers_five_as_the_driving_world_plans_it(make_env):
 def test_a_k3_item_has_seven_continuations_of_the_learned_modes(make_env):
     env = make_env(n_queries=1, n_ratings=0, modes=3, transition_prior="band")
     work = final_work(env, learned(env).id)
-    item = steps.plan_rating_item(work, Resources())
+    item = steps.plan_rating_item(work, LearningRuntime())
     by_variant = {v["variant"]: np.array(v["w"]) for v in item.variants.values()}
     assert sorted(by_variant) == sorted(
         ["w1", "w2", "w3", "w1_perturbed", "w2_perturbed", "w3_perturbed", "random"]
     )
     assert len(item.clips) == 7 and len({c["id"] for c in item.clips}) == 7
-    w_hat = unit_scale(post.mean_reward_weights(model_spec(work.config), work.final))
+    w_hat = unit_scale(post.mean_reward_weights(work.config.model_spec(), work.final))
     held = [FEATURES.index(name) for name in HELD_FEATURES]
     for j in range(3):
         assert by_variant[f"w{j + 1}"] == pytest.approx(w_hat[j])
         perturbed = by_variant[f"w{j + 1}_perturbed"]
         assert perturbed[held] == pytest.approx(w_hat[j][held])
         assert not np.allclose(perturbed, w_hat[j])
-    again = steps.plan_rating_item(work, Resources())  # replayable from the seed
+    again = steps.plan_rating_item(work, LearningRuntime())  # replayable from the seed
     assert again.variants == item.variants and again.clips == item.clips
 
 
@@ -109,7 +109,7 @@ def test_a_subset_of_modes_per_item_covers_the_modes_in_turn(make_env):
     seen = []
     for index in range(3):
         work = final_work(env, p.id, index, rating_modes=1, n_ratings=3)
-        item = steps.plan_rating_item(work, Resources())
+        item = steps.plan_rating_item(work, LearningRuntime())
         names = sorted(v["variant"] for v in item.variants.values())
         assert len(item.clips) == 3 and names[0] == "random"
         (mode,) = {name[1] for name in names[1:]}

@@ -148,10 +148,10 @@ def test_the_deadline_is_the_requests_not_each_steps():
     (the last answer: update and selection, then the first rating item)."""
     from app.study.config import StudyConfig
     from app.study.learning import steps
-    from app.study.learning.runtime import Resources
+    from app.study.learning.runtime import LearningRuntime
     from app.study.session.turn import Turn
 
-    resources = Resources(step_deadline=600.0)
+    resources = LearningRuntime(step_deadline=600.0)
     turn = Turn(None, None, resources, StudyConfig(), deadline_at=time.monotonic() - 1.0)
     work = steps.RatingWork("p", 1, StudyConfig(), 0, None, [])
     gate, returned, out = threading.Event(), threading.Event(), []

@@ -17,7 +17,6 @@ from app.study.cohort import Cohort
 from app.study.config import config_of
 from app.study.db import make_sessionmaker
 from app.study.learning import snapshots
-from app.study.learning.runtime import model_spec
 from app.study.models import CheckAnswer, Exclusion, PosteriorSnapshot, Rating, RatingItem, Study
 from app.study.models import Participant as ParticipantRow
 from app.study.research import exports
@@ -74,7 +73,7 @@ def test_the_summary_has_one_row_per_participant_with_the_final_posterior(env, s
     [row] = rows
     with make_sessionmaker(env.engine)() as session:
         config = config_of(session.scalars(select(Study).where(Study.slug == SLUG)).one())
-        names = exports.named_parameters(model_spec(config).parameter_names(), FEATURE_NAMES)
+        names = exports.named_parameters(config.model_spec().parameter_names(), FEATURE_NAMES)
         snap = session.scalars(
             select(PosteriorSnapshot).where(
                 PosteriorSnapshot.participant_id == study["done"].id,

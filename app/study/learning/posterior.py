@@ -58,7 +58,7 @@ def new_sampler(
     """A fresh SMC over ``prior`` (default: the paper's): the initial particles are the shared
     prior sample (``shared_prior_rng``), every later draw (resampling, moves) comes from the
     participant's seed. So every participant of a study starts from the same prior posterior and
-    its scores are computed once (``Resources`` caches them); sessions still replay exactly.
+    its scores are computed once (``LearningRuntime`` caches them); sessions still replay exactly.
     ``mode_jumps``: the study's ``mode_jumps`` setting (the SMC's mode-jump moves)."""
     prior = prior if prior is not None else BoundedUniformPrior(spec)
     smc = SequentialMonteCarlo(

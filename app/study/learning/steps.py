@@ -24,7 +24,7 @@ from app.study import faults, seeds
 from app.study.config import StudyConfig, participant_config
 from app.study.learning import posterior as post
 from app.study.learning import snapshots
-from app.study.learning.runtime import Resources, model_spec
+from app.study.learning.runtime import LearningRuntime
 from app.study.learning.snapshots import SnapshotRow
 from app.study.models import (
     Participant,
@@ -221,7 +221,7 @@ def _rating_work(
     return RatingWork(pid, participant.seed, config, len(done), snapshots.row_of(final), exclude)
 
 
-def compute(*, work: UpdateWork | RatingWork, resources: Resources) -> Result:
+def compute(*, work: UpdateWork | RatingWork, resources: LearningRuntime) -> Result:
     """Do the numerical work (no database access); rating items are planned through
     ``resources.plan`` (a planner process, or this thread)."""
     if isinstance(work, RatingWork):
@@ -229,11 +229,11 @@ def compute(*, work: UpdateWork | RatingWork, resources: Resources) -> Result:
     return resources.learn(compute_update, work)
 
 
-def compute_update(work: UpdateWork, resources: Resources) -> Result:
+def compute_update(work: UpdateWork, resources: LearningRuntime) -> Result:
     """An answer's numerical work: the posterior update (unless its snapshot is stored) and
     the next query's selection. A pure function of ``work``, run in a learning process
-    (``Resources.learn``) or in the request's thread."""
-    config, spec = work.config, model_spec(work.config)
+    (``LearningRuntime.learn``) or in the request's thread."""
+    config, spec = work.config, work.config.model_spec()
     db = resources.query_db(config)
     snapshot, prior = work.current, post.study_prior(spec, config.prior, config.prior_bound)
     jumps = config.mode_jumps == "yes"
@@ -291,13 +291,13 @@ def rating_item_modes(config: StudyConfig, seed: int, item_index: int) -> list[i
     return sorted(int(order[(item_index * r + t) % k]) for t in range(r))
 
 
-def plan_rating_item(work: RatingWork, resources: Resources) -> RatingItemRow:
+def plan_rating_item(work: RatingWork, resources: LearningRuntime) -> RatingItemRow:
     """The stored form of rating item ``work.item_index``: a q0 demo and the planned
     continuations of its validation weights (``app.driving.rating.plan_rating_item``: ŵ_j and
     its perturbation for each of the item's modes, and a random one, the paper's five for
     k = 2, every clip checked and repaired), shuffled, with opaque clip ids and the record of
     what planning did."""
-    config, spec = work.config, model_spec(work.config)
+    config, spec = work.config, work.config.model_spec()
     db = resources.query_db(config)
     t0 = time.perf_counter()
     w_hat = unit_scale(post.mean_reward_weights(spec, work.final))  # penalty's scale

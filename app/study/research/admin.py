@@ -41,7 +41,7 @@ from app.study.errors import (
     StudyError,
 )
 from app.study.learning import snapshot_row, snapshots
-from app.study.learning.runtime import QueryDbPolicy, Resources, model_spec
+from app.study.learning.runtime import LearningRuntime, QueryDbPolicy
 from app.study.models import (
     Participant,
     PosteriorSnapshot,
@@ -189,7 +189,7 @@ def _checked_config(
     *,
     session: Session,
     data: dict,
-    resources: Resources,
+    resources: LearningRuntime,
     errors: list[FieldError] | tuple[FieldError, ...] = (),
 ) -> StudyConfig:
     """The checked configuration of ``data``, or InvalidFieldsError listing every problem
@@ -224,7 +224,7 @@ def _field_error_of(exc: StudyError) -> FieldError:
     return field_error(field, problem, conflict=isinstance(exc, ConflictError))
 
 
-def _query_db_errors(*, config: StudyConfig, resources: Resources, bad: set[str]) -> list:
+def _query_db_errors(*, config: StudyConfig, resources: LearningRuntime, bad: set[str]) -> list:
     """The problems of the query database and of the settings that must agree with it (the
     database's checksum is recorded in ``config``)."""
     config.query_db_checksum = ""
@@ -261,7 +261,7 @@ def fit_prior(*, session: Session, config: StudyConfig) -> dict:
     Each source participant's last snapshot is resampled by its weights (fixed seed, so the
     prior is reproducible) and the pooled samples give ``GaussianPrior.from_samples``.
     """
-    spec = model_spec(config)
+    spec = config.model_spec()
     sources = _prior_sources(session=session, source=config.prior_from)
     pooled, ids = [], []
     rng = np.random.default_rng(0)
@@ -321,7 +321,7 @@ def create_study(
     slug: str,
     name: str,
     config: dict,
-    resources: Resources,
+    resources: LearningRuntime,
     open_now: bool = False,
 ) -> Study:
     """Create a draft study (closed to participants until opened) from a config dict; with
@@ -362,7 +362,7 @@ def _record_version(*, session: Session, study: Study, changed: list[str]) -> No
 
 
 def clone_study(
-    *, session: Session, slug: str, new_slug: str, name: str, resources: Resources
+    *, session: Session, slug: str, new_slug: str, name: str, resources: LearningRuntime
 ) -> Study:
     """Create a draft copy of study ``slug`` as ``new_slug``: the same configuration (texts,
     conditions), a new pilot key, no participants."""
@@ -413,7 +413,7 @@ def update_study(
     *,
     session: Session,
     slug: str,
-    resources: Resources,
+    resources: LearningRuntime,
     name: str | None = None,
     config: dict | None = None,
 ) -> Study:
@@ -522,7 +522,7 @@ def participant_posterior(
     if row is None:
         raise NotFoundError(f"participant {participant_id} has no posterior at {iteration}")
     samples, weights = snapshots.samples_of(row)
-    spec = model_spec(config_of(participant.study).for_condition(participant.condition))
+    spec = config_of(participant.study).for_condition(participant.condition).model_spec()
     return {
         "participant_id": participant.id,
         "iteration": row.iteration,

@@ -26,7 +26,7 @@ from app.study.cohort import REAL, Cohort, cohort_filter, completion_counts, is_
 from app.study.config import config_of, participant_config
 from app.study.learning import posterior as post
 from app.study.learning import snapshot_row
-from app.study.learning.runtime import Resources, model_spec
+from app.study.learning.runtime import LearningRuntime
 from app.study.models import Exclusion, Participant, Rating, RatingItem, ShownSubquery, Study
 
 MAX_MODES = 6  # StudyConfig.modes' bound
@@ -252,7 +252,7 @@ def final_reward_weights(
     *, session: Session, study: Study, participants: list[Participant]
 ) -> tuple[list[str], np.ndarray]:
     """Ids and (n, k, d) ŵ of the participants whose posterior after the last query exists."""
-    spec = model_spec(config_of(study))
+    spec = config_of(study).model_spec()
     ids, weights = [], []
     for p in participants:
         n_queries = participant_config(p).n_queries
@@ -280,7 +280,7 @@ def study_analysis(
     *,
     session: Session,
     study: Study,
-    resources: Resources,
+    resources: LearningRuntime,
     include_simulated: bool = False,
     cohort: Cohort | None = None,
 ) -> dict:

@@ -14,7 +14,7 @@ from app.study.cohort import Cohort, cohort_filter, is_completed, kind_of
 from app.study.config import StudyConfig, config_of, participant_config
 from app.study.errors import NotFoundError
 from app.study.learning import snapshots
-from app.study.learning.runtime import Resources, model_spec
+from app.study.learning.runtime import LearningRuntime
 from app.study.models import (
     CheckAnswer,
     Exclusion,
@@ -249,7 +249,12 @@ def study_status(study: Study) -> str:
 
 
 def shown_clip(
-    *, session: Session, participant: Participant, resources: Resources, db_query: int, node: int
+    *,
+    session: Session,
+    participant: Participant,
+    resources: LearningRuntime,
+    db_query: int,
+    node: int,
 ) -> dict:
     """The clip of node ``node`` of a query the participant was shown (404 otherwise)."""
     shown = session.scalars(
@@ -357,14 +362,14 @@ def participant_detail(
     *,
     session: Session,
     participant: Participant,
-    resources: Resources,
+    resources: LearningRuntime,
     iteration: int | None = None,
 ) -> dict:
     """Return one participant's answers, posterior at ``iteration`` (default: the latest),
     per-iteration diagnostics and posterior means, and ratings."""
     study = participant.study
     config = participant_config(participant)
-    spec = model_spec(config)
+    spec = config.model_spec()
     features = list(resources.query_db(config).feature_names)
     snapshots = list(
         session.scalars(

@@ -24,7 +24,7 @@ from app.study.cohort import REAL, Cohort, cohort_filter, is_completed, kind_of
 from app.study.config import config_of, participant_config
 from app.study.errors import BadInputError, NotFoundError
 from app.study.learning import snapshots
-from app.study.learning.runtime import Resources, model_spec
+from app.study.learning.runtime import LearningRuntime
 from app.study.models import (
     CheckAnswer,
     Exclusion,
@@ -74,14 +74,19 @@ class Export:
     """One export of one study: its columns and a generator of its rows."""
 
     def __init__(
-        self, *, sessions: sessionmaker[Session], resources: Resources, study: Study, kind: str
+        self,
+        *,
+        sessions: sessionmaker[Session],
+        resources: LearningRuntime,
+        study: Study,
+        kind: str,
     ) -> None:
         if kind not in KINDS:
             raise NotFoundError(f"unknown export {kind!r} ({', '.join(KINDS)})")
         self.sessions, self.kind = sessions, kind
         self.slug, self.study_id = study.slug, study.id
         self.config = config_of(study)
-        self.spec = model_spec(self.config)
+        self.spec = self.config.model_spec()
         self.db: QueryDatabase = resources.query_db(self.config)
         self.features = list(self.db.feature_names)
         self.params = named_parameters(self.spec.parameter_names(), self.features)

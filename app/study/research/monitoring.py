@@ -415,11 +415,12 @@ def study_monitoring(
 Report = Callable[[], dict[str, dict]]  # role -> {"queue_length", "last_item_at", "detail"}
 
 
-def process_report(resources, planner=None, server: dict | None = None) -> dict[str, dict]:  # noqa: ANN001
+def process_report(resources, server: dict | None = None) -> dict[str, dict]:  # noqa: ANN001
     """What this process's heartbeat rows say: the server itself (``server``: more detail,
     e.g. its count of 503 answers for a busy database), the selection workers (selections
     waiting or running, the last one's time) and the planner (rating items waiting or being
-    planned, here and in the background planner, the last one's time)."""
+    planned, here and in the runtime's background planner, the last one's time)."""
+    planner = resources.background
     stats = resources.activity()
     planner_queue = stats["plans_in_flight"]
     last_plan = stats["last_plan_at"]

@@ -22,7 +22,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.study.cohort import Cohort
-from app.study.learning.runtime import Resources
+from app.study.learning.runtime import LearningRuntime
 from app.study.models import Study, StudyConfigVersion
 from app.study.research import exports
 
@@ -252,7 +252,7 @@ class Package:
         self,
         *,
         sessions: sessionmaker[Session],
-        resources: Resources,
+        resources: LearningRuntime,
         study: Study,
         cohort: Cohort,
         versions: list[dict],
@@ -331,7 +331,7 @@ def build(
     *,
     session: Session,
     sessions: sessionmaker[Session],
-    resources: Resources,
+    resources: LearningRuntime,
     study: Study,
     cohort: Cohort,
 ) -> Iterator[bytes]:

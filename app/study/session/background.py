@@ -8,7 +8,7 @@ this planner on, the item after it is planned *ahead* while the participant rate
 rating answer finds the next item stored; and an item whose planning
 failed in the request is retried here first (*urgent*: the participant sees ``preparing``).
 ``BackgroundPlanner`` keeps a priority queue of participants, urgent before ahead; its threads
-hand the numerical work to the planner process (``Resources.plan``; the read–plan–store order
+hand the numerical work to the planner process (``LearningRuntime.plan``; the read–plan–store order
 is ``session.turn.prepare_rating_item``'s), and each participant is planned by one thread at a
 time. The queue is per process, so the default configuration runs without it (stateless: any
 number of server processes on one PostgreSQL, docs/deployment.md).
@@ -28,7 +28,7 @@ from datetime import UTC, datetime
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.study.learning.runtime import Resources
+from app.study.learning.runtime import Hold, LearningRuntime
 from app.study.session import turn
 
 log = logging.getLogger(__name__)
@@ -42,8 +42,8 @@ class BackgroundPlanner:
     def __init__(
         self,
         sessions: sessionmaker[Session],
-        resources: Resources,
-        hold: turn.Hold,
+        resources: LearningRuntime,
+        hold: Hold,
         threads: int = 1,
     ) -> None:
         self._sessions, self._resources, self._hold = sessions, resources, hold
@@ -150,3 +150,11 @@ class BackgroundPlanner:
             self._cond.notify_all()
         for thread in self._threads:
             thread.join(timeout=60)
+
+
+def start(resources: LearningRuntime, sessions: sessionmaker[Session], *, threads: int) -> None:
+    """Plan ahead for ``resources``: its background planner (``resources.background``, closed
+    with it), on its participant locks."""
+    resources.background = BackgroundPlanner(
+        sessions, resources, resources.locks.hold, threads=threads
+    )

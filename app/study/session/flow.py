@@ -13,7 +13,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.study import exclusions, faults, seeds
-from app.study.config import StudyConfig, participant_config
+from app.study.config import StudyConfig
 from app.study.errors import BadInputError, ConflictError, OutOfTurnError
 from app.study.learning import finish, new_subquery
 from app.study.models import (
@@ -45,7 +45,13 @@ def _phase_error(participant: Participant, action: str) -> OutOfTurnError:
     )
 
 
-def consent(*, session: Session, participant: Participant, agree: bool) -> None:
+def consent(
+    *,
+    session: Session,
+    participant: Participant,
+    config: StudyConfig,  # noqa: ARG001 - every action takes the turn's configuration
+    agree: bool,
+) -> None:
     """Record consent (→ instructions) or its refusal (→ declined)."""
     if participant.phase == "consent":
         participant.phase = "instructions" if agree else "declined"
@@ -73,6 +79,7 @@ def advance(
     *,
     session: Session,
     participant: Participant,
+    config: StudyConfig,
     choice: str | None,
     rt_ms: int | None,
     events: list | None = None,
@@ -88,7 +95,7 @@ def advance(
             raise OutOfTurnError(
                 "the practice question is not shown yet; send {} to leave instructions"
             )
-        if participant_config(participant).comprehension_check == "on":
+        if config.comprehension_check == "on":
             raise OutOfTurnError(
                 "answer the comprehension questions first (POST /participant/comprehension)"
             )
@@ -101,7 +108,6 @@ def advance(
     elif choice is None:
         pass  # a resend of leaving the instructions, after the practice was answered
     elif phase == "practice":
-        config = participant_config(participant)
         session.add(
             PracticeAnswer(
                 participant_id=participant.id,
@@ -135,6 +141,7 @@ def answer(
     *,
     session: Session,
     participant: Participant,
+    config: StudyConfig,
     query_index: int,
     subquery: int,
     choice: str,
@@ -163,7 +170,6 @@ def answer(
         raise OutOfTurnError(
             f"sub-query {query_index}/{subquery} is not the current one (current: {where})"
         )
-    config = participant_config(participant)
     if config.attention_checks:
         done = answered_query_count(
             session=session, participant_id=participant.id, s=config.subqueries
@@ -194,6 +200,7 @@ def rate(
     *,
     session: Session,
     participant: Participant,
+    config: StudyConfig,
     item_index: int,
     ratings: dict[str, int],
     rt_ms: int,
@@ -225,7 +232,6 @@ def rate(
         variant = item.variants[clip_id]["variant"]
         session.add(Rating(item_id=item.id, clip_id=clip_id, variant=variant, value=value))
     item.answered_at, item.rt_ms = utcnow(), rt_ms
-    config = participant_config(participant)
     if item_index + 1 >= config.n_ratings:
         finish(participant, config)
     session.flush()
@@ -267,6 +273,7 @@ def answer_check(
     session: Session,
     db: object,
     participant: Participant,
+    config: StudyConfig,
     check_index: int,
     choice: str,
     rt_ms: int,
@@ -286,7 +293,6 @@ def answer_check(
         return
     if participant.phase != "learning":
         raise _phase_error(participant, "answering an attention check")
-    config = participant_config(participant)
     done = answered_query_count(session=session, participant_id=participant.id, s=config.subqueries)
     due = checks.due_attention_index(
         session=session, participant=participant, config=config, done=done
@@ -327,6 +333,7 @@ def answer_comprehension(
     *,
     session: Session,
     participant: Participant,
+    config: StudyConfig,
     attempt: int,
     answers: dict[str, str],
     rt_ms: int,
@@ -334,7 +341,6 @@ def answer_comprehension(
 ) -> None:
     """Record one attempt at the comprehension questions: all right → the practice; wrong →
     the instructions again (with hints) while attempts remain, else ``comprehension_fail``."""
-    config = participant_config(participant)
     made = comprehension_attempts(session=session, participant_id=participant.id)
     if attempt < made:
         rows = checks.answered_checks(

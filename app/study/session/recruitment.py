@@ -144,14 +144,21 @@ def check_admission(*, session: Session, study: Study) -> None:
 # --- the time limit --------------------------------------------------------------------------
 
 
-def mark_timed_out(*, session: Session, study: Study, now: datetime | None = None) -> int:
+def mark_timed_out(
+    *,
+    session: Session,
+    study: Study,
+    now: datetime | None = None,
+    config: StudyConfig | None = None,
+) -> int:
     """Mark every unfinished session of ``study`` older than ``max_minutes`` timed out (phase
     ``timed_out``, an Exclusion with rule ``timed_out``; kept); return how many.
 
     Called lazily: on a participant's request, on join and by the dashboard. Preview
-    participants are left alone (they are deleted after a day).
+    participants are left alone (they are deleted after a day). ``config``: the study's
+    configuration when the caller has parsed it (None: parsed here).
     """
-    limit = config_of(study).max_minutes
+    limit = (config or config_of(study)).max_minutes
     if not limit:
         return 0
     now = now or utcnow()
@@ -188,23 +195,26 @@ STUDY_SWEEP_S = 10.0
 _last_sweep: dict[str, float] = {}
 
 
-def mark_timed_out_lazily(*, session: Session, participant: Participant) -> int:
+def mark_timed_out_lazily(
+    *, session: Session, participant: Participant, config: StudyConfig
+) -> int:
     """:func:`mark_timed_out` on a participant's request: the whole study when this process
     has not swept it for ``STUDY_SWEEP_S``, otherwise only when the requester is late (so a
-    late participant is never served, and the study's query runs a few times a minute)."""
+    late participant is never served, and the study's query runs a few times a minute).
+    ``config``: the participant's configuration (its time limit is the study's)."""
     study = participant.study
     now = time.monotonic()
     if now - _last_sweep.get(study.id, -math.inf) >= STUDY_SWEEP_S:
         _last_sweep[study.id] = now
-        return mark_timed_out(session=session, study=study)
-    limit = config_of(study).max_minutes
+        return mark_timed_out(session=session, study=study, config=config)
+    limit = config.max_minutes
     if not limit or participant.phase in conditions.ENDED_PHASES or participant.preview:
         return 0
     created = participant.created_at
     created = created if created.tzinfo is not None else created.replace(tzinfo=UTC)
     if created >= utcnow() - timedelta(minutes=limit):
         return 0
-    return mark_timed_out(session=session, study=study)
+    return mark_timed_out(session=session, study=study, config=config)
 
 
 # --- the time estimate -----------------------------------------------------------------------

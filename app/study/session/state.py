@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from sqlalchemy.orm import Session
 
-from app.study.config import StudyConfig, participant_config
-from app.study.learning.runtime import Resources
+from app.study.config import StudyConfig
+from app.study.learning.runtime import LearningRuntime
 from app.study.models import Participant
 from app.study.session import checks, recruitment
 from app.study.session.flow import (
@@ -27,9 +27,11 @@ PREPARING_RATING = (
 )
 
 
-def get_state(*, session: Session, resources: Resources, participant: Participant) -> dict:
-    """Return ``{"phase", "progress", "step"}`` for the participant (see participant-api.md)."""
-    config = participant_config(participant)
+def get_state(
+    *, session: Session, resources: LearningRuntime, participant: Participant, config: StudyConfig
+) -> dict:
+    """Return ``{"phase", "progress", "step"}`` for the participant (see participant-api.md),
+    whose configuration is ``config``."""
     phase = participant.phase
     total = config.n_queries
     done = answered_query_count(session=session, participant_id=participant.id, s=config.subqueries)
@@ -74,7 +76,7 @@ def redirect_url(config: StudyConfig, code: str | None) -> str | None:
     return config.redirect_url.replace("{code}", code or "")
 
 
-def _options(resources: Resources, config: StudyConfig, q: int, context: int) -> dict:
+def _options(resources: LearningRuntime, config: StudyConfig, q: int, context: int) -> dict:
     return {
         "context": resources.clip(config, q, context),
         "options": {
@@ -84,13 +86,15 @@ def _options(resources: Resources, config: StudyConfig, q: int, context: int) ->
     }
 
 
-def _practice_step(resources: Resources, config: StudyConfig, participant: Participant) -> dict:
+def _practice_step(
+    resources: LearningRuntime, config: StudyConfig, participant: Participant
+) -> dict:
     clips = _options(resources, config, config.practice_query, 0)
     return {"kind": "practice", **clips, "left": practice_left(participant)}
 
 
 def _subquery_step(
-    session: Session, resources: Resources, config: StudyConfig, participant: Participant
+    session: Session, resources: LearningRuntime, config: StudyConfig, participant: Participant
 ) -> dict:
     row = current_subquery(session=session, participant_id=participant.id)
     if row is None:  # the next query is still being selected (only after a failure)
@@ -144,7 +148,11 @@ def screened_out_step(config: StudyConfig, participant: Participant) -> dict:
 
 
 def _attention_step(
-    session: Session, resources: Resources, config: StudyConfig, participant: Participant, done: int
+    session: Session,
+    resources: LearningRuntime,
+    config: StudyConfig,
+    participant: Participant,
+    done: int,
 ) -> dict | None:
     """The due attention check (its row is stored when first shown), or None."""
     index = checks.due_attention_index(

@@ -1,10 +1,11 @@
 """A participant's turn: the locks, in their order, and the commit–work–apply loop.
 
 The one place that says in what order an action and its numerical follow-up run, used by the
-request path (``app.web.deps.Actor``) and by background planning (``app.study.session.background``):
+request path (``Turn.act``, called by ``app.web.deps.Actor``) and by background planning
+(``app.study.session.background``):
 
-1. take the participant's per-process lock (``ParticipantLocks``: threads of one process queue
-   here), then the database-wide lock (``db.participant_lock``: PostgreSQL advisory lock; on
+1. take the participant's per-process lock (``LearningRuntime.locks``: threads of one process
+   queue here), then the database-wide lock (``db.participant_lock``: PostgreSQL advisory lock; on
    SQLite ``BEGIN IMMEDIATE`` serialises writers), and reload the participant;
 2. the action's own transaction is committed **before any posterior work**;
 3. ``steps.pending_work`` reads what the next step needs in the action's transaction; if
@@ -12,17 +13,16 @@ request path (``app.web.deps.Actor``) and by background planning (``app.study.se
    and ``steps.apply`` stores its rows in a new transaction (skipping rows already there),
    and so on until nothing is pending; the state is read in the last of these transactions.
 
-The participant's configuration is parsed once per turn (``Turn.config``).
+The participant's configuration is parsed once per turn (``Turn.config``), and once per
+request (the request's, passed to ``Turn.act``).
 """
 
 from __future__ import annotations
 
 import logging
-import threading
 import time
-import weakref
 from collections.abc import Callable, Iterator
-from contextlib import AbstractContextManager, contextmanager
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 from sqlalchemy.orm import Session, joinedload, sessionmaker
@@ -31,7 +31,7 @@ from app.study import faults
 from app.study.config import StudyConfig, participant_config
 from app.study.db import participant_lock
 from app.study.learning import steps
-from app.study.learning.runtime import Resources
+from app.study.learning.runtime import Hold, LearningRuntime
 from app.study.models import Participant
 from app.study.session import flow
 from app.study.session.state import get_state
@@ -39,30 +39,10 @@ from app.study.session.state import get_state
 log = logging.getLogger(__name__)
 
 MAX_FOLLOW_UPS = 4
-Hold = Callable[[str], AbstractContextManager[None]]
 # BackgroundPlanner.schedule: (participant id, urgent=...) -> None
 Schedule = Callable[..., None]
-
-
-class ParticipantLocks:
-    """One lock per participant, so one participant's actions and updates run one at a time."""
-
-    def __init__(self) -> None:
-        self._locks: weakref.WeakValueDictionary[str, threading.Lock] = (
-            weakref.WeakValueDictionary()
-        )
-        self._guard = threading.Lock()
-
-    @contextmanager
-    def hold(self, participant_id: str) -> Iterator[None]:
-        """Hold the participant's lock for the duration of the block."""
-        with self._guard:
-            lock = self._locks.get(participant_id)
-            if lock is None:
-                lock = threading.Lock()
-                self._locks[participant_id] = lock
-        with lock:
-            yield
+# a ``flow`` action: (session=, participant=, config=, **its fields) -> None
+Action = Callable[..., None]
 
 
 @contextmanager
@@ -86,14 +66,40 @@ class Turn:
 
     session: Session
     participant: Participant
-    resources: Resources
+    resources: LearningRuntime
     config: StudyConfig
     deadline_at: float | None = None  # monotonic end of ``settle``'s waiting (step_deadline)
 
     @classmethod
-    def of(cls, session: Session, participant: Participant, resources: Resources) -> Turn:
+    def of(cls, session: Session, participant: Participant, resources: LearningRuntime) -> Turn:
         """The turn of ``participant`` (its configuration parsed here, once)."""
         return cls(session, participant, resources, participant_config(participant))
+
+    @classmethod
+    def act(
+        cls,
+        session: Session,
+        participant_id: str,
+        resources: LearningRuntime,
+        action: Action | None = None,
+        /,
+        *,
+        config: StudyConfig | None = None,
+        **fields: object,
+    ) -> dict:
+        """Run a participant's action: take both locks, run ``action`` (a ``flow`` action,
+        with the turn's configuration; None: only read the state), then ``settle`` with the
+        runtime's background planner, if any; return the state.
+
+        ``config``: the participant's configuration when the caller has parsed it already
+        (the request, once per request); None: parsed here, once."""
+        with locked(session, participant_id, resources.locks.hold) as participant:
+            participant = participant or session.get_one(Participant, participant_id)
+            turn = cls(session, participant, resources, config or participant_config(participant))
+            if action is not None:
+                action(session=session, participant=participant, config=turn.config, **fields)
+            background = resources.background
+            return turn.settle(background=None if background is None else background.schedule)
 
     def pending(self, *, ahead: bool = False) -> steps.UpdateWork | steps.RatingWork | None:
         """The numerical work the next step needs (``steps.pending_work``)."""
@@ -153,7 +159,9 @@ class Turn:
                 if not done:
                     break
             self.apply(result)
-        state = get_state(session=session, resources=self.resources, participant=participant)
+        state = get_state(
+            session=session, resources=self.resources, participant=participant, config=self.config
+        )
         rating = participant.phase == "rating"
         session.commit()  # under the participant's locks, before the response
         if rating and background is not None:
@@ -204,7 +212,7 @@ class Turn:
 def prepare_rating_item(
     *,
     sessions: sessionmaker[Session],
-    resources: Resources,
+    resources: LearningRuntime,
     hold: Hold,
     participant_id: str,
 ) -> bool | None:

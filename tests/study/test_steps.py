@@ -40,7 +40,6 @@ from app.study.learning import (
     waiting_for_item,
 )
 from app.study.learning import posterior as post
-from app.study.learning.runtime import model_spec
 from app.study.learning.steps import rating_item_modes
 from app.study.models import (
     Participant,
@@ -275,7 +274,7 @@ def test_a_rating_item_shows_the_estimate_its_perturbation_and_a_random_one(make
     assert {clip["id"] for clip in item.clips} == set(item.variants)
     assert all(re.fullmatch(r"[0-9a-f]{12}", clip["id"]) for clip in item.clips)
     assert item.demo_clip["id"] == f"{item.db_query}:0"
-    w_hat = post.mean_reward_weights(model_spec(config), snapshots.row_of(final))
+    w_hat = post.mean_reward_weights(config.model_spec(), snapshots.row_of(final))
     by_name = {v["variant"]: np.array(v["w"]) for v in item.variants.values()}
     assert set(by_name) == {"w1", "w2", "w1_perturbed", "w2_perturbed", "random"}
     # The estimate of each mode is shown as it is, brought into the unit ball the rating

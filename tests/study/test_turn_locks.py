@@ -1,6 +1,6 @@
 """The locks of a participant's turn and background planning, without HTTP.
 
-``turn.ParticipantLocks`` queues one participant's threads and lets others through;
+``runtime.ParticipantLocks`` queues one participant's threads and lets others through;
 ``turn.locked`` reloads the participant under both locks; ``turn.prepare_rating_item`` plans
 without a lock and stores under both, unless the participant finished or was deleted while it
 planned. The interleavings are made real by the ``hold`` a caller passes in: it runs the other
@@ -17,6 +17,7 @@ import pytest
 from sqlalchemy import delete, func, select
 
 from app.study.db import transaction
+from app.study.learning import runtime
 from app.study.models import Participant, RatingItem
 from app.study.session import turn
 from tests.study.lab import Lab, make_lab_fixture  # noqa: F401 - the make_lab fixture
@@ -28,7 +29,7 @@ WAIT_S = 30.0  # generous: the machine may be loaded; a pass never waits this lo
 
 
 def test_one_participants_threads_take_turns() -> None:
-    locks = turn.ParticipantLocks()
+    locks = runtime.ParticipantLocks()
     inside, release, second_in = threading.Event(), threading.Event(), threading.Event()
     order: list[str] = []
 
@@ -58,7 +59,7 @@ def test_one_participants_threads_take_turns() -> None:
 
 
 def test_other_participants_are_not_held_up() -> None:
-    locks = turn.ParticipantLocks()
+    locks = runtime.ParticipantLocks()
     inside, release, other_done = threading.Event(), threading.Event(), threading.Event()
 
     def holder() -> None:
@@ -80,7 +81,7 @@ def test_other_participants_are_not_held_up() -> None:
 
 
 def test_a_lock_is_released_when_the_block_fails() -> None:
-    locks = turn.ParticipantLocks()
+    locks = runtime.ParticipantLocks()
     with pytest.raises(RuntimeError), locks.hold("p"):
         raise RuntimeError("the action failed")
     acquired = threading.Event()
@@ -94,7 +95,7 @@ def test_a_lock_is_released_when_the_block_fails() -> None:
 
 
 def test_many_threads_of_one_participant_never_overlap() -> None:
-    locks = turn.ParticipantLocks()
+    locks = runtime.ParticipantLocks()
     active, peak, guard = [0], [0], threading.Lock()
     start = threading.Barrier(8)
 
@@ -122,7 +123,7 @@ def test_many_threads_of_one_participant_never_overlap() -> None:
 def test_locked_reloads_what_another_session_committed(make_lab) -> None:  # noqa: ANN001
     lab = make_lab()
     pid = lab.join()
-    locks = turn.ParticipantLocks()
+    locks = runtime.ParticipantLocks()
     with lab.sessions() as session:
         stale = session.get_one(Participant, pid)
         assert stale.phase == "learning"
@@ -136,7 +137,7 @@ def test_locked_reloads_what_another_session_committed(make_lab) -> None:  # noq
 
 def test_locked_yields_none_for_a_participant_that_does_not_exist(make_lab) -> None:  # noqa: ANN001
     lab = make_lab()
-    locks = turn.ParticipantLocks()
+    locks = runtime.ParticipantLocks()
     with lab.sessions() as session, turn.locked(session, "no-such-id", locks.hold) as p:
         assert p is None
 
@@ -151,7 +152,7 @@ def _to_rating(lab: Lab, pid: str) -> None:
     lab.settle(pid)
 
 
-def _hold_then(lab: Lab, locks: turn.ParticipantLocks, change) -> turn.Hold:  # noqa: ANN001
+def _hold_then(lab: Lab, locks: runtime.ParticipantLocks, change) -> runtime.Hold:  # noqa: ANN001
     """A ``hold`` that runs ``change(participant_id)`` (another party's committed change) as
     the turn takes the participant's lock, as if it happened while the item was planned."""
 
@@ -172,7 +173,7 @@ def test_the_item_ahead_is_stored_under_the_locks(make_lab) -> None:  # noqa: AN
     lab = make_lab(n_queries=1, n_ratings=2)
     pid = lab.join()
     _to_rating(lab, pid)
-    locks = turn.ParticipantLocks()
+    locks = runtime.ParticipantLocks()
     kw = dict(sessions=lab.sessions, resources=lab.resources, hold=locks.hold)
     assert turn.prepare_rating_item(**kw, participant_id=pid) is False  # ahead, not urgent
     assert _items(lab, pid) == 2
@@ -185,7 +186,7 @@ def test_the_item_waited_for_is_urgent(make_lab) -> None:  # noqa: ANN001
     lab.settle(pid)
     lab.answer_query(pid, "AB")
     lab.step(pid)  # the final update only: the participant waits for item 0
-    locks = turn.ParticipantLocks()
+    locks = runtime.ParticipantLocks()
     kw = dict(sessions=lab.sessions, resources=lab.resources, hold=locks.hold)
     assert turn.prepare_rating_item(**kw, participant_id=pid) is True
     assert _items(lab, pid) == 1
@@ -195,7 +196,7 @@ def test_an_item_planned_for_a_participant_who_finished_meanwhile_is_dropped(mak
     lab = make_lab(n_queries=1, n_ratings=2)
     pid = lab.join()
     _to_rating(lab, pid)
-    locks = turn.ParticipantLocks()
+    locks = runtime.ParticipantLocks()
 
     def finish(participant_id: str) -> None:
         with transaction(lab.sessions) as session:
@@ -211,7 +212,7 @@ def test_an_item_planned_for_a_participant_deleted_meanwhile_is_dropped(make_lab
     lab = make_lab(n_queries=1, n_ratings=2)
     pid = lab.join()
     _to_rating(lab, pid)
-    locks = turn.ParticipantLocks()
+    locks = runtime.ParticipantLocks()
 
     def remove(participant_id: str) -> None:
         with transaction(lab.sessions) as session:
@@ -228,7 +229,7 @@ def test_an_item_stored_by_the_request_meanwhile_is_not_stored_twice(make_lab) -
     lab = make_lab(n_queries=1, n_ratings=2)
     pid = lab.join()
     _to_rating(lab, pid)
-    locks = turn.ParticipantLocks()
+    locks = runtime.ParticipantLocks()
 
     def plan_in_request(participant_id: str) -> None:
         assert lab.step(participant_id, ahead=True) is not None  # the same item, stored first
@@ -243,7 +244,7 @@ def test_nothing_is_prepared_for_a_learning_participant(make_lab) -> None:  # no
     lab = make_lab(n_queries=2, n_ratings=1)
     pid = lab.join()
     lab.settle(pid)
-    locks = turn.ParticipantLocks()
+    locks = runtime.ParticipantLocks()
     kw = dict(sessions=lab.sessions, resources=lab.resources, hold=locks.hold)
     assert turn.prepare_rating_item(**kw, participant_id=pid) is None
     assert _items(lab, pid) == 0

@@ -26,7 +26,6 @@ from app.study import seeds
 from app.study.config import StudyConfig
 from app.study.learning import SNAPSHOT_COLUMNS, SnapshotRow, snapshots
 from app.study.learning import posterior as post
-from app.study.learning.runtime import model_spec
 from app.study.models import PosteriorSnapshot
 
 M = 40  # posterior samples: a multiple of the SMC's four populations
@@ -36,7 +35,7 @@ M = 40  # posterior samples: a multiple of the SMC's four populations
 def world(query_db_path):  # noqa: ANN001, ANN201
     """The model spec and query database of a default study (k = 2, s = 2, d = 5)."""
     config = StudyConfig(query_db=str(query_db_path), samples=M)
-    return model_spec(config), QueryDatabase.load(query_db_path)
+    return config.model_spec(), QueryDatabase.load(query_db_path)
 
 
 def answered(*pairs: tuple[int, str]) -> list[post.AnsweredQuery]:
@@ -47,7 +46,7 @@ def answered(*pairs: tuple[int, str]) -> list[post.AnsweredQuery]:
 ANSWERS = answered((5, "AB"), (17, "BB"), (42, "AA"))
 # eight answers: the fifth makes the SMC resample and move (its RNG is used)
 LONG = ANSWERS + answered((60, "BB"), (61, "BA"), (70, "BA"), (80, "AB"), (90, "AB"))
-_SPEC = model_spec(StudyConfig())
+_SPEC = StudyConfig().model_spec()
 
 
 # --- snapshots: encode and decode ------------------------------------------------------------
