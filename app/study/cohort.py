@@ -10,11 +10,15 @@ stores why. Everything that lists participants for results goes through ``cohort
 *Completed* has one meaning everywhere (dashboard, target line, analysis, exports, studies
 list): finished (phase ``done``) and not excluded — ``is_completed`` / ``completed_clause``. A
 finished participant who is excluded is counted apart, as "excluded", never as completed.
+
+*Active* has one meaning too (``ACTIVE_WINDOW``): an unfinished participant seen in the last
+30 minutes holds a place (admission, quotas); one not seen for longer has abandoned.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from datetime import timedelta
 
 from sqlalchemy import ColumnElement, and_, exists, func, or_, select
 from sqlalchemy.orm import Session
@@ -23,6 +27,7 @@ from app.study.errors import BadInputError
 from app.study.models import Exclusion, Participant
 
 KINDS = ("real", "pilot", "simulated", "preview")
+ACTIVE_WINDOW = timedelta(minutes=30)  # seen within it: active; not seen for longer: abandoned
 
 
 def kind_of(participant: Participant) -> str:

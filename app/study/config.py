@@ -91,6 +91,9 @@ class Setting:
     rows: int = 0
     name: str = ""
     default: object = None
+    # what a stored configuration without this key ran as (the setting came later); None: its
+    # default
+    legacy: object = None
 
     @property
     def editable(self) -> bool:
@@ -171,7 +174,7 @@ class StudyConfig:
     # Two-stage selection (app.core.acquisition.Screening): every query scored on this many
     # posterior draws, the best screen_candidates rescored on all samples; 0 = score everything.
     screen_particles: int = setting(
-        128, kind="int", low=0, high=100_000, group="flow", label="Screening draws",
+        128, legacy=0, kind="int", low=0, high=100_000, group="flow", label="Screening draws",
         help="posterior draws every query is first scored on (0 = score every query on all M; "
         "docs/server.md)",
     )  # fmt: skip
@@ -182,7 +185,7 @@ class StudyConfig:
     # The first query is drawn (with the participant's seed) among this many best queries
     # under the shared prior, so participants do not all start with the same clip; 1 = the best.
     first_query_pool: int = setting(
-        16, kind="int", low=1, high=1000, group="flow", label="First-query pool",
+        16, legacy=1, kind="int", low=1, high=1000, group="flow", label="First-query pool",
         help="the first query is drawn per participant among this many best under the shared "
         "prior (1 = the best, as configurations stored before this setting run); its rank is "
         "stored with the selection",
@@ -197,7 +200,8 @@ class StudyConfig:
         "", kind="internal", help="the query database's checksum, stored when the study is saved"
     )
     practice_query: int = setting(
-        AUTO_PRACTICE, kind="int", low=AUTO_PRACTICE, group="flow", label="Practice query",
+        AUTO_PRACTICE, legacy=0, kind="int", low=AUTO_PRACTICE, group="flow",
+        label="Practice query",
         help="database index of the practice question; -1 = chosen when the study is saved: the "
         "first query whose two options clearly differ (a lane change against keeping the "
         "lane, not two speeds)",
@@ -272,7 +276,8 @@ class StudyConfig:
         "newcomer; 0 = none; each condition may set its own",
     )  # fmt: skip
     max_minutes: int = setting(
-        120, kind="int", low=0, high=10_080, group="recruitment", label="Time limit (minutes)",
+        120, legacy=0, kind="int", low=0, high=10_080, group="recruitment",
+        label="Time limit (minutes)",
         help="minutes after joining after which an unfinished session is marked timed out "
         "(kept, excluded by default); 0 = no limit",
     )  # fmt: skip
@@ -348,7 +353,7 @@ class StudyConfig:
     # The prior's bound B on every ||w_j|| and ||α_j|| (app.core.priors): how sure an answer
     # or a mode switch the model can express on the standardised driving features.
     prior_bound: int = setting(
-        5, kind="int", low=1, high=20, group="model", label="Prior norm bound B",
+        5, legacy=1, kind="int", low=1, high=20, group="model", label="Prior norm bound B",
         help="the prior's bound B on every mode's ‖w_j‖ and ‖α_j‖ (1: the value this tool "
         "used before, kept by configurations stored before this setting; 5 learns "
         "consistent participants much faster, docs/core.md)",
@@ -356,7 +361,8 @@ class StudyConfig:
     # The SMC's mode-jump moves (app.core.samplers.mode_jump): the posterior keeps both
     # labellings of the modes where the answers allow both, instead of sticking to one.
     mode_jumps: str = setting(
-        "yes", kind="choice", choices=("no", "yes"), group="model", label="Mode-jump moves",
+        "yes", legacy="no", kind="choice", choices=("no", "yes"), group="model",
+        label="Mode-jump moves",
         help="yes: every SMC move stage ends with one Metropolis step proposing to swap two "
         "modes (k = 2: also the swap reflected through the label order), so a participant's "
         "modes are not learned under each other's names; no: random-walk moves only (as "
@@ -429,20 +435,12 @@ class StudyConfig:
 
     @classmethod
     def from_json(cls, data: dict) -> StudyConfig:
-        """Rebuild a config stored by ``asdict``; unknown keys are kept in ``extra``."""
-        known = {k: v for k, v in data.items() if k in cls.__dataclass_fields__}
-        if "samples" in data and "screen_particles" not in data:
-            known["screen_particles"] = 0  # stored before screening existed: as it ran then
-        if "samples" in data and "first_query_pool" not in data:
-            known["first_query_pool"] = 1  # stored before the pool existed: the best, as then
-        if "samples" in data and "prior_bound" not in data:
-            known["prior_bound"] = 1  # stored before the bound was a setting: 1, as then
-        if "samples" in data and "mode_jumps" not in data:
-            known["mode_jumps"] = "no"  # stored before the setting existed: no jumps, as then
-        if "samples" in data and "practice_query" not in data:
-            known["practice_query"] = 0  # stored before "chosen when saved": query 0, as then
-        if "samples" in data and "max_minutes" not in data:
-            known["max_minutes"] = 0  # stored before the time limit existed: none, as then
+        """Rebuild a config stored by ``asdict``; unknown keys are kept in ``extra``. A stored
+        configuration (it has ``samples``) that lacks a setting with a ``legacy`` value runs
+        as it ran before the setting existed."""
+        stored = "samples" in data  # saved by an earlier version, not a partial new one
+        legacy = {n: s.legacy for n, s in SETTINGS.items() if stored and s.legacy is not None}
+        known = legacy | {k: v for k, v in data.items() if k in cls.__dataclass_fields__}
         extra = {k: v for k, v in data.items() if k not in cls.__dataclass_fields__}
         config = cls(**known)
         config.extra.update(extra)

@@ -23,12 +23,29 @@ from sqlalchemy import (
     Text,
     UniqueConstraint,
 )
+from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+from sqlalchemy.types import TypeDecorator
 
 
 def utcnow() -> datetime:
     """The current time, timezone-aware UTC."""
     return datetime.now(UTC)
+
+
+class UTCDateTime(TypeDecorator):
+    """``DateTime(timezone=True)`` that always reads back timezone-aware UTC: SQLite stores the
+    time without its zone (written in UTC, ``utcnow``) and returns it naive; PostgreSQL keeps
+    it. What is stored and the schema are ``DateTime(timezone=True)``'s."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_result_value(self, value: datetime | None, dialect: Dialect) -> datetime | None:  # noqa: ARG002
+        """The stored time, as UTC if the database returned it without a zone."""
+        if value is None or value.tzinfo is not None:
+            return value
+        return value.replace(tzinfo=UTC)
 
 
 NAMING = {
@@ -57,7 +74,7 @@ class Study(Base):
     status: Mapped[str] = mapped_column(String(20), default="open")  # draft|open|paused|closed
     config: Mapped[dict] = mapped_column(JSON)
     config_version: Mapped[int] = mapped_column(Integer, default=1)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
     participants: Mapped[list[Participant]] = relationship(back_populates="study")
 
@@ -83,17 +100,15 @@ class Participant(Base):
     # flags raised on the session (suspicious patterns, stuck): [{"flag", "detail", "at"}]
     flags: Mapped[list] = mapped_column(JSON, default=list)
     # when the participant entered their current step (monitoring: time in step, stuck)
-    step_started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    step_started_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     phase: Mapped[str] = mapped_column(String(20), default="consent")
     seed: Mapped[int] = mapped_column(BigInteger)
     completion_code: Mapped[str | None] = mapped_column(String(100))
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
-    updated_at: Mapped[datetime] = mapped_column(
-        DateTime(timezone=True), default=utcnow, onupdate=utcnow
-    )
-    last_seen_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
-    consented_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
-    finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow, onupdate=utcnow)
+    last_seen_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    consented_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
     study: Mapped[Study] = relationship(back_populates="participants")
 
@@ -108,7 +123,7 @@ class ParticipantToken(Base):
         ForeignKey("participants.id", ondelete="CASCADE"), index=True
     )
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
 
 class QuerySelection(Base):
@@ -129,7 +144,7 @@ class QuerySelection(Base):
     # drawn from the first_query_pool best); None for random selection
     rank: Mapped[int | None] = mapped_column(Integer)
     seconds: Mapped[float] = mapped_column(Float, default=0.0)
-    selected_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    selected_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
 
 class ShownSubquery(Base):
@@ -149,8 +164,8 @@ class ShownSubquery(Base):
     node_a: Mapped[int] = mapped_column(Integer)
     node_b: Mapped[int] = mapped_column(Integer)
     left: Mapped[str] = mapped_column(String(1))
-    shown_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
-    answered_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    shown_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    answered_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     choice: Mapped[str | None] = mapped_column(String(1))
     rt_ms: Mapped[int | None] = mapped_column(Integer)
     replays: Mapped[int | None] = mapped_column(Integer)
@@ -181,7 +196,7 @@ class PosteriorSnapshot(Base):
     state: Mapped[dict] = mapped_column(JSON)
     diagnostics: Mapped[dict] = mapped_column(JSON)
     seconds: Mapped[float] = mapped_column(Float)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
 
 class RatingItem(Base):
@@ -207,8 +222,8 @@ class RatingItem(Base):
     variants: Mapped[dict] = mapped_column(JSON)
     seconds: Mapped[float] = mapped_column(Float, default=0.0)
     planning: Mapped[dict | None] = mapped_column(JSON)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
-    answered_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    answered_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     rt_ms: Mapped[int | None] = mapped_column(Integer)
     events: Mapped[list | None] = mapped_column(JSON)  # focus/blur/visibility, plays, watch times
 
@@ -226,7 +241,7 @@ class Rating(Base):
     clip_id: Mapped[str] = mapped_column(String(40))
     variant: Mapped[str] = mapped_column(String(40))
     value: Mapped[int] = mapped_column(Integer)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
     item: Mapped[RatingItem] = relationship(back_populates="ratings")
 
@@ -245,7 +260,7 @@ class PracticeAnswer(Base):
     choice: Mapped[str] = mapped_column(String(1))
     rt_ms: Mapped[int] = mapped_column(Integer)
     events: Mapped[list | None] = mapped_column(JSON)  # focus/blur/visibility, plays, watch times
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
 
 class DryRunJob(Base):
@@ -264,9 +279,9 @@ class DryRunJob(Base):
     result: Mapped[dict | None] = mapped_column(JSON)
     error: Mapped[str | None] = mapped_column(Text)
     server: Mapped[str] = mapped_column(String(120))  # host:pid of the process running it
-    started_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
-    heartbeat_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
-    finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    started_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    heartbeat_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
 
 class StudyConfigVersion(Base):
@@ -282,7 +297,7 @@ class StudyConfigVersion(Base):
     version: Mapped[int] = mapped_column(Integer)
     config: Mapped[dict] = mapped_column(JSON)
     changed: Mapped[list] = mapped_column(JSON, default=list)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
 
 class Exclusion(Base):
@@ -298,7 +313,7 @@ class Exclusion(Base):
     rule: Mapped[str] = mapped_column(String(40))
     reason: Mapped[str] = mapped_column(Text)
     created_by: Mapped[str] = mapped_column(String(40), default="admin")
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
 
 class CheckAnswer(Base):
@@ -322,8 +337,8 @@ class CheckAnswer(Base):
     passed: Mapped[bool | None] = mapped_column(Boolean)
     rt_ms: Mapped[int | None] = mapped_column(Integer)
     events: Mapped[list | None] = mapped_column(JSON)
-    shown_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
-    answered_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    shown_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    answered_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
 
 class WorkerHeartbeat(Base):
@@ -336,9 +351,9 @@ class WorkerHeartbeat(Base):
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     server: Mapped[str] = mapped_column(String(120))  # host:pid
     role: Mapped[str] = mapped_column(String(20))
-    alive_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    alive_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     queue_length: Mapped[int] = mapped_column(Integer, default=0)
-    last_item_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    last_item_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     detail: Mapped[dict] = mapped_column(JSON, default=dict)
 
 
@@ -352,4 +367,4 @@ class ServerError(Base):
     path: Mapped[str] = mapped_column(String(500))
     status: Mapped[int] = mapped_column(Integer)
     detail: Mapped[str] = mapped_column(Text, default="")
-    at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)

@@ -37,7 +37,6 @@ from app.study.learning import (
     selections,
     snapshot_row,
     snapshots,
-    waiting_for_item,
 )
 from app.study.learning import posterior as post
 from app.study.learning.steps import rating_item_modes
@@ -287,28 +286,6 @@ def test_a_rating_item_shows_the_estimate_its_perturbation_and_a_random_one(make
     db = lab.resources.query_db(config)
     ego, env = query_start(db, item.db_query)  # the demo ends on the road, clear of the car
     assert abs(ego[0]) < ROAD_EDGES[1] - LANE_WIDTH / 2 and not in_collision(ego, env.state)
-
-
-def test_waiting_for_an_item_is_true_only_with_none_to_rate(make_lab) -> None:  # noqa: ANN001
-    lab = make_lab(n_queries=1, n_ratings=2)
-    pid = lab.join()
-
-    def waiting() -> bool:
-        with lab.sessions() as session:
-            return waiting_for_item(session=session, participant=session.get_one(Participant, pid))
-
-    assert not waiting()  # learning
-    lab.settle(pid)
-    lab.answer_query(pid, "AA")
-    lab.step(pid)  # the final update only: rating, no item yet
-    assert lab.participant(pid).phase == "rating" and waiting()
-    lab.step(pid)
-    assert not waiting()  # item 0 to rate
-    lab.rate_all(pid)
-    assert waiting()  # item 1 still to be planned
-    lab.step(pid)
-    lab.rate_all(pid)
-    assert not waiting()  # both rated: nothing more is coming
 
 
 def test_rating_work_is_none_outside_the_rating_phase(make_lab) -> None:  # noqa: ANN001

@@ -30,7 +30,6 @@ from app.study.learning.steps import (
     plan_rating_item,
     selections,
     snapshot_row,
-    waiting_for_item,
 )
 
 __all__ = [
@@ -51,5 +50,4 @@ __all__ = [
     "plan_rating_item",
     "selections",
     "snapshot_row",
-    "waiting_for_item",
 ]

@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass, fields
 
 import numpy as np
-from sqlalchemy import func, select
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.driving.rating import plan_rating_item as plan_item
@@ -186,19 +186,6 @@ def pending_work(
             exclude,
         )
     return _rating_work(session, participant, config, ahead=False)
-
-
-def waiting_for_item(*, session: Session, participant: Participant) -> bool:
-    """True when the participant is in the rating phase with no item to rate yet (they see
-    ``preparing``): a cheap count, no snapshot read."""
-    if participant.phase != "rating":
-        return False
-    total, rated = session.execute(
-        select(func.count(RatingItem.id), func.count(RatingItem.answered_at)).where(
-            RatingItem.participant_id == participant.id
-        )
-    ).one()
-    return total == rated and total < participant_config(participant).n_ratings
 
 
 def _rating_work(

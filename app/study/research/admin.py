@@ -13,7 +13,6 @@ from __future__ import annotations
 import re
 import stat
 from dataclasses import asdict, dataclass, field
-from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +21,13 @@ from sqlalchemy.orm import Session
 
 from app.core.priors import GaussianPrior
 from app.driving.quality import clear_choice_query
-from app.study.cohort import is_completed, is_excluded_clause, kind_clause, kind_of
+from app.study.cohort import (
+    ACTIVE_WINDOW,
+    is_completed,
+    is_excluded_clause,
+    kind_clause,
+    kind_of,
+)
 from app.study.config import (
     AUTO_PRACTICE,
     CONFIG_VERSION,
@@ -64,7 +69,6 @@ ALLOWED_FROM = {
     "pause": ("open",),
     "close": ("open", "paused"),
 }
-ABANDONED_AFTER = timedelta(minutes=30)
 STATES = (
     "started",
     "in_progress",
@@ -102,10 +106,7 @@ def participant_state(participant: Participant) -> str:
         return "declined"
     if participant.phase in ("screened_out", "timed_out"):
         return participant.phase  # ended early (kept, excluded by default)
-    last_seen = participant.last_seen_at
-    if last_seen.tzinfo is None:  # SQLite returns naive datetimes
-        last_seen = last_seen.replace(tzinfo=utcnow().tzinfo)
-    if utcnow() - last_seen > ABANDONED_AFTER:
+    if utcnow() - participant.last_seen_at > ACTIVE_WINDOW:
         return "abandoned"
     return "in_progress" if participant.phase in ("learning", "rating") else "started"
 

@@ -15,7 +15,6 @@ import math
 import statistics
 import warnings
 from dataclasses import asdict, dataclass, field
-from datetime import UTC, datetime
 
 import numpy as np
 from scipy import stats
@@ -353,7 +352,7 @@ def condition_results(
         rated_ids, table = kind_table([r for r in rows if r[0] in ids], kinds)
         finals = [weights[p.id] for p in mine if p.id in weights]
         totals = [
-            (_aware(p.finished_at) - _aware(p.created_at)).total_seconds()
+            (p.finished_at - p.created_at).total_seconds()
             for p in mine
             if p.phase == "done" and p.finished_at is not None
         ]
@@ -407,11 +406,6 @@ def query_durations(session: Session, ids: list[str]) -> list[float]:
 
 def _median(values: list[float]) -> float | None:
     return statistics.median(values) if values else None
-
-
-def _aware(moment: datetime) -> datetime:
-    """``moment`` with UTC attached when the backend returned it naive (SQLite)."""
-    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
 
 
 def rating_analysis(

@@ -27,36 +27,14 @@ from app.study.models import (
 from app.study.research import admin, analysis, exports, monitoring
 from app.study.session import flow, recruitment
 
-STATES = admin.STATES  # started … completed, declined, screened_out, timed_out, abandoned
 EXPORTS = ("participants", "subqueries", "ratings", "posteriors")  # long format
 MORE_EXPORTS = ("summary", "events", "checks")  # per participant; per event; per check shown
 GROUPS = ("real", "pilot", "simulated")  # the dashboard's panels (preview: never shown)
 
 
-def _utc(t: datetime | None) -> datetime | None:
-    return t if t is None or t.tzinfo else t.replace(tzinfo=UTC)  # SQLite drops the zone
-
-
-def participant_state(participant: Participant, now: datetime) -> str:  # noqa: ARG001
-    """started / in_progress / completed / declined / screened_out / timed_out / abandoned (30
-    min idle, not finished)."""
-    return admin.participant_state(participant)
-
-
-def is_simulated(participant: Participant) -> bool:
-    """Whether the participant was made by a dry run (``simulated`` column, when present)."""
-    return bool(getattr(participant, "simulated", False))
-
-
 def conditions_of(config: StudyConfig) -> list[str]:
     """The names of the study's between-subject conditions (none: an empty list)."""
-    raw = getattr(config, "conditions", None) or config.extra.get("conditions") or []
-    return [c["name"] if isinstance(c, dict) else str(c) for c in raw]
-
-
-def _query_durations(session: Session, ids: list[str]) -> list[float]:
-    """Seconds from showing sub-query 1 to the last answer of every fully answered query."""
-    return analysis.query_durations(session, ids)
+    return [c["name"] for c in config.conditions]
 
 
 def _median(values: list[float]) -> float | None:
@@ -69,18 +47,18 @@ def _participant_row(p: Participant, now: datetime, exclusion: Exclusion | None 
         "external_id": p.external_id,
         "condition": p.condition,
         "phase": p.phase,
-        "state": participant_state(p, now),
-        "simulated": is_simulated(p),
+        "state": admin.participant_state(p),
+        "simulated": p.simulated,
         "kind": kind_of(p),
         "pilot": kind_of(p) == "pilot",
         "excluded": exclusion is not None,
         "exclusion": None
         if exclusion is None
         else {"rule": exclusion.rule, "reason": exclusion.reason, "by": exclusion.created_by},
-        "created_at": _utc(p.created_at).isoformat(),
-        "last_seen_at": _utc(p.last_seen_at).isoformat(),
-        "last_seen_minutes": round((now - _utc(p.last_seen_at)).total_seconds() / 60, 1),
-        "finished_at": p.finished_at and _utc(p.finished_at).isoformat(),
+        "created_at": p.created_at.isoformat(),
+        "last_seen_at": p.last_seen_at.isoformat(),
+        "last_seen_minutes": round((now - p.last_seen_at).total_seconds() / 60, 1),
+        "finished_at": p.finished_at and p.finished_at.isoformat(),
     }
 
 
@@ -91,13 +69,13 @@ def _group_summary(
     the participants not excluded). ``completed`` is ``cohort.is_completed``'s (finished, not
     excluded); ``completed_excluded`` the finished participants who are excluded."""
     rows = [_participant_row(p, now, exclusions.get(p.id)) for p in people]
-    counts = {state: sum(1 for r in rows if r["state"] == state) for state in STATES}
+    counts = {state: sum(1 for r in rows if r["state"] == state) for state in admin.STATES}
     counts["completed"] = sum(1 for p in people if is_completed(p, excluded=p.id in exclusions))
     finished_excluded = [p for p in people if p.phase == "done" and p.id in exclusions]
     counts["completed_excluded"] = len(finished_excluded)
     counted = [p for p in people if p.id not in exclusions]
     totals = [
-        (_utc(p.finished_at) - _utc(p.created_at)).total_seconds()
+        (p.finished_at - p.created_at).total_seconds()
         for p in counted
         if p.phase == "done" and p.finished_at is not None
     ]
@@ -105,7 +83,9 @@ def _group_summary(
         "counts": counts,
         "total": len(rows),
         "excluded": sum(1 for r in rows if r["excluded"]),
-        "median_seconds_per_query": _median(_query_durations(session, [p.id for p in counted])),
+        "median_seconds_per_query": _median(
+            analysis.query_durations(session, [p.id for p in counted])
+        ),
         "median_seconds_total": _median(totals),
         "participants": rows,
     }
@@ -292,7 +272,7 @@ def _answers(session: Session, participant_id: str) -> list[dict]:
             else ("left" if r.choice == r.left else "right"),
             "rt_ms": r.rt_ms,
             "replays": r.replays,
-            "answered_at": r.answered_at and _utc(r.answered_at).isoformat(),
+            "answered_at": r.answered_at and r.answered_at.isoformat(),
         }
         for r in rows
     ]
@@ -415,7 +395,7 @@ def _checks(session: Session, participant_id: str) -> list[dict]:
 
 
 def _iso(t: datetime | None) -> str | None:
-    return None if t is None else _utc(t).isoformat()
+    return None if t is None else t.isoformat()
 
 
 def _exclusion_of(session: Session, participant: Participant) -> Exclusion | None:

@@ -13,7 +13,7 @@ import json
 import math
 import re
 from collections.abc import Iterator
-from datetime import UTC, datetime
+from datetime import datetime
 
 import numpy as np
 from sqlalchemy import select, tuple_
@@ -22,7 +22,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.driving.querydb import QueryDatabase
 from app.study.cohort import REAL, Cohort, cohort_filter, is_completed, kind_of
 from app.study.config import config_of, participant_config
-from app.study.errors import BadInputError, NotFoundError
+from app.study.errors import NotFoundError
 from app.study.learning import snapshots
 from app.study.learning.runtime import LearningRuntime
 from app.study.models import (
@@ -55,19 +55,6 @@ PARTICIPANT_COLUMNS = [
     "kind",
     "excluded",
 ]
-
-
-def parse_simulated(value: str) -> bool | None:
-    """``false`` (real only, the default), ``true`` (simulated only) or ``all`` (None)."""
-    choices = {"false": False, "true": True, "all": None}
-    if value not in choices:
-        raise BadInputError(f"simulated must be true, false or all, not {value[:50]!r}")
-    return choices[value]
-
-
-def parse_cohort(simulated: str = "false", pilot: str = "false", excluded: str = "false") -> Cohort:
-    """The cohort of an export's query parameters (``Cohort.parse``; a bad value: 422)."""
-    return Cohort.parse(simulated=simulated, pilot=pilot, excluded=excluded)
 
 
 class Export:
@@ -313,7 +300,7 @@ class Export:
         for item in session.scalars(stmt.order_by(RatingItem.item_index)):
             # an item planned ahead was shown when the one before it was answered
             shown_at = item.created_at
-            if previous_answer is not None and _aware(previous_answer) > _aware(shown_at):
+            if previous_answer is not None and previous_answer > shown_at:
                 shown_at = previous_answer
             previous_answer = item.answered_at
             position = {clip["id"]: i for i, clip in enumerate(item.clips)}
@@ -391,7 +378,7 @@ class Export:
         checks = check_tally(session=session, participant_id=p.id, allowed_attempts=allowed)
         exclusion: Exclusion | None = base.get("_exclusion")
         started, finished = p.created_at, p.finished_at
-        total = None if finished is None else (_aware(finished) - _aware(started)).total_seconds()
+        total = None if finished is None else (finished - started).total_seconds()
         summary = {
             "started_at": started,
             "total_seconds": total,
@@ -569,7 +556,7 @@ def _as_cohort(cohort: Cohort | bool | None) -> Cohort:
 
 def _plain(value: object) -> object:
     if isinstance(value, datetime):
-        return _aware(value).isoformat()  # ISO 8601 with its zone (+00:00), also from SQLite
+        return value.isoformat()  # ISO 8601 with its zone (+00:00), also from SQLite
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
@@ -629,8 +616,3 @@ def json_chunks(columns: list[str], rows: Iterator[dict]) -> Iterator[str]:
         obj = {c: _plain(row.get(c)) for c in columns}
         yield ("," if i else "") + "\n" + json.dumps(obj)
     yield "\n]\n"
-
-
-def _aware(moment: datetime) -> datetime:
-    """``moment`` with UTC attached when the backend returned it naive (SQLite)."""
-    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)

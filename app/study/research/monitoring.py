@@ -18,7 +18,7 @@ import os
 import socket
 import threading
 from collections.abc import Callable
-from datetime import UTC, datetime, timedelta
+from datetime import datetime, timedelta
 
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
@@ -56,13 +56,8 @@ SLOW_ITEMS_LISTED = 20  # the monitoring page lists this many of them, slowest f
 MONITORING_COHORT = Cohort(kinds=("real",), include_excluded=True)
 
 
-def _aware(moment: datetime | None) -> datetime | None:
-    """``moment`` with UTC attached when the backend returned it naive (SQLite)."""
-    return moment if moment is None or moment.tzinfo else moment.replace(tzinfo=UTC)
-
-
 def _iso(moment: datetime | None) -> str | None:
-    return None if moment is None else _aware(moment).isoformat()
+    return None if moment is None else moment.isoformat()
 
 
 def server_name() -> str:
@@ -89,7 +84,6 @@ class Progress:
 
     def saw(self, moment: datetime | None) -> None:
         """Take ``moment`` as a sign of progress (the latest one counts)."""
-        moment = _aware(moment)
         if moment is not None and (self.last_progress is None or moment > self.last_progress):
             self.last_progress = moment
 
@@ -200,9 +194,9 @@ def participant_monitoring(
 ) -> dict:
     """One active participant's row: step, time in it, last seen, alive or idle, stuck (alive
     with no progress for ``stuck_after``, in any step) and their slow rating items."""
-    since = progress.last_progress or _aware(p.created_at)
+    since = progress.last_progress or p.created_at
     in_step = max((now - since).total_seconds(), 0.0)
-    seen = max((now - _aware(p.last_seen_at)).total_seconds(), 0.0)
+    seen = max((now - p.last_seen_at).total_seconds(), 0.0)
     # the page is open: a request (its heartbeat or any other) within the idle window
     alive = seen <= idle_after.total_seconds()
     return {
@@ -312,9 +306,9 @@ def worker_health(session: Session, *, now: datetime, interval: float = HEARTBEA
         {
             "server": r.server,
             "role": r.role,
-            "alive": (now - _aware(r.alive_at)).total_seconds() <= limit,
+            "alive": (now - r.alive_at).total_seconds() <= limit,
             "alive_at": _iso(r.alive_at),
-            "seconds_since_seen": round(max((now - _aware(r.alive_at)).total_seconds(), 0.0), 1),
+            "seconds_since_seen": round(max((now - r.alive_at).total_seconds(), 0.0), 1),
             "queue_length": r.queue_length,
             "last_item_at": _iso(r.last_item_at),
             "detail": r.detail or {},

@@ -13,16 +13,15 @@ real newcomer is never assigned to a condition whose quota (``quota``, 0 = none)
 from __future__ import annotations
 
 from collections.abc import Sequence
-from datetime import datetime, timedelta
+from datetime import datetime
 
 import numpy as np
 from sqlalchemy import case, func, or_, select
 from sqlalchemy.orm import Session
 
-from app.study.cohort import REAL, cohort_filter, kind_clause
+from app.study.cohort import ACTIVE_WINDOW, REAL, cohort_filter, kind_clause
 from app.study.models import Participant, Study, utcnow
 
-ACTIVE_WINDOW = timedelta(minutes=30)
 # phases after which a participant is no longer taking the study
 ENDED_PHASES = ("done", "declined", "screened_out", "timed_out")
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import secrets
-from datetime import UTC, datetime, timedelta
+from datetime import timedelta
 
 from sqlalchemy import delete, select
 from sqlalchemy.orm import Session, joinedload
@@ -263,7 +263,7 @@ def authenticate(*, session: Session, tokens: list[str]) -> Participant:
     participant = next(iter(found.values()))
     now = utcnow()
     seen = participant.last_seen_at
-    if seen is None or (now - _aware(seen)).total_seconds() >= LAST_SEEN_RESOLUTION_S:
+    if seen is None or (now - seen).total_seconds() >= LAST_SEEN_RESOLUTION_S:
         participant.last_seen_at = now  # at most one write per participant per resolution
     return participant
 
@@ -271,10 +271,6 @@ def authenticate(*, session: Session, tokens: list[str]) -> Participant:
 LAST_SEEN_RESOLUTION_S = 10.0
 """``last_seen_at`` is rewritten when it is at least this old, so a participant's reads do
 not each write their row (monitoring's windows are minutes; polls come every 1-5 s)."""
-
-
-def _aware(value: datetime) -> datetime:
-    return value if value.tzinfo is not None else value.replace(tzinfo=UTC)
 
 
 PREVIEW_KEPT = timedelta(hours=24)
@@ -300,7 +296,7 @@ def start_preview(
     cutoff = utcnow() - PREVIEW_KEPT
     for old in list(session.scalars(stale)):
         mine = old.study_id == study.id and (old.params or {}).get(PREVIEW_OWNER) == owner_digest
-        if mine or _aware(old.created_at) < cutoff:
+        if mine or old.created_at < cutoff:
             delete_participant(session=session, participant_id=old.id)
     participant = new_participant(
         session=session,
@@ -312,10 +308,6 @@ def start_preview(
     token = issue_token(session=session, participant=participant)
     session.flush()
     return participant, token
-
-
-def _aware(moment: datetime) -> datetime:
-    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
 
 
 def get_participant_or_raise(*, session: Session, participant_id: str) -> Participant:

@@ -17,7 +17,7 @@ import secrets
 import statistics
 import time
 from dataclasses import dataclass
-from datetime import UTC, datetime, timedelta
+from datetime import datetime, timedelta
 from urllib.parse import quote
 
 from sqlalchemy import select
@@ -210,9 +210,7 @@ def mark_timed_out_lazily(
     limit = config.max_minutes
     if not limit or participant.phase in conditions.ENDED_PHASES or participant.preview:
         return 0
-    created = participant.created_at
-    created = created if created.tzinfo is not None else created.replace(tzinfo=UTC)
-    if created >= utcnow() - timedelta(minutes=limit):
+    if participant.created_at >= utcnow() - timedelta(minutes=limit):
         return 0
     return mark_timed_out(session=session, study=study, config=config)
 
@@ -239,10 +237,6 @@ def time_estimate_minutes(config: StudyConfig, measured: float | None = None) ->
     return max(1, math.ceil(seconds / 60))
 
 
-def _aware(moment: datetime) -> datetime:
-    return moment if moment.tzinfo is not None else moment.replace(tzinfo=utcnow().tzinfo)
-
-
 def measured_median_seconds(
     *, session: Session, study: Study, condition: str | None = None
 ) -> float | None:
@@ -256,7 +250,7 @@ def measured_median_seconds(
     )
     if condition is not None:
         stmt = stmt.where(Participant.condition == condition)
-    totals = [(_aware(end) - _aware(start)).total_seconds() for start, end in session.execute(stmt)]
+    totals = [(end - start).total_seconds() for start, end in session.execute(stmt)]
     return statistics.median(totals) if len(totals) >= MIN_MEASURED else None
 
 
