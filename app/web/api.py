@@ -109,63 +109,35 @@ def heartbeat(actor: ActorDep) -> Response:  # noqa: ARG001 - authenticating is 
 @router.post("/participant/consent")
 def give_consent(body: ConsentIn, actor: ActorDep) -> dict:
     """Record consent or its refusal and return the new state."""
-    return actor.act(flow.consent, agree=body.agree)
+    return actor.act(flow.consent, **body.fields())
 
 
 @router.post("/participant/advance")
 def advance(actor: ActorDep, body: AdvanceIn | None = None) -> dict:
     """Leave the instructions or the practice sub-query and return the new state."""
-    body = body or AdvanceIn()
-    rt_ms = None if body.rt_ms is None else round(body.rt_ms)
-    return actor.act(flow.advance, choice=body.choice, rt_ms=rt_ms, events=body.events)
+    return actor.act(flow.advance, **(body or AdvanceIn()).fields())
 
 
 @router.post("/participant/answers")
 def answer(body: AnswerIn, actor: ActorDep) -> dict:
     """Record the answer to the current sub-query and return the new state."""
-    return actor.act(
-        flow.answer,
-        query_index=body.query_index,
-        subquery=body.subquery,
-        choice=body.choice,
-        rt_ms=round(body.rt_ms),
-        replays=body.replays,
-        events=body.events,
-    )
+    return actor.act(flow.answer, **body.fields())
 
 
 @router.post("/participant/ratings")
 def rate(body: RatingIn, actor: ActorDep) -> dict:
     """Record the ratings of the current rating item and return the new state."""
-    return actor.act(
-        flow.rate,
-        item_index=body.item_index,
-        ratings=body.ratings,
-        rt_ms=round(body.rt_ms),
-        events=body.events,
-    )
+    return actor.act(flow.rate, **body.fields())
 
 
 @router.post("/participant/checks")
 def answer_check(body: CheckIn, actor: ActorDep) -> dict:
     """Record the answer to the due attention check and return the new state."""
-    return actor.act(
-        flow.answer_check,
-        db=actor.resources.query_db(actor.config),  # the check's content
-        check_index=body.check_index,
-        choice=body.choice,
-        rt_ms=round(body.rt_ms),
-        events=body.events,
-    )
+    db = actor.resources.query_db(actor.config)  # the check's content
+    return actor.act(flow.answer_check, db=db, **body.fields())
 
 
 @router.post("/participant/comprehension")
 def answer_comprehension(body: ComprehensionIn, actor: ActorDep) -> dict:
     """Record one attempt at the comprehension questions and return the new state."""
-    return actor.act(
-        flow.answer_comprehension,
-        attempt=body.attempt,
-        answers=body.answers,
-        rt_ms=round(body.rt_ms),
-        events=body.events,
-    )
+    return actor.act(flow.answer_comprehension, **body.fields())

@@ -36,13 +36,24 @@ class ParticipantOut(BaseModel):
     token: str
 
 
-class ConsentIn(BaseModel):
+class ActionIn(BaseModel):
+    """The body of a participant's action: its fields are the keywords of its ``flow`` action."""
+
+    def fields(self) -> dict:
+        """The body as keyword arguments of its ``flow`` action (``rt_ms`` in whole ms)."""
+        out = {name: getattr(self, name) for name in type(self).model_fields}
+        if out.get("rt_ms") is not None:
+            out["rt_ms"] = round(out["rt_ms"])
+        return out
+
+
+class ConsentIn(ActionIn):
     """Agree to take part, or decline."""
 
     agree: StrictBool
 
 
-class AdvanceIn(BaseModel):
+class AdvanceIn(ActionIn):
     """Leave the instructions (empty) or the practice sub-query (with its choice)."""
 
     choice: Choice | None = None
@@ -50,7 +61,7 @@ class AdvanceIn(BaseModel):
     events: Events = None  # the practice trial's events (focus/blur, plays, watch times)
 
 
-class AnswerIn(BaseModel):
+class AnswerIn(ActionIn):
     """The answer to one sub-query."""
 
     query_index: Annotated[StrictInt, Field(ge=0, le=MAX_INDEX)]
@@ -61,7 +72,7 @@ class AnswerIn(BaseModel):
     events: Events = None
 
 
-class RatingIn(BaseModel):
+class RatingIn(ActionIn):
     """The 1-7 ratings of every clip of one rating item."""
 
     item_index: Annotated[StrictInt, Field(ge=0, le=MAX_INDEX)]
@@ -76,7 +87,7 @@ class RatingIn(BaseModel):
     events: Events = None
 
 
-class CheckIn(BaseModel):
+class CheckIn(ActionIn):
     """The answer to an attention check: which option ("A" = node 2p+1) leaves the road."""
 
     check_index: Annotated[StrictInt, Field(ge=0, le=MAX_INDEX)]
@@ -85,7 +96,7 @@ class CheckIn(BaseModel):
     events: Events = None
 
 
-class ComprehensionIn(BaseModel):
+class ComprehensionIn(ActionIn):
     """One attempt at the comprehension questions: question id → chosen option id."""
 
     attempt: Annotated[StrictInt, Field(ge=0, le=MAX_INDEX)]

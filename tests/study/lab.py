@@ -16,10 +16,10 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.study import studies
 from app.study.config import participant_config
 from app.study.db import make_engine, make_sessionmaker, transaction
-from app.study.learning import Result, apply, compute, new_subquery, pending_work
+from app.study.learning import Result, apply, compute, new_subquery, pending_work, runtime
 from app.study.learning.runtime import LearningRuntime
 from app.study.models import Participant, RatingItem, ShownSubquery, utcnow
-from app.study.session.turn import Turn
+from app.study.session.turn import Turn, prepare_rating_item
 from tests.web.conftest import create_open_study
 
 M = 40  # posterior samples of the lab's studies
@@ -95,6 +95,23 @@ class Lab:
             session.flush()
             session.expunge(row)
             return row
+
+    def to_rating(self, pid: str) -> None:
+        """Through a one-query study: settled, the query answered "AB", settled again (learning
+        done, item 0 planned)."""
+        self.settle(pid)
+        self.answer_query(pid, "AB")
+        self.settle(pid)
+
+    def prepare(self, pid: str, hold: runtime.Hold | None = None) -> bool | None:
+        """``turn.prepare_rating_item`` for the participant, under ``hold`` (default: a lock
+        of the lab's own)."""
+        return prepare_rating_item(
+            sessions=self.sessions,
+            resources=self.resources,
+            hold=hold or runtime.ParticipantLocks().hold,
+            participant_id=pid,
+        )
 
     def answer_query(self, pid: str, choices: str = "AB") -> None:
         for choice in choices:

@@ -133,9 +133,7 @@ def test_applying_a_result_twice_stores_it_once(make_lab) -> None:  # noqa: ANN0
 def test_a_rating_item_applied_twice_is_stored_once(make_lab) -> None:  # noqa: ANN001
     lab = make_lab(n_queries=1, n_ratings=2)
     pid = lab.join()
-    lab.settle(pid)
-    lab.answer_query(pid, "AB")
-    lab.settle(pid)
+    lab.to_rating(pid)
     with lab.sessions() as session:
         stored = session.scalars(select(RatingItem).where(RatingItem.participant_id == pid)).one()
         again = Result(rating_item=replace(_row_of_item(stored), db_query=stored.db_query + 1))
@@ -262,9 +260,7 @@ def test_rating_items_are_planned_when_needed_and_one_ahead(make_lab) -> None:  
 def test_a_rating_item_shows_the_estimate_its_perturbation_and_a_random_one(make_lab) -> None:  # noqa: ANN001
     lab = make_lab(n_queries=1, n_ratings=1)
     pid = lab.join()
-    lab.settle(pid)
-    lab.answer_query(pid, "AB")
-    lab.settle(pid)
+    lab.to_rating(pid)
     with lab.sessions() as session:
         item = session.scalars(select(RatingItem).where(RatingItem.participant_id == pid)).one()
         final = snapshot_row(session=session, participant_id=pid, iteration=1)

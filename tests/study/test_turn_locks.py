@@ -145,13 +145,6 @@ def test_locked_yields_none_for_a_participant_that_does_not_exist(make_lab) -> N
 # --- prepare_rating_item: plan unlocked, store locked ----------------------------------------
 
 
-def _to_rating(lab: Lab, pid: str) -> None:
-    """Learning done and item 0 planned (one item to rate, one more to plan)."""
-    lab.settle(pid)
-    lab.answer_query(pid, "AB")
-    lab.settle(pid)
-
-
 def _hold_then(lab: Lab, locks: runtime.ParticipantLocks, change) -> runtime.Hold:  # noqa: ANN001
     """A ``hold`` that runs ``change(participant_id)`` (another party's committed change) as
     the turn takes the participant's lock, as if it happened while the item was planned."""
@@ -172,12 +165,10 @@ def _items(lab: Lab, pid: str) -> int:
 def test_the_item_ahead_is_stored_under_the_locks(make_lab) -> None:  # noqa: ANN001
     lab = make_lab(n_queries=1, n_ratings=2)
     pid = lab.join()
-    _to_rating(lab, pid)
-    locks = runtime.ParticipantLocks()
-    kw = dict(sessions=lab.sessions, resources=lab.resources, hold=locks.hold)
-    assert turn.prepare_rating_item(**kw, participant_id=pid) is False  # ahead, not urgent
+    lab.to_rating(pid)
+    assert lab.prepare(pid) is False  # ahead, not urgent
     assert _items(lab, pid) == 2
-    assert turn.prepare_rating_item(**kw, participant_id=pid) is None  # both planned
+    assert lab.prepare(pid) is None  # both planned
 
 
 def test_the_item_waited_for_is_urgent(make_lab) -> None:  # noqa: ANN001
@@ -186,16 +177,14 @@ def test_the_item_waited_for_is_urgent(make_lab) -> None:  # noqa: ANN001
     lab.settle(pid)
     lab.answer_query(pid, "AB")
     lab.step(pid)  # the final update only: the participant waits for item 0
-    locks = runtime.ParticipantLocks()
-    kw = dict(sessions=lab.sessions, resources=lab.resources, hold=locks.hold)
-    assert turn.prepare_rating_item(**kw, participant_id=pid) is True
+    assert lab.prepare(pid) is True
     assert _items(lab, pid) == 1
 
 
 def test_an_item_planned_for_a_participant_who_finished_meanwhile_is_dropped(make_lab) -> None:  # noqa: ANN001
     lab = make_lab(n_queries=1, n_ratings=2)
     pid = lab.join()
-    _to_rating(lab, pid)
+    lab.to_rating(pid)
     locks = runtime.ParticipantLocks()
 
     def finish(participant_id: str) -> None:
@@ -203,15 +192,14 @@ def test_an_item_planned_for_a_participant_who_finished_meanwhile_is_dropped(mak
             session.get_one(Participant, participant_id).phase = "done"
 
     hold = _hold_then(lab, locks, finish)
-    kw = dict(sessions=lab.sessions, resources=lab.resources, hold=hold)
-    assert turn.prepare_rating_item(**kw, participant_id=pid) is None
+    assert lab.prepare(pid, hold) is None
     assert _items(lab, pid) == 1  # nothing stored after the participant finished
 
 
 def test_an_item_planned_for_a_participant_deleted_meanwhile_is_dropped(make_lab) -> None:  # noqa: ANN001
     lab = make_lab(n_queries=1, n_ratings=2)
     pid = lab.join()
-    _to_rating(lab, pid)
+    lab.to_rating(pid)
     locks = runtime.ParticipantLocks()
 
     def remove(participant_id: str) -> None:
@@ -219,8 +207,7 @@ def test_an_item_planned_for_a_participant_deleted_meanwhile_is_dropped(make_lab
             session.execute(delete(Participant).where(Participant.id == participant_id))
 
     hold = _hold_then(lab, locks, remove)
-    kw = dict(sessions=lab.sessions, resources=lab.resources, hold=hold)
-    assert turn.prepare_rating_item(**kw, participant_id=pid) is None
+    assert lab.prepare(pid, hold) is None
     with lab.sessions() as session:
         assert session.scalar(select(func.count()).select_from(RatingItem)) == 0  # cascaded
 
@@ -228,15 +215,14 @@ def test_an_item_planned_for_a_participant_deleted_meanwhile_is_dropped(make_lab
 def test_an_item_stored_by_the_request_meanwhile_is_not_stored_twice(make_lab) -> None:  # noqa: ANN001
     lab = make_lab(n_queries=1, n_ratings=2)
     pid = lab.join()
-    _to_rating(lab, pid)
+    lab.to_rating(pid)
     locks = runtime.ParticipantLocks()
 
     def plan_in_request(participant_id: str) -> None:
         assert lab.step(participant_id, ahead=True) is not None  # the same item, stored first
 
     hold = _hold_then(lab, locks, plan_in_request)
-    kw = dict(sessions=lab.sessions, resources=lab.resources, hold=hold)
-    assert turn.prepare_rating_item(**kw, participant_id=pid) is False
+    assert lab.prepare(pid, hold) is False
     assert _items(lab, pid) == 2  # stored once
 
 
@@ -244,9 +230,7 @@ def test_nothing_is_prepared_for_a_learning_participant(make_lab) -> None:  # no
     lab = make_lab(n_queries=2, n_ratings=1)
     pid = lab.join()
     lab.settle(pid)
-    locks = runtime.ParticipantLocks()
-    kw = dict(sessions=lab.sessions, resources=lab.resources, hold=locks.hold)
-    assert turn.prepare_rating_item(**kw, participant_id=pid) is None
+    assert lab.prepare(pid) is None
     assert _items(lab, pid) == 0
 
 

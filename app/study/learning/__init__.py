@@ -5,7 +5,9 @@
 | ``steps.py`` | pending / compute / apply, on typed rows (no ORM object crosses ``compute``) |
 | ``snapshots.py`` | the PosteriorSnapshot layout: encode, decode, ``samples_of(row)`` |
 | ``posterior.py`` | the study prior, the SMC and its recomputation from answers |
-| ``runtime.py`` | per-process caches and pools: query databases, selectors, clips, planners |
+| ``runtime.py`` | ``LearningRuntime``: query databases, selectors, clips, processes, locks |
+| ``selection.py`` | the locked selector and the first query drawn from the pool of the best |
+| ``workers.py`` | the worker processes' supervisor (``ProcessSlots``) and their setup |
 | ``inflight.py`` | the steps in flight past a request's deadline |
 
 The package exports the steps; the turn that runs them (both locks in order, the
