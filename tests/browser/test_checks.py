@@ -244,7 +244,7 @@ def test_the_dashboard_lists_flags_and_exclusions_and_excludes_by_hand(
     message = section.locator("[data-part=message]")  # the server's word on recruitment
     expect(message).to_contain_text("Excluded pw-manual. They no longer count as completed")
     expect(message).to_contain_text("no place reopens")
-    page.screenshot(path=artifacts / "dashboard-checks.png", full_page=True)
+    page.screenshot(path=artifacts / "dashboard-quality.png", full_page=True)
     section.get_by_label("Participant id").fill(manual_id)
     section.get_by_label("Reason").fill("twice")
     section.get_by_role("button", name="Exclude").click()
