@@ -15,15 +15,16 @@ import time
 from dataclasses import dataclass, fields
 
 import numpy as np
-from sqlalchemy import func, select
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.driving.rating import plan_rating_item as plan_item
 from app.driving.rating import unit_scale
-from app.study import faults
+from app.study import faults, seeds
+from app.study.config import StudyConfig, participant_config
 from app.study.learning import posterior as post
 from app.study.learning import snapshots
-from app.study.learning.runtime import Resources, model_spec
+from app.study.learning.runtime import LearningRuntime
 from app.study.learning.snapshots import SnapshotRow
 from app.study.models import (
     Participant,
@@ -33,7 +34,6 @@ from app.study.models import (
     ShownSubquery,
     utcnow,
 )
-from app.study.studies import StudyConfig, participant_config
 
 
 @dataclass
@@ -160,7 +160,7 @@ def pending_work(
 
     ``ahead``: instead, the rating item after the one the participant is rating now, if it
     is still to be planned (prepared in the background while they rate, see
-    ``app.study.background``); it is the same item, bit for bit, as one planned when needed.
+    ``app.study.session.background``); it is the same item, bit for bit, as one planned when needed.
     ``config``: the participant's, parsed once per turn (default: parsed here).
     """
     config = config if config is not None else participant_config(participant)
@@ -188,19 +188,6 @@ def pending_work(
     return _rating_work(session, participant, config, ahead=False)
 
 
-def waiting_for_item(*, session: Session, participant: Participant) -> bool:
-    """True when the participant is in the rating phase with no item to rate yet (they see
-    ``preparing``): a cheap count, no snapshot read."""
-    if participant.phase != "rating":
-        return False
-    total, rated = session.execute(
-        select(func.count(RatingItem.id), func.count(RatingItem.answered_at)).where(
-            RatingItem.participant_id == participant.id
-        )
-    ).one()
-    return total == rated and total < participant_config(participant).n_ratings
-
-
 def _rating_work(
     session: Session, participant: Participant, config: StudyConfig, *, ahead: bool
 ) -> RatingWork | None:
@@ -221,7 +208,7 @@ def _rating_work(
     return RatingWork(pid, participant.seed, config, len(done), snapshots.row_of(final), exclude)
 
 
-def compute(*, work: UpdateWork | RatingWork, resources: Resources) -> Result:
+def compute(*, work: UpdateWork | RatingWork, resources: LearningRuntime) -> Result:
     """Do the numerical work (no database access); rating items are planned through
     ``resources.plan`` (a planner process, or this thread)."""
     if isinstance(work, RatingWork):
@@ -229,11 +216,11 @@ def compute(*, work: UpdateWork | RatingWork, resources: Resources) -> Result:
     return resources.learn(compute_update, work)
 
 
-def compute_update(work: UpdateWork, resources: Resources) -> Result:
+def compute_update(work: UpdateWork, resources: LearningRuntime) -> Result:
     """An answer's numerical work: the posterior update (unless its snapshot is stored) and
     the next query's selection. A pure function of ``work``, run in a learning process
-    (``Resources.learn``) or in the request's thread."""
-    config, spec = work.config, model_spec(work.config)
+    (``LearningRuntime.learn``) or in the request's thread."""
+    config, spec = work.config, work.config.model_spec()
     db = resources.query_db(config)
     snapshot, prior = work.current, post.study_prior(spec, config.prior, config.prior_bound)
     jumps = config.mode_jumps == "yes"
@@ -250,7 +237,7 @@ def compute_update(work: UpdateWork, resources: Resources) -> Result:
     if work.iteration < config.n_queries:
         t0 = time.perf_counter()
         samples, weights = snapshots.samples_of(snapshot)
-        rng = post.participant_rng(work.seed, post.PURPOSE_SELECT, work.iteration)
+        rng = seeds.participant_rng(work.seed, seeds.PURPOSE_SELECT, work.iteration)
         choice = resources.select(  # the prior (iteration 0) is shared: scored once
             config,
             samples.astype(float),
@@ -287,21 +274,21 @@ def rating_item_modes(config: StudyConfig, seed: int, item_index: int) -> list[i
     k, r = config.modes, config.rating_modes
     if r in (0, k):
         return None
-    order = post.participant_rng(seed, post.PURPOSE_RATING, RATING_MODES_STREAM).permutation(k)
+    order = seeds.participant_rng(seed, seeds.PURPOSE_RATING, RATING_MODES_STREAM).permutation(k)
     return sorted(int(order[(item_index * r + t) % k]) for t in range(r))
 
 
-def plan_rating_item(work: RatingWork, resources: Resources) -> RatingItemRow:
+def plan_rating_item(work: RatingWork, resources: LearningRuntime) -> RatingItemRow:
     """The stored form of rating item ``work.item_index``: a q0 demo and the planned
     continuations of its validation weights (``app.driving.rating.plan_rating_item``: ŵ_j and
     its perturbation for each of the item's modes, and a random one, the paper's five for
     k = 2, every clip checked and repaired), shuffled, with opaque clip ids and the record of
     what planning did."""
-    config, spec = work.config, model_spec(work.config)
+    config, spec = work.config, work.config.model_spec()
     db = resources.query_db(config)
     t0 = time.perf_counter()
     w_hat = unit_scale(post.mean_reward_weights(spec, work.final))  # penalty's scale
-    rng = post.participant_rng(work.seed, post.PURPOSE_RATING, work.item_index)
+    rng = seeds.participant_rng(work.seed, seeds.PURPOSE_RATING, work.item_index)
     modes = rating_item_modes(config, work.seed, work.item_index)
     allowed = np.setdiff1d(np.arange(len(db)), work.exclude)
     item = plan_item(db, list(w_hat), rng, allowed=allowed, modes=modes,
@@ -384,7 +371,7 @@ def new_subquery(
     participant: Participant, query_index: int, subquery: int, db_query: int, context: int
 ) -> ShownSubquery:
     """The row of sub-query ``subquery`` continuing node ``context`` (side drawn from the seed)."""
-    rng = post.participant_rng(participant.seed, post.PURPOSE_SIDE, query_index, subquery)
+    rng = seeds.participant_rng(participant.seed, seeds.PURPOSE_SIDE, query_index, subquery)
     return ShownSubquery(
         participant_id=participant.id,
         query_index=query_index,
@@ -393,6 +380,6 @@ def new_subquery(
         context_node=context,
         node_a=2 * context + 1,
         node_b=2 * context + 2,
-        left=post.CHOICES[int(rng.integers(2))],
+        left=seeds.CHOICES[int(rng.integers(2))],
         shown_at=utcnow(),
     )

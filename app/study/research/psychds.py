@@ -21,10 +21,10 @@ from datetime import UTC, datetime
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.study import exports
 from app.study.cohort import Cohort
-from app.study.learning.runtime import Resources
+from app.study.learning.runtime import LearningRuntime
 from app.study.models import Study, StudyConfigVersion
+from app.study.research import exports
 
 SCHEMA_VERSION = "Psych-DS 0.1.0"
 DATA_FILE_RE = re.compile(r"^study-[a-zA-Z0-9]+_[a-zA-Z0-9]+_data\.csv$")
@@ -252,7 +252,7 @@ class Package:
         self,
         *,
         sessions: sessionmaker[Session],
-        resources: Resources,
+        resources: LearningRuntime,
         study: Study,
         cohort: Cohort,
         versions: list[dict],
@@ -331,7 +331,7 @@ def build(
     *,
     session: Session,
     sessions: sessionmaker[Session],
-    resources: Resources,
+    resources: LearningRuntime,
     study: Study,
     cohort: Cohort,
 ) -> Iterator[bytes]:

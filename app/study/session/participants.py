@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import hashlib
 import secrets
-from datetime import UTC, datetime, timedelta
+from datetime import timedelta
 
-from sqlalchemy import select
+from sqlalchemy import delete, select
 from sqlalchemy.orm import Session, joinedload
 
-from app.study import admin, conditions, recruitment
+from app.study import seeds
+from app.study.config import CLOSED_TEXT, PAUSED_TEXT, config_of
 from app.study.errors import (
     BadInputError,
     ConflictError,
@@ -23,9 +24,21 @@ from app.study.errors import (
     StudyError,
     UnauthorisedError,
 )
-from app.study.learning import posterior as post
-from app.study.models import Participant, ParticipantToken, Study, utcnow
-from app.study.studies import CLOSED_TEXT, PAUSED_TEXT, config_of
+from app.study.models import (
+    CheckAnswer,
+    Exclusion,
+    Participant,
+    ParticipantToken,
+    PosteriorSnapshot,
+    PracticeAnswer,
+    QuerySelection,
+    Rating,
+    RatingItem,
+    ShownSubquery,
+    Study,
+    utcnow,
+)
+from app.study.session import conditions, recruitment
 
 EXTERNAL_ID_KEYS = ("PROLIFIC_PID", "workerId")
 PAUSED_MESSAGE = PAUSED_TEXT  # the defaults of the study's paused_text and closed_text
@@ -217,7 +230,7 @@ def new_participant(
 ) -> Participant:
     """Add a participant (in ``condition``, else one assigned among those of their kind)."""
     seed = secrets.randbits(62)
-    rng = post.participant_rng(seed, post.PURPOSE_CONDITION)
+    rng = seeds.participant_rng(seed, seeds.PURPOSE_CONDITION)
     kind = "preview" if preview else "simulated" if simulated else "pilot" if pilot else "real"
     if condition is None:
         condition = conditions.assign(session=session, study=study, rng=rng, kind=kind)
@@ -250,7 +263,7 @@ def authenticate(*, session: Session, tokens: list[str]) -> Participant:
     participant = next(iter(found.values()))
     now = utcnow()
     seen = participant.last_seen_at
-    if seen is None or (now - _aware(seen)).total_seconds() >= LAST_SEEN_RESOLUTION_S:
+    if seen is None or (now - seen).total_seconds() >= LAST_SEEN_RESOLUTION_S:
         participant.last_seen_at = now  # at most one write per participant per resolution
     return participant
 
@@ -258,10 +271,6 @@ def authenticate(*, session: Session, tokens: list[str]) -> Participant:
 LAST_SEEN_RESOLUTION_S = 10.0
 """``last_seen_at`` is rewritten when it is at least this old, so a participant's reads do
 not each write their row (monitoring's windows are minutes; polls come every 1-5 s)."""
-
-
-def _aware(value: datetime) -> datetime:
-    return value if value.tzinfo is not None else value.replace(tzinfo=UTC)
 
 
 PREVIEW_KEPT = timedelta(hours=24)
@@ -287,8 +296,8 @@ def start_preview(
     cutoff = utcnow() - PREVIEW_KEPT
     for old in list(session.scalars(stale)):
         mine = old.study_id == study.id and (old.params or {}).get(PREVIEW_OWNER) == owner_digest
-        if mine or _aware(old.created_at) < cutoff:
-            admin.delete_participant(session=session, participant_id=old.id)
+        if mine or old.created_at < cutoff:
+            delete_participant(session=session, participant_id=old.id)
     participant = new_participant(
         session=session,
         study=study,
@@ -301,5 +310,36 @@ def start_preview(
     return participant, token
 
 
-def _aware(moment: datetime) -> datetime:
-    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
+def get_participant_or_raise(*, session: Session, participant_id: str) -> Participant:
+    """Return the participant with ``participant_id`` or raise NotFoundError."""
+    participant = session.get(Participant, participant_id)
+    if participant is None:
+        raise NotFoundError(f"no participant {participant_id!r}")
+    return participant
+
+
+def delete_participant(*, session: Session, participant_id: str) -> dict[str, int]:
+    """Delete every row of a participant (GDPR erasure); return the rows deleted per table."""
+    participant = get_participant_or_raise(session=session, participant_id=participant_id)
+    item_ids = select(RatingItem.id).where(RatingItem.participant_id == participant.id)
+    deleted = {"ratings": _delete(session, delete(Rating).where(Rating.item_id.in_(item_ids)))}
+    for model in (
+        Exclusion,
+        CheckAnswer,
+        RatingItem,
+        PosteriorSnapshot,
+        ShownSubquery,
+        QuerySelection,
+        PracticeAnswer,
+        ParticipantToken,
+    ):
+        stmt = delete(model).where(model.participant_id == participant.id)
+        deleted[model.__tablename__] = _delete(session, stmt)
+    session.delete(participant)
+    session.flush()
+    deleted["participants"] = 1
+    return deleted
+
+
+def _delete(session: Session, stmt) -> int:  # noqa: ANN001
+    return int(session.execute(stmt).rowcount or 0)

@@ -15,7 +15,6 @@ import math
 import statistics
 import warnings
 from dataclasses import asdict, dataclass, field
-from datetime import UTC, datetime
 
 import numpy as np
 from scipy import stats
@@ -23,11 +22,11 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.study.cohort import REAL, Cohort, cohort_filter, completion_counts, is_completed
+from app.study.config import config_of, participant_config
 from app.study.learning import posterior as post
 from app.study.learning import snapshot_row
-from app.study.learning.runtime import Resources, model_spec
+from app.study.learning.runtime import LearningRuntime
 from app.study.models import Exclusion, Participant, Rating, RatingItem, ShownSubquery, Study
-from app.study.studies import config_of, participant_config
 
 MAX_MODES = 6  # StudyConfig.modes' bound
 
@@ -252,7 +251,7 @@ def final_reward_weights(
     *, session: Session, study: Study, participants: list[Participant]
 ) -> tuple[list[str], np.ndarray]:
     """Ids and (n, k, d) ŵ of the participants whose posterior after the last query exists."""
-    spec = model_spec(config_of(study))
+    spec = config_of(study).model_spec()
     ids, weights = [], []
     for p in participants:
         n_queries = participant_config(p).n_queries
@@ -280,7 +279,7 @@ def study_analysis(
     *,
     session: Session,
     study: Study,
-    resources: Resources,
+    resources: LearningRuntime,
     include_simulated: bool = False,
     cohort: Cohort | None = None,
 ) -> dict:
@@ -353,7 +352,7 @@ def condition_results(
         rated_ids, table = kind_table([r for r in rows if r[0] in ids], kinds)
         finals = [weights[p.id] for p in mine if p.id in weights]
         totals = [
-            (_aware(p.finished_at) - _aware(p.created_at)).total_seconds()
+            (p.finished_at - p.created_at).total_seconds()
             for p in mine
             if p.phase == "done" and p.finished_at is not None
         ]
@@ -407,11 +406,6 @@ def query_durations(session: Session, ids: list[str]) -> list[float]:
 
 def _median(values: list[float]) -> float | None:
     return statistics.median(values) if values else None
-
-
-def _aware(moment: datetime) -> datetime:
-    """``moment`` with UTC attached when the backend returned it naive (SQLite)."""
-    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
 
 
 def rating_analysis(

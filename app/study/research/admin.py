@@ -13,16 +13,30 @@ from __future__ import annotations
 import re
 import stat
 from dataclasses import asdict, dataclass, field
-from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
-from sqlalchemy import delete, func, select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.core.priors import GaussianPrior
 from app.driving.quality import clear_choice_query
-from app.study.cohort import is_completed, is_excluded_clause, kind_clause, kind_of
+from app.study.cohort import (
+    ACTIVE_WINDOW,
+    is_completed,
+    is_excluded_clause,
+    kind_clause,
+    kind_of,
+)
+from app.study.config import (
+    AUTO_PRACTICE,
+    CONFIG_VERSION,
+    EDITABLE,
+    SETTINGS,
+    StudyConfig,
+    config_of,
+    field_error,
+)
 from app.study.errors import (
     BadInputError,
     ConflictError,
@@ -32,34 +46,18 @@ from app.study.errors import (
     StudyError,
 )
 from app.study.learning import snapshot_row, snapshots
-from app.study.learning.runtime import QueryDbPolicy, Resources, model_spec
+from app.study.learning.runtime import LearningRuntime, QueryDbPolicy
 from app.study.models import (
-    CheckAnswer,
-    Exclusion,
     Participant,
-    ParticipantToken,
     PosteriorSnapshot,
-    PracticeAnswer,
-    QuerySelection,
-    Rating,
-    RatingItem,
-    ShownSubquery,
     Study,
     StudyConfigVersion,
     utcnow,
 )
-from app.study.quality import check_query_db as check_attention_db
-from app.study.recruitment import new_pilot_key
-from app.study.studies import (
-    AUTO_PRACTICE,
-    CONFIG_VERSION,
-    EDITABLE,
-    SETTINGS,
-    StudyConfig,
-    config_of,
-    field_error,
-    get_or_raise,
-)
+from app.study.session.checks import check_query_db as check_attention_db
+from app.study.session.participants import get_participant_or_raise
+from app.study.session.recruitment import new_pilot_key
+from app.study.studies import get_or_raise
 
 SLUG_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 ACTIONS = {"open": "open", "pause": "paused", "close": "closed"}
@@ -71,7 +69,6 @@ ALLOWED_FROM = {
     "pause": ("open",),
     "close": ("open", "paused"),
 }
-ABANDONED_AFTER = timedelta(minutes=30)
 STATES = (
     "started",
     "in_progress",
@@ -109,10 +106,7 @@ def participant_state(participant: Participant) -> str:
         return "declined"
     if participant.phase in ("screened_out", "timed_out"):
         return participant.phase  # ended early (kept, excluded by default)
-    last_seen = participant.last_seen_at
-    if last_seen.tzinfo is None:  # SQLite returns naive datetimes
-        last_seen = last_seen.replace(tzinfo=utcnow().tzinfo)
-    if utcnow() - last_seen > ABANDONED_AFTER:
+    if utcnow() - participant.last_seen_at > ACTIVE_WINDOW:
         return "abandoned"
     return "in_progress" if participant.phase in ("learning", "rating") else "started"
 
@@ -196,7 +190,7 @@ def _checked_config(
     *,
     session: Session,
     data: dict,
-    resources: Resources,
+    resources: LearningRuntime,
     errors: list[FieldError] | tuple[FieldError, ...] = (),
 ) -> StudyConfig:
     """The checked configuration of ``data``, or InvalidFieldsError listing every problem
@@ -231,7 +225,7 @@ def _field_error_of(exc: StudyError) -> FieldError:
     return field_error(field, problem, conflict=isinstance(exc, ConflictError))
 
 
-def _query_db_errors(*, config: StudyConfig, resources: Resources, bad: set[str]) -> list:
+def _query_db_errors(*, config: StudyConfig, resources: LearningRuntime, bad: set[str]) -> list:
     """The problems of the query database and of the settings that must agree with it (the
     database's checksum is recorded in ``config``)."""
     config.query_db_checksum = ""
@@ -268,7 +262,7 @@ def fit_prior(*, session: Session, config: StudyConfig) -> dict:
     Each source participant's last snapshot is resampled by its weights (fixed seed, so the
     prior is reproducible) and the pooled samples give ``GaussianPrior.from_samples``.
     """
-    spec = model_spec(config)
+    spec = config.model_spec()
     sources = _prior_sources(session=session, source=config.prior_from)
     pooled, ids = [], []
     rng = np.random.default_rng(0)
@@ -328,7 +322,7 @@ def create_study(
     slug: str,
     name: str,
     config: dict,
-    resources: Resources,
+    resources: LearningRuntime,
     open_now: bool = False,
 ) -> Study:
     """Create a draft study (closed to participants until opened) from a config dict; with
@@ -369,7 +363,7 @@ def _record_version(*, session: Session, study: Study, changed: list[str]) -> No
 
 
 def clone_study(
-    *, session: Session, slug: str, new_slug: str, name: str, resources: Resources
+    *, session: Session, slug: str, new_slug: str, name: str, resources: LearningRuntime
 ) -> Study:
     """Create a draft copy of study ``slug`` as ``new_slug``: the same configuration (texts,
     conditions), a new pilot key, no participants."""
@@ -420,7 +414,7 @@ def update_study(
     *,
     session: Session,
     slug: str,
-    resources: Resources,
+    resources: LearningRuntime,
     name: str | None = None,
     config: dict | None = None,
 ) -> Study:
@@ -510,14 +504,6 @@ def set_status(*, session: Session, slug: str, action: str) -> Study:
     return study
 
 
-def get_participant_or_raise(*, session: Session, participant_id: str) -> Participant:
-    """Return the participant with ``participant_id`` or raise NotFoundError."""
-    participant = session.get(Participant, participant_id)
-    if participant is None:
-        raise NotFoundError(f"no participant {participant_id!r}")
-    return participant
-
-
 def participant_posterior(
     *, session: Session, participant_id: str, iteration: int | None = None
 ) -> dict:
@@ -537,7 +523,7 @@ def participant_posterior(
     if row is None:
         raise NotFoundError(f"participant {participant_id} has no posterior at {iteration}")
     samples, weights = snapshots.samples_of(row)
-    spec = model_spec(config_of(participant.study).for_condition(participant.condition))
+    spec = config_of(participant.study).for_condition(participant.condition).model_spec()
     return {
         "participant_id": participant.id,
         "iteration": row.iteration,
@@ -548,30 +534,3 @@ def participant_posterior(
         "diagnostics": row.diagnostics,
         "seconds": row.seconds,
     }
-
-
-def delete_participant(*, session: Session, participant_id: str) -> dict[str, int]:
-    """Delete every row of a participant (GDPR erasure); return the rows deleted per table."""
-    participant = get_participant_or_raise(session=session, participant_id=participant_id)
-    item_ids = select(RatingItem.id).where(RatingItem.participant_id == participant.id)
-    deleted = {"ratings": _delete(session, delete(Rating).where(Rating.item_id.in_(item_ids)))}
-    for model in (
-        Exclusion,
-        CheckAnswer,
-        RatingItem,
-        PosteriorSnapshot,
-        ShownSubquery,
-        QuerySelection,
-        PracticeAnswer,
-        ParticipantToken,
-    ):
-        stmt = delete(model).where(model.participant_id == participant.id)
-        deleted[model.__tablename__] = _delete(session, stmt)
-    session.delete(participant)
-    session.flush()
-    deleted["participants"] = 1
-    return deleted
-
-
-def _delete(session: Session, stmt) -> int:  # noqa: ANN001
-    return int(session.execute(stmt).rowcount or 0)

@@ -20,7 +20,7 @@ from sqlalchemy import delete, select
 
 from app.driving.dynamics import LANE_WIDTH, ROAD_EDGES, in_collision
 from app.driving.planner import query_start
-from app.study import studies
+from app.study.config import StudyConfig, participant_config
 from app.study.db import transaction
 from app.study.learning import (
     RatingItemRow,
@@ -37,10 +37,8 @@ from app.study.learning import (
     selections,
     snapshot_row,
     snapshots,
-    waiting_for_item,
 )
 from app.study.learning import posterior as post
-from app.study.learning.runtime import model_spec
 from app.study.learning.steps import rating_item_modes
 from app.study.models import (
     Participant,
@@ -49,7 +47,6 @@ from app.study.models import (
     RatingItem,
     ShownSubquery,
 )
-from app.study.studies import StudyConfig
 from tests.study.lab import Lab, make_lab_fixture  # noqa: F401 - the make_lab fixture
 
 # --- a participant driven by the steps alone -------------------------------------------------
@@ -72,7 +69,7 @@ def test_the_steps_alone_take_a_participant_from_the_prior_to_a_rating_item(make
     assert lab.count(RatingItem, pid) == 1
     with lab.sessions() as session:
         chosen = [s.db_query for s in selections(session=session, participant_id=pid)]
-        config = studies.participant_config(session.get_one(Participant, pid))
+        config = participant_config(session.get_one(Participant, pid))
         assert len(set(chosen)) == 2
         assert not {config.practice_query, config.example_query} & set(chosen)
         item = session.scalars(select(RatingItem).where(RatingItem.participant_id == pid)).one()
@@ -136,9 +133,7 @@ def test_applying_a_result_twice_stores_it_once(make_lab) -> None:  # noqa: ANN0
 def test_a_rating_item_applied_twice_is_stored_once(make_lab) -> None:  # noqa: ANN001
     lab = make_lab(n_queries=1, n_ratings=2)
     pid = lab.join()
-    lab.settle(pid)
-    lab.answer_query(pid, "AB")
-    lab.settle(pid)
+    lab.to_rating(pid)
     with lab.sessions() as session:
         stored = session.scalars(select(RatingItem).where(RatingItem.participant_id == pid)).one()
         again = Result(rating_item=replace(_row_of_item(stored), db_query=stored.db_query + 1))
@@ -265,18 +260,16 @@ def test_rating_items_are_planned_when_needed_and_one_ahead(make_lab) -> None:  
 def test_a_rating_item_shows_the_estimate_its_perturbation_and_a_random_one(make_lab) -> None:  # noqa: ANN001
     lab = make_lab(n_queries=1, n_ratings=1)
     pid = lab.join()
-    lab.settle(pid)
-    lab.answer_query(pid, "AB")
-    lab.settle(pid)
+    lab.to_rating(pid)
     with lab.sessions() as session:
         item = session.scalars(select(RatingItem).where(RatingItem.participant_id == pid)).one()
         final = snapshot_row(session=session, participant_id=pid, iteration=1)
-        config = studies.participant_config(session.get_one(Participant, pid))
+        config = participant_config(session.get_one(Participant, pid))
     assert len(item.clips) == 2 * config.modes + 1
     assert {clip["id"] for clip in item.clips} == set(item.variants)
     assert all(re.fullmatch(r"[0-9a-f]{12}", clip["id"]) for clip in item.clips)
     assert item.demo_clip["id"] == f"{item.db_query}:0"
-    w_hat = post.mean_reward_weights(model_spec(config), snapshots.row_of(final))
+    w_hat = post.mean_reward_weights(config.model_spec(), snapshots.row_of(final))
     by_name = {v["variant"]: np.array(v["w"]) for v in item.variants.values()}
     assert set(by_name) == {"w1", "w2", "w1_perturbed", "w2_perturbed", "random"}
     # The estimate of each mode is shown as it is, brought into the unit ball the rating
@@ -289,28 +282,6 @@ def test_a_rating_item_shows_the_estimate_its_perturbation_and_a_random_one(make
     db = lab.resources.query_db(config)
     ego, env = query_start(db, item.db_query)  # the demo ends on the road, clear of the car
     assert abs(ego[0]) < ROAD_EDGES[1] - LANE_WIDTH / 2 and not in_collision(ego, env.state)
-
-
-def test_waiting_for_an_item_is_true_only_with_none_to_rate(make_lab) -> None:  # noqa: ANN001
-    lab = make_lab(n_queries=1, n_ratings=2)
-    pid = lab.join()
-
-    def waiting() -> bool:
-        with lab.sessions() as session:
-            return waiting_for_item(session=session, participant=session.get_one(Participant, pid))
-
-    assert not waiting()  # learning
-    lab.settle(pid)
-    lab.answer_query(pid, "AA")
-    lab.step(pid)  # the final update only: rating, no item yet
-    assert lab.participant(pid).phase == "rating" and waiting()
-    lab.step(pid)
-    assert not waiting()  # item 0 to rate
-    lab.rate_all(pid)
-    assert waiting()  # item 1 still to be planned
-    lab.step(pid)
-    lab.rate_all(pid)
-    assert not waiting()  # both rated: nothing more is coming
 
 
 def test_rating_work_is_none_outside_the_rating_phase(make_lab) -> None:  # noqa: ANN001

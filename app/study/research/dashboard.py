@@ -10,11 +10,11 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.study import admin, analysis, exports, flow, monitoring, recruitment
 from app.study.cohort import Cohort, cohort_filter, is_completed, kind_of
+from app.study.config import StudyConfig, config_of, participant_config
 from app.study.errors import NotFoundError
 from app.study.learning import snapshots
-from app.study.learning.runtime import Resources, model_spec
+from app.study.learning.runtime import LearningRuntime
 from app.study.models import (
     CheckAnswer,
     Exclusion,
@@ -24,38 +24,17 @@ from app.study.models import (
     ShownSubquery,
     Study,
 )
-from app.study.studies import StudyConfig, config_of, participant_config
+from app.study.research import admin, analysis, exports, monitoring
+from app.study.session import flow, recruitment
 
-STATES = admin.STATES  # started … completed, declined, screened_out, timed_out, abandoned
 EXPORTS = ("participants", "subqueries", "ratings", "posteriors")  # long format
 MORE_EXPORTS = ("summary", "events", "checks")  # per participant; per event; per check shown
 GROUPS = ("real", "pilot", "simulated")  # the dashboard's panels (preview: never shown)
 
 
-def _utc(t: datetime | None) -> datetime | None:
-    return t if t is None or t.tzinfo else t.replace(tzinfo=UTC)  # SQLite drops the zone
-
-
-def participant_state(participant: Participant, now: datetime) -> str:  # noqa: ARG001
-    """started / in_progress / completed / declined / screened_out / timed_out / abandoned (30
-    min idle, not finished)."""
-    return admin.participant_state(participant)
-
-
-def is_simulated(participant: Participant) -> bool:
-    """Whether the participant was made by a dry run (``simulated`` column, when present)."""
-    return bool(getattr(participant, "simulated", False))
-
-
 def conditions_of(config: StudyConfig) -> list[str]:
     """The names of the study's between-subject conditions (none: an empty list)."""
-    raw = getattr(config, "conditions", None) or config.extra.get("conditions") or []
-    return [c["name"] if isinstance(c, dict) else str(c) for c in raw]
-
-
-def _query_durations(session: Session, ids: list[str]) -> list[float]:
-    """Seconds from showing sub-query 1 to the last answer of every fully answered query."""
-    return analysis.query_durations(session, ids)
+    return [c["name"] for c in config.conditions]
 
 
 def _median(values: list[float]) -> float | None:
@@ -68,18 +47,18 @@ def _participant_row(p: Participant, now: datetime, exclusion: Exclusion | None 
         "external_id": p.external_id,
         "condition": p.condition,
         "phase": p.phase,
-        "state": participant_state(p, now),
-        "simulated": is_simulated(p),
+        "state": admin.participant_state(p),
+        "simulated": p.simulated,
         "kind": kind_of(p),
         "pilot": kind_of(p) == "pilot",
         "excluded": exclusion is not None,
         "exclusion": None
         if exclusion is None
         else {"rule": exclusion.rule, "reason": exclusion.reason, "by": exclusion.created_by},
-        "created_at": _utc(p.created_at).isoformat(),
-        "last_seen_at": _utc(p.last_seen_at).isoformat(),
-        "last_seen_minutes": round((now - _utc(p.last_seen_at)).total_seconds() / 60, 1),
-        "finished_at": p.finished_at and _utc(p.finished_at).isoformat(),
+        "created_at": p.created_at.isoformat(),
+        "last_seen_at": p.last_seen_at.isoformat(),
+        "last_seen_minutes": round((now - p.last_seen_at).total_seconds() / 60, 1),
+        "finished_at": p.finished_at and p.finished_at.isoformat(),
     }
 
 
@@ -90,13 +69,13 @@ def _group_summary(
     the participants not excluded). ``completed`` is ``cohort.is_completed``'s (finished, not
     excluded); ``completed_excluded`` the finished participants who are excluded."""
     rows = [_participant_row(p, now, exclusions.get(p.id)) for p in people]
-    counts = {state: sum(1 for r in rows if r["state"] == state) for state in STATES}
+    counts = {state: sum(1 for r in rows if r["state"] == state) for state in admin.STATES}
     counts["completed"] = sum(1 for p in people if is_completed(p, excluded=p.id in exclusions))
     finished_excluded = [p for p in people if p.phase == "done" and p.id in exclusions]
     counts["completed_excluded"] = len(finished_excluded)
     counted = [p for p in people if p.id not in exclusions]
     totals = [
-        (_utc(p.finished_at) - _utc(p.created_at)).total_seconds()
+        (p.finished_at - p.created_at).total_seconds()
         for p in counted
         if p.phase == "done" and p.finished_at is not None
     ]
@@ -104,7 +83,9 @@ def _group_summary(
         "counts": counts,
         "total": len(rows),
         "excluded": sum(1 for r in rows if r["excluded"]),
-        "median_seconds_per_query": _median(_query_durations(session, [p.id for p in counted])),
+        "median_seconds_per_query": _median(
+            analysis.query_durations(session, [p.id for p in counted])
+        ),
         "median_seconds_total": _median(totals),
         "participants": rows,
     }
@@ -218,7 +199,7 @@ def cohort_query(cohort: Cohort | None) -> str:
 def _mark_timed_out(session: Session, study: Study, now: datetime) -> None:
     """Let the recruitment rules mark sessions over the time limit (helper module; optional)."""
     try:
-        from app.study import recruitment
+        from app.study.session import recruitment
     except ImportError:  # pragma: no cover - before the recruitment module exists
         return
     mark = getattr(recruitment, "mark_timed_out", None)
@@ -248,7 +229,12 @@ def study_status(study: Study) -> str:
 
 
 def shown_clip(
-    *, session: Session, participant: Participant, resources: Resources, db_query: int, node: int
+    *,
+    session: Session,
+    participant: Participant,
+    resources: LearningRuntime,
+    db_query: int,
+    node: int,
 ) -> dict:
     """The clip of node ``node`` of a query the participant was shown (404 otherwise)."""
     shown = session.scalars(
@@ -286,7 +272,7 @@ def _answers(session: Session, participant_id: str) -> list[dict]:
             else ("left" if r.choice == r.left else "right"),
             "rt_ms": r.rt_ms,
             "replays": r.replays,
-            "answered_at": r.answered_at and _utc(r.answered_at).isoformat(),
+            "answered_at": r.answered_at and r.answered_at.isoformat(),
         }
         for r in rows
     ]
@@ -356,14 +342,14 @@ def participant_detail(
     *,
     session: Session,
     participant: Participant,
-    resources: Resources,
+    resources: LearningRuntime,
     iteration: int | None = None,
 ) -> dict:
     """Return one participant's answers, posterior at ``iteration`` (default: the latest),
     per-iteration diagnostics and posterior means, and ratings."""
     study = participant.study
     config = participant_config(participant)
-    spec = model_spec(config)
+    spec = config.model_spec()
     features = list(resources.query_db(config).feature_names)
     snapshots = list(
         session.scalars(
@@ -409,7 +395,7 @@ def _checks(session: Session, participant_id: str) -> list[dict]:
 
 
 def _iso(t: datetime | None) -> str | None:
-    return None if t is None else _utc(t).isoformat()
+    return None if t is None else t.isoformat()
 
 
 def _exclusion_of(session: Session, participant: Participant) -> Exclusion | None:
