@@ -124,7 +124,7 @@ class StudyConfig:
     """What a study runs: the model (k, s, G), the flow, the sampler and the texts.
 
     Each field is declared once, here (``setting``): the checks (``check_config``), the admin
-    API's schema (``app.web.admin_schemas``), the dashboard form (``app.web.admin_forms``,
+    API's schema (``app.web.admin.schemas``), the dashboard form (``app.web.admin.forms``,
     ``templates/admin/study_form.html``) and the table in docs/admin-api.md come from it.
     """
 

@@ -19,8 +19,11 @@ from app.study.background import BackgroundPlanner
 from app.study.db import make_engine, make_sessionmaker
 from app.study.learning.runtime import Resources
 from app.study.learning.turn import ParticipantLocks
-from app.web import admin_api, admin_pages, admin_study_ops, api, dryrun, errors, pages, security
-from app.web.admin_quality import router as quality_router
+from app.web import api, dryrun, errors, pages, security
+from app.web.admin import api as admin_api
+from app.web.admin import pages as admin_pages
+from app.web.admin import study_ops as admin_study_ops
+from app.web.admin.quality import router as quality_router
 from app.web.auth import ensure_admin_token
 from app.web.settings import Settings
 

@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.web import admin_pages, dryrun
+from app.web import dryrun
+from app.web.admin import pages
 from tests.web.helpers import ADMIN_TOKEN, SLUG
 
 # What only the rendered page adds to the read model: its SVG figures, the clip speed of its
@@ -32,13 +33,13 @@ def admin_client(make_env, monkeypatch):  # noqa: ANN001, ANN201
     form = {"password": ADMIN_TOKEN, "csrf_token": client.cookies.get("rdyn_admin_login")}
     assert client.post("/admin/login", data=form, follow_redirects=False).status_code == 303
     client.rendered = []
-    real = admin_pages.render
+    real = pages.render
 
     def render(request, template, context, status=200):  # noqa: ANN001, ANN202
         client.rendered.append((template, context))
         return real(request, template, context, status)
 
-    monkeypatch.setattr(admin_pages, "render", render)
+    monkeypatch.setattr(pages, "render", render)
     return client
 
 

@@ -13,7 +13,7 @@ from app.core.acquisition import METHODS
 from app.study import studies
 from app.study.errors import BadInputError
 from app.study.studies import SETTINGS, StudyConfig
-from app.web import admin_forms, admin_schemas
+from app.web.admin import forms, schemas
 
 ROOT = Path(__file__).resolve().parents[2]
 INTS = [s for s in SETTINGS.values() if s.kind == "int"]
@@ -46,24 +46,24 @@ def test_the_checks_hold_each_integer_to_its_bounds(s):
 
 
 def test_the_api_schema_has_each_editable_setting_with_its_bounds():
-    schema = admin_schemas.StudyConfigIn.model_json_schema()
+    schema = schemas.StudyConfigIn.model_json_schema()
     assert set(schema["properties"]) == set(studies.EDITABLE)
     for s in INTS:
         (typed,) = [t for t in schema["properties"][s.name]["anyOf"] if t["type"] != "null"]
         assert typed.get("minimum") == s.low and typed.get("maximum") == s.high, s.name
         assert typed.get("multipleOf") == s.multiple_of, s.name
-    condition = admin_schemas.ConditionIn.model_json_schema()["properties"]
+    condition = schemas.ConditionIn.model_json_schema()["properties"]
     assert set(condition) == {"name", *studies.CONDITION_OVERRIDES}
 
 
 def test_the_form_shows_each_setting_of_its_fieldset_and_parses_it_back():
-    context = admin_forms.form_context(None, None)
+    context = forms.form_context(None, None)
     shown = [s.name for _, group in context["groups"] for s in group]
-    groups = [group for group, _ in admin_forms.GROUPS]  # model, flow, texts, recruitment, ...
+    groups = [group for group, _ in forms.GROUPS]  # model, flow, texts, recruitment, ...
     on_form = [n for group in groups for n, s in SETTINGS.items() if s.group == group]
     assert shown == on_form
-    values = admin_forms.form_values(None)
-    config = admin_forms.config_from_form(values)
+    values = forms.form_values(None)
+    config = forms.config_from_form(values)
     defaults = StudyConfig()
     assert {k: config[k] for k in on_form} == {k: getattr(defaults, k) for k in on_form}
 
@@ -72,7 +72,7 @@ def test_the_form_template_renders_every_setting_with_its_bounds():
     import jinja2
 
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(ROOT / "templates"), autoescape=True)
-    context = admin_forms.form_context(None, None)
+    context = forms.form_context(None, None)
     html = env.get_template("admin/study_form.html").render(
         **context, csrf_field="csrf_token", csrf_token="t"
     )
@@ -93,6 +93,6 @@ def test_the_docs_table_is_the_declared_one():
 def test_dry_run_sizes_agree_between_the_api_and_the_form():
     from app.web import dryrun
 
-    field = admin_schemas.DryRunIn.model_fields["n"]
+    field = schemas.DryRunIn.model_fields["n"]
     bounds = {type(m).__name__: m for m in field.metadata}
     assert (bounds["Ge"].ge, bounds["Le"].le) == dryrun.DRY_RUN_SIZE == (1, 50)

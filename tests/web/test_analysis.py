@@ -14,8 +14,8 @@ from scipy import stats
 from app.study import analysis
 from app.study.errors import BadInputError
 from app.study.studies import StudyConfig
-from app.web import admin_forms, charts
-from app.web.admin_forms import config_from_form
+from app.web.admin import charts, forms
+from app.web.admin.forms import config_from_form
 
 SVG = "{http://www.w3.org/2000/svg}"
 
@@ -191,7 +191,7 @@ def test_a_service_error_names_the_field_the_form_marks(changes, field) -> None:
     with pytest.raises(BadInputError) as caught:
         replace(StudyConfig(), **changes).validate()
     assert caught.value.field == field
-    context = admin_forms._failed(None, {}, caught.value)
+    context = forms._failed(None, {}, caught.value)
     (problem,) = [e.problem for e in caught.value.errors]
     assert context["errors"] == {field: problem} and context["message"] is None
 
@@ -305,12 +305,12 @@ def test_pooled_kinds_keep_participants_who_rated_different_modes():
 
 
 def test_k3_figures_label_every_mode() -> None:
-    from app.web import admin_figures
+    from app.web.admin.figures import analysis_figures, group_label
 
-    assert admin_figures.group_label("w3") == "ŵ3"
-    assert admin_figures.group_label("w6") == "ŵ6"
-    assert admin_figures.group_label("alpha4") == "α4"
-    assert admin_figures.group_label("random") == "random"
+    assert group_label("w3") == "ŵ3"
+    assert group_label("w6") == "ŵ6"
+    assert group_label("alpha4") == "α4"
+    assert group_label("random") == "random"
     rows = rows_of(TABLE3)
     box = analysis.box_summary(np.array([0.0, 1.0, 2.0]))
     context = {
@@ -324,7 +324,7 @@ def test_k3_figures_label_every_mode() -> None:
         "ratings": analysis.rating_analysis(rows, 3),
         "pooled_ratings": analysis.rating_analysis(rows, 3, pooled=True),
     }
-    figures = admin_figures.analysis_figures(context)
+    figures = analysis_figures(context)
     assert "ŵ1 … ŵ3 across participants" in figures["weights"]
     texts = [t.text for t in _parse(figures["ratings"]).iter(f"{SVG}text")]
     assert all(kind in texts for kind in KINDS3)

@@ -164,7 +164,7 @@ def test_a_k3_band_study_runs_through_ratings_and_the_analysis(make_env):
 
 
 def test_the_study_form_creates_a_k3_study_with_rating_items(make_env, query_db_path):
-    from app.web import admin_forms
+    from app.web.admin import forms
 
     env = make_env()
     admin = logged_in(env)
@@ -172,7 +172,7 @@ def test_the_study_form_creates_a_k3_study_with_rating_items(make_env, query_db_
     assert page.status_code == 200 and 'name="rating_modes"' in page.text
     assert "need k = 2" not in page.text
     csrf = page.text.split('name="csrf_token" value="', 1)[1].split('"', 1)[0]
-    form = {k: v for k, v in admin_forms.form_values(None).items() if v != ""}
+    form = {k: v for k, v in forms.form_values(None).items() if v != ""}
     form.update(
         slug="k3", name="k = 3", modes="3", transition_prior="band", n_ratings="2",
         rating_modes="2", samples="200", query_db=str(query_db_path), csrf_token=csrf,

@@ -10,7 +10,7 @@ import pytest
 from app.study.errors import InvalidFieldsError
 from app.study.models import Study
 from app.study.studies import StudyConfig
-from app.web import admin_forms
+from app.web.admin import forms
 from tests.web.helpers import ADMIN, SLUG
 from tests.web.test_preview_pilot import csrf_of, logged_in
 
@@ -72,7 +72,7 @@ def test_cross_checks_run_only_on_settings_that_passed_their_own() -> None:
 
 def _form(env, query_db_path, **changes: str) -> tuple:  # noqa: ANN001
     admin = logged_in(env)
-    form = {k: v for k, v in admin_forms.form_values(None).items() if v != ""}
+    form = {k: v for k, v in forms.form_values(None).items() if v != ""}
     form.update(slug="f1", name="Form study", query_db=str(query_db_path), samples="200")
     form.update(changes, csrf_token=csrf_of(admin, "/admin/studies/new"))
     return admin, admin.post("/admin/studies", data=form, follow_redirects=False)

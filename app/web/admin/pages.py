@@ -1,7 +1,7 @@
 """The researcher dashboard under /admin (login, studies, participants, analysis).
 
 Every page but the login has a JSON twin (``….json``) built from the same context; pages add
-only the rendered SVG charts (``admin_figures``) and the CSRF token for their forms.
+only the rendered SVG charts (``figures``) and the CSRF token for their forms.
 """
 
 from __future__ import annotations
@@ -15,8 +15,10 @@ from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Resp
 
 from app.study import admin, analysis, dashboard, recruitment, studies
 from app.study.cohort import Cohort
-from app.web import admin_figures, admin_forms, auth
-from app.web.admin_schemas import CohortDep
+from app.web import auth
+from app.web.admin import forms
+from app.web.admin.figures import analysis_figures, participant_figures
+from app.web.admin.schemas import CohortDep
 from app.web.deps import SessionDep
 
 router = APIRouter(prefix="/admin", tags=["admin pages"], include_in_schema=False)
@@ -115,22 +117,22 @@ def logout(request: Request, csrf_token: Annotated[str, Form()] = "") -> Redirec
 @router.get(".json")
 def studies_json(_: auth.AdminPageDep, session: SessionDep) -> dict:
     """The study list as JSON."""
-    return admin_forms.studies_overview(session=session)
+    return forms.studies_overview(session=session)
 
 
 @router.get("", response_class=HTMLResponse)
 def studies_page(request: Request, _: auth.AdminPageDep, session: SessionDep) -> HTMLResponse:
     """List the studies with their state and participant counts."""
-    return render(request, "admin/studies.html", admin_forms.studies_overview(session=session))
+    return render(request, "admin/studies.html", forms.studies_overview(session=session))
 
 
-FormDep = Annotated[dict[str, str], Depends(admin_forms.read_form)]
+FormDep = Annotated[dict[str, str], Depends(forms.read_form)]
 
 
 @router.get("/studies/new", response_class=HTMLResponse)
 def new_study_page(request: Request, _: auth.AdminPageDep) -> HTMLResponse:
     """Render the empty study form (the defaults of StudyConfig)."""
-    return render(request, "admin/study_form.html", admin_forms.form_context(None, None))
+    return render(request, "admin/study_form.html", forms.form_context(None, None))
 
 
 @router.post("/studies", response_model=None)
@@ -139,7 +141,7 @@ def create_study(
 ) -> Response:
     """Create a draft study from the form; on invalid values show the form with the messages."""
     resources = request.app.state.resources
-    result = admin_forms.create_study(session=session, form=form, resources=resources)
+    result = forms.create_study(session=session, form=form, resources=resources)
     if isinstance(result, dict):
         return render(request, "admin/study_form.html", result, 422)
     return RedirectResponse(f"/admin/studies/{result}", status_code=303)
@@ -150,7 +152,7 @@ def edit_study_page(
     request: Request, slug: str, _: auth.AdminPageDep, session: SessionDep
 ) -> HTMLResponse:
     """Render the study form filled with the study's configuration."""
-    context = admin_forms.edit_context(session=session, slug=slug)
+    context = forms.edit_context(session=session, slug=slug)
     return render(request, "admin/study_form.html", context)
 
 
@@ -160,7 +162,7 @@ def edit_study(
 ) -> Response:
     """Save the edited configuration (refused once a participant has started)."""
     resources = request.app.state.resources
-    result = admin_forms.update_study(session=session, slug=slug, form=form, resources=resources)
+    result = forms.update_study(session=session, slug=slug, form=form, resources=resources)
     if isinstance(result, dict):
         return render(request, "admin/study_form.html", result, 422)
     return RedirectResponse(f"/admin/studies/{result}", status_code=303)
@@ -193,7 +195,7 @@ def start_dry_run(
 ) -> JSONResponse:
     """Start a dry run of ``n`` simulated participants; return the job to poll."""
     auth.verify_csrf(request, csrf_token)
-    job = admin_forms.start_dry_run(request=request, session=session, slug=slug, n=n, user=user)
+    job = forms.start_dry_run(request=request, session=session, slug=slug, n=n, user=user)
     return JSONResponse(job, status_code=202)
 
 
@@ -249,7 +251,7 @@ def analysis_page(
 ) -> HTMLResponse:
     """Render the study-wide analysis with its figures and tests."""
     context = _analysis(request, session, slug, cohort)
-    figures = admin_figures.analysis_figures(context)
+    figures = analysis_figures(context)
     return render(request, "admin/analysis.html", {**context, "figures": figures})
 
 
@@ -285,7 +287,7 @@ def participant_page(
 ) -> HTMLResponse:
     """Render one participant: answers with clips, posterior charts, diagnostics, ratings."""
     context = _participant(request, session, pid, iteration)
-    figures = admin_figures.participant_figures(context)
+    figures = participant_figures(context)
     speed = request.app.state.settings.clip_speed
     return render(
         request, "admin/participant.html", {**context, "figures": figures, "clip_speed": speed}

@@ -13,8 +13,8 @@ from pydantic import BaseModel, ConfigDict
 from app.study import admin, participants, recruitment, studies
 from app.study.models import StudyConfigVersion
 from app.web import auth
-from app.web.admin_api import counted
-from app.web.admin_schemas import Name, Slug, StudyOut
+from app.web.admin.api import counted
+from app.web.admin.schemas import Name, Slug, StudyOut
 from app.web.deps import COOKIE_PREFIX, SessionDep
 
 router = APIRouter()

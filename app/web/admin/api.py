@@ -15,7 +15,7 @@ from app.study import admin, exports, monitoring, psychds, studies
 from app.study.errors import NotFoundError
 from app.study.models import Study
 from app.web import dryrun
-from app.web.admin_schemas import (
+from app.web.admin.schemas import (
     CohortDep,
     DryRunIn,
     MonitoringCohortDep,

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import re
 
-from app.web import charts
-from app.web.charts import BoxStats
+from app.web.admin import charts
+from app.web.admin.charts import BoxStats
 
 _GROUP = re.compile(r"(w|alpha)(\d+)")
 _SYMBOL = {"w": "ŵ", "alpha": "α"}
