@@ -135,7 +135,9 @@ def run_dry_run(args: argparse.Namespace) -> int:
     import httpx
     import numpy as np
 
-    from app.web import dryrun
+    from app.web.dryrun import simulate
+    from app.web.dryrun.client import ApiError, in_process_client
+    from app.web.dryrun.report import summary
 
     settings = Settings.from_env()
     try:
@@ -156,16 +158,16 @@ def run_dry_run(args: argparse.Namespace) -> int:
     try:
         if args.base_url:
             with httpx.Client(base_url=args.base_url, timeout=120) as client:
-                report = dryrun.run_dry_run(client, **options)
+                report = simulate.run_dry_run(client, **options)
         else:
             from app.web.app import create_app
 
-            with dryrun.in_process_client(create_app(settings), lifespan=True) as client:
-                report = dryrun.run_dry_run(client, **options)
-    except (dryrun.DryRunError, ValueError) as exc:  # bad input: a message, not a traceback
+            with in_process_client(create_app(settings), lifespan=True) as client:
+                report = simulate.run_dry_run(client, **options)
+    except (ApiError, ValueError) as exc:  # bad input: a message, not a traceback
         print(f"rdyn dry-run: {exc}")
         return 2
-    print(dryrun.summary(report))
+    print(summary(report))
     if args.plot:
         from app.experiments.report import plot_r
 

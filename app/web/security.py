@@ -37,8 +37,9 @@ SECURITY_HEADERS = {
     "cross-origin-opener-policy": "same-origin",
 }
 HSTS = "max-age=31536000; includeSubDomains"
-# Admin routes that take a whole study configuration (four texts of up to 20 000 characters).
-ADMIN_BODY_ROUTES = re.compile(r"^/api/v1/studies(/[^/]+)?$")
+# Admin routes that take a whole study configuration (four texts of up to 20 000 characters),
+# at their path and at its old alias (app.web.admin.api.OLD_PATHS).
+ADMIN_BODY_ROUTES = re.compile(r"^/api/v1(/admin)?/studies(/[^/]+)?$")
 
 
 class SecurityHeaders:

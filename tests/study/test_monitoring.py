@@ -20,7 +20,7 @@ from app.study.learning.runtime import Resources
 from app.study.learning.turn import ParticipantLocks
 from app.study.models import Participant, RatingItem, Study, WorkerHeartbeat
 from app.study.studies import StudyConfig
-from app.web.dryrun import DryRunReport
+from app.web.dryrun.report import DryRunReport
 from app.web.settings import PAGE_HEARTBEAT_MAX_SECONDS
 
 NOW = datetime(2026, 12, 17, 12, 0, tzinfo=UTC)

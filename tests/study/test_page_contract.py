@@ -3,12 +3,11 @@ twin is the read model the page renders, and a key added to one is in the other.
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from app.web import dryrun
 from app.web.admin import pages
-from tests.web.helpers import ADMIN_TOKEN, SLUG
+from tests.web.helpers import SLUG, dry_run, logged_in
 
 # What only the rendered page adds to the read model: its SVG figures, the clip speed of its
 # players and the CSRF token of its forms.
@@ -20,18 +19,8 @@ def admin_client(make_env, monkeypatch):  # noqa: ANN001, ANN201
     """A logged-in dashboard client on a study after a one-participant dry run; the contexts
     the pages render are recorded in ``client.rendered``."""
     env = make_env(n_queries=1, n_ratings=1)
-    dryrun.run_dry_run(
-        env.client(),
-        slug=SLUG,
-        admin_token=ADMIN_TOKEN,
-        n=1,
-        user="oracle",
-        rng=np.random.default_rng(0),
-    )
-    client = env.client()
-    client.get("/admin/login")
-    form = {"password": ADMIN_TOKEN, "csrf_token": client.cookies.get("rdyn_admin_login")}
-    assert client.post("/admin/login", data=form, follow_redirects=False).status_code == 303
+    dry_run(env)
+    client = logged_in(env)
     client.rendered = []
     real = pages.render
 

@@ -12,8 +12,7 @@ from app.study.db import make_sessionmaker
 from app.study.learning import snapshots
 from app.study.learning.runtime import Resources
 from app.study.models import Participant, PosteriorSnapshot
-from app.web import dryrun
-from tests.web.helpers import ADMIN_TOKEN, SLUG
+from tests.web.helpers import SLUG, dry_run
 
 N_PARTICIPANTS, N_QUERIES = 2, 2
 
@@ -22,14 +21,7 @@ N_PARTICIPANTS, N_QUERIES = 2, 2
 def finished(make_env):  # noqa: ANN001, ANN201
     """A study after a dry run of two oracle participants (N = 2, one rating item each)."""
     env = make_env(n_queries=N_QUERIES, n_ratings=1)
-    dryrun.run_dry_run(
-        env.client(),
-        slug=SLUG,
-        admin_token=ADMIN_TOKEN,
-        n=N_PARTICIPANTS,
-        user="oracle",
-        rng=np.random.default_rng(0),
-    )
+    dry_run(env, n=N_PARTICIPANTS)
     resources = Resources()
     with make_sessionmaker(env.engine)() as session:
         yield session, studies.get_or_raise(session=session, slug=SLUG), resources

@@ -1,54 +1,48 @@
-"""A participant driving the API through one client, for the API tests."""
+"""The API tests' helpers: a participant on the one participant-API client, the dashboard
+login, a dry run of the test study."""
 
 from __future__ import annotations
 
-import time
+import numpy as np
 
-from fastapi.testclient import TestClient
+from app.web.dryrun.client import ParticipantApi
+from app.web.dryrun.report import DryRunReport
+from app.web.dryrun.simulate import run_dry_run
 
 SLUG = "test"
 ADMIN_TOKEN = "test-admin-token"
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 
 
+def admin_login(client, password: str = ADMIN_TOKEN, **headers: str):  # noqa: ANN001, ANN201
+    """Post the dashboard login form (with its double-submit CSRF token); the response."""
+    client.get("/admin/login")
+    token = client.cookies.get("rdyn_admin_login")
+    form = {"password": password, "csrf_token": token, "next": "/admin"}
+    return client.post("/admin/login", data=form, headers=headers, follow_redirects=False)
+
+
 def logged_in(env):  # noqa: ANN001, ANN201
     """A client of ``env`` with an admin session (the /admin pages take the cookie, not the
     token)."""
     client = env.client()
-    client.get("/admin/login")
-    form = {"password": ADMIN_TOKEN, "csrf_token": client.cookies.get("rdyn_admin_login")}
-    assert client.post("/admin/login", data=form, follow_redirects=False).status_code == 303
+    assert admin_login(client).status_code == 303
     return client
 
 
-class Participant:
-    """A participant driving the API through one client with a bearer token."""
+def dry_run(env, *, n: int = 1, seed: int = 0, **options: object) -> DryRunReport:  # noqa: ANN001
+    """A dry run of ``n`` simulated participants (oracle users unless ``user=``) of the test
+    study through a new client of ``env``."""
+    options = {"user": "oracle", "rng": np.random.default_rng(seed), **options}
+    return run_dry_run(env.client(), slug=SLUG, admin_token=ADMIN_TOKEN, n=n, **options)
 
-    def __init__(self, client: TestClient, external_id: str | None = None, **params: str) -> None:
-        self.client = client
-        body = {"external_id": external_id, "params": params}
-        self.join = client.post(f"/api/v1/studies/{SLUG}/participants", json=body)
-        assert self.join.status_code in (200, 201), self.join.text
-        self.id = self.join.json()["participant_id"]
-        self.headers = {"Authorization": f"Bearer {self.join.json()['token']}"}
 
-    def get(self, path: str = "state"):  # noqa: ANN201
-        return self.client.get(f"/api/v1/participant/{path}", headers=self.headers)
+class Participant(ParticipantApi):
+    """A participant of the test study driving the API through one client with a bearer
+    token; the helpers assert that each step succeeds."""
 
-    def post(self, path: str, body: object):  # noqa: ANN201
-        return self.client.post(f"/api/v1/participant/{path}", json=body, headers=self.headers)
-
-    def state(self, timeout: float = 600.0) -> dict:
-        """The state, read again (as the page does) while the next step is being prepared."""
-        deadline = time.monotonic() + timeout
-        while True:
-            response = self.get()
-            assert response.status_code == 200, response.text
-            state = response.json()
-            if state["step"]["kind"] != "preparing":
-                return state
-            assert time.monotonic() < deadline, "the next step was never ready"
-            time.sleep(0.02)
+    def __init__(self, client, external_id: str | None = None, **params: str) -> None:  # noqa: ANN001
+        super().__init__(client, SLUG, external_id, params)
 
     def ok(self, path: str, body: object) -> dict:
         response = self.post(path, body)

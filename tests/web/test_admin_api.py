@@ -8,6 +8,7 @@ from fastapi.routing import APIRoute
 from app.study.models import Participant as ParticipantRow
 from app.study.models import Study
 from app.web import api
+from app.web.admin.api import OLD_PATHS
 from tests.web.helpers import ADMIN, SLUG, Participant
 
 PUBLIC = {(m, r.path) for r in api.router.routes for m in r.methods}
@@ -42,9 +43,9 @@ def concrete(path: str) -> str:
 
 def test_admin_routes_are_found(env) -> None:  # noqa: ANN001
     routes = admin_routes(env.app)
-    assert ("POST", "/api/v1/studies") in routes and (
+    assert ("POST", "/api/v1/admin/studies") in routes and (
         "DELETE",
-        "/api/v1/participants/{participant_id}",
+        "/api/v1/admin/participants/{participant_id}",
     ) in routes
     assert len(routes) >= 12
 
@@ -75,7 +76,7 @@ def test_public_listing_is_off_by_default(env) -> None:  # noqa: ANN001
 
 def new_study(env, query_db_path, slug: str = "s2", **config: object):  # noqa: ANN001, ANN201
     body = {"slug": slug, "name": "Second", "config": {"query_db": str(query_db_path), **config}}
-    return env.client().post("/api/v1/studies", json=body, headers=ADMIN)
+    return env.client().post("/api/v1/admin/studies", json=body, headers=ADMIN)
 
 
 def test_create_list_get_open_pause_close(env, query_db_path) -> None:  # noqa: ANN001
@@ -100,12 +101,12 @@ def test_create_list_get_open_pause_close(env, query_db_path) -> None:  # noqa: 
     listed = client.get("/api/v1/admin/studies", headers=ADMIN).json()
     assert [s["slug"] for s in listed] == [SLUG, "s2"]
     assert listed[0]["counts"]["real"]["total"] == 0
-    assert client.post("/api/v1/studies/s2/pause", headers=ADMIN).status_code == 409
-    assert client.post("/api/v1/studies/s2/open", headers=ADMIN).json()["status"] == "open"
+    assert client.post("/api/v1/admin/studies/s2/pause", headers=ADMIN).status_code == 409
+    assert client.post("/api/v1/admin/studies/s2/open", headers=ADMIN).json()["status"] == "open"
     assert client.get("/api/v1/studies/s2").status_code == 200
-    assert client.post("/api/v1/studies/s2/pause", headers=ADMIN).json()["is_open"] is False
-    assert client.post("/api/v1/studies/s2/close", headers=ADMIN).json()["status"] == "closed"
-    assert client.post("/api/v1/studies/s2/open", headers=ADMIN).status_code == 409
+    assert client.post("/api/v1/admin/studies/s2/pause", headers=ADMIN).json()["is_open"] is False
+    assert client.post("/api/v1/admin/studies/s2/close", headers=ADMIN).json()["status"] == "closed"
+    assert client.post("/api/v1/admin/studies/s2/open", headers=ADMIN).status_code == 409
     detail = client.get("/api/v1/admin/studies/s2", headers=ADMIN).json()
     assert detail["status"] == "closed"
     assert new_study(env, query_db_path).status_code == 409  # the slug exists
@@ -141,7 +142,9 @@ def test_bad_configurations_are_422_and_change_nothing(env, query_db_path, confi
     assert response.status_code == 422, response.text
     assert message in response.json()["detail"]
     assert env.counts() == before
-    patched = env.client().patch(f"/api/v1/studies/{SLUG}", json={"config": config}, headers=ADMIN)
+    patched = env.client().patch(
+        f"/api/v1/admin/studies/{SLUG}", json={"config": config}, headers=ADMIN
+    )
     if config.get("query_db") is None:
         assert patched.status_code == 422, patched.text
     assert env.count(Study) == before["studies"]
@@ -155,7 +158,7 @@ def test_edit_is_versioned_and_locked_once_a_participant_started(env) -> None:  
     client = env.client()
     waiting = Participant(env.client())  # joined, not consented: does not lock the study
     patched = client.patch(
-        f"/api/v1/studies/{SLUG}",
+        f"/api/v1/admin/studies/{SLUG}",
         json={"name": "Renamed", "config": {"n_queries": 3}},
         headers=ADMIN,
     )
@@ -163,9 +166,11 @@ def test_edit_is_versioned_and_locked_once_a_participant_started(env) -> None:  
     assert patched.json()["config_version"] == 2 and patched.json()["config"]["n_queries"] == 3
     assert patched.json()["config"]["samples"] == 200  # other keys kept
     waiting.ok("consent", {"agree": True})
-    late = client.patch(f"/api/v1/studies/{SLUG}", json={"config": {"n_queries": 4}}, headers=ADMIN)
+    late = client.patch(
+        f"/api/v1/admin/studies/{SLUG}", json={"config": {"n_queries": 4}}, headers=ADMIN
+    )
     assert late.status_code == 409
-    renamed = client.patch(f"/api/v1/studies/{SLUG}", json={"name": "Again"}, headers=ADMIN)
+    renamed = client.patch(f"/api/v1/admin/studies/{SLUG}", json={"name": "Again"}, headers=ADMIN)
     assert renamed.status_code == 200 and renamed.json()["config_version"] == 2
     with env.engine.connect() as conn:
         versions = conn.execute(ParticipantRow.__table__.select()).mappings().all()
@@ -189,10 +194,10 @@ def test_write_responses_carry_the_counts(env, query_db_path) -> None:  # noqa: 
     client = env.client()
     Participant(env.client())
     body = {"slug": "c", "name": "C", "config": {"query_db": str(query_db_path)}}
-    responses = [client.post("/api/v1/studies", json=body, headers=ADMIN)]
-    responses.append(client.patch("/api/v1/studies/c", json={"name": "C2"}, headers=ADMIN))
+    responses = [client.post("/api/v1/admin/studies", json=body, headers=ADMIN)]
+    responses.append(client.patch("/api/v1/admin/studies/c", json={"name": "C2"}, headers=ADMIN))
     for action in ("open", "pause", "close"):
-        responses.append(client.post(f"/api/v1/studies/{SLUG}/{action}", headers=ADMIN))
+        responses.append(client.post(f"/api/v1/admin/studies/{SLUG}/{action}", headers=ADMIN))
     for response in responses:
         assert response.status_code in (200, 201), response.text
         counts = response.json()["counts"]
@@ -206,10 +211,87 @@ def test_redirect_url_schemes_are_case_insensitive(env, query_db_path) -> None: 
     for i, url in enumerate(["HTTPS://app.prolific.com/x?cc={code}", "Http://example.org/"]):
         config = {"query_db": str(query_db_path), "redirect_url": url}
         body = {"slug": f"r{i}", "name": "R", "config": config}
-        response = client.post("/api/v1/studies", json=body, headers=ADMIN)
+        response = client.post("/api/v1/admin/studies", json=body, headers=ADMIN)
         assert response.status_code == 201, response.text
     for url in ["https://", "ftp://example.org/", "HTTPS:/example.org"]:
         config = {"query_db": str(query_db_path), "redirect_url": url}
         body = {"slug": "bad", "name": "R", "config": config}
-        response = client.post("/api/v1/studies", json=body, headers=ADMIN)
+        response = client.post("/api/v1/admin/studies", json=body, headers=ADMIN)
         assert response.status_code == 422, (url, response.text)
+
+
+# --- the old paths (issue 28): aliases of the documented /api/v1/admin routes ---------------
+
+CREDENTIALS = {"missing": {}, "wrong": {"Authorization": "Bearer not-the-token"}, "admin": ADMIN}
+PREFIXES = ("/api/v1/admin", "/api/v1")  # the documented one, the old one
+
+
+def test_the_old_paths_are_routes_hidden_from_the_schema(env) -> None:  # noqa: ANN001
+    routes = admin_routes(env.app)
+    schema = env.client().get("/openapi.json").json()["paths"]
+    for method, path in OLD_PATHS:
+        assert (method, f"/api/v1{path}") in routes and (method, f"/api/v1/admin{path}") in routes
+        assert method.lower() in schema[f"/api/v1/admin{path}"]
+        assert method.lower() not in schema.get(f"/api/v1{path}", {}), path
+
+
+def answers(env, prefix: str, calls: list, headers: dict) -> list:  # noqa: ANN001
+    """(status, body) of each ``(method, path, json)`` call at ``prefix``."""
+    out, client = [], env.client()
+    for method, path, body in calls:
+        env.app.state.login_limiter.succeeded("testclient")  # wrong tokens: no 429 here
+        response = client.request(method, prefix + path, json=body, headers=headers)
+        text = response.json() if "json" in response.headers.get("content-type", "") else None
+        if isinstance(text, dict) and "config" in text:
+            text["config"].pop("pilot_key")  # a new random key per study
+        out.append((method, response.status_code, text or response.text))
+    return out
+
+
+@pytest.mark.parametrize("credential", CREDENTIALS)
+def test_reads_answer_the_same_at_both_prefixes(env, credential: str) -> None:  # noqa: ANN001
+    participant = Participant(env.client())
+    participant.to_learning()
+    pid = participant.id
+    calls = [
+        ("GET", f"/studies/{SLUG}/export/participants.csv", None),
+        ("GET", f"/studies/{SLUG}/export/subqueries.json", None),
+        ("GET", f"/studies/{SLUG}/export/nope.xml", None),
+        ("GET", f"/participants/{pid}/posterior", None),
+        ("GET", f"/participants/{pid}/posterior?iteration=0", None),
+        ("GET", "/participants/nobody/posterior", None),
+        ("POST", f"/studies/{SLUG}/dry-run", {"n": 0}),
+        ("GET", "/dry-runs/nope", None),
+        ("PATCH", "/studies/nope", {"name": "x"}),
+        ("POST", "/studies/nope/open", None),
+        ("DELETE", "/participants/nobody", None),
+    ]
+    headers = CREDENTIALS[credential]
+    documented, old = (answers(env, prefix, calls, headers) for prefix in PREFIXES)
+    assert documented == old
+    expected = {"missing": {401}, "wrong": {403}, "admin": {200, 404, 422}}[credential]
+    assert {status for _, status, _ in documented} <= expected
+    assert len({status for _, status, _ in documented}) == len(expected)
+
+
+@pytest.mark.parametrize("credential", CREDENTIALS)
+def test_writes_answer_the_same_at_both_prefixes(make_env, query_db_path, credential: str) -> None:  # noqa: ANN001
+    body = {"slug": "s2", "name": "Second", "config": {"query_db": str(query_db_path)}}
+    results, counts = [], []
+    for prefix in PREFIXES:
+        env = make_env()
+        pid = Participant(env.client()).id
+        calls = [
+            ("POST", "/studies", body),
+            ("PATCH", "/studies/s2", {"name": "Renamed", "config": {"n_queries": 3}}),
+            *(("POST", f"/studies/s2/{action}", None) for action in ("open", "pause", "close")),
+            ("POST", f"/studies/{SLUG}/close", None),
+            ("DELETE", f"/participants/{pid}", None),
+        ]
+        results.append(answers(env, prefix, calls, CREDENTIALS[credential]))
+        counts.append(env.counts())
+    assert results[0] == results[1] and counts[0] == counts[1]
+    statuses = [status for _, status, _ in results[0]]
+    assert statuses == {"missing": [401] * 7, "wrong": [403] * 7}.get(
+        credential, [201, 200, 200, 200, 200, 200, 200]
+    )

@@ -100,12 +100,12 @@ def test_prior_from_earlier_participants(env, query_db_path) -> None:  # noqa: A
             "prior_from": {"study": SLUG, "min_queries": 2},
         },
     }
-    created = env.client().post("/api/v1/studies", json=body, headers=ADMIN)
+    created = env.client().post("/api/v1/admin/studies", json=body, headers=ADMIN)
     assert created.status_code == 201, created.text
     prior = created.json()["config"]["prior"]
     assert prior["participants"] == [earlier.id]
     assert len(prior["mean"]) == 15 and len(prior["cov"]) == 15
-    env.client().post("/api/v1/studies/jump/open", headers=ADMIN)
+    env.client().post("/api/v1/admin/studies/jump/open", headers=ADMIN)
     client = env.client()
     joined = client.post("/api/v1/studies/jump/participants", json={}).json()
     newcomer = Participant.__new__(Participant)
@@ -113,7 +113,7 @@ def test_prior_from_earlier_participants(env, query_db_path) -> None:  # noqa: A
     newcomer.headers = {"Authorization": f"Bearer {joined['token']}"}
     newcomer.to_learning()
     start = client.get(
-        f"/api/v1/participants/{newcomer.id}/posterior?iteration=0", headers=ADMIN
+        f"/api/v1/admin/participants/{newcomer.id}/posterior?iteration=0", headers=ADMIN
     ).json()
     mean, fitted = np.asarray(start["mean"]), np.asarray(prior["mean"])
     se = np.sqrt(np.diag(np.asarray(prior["cov"])) / 200)  # of a mean of 200 draws

@@ -13,7 +13,7 @@ from app.study.models import CheckAnswer, Exclusion, PosteriorSnapshot, ShownSub
 from app.study.models import Participant as ParticipantRow
 from app.study.studies import StudyConfig
 from tests.web.conftest import create_open_study
-from tests.web.helpers import ADMIN, Participant
+from tests.web.helpers import ADMIN, Participant, dry_run
 
 
 def rows(env, model, **where) -> list:  # noqa: ANN001
@@ -213,17 +213,17 @@ def test_saving_checks_without_a_suitable_query_database_is_a_422(
         "name": "No drift",
         "config": {"query_db": str(flat), "attention_checks": 2},
     }
-    response = client.post("/api/v1/studies", json=body, headers=ADMIN)
+    response = client.post("/api/v1/admin/studies", json=body, headers=ADMIN)
     assert response.status_code == 422, response.text
     assert "attention_checks" in response.text and "drift_shoulder" in response.text
     body["config"]["attention_checks"] = 0
-    assert client.post("/api/v1/studies", json=body, headers=ADMIN).status_code == 201
+    assert client.post("/api/v1/admin/studies", json=body, headers=ADMIN).status_code == 201
     body = {
         "slug": "one",
         "name": "One",
         "config": {"query_db": str(query_db_path), "attention_checks": 1, "n_queries": 1},
     }
-    response = client.post("/api/v1/studies", json=body, headers=ADMIN)
+    response = client.post("/api/v1/admin/studies", json=body, headers=ADMIN)
     assert response.status_code == 422 and "Hierarchical queries N of at least 2" in response.text
     with (
         pytest.raises(BadInputError) as caught,
@@ -246,20 +246,8 @@ def test_defaults_leave_studies_without_checks() -> None:
 
 
 def test_dry_runs_answer_the_checks(make_env) -> None:  # noqa: ANN001
-    import numpy as np
-
-    from app.web import dryrun
-    from tests.web.helpers import ADMIN_TOKEN, SLUG
-
     env = make_env(n_queries=3, n_ratings=1, attention_checks=2, comprehension_check="on")
-    report = dryrun.run_dry_run(
-        env.client(),
-        slug=SLUG,
-        admin_token=ADMIN_TOKEN,
-        n=2,
-        user="oracle",
-        rng=np.random.default_rng(1),
-    )
+    report = dry_run(env, n=2, seed=1)
     assert sorted({r["iteration"] for r in report.rows}) == [0, 1, 2, 3]
     people = rows(env, ParticipantRow)
     assert [p.phase for p in people] == ["done", "done"]

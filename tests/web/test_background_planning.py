@@ -131,7 +131,7 @@ def test_the_export_says_when_an_item_planned_ahead_was_shown(ahead_env):
     p.rate_current(2)
     items = items_of(env, p.id)
     assert items[1].created_at < items[0].answered_at  # planned before it could be shown
-    rows = env.client().get("/api/v1/studies/test/export/ratings.json", headers=ADMIN).json()
+    rows = env.client().get("/api/v1/admin/studies/test/export/ratings.json", headers=ADMIN).json()
     shown = {r["item_index"]: r["shown_at"] for r in rows}
     answered = {r["item_index"]: r["answered_at"] for r in rows}
     assert shown[1] == answered[0] and shown[0] < answered[0]

@@ -12,7 +12,9 @@ from tests.web.helpers import ADMIN, SLUG, Participant
 
 
 def _close(env) -> None:  # noqa: ANN001
-    assert env.client().post(f"/api/v1/studies/{SLUG}/close", headers=ADMIN).status_code == 200
+    assert (
+        env.client().post(f"/api/v1/admin/studies/{SLUG}/close", headers=ADMIN).status_code == 200
+    )
 
 
 def _finish(env, participant_id: str, phase: str, code: str | None = None) -> None:  # noqa: ANN001

@@ -5,15 +5,13 @@ more; preview participants never appear; a bad value is 422 and names the parame
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 from sqlalchemy import select
 
 from app.study.db import make_sessionmaker
 from app.study.models import Exclusion, Study
 from app.study.models import Participant as ParticipantRow
-from app.web import dryrun
-from tests.web.helpers import ADMIN, ADMIN_TOKEN, SLUG, Participant, logged_in
+from tests.web.helpers import ADMIN, SLUG, Participant, dry_run, logged_in
 
 
 def _set(env, pid: str, **values: object) -> None:  # noqa: ANN001
@@ -53,7 +51,7 @@ def people(make_env):  # noqa: ANN001, ANN201
 
 def ids_of(env, name: str, **params: str) -> set[str]:  # noqa: ANN001
     response = env.client().get(
-        f"/api/v1/studies/{SLUG}/export/{name}", params=params, headers=ADMIN
+        f"/api/v1/admin/studies/{SLUG}/export/{name}", params=params, headers=ADMIN
     )
     assert response.status_code == 200, response.text
     return {row["participant_id"] for row in response.json()}
@@ -81,7 +79,7 @@ def test_exports_follow_the_cohort_and_never_show_previews(people) -> None:  # n
     rows = (
         env.client()
         .get(
-            f"/api/v1/studies/{SLUG}/export/participants.json",
+            f"/api/v1/admin/studies/{SLUG}/export/participants.json",
             params={"pilot": "all", "excluded": "true"},
             headers=ADMIN,
         )
@@ -103,7 +101,7 @@ def test_exports_follow_the_cohort_and_never_show_previews(people) -> None:  # n
 def test_a_bad_cohort_value_is_422_naming_the_parameter(people, params, field) -> None:  # noqa: ANN001
     env, _ = people
     urls = [
-        f"/api/v1/studies/{SLUG}/export/participants.csv",
+        f"/api/v1/admin/studies/{SLUG}/export/participants.csv",
         f"/api/v1/admin/studies/{SLUG}/export/summary.json",
         f"/api/v1/admin/studies/{SLUG}/export/psychds.zip",
         f"/admin/studies/{SLUG}/analysis.json",
@@ -173,14 +171,7 @@ def test_the_analysis_counts_the_cohort(people) -> None:  # noqa: ANN001
 
 def test_the_dry_run_and_the_analysis_split_by_condition(make_env) -> None:  # noqa: ANN001
     env = make_env(conditions=[{"name": "info"}, {"name": "rand", "acquisition": "random"}])
-    report = dryrun.run_dry_run(
-        env.client(),
-        slug=SLUG,
-        admin_token=ADMIN_TOKEN,
-        n=2,
-        user="oracle",
-        rng=np.random.default_rng(1),
-    )
+    report = dry_run(env, n=2, seed=1)
     assert sorted(report.conditions) == ["info", "rand"]  # balanced assignment
     groups = {g["condition"]: g for g in report.as_dict()["by_condition"]}
     assert set(groups) == {"info", "rand"}

@@ -66,13 +66,13 @@ def test_joins_and_admin_writes_commit_before_the_response_starts(traced, query_
     trace.check(join, 201)
     config = {"query_db": str(query_db_path), "n_queries": 2, "samples": 200}
     body = {"slug": "second", "name": "Second", "config": config}
-    trace.check(client.post("/api/v1/studies", json=body, headers=ADMIN), 201)
-    patch = client.patch("/api/v1/studies/second", json={"name": "2nd"}, headers=ADMIN)
+    trace.check(client.post("/api/v1/admin/studies", json=body, headers=ADMIN), 201)
+    patch = client.patch("/api/v1/admin/studies/second", json={"name": "2nd"}, headers=ADMIN)
     trace.check(patch, 200)
     for action in ("open", "pause", "close"):
-        trace.check(client.post(f"/api/v1/studies/second/{action}", headers=ADMIN), 200)
+        trace.check(client.post(f"/api/v1/admin/studies/second/{action}", headers=ADMIN), 200)
     pid = join.json()["participant_id"]
-    trace.check(client.delete(f"/api/v1/participants/{pid}", headers=ADMIN), 200)
+    trace.check(client.delete(f"/api/v1/admin/participants/{pid}", headers=ADMIN), 200)
 
 
 def test_dashboard_forms_commit_before_the_response_starts(traced) -> None:  # noqa: ANN001
@@ -139,12 +139,12 @@ def test_a_kill_right_after_each_2xx_loses_no_acknowledged_write(
     config = {"query_db": str(query_db_path), "n_queries": 2, "samples": 200}
     steps = [
         ("POST", f"/api/v1/studies/{SLUG}/participants", {"external_id": "p1"}, None),
-        ("POST", "/api/v1/studies", {"slug": "b", "name": "B", "config": config}, ADMIN),
-        ("PATCH", "/api/v1/studies/b", {"name": "B2"}, ADMIN),
-        ("POST", "/api/v1/studies/b/open", None, ADMIN),
-        ("POST", "/api/v1/studies/b/pause", None, ADMIN),
-        ("POST", "/api/v1/studies/b/close", None, ADMIN),
-        ("DELETE", "/api/v1/participants/{pid}", None, ADMIN),
+        ("POST", "/api/v1/admin/studies", {"slug": "b", "name": "B", "config": config}, ADMIN),
+        ("PATCH", "/api/v1/admin/studies/b", {"name": "B2"}, ADMIN),
+        ("POST", "/api/v1/admin/studies/b/open", None, ADMIN),
+        ("POST", "/api/v1/admin/studies/b/pause", None, ADMIN),
+        ("POST", "/api/v1/admin/studies/b/close", None, ADMIN),
+        ("DELETE", "/api/v1/admin/participants/{pid}", None, ADMIN),
     ]
     pid = None
     for method, path, body, headers in steps:

@@ -92,7 +92,7 @@ def test_every_count_of_completed_agrees_after_an_exclusion(two_finished_one_exc
     assert [c["n_completed"] for c in everyone.json()["by_condition"]] == [1]
     assert "1 completed (1 excluded)" in admin.get(f"/admin/studies/{SLUG}/analysis").text
     response = env.client().get(
-        f"/api/v1/studies/{SLUG}/export/participants.csv",
+        f"/api/v1/admin/studies/{SLUG}/export/participants.csv",
         params={"excluded": "true"},
         headers=ADMIN,
     )

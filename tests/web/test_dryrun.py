@@ -13,8 +13,10 @@ import pytest
 from app.core.model import ModelSpec, transition_prior
 from app.core.users import SimulatedUser
 from app.study.models import Participant as ParticipantRow
-from app.web import dryrun
-from tests.web.helpers import ADMIN, ADMIN_TOKEN, SLUG, Participant
+from app.web.dryrun.client import ApiError, in_process_client
+from app.web.dryrun.jobs import SERVER_RESTARTED, STALE_AFTER_S, jobs_of
+from app.web.dryrun.simulate import StepUser, run_dry_run
+from tests.web.helpers import ADMIN, ADMIN_TOKEN, SLUG, Participant, dry_run
 
 
 def test_step_user_answers_as_the_tree_user() -> None:
@@ -24,7 +26,7 @@ def test_step_user_answers_as_the_tree_user() -> None:
     for _ in range(20):
         tree = rng.standard_normal((7, 5))
         whole = SimulatedUser(theta, spec, "oracle", np.random.default_rng(1)).answer(tree)
-        step = dryrun.StepUser(theta, spec, "oracle", np.random.default_rng(1))
+        step = StepUser(theta, spec, "oracle", np.random.default_rng(1))
         step.start_query()
         node, answers = 0, []
         for _ in range(2):
@@ -36,14 +38,7 @@ def test_step_user_answers_as_the_tree_user() -> None:
 
 def test_dry_run_reports_r_and_marks_data_simulated(make_env) -> None:  # noqa: ANN001
     env = make_env(n_queries=3, n_ratings=1)
-    report = dryrun.run_dry_run(
-        env.client(),
-        slug=SLUG,
-        admin_token=ADMIN_TOKEN,
-        n=2,
-        user="oracle",
-        rng=np.random.default_rng(0),
-    )
+    report = dry_run(env, n=2)
     assert sorted({(r["participant"], r["iteration"]) for r in report.rows}) == [
         (p, i) for p in range(2) for i in range(4)
     ]
@@ -53,10 +48,10 @@ def test_dry_run_reports_r_and_marks_data_simulated(make_env) -> None:  # noqa: 
     assert "| 3 | 2 |" in report.table() and "time per answer" in report.table()
     assert env.count(ParticipantRow) == 2
     client = env.client()
-    people = client.get(f"/api/v1/studies/{SLUG}/export/participants.csv", headers=ADMIN).text
+    people = client.get(f"/api/v1/admin/studies/{SLUG}/export/participants.csv", headers=ADMIN).text
     assert list(csv.DictReader(io.StringIO(people))) == []
     sims = client.get(
-        f"/api/v1/studies/{SLUG}/export/participants.json?simulated=true", headers=ADMIN
+        f"/api/v1/admin/studies/{SLUG}/export/participants.json?simulated=true", headers=ADMIN
     )
     states = [(p["simulated"], p["phase"]) for p in sims.json()]
     assert states == [(True, "done"), (True, "done")]
@@ -64,48 +59,33 @@ def test_dry_run_reports_r_and_marks_data_simulated(make_env) -> None:  # noqa: 
 
 def test_given_truths_and_early_stop(env) -> None:  # noqa: ANN001
     truth = [0.5] * 15
-    report = dryrun.run_dry_run(
-        env.client(),
-        slug=SLUG,
-        admin_token=ADMIN_TOKEN,
-        n=1,
-        queries=1,
-        truths=[truth],
-        rng=np.random.default_rng(0),
-    )
+    report = dry_run(env, queries=1, truths=[truth])
     assert [r["iteration"] for r in report.rows] == [0, 1]
     with pytest.raises(ValueError, match="ground truths"):
-        dryrun.run_dry_run(
-            env.client(),
-            slug=SLUG,
-            admin_token=ADMIN_TOKEN,
-            n=2,
-            truths=[truth],
-            rng=np.random.default_rng(0),
-        )
-    with pytest.raises(dryrun.DryRunError, match="403"):
-        dryrun.run_dry_run(
-            env.client(), slug=SLUG, admin_token="wrong", n=1, rng=np.random.default_rng(0)
-        )
+        dry_run(env, n=2, truths=[truth])
+    with pytest.raises(ApiError, match="403"):
+        run_dry_run(env.client(), slug=SLUG, admin_token="wrong", n=1, rng=np.random.default_rng(0))
 
 
 def test_dry_run_job_through_the_api(env) -> None:  # noqa: ANN001
     client = env.client()
-    bad = client.post(f"/api/v1/studies/{SLUG}/dry-run", json={"n": 0}, headers=ADMIN)
+    bad = client.post(f"/api/v1/admin/studies/{SLUG}/dry-run", json={"n": 0}, headers=ADMIN)
     assert bad.status_code == 422
-    missing = client.post("/api/v1/studies/nope/dry-run", json={"n": 1}, headers=ADMIN)
+    missing = client.post("/api/v1/admin/studies/nope/dry-run", json={"n": 1}, headers=ADMIN)
     assert missing.status_code == 404
-    job = client.post(f"/api/v1/studies/{SLUG}/dry-run", json={"n": 1, "queries": 1}, headers=ADMIN)
+    job = client.post(
+        f"/api/v1/admin/studies/{SLUG}/dry-run", json={"n": 1, "queries": 1}, headers=ADMIN
+    )
     assert job.status_code == 202, job.text
     job_id = job.json()["id"]
     for _ in range(600):  # wait for the background thread (bounded; no timing assert)
-        status = client.get(f"/api/v1/dry-runs/{job_id}", headers=ADMIN).json()
+        status = client.get(f"/api/v1/admin/dry-runs/{job_id}", headers=ADMIN).json()
         if status["status"] != "running":
             break
         time.sleep(0.1)
     assert status["status"] == "done", status
     assert [row["iteration"] for row in status["result"]["mean_r"]] == [0, 1]
-    assert client.get("/api/v1/dry-runs/nope", headers=ADMIN).status_code == 404
+    assert client.get("/api/v1/admin/dry-runs/nope", headers=ADMIN).status_code == 404
 
 
 def test_cli_dry_run_in_process(env, monkeypatch, capsys, tmp_path) -> None:  # noqa: ANN001
@@ -124,7 +104,7 @@ def test_cli_dry_run_in_process(env, monkeypatch, capsys, tmp_path) -> None:  # 
 
 def _wait_for_job(client, job_id: str) -> dict:  # noqa: ANN001
     for _ in range(1200):  # bounded only against a hang; the job itself decides when it ends
-        status = client.get(f"/api/v1/dry-runs/{job_id}", headers=ADMIN).json()
+        status = client.get(f"/api/v1/admin/dry-runs/{job_id}", headers=ADMIN).json()
         if status["status"] != "running":
             return status
         time.sleep(0.1)
@@ -136,11 +116,13 @@ def test_dry_runs_leave_the_serving_app_running(make_env) -> None:  # noqa: ANN0
     which closed the background planner: a participant then waited for a rating item forever."""
     env = make_env(n_queries=1, n_ratings=1)
     client = env.client()  # enters the app's lifespan once, as `rdyn serve` does
-    job = client.post(f"/api/v1/studies/{SLUG}/dry-run", json={"n": 1, "queries": 1}, headers=ADMIN)
+    job = client.post(
+        f"/api/v1/admin/studies/{SLUG}/dry-run", json={"n": 1, "queries": 1}, headers=ADMIN
+    )
     assert job.status_code == 202, job.text
     assert _wait_for_job(client, job.json()["id"])["status"] == "done"
     with env.app.state.sessions() as session:
-        jobs = dryrun.jobs_of(env.app)
+        jobs = jobs_of(env.app)
         failing = jobs.start(
             session=session, app=env.app, slug="nope", n=1, user="oracle", queries=1
         )
@@ -155,8 +137,8 @@ def test_dry_runs_leave_the_serving_app_running(make_env) -> None:  # noqa: ANN0
 
 def test_dry_run_on_a_study_that_is_not_open_is_refused_at_once(env) -> None:  # noqa: ANN001
     client = env.client()
-    assert client.post(f"/api/v1/studies/{SLUG}/close", headers=ADMIN).status_code == 200
-    refused = client.post(f"/api/v1/studies/{SLUG}/dry-run", json={"n": 1}, headers=ADMIN)
+    assert client.post(f"/api/v1/admin/studies/{SLUG}/close", headers=ADMIN).status_code == 200
+    refused = client.post(f"/api/v1/admin/studies/{SLUG}/dry-run", json={"n": 1}, headers=ADMIN)
     assert refused.status_code == 409, refused.text
     assert "closed" in refused.json()["detail"]
     assert env.count(ParticipantRow) == 0
@@ -178,7 +160,7 @@ def test_a_real_server_still_plans_rating_items_after_dry_runs(
     server = serve(db)
     with httpx.Client(base_url=server.url, timeout=120) as http:
         job = http.post(
-            f"/api/v1/studies/{SLUG}/dry-run", json={"n": 1, "queries": 1}, headers=ADMIN
+            f"/api/v1/admin/studies/{SLUG}/dry-run", json={"n": 1, "queries": 1}, headers=ADMIN
         )
         assert job.status_code == 202, job.text
         assert _wait_for_job(http, job.json()["id"])["status"] == "done"
@@ -203,18 +185,23 @@ def test_dry_run_jobs_are_stored_and_a_dead_servers_job_reads_as_failed(make_env
 
     env = make_env()
     client = env.client()
-    job = client.post(f"/api/v1/studies/{SLUG}/dry-run", json={"n": 1, "queries": 1}, headers=ADMIN)
+    job = client.post(
+        f"/api/v1/admin/studies/{SLUG}/dry-run", json={"n": 1, "queries": 1}, headers=ADMIN
+    )
     job_id = job.json()["id"]
     for _ in range(600):
-        if client.get(f"/api/v1/dry-runs/{job_id}", headers=ADMIN).json()["status"] != "running":
+        if (
+            client.get(f"/api/v1/admin/dry-runs/{job_id}", headers=ADMIN).json()["status"]
+            != "running"
+        ):
             break
         time.sleep(0.1)
     other = create_app(env.app.state.settings)  # a second process on the same database
-    with dryrun.in_process_client(other) as second:
-        status = second.get(f"/api/v1/dry-runs/{job_id}", headers=ADMIN).json()
+    with in_process_client(other) as second:
+        status = second.get(f"/api/v1/admin/dry-runs/{job_id}", headers=ADMIN).json()
         assert status["status"] == "done" and status["result"]["mean_r"], status
         with make_sessionmaker(env.engine)() as session:
-            stale = utcnow() - timedelta(seconds=dryrun.STALE_AFTER_S + 1)
+            stale = utcnow() - timedelta(seconds=STALE_AFTER_S + 1)
             session.add(
                 DryRunJob(
                     id="deadbeef",
@@ -230,8 +217,8 @@ def test_dry_run_jobs_are_stored_and_a_dead_servers_job_reads_as_failed(make_env
                 )  # fmt: skip
             )
             session.commit()
-        dead = second.get("/api/v1/dry-runs/deadbeef", headers=ADMIN).json()
-        assert dead["status"] == "failed" and dead["error"] == dryrun.SERVER_RESTARTED, dead
+        dead = second.get("/api/v1/admin/dry-runs/deadbeef", headers=ADMIN).json()
+        assert dead["status"] == "failed" and dead["error"] == SERVER_RESTARTED, dead
         assert dead["done"] == 1 and dead["finished"] is not None
-        again = client.get("/api/v1/dry-runs/deadbeef", headers=ADMIN).json()
+        again = client.get("/api/v1/admin/dry-runs/deadbeef", headers=ADMIN).json()
         assert again["status"] == "failed"  # stored, not just shown

@@ -56,7 +56,7 @@ def test_bad_exclusions_change_nothing(make_env, query_db_path) -> None:  # noqa
     client = env.client()
     p = Participant(client, "pid-z")
     other = client.post(
-        "/api/v1/studies",
+        "/api/v1/admin/studies",
         json={"slug": "other", "name": "Other", "config": {"query_db": str(query_db_path)}},
         headers=ADMIN,
     )

@@ -48,7 +48,7 @@ def study(env):  # noqa: ANN001, ANN201
 
 
 def fetch(env, name: str, simulated: str = "false"):  # noqa: ANN001, ANN201
-    url = f"/api/v1/studies/{SLUG}/export/{name}"
+    url = f"/api/v1/admin/studies/{SLUG}/export/{name}"
     response = env.client().get(url, params={"simulated": simulated}, headers=ADMIN)
     assert response.status_code == 200, response.text
     if name.endswith(".csv"):
@@ -128,11 +128,11 @@ def check_simulated_filter(env, study) -> None:  # noqa: ANN001
     ]
     assert len(fetch(env, "participants.json", "all")) == 3
     bad = env.client().get(
-        f"/api/v1/studies/{SLUG}/export/participants.csv?simulated=maybe", headers=ADMIN
+        f"/api/v1/admin/studies/{SLUG}/export/participants.csv?simulated=maybe", headers=ADMIN
     )
     assert bad.status_code == 422  # issue 11: a bad filter value is bad input, not a 404
     for name in ("nothing.csv", "participants.xml"):
-        response = env.client().get(f"/api/v1/studies/{SLUG}/export/{name}", headers=ADMIN)
+        response = env.client().get(f"/api/v1/admin/studies/{SLUG}/export/{name}", headers=ADMIN)
         assert response.status_code == 404
     counts = env.client().get(f"/api/v1/admin/studies/{SLUG}", headers=ADMIN).json()["counts"]
     assert counts["real"]["total"] == 2 and counts["simulated"]["total"] == 1
@@ -142,26 +142,32 @@ def check_simulated_filter(env, study) -> None:  # noqa: ANN001
 def check_posterior_endpoint(env, study) -> None:  # noqa: ANN001
     pid = study["done"].id
     client = env.client()
-    latest = client.get(f"/api/v1/participants/{pid}/posterior", headers=ADMIN).json()
+    latest = client.get(f"/api/v1/admin/participants/{pid}/posterior", headers=ADMIN).json()
     assert latest["iteration"] == 2
     assert (
         latest["parameter_names"][:2] == ["w1[0]", "w1[1]"] and len(latest["parameter_names"]) == 15
     )
     assert len(latest["samples"]) == 200 and len(latest["samples"][0]) == 15
     assert "ess" in json.dumps(latest["diagnostics"]) or latest["diagnostics"]
-    prior = client.get(f"/api/v1/participants/{pid}/posterior?iteration=0", headers=ADMIN).json()
+    prior = client.get(
+        f"/api/v1/admin/participants/{pid}/posterior?iteration=0", headers=ADMIN
+    ).json()
     assert prior["iteration"] == 0 and prior["samples"] != latest["samples"]
     assert (
-        client.get(f"/api/v1/participants/{pid}/posterior?iteration=9", headers=ADMIN).status_code
+        client.get(
+            f"/api/v1/admin/participants/{pid}/posterior?iteration=9", headers=ADMIN
+        ).status_code
         == 404
     )
-    assert client.get("/api/v1/participants/nobody/posterior", headers=ADMIN).status_code == 404
+    assert (
+        client.get("/api/v1/admin/participants/nobody/posterior", headers=ADMIN).status_code == 404
+    )
 
 
 def test_gdpr_delete_removes_every_row(env, study) -> None:  # noqa: ANN001
     before = env.counts()
     pid = study["done"].id
-    response = env.client().delete(f"/api/v1/participants/{pid}", headers=ADMIN)
+    response = env.client().delete(f"/api/v1/admin/participants/{pid}", headers=ADMIN)
     assert response.status_code == 200, response.text
     after = env.counts()
     with env.engine.connect() as conn:
@@ -174,7 +180,9 @@ def test_gdpr_delete_removes_every_row(env, study) -> None:  # noqa: ANN001
     assert after["ratings"] == 0 and before["ratings"] > 0
     assert after["participants"] == before["participants"] - 1
     assert after["shown_subqueries"] == before["shown_subqueries"] - 4
-    assert env.client().delete(f"/api/v1/participants/{pid}", headers=ADMIN).status_code == 404
+    assert (
+        env.client().delete(f"/api/v1/admin/participants/{pid}", headers=ADMIN).status_code == 404
+    )
     assert study["done"].get().status_code == 401  # the token is gone too
     with make_sessionmaker(env.engine)() as session:
         assert session.get(ParticipantRow, study["half"].id) is not None
@@ -204,7 +212,7 @@ def test_csv_cells_that_a_spreadsheet_would_run_are_neutralised(env) -> None:  #
 
 
 def test_an_unknown_simulated_filter_is_422(env) -> None:  # noqa: ANN001
-    url = f"/api/v1/studies/{SLUG}/export/participants.json"
+    url = f"/api/v1/admin/studies/{SLUG}/export/participants.json"
     response = env.client().get(url, params={"simulated": "maybe"}, headers=ADMIN)
     assert response.status_code == 422, response.text
     detail = response.json()["detail"]  # the cohort's message (app.study.cohort.Cohort.parse)

@@ -132,7 +132,7 @@ def test_time_in_step_stuck_and_the_funnel(make_env) -> None:  # noqa: ANN001
 def test_a_bad_stuck_minutes_is_refused(env) -> None:  # noqa: ANN001
     for bad in (0, 1441, "ten"):
         response = env.client().patch(
-            f"/api/v1/studies/{SLUG}", json={"config": {"stuck_minutes": bad}}, headers=ADMIN
+            f"/api/v1/admin/studies/{SLUG}", json={"config": {"stuck_minutes": bad}}, headers=ADMIN
         )
         assert response.status_code == 422, response.text
         assert "stuck_minutes" in response.json()["detail"]
@@ -177,7 +177,7 @@ def test_a_server_error_is_counted(make_env, tmp_path, query_db_path) -> None:  
     broken.write_bytes(b"not a query database")  # every later load fails: a real 500
     client = TestClient(env.app, raise_server_exceptions=False)
     with client:
-        response = client.get(f"/api/v1/studies/{SLUG}/export/ratings.csv", headers=ADMIN)
+        response = client.get(f"/api/v1/admin/studies/{SLUG}/export/ratings.csv", headers=ADMIN)
         assert response.status_code == 500
         assert response.json() == {"detail": "Internal server error"}
 
@@ -187,7 +187,7 @@ def test_a_server_error_is_counted(make_env, tmp_path, query_db_path) -> None:  
 
         [row] = wait_for(rows, what="the ServerError row")
         assert row.study_slug == SLUG and row.status == 500
-        assert row.path == f"/api/v1/studies/{SLUG}/export/ratings.csv"
+        assert row.path == f"/api/v1/admin/studies/{SLUG}/export/ratings.csv"
         errors = client.get(MONITORING, headers=ADMIN).json()["errors"]
         assert errors["study_total"] == errors["total"] == 1
         assert errors["study_last_24h"] == errors["last_24h"] == 1

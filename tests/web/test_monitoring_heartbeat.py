@@ -78,7 +78,7 @@ def test_a_heartbeat_without_a_valid_token_is_refused_and_changes_nothing(env) -
         assert "token" in response.json()["detail"]
     # the token of a participant who no longer exists (deleted by the admin)
     gone = Participant(env.client(), "P-gone")
-    deleted = env.client().delete(f"/api/v1/participants/{gone.id}", headers=ADMIN)
+    deleted = env.client().delete(f"/api/v1/admin/participants/{gone.id}", headers=ADMIN)
     assert deleted.status_code in (200, 204), deleted.text
     response = anonymous.post(HEARTBEAT, headers=gone.headers)
     assert response.status_code == 401, response.text

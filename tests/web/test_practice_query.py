@@ -47,12 +47,12 @@ def test_a_new_study_gets_a_practice_whose_options_visibly_differ(env, tmp_path)
     assert np.max(np.abs(zero[1, :, 0] - zero[2, :, 0])) < CLEAR_CHOICE_SHIFT  # the cause
     body = {"slug": "s2", "name": "Second", "config": {"query_db": str(path)}}
     client = env.client()
-    response = client.post("/api/v1/studies", json=body, headers=ADMIN)
+    response = client.post("/api/v1/admin/studies", json=body, headers=ADMIN)
     assert response.status_code == 201, response.text
     with Session(env.engine) as session:
         config = config_of(session.query(Study).filter_by(slug="s2").one())
     assert config.practice_query == clear_choice_query(db, skip=[config.example_query]) > 0
-    assert client.post("/api/v1/studies/s2/open", headers=ADMIN).status_code == 200
+    assert client.post("/api/v1/admin/studies/s2/open", headers=ADMIN).status_code == 200
     join = client.post("/api/v1/studies/s2/participants", json={"params": {}})
     headers = {"Authorization": f"Bearer {join.json()['token']}"}
     client.post("/api/v1/participant/consent", json={"agree": True}, headers=headers)
@@ -65,13 +65,13 @@ def test_an_explicit_practice_query_is_kept_and_a_bad_one_refused(env, query_db_
     client = env.client()
     body = {"slug": "s3", "name": "Third", "config": {"query_db": str(query_db_path),
                                                       "practice_query": 0}}  # fmt: skip
-    assert client.post("/api/v1/studies", json=body, headers=ADMIN).status_code == 201
+    assert client.post("/api/v1/admin/studies", json=body, headers=ADMIN).status_code == 201
     with Session(env.engine) as session:
         assert config_of(session.query(Study).filter_by(slug="s3").one()).practice_query == 0
     before = env.counts()
     body = {"slug": "s4", "name": "Fourth", "config": {"query_db": str(query_db_path),
                                                       "practice_query": -2}}  # fmt: skip
-    response = client.post("/api/v1/studies", json=body, headers=ADMIN)
+    response = client.post("/api/v1/admin/studies", json=body, headers=ADMIN)
     assert response.status_code == 422 and "Practice query" in response.text
     assert env.counts() == before
 

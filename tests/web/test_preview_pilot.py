@@ -27,7 +27,7 @@ def draft(env, slug: str = "draft", **config: object) -> dict:  # noqa: ANN001
     base = env.client().get(f"/api/v1/admin/studies/{SLUG}", headers=ADMIN).json()["config"]
     keep = ("query_db", "n_queries", "n_ratings", "samples", "planner_restarts")
     body = {"slug": slug, "name": INTERNAL, "config": {k: base[k] for k in keep} | config}
-    created = env.client().post("/api/v1/studies", json=body, headers=ADMIN)
+    created = env.client().post("/api/v1/admin/studies", json=body, headers=ADMIN)
     assert created.status_code == 201, created.text
     return created.json()
 
@@ -96,7 +96,7 @@ def test_a_preview_walks_a_draft_with_real_learning_and_counts_nowhere(env) -> N
     assert recruitment.json()["admission"]["completed"] == 0
     assert recruitment.json()["admission"]["active"] == 0
     patched = env.client().patch(
-        "/api/v1/studies/draft", json={"config": {"n_queries": 3}}, headers=ADMIN
+        "/api/v1/admin/studies/draft", json={"config": {"n_queries": 3}}, headers=ADMIN
     )
     assert patched.status_code == 200, patched.text  # a consented preview does not lock it
     again = admin.get("/admin/studies/draft/preview", follow_redirects=False)
@@ -110,8 +110,8 @@ def test_a_preview_walks_a_draft_with_real_learning_and_counts_nowhere(env) -> N
 
 def test_a_preview_can_walk_a_chosen_condition_of_a_paused_study(env) -> None:  # noqa: ANN001
     draft(env, conditions=[{"name": "fast", "n_queries": 1}, {"name": "slow"}])
-    assert env.client().post("/api/v1/studies/draft/open", headers=ADMIN).status_code == 200
-    assert env.client().post("/api/v1/studies/draft/pause", headers=ADMIN).status_code == 200
+    assert env.client().post("/api/v1/admin/studies/draft/open", headers=ADMIN).status_code == 200
+    assert env.client().post("/api/v1/admin/studies/draft/pause", headers=ADMIN).status_code == 200
     admin = logged_in(env)
     chosen = admin.get("/admin/studies/draft/preview?condition=slow", follow_redirects=False)
     assert chosen.status_code == 303
@@ -120,7 +120,7 @@ def test_a_preview_can_walk_a_chosen_condition_of_a_paused_study(env) -> None:  
     unknown = admin.get("/admin/studies/draft/preview?condition=nope", follow_redirects=False)
     assert unknown.status_code == 422 and "nope" in unknown.text and "fast, slow" in unknown.text
     assert [p.condition for p in rows(env, preview=True)] == ["slow"]  # nothing changed
-    assert env.client().post("/api/v1/studies/draft/close", headers=ADMIN).status_code == 200
+    assert env.client().post("/api/v1/admin/studies/draft/close", headers=ADMIN).status_code == 200
     closed = admin.get("/admin/studies/draft/preview", follow_redirects=False)
     assert closed.status_code == 409 and "closed" in closed.text
 
@@ -165,7 +165,7 @@ def test_the_pilot_link_joins_a_draft_as_a_flagged_pilot_that_does_not_lock(env)
     out = env.client().get("/api/v1/admin/studies/draft", headers=ADMIN).json()
     assert out["counts"]["pilot"]["total"] == 2 and out["counts"]["real"]["total"] == 0
     patched = env.client().patch(
-        "/api/v1/studies/draft", json={"config": {"n_queries": 3}}, headers=ADMIN
+        "/api/v1/admin/studies/draft", json={"config": {"n_queries": 3}}, headers=ADMIN
     )
     assert patched.status_code == 200, patched.text  # a consented pilot does not lock it
 
@@ -190,10 +190,10 @@ def test_a_pilot_may_join_an_open_or_paused_study_but_not_a_closed_one(env) -> N
         .json()["config"]["pilot_key"]
     )
     assert join(env.client(), SLUG, pilot_key=key).status_code == 201
-    env.client().post(f"/api/v1/studies/{SLUG}/pause", headers=ADMIN)
+    env.client().post(f"/api/v1/admin/studies/{SLUG}/pause", headers=ADMIN)
     assert join(env.client(), SLUG).status_code == 403  # a real newcomer: paused
     assert join(env.client(), SLUG, pilot_key=key).status_code == 201
-    env.client().post(f"/api/v1/studies/{SLUG}/close", headers=ADMIN)
+    env.client().post(f"/api/v1/admin/studies/{SLUG}/close", headers=ADMIN)
     closed = join(env.client(), SLUG, pilot_key=key)
     assert closed.status_code == 410
     assert env.client().get(f"/s/{SLUG}?pilot={key}").status_code == 410

@@ -200,7 +200,7 @@ def test_the_ratings_export_says_what_planning_did(make_env):
     p.answer_current("A")
     p.answer_current("B")
     assert p.rate_current(5)["phase"] == "done"
-    url = "/api/v1/studies/test/export/ratings.json"
+    url = "/api/v1/admin/studies/test/export/ratings.json"
     rows = json.loads(env.client().get(url, headers=ADMIN).text)
     with Session(env.engine) as session:
         (item,) = session.query(RatingItem).all()

@@ -39,7 +39,8 @@ def info(env) -> dict:  # noqa: ANN001
 def rename(env, name: str, **config: object) -> None:  # noqa: ANN001
     body = {"name": name, "config": config} if config else {"name": name}
     assert (
-        env.client().patch(f"/api/v1/studies/{SLUG}", json=body, headers=ADMIN).status_code == 200
+        env.client().patch(f"/api/v1/admin/studies/{SLUG}", json=body, headers=ADMIN).status_code
+        == 200
     )
 
 
@@ -172,7 +173,7 @@ def test_participants_see_the_public_title_and_never_the_internal_name(make_env)
     look(p.get())  # timed out
     look(client.get(f"/s/{SLUG}"))
     for action in ("pause", "close"):
-        env.client().post(f"/api/v1/studies/{SLUG}/{action}", headers=ADMIN)
+        env.client().post(f"/api/v1/admin/studies/{SLUG}/{action}", headers=ADMIN)
         look(env.client().get(f"/s/{SLUG}"))
         look(env.client().post(f"/api/v1/studies/{SLUG}/participants", json={}))
     assert "This study is full" in seen[8] and "Your time" in seen[11]

@@ -63,7 +63,9 @@ def test_exports_and_the_participant_page_show_the_label_clicked_and_the_option(
     click(p, "A")
     set_left(env, ShownSubquery, p.id, "A")
     click(p, "A")
-    response = env.client().get(f"/api/v1/studies/{SLUG}/export/subqueries.csv", headers=ADMIN)
+    response = env.client().get(
+        f"/api/v1/admin/studies/{SLUG}/export/subqueries.csv", headers=ADMIN
+    )
     assert response.status_code == 200, response.text
     rows = [r for r in csv.DictReader(io.StringIO(response.text)) if r["choice"]]
     assert [(r["left"], r["choice"], r["choice_on_screen"]) for r in rows] == [

@@ -21,7 +21,7 @@ from app.study.db import make_engine, make_sessionmaker
 from app.web import security
 from app.web.app import create_app
 from app.web.settings import ROOT
-from tests.web.helpers import ADMIN, ADMIN_TOKEN, SLUG, Participant
+from tests.web.helpers import ADMIN, SLUG, Participant, admin_login
 
 # These two read the SQLite file and its WAL directly or use SQLite PRAGMAs; on the PostgreSQL
 # run of the suite (RDYN_TEST_DATABASE_URL) the rest of this file still runs.
@@ -31,14 +31,6 @@ SQLITE_ONLY = pytest.mark.skipif(
 )
 
 XSS = ["<script>alert(1)</script>", '"><img src=x onerror=alert(1)>']
-
-
-def admin_login(client, password: str = ADMIN_TOKEN, **headers: str):  # noqa: ANN001, ANN201
-    """Post the dashboard login form (with its double-submit CSRF token)."""
-    client.get("/admin/login")
-    token = client.cookies.get("rdyn_admin_login")
-    form = {"password": password, "csrf_token": token, "next": "/admin"}
-    return client.post("/admin/login", data=form, headers=headers, follow_redirects=False)
 
 
 def app_of(env, **changes: object):  # noqa: ANN001, ANN201
@@ -143,7 +135,7 @@ def test_study_configurations_get_the_larger_admin_limit(env, query_db_path) -> 
         "config": {**config, "query_db": str(query_db_path)},
     }
     with TestClient(app_of(env, max_body_bytes=10_000)) as client:  # 120 kB body
-        assert client.post("/api/v1/studies", json=body, headers=ADMIN).status_code == 201
+        assert client.post("/api/v1/admin/studies", json=body, headers=ADMIN).status_code == 201
         join = client.post(
             f"/api/v1/studies/{SLUG}/participants",
             json={"params": {"x": "y" * 400} | {f"k{i}": "v" * 400 for i in range(40)}},
@@ -151,7 +143,7 @@ def test_study_configurations_get_the_larger_admin_limit(env, query_db_path) -> 
         assert join.status_code == 413
     with TestClient(app_of(env, max_admin_body_bytes=10_000)) as limited:
         body["slug"] = "long2"
-        assert limited.post("/api/v1/studies", json=body, headers=ADMIN).status_code == 413
+        assert limited.post("/api/v1/admin/studies", json=body, headers=ADMIN).status_code == 413
 
 
 def test_query_db_must_be_in_the_data_folder_and_small_enough(env, query_db_path, tmp_path) -> None:  # noqa: ANN001
@@ -161,18 +153,18 @@ def test_query_db_must_be_in_the_data_folder_and_small_enough(env, query_db_path
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     with TestClient(app_of(env, query_db_dirs=str(elsewhere))) as client:
-        response = client.post("/api/v1/studies", json=body, headers=ADMIN)
+        response = client.post("/api/v1/admin/studies", json=body, headers=ADMIN)
         assert response.status_code == 422
         assert "outside the data folder" in response.json()["detail"]
         sneaky = {**body, "config": {"query_db": f"{elsewhere}/../{query_db_path.name}"}}
-        assert client.post("/api/v1/studies", json=sneaky, headers=ADMIN).status_code == 422
+        assert client.post("/api/v1/admin/studies", json=sneaky, headers=ADMIN).status_code == 422
     folder = str(query_db_path.parent)
     with TestClient(app_of(env, query_db_dirs=folder, max_query_db_bytes=1000)) as client:
-        response = client.post("/api/v1/studies", json=body, headers=ADMIN)
+        response = client.post("/api/v1/admin/studies", json=body, headers=ADMIN)
         assert response.status_code == 422
         assert "above the limit of 1000" in response.json()["detail"]
     with TestClient(app_of(env, query_db_dirs=folder)) as client:
-        assert client.post("/api/v1/studies", json=body, headers=ADMIN).status_code == 201
+        assert client.post("/api/v1/admin/studies", json=body, headers=ADMIN).status_code == 201
 
 
 def test_special_files_and_long_names_as_query_db_are_422_at_once(env, tmp_path) -> None:  # noqa: ANN001
@@ -193,11 +185,11 @@ def test_special_files_and_long_names_as_query_db_are_422_at_once(env, tmp_path)
     client = env.client()
     for path, message in cases.items():
         body = {"slug": "s2", "name": "Second", "config": {"query_db": path}}
-        response = client.post("/api/v1/studies", json=body, headers=ADMIN)  # a FIFO: no hang
+        response = client.post("/api/v1/admin/studies", json=body, headers=ADMIN)  # a FIFO: no hang
         assert response.status_code == 422, (path[:50], response.text)
         assert message in response.json()["detail"], response.text
         patch = client.patch(
-            f"/api/v1/studies/{SLUG}", json={"config": {"query_db": path}}, headers=ADMIN
+            f"/api/v1/admin/studies/{SLUG}", json={"config": {"query_db": path}}, headers=ADMIN
         )
         assert patch.status_code == 422, (path[:50], patch.text)
     assert client.get("/api/v1/admin/studies", headers=ADMIN).status_code == 200
@@ -347,28 +339,30 @@ def test_cookie_authenticated_admin_writes_need_the_same_origin(env) -> None:  #
     evil = {"Origin": "http://evil.example"}
     form = {"content-type": "application/x-www-form-urlencoded"}
     for action in ("pause", "open", "close"):
-        url = f"/api/v1/studies/{SLUG}/{action}"
+        url = f"/api/v1/admin/studies/{SLUG}/{action}"
         refused = client.post(url, content=b"x=1", headers={**evil, **form})
         assert refused.status_code == 403, refused.text
         cross = client.post(url, headers={"Sec-Fetch-Site": "cross-site", **evil})
         assert cross.status_code == 403
         assert client.post(url).status_code == 403  # no proof of origin at all
-    gone = client.delete(f"/api/v1/participants/{person.id}", headers=evil)
+    gone = client.delete(f"/api/v1/admin/participants/{person.id}", headers=evil)
     assert gone.status_code == 403
     assert client.get(f"/api/v1/admin/studies/{SLUG}").json()["status"] == "open"
     assert person.get().status_code == 200
     # from a page of this site: Sec-Fetch-Site, a matching Origin, or the session's CSRF token
-    same = client.post(f"/api/v1/studies/{SLUG}/pause", headers={"Sec-Fetch-Site": "same-origin"})
+    same = client.post(
+        f"/api/v1/admin/studies/{SLUG}/pause", headers={"Sec-Fetch-Site": "same-origin"}
+    )
     assert same.status_code == 200, same.text
     origin = {"Origin": "http://testserver"}
-    assert client.post(f"/api/v1/studies/{SLUG}/open", headers=origin).status_code == 200
+    assert client.post(f"/api/v1/admin/studies/{SLUG}/open", headers=origin).status_code == 200
     page = client.get(f"/admin/studies/{SLUG}").text
     token = page.split('name="csrf_token" value="', 1)[1].split('"', 1)[0]
-    url = f"/api/v1/participants/{person.id}"
+    url = f"/api/v1/admin/participants/{person.id}"
     assert client.delete(url, headers={"X-CSRF-Token": token}).status_code == 200
     # reads through the cookie and every Bearer request are unchanged
     assert client.get("/api/v1/admin/studies", headers=evil).status_code == 200
-    bearer = env.client().post(f"/api/v1/studies/{SLUG}/close", headers={**ADMIN, **evil})
+    bearer = env.client().post(f"/api/v1/admin/studies/{SLUG}/close", headers={**ADMIN, **evil})
     assert bearer.status_code == 200
 
 
@@ -395,7 +389,9 @@ def test_login_limiter_window_slides_and_success_resets() -> None:
 def test_hostile_strings_are_rendered_escaped(env, markup) -> None:  # noqa: ANN001
     client = env.client()
     patch = {"name": markup, "config": {"consent_text": markup, "consent_title": markup}}
-    assert client.patch(f"/api/v1/studies/{SLUG}", json=patch, headers=ADMIN).status_code == 200
+    assert (
+        client.patch(f"/api/v1/admin/studies/{SLUG}", json=patch, headers=ADMIN).status_code == 200
+    )
     p = Participant(client, markup, PROLIFIC_PID=markup, STUDY_ID=markup)
     step = p.state()["step"]
     assert step["text"] == markup and step["title"] == markup  # JSON: the JS sets textContent
@@ -412,7 +408,7 @@ def test_hostile_strings_are_rendered_escaped(env, markup) -> None:  # noqa: ANN
         assert "<script>alert" not in response.text and "<img src=x" not in response.text
     shown = client.get(f"/admin/participants/{p.id}").text
     assert "&lt;" in shown and ("alert(1)" in shown)  # there, but as text
-    export = client.get(f"/api/v1/studies/{SLUG}/export/participants.csv", headers=ADMIN)
+    export = client.get(f"/api/v1/admin/studies/{SLUG}/export/participants.csv", headers=ADMIN)
     assert export.headers["content-type"].startswith("text/csv")
     assert export.headers["x-content-type-options"] == "nosniff"
     rows = list(csv.DictReader(io.StringIO(export.text)))

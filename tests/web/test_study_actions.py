@@ -31,21 +31,23 @@ def _status(env, slug: str) -> str:  # noqa: ANN001
 def test_a_draft_cannot_be_paused_or_closed_and_stays_a_draft(env) -> None:  # noqa: ANN001
     draft(env)
     for action in ("pause", "close"):
-        refused = env.client().post(f"/api/v1/studies/draft/{action}", headers=ADMIN)
+        refused = env.client().post(f"/api/v1/admin/studies/draft/{action}", headers=ADMIN)
         assert refused.status_code == 409, refused.text
         detail = refused.json()["detail"]
         assert detail == f"cannot {action} a study that is draft: it can only be opened"
         assert _status(env, "draft") == "draft"
-    assert env.client().post("/api/v1/studies/draft/open", headers=ADMIN).status_code == 200
+    assert env.client().post("/api/v1/admin/studies/draft/open", headers=ADMIN).status_code == 200
 
 
 def test_a_closed_study_says_it_stays_closed(env) -> None:  # noqa: ANN001
     draft(env)
     client = env.client()
     for action in ("open", "close"):
-        assert client.post(f"/api/v1/studies/draft/{action}", headers=ADMIN).status_code == 200
+        assert (
+            client.post(f"/api/v1/admin/studies/draft/{action}", headers=ADMIN).status_code == 200
+        )
     for action in ("open", "pause"):
-        refused = client.post(f"/api/v1/studies/draft/{action}", headers=ADMIN)
+        refused = client.post(f"/api/v1/admin/studies/draft/{action}", headers=ADMIN)
         assert refused.status_code == 409
         assert refused.json()["detail"].endswith("it stays closed")
     assert _status(env, "draft") == "closed"
@@ -61,7 +63,9 @@ def test_the_study_page_shows_only_the_allowed_actions(env) -> None:  # noqa: AN
     browser = logged_in(env)
     for action, status in ((None, "draft"), ("open", "open"), ("pause", "paused")):
         if action:
-            assert env.client().post(f"/api/v1/studies/draft/{action}", headers=ADMIN).is_success
+            assert (
+                env.client().post(f"/api/v1/admin/studies/draft/{action}", headers=ADMIN).is_success
+            )
         page = browser.get("/admin/studies/draft")
         assert _buttons(page.text) == admin.allowed_actions(status), status
         twin = browser.get("/admin/studies/draft.json").json()

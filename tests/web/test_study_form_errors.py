@@ -17,7 +17,7 @@ from tests.web.test_preview_pilot import csrf_of, logged_in
 
 def _create(env, query_db_path, slug: str = "two", **config: object):  # noqa: ANN001, ANN202
     body = {"slug": slug, "name": "Two", "config": {"query_db": str(query_db_path), **config}}
-    return env.client().post("/api/v1/studies", json=body, headers=ADMIN)
+    return env.client().post("/api/v1/admin/studies", json=body, headers=ADMIN)
 
 
 def _by_field(response) -> dict[str, dict]:  # noqa: ANN001
@@ -47,7 +47,9 @@ def test_the_service_checks_report_every_problem_not_the_first(env, query_db_pat
     assert set(errors) == set(bad)
     assert errors["redirect_url"]["label"] == "Redirect URL"
     assert errors["practice_query"]["message"] == "must be a query of the database (0..299)"
-    patched = env.client().patch(f"/api/v1/studies/{SLUG}", json={"config": bad}, headers=ADMIN)
+    patched = env.client().patch(
+        f"/api/v1/admin/studies/{SLUG}", json={"config": bad}, headers=ADMIN
+    )
     assert set(_by_field(patched)) == set(bad)
     assert env.counts() == before
 

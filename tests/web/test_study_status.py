@@ -8,7 +8,10 @@ from tests.web.helpers import ADMIN, SLUG, Participant
 
 
 def _set(env, action: str) -> None:  # noqa: ANN001
-    assert env.client().post(f"/api/v1/studies/{SLUG}/{action}", headers=ADMIN).status_code == 200
+    assert (
+        env.client().post(f"/api/v1/admin/studies/{SLUG}/{action}", headers=ADMIN).status_code
+        == 200
+    )
 
 
 def test_participants_already_in_a_paused_study_continue(env) -> None:  # noqa: ANN001
@@ -54,7 +57,7 @@ def test_everyone_at_a_closed_study_is_asked_to_return_it(env) -> None:  # noqa:
 def test_draft_and_unknown_studies_stay_404(env, query_db_path) -> None:  # noqa: ANN001
     client = env.client()
     body = {"slug": "draft", "name": "Draft", "config": {"query_db": str(query_db_path)}}
-    assert client.post("/api/v1/studies", json=body, headers=ADMIN).status_code == 201
+    assert client.post("/api/v1/admin/studies", json=body, headers=ADMIN).status_code == 201
     for slug in ("draft", "nope"):
         assert client.get(f"/s/{slug}").status_code == 404
         join = client.post(f"/api/v1/studies/{slug}/participants", json={})

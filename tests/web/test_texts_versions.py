@@ -13,7 +13,9 @@ VERSIONS = f"/api/v1/admin/studies/{SLUG}/config-versions"
 
 
 def patch(env, config: dict):  # noqa: ANN001, ANN201
-    return env.client().patch(f"/api/v1/studies/{SLUG}", json={"config": config}, headers=ADMIN)
+    return env.client().patch(
+        f"/api/v1/admin/studies/{SLUG}", json={"config": config}, headers=ADMIN
+    )
 
 
 def started(env) -> Participant:  # noqa: ANN001

@@ -1,20 +1,21 @@
-"""The admin REST API under /api/v1 (studies, exports, posteriors, deletion, dry runs).
+"""The admin REST API under /api/v1/admin (studies, exports, posteriors, deletion, dry runs).
 
 Every route here requires the admin token (``Authorization: Bearer``) or an admin session
-(``app.web.auth.require_admin``). The public study routes of ``api.py`` keep ``GET
-/api/v1/studies[/{slug}]``, so the admin listing and detail are under ``/api/v1/admin/studies``.
+(``app.web.auth.require_admin``). The routes that were under ``/api/v1`` before the one admin
+prefix keep their old paths as aliases (``OLD_PATHS``): the same endpoint, checks and answers,
+hidden from the OpenAPI schema (docs/admin-api.md, "Old paths").
 """
 
 from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import StreamingResponse
+from fastapi.routing import APIRoute
 from sqlalchemy.orm import Session
 
 from app.study import admin, exports, monitoring, psychds, studies
 from app.study.errors import NotFoundError
 from app.study.models import Study
-from app.web import dryrun
 from app.web.admin.schemas import (
     CohortDep,
     DryRunIn,
@@ -25,8 +26,11 @@ from app.web.admin.schemas import (
 )
 from app.web.auth import require_admin
 from app.web.deps import SessionDep
+from app.web.dryrun.jobs import jobs_of
 
-router = APIRouter(prefix="/api/v1", tags=["admin"], dependencies=[Depends(require_admin)])
+API = "/api/v1"
+PREFIX = f"{API}/admin"
+documented = APIRouter(prefix=PREFIX, tags=["admin"], dependencies=[Depends(require_admin)])
 MEDIA = {"csv": "text/csv; charset=utf-8", "json": "application/json"}
 
 
@@ -48,13 +52,13 @@ def counted(study: Study, session: Session) -> StudyOut:
     return study_out(study, admin.counts(session=session, study=study))
 
 
-@router.get("/admin/studies")
+@documented.get("/studies")
 def list_studies(session: SessionDep) -> list[StudyOut]:
     """List every study (draft, open, paused, closed) with participant counts."""
     return [study_out(s.study, s.counts) for s in admin.list_studies(session=session)]
 
 
-@router.post("/studies", status_code=201)
+@documented.post("/studies", status_code=201)
 def create_study(body: StudyIn, request: Request, session: SessionDep) -> StudyOut:
     """Create a draft study from a validated configuration."""
     study = admin.create_study(
@@ -67,13 +71,13 @@ def create_study(body: StudyIn, request: Request, session: SessionDep) -> StudyO
     return counted(study, session)
 
 
-@router.get("/admin/studies/{slug}")
+@documented.get("/studies/{slug}")
 def get_study(slug: str, session: SessionDep) -> StudyOut:
     """Return one study (any status) with its configuration and counts."""
     return counted(studies.get_or_raise(session=session, slug=slug, open_only=False), session)
 
 
-@router.patch("/studies/{slug}")
+@documented.patch("/studies/{slug}")
 def update_study(slug: str, body: StudyPatch, request: Request, session: SessionDep) -> StudyOut:
     """Rename a study or change its configuration (409 once a participant started)."""
     study = admin.update_study(
@@ -92,15 +96,15 @@ def _status_route(action: str) -> None:
 
     change_status.__doc__ = f"{action.capitalize()} a study."
     change_status.__name__ = f"{action}_study"
-    router.post(f"/studies/{{slug}}/{action}")(change_status)
+    documented.post(f"/studies/{{slug}}/{action}")(change_status)
 
 
 for _action in admin.ACTIONS:
     _status_route(_action)
 
 
-@router.get(
-    "/admin/studies/{slug}/export/psychds.zip",
+@documented.get(
+    "/studies/{slug}/export/psychds.zip",
     responses={200: {"content": {"application/zip": {"schema": {"type": "string"}}}}},
 )
 def export_psychds(
@@ -124,8 +128,7 @@ def export_psychds(
 EXPORT_TYPES = {"text/csv": {"schema": {"type": "string"}}, "application/json": {}}
 
 
-@router.get("/studies/{slug}/export/{filename}", responses={200: {"content": EXPORT_TYPES}})
-@router.get("/admin/studies/{slug}/export/{filename}", responses={200: {"content": EXPORT_TYPES}})
+@documented.get("/studies/{slug}/export/{filename}", responses={200: {"content": EXPORT_TYPES}})
 def export(
     slug: str, filename: str, request: Request, session: SessionDep, cohort: CohortDep
 ) -> StreamingResponse:
@@ -144,7 +147,7 @@ def export(
     return StreamingResponse(body, media_type=MEDIA[fmt], headers=headers)
 
 
-@router.get("/admin/studies/{slug}/monitoring")
+@documented.get("/studies/{slug}/monitoring")
 def study_monitoring(slug: str, session: SessionDep, cohort: MonitoringCohortDep) -> dict:
     """Return a study's monitoring: time in step and stuck participants, the funnel, worker
     health and server errors (default: real participants, the excluded ones included)."""
@@ -152,7 +155,7 @@ def study_monitoring(slug: str, session: SessionDep, cohort: MonitoringCohortDep
     return monitoring.study_monitoring(session=session, study=study, cohort=cohort)
 
 
-@router.get("/participants/{participant_id}/posterior")
+@documented.get("/participants/{participant_id}/posterior")
 def participant_posterior(
     participant_id: str, session: SessionDep, iteration: int | None = Query(None, ge=0, le=10**6)
 ) -> dict:
@@ -162,25 +165,68 @@ def participant_posterior(
     )
 
 
-@router.delete("/participants/{participant_id}")
+@documented.delete("/participants/{participant_id}")
 def delete_participant(participant_id: str, session: SessionDep) -> dict:
     """Delete all of a participant's data (GDPR erasure)."""
     deleted = admin.delete_participant(session=session, participant_id=participant_id)
     return {"deleted": deleted}
 
 
-@router.post("/studies/{slug}/dry-run", status_code=202)
+@documented.post("/studies/{slug}/dry-run", status_code=202)
 def start_dry_run(slug: str, body: DryRunIn, request: Request, session: SessionDep) -> dict:
     """Start a dry run of simulated participants in a background thread; return its job."""
     admin.get_for_dry_run(session=session, slug=slug)
-    jobs = dryrun.jobs_of(request.app)
+    jobs = jobs_of(request.app)
     job = jobs.start(
         session=session, app=request.app, slug=slug, n=body.n, user=body.user, queries=body.queries
     )
     return job.as_dict()
 
 
-@router.get("/dry-runs/{job_id}")
+@documented.get("/dry-runs/{job_id}")
 def dry_run_status(job_id: str, request: Request, session: SessionDep) -> dict:
     """Return a dry run's status and, when finished, its result."""
-    return dryrun.jobs_of(request.app).get_or_raise(job_id, session=session).as_dict()
+    return jobs_of(request.app).get_or_raise(job_id, session=session).as_dict()
+
+
+# The paths of the routes above before issue 28 gave the admin API one prefix (relative to
+# /api/v1): kept as aliases. GET /api/v1/studies[/{slug}] were never admin routes (the public
+# ones of api.py), so the listing and the detail have no alias.
+OLD_PATHS = {
+    ("POST", "/studies"),
+    ("PATCH", "/studies/{slug}"),
+    *(("POST", f"/studies/{{slug}}/{action}") for action in admin.ACTIONS),
+    ("GET", "/studies/{slug}/export/{filename}"),
+    ("GET", "/participants/{participant_id}/posterior"),
+    ("DELETE", "/participants/{participant_id}"),
+    ("POST", "/studies/{slug}/dry-run"),
+    ("GET", "/dry-runs/{job_id}"),
+}
+
+
+def old_path_aliases(routes: list) -> APIRouter:
+    """A router of the ``OLD_PATHS`` of ``routes``: each the same endpoint with the same
+    dependencies (the admin check), status code, response model and responses."""
+    aliases = APIRouter(prefix=API, include_in_schema=False)
+    for route in routes:
+        if not isinstance(route, APIRoute):
+            continue
+        path = route.path.removeprefix(PREFIX)
+        for method in sorted(route.methods):
+            if (method, path) in OLD_PATHS:
+                aliases.add_api_route(
+                    path,
+                    route.endpoint,
+                    methods=[method],
+                    name=f"{route.name}_old_path",
+                    status_code=route.status_code,
+                    response_model=route.response_model,
+                    responses=route.responses,
+                    dependencies=route.dependencies,
+                )
+    return aliases
+
+
+router = APIRouter()  # what the app includes: the documented routes, then their old paths
+router.include_router(documented)
+router.include_router(old_path_aliases(documented.routes))

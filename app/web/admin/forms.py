@@ -17,7 +17,9 @@ from app.study import admin, dashboard, studies
 from app.study.errors import BadInputError, FieldError, InvalidFieldsError, StudyError
 from app.study.models import Study
 from app.study.studies import StudyConfig, config_of
-from app.web import auth, dryrun
+from app.web import auth
+from app.web.dryrun import DRY_RUN_SIZE
+from app.web.dryrun.jobs import jobs_of
 
 TRANSITION_KINDS = (*studies.TRANSITION_KINDS, "matrix")
 CONDITION_ROWS = 4
@@ -278,13 +280,11 @@ def studies_overview(*, session: Session) -> dict:
 def start_dry_run(*, session: Session, slug: str, n: int, user: str, request: Request) -> dict:
     """Start a dry run of ``n`` simulated participants; the job id and where to poll it."""
     admin.get_for_dry_run(session=session, slug=slug)
-    low, high = dryrun.DRY_RUN_SIZE
+    low, high = DRY_RUN_SIZE
     if not low <= n <= high:
         raise BadInputError(f"a dry run takes {low} to {high} simulated participants")
     if user not in DRY_RUN_USERS:
         raise BadInputError(f"the simulated user must be one of {', '.join(DRY_RUN_USERS)}")
     app = request.app
-    job = dryrun.jobs_of(app).start(
-        session=session, app=app, slug=slug, n=n, user=user, queries=None
-    )
-    return {"id": job.id, "status_url": f"/api/v1/dry-runs/{job.id}"}
+    job = jobs_of(app).start(session=session, app=app, slug=slug, n=n, user=user, queries=None)
+    return {"id": job.id, "status_url": f"/api/v1/admin/dry-runs/{job.id}"}

@@ -90,9 +90,12 @@ def call(
 @pytest.mark.parametrize(
     ("method", "path", "admin"),
     [
-        ("POST", "/api/v1/studies", True),
-        ("PATCH", "/api/v1/studies/my-study", True),
+        ("POST", "/api/v1/admin/studies", True),
+        ("PATCH", "/api/v1/admin/studies/my-study", True),
         ("GET", "/api/v1/studies/my-study", False),
+        ("POST", "/api/v1/admin/studies/my-study/close", False),
+        ("POST", "/api/v1/studies", True),  # the old paths (app.web.admin.api.OLD_PATHS)
+        ("PATCH", "/api/v1/studies/my-study", True),
         ("POST", "/api/v1/studies/my-study/close", False),
         ("POST", "/api/v1/studies/my-study/participants", False),
         ("POST", "/api/v1/participant/answers", False),
