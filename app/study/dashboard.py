@@ -181,7 +181,7 @@ def export_links(slug: str, cohort: Cohort | None = None, kinds=EXPORTS) -> list
     """The CSV and JSON links of the export ``kinds`` of a study, each with the query of
     ``cohort`` when it is not the default."""
     query = cohort_query(cohort)
-    base = f"/api/v1/studies/{slug}/export"
+    base = f"/api/v1/admin/studies/{slug}/export"
     return [
         {"name": f"{name}.{fmt}", "url": f"{base}/{name}.{fmt}{query}"}
         for name in kinds

@@ -117,31 +117,49 @@ def study_server(
     for slug, config in (studies or {}).items():
         config = {"query_db": str(query_db.resolve()), **config}
         _run([sys.executable, "-c", CREATE_STUDY, slug, json.dumps(config)], env, log)
-    port = free_port()
     # in the request's thread: the learning processes are tested by the fault, twin and
     # scale-out tests; here they would only add a process start per server to CI's time
     serve_env = dict(
         env, RDYN_CLIP_SPEED=str(clip_speed), RDYN_SELECTION_WORKERS="1", RDYN_LEARNING_WORKERS="0"
     )
+    process, base_url = launch(serve_env, log, f"/s/{STUDY}")
+    try:
+        yield base_url
+    finally:
+        stop(process, grace=10)
+
+
+def launch(env: dict[str, str], log: Path, ready: str) -> tuple[subprocess.Popen, str]:
+    """Start ``rdyn serve`` with ``env`` on a free loopback port (its output appended to
+    ``log``) and wait until ``GET ready`` answers 200; (the process, its URL). The one server
+    launcher of the browser and the API tests."""
+    port = free_port()
     with log.open("a") as out:
         process = subprocess.Popen(
             rdyn("serve", "--host", "127.0.0.1", "--port", str(port)),
             cwd=ROOT,
-            env=serve_env,
+            env=env,
             stdout=out,
             stderr=subprocess.STDOUT,
         )
-    base_url = f"http://127.0.0.1:{port}"
+    url = f"http://127.0.0.1:{port}"
     try:
-        _wait_until_up(f"{base_url}/s/{STUDY}", process, log)
-        yield base_url
-    finally:
+        _wait_until_up(f"{url}{ready}", process, log)
+    except BaseException:
+        stop(process)
+        raise
+    return process, url
+
+
+def stop(process: subprocess.Popen, grace: float = 0.0) -> None:
+    """Stop a server: SIGTERM and ``grace`` seconds to exit, then SIGKILL (at once when 0)."""
+    if process.poll() is None and grace > 0:
         process.terminate()
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            process.wait(timeout=grace)
+    if process.poll() is None:
+        process.kill()
+    process.wait(timeout=30)
 
 
 @contextlib.contextmanager

@@ -58,6 +58,13 @@ class Participant:
         expect(start).to_be_enabled(timeout=STEP_TIMEOUT_MS)
         start.click()
 
+    def to_learning(self) -> None:
+        """From the consent page to the first sub-query: agree, the instructions, the practice."""
+        self.agree()
+        self.read_instructions()
+        self.wait_for_choice("practice")
+        self.choose("A")
+
     def current(self) -> dict | None:
         """The A/B step on screen: kind, query_index, subquery, left, clip ids by side."""
         return self.page.evaluate(CURRENT_JS)

@@ -95,7 +95,7 @@ def test_researcher_runs_a_study_from_the_dashboard(new_page, admin_server, arti
     links = page.locator(".export-links a")
     expect(links).to_have_count(8)
     hrefs = [links.nth(i).get_attribute("href") for i in range(8)]
-    assert f"/api/v1/studies/{SLUG}/export/posteriors.json" in hrefs
+    assert f"/api/v1/admin/studies/{SLUG}/export/posteriors.json" in hrefs
     page.screenshot(path=artifacts / "admin-dashboard.png", full_page=True)
 
     row.get_by_role("link").click()

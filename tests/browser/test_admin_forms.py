@@ -10,7 +10,9 @@ import httpx
 import pytest
 from playwright.sync_api import expect
 
+from app.web.dryrun.client import ParticipantApi
 from tests.browser import harness
+from tests.browser.researcher import admin_call, log_in
 
 pytestmark = pytest.mark.timeout(600)  # a hang catcher, generous for a busy machine
 ADMIN_TOKEN = "browser-forms-admin-token"
@@ -23,18 +25,10 @@ def admin_server(browser, tmp_path_factory):
         yield served
 
 
-def log_in(page, url: str, target: str = "/admin") -> None:
-    page.goto(f"{url}/admin/login")
-    page.get_by_label("Admin token").fill(ADMIN_TOKEN)
-    page.get_by_role("button", name="Log in").click()
-    expect(page.get_by_role("heading", name="Studies")).to_be_visible()
-    page.goto(f"{url}{target}")
-
-
 def test_the_form_shows_every_error_in_a_summary_at_the_top(new_page, admin_server, artifacts):
     url, query_db = admin_server
     page = new_page(viewport=harness.LAPTOP)
-    log_in(page, url, "/admin/studies/new")
+    log_in(page, url, ADMIN_TOKEN, then="/admin/studies/new")
     page.locator("#f-slug").fill("form-errors")
     page.locator("#f-name").fill("Form errors")
     page.get_by_label("Query database (.npz path)").fill(str(query_db))
@@ -61,26 +55,19 @@ def test_the_form_shows_every_error_in_a_summary_at_the_top(new_page, admin_serv
     expect(page.locator("#f-consent_text")).to_be_in_viewport()
 
 
-def api(url: str, method: str, path: str, body: dict | None = None, token: str = ADMIN_TOKEN):
-    """Call the API (the admin token by default); the JSON answer."""
-    headers = {"Authorization": f"Bearer {token}"} if token else {}
-    response = httpx.request(method, f"{url}/api/v1{path}", json=body, headers=headers, timeout=60)
-    assert response.status_code in (200, 201, 202), response.text
-    return response.json()
-
-
 def test_a_draft_offers_only_open_and_an_open_study_pause_and_close(
     new_page, admin_server, artifacts
 ):
     url, query_db = admin_server
-    api(
+    admin_call(
         url,
+        ADMIN_TOKEN,
         "POST",
         "/studies",
         {"slug": "a-draft", "name": "A draft", "config": {"query_db": str(query_db)}},
     )
     page = new_page(viewport=harness.LAPTOP)
-    log_in(page, url, "/admin/studies/a-draft")
+    log_in(page, url, ADMIN_TOKEN, then="/admin/studies/a-draft")
     actions = page.locator(".panel-head .button-row")
     expect(actions.get_by_role("button", name="Open", exact=True)).to_be_visible()
     for name in ("Pause", "Close"):
@@ -96,12 +83,14 @@ def test_a_draft_offers_only_open_and_an_open_study_pause_and_close(
 def test_a_locked_form_shows_which_fields_are_locked_and_why(new_page, admin_server, artifacts):
     url, query_db = admin_server
     config = {"query_db": str(query_db), "n_queries": 2, "samples": 200}
-    api(url, "POST", "/studies", {"slug": "locked", "name": "Locked", "config": config})
-    api(url, "POST", "/studies/locked/open")
-    joined = api(url, "POST", "/studies/locked/participants", {"external_id": "real-1"}, token="")
-    api(url, "POST", "/participant/consent", {"agree": True}, token=joined["token"])
+    admin_call(
+        url, ADMIN_TOKEN, "POST", "/studies", {"slug": "locked", "name": "Locked", "config": config}
+    )
+    admin_call(url, ADMIN_TOKEN, "POST", "/studies/locked/open")
+    with httpx.Client(base_url=url, timeout=60) as client:
+        ParticipantApi(client, "locked", "real-1").act("consent", {"agree": True})
     page = new_page(viewport=harness.LAPTOP)
-    log_in(page, url, "/admin/studies/locked/edit")
+    log_in(page, url, ADMIN_TOKEN, then="/admin/studies/locked/edit")
     modes = page.get_by_label("Modes k")
     expect(modes).to_be_disabled()
     locked = page.locator(".field.field-locked", has=page.locator("#f-modes"))
@@ -121,12 +110,12 @@ def test_a_locked_form_shows_which_fields_are_locked_and_why(new_page, admin_ser
 
 
 def _dry_run(url: str) -> None:
-    job = api(url, "POST", f"/studies/{harness.STUDY}/dry-run", {"n": 1})
+    job = admin_call(url, ADMIN_TOKEN, "POST", f"/studies/{harness.STUDY}/dry-run", {"n": 1})
     deadline = time.monotonic() + 300
     while job["status"] == "running":
         assert time.monotonic() < deadline, "the dry run did not finish"
         time.sleep(0.5)
-        job = api(url, "GET", f"/dry-runs/{job['id']}")
+        job = admin_call(url, ADMIN_TOKEN, "GET", f"/dry-runs/{job['id']}")
     assert job["status"] == "done", job
 
 
@@ -141,7 +130,7 @@ def test_the_analysis_and_the_clip_viewer_of_one_participant(new_page, admin_ser
     url, _query_db = admin_server
     _dry_run(url)
     page = new_page(viewport=harness.LAPTOP)
-    log_in(page, url, f"/admin/studies/{harness.STUDY}/analysis?simulated=true")
+    log_in(page, url, ADMIN_TOKEN, then=f"/admin/studies/{harness.STUDY}/analysis?simulated=true")
     expect(page.locator("[data-test=cohort]")).to_contain_text("1 participant (")
     expect(page.locator("[data-test=cohort]")).not_to_contain_text("1 participants")
     expect(page.locator("svg.chart").first).to_be_visible()

@@ -16,6 +16,7 @@ from playwright.sync_api import expect
 from app.study import quality
 from tests.browser import harness
 from tests.browser.participant import Participant
+from tests.browser.researcher import log_in
 
 pytestmark = pytest.mark.timeout(600)  # a hang catcher, generous for a busy machine
 PROLIFIC_URL = "https://app.prolific.com/submissions/complete?cc={code}"
@@ -61,19 +62,12 @@ def expected_answer(db: Path, pid: str) -> str:
     return rows[0][0]
 
 
-def to_learning(p: Participant) -> None:
-    p.open()
-    p.agree()
-    p.read_instructions()
-    p.wait_for_choice("practice")
-    p.choose("A")
-
-
 def test_a_failed_attention_check_shows_the_screen_out_page(new_page, server, artifacts) -> None:  # noqa: ANN001
     url, db = server
     page = new_page()
     p = Participant(page, url, slug="checks")
-    to_learning(p)
+    p.open()
+    p.to_learning()
     p.choose("A")
     p.choose("B")
     step = p.wait_for_choice("check")
@@ -108,7 +102,8 @@ def test_a_failed_attention_check_shows_the_screen_out_page(new_page, server, ar
 def test_a_passed_attention_check_goes_on_with_the_queries(new_page, server) -> None:  # noqa: ANN001
     url, db = server
     p = Participant(new_page(), url, slug="checks")
-    to_learning(p)
+    p.open()
+    p.to_learning()
     p.choose("A")
     p.choose("A")
     p.wait_for_choice("check")
@@ -212,7 +207,8 @@ def test_the_dashboard_lists_flags_and_exclusions_and_excludes_by_hand(
 ) -> None:
     url, db = server
     p = Participant(new_page(), url, slug="checks", pid="pw-flagged")
-    to_learning(p)
+    p.open()
+    p.to_learning()
     p.choose("A")
     p.choose("A")
     p.wait_for_choice("check")
@@ -224,10 +220,7 @@ def test_the_dashboard_lists_flags_and_exclusions_and_excludes_by_hand(
     (manual_id,) = query(db, "SELECT id FROM participants WHERE external_id = 'pw-manual'")[0]
 
     page = new_page()
-    page.goto(f"{url}/admin")
-    page.get_by_label("Admin token").fill(ADMIN_TOKEN)
-    page.get_by_role("button", name="Log in").click()
-    page.goto(f"{url}/admin/studies/checks")
+    log_in(page, url, ADMIN_TOKEN, then="/admin/studies/checks")
     section = page.locator("#quality")
     expect(section.get_by_role("heading", name="Data quality")).to_be_visible()
     flagged = section.locator(".exclusions-table tr[data-rule=attention_check]")

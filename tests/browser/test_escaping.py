@@ -4,9 +4,7 @@ forbids inline script anyway)."""
 
 from __future__ import annotations
 
-import json
 import os
-import urllib.request
 from urllib.parse import quote
 
 import pytest
@@ -14,7 +12,7 @@ from playwright.sync_api import expect
 
 from app.web.auth import ensure_admin_token
 from app.web.settings import Settings
-from tests.browser import harness
+from tests.browser import harness, researcher
 
 pytestmark = pytest.mark.timeout(600)  # a hang catcher, generous for a busy machine
 MARKUP = ["<script>alert(1)</script>", '"><img src=x onerror=alert(1)>']
@@ -22,15 +20,9 @@ MARKUP = ["<script>alert(1)</script>", '"><img src=x onerror=alert(1)>']
 
 def admin_call(base_url: str, method: str, path: str, body: dict | None = None) -> dict:
     """Call the server's admin API with the admin token of this checkout."""
-    token = ensure_admin_token(Settings.from_env())
-    request = urllib.request.Request(
-        f"{base_url}/api/v1{path}",
-        data=None if body is None else json.dumps(body).encode(),
-        method=method,
-        headers={"Authorization": f"Bearer {token}", "Content-Type": "application/json"},
+    return researcher.admin_call(
+        base_url, ensure_admin_token(Settings.from_env()), method, path, body
     )
-    with urllib.request.urlopen(request, timeout=30) as response:  # loopback only
-        return json.loads(response.read())
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +30,7 @@ def hostile_study(base_url):
     """A study whose name, consent title and consent text are markup."""
     if os.environ.get("RDYN_BROWSER_BASE_URL"):
         pytest.skip("needs the admin token of the server started by the harness")
-    query_db = admin_call(base_url, "GET", f"/admin/studies/{harness.STUDY}")["config"]["query_db"]
+    query_db = admin_call(base_url, "GET", f"/studies/{harness.STUDY}")["config"]["query_db"]
     text = " ".join(MARKUP)
     config = {"query_db": query_db, "consent_title": text, "consent_text": text, "n_queries": 1}
     admin_call(base_url, "POST", "/studies", {"slug": "xss", "name": text, "config": config})

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import sqlite3
-from datetime import UTC, datetime, timedelta
 
 import httpx
 import pytest
@@ -16,6 +15,8 @@ from playwright.sync_api import expect
 
 from tests.browser import harness
 from tests.browser.participant import Participant
+from tests.browser.researcher import backdate, log_in, moment, participant_id
+from tests.web.helpers import Participant as ApiParticipant
 
 pytestmark = pytest.mark.timeout(600)  # a hang catcher, generous for a busy machine
 ADMIN_TOKEN = "browser-heartbeat-admin-token"
@@ -38,57 +39,22 @@ def served(browser, tmp_path_factory):  # noqa: ANN001, ANN201
             os.environ[HEARTBEAT_ENV] = previous
 
 
-def moment(minutes_ago: float) -> str:
-    then = datetime.now(UTC) - timedelta(minutes=minutes_ago)
-    return then.strftime("%Y-%m-%d %H:%M:%S.%f")
-
-
-def participant_id(db: str, external_id: str) -> str:
-    with sqlite3.connect(db) as conn:
-        (pid,) = conn.execute(
-            "select id from participants where external_id=?", (external_id,)
-        ).fetchone()
-    return pid
-
-
 def backdate_last_seen(db: str, pid: str, minutes: float) -> None:
     """As if the participant's last request came ``minutes`` ago."""
     with sqlite3.connect(db) as conn:
         conn.execute("update participants set last_seen_at=? where id=?", (moment(minutes), pid))
 
 
-def backdate_progress(db: str, pid: str, minutes: float) -> None:
-    """Move every sign of the participant's progress ``minutes`` into the past (the stall)."""
-    then = moment(minutes)
-    with sqlite3.connect(db) as conn:
-        conn.execute(
-            "update participants set created_at=?, consented_at=?, step_started_at=? where id=?",
-            (then, then, then, pid),
-        )
-        conn.execute("update shown_subqueries set shown_at=? where participant_id=?", (then, pid))
-        conn.execute("update practice_answers set created_at=? where participant_id=?", (then, pid))
-
-
 def test_a_page_left_open_on_a_clip_is_not_idle(new_page, served, artifacts):  # noqa: ANN001
     url, db = served
     watching = Participant(new_page(), url, "P-watching")
     watching.open()
-    watching.agree()
-    watching.read_instructions()
-    watching.wait_for_choice("practice")
-    watching.choose("A")
+    watching.to_learning()
     watching.wait_for_choice("subquery")  # query 1.1 on screen; the page now only watches
     # one who left: joined and consented, then no request any more (a closed page's last
     # beat, sent as it hides, could land after the backdating below, so no page here)
     with httpx.Client(base_url=url, timeout=60) as client:
-        joined = client.post(
-            f"/api/v1/studies/{harness.STUDY}/participants",
-            json={"external_id": "P-closed", "params": {}},
-        )
-        assert joined.status_code == 201, joined.text
-        headers = {"Authorization": f"Bearer {joined.json()['token']}"}
-        consent = client.post("/api/v1/participant/consent", json={"agree": True}, headers=headers)
-        assert consent.status_code == 200, consent.text
+        ApiParticipant(client, "P-closed").ok("consent", {"agree": True})
     watcher, gone = participant_id(db, "P-watching"), participant_id(db, "P-closed")
     for pid in (watcher, gone):
         backdate_last_seen(db, pid, 10)  # their last request was 10 minutes ago
@@ -99,11 +65,7 @@ def test_a_page_left_open_on_a_clip_is_not_idle(new_page, served, artifacts):  #
     admin = new_page(viewport={"width": 1280, "height": 1000})
     errors: list[str] = []
     admin.on("pageerror", lambda e: errors.append(str(e)))
-    admin.goto(f"{url}/admin/login")
-    admin.get_by_label("Admin token").fill(ADMIN_TOKEN)
-    admin.get_by_role("button", name="Log in").click()
-    expect(admin.get_by_role("heading", name="Studies")).to_be_visible()
-    admin.goto(f"{url}/admin/studies/{harness.STUDY}")
+    log_in(admin, url, ADMIN_TOKEN, then=f"/admin/studies/{harness.STUDY}")
     rows = admin.locator("#monitoring table.monitoring-table tbody tr")
     watcher_row = rows.filter(has_text="P-watching")
     closed_row = rows.filter(has_text="P-closed")
@@ -116,7 +78,7 @@ def test_a_page_left_open_on_a_clip_is_not_idle(new_page, served, artifacts):  #
     expect(admin.locator('#monitoring [data-stat="n_idle"]')).to_have_text("1")
 
     # no progress for 20 minutes on the query while the page is open: stuck (not "idle")
-    backdate_progress(db, watcher, 20)
+    backdate(db, watcher, 20, last_seen=False)
     expect(watcher_row).to_have_attribute("data-status", "stuck", timeout=30_000)
     expect(watcher_row).to_contain_text("stuck")
     expect(admin.locator('#monitoring [data-stat="n_stuck"]')).to_have_text("1")

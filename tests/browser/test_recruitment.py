@@ -4,16 +4,15 @@ seeing the preview banner and the public title, never the internal name."""
 
 from __future__ import annotations
 
-import httpx
 import pytest
 from playwright.sync_api import expect
 
 from tests.browser import harness
 from tests.browser.participant import Participant
+from tests.browser.researcher import admin_call, log_in
 
 pytestmark = pytest.mark.timeout(600)  # a hang catcher, generous for a busy machine
 ADMIN_TOKEN = "browser-recruitment-admin-token"
-ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 INTERNAL = "Internal codename Zebra-7"
 TITLE = "Judging cars on a highway"
 
@@ -28,23 +27,15 @@ def admin_server(browser, tmp_path_factory):
         yield url
 
 
-def log_in(page, url: str) -> None:
-    page.goto(f"{url}/admin")
-    page.get_by_label("Admin token").fill(ADMIN_TOKEN)
-    page.get_by_role("button", name="Log in").click()
-    expect(page.get_by_role("heading", name="Studies")).to_be_visible()
-
-
 def test_the_researcher_copies_the_link_and_previews_the_study(new_page, admin_server, artifacts):
     url = admin_server
-    study = f"{url}/api/v1/studies/{harness.STUDY}"
     body = {"name": INTERNAL, "config": {"public_title": TITLE}}
-    assert httpx.patch(study, json=body, headers=ADMIN, timeout=60).status_code == 200
+    admin_call(url, ADMIN_TOKEN, "PATCH", f"/studies/{harness.STUDY}", body)
     page = new_page(viewport={"width": 1280, "height": 900})
     page.context.grant_permissions(["clipboard-read", "clipboard-write"], origin=url)
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
-    log_in(page, url)
+    log_in(page, url, ADMIN_TOKEN)
     page.goto(f"{url}/admin/studies/{harness.STUDY}")
     prolific = f"{url}/s/{harness.STUDY}?PROLIFIC_PID={{{{%PROLIFIC_PID%}}}}"
     expect(page.locator("#prolific-url")).to_contain_text(prolific)
@@ -76,6 +67,6 @@ def test_the_researcher_copies_the_link_and_previews_the_study(new_page, admin_s
     expect(banner).to_be_visible()
     assert INTERNAL not in preview.content()
     preview.screenshot(path=artifacts / "preview-subquery.png", full_page=True)
-    out = httpx.get(f"{url}/api/v1/admin/studies/{harness.STUDY}", headers=ADMIN, timeout=60)
-    assert out.json()["counts"]["real"]["total"] == 0  # the preview counts nowhere
+    out = admin_call(url, ADMIN_TOKEN, "GET", f"/studies/{harness.STUDY}")
+    assert out["counts"]["real"]["total"] == 0  # the preview counts nowhere
     assert errors == [] and p.errors == []

@@ -13,7 +13,6 @@ import io
 import json
 import sqlite3
 import zipfile
-from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import pytest
@@ -21,6 +20,7 @@ from playwright.sync_api import expect
 
 from tests.browser import harness
 from tests.browser.participant import Participant
+from tests.browser.researcher import backdate, log_in, participant_id
 
 pytestmark = pytest.mark.timeout(900)
 ADMIN_TOKEN = "browser-workflow-admin-token"
@@ -55,27 +55,6 @@ def expected_check_answer(db: Path, external_id: str) -> str:
     return row[0]
 
 
-def backdate(db: Path, external_id: str, minutes: int) -> None:
-    """Move a participant's progress ``minutes`` into the past: the stall, without waiting."""
-    then = (datetime.now(UTC) - timedelta(minutes=minutes)).strftime("%Y-%m-%d %H:%M:%S.%f")
-    ((pid,),) = rows(db, "SELECT id FROM participants WHERE external_id = ?", external_id)
-    with sqlite3.connect(db) as conn:
-        conn.execute(
-            "UPDATE participants SET created_at=?, consented_at=?, last_seen_at=?, "
-            "step_started_at=? WHERE id=?",
-            (then, then, then, then, pid),
-        )
-        conn.execute("UPDATE shown_subqueries SET shown_at=? WHERE participant_id=?", (then, pid))
-        conn.execute("UPDATE practice_answers SET created_at=? WHERE participant_id=?", (then, pid))
-
-
-def log_in(page, url: str) -> None:  # noqa: ANN001
-    page.goto(f"{url}/admin")
-    page.get_by_label("Admin token").fill(ADMIN_TOKEN)
-    page.get_by_role("button", name="Log in").click()
-    expect(page.get_by_role("heading", name="Studies")).to_be_visible()
-
-
 def create_study(page, query_db: Path) -> None:  # noqa: ANN001
     page.get_by_role("link", name="New study").first.click()
     page.locator("#f-slug").fill(SLUG)
@@ -102,13 +81,6 @@ def dashboard(page, url: str) -> dict:  # noqa: ANN001
     response = page.request.get(f"{url}/admin/studies/{SLUG}.json")
     assert response.status == 200, response.text()
     return response.json()
-
-
-def to_learning(p: Participant) -> None:
-    p.agree()
-    p.read_instructions()
-    p.wait_for_choice("practice")
-    p.choose("A")
 
 
 def finish(p: Participant, db: Path, *, pass_check: bool = True) -> None:
@@ -143,7 +115,7 @@ def test_the_researcher_runs_an_online_study_from_pilot_to_export(new_page, serv
     page.context.grant_permissions(["clipboard-read", "clipboard-write"], origin=url)
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
-    log_in(page, url)
+    log_in(page, url, ADMIN_TOKEN)
     create_study(page, query_db)
     study_page = f"{url}/admin/studies/{SLUG}"
 
@@ -154,7 +126,7 @@ def test_the_researcher_runs_an_online_study_from_pilot_to_export(new_page, serv
     expect(preview.locator("#mode-banner")).to_contain_text("Preview")
     expect(preview).to_have_title(TITLE)
     viewer = Participant(preview, url, slug=SLUG)
-    to_learning(viewer)
+    viewer.to_learning()
     assert viewer.wait_for_choice("subquery")["query_index"] == 0
     assert INTERNAL not in preview.content()
     preview.close()
@@ -167,7 +139,7 @@ def test_the_researcher_runs_an_online_study_from_pilot_to_export(new_page, serv
     for k in range(2):
         pilot = Participant(new_page(), url, pid=f"pilot-{k}", slug=SLUG)
         pilot.page.goto(f"{pilot_link}&PROLIFIC_PID={pilot.pid}")
-        to_learning(pilot)
+        pilot.to_learning()
         finish(pilot, db)
         assert pilot.errors == []
     view = dashboard(page, url)
@@ -186,7 +158,7 @@ def test_the_researcher_runs_an_online_study_from_pilot_to_export(new_page, serv
     p1 = Participant(new_page(), url, pid="P1-inattentive", slug=SLUG)
     recruit(p1.page, link, p1.pid)
     expect(p1.page).to_have_title(TITLE)
-    to_learning(p1)
+    p1.to_learning()
     finish(p1, db, pass_check=False)
     assert p1.screen_out_code().strip() == SCREEN_OUT
     expect(p1.page.locator("#app")).to_contain_text("Submit the study on Prolific")
@@ -195,13 +167,13 @@ def test_the_researcher_runs_an_online_study_from_pilot_to_export(new_page, serv
     # --- P2 completes; P3 stalls (flagged stuck while the page polls), then finishes ---
     p2 = Participant(new_page(), url, pid="P2", slug=SLUG)
     recruit(p2.page, link, p2.pid)
-    to_learning(p2)
+    p2.to_learning()
     finish(p2, db)
     p3 = Participant(new_page(), url, pid="P3-stalled", slug=SLUG)
     recruit(p3.page, link, p3.pid)
-    to_learning(p3)
+    p3.to_learning()
     p3.wait_for_choice("subquery")
-    backdate(db, p3.pid, 20)
+    backdate(db, participant_id(db, p3.pid), 20)
     p3.page.reload()  # the page asks the server again: polling, with no progress for 20 min
     p3.wait_for_choice("subquery")
     page.goto(study_page)
@@ -211,12 +183,12 @@ def test_the_researcher_runs_an_online_study_from_pilot_to_export(new_page, serv
     page.locator("#monitoring").screenshot(path=artifacts / "workflow-monitoring.png")
     p4 = Participant(new_page(), url, pid="P4", slug=SLUG)
     recruit(p4.page, link, p4.pid)
-    to_learning(p4)
+    p4.to_learning()
     finish(p4, db)
     finish(p3, db)
     p5 = Participant(new_page(), url, pid="P5", slug=SLUG)
     recruit(p5.page, link, p5.pid)
-    to_learning(p5)
+    p5.to_learning()
     finish(p5, db)
     for p in (p1, p2, p3, p4, p5):
         assert p.errors == [], p.errors

@@ -13,10 +13,11 @@ from playwright.sync_api import expect
 
 from tests.browser import harness
 from tests.browser.participant import STEP_TIMEOUT_MS, WATCHED, Participant
+from tests.browser.researcher import admin_call, log_in
+from tests.web.helpers import Participant as ApiParticipant
 
 pytestmark = pytest.mark.timeout(600)  # a hang catcher, generous for a busy machine
 ADMIN_TOKEN = "browser-issue11-admin-token"
-ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 
 # Counts clips starting to play (clip.js adds "is-playing" to a player when it starts).
 COUNT_PLAYS_JS = """
@@ -40,34 +41,27 @@ def server(browser, tmp_path_factory):
         yield served
 
 
-def admin(url: str, method: str, path: str, body: dict | None = None) -> dict:
-    response = httpx.request(method, f"{url}/api/v1{path}", json=body, headers=ADMIN, timeout=60)
-    assert response.status_code in (200, 201), response.text
-    return response.json()
-
-
-def to_learning(p: Participant) -> None:
-    p.agree()
-    p.read_instructions()
-    p.wait_for_choice("practice")
-    p.choose("A")
-
-
 def test_a_paused_study_keeps_its_participants_and_a_closed_one_asks_to_return_it(
     new_page, server, artifacts
 ):
     url, query_db = server
     slug = "pw-pause"
     config = {"query_db": str(query_db), "n_queries": 1, "n_ratings": 0, "samples": 200}
-    admin(url, "POST", "/studies", {"slug": slug, "name": "Pause study", "config": config})
-    admin(url, "POST", f"/studies/{slug}/open")
+    admin_call(
+        url,
+        ADMIN_TOKEN,
+        "POST",
+        "/studies",
+        {"slug": slug, "name": "Pause study", "config": config},
+    )
+    admin_call(url, ADMIN_TOKEN, "POST", f"/studies/{slug}/open")
     page = new_page()
     p = Participant(page, url)
     link = f"{url}/s/{slug}?PROLIFIC_PID={p.pid}"
     page.goto(link)
     p.agree()
     expect(page.get_by_role("button", name="Start the practice question")).to_be_visible()
-    admin(url, "POST", f"/studies/{slug}/pause")
+    admin_call(url, ADMIN_TOKEN, "POST", f"/studies/{slug}/pause")
 
     page.reload()  # already in: goes on where they were
     expect(page.get_by_role("button", name="Start the practice question")).to_be_visible()
@@ -91,7 +85,7 @@ def test_a_paused_study_keeps_its_participants_and_a_closed_one_asks_to_return_i
     for shown in (page, newcomer, bare):
         expect(shown.get_by_text("Page not found")).to_have_count(0)
 
-    admin(url, "POST", f"/studies/{slug}/close")
+    admin_call(url, ADMIN_TOKEN, "POST", f"/studies/{slug}/close")
     for shown in (page, newcomer):
         shown.reload()
         closed = shown.locator(".study-unavailable[data-status=closed]")
@@ -106,7 +100,7 @@ def test_reloading_a_rating_item_keeps_the_ratings_and_watched_marks(new_page, s
     page = new_page()
     p = Participant(page, url)
     p.open()
-    to_learning(p)
+    p.to_learning()
     for label in ("A", "B", "A", "B"):
         p.choose(label)
     page.wait_for_selector("section.rating", timeout=STEP_TIMEOUT_MS)
@@ -148,7 +142,7 @@ def test_the_wait_for_a_rating_item_says_what_is_happening(new_page, server, art
     page = new_page()
     p = Participant(page, url)
     p.open()
-    to_learning(p)
+    p.to_learning()
     for label in ("A", "B", "A"):
         p.choose(label)
     held = {"left": 6}
@@ -178,13 +172,10 @@ def test_the_wait_for_a_rating_item_says_what_is_happening(new_page, server, art
 
 def test_dashboard_times_say_utc(new_page, server):
     url, _ = server
-    joined = httpx.post(f"{url}/api/v1/studies/{harness.STUDY}/participants", json={}, timeout=60)
-    assert joined.status_code == 201, joined.text
+    with httpx.Client(base_url=url, timeout=60) as client:
+        ApiParticipant(client)
     page = new_page()
-    page.goto(f"{url}/admin/login")
-    page.get_by_label("Admin token").fill(ADMIN_TOKEN)
-    page.get_by_role("button", name="Log in").click()
-    page.goto(f"{url}/admin/studies/{harness.STUDY}")
+    log_in(page, url, ADMIN_TOKEN, then=f"/admin/studies/{harness.STUDY}")
     started = page.locator("table time").first
     expect(started).to_have_text(re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d UTC$"))
     expect(page.locator("#refresh-note")).to_contain_text("UTC", timeout=15_000)

@@ -30,7 +30,7 @@ from app.study.learning.runtime import Resources
 from app.study.models import Base
 from app.web.app import create_app
 from app.web.settings import Settings
-from tests.browser.harness import ROOT, _wait_until_up, free_port, rdyn
+from tests.browser.harness import launch, stop
 from tests.web.helpers import ADMIN_TOKEN, SLUG
 
 
@@ -234,23 +234,7 @@ class Server:
 def launch_server(env: dict[str, str], log: Path) -> Server:
     """Start ``rdyn serve`` with ``env`` on a free loopback port (output to ``log``) and wait
     until it answers."""
-    port = free_port()
-    with log.open("w") as out:
-        process = subprocess.Popen(
-            rdyn("serve", "--host", "127.0.0.1", "--port", str(port)),
-            cwd=ROOT,
-            env=env,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
-    server = Server(process, f"http://127.0.0.1:{port}")
-    try:
-        _wait_until_up(f"{server.url}/api/v1/studies/{SLUG}", process, log)
-    except BaseException:
-        process.kill()
-        process.wait(timeout=30)
-        raise
-    return server
+    return Server(*launch(env, log, f"/api/v1/studies/{SLUG}"))
 
 
 def server_env(database_url: str, *, learning_workers: int) -> dict[str, str]:
@@ -270,9 +254,24 @@ def server_env(database_url: str, *, learning_workers: int) -> dict[str, str]:
 
 
 @pytest.fixture
-def serve(tmp_path: Path) -> Iterator[Callable[..., Server]]:
+def servers(tmp_path: Path) -> Iterator[Callable[..., Server]]:
+    """``servers(env, grace=0)`` starts an ``rdyn serve`` with ``env``; at the end each is
+    stopped (SIGTERM and ``grace`` seconds, then SIGKILL)."""
+    started: list[tuple[Server, float]] = []
+
+    def start(env: dict[str, str], grace: float = 0.0) -> Server:
+        server = launch_server(env, tmp_path / f"server{len(started)}.log")
+        started.append((server, grace))
+        return server
+
+    yield start
+    for server, grace in started:
+        stop(server.process, grace)
+
+
+@pytest.fixture
+def serve(servers: Callable[..., Server]) -> Callable[..., Server]:
     """``serve(db_path, fault=None, after=1)`` starts a server; every one is killed at the end."""
-    started: list[Server] = []
 
     def start(db_path: Path, fault: str | None = None, after: int = 1) -> Server:
         # one learning process: updates and selections run there (the default's path), and a
@@ -280,12 +279,6 @@ def serve(tmp_path: Path) -> Iterator[Callable[..., Server]]:
         env = server_env(f"sqlite:///{db_path}", learning_workers=1)
         if fault is not None:
             env.update(RDYN_FAULT_POINT=fault, RDYN_FAULT_AFTER=str(after))
-        server = launch_server(env, tmp_path / f"server{len(started)}.log")
-        started.append(server)
-        return server
+        return servers(env)
 
-    yield start
-    for server in started:
-        if server.process.poll() is None:
-            server.process.kill()
-        server.process.wait(timeout=30)
+    return start

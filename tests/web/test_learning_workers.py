@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tests.web.conftest import launch_server, server_env
+from tests.web.conftest import server_env
 from tests.web.test_faults import make_study_db
 from tests.web.test_scale_out import RoundRobin, copy_seed, session_of
 
@@ -36,20 +36,20 @@ def spawned_children(pid: int) -> list[int]:
 
 
 def test_a_session_served_by_learning_processes_equals_one_computed_in_the_request_thread(
-    tmp_path: Path, migrated_template: Path, query_db_path: Path
-) -> None:
+    tmp_path: Path, migrated_template: Path, query_db_path: Path, servers
+) -> None:  # noqa: ANN001
     db_path = tmp_path / "study.sqlite3"
     make_study_db(db_path, migrated_template, query_db_path, N_RATINGS)
-    servers = [
-        launch_server(_env(db_path, 2), tmp_path / "workers.log"),
-        launch_server(_env(db_path, 0), tmp_path / "thread.log"),
+    running = [
+        servers(_env(db_path, 2), grace=60),  # its output in server0.log
+        servers(_env(db_path, 0), grace=60),
     ]
     # the learning processes and the planner process started with the server (warmed up for
     # the open study, issue 27); the other server computes updates in its request threads
     # and has only its planner process
-    assert len(spawned_children(servers[0].process.pid)) == 2 + 1
-    assert len(spawned_children(servers[1].process.pid)) == 1
-    p, twin = RoundRobin(servers[:1]), RoundRobin(servers[1:])
+    assert len(spawned_children(running[0].process.pid)) == 2 + 1
+    assert len(spawned_children(running[1].process.pid)) == 1
+    p, twin = RoundRobin(running[:1]), RoundRobin(running[1:])
     try:
         url = f"sqlite:///{db_path}"
         copy_seed(url, p.id, twin.id)  # the twin: the same seed, before its first draw
@@ -59,11 +59,8 @@ def test_a_session_served_by_learning_processes_equals_one_computed_in_the_reque
         assert len(mine["snapshots"]) >= 3 and len(mine["selections"]) >= 3
         assert len(mine["rating_items"]) == N_RATINGS
         assert mine == theirs
-        log = (tmp_path / "workers.log").read_text()
-        assert all(s.process.poll() is None for s in servers), log
+        log = (tmp_path / "server0.log").read_text()
+        assert all(s.process.poll() is None for s in running), log
     finally:
         p.close()
         twin.close()
-        for server in servers:
-            server.process.terminate()
-            server.process.wait(timeout=60)

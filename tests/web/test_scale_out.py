@@ -24,7 +24,6 @@ from tests.web.conftest import (
     PgDatabases,
     Server,
     create_open_study,
-    launch_server,
     server_env,
 )
 from tests.web.helpers import SLUG
@@ -66,22 +65,15 @@ def pg_url(query_db_path: Path) -> Iterator[str]:
 
 
 @pytest.fixture
-def serve_pg(tmp_path: Path) -> Iterator[Callable[[str], Server]]:
+def serve_pg(servers: Callable[..., Server]) -> Callable[[str], Server]:
     """``serve_pg(url)`` starts an ``rdyn serve`` on a free port on that database."""
-    started: list[Server] = []
 
     def start(url: str) -> Server:
         env = server_env(url, learning_workers=1)
         env.pop("RDYN_BACKGROUND_PLANNING", None)  # the default: nothing outside a request
-        server = launch_server(env, tmp_path / f"server{len(started)}.log")
-        started.append(server)
-        return server
+        return servers(env, grace=60)
 
-    yield start
-    for server in started:
-        if server.process.poll() is None:
-            server.process.terminate()
-        server.process.wait(timeout=60)
+    return start
 
 
 class RoundRobin:
