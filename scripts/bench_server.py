@@ -1,6 +1,7 @@
 """Benchmark of the study server (`make bench`): time from an answer POST to the next step.
 
-In-process app (httpx through Starlette's TestClient) on a temporary SQLite file, the default
+In-process app (httpx through Starlette's TestClient, driven by the one API client
+``app.web.dryrun.client.ParticipantApi``) on a temporary SQLite file, the default
 query database (n = 10 000, built if missing), M = 1000 posterior samples, information gain on
 2 selection worker processes. A simulated participant (the better option under a fixed w)
 answers 20 hierarchical queries; the last sub-query of each query triggers the posterior update
@@ -40,6 +41,7 @@ from app.study.db import make_engine, make_sessionmaker  # noqa: E402
 from app.study.models import PosteriorSnapshot, QuerySelection  # noqa: E402
 from app.web.app import create_app  # noqa: E402
 from app.web.cli import ensure_query_db  # noqa: E402
+from app.web.dryrun.client import ParticipantApi  # noqa: E402
 from app.web.settings import Settings  # noqa: E402
 
 QUERY_DB = ROOT / "data" / "queries-s2-n10000-seed0.npz"
@@ -123,13 +125,11 @@ def main() -> int:
 
 
 def run_participant(client: TestClient) -> tuple[list[float], list[float], float]:
-    joined = client.post("/api/v1/studies/bench/participants", json={"external_id": "bench"})
-    headers = {"Authorization": f"Bearer {joined.json()['token']}"}
-    post = lambda path, body: client.post(f"/api/v1/participant/{path}", json=body, headers=headers)  # noqa: E731
-    post("consent", {"agree": True})
-    post("advance", {})
+    participant = ParticipantApi(client, "bench", "bench")
+    participant.act("consent", {"agree": True})
+    participant.act("advance", {})
     t0 = time.perf_counter()
-    state = post("advance", {"choice": "A", "rt_ms": 1000}).json()
+    state = participant.act("advance", {"choice": "A", "rt_ms": 1000})
     start = time.perf_counter() - t0
     w = np.array([-0.5, -0.6, 0.3, -0.5, 0.2])
     updating, others = [], []
@@ -143,10 +143,8 @@ def run_participant(client: TestClient) -> tuple[list[float], list[float], float
             "rt_ms": 2000,
         }
         t0 = time.perf_counter()
-        response = post("answers", body)
+        state = participant.act("answers", body)
         elapsed = time.perf_counter() - t0
-        assert response.status_code == 200, response.text
-        state = response.json()
         (updating if step["subquery"] == 2 else others).append(elapsed)
     assert state["phase"] == "done", state["phase"]
     return updating, others, start
