@@ -149,8 +149,8 @@ def blur_and_hide(page) -> None:  # noqa: ANN001
 
 def test_comprehension_check_then_a_trial_logs_its_events(new_page, server, artifacts) -> None:  # noqa: ANN001
     url, db = server
-    page = new_page()
-    p = Participant(page, url, slug="comp")
+    p = Participant(new_page(), url, slug="comp")
+    page = p.page
     p.open()
     p.agree()
     p.to_comprehension()

@@ -35,6 +35,14 @@ def through_practice(p: Participant, *, tap: bool = False) -> None:
     p.choose("A", tap=tap)
 
 
+def at_first_subquery(new_page, base_url: str):  # noqa: ANN001, ANN201
+    """A new participant's page on query 1.1, through the practice: (page, participant, step)."""
+    page = new_page()
+    p = Participant(page, base_url)
+    through_practice(p)
+    return page, p, p.wait_for_choice("subquery")
+
+
 def test_participant_completes_the_study_by_clicking(new_page, base_url, artifacts):
     page = new_page()
     p = Participant(page, base_url)
@@ -170,10 +178,7 @@ def test_phone_stacks_the_options_and_completes_a_subquery(new_page, base_url, a
 
 
 def test_answer_survives_network_errors_and_503(new_page, base_url, artifacts):
-    page = new_page()
-    p = Participant(page, base_url)
-    through_practice(p)
-    step = p.wait_for_choice("subquery")
+    page, p, step = at_first_subquery(new_page, base_url)
 
     failures = {"left": 3}
     reached_server = []
@@ -208,10 +213,7 @@ def test_answer_survives_network_errors_and_503(new_page, base_url, artifacts):
 def test_a_step_still_being_prepared_is_shown_and_polled(new_page, base_url, artifacts):
     """While the server still computes the next step (state ``preparing``, e.g. right after a
     restart), the page says so and polls until the step is there, without a reload."""
-    page = new_page()
-    p = Participant(page, base_url)
-    through_practice(p)
-    step = p.wait_for_choice("subquery")
+    page, p, step = at_first_subquery(new_page, base_url)
     held = {"left": 2}
     seen = []
 

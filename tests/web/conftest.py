@@ -14,6 +14,7 @@ import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import NoReturn
 
 import pytest
 from sqlalchemy import create_engine, func, make_url, select
@@ -24,10 +25,11 @@ with warnings.catch_warnings():
     from fastapi.testclient import TestClient
 
 from app.driving.querydb import build_query_database
-from app.study import admin, migrate
+from app.study import admin, migrate, studies
 from app.study.db import make_engine, make_sessionmaker, transaction
 from app.study.learning.runtime import Resources
 from app.study.models import Base
+from app.study.studies import StudyConfig
 from app.web.app import create_app
 from app.web.settings import Settings
 from tests.browser.harness import launch, stop
@@ -50,6 +52,15 @@ def create_open_study(*, session, slug: str, name: str, config: dict) -> None:  
         resources.close()
 
 
+def add_open_study(url: str, *, name: str, config: StudyConfig) -> None:
+    """Add the open study ``test`` with ``config`` (its editable settings) to the database."""
+    engine = make_engine(url)
+    with transaction(make_sessionmaker(engine)) as session:
+        editable = {k: getattr(config, k) for k in studies.EDITABLE}
+        create_open_study(session=session, slug=SLUG, name=name, config=editable)
+    engine.dispose()
+
+
 @pytest.fixture(scope="session")
 def query_db_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small query database (n = 300) shared by every test."""
@@ -67,6 +78,18 @@ def migrated_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 PG_URL_ENV = "RDYN_TEST_DATABASE_URL"  # e.g. the URL printed by scripts/pg_test_server.sh
+PG_SERVER_ENV = "RDYN_TEST_PG_URL"  # a server for the PostgreSQL tests only (the suite: SQLite)
+
+
+def skip_without_postgresql() -> NoReturn:
+    """Skip a test that needs a PostgreSQL server (fail under CI=true, where it must run)."""
+    reason = (
+        f"no PostgreSQL server: set {PG_SERVER_ENV} or {PG_URL_ENV} "
+        "(scripts/pg_test_server.sh start prints one)"
+    )
+    if os.environ.get("CI") == "true":
+        pytest.fail(f"CI=true requires the PostgreSQL tests to run, but {reason}")
+    pytest.skip(reason)
 
 
 class PgDatabases:
@@ -251,6 +274,20 @@ def server_env(database_url: str, *, learning_workers: int) -> dict[str, str]:
         RDYN_STEP_DEADLINE="0",  # responses carry their steps, whatever the machine's load
     )
     return env
+
+
+@pytest.fixture
+def study_db(tmp_path: Path, migrated_template: Path, query_db_path: Path) -> Callable[..., Path]:
+    """``study_db(name, n_ratings)``: a migrated SQLite file in this test's directory with the
+    fault tests' study ``test`` (``test_faults.make_study_db``); its path."""
+    from tests.web.test_faults import make_study_db
+
+    def make(name: str, n_ratings: int) -> Path:
+        path = tmp_path / name
+        make_study_db(path, migrated_template, query_db_path, n_ratings)
+        return path
+
+    return make
 
 
 @pytest.fixture

@@ -37,6 +37,30 @@ def dry_run(env, *, n: int = 1, seed: int = 0, **options: object) -> DryRunRepor
     return run_dry_run(env.client(), slug=SLUG, admin_token=ADMIN_TOKEN, n=n, **options)
 
 
+def answer_body(step: dict, choice: str = "A") -> dict:
+    """The body of an answer to the sub-query ``step`` (1.2 s, no events)."""
+    return {
+        "query_index": step["query_index"],
+        "subquery": step["subquery"],
+        "choice": choice,
+        "rt_ms": 1200,
+    }
+
+
+def answering(
+    env, external_id: str | None, choices: str = "", rating: int | None = None, **params: str
+):  # noqa: ANN001, ANN201, E501
+    """A participant of ``env``'s test study who consented, passed the practice and answered
+    ``choices`` (a letter per sub-query), then rated the first item ``rating`` (if given)."""
+    participant = Participant(env.client(), external_id, **params)
+    participant.to_learning()
+    for choice in choices:
+        participant.answer_current(choice)
+    if rating is not None:
+        participant.rate_current(rating)
+    return participant
+
+
 class Participant(ParticipantApi):
     """A participant of the test study driving the API through one client with a bearer
     token; the helpers assert that each step succeeds."""

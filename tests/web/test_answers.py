@@ -4,39 +4,30 @@ from __future__ import annotations
 
 import pytest
 
-from tests.web.helpers import SLUG, Participant
-
-
-def body_of(step: dict, choice: str = "A") -> dict:
-    return {
-        "query_index": step["query_index"],
-        "subquery": step["subquery"],
-        "choice": choice,
-        "rt_ms": 1200,
-    }
+from tests.web.helpers import SLUG, Participant, answer_body
 
 
 def test_resending_an_answer_returns_the_same_state_and_stores_nothing(env):
     p = Participant(env.client())
     step = p.to_learning()["step"]
-    first = p.ok("answers", body_of(step, "B"))
+    first = p.ok("answers", answer_body(step, "B"))
     before = env.counts()
-    again = p.ok("answers", body_of(step, "B"))
+    again = p.ok("answers", answer_body(step, "B"))
     assert again == first and env.counts() == before
     # the resend of the last sub-query of a query (the one that triggers the update)
     step = first["step"]
-    after_query = p.ok("answers", body_of(step, "A"))
+    after_query = p.ok("answers", answer_body(step, "A"))
     before = env.counts()
-    assert p.ok("answers", body_of(step, "A")) == after_query
+    assert p.ok("answers", answer_body(step, "A")) == after_query
     assert env.counts() == before
 
 
 def test_a_different_answer_to_an_answered_subquery_is_409(env):
     p = Participant(env.client())
     step = p.to_learning()["step"]
-    state = p.ok("answers", body_of(step, "A"))
+    state = p.ok("answers", answer_body(step, "A"))
     before = env.counts()
-    response = p.post("answers", body_of(step, "B"))
+    response = p.post("answers", answer_body(step, "B"))
     assert response.status_code == 409 and "answered A" in response.json()["detail"]
     assert env.counts() == before and p.state() == state
 
@@ -62,7 +53,7 @@ def test_an_answer_to_a_subquery_that_is_not_current_is_409(env, change):
     p = Participant(env.client())
     state = p.to_learning()
     before = env.counts()
-    response = p.post("answers", {**body_of(state["step"]), **change})
+    response = p.post("answers", {**answer_body(state["step"]), **change})
     assert response.status_code == 409 and "not the current" in response.json()["detail"]
     assert env.counts() == before and p.state() == state
 
@@ -151,7 +142,7 @@ def test_a_token_reads_and_writes_only_its_own_participant(env):
     bob_state = bob.state()
     assert bob_state["phase"] == "consent" and alice.state()["phase"] == "learning"
     # bob's token cannot answer alice's sub-query; bob is still in consent
-    assert bob.post("answers", body_of(alice_state["step"])).status_code == 409
+    assert bob.post("answers", answer_body(alice_state["step"])).status_code == 409
     assert alice.state() == alice_state and bob.state() == bob_state
     assert alice.id != bob.id
 

@@ -18,12 +18,9 @@ from sqlalchemy import func, inspect, select, text
 from app.study import migrate
 from app.study.db import make_engine, make_sessionmaker, participant_lock, participant_lock_key
 from app.study.models import Base
-from tests.web.conftest import PG_URL_ENV, PgDatabases
+from tests.web.conftest import PG_SERVER_ENV, PgDatabases, skip_without_postgresql
 
 BACKENDS = ["sqlite", "postgresql"]
-
-
-PG_SERVER_ENV = "RDYN_TEST_PG_URL"  # a server for these tests only (the suite stays on SQLite)
 
 
 @pytest.fixture(scope="module")
@@ -42,13 +39,7 @@ def require_postgresql(pg_server: PgDatabases | None) -> PgDatabases:
     """The test server, or skip (fail under CI=true) with the reason."""
     if pg_server is not None:
         return pg_server
-    reason = (
-        f"no PostgreSQL server: set {PG_SERVER_ENV} or {PG_URL_ENV} "
-        "(scripts/pg_test_server.sh start prints one)"
-    )
-    if os.environ.get("CI") == "true":
-        pytest.fail(f"CI=true requires the PostgreSQL tests to run, but {reason}")
-    pytest.skip(reason)
+    skip_without_postgresql()
 
 
 @pytest.fixture(params=BACKENDS)

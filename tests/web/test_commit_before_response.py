@@ -24,7 +24,6 @@ with warnings.catch_warnings():
 
 from app.study.models import Participant as ParticipantRow
 from tests.web.helpers import ADMIN, SLUG, Participant
-from tests.web.test_faults import make_study_db
 from tests.web.test_security import admin_login
 
 
@@ -112,14 +111,8 @@ def _rows(db_path: Path, sql: str) -> list[tuple]:
         conn.close()
 
 
-def test_a_kill_before_the_commit_leaves_no_acknowledged_join(
-    serve,
-    tmp_path,
-    migrated_template,
-    query_db_path,  # noqa: ANN001
-) -> None:
-    db = tmp_path / "kill.sqlite3"
-    make_study_db(db, migrated_template, query_db_path, n_ratings=0)
+def test_a_kill_before_the_commit_leaves_no_acknowledged_join(serve, study_db) -> None:  # noqa: ANN001
+    db = study_db("kill.sqlite3", n_ratings=0)
     server = serve(db, fault="request:before_commit")
     # no 2xx: the server died before answering
     with httpx.Client(base_url=server.url, timeout=60) as http, pytest.raises(httpx.TransportError):
@@ -130,12 +123,10 @@ def test_a_kill_before_the_commit_leaves_no_acknowledged_join(
 
 def test_a_kill_right_after_each_2xx_loses_no_acknowledged_write(
     serve,
-    tmp_path,
-    migrated_template,
+    study_db,
     query_db_path,  # noqa: ANN001
 ) -> None:
-    db = tmp_path / "acked.sqlite3"
-    make_study_db(db, migrated_template, query_db_path, n_ratings=0)
+    db = study_db("acked.sqlite3", n_ratings=0)
     config = {"query_db": str(query_db_path), "n_queries": 2, "samples": 200}
     steps = [
         ("POST", f"/api/v1/studies/{SLUG}/participants", {"external_id": "p1"}, None),

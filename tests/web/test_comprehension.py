@@ -19,6 +19,13 @@ def rows(env, model, **where) -> list:  # noqa: ANN001
         return list(session.scalars(select(model).filter_by(**where)))
 
 
+def consented(env, external_id: str) -> Participant:  # noqa: ANN001
+    """A participant of ``env`` who consented: at the instructions and their questions."""
+    p = Participant(env.client(), external_id)
+    p.ok("consent", {"agree": True})
+    return p
+
+
 def attempt(p: Participant, number: int, answers: dict, status: int = 200) -> dict:
     body = {
         "attempt": number,
@@ -61,8 +68,7 @@ def test_right_answers_lead_to_the_practice(make_env) -> None:  # noqa: ANN001
 
 def test_a_wrong_answer_shows_the_instructions_again_with_a_hint(make_env) -> None:  # noqa: ANN001
     env = make_env(comprehension_check="on", comprehension_attempts=3)
-    p = Participant(env.client(), "pid-h")
-    p.ok("consent", {"agree": True})
+    p = consented(env, "pid-h")
     state = attempt(p, 0, WRONG)
     assert state["phase"] == "instructions" and state["step"]["text"]
     comp = state["step"]["comprehension"]
@@ -77,8 +83,7 @@ def test_a_wrong_answer_shows_the_instructions_again_with_a_hint(make_env) -> No
 
 def test_bad_answers_are_422_and_change_nothing(make_env) -> None:  # noqa: ANN001
     env = make_env(comprehension_check="on")
-    p = Participant(env.client(), "pid-b")
-    p.ok("consent", {"agree": True})
+    p = consented(env, "pid-b")
     before = env.counts()
     attempt(p, 0, {"shown": "continuations"}, status=422)  # not every question
     attempt(p, 0, {**RIGHT, "extra": "x"}, status=422)
@@ -90,8 +95,7 @@ def test_bad_answers_are_422_and_change_nothing(make_env) -> None:  # noqa: ANN0
 
 def test_running_out_of_attempts_screens_out(make_env) -> None:  # noqa: ANN001
     env = make_env(comprehension_check="on", comprehension_attempts=1, screen_out_code="RET42")
-    p = Participant(env.client(), "pid-s")
-    p.ok("consent", {"agree": True})
+    p = consented(env, "pid-s")
     state = attempt(p, 0, WRONG)
     assert state["phase"] == "screened_out"
     assert state["step"]["code"] == "RET42" and state["step"]["url"] is None
@@ -102,8 +106,7 @@ def test_running_out_of_attempts_screens_out(make_env) -> None:  # noqa: ANN001
 
 def test_flag_rule_goes_on_to_the_practice(make_env) -> None:  # noqa: ANN001
     env = make_env(comprehension_check="on", comprehension_attempts=1, comprehension_fail="flag")
-    p = Participant(env.client(), "pid-f")
-    p.ok("consent", {"agree": True})
+    p = consented(env, "pid-f")
     state = attempt(p, 0, WRONG)
     assert state["phase"] == "practice"
     (row,) = rows(env, ParticipantRow, id=p.id)

@@ -13,19 +13,10 @@ from app.study.db import make_sessionmaker
 from app.study.learning import snapshots
 from app.study.models import PosteriorSnapshot, QuerySelection, ShownSubquery, Study
 from app.study.studies import StudyConfig
-from tests.web.helpers import Participant
+from tests.web.helpers import Participant, answer_body
 
 S = StudyConfig(query_db="unused").subqueries
 WAIT_S = 60  # an upper bound for a thread to reach a point; never expected to elapse
-
-
-def answer_body(step: dict, choice: str = "A") -> dict:
-    return {
-        "query_index": step["query_index"],
-        "subquery": step["subquery"],
-        "choice": choice,
-        "rt_ms": 1200,
-    }
 
 
 def run(fn, *args) -> tuple[threading.Thread, dict]:  # noqa: ANN001

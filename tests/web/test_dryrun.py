@@ -144,20 +144,13 @@ def test_dry_run_on_a_study_that_is_not_open_is_refused_at_once(env) -> None:  #
     assert env.count(ParticipantRow) == 0
 
 
-def test_a_real_server_still_plans_rating_items_after_dry_runs(
-    serve,
-    tmp_path,
-    migrated_template,
-    query_db_path,  # noqa: ANN001
-) -> None:
+def test_a_real_server_still_plans_rating_items_after_dry_runs(serve, study_db) -> None:  # noqa: ANN001
     """Issue 11 item 1 against `rdyn serve` (its planner thread and planner process)."""
     import httpx
 
-    from tests.web.test_faults import Client, make_study_db
+    from tests.web.test_faults import Client
 
-    db = tmp_path / "dry.sqlite3"
-    make_study_db(db, migrated_template, query_db_path, n_ratings=1)
-    server = serve(db)
+    server = serve(study_db("dry.sqlite3", n_ratings=1))
     with httpx.Client(base_url=server.url, timeout=120) as http:
         job = http.post(
             f"/api/v1/admin/studies/{SLUG}/dry-run", json={"n": 1, "queries": 1}, headers=ADMIN
@@ -167,8 +160,7 @@ def test_a_real_server_still_plans_rating_items_after_dry_runs(
     person = Client(server)
     try:
         assert person.drive() is None  # consent to done, through the rating item
-        final = person.http.get("/api/v1/participant/state", headers=person.headers).json()
-        assert final["phase"] == "done"
+        assert person.state()["phase"] == "done"
     finally:
         person.close()
 

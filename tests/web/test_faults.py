@@ -14,7 +14,6 @@ import json
 import shutil
 import signal
 import sqlite3
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,13 +21,12 @@ from pathlib import Path
 import httpx
 import pytest
 
-from app.study import studies
-from app.study.db import make_engine, make_sessionmaker, transaction
 from app.study.learning import posterior as post
 from app.study.learning import snapshots
 from app.study.learning.runtime import Resources, model_spec
 from app.study.studies import StudyConfig
-from tests.web.conftest import Server, create_open_study
+from app.web.dryrun.client import ParticipantApi
+from tests.web.conftest import Server, add_open_study
 from tests.web.helpers import SLUG
 
 N_QUERIES, SUBQUERIES, SAMPLES = 3, 2, 200
@@ -52,52 +50,31 @@ def make_config(query_db: Path, n_ratings: int) -> StudyConfig:
 def make_study_db(path: Path, template: Path, query_db: Path, n_ratings: int) -> StudyConfig:
     """A migrated SQLite file with the study ``test`` (N = 3, s = 2, M = 200); its config."""
     shutil.copy(template, path)
-    engine = make_engine(f"sqlite:///{path}")
     config = make_config(query_db, n_ratings)
-    with transaction(make_sessionmaker(engine)) as session:
-        create_open_study(
-            session=session,
-            slug=SLUG,
-            name="Fault study",
-            config={k: getattr(config, k) for k in studies.EDITABLE},
-        )
-    engine.dispose()
+    add_open_study(f"sqlite:///{path}", name="Fault study", config=config)
     return config
 
 
-class Client:
+class Client(ParticipantApi):
     """A participant of one study, talking to whichever server is up (its token survives)."""
 
     def __init__(self, server: Server) -> None:
-        self.http = httpx.Client(base_url=server.url, timeout=120)
-        response = self.http.post(f"/api/v1/studies/{SLUG}/participants", json={})
-        assert response.status_code == 201, response.text
-        self.id = response.json()["participant_id"]
-        self.headers = {"Authorization": f"Bearer {response.json()['token']}"}
+        super().__init__(httpx.Client(base_url=server.url, timeout=120), SLUG)
 
     def connect(self, server: Server) -> None:
-        self.http.close()
-        self.http = httpx.Client(base_url=server.url, timeout=120)
+        self.client.close()
+        self.client = httpx.Client(base_url=server.url, timeout=120)
 
     def close(self) -> None:
-        self.http.close()
+        self.client.close()
 
     def state(self) -> dict:
         """The state, read again (as the page does) while a rating item is being prepared."""
-        deadline = time.monotonic() + 120
-        while True:
-            response = self.http.get("/api/v1/participant/state", headers=self.headers)
-            assert response.status_code == 200, response.text
-            if response.json()["step"]["kind"] != "preparing":
-                return response.json()
-            assert time.monotonic() < deadline, "the next step was never ready"
-            time.sleep(0.05)
+        return super().state(timeout=120)
 
-    def post(self, action: tuple[str, dict]) -> dict:
-        path, body = action
-        response = self.http.post(f"/api/v1/participant/{path}", json=body, headers=self.headers)
-        assert response.status_code == 200, response.text
-        return response.json()
+    def do(self, action: tuple[str, dict]) -> dict:
+        """Send ``action`` (path, body); the new state."""
+        return self.act(*action)
 
     def drive(self) -> tuple[str, dict] | None:
         """Take the next step until the study is done; on a dropped connection return the
@@ -108,7 +85,7 @@ class Client:
                 return None
             action = next_action(state)
             try:
-                state = self.post(action)
+                state = self.do(action)
             except httpx.TransportError:
                 return action
             if state["step"]["kind"] == "preparing":
@@ -363,8 +340,8 @@ def test_a_sigkill_loses_no_committed_answer_and_the_session_resumes(
 
         # 4. the browser retries the killed request, twice: applied once
         before = subquery_rows(db_path, pid)
-        first = p.post(action)
-        assert p.post(action) == first == p.state()
+        first = p.do(action)
+        assert p.do(action) == first == p.state()
         after = subquery_rows(db_path, pid)
         if case.killed[0] == "answers":
             assert answered_count(db_path, pid) == q * SUBQUERIES + s
@@ -425,7 +402,7 @@ def test_a_sigkill_while_an_item_is_planned_ahead_loses_nothing(
         state = p.state()
         while state["step"]["kind"] != "rating":
             try:
-                state = p.post(next_action(state))
+                state = p.do(next_action(state))
                 if state["step"]["kind"] == "preparing":
                     state = p.state()  # (only if planning item 0 in the request failed)
             except httpx.TransportError:  # the kill came first

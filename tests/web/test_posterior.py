@@ -15,7 +15,7 @@ from app.study.learning.runtime import Resources, model_spec
 from app.study.models import Participant as ParticipantRow
 from app.study.models import PosteriorSnapshot, QuerySelection
 from app.study.studies import StudyConfig
-from tests.web.helpers import Participant
+from tests.web.helpers import Participant, answering
 
 
 def stored(env, model, participant_id: str, order):
@@ -49,10 +49,7 @@ def config_of(env) -> StudyConfig:
 
 def test_each_query_stores_its_selection_score_and_a_posterior_snapshot(make_env):
     env = make_env(n_queries=3, n_ratings=0)
-    p = Participant(env.client())
-    p.to_learning()
-    for choice in "ABBABA":
-        p.answer_current(choice)
+    p = answering(env, None, "ABBABA")
     selections = stored(env, QuerySelection, p.id, QuerySelection.query_index)
     assert [s.query_index for s in selections] == [0, 1, 2]
     assert all(s.acquisition == "information" and s.score > 0 for s in selections)
@@ -69,10 +66,7 @@ def test_each_query_stores_its_selection_score_and_a_posterior_snapshot(make_env
 
 def test_the_posterior_recomputed_from_the_answers_equals_the_stored_one(make_env):
     env = make_env(n_queries=3, n_ratings=0)
-    p = Participant(env.client())
-    p.to_learning()
-    for choice in "BBAABA":
-        p.answer_current(choice)
+    p = answering(env, None, "BBAABA")
     snapshots = stored(env, PosteriorSnapshot, p.id, PosteriorSnapshot.iteration)
     for snap, again in zip(snapshots, recomputed(env, p.id, config_of(env)), strict=True):
         assert snap.samples == again.samples and snap.weights == again.weights

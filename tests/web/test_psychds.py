@@ -19,7 +19,7 @@ from app.study import psychds
 from app.study.db import make_sessionmaker
 from app.study.models import Participant as ParticipantRow
 from app.study.models import Study, StudyConfigVersion
-from tests.web.helpers import ADMIN, SLUG, Participant
+from tests.web.helpers import ADMIN, SLUG, answering
 
 DATA_RE = re.compile(r"^data/study-[a-zA-Z0-9]+_[a-zA-Z0-9]+_data\.csv$")
 JSON_LD_KEYS = {"@context", "@type", "name", "schemaVersion", "description", "variableMeasured"}
@@ -28,14 +28,8 @@ JSON_LD_KEYS = {"@context", "@type", "name", "schemaVersion", "description", "va
 @pytest.fixture
 def study(env):  # noqa: ANN001, ANN201
     """A finished real participant, a pilot one half-way, and a second config version row."""
-    done = Participant(env.client(), "P-done")
-    done.to_learning()
-    for choice in "ABAB":
-        done.answer_current(choice)
-    done.rate_current(3)
-    pilot = Participant(env.client(), "P-pilot")
-    pilot.to_learning()
-    pilot.answer_current("A")
+    done = answering(env, "P-done", "ABAB", rating=3)
+    pilot = answering(env, "P-pilot", "A")
     with make_sessionmaker(env.engine)() as session:
         session.get(ParticipantRow, pilot.id).pilot = True
         row = session.scalars(select(Study).where(Study.slug == SLUG)).one()

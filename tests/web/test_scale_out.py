@@ -17,19 +17,19 @@ import httpx
 import pytest
 from sqlalchemy import text
 
-from app.study import studies
-from app.study.db import make_engine, make_sessionmaker, transaction
+from app.study.db import make_engine
 from tests.web.conftest import (
+    PG_SERVER_ENV,
     PG_URL_ENV,
     PgDatabases,
     Server,
-    create_open_study,
+    add_open_study,
     server_env,
+    skip_without_postgresql,
 )
 from tests.web.helpers import SLUG
 from tests.web.test_faults import MAX_STEPS, make_config, next_action
 
-PG_SERVER_ENV = "RDYN_TEST_PG_URL"
 N_RATINGS = 2
 
 
@@ -38,25 +38,11 @@ def pg_url(query_db_path: Path) -> Iterator[str]:
     """A fresh migrated PostgreSQL database with the study ``test``; skip without a server."""
     url = os.environ.get(PG_URL_ENV) or os.environ.get(PG_SERVER_ENV)
     if not url:
-        reason = (
-            f"no PostgreSQL server: set {PG_SERVER_ENV} or {PG_URL_ENV} "
-            "(scripts/pg_test_server.sh start prints one)"
-        )
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"CI=true requires the PostgreSQL tests to run, but {reason}")
-        pytest.skip(reason)
+        skip_without_postgresql()
     databases = PgDatabases(url)
     database = databases.create(migrated=True)
-    engine = make_engine(database)
     config = make_config(query_db_path, n_ratings=N_RATINGS)
-    with transaction(make_sessionmaker(engine)) as session:
-        create_open_study(
-            session=session,
-            slug=SLUG,
-            name="Scale-out study",
-            config={k: getattr(config, k) for k in studies.EDITABLE},
-        )
-    engine.dispose()
+    add_open_study(database, name="Scale-out study", config=config)
     try:
         yield database
     finally:

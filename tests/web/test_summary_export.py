@@ -21,20 +21,14 @@ from app.study.learning.runtime import model_spec
 from app.study.models import CheckAnswer, Exclusion, PosteriorSnapshot, Rating, RatingItem, Study
 from app.study.models import Participant as ParticipantRow
 from app.study.studies import config_of
-from tests.web.helpers import ADMIN, SLUG, Participant
+from tests.web.helpers import ADMIN, SLUG, answering
 
 
 @pytest.fixture
 def study(env):  # noqa: ANN001, ANN201
     """One participant who finished (two checks, a flag), one half-way who is excluded."""
-    done = Participant(env.client(), "P-done", PROLIFIC_PID="P-done")
-    done.to_learning()
-    for choice in "ABBA":
-        done.answer_current(choice)
-    done.rate_current(6)
-    half = Participant(env.client(), "P-half")
-    half.to_learning()
-    half.answer_current("B")
+    done = answering(env, "P-done", "ABBA", rating=6, PROLIFIC_PID="P-done")
+    half = answering(env, "P-half", "B")
     with make_sessionmaker(env.engine)() as session:
         row = session.get(ParticipantRow, done.id)
         row.flags = [{"flag": "same_side", "detail": "always left", "at": "2026-12-17T00:00:00Z"}]
