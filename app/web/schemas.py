@@ -15,6 +15,8 @@ Param = Annotated[str, StringConstraints(max_length=500)] | StrictInt | float | 
 # a trial's focus/blur/visibility changes, plays, replays and watch times (size bounded again
 # by flow.MAX_EVENTS_BYTES)
 Events = Annotated[list[Any], Field(max_length=2000)] | None
+Index = Annotated[StrictInt, Field(ge=0, le=MAX_INDEX)]  # of a query, item, check or attempt
+Key = Annotated[str, StringConstraints(max_length=40)]  # a clip, question or option id
 
 
 class ParticipantIn(BaseModel):
@@ -53,7 +55,7 @@ class AdvanceIn(BaseModel):
 class AnswerIn(BaseModel):
     """The answer to one sub-query."""
 
-    query_index: Annotated[StrictInt, Field(ge=0, le=MAX_INDEX)]
+    query_index: Index
     subquery: Annotated[StrictInt, Field(ge=1, le=MAX_INDEX)]
     choice: Choice
     rt_ms: Millis
@@ -64,13 +66,9 @@ class AnswerIn(BaseModel):
 class RatingIn(BaseModel):
     """The 1-7 ratings of every clip of one rating item."""
 
-    item_index: Annotated[StrictInt, Field(ge=0, le=MAX_INDEX)]
+    item_index: Index
     ratings: Annotated[
-        dict[
-            Annotated[str, StringConstraints(max_length=40)],
-            Annotated[StrictInt, Field(ge=1, le=7)],
-        ],
-        Field(min_length=1, max_length=20),
+        dict[Key, Annotated[StrictInt, Field(ge=1, le=7)]], Field(min_length=1, max_length=20)
     ]
     rt_ms: Millis
     events: Events = None
@@ -79,7 +77,7 @@ class RatingIn(BaseModel):
 class CheckIn(BaseModel):
     """The answer to an attention check: which option ("A" = node 2p+1) leaves the road."""
 
-    check_index: Annotated[StrictInt, Field(ge=0, le=MAX_INDEX)]
+    check_index: Index
     choice: Choice
     rt_ms: Millis
     events: Events = None
@@ -88,13 +86,7 @@ class CheckIn(BaseModel):
 class ComprehensionIn(BaseModel):
     """One attempt at the comprehension questions: question id → chosen option id."""
 
-    attempt: Annotated[StrictInt, Field(ge=0, le=MAX_INDEX)]
-    answers: Annotated[
-        dict[
-            Annotated[str, StringConstraints(max_length=40)],
-            Annotated[str, StringConstraints(max_length=40)],
-        ],
-        Field(max_length=20),
-    ]
+    attempt: Index
+    answers: Annotated[dict[Key, Key], Field(max_length=20)]
     rt_ms: Millis
     events: Events = None

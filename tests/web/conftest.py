@@ -36,18 +36,12 @@ from tests.browser.harness import launch, stop
 from tests.web.helpers import ADMIN_TOKEN, SLUG
 
 
-def create_open_study(*, session, slug: str, name: str, config: dict) -> None:  # noqa: ANN001
-    """Create an open study through the API's path (``admin.create_study``: every check)."""
+def create_open_study(*, session, **study: object) -> None:  # noqa: ANN001
+    """Create an open study (``slug``, ``name``, ``config``) through the API's path
+    (``admin.create_study``: every check)."""
     resources = Resources()
     try:
-        admin.create_study(
-            session=session,
-            slug=slug,
-            name=name,
-            config=config,
-            resources=resources,
-            open_now=True,
-        )
+        admin.create_study(session=session, resources=resources, open_now=True, **study)
     finally:
         resources.close()
 

@@ -25,8 +25,7 @@ def test_resending_an_answer_returns_the_same_state_and_stores_nothing(env):
 def test_a_different_answer_to_an_answered_subquery_is_409(env):
     p = Participant(env.client())
     step = p.to_learning()["step"]
-    state = p.ok("answers", answer_body(step, "A"))
-    before = env.counts()
+    state, before = p.ok("answers", answer_body(step, "A")), env.counts()
     response = p.post("answers", answer_body(step, "B"))
     assert response.status_code == 409 and "answered A" in response.json()["detail"]
     assert env.counts() == before and p.state() == state

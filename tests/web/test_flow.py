@@ -4,18 +4,7 @@ from __future__ import annotations
 
 from sqlalchemy import select
 
-from app.study import recruitment
-from app.study.models import (
-    Participant as ParticipantRow,
-)
-from app.study.models import (
-    PosteriorSnapshot,
-    PracticeAnswer,
-    QuerySelection,
-    Rating,
-    RatingItem,
-    ShownSubquery,
-)
+from app.study import models, recruitment
 from app.study.studies import StudyConfig
 from tests.web.helpers import Participant
 
@@ -89,19 +78,22 @@ def test_whole_participant_from_link_to_completion_code(make_env):
         "redirect_url": "https://example.org/done?cc=C0DE42",
         "instruction": recruitment.DONE_INSTRUCTIONS[("prolific", True)],  # came from Prolific
     }
-    (row,) = rows(env, ParticipantRow, id=p.id)
+    (row,) = rows(env, models.Participant, id=p.id)
     assert row.params == PROLIFIC and row.external_id == "pid-1"
     assert row.user_agent and row.finished_at is not None and row.consented_at is not None
-    assert len(rows(env, ShownSubquery, participant_id=p.id)) == 4
-    assert all(r.rt_ms == 1500 and r.replays == 1 and r.events for r in rows(env, ShownSubquery))
-    assert len(rows(env, QuerySelection, participant_id=p.id)) == 2
-    assert [s.iteration for s in rows(env, PosteriorSnapshot, participant_id=p.id)] == [0, 1, 2]
-    (practice,) = rows(env, PracticeAnswer, participant_id=p.id)
+    assert len(rows(env, models.ShownSubquery, participant_id=p.id)) == 4
+    assert all(
+        r.rt_ms == 1500 and r.replays == 1 and r.events for r in rows(env, models.ShownSubquery)
+    )
+    assert len(rows(env, models.QuerySelection, participant_id=p.id)) == 2
+    snapshots = rows(env, models.PosteriorSnapshot, participant_id=p.id)
+    assert [s.iteration for s in snapshots] == [0, 1, 2]
+    (practice,) = rows(env, models.PracticeAnswer, participant_id=p.id)
     assert practice.choice == "B" and practice.rt_ms == 700
-    (item,) = rows(env, RatingItem, participant_id=p.id)
+    (item,) = rows(env, models.RatingItem, participant_id=p.id)
     variants = sorted(v["variant"] for v in item.variants.values())
     assert variants == ["random", "w1", "w1_perturbed", "w2", "w2_perturbed"]
-    ratings = rows(env, Rating, item_id=item.id)
+    ratings = rows(env, models.Rating, item_id=item.id)
     assert sorted(r.variant for r in ratings) == variants and {r.value for r in ratings} == {6}
 
 
@@ -158,8 +150,6 @@ def test_healthz_says_ok_when_the_database_answers(env) -> None:  # noqa: ANN001
 
 
 def test_the_practice_trial_stores_its_events_and_refuses_oversized_ones(env) -> None:  # noqa: ANN001
-    from app.study.models import PracticeAnswer
-
     p = Participant(env.client(), "practice-events")
     p.ok("consent", {"agree": True})
     p.ok("advance", {})
@@ -170,5 +160,5 @@ def test_the_practice_trial_stores_its_events_and_refuses_oversized_ones(env) ->
     assert env.counts() == before and p.state()["phase"] == "practice"
     events = [{"type": "blur", "t_ms": 120}, {"type": "focus", "t_ms": 480}]
     assert p.ok("advance", {"choice": "B", "rt_ms": 900, "events": events})["phase"] == "learning"
-    (row,) = rows(env, PracticeAnswer, participant_id=p.id)
+    (row,) = rows(env, models.PracticeAnswer, participant_id=p.id)
     assert (row.choice, row.rt_ms, row.events) == ("B", 900, events)
