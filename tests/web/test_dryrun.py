@@ -157,6 +157,11 @@ def test_a_real_server_still_plans_rating_items_after_dry_runs(serve, study_db) 
         )
         assert job.status_code == 202, job.text
         assert _wait_for_job(http, job.json()["id"])["status"] == "done"
+        # the same client code over HTTP (rdyn dry-run --base-url)
+        report = run_dry_run(
+            http, slug=SLUG, admin_token=ADMIN_TOKEN, n=1, queries=1, rng=np.random.default_rng(0)
+        )
+        assert [row["iteration"] for row in report.rows] == [0, 1]
     person = Client(server)
     try:
         assert person.drive() is None  # consent to done, through the rating item

@@ -18,6 +18,7 @@ import pytest
 from sqlalchemy import text
 
 from app.study.db import make_engine
+from app.web.dryrun.client import ParticipantApi
 from tests.web.conftest import (
     PG_SERVER_ENV,
     PG_URL_ENV,
@@ -62,26 +63,39 @@ def serve_pg(servers: Callable[..., Server]) -> Callable[[str], Server]:
     return start
 
 
-class RoundRobin:
-    """A participant whose every request goes to the next server in turn."""
+class Servers:
+    """An httpx-style client whose every request goes to the next of ``servers`` in turn."""
 
     def __init__(self, servers: list[Server]) -> None:
         self.clients = [httpx.Client(base_url=s.url, timeout=120) for s in servers]
         self.sent = 0
-        response = self._next().post(f"/api/v1/studies/{SLUG}/participants", json={})
-        assert response.status_code == 201, response.text
-        self.id = response.json()["participant_id"]
-        self.headers = {"Authorization": f"Bearer {response.json()['token']}"}
 
-    def _next(self) -> httpx.Client:
+    def request(self, method: str, url: str, **options: object) -> httpx.Response:
         client = self.clients[self.sent % len(self.clients)]
         self.sent += 1
-        return client
+        return client.request(method, url, **options)
 
-    def state(self) -> dict:
-        response = self._next().get("/api/v1/participant/state", headers=self.headers)
-        assert response.status_code == 200, response.text
-        return response.json()
+    def get(self, url: str, **options: object) -> httpx.Response:
+        return self.request("GET", url, **options)
+
+    def post(self, url: str, **options: object) -> httpx.Response:
+        return self.request("POST", url, **options)
+
+    def close(self) -> None:
+        for client in self.clients:
+            client.close()
+
+
+class RoundRobin(ParticipantApi):
+    """A participant whose every request goes to the next server in turn."""
+
+    def __init__(self, servers: list[Server]) -> None:
+        super().__init__(Servers(servers), SLUG)
+
+    @property
+    def sent(self) -> int:
+        """The requests sent so far, to all servers."""
+        return self.client.sent
 
     def drive(self) -> list[str]:
         """Answer with the fixed choices until done; the step kinds seen after each action."""
@@ -89,18 +103,12 @@ class RoundRobin:
         for _ in range(MAX_STEPS):
             if state["phase"] == "done":
                 return kinds
-            path, body = next_action(state)
-            response = self._next().post(
-                f"/api/v1/participant/{path}", json=body, headers=self.headers
-            )
-            assert response.status_code == 200, response.text
-            state = response.json()
+            state = self.act(*next_action(state))
             kinds.append(state["step"]["kind"])
         raise AssertionError(f"the participant did not finish in {MAX_STEPS} steps: {state}")
 
     def close(self) -> None:
-        for client in self.clients:
-            client.close()
+        self.client.close()
 
 
 def copy_seed(url: str, source: str, twin: str) -> None:
