@@ -21,8 +21,11 @@ from app.study.db import make_engine, make_sessionmaker
 from app.study.learning.runtime import LearningRuntime
 from app.study.research import monitoring
 from app.study.session import background
-from app.web import admin_api, admin_pages, admin_study_ops, api, dryrun, errors, pages, security
-from app.web.admin_quality import router as quality_router
+from app.web import api, dryrun, errors, pages, security
+from app.web.admin import api as admin_api
+from app.web.admin import pages as admin_pages
+from app.web.admin import study_ops as admin_study_ops
+from app.web.admin.quality import router as quality_router
 from app.web.auth import ensure_admin_token
 from app.web.settings import Settings
 

@@ -19,7 +19,7 @@ from app.study.learning.runtime import LearningRuntime
 from app.study.models import Participant, RatingItem, Study, WorkerHeartbeat
 from app.study.research import dashboard, monitoring
 from app.study.session import background
-from app.web.dryrun import DryRunReport
+from app.web.dryrun.report import DryRunReport
 from app.web.settings import PAGE_HEARTBEAT_MAX_SECONDS
 
 NOW = datetime(2026, 12, 17, 12, 0, tzinfo=UTC)

@@ -14,6 +14,7 @@ import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import NoReturn
 
 import pytest
 from sqlalchemy import create_engine, func, make_url, select
@@ -25,30 +26,34 @@ with warnings.catch_warnings():
 
 from app.driving.querydb import build_query_database
 from app.study import migrate
+from app.study.config import EDITABLE, StudyConfig
 from app.study.db import make_engine, make_sessionmaker, transaction
 from app.study.learning.runtime import LearningRuntime
 from app.study.models import Base
 from app.study.research import admin
 from app.web.app import create_app
 from app.web.settings import Settings
-from tests.browser.harness import ROOT, _wait_until_up, free_port, rdyn
+from tests.browser.harness import launch, stop
 from tests.web.helpers import ADMIN_TOKEN, SLUG
 
 
-def create_open_study(*, session, slug: str, name: str, config: dict) -> None:  # noqa: ANN001
-    """Create an open study through the API's path (``admin.create_study``: every check)."""
+def create_open_study(*, session, **study: object) -> None:  # noqa: ANN001
+    """Create an open study (``slug``, ``name``, ``config``) through the API's path
+    (``admin.create_study``: every check)."""
     resources = LearningRuntime()
     try:
-        admin.create_study(
-            session=session,
-            slug=slug,
-            name=name,
-            config=config,
-            resources=resources,
-            open_now=True,
-        )
+        admin.create_study(session=session, resources=resources, open_now=True, **study)
     finally:
         resources.close()
+
+
+def add_open_study(url: str, *, name: str, config: StudyConfig) -> None:
+    """Add the open study ``test`` with ``config`` (its editable settings) to the database."""
+    engine = make_engine(url)
+    with transaction(make_sessionmaker(engine)) as session:
+        editable = {k: getattr(config, k) for k in EDITABLE}
+        create_open_study(session=session, slug=SLUG, name=name, config=editable)
+    engine.dispose()
 
 
 @pytest.fixture(scope="session")
@@ -68,6 +73,18 @@ def migrated_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 PG_URL_ENV = "RDYN_TEST_DATABASE_URL"  # e.g. the URL printed by scripts/pg_test_server.sh
+PG_SERVER_ENV = "RDYN_TEST_PG_URL"  # a server for the PostgreSQL tests only (the suite: SQLite)
+
+
+def skip_without_postgresql() -> NoReturn:
+    """Skip a test that needs a PostgreSQL server (fail under CI=true, where it must run)."""
+    reason = (
+        f"no PostgreSQL server: set {PG_SERVER_ENV} or {PG_URL_ENV} "
+        "(scripts/pg_test_server.sh start prints one)"
+    )
+    if os.environ.get("CI") == "true":
+        pytest.fail(f"CI=true requires the PostgreSQL tests to run, but {reason}")
+    pytest.skip(reason)
 
 
 class PgDatabases:
@@ -235,23 +252,7 @@ class Server:
 def launch_server(env: dict[str, str], log: Path) -> Server:
     """Start ``rdyn serve`` with ``env`` on a free loopback port (output to ``log``) and wait
     until it answers."""
-    port = free_port()
-    with log.open("w") as out:
-        process = subprocess.Popen(
-            rdyn("serve", "--host", "127.0.0.1", "--port", str(port)),
-            cwd=ROOT,
-            env=env,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
-    server = Server(process, f"http://127.0.0.1:{port}")
-    try:
-        _wait_until_up(f"{server.url}/api/v1/studies/{SLUG}", process, log)
-    except BaseException:
-        process.kill()
-        process.wait(timeout=30)
-        raise
-    return server
+    return Server(*launch(env, log, f"/api/v1/studies/{SLUG}"))
 
 
 def server_env(database_url: str, *, learning_workers: int) -> dict[str, str]:
@@ -271,9 +272,38 @@ def server_env(database_url: str, *, learning_workers: int) -> dict[str, str]:
 
 
 @pytest.fixture
-def serve(tmp_path: Path) -> Iterator[Callable[..., Server]]:
+def study_db(tmp_path: Path, migrated_template: Path, query_db_path: Path) -> Callable[..., Path]:
+    """``study_db(name, n_ratings)``: a migrated SQLite file in this test's directory with the
+    fault tests' study ``test`` (``test_faults.make_study_db``); its path."""
+    from tests.web.test_faults import make_study_db
+
+    def make(name: str, n_ratings: int) -> Path:
+        path = tmp_path / name
+        make_study_db(path, migrated_template, query_db_path, n_ratings)
+        return path
+
+    return make
+
+
+@pytest.fixture
+def servers(tmp_path: Path) -> Iterator[Callable[..., Server]]:
+    """``servers(env, grace=0)`` starts an ``rdyn serve`` with ``env``; at the end each is
+    stopped (SIGTERM and ``grace`` seconds, then SIGKILL)."""
+    started: list[tuple[Server, float]] = []
+
+    def start(env: dict[str, str], grace: float = 0.0) -> Server:
+        server = launch_server(env, tmp_path / f"server{len(started)}.log")
+        started.append((server, grace))
+        return server
+
+    yield start
+    for server, grace in started:
+        stop(server.process, grace)
+
+
+@pytest.fixture
+def serve(servers: Callable[..., Server]) -> Callable[..., Server]:
     """``serve(db_path, fault=None, after=1)`` starts a server; every one is killed at the end."""
-    started: list[Server] = []
 
     def start(db_path: Path, fault: str | None = None, after: int = 1) -> Server:
         # one learning process: updates and selections run there (the default's path), and a
@@ -281,12 +311,6 @@ def serve(tmp_path: Path) -> Iterator[Callable[..., Server]]:
         env = server_env(f"sqlite:///{db_path}", learning_workers=1)
         if fault is not None:
             env.update(RDYN_FAULT_POINT=fault, RDYN_FAULT_AFTER=str(after))
-        server = launch_server(env, tmp_path / f"server{len(started)}.log")
-        started.append(server)
-        return server
+        return servers(env)
 
-    yield start
-    for server in started:
-        if server.process.poll() is None:
-            server.process.kill()
-        server.process.wait(timeout=30)
+    return start

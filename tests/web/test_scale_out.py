@@ -17,20 +17,20 @@ import httpx
 import pytest
 from sqlalchemy import text
 
-from app.study.config import EDITABLE
-from app.study.db import make_engine, make_sessionmaker, transaction
+from app.study.db import make_engine
+from app.web.dryrun.client import ParticipantApi
 from tests.web.conftest import (
+    PG_SERVER_ENV,
     PG_URL_ENV,
     PgDatabases,
     Server,
-    create_open_study,
-    launch_server,
+    add_open_study,
     server_env,
+    skip_without_postgresql,
 )
 from tests.web.helpers import SLUG
 from tests.web.test_faults import MAX_STEPS, make_config, next_action
 
-PG_SERVER_ENV = "RDYN_TEST_PG_URL"
 N_RATINGS = 2
 
 
@@ -39,25 +39,11 @@ def pg_url(query_db_path: Path) -> Iterator[str]:
     """A fresh migrated PostgreSQL database with the study ``test``; skip without a server."""
     url = os.environ.get(PG_URL_ENV) or os.environ.get(PG_SERVER_ENV)
     if not url:
-        reason = (
-            f"no PostgreSQL server: set {PG_SERVER_ENV} or {PG_URL_ENV} "
-            "(scripts/pg_test_server.sh start prints one)"
-        )
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"CI=true requires the PostgreSQL tests to run, but {reason}")
-        pytest.skip(reason)
+        skip_without_postgresql()
     databases = PgDatabases(url)
     database = databases.create(migrated=True)
-    engine = make_engine(database)
     config = make_config(query_db_path, n_ratings=N_RATINGS)
-    with transaction(make_sessionmaker(engine)) as session:
-        create_open_study(
-            session=session,
-            slug=SLUG,
-            name="Scale-out study",
-            config={k: getattr(config, k) for k in EDITABLE},
-        )
-    engine.dispose()
+    add_open_study(database, name="Scale-out study", config=config)
     try:
         yield database
     finally:
@@ -66,44 +52,50 @@ def pg_url(query_db_path: Path) -> Iterator[str]:
 
 
 @pytest.fixture
-def serve_pg(tmp_path: Path) -> Iterator[Callable[[str], Server]]:
+def serve_pg(servers: Callable[..., Server]) -> Callable[[str], Server]:
     """``serve_pg(url)`` starts an ``rdyn serve`` on a free port on that database."""
-    started: list[Server] = []
 
     def start(url: str) -> Server:
         env = server_env(url, learning_workers=1)
         env.pop("RDYN_BACKGROUND_PLANNING", None)  # the default: nothing outside a request
-        server = launch_server(env, tmp_path / f"server{len(started)}.log")
-        started.append(server)
-        return server
+        return servers(env, grace=60)
 
-    yield start
-    for server in started:
-        if server.process.poll() is None:
-            server.process.terminate()
-        server.process.wait(timeout=60)
+    return start
 
 
-class RoundRobin:
-    """A participant whose every request goes to the next server in turn."""
+class Servers:
+    """An httpx-style client whose every request goes to the next of ``servers`` in turn."""
 
     def __init__(self, servers: list[Server]) -> None:
         self.clients = [httpx.Client(base_url=s.url, timeout=120) for s in servers]
         self.sent = 0
-        response = self._next().post(f"/api/v1/studies/{SLUG}/participants", json={})
-        assert response.status_code == 201, response.text
-        self.id = response.json()["participant_id"]
-        self.headers = {"Authorization": f"Bearer {response.json()['token']}"}
 
-    def _next(self) -> httpx.Client:
+    def request(self, method: str, url: str, **options: object) -> httpx.Response:
         client = self.clients[self.sent % len(self.clients)]
         self.sent += 1
-        return client
+        return client.request(method, url, **options)
 
-    def state(self) -> dict:
-        response = self._next().get("/api/v1/participant/state", headers=self.headers)
-        assert response.status_code == 200, response.text
-        return response.json()
+    def get(self, url: str, **options: object) -> httpx.Response:
+        return self.request("GET", url, **options)
+
+    def post(self, url: str, **options: object) -> httpx.Response:
+        return self.request("POST", url, **options)
+
+    def close(self) -> None:
+        for client in self.clients:
+            client.close()
+
+
+class RoundRobin(ParticipantApi):
+    """A participant whose every request goes to the next server in turn."""
+
+    def __init__(self, servers: list[Server]) -> None:
+        super().__init__(Servers(servers), SLUG)
+
+    @property
+    def sent(self) -> int:
+        """The requests sent so far, to all servers."""
+        return self.client.sent
 
     def drive(self) -> list[str]:
         """Answer with the fixed choices until done; the step kinds seen after each action."""
@@ -111,18 +103,12 @@ class RoundRobin:
         for _ in range(MAX_STEPS):
             if state["phase"] == "done":
                 return kinds
-            path, body = next_action(state)
-            response = self._next().post(
-                f"/api/v1/participant/{path}", json=body, headers=self.headers
-            )
-            assert response.status_code == 200, response.text
-            state = response.json()
+            state = self.act(*next_action(state))
             kinds.append(state["step"]["kind"])
         raise AssertionError(f"the participant did not finish in {MAX_STEPS} steps: {state}")
 
     def close(self) -> None:
-        for client in self.clients:
-            client.close()
+        self.client.close()
 
 
 def copy_seed(url: str, source: str, twin: str) -> None:

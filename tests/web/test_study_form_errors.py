@@ -10,14 +10,14 @@ import pytest
 from app.study.config import StudyConfig
 from app.study.errors import InvalidFieldsError
 from app.study.models import Study
-from app.web import admin_forms
+from app.web.admin import forms
 from tests.web.helpers import ADMIN, SLUG
 from tests.web.test_preview_pilot import csrf_of, logged_in
 
 
 def _create(env, query_db_path, slug: str = "two", **config: object):  # noqa: ANN001, ANN202
     body = {"slug": slug, "name": "Two", "config": {"query_db": str(query_db_path), **config}}
-    return env.client().post("/api/v1/studies", json=body, headers=ADMIN)
+    return env.client().post("/api/v1/admin/studies", json=body, headers=ADMIN)
 
 
 def _by_field(response) -> dict[str, dict]:  # noqa: ANN001
@@ -47,7 +47,9 @@ def test_the_service_checks_report_every_problem_not_the_first(env, query_db_pat
     assert set(errors) == set(bad)
     assert errors["redirect_url"]["label"] == "Redirect URL"
     assert errors["practice_query"]["message"] == "must be a query of the database (0..299)"
-    patched = env.client().patch(f"/api/v1/studies/{SLUG}", json={"config": bad}, headers=ADMIN)
+    patched = env.client().patch(
+        f"/api/v1/admin/studies/{SLUG}", json={"config": bad}, headers=ADMIN
+    )
     assert set(_by_field(patched)) == set(bad)
     assert env.counts() == before
 
@@ -72,7 +74,7 @@ def test_cross_checks_run_only_on_settings_that_passed_their_own() -> None:
 
 def _form(env, query_db_path, **changes: str) -> tuple:  # noqa: ANN001
     admin = logged_in(env)
-    form = {k: v for k, v in admin_forms.form_values(None).items() if v != ""}
+    form = {k: v for k, v in forms.form_values(None).items() if v != ""}
     form.update(slug="f1", name="Form study", query_db=str(query_db_path), samples="200")
     form.update(changes, csrf_token=csrf_of(admin, "/admin/studies/new"))
     return admin, admin.post("/admin/studies", data=form, follow_redirects=False)

@@ -15,8 +15,8 @@ from app.study.models import StudyConfigVersion
 from app.study.research import admin
 from app.study.session import participants, recruitment
 from app.web import auth
-from app.web.admin_api import counted
-from app.web.admin_schemas import Name, Slug, StudyOut
+from app.web.admin.api import counted
+from app.web.admin.schemas import Name, Slug, StudyOut
 from app.web.deps import COOKIE_PREFIX, SessionDep
 
 router = APIRouter()
