@@ -10,7 +10,6 @@ generated private file.
 from __future__ import annotations
 
 import os
-import sqlite3
 import subprocess
 from pathlib import Path
 
@@ -24,6 +23,8 @@ from app.study.models import Base, Study
 from app.web import cli as web_cli
 from app.web.settings import Settings
 from tests.browser.harness import ROOT, rdyn
+from tests.sqlite_files import alembic_version as version
+from tests.sqlite_files import tables
 
 TOKEN = "cli-test-admin-token"
 
@@ -51,17 +52,6 @@ def small_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("cli-querydb") / "q100.npz"
     build_query_database(100, 2, 0).save(path)
     return path
-
-
-def tables(path: Path) -> set[str]:
-    with sqlite3.connect(path) as conn:
-        rows = conn.execute("select name from sqlite_master where type = 'table'").fetchall()
-    return {name for (name,) in rows} - {"alembic_version"}
-
-
-def version(path: Path) -> str | None:
-    with sqlite3.connect(path) as conn:
-        return conn.execute("select version_num from alembic_version").fetchone()[0]
 
 
 def studies_in(path: Path) -> dict[str, Study]:

@@ -1,23 +1,13 @@
-"""admin: study status, participant config version and simulated flag
-
-Revision ID: 0002
-Revises: 0001
-Create Date: 2026-12-20
-"""
-
-from __future__ import annotations
+"""admin: study status, participant config version and simulated flag"""
 
 import sqlalchemy as sa
 from alembic import op
 
 revision = "0002"
 down_revision = "0001"
-branch_labels = None
-depends_on = None
 
 
 def upgrade() -> None:
-    """Apply this revision."""
     with op.batch_alter_table("studies", schema=None) as batch_op:
         batch_op.add_column(
             sa.Column("status", sa.String(length=20), nullable=False, server_default="open")
@@ -35,7 +25,6 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
-    """Revert this revision."""
     with op.batch_alter_table("participants", schema=None) as batch_op:
         batch_op.drop_column("simulated")
         batch_op.drop_column("config_version")

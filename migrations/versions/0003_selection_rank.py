@@ -1,23 +1,13 @@
-"""selection rank: the chosen query's place by score (first queries drawn from a pool)
-
-Revision ID: 0003
-Revises: 0002
-Create Date: 2026-12-16
-"""
-
-from __future__ import annotations
+"""selection rank: the chosen query's place by score (first queries drawn from a pool)"""
 
 import sqlalchemy as sa
 from alembic import op
 
 revision = "0003"
 down_revision = "0002"
-branch_labels = None
-depends_on = None
 
 
 def upgrade() -> None:
-    """Apply this revision."""
     with op.batch_alter_table("query_selections", schema=None) as batch_op:
         batch_op.add_column(sa.Column("rank", sa.Integer(), nullable=True))
     # every selection stored so far chose the best query (or a random one)
@@ -25,6 +15,5 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
-    """Revert this revision."""
     with op.batch_alter_table("query_selections", schema=None) as batch_op:
         batch_op.drop_column("rank")

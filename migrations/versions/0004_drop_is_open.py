@@ -1,23 +1,13 @@
-"""studies.status only: drop studies.is_open (it duplicated status == 'open')
-
-Revision ID: 0004
-Revises: 0003
-Create Date: 2026-12-16
-"""
-
-from __future__ import annotations
+"""studies.status only: drop studies.is_open (it duplicated status == 'open')"""
 
 import sqlalchemy as sa
 from alembic import op
 
 revision = "0004"
 down_revision = "0003"
-branch_labels = None
-depends_on = None
 
 
 def upgrade() -> None:
-    """Apply this revision."""
     with op.batch_alter_table("studies", schema=None) as batch_op:
         batch_op.drop_column("is_open")
 

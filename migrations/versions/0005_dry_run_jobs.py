@@ -1,23 +1,13 @@
-"""dry_run_jobs: dry runs stored in the database (any server reports them; a dead one's fail)
-
-Revision ID: 0005
-Revises: 0004
-Create Date: 2026-12-16
-"""
-
-from __future__ import annotations
+"""dry_run_jobs: dry runs stored in the database (any server reports them; a dead one's fail)"""
 
 import sqlalchemy as sa
 from alembic import op
 
 revision = "0005"
 down_revision = "0004"
-branch_labels = None
-depends_on = None
 
 
 def upgrade() -> None:
-    """Apply this revision."""
     op.create_table(
         "dry_run_jobs",
         sa.Column("id", sa.String(length=32), nullable=False),
@@ -38,5 +28,4 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
-    """Revert this revision."""
     op.drop_table("dry_run_jobs")

@@ -1,24 +1,15 @@
 """study operations: pilot/preview participants, flags, config versions, exclusions, checks,
 heartbeats and server errors (issue 12)
-
-Revision ID: 0006
-Revises: 0005
-Create Date: 2026-12-17
 """
-
-from __future__ import annotations
 
 import sqlalchemy as sa
 from alembic import op
 
 revision = "0006"
 down_revision = "0005"
-branch_labels = None
-depends_on = None
 
 
 def upgrade() -> None:
-    """Apply this revision."""
     op.create_table(
         "server_errors",
         sa.Column("id", sa.Integer(), nullable=False),
@@ -185,7 +176,6 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
-    """Revert this revision."""
     with op.batch_alter_table("practice_answers", schema=None) as batch_op:
         batch_op.drop_column("events")
 

@@ -53,6 +53,11 @@ class Lab:
             session.flush()
             return participant.id
 
+    def pending(self, pid: str):  # noqa: ANN201
+        """The participant's pending work, read in a session of its own."""
+        with self.sessions() as session:
+            return pending_work(session=session, participant=session.get_one(Participant, pid))
+
     def step(self, pid: str, *, ahead: bool = False) -> Result | None:
         """One pending → compute → apply round; None when nothing was pending."""
         with self.sessions() as session:
@@ -102,6 +107,23 @@ class Lab:
         self.settle(pid)
         self.answer_query(pid, "AB")
         self.settle(pid)
+
+    def first_answered(self) -> str:
+        """A new participant whose first query is answered "AB" (not yet settled)."""
+        pid = self.join()
+        self.settle(pid)
+        self.answer_query(pid, "AB")
+        return pid
+
+    def rating_participant(self) -> str:
+        """A new participant taken through the one-query study to its first rating item."""
+        pid = self.join()
+        self.to_rating(pid)
+        return pid
+
+    def only_item(self, session, pid: str):  # noqa: ANN001, ANN201
+        """The participant's one stored rating item."""
+        return session.scalars(select(RatingItem).where(RatingItem.participant_id == pid)).one()
 
     def prepare(self, pid: str, hold: runtime.Hold | None = None) -> bool | None:
         """``turn.prepare_rating_item`` for the participant, under ``hold`` (default: a lock

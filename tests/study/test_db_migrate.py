@@ -30,24 +30,11 @@ from app.study.db import (
     transaction,
 )
 from app.study.models import Base, Participant, Study
+from tests.sqlite_files import alembic_version as _version
+from tests.sqlite_files import tables as _tables
 
 ROOT = Path(__file__).resolve().parents[2]
 REVISIONS = ["0001", "0002", "0003", "0004", "0005", "0006", "0007"]
-
-
-def _tables(path: Path) -> set[str]:
-    with sqlite3.connect(path) as conn:
-        rows = conn.execute("select name from sqlite_master where type = 'table'").fetchall()
-    return {name for (name,) in rows} - {"alembic_version"}
-
-
-def _version(path: Path) -> str | None:
-    with sqlite3.connect(path) as conn:
-        try:
-            row = conn.execute("select version_num from alembic_version").fetchone()
-        except sqlite3.OperationalError:
-            return None
-    return row[0] if row else None
 
 
 # --- engines ---------------------------------------------------------------------------------
@@ -225,21 +212,18 @@ def test_migrations_step_up_and_down_one_revision_at_a_time(tmp_path: Path) -> N
 def test_upgrading_twice_changes_nothing(tmp_path: Path) -> None:
     path = tmp_path / "twice.sqlite3"
     url = f"sqlite:///{path}"
-    migrate.upgrade(url)
-    engine = make_engine(url)
-    try:
-        with engine.connect() as conn:
-            before = {t: [c["name"] for c in inspect(conn).get_columns(t)] for t in _tables(path)}
-    finally:
-        engine.dispose()
-    migrate.upgrade(url)
-    engine = make_engine(url)
-    try:
-        with engine.connect() as conn:
-            after = {t: [c["name"] for c in inspect(conn).get_columns(t)] for t in _tables(path)}
-    finally:
-        engine.dispose()
-    assert after == before and _version(path) == REVISIONS[-1]
+
+    def upgraded_columns() -> dict[str, list[str]]:
+        migrate.upgrade(url)
+        engine = make_engine(url)
+        try:
+            with engine.connect() as conn:
+                return {t: [c["name"] for c in inspect(conn).get_columns(t)] for t in _tables(path)}
+        finally:
+            engine.dispose()
+
+    before = upgraded_columns()
+    assert upgraded_columns() == before and _version(path) == REVISIONS[-1]
 
 
 def test_an_unknown_revision_is_refused_and_the_database_is_unchanged(tmp_path: Path) -> None:

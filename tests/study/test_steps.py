@@ -132,10 +132,9 @@ def test_applying_a_result_twice_stores_it_once(make_lab) -> None:  # noqa: ANN0
 
 def test_a_rating_item_applied_twice_is_stored_once(make_lab) -> None:  # noqa: ANN001
     lab = make_lab(n_queries=1, n_ratings=2)
-    pid = lab.join()
-    lab.to_rating(pid)
+    pid = lab.rating_participant()
     with lab.sessions() as session:
-        stored = session.scalars(select(RatingItem).where(RatingItem.participant_id == pid)).one()
+        stored = lab.only_item(session, pid)
         again = Result(rating_item=replace(_row_of_item(stored), db_query=stored.db_query + 1))
         apply(session=session, participant=session.get_one(Participant, pid), result=again)
         session.commit()
@@ -177,12 +176,8 @@ def test_a_snapshot_stored_without_its_selection_is_reused_not_recomputed(make_l
 
 def test_a_lost_previous_snapshot_is_rebuilt_from_the_answers(make_lab) -> None:  # noqa: ANN001
     lab = make_lab(n_queries=3, n_ratings=0)
-    pid = lab.join()
-    lab.settle(pid)
-    lab.answer_query(pid, "AB")
-    with lab.sessions() as session:
-        participant = session.get_one(Participant, pid)
-        work = pending_work(session=session, participant=participant)
+    pid = lab.first_answered()
+    work = lab.pending(pid)
     assert work.iteration == 1 and work.previous is not None and work.previous.iteration == 0
     continued = compute(work=work, resources=lab.resources)
     rebuilt = compute(work=replace(work, previous=None), resources=lab.resources)
@@ -259,10 +254,9 @@ def test_rating_items_are_planned_when_needed_and_one_ahead(make_lab) -> None:  
 
 def test_a_rating_item_shows_the_estimate_its_perturbation_and_a_random_one(make_lab) -> None:  # noqa: ANN001
     lab = make_lab(n_queries=1, n_ratings=1)
-    pid = lab.join()
-    lab.to_rating(pid)
+    pid = lab.rating_participant()
     with lab.sessions() as session:
-        item = session.scalars(select(RatingItem).where(RatingItem.participant_id == pid)).one()
+        item = lab.only_item(session, pid)
         final = snapshot_row(session=session, participant_id=pid, iteration=1)
         config = participant_config(session.get_one(Participant, pid))
     assert len(item.clips) == 2 * config.modes + 1
@@ -296,9 +290,7 @@ def test_rating_work_is_none_outside_the_rating_phase(make_lab) -> None:  # noqa
 
 def test_pending_work_carries_the_participants_exclusions(make_lab) -> None:  # noqa: ANN001
     lab = make_lab(n_queries=2, n_ratings=1, practice_query=7, example_query=3)
-    pid = lab.join()
-    lab.settle(pid)
-    lab.answer_query(pid, "AB")
+    pid = lab.first_answered()
     with lab.sessions() as session:
         participant = session.get_one(Participant, pid)
         work = pending_work(session=session, participant=participant)
@@ -384,9 +376,7 @@ def test_rating_work_is_plain_data(make_lab) -> None:  # noqa: ANN001
     import pickle
 
     lab = make_lab(n_queries=1, n_ratings=1)
-    pid = lab.join()
-    lab.settle(pid)
-    lab.answer_query(pid, "AB")
+    pid = lab.first_answered()
     lab.step(pid)  # the final update only
     with lab.sessions() as session:
         work = pending_work(session=session, participant=session.get_one(Participant, pid))
