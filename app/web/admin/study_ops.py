@@ -3,7 +3,7 @@ configuration versions (dashboard routes under /admin, API routes under /api/v1/
 
 from __future__ import annotations
 
-from datetime import UTC, datetime
+from datetime import datetime
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Form, Request
@@ -127,9 +127,7 @@ def _version_out(row: StudyConfigVersion) -> ConfigVersionOut:
         version=row.version,
         changed=row.changed,
         config=row.config,
-        created_at=row.created_at
-        if row.created_at.tzinfo
-        else row.created_at.replace(tzinfo=UTC),  # SQLite drops the zone
+        created_at=row.created_at,
     )
 
 

@@ -9,7 +9,6 @@ import threading
 import time
 import uuid
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 
 import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
@@ -46,10 +45,10 @@ class DryRunJob:
     @classmethod
     def of(cls, row: models.DryRunJob) -> DryRunJob:
         """The view of a stored row."""
-        finished = None if row.finished_at is None else _aware(row.finished_at).timestamp()
+        finished = None if row.finished_at is None else row.finished_at.timestamp()
         return cls(
             row.id, row.slug, row.n, row.user, row.queries, row.status, row.done, row.result,
-            row.error, _aware(row.started_at).timestamp(), finished,
+            row.error, row.started_at.timestamp(), finished,
         )  # fmt: skip
 
     def as_dict(self) -> dict:
@@ -57,11 +56,6 @@ class DryRunJob:
         keys = ("id", "slug", "n", "user", "queries", "status", "done", "result", "error")
         out = {k: getattr(self, k) for k in keys}
         return {**out, "started": self.started, "finished": self.finished}
-
-
-def _aware(moment: datetime) -> datetime:
-    """SQLite returns naive datetimes (stored as UTC)."""
-    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
 
 
 def server_name() -> str:
@@ -162,7 +156,7 @@ class DryRunJobs:
         row = session.get(models.DryRunJob, job_id)
         if row is None:
             raise NotFoundError(f"no dry run {job_id!r}")
-        age = (utcnow() - _aware(row.heartbeat_at)).total_seconds()
+        age = (utcnow() - row.heartbeat_at).total_seconds()
         if row.status == "running" and age > STALE_AFTER_S:
             row.status, row.error, row.finished_at = "failed", SERVER_RESTARTED, utcnow()
             session.flush()
