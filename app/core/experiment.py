@@ -16,7 +16,7 @@ from app.core.acquisition import AlphaTargeting, QuerySelector, Screening
 from app.core.likelihood import AnswerData
 from app.core.metrics import alignment
 from app.core.model import Array, ModelSpec, mode_biases
-from app.core.naming import r_up_to_naming
+from app.core.naming import r_up_to_naming, reported_naming
 from app.core.priors import DEFAULT_BOUND, BoundedUniformPrior, Prior
 from app.core.samplers import MetropolisHastings, Posterior, SequentialMonteCarlo
 from app.core.users import SimulatedUser, draw_ground_truth
@@ -78,7 +78,9 @@ def run_truth(
 ) -> list[dict]:
     """Run one simulated user through ``config.queries`` queries; one row per iteration.
 
-    Row 0 is the prior (no answers). Each row holds r per parameter, the sampler's
+    Row 0 is the prior (no answers). Each row holds r per parameter as the tool reports it
+    (the samples in one naming, :func:`~app.core.naming.reported_naming`; ``rplain_*`` of
+    the samples as stored, ``rn_*`` up to naming, ``naming_certainty``), the sampler's
     diagnostics, the acquisition score of the query just asked, the seconds spent selecting
     and updating, and the wall time since this truth started (``elapsed_seconds``). With the
     mode bias, rows also hold the posterior mean of every b_j and its true value.
@@ -134,7 +136,9 @@ def _row(
     update_s: float,
     query: int,
 ) -> dict:
-    r = alignment(posterior.samples, truth, spec, posterior.weights)
+    reported = reported_naming(posterior.samples, posterior.weights, spec)
+    r = alignment(reported.samples, truth, spec, reported.weights)  # as the tool reports it
+    plain = alignment(posterior.samples, truth, spec, posterior.weights)
     named = r_up_to_naming(posterior.samples, posterior.weights, truth, spec)
     diag = posterior.diagnostics
     bias = {}
@@ -149,6 +153,8 @@ def _row(
         **{f"r_{k}": v for k, v in r.items()},
         **bias,
         **{f"rn_{k}": v for k, v in named.items()},  # r up to naming
+        **{f"rplain_{k}": v for k, v in plain.items()},  # r of the samples as stored
+        "naming_certainty": reported.certainty,
         "query": query,
         "score": score,
         "acceptance": diag.acceptance,

@@ -75,6 +75,55 @@ def naming_alignment(
     return variants[pick, np.arange(samples.shape[0])], pick
 
 
+@dataclass(frozen=True)
+class NamedPosterior:
+    """A posterior in the one naming the product reports (:func:`reported_naming`)."""
+
+    samples: Array  # (M, P): every sample renamed to the reported naming
+    weights: Array  # (M,), normalised
+    orders: Array  # (M, k): mode j of a sample here is its stored mode orders[m, j]
+    certainty: float  # posterior weight of the reported naming: how sure which mode is which
+
+    def mean(self) -> Array:
+        """The posterior mean (P,) in the reported naming."""
+        return self.weights @ self.samples
+
+    def sd(self) -> Array:
+        """The posterior standard deviation (P,) in the reported naming."""
+        centred = self.samples - self.mean()
+        return np.sqrt(np.maximum(self.weights @ (centred * centred), 0.0))
+
+
+def reported_naming(samples: Array, weights: Array, spec: ModelSpec) -> NamedPosterior:
+    """The posterior with every sample in one naming of its modes, as the product reports it.
+
+    The samples take one naming (:func:`naming_alignment`, truth-free), and the modes are then
+    named by the label order of the aligned mean (β_{1,1} > ... > β_{k,1}, the prior's order),
+    so that "mode 1" is the mode whose mean utility has the largest first component.
+    ``certainty`` is the posterior weight of the samples whose stored naming (the prior's
+    label order, sample by sample) is the reported one. A posterior that holds one naming is
+    returned as it is, with certainty 1.
+    """
+    samples = np.asarray(samples, dtype=float)
+    wts = np.asarray(weights, dtype=float) / np.sum(weights)
+    k = spec.modes
+    if k == 1:
+        return NamedPosterior(samples, wts, np.zeros((samples.shape[0], 1), dtype=np.intp), 1.0)
+    orders = np.array(list(itertools.permutations(range(k))), dtype=np.intp)
+    aligned, pick = naming_alignment(samples, wts, spec)
+    beta = mode_utilities(unpack((wts @ aligned)[None], k, spec.features)[1])[0]
+    final = np.argsort(-beta[:, 0], kind="stable")
+    composed = orders[pick][:, final]  # mode j of the result = stored mode composed[m, j]
+    same = np.all(composed == np.arange(k), axis=1)
+    named = samples.copy()
+    for order in orders:
+        rows = np.all(composed == order, axis=1) & ~same
+        if np.any(rows):
+            named[rows] = relabel_samples(samples[rows], spec, tuple(order))
+    certainty = 1.0 if same.all() else float(wts[same].sum())
+    return NamedPosterior(named, wts, composed, certainty)
+
+
 def naming_groups(samples: Array, weights: Array, spec: ModelSpec, rounds: int = 20) -> Array:
     """(M,): which renaming of its modes :func:`align_naming` gives each sample (see
     :func:`naming_alignment`)."""
