@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import logsumexp
 
 from app.core.convergence import (
     Diagnostics,
@@ -148,6 +149,10 @@ class SequentialMonteCarlo:
     adaptively), for as many steps as needed for ~90% of particles to have moved. With
     ``mode_jumps`` each move stage ends with one MH step proposing a mode jump (w_i ↔ w_j,
     see :func:`jump_kinds`), which a random walk cannot make once the modes are apart.
+
+    Every tempering stage also updates each population's estimate of the log marginal
+    likelihood (the evidence) of the data absorbed (:attr:`log_evidence`); resampling and
+    moves leave it unchanged, so it is bookkeeping only and changes no particle or draw.
     """
 
     name = "smc"
@@ -177,6 +182,7 @@ class SequentialMonteCarlo:
         self.loglik = np.zeros(n_particles)  # log-likelihood of the data absorbed so far
         self.scale = 2.38 / np.sqrt(self.particles.shape[1])
         self.seen = 0
+        self.log_z: Array | None = np.zeros(populations)  # per population; None: unknown
         self._stats = {"accepted": 0, "proposed": 0, "moves": 0, "stages": 0, "jumps": 0}
 
     def get_state(self) -> dict:
@@ -192,11 +198,16 @@ class SequentialMonteCarlo:
             "scale": float(self.scale),
             "seen": int(self.seen),
             "rng": self.rng.bit_generator.state,
+            "log_z": None if self.log_z is None else self.log_z.copy(),
         }
 
     @classmethod
     def from_state(cls, prior: Prior, state: dict, **options: object) -> SequentialMonteCarlo:
-        """Rebuild a sampler saved by :meth:`get_state` (same ``options`` as when it was made)."""
+        """Rebuild a sampler saved by :meth:`get_state` (same ``options`` as when it was made).
+
+        A state without ``log_z`` (saved before the evidence was tracked) still loads; its
+        evidence is then unknown (:attr:`log_evidence` None) from there on.
+        """
         rng = np.random.default_rng()
         rng.bit_generator.state = state["rng"]
         smc = cls(prior, n_particles=len(state["particles"]), rng=rng, **options)
@@ -204,8 +215,25 @@ class SequentialMonteCarlo:
         smc.log_w = np.array(state["log_w"], dtype=float)
         smc.loglik = np.array(state["loglik"], dtype=float)
         smc.scale, smc.seen = float(state["scale"]), int(state["seen"])
+        smc.log_z = _stored_log_z(state.get("log_z"), smc.pops)
         rng.bit_generator.state = state["rng"]  # __init__ drew the initial particles from rng
         return smc
+
+    @property
+    def log_evidence(self) -> float | None:
+        """Estimated log marginal likelihood log p(D) of the data absorbed (None: unknown).
+
+        Each population is an independent SMC whose product of mean incremental weights is an
+        unbiased estimate Z_p of p(D); the estimate is log mean_p Z_p.
+        """
+        if self.log_z is None:
+            return None
+        return float(logsumexp(self.log_z) - np.log(self.pops))
+
+    @property
+    def population_log_evidence(self) -> Array | None:
+        """Every population's own estimate log Z_p (populations,), or None when unknown."""
+        return None if self.log_z is None else self.log_z.copy()
 
     def update(self, data: AnswerData) -> Posterior:
         """Absorb the queries of ``data`` not yet seen (data must extend the previous data)."""
@@ -262,6 +290,7 @@ class SequentialMonteCarlo:
                 "unique": int(np.unique(self.particles, axis=0).shape[0]),
                 "scale": float(self.scale),
                 "jumps": st["jumps"],
+                "log_evidence": self.log_evidence,
             },
         )
         return Posterior(self.particles.copy(), w, diag)
@@ -271,6 +300,7 @@ class SequentialMonteCarlo:
         lam = 0.0
         while lam < 1.0:
             nxt = self._next_temperature(ll_new, lam)
+            self._add_evidence((nxt - lam) * ll_new)
             self.log_w += (nxt - lam) * ll_new
             lam = nxt
             self._stats["stages"] += 1
@@ -278,6 +308,15 @@ class SequentialMonteCarlo:
                 ll_new = ll_new[self._resample()]
                 ll_new = self._move(_concat(old, new), lam, ll_new)
         self.loglik += ll_new
+
+    def _add_evidence(self, increment: Array) -> None:
+        """log Z_p += log Σ w·exp(increment) − log Σ w for every population p (before the
+        weights take the increment): the mean incremental weight of this tempering stage."""
+        if self.log_z is None:
+            return
+        lw = self.log_w.reshape(self.pops, -1)
+        inc = increment.reshape(self.pops, -1)
+        self.log_z = self.log_z + logsumexp(lw + inc, axis=1) - logsumexp(lw, axis=1)
 
     def _next_temperature(self, ll_new: Array, lam: float) -> float:
         """Largest λ' ≤ 1 keeping every population's ESS ≥ threshold (bisection)."""
@@ -428,6 +467,16 @@ def mode_jump(theta: Array, spec: ModelSpec, kind: Array) -> Array:
             sub[:, (2 * k - 1) * d :] *= -1.0
         out[rows] = sub
     return out
+
+
+def _stored_log_z(value: object, populations: int) -> Array | None:
+    """The per-population log evidence of a stored state (None when it was not stored)."""
+    if value is None:
+        return None
+    log_z = np.array(value, dtype=float).reshape(-1)
+    if log_z.shape != (populations,):
+        raise ValueError(f"stored log_z has {log_z.size} entries for {populations} populations")
+    return log_z
 
 
 def _concat(old: AnswerData, new: AnswerData) -> AnswerData:

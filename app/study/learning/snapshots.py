@@ -2,8 +2,10 @@
 
 ``samples`` (M×P float32) and ``weights`` (M float64) are raw little-endian bytes;
 ``state_arrays`` is an ``.npz`` of the SMC's float64 particles, log-weights and
-log-likelihoods, ``state`` the rest of the sampler state (scale, seen, RNG) as JSON. Every
-reader (learning, admin, dashboard, exports, analysis) decodes through ``samples_of``.
+log-likelihoods and (since issue 29) ``log_z``, every population's log evidence; a snapshot
+stored before it has none and decodes with ``log_z`` None (the evidence unknown). ``state``
+holds the rest of the sampler state (scale, seen, RNG) as JSON. Every reader (learning,
+admin, dashboard, exports, analysis) decodes through ``samples_of``.
 """
 
 from __future__ import annotations
@@ -71,7 +73,10 @@ def encode(smc: SequentialMonteCarlo, posterior: Posterior, iteration: int) -> S
     """The snapshot row of the sampler after ``iteration`` queries."""
     state = smc.get_state()
     buf = io.BytesIO()
-    np.savez(buf, particles=state["particles"], log_w=state["log_w"], loglik=state["loglik"])
+    arrays = {name: state[name] for name in ("particles", "log_w", "loglik")}
+    if state.get("log_z") is not None:
+        arrays["log_z"] = state["log_z"]
+    np.savez(buf, **arrays)
     samples = np.ascontiguousarray(posterior.samples, dtype="<f4")
     return SnapshotRow(
         iteration=iteration,
@@ -94,6 +99,7 @@ def decode_state(row: SnapshotRow | PosteriorSnapshot) -> dict:
     """The ``SequentialMonteCarlo.get_state()`` dict stored in a snapshot."""
     with np.load(io.BytesIO(row.state_arrays), allow_pickle=False) as arrays:
         out = {name: arrays[name].copy() for name in ("particles", "log_w", "loglik")}
+        out["log_z"] = arrays["log_z"].copy() if "log_z" in arrays.files else None
     return {**out, **row.state}
 
 
