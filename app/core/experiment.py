@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from app.core.acquisition import AlphaTargeting, QuerySelector, Screening
+from app.core.evidence import EvidenceTracker
 from app.core.likelihood import AnswerData
 from app.core.metrics import alignment
 from app.core.model import Array, ModelSpec, mode_biases
@@ -40,6 +41,7 @@ class ExperimentConfig:
     screen: Screening | None = None  # two-stage selection (None: score every query on all M)
     targeting: AlphaTargeting | None = None  # information gain about α only (None: about θ)
     prior_bound: float = DEFAULT_BOUND  # ||w_j||, ||α_j|| ≤ this (priors.PAPER_BOUND: 1)
+    evidence: bool = False  # log evidence and Bayes factors every iteration (app.core.evidence)
 
 
 def random_feature_database(
@@ -84,7 +86,11 @@ def run_truth(
     diagnostics, the acquisition score of the query just asked, the seconds spent selecting
     and updating, and the wall time since this truth started (``elapsed_seconds``). With the
     mode bias, rows also hold the posterior mean of every b_j and its true value.
-    ``finished`` is called with the last posterior and the asked queries.
+    ``finished`` is called with the last posterior and the asked queries. With
+    ``config.evidence`` rows also hold the study model's log evidence, the alternatives' and
+    the log Bayes factors (:class:`~app.core.evidence.ModelEvidence`), from samplers of the
+    alternatives seeded from a stream spawned off ``rng``'s seed: the study's draws do not
+    change.
     """
     start = time.perf_counter()
     prior = prior or BoundedUniformPrior(spec, bound=config.prior_bound)
@@ -99,8 +105,10 @@ def run_truth(
     )
     user = SimulatedUser(truth, spec, config.user, rng)
     data = AnswerData(spec)
+    tracker = _evidence_tracker(config, spec, rng)
     posterior = sampler.update(data)
     rows = [_row(truth_index, 0, posterior, truth, spec, float("nan"), 0.0, 0.0, -1)]
+    rows[0] |= _evidence_columns(tracker, data, posterior)
     rows[0] |= {"target": "", "mode_jumps": 0, "elapsed_seconds": time.perf_counter() - start}
     asked: list[int] = []
     for it in range(1, config.queries + 1):
@@ -116,6 +124,7 @@ def run_truth(
         )
         row["target"] = selector.last_target
         row["mode_jumps"] = int(posterior.diagnostics.extra.get("jumps", 0))
+        row |= _evidence_columns(tracker, data, posterior)
         row["elapsed_seconds"] = time.perf_counter() - start
         rows.append(row)
         if progress is not None:
@@ -123,6 +132,32 @@ def run_truth(
     if finished is not None:
         finished(truth_index, posterior, asked)
     return rows
+
+
+def _evidence_tracker(
+    config: ExperimentConfig, spec: ModelSpec, rng: np.random.Generator
+) -> EvidenceTracker | None:
+    if not config.evidence:
+        return None
+    seed = rng.bit_generator.seed_seq.spawn(1)[0]  # spawning does not advance rng
+    return EvidenceTracker(
+        spec,
+        prior_bound=config.prior_bound,
+        samples=config.samples,
+        seed=seed,
+        mode_jumps=bool(config.sampler_options.get("mode_jumps", False)),
+    )
+
+
+def _evidence_columns(
+    tracker: EvidenceTracker | None, data: AnswerData, posterior: Posterior
+) -> dict:
+    if tracker is None:
+        return {}
+    t0 = time.perf_counter()
+    log_z = posterior.diagnostics.extra.get("log_evidence")
+    evidence = tracker.update(data, float("nan") if log_z is None else log_z)
+    return evidence.as_dict() | {"evidence_seconds": time.perf_counter() - t0}
 
 
 def _row(

@@ -88,6 +88,8 @@ def log_likelihood_per_query(theta: Array, data: AnswerData) -> Array:
         return np.zeros((0, theta.shape[0]))
     if spec.rows_equal:
         return _log_lik_factorised(theta, data)
+    if np.array_equal(spec.G, np.eye(spec.modes)):
+        return _log_lik_static(theta, data)
     w, alpha = unpack(theta, spec.modes, spec.features)
     beta, bias = mode_utilities(alpha), mode_biases(theta, spec)
     Q, M = len(data), theta.shape[0]
@@ -101,6 +103,17 @@ def log_likelihood_per_query(theta: Array, data: AnswerData) -> Array:
         total += np.log(norm[..., 0])
         f = f / norm
     return total
+
+
+def _log_lik_static(theta: Array, data: AnswerData) -> Array:
+    """G = identity: the mode drawn at q0 (from ``spec.initial``) answers every sub-query, so
+    P = Σ_j π_j Π_i σ(w_j·Δ_i), a static mixture (α and the bias do not enter)."""
+    spec = data.spec
+    w, _ = unpack(theta, spec.modes, spec.features)
+    x = np.einsum("qsd,mkd->qsmk", data.delta, w)
+    per_mode = -np.logaddexp(0.0, -x).sum(axis=1)  # log Π_i σ(w_j·Δ_i), (Q, M, k)
+    top = per_mode.max(axis=-1, keepdims=True)
+    return top[..., 0] + np.log(np.exp(per_mode - top) @ spec.initial)
 
 
 def _log_lik_factorised(theta: Array, data: AnswerData) -> Array:

@@ -94,6 +94,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "issue 15's mode-jump default)",
     )
     p.add_argument(
+        "--evidence",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="write log_evidence, log_bf_one_mode and log_bf_no_switch every iteration: an "
+        "SMC of the one-mode and of the no-switching model advances beside the study's "
+        "(about twice the sampler update time, +50-60 % wall time at k = 2, d = 5; "
+        "docs/experiments/evidence.md); --no-evidence to skip",
+    )
+    p.add_argument(
         "--target",
         choices=TARGETS,
         default="all",
@@ -258,6 +267,7 @@ def simulate(args: argparse.Namespace) -> int:
         sampler_options={"mode_jumps": True} if args.mode_jumps else {},
         targeting=targeting,
         prior_bound=args.prior_bound,
+        evidence=args.evidence,
     )
     start = time.perf_counter()
     progress = None if args.quiet else _progress(config, start)
@@ -294,6 +304,7 @@ def simulate(args: argparse.Namespace) -> int:
         "naming_weight": args.naming_weight,
         "naming_concentration": args.naming_concentration,
         "prior_bound": args.prior_bound,
+        "evidence": int(args.evidence),
     }
     out: Path = args.out
     report.write_csv(out / "results.csv", rows, extra)
