@@ -1,0 +1,121 @@
+"""SMC log evidence against brute force: quadrature over the prior (k = 1) and large
+importance-sampling references with their own Monte Carlo error (k = 2)."""
+
+import numpy as np
+import pytest
+from scipy import integrate
+from scipy.special import logsumexp
+
+from app.core.evidence import evidence_models, with_spec
+from app.core.likelihood import AnswerData, log_likelihood
+from app.core.model import ModelSpec, answer_index, answer_probabilities, pack
+from app.core.priors import BoundedUniformPrior
+from app.core.samplers import SequentialMonteCarlo
+from app.core.users import SimulatedUser
+
+BOUND = 3.0
+
+
+def answers_of(spec, truth, n, seed, scale=2.0):
+    rng = np.random.default_rng(seed)
+    features = rng.uniform(-scale, scale, size=(n, spec.n_nodes, spec.features))
+    user = SimulatedUser(truth, spec, "noisy", rng)
+    return AnswerData(spec).append(features, np.array([user.answer(q) for q in features]))
+
+
+def smc_runs(spec, data, seeds, particles=2000, jumps=True):
+    """log evidence of independent SMC runs, and their mean and standard error."""
+    prior = BoundedUniformPrior(spec, bound=BOUND)
+    out = []
+    for seed in seeds:
+        smc = SequentialMonteCarlo(
+            prior, n_particles=particles, mode_jumps=jumps, rng=np.random.default_rng(seed)
+        )
+        smc.update(data)
+        out.append(smc.log_evidence)
+    out = np.array(out)
+    return out, out.mean(), out.std(ddof=1) / np.sqrt(out.size)
+
+
+def importance_reference(spec, data, draws=400_000, seed=5):
+    """log p(D) from prior draws, and its standard error (delta method on the mean weight)."""
+    theta = BoundedUniformPrior(spec, bound=BOUND).sample(np.random.default_rng(seed), draws)
+    ll = np.concatenate([log_likelihood(c, data) for c in np.array_split(theta, 8)])
+    w = np.exp(ll - ll.max())
+    return float(logsumexp(ll) - np.log(draws)), float(w.std() / w.mean() / np.sqrt(draws))
+
+
+def assert_close(runs, mean, se, ref, ref_se=0.0):
+    assert np.all(np.abs(runs - ref) < 0.25), (runs, ref)  # every single run is near
+    assert abs(mean - ref) < 0.1, (mean, ref)
+    assert abs(mean - ref) < 4 * np.hypot(se, ref_se) + 0.02, (mean, se, ref, ref_se)
+
+
+def test_one_mode_one_feature_matches_quadrature():
+    spec = ModelSpec.create(1, 1, 2)
+    data = answers_of(spec, np.array([1.5]), 25, seed=1)
+
+    def lik(w):
+        return np.exp(log_likelihood(np.array([[w]]), data)[0])
+
+    ref = np.log(integrate.quad(lik, -BOUND, BOUND, epsabs=0, epsrel=1e-10, limit=200)[0])
+    ref -= np.log(2 * BOUND)
+    assert_close(*smc_runs(spec, data, range(6)), ref)
+
+
+def test_one_mode_two_features_matches_polar_quadrature():
+    spec = ModelSpec.create(1, 2, 2)
+    data = answers_of(spec, np.array([1.2, -0.8]), 25, seed=2)
+    r, wr = np.polynomial.legendre.leggauss(200)
+    r, wr = BOUND * (r + 1) / 2, wr * BOUND / 2
+    phi = np.linspace(0, 2 * np.pi, 400, endpoint=False)  # periodic: the trapezoid is spectral
+    R, PHI = np.meshgrid(r, phi, indexing="ij")
+    theta = np.stack([R * np.cos(PHI), R * np.sin(PHI)], axis=-1).reshape(-1, 2)
+    ll = log_likelihood(theta, data).reshape(R.shape)
+    weights = (wr * r)[:, None] * (2 * np.pi / phi.size)
+    ref = logsumexp(ll, b=weights) - np.log(np.pi * BOUND**2)
+    assert_close(*smc_runs(spec, data, range(6)), ref)
+
+
+@pytest.mark.parametrize("model", ["study", "no_switch"])
+def test_two_modes_match_a_large_importance_sampling_reference(model):
+    study = ModelSpec.create(2, 2, 2)
+    spec = study if model == "study" else evidence_models(study)["no_switch"]
+    truth = pack(np.array([[[1.4, 0.3], [-0.9, 1.0]]]), np.array([[[1.2, -0.6]]]))[0]
+    data = with_spec(answers_of(study, truth, 15, seed=3), spec)
+    ref, ref_se = importance_reference(spec, data)
+    assert ref_se < 0.02  # the reference itself is good to a few hundredths of a nat
+    assert_close(*smc_runs(spec, data, range(6)), ref, ref_se)
+
+
+def test_evidence_is_zero_before_any_answer_and_adds_up_over_updates():
+    spec = ModelSpec.create(2, 2, 2)
+    truth = pack(np.array([[[1.0, 0.0], [0.0, 1.0]]]), np.array([[[1.0, 0.0]]]))[0]
+    data = answers_of(spec, truth, 8, seed=4)
+    prior = BoundedUniformPrior(spec, bound=BOUND)
+    one = SequentialMonteCarlo(prior, n_particles=400, rng=np.random.default_rng(9))
+    one.update(AnswerData(spec))
+    assert one.log_evidence == 0.0
+    steps = SequentialMonteCarlo(prior, n_particles=400, rng=np.random.default_rng(9))
+    for q in range(1, 9):
+        steps.update(data.subset(slice(0, q)))
+    one.update(data)
+    assert one.log_evidence == steps.log_evidence
+    np.testing.assert_array_equal(one.population_log_evidence, steps.population_log_evidence)
+    assert one.posterior().diagnostics.extra["log_evidence"] == one.log_evidence
+    z = np.exp(one.population_log_evidence)
+    assert one.log_evidence == pytest.approx(np.log(z.mean()))
+    assert one.log_evidence < 0  # answers of a finite user are never certain
+
+
+def test_the_static_mixture_fast_path_is_the_tree_recursion():
+    spec = evidence_models(ModelSpec.create(3, 2, 3))["no_switch"]
+    assert np.array_equal(spec.G, np.eye(3))
+    rng = np.random.default_rng(0)
+    features = rng.uniform(-2, 2, size=(6, spec.n_nodes, 2))
+    answers = rng.integers(0, 2, size=(6, 3))
+    data = AnswerData(spec).append(features, answers)
+    theta = BoundedUniformPrior(spec, bound=BOUND).sample(rng, 30)
+    probs = answer_probabilities(features, theta, spec)
+    ref = np.log(probs[np.arange(6)[:, None], np.arange(30), answer_index(answers)[:, None]])
+    np.testing.assert_allclose(log_likelihood(theta, data), ref.sum(axis=0), rtol=1e-12)
