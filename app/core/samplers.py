@@ -12,11 +12,12 @@ Two samplers share one interface, ``update(data) -> Posterior``:
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import logsumexp
+from scipy.special import gammaln, logsumexp
 
 from app.core.convergence import (
     Diagnostics,
@@ -27,7 +28,7 @@ from app.core.convergence import (
 )
 from app.core.likelihood import AnswerData, log_likelihood, log_likelihood_per_query
 from app.core.model import Array, ModelSpec
-from app.core.priors import Prior
+from app.core.priors import BoundedUniformPrior, GaussianPrior, Prior
 
 
 @dataclass
@@ -73,6 +74,12 @@ class MetropolisHastings:
     ``warm_start``, from the previous call's last states), adapts each chain's step size during
     ``burn_in`` towards ``target_acceptance`` (Robbins-Monro on the log step), then keeps every
     ``thin``-th state until ``n_samples`` samples are collected.
+
+    After sampling, the log evidence of ``data`` is estimated by defensive importance sampling
+    (:func:`importance_log_evidence`, ``evidence_draws`` draws; 0 turns it off) on a
+    generator spawned from ``rng``'s seed, so the chains' draws do not depend on it; it is
+    reported as ``diagnostics.extra["log_evidence"]`` (and its standard error
+    ``"log_evidence_se"``), as the SMC reports its own.
     """
 
     name = "mh"
@@ -88,6 +95,7 @@ class MetropolisHastings:
         step: float = 0.15,
         target_acceptance: float = 0.3,
         warm_start: bool = False,
+        evidence_draws: int | None = None,
         rng: np.random.Generator,
     ) -> None:
         if n_samples % chains:
@@ -95,6 +103,7 @@ class MetropolisHastings:
         self.prior, self.rng = prior, rng
         self.n_samples, self.chains, self.burn_in, self.thin = n_samples, chains, burn_in, thin
         self.step, self.target, self.warm_start = step, target_acceptance, warm_start
+        self.evidence_draws = 4 * n_samples if evidence_draws is None else int(evidence_draws)
         self._state: Array | None = None
 
     def update(self, data: AnswerData) -> Posterior:
@@ -120,6 +129,12 @@ class MetropolisHastings:
                     kept[:, j // self.thin] = x
         self._state = x.copy()
         samples = kept.reshape(-1, x.shape[1])
+        log_z, log_z_se = None, None
+        if self.evidence_draws > 0:
+            is_rng = np.random.default_rng(self.rng.bit_generator.seed_seq.spawn(1)[0])
+            log_z, log_z_se = importance_log_evidence(
+                self.prior, data, samples, is_rng, self.evidence_draws
+            )
         diag = Diagnostics(
             sampler=self.name,
             acceptance=accepted / (self.chains * per_chain * self.thin),
@@ -127,7 +142,11 @@ class MetropolisHastings:
             rhat=float(np.max(split_rhat(kept))),
             steps=total_steps,
             seconds=time.perf_counter() - t0,
-            extra={"step_median": float(np.median(np.exp(log_step)))},
+            extra={
+                "step_median": float(np.median(np.exp(log_step))),
+                "log_evidence": log_z,
+                "log_evidence_se": log_z_se,
+            },
         )
         weights = np.full(samples.shape[0], 1.0 / samples.shape[0])
         return Posterior(samples, weights, diag)
@@ -136,6 +155,78 @@ class MetropolisHastings:
         if self.warm_start and self._state is not None:
             return self._state.copy()
         return self.prior.sample(self.rng, self.chains)
+
+
+def log_prior_normaliser(prior: Prior, rng: np.random.Generator, draws: int = 20_000) -> float:
+    """log ∫ exp(prior.log_prob(θ)) dθ, so that ``log_prob − this`` is a normalised density.
+
+    Exact for :class:`BoundedUniformPrior` (the volume of its support: k balls for w, k − 1 for
+    α with the label order keeping 1 / (2^(k−1) (k−1)!) of them, the biases' box); for a
+    :class:`GaussianPrior` the Gaussian's normaliser plus the log share of its mass inside the
+    support, estimated from ``draws`` draws of ``rng``.
+    """
+    spec = prior.spec
+    k, d = spec.modes, spec.features
+    if isinstance(prior, BoundedUniformPrior):
+        log_ball = 0.5 * d * math.log(math.pi) + d * math.log(prior.bound) - gammaln(d / 2 + 1)
+        order = (k - 1) * math.log(2.0) + gammaln(k)
+        box = spec.n_bias * math.log(2.0 * prior.bias_bound)
+        return float((2 * k - 1) * log_ball - order + box)
+    if isinstance(prior, GaussianPrior):
+        P = prior.mean.size
+        log_det = 2.0 * np.sum(np.log(np.diag(prior._chol)))
+        z = prior.mean + rng.standard_normal((draws, P)) @ prior._chol.T
+        inside = np.mean(np.isfinite(prior.log_prob(z)))
+        return float(0.5 * P * math.log(2 * math.pi) + 0.5 * log_det + math.log(inside))
+    raise TypeError(f"no normaliser known for a prior of type {type(prior).__name__}")
+
+
+def importance_log_evidence(
+    prior: Prior,
+    data: AnswerData,
+    samples: Array,
+    rng: np.random.Generator,
+    draws: int,
+    *,
+    prior_share: float = 0.3,
+    dof: float = 4.0,
+) -> tuple[float, float]:
+    """Defensive importance-sampling estimate of log p(D) and its standard error (nats).
+
+    The proposal q = ``prior_share``·prior + (1 − ``prior_share``)·t, a multivariate t (``dof``
+    degrees of freedom) with the mean and 1.5 × the covariance of the posterior ``samples``
+    (M, P); draws are taken from both components in those shares and weighted by the mixture
+    (the balance heuristic), p(D) ≈ mean prior(θ)·p(D | θ) / q(θ). The prior share bounds
+    every weight by p(D | θ) / ``prior_share``, so the estimate stays finite where the t
+    misses part of the posterior.
+    """
+    samples = np.asarray(samples, dtype=float)
+    P = samples.shape[1]
+    n_prior = max(1, int(round(prior_share * draws)))
+    n_t = draws - n_prior
+    mean = samples.mean(axis=0)
+    cov = 1.5 * np.cov(samples, rowvar=False) + 1e-9 * np.eye(P)
+    chol = np.linalg.cholesky(cov)
+    z = rng.standard_normal((n_t, P))
+    u = rng.chisquare(dof, size=(n_t, 1)) / dof
+    theta = np.concatenate([prior.sample(rng, n_prior), mean + (z @ chol.T) / np.sqrt(u)])
+    log_prior = prior.log_prob(theta) - log_prior_normaliser(prior, rng)
+    y = np.linalg.solve(chol, (theta - mean).T)
+    maha = np.sum(y * y, axis=0)
+    log_t = (
+        gammaln((dof + P) / 2)
+        - gammaln(dof / 2)
+        - 0.5 * P * math.log(dof * math.pi)
+        - np.sum(np.log(np.diag(chol)))
+        - 0.5 * (dof + P) * np.log1p(maha / dof)
+    )
+    log_q = np.logaddexp(math.log(prior_share) + log_prior, math.log1p(-prior_share) + log_t)
+    ok = np.isfinite(log_prior)
+    log_w = np.full(draws, -np.inf)
+    log_w[ok] = log_prior[ok] + log_likelihood(theta[ok], data) - log_q[ok]
+    log_z = float(logsumexp(log_w) - math.log(draws))
+    w = np.exp(log_w - log_w.max())
+    return log_z, float(w.std() / w.mean() / math.sqrt(draws))
 
 
 class SequentialMonteCarlo:

@@ -1,4 +1,4 @@
-"""SMC log evidence against brute force: quadrature over the prior (k = 1) and large
+"""SMC and MH log evidence against brute force: quadrature over the prior (k = 1) and large
 importance-sampling references with their own Monte Carlo error (k = 2)."""
 
 import numpy as np
@@ -9,8 +9,8 @@ from scipy.special import logsumexp
 from app.core.evidence import evidence_models, with_spec
 from app.core.likelihood import AnswerData, log_likelihood
 from app.core.model import ModelSpec, answer_index, answer_probabilities, pack
-from app.core.priors import BoundedUniformPrior
-from app.core.samplers import SequentialMonteCarlo
+from app.core.priors import BoundedUniformPrior, GaussianPrior
+from app.core.samplers import MetropolisHastings, SequentialMonteCarlo, log_prior_normaliser
 from app.core.users import SimulatedUser
 
 BOUND = 3.0
@@ -119,3 +119,69 @@ def test_the_static_mixture_fast_path_is_the_tree_recursion():
     probs = answer_probabilities(features, theta, spec)
     ref = np.log(probs[np.arange(6)[:, None], np.arange(30), answer_index(answers)[:, None]])
     np.testing.assert_allclose(log_likelihood(theta, data), ref.sum(axis=0), rtol=1e-12)
+
+
+def mh(spec, seed, **options):
+    prior = BoundedUniformPrior(spec, bound=BOUND)
+    return MetropolisHastings(
+        prior,
+        n_samples=2000,
+        chains=50,
+        burn_in=500,
+        thin=10,
+        step=0.3,
+        rng=np.random.default_rng(seed),
+        **options,
+    )
+
+
+def test_the_mh_importance_estimate_matches_the_references():
+    one = ModelSpec.create(1, 1, 2)
+    data = answers_of(one, np.array([1.5]), 25, seed=1)
+    lik = lambda w: np.exp(log_likelihood(np.array([[w]]), data)[0])  # noqa: E731
+    quad = np.log(integrate.quad(lik, -BOUND, BOUND, epsabs=0, epsrel=1e-10, limit=200)[0])
+    two = ModelSpec.create(2, 2, 2)
+    truth = pack(np.array([[[1.4, 0.3], [-0.9, 1.0]]]), np.array([[[1.2, -0.6]]]))[0]
+    data2 = answers_of(two, truth, 15, seed=3)
+    for spec, d, ref, ref_se in (
+        (one, data, quad - np.log(2 * BOUND), 0.0),
+        (two, data2, *importance_reference(two, data2)),
+    ):
+        for seed in range(2):
+            extra = mh(spec, seed).update(d).diagnostics.extra
+            est, se = extra["log_evidence"], extra["log_evidence_se"]
+            assert 0 < se < 0.05
+            assert abs(est - ref) < 0.1 and abs(est - ref) < 4 * np.hypot(se, ref_se) + 0.02
+
+
+def test_the_mh_evidence_draws_do_not_touch_the_chains():
+    spec = ModelSpec.create(2, 2, 2)
+    data = answers_of(spec, np.zeros(6), 5, seed=6)
+    with_is, without = mh(spec, 3), mh(spec, 3, evidence_draws=0)
+    for _ in range(2):  # the second update continues each generator
+        a, b = with_is.update(data), without.update(data)
+        np.testing.assert_array_equal(a.samples, b.samples)
+    assert b.diagnostics.extra["log_evidence"] is None
+
+
+@pytest.mark.parametrize("bias", [False, True])
+def test_the_prior_normaliser_is_the_supports_volume(bias):
+    spec = ModelSpec.create(3 if not bias else 2, 2, 2, mode_bias=bias)
+    prior = BoundedUniformPrior(spec, bound=1.5, bias_bound=2.0)
+    rng = np.random.default_rng(1)
+    half = np.r_[np.full(spec.n_params - spec.n_bias, 1.5), np.full(spec.n_bias, 2.0)]
+    x = rng.uniform(-half, half, size=(2_000_000, spec.n_params))
+    hit = np.isfinite(prior.log_prob(x)).mean()
+    se = np.sqrt(hit * (1 - hit) / x.shape[0]) / hit
+    mc = np.log(hit) + np.sum(np.log(2 * half))
+    assert abs(log_prior_normaliser(prior, rng) - mc) < 4 * se
+
+
+def test_the_gaussian_prior_normaliser_counts_the_mass_inside_the_support():
+    spec = ModelSpec.create(1, 2, 2)
+    rng = np.random.default_rng(2)
+    inside = GaussianPrior(spec, np.zeros(2), 0.01 * np.eye(2), bound=1.0)
+    assert log_prior_normaliser(inside, rng) == pytest.approx(np.log(2 * np.pi * 0.01), abs=1e-9)
+    cut = GaussianPrior(spec, np.zeros(2), np.eye(2), bound=1.0)  # P(||w|| <= 1) = 1 - e^-1/2
+    expected = np.log(2 * np.pi) + np.log(1 - np.exp(-0.5))
+    assert log_prior_normaliser(cut, rng) == pytest.approx(expected, abs=0.02)
