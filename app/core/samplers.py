@@ -157,8 +157,11 @@ class MetropolisHastings:
         return self.prior.sample(self.rng, self.chains)
 
 
-def log_prior_normaliser(prior: Prior, rng: np.random.Generator, draws: int = 20_000) -> float:
-    """log ∫ exp(prior.log_prob(θ)) dθ, so that ``log_prob − this`` is a normalised density.
+def log_prior_normaliser(
+    prior: Prior, rng: np.random.Generator, draws: int = 20_000
+) -> float | None:
+    """log ∫ exp(prior.log_prob(θ)) dθ, so that ``log_prob − this`` is a normalised density
+    (None for a prior of another kind: its evidence is then unknown).
 
     Exact for :class:`BoundedUniformPrior` (the volume of its support: k balls for w, k − 1 for
     α with the label order keeping 1 / (2^(k−1) (k−1)!) of them, the biases' box); for a
@@ -178,7 +181,7 @@ def log_prior_normaliser(prior: Prior, rng: np.random.Generator, draws: int = 20
         z = prior.mean + rng.standard_normal((draws, P)) @ prior._chol.T
         inside = np.mean(np.isfinite(prior.log_prob(z)))
         return float(0.5 * P * math.log(2 * math.pi) + 0.5 * log_det + math.log(inside))
-    raise TypeError(f"no normaliser known for a prior of type {type(prior).__name__}")
+    return None
 
 
 def importance_log_evidence(
@@ -190,8 +193,9 @@ def importance_log_evidence(
     *,
     prior_share: float = 0.3,
     dof: float = 4.0,
-) -> tuple[float, float]:
-    """Defensive importance-sampling estimate of log p(D) and its standard error (nats).
+) -> tuple[float | None, float | None]:
+    """Defensive importance-sampling estimate of log p(D) and its standard error (nats);
+    (None, None) for a prior without a known normaliser (:func:`log_prior_normaliser`).
 
     The proposal q = ``prior_share``·prior + (1 − ``prior_share``)·t, a multivariate t (``dof``
     degrees of freedom) with the mean and 1.5 × the covariance of the posterior ``samples``
@@ -200,6 +204,9 @@ def importance_log_evidence(
     every weight by p(D | θ) / ``prior_share``, so the estimate stays finite where the t
     misses part of the posterior.
     """
+    log_norm = log_prior_normaliser(prior, rng)
+    if log_norm is None:
+        return None, None
     samples = np.asarray(samples, dtype=float)
     P = samples.shape[1]
     n_prior = max(1, int(round(prior_share * draws)))
@@ -210,7 +217,7 @@ def importance_log_evidence(
     z = rng.standard_normal((n_t, P))
     u = rng.chisquare(dof, size=(n_t, 1)) / dof
     theta = np.concatenate([prior.sample(rng, n_prior), mean + (z @ chol.T) / np.sqrt(u)])
-    log_prior = prior.log_prob(theta) - log_prior_normaliser(prior, rng)
+    log_prior = prior.log_prob(theta) - log_norm
     y = np.linalg.solve(chol, (theta - mean).T)
     maha = np.sum(y * y, axis=0)
     log_t = (
