@@ -78,23 +78,31 @@ def checkpoint_stats(rows: list[dict], at: int) -> dict:
 
 
 def plot_shares(curves: dict[str, dict], path: Path, title: str) -> None:
-    """The share of truths favouring switching (min BF > t) over queries, per group."""
+    """The share of truths above 1 and 2.3 over queries, per group: favouring switching
+    (min of both Bayes factors), then each Bayes factor alone."""
     plt = report.plt
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.2), sharey=True)
     styles = {1.0: "-", 2.3: "--"}
     colours = {"one_mode": "tab:blue", "distinct": "tab:red"}
-    for group, c in curves.items():
-        for t, share in c["log_bf_switching"].items():
-            ax.plot(share, styles[t], color=colours[group], label=f"{group}: log BF > {t:g}")
-    ax.axhline(0.05, color="grey", lw=0.8, ls=":")
-    ax.axhline(0.70, color="grey", lw=0.8, ls=":")
-    ax.set_xlabel("queries answered")
-    ax.set_ylabel("share of truths favouring switching")
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=8)
+    names = {
+        "log_bf_switching": "favours switching (min of both)",
+        "log_bf_one_mode": "log BF against one mode",
+        "log_bf_no_switch": "log BF against no switching",
+    }
+    for ax, col in zip(axes, COLUMNS, strict=True):
+        for group, c in curves.items():
+            for t, share in c[col].items():
+                ax.plot(share, styles[t], color=colours[group], label=f"{group}: > {t:g}")
+        ax.axhline(0.05, color="grey", lw=0.8, ls=":")
+        ax.axhline(0.70, color="grey", lw=0.8, ls=":")
+        ax.set_xlabel("queries answered")
+        ax.set_title(names[col], fontsize=9)
+    axes[0].set_ylabel("share of truths")
+    axes[0].set_ylim(-0.02, 1.02)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
@@ -133,7 +141,21 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--groups", default=",".join(GROUPS))
     ap.add_argument("--out", type=Path, default=Path("results/evidence-calibration"))
+    ap.add_argument(
+        "--plot-only", action="store_true", help="redraw share.png from --out's results-*.csv"
+    )
     args = ap.parse_args()
+    title = (
+        f"random features k=2 s=2 d=5, {args.user} users, {args.truths} truths per group, "
+        f"seed {args.seed}"
+    )
+    if args.plot_only:
+        curves = {
+            g: share_curves(report.read_csv(args.out / f"results-{g}.csv"), args.queries)
+            for g in args.groups.split(",")
+        }
+        plot_shares(curves, args.out / "share.png", title)
+        return
     spec = ModelSpec.create(2, 5, 2)
     features = random_feature_database(
         args.database_size, spec, np.random.default_rng([args.seed, 7])
@@ -156,10 +178,6 @@ def main() -> None:
             "share_curve": {c: {f"{t:g}": v for t, v in curves[group][c].items()} for c in COLUMNS},
         }
         print_group(group, summary["groups"][group], at, seconds)
-    title = (
-        f"random features k=2 s=2 d=5, {args.user} users, {args.truths} truths per group, "
-        f"seed {args.seed}"
-    )
     plot_shares(curves, args.out / "share.png", title)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(f"wrote {args.out}/summary.json, share.png, results-*.csv")
