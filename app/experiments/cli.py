@@ -99,8 +99,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=True,
         help="write log_evidence, log_bf_one_mode and log_bf_no_switch every iteration: an "
         "SMC of the one-mode and of the no-switching model advances beside the study's "
-        "(about twice the sampler update time, +50-60 % wall time at k = 2, d = 5; "
-        "docs/experiments/evidence.md); --no-evidence to skip",
+        "(about 2.5x the study sampler's update time, +70 %% wall time at k = 2, d = 5, "
+        "M = 1000 with screened selection; docs/experiments/evidence.md); --no-evidence to skip",
     )
     p.add_argument(
         "--target",
