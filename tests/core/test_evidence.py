@@ -185,3 +185,23 @@ def test_the_gaussian_prior_normaliser_counts_the_mass_inside_the_support():
     cut = GaussianPrior(spec, np.zeros(2), np.eye(2), bound=1.0)  # P(||w|| <= 1) = 1 - e^-1/2
     expected = np.log(2 * np.pi) + np.log(1 - np.exp(-0.5))
     assert log_prior_normaliser(cut, rng) == pytest.approx(expected, abs=0.02)
+
+
+def test_the_mh_evidence_is_unknown_for_a_prior_without_a_normaliser():
+    class HalfLine:  # a prior of another kind (the Prior protocol only): w > 0 on [0, BOUND]
+        def __init__(self, spec):
+            self.spec = spec
+
+        def log_prob(self, theta):
+            return np.where((theta[:, 0] > 0) & (theta[:, 0] < BOUND), 0.0, -np.inf)
+
+        def sample(self, rng, size):
+            return rng.uniform(0, BOUND, size=(size, 1))
+
+    spec = ModelSpec.create(1, 1, 2)
+    prior = HalfLine(spec)
+    assert log_prior_normaliser(prior, np.random.default_rng(0)) is None
+    data = answers_of(spec, np.array([1.0]), 5, seed=8)
+    sampler = MetropolisHastings(prior, n_samples=200, chains=20, rng=np.random.default_rng(1))
+    extra = sampler.update(data).diagnostics.extra
+    assert extra["log_evidence"] is None and extra["log_evidence_se"] is None
