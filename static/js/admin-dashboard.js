@@ -211,13 +211,14 @@
   function rTable(result, parent) {
     const table = el("table", { class: "data-table r-table" }, parent);
     const head = el("tr", {}, el("thead", {}, table));
-    for (const h of ["queries", "participants", ...result.labels.map((l) => `r ${l}`)]) el("th", {}, head, h);
+    for (const h of ["queries", "participants", ...result.labels.map((l) => `r ${l}`), "naming certainty"]) el("th", {}, head, h);
     const body = el("tbody", {}, table);
     for (const row of result.mean_r) {
       const tr = el("tr", {}, body);
       el("td", {}, tr, row.iteration);
       el("td", {}, tr, row.participants);
       for (const l of result.labels) el("td", {}, tr, Number(row[`r_${l}`]).toFixed(3));
+      el("td", {}, tr, row.naming_certainty == null ? "–" : Number(row.naming_certainty).toFixed(2));
     }
     const t = result.timing;
     if (t && t.n) {

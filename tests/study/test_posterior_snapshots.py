@@ -19,8 +19,10 @@ from hypothesis.extra import numpy as hnp
 
 from app.core.convergence import Diagnostics
 from app.core.model import unpack
+from app.core.naming import relabel_samples
 from app.core.priors import BoundedUniformPrior, GaussianPrior
 from app.core.samplers import Posterior
+from app.core.users import draw_ground_truth
 from app.driving.querydb import QueryDatabase
 from app.study import seeds
 from app.study.config import StudyConfig
@@ -75,8 +77,8 @@ def test_samples_of_reads_a_row_a_stored_snapshot_and_a_mapping_alike(world) -> 
         samples, weights = snapshots.samples_of(each)
         np.testing.assert_array_equal(samples, expected[0])
         np.testing.assert_array_equal(weights, expected[1])
-    np.testing.assert_allclose(
-        snapshots.weighted_mean(stored), expected[1] @ expected[0].astype(float), rtol=1e-12
+    np.testing.assert_array_equal(
+        snapshots.named(stored, world[0]).samples, snapshots.named(row, world[0]).samples
     )
 
 
@@ -157,7 +159,7 @@ def test_a_sampler_stored_as_json_continues_bit_for_bit(world) -> None:  # noqa:
 )
 def test_encoding_keeps_any_samples_and_weights_exactly(samples, data) -> None:  # noqa: ANN001
     """Whatever the posterior, its stored bytes decode to float32 samples and float64 weights
-    of its shape, the weighted mean being the mean of what a reader decodes."""
+    of its shape."""
     m = samples.shape[0]
     raw = data.draw(hnp.arrays(np.float64, m, elements=st.floats(0.01, 10.0)))
     weights = raw / raw.sum()
@@ -168,9 +170,6 @@ def test_encoding_keeps_any_samples_and_weights_exactly(samples, data) -> None: 
     assert got_samples.shape == samples.shape and (row.n_samples, row.n_params) == samples.shape
     np.testing.assert_array_equal(got_samples, samples.astype("<f4"))
     np.testing.assert_array_equal(got_weights, weights)
-    np.testing.assert_allclose(
-        snapshots.weighted_mean(row), weights @ samples.astype("<f4").astype(float)
-    )
 
 
 # --- posterior: seeds, priors, recomputation -------------------------------------------------
@@ -294,10 +293,40 @@ def test_advance_refuses_data_shorter_than_what_the_sampler_saw(world) -> None: 
 
 
 def test_mean_reward_weights_are_the_posterior_mean_of_each_modes_w(world) -> None:  # noqa: ANN001
-    spec, db = world
-    row = snapshots.encode(*post.recompute(spec, db, 8, M, ANSWERS), 3)
+    """ŵ_j is the posterior mean of w_j of the samples in the reported naming: for a
+    posterior in one naming the plain weighted mean, as before issue 29."""
+    spec, _ = world
+    rng = np.random.default_rng(8)
+    truth = draw_ground_truth(spec, rng)
+    samples = truth + 0.02 * rng.standard_normal((M, spec.n_params))
+    raw = rng.uniform(0.5, 1.5, M)
+    row = _stored(samples, raw / raw.sum())
     w_hat = post.mean_reward_weights(spec, row)
     assert w_hat.shape == (spec.modes, spec.features)
-    samples, weights = snapshots.samples_of(row)
-    w, _ = unpack(samples.astype(float), spec.modes, spec.features)
-    np.testing.assert_allclose(w_hat, np.einsum("m,mkd->kd", weights, w), rtol=1e-10)
+    stored, weights = snapshots.samples_of(row)
+    w, _ = unpack(stored.astype(float), spec.modes, spec.features)
+    np.testing.assert_allclose(w_hat, np.einsum("m,mkd->kd", weights, w), rtol=1e-12)
+    assert snapshots.named(row, spec).certainty == 1.0
+
+
+def _stored(samples: np.ndarray, weights: np.ndarray) -> SnapshotRow:
+    """The snapshot row of a posterior of these samples and weights."""
+    diag = Diagnostics("smc", 0.5, 1.0, 1.0, 1, 0.0, {})
+    return snapshots.encode(post.new_sampler(_SPEC, 0, 4), Posterior(samples, weights, diag), 3)
+
+
+def test_mean_reward_weights_of_two_namings_are_the_modes_not_a_blend(world) -> None:  # noqa: ANN001
+    """A posterior holding the same modes under both namings (60 % / 40 %): ŵ_j is the truth's
+    w_j up to the noise, the plain mean a blend of w_1 and w_2."""
+    spec, _ = world
+    rng = np.random.default_rng(9)
+    truth = draw_ground_truth(spec, rng)
+    samples = truth + 0.02 * rng.standard_normal((M, spec.n_params))
+    samples[24:] = relabel_samples(samples[24:], spec, (1, 0))
+    row = _stored(samples, np.full(M, 1 / M))
+    w_true, _ = unpack(truth[None], spec.modes, spec.features)
+    w_plain, _ = unpack(samples.mean(axis=0)[None], spec.modes, spec.features)
+    w_hat = post.mean_reward_weights(spec, row)
+    np.testing.assert_allclose(w_hat, w_true[0], atol=0.02)
+    assert np.linalg.norm(w_plain[0, 0] - w_true[0, 0]) > 0.1
+    assert snapshots.named(row, spec).certainty == pytest.approx(0.6)

@@ -8,6 +8,7 @@ import pytest
 from sqlalchemy import select
 
 from app.study import studies
+from app.study.config import participant_config
 from app.study.db import make_sessionmaker
 from app.study.learning import snapshots
 from app.study.learning.runtime import LearningRuntime
@@ -58,9 +59,11 @@ def test_participant_detail_shows_every_posterior_and_the_ratings(finished):
             PosteriorSnapshot.iteration == N_QUERIES,
         )
     ).one()
-    mean = snapshots.weighted_mean(last)
+    spec = participant_config(participant).model_spec()
+    named = snapshots.named(last, spec)  # the modes in the reported naming
     w1 = detail["posterior_means"][-1]["w1"]
-    assert np.allclose(w1, np.round(mean[: len(w1)], 4))
+    assert np.allclose(w1, np.round(named.mean()[: len(w1)], 4))
+    assert detail["naming_certainty"][-1] == {"iteration": N_QUERIES, "certainty": named.certainty}
     early = dashboard.participant_detail(
         session=session, participant=participant, resources=resources, iteration=0
     )

@@ -115,7 +115,9 @@ def test_prior_from_earlier_participants(env, query_db_path) -> None:  # noqa: A
     start = client.get(
         f"/api/v1/admin/participants/{newcomer.id}/posterior?iteration=0", headers=ADMIN
     ).json()
-    mean, fitted = np.asarray(start["mean"]), np.asarray(prior["mean"])
+    # the draws as stored (the API's "mean" is of the modes in the reported naming)
+    mean = np.asarray(start["weights"]) @ np.asarray(start["samples"])
+    fitted = np.asarray(prior["mean"])
     se = np.sqrt(np.diag(np.asarray(prior["cov"])) / 200)  # of a mean of 200 draws
     assert np.all(np.abs(mean - fitted) < 5 * se + 0.02)  # drawn from the fitted Gaussian
     assert np.abs(fitted / se).max() > 8  # and that is not the uniform prior's mean ~0

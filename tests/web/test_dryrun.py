@@ -10,8 +10,11 @@ import time
 import numpy as np
 import pytest
 
+from app.core.metrics import alignment
 from app.core.model import ModelSpec, transition_prior
+from app.core.naming import reported_naming
 from app.core.users import SimulatedUser
+from app.study.config import StudyConfig
 from app.study.models import Participant as ParticipantRow
 from app.web.dryrun.client import ApiError, in_process_client
 from app.web.dryrun.jobs import SERVER_RESTARTED, STALE_AFTER_S, jobs_of
@@ -65,6 +68,28 @@ def test_given_truths_and_early_stop(env) -> None:  # noqa: ANN001
         dry_run(env, n=2, truths=[truth])
     with pytest.raises(ApiError, match="403"):
         run_dry_run(env.client(), slug=SLUG, admin_token="wrong", n=1, rng=np.random.default_rng(0))
+
+
+def test_dry_run_r_is_of_the_modes_in_the_reported_naming(env) -> None:  # noqa: ANN001
+    """r of every row is eq. 12 of the server's posterior with its modes in the one naming the
+    study reports, and the row's naming certainty the server's own (the posterior API's)."""
+    truth = np.random.default_rng(3).uniform(-0.5, 0.5, 15)
+    truth[10] = 0.3  # α1[0] > 0: the truth in the label order the names follow
+    report = dry_run(env, queries=2, truths=[truth], user="noisy")
+    spec = StudyConfig.from_json(
+        env.client().get(f"/api/v1/admin/studies/{SLUG}", headers=ADMIN).json()["config"]
+    ).model_spec()
+    pid = report.participant_ids[0]
+    for row in report.rows:
+        url = f"/api/v1/admin/participants/{pid}/posterior"
+        data = env.client().get(url, params={"iteration": row["iteration"]}, headers=ADMIN).json()
+        named = reported_naming(np.asarray(data["samples"]), np.asarray(data["weights"]), spec)
+        r = alignment(named.samples, truth, spec, named.weights)
+        assert {k: row[f"r_{k}"] for k in r} == pytest.approx(r)
+        assert row["naming_certainty"] == pytest.approx(data["naming_certainty"], abs=1e-12)
+    last = report.mean_r()[-1]
+    assert last["naming_certainty"] == report.rows[-1]["naming_certainty"]
+    assert "naming certainty" in report.table().splitlines()[0]
 
 
 def test_dry_run_job_through_the_api(env) -> None:  # noqa: ANN001

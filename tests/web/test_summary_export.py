@@ -8,7 +8,6 @@ import csv
 import io
 import json
 
-import numpy as np
 import pytest
 from sqlalchemy import select
 
@@ -74,18 +73,16 @@ def test_the_summary_has_one_row_per_participant_with_the_final_posterior(env, s
                 PosteriorSnapshot.iteration == config.n_queries,
             )
         ).one()
-        samples, weights = snapshots.samples_of(snap)
+        named = snapshots.named(snap, config.model_spec())  # the modes in the reported naming
         ratings = session.execute(
             select(Rating.variant, Rating.value)
             .join(RatingItem)
             .where(RatingItem.participant_id == study["done"].id)
         ).all()
-    x = samples.astype(float)
-    mean = weights @ x
-    sd = np.sqrt(weights @ (x - mean) ** 2)
     assert row["posterior_iteration"] == config.n_queries
-    assert [row[f"mean_{n}"] for n in names] == pytest.approx(mean.tolist())
-    assert [row[f"sd_{n}"] for n in names] == pytest.approx(sd.tolist())
+    assert [row[f"mean_{n}"] for n in names] == pytest.approx(named.mean().tolist())
+    assert [row[f"sd_{n}"] for n in names] == pytest.approx(named.sd().tolist())
+    assert row["naming_certainty"] == named.certainty
     assert "mean_w1[road_boundary]" in row and "sd_alpha1[heading]" in row
     for variant, value in ratings:
         assert row[f"rating_mean_{variant}"] == value == 6

@@ -113,6 +113,8 @@ def advance(
 
 
 def mean_reward_weights(spec: ModelSpec, row: snapshots.SnapshotRow) -> np.ndarray:
-    """Posterior means ŵ_j of every mode's reward weights, (k, d)."""
-    w, _ = unpack(snapshots.weighted_mean(row)[None], spec.modes, spec.features)
+    """Posterior means ŵ_j of every mode's reward weights, (k, d), in the one naming the
+    product reports (``snapshots.named``): ŵ_1 … ŵ_k are the learned modes, not blends of
+    them when the posterior holds several namings."""
+    w, _ = unpack(snapshots.named(row, spec).mean()[None], spec.modes, spec.features)
     return w[0]

@@ -3,7 +3,8 @@
 ``samples`` (M×P float32) and ``weights`` (M float64) are raw little-endian bytes;
 ``state_arrays`` is an ``.npz`` of the SMC's float64 particles, log-weights and
 log-likelihoods, ``state`` the rest of the sampler state (scale, seen, RNG) as JSON. Every
-reader (learning, admin, dashboard, exports, analysis) decodes through ``samples_of``.
+reader (learning, admin, dashboard, exports, analysis) decodes through ``samples_of``, and
+takes every per-mode figure from ``named`` (the modes in the one naming the product reports).
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.core.model import ModelSpec
+from app.core.naming import NamedPosterior, reported_naming
 from app.core.samplers import Posterior, SequentialMonteCarlo
 from app.study.models import PosteriorSnapshot
 
@@ -105,7 +108,11 @@ def samples_of(row: SnapshotRow | PosteriorSnapshot | Mapping) -> tuple[np.ndarr
     return samples, np.frombuffer(_field(row, "weights"), dtype="<f8")
 
 
-def weighted_mean(row: SnapshotRow | PosteriorSnapshot | Mapping) -> np.ndarray:
-    """The posterior mean (P,) of a snapshot, in float64."""
+def named(row: SnapshotRow | PosteriorSnapshot | Mapping, spec: ModelSpec) -> NamedPosterior:
+    """The posterior of a snapshot in the one naming of its modes the product reports
+    (:func:`app.core.naming.reported_naming` of its float64 samples): every per-mode figure a
+    reader shows or uses (``.mean()``, ``.sd()``, the samples of a marginal) comes from it,
+    with ``.certainty``, the posterior weight of that naming. The stored samples stay as the
+    sampler left them."""
     samples, weights = samples_of(row)
-    return weights @ samples.astype(float)
+    return reported_naming(samples.astype(float), weights, spec)

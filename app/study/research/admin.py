@@ -260,7 +260,10 @@ def fit_prior(*, session: Session, config: StudyConfig) -> dict:
     """Fit the jump-start Gaussian prior to the final posteriors named by ``prior_from``.
 
     Each source participant's last snapshot is resampled by its weights (fixed seed, so the
-    prior is reproducible) and the pooled samples give ``GaussianPrior.from_samples``.
+    prior is reproducible) and the pooled samples give ``GaussianPrior.from_samples``. The
+    samples are pooled as stored, in the prior's label order (β_{1,1} > … > β_{k,1}, which the
+    fitted prior keeps as its support), not in the reported naming (``snapshots.named``),
+    whose renamed samples may break that order and be cut off by it.
     """
     spec = config.model_spec()
     sources = _prior_sources(session=session, source=config.prior_from)
@@ -507,7 +510,9 @@ def set_status(*, session: Session, slug: str, action: str) -> Study:
 def participant_posterior(
     *, session: Session, participant_id: str, iteration: int | None = None
 ) -> dict:
-    """The posterior samples after ``iteration`` queries (default: the latest), named."""
+    """The posterior samples and weights after ``iteration`` queries (default: the latest), as
+    stored, with the parameter names; ``mean`` and ``sd`` of the modes in the one naming the
+    product reports (``snapshots.named``) and ``naming_certainty``, its posterior weight."""
     participant = get_participant_or_raise(session=session, participant_id=participant_id)
     if iteration is None:
         iteration = session.scalar(
@@ -524,13 +529,16 @@ def participant_posterior(
         raise NotFoundError(f"participant {participant_id} has no posterior at {iteration}")
     samples, weights = snapshots.samples_of(row)
     spec = config_of(participant.study).for_condition(participant.condition).model_spec()
+    named = snapshots.named(row, spec)
     return {
         "participant_id": participant.id,
         "iteration": row.iteration,
         "parameter_names": spec.parameter_names(),
         "samples": samples.astype(float).tolist(),
         "weights": weights.tolist(),
-        "mean": (weights @ samples.astype(float)).tolist(),
+        "mean": named.mean().tolist(),
+        "sd": named.sd().tolist(),
+        "naming_certainty": named.certainty,
         "diagnostics": row.diagnostics,
         "seconds": row.seconds,
     }

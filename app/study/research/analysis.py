@@ -1,6 +1,7 @@
 """The user-study analysis of the paper's Section VII: pure functions on arrays, and a loader.
 
-- Fig. 5a: ŵ_1 … ŵ_k (final posterior means) of every participant, per feature;
+- Fig. 5a: ŵ_1 … ŵ_k (final posterior means, the modes in the one naming the product reports,
+  with each participant's naming certainty) of every participant, per feature;
 - Fig. 5b: the percentage difference of average reward between ŵ_1 and ŵ_2 per participant;
 - Fig. 6: ratings per trajectory kind (ŵ_1 … ŵ_k, perturbed, random: the paper's four for
   k = 2) with a within-subject test: Friedman across the kinds present, Wilcoxon signed-rank
@@ -24,7 +25,7 @@ from sqlalchemy.orm import Session
 from app.study.cohort import REAL, Cohort, cohort_filter, completion_counts, is_completed
 from app.study.config import config_of, participant_config
 from app.study.learning import posterior as post
-from app.study.learning import snapshot_row
+from app.study.learning import snapshot_row, snapshots
 from app.study.learning.runtime import LearningRuntime
 from app.study.models import Exclusion, Participant, Rating, RatingItem, ShownSubquery, Study
 
@@ -251,15 +252,27 @@ def final_reward_weights(
     *, session: Session, study: Study, participants: list[Participant]
 ) -> tuple[list[str], np.ndarray]:
     """Ids and (n, k, d) ŵ of the participants whose posterior after the last query exists."""
+    ids, weights, _ = final_posteriors(session=session, study=study, participants=participants)
+    return ids, weights
+
+
+def final_posteriors(
+    *, session: Session, study: Study, participants: list[Participant]
+) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """Ids, (n, k, d) ŵ and (n,) naming certainty of the participants whose posterior after
+    the last query exists: ŵ_j in the one naming the product reports
+    (``posterior.mean_reward_weights``), the certainty that naming's posterior weight."""
     spec = config_of(study).model_spec()
-    ids, weights = [], []
+    ids, weights, certainty = [], [], []
     for p in participants:
         n_queries = participant_config(p).n_queries
         row = snapshot_row(session=session, participant_id=p.id, iteration=n_queries)
         if row is not None:
             ids.append(p.id)
             weights.append(post.mean_reward_weights(spec, row))
-    return ids, np.array(weights).reshape(len(ids), spec.modes, spec.features)
+            certainty.append(snapshots.named(row, spec).certainty)
+    w = np.array(weights).reshape(len(ids), spec.modes, spec.features)
+    return ids, w, np.array(certainty, dtype=float)
 
 
 def rating_rows(*, session: Session, participants: list[Participant]) -> list[tuple]:
@@ -288,7 +301,7 @@ def study_analysis(
     config = config_of(study)
     cohort = cohort_of(include_simulated, cohort)
     people = study_participants(session=session, study=study, cohort=cohort)
-    ids, w = final_reward_weights(session=session, study=study, participants=people)
+    ids, w, certainty = final_posteriors(session=session, study=study, participants=people)
     names = list(resources.query_db(config).feature_names)
     weights = {
         f"ŵ{j + 1}": [box_summary(w[:, j, i]) if len(ids) else None for i in range(len(names))]
@@ -316,6 +329,11 @@ def study_analysis(
             {"participant": labels[pid], "id": pid, "value": v}
             for pid, v in zip(ids, pct, strict=False)
         ],
+        "naming_certainty": [
+            {"participant": labels[pid], "id": pid, "value": float(c)}
+            for pid, c in zip(ids, certainty, strict=True)
+        ],
+        "median_naming_certainty": _median([float(c) for c in certainty]),
         "ratings": ratings,
         "pooled_ratings": rating_analysis(rows, config.modes, pooled=True)
         if config.modes > 2
@@ -327,6 +345,7 @@ def study_analysis(
             rows=rows,
             kinds=tuple(ratings["kinds"]),
             weights=dict(zip(ids, w.tolist(), strict=True)),
+            certainty=dict(zip(ids, certainty.tolist(), strict=True)),
         ),
     }
 
@@ -339,10 +358,13 @@ def condition_results(
     rows: list[tuple[str, str, float]],
     kinds: tuple[str, ...],
     weights: dict[str, list],
+    certainty: dict[str, float] | None = None,
 ) -> list[dict]:
     """Per between-subject condition (the configured ones, then any other stored; no
     conditions: one group "(none)"): participants, completed, with a final posterior, the
-    mean ŵ_j, ratings per kind (participant means, complete cases) and the median times."""
+    mean ŵ_j and the median naming certainty (``certainty``: per participant), ratings per
+    kind (participant means, complete cases) and the median times."""
+    certainty = certainty or {}
     names = conditions + sorted({p.condition or "" for p in people} - set(conditions))
     excluded = excluded_ids(session, [p.id for p in people])
     out = []
@@ -365,6 +387,9 @@ def condition_results(
                 "mean_reward_weights": np.mean(finals, axis=0).round(4).tolist()
                 if finals
                 else None,
+                "median_naming_certainty": _median(
+                    [certainty[p.id] for p in mine if p.id in certainty]
+                ),
                 "n_rated": len(rated_ids),
                 "ratings": rating_distribution(table, kinds),
                 "median_seconds_total": _median(totals),

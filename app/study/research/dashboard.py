@@ -10,10 +10,12 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.core.model import ModelSpec
+from app.core.naming import NamedPosterior
 from app.study.cohort import Cohort, cohort_filter, is_completed, kind_of
 from app.study.config import StudyConfig, config_of, participant_config
 from app.study.errors import NotFoundError
-from app.study.learning import snapshots
+from app.study.learning import snapshots as snapshot_rows
 from app.study.learning.runtime import LearningRuntime
 from app.study.models import (
     CheckAnswer,
@@ -314,11 +316,11 @@ def _diagnostics(snapshots: list[PosteriorSnapshot]) -> list[dict]:
 
 
 def posterior_marginals(
-    spec_names: list[str], features: list[str], snapshot: PosteriorSnapshot, modes: int
+    spec_names: list[str], features: list[str], named: NamedPosterior, modes: int
 ) -> dict:
-    """Per parameter group (w1 … wk, alpha1 … alpha(k-1)) and feature: mean, box, histogram."""
-    samples, weights = snapshots.samples_of(snapshot)
-    samples = samples.astype(float)
+    """Per parameter group (w1 … wk, alpha1 … alpha(k-1)) and feature: mean, box, histogram,
+    of the samples in the reported naming (``snapshots.named``)."""
+    samples, weights = named.samples, named.weights
     d = len(features)
     groups = [f"w{j + 1}" for j in range(modes)] + [f"alpha{j + 1}" for j in range(modes - 1)]
     out = {}
@@ -346,7 +348,9 @@ def participant_detail(
     iteration: int | None = None,
 ) -> dict:
     """Return one participant's answers, posterior at ``iteration`` (default: the latest),
-    per-iteration diagnostics and posterior means, and ratings."""
+    per-iteration diagnostics and posterior means, and ratings. Every per-mode figure is of
+    the modes in the one naming the product reports (``snapshots.named``), with its
+    ``naming_certainty`` per iteration: how sure it is which mode is which."""
     study = participant.study
     config = participant_config(participant)
     spec = config.model_spec()
@@ -363,13 +367,19 @@ def participant_detail(
         iteration = iterations[-1]
     if iteration is not None and iteration not in iterations:
         raise NotFoundError(f"no posterior after {iteration} queries for this participant")
-    chosen = next((s for s in snapshots if s.iteration == iteration), None)
-    means = [{"iteration": s.iteration, **_means(spec, s)} for s in snapshots]
+    named = {s.iteration: snapshot_rows.named(s, spec) for s in snapshots}
+    chosen = named.get(iteration) if iteration is not None else None
+    means = [{"iteration": i, **_means(spec, n)} for i, n in named.items()]
     return {
         "participant": _participant_row(
             participant, datetime.now(UTC), _exclusion_of(session, participant)
         ),
-        "study": {"slug": study.slug, "name": study.name, "n_queries": config.n_queries},
+        "study": {
+            "slug": study.slug,
+            "name": study.name,
+            "n_queries": config.n_queries,
+            "modes": config.modes,
+        },
         "features": features,
         "answers": _answers(session, participant.id),
         "iterations": iterations,
@@ -377,6 +387,7 @@ def participant_detail(
         "marginals": chosen
         and posterior_marginals(spec.parameter_names(), features, chosen, config.modes),
         "posterior_means": means,
+        "naming_certainty": [{"iteration": i, "certainty": n.certainty} for i, n in named.items()],
         "diagnostics": _diagnostics(snapshots),
         "ratings": _ratings(session, participant.id),
         "checks": _checks(session, participant.id),
@@ -404,8 +415,8 @@ def _exclusion_of(session: Session, participant: Participant) -> Exclusion | Non
     ).first()
 
 
-def _means(spec, snapshot: PosteriorSnapshot) -> dict:  # noqa: ANN001
-    mean = snapshots.weighted_mean(snapshot)
+def _means(spec: ModelSpec, named: NamedPosterior) -> dict:
+    mean = named.mean()
     d = spec.features
     groups = [f"w{j + 1}" for j in range(spec.modes)]
     groups += [f"alpha{j + 1}" for j in range(spec.modes - 1)]

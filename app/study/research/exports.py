@@ -3,6 +3,8 @@
 One row per event. Rows are produced page by page (``PAGE`` participants per short
 transaction): on SQLite every transaction takes the write lock (``BEGIN IMMEDIATE``), so a
 single transaction held open while a slow client downloads would stall the participants.
+Posterior means and sds are of the modes in the one naming the product reports
+(``snapshots.named``), each with its ``naming_certainty``; the stored samples stay as they are.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import numpy as np
 from sqlalchemy import select, tuple_
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.core.naming import NamedPosterior
 from app.driving.querydb import QueryDatabase
 from app.study.cohort import REAL, Cohort, cohort_filter, is_completed, kind_of
 from app.study.config import config_of, participant_config
@@ -117,6 +120,7 @@ class Export:
                 "seconds",
                 *[f"mean_{p}" for p in self.params],
                 *[f"sd_{p}" for p in self.params],
+                "naming_certainty",
                 "diagnostics",
                 "created_at",
             ],
@@ -148,6 +152,7 @@ class Export:
             "posterior_iteration",
             *[f"mean_{p}" for p in self.params],
             *[f"sd_{p}" for p in self.params],
+            "naming_certainty",
             *[f"rating_mean_{v}" for v in self.variants()],
             "checks_passed",
             "checks_failed",
@@ -179,6 +184,8 @@ class Export:
             "selection_seconds",
             *[f"before_{p}" for p in self.params],
             *[f"after_{p}" for p in self.params],
+            "before_naming_certainty",
+            "after_naming_certainty",
         ]
 
     def rows(self, cohort: Cohort | bool | None = REAL) -> Iterator[dict]:
@@ -242,12 +249,10 @@ class Export:
         }
         return [{**base, **row}]
 
-    def _means(self, session: Session, p: Participant) -> dict[int, np.ndarray]:
+    def _named(self, session: Session, p: Participant) -> dict[int, NamedPosterior]:
+        """The participant's posterior after each stored iteration, in the reported naming."""
         stmt = select(PosteriorSnapshot).where(PosteriorSnapshot.participant_id == p.id)
-        out = {}
-        for snap in session.scalars(stmt):
-            out[snap.iteration] = snapshots.weighted_mean(snap)
-        return out
+        return {snap.iteration: snapshots.named(snap, self.spec) for snap in session.scalars(stmt)}
 
     def _clip(self, role: str, q: int, node: int) -> dict:
         values = self.db.features[q, node]
@@ -255,7 +260,7 @@ class Export:
         return {f"{role}_clip": f"{q}:{node}", **named}
 
     def _subqueries(self, session: Session, p: Participant, base: dict) -> list[dict]:
-        means = self._means(session, p)
+        named = self._named(session, p)
         chosen = {
             s.query_index: s
             for s in session.scalars(
@@ -267,6 +272,7 @@ class Export:
         out = []
         for r in session.scalars(stmt):
             sel = chosen.get(r.query_index)
+            before, after = named.get(r.query_index), named.get(r.query_index + 1)
             node = {"A": r.node_a, "B": r.node_b}.get(r.choice or "")
             out.append(
                 {
@@ -288,8 +294,10 @@ class Export:
                     "acquisition": sel.acquisition if sel else None,
                     "selection_score": sel.score if sel else None,
                     "selection_seconds": sel.seconds if sel else None,
-                    **self._stats("before", means.get(r.query_index)),
-                    **self._stats("after", means.get(r.query_index + 1)),
+                    **self._stats("before", _mean(before)),
+                    **self._stats("after", _mean(after)),
+                    "before_naming_certainty": _certainty(before),
+                    "after_naming_certainty": _certainty(after),
                 }
             )
         return out
@@ -327,16 +335,14 @@ class Export:
         stmt = select(PosteriorSnapshot).where(PosteriorSnapshot.participant_id == p.id)
         out = []
         for snap in session.scalars(stmt.order_by(PosteriorSnapshot.iteration)):
-            samples, weights = snapshots.samples_of(snap)
-            x = samples.astype(float)
-            mean = weights @ x
-            sd = np.sqrt(np.maximum(weights @ (x - mean) ** 2, 0.0))
+            named = snapshots.named(snap, self.spec)
             row = {
                 "iteration": snap.iteration,
                 "n_samples": snap.n_samples,
                 "seconds": snap.seconds,
-                **self._stats("mean", mean),
-                **self._stats("sd", sd),
+                **self._stats("mean", named.mean()),
+                **self._stats("sd", named.sd()),
+                "naming_certainty": named.certainty,
                 "diagnostics": snap.diagnostics,
                 "created_at": snap.created_at,
             }
@@ -368,12 +374,7 @@ class Export:
             .order_by(PosteriorSnapshot.iteration.desc())
             .limit(1)
         ).first()
-        mean = sd = None
-        if final is not None:
-            samples, weights = snapshots.samples_of(final)
-            x = samples.astype(float)
-            mean = weights @ x
-            sd = np.sqrt(np.maximum(weights @ (x - mean) ** 2, 0.0))
+        named = None if final is None else snapshots.named(final, self.spec)
         allowed = participant_config(p).comprehension_attempts
         checks = check_tally(session=session, participant_id=p.id, allowed_attempts=allowed)
         exclusion: Exclusion | None = base.get("_exclusion")
@@ -383,8 +384,9 @@ class Export:
             "started_at": started,
             "total_seconds": total,
             "posterior_iteration": None if final is None else final.iteration,
-            **self._stats("mean", mean),
-            **self._stats("sd", sd),
+            **self._stats("mean", _mean(named)),
+            **self._stats("sd", None if named is None else named.sd()),
+            "naming_certainty": _certainty(named),
             **self._rating_means(session, p),
             **checks,
             "flags": sorted({str(f.get("flag")) for f in (p.flags or []) if isinstance(f, dict)}),
@@ -536,6 +538,14 @@ def event_row(kind: str, index: int, subquery: int | None, i: int, event: object
         "t_ms": t_ms if isinstance(t_ms, (int, float)) and not isinstance(t_ms, bool) else None,
         "extra": json.dumps(data, sort_keys=True) if data else None,
     }
+
+
+def _mean(named: NamedPosterior | None) -> np.ndarray | None:
+    return None if named is None else named.mean()
+
+
+def _certainty(named: NamedPosterior | None) -> float | None:
+    return None if named is None else named.certainty
 
 
 def _exclusions(session: Session, ids: list[str]) -> dict[str, Exclusion]:

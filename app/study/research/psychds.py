@@ -128,6 +128,21 @@ COLUMNS: dict[str, tuple[str, str | None]] = {
     "t_ms": ("time of the event since the trial was shown", "ms"),
     "extra": ("the event's other fields as JSON", None),
     "posterior_iteration": ("the iteration of the final posterior summarised", None),
+    "naming_certainty": (
+        "how sure it is which mode is which: the posterior weight of the one naming of the "
+        "modes that the mean_ and sd_ columns report (every sample's modes renamed alike, mode 1 "
+        "the one whose mean alpha has the largest first component); 1 when every sample names "
+        "the modes so",
+        None,
+    ),
+    "before_naming_certainty": (
+        "naming certainty (see naming_certainty) of the posterior before this query",
+        None,
+    ),
+    "after_naming_certainty": (
+        "naming certainty (see naming_certainty) of the posterior after this query",
+        None,
+    ),
     "checks_passed": (
         "checks passed: each attention check answered right, plus 1 when an attempt at the "
         "comprehension check had every question right (questions and attempts are not counted)",
@@ -208,9 +223,10 @@ def describe(column: str, features: list[str]) -> tuple[str, str | None] | None:
         "mean_": "posterior mean",
         "sd_": "posterior standard deviation",
     }
+    naming = " (modes in the reported naming, see naming_certainty)"
     for prefix, what in prefixes.items():
         if column.startswith(prefix) and "[" in column:
-            return f"{what} of {_parameter(column[len(prefix) :])}", None
+            return f"{what} of {_parameter(column[len(prefix) :])}{naming}", None
     if column.startswith("rating_mean_"):
         variant = column[len("rating_mean_") :]
         return f"the participant's mean rating of {variant} clips", "points on a 1-7 scale"

@@ -27,7 +27,8 @@ def _box(summary: dict | None) -> BoxStats | None:
 
 
 def participant_figures(context: dict) -> dict:
-    """Posterior marginals (box per feature and histograms), means and diagnostics per query."""
+    """Posterior marginals (box per feature and histograms), means, the naming certainty and
+    diagnostics per query."""
     features = context["features"]
     figures: dict = {"marginals": None, "histograms": {}, "means": [], "diagnostics": None}
     marginals = context["marginals"]
@@ -66,6 +67,16 @@ def participant_figures(context: dict) -> dict:
                     width=560,
                 )
             )  # fmt: skip
+    naming = context.get("naming_certainty") or []
+    figures["naming"] = None
+    if len(naming) > 1 and context["study"].get("modes", 1) > 1:
+        figures["naming"] = charts.line_chart(
+            [n["iteration"] for n in naming],
+            {"naming certainty": [n["certainty"] for n in naming]},
+            title="Naming certainty: the posterior weight of the reported naming of the modes",
+            x_label="queries answered",
+            width=560,
+        )
     diagnostics = context["diagnostics"]
     if diagnostics:
         x = [d["iteration"] for d in diagnostics]

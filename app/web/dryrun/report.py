@@ -1,5 +1,6 @@
-"""The result of a dry run: r per participant and query count (eq. 12), answer times, the
-participants' conditions; its tables and JSON view."""
+"""The result of a dry run: r per participant and query count (eq. 12, the modes in the naming
+the study reports) with the naming certainty, answer times, the participants' conditions; its
+tables and JSON view."""
 
 from __future__ import annotations
 
@@ -16,19 +17,23 @@ class DryRunReport:
     slug: str
     user: str
     labels: list[str]
-    rows: list[dict] = field(default_factory=list)  # participant, iteration, r_<label>...
+    # participant, iteration, r_<label>..., naming_certainty
+    rows: list[dict] = field(default_factory=list)
     answer_seconds: list[float] = field(default_factory=list)
     participant_ids: list[str] = field(default_factory=list)
     answer_participants: list[int] = field(default_factory=list)  # whose answer each time is
     conditions: list[str | None] = field(default_factory=list)  # each participant's condition
 
     def mean_r(self, participants: set[int] | None = None) -> list[dict]:
-        """Mean r across participants (all, or those in ``participants``) per query count."""
+        """Mean r and naming certainty across participants (all, or those in
+        ``participants``) per query count."""
         rows = [r for r in self.rows if participants is None or r["participant"] in participants]
         out = []
         for it in sorted({row["iteration"] for row in rows}):
             group = [row for row in rows if row["iteration"] == it]
             means = {f"r_{v}": float(np.mean([g[f"r_{v}"] for g in group])) for v in self.labels}
+            certainty = [g["naming_certainty"] for g in group if "naming_certainty" in g]
+            means["naming_certainty"] = float(np.mean(certainty)) if certainty else None
             out.append({"iteration": it, "participants": len(group), **means})
         return out
 
@@ -64,11 +69,14 @@ class DryRunReport:
         return out
 
     def table(self) -> str:
-        """A Markdown table of mean r per query count, and the answer times."""
-        head = "| queries | n | " + " | ".join(f"r {v}" for v in self.labels) + " |"
-        lines = [head, "|" + "---|" * (len(self.labels) + 2)]
+        """A Markdown table of mean r and naming certainty per query count, and the answer
+        times."""
+        head = "| queries | n | " + " | ".join(f"r {v}" for v in self.labels)
+        lines = [head + " | naming certainty |", "|" + "---|" * (len(self.labels) + 3)]
         for row in self.mean_r():
             cells = " | ".join(f"{row[f'r_{v}']:.3f}" for v in self.labels)
+            sure = row["naming_certainty"]
+            cells += " | " + ("–" if sure is None else f"{sure:.2f}")
             lines.append(f"| {row['iteration']} | {row['participants']} | {cells} |")
         t = self.timing()
         if t["n"]:

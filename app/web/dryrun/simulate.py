@@ -4,7 +4,9 @@ Each simulated participant joins with the admin token (so it is marked ``simulat
 passes the instructions and practice, answers every sub-query as ``app.core.users``'s user
 model would on the scaled features of the clips the API returns, and rates at random. After
 each query its posterior is read back from the admin API and compared with the ground truth by
-r (eq. 12). ``client`` is any httpx-style client: a real server or the app in-process.
+r (eq. 12), its modes in the one naming the study reports (``app.core.naming.reported_naming``,
+as every figure of the study names them), with that naming's certainty. ``client`` is any
+httpx-style client: a real server or the app in-process.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import numpy as np
 
 from app.core.metrics import alignment, parameter_labels
 from app.core.model import ModelSpec, choice_probabilities, transition_matrices
+from app.core.naming import reported_naming
 from app.core.users import SimulatedUser, draw_ground_truth
 from app.study.config import StudyConfig
 from app.study.session import checks
@@ -178,8 +181,12 @@ def _record_r(
     sim: SimulatedSession, truth: np.ndarray, spec: ModelSpec, it: int, report, i: int
 ) -> None:  # noqa: ANN001
     samples, weights = sim.posterior(it)
-    r = alignment(samples, truth, spec, weights)
-    report.rows.append({"participant": i, "iteration": it, **{f"r_{k}": v for k, v in r.items()}})
+    named = reported_naming(samples, weights, spec)  # as the study reports the modes
+    r = alignment(named.samples, truth, spec, named.weights)
+    r_cols = {f"r_{k}": v for k, v in r.items()}
+    report.rows.append(
+        {"participant": i, "iteration": it, **r_cols, "naming_certainty": named.certainty}
+    )
 
 
 def _run_one(
