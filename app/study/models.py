@@ -341,6 +341,30 @@ class CheckAnswer(Base):
     answered_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
 
+class ParticipantEvidence(Base):
+    """A participant's model evidence once their learning phase ended (issue 29): the log
+    marginal likelihood (nats) of their answers under the study's model and under the two
+    alternatives of ``app.core.evidence`` (one mode; k modes without switching), over the
+    first ``iteration`` queries. ``source`` says where the study model's figure came from:
+    ``sampler`` (the live SMC's estimate, stored in its final snapshot) or ``replay`` (an SMC
+    run again from the stored answers and the participant's seed)."""
+
+    __tablename__ = "participant_evidence"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    participant_id: Mapped[str] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), unique=True
+    )
+    iteration: Mapped[int] = mapped_column(Integer)
+    log_evidence: Mapped[float] = mapped_column(Float)
+    log_evidence_one_mode: Mapped[float] = mapped_column(Float)
+    log_evidence_no_switch: Mapped[float] = mapped_column(Float)
+    source: Mapped[str] = mapped_column(String(20))
+    samples: Mapped[int] = mapped_column(Integer)
+    seconds: Mapped[float] = mapped_column(Float)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+
+
 class WorkerHeartbeat(Base):
     """A server process's or worker's last sign of life, for the monitoring page: ``role`` is
     ``server``, ``planner`` or ``selection``; one row per (server, role)."""

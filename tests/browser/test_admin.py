@@ -107,6 +107,9 @@ def test_researcher_runs_a_study_from_the_dashboard(new_page, admin_server, arti
     expect(page.locator("#posterior svg.chart").first).to_be_visible()
     expect(page.locator("table.mean-table")).to_contain_text("lane_centre")
     expect(page.locator("table.diagnostics-table tbody tr")).to_have_count(2)  # prior + 1
+    expect(page.locator("[data-test=naming-certainty]")).to_contain_text("Naming certainty")
+    expect(page.locator("table.evidence-table tbody tr")).to_have_count(3)  # model + 2 others
+    expect(page.locator("[data-test=favours-switching]")).to_contain_text("log BF > 2.3")
     expect(page.locator("table.ratings-table tbody tr")).to_have_count(5)
     page.locator("table.answers-table button[data-clip-node]").nth(1).click()
     expect(page.locator("#clip-viewer .clip-player").first).to_have_class(

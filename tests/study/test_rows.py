@@ -7,7 +7,8 @@ from dataclasses import fields
 import pytest
 
 from app.study.learning import RatingItemRow, SelectionRow, SnapshotRow
-from app.study.models import PosteriorSnapshot, QuerySelection, RatingItem
+from app.study.learning.evidence import EvidenceRow
+from app.study.models import ParticipantEvidence, PosteriorSnapshot, QuerySelection, RatingItem
 
 # Columns the database or a later action fills, not the computed row.
 NOT_COMPUTED = {
@@ -21,6 +22,7 @@ NOT_COMPUTED = {
         (SnapshotRow, PosteriorSnapshot),
         (SelectionRow, QuerySelection),
         (RatingItemRow, RatingItem),
+        (EvidenceRow, ParticipantEvidence),
     ],
 )
 def test_row_fields_equal_the_tables_columns(row, model):

@@ -9,7 +9,9 @@ from alembic.migration import MigrationContext
 from sqlalchemy import create_engine
 
 from app.study import migrate
-from app.study.models import Base
+from app.study.db import make_engine, make_sessionmaker, transaction
+from app.study.learning.evidence import EvidenceRow
+from app.study.models import Base, Participant, ParticipantEvidence, Study
 
 
 def tables(path) -> set[str]:
@@ -59,3 +61,31 @@ def test_0004_drops_is_open_and_its_downgrade_restores_it_from_the_status(tmp_pa
     with sqlite3.connect(path) as conn:
         rows = conn.execute("select status, is_open from studies order by id").fetchall()
     assert rows == [("open", 1), ("paused", 0), ("draft", 0)]
+
+
+def test_0008_adds_the_evidence_table_and_its_downgrade_drops_only_it(tmp_path):
+    path = tmp_path / "evidence.sqlite3"
+    url = f"sqlite:///{path}"
+    migrate.upgrade(url, "0007")
+    assert "participant_evidence" not in tables(path)
+    migrate.upgrade(url)
+    engine = make_engine(url)
+    with transaction(make_sessionmaker(engine)) as session:
+        study = Study(slug="s", name="S", config={})
+        session.add(study)
+        session.flush()
+        participant = Participant(study_id=study.id, seed=1, phase="done")
+        session.add(participant)
+        session.flush()
+        row = EvidenceRow(3, -4.0, -5.0, -4.5, "replay", 200, 0.1)
+        session.add(ParticipantEvidence(participant_id=participant.id, **row.columns()))
+    engine.dispose()
+    with sqlite3.connect(path) as conn:
+        assert conn.execute("select log_evidence from participant_evidence").fetchall() == [(-4.0,)]
+    migrate.downgrade(url, "0007")
+    assert "participant_evidence" not in tables(path)
+    with sqlite3.connect(path) as conn:
+        assert conn.execute("select count(*) from participants").fetchone()[0] == 1
+    migrate.upgrade(url)
+    with sqlite3.connect(path) as conn:
+        assert conn.execute("select count(*) from participant_evidence").fetchone()[0] == 0

@@ -5,6 +5,7 @@
 | ``steps.py`` | pending / compute / apply, on typed rows (no ORM object crosses ``compute``) |
 | ``snapshots.py`` | the PosteriorSnapshot layout: encode, decode, ``samples_of(row)`` |
 | ``posterior.py`` | the study prior, the SMC and its recomputation from answers |
+| ``evidence.py`` | a participant's model evidence after the last query, and its row |
 | ``runtime.py`` | ``LearningRuntime``: query databases, selectors, clips, processes, locks |
 | ``selection.py`` | the locked selector and the first query drawn from the pool of the best |
 | ``workers.py`` | the worker processes' supervisor (``ProcessSlots``) and their setup |

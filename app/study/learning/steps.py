@@ -1,15 +1,17 @@
 """The numerical steps of the state machine, split so no transaction is open while computing.
 
 ``pending_work`` reads (inside a transaction) what the participant's next step still needs:
-the posterior update and next selection after a completed query, or the planning of a rating
-item. ``compute`` does the numerical work on plain, typed data (``UpdateWork``,
-``RatingWork``: no ORM object crosses it, so it can run in another process); ``apply`` stores
-its ``Result`` idempotently (a second, identical application changes nothing). The order they
-run in, and the locks around them, is ``turn.py``'s.
+the posterior update and next selection after a completed query (after the last one, the
+update and the participant's model evidence, ``evidence``), or the planning of a rating item.
+``compute`` does the numerical work on plain, typed data (``UpdateWork``, ``RatingWork``: no
+ORM object crosses it, so it can run in another process); ``apply`` stores its ``Result``
+idempotently (a second, identical application changes nothing). The order they run in, and
+the locks around them, is ``turn.py``'s.
 """
 
 from __future__ import annotations
 
+import logging
 import secrets
 import time
 from dataclasses import dataclass, fields
@@ -18,12 +20,14 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.driving.querydb import QueryDatabase
 from app.driving.rating import plan_rating_item as plan_item
 from app.driving.rating import unit_scale
 from app.study import faults, seeds
 from app.study.config import StudyConfig, participant_config
+from app.study.learning import evidence, snapshots
 from app.study.learning import posterior as post
-from app.study.learning import snapshots
+from app.study.learning.evidence import EvidenceRow
 from app.study.learning.runtime import LearningRuntime
 from app.study.learning.snapshots import SnapshotRow
 from app.study.models import (
@@ -34,6 +38,8 @@ from app.study.models import (
     ShownSubquery,
     utcnow,
 )
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -103,6 +109,7 @@ class Result:
     selection: SelectionRow | None = None
     rating_item: RatingItemRow | None = None
     iteration: int | None = None
+    evidence: EvidenceRow | None = None  # after the last query: the model evidence
 
 
 def work_key(work: UpdateWork | RatingWork) -> tuple:
@@ -218,8 +225,9 @@ def compute(*, work: UpdateWork | RatingWork, resources: LearningRuntime) -> Res
 
 def compute_update(work: UpdateWork, resources: LearningRuntime) -> Result:
     """An answer's numerical work: the posterior update (unless its snapshot is stored) and
-    the next query's selection. A pure function of ``work``, run in a learning process
-    (``LearningRuntime.learn``) or in the request's thread."""
+    the next query's selection, or after the last query the model evidence. A pure function
+    of ``work``, run in a learning process (``LearningRuntime.learn``) or in the request's
+    thread."""
     config, spec = work.config, work.config.model_spec()
     db = resources.query_db(config)
     snapshot, prior = work.current, post.study_prior(spec, config.prior, config.prior_bound)
@@ -234,6 +242,8 @@ def compute_update(work: UpdateWork, resources: LearningRuntime) -> Result:
             )
         snapshot = snapshots.encode(smc, posterior, work.iteration)
     result = Result(snapshot=snapshot if work.current is None else None, iteration=work.iteration)
+    if work.iteration == config.n_queries:  # the learning phase ends: the model evidence
+        result.evidence = final_evidence(work, snapshot, db)
     if work.iteration < config.n_queries:
         t0 = time.perf_counter()
         samples, weights = snapshots.samples_of(snapshot)
@@ -257,6 +267,17 @@ def compute_update(work: UpdateWork, resources: LearningRuntime) -> Result:
             seconds=time.perf_counter() - t0,
         )
     return result
+
+
+def final_evidence(work: UpdateWork, final: SnapshotRow, db: QueryDatabase) -> EvidenceRow | None:
+    """The participant's model evidence after their last query (``evidence.compute_evidence``),
+    or None (logged) if it fails: the participant goes on, and the evidence is computed when
+    first viewed (``app.study.research.evidence``)."""
+    try:
+        return evidence.compute_evidence(work.config, work.seed, work.answered, final, db)
+    except Exception:  # noqa: BLE001 - never holds the participant up; computed when viewed
+        log.exception("model evidence of participant %s failed", work.participant_id)
+        return None
 
 
 # The stream of a participant's rating-mode order (``rating_modes``): an index no rating item
@@ -329,6 +350,8 @@ def apply(
         session.add(PosteriorSnapshot(participant_id=pid, **result.snapshot.columns()))
     if result.selection is not None:
         _store_selection(session, participant, config, result.selection)
+    if result.evidence is not None:
+        evidence.store(session=session, participant_id=pid, row=result.evidence)
     if result.rating_item is not None:
         exists = session.scalars(
             select(RatingItem.id).where(

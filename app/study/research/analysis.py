@@ -6,7 +6,9 @@
 - Fig. 6: ratings per trajectory kind (ŵ_1 … ŵ_k, perturbed, random: the paper's four for
   k = 2) with a within-subject test: Friedman across the kinds present, Wilcoxon signed-rank
   post-hoc pairs, Holm-corrected. For k ≥ 3 also pooled over the modes (ŵ, perturbed,
-  random), which every participant rates even when items show a subset of the modes.
+  random), which every participant rates even when items show a subset of the modes;
+- model evidence: per condition, how many participants favour switching (both log Bayes
+  factors of the study's model, against one mode and against no switching, above 1 and 2.3).
 """
 
 from __future__ import annotations
@@ -22,12 +24,14 @@ from scipy import stats
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.core.evidence import THRESHOLDS
 from app.study.cohort import REAL, Cohort, cohort_filter, completion_counts, is_completed
 from app.study.config import config_of, participant_config
 from app.study.learning import posterior as post
 from app.study.learning import snapshot_row, snapshots
 from app.study.learning.runtime import LearningRuntime
 from app.study.models import Exclusion, Participant, Rating, RatingItem, ShownSubquery, Study
+from app.study.research import evidence
 
 MAX_MODES = 6  # StudyConfig.modes' bound
 
@@ -302,6 +306,9 @@ def study_analysis(
     cohort = cohort_of(include_simulated, cohort)
     people = study_participants(session=session, study=study, cohort=cohort)
     ids, w, certainty = final_posteriors(session=session, study=study, participants=people)
+    final_ids = set(ids)
+    with_final = [p for p in people if p.id in final_ids]
+    switching = final_evidence(session=session, participants=with_final, resources=resources)
     names = list(resources.query_db(config).feature_names)
     weights = {
         f"ŵ{j + 1}": [box_summary(w[:, j, i]) if len(ids) else None for i in range(len(names))]
@@ -334,6 +341,7 @@ def study_analysis(
             for pid, c in zip(ids, certainty, strict=True)
         ],
         "median_naming_certainty": _median([float(c) for c in certainty]),
+        "switching": switching_counts(list(switching.values())),
         "ratings": ratings,
         "pooled_ratings": rating_analysis(rows, config.modes, pooled=True)
         if config.modes > 2
@@ -346,7 +354,36 @@ def study_analysis(
             kinds=tuple(ratings["kinds"]),
             weights=dict(zip(ids, w.tolist(), strict=True)),
             certainty=dict(zip(ids, certainty.tolist(), strict=True)),
+            switching=switching,
         ),
+    }
+
+
+def final_evidence(
+    *, session: Session, participants: list[Participant], resources: LearningRuntime
+) -> dict[str, float]:
+    """Per participant whose learning ended, min(log BF against one mode, log BF against no
+    switching) of their model evidence (``research.evidence``: computed and stored now for
+    participants stored before it existed; commits ``session``)."""
+    out = {}
+    for p in participants:
+        found = evidence.view(
+            evidence.participant_evidence(session=session, participant=p, resources=resources)
+        )
+        if found is not None:
+            out[p.id] = found["log_bf_switching"]
+    return out
+
+
+def switching_counts(log_bfs: list[float]) -> dict:
+    """How many of the participants with model evidence favour switching at each threshold of
+    ``THRESHOLDS`` (1 and 2.3 nats: odds ≈ 2.7 and 10), by min(log BF one mode, log BF no
+    switching) ``log_bfs``."""
+    return {
+        "n": len(log_bfs),
+        "thresholds": [
+            {"threshold": t, "n_favour": sum(1 for b in log_bfs if b > t)} for t in THRESHOLDS
+        ],
     }
 
 
@@ -359,12 +396,14 @@ def condition_results(
     kinds: tuple[str, ...],
     weights: dict[str, list],
     certainty: dict[str, float] | None = None,
+    switching: dict[str, float] | None = None,
 ) -> list[dict]:
     """Per between-subject condition (the configured ones, then any other stored; no
     conditions: one group "(none)"): participants, completed, with a final posterior, the
-    mean ŵ_j and the median naming certainty (``certainty``: per participant), ratings per
+    mean ŵ_j and the median naming certainty (``certainty``: per participant), how many favour
+    switching (``switching``: min log BF per participant, ``switching_counts``), ratings per
     kind (participant means, complete cases) and the median times."""
-    certainty = certainty or {}
+    certainty, switching = certainty or {}, switching or {}
     names = conditions + sorted({p.condition or "" for p in people} - set(conditions))
     excluded = excluded_ids(session, [p.id for p in people])
     out = []
@@ -390,6 +429,7 @@ def condition_results(
                 "median_naming_certainty": _median(
                     [certainty[p.id] for p in mine if p.id in certainty]
                 ),
+                "switching": switching_counts([switching[p.id] for p in mine if p.id in switching]),
                 "n_rated": len(rated_ids),
                 "ratings": rating_distribution(table, kinds),
                 "median_seconds_total": _median(totals),

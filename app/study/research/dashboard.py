@@ -26,7 +26,7 @@ from app.study.models import (
     ShownSubquery,
     Study,
 )
-from app.study.research import admin, analysis, exports, monitoring
+from app.study.research import admin, analysis, evidence, exports, monitoring
 from app.study.session import flow, recruitment
 
 EXPORTS = ("participants", "subqueries", "ratings", "posteriors")  # long format
@@ -350,11 +350,16 @@ def participant_detail(
     """Return one participant's answers, posterior at ``iteration`` (default: the latest),
     per-iteration diagnostics and posterior means, and ratings. Every per-mode figure is of
     the modes in the one naming the product reports (``snapshots.named``), with its
-    ``naming_certainty`` per iteration: how sure it is which mode is which."""
+    ``naming_certainty`` per iteration: how sure it is which mode is which. ``evidence``: the
+    model evidence once learning ended (``research.evidence.view``; computed and stored on
+    this first view for a participant stored before it existed), else None."""
     study = participant.study
     config = participant_config(participant)
     spec = config.model_spec()
     features = list(resources.query_db(config).feature_names)
+    found = evidence.participant_evidence(  # commits: computed now for earlier participants
+        session=session, participant=participant, resources=resources
+    )
     snapshots = list(
         session.scalars(
             select(PosteriorSnapshot)
@@ -388,6 +393,7 @@ def participant_detail(
         and posterior_marginals(spec.parameter_names(), features, chosen, config.modes),
         "posterior_means": means,
         "naming_certainty": [{"iteration": i, "certainty": n.certainty} for i, n in named.items()],
+        "evidence": evidence.view(found),
         "diagnostics": _diagnostics(snapshots),
         "ratings": _ratings(session, participant.id),
         "checks": _checks(session, participant.id),

@@ -5,6 +5,8 @@ transaction): on SQLite every transaction takes the write lock (``BEGIN IMMEDIAT
 single transaction held open while a slow client downloads would stall the participants.
 Posterior means and sds are of the modes in the one naming the product reports
 (``snapshots.named``), each with its ``naming_certainty``; the stored samples stay as they are.
+The summary's model evidence of a participant stored before it was computed at the end of
+learning is computed on its first export and stored (``research.evidence``).
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from app.study.models import (
     ShownSubquery,
     Study,
 )
-from app.study.research import admin
+from app.study.research import admin, evidence
 from app.study.session.flow import screen_label
 
 KINDS = ("participants", "subqueries", "ratings", "posteriors", "events", "summary", "checks")
@@ -73,7 +75,7 @@ class Export:
     ) -> None:
         if kind not in KINDS:
             raise NotFoundError(f"unknown export {kind!r} ({', '.join(KINDS)})")
-        self.sessions, self.kind = sessions, kind
+        self.sessions, self.kind, self.resources = sessions, kind, resources
         self.slug, self.study_id = study.slug, study.id
         self.config = config_of(study)
         self.spec = self.config.model_spec()
@@ -153,6 +155,7 @@ class Export:
             *[f"mean_{p}" for p in self.params],
             *[f"sd_{p}" for p in self.params],
             "naming_certainty",
+            *evidence.COLUMNS,
             *[f"rating_mean_{v}" for v in self.variants()],
             "checks_passed",
             "checks_failed",
@@ -387,6 +390,11 @@ class Export:
             **self._stats("mean", _mean(named)),
             **self._stats("sd", None if named is None else named.sd()),
             "naming_certainty": _certainty(named),
+            **evidence.columns(
+                evidence.participant_evidence(
+                    session=session, participant=p, resources=self.resources
+                )
+            ),
             **self._rating_means(session, p),
             **checks,
             "flags": sorted({str(f.get("flag")) for f in (p.flags or []) if isinstance(f, dict)}),

@@ -135,6 +135,37 @@ COLUMNS: dict[str, tuple[str, str | None]] = {
         "the modes so",
         None,
     ),
+    "log_evidence": (
+        "log marginal likelihood of the participant's answers (all their queries) under the "
+        "study's model (k modes switching by eq. 3), the bounded uniform prior; empty while "
+        "learning",
+        "nats",
+    ),
+    "log_evidence_one_mode": (
+        "log marginal likelihood of the answers under one mode (k = 1: no switching possible)",
+        "nats",
+    ),
+    "log_evidence_no_switch": (
+        "log marginal likelihood of the answers under k modes that never switch within a "
+        "query (transitions G = identity: a static mixture, one mode per query)",
+        "nats",
+    ),
+    "log_bf_one_mode": (
+        "log Bayes factor of the study's model against one mode (log_evidence minus "
+        "log_evidence_one_mode); > 1 positive, > 2.3 strong evidence for several modes",
+        "nats",
+    ),
+    "log_bf_no_switch": (
+        "log Bayes factor of the study's model against no switching (log_evidence minus "
+        "log_evidence_no_switch); > 1 positive, > 2.3 strong evidence for switching",
+        "nats",
+    ),
+    "evidence_source": (
+        "where log_evidence came from: sampler (the live SMC's estimate) or replay (an SMC run "
+        "again from the stored answers and the participant's seed); the alternatives are "
+        "always replayed from that seed",
+        None,
+    ),
     "before_naming_certainty": (
         "naming certainty (see naming_certainty) of the posterior before this query",
         None,

@@ -28,6 +28,7 @@ from app.study.models import (
     CheckAnswer,
     Exclusion,
     Participant,
+    ParticipantEvidence,
     ParticipantToken,
     PosteriorSnapshot,
     PracticeAnswer,
@@ -326,6 +327,7 @@ def delete_participant(*, session: Session, participant_id: str) -> dict[str, in
     for model in (
         Exclusion,
         CheckAnswer,
+        ParticipantEvidence,
         RatingItem,
         PosteriorSnapshot,
         ShownSubquery,
