@@ -128,6 +128,9 @@ def test_ground_truths_from_a_json_file(tmp_path):
         (["--screen", "0:10"], "PARTICLES:CANDIDATES"),
         (["--prior-bound", "0"], "prior-bound must be a positive number"),
         (["--prior-bound", "nan"], "prior-bound must be a positive number"),
+        (["--stop-information", "-1"], "stop-information.*>= 0"),
+        (["--stop-alpha-sd", "inf"], "stop-alpha-sd.*>= 0"),
+        (["--stop-alpha-sd", "1", "--min-queries", "0"], "min_queries >= 1"),
     ],
 )
 def test_bad_input_is_refused_with_a_clear_message(tmp_path, extra, message):
@@ -470,3 +473,25 @@ def test_runs_in_folders_of_the_same_name_keep_apart(tmp_path, capsys):
     assert "| ig/other.csv | w1 |" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="given twice"):
         main(["summarize", str(first), str(first / "results.csv"), "--at", "4"])
+
+
+def test_a_stopping_rule_ends_runs_early_and_the_summary_says_where(tmp_path, capsys):
+    """--stop-alpha-sd with a threshold no posterior misses after the minimum: every truth
+    stops at --min-queries, no row follows, the summary counts the queries used, and the
+    asked queries of posterior.npz are padded with -1 where a run stopped."""
+    base = ["simulate", "--queries", "6", "--truths", "2", "--samples", "100"]
+    base += ["--database-size", "200", "--features", "3", "--quiet"]
+    out = tmp_path / "stop"
+    args = [*base, "--stop-alpha-sd", "100", "--min-queries", "3", "--out", str(out)]
+    assert main(args) == 0
+    rows = read(out / "results.csv")
+    assert [r["iteration"] for r in rows] == ["0", "1", "2", "3"] * 2
+    assert [r["stop"] for r in rows if r["iteration"] == "3"] == ["alpha_sd"] * 2
+    printed = capsys.readouterr().out
+    assert "queries used: 3.00 ± 0.00" in printed and "stopped by: alpha_sd 2" in printed
+    with np.load(out / "posterior.npz") as post:
+        assert post["asked"].shape == (2, 3) and (post["asked"] >= 0).all()
+    full = tmp_path / "full"
+    assert main([*base, "--out", str(full)]) == 0  # no rule: every truth to --queries
+    assert [r["iteration"] for r in read(full / "results.csv")].count("6") == 2
+    assert "queries used" not in capsys.readouterr().out

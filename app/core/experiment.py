@@ -19,6 +19,7 @@ from app.core.model import Array, ModelSpec, mode_biases
 from app.core.naming import r_up_to_naming, reported_naming
 from app.core.priors import DEFAULT_BOUND, BoundedUniformPrior, Prior
 from app.core.samplers import MetropolisHastings, Posterior, SequentialMonteCarlo
+from app.core.stopping import StoppingRule, named_alpha_sd_max
 from app.core.users import SimulatedUser, draw_ground_truth
 
 SAMPLERS = ("smc", "mh")
@@ -40,6 +41,7 @@ class ExperimentConfig:
     screen: Screening | None = None  # two-stage selection (None: score every query on all M)
     targeting: AlphaTargeting | None = None  # information gain about α only (None: about θ)
     prior_bound: float = DEFAULT_BOUND  # ||w_j||, ||α_j|| ≤ this (priors.PAPER_BOUND: 1)
+    stopping: StoppingRule | None = None  # end a truth's run early (None: always ``queries``)
 
 
 def random_feature_database(
@@ -85,6 +87,11 @@ def run_truth(
     and updating, and the wall time since this truth started (``elapsed_seconds``). With the
     mode bias, rows also hold the posterior mean of every b_j and its true value.
     ``finished`` is called with the last posterior and the asked queries.
+
+    With ``config.stopping`` the run ends once the rule says enough is known (after at least
+    its ``min_queries``): the last row's ``stop`` names why ("alpha_sd", "information"; ""
+    on every other row and when the run went to ``queries``) and no row follows it; the
+    selection that found the best query worth too little is not asked.
     """
     start = time.perf_counter()
     prior = prior or BoundedUniformPrior(spec, bound=config.prior_bound)
@@ -103,10 +110,19 @@ def run_truth(
     rows = [_row(truth_index, 0, posterior, truth, spec, float("nan"), 0.0, 0.0, -1)]
     rows[0] |= {"target": "", "mode_jumps": 0, "elapsed_seconds": time.perf_counter() - start}
     asked: list[int] = []
+    rule = config.stopping if config.stopping is not None else StoppingRule()
     for it in range(1, config.queries + 1):
+        stop = rule.alpha_reason(it - 1, rows[-1]["alpha_sd_max"])
+        if stop is not None:
+            rows[-1]["stop"] = stop
+            break
         t0 = time.perf_counter()
         choice = selector.select(posterior.samples, posterior.weights, exclude=asked, rng=rng)
         t1 = time.perf_counter()
+        stop = rule.information_reason(it - 1, choice.score)
+        if stop is not None:
+            rows[-1]["stop"] = stop
+            break
         asked.append(choice.index)
         data.append(features[choice.index], user.answer(features[choice.index]))
         posterior = sampler.update(data)
@@ -155,6 +171,8 @@ def _row(
         **{f"rn_{k}": v for k, v in named.items()},  # r up to naming
         **{f"rplain_{k}": v for k, v in plain.items()},  # r of the samples as stored
         "naming_certainty": reported.certainty,
+        "alpha_sd_max": named_alpha_sd_max(reported, spec),  # the stopping rule's α criterion
+        "stop": "",
         "query": query,
         "score": score,
         "acceptance": diag.acceptance,

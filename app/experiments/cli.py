@@ -21,6 +21,7 @@ from app.core.experiment import (
 from app.core.model import Array, ModelSpec
 from app.core.priors import DEFAULT_BOUND, PAPER_BOUND
 from app.core.samplers import Posterior
+from app.core.stopping import StoppingRule
 from app.core.users import canonical_truth, mode_one_likelihood, truth_with_mode_likelihood
 from app.experiments import diagnose, report, worlds
 
@@ -127,6 +128,29 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=0.8,
         help="--target naming: aim at the naming once, with the samples renamed to one naming, "
         "every mode's ||E w_j|| / E||w_j|| is at least this (default 0.8)",
+    )
+    p.add_argument(
+        "--stop-information",
+        type=float,
+        default=0.0,
+        metavar="NATS",
+        help="stop a truth's run once the best next query's score (its expected information "
+        "in nats) is below this (default 0: off; docs/experiments/stopping.md)",
+    )
+    p.add_argument(
+        "--stop-alpha-sd",
+        type=float,
+        default=0.0,
+        metavar="SD",
+        help="stop a truth's run once the posterior sd of every α component (in the reported "
+        "naming) is below this (default 0: off)",
+    )
+    p.add_argument(
+        "--min-queries",
+        type=int,
+        default=1,
+        help="--stop-*: never stop before this many answered queries (default 1); --queries "
+        "is the maximum",
     )
     p.add_argument(
         "--out",
@@ -245,6 +269,10 @@ def simulate(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise SystemExit(f"--target/--alpha-groups/--naming-*: {exc}") from exc
+    try:
+        stopping = StoppingRule(args.stop_information, args.stop_alpha_sd, args.min_queries)
+    except ValueError as exc:
+        raise SystemExit(f"--stop-information/--stop-alpha-sd/--min-queries: {exc}") from exc
     config = ExperimentConfig(
         acquisition=args.acquisition,
         sampler=args.sampler,
@@ -258,6 +286,7 @@ def simulate(args: argparse.Namespace) -> int:
         sampler_options={"mode_jumps": True} if args.mode_jumps else {},
         targeting=targeting,
         prior_bound=args.prior_bound,
+        stopping=stopping if stopping.active else None,
     )
     start = time.perf_counter()
     progress = None if args.quiet else _progress(config, start)
@@ -294,6 +323,9 @@ def simulate(args: argparse.Namespace) -> int:
         "naming_weight": args.naming_weight,
         "naming_concentration": args.naming_concentration,
         "prior_bound": args.prior_bound,
+        "stop_information": args.stop_information,
+        "stop_alpha_sd": args.stop_alpha_sd,
+        "min_queries": args.min_queries,
     }
     out: Path = args.out
     report.write_csv(out / "results.csv", rows, extra)
@@ -317,21 +349,60 @@ def simulate(args: argparse.Namespace) -> int:
     }
     (out / "config.json").write_text(json.dumps(meta, indent=2))
     print(report.summary_table({out.name: rows}, _checkpoints(args.queries)))
+    if stopping.active:
+        print()
+        print(stopping_summary(rows))
     print(f"wrote {out / 'results.csv'}, {out / 'r.png'}, {out / 'config.json'}")
     return 0
 
 
+def stopping_summary(rows: list[dict]) -> str:
+    """Queries used and r at the stop (each truth's last row), mean ± SE and the worst
+    truth, and why the runs stopped."""
+    last: dict[int, dict] = {}
+    for row in rows:
+        if row["truth"] not in last or row["iteration"] > last[row["truth"]]["iteration"]:
+            last[row["truth"]] = row
+    ends = [last[t] for t in sorted(last)]
+
+    def stat(values: list[float]) -> str:
+        v = np.asarray(values, dtype=float)
+        se = v.std(ddof=1) / np.sqrt(v.size) if v.size > 1 else 0.0
+        return f"{v.mean():.2f} ± {se:.2f}"
+
+    used = [e["iteration"] for e in ends]
+    lines = [f"queries used: {stat(used)} (most {max(used)}, fewest {min(used)})"]
+    for key in sorted(k for k in ends[0] if k.startswith(("r_", "rn_"))):
+        worst = min(ends, key=lambda e: e[key])
+        at = stat([e[key] for e in ends])
+        lines.append(f"{key} at stop: {at} (worst {worst[key]:.2f}, #{worst['truth']})")
+    reasons = [e.get("stop") or "max" for e in ends]
+    lines.append(
+        "stopped by: " + ", ".join(f"{r} {reasons.count(r)}" for r in sorted(set(reasons)))
+    )
+    return "\n".join(lines)
+
+
 def _write_posteriors(path: Path, truths: list[Array], final: dict[int, tuple]) -> None:
     """The last posterior of every truth (for ``rdyn diagnose``): samples (T, M, P) float32,
-    weights (T, M), truths (T, P) and the asked queries (T, Q)."""
+    weights (T, M), truths (T, P) and the asked queries (T, Q; -1 after a run that stopped
+    early)."""
     order = sorted(final)
     np.savez_compressed(
         path,
         samples=np.stack([final[i][0] for i in order]).astype(np.float32),
         weights=np.stack([final[i][1] for i in order]),
         truths=np.stack([truths[i] for i in order]),
-        asked=np.array([final[i][2] for i in order], dtype=np.int64),
+        asked=_padded([final[i][2] for i in order]),
     )
+
+
+def _padded(asked: list[list[int]]) -> Array:
+    """The asked queries of every truth as one (T, Q) array, -1 after an early stop."""
+    out = np.full((len(asked), max((len(a) for a in asked), default=0)), -1, dtype=np.int64)
+    for i, a in enumerate(asked):
+        out[i, : len(a)] = a
+    return out
 
 
 def _checkpoints(queries: int) -> list[int]:
