@@ -115,7 +115,7 @@ def test_db_upgrade_and_downgrade_migrate_the_configured_database(
     assert "upgrade to head done" in capsys.readouterr().out
     assert main(["db", "downgrade", "0005"]) == 0
     assert version(database) == "0005" and "downgrade to 0005 done" in capsys.readouterr().out
-    assert main(["db", "upgrade", "head"]) == 0 and version(database) == "0007"
+    assert main(["db", "upgrade", "head"]) == 0 and version(database) == "0008"
     assert main(["db", "downgrade"]) == 0
     assert tables(database) == set()
 

@@ -7,8 +7,9 @@ import json
 from dataclasses import MISSING, dataclass, field, fields, replace
 from urllib.parse import urlsplit
 
-from app.core.acquisition import METHODS, Screening
+from app.core.acquisition import METHODS, TARGETS, AlphaTargeting, Screening
 from app.core.model import ModelSpec, transition_prior
+from app.core.stopping import StoppingRule
 from app.study.errors import FieldError, InvalidFieldsError
 from app.study.models import Participant, Study
 
@@ -154,6 +155,42 @@ class StudyConfig:
     acquisition: str = setting(
         "information", kind="choice", choices=ACQUISITIONS, override=True, short="acquisition",
         group="flow", label="Acquisition", help="how the next query is chosen",
+    )  # fmt: skip
+    # What the information gain is about (app.core.acquisition.AlphaTargeting; issue 29).
+    selection_target: str = setting(
+        "all", legacy="all", kind="choice", choices=TARGETS, override=True, short="target",
+        group="flow", label="Selection target",
+        help="information acquisition: what the next query is to be informative about: all "
+        "(every parameter, the paper's), alpha (the mode dynamics α only), auto (α once w's "
+        "mean posterior variance is below half α's), naming (every parameter plus the naming "
+        "weight × the naming of the modes, once they are learned up to it and the posterior "
+        "holds several namings); the first query (the shared prior) is always about all "
+        "(docs/server.md)",
+    )  # fmt: skip
+    naming_weight: int = setting(
+        10, kind="int", low=1, high=1000, override=True, short="naming weight", group="flow",
+        label="Naming weight",
+        help="selection target naming: the weight of I(answer; naming) added to I(answer; θ)",
+    )  # fmt: skip
+    # The stopping rule (app.core.stopping; issue 29): off while both thresholds are 0.
+    stop_information_millinats: int = setting(
+        0, kind="int", low=0, high=10_000, override=True, short="stop info", group="flow",
+        label="Stop below information (millinats)",
+        help="end the learning phase once the best next query's expected information is below "
+        "this many thousandths of a nat (information acquisition, selection target all: the "
+        "selection's score); 0 = off; docs/experiments/stopping.md",
+    )  # fmt: skip
+    stop_alpha_sd_hundredths: int = setting(
+        0, kind="int", low=0, high=10_000, override=True, short="stop α sd", group="flow",
+        label="Stop below α sd (hundredths)",
+        help="end the learning phase once the posterior sd of every α component (in the "
+        "reported naming of the modes) is below this many hundredths; 0 = off",
+    )  # fmt: skip
+    stop_min_queries: int = setting(
+        10, kind="int", low=1, high=1000, override=True, short="stop min", group="flow",
+        label="Stop after at least (queries)",
+        help="the stopping rule never ends the learning phase before this many answered "
+        "queries; the hierarchical queries N are the most",
     )  # fmt: skip
     samples: int = setting(
         1000, kind="int", low=4, high=100_000, multiple_of=4, override=True, short="samples",
@@ -428,6 +465,19 @@ class StudyConfig:
             return None
         return Screening(self.screen_particles, self.screen_candidates)
 
+    def targeting(self) -> AlphaTargeting:
+        """What the information gain of the selection is about (``selection_target``)."""
+        return AlphaTargeting(self.selection_target, naming_weight=float(self.naming_weight))
+
+    def stopping(self) -> StoppingRule | None:
+        """The stopping rule of the learning phase, or None when it is off."""
+        rule = StoppingRule(
+            self.stop_information_millinats / 1000,
+            self.stop_alpha_sd_hundredths / 100,
+            self.stop_min_queries,
+        )
+        return rule if rule.active else None
+
     def first_query_pool_size(self) -> int:
         """How many of the best queries under the shared prior the first query is drawn
         from (``first_query_pool``; 1 when unset)."""
@@ -580,6 +630,27 @@ def _attention_errors(config: StudyConfig, bad: set[str]) -> list[FieldError]:
     return [field_error("attention_checks", problem)]
 
 
+def _selection_errors(config: StudyConfig, bad: set[str]) -> list[FieldError]:
+    """A selection target and the information criterion of the stopping rule are about
+    information gain; the stopping rule's minimum must leave room under N."""
+    errors = []
+    if "acquisition" not in bad and config.acquisition != "information":
+        for name, off in (("selection_target", "all"), ("stop_information_millinats", 0)):
+            if name not in bad and getattr(config, name) != off:
+                problem = (
+                    f"needs {label_of('acquisition')} information (it is about information gain)"
+                )
+                errors.append(field_error(name, problem))
+    rule = {"stop_min_queries", "n_queries", "stop_information_millinats"}
+    rule |= {"stop_alpha_sd_hundredths"}
+    rule_on = config.stop_information_millinats or config.stop_alpha_sd_hundredths
+    if rule_on and not bad & rule and config.stop_min_queries > config.n_queries:
+        n = label_of("n_queries")
+        problem = f"must be at most {n} ({config.n_queries}) when the stopping rule is on"
+        errors.append(field_error("stop_min_queries", problem))
+    return errors
+
+
 def _condition_problems(conditions: object) -> list[str]:
     if not isinstance(conditions, list):
         return ["must be a list"]
@@ -650,6 +721,7 @@ CROSS_CHECKS = (
     _conditions_errors,
     _prior_from_errors,
     _recruitment_errors,
+    _selection_errors,
 )
 
 

@@ -109,6 +109,10 @@ class Participant(Base):
     last_seen_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     consented_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    # when the learning phase ended: the queries answered, and why it ended before the study's
+    # N (the stopping rule's reason, app.core.stopping.REASONS) or None (it ran to N)
+    learning_queries: Mapped[int | None] = mapped_column(Integer)
+    learning_stop: Mapped[str | None] = mapped_column(String(20))
 
     study: Mapped[Study] = relationship(back_populates="participants")
 

@@ -103,7 +103,8 @@
     const p = state.progress || { done: 0, total: 0 };
     let text = null;
     if (step.kind === "subquery") {
-      text = `Query ${step.query_index + 1} of ${p.total} · part ${step.subquery}`;
+      const most = p.at_most ? "at most " : "";  // the stopping rule may end learning sooner
+      text = `Query ${step.query_index + 1} of ${most}${p.total} · part ${step.subquery}`;
     } else if (step.kind === "rating") {
       text = `Rating ${step.item_index + 1} of ${p.total}`;
     } else if (step.kind === "practice") {

@@ -34,7 +34,7 @@ from tests.sqlite_files import alembic_version as _version
 from tests.sqlite_files import tables as _tables
 
 ROOT = Path(__file__).resolve().parents[2]
-REVISIONS = ["0001", "0002", "0003", "0004", "0005", "0006", "0007"]
+REVISIONS = ["0001", "0002", "0003", "0004", "0005", "0006", "0007", "0008"]
 
 
 # --- engines ---------------------------------------------------------------------------------

@@ -171,10 +171,13 @@ class LearningRuntime:
         return db
 
     def selector(self, config: StudyConfig) -> LockedSelector:
-        """The selector of the study's database and acquisition, built once per process."""
+        """The selector of the study's database, acquisition and selection target, built once
+        per process."""
         db = self.query_db(config)
         spec = config.model_spec()
+        targeting = config.targeting()
         key = (db.checksum, config.acquisition, spec.modes, spec.subqueries, spec.G.tobytes())
+        key += (targeting,)  # and its selection target (issue 29)
         with self._lock:  # one per database and model: the screening is chosen per call
             if key not in self._selectors:
                 sel = QuerySelector(
@@ -183,6 +186,7 @@ class LearningRuntime:
                     config.acquisition,
                     workers=self.selection_workers,
                     worker_setup=one_blas_thread,
+                    targeting=targeting,
                 )
                 self._selectors[key] = LockedSelector(sel)
             return self._selectors[key]

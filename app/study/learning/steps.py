@@ -18,6 +18,7 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.core.stopping import alpha_sd_max
 from app.driving.rating import plan_rating_item as plan_item
 from app.driving.rating import unit_scale
 from app.study import faults, seeds
@@ -97,12 +98,14 @@ class RatingWork:
 
 @dataclass
 class Result:
-    """Rows to store: a snapshot, a selection, a rating item (any may be None)."""
+    """Rows to store: a snapshot, a selection, a rating item (any may be None); ``stop``:
+    the stopping rule ended the learning phase after ``iteration`` queries, and why."""
 
     snapshot: SnapshotRow | None = None
     selection: SelectionRow | None = None
     rating_item: RatingItemRow | None = None
     iteration: int | None = None
+    stop: str | None = None
 
 
 def work_key(work: UpdateWork | RatingWork) -> tuple:
@@ -143,6 +146,12 @@ def selections(*, session: Session, participant_id: str) -> list[QuerySelection]
     """Return the participant's query selections in order."""
     stmt = select(QuerySelection).where(QuerySelection.participant_id == participant_id)
     return list(session.scalars(stmt.order_by(QuerySelection.query_index)))
+
+
+def learning_length(participant: Participant, config: StudyConfig) -> int:
+    """The queries of the participant's learning phase: those it ended with (the stopping
+    rule may end it early), or the study's N while it lasts."""
+    return participant.learning_queries or config.n_queries
 
 
 def exclude_of(config: StudyConfig, chosen: list[int]) -> list[int]:
@@ -202,7 +211,8 @@ def _rating_work(
     rated = sum(1 for item in done if item.answered_at is not None)
     if len(done) >= config.n_ratings or len(done) - rated != (1 if ahead else 0):
         return None
-    final = snapshot_row(session=session, participant_id=pid, iteration=config.n_queries)
+    last = learning_length(participant, config)
+    final = snapshot_row(session=session, participant_id=pid, iteration=last)
     chosen = [c.db_query for c in selections(session=session, participant_id=pid)]
     exclude = exclude_of(config, chosen + [item.db_query for item in done])
     return RatingWork(pid, participant.seed, config, len(done), snapshots.row_of(final), exclude)
@@ -218,8 +228,11 @@ def compute(*, work: UpdateWork | RatingWork, resources: LearningRuntime) -> Res
 
 def compute_update(work: UpdateWork, resources: LearningRuntime) -> Result:
     """An answer's numerical work: the posterior update (unless its snapshot is stored) and
-    the next query's selection. A pure function of ``work``, run in a learning process
-    (``LearningRuntime.learn``) or in the request's thread."""
+    the next query's selection, or the stopping rule's end of the learning phase
+    (``config.stopping()``, :mod:`app.core.stopping`: the α sd of the posterior, then the
+    selection's score of the best query; a query found worth too little is not stored).
+    A pure function of ``work``, run in a learning process (``LearningRuntime.learn``) or in
+    the request's thread."""
     config, spec = work.config, work.config.model_spec()
     db = resources.query_db(config)
     snapshot, prior = work.current, post.study_prior(spec, config.prior, config.prior_bound)
@@ -234,9 +247,15 @@ def compute_update(work: UpdateWork, resources: LearningRuntime) -> Result:
             )
         snapshot = snapshots.encode(smc, posterior, work.iteration)
     result = Result(snapshot=snapshot if work.current is None else None, iteration=work.iteration)
+    rule = config.stopping()
     if work.iteration < config.n_queries:
         t0 = time.perf_counter()
         samples, weights = snapshots.samples_of(snapshot)
+        if rule is not None:
+            sd = alpha_sd_max(samples.astype(float), weights, spec)
+            result.stop = rule.alpha_reason(work.iteration, sd)
+            if result.stop is not None:
+                return result
         rng = seeds.participant_rng(work.seed, seeds.PURPOSE_SELECT, work.iteration)
         choice = resources.select(  # the prior (iteration 0) is shared: scored once
             config,
@@ -247,6 +266,10 @@ def compute_update(work: UpdateWork, resources: LearningRuntime) -> Result:
             shared=work.iteration == 0,
         )
         faults.point("select:during")
+        if rule is not None:
+            result.stop = rule.information_reason(work.iteration, choice.score)
+            if result.stop is not None:
+                return result
         score = choice.score if np.isfinite(choice.score) else None
         result.selection = SelectionRow(
             query_index=work.iteration,
@@ -338,7 +361,9 @@ def apply(
         ).first()
         if exists is None:
             session.add(RatingItem(participant_id=pid, **result.rating_item.columns()))
-    if participant.phase == "learning" and (result.iteration or 0) >= config.n_queries:
+    ended = (result.iteration or 0) >= config.n_queries or result.stop is not None
+    if participant.phase == "learning" and ended:
+        participant.learning_queries, participant.learning_stop = result.iteration, result.stop
         if config.n_ratings:
             participant.phase = "rating"
         else:

@@ -23,8 +23,8 @@ from sqlalchemy.orm import Session
 
 from app.study.cohort import REAL, Cohort, cohort_filter, completion_counts, is_completed
 from app.study.config import config_of, participant_config
+from app.study.learning import learning_length, snapshot_row
 from app.study.learning import posterior as post
-from app.study.learning import snapshot_row
 from app.study.learning.runtime import LearningRuntime
 from app.study.models import Exclusion, Participant, Rating, RatingItem, ShownSubquery, Study
 
@@ -254,8 +254,8 @@ def final_reward_weights(
     spec = config_of(study).model_spec()
     ids, weights = [], []
     for p in participants:
-        n_queries = participant_config(p).n_queries
-        row = snapshot_row(session=session, participant_id=p.id, iteration=n_queries)
+        last = learning_length(p, participant_config(p))
+        row = snapshot_row(session=session, participant_id=p.id, iteration=last)
         if row is not None:
             ids.append(p.id)
             weights.append(post.mean_reward_weights(spec, row))

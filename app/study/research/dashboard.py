@@ -59,6 +59,8 @@ def _participant_row(p: Participant, now: datetime, exclusion: Exclusion | None 
         "last_seen_at": p.last_seen_at.isoformat(),
         "last_seen_minutes": round((now - p.last_seen_at).total_seconds() / 60, 1),
         "finished_at": p.finished_at and p.finished_at.isoformat(),
+        "learning_queries": p.learning_queries,  # set when the learning phase ended
+        "learning_stop": p.learning_stop,  # the stopping rule's reason, None: ran to N
     }
 
 

@@ -89,6 +89,7 @@ class Export:
                 "user_agent",
                 "completion_code",
                 "queries_answered",
+                "learning_stop",
                 "created_at",
                 "consented_at",
                 "finished_at",
@@ -145,6 +146,7 @@ class Export:
             "finished_at",
             "total_seconds",
             "queries_answered",
+            "learning_stop",
             "posterior_iteration",
             *[f"mean_{p}" for p in self.params],
             *[f"sd_{p}" for p in self.params],
@@ -235,6 +237,7 @@ class Export:
             "user_agent": p.user_agent,
             "completion_code": p.completion_code,
             "queries_answered": done,
+            "learning_stop": p.learning_stop,  # why the stopping rule ended learning early
             "created_at": p.created_at,
             "consented_at": p.consented_at,
             "finished_at": p.finished_at,

@@ -67,6 +67,12 @@ COLUMNS: dict[str, tuple[str, str | None]] = {
     "user_agent": ("the browser's User-Agent when joining", None),
     "completion_code": ("the completion code shown at the end", None),
     "queries_answered": ("hierarchical queries fully answered", "queries"),
+    "learning_stop": (
+        "why the stopping rule ended the learning phase before the study's N queries "
+        "(alpha_sd: every α component's posterior sd below the threshold; information: the "
+        "best next query's expected information below it); empty when it ran to N",
+        None,
+    ),
     "created_at": (f"when the row was created, {ISO}", None),
     "consented_at": (f"when the participant consented, {ISO}", None),
     "finished_at": (f"when the participant finished, {ISO}", None),

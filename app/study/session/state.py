@@ -66,7 +66,10 @@ def get_state(
             "redirect_url": url,
             "instruction": recruitment.done_instruction(recruiter, redirect=url is not None),
         }
-    return {"phase": phase, "progress": {"done": done, "total": total}, "step": step}
+    progress = {"done": done, "total": total}
+    if phase == "learning" and config.stopping() is not None:
+        progress["at_most"] = True  # the stopping rule may end learning before total
+    return {"phase": phase, "progress": progress, "step": step}
 
 
 def redirect_url(config: StudyConfig, code: str | None) -> str | None:
