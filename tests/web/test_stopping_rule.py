@@ -96,9 +96,10 @@ def test_a_simulated_participant_stops_where_the_information_falls_below_the_thr
         stop_information_millinats=int(threshold * 1000),
         stop_min_queries=minimum,
     )
-    dry_run(env, n=1, user="noisy", seed=4)
+    report = dry_run(env, n=1, user="noisy", seed=4)
     row, _, chosen = stored(env)
     stop = row.learning_queries
+    assert report.queries_used() == [stop] and f"(fewest {stop}, most {stop})" in report.table()
     assert row.learning_stop == "information" and minimum <= stop < n
     assert sorted(chosen) == list(range(stop))  # the query found worth too little: not asked
     assert all(chosen[i] >= threshold for i in range(minimum, stop))

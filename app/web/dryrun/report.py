@@ -32,6 +32,14 @@ class DryRunReport:
             out.append({"iteration": it, "participants": len(group), **means})
         return out
 
+    def queries_used(self) -> list[int]:
+        """The queries each participant answered (fewer than N where the study's stopping
+        rule ended learning early, or the dry run's ``queries`` stopped it)."""
+        last: dict[int, int] = {}
+        for row in self.rows:
+            last[row["participant"]] = max(last.get(row["participant"], 0), row["iteration"])
+        return [last[i] for i in sorted(last)]
+
     def timing(self, participants: set[int] | None = None) -> dict[str, float | None]:
         """Median and 90th percentile of the time per answer (s), of all participants or of
         those in ``participants``."""
@@ -76,6 +84,12 @@ class DryRunReport:
                 f"\ntime per answer: median {t['median'] * 1000:.0f} ms, "
                 f"p90 {t['p90'] * 1000:.0f} ms ({t['n']} answers)"
             )
+        used = self.queries_used()
+        if used:
+            lines.append(
+                f"queries per participant: mean {np.mean(used):.1f} "
+                f"(fewest {min(used)}, most {max(used)})"
+            )
         groups = self.by_condition()
         if len(groups) > 1:
             for group in groups:
@@ -98,6 +112,7 @@ class DryRunReport:
             "mean_r": self.mean_r(),
             "rows": self.rows,
             "timing": self.timing(),
+            "queries_used": self.queries_used(),
             "participant_ids": self.participant_ids,
             "conditions": self.conditions,
             "by_condition": self.by_condition(),
