@@ -168,9 +168,10 @@ class StudyConfig:
         "(docs/server.md)",
     )  # fmt: skip
     naming_weight: int = setting(
-        10, kind="int", low=1, high=1000, override=True, short="naming weight", group="flow",
+        3, kind="int", low=1, high=1000, override=True, short="naming weight", group="flow",
         label="Naming weight",
-        help="selection target naming: the weight of I(answer; naming) added to I(answer; θ)",
+        help="selection target naming: the weight of I(answer; naming) added to I(answer; θ) "
+        "(3: the best of 3, 10 and 30 with noisy users, docs/experiments/stopping.md)",
     )  # fmt: skip
     # The stopping rule (app.core.stopping; issue 29): off while both thresholds are 0.
     stop_information_millinats: int = setting(
