@@ -131,6 +131,10 @@ def test_ground_truths_from_a_json_file(tmp_path):
         (["--stop-information", "-1"], "stop-information.*>= 0"),
         (["--stop-alpha-sd", "inf"], "stop-alpha-sd.*>= 0"),
         (["--stop-alpha-sd", "1", "--min-queries", "0"], "min_queries >= 1"),
+        (
+            ["--stop-information", "0.1", "--acquisition", "volume"],
+            "needs --acquisition information",
+        ),
     ],
 )
 def test_bad_input_is_refused_with_a_clear_message(tmp_path, extra, message):

@@ -273,6 +273,10 @@ def simulate(args: argparse.Namespace) -> int:
         stopping = StoppingRule(args.stop_information, args.stop_alpha_sd, args.min_queries)
     except ValueError as exc:
         raise SystemExit(f"--stop-information/--stop-alpha-sd/--min-queries: {exc}") from exc
+    if args.stop_information and args.acquisition != "information":
+        raise SystemExit(
+            "--stop-information needs --acquisition information (it is about information gain)"
+        )
     config = ExperimentConfig(
         acquisition=args.acquisition,
         sampler=args.sampler,
