@@ -20,6 +20,7 @@ from app.core.model import Array, ModelSpec, mode_biases
 from app.core.naming import r_up_to_naming, reported_naming
 from app.core.priors import DEFAULT_BOUND, BoundedUniformPrior, Prior
 from app.core.samplers import MetropolisHastings, Posterior, SequentialMonteCarlo
+from app.core.stopping import StoppingRule, named_alpha_sd_max
 from app.core.users import SimulatedUser, draw_ground_truth
 
 SAMPLERS = ("smc", "mh")
@@ -42,6 +43,7 @@ class ExperimentConfig:
     targeting: AlphaTargeting | None = None  # information gain about α only (None: about θ)
     prior_bound: float = DEFAULT_BOUND  # ||w_j||, ||α_j|| ≤ this (priors.PAPER_BOUND: 1)
     evidence: bool = False  # log evidence and Bayes factors every iteration (app.core.evidence)
+    stopping: StoppingRule | None = None  # end a truth's run early (None: always ``queries``)
 
 
 def random_feature_database(
@@ -91,6 +93,11 @@ def run_truth(
     the log Bayes factors (:class:`~app.core.evidence.ModelEvidence`), from samplers of the
     alternatives seeded from a stream spawned off ``rng``'s seed: the study's draws do not
     change.
+
+    With ``config.stopping`` the run ends once the rule says enough is known (after at least
+    its ``min_queries``): the last row's ``stop`` names why ("alpha_sd", "information"; ""
+    on every other row and when the run went to ``queries``) and no row follows it; the
+    selection that found the best query worth too little is not asked.
     """
     start = time.perf_counter()
     prior = prior or BoundedUniformPrior(spec, bound=config.prior_bound)
@@ -111,10 +118,19 @@ def run_truth(
     rows[0] |= _evidence_columns(tracker, data, posterior)
     rows[0] |= {"target": "", "mode_jumps": 0, "elapsed_seconds": time.perf_counter() - start}
     asked: list[int] = []
+    rule = config.stopping if config.stopping is not None else StoppingRule()
     for it in range(1, config.queries + 1):
+        stop = rule.alpha_reason(it - 1, rows[-1]["alpha_sd_max"])
+        if stop is not None:
+            rows[-1]["stop"] = stop
+            break
         t0 = time.perf_counter()
         choice = selector.select(posterior.samples, posterior.weights, exclude=asked, rng=rng)
         t1 = time.perf_counter()
+        stop = rule.information_reason(it - 1, choice.score)
+        if stop is not None:
+            rows[-1]["stop"] = stop
+            break
         asked.append(choice.index)
         data.append(features[choice.index], user.answer(features[choice.index]))
         posterior = sampler.update(data)
@@ -190,6 +206,8 @@ def _row(
         **{f"rn_{k}": v for k, v in named.items()},  # r up to naming
         **{f"rplain_{k}": v for k, v in plain.items()},  # r of the samples as stored
         "naming_certainty": reported.certainty,
+        "alpha_sd_max": named_alpha_sd_max(reported, spec),  # the stopping rule's α criterion
+        "stop": "",
         "query": query,
         "score": score,
         "acceptance": diag.acceptance,
