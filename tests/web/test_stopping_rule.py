@@ -17,6 +17,7 @@ from app.core.stopping import alpha_sd_max
 from app.study.config import StudyConfig, participant_config
 from app.study.db import make_sessionmaker
 from app.study.errors import InvalidFieldsError
+from app.study.learning import evidence as learning_evidence
 from app.study.learning import snapshots, steps
 from app.study.learning.runtime import LearningRuntime
 from app.study.models import Participant, PosteriorSnapshot
@@ -61,6 +62,9 @@ def test_the_alpha_rule_waits_for_the_minimum_and_the_participant_moves_on(make_
     row, sds, chosen = stored(env)
     assert (row.learning_queries, row.learning_stop) == (2, "alpha_sd")
     assert sorted(chosen) == [0, 1] and len(sds) == 3  # the prior and two updates
+    with make_sessionmaker(env.engine)() as session:  # the evidence of the two answers
+        evidence = learning_evidence.stored(session=session, participant_id=row.id)
+        assert evidence is not None and evidence.iteration == 2
     p.rate_current(3)
     assert p.state()["phase"] == "done" and p.state()["step"]["completion_code"]
     client = env.client()

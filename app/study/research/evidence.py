@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session
 
 from app.core.evidence import THRESHOLDS, ModelEvidence
 from app.study.config import participant_config
-from app.study.learning import answered_queries, evidence, snapshot_row, snapshots
+from app.study.learning import answered_queries, evidence, learning_length, snapshot_row, snapshots
 from app.study.learning.runtime import LearningRuntime
 from app.study.models import Participant, ParticipantEvidence
 
@@ -72,11 +72,12 @@ def participant_evidence(
     if found is not None:
         return found
     config = participant_config(participant)
-    final = snapshot_row(session=session, participant_id=pid, iteration=config.n_queries)
+    last = learning_length(participant, config)  # the stopping rule may have ended it early
+    final = snapshot_row(session=session, participant_id=pid, iteration=last)
     if final is None:
         return None
     answered = answered_queries(session=session, participant_id=pid, s=config.subqueries)
-    answered = answered[: config.n_queries]
+    answered = answered[:last]
     row, seed = snapshots.row_of(final), participant.seed
     session.commit()  # no transaction open while computing
     try:
