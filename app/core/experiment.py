@@ -17,6 +17,7 @@ from app.core.likelihood import AnswerData
 from app.core.metrics import alignment
 from app.core.model import Array, ModelSpec, mode_biases
 from app.core.naming import r_up_to_naming, reported_naming
+from app.core.optimise import QueryOptimisation, optimise_selection
 from app.core.priors import DEFAULT_BOUND, BoundedUniformPrior, Prior
 from app.core.samplers import MetropolisHastings, Posterior, SequentialMonteCarlo
 from app.core.users import SimulatedUser, draw_ground_truth
@@ -40,6 +41,12 @@ class ExperimentConfig:
     screen: Screening | None = None  # two-stage selection (None: score every query on all M)
     targeting: AlphaTargeting | None = None  # information gain about α only (None: about θ)
     prior_bound: float = DEFAULT_BOUND  # ||w_j||, ||α_j|| ≤ this (priors.PAPER_BOUND: 1)
+    optimise: QueryOptimisation | None = None  # continuous queries from the best database ones
+
+    def __post_init__(self) -> None:
+        aimed = self.targeting is not None and self.targeting.target != "all"
+        if self.optimise is not None and (self.acquisition != "information" or aimed):
+            raise ValueError("query optimisation needs information gain about every parameter")
 
 
 def random_feature_database(
@@ -85,6 +92,10 @@ def run_truth(
     and updating, and the wall time since this truth started (``elapsed_seconds``). With the
     mode bias, rows also hold the posterior mean of every b_j and its true value.
     ``finished`` is called with the last posterior and the asked queries.
+    With ``config.optimise`` the query asked is optimised from the selection's best database
+    queries (:func:`~app.core.optimise.optimise_selection`; the world's features must be a
+    box, the random-features world's); ``query`` is then the database query it started from,
+    and rows add ``start_score`` (that query's score) and ``optimise_seconds``.
     """
     start = time.perf_counter()
     prior = prior or BoundedUniformPrior(spec, bound=config.prior_bound)
@@ -102,18 +113,34 @@ def run_truth(
     posterior = sampler.update(data)
     rows = [_row(truth_index, 0, posterior, truth, spec, float("nan"), 0.0, 0.0, -1)]
     rows[0] |= {"target": "", "mode_jumps": 0, "elapsed_seconds": time.perf_counter() - start}
+    if config.optimise is not None:
+        rows[0] |= {"start_score": float("nan"), "optimise_seconds": 0.0}
     asked: list[int] = []
     for it in range(1, config.queries + 1):
         t0 = time.perf_counter()
         choice = selector.select(posterior.samples, posterior.weights, exclude=asked, rng=rng)
+        query, score, extra = features[choice.index], choice.score, {}
+        if config.optimise is not None:
+            t_opt = time.perf_counter()
+            best = optimise_selection(
+                features,
+                choice.scores,
+                posterior.samples,
+                posterior.weights,
+                spec,
+                config.optimise,
+                rng,
+            )
+            choice.index, query, score = best.start, best.features, best.score
+            extra = {"start_score": best.start_score}
+            extra["optimise_seconds"] = time.perf_counter() - t_opt
         t1 = time.perf_counter()
         asked.append(choice.index)
-        data.append(features[choice.index], user.answer(features[choice.index]))
+        data.append(query, user.answer(query))
         posterior = sampler.update(data)
         t2 = time.perf_counter()
-        row = _row(
-            truth_index, it, posterior, truth, spec, choice.score, t1 - t0, t2 - t1, choice.index
-        )
+        row = _row(truth_index, it, posterior, truth, spec, score, t1 - t0, t2 - t1, choice.index)
+        row |= extra
         row["target"] = selector.last_target
         row["mode_jumps"] = int(posterior.diagnostics.extra.get("jumps", 0))
         row["elapsed_seconds"] = time.perf_counter() - start

@@ -19,6 +19,7 @@ from app.core.experiment import (
     run_experiment,
 )
 from app.core.model import Array, ModelSpec
+from app.core.optimise import QueryOptimisation
 from app.core.priors import DEFAULT_BOUND, PAPER_BOUND
 from app.core.samplers import Posterior
 from app.core.users import canonical_truth, mode_one_likelihood, truth_with_mode_likelihood
@@ -129,6 +130,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "every mode's ||E w_j|| / E||w_j|| is at least this (default 0.8)",
     )
     p.add_argument(
+        "--optimise",
+        metavar="STARTS:PARTICLES:ITERATIONS",
+        help="--world random, information gain: ask queries optimised beyond the database "
+        "(every feature in [-1, 1], L-BFGS-B from the selection's STARTS best queries, on "
+        "PARTICLES posterior draws, 0 = every sample; e.g. 3:256:50; default: the database)",
+    )
+    p.add_argument(
         "--out",
         type=Path,
         default=Path("results/simulate"),
@@ -221,6 +229,24 @@ def _parse_screen(text: str | None) -> Screening | None:
         ) from exc
 
 
+def _parse_optimise(args: argparse.Namespace) -> QueryOptimisation | None:
+    """--optimise STARTS:PARTICLES:ITERATIONS, refused where the world has no feature box."""
+    if not args.optimise:
+        return None
+    if args.world != "random":
+        raise SystemExit("--optimise needs --world random (a driving query is a rendered clip)")
+    if args.acquisition != "information" or args.target != "all":
+        raise SystemExit("--optimise needs --acquisition information and --target all")
+    try:
+        starts, particles, iterations = (int(x) for x in args.optimise.split(":"))
+        return QueryOptimisation(starts, particles or None, iterations)
+    except ValueError as exc:
+        raise SystemExit(
+            "--optimise: expected STARTS:PARTICLES:ITERATIONS, integers (STARTS, ITERATIONS "
+            f">= 1, PARTICLES >= 0), got {args.optimise!r}"
+        ) from exc
+
+
 def simulate(args: argparse.Namespace) -> int:
     """Run the experiment, then write results.csv, r.png and config.json into --out."""
     if not (np.isfinite(args.prior_bound) and args.prior_bound > 0):
@@ -258,6 +284,7 @@ def simulate(args: argparse.Namespace) -> int:
         sampler_options={"mode_jumps": True} if args.mode_jumps else {},
         targeting=targeting,
         prior_bound=args.prior_bound,
+        optimise=_parse_optimise(args),
     )
     start = time.perf_counter()
     progress = None if args.quiet else _progress(config, start)
@@ -294,6 +321,7 @@ def simulate(args: argparse.Namespace) -> int:
         "naming_weight": args.naming_weight,
         "naming_concentration": args.naming_concentration,
         "prior_bound": args.prior_bound,
+        "optimise": args.optimise or "",
     }
     out: Path = args.out
     report.write_csv(out / "results.csv", rows, extra)
