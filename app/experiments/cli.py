@@ -251,6 +251,7 @@ def simulate(args: argparse.Namespace) -> int:
     """Run the experiment, then write results.csv, r.png and config.json into --out."""
     if not (np.isfinite(args.prior_bound) and args.prior_bound > 0):
         raise SystemExit(f"--prior-bound must be a positive number, got {args.prior_bound}")
+    optimise = _parse_optimise(args)  # refused before the world is loaded
     try:
         features, spec, info = worlds.load_world(args)
     except ValueError as exc:
@@ -284,7 +285,7 @@ def simulate(args: argparse.Namespace) -> int:
         sampler_options={"mode_jumps": True} if args.mode_jumps else {},
         targeting=targeting,
         prior_bound=args.prior_bound,
-        optimise=_parse_optimise(args),
+        optimise=optimise,
     )
     start = time.perf_counter()
     progress = None if args.quiet else _progress(config, start)
