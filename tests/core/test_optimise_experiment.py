@@ -3,6 +3,10 @@ the rows, the guarantee against the start, the replay from a seed, and bad setti
 
 import csv
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -91,3 +95,30 @@ def test_bad_optimise_settings_are_refused_before_anything_is_written(tmp_path, 
     with pytest.raises(SystemExit, match=message):
         main(["simulate", "--queries", "2", "--out", str(tmp_path / "x"), "--quiet", *extra])
     assert not (tmp_path / "x").exists()
+
+
+def test_the_comparison_script_runs_at_test_size(tmp_path):
+    """scripts/query_optimisation.sh with one truth and two queries: the three runs of a
+    seed on the same truths, and the summary with both r tables and the paired leads."""
+    root = Path(__file__).resolve().parents[2]
+    rdyn = tmp_path / "rdyn"  # this checkout's CLI, whatever the installed script imports
+    rdyn.write_text(f'#!/bin/sh\nexec "{sys.executable}" -m app.cli "$@"\n')
+    rdyn.chmod(0o755)
+    out = tmp_path / "out"
+    env = {"QUERIES": "2", "SAMPLES": "80", "DATABASE_SIZE": "150", "LARGE": "400"}
+    env |= {"OPTIMISE": "1:0:5", "RDYN": str(rdyn), "PYTHONPATH": str(root)}
+    subprocess.run(
+        ["bash", str(root / "scripts" / "query_optimisation.sh"), "1", "7", str(out)],
+        cwd=root,
+        env={**os.environ, **env},
+        check=True,
+        capture_output=True,
+        timeout=600,
+    )
+    for name in ("db150", "db400", "optimised"):
+        assert (out / "s7" / name / "results.csv").exists()
+    assert json.loads((out / "s7" / "optimised" / "config.json").read_text())["optimise"]
+    summary = (out / "summary.md").read_text()
+    assert "### r as reported" in summary and "### r up to naming" in summary
+    assert summary.count("lead over db150, paired by truth") == 2
+    assert summary.count("| optimised | w1 |") == 4 and summary.count("| db400 | alpha1 |") == 4
