@@ -95,7 +95,8 @@ def run_truth(
     With ``config.optimise`` the query asked is optimised from the selection's best database
     queries (:func:`~app.core.optimise.optimise_selection`; the world's features must be a
     box, the random-features world's); ``query`` is then the database query it started from,
-    and rows add ``start_score`` (that query's score) and ``optimise_seconds``.
+    and rows add ``start_score`` (that query's score), ``optimise_evaluations`` (L-BFGS-B's,
+    over all starts) and ``optimise_seconds``.
     """
     start = time.perf_counter()
     prior = prior or BoundedUniformPrior(spec, bound=config.prior_bound)
@@ -114,7 +115,8 @@ def run_truth(
     rows = [_row(truth_index, 0, posterior, truth, spec, float("nan"), 0.0, 0.0, -1)]
     rows[0] |= {"target": "", "mode_jumps": 0, "elapsed_seconds": time.perf_counter() - start}
     if config.optimise is not None:
-        rows[0] |= {"start_score": float("nan"), "optimise_seconds": 0.0}
+        rows[0] |= {"start_score": float("nan"), "optimise_evaluations": 0}
+        rows[0]["optimise_seconds"] = 0.0
     asked: list[int] = []
     for it in range(1, config.queries + 1):
         t0 = time.perf_counter()
@@ -132,7 +134,7 @@ def run_truth(
                 rng,
             )
             choice.index, query, score = best.start, best.features, best.score
-            extra = {"start_score": best.start_score}
+            extra = {"start_score": best.start_score, "optimise_evaluations": best.evaluations}
             extra["optimise_seconds"] = time.perf_counter() - t_opt
         t1 = time.perf_counter()
         asked.append(choice.index)

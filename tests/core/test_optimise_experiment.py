@@ -44,6 +44,7 @@ def test_rows_record_the_optimised_score_against_its_start_and_replay_from_a_see
         assert 0 <= row["query"] < 120  # the database query the optimised one started from
         assert row["score"] >= row["start_score"] - 1e-12
         assert 0 < row["optimise_seconds"] <= row["select_seconds"]
+        assert row["optimise_evaluations"] >= 2  # at least one per start
     assert any(row["score"] > row["start_score"] + 1e-3 for row in rows[1:])
     again = run(3, options)
     keys = ("query", "score", "start_score", "r_w1", "r_alpha1", "naming_certainty")
