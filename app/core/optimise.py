@@ -65,7 +65,9 @@ class OptimisedQuery:
     evaluations: int
 
 
-def answer_probabilities_one(x: Array, w: Array, beta: Array, bias: Array | None, spec: ModelSpec):
+def answer_probabilities_one(
+    x: Array, w: Array, beta: Array, bias: Array | None, spec: ModelSpec
+) -> tuple[Array, list]:
     """P(a | θ_m, x) (M, 2**s) of one query x (n_nodes, d) by eq. 6's forward recursion, and
     the intermediates :func:`_backward` needs. w, beta: (M, k, d); bias: (M, k) or None."""
     M, k = w.shape[0], spec.modes
@@ -205,24 +207,18 @@ def optimise_selection(
     order = np.argsort(np.where(np.isnan(scores), np.inf, -scores), kind="stable")
     starts = order[: min(options.starts, int(np.count_nonzero(~np.isnan(scores))))]
     weights = np.asarray(weights, dtype=float) / np.sum(weights)
-    M = theta.shape[0]
-    if options.particles is not None and options.particles < M:
-        draws, draw_weights = theta[systematic_resample(weights, rng, options.particles)], None
-    else:
-        draws, draw_weights = theta, weights
-    if draw_weights is None:
-        draw_weights = np.full(draws.shape[0], 1.0 / draws.shape[0])
-    best: OptimisedQuery | None = None
-    evaluations = 0
+    draws, draw_weights = theta, weights
+    if options.particles is not None and options.particles < theta.shape[0]:
+        draws = theta[systematic_resample(weights, rng, options.particles)]
+        draw_weights = np.full(options.particles, 1.0 / options.particles)
+    found: list[OptimisedQuery] = []
     for idx in starts:
         start_score = information_gain(features[idx], theta, weights, spec)
         x, spent = optimise_query(features[idx], draws, draw_weights, spec, options)
-        evaluations += spent
         score = information_gain(x, theta, weights, spec)
         if score < start_score:  # better on the draws, not on the whole posterior: keep start
             x, score = np.array(features[idx], dtype=float), start_score
-        if best is None or score > best.score:
-            best = OptimisedQuery(x, score, int(idx), start_score, 0)
-    assert best is not None
-    best.evaluations = evaluations
+        found.append(OptimisedQuery(x, score, int(idx), start_score, spent))
+    best = found[int(np.argmax([q.score for q in found]))]  # the first of equals
+    best.evaluations = sum(q.evaluations for q in found)
     return best
