@@ -18,6 +18,7 @@ from app.core.likelihood import AnswerData
 from app.core.metrics import alignment
 from app.core.model import Array, ModelSpec, mode_biases
 from app.core.naming import r_up_to_naming, reported_naming
+from app.core.optimise import QueryOptimisation, optimise_selection
 from app.core.priors import DEFAULT_BOUND, BoundedUniformPrior, Prior
 from app.core.samplers import MetropolisHastings, Posterior, SequentialMonteCarlo
 from app.core.stopping import StoppingRule, named_alpha_sd_max
@@ -44,6 +45,12 @@ class ExperimentConfig:
     prior_bound: float = DEFAULT_BOUND  # ||w_j||, ||α_j|| ≤ this (priors.PAPER_BOUND: 1)
     evidence: bool = False  # log evidence and Bayes factors every iteration (app.core.evidence)
     stopping: StoppingRule | None = None  # end a truth's run early (None: always ``queries``)
+    optimise: QueryOptimisation | None = None  # continuous queries from the best database ones
+
+    def __post_init__(self) -> None:
+        aimed = self.targeting is not None and self.targeting.target != "all"
+        if self.optimise is not None and (self.acquisition != "information" or aimed):
+            raise ValueError("query optimisation needs information gain about every parameter")
 
 
 def random_feature_database(
@@ -98,6 +105,12 @@ def run_truth(
     its ``min_queries``): the last row's ``stop`` names why ("alpha_sd", "information"; ""
     on every other row and when the run went to ``queries``) and no row follows it; the
     selection that found the best query worth too little is not asked.
+
+    With ``config.optimise`` the query asked is optimised from the selection's best database
+    queries (:func:`~app.core.optimise.optimise_selection`; the world's features must be a
+    box, the random-features world's); ``query`` is then the database query it started from,
+    and rows add ``start_score`` (that query's score), ``optimise_evaluations`` (L-BFGS-B's,
+    over all starts) and ``optimise_seconds``.
     """
     start = time.perf_counter()
     prior = prior or BoundedUniformPrior(spec, bound=config.prior_bound)
@@ -117,6 +130,9 @@ def run_truth(
     rows = [_row(truth_index, 0, posterior, truth, spec, float("nan"), 0.0, 0.0, -1)]
     rows[0] |= _evidence_columns(tracker, data, posterior)
     rows[0] |= {"target": "", "mode_jumps": 0, "elapsed_seconds": time.perf_counter() - start}
+    if config.optimise is not None:
+        rows[0] |= {"start_score": float("nan"), "optimise_evaluations": 0}
+        rows[0]["optimise_seconds"] = 0.0
     asked: list[int] = []
     rule = config.stopping if config.stopping is not None else StoppingRule()
     for it in range(1, config.queries + 1):
@@ -126,18 +142,32 @@ def run_truth(
             break
         t0 = time.perf_counter()
         choice = selector.select(posterior.samples, posterior.weights, exclude=asked, rng=rng)
+        query, score, extra = features[choice.index], choice.score, {}
+        if config.optimise is not None:
+            t_opt = time.perf_counter()
+            best = optimise_selection(
+                features,
+                choice.scores,
+                posterior.samples,
+                posterior.weights,
+                spec,
+                config.optimise,
+                rng,
+            )
+            choice.index, query, score = best.start, best.features, best.score
+            extra = {"start_score": best.start_score, "optimise_evaluations": best.evaluations}
+            extra["optimise_seconds"] = time.perf_counter() - t_opt
         t1 = time.perf_counter()
-        stop = rule.information_reason(it - 1, choice.score)
+        stop = rule.information_reason(it - 1, score)  # the asked (optimised) query's
         if stop is not None:
             rows[-1]["stop"] = stop
             break
         asked.append(choice.index)
-        data.append(features[choice.index], user.answer(features[choice.index]))
+        data.append(query, user.answer(query))
         posterior = sampler.update(data)
         t2 = time.perf_counter()
-        row = _row(
-            truth_index, it, posterior, truth, spec, choice.score, t1 - t0, t2 - t1, choice.index
-        )
+        row = _row(truth_index, it, posterior, truth, spec, score, t1 - t0, t2 - t1, choice.index)
+        row |= extra
         row["target"] = selector.last_target
         row["mode_jumps"] = int(posterior.diagnostics.extra.get("jumps", 0))
         row |= _evidence_columns(tracker, data, posterior)

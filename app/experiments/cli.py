@@ -19,6 +19,7 @@ from app.core.experiment import (
     run_experiment,
 )
 from app.core.model import Array, ModelSpec
+from app.core.optimise import QueryOptimisation
 from app.core.priors import DEFAULT_BOUND, PAPER_BOUND
 from app.core.samplers import Posterior
 from app.core.stopping import StoppingRule
@@ -162,6 +163,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "is the maximum",
     )
     p.add_argument(
+        "--optimise",
+        metavar="STARTS:PARTICLES:ITERATIONS",
+        help="--world random, information gain: ask queries optimised beyond the database "
+        "(every feature in [-1, 1], L-BFGS-B from the selection's STARTS best queries, on "
+        "PARTICLES posterior draws, 0 = every sample; e.g. 3:256:50; default: the database)",
+    )
+    p.add_argument(
         "--out",
         type=Path,
         default=Path("results/simulate"),
@@ -254,10 +262,29 @@ def _parse_screen(text: str | None) -> Screening | None:
         ) from exc
 
 
+def _parse_optimise(args: argparse.Namespace) -> QueryOptimisation | None:
+    """--optimise STARTS:PARTICLES:ITERATIONS, refused where the world has no feature box."""
+    if not args.optimise:
+        return None
+    if args.world != "random":
+        raise SystemExit("--optimise needs --world random (a driving query is a rendered clip)")
+    if args.acquisition != "information" or args.target != "all":
+        raise SystemExit("--optimise needs --acquisition information and --target all")
+    try:
+        starts, particles, iterations = (int(x) for x in args.optimise.split(":"))
+        return QueryOptimisation(starts, particles or None, iterations)
+    except ValueError as exc:
+        raise SystemExit(
+            "--optimise: expected STARTS:PARTICLES:ITERATIONS, integers (STARTS, ITERATIONS "
+            f">= 1, PARTICLES >= 0), got {args.optimise!r}"
+        ) from exc
+
+
 def simulate(args: argparse.Namespace) -> int:
     """Run the experiment, then write results.csv, r.png and config.json into --out."""
     if not (np.isfinite(args.prior_bound) and args.prior_bound > 0):
         raise SystemExit(f"--prior-bound must be a positive number, got {args.prior_bound}")
+    optimise = _parse_optimise(args)  # refused before the world is loaded
     try:
         features, spec, info = worlds.load_world(args)
     except ValueError as exc:
@@ -301,6 +328,7 @@ def simulate(args: argparse.Namespace) -> int:
         prior_bound=args.prior_bound,
         evidence=args.evidence,
         stopping=stopping if stopping.active else None,
+        optimise=optimise,
     )
     start = time.perf_counter()
     progress = None if args.quiet else _progress(config, start)
@@ -341,6 +369,7 @@ def simulate(args: argparse.Namespace) -> int:
         "stop_information": args.stop_information,
         "stop_alpha_sd": args.stop_alpha_sd,
         "min_queries": args.min_queries,
+        "optimise": args.optimise or "",
     }
     out: Path = args.out
     report.write_csv(out / "results.csv", rows, extra)
