@@ -106,7 +106,10 @@ def test_posterior_columns_and_the_codebook_name_the_features(env) -> None:  # n
     (posterior,) = fetch(env, "posteriors.json")
     assert "mean_w2[speed]" in posterior
     codebook = fetch(env, "psychds.zip").read("codebook.md").decode()
-    assert "| `mean_w1[speed]` | posterior mean of reward weight w1 of feature speed |" in codebook
+    assert (
+        "| `mean_w1[speed]` | posterior mean of reward weight w1 of feature speed (modes in the "
+        "reported naming, see naming_certainty) |" in codebook
+    )
     assert "feature 0" not in codebook
 
 
