@@ -128,6 +128,10 @@ def test_ground_truths_from_a_json_file(tmp_path):
         (["--screen", "0:10"], "PARTICLES:CANDIDATES"),
         (["--prior-bound", "0"], "prior-bound must be a positive number"),
         (["--prior-bound", "nan"], "prior-bound must be a positive number"),
+        (["--lapse", "1"], "lapse rate must be in"),
+        (["--lapse", "-0.1"], "lapse rate must be in"),
+        (["--weak-answers", "--delta", "0"], "threshold must be > 0"),
+        (["--user-lapse", "1.5"], "user-lapse must be in"),
     ],
 )
 def test_bad_input_is_refused_with_a_clear_message(tmp_path, extra, message):
@@ -441,6 +445,25 @@ def test_the_prior_bound_is_used_and_recorded(tmp_path):
         norms = np.linalg.norm(samples.reshape(2, 200, 3, 5), axis=-1)
         assert norms.max() <= expect * (1 + 1e-6) and norms.max() > 0.8 * expect
     assert main(["diagnose", str(tmp_path / "two"), "--all"]) == 0
+
+
+def test_lapses_and_weak_answers_are_used_and_recorded(tmp_path):
+    """--user-lapse, --lapse EPS and --weak-answers --delta D reach the user and the model:
+    with a large δ the noisy user answers most sub-queries "about the same"."""
+    base = ["simulate", "--queries", "4", "--truths", "2", "--samples", "200", "--quiet"]
+    base += ["--database-size", "300", "--user", "noisy", "--screen", "32:16"]
+    weak = ["--weak-answers", "--delta", "3", "--lapse", "0.1", "--user-lapse", "0.2"]
+    assert main([*base, *weak, "--out", str(tmp_path / "weak")]) == 0
+    rows = read(tmp_path / "weak" / "results.csv")
+    assert {r["lapse"] for r in rows} == {"0.1"} and {r["user_lapse"] for r in rows} == {"0.2"}
+    assert {r["weak_threshold"] for r in rows} == {"3.0"}
+    same = [int(r["same_answers"]) for r in rows if r["iteration"] != "0"]
+    assert len(same) == 8 and np.mean(same) / 2 > 0.5  # P(same) ≈ 0.8 here
+    assert all(-1.0 <= float(r["r_w1"]) <= 1.0 for r in rows)
+    assert main([*base, "--out", str(tmp_path / "plain")]) == 0
+    plain = read(tmp_path / "plain" / "results.csv")
+    assert "same_answers" not in plain[0] and plain[0]["lapse"] == "0.0"
+    assert plain[0]["weak_threshold"] == ""
 
 
 def test_runs_in_folders_of_the_same_name_keep_apart(tmp_path, capsys):

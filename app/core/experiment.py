@@ -40,6 +40,7 @@ class ExperimentConfig:
     screen: Screening | None = None  # two-stage selection (None: score every query on all M)
     targeting: AlphaTargeting | None = None  # information gain about α only (None: about θ)
     prior_bound: float = DEFAULT_BOUND  # ||w_j||, ||α_j|| ≤ this (priors.PAPER_BOUND: 1)
+    user_lapse: float = 0.0  # the simulated user answers at random with this probability
 
 
 def random_feature_database(
@@ -97,18 +98,21 @@ def run_truth(
         screen=config.screen,
         targeting=config.targeting,
     )
-    user = SimulatedUser(truth, spec, config.user, rng)
+    user = SimulatedUser(truth, spec, config.user, rng, lapse=config.user_lapse)
     data = AnswerData(spec)
     posterior = sampler.update(data)
     rows = [_row(truth_index, 0, posterior, truth, spec, float("nan"), 0.0, 0.0, -1)]
     rows[0] |= {"target": "", "mode_jumps": 0, "elapsed_seconds": time.perf_counter() - start}
+    if spec.weak:
+        rows[0]["same_answers"] = 0
     asked: list[int] = []
     for it in range(1, config.queries + 1):
         t0 = time.perf_counter()
         choice = selector.select(posterior.samples, posterior.weights, exclude=asked, rng=rng)
         t1 = time.perf_counter()
         asked.append(choice.index)
-        data.append(features[choice.index], user.answer(features[choice.index]))
+        answer = user.answer(features[choice.index])
+        data.append(features[choice.index], answer)
         posterior = sampler.update(data)
         t2 = time.perf_counter()
         row = _row(
@@ -116,6 +120,8 @@ def run_truth(
         )
         row["target"] = selector.last_target
         row["mode_jumps"] = int(posterior.diagnostics.extra.get("jumps", 0))
+        if spec.weak:  # sub-queries of this query answered "about the same"
+            row["same_answers"] = int(np.sum(answer >= 2))
         row["elapsed_seconds"] = time.perf_counter() - start
         rows.append(row)
         if progress is not None:

@@ -38,6 +38,14 @@ is ≤ 80 every Z lies in [e^−80/k, k e^80], so nothing over- or underflows. Q
 (parent nodes of large ‖φ‖, e.g. 33 of the driving database's 10 000 with ‖α_j‖ ≤ 5) take the
 exact path, the others stay on the fused one. The pair path subtracts b_1 + log G11/G12 per
 sample (one pass) instead of the constant log G11/G12.
+
+The lapse rate ε (``ModelSpec.lapse``) mixes each sub-query's P(A) as (1 − ε)·P(A) + ε/2: in
+the pair path on the node's marginal P(A) (Σ_j T_j = 1, so that is the same), in the forward
+path on every mode's σ_j (f_{2n+1} = g ⊙ ((1 − ε)/c + ε/2)); ε = 0 skips it. Models with the
+weak answer ("about the same", 4**s answer tuples) are scored, for a rows-equal G, by a
+third float32 path (the factorised form, eq. 9, over the 4 answer codes A, B, same→A,
+same→B of every sub-query: P(code | node) = Σ_j T_j P(code | j) by matrix products and
+``expit``, then the products along the 4**s paths); for any other G by the exact path.
 """
 
 from __future__ import annotations
@@ -46,8 +54,16 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import expit
 
-from app.core.model import Array, ModelSpec, answer_probabilities, mode_biases, unpack
+from app.core.model import (
+    Array,
+    ModelSpec,
+    answer_probabilities,
+    mode_biases,
+    unpack,
+    weak_leaf_probabilities,
+)
 
 SCORED = ("volume", "information")
 EXP_LIMIT = 80.0  # float32 exp overflows past 88.7
@@ -84,6 +100,8 @@ def exact_scores(
     """Scores (N,) by the exact float64 forward recursion (eq. 6), chunked over queries.
 
     features: (N, 2**(s+1) − 1, d); theta: (M, (2k − 1)d); weights: (M,), summing to 1.
+    The answer tuples are those of :func:`~app.core.model.answer_probabilities` (with the
+    weak answer: 4**s, the lapse included).
     """
     N = features.shape[0]
     out = np.empty(N)
@@ -173,6 +191,11 @@ class FusedKernel:
         if method not in SCORED:
             raise ValueError(f"unknown scored method {method!r}")
         theta = np.asarray(theta, dtype=float)
+        if self.spec.weak:  # 4**s answer tuples (see the module docstring)
+            if not self.spec.rows_equal:
+                feats = self.features if rows is None else self.features[np.asarray(rows, np.intp)]
+                return exact_scores(feats, theta, np.asarray(weights, float), self.spec, method)
+            return self._weak_scores(theta, np.asarray(weights, float), method, chunk, rows)
         prm = self._params(theta, weights)
         if prm is None:  # transition exponents could overflow float32 on some queries
             return self._split_scores(theta, weights, method, chunk, threads, rows)
@@ -242,6 +265,57 @@ class FusedKernel:
             out[safe] = self._fused(theta, prm, method, chunk, threads, rows[safe])
         return out
 
+    def _weak_scores(
+        self, theta: Array, weights: Array, method: str, chunk: int | None, rows: Array | None
+    ) -> Array:
+        """Float32 scores of a rows-equal-G model with the weak answer (the factorised form,
+        eq. 9 over the 4 answer codes of every sub-query; any k)."""
+        spec, k, d = self.spec, self.spec.modes, self.spec.features
+        f = self.features if rows is None else self.features[np.asarray(rows, np.intp)]
+        f = np.asarray(f, dtype=np.float32)
+        inner = 2**spec.subqueries - 1
+        delta = f[:, 1 : 2 * inner : 2] - f[:, 2 : 2 * inner + 1 : 2]  # (N, I, d)
+        parent = f[:, :inner]
+        w, alpha = unpack(theta, k, d)
+        ws = [np.ascontiguousarray(w[:, j].T, dtype=np.float32) for j in range(k)]
+        al = [np.ascontiguousarray(alpha[:, j].T, dtype=np.float32) for j in range(k - 1)]
+        c = mode_biases(theta, spec)
+        with np.errstate(divide="ignore"):
+            logg = np.log(spec.G[0])
+        shift = [logg[j] + (0.0 if c is None else c[:, j]) for j in range(k)]
+        shift = [np.asarray(x, dtype=np.float32) for x in shift]
+        N, M = f.shape[0], theta.shape[0]
+        chunk = chunk or int(np.clip(CHUNK_ELEMENTS // (inner * M * 4), 8, 4096))
+        wt = np.asarray(weights, dtype=np.float32)
+        out = np.empty(N)
+        for start in range(0, N, chunk):
+            sl = slice(start, min(start + chunk, N))
+            n = f[sl].shape[0]
+            D, P = delta[sl].reshape(-1, d), parent[sl].reshape(-1, d)
+            u = [P @ al[j] + shift[j] for j in range(k - 1)] + [
+                np.broadcast_to(shift[-1], (n * inner, M))
+            ]
+            top = np.maximum.reduce(u)
+            T = [np.exp(x - top) for x in u]
+            z = sum(T)
+            pA, pS = np.zeros_like(top), np.zeros_like(top)
+            for j in range(k):
+                x = D @ ws[j]
+                T[j] /= z
+                pA += T[j] * expit(x - self.spec.weak_threshold)
+                pS += (
+                    T[j] * expit(self.spec.weak_threshold - x) * expit(self.spec.weak_threshold + x)
+                )
+            pS *= np.float32(-np.expm1(-2.0 * self.spec.weak_threshold))
+            if spec.lapse:
+                pA, pS = ((1.0 - spec.lapse) * p + spec.lapse / 3.0 for p in (pA, pS))
+            node = np.stack([pA, 1.0 - pA - pS, 0.5 * pS, 0.5 * pS], axis=-1)  # (n·I, M, 4)
+            node = node.reshape(n, inner, M, 4).transpose(0, 2, 1, 3)
+            leaves = np.ascontiguousarray(weak_leaf_probabilities(node).transpose(0, 2, 1))
+            np.maximum(leaves, 0.0, out=leaves)
+            out[sl] = _leaf_scores(leaves, wt, method, np.empty_like(leaves))
+        return out
+
     def _default_chunk(self, M: int) -> int:
         s, k = self.spec.subqueries, self.spec.modes
         per_query = (2**s - 1 if self.pair else k * 2 ** (s - 1)) * M
@@ -302,6 +376,9 @@ class FusedKernel:
         ea *= e1
         ea *= e2
         num /= ea
+        if self.spec.lapse:
+            num *= np.float32(1.0 - self.spec.lapse)
+            num += np.float32(0.5 * self.spec.lapse)
         return _pair_tree(num.reshape(n, internal, -1), work, self.spec.subqueries)
 
     def _forward_leaves(
@@ -330,7 +407,12 @@ class FusedKernel:
             last = depth == s - 1
             nxt = work.view("B" if last else "F" + "ab"[depth % 2], k, 2 * rows)
             kids = nxt.reshape(k, n, c, 2, M)
-            np.divide(g4, inv.reshape(k, n, c, M), out=kids[:, :, :, 0])  # option A
+            if self.spec.lapse:  # P(A | j) = (1 − ε) σ_j + ε/2
+                np.divide(np.float32(1.0 - self.spec.lapse), inv, out=inv)
+                inv += np.float32(0.5 * self.spec.lapse)
+                np.multiply(g4, inv.reshape(k, n, c, M), out=kids[:, :, :, 0])
+            else:
+                np.divide(g4, inv.reshape(k, n, c, M), out=kids[:, :, :, 0])  # option A
             np.subtract(g4, kids[:, :, :, 0], out=kids[:, :, :, 1])  # option B
             f = nxt
         leaves = work.leaves[-1][:n]

@@ -2,7 +2,9 @@
 
 Only the answered path of each query matters, so a query is reduced to, per sub-query i, the
 features of the previously chosen trajectory (q0 for i=1) and the feature difference between
-the chosen and the other option.
+the chosen and the other option. With the weak answer (``ModelSpec.weak_threshold``) the
+"chosen" option of a sub-query answered "about the same" is the one the query continued with
+(drawn 50/50, independent of θ), and ``AnswerData.weak`` marks it.
 """
 
 from __future__ import annotations
@@ -14,8 +16,8 @@ from app.core.model import (
     ModelSpec,
     mode_biases,
     mode_utilities,
+    observed_probability,
     path_nodes,
-    sigmoid,
     transition_matrices,
     unpack,
 )
@@ -25,7 +27,9 @@ class AnswerData:
     """The answered queries of one participant, reduced to what the likelihood needs.
 
     ``parent`` (Q, s, d): features of the trajectory before each sub-query;
-    ``delta`` (Q, s, d): φ(chosen) − φ(other) of each sub-query.
+    ``delta`` (Q, s, d): φ(chosen) − φ(other) of each sub-query;
+    ``answers`` (Q, s): the option each sub-query continued with (0 = A, 1 = B);
+    ``weak`` (Q, s): True where the sub-query was answered "about the same".
     """
 
     def __init__(self, spec: ModelSpec) -> None:
@@ -34,12 +38,20 @@ class AnswerData:
         self.parent = np.zeros((0, s, d))
         self.delta = np.zeros((0, s, d))
         self.answers = np.zeros((0, s), dtype=np.int64)
+        self.weak = np.zeros((0, s), dtype=bool)
 
     def __len__(self) -> int:
         return self.parent.shape[0]
 
+    @property
+    def codes(self) -> Array:
+        """The answer codes (Q, s): 0 = A, 1 = B, 2 = same then A, 3 = same then B."""
+        return self.answers + 2 * self.weak
+
     def append(self, features: Array, answers: Array) -> AnswerData:
-        """Add queries: features (Q, 2**(s+1)-1, d) or (2**(s+1)-1, d); answers (Q, s) in {0,1}."""
+        """Add queries: features (Q, 2**(s+1)-1, d) or (2**(s+1)-1, d); answers (Q, s) of
+        answer codes, in {0, 1} (A, B), or with the weak answer in {0, 1, 2, 3} (2, 3: "about
+        the same", continued with A or B)."""
         features = np.asarray(features, dtype=float)
         answers = np.asarray(answers, dtype=np.int64)
         if features.ndim == 2:
@@ -51,19 +63,25 @@ class AnswerData:
                 f"expected features (Q, {expected[0]}, {expected[1]}) and answers (Q, {s}); "
                 f"got {features.shape} and {answers.shape}"
             )
-        if np.any((answers != 0) & (answers != 1)):
+        if np.any((answers < 0) | (answers >= self.spec.n_codes)):
+            if self.spec.weak:
+                raise ValueError(
+                    "answers must be 0 (A), 1 (B), 2 (same, then A) or 3 (same, then B)"
+                )
             raise ValueError("answers must be 0 (option A) or 1 (option B)")
-        parent, delta = reduce_paths(features, answers, s)
+        branch = answers % 2
+        parent, delta = reduce_paths(features, branch, s)
         self.parent = np.concatenate([self.parent, parent])
         self.delta = np.concatenate([self.delta, delta])
-        self.answers = np.concatenate([self.answers, answers])
+        self.answers = np.concatenate([self.answers, branch])
+        self.weak = np.concatenate([self.weak, answers >= 2])
         return self
 
     def subset(self, index: slice | Array) -> AnswerData:
         """A copy holding only the queries selected by ``index``."""
         out = AnswerData(self.spec)
         out.parent, out.delta = self.parent[index], self.delta[index]
-        out.answers = self.answers[index]
+        out.answers, out.weak = self.answers[index], self.weak[index]
         return out
 
 
@@ -82,6 +100,8 @@ def log_likelihood_per_query(theta: Array, data: AnswerData) -> Array:
     """log P(a_1..a_s | θ_m, q) for every answered query and sample: (Q, M) (eq. 6).
 
     theta: (M, P), P = ``spec.n_params`` (with the mode biases last when ``spec.mode_bias``).
+    Each sub-query's answer has the probability of :func:`~app.core.model.observed_probability`
+    (the lapse and the weak answer included when the spec has them).
     """
     spec = data.spec
     if len(data) == 0:
@@ -95,7 +115,8 @@ def log_likelihood_per_query(theta: Array, data: AnswerData) -> Array:
     total = np.zeros((Q, M))
     for i in range(spec.subqueries):
         T = transition_matrices(data.parent[:, i, None, :], beta, spec.G, bias)[:, 0]  # (Q,M,k,k)
-        p = sigmoid(np.einsum("qd,mkd->qmk", data.delta[:, i], w))
+        x = np.einsum("qd,mkd->qmk", data.delta[:, i], w)
+        p = observed_probability(x, data.weak[:, i, None, None], spec)
         f = np.einsum("qmj,qmjl->qml", f, T) * p
         norm = f.sum(axis=-1, keepdims=True)
         total += np.log(norm[..., 0])
@@ -106,12 +127,13 @@ def log_likelihood_per_query(theta: Array, data: AnswerData) -> Array:
 def _log_lik_factorised(theta: Array, data: AnswerData) -> Array:
     """Rows-equal G: the mode of each sub-query depends only on the previous trajectory."""
     spec = data.spec
-    if spec.modes == 2:
+    if spec.modes == 2 and not spec.weak:
         return _log_lik_two_modes(theta, data)
     w, alpha = unpack(theta, spec.modes, spec.features)
     beta, bias = mode_utilities(alpha), mode_biases(theta, spec)
     T = transition_matrices(data.parent, beta, spec.G, bias)[..., 0, :]  # (Q, s, M, k)
-    p = sigmoid(np.einsum("qsd,mkd->qsmk", data.delta, w))
+    x = np.einsum("qsd,mkd->qsmk", data.delta, w)
+    p = observed_probability(x, data.weak[:, :, None, None], spec)
     return np.log((T * p).sum(axis=-1)).sum(axis=1)
 
 
@@ -126,6 +148,7 @@ def _log_lik_two_modes(theta: Array, data: AnswerData) -> Array:
     which is exact in float64 on the prior's bounded support; matrix products keep it fast.
     Each exponent is clipped to ±350 so that the product e_a (1 + e_1) stays finite (≤ e^700)
     far outside the support too (|w·Δ| there is a few units, so nothing inside it changes).
+    With the lapse ε each sub-query's P becomes (1 − ε)·P + ε/2, by ``logaddexp``.
     """
     spec = data.spec
     d, M = spec.features, theta.shape[0]
@@ -139,6 +162,8 @@ def _log_lik_two_modes(theta: Array, data: AnswerData) -> Array:
         exponent -= theta[:, 3 * d]
     ea = np.exp(np.clip(exponent, -_CLIP, _CLIP))
     logp = np.log(a2 + ea * a1) - np.log1p(ea) - np.log(a1) - np.log(a2)
+    if spec.lapse:
+        logp = np.logaddexp(np.log1p(-spec.lapse) + logp, np.log(0.5 * spec.lapse))
     return logp.reshape(len(data), spec.subqueries, M).sum(axis=1)
 
 

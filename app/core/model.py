@@ -14,11 +14,25 @@ of length (2k-1)·d, where w_j are the reward weights of mode j and alpha_j = be
 the mode-utility weights relative to the last mode (beta_k = 0). With the optional mode-utility
 bias (``ModelSpec.mode_bias``, k >= 2) the vector ends with b_1, ..., b_{k-1} (b_k = 0), a
 constant feature of the transition model: eq. 3's β_j·φ becomes β_j·φ + b_j.
+
+Answer models beyond the paper's (both off by default, leaving every probability unchanged):
+
+* a **lapse rate** ε (``ModelSpec.lapse``): with probability ε a sub-query is answered
+  uniformly at random among the answers offered, so P(a_i | m_i = j) = (1 − ε)·p + ε/n with
+  p the paper's eq. 2 and n = 2 (or 3 with the weak answer);
+* the **weak answer** "about the same" (``ModelSpec.weak_threshold`` = δ > 0; Bıyık et al.,
+  "Asking Easy Questions", CoRL 2019): P(A | j) = σ(w_j·Δ − δ), P(B | j) = σ(−w_j·Δ − δ) and
+  P(same | j) = 1 − P(A | j) − P(B | j) = (1 − e^(−2δ))·σ(δ − w_j·Δ)·σ(δ + w_j·Δ), with
+  Δ = φ_A − φ_B. After "same" the query continues with option A or B drawn 50/50 from the
+  participant's seed, independent of θ. Answer codes per sub-query are then 0 = A, 1 = B,
+  2 = same (continued with A), 3 = same (continued with B); an answer tuple has index
+  t = Σ_i c_i 4**(s-i) among 4**s, and its probability includes the ½ of each continuation
+  draw (so the 4**s probabilities sum to 1; the ½ is the same for every θ).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -32,7 +46,9 @@ class ModelSpec:
     ``G`` is the k×k row-stochastic transition prior of eq. 3; ``initial`` the distribution of
     the mode during q0 (eq. 4: the stationary distribution of G unless given). ``mode_bias``
     adds a constant b_j to every mode utility (b_k = 0, k − 1 more parameters, eq. 3 with a
-    constant feature); off, the model is the paper's.
+    constant feature); off, the model is the paper's. ``lapse`` is the lapse rate ε and
+    ``weak_threshold`` the perception threshold δ of the "about the same" answer (None: A/B
+    answers only), see the module docstring.
     """
 
     modes: int
@@ -41,6 +57,8 @@ class ModelSpec:
     G: Array
     initial: Array
     mode_bias: bool = False
+    lapse: float = 0.0
+    weak_threshold: float | None = None
 
     @classmethod
     def create(
@@ -51,6 +69,8 @@ class ModelSpec:
         G: Array | None = None,
         initial: Array | None = None,
         mode_bias: bool = False,
+        lapse: float = 0.0,
+        weak_threshold: float | None = None,
     ) -> ModelSpec:
         """Validate and build a spec; G defaults to uniform, ``initial`` to G's stationary law."""
         if modes < 1 or features < 1 or subqueries < 1:
@@ -62,7 +82,34 @@ class ModelSpec:
         pi = stationary_distribution(G) if initial is None else np.asarray(initial, dtype=float)
         if pi.shape != (modes,) or np.any(pi < 0) or not np.isclose(pi.sum(), 1.0):
             raise ValueError("initial mode distribution must be a probability vector of length k")
-        return cls(modes, features, subqueries, G, pi / pi.sum(), bool(mode_bias))
+        spec = cls(modes, features, subqueries, G, pi / pi.sum(), bool(mode_bias))
+        return spec.with_answer_model(lapse, weak_threshold)
+
+    def with_answer_model(
+        self, lapse: float = 0.0, weak_threshold: float | None = None
+    ) -> ModelSpec:
+        """This spec with lapse rate ε = ``lapse`` ∈ [0, 1) and the weak answer's threshold
+        δ = ``weak_threshold`` > 0 (None: no weak answer; δ = 0 would give "same" probability
+        0, and one such answer would rule out every θ); raises ValueError on others."""
+        lapse = float(lapse)
+        if not (np.isfinite(lapse) and 0.0 <= lapse < 1.0):
+            raise ValueError(f"the lapse rate must be in [0, 1), got {lapse}")
+        if weak_threshold is not None:
+            weak_threshold = float(weak_threshold)
+            if not (np.isfinite(weak_threshold) and weak_threshold > 0.0):  # δ = 0: P(same) = 0
+                raise ValueError(f"the weak-answer threshold must be > 0, got {weak_threshold}")
+        return replace(self, lapse=lapse, weak_threshold=weak_threshold)
+
+    @property
+    def weak(self) -> bool:
+        """True when the "about the same" answer is offered (``weak_threshold`` is set)."""
+        return self.weak_threshold is not None
+
+    @property
+    def n_codes(self) -> int:
+        """Answer codes per sub-query: 2 (A, B), or 4 with the weak answer (A, B, same→A,
+        same→B)."""
+        return 4 if self.weak else 2
 
     @property
     def n_bias(self) -> int:
@@ -81,8 +128,8 @@ class ModelSpec:
 
     @property
     def n_answers(self) -> int:
-        """Number of answer tuples per query: 2**s."""
-        return 2**self.subqueries
+        """Number of answer tuples per query: 2**s, or 4**s with the weak answer."""
+        return self.n_codes**self.subqueries
 
     @property
     def rows_equal(self) -> bool:
@@ -230,12 +277,56 @@ def choice_probabilities(phi_a: Array, phi_b: Array, w: Array) -> Array:
     return sigmoid(np.einsum("...d,mkd->...mk", phi_a - phi_b, w))
 
 
+def outcome_probabilities(x: Array, spec: ModelSpec) -> Array:
+    """P(code | mode) of one sub-query for every answer code, from x = w_j·(φ_A − φ_B).
+
+    x: any shape; returns (..., ``spec.n_codes``) in code order, summing to 1 over the last
+    axis: [P(A), P(B)] by eq. 2, or with the weak answer [P(A), P(B), P(same)/2, P(same)/2]
+    (the ½: the continuation draw); each answer mixed with the lapse, (1 − ε)·p + ε/n.
+    """
+    if not spec.weak:
+        pA = sigmoid(x)
+        if spec.lapse:
+            pA = (1.0 - spec.lapse) * pA + 0.5 * spec.lapse
+        return np.stack([pA, 1.0 - pA], axis=-1)
+    p = np.stack([sigmoid(x - spec.weak_threshold), sigmoid(-x - spec.weak_threshold)], -1)
+    same = same_probability(x, spec.weak_threshold)[..., None]
+    p = np.concatenate([p, same], axis=-1)
+    if spec.lapse:
+        p = (1.0 - spec.lapse) * p + spec.lapse / 3.0
+    return np.concatenate([p[..., :2], 0.5 * p[..., 2:], 0.5 * p[..., 2:]], axis=-1)
+
+
+def same_probability(x: Array, delta: float) -> Array:
+    """P(same | mode) = 1 − σ(x − δ) − σ(−x − δ) = (1 − e^(−2δ)) σ(δ − x) σ(δ + x), without
+    the cancellation of the first form."""
+    return -np.expm1(-2.0 * delta) * sigmoid(delta - x) * sigmoid(delta + x)
+
+
+def observed_probability(x: Array, weak: Array | bool, spec: ModelSpec) -> Array:
+    """P(the given answer | mode) of sub-queries from x = w_j·(φ_chosen − φ_other).
+
+    ``chosen`` is the option the query continued with (after "same": the drawn one, so the
+    weak answer's probability includes the draw's ½); ``weak`` (broadcasting with x) marks
+    sub-queries answered "same". Equals the matching entry of :func:`outcome_probabilities`.
+    """
+    if not spec.weak:
+        p = sigmoid(x)
+        return (1.0 - spec.lapse) * p + 0.5 * spec.lapse if spec.lapse else p
+    strong = sigmoid(x - spec.weak_threshold)
+    p = np.where(weak, same_probability(x, spec.weak_threshold), strong)
+    if spec.lapse:
+        p = (1.0 - spec.lapse) * p + spec.lapse / 3.0
+    return np.where(weak, 0.5 * p, p)
+
+
 def answer_probabilities(features: Array, theta: Array, spec: ModelSpec, chunk: int = 256) -> Array:
     """P(a_1..a_s | θ_m, q_n) for every answer tuple by the forward recursion of eq. 6.
 
     features: (N, 2**(s+1)-1, d) in heap order; theta: (M, P) with P = ``spec.n_params``
-    ((2k-1)d, plus k-1 mode biases with ``spec.mode_bias``). Returns (N, M, 2**s),
-    float64, each row summing to 1. Works in chunks of ``chunk`` queries to bound memory.
+    ((2k-1)d, plus k-1 mode biases with ``spec.mode_bias``). Returns (N, M, ``n_answers``)
+    (2**s, or 4**s with the weak answer), float64, each row summing to 1. Works in chunks of
+    ``chunk`` queries to bound memory.
     """
     features = np.asarray(features, dtype=float)
     N = features.shape[0]
@@ -247,21 +338,25 @@ def answer_probabilities(features: Array, theta: Array, spec: ModelSpec, chunk: 
 
 
 def _forward_tree(features: Array, theta: Array, spec: ModelSpec) -> Array:
-    """Forward messages over the query tree for one chunk; returns leaf masses (n, M, 2**s)."""
+    """Forward messages over the answer paths for one chunk; returns their masses
+    (n, M, n_answers). A path's node is the trajectory it continued with; with the weak answer
+    several paths share a node."""
     w, alpha = unpack(theta, spec.modes, spec.features)
     beta, bias = mode_utilities(alpha), mode_biases(theta, spec)
-    n, M = features.shape[0], theta.shape[0]
+    n, M, c = features.shape[0], theta.shape[0], spec.n_codes
+    branch = np.arange(c) % 2  # the option each code continues with
     f = np.broadcast_to(spec.initial, (n, M, 1, spec.modes))  # mode m_0 during q0
-    for depth in range(spec.subqueries):
-        first, count = 2**depth - 1, 2**depth
-        parents = np.arange(first, first + count)
-        T = transition_matrices(features[:, parents, :], beta, spec.G, bias)  # (n,c,M,k,k)
-        T = T.transpose(0, 2, 1, 3, 4)  # (n, M, c, k, k)
-        pA = choice_probabilities(
-            features[:, 2 * parents + 1, :], features[:, 2 * parents + 2, :], w
-        ).transpose(0, 2, 1, 3)  # (n, M, c, k)
+    nodes = np.zeros(1, dtype=np.int64)
+    for _ in range(spec.subqueries):
+        paths = nodes.size
+        T = transition_matrices(features[:, nodes, :], beta, spec.G, bias)  # (n,p,M,k,k)
+        T = T.transpose(0, 2, 1, 3, 4)  # (n, M, p, k, k)
+        delta = features[:, 2 * nodes + 1, :] - features[:, 2 * nodes + 2, :]
+        x = np.einsum("...d,mkd->...mk", delta, w).transpose(0, 2, 1, 3)  # (n, M, p, k)
+        p = outcome_probabilities(x, spec)  # (n, M, p, k, c)
         g = np.einsum("nmcj,nmcjl->nmcl", f, T)
-        f = np.stack([g * pA, g * (1.0 - pA)], axis=3).reshape(n, M, 2 * count, spec.modes)
+        f = np.stack([g * p[..., o] for o in range(c)], axis=3).reshape(n, M, paths * c, -1)
+        nodes = (2 * nodes[:, None] + 1 + branch[None, :]).reshape(-1)
     return f.sum(axis=-1)
 
 
@@ -269,13 +364,18 @@ def answer_probabilities_factorised(features: Array, theta: Array, spec: ModelSp
     """Fast path when every row of G is equal (the paper's k=2, uniform G case, eq. 9).
 
     Then the mode of sub-query i depends only on the previously chosen trajectory, and
-    P(a) = Π_i Σ_j T_j(φ_{parent}) σ(±w_j·Δφ_i). Same shapes and result as
-    :func:`answer_probabilities`.
+    P(a) = Π_i Σ_j T_j(φ_{parent}) σ(±w_j·Δφ_i) (each factor mixed with the lapse). Same
+    shapes and result as :func:`answer_probabilities`; with the weak answer the factors are
+    those of :func:`weak_node_probabilities` (4**s answer tuples).
     """
     if not spec.rows_equal:
         raise ValueError("the factorised form needs a G whose rows are all equal")
     features = np.asarray(features, dtype=float)
+    if spec.weak:
+        return weak_leaf_probabilities(weak_node_probabilities(features, theta, spec))
     node_pA = _node_choice_probability(features, theta, spec)  # (N, M, internal)
+    if spec.lapse:  # Σ_j T_j = 1, so the lapse mixes the marginal like each mode's answer
+        node_pA = (1.0 - spec.lapse) * node_pA + 0.5 * spec.lapse
     return leaf_probabilities(node_pA, spec.subqueries)
 
 
@@ -289,6 +389,37 @@ def _node_choice_probability(features: Array, theta: Array, spec: ModelSpec) -> 
         features[:, 2 * internal + 1, :], features[:, 2 * internal + 2, :], w
     )  # (N, I, M, k)
     return (T * pA).sum(axis=-1).transpose(0, 2, 1)
+
+
+def weak_node_probabilities(features: Array, theta: Array, spec: ModelSpec) -> Array:
+    """P(code | node) (N, M, 2**s − 1, 4) of every internal node's sub-query marginalised over
+    the mode, for a rows-equal G and the weak answer: Σ_j T_j(φ_n) P(code | j) with the codes
+    of :func:`outcome_probabilities` (A, B, same→A, same→B; the lapse mixes the marginal, as
+    Σ_j T_j = 1). Computed for P(A) and P(same) only; P(B) is the rest."""
+    w, alpha = unpack(theta, spec.modes, spec.features)
+    beta, bias = mode_utilities(alpha), mode_biases(theta, spec)
+    internal = np.arange(2**spec.subqueries - 1)
+    T = transition_matrices(features[:, internal, :], beta, spec.G, bias)[..., 0, :]  # (N,I,M,k)
+    delta = features[:, 2 * internal + 1, :] - features[:, 2 * internal + 2, :]
+    x = np.einsum("nid,mkd->nimk", delta, w)
+    pA = (T * sigmoid(x - spec.weak_threshold)).sum(axis=-1)
+    pS = (T * same_probability(x, spec.weak_threshold)).sum(axis=-1)
+    if spec.lapse:
+        pA, pS = ((1.0 - spec.lapse) * p + spec.lapse / 3.0 for p in (pA, pS))
+    out = np.stack([pA, 1.0 - pA - pS, 0.5 * pS, 0.5 * pS], axis=-1)
+    return out.transpose(0, 2, 1, 3)
+
+
+def weak_leaf_probabilities(node_p: Array) -> Array:
+    """Answer-tuple probabilities (..., 4**s) from P(code | node) (..., 2**s − 1, 4): the
+    product along each path, a path after code c continuing at child 2n + 1 + c % 2."""
+    s = int(np.log2(node_p.shape[-2] + 1))
+    prob = np.ones(node_p.shape[:-2] + (1,), dtype=node_p.dtype)
+    nodes = np.zeros(1, dtype=np.int64)
+    for _ in range(s):
+        prob = (prob[..., None] * node_p[..., nodes, :]).reshape(node_p.shape[:-2] + (-1,))
+        nodes = (2 * nodes[:, None] + 1 + np.arange(4)[None, :] % 2).reshape(-1)
+    return prob
 
 
 def leaf_probabilities(node_pA: Array, subqueries: int) -> Array:

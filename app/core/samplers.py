@@ -435,4 +435,5 @@ def _concat(old: AnswerData, new: AnswerData) -> AnswerData:
     out.parent = np.concatenate([old.parent, new.parent])
     out.delta = np.concatenate([old.delta, new.delta])
     out.answers = np.concatenate([old.answers, new.answers])
+    out.weak = np.concatenate([old.weak, new.weak])
     return out

@@ -13,6 +13,8 @@ from app.core.model import (
     mode_biases,
     mode_utilities,
     pack,
+    same_probability,
+    sigmoid,
     transition_matrices,
     unpack,
 )
@@ -55,39 +57,77 @@ class SimulatedUser:
     """A user with true parameters ``theta`` (P,).
 
     ``kind="oracle"`` always takes the more probable mode and the more probable answer (ties
-    broken at random); ``kind="noisy"`` samples both from the model.
+    broken at random); ``kind="noisy"`` samples both from the model. With ``spec.weak_threshold``
+    the user can answer "about the same" (by eq. 2 with the threshold, see
+    :mod:`app.core.model`) and the query then continues with A or B drawn 50/50. ``lapse``: the
+    probability that a sub-query is answered uniformly at random among the answers offered
+    instead (the mode still moves as the model says). The model's own lapse rate
+    ``spec.lapse`` plays no part here: it is what the learner assumes, not what the user does.
     """
 
-    def __init__(self, theta: Array, spec: ModelSpec, kind: str, rng: np.random.Generator) -> None:
+    def __init__(
+        self,
+        theta: Array,
+        spec: ModelSpec,
+        kind: str,
+        rng: np.random.Generator,
+        lapse: float = 0.0,
+    ) -> None:
         if kind not in ("oracle", "noisy"):
             raise ValueError("user kind must be 'oracle' or 'noisy'")
+        if not (np.isfinite(lapse) and 0.0 <= lapse <= 1.0):
+            raise ValueError(f"a user's lapse rate must be in [0, 1], got {lapse}")
         self.theta, self.spec, self.kind, self.rng = np.asarray(theta, float), spec, kind, rng
+        self.lapse = float(lapse)
         w, alpha = unpack(self.theta[None], spec.modes, spec.features)
         self.w, self.beta = w, mode_utilities(alpha)
         self.bias = mode_biases(self.theta[None], spec)  # (1, k) or None
         self.modes_visited: list[list[int]] = []
 
     def answer(self, query: Array) -> Array:
-        """Answer one hierarchical query (2**(s+1)-1, d); returns answers (s,) in {0 = A, 1 = B}."""
+        """Answer one hierarchical query (2**(s+1)-1, d); returns answer codes (s,): 0 = A,
+        1 = B, and with the weak answer 2 / 3 = "about the same", continued with A / B."""
         node = 0
         mode = self._pick(self.spec.initial)
         answers, modes = [], []
         for _ in range(self.spec.subqueries):
             T = transition_matrices(query[node], self.beta, self.spec.G, self.bias)[0]  # (k, k)
             mode = self._pick(T[mode])
-            pA = choice_probabilities(query[2 * node + 1], query[2 * node + 2], self.w)[0, mode]
-            a = 0 if self._pick(np.array([pA, 1.0 - pA])) == 0 else 1
+            a = self._answer(query[2 * node + 1], query[2 * node + 2], mode)
             answers.append(a)
             modes.append(mode)
-            node = 2 * node + 1 + a
+            node = 2 * node + 1 + a % 2
         self.modes_visited.append(modes)
         return np.array(answers, dtype=np.int64)
+
+    def _answer(self, phi_a: Array, phi_b: Array, mode: int) -> int:
+        """One sub-query's answer code in mode ``mode``."""
+        if not self.spec.weak:
+            pA = choice_probabilities(phi_a, phi_b, self.w)[0, mode]
+            p = np.array([pA, 1.0 - pA])
+        else:
+            x = float(self.w[0, mode] @ (phi_a - phi_b))
+            p = weak_answer_probabilities(x, self.spec.weak_threshold)
+        if self.lapse and self.rng.random() < self.lapse:
+            a = int(self.rng.integers(p.size))
+        else:
+            a = self._pick(p)
+        if a == 2:  # "about the same": the query continues with A or B, 50/50
+            a += int(self.rng.integers(2))
+        return a
 
     def _pick(self, p: Array) -> int:
         if self.kind == "noisy":
             return int(self.rng.choice(p.size, p=p / p.sum()))
         best = np.flatnonzero(np.isclose(p, p.max(), rtol=0, atol=1e-12))
         return int(best[0] if best.size == 1 else self.rng.choice(best))
+
+
+def weak_answer_probabilities(x: float, delta: float) -> Array:
+    """[P(A), P(B), P(same)] of one sub-query from x = w·(φ_A − φ_B) and the threshold δ:
+    σ(x − δ), σ(−x − δ) and the rest (Bıyık et al. 2019's weak comparison)."""
+    p = sigmoid(np.array([x - delta, -x - delta]))
+    return np.append(p, same_probability(np.array(x), delta))
 
 
 def mode_one_likelihood(theta: Array, spec: ModelSpec, trajectories: Array) -> float:

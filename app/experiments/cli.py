@@ -134,6 +134,33 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=Path("results/simulate"),
         help="folder for results.csv, r.png, truths.png, config.json and posterior.npz",
     )
+    p.add_argument(
+        "--user-lapse",
+        type=float,
+        default=0.0,
+        help="the simulated user answers a sub-query uniformly at random with this probability "
+        "(default 0)",
+    )
+    p.add_argument(
+        "--lapse",
+        type=float,
+        default=0.0,
+        metavar="EPS",
+        help="the model's lapse rate: P(answer) = (1 - EPS) p + EPS/n per sub-query (default 0, "
+        "the paper's model)",
+    )
+    p.add_argument(
+        "--weak-answers",
+        action="store_true",
+        help='offer "about the same" per sub-query (model and simulated user, threshold --delta)',
+    )
+    p.add_argument(
+        "--delta",
+        type=float,
+        default=0.75,
+        help="--weak-answers: the perception threshold δ, P(A) = σ(w·Δ − δ) (default 0.75: "
+        "about a quarter of random-world sub-queries answered 'same', docs/core.md)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=simulate)
 
@@ -229,6 +256,12 @@ def simulate(args: argparse.Namespace) -> int:
         features, spec, info = worlds.load_world(args)
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
+    try:
+        spec = spec.with_answer_model(args.lapse, args.delta if args.weak_answers else None)
+        if not 0.0 <= args.user_lapse <= 1.0:
+            raise ValueError(f"--user-lapse must be in [0, 1], got {args.user_lapse}")
+    except ValueError as exc:
+        raise SystemExit(f"--lapse/--weak-answers/--delta/--user-lapse: {exc}") from exc
     truths = _truths(args, features, spec)
     n_truths = len(truths)
     if args.mode_jumps and args.sampler != "smc":
@@ -258,6 +291,7 @@ def simulate(args: argparse.Namespace) -> int:
         sampler_options={"mode_jumps": True} if args.mode_jumps else {},
         targeting=targeting,
         prior_bound=args.prior_bound,
+        user_lapse=args.user_lapse,
     )
     start = time.perf_counter()
     progress = None if args.quiet else _progress(config, start)
@@ -294,6 +328,9 @@ def simulate(args: argparse.Namespace) -> int:
         "naming_weight": args.naming_weight,
         "naming_concentration": args.naming_concentration,
         "prior_bound": args.prior_bound,
+        "user_lapse": args.user_lapse,
+        "lapse": spec.lapse,
+        "weak_threshold": "" if spec.weak_threshold is None else spec.weak_threshold,
     }
     out: Path = args.out
     report.write_csv(out / "results.csv", rows, extra)
