@@ -260,3 +260,22 @@ def test_answer_data_refuses_codes_the_model_does_not_offer():
     data.append(feats, np.array([[3, 0]]))
     np.testing.assert_array_equal(data.answers, [[1, 0]])
     np.testing.assert_array_equal(data.weak, [[True, False]])
+
+
+def test_worker_processes_and_the_selector_score_the_answer_models_alike():
+    from app.core.acquisition import QuerySelector
+    from app.core.parallel import ParallelKernel
+
+    rng = np.random.default_rng(8)
+    for spec in (make_spec(2, 2, "uniform", 0.1, 0.75, 0), make_spec(3, 2, "band", 0.2, None, 0)):
+        feats = rng.uniform(-1, 1, size=(40, spec.n_nodes, spec.features))
+        theta = BoundedUniformPrior(spec).sample(rng, 30)
+        weights = np.full(30, 1 / 30)
+        one = FusedKernel(feats, spec).scores(theta, weights, "information")
+        with ParallelKernel(feats, spec, workers=2) as kernel:
+            np.testing.assert_allclose(kernel.scores(theta, weights, "information"), one, 1e-6)
+        selector = QuerySelector(feats, spec, "information", threads=1)
+        choice = selector.select(theta, weights, exclude=[int(np.argmax(one))], rng=rng)
+        exact = exact_scores(feats, theta, weights, spec, "information")
+        exact[int(np.argmax(one))] = -np.inf
+        assert exact[choice.index] >= exact.max() - 1e-5
