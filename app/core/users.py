@@ -100,9 +100,10 @@ class SimulatedUser:
         self.modes_visited.append(modes)
         return np.array(answers, dtype=np.int64)
 
-    def _answer(self, phi_a: Array, phi_b: Array, mode: int) -> int:
-        """One sub-query's answer code in mode ``mode``."""
-        if not self.spec.weak:
+    def _answer(self, phi_a: Array, phi_b: Array, mode: int, weak: bool | None = None) -> int:
+        """One sub-query's answer code in mode ``mode``; ``weak``: whether "about the same" is
+        offered (None: as the spec says; False: A or B by eq. 2 even if the spec has it)."""
+        if not (self.spec.weak if weak is None else weak):
             pA = choice_probabilities(phi_a, phi_b, self.w)[0, mode]
             p = np.array([pA, 1.0 - pA])
         else:

@@ -368,6 +368,25 @@ class StudyConfig:
         "modes are not learned under each other's names; no: random-walk moves only (as "
         "configurations stored before this setting ran)",
     )  # fmt: skip
+    # Answer models of app.core.model (issue 29): the weak answer "about the same" and a
+    # lapse rate. Off / 0 (the defaults): the paper's model, as before these settings.
+    weak_answers: str = setting(
+        "off", kind="choice", choices=("off", "on"), override=True, short="weak",
+        group="model", label='"About the same" answer',
+        help='on: every sub-query also offers "About the same" (a weak preference with '
+        "threshold δ = weak_threshold / 100; the query then continues with A or B drawn from "
+        "the participant's seed, docs/core.md); off: A or B only",
+    )  # fmt: skip
+    weak_threshold: int = setting(
+        75, kind="int", low=1, high=500, group="model", label="About-the-same threshold δ × 100",
+        help="the perception threshold δ in hundredths: P(A) = σ(w·Δφ − δ), P(same) the rest; "
+        "75 (δ = 0.75) has about a quarter of answers 'same' in simulation",
+    )  # fmt: skip
+    lapse: int = setting(
+        0, kind="int", low=0, high=50, group="model", label="Lapse rate ε (%)",
+        help="the model's lapse rate in percent: each answer is taken as random with this "
+        "probability, P = (1 − ε)·p + ε/n (0: the paper's model)",
+    )  # fmt: skip
     prior_from: dict | list | None = setting(
         None, kind="prior_from", group="prior", label="Prior from study",
         help='{"study": slug, "min_queries": 50} or a list of participant ids',
@@ -418,9 +437,12 @@ class StudyConfig:
         return self
 
     def model_spec(self) -> ModelSpec:
-        """The ModelSpec of the study (d = 5 driving features)."""
+        """The ModelSpec of the study (d = 5 driving features), with its answer model (the
+        weak answer's threshold and the lapse rate)."""
         G = transition_prior(self.transition_prior, self.modes)
-        return ModelSpec.create(self.modes, 5, self.subqueries, G)
+        weak = self.weak_threshold / 100 if self.weak_answers == "on" else None
+        spec = ModelSpec.create(self.modes, 5, self.subqueries, G)
+        return spec.with_answer_model(self.lapse / 100, weak)
 
     def screening(self) -> Screening | None:
         """The two-stage selection, or None to score every query on every sample."""

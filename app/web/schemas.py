@@ -7,6 +7,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, Field, StrictBool, StrictInt, StringConstraints
 
 Choice = Literal["A", "B"]
+SubqueryChoice = Literal["A", "B", "S"]  # "S": "about the same" (studies with weak_answers on)
 # far above any study's N, s or rating items (those are 409 out of turn), far below what the
 # database can store (a 64-bit integer overflowed into a 500 before; found by schemathesis)
 MAX_INDEX = 1_000_000
@@ -68,7 +69,7 @@ class AnswerIn(ActionIn):
 
     query_index: Index
     subquery: Annotated[StrictInt, Field(ge=1, le=MAX_INDEX)]
-    choice: Choice
+    choice: SubqueryChoice
     rt_ms: Millis
     replays: Annotated[StrictInt, Field(ge=0, le=100_000)] | None = None
     events: Events = None

@@ -440,6 +440,11 @@
       return Object.assign(c, { option, label, side, choose });
     });
     const players = options.map((o) => o.player);
+    // Studies with weak_answers on offer a third answer per sub-query (tree option "S").
+    const same = step.weak_answer
+      ? button("About the same", "button-secondary button-same", { "data-action": "same", disabled: true })
+      : null;
+    const choosers = same ? [...options.map((o) => o.choose), same] : options.map((o) => o.choose);
     const replayOptions = button("Replay A and B", "button-secondary", { "data-action": "replay-options" });
     const optionsBox = el("div", { class: "options" }, options.map((o) => o.card));
 
@@ -452,8 +457,10 @@
       unlockedAt = performance.now();
       log("unlock");
       section.classList.add("is-unlocked");
-      options.forEach((o) => (o.choose.disabled = false));
-      status.textContent = isCheck ? `${step.question} Choose A or B.` : "Which car would you rather ride in? Choose A or B.";
+      choosers.forEach((b) => (b.disabled = false));
+      status.textContent = same
+        ? "Which car would you rather ride in? Choose A or B, or About the same."
+        : isCheck ? `${step.question} Choose A or B.` : "Which car would you rather ride in? Choose A or B.";
     };
     const narrow = window.matchMedia("(max-width: 760px)");
     const playOptions = async () => {
@@ -497,13 +504,14 @@
       if (unlockedAt === null || sent) return;
       sent = true;
       stopAll();
-      options.forEach((x) => (x.choose.disabled = true));
-      o.card.classList.add("is-chosen");
+      choosers.forEach((b) => (b.disabled = true));
+      if (o.card) o.card.classList.add("is-chosen");
       log("choose", { option: o.option, side: o.side, via });
       status.textContent = "Saving your answer…";
       slowNote = setTimeout(() => (status.textContent = "Preparing your next clips…"), 1500);
       submit({ choice: o.option, rt_ms: Math.round(performance.now() - unlockedAt), replays, events: trial.finish() });
     }
+    if (same) same.addEventListener("click", () => choose({ option: "S", side: null, card: null }, "button"));
     for (const o of options) {
       o.choose.addEventListener("click", () => choose(o, "button"));
       o.card.addEventListener("click", (event) => {
@@ -537,7 +545,7 @@
           legend(),
         ]),
         el("div", { class: "query-grid" }, [context.card, optionsBox]),
-        el("div", { class: "query-actions" }, [replayOptions, status]),
+        el("div", { class: "query-actions" }, same ? [replayOptions, same, status] : [replayOptions, status]),
       ],
     );
     app.appendChild(section);
@@ -551,10 +559,8 @@
       enable() {
         clearTimeout(slowNote);
         sent = false;
-        options.forEach((o) => {
-          o.card.classList.remove("is-chosen");
-          o.choose.disabled = unlockedAt === null;
-        });
+        options.forEach((o) => o.card.classList.remove("is-chosen"));
+        choosers.forEach((b) => (b.disabled = unlockedAt === null));
       },
     };
   }

@@ -14,27 +14,37 @@ from app.core.priors import PAPER_BOUND, BoundedUniformPrior, GaussianPrior, Pri
 from app.core.samplers import Posterior, SequentialMonteCarlo
 from app.driving.querydb import QueryDatabase
 from app.study.learning import snapshots
-from app.study.seeds import CHOICES, PURPOSE_PRIOR, PURPOSE_SAMPLER, participant_rng
+from app.study.seeds import CHOICES, PURPOSE_PRIOR, PURPOSE_SAMPLER, SAME, participant_rng
 
 
 @dataclass
 class AnsweredQuery:
-    """A fully answered hierarchical query: its database index and the choices "A"/"B"."""
+    """A fully answered hierarchical query: its database index, the choices "A"/"B" (or "S",
+    about the same) and the options the query continued with ("A"/"B"; None: the choices)."""
 
     db_query: int
     choices: list[str]
+    continued: list[str] | None = None
 
 
 def answer_data(
     spec: ModelSpec, db: QueryDatabase, answered: Sequence[AnsweredQuery]
 ) -> AnswerData:
-    """The AnswerData of answered queries (A = 0, B = 1) on the database's scaled features."""
+    """The AnswerData of answered queries on the database's scaled features: A = 0, B = 1,
+    and "about the same" 2 / 3 when the query continued with A / B (``AnswerData``'s codes)."""
     data = AnswerData(spec)
     if answered:
         features = db.features[[a.db_query for a in answered]]
-        answers = np.array([[CHOICES.index(c) for c in a.choices] for a in answered])
+        answers = np.array([_codes(a) for a in answered])
         data.append(features, answers)
     return data
+
+
+def _codes(answered: AnsweredQuery) -> list[int]:
+    continued = answered.continued or answered.choices
+    return [
+        CHOICES.index(o) + 2 * (c == SAME) for c, o in zip(answered.choices, continued, strict=True)
+    ]
 
 
 def study_prior(spec: ModelSpec, gaussian: dict | None, bound: float = PAPER_BOUND) -> Prior:

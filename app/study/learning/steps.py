@@ -120,8 +120,11 @@ def snapshot_row(
     return snapshots.get(session=session, participant_id=participant_id, iteration=iteration)
 
 
-def answered_queries(*, session: Session, participant_id: str, s: int) -> list[post.AnsweredQuery]:
-    """Return the participant's fully answered queries in order."""
+def answered_queries(
+    *, session: Session, participant_id: str, s: int, seed: int | None = None
+) -> list[post.AnsweredQuery]:
+    """Return the participant's fully answered queries in order (``seed``: the participant's,
+    which says how a query continued after "about the same"; needed only for such answers)."""
     rows = session.scalars(
         select(ShownSubquery)
         .where(ShownSubquery.participant_id == participant_id)
@@ -135,7 +138,13 @@ def answered_queries(*, session: Session, participant_id: str, s: int) -> list[p
         subs = by_query.get(q, [])
         if len(subs) < s or any(r.choice is None for r in subs):
             break
-        out.append(post.AnsweredQuery(subs[0].db_query, [r.choice for r in subs]))
+        choices = [r.choice for r in subs]
+        continued = None
+        if seeds.SAME in choices:
+            if seed is None:
+                raise ValueError('answers "about the same" need the participant\'s seed')
+            continued = [seeds.continued_option(seed, q, r.subquery, r.choice) for r in subs]
+        out.append(post.AnsweredQuery(subs[0].db_query, choices, continued))
     return out
 
 
@@ -168,7 +177,9 @@ def pending_work(
     if ahead:
         return _rating_work(session, participant, config, ahead=True)
     if participant.phase == "learning":
-        answered = answered_queries(session=session, participant_id=pid, s=config.subqueries)
+        answered = answered_queries(
+            session=session, participant_id=pid, s=config.subqueries, seed=participant.seed
+        )
         n, chosen = len(answered), selections(session=session, participant_id=pid)
         if n < config.n_queries and len(chosen) > n:
             return None

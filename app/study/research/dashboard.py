@@ -10,6 +10,7 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.study import seeds
 from app.study.cohort import Cohort, cohort_filter, is_completed, kind_of
 from app.study.config import StudyConfig, config_of, participant_config
 from app.study.errors import NotFoundError
@@ -268,7 +269,7 @@ def _answers(session: Session, participant_id: str) -> list[dict]:
             "choice": r.choice,  # the tree option (A = node 2p+1): the model's
             "choice_on_screen": r.choice and flow.screen_label(r.choice, r.left),
             "side_chosen": None
-            if r.choice is None
+            if r.choice in (None, seeds.SAME)  # unanswered, or "about the same": no side
             else ("left" if r.choice == r.left else "right"),
             "rt_ms": r.rt_ms,
             "replays": r.replays,

@@ -20,6 +20,7 @@ from sqlalchemy import select, tuple_
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.driving.querydb import QueryDatabase
+from app.study import seeds
 from app.study.cohort import REAL, Cohort, cohort_filter, is_completed, kind_of
 from app.study.config import config_of, participant_config
 from app.study.errors import NotFoundError
@@ -267,7 +268,10 @@ class Export:
         out = []
         for r in session.scalars(stmt):
             sel = chosen.get(r.query_index)
-            node = {"A": r.node_a, "B": r.node_b}.get(r.choice or "")
+            option = r.choice and seeds.continued_option(
+                p.seed, r.query_index, r.subquery, r.choice
+            )
+            node = {"A": r.node_a, "B": r.node_b}.get(option or "")
             out.append(
                 {
                     **base,

@@ -83,15 +83,20 @@ COLUMNS: dict[str, tuple[str, str | None]] = {
     ),
     "choice": (
         "the option chosen as the model's tree option (A = node 2p+1, B = node 2p+2), the "
-        "answer learning uses; not the label on screen (see choice_on_screen)",
+        "answer learning uses; not the label on screen (see choice_on_screen); S = about the "
+        "same (studies with weak_answers on; the query then continued with chosen_clip)",
         None,
     ),
     "choice_on_screen": (
         "the label the participant clicked on screen: A (the left option) or B (the right "
-        "one); equals choice when left is A",
+        "one), or same (about the same); equals choice when left is A",
         None,
     ),
-    "chosen_clip": ("the chosen clip as query:node", None),
+    "chosen_clip": (
+        "the chosen clip as query:node (after about the same: the one the query continued "
+        "with, drawn from the participant's seed)",
+        None,
+    ),
     "rt_ms": ("response time from showing the trial to the answer", "ms"),
     "replays": ("how often the participant replayed the clips", "replays"),
     "shown_at": (f"when the trial was shown, {ISO}", None),

@@ -394,16 +394,17 @@ def compute_flags(
     - ``hidden_tab``: the page hidden for more than ``flag_hidden_seconds`` in total.
     """
     answered = [a for a in answers if a.choice is not None]
+    sided = [a for a in answered if a.choice != seeds.SAME]  # "about the same" has no side
     flags = []
-    if len(answered) >= MIN_SIDE_ANSWERS:
-        left = sum(1 for a in answered if a.choice == a.left)
-        share = max(left, len(answered) - left) / len(answered)
+    if len(sided) >= MIN_SIDE_ANSWERS:
+        left = sum(1 for a in sided if a.choice == a.left)
+        share = max(left, len(sided) - left) / len(sided)
         if share * 100 >= config.flag_same_side_share:
-            side = "left" if left * 2 >= len(answered) else "right"
+            side = "left" if left * 2 >= len(sided) else "right"
             flags.append(
                 {
                     "flag": "same_side",
-                    "detail": f"{share:.0%} of {len(answered)} answers on the {side}",
+                    "detail": f"{share:.0%} of {len(sided)} answers on the {side}",
                 }
             )
     trials = [(trial_ms(a.events), _speed(a.events)) for a in answered]

@@ -71,7 +71,10 @@ def practice_left(participant: Participant) -> str:
 
 def screen_label(option: str, left: str) -> str:
     """Return the label on screen ("A" on the left, "B" on the right) of tree ``option``
-    ("A" = node 2p+1) when tree option ``left`` was drawn on the left."""
+    ("A" = node 2p+1) when tree option ``left`` was drawn on the left; "same" for the answer
+    "about the same", which has no side."""
+    if option == seeds.SAME:
+        return "same"
     return "A" if option == left else "B"
 
 
@@ -149,7 +152,8 @@ def answer(
     replays: int | None,
     events: list | None,
 ) -> None:
-    """Record the answer to the current sub-query and show the next one of the same query."""
+    """Record the answer to the current sub-query and show the next one of the same query
+    (after "about the same": of the option drawn from the participant's seed)."""
     stmt = select(ShownSubquery).where(
         ShownSubquery.participant_id == participant.id,
         ShownSubquery.query_index == query_index,
@@ -179,11 +183,14 @@ def answer(
         )
         if due is not None:
             raise OutOfTurnError(f"attention check {due} is due before the next sub-query")
+    if choice == seeds.SAME and config.weak_answers != "on":
+        raise BadInputError('this study offers no "about the same" answer: choose "A" or "B"')
     check_events(events)
     row.choice, row.rt_ms, row.replays, row.events = choice, rt_ms, replays, events
     row.answered_at = utcnow()
     if subquery < config.subqueries:
-        chosen = row.node_a if choice == "A" else row.node_b
+        option = seeds.continued_option(participant.seed, query_index, subquery, choice)
+        chosen = row.node_a if option == "A" else row.node_b
         session.add(new_subquery(participant, query_index, subquery + 1, row.db_query, chosen))
     session.flush()
     refresh_flags(session=session, participant=participant, config=config)

@@ -105,6 +105,7 @@ def _subquery_step(
         "subquery": row.subquery,
         **_options(resources, config, row.db_query, row.context_node),
         "left": row.left,
+        **({"weak_answer": True} if config.weak_answers == "on" else {}),  # "About the same"
     }
 
 

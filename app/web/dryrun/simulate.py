@@ -16,9 +16,10 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from app.core.metrics import alignment, parameter_labels
-from app.core.model import ModelSpec, choice_probabilities, transition_matrices
+from app.core.model import ModelSpec, transition_matrices
 from app.core.users import SimulatedUser, draw_ground_truth
 from app.study.config import StudyConfig
+from app.study.seeds import CHOICES, SAME
 from app.study.session import checks
 from app.web.dryrun.client import AdminApi, ParticipantApi
 from app.web.dryrun.report import DryRunReport
@@ -30,19 +31,23 @@ class StepUser(SimulatedUser):
     """A SimulatedUser answering one sub-query at a time from the clips' features.
 
     Equivalent to ``SimulatedUser.answer`` on the query's tree: at each sub-query the mode
-    moves by eq. 3 given the context (parent) clip, then options A/B are compared by eq. 2.
+    moves by eq. 3 given the context (parent) clip, then options A/B are compared by eq. 2
+    (with the study's weak answer, A / B / about the same by its threshold).
     """
 
     def start_query(self) -> None:
         """Draw the initial mode of a new hierarchical query."""
         self.mode = self._pick(self.spec.initial)
 
-    def choose(self, context: np.ndarray, a: np.ndarray, b: np.ndarray) -> str:
-        """Answer one sub-query given the scaled features (d,) of its context and options."""
+    def choose(self, context: np.ndarray, a: np.ndarray, b: np.ndarray, weak: bool = False) -> str:
+        """Answer one sub-query given the scaled features (d,) of its context and options: "A",
+        "B", or "S" (about the same) when the page offers it (``weak``) and the study's model
+        has the weak answer (its threshold; a condition's own weak answer is not known here,
+        so its sub-queries get A or B)."""
         T = transition_matrices(context, self.beta, self.spec.G)[0]
         self.mode = self._pick(T[self.mode])
-        pA = choice_probabilities(a, b, self.w)[0, self.mode]
-        return "A" if self._pick(np.array([pA, 1.0 - pA])) == 0 else "B"
+        code = self._answer(a, b, self.mode, weak=weak and self.spec.weak)  # 2, 3: the same
+        return SAME if code >= 2 else CHOICES[code]
 
 
 class SimulatedSession(ParticipantApi):
@@ -105,7 +110,7 @@ class SimulatedSession(ParticipantApi):
         body = {
             "query_index": step["query_index"],
             "subquery": step["subquery"],
-            "choice": self.user.choose(*feats),
+            "choice": self.user.choose(*feats, weak=bool(step.get("weak_answer"))),
             "rt_ms": 1200,
             "replays": 0,
         }
