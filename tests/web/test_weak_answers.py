@@ -115,3 +115,20 @@ def test_a_dry_run_answers_about_the_same_when_the_study_offers_it(make_env):
     report = dry_run(env, n=1, user="noisy", seed=3)
     choices = [r.choice for r in shown(env, report.participant_ids[0])]
     assert len(choices) == 6 and "S" in choices and set(choices) <= {"A", "B", "S"}
+
+
+def test_the_continuation_after_about_the_same_is_a_fair_draw_of_the_seed():
+    assert (
+        seeds.continued_option(7, 0, 1, "A") == "A" and seeds.continued_option(7, 0, 1, "B") == "B"
+    )
+    draws = [seeds.continued_option(seed, 3, 1, "S") for seed in range(2000)]
+    assert draws == [seeds.continued_option(seed, 3, 1, "S") for seed in range(2000)]
+    assert abs(draws.count("A") / 2000 - 0.5) < 4 * 0.5 / np.sqrt(2000)
+    other = [seeds.continued_option(seed, 3, 2, "S") for seed in range(2000)]
+    assert other != draws  # each sub-query draws its own
+
+
+def test_a_condition_can_offer_about_the_same():
+    config = StudyConfig(conditions=[{"name": "weak", "weak_answers": "on"}, {"name": "plain"}])
+    assert config.for_condition("weak").model_spec().weak
+    assert not config.for_condition("plain").model_spec().weak
