@@ -10,6 +10,7 @@ the chosen and the other option. With the weak answer (``ModelSpec.weak_threshol
 from __future__ import annotations
 
 import numpy as np
+from scipy.special import expit
 
 from app.core.model import (
     Array,
@@ -127,8 +128,10 @@ def log_likelihood_per_query(theta: Array, data: AnswerData) -> Array:
 def _log_lik_factorised(theta: Array, data: AnswerData) -> Array:
     """Rows-equal G: the mode of each sub-query depends only on the previous trajectory."""
     spec = data.spec
-    if spec.modes == 2 and not spec.weak:
-        return _log_lik_two_modes(theta, data)
+    if spec.modes == 2:
+        return (
+            _log_lik_two_modes_weak(theta, data) if spec.weak else _log_lik_two_modes(theta, data)
+        )
     w, alpha = unpack(theta, spec.modes, spec.features)
     beta, bias = mode_utilities(alpha), mode_biases(theta, spec)
     T = transition_matrices(data.parent, beta, spec.G, bias)[..., 0, :]  # (Q, s, M, k)
@@ -165,6 +168,35 @@ def _log_lik_two_modes(theta: Array, data: AnswerData) -> Array:
     if spec.lapse:
         logp = np.logaddexp(np.log1p(-spec.lapse) + logp, np.log(0.5 * spec.lapse))
     return logp.reshape(len(data), spec.subqueries, M).sum(axis=1)
+
+
+def _log_lik_two_modes_weak(theta: Array, data: AnswerData) -> Array:
+    """k=2, rows-equal G, the weak answer: P = p e_1 + (1 − p) e_2 per sub-query with e_j the
+    answer's probability in mode j (:func:`~app.core.model.observed_probability`) and
+    p = σ(α·φ + b_1 + log G11/G12), by matrix products (``expit`` is exact on every input)."""
+    spec = data.spec
+    d, M = spec.features, theta.shape[0]
+    delta = data.delta.reshape(-1, d)
+    parent = data.parent.reshape(-1, d)
+    weak = data.weak.reshape(-1, 1)
+    logit = parent @ theta[:, 2 * d : 3 * d].T + np.log(spec.G[0, 0] / spec.G[0, 1])
+    if spec.mode_bias:
+        logit += theta[:, 3 * d]
+    p = expit(logit)
+    e1, e2 = (_weak_emission(delta @ theta[:, j * d : (j + 1) * d].T, weak, spec) for j in (0, 1))
+    prob = p * e1 + (1.0 - p) * e2
+    return np.log(prob).reshape(len(data), spec.subqueries, M).sum(axis=1)
+
+
+def _weak_emission(x: Array, weak: Array, spec: ModelSpec) -> Array:
+    """``observed_probability`` with ``expit``: P(the answer | mode) from x = w·Δ (n, M)."""
+    delta = spec.weak_threshold
+    strong = expit(x - delta)
+    same = -np.expm1(-2.0 * delta) * expit(delta - x) * expit(delta + x)
+    p = np.where(weak, same, strong)
+    if spec.lapse:
+        p = (1.0 - spec.lapse) * p + spec.lapse / 3.0
+    return np.where(weak, 0.5 * p, p)
 
 
 def log_likelihood(theta: Array, data: AnswerData) -> Array:
