@@ -466,6 +466,21 @@ def test_lapses_and_weak_answers_are_used_and_recorded(tmp_path):
     assert plain[0]["weak_threshold"] == ""
 
 
+def test_answer_model_experiments_script_runs_every_setting(tmp_path):
+    out = tmp_path / "answers"
+    env = {"QUERIES": "2", "DATABASE_SIZE": "200", "SAMPLES": "40", "SCREEN": "16:8"}
+    run_script("answer_model_experiments.sh", ["2", "7", str(out)], env, timeout=600)
+    runs = sorted(p.name for p in out.iterdir() if p.is_dir())
+    assert runs == sorted(
+        ["noisy", "noisy-same", "noisy-eps0.05", "noisy-eps0.1", "lapse0.1", "lapse0.2"]
+        + ["lapse0.1-eps0.05", "lapse0.1-eps0.1", "lapse0.2-eps0.05", "lapse0.2-eps0.2"]
+    )
+    same = read(out / "noisy-same" / "results.csv")
+    assert same[0]["weak_threshold"] == "0.75" and "same_answers" in same[0]
+    assert read(out / "lapse0.2-eps0.2" / "results.csv")[0]["user_lapse"] == "0.2"
+    assert "noisy-same" in (out / "summary.md").read_text()
+
+
 def test_runs_in_folders_of_the_same_name_keep_apart(tmp_path, capsys):
     """`rdyn summarize a/ig b/ig`: two rows each, named by as much of their paths as differs
     (before, the second run replaced the first under the name "ig")."""
