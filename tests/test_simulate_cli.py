@@ -135,6 +135,10 @@ def test_ground_truths_from_a_json_file(tmp_path):
             ["--stop-information", "0.1", "--acquisition", "volume"],
             "needs --acquisition information",
         ),
+        (["--lapse", "1"], "lapse rate must be in"),
+        (["--lapse", "-0.1"], "lapse rate must be in"),
+        (["--weak-answers", "--delta", "0"], "threshold must be > 0"),
+        (["--user-lapse", "1.5"], "user-lapse must be in"),
     ],
 )
 def test_bad_input_is_refused_with_a_clear_message(tmp_path, extra, message):
@@ -448,6 +452,40 @@ def test_the_prior_bound_is_used_and_recorded(tmp_path):
         norms = np.linalg.norm(samples.reshape(2, 200, 3, 5), axis=-1)
         assert norms.max() <= expect * (1 + 1e-6) and norms.max() > 0.8 * expect
     assert main(["diagnose", str(tmp_path / "two"), "--all"]) == 0
+
+
+def test_lapses_and_weak_answers_are_used_and_recorded(tmp_path):
+    """--user-lapse, --lapse EPS and --weak-answers --delta D reach the user and the model:
+    with a large δ the noisy user answers most sub-queries "about the same"."""
+    base = ["simulate", "--queries", "4", "--truths", "2", "--samples", "200", "--quiet"]
+    base += ["--database-size", "300", "--user", "noisy", "--screen", "32:16"]
+    weak = ["--weak-answers", "--delta", "3", "--lapse", "0.1", "--user-lapse", "0.2"]
+    assert main([*base, *weak, "--out", str(tmp_path / "weak")]) == 0
+    rows = read(tmp_path / "weak" / "results.csv")
+    assert {r["lapse"] for r in rows} == {"0.1"} and {r["user_lapse"] for r in rows} == {"0.2"}
+    assert {r["weak_threshold"] for r in rows} == {"3.0"}
+    same = [int(r["same_answers"]) for r in rows if r["iteration"] != "0"]
+    assert len(same) == 8 and np.mean(same) / 2 > 0.5  # P(same) ≈ 0.8 here
+    assert all(-1.0 <= float(r["r_w1"]) <= 1.0 for r in rows)
+    assert main([*base, "--out", str(tmp_path / "plain")]) == 0
+    plain = read(tmp_path / "plain" / "results.csv")
+    assert "same_answers" not in plain[0] and plain[0]["lapse"] == "0.0"
+    assert plain[0]["weak_threshold"] == ""
+
+
+def test_answer_model_experiments_script_runs_every_setting(tmp_path):
+    out = tmp_path / "answers"
+    env = {"QUERIES": "2", "DATABASE_SIZE": "200", "SAMPLES": "40", "SCREEN": "16:8"}
+    run_script("answer_model_experiments.sh", ["2", "7", str(out)], env, timeout=600)
+    runs = sorted(p.name for p in out.iterdir() if p.is_dir())
+    assert runs == sorted(
+        ["noisy", "noisy-same", "noisy-eps0.05", "noisy-eps0.1", "lapse0.1", "lapse0.2"]
+        + ["lapse0.1-eps0.05", "lapse0.1-eps0.1", "lapse0.2-eps0.05", "lapse0.2-eps0.2"]
+    )
+    same = read(out / "noisy-same" / "results.csv")
+    assert same[0]["weak_threshold"] == "0.75" and "same_answers" in same[0]
+    assert read(out / "lapse0.2-eps0.2" / "results.csv")[0]["user_lapse"] == "0.2"
+    assert "noisy-same" in (out / "summary.md").read_text()
 
 
 def test_runs_in_folders_of_the_same_name_keep_apart(tmp_path, capsys):

@@ -74,16 +74,18 @@ class ModelEvidence:
 def evidence_models(spec: ModelSpec) -> dict[str, ModelSpec]:
     """The alternative models of ``spec``: "one_mode" (k = 1) and "no_switch" (G = identity).
 
-    For k = 1 both are ``spec`` itself.
+    Both keep the study model's answer model (its lapse rate and "about the same" threshold),
+    so they read the same answers. For k = 1 both are ``spec`` itself.
     """
     if spec.modes == 1:
         return {"one_mode": spec, "no_switch": spec}
     k, d, s = spec.modes, spec.features, spec.subqueries
+    no_switch = ModelSpec.create(
+        k, d, s, G=np.eye(k), initial=spec.initial, mode_bias=spec.mode_bias
+    )
     return {
-        "one_mode": ModelSpec.create(1, d, s),
-        "no_switch": ModelSpec.create(
-            k, d, s, G=np.eye(k), initial=spec.initial, mode_bias=spec.mode_bias
-        ),
+        name: alt.with_answer_model(spec.lapse, spec.weak_threshold)
+        for name, alt in (("one_mode", ModelSpec.create(1, d, s)), ("no_switch", no_switch))
     }
 
 
@@ -91,8 +93,11 @@ def with_spec(data: AnswerData, spec: ModelSpec) -> AnswerData:
     """The same answers seen by another model of the same d and s."""
     if (spec.features, spec.subqueries) != (data.spec.features, data.spec.subqueries):
         raise ValueError("the models must share the number of features and sub-queries")
+    if (spec.lapse, spec.weak_threshold) != (data.spec.lapse, data.spec.weak_threshold):
+        raise ValueError("the models must share the answer model (lapse, weak threshold)")
     out = AnswerData(spec)
     out.parent, out.delta, out.answers = data.parent, data.delta, data.answers
+    out.weak = data.weak
     return out
 
 

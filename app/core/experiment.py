@@ -51,6 +51,7 @@ class ExperimentConfig:
         aimed = self.targeting is not None and self.targeting.target != "all"
         if self.optimise is not None and (self.acquisition != "information" or aimed):
             raise ValueError("query optimisation needs information gain about every parameter")
+    user_lapse: float = 0.0  # the simulated user answers at random with this probability
 
 
 def random_feature_database(
@@ -123,7 +124,7 @@ def run_truth(
         screen=config.screen,
         targeting=config.targeting,
     )
-    user = SimulatedUser(truth, spec, config.user, rng)
+    user = SimulatedUser(truth, spec, config.user, rng, lapse=config.user_lapse)
     data = AnswerData(spec)
     tracker = _evidence_tracker(config, spec, rng)
     posterior = sampler.update(data)
@@ -133,6 +134,8 @@ def run_truth(
     if config.optimise is not None:
         rows[0] |= {"start_score": float("nan"), "optimise_evaluations": 0}
         rows[0]["optimise_seconds"] = 0.0
+    if spec.weak:
+        rows[0]["same_answers"] = 0
     asked: list[int] = []
     rule = config.stopping if config.stopping is not None else StoppingRule()
     for it in range(1, config.queries + 1):
@@ -163,7 +166,8 @@ def run_truth(
             rows[-1]["stop"] = stop
             break
         asked.append(choice.index)
-        data.append(query, user.answer(query))
+        answer = user.answer(query)
+        data.append(query, answer)
         posterior = sampler.update(data)
         t2 = time.perf_counter()
         row = _row(truth_index, it, posterior, truth, spec, score, t1 - t0, t2 - t1, choice.index)
@@ -171,6 +175,8 @@ def run_truth(
         row["target"] = selector.last_target
         row["mode_jumps"] = int(posterior.diagnostics.extra.get("jumps", 0))
         row |= _evidence_columns(tracker, data, posterior)
+        if spec.weak:  # sub-queries of this query answered "about the same"
+            row["same_answers"] = int(np.sum(answer >= 2))
         row["elapsed_seconds"] = time.perf_counter() - start
         rows.append(row)
         if progress is not None:

@@ -201,6 +201,10 @@ def optimise_selection(
     The optimisation's draws come from ``rng``; every start and every optimised query is scored
     on all of theta / weights, and the best of them is returned.
     """
+    if spec.lapse or spec.weak:
+        raise ValueError(
+            "query optimisation needs the binary answer model (no lapse, no weak answer)"
+        )
     scores = np.asarray(scores, dtype=float)
     if scores.shape != (features.shape[0],) or np.all(np.isnan(scores)):
         raise ValueError("query optimisation needs the scores of a selection over the database")

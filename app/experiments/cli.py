@@ -175,6 +175,33 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=Path("results/simulate"),
         help="folder for results.csv, r.png, truths.png, config.json and posterior.npz",
     )
+    p.add_argument(
+        "--user-lapse",
+        type=float,
+        default=0.0,
+        help="the simulated user answers a sub-query uniformly at random with this probability "
+        "(default 0)",
+    )
+    p.add_argument(
+        "--lapse",
+        type=float,
+        default=0.0,
+        metavar="EPS",
+        help="the model's lapse rate: P(answer) = (1 - EPS) p + EPS/n per sub-query (default 0, "
+        "the paper's model)",
+    )
+    p.add_argument(
+        "--weak-answers",
+        action="store_true",
+        help='offer "about the same" per sub-query (model and simulated user, threshold --delta)',
+    )
+    p.add_argument(
+        "--delta",
+        type=float,
+        default=0.75,
+        help="--weak-answers: the perception threshold δ, P(A) = σ(w·Δ − δ) (default 0.75: "
+        "about a quarter of random-world sub-queries answered 'same', docs/core.md)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=simulate)
 
@@ -270,6 +297,8 @@ def _parse_optimise(args: argparse.Namespace) -> QueryOptimisation | None:
         raise SystemExit("--optimise needs --world random (a driving query is a rendered clip)")
     if args.acquisition != "information" or args.target != "all":
         raise SystemExit("--optimise needs --acquisition information and --target all")
+    if args.weak_answers or args.lapse:
+        raise SystemExit("--optimise needs the binary answer model (no --weak-answers, no --lapse)")
     try:
         starts, particles, iterations = (int(x) for x in args.optimise.split(":"))
         return QueryOptimisation(starts, particles or None, iterations)
@@ -289,6 +318,12 @@ def simulate(args: argparse.Namespace) -> int:
         features, spec, info = worlds.load_world(args)
     except ValueError as exc:
         raise SystemExit(str(exc)) from exc
+    try:
+        spec = spec.with_answer_model(args.lapse, args.delta if args.weak_answers else None)
+        if not 0.0 <= args.user_lapse <= 1.0:
+            raise ValueError(f"--user-lapse must be in [0, 1], got {args.user_lapse}")
+    except ValueError as exc:
+        raise SystemExit(f"--lapse/--weak-answers/--delta/--user-lapse: {exc}") from exc
     truths = _truths(args, features, spec)
     n_truths = len(truths)
     if args.mode_jumps and args.sampler != "smc":
@@ -329,6 +364,7 @@ def simulate(args: argparse.Namespace) -> int:
         evidence=args.evidence,
         stopping=stopping if stopping.active else None,
         optimise=optimise,
+        user_lapse=args.user_lapse,
     )
     start = time.perf_counter()
     progress = None if args.quiet else _progress(config, start)
@@ -370,6 +406,9 @@ def simulate(args: argparse.Namespace) -> int:
         "stop_alpha_sd": args.stop_alpha_sd,
         "min_queries": args.min_queries,
         "optimise": args.optimise or "",
+        "user_lapse": args.user_lapse,
+        "lapse": spec.lapse,
+        "weak_threshold": "" if spec.weak_threshold is None else spec.weak_threshold,
     }
     out: Path = args.out
     report.write_csv(out / "results.csv", rows, extra)

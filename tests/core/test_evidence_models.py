@@ -131,3 +131,17 @@ def test_the_bayes_factors_go_the_right_way(seed):
     assert switcher.log_bf_one_mode > 1.0 and switcher.log_bf_no_switch > 1.0
     assert one_mode.log_bf_one_mode < 0.0 < switcher.log_bf_one_mode
     assert no_switch.log_bf_no_switch < 0.0 < switcher.log_bf_no_switch
+
+
+def test_the_alternatives_read_answers_of_a_lapse_and_about_the_same_model():
+    """A study with the weak answer and a lapse rate: the alternatives keep its answer model
+    (they read the "same" answers), and an answer model they do not share is refused."""
+    spec = ModelSpec.create(2, 2, 2).with_answer_model(0.05, 0.75)
+    weak = answers(SWITCHER, 10, seed=4, spec=spec)
+    assert weak.weak.any()  # the noisy user did answer "about the same"
+    for alt in evidence_models(spec).values():
+        assert (alt.lapse, alt.weak_threshold) == (0.05, 0.75)
+    ev = model_evidence(spec, weak, prior_bound=5.0, samples=200, seed=3)
+    assert all(np.isfinite(v) for v in ev.as_dict().values())
+    with pytest.raises(ValueError, match="answer model"):
+        with_spec(weak, ModelSpec.create(1, 2, 2))

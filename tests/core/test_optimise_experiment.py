@@ -85,6 +85,8 @@ def test_simulate_with_optimise_writes_the_setting_and_the_columns(tmp_path):
         (["--optimise", "0:256:50"], "STARTS:PARTICLES:ITERATIONS"),
         (["--optimise", "3:-1:50"], "STARTS:PARTICLES:ITERATIONS"),
         (["--optimise", "3:256:50", "--acquisition", "volume"], "--acquisition information"),
+        (["--optimise", "3:256:50", "--weak-answers"], "binary answer model"),
+        (["--optimise", "3:256:50", "--lapse", "0.05"], "binary answer model"),
         (["--optimise", "3:256:50", "--target", "naming"], "--target all"),
         (["--optimise", "3:256:50", "--world", "driving", "--database", "{db}"], "rendered clip"),
     ],

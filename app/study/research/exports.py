@@ -25,6 +25,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.core.naming import NamedPosterior
 from app.driving.querydb import QueryDatabase
+from app.study import seeds
 from app.study.cohort import REAL, Cohort, cohort_filter, is_completed, kind_of
 from app.study.config import config_of, participant_config
 from app.study.errors import NotFoundError
@@ -279,7 +280,10 @@ class Export:
         for r in session.scalars(stmt):
             sel = chosen.get(r.query_index)
             before, after = named.get(r.query_index), named.get(r.query_index + 1)
-            node = {"A": r.node_a, "B": r.node_b}.get(r.choice or "")
+            option = r.choice and seeds.continued_option(
+                p.seed, r.query_index, r.subquery, r.choice
+            )
+            node = {"A": r.node_a, "B": r.node_b}.get(option or "")
             out.append(
                 {
                     **base,
