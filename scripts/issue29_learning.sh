@@ -5,7 +5,6 @@
 #   naming3   the same with --target naming --naming-weight 3
 #   optimised the same with queries optimised beyond the database (--optimise 3:256:50)
 #   weak      the database with the "about the same" answer (--weak-answers, default δ)
-#   weakopt   both
 #   driving   the driving world's default database
 #   ceiling   scripts/ceiling_selector.py: a selector that knows the truth (binary answers)
 # Usage: scripts/issue29_learning.sh [OUT] (default results/issue29); RUNS="base driving" picks.
@@ -16,7 +15,7 @@ out=${1:-results/issue29}
 seeds=${SEEDS:-2901 2902 2903}
 truths=${TRUTHS:-10}
 queries=${QUERIES:-40}
-runs=${RUNS:-base naming3 optimised weak weakopt driving ceiling}
+runs=${RUNS:-base naming3 optimised weak driving ceiling}
 py=${PY:-.venv/bin/python}
 db=${DB:-data/queries-s2-n10000-seed0.npz}
 mkdir -p "$out"
@@ -29,7 +28,6 @@ job() {  # name seed
     naming3) extra=(--world random --no-evidence --target naming --naming-weight 3) ;;
     optimised) extra=(--world random --no-evidence --optimise 3:256:50) ;;
     weak) extra=(--world random --no-evidence --weak-answers) ;;
-    weakopt) extra=(--world random --no-evidence --weak-answers --optimise 3:256:50) ;;
     driving) extra=(--world driving --database "$db" --no-evidence) ;;
     ceiling)
       mkdir -p "$dir"

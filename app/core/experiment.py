@@ -51,6 +51,7 @@ class ExperimentConfig:
         aimed = self.targeting is not None and self.targeting.target != "all"
         if self.optimise is not None and (self.acquisition != "information" or aimed):
             raise ValueError("query optimisation needs information gain about every parameter")
+
     user_lapse: float = 0.0  # the simulated user answers at random with this probability
 
 
