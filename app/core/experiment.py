@@ -46,13 +46,12 @@ class ExperimentConfig:
     evidence: bool = False  # log evidence and Bayes factors every iteration (app.core.evidence)
     stopping: StoppingRule | None = None  # end a truth's run early (None: always ``queries``)
     optimise: QueryOptimisation | None = None  # continuous queries from the best database ones
+    user_lapse: float = 0.0  # the simulated user answers at random with this probability
 
     def __post_init__(self) -> None:
         aimed = self.targeting is not None and self.targeting.target != "all"
         if self.optimise is not None and (self.acquisition != "information" or aimed):
             raise ValueError("query optimisation needs information gain about every parameter")
-
-    user_lapse: float = 0.0  # the simulated user answers at random with this probability
 
 
 def random_feature_database(
