@@ -39,9 +39,10 @@ def leaf_probabilities2(features: np.ndarray, theta: np.ndarray) -> np.ndarray:
     inner = np.arange(3)
     delta = (features[:, 2 * inner + 1] - features[:, 2 * inner + 2]).reshape(-1, d)
     parent = features[:, inner].reshape(-1, d)
-    s1 = 1.0 / (1.0 + np.exp(-(delta @ theta[:, :d].T)))
-    s2 = 1.0 / (1.0 + np.exp(-(delta @ theta[:, d : 2 * d].T)))
-    p1 = 1.0 / (1.0 + np.exp(-(parent @ theta[:, 2 * d : 3 * d].T)))
+    with np.errstate(over="ignore"):  # exp overflows to inf: the probability is 0 or 1
+        s1 = 1.0 / (1.0 + np.exp(-(delta @ theta[:, :d].T)))
+        s2 = 1.0 / (1.0 + np.exp(-(delta @ theta[:, d : 2 * d].T)))
+        p1 = 1.0 / (1.0 + np.exp(-(parent @ theta[:, 2 * d : 3 * d].T)))
     pa = (p1 * s1 + (1.0 - p1) * s2).reshape(features.shape[0], 3, -1).transpose(0, 2, 1)
     a, b, c = pa[..., 0], pa[..., 1], pa[..., 2]
     return np.stack([a * b, a * (1 - b), (1 - a) * c, (1 - a) * (1 - c)], axis=-1)
@@ -61,7 +62,8 @@ def run_truth(features, truth, spec, args, rng) -> dict:  # noqa: ANN001
     for it in range(1, args.queries + 1):
         draws = post.samples[systematic_resample(post.weights, rng, args.draws)]
         p_bar = leaf_probabilities2(f32, draws.astype(np.float32)).mean(axis=1)
-        score = np.sum(p_true * (np.log(p_true + 1e-300) - np.log(p_bar + 1e-300)), axis=1)
+        p_bar = np.maximum(p_bar.astype(float), 1e-12)  # float32 underflow: no infinite scores
+        score = np.sum(p_true * (np.log(p_true + 1e-300) - np.log(p_bar)), axis=1)
         score[asked] = -np.inf
         q = int(np.argmax(score))
         asked[q] = True
@@ -88,13 +90,18 @@ def main() -> None:
     p.add_argument("--samples", type=int, default=1000)
     p.add_argument("--draws", type=int, default=64, help="posterior draws of p̄")
     p.add_argument("--database-size", type=int, default=10000)
+    p.add_argument("--database", type=Path, help="a driving query database (default: random)")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args()
     args.at = sorted({10, 20, args.queries})
     spec = ModelSpec.create(2, 5, 2)
-    features = random_feature_database(
-        args.database_size, spec, np.random.default_rng([args.seed, 7])
-    )
+    if args.database is None:
+        rng = np.random.default_rng([args.seed, 7])
+        features = random_feature_database(args.database_size, spec, rng)
+    else:  # the driving world, as rdyn simulate --world driving --database
+        from app.driving.querydb import QueryDatabase
+
+        features = QueryDatabase.load(args.database).features
     seq = np.random.SeedSequence(args.seed)
     truths = ground_truths(spec, args.truths, np.random.default_rng(seq.spawn(1)[0]))
     rows = []

@@ -7,6 +7,7 @@
 #   weak      the database with the "about the same" answer (--weak-answers, default δ)
 #   driving   the driving world's default database
 #   ceiling   scripts/ceiling_selector.py: a selector that knows the truth (binary answers)
+#   dceiling  the same in the driving world
 # Usage: scripts/issue29_learning.sh [OUT] (default results/issue29); RUNS="base driving" picks.
 # Writes OUT/<run>-<seed>/ per run and OUT/summary.md (scripts/issue29_table.py).
 set -euo pipefail
@@ -15,7 +16,7 @@ out=${1:-results/issue29}
 seeds=${SEEDS:-2901 2902 2903}
 truths=${TRUTHS:-10}
 queries=${QUERIES:-40}
-runs=${RUNS:-base naming3 optimised weak driving ceiling}
+runs=${RUNS:-base naming3 optimised weak driving ceiling dceiling}
 py=${PY:-.venv/bin/python}
 db=${DB:-data/queries-s2-n10000-seed0.npz}
 mkdir -p "$out"
@@ -29,10 +30,11 @@ job() {  # name seed
     optimised) extra=(--world random --no-evidence --optimise 3:256:50) ;;
     weak) extra=(--world random --no-evidence --weak-answers) ;;
     driving) extra=(--world driving --database "$db" --no-evidence) ;;
-    ceiling)
+    ceiling|dceiling)
       mkdir -p "$dir"
+      [ "$name" = dceiling ] && extra=(--database "$db")
       "$py" scripts/ceiling_selector.py --truths "$truths" --seed "$seed" --queries "$queries" \
-        --out "$dir/results.csv" > "$dir/log.txt"
+        "${extra[@]}" --out "$dir/results.csv" > "$dir/log.txt"
       return ;;
   esac
   "$py" -m app.cli simulate "${common[@]}" "${extra[@]}" --seed "$seed" --out "$dir" \

@@ -54,7 +54,8 @@ def main() -> None:
             cells.append(f"{statistics.mean(v):.2f} ± {se:.2f} ({v[worst]:.2f})")
         cert = [float(r["naming_certainty"]) for r in rows if r.get("naming_certainty")]
         c = f"{statistics.mean(cert):.2f}" if cert else "—"
-        print(f"| {name} | {len(rows)} | " + " | ".join(cells) + f" | {c} | {wall / 60:.1f} min |")
+        w = f"{wall / 60:.1f} min" if wall else "—"
+        print(f"| {name} | {len(rows)} | " + " | ".join(cells) + f" | {c} | {w} |")
 
 
 if __name__ == "__main__":
