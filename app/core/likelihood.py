@@ -129,11 +129,15 @@ def log_likelihood_per_query(theta: Array, data: AnswerData) -> Array:
 
 def _log_lik_static(theta: Array, data: AnswerData) -> Array:
     """G = identity: the mode drawn at q0 (from ``spec.initial``) answers every sub-query, so
-    P = Σ_j π_j Π_i σ(w_j·Δ_i), a static mixture (α and the bias do not enter)."""
+    P = Σ_j π_j Π_i σ(w_j·Δ_i), a static mixture (α and the bias do not enter); with a lapse
+    rate or the weak answer each factor is :func:`~app.core.model.observed_probability`."""
     spec = data.spec
     w, _ = unpack(theta, spec.modes, spec.features)
     x = np.einsum("qsd,mkd->qsmk", data.delta, w)
-    per_mode = -np.logaddexp(0.0, -x).sum(axis=1)  # log Π_i σ(w_j·Δ_i), (Q, M, k)
+    if spec.lapse or spec.weak:
+        per_mode = np.log(observed_probability(x, data.weak[:, :, None, None], spec)).sum(axis=1)
+    else:
+        per_mode = -np.logaddexp(0.0, -x).sum(axis=1)  # log Π_i σ(w_j·Δ_i), (Q, M, k)
     top = per_mode.max(axis=-1, keepdims=True)
     return top[..., 0] + np.log(np.exp(per_mode - top) @ spec.initial)
 
