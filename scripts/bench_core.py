@@ -15,6 +15,10 @@ Measures, on random-feature queries (k=2, s=2, d=5, features uniform in [-1, 1])
    sees the same load; beside them the exact float64 path (what these models ran on before
    the general fused kernel), and each model's time over the k=2 uniform one (targets: ≤ 2×
    for k=2, ≤ 4× for k=3).
+6. the reported naming of a posterior (issue 29: every per-mode figure the server shows or
+   exports aligns the samples of a snapshot, ``app.core.naming.reported_naming``) beside the
+   plain weighted mean it replaced, M=1000: the 50-answer posterior (k=2) and a k=3 prior
+   sample (``--naming-only`` runs only this part, on prior samples).
 Timings are medians of repeated runs in this process; the machine is noisy, so compare within
 one run. Results are printed as a table and written to results/bench.json.
 ``--grid-only`` runs only part 5; ``--no-exact`` leaves out its float64 rows (about 10 s each).
@@ -35,6 +39,7 @@ from app.core.acquisition import QuerySelector, Screening, exact_scores
 from app.core.experiment import random_feature_database
 from app.core.likelihood import AnswerData
 from app.core.model import ModelSpec, transition_prior
+from app.core.naming import reported_naming
 from app.core.priors import BoundedUniformPrior
 from app.core.samplers import MetropolisHastings, SequentialMonteCarlo
 from app.core.users import SimulatedUser, draw_ground_truth
@@ -106,12 +111,31 @@ def grid_ratios(results: dict[str, list[float]]) -> list[str]:
     return lines
 
 
+def naming_costs(theta: np.ndarray, weights: np.ndarray, rng: np.random.Generator) -> dict:
+    """Part 6: reported_naming of (theta, weights) (k = 2) and of a k = 3 prior sample, beside
+    the plain weighted mean, float32 samples as a snapshot stores them."""
+    spec3 = ModelSpec.create(3, 5, 2)
+    theta3 = BoundedUniformPrior(spec3).sample(rng, 1000)
+    out = {}
+    for k, spec, th in ((2, ModelSpec.create(2, 5, 2), theta), (3, spec3, theta3)):
+        th = th.astype(np.float32).astype(float)
+        w = weights if k == 2 else np.full(len(th), 1.0 / len(th))
+        out[f"naming_reported_k{k}"] = timed(lambda s=spec, t=th, w=w: reported_naming(t, w, s), 30)
+        out[f"naming_plain_mean_k{k}"] = timed(lambda t=th, w=w: w @ t, 30)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--grid-only", action="store_true", help="run only the model grid")
     parser.add_argument("--no-exact", action="store_true", help="no float64 rows in the grid")
+    parser.add_argument("--naming-only", action="store_true", help="run only the naming part")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
+    if args.naming_only:
+        theta = BoundedUniformPrior(ModelSpec.create(2, 5, 2)).sample(rng, 1000)
+        report(naming_costs(theta, np.full(1000, 1e-3), rng), Path("results/bench-naming.json"))
+        return
     if args.grid_only:
         report(model_grid(rng, exact=not args.no_exact), Path("results/bench-grid.json"))
         return
@@ -174,6 +198,7 @@ def main() -> None:
     mh = MetropolisHastings(prior, n_samples=1000, rng=rng)
     results["mh_update_50_answers"] = timed(lambda: mh.update(data), 5)
     results.update(model_grid(rng, exact=not args.no_exact))
+    results.update(naming_costs(theta, weights, rng))
     report(results, Path("results/bench.json"))
 
 
