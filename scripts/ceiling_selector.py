@@ -93,7 +93,7 @@ def main() -> None:
     p.add_argument("--database", type=Path, help="a driving query database (default: random)")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args()
-    args.at = sorted({10, 20, args.queries})
+    args.at = sorted(q for q in {10, 20, args.queries} if q <= args.queries)
     spec = ModelSpec.create(2, 5, 2)
     if args.database is None:
         rng = np.random.default_rng([args.seed, 7])
@@ -119,7 +119,7 @@ def main() -> None:
         parts = []
         for col in ("r_w1", "r_w2", "r_alpha1", "rn_w1", "rn_w2", "rn_alpha1"):
             v = [r[col] for r in sel]
-            se = statistics.stdev(v) / len(v) ** 0.5
+            se = statistics.stdev(v) / len(v) ** 0.5 if len(v) > 1 else 0.0
             parts.append(f"{col} {statistics.mean(v):.3f}±{se:.3f} (worst {min(v):.2f})")
         print(f"{it} queries: " + ", ".join(parts))
     print(f"wall {time.perf_counter() - start:.0f} s")

@@ -9,6 +9,8 @@
 #   ceiling   scripts/ceiling_selector.py: a selector that knows the truth (binary answers)
 #   dceiling  the same in the driving world
 # Usage: scripts/issue29_learning.sh [OUT] (default results/issue29); RUNS="base driving" picks.
+# Environment (test-sized runs): SEEDS, TRUTHS (10), QUERIES (40), SAMPLES (1000),
+# DATABASE_SIZE (10000, random features), SCREEN (128:256), DB (the driving database), PY.
 # Writes OUT/<run>-<seed>/ per run and OUT/summary.md (scripts/issue29_table.py).
 set -euo pipefail
 export OPENBLAS_NUM_THREADS=1
@@ -17,11 +19,14 @@ seeds=${SEEDS:-2901 2902 2903}
 truths=${TRUTHS:-10}
 queries=${QUERIES:-40}
 runs=${RUNS:-base naming3 optimised weak driving ceiling dceiling}
+samples=${SAMPLES:-1000}
+size=${DATABASE_SIZE:-10000}
+screen=${SCREEN:-128:256}
 py=${PY:-.venv/bin/python}
 db=${DB:-data/queries-s2-n10000-seed0.npz}
 mkdir -p "$out"
-common=(--truths "$truths" --samples 1000 --threads 1 --user noisy --queries "$queries"
-  --acquisition information --screen 128:256 --quiet)
+common=(--truths "$truths" --samples "$samples" --threads 1 --user noisy --queries "$queries"
+  --acquisition information --screen "$screen" --database-size "$size" --quiet)
 job() {  # name seed
   local name=$1 seed=$2 dir="$out/$1-$2" extra=()
   case $name in
@@ -34,7 +39,8 @@ job() {  # name seed
       mkdir -p "$dir"
       [ "$name" = dceiling ] && extra=(--database "$db")
       "$py" scripts/ceiling_selector.py --truths "$truths" --seed "$seed" --queries "$queries" \
-        "${extra[@]}" --out "$dir/results.csv" > "$dir/log.txt"
+        --samples "$samples" --database-size "$size" "${extra[@]}" --out "$dir/results.csv" \
+        > "$dir/log.txt"
       return ;;
   esac
   "$py" -m app.cli simulate "${common[@]}" "${extra[@]}" --seed "$seed" --out "$dir" \

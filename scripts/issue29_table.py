@@ -49,7 +49,7 @@ def main() -> None:
         cells = []
         for col in COLUMNS:
             v = [float(r[col]) for r in rows]
-            se = statistics.stdev(v) / math.sqrt(len(v))
+            se = statistics.stdev(v) / math.sqrt(len(v)) if len(v) > 1 else 0.0
             worst = min(range(len(v)), key=v.__getitem__)
             cells.append(f"{statistics.mean(v):.2f} ± {se:.2f} ({v[worst]:.2f})")
         cert = [float(r["naming_certainty"]) for r in rows if r.get("naming_certainty")]

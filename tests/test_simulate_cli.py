@@ -537,3 +537,30 @@ def test_a_stopping_rule_ends_runs_early_and_the_summary_says_where(tmp_path, ca
     assert main([*base, "--out", str(full)]) == 0  # no rule: every truth to --queries
     assert [r["iteration"] for r in read(full / "results.csv")].count("6") == 2
     assert "queries used" not in capsys.readouterr().out
+
+
+def test_issue29_learning_script_runs_and_pools_its_runs(tmp_path):
+    """scripts/issue29_learning.sh at test size: the random-features runs and the selector
+    that knows the truth on two seeds, pooled into one table by issue29_table.py."""
+    out = tmp_path / "i29"
+    env = {
+        "RUNS": "base optimised weak ceiling",
+        "SEEDS": "3 4",
+        "TRUTHS": "1",
+        "QUERIES": "3",
+        "SAMPLES": "40",
+        "DATABASE_SIZE": "200",
+        "SCREEN": "16:8",
+        "PY": sys.executable,
+    }
+    run_script("issue29_learning.sh", [str(out)], env, timeout=900)
+    for name in ("base", "optimised", "weak", "ceiling"):
+        for seed in ("3", "4"):
+            rows = read(out / f"{name}-{seed}" / "results.csv")
+            assert {"r_w1", "rn_alpha1", "naming_certainty"} <= set(rows[0])
+    base = read(out / "base-3" / "results.csv")
+    assert "log_bf_no_switch" in base[0] and "rplain_w1" in base[0]  # evidence, as stored
+    summary = (out / "summary.md").read_text().splitlines()
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in summary[2:]}
+    assert set(rows) == {"base", "optimised", "weak", "ceiling"}
+    assert all(line.split(" | ")[1] == "2" for line in rows.values())  # two truths pooled
