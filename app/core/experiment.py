@@ -260,6 +260,22 @@ def ground_truths(spec: ModelSpec, count: int, rng: np.random.Generator) -> list
     return [draw_ground_truth(spec, rng) for _ in range(count)]
 
 
+def truths_seed(seed: int) -> np.random.SeedSequence:
+    """The seed the ground truths of a run with ``seed`` are drawn from:
+    ``SeedSequence(seed).spawn(1)[0]``."""
+    return np.random.SeedSequence(seed, spawn_key=(0,))
+
+
+def truth_seed(seed: int, index: int) -> np.random.SeedSequence:
+    """Truth ``index``'s stream in a run with ``seed``: ``SeedSequence(seed)`` spawns one child
+    for the ground truths, then one per truth, so truth i's is the (i + 2)-th child spawned
+    (spawn key ``(i + 1,)``). It depends on the index only, not on how many truths the run
+    has or where the truth runs (``rdyn simulate --workers``, ``--scheduler``)."""
+    if index < 0:
+        raise ValueError(f"a truth index is >= 0, got {index}")
+    return np.random.SeedSequence(seed, spawn_key=(index + 1,))
+
+
 def run_experiment(
     features: Array,
     spec: ModelSpec,
@@ -269,14 +285,11 @@ def run_experiment(
     finished: Finished | None = None,
 ) -> list[dict]:
     """Run every ground truth (drawn from ``config.seed`` unless given); all rows together."""
-    seq = np.random.SeedSequence(config.seed)
     if truths is None:
-        truths = ground_truths(spec, config.truths, np.random.default_rng(seq.spawn(1)[0]))
-    else:
-        seq.spawn(1)
+        truths = ground_truths(spec, config.truths, np.random.default_rng(truths_seed(config.seed)))
     rows: list[dict] = []
-    for i, (truth, child) in enumerate(zip(truths, seq.spawn(len(truths)), strict=True)):
-        rng = np.random.default_rng(child)
+    for i, truth in enumerate(truths):
+        rng = np.random.default_rng(truth_seed(config.seed, i))
         rows += run_truth(
             features,
             truth,

@@ -12,19 +12,15 @@ from pathlib import Path
 import numpy as np
 
 from app.core.acquisition import METHODS, TARGETS, AlphaTargeting, Screening
-from app.core.experiment import (
-    SAMPLERS,
-    ExperimentConfig,
-    ground_truths,
-    run_experiment,
-)
+from app.core.experiment import SAMPLERS, ExperimentConfig, ground_truths, truths_seed
 from app.core.model import Array, ModelSpec
 from app.core.optimise import QueryOptimisation
 from app.core.priors import DEFAULT_BOUND, PAPER_BOUND
-from app.core.samplers import Posterior
 from app.core.stopping import StoppingRule
-from app.core.users import canonical_truth, mode_one_likelihood, truth_with_mode_likelihood
-from app.experiments import diagnose, report, worlds
+from app.core.users import canonical_truth, truth_with_mode_likelihood
+from app.experiments import diagnose, report, runner, worlds
+
+DEFAULT_SCREEN = f"{Screening().particles}:{Screening().candidates}"  # the study server's
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -79,12 +75,44 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--samples", type=int, default=1000, help="posterior samples M")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2, help="threads for query selection")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=2,
+        help="threads for query selection (--workers 1; 1 per worker otherwise)",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="run the truths in this many processes (default 1; same results, each truth is "
+        "seeded by its index)",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run the truths on a Dask distributed cluster, e.g. tcp://HOST:8786 (workers "
+        "started with `dask worker ADDRESS`; docs/experiments/README.md)",
+    )
+    p.add_argument(
+        "--scheduler-timeout",
+        type=float,
+        default=30.0,
+        metavar="SECONDS",
+        help="--scheduler: give up connecting after this long (default 30)",
+    )
+    p.add_argument(
+        "--fresh",
+        action="store_true",
+        help="discard the finished truths in OUT/truths/ instead of resuming from them",
+    )
     p.add_argument(
         "--screen",
         metavar="PARTICLES:CANDIDATES",
+        default=DEFAULT_SCREEN,
         help="two-stage selection: screen every query on PARTICLES posterior draws, rescore "
-        "the best CANDIDATES on all samples (e.g. 128:256; default: score everything)",
+        f"the best CANDIDATES on all samples (default {DEFAULT_SCREEN}, the study server's); "
+        "0 = score every query on all samples",
     )
     p.add_argument(
         "--mode-jumps",
@@ -173,7 +201,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--out",
         type=Path,
         default=Path("results/simulate"),
-        help="folder for results.csv, r.png, truths.png, config.json and posterior.npz",
+        help="folder for results.csv, r.png, truths.png, config.json and posterior.npz; "
+        "truths/ keeps every truth as it finishes, and the same command resumes from them",
     )
     p.add_argument(
         "--user-lapse",
@@ -262,7 +291,7 @@ def _truths(args: argparse.Namespace, features: Array, spec: ModelSpec) -> list[
     """Ground truths from --truths-file, or drawn (N(0, 1); --mode-likelihood adjusts α)."""
     if args.truths_file:
         return load_truths(args.truths_file, spec)
-    rng = np.random.default_rng(np.random.SeedSequence(args.seed).spawn(1)[0])
+    rng = np.random.default_rng(truths_seed(args.seed))
     if args.mode_likelihood is None:
         return ground_truths(spec, args.truths, rng)
     if spec.modes != 2 or not 0.0 < args.mode_likelihood < 1.0:
@@ -278,7 +307,8 @@ def _truths(args: argparse.Namespace, features: Array, spec: ModelSpec) -> list[
 
 
 def _parse_screen(text: str | None) -> Screening | None:
-    if not text:
+    """--screen PARTICLES:CANDIDATES; "0" for none."""
+    if not text or text.strip() == "0":
         return None
     try:
         particles, candidates = (int(x) for x in text.split(":"))
@@ -313,6 +343,12 @@ def simulate(args: argparse.Namespace) -> int:
     """Run the experiment, then write results.csv, r.png and config.json into --out."""
     if not (np.isfinite(args.prior_bound) and args.prior_bound > 0):
         raise SystemExit(f"--prior-bound must be a positive number, got {args.prior_bound}")
+    if args.workers < 1:
+        raise SystemExit(f"--workers must be >= 1, got {args.workers}")
+    if args.scheduler and args.workers != 1:
+        raise SystemExit("--workers and --scheduler: the cluster's workers run the truths")
+    if not (np.isfinite(args.scheduler_timeout) and args.scheduler_timeout > 0):
+        raise SystemExit(f"--scheduler-timeout must be > 0 seconds, got {args.scheduler_timeout}")
     optimise = _parse_optimise(args)  # refused before the world is loaded
     try:
         features, spec, info = worlds.load_world(args)
@@ -348,6 +384,8 @@ def simulate(args: argparse.Namespace) -> int:
         raise SystemExit(
             "--stop-information needs --acquisition information (it is about information gain)"
         )
+    screen = _parse_screen(args.screen)
+    args.screen = f"{screen.particles}:{screen.candidates}" if screen else "0"
     config = ExperimentConfig(
         acquisition=args.acquisition,
         sampler=args.sampler,
@@ -357,7 +395,7 @@ def simulate(args: argparse.Namespace) -> int:
         samples=args.samples,
         seed=args.seed,
         threads=args.threads,
-        screen=_parse_screen(args.screen),
+        screen=screen,
         sampler_options={"mode_jumps": True} if args.mode_jumps else {},
         targeting=targeting,
         prior_bound=args.prior_bound,
@@ -367,20 +405,58 @@ def simulate(args: argparse.Namespace) -> int:
         user_lapse=args.user_lapse,
     )
     start = time.perf_counter()
-    progress = None if args.quiet else _progress(config, start)
-    final: dict[int, tuple] = {}
+    job = runner.Job(spec, config)
+    finger = runner.fingerprint(
+        args, {"database": info["database"], "ground truths": runner.truths_digest(truths)}
+    )
+    store = runner.TruthStore(args.out, n_truths)
+    store.check(finger, args.fresh)  # before connecting: a refusal changes nothing
+    with runner.Executor(
+        features, job, args.workers, args.scheduler, args.scheduler_timeout
+    ) as executor:
+        finished = set(store.open(finger, args.fresh))
+        if finished:
+            print(
+                f"resuming: {len(finished)} of {n_truths} truths already finished", file=sys.stderr
+            )
+        todo = [(i, truth) for i, truth in enumerate(truths) if i not in finished]
+        progress = None if args.quiet else runner.Progress(n_truths, len(finished), args.queries)
+        interrupted = False
+        try:
+            with runner.interrupts():
+                executor.run(todo, store.write, progress)
+        except KeyboardInterrupt:
+            interrupted = True
+        if progress:
+            progress.close()
+    with runner.deferred_interrupts() as came:
+        done = store.finished()
+        if done:
+            _write_results(args, spec, info, truths, store, done, start, interrupted)
+    if interrupted or came:
+        print(
+            f"interrupted: {len(done)} of {n_truths} truths finished; run the same command "
+            "again to finish",
+            file=sys.stderr,
+        )
+        return 130
+    return 0
 
-    def keep(i: int, posterior: Posterior, asked: list[int]) -> None:
-        final[i] = (posterior.samples, posterior.weights, asked)
 
-    rows = run_experiment(features, spec, config, truths=truths, progress=progress, finished=keep)
-    if spec.modes == 2:
-        trajectories = features[:, : 2**spec.subqueries - 1].reshape(-1, spec.features)
-        p_mode1 = [mode_one_likelihood(t, spec, trajectories) for t in truths]
-        for row in rows:
-            row["truth_p_mode1"] = p_mode1[row["truth"]]
-    if not args.quiet and sys.stderr.isatty():
-        print(file=sys.stderr)
+def _write_results(
+    args: argparse.Namespace,
+    spec: ModelSpec,
+    info: dict,
+    truths: list[Array],
+    store: runner.TruthStore,
+    done: list[int],
+    start: float,
+    interrupted: bool,
+) -> None:
+    """results.csv, posterior.npz, r.png, truths.png and config.json of the finished truths,
+    and the summary table on stdout."""
+    rows = [row for i in done for row in store.rows(i)]
+    n_truths = len(truths)
     extra = {
         "world": args.world,
         "acquisition": args.acquisition,
@@ -392,7 +468,7 @@ def simulate(args: argparse.Namespace) -> int:
         "samples": args.samples,
         "seed": args.seed,
         "mode_likelihood": "" if args.mode_likelihood is None else args.mode_likelihood,
-        "screen": args.screen or "",
+        "screen": args.screen,  # what was used, "0" for none
         "mode_bias": int(spec.mode_bias),
         "mode_jumps": int(args.mode_jumps),
         "alpha_target": args.target,
@@ -411,14 +487,15 @@ def simulate(args: argparse.Namespace) -> int:
         "weak_threshold": "" if spec.weak_threshold is None else spec.weak_threshold,
     }
     out: Path = args.out
-    report.write_csv(out / "results.csv", rows, extra)
-    _write_posteriors(out / "posterior.npz", truths, final)
+    runner.write_atomic(out / "results.csv", lambda p: report.write_csv(p, rows, extra))
+    runner.write_posteriors(out / "posterior.npz", truths, store, done)
     title = (
         f"{args.world} world, {args.acquisition} + {args.sampler}, {args.user} users, "
         f"k={spec.modes} s={spec.subqueries} d={spec.features}, {n_truths} truths"
     )
-    report.plot_r(rows, out / "r.png", title)
-    report.plot_truth_curves({out.name: rows}, out / "truths.png", title)
+    runner.write_atomic(out / "r.png", lambda p: report.plot_r(rows, p, title))
+    curves = {out.name: rows}
+    runner.write_atomic(out / "truths.png", lambda p: report.plot_truth_curves(curves, p, title))
     meta = {
         **extra,
         **info,
@@ -430,13 +507,14 @@ def simulate(args: argparse.Namespace) -> int:
         "database_path": "" if args.database is None else str(args.database),
         "seconds": time.perf_counter() - start,
     }
-    (out / "config.json").write_text(json.dumps(meta, indent=2))
+    if interrupted:
+        meta["finished_truths"] = len(done)
+    runner.write_atomic(out / "config.json", lambda p: p.write_text(json.dumps(meta, indent=2)))
     print(report.summary_table({out.name: rows}, _checkpoints(args.queries)))
-    if stopping.active:
+    if args.stop_information > 0 or args.stop_alpha_sd > 0:  # StoppingRule.active
         print()
         print(stopping_summary(rows))
     print(f"wrote {out / 'results.csv'}, {out / 'r.png'}, {out / 'config.json'}")
-    return 0
 
 
 def stopping_summary(rows: list[dict]) -> str:
@@ -466,47 +544,8 @@ def stopping_summary(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _write_posteriors(path: Path, truths: list[Array], final: dict[int, tuple]) -> None:
-    """The last posterior of every truth (for ``rdyn diagnose``): samples (T, M, P) float32,
-    weights (T, M), truths (T, P) and the asked queries (T, Q; -1 after a run that stopped
-    early)."""
-    order = sorted(final)
-    np.savez_compressed(
-        path,
-        samples=np.stack([final[i][0] for i in order]).astype(np.float32),
-        weights=np.stack([final[i][1] for i in order]),
-        truths=np.stack([truths[i] for i in order]),
-        asked=_padded([final[i][2] for i in order]),
-    )
-
-
-def _padded(asked: list[list[int]]) -> Array:
-    """The asked queries of every truth as one (T, Q) array, -1 after an early stop."""
-    out = np.full((len(asked), max((len(a) for a in asked), default=0)), -1, dtype=np.int64)
-    for i, a in enumerate(asked):
-        out[i, : len(a)] = a
-    return out
-
-
 def _checkpoints(queries: int) -> list[int]:
     return [c for c in (10, 20, 40, 60, 100) if c <= queries] or [queries]
-
-
-def _progress(config: ExperimentConfig, start: float):
-    def show(truth: int, it: int, row: dict) -> None:
-        rs = " ".join(f"{k[2:]}={v:.2f}" for k, v in row.items() if k.startswith("r_"))
-        done = truth * config.queries + it
-        rate = (time.perf_counter() - start) / done
-        eta = rate * (config.truths * config.queries - done)
-        print(
-            f"\rtruth {truth + 1}/{config.truths} query {it}/{config.queries} {rs} "
-            f"{rate:.2f}s/query eta {eta:.0f}s   ",
-            end="",
-            file=sys.stderr,
-            flush=True,
-        )
-
-    return show
 
 
 def summarize(args: argparse.Namespace) -> int:
