@@ -139,6 +139,9 @@ def test_ground_truths_from_a_json_file(tmp_path):
         (["--lapse", "-0.1"], "lapse rate must be in"),
         (["--weak-answers", "--delta", "0"], "threshold must be > 0"),
         (["--user-lapse", "1.5"], "user-lapse must be in"),
+        (["--workers", "0"], "--workers must be >= 1"),
+        (["--workers", "2", "--scheduler", "tcp://127.0.0.1:8786"], "--workers and --scheduler"),
+        (["--scheduler-timeout", "0"], "scheduler-timeout must be > 0"),
     ],
 )
 def test_bad_input_is_refused_with_a_clear_message(tmp_path, extra, message):
