@@ -27,13 +27,13 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from app.core.experiment import ExperimentConfig, run_truth, truth_seed
 from app.core.model import Array, ModelSpec
 from app.core.parallel import exit_with_parent
 from app.core.samplers import Posterior
 from app.core.users import mode_one_likelihood
-from app.experiments import report
 
 # Options that change how fast a run goes or where it writes, not its results.
 NOT_RESULTS = frozenset(
@@ -196,6 +196,8 @@ class TruthStore:
 
     def rows(self, index: int) -> list[dict]:
         """Truth ``index``'s rows, numbers parsed (written back, the same text)."""
+        from app.experiments import report  # not in the workers: matplotlib
+
         return report.read_csv(self._path(index, "csv"))
 
     def posterior(self, index: int) -> tuple[Array, Array, list[int]]:
@@ -256,6 +258,10 @@ class Progress:
         self.start = time.perf_counter()
         self.tty = sys.stderr.isatty()
 
+    def begin(self, todo: int, where: str) -> None:
+        """Before the first truth: how many run where."""
+        self._show(f"running {todo} {where}", end="" if self.tty else "\n")
+
     def query(self, truth: int, it: int, row: dict) -> None:
         """After query ``it`` of ``truth`` (in this process)."""
         self.partial = it / self.queries
@@ -304,6 +310,7 @@ _WORKER: dict = {}
 def _init_worker(features: Array, job: Job) -> None:
     exit_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops the workers on Ctrl-C
+    _WORKER["blas"] = threadpool_limits(limits=1, user_api="blas")  # workers share the cores
     _WORKER["features"], _WORKER["job"] = features, job
 
 
@@ -312,7 +319,8 @@ def _worker_truth(index: int, truth: Array) -> TruthResult:
 
 
 def _cluster_truth(features: Array, job: Job, index: int, truth: Array) -> TruthResult:
-    return run_one(features, job, index, truth)
+    with threadpool_limits(limits=1, user_api="blas"):  # one thread per task, as the workers
+        return run_one(features, job, index, truth)
 
 
 Todo = list[tuple[int, Array]]
@@ -342,6 +350,8 @@ class Executor:
         """Run the truths of ``todo`` (index, truth); KeyboardInterrupt stops every worker."""
         if not todo:
             return
+        if progress:
+            progress.begin(len(todo), self._where(len(todo)))
         if self.client is not None:
             self._on_cluster(todo, done, progress)
         elif self.workers > 1:
@@ -351,6 +361,14 @@ class Executor:
                 done(run_one(self.features, self.job, index, truth, progress and progress.query))
                 if progress:
                     progress.truth(index)
+
+    def _where(self, todo: int) -> str:
+        if self.client is not None:
+            workers = len(self.client.scheduler_info().get("workers", {}))
+            return f"on the Dask cluster at {self.client.scheduler.address} ({workers} workers)"
+        if self.workers > 1:
+            return f"in {min(self.workers, todo)} worker processes"
+        return "in this process"
 
     def _in_processes(self, todo: Todo, done: Done, progress: Progress | None) -> None:
         job = replace(self.job, config=replace(self.job.config, threads=1))
