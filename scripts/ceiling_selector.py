@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.core.experiment import ground_truths, random_feature_database
+from app.core.experiment import ground_truths, random_feature_database, truth_seed, truths_seed
 from app.core.likelihood import AnswerData
 from app.core.metrics import alignment
 from app.core.model import ModelSpec
@@ -102,12 +102,12 @@ def main() -> None:
         from app.driving.querydb import QueryDatabase
 
         features = QueryDatabase.load(args.database).features
-    seq = np.random.SeedSequence(args.seed)
-    truths = ground_truths(spec, args.truths, np.random.default_rng(seq.spawn(1)[0]))
+    truths = ground_truths(spec, args.truths, np.random.default_rng(truths_seed(args.seed)))
     rows = []
     start = time.perf_counter()
-    for i, (truth, child) in enumerate(zip(truths, seq.spawn(len(truths)), strict=True)):
-        for it, r in run_truth(features, truth, spec, args, np.random.default_rng(child)).items():
+    for i, truth in enumerate(truths):
+        rng = np.random.default_rng(truth_seed(args.seed, i))
+        for it, r in run_truth(features, truth, spec, args, rng).items():
             rows.append({"truth": i, "iteration": it, **r})
         print(f"truth {i} done, {time.perf_counter() - start:.0f} s", flush=True)
     with args.out.open("w", newline="") as fh:

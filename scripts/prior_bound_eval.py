@@ -5,7 +5,8 @@ for 6 truths x 40 queries on one core).
 Random features (k = 2, s = 2, d = 5, 10 000 queries drawn as `rdyn simulate --world random`
 draws them for the seed), SMC with M = 1000, information gain scored on everything, truths
 and per-truth seeds as `rdyn simulate --seed S` draws them, so a row equals the run
-`rdyn simulate ... --seed S --prior-bound B` up to the checkpoints printed.
+`rdyn simulate ... --seed S --prior-bound B --screen 0 --no-evidence --no-mode-jumps` up to the
+checkpoints printed.
 
     .venv/bin/python scripts/prior_bound_eval.py --bounds 1 2 3 5 --seed 21 --truths 6 --queries 40
 """
@@ -26,6 +27,8 @@ from app.core.experiment import (  # noqa: E402
     ground_truths,
     random_feature_database,
     run_truth,
+    truth_seed,
+    truths_seed,
 )
 from app.core.model import ModelSpec  # noqa: E402
 
@@ -42,9 +45,8 @@ def main() -> int:
     args = p.parse_args()
     spec = ModelSpec.create(2, 5, 2)
     features = random_feature_database(10_000, spec, np.random.default_rng([args.seed, 7]))
-    seq = np.random.SeedSequence(args.seed)
-    truths = ground_truths(spec, args.truths, np.random.default_rng(seq.spawn(1)[0]))
-    children = seq.spawn(args.truths)
+    truths = ground_truths(spec, args.truths, np.random.default_rng(truths_seed(args.seed)))
+    children = [truth_seed(args.seed, i) for i in range(args.truths)]
     print(f"seed {args.seed}, {args.truths} truths, {args.user} users, {args.acquisition}")
     print("| B | r(w1) / r(w2) / r(α1) at early | at end | ± SE at end | worst truth | s |")
     for bound in args.bounds:
