@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+import distributed
 import numpy as np
 import pytest
 
@@ -151,22 +152,17 @@ def test_progress_reports_finished_truths_and_an_eta(tmp_path, capsys):
     assert "s/truth eta " in err
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_interrupting_workers_keeps_the_finished_truths_and_the_rerun_finishes(tmp_path, sig):
-    """A real `python -m app.cli simulate --workers 2`, signalled once a truth is written:
-    exit 130, the finished truths whole, results for them; the same command finishes the
-    rest and gives the uninterrupted run's results."""
+def interrupt_then_finish(tmp_path: Path, where: list[str], sig: int) -> None:
+    """A real `python -m app.cli simulate` running its truths ``where`` (--workers 2, or
+    --scheduler ADDRESS), signalled once a truth is written: exit 130, the finished truths
+    whole, results for them; the same command finishes the rest and gives the results of an
+    uninterrupted --workers 1 run."""
     out = tmp_path / "run"
-    args = [*BASE, "--truths", "6", "--queries", "8", "--no-evidence", "--workers", "2"]
-    args += ["--out", str(out)]
+    args = [*BASE, "--truths", "6", "--queries", "8", "--no-evidence"]
+    command = [sys.executable, "-m", "app.cli", *args, *where, "--out", str(out)]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", *args],
-        cwd=ROOT,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+        command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
     deadline = time.monotonic() + 120
     while not list((out / "truths").glob("truth-*.csv")):
@@ -180,43 +176,40 @@ def test_interrupting_workers_keeps_the_finished_truths_and_the_rerun_finishes(t
     assert 1 <= len(finished) < 6
     assert f"interrupted: {len(finished)} of 6 truths finished; run the same command" in err
     for i in finished:  # whole files
-        assert [r["iteration"] for r in read(out / "truths" / f"truth-{i:04d}.csv")] == [
-            str(n) for n in range(9)
-        ]
+        rows = read(out / "truths" / f"truth-{i:04d}.csv")
+        assert [r["iteration"] for r in rows] == [str(n) for n in range(9)]
         with np.load(out / "truths" / f"truth-{i:04d}.npz") as kept:
             assert kept["samples"].shape == (100, 15) and kept["asked"].shape == (8,)
     assert sorted({int(r["truth"]) for r in read(out / "results.csv")}) == finished
     assert json.loads((out / "config.json").read_text())["finished_truths"] == len(finished)
     no_temporary_files(out)
     # The same command again: only the rest, and the uninterrupted run's results.
-    rerun = subprocess.run(
-        [sys.executable, "-m", "app.cli", *args], cwd=ROOT, env=env, capture_output=True, text=True
-    )
+    rerun = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True)
     assert rerun.returncode == 0, rerun.stderr
     assert f"resuming: {len(finished)} of 6 truths already finished" in rerun.stderr
-    single = args[: args.index("--workers")] + ["--out", str(tmp_path / "whole")]
-    assert main(single) == 0
+    assert main([*args, "--out", str(tmp_path / "whole")]) == 0
     same_results(out, tmp_path / "whole")
     assert "finished_truths" not in json.loads((out / "config.json").read_text())
 
 
-def test_a_dask_cluster_gives_the_single_process_results(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_interrupting_workers_keeps_the_finished_truths_and_the_rerun_finishes(tmp_path, sig):
+    interrupt_then_finish(tmp_path, ["--workers", "2"], sig)
+
+
+def test_a_dask_cluster_gives_the_single_process_results_and_resumes(tmp_path):
     """--scheduler on a LocalCluster of two worker processes: the per-truth results of
-    --workers 1; the interrupted-run machinery is the same store, so a resumed cluster run
-    finishes only the missing truth."""
-    distributed = pytest.importorskip("distributed")
+    --workers 1; interrupted, it keeps the finished truths and the rerun finishes the rest,
+    as with --workers."""
     args = [*BASE, "--truths", "3", "--no-evidence"]
     assert main([*args, "--out", str(tmp_path / "one")]) == 0
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
     ) as cluster:
         address = cluster.scheduler_address
-        out = tmp_path / "cluster"
-        assert main([*args, "--scheduler", address, "--out", str(out)]) == 0
-        same_results(tmp_path / "one", out)
-        (out / "truths" / "truth-0002.csv").unlink()
-        assert main([*args, "--scheduler", address, "--out", str(out)]) == 0
-        same_results(tmp_path / "one", out)
+        assert main([*args, "--scheduler", address, "--out", str(tmp_path / "cluster")]) == 0
+        same_results(tmp_path / "one", tmp_path / "cluster")
+        interrupt_then_finish(tmp_path / "interrupted", ["--scheduler", address], signal.SIGINT)
 
 
 def test_an_unreachable_scheduler_is_refused_naming_it(tmp_path):
