@@ -142,6 +142,8 @@ def test_ground_truths_from_a_json_file(tmp_path):
         (["--workers", "0"], "--workers must be >= 1"),
         (["--workers", "2", "--scheduler", "tcp://127.0.0.1:8786"], "--workers and --scheduler"),
         (["--scheduler-timeout", "0"], "scheduler-timeout must be > 0"),
+        (["--samples", "150"], "--samples 150 with --sampler smc: .*multiple of populations"),
+        (["--samples", "0", "--sampler", "mh", "--no-evidence"], "--samples must be >= 1"),
     ],
 )
 def test_bad_input_is_refused_with_a_clear_message(tmp_path, extra, message):

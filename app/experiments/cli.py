@@ -12,10 +12,16 @@ from pathlib import Path
 import numpy as np
 
 from app.core.acquisition import METHODS, TARGETS, AlphaTargeting, Screening
-from app.core.experiment import SAMPLERS, ExperimentConfig, ground_truths, truths_seed
+from app.core.experiment import (
+    SAMPLERS,
+    ExperimentConfig,
+    ground_truths,
+    make_sampler,
+    truths_seed,
+)
 from app.core.model import Array, ModelSpec
 from app.core.optimise import QueryOptimisation
-from app.core.priors import DEFAULT_BOUND, PAPER_BOUND
+from app.core.priors import DEFAULT_BOUND, PAPER_BOUND, BoundedUniformPrior
 from app.core.stopping import StoppingRule
 from app.core.users import canonical_truth, truth_with_mode_likelihood
 from app.experiments import diagnose, report, runner, worlds
@@ -404,6 +410,7 @@ def simulate(args: argparse.Namespace) -> int:
         optimise=optimise,
         user_lapse=args.user_lapse,
     )
+    _check_samplers(args, spec, config)
     start = time.perf_counter()
     job = runner.Job(spec, config)
     finger = runner.fingerprint(
@@ -441,6 +448,21 @@ def simulate(args: argparse.Namespace) -> int:
         )
         return 130
     return 0
+
+
+def _check_samplers(args: argparse.Namespace, spec: ModelSpec, config: ExperimentConfig) -> None:
+    """Build the run's samplers once here, so that --samples they refuse is a clear error
+    before anything runs (not a traceback from every worker)."""
+    if args.samples < 1:
+        raise SystemExit(f"--samples must be >= 1, got {args.samples}")
+    prior = BoundedUniformPrior(spec, bound=args.prior_bound)
+    rng = np.random.default_rng(0)
+    try:
+        make_sampler(args.sampler, prior, args.samples, rng, **config.sampler_options)
+        if args.evidence:  # the alternatives' samplers are SMCs of as many particles
+            make_sampler("smc", prior, args.samples, rng)
+    except ValueError as exc:
+        raise SystemExit(f"--samples {args.samples} with --sampler {args.sampler}: {exc}") from exc
 
 
 def _write_results(
