@@ -7,7 +7,8 @@
 # Environment (for test-sized runs): QUERIES (100; the H3 runs use 60 or QUERIES if smaller),
 # SAMPLES (1000), MODE_BIAS=1 adds --mode-bias, PRIOR_BOUND=B passes --prior-bound B (default 5;
 # 1 = runs before issue 15), MODE_JUMPS=0 passes --no-mode-jumps (on by default since issue 15),
-# DB (data/queries-s2-n10000-seed0.npz),
+# DB (data/queries-s2-n10000-seed0.npz), SCREEN (0: every query scored on all M, as the
+# recorded figures; 128:256 is rdyn simulate's default since issue 31),
 # RDYN (.venv/bin/rdyn), JOBS (2: runs at a time; 1 runs them one after another).
 # Writes OUT/summary.md (mean ± SE, worst truth, wall times), OUT/h*.png (means),
 # OUT/h*-truths.png (one thin line per truth, mean bold) and OUT/diagnosis.md for the truths
@@ -21,6 +22,7 @@ queries=${QUERIES:-100}
 h3_queries=$((queries < 60 ? queries : 60))
 samples=${SAMPLES:-1000}
 jobs=${JOBS:-2}
+screen=${SCREEN:-0}
 db=${DB:-data/queries-s2-n10000-seed0.npz}
 rdyn=${RDYN:-.venv/bin/rdyn}
 bias=()
@@ -32,7 +34,8 @@ mkdir -p "$out"
 run() {  # name, then simulate options
   local name=$1; shift
   "$rdyn" simulate --world driving --database "$db" --truths "$truths" --seed "$seed" \
-    --samples "$samples" --threads 1 ${bias[@]+"${bias[@]}"} --out "$out/$name" "$@" \
+    --samples "$samples" --threads 1 --screen "$screen" ${bias[@]+"${bias[@]}"} \
+    --out "$out/$name" "$@" \
     >"$out/$name.log" 2>&1
 }
 pair() {  # two runs, "name options..." each, at the same time unless JOBS=1

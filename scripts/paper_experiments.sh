@@ -7,7 +7,9 @@
 # SAMPLERS ("smc mh"), MODE_BIAS=1 adds --mode-bias, PRIOR_BOUND=B passes --prior-bound B
 # (default 5; 1 = runs before issue 15), MODE_JUMPS=0 passes --no-mode-jumps (the SMC's
 # mode jumps are on by default since issue 15), TARGET=T passes --target T (information gain's
-# target: all, alpha, auto or naming; the other acquisitions ignore it), RDYN (.venv/bin/rdyn).
+# target: all, alpha, auto or naming; the other acquisitions ignore it), SCREEN (0: every query
+# scored on all M, as the recorded figures; 128:256 is rdyn simulate's default since issue 31),
+# RDYN (.venv/bin/rdyn).
 # Writes OUT/summary.md (mean ± SE, worst truth, wall times), OUT/comparison.png (means) and
 # OUT/truths.png (one thin line per truth, mean bold), and OUT/diagnosis.md for the truths
 # whose final r stays below 0.3.
@@ -20,6 +22,7 @@ queries=${QUERIES:-100}
 dbsize=${DATABASE_SIZE:-10000}
 samples=${SAMPLES:-1000}
 samplers=${SAMPLERS:-smc mh}
+screen=${SCREEN:-0}
 bias=()
 [ "${MODE_BIAS:-0}" = 1 ] && bias=(--mode-bias)
 [ -n "${PRIOR_BOUND:-}" ] && bias+=(--prior-bound "$PRIOR_BOUND")
@@ -30,8 +33,8 @@ mkdir -p "$out"
 run() {
   "$rdyn" simulate --world random --acquisition "$1" --sampler "$2" --user oracle \
     --modes 2 --subqueries 2 --features 5 --queries "$queries" --database-size "$dbsize" \
-    --samples "$samples" --truths "$truths" --seed "$seed" --threads 1 ${bias[@]+"${bias[@]}"} \
-    --out "$out/$2-$1" >"$out/$2-$1.log" 2>&1
+    --samples "$samples" --truths "$truths" --seed "$seed" --threads 1 --screen "$screen" \
+    ${bias[@]+"${bias[@]}"} --out "$out/$2-$1" >"$out/$2-$1.log" 2>&1
 }
 dirs=()
 for sampler in $samplers; do
