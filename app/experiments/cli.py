@@ -232,6 +232,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     q.set_defaults(func=summarize)
     diagnose.register(sub)
+    from app.experiments import sweep  # sweep runs simulate through this parser
+
+    sweep.register(sub)
 
 
 def load_truths(path: Path, spec: ModelSpec) -> list[Array]:
