@@ -206,7 +206,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=simulate)
 
     q = sub.add_parser("summarize", help="tables and a comparison plot of several runs")
-    q.add_argument("runs", nargs="+", type=Path, help="result folders (or results.csv files)")
+    q.add_argument(
+        "runs",
+        nargs="+",
+        type=Path,
+        help="result folders (or results.csv files), or one sweep folder (rdyn sweep) for a "
+        "table and plot across its grid",
+    )
     q.add_argument("--at", default="10,20,40,60,100", help="checkpoints (comma-separated)")
     q.add_argument("--plot", type=Path, help="write a comparison PNG here")
     q.add_argument("--title", default="")
@@ -514,6 +520,11 @@ def _progress(config: ExperimentConfig, start: float):
 
 def summarize(args: argparse.Namespace) -> int:
     """Print a Markdown table of several runs and optionally plot them together."""
+    from app.experiments import sweep_report  # a sweep folder: its cells across the grid
+
+    if len(args.runs) == 1 and sweep_report.is_sweep(args.runs[0]):
+        return sweep_report.summarize_sweep(args.runs[0], args)
+    args.runs = sweep_report.expand(args.runs)  # a sweep among runs: its finished cells
     runs = {}
     named = getattr(args, "up_to_naming", False)  # r up to the naming of the modes
     against = [args.against] if args.against else []

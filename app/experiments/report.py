@@ -109,17 +109,25 @@ def summary_table(runs: dict[str, Sequence[dict]], checkpoints: Sequence[int]) -
     ]
     for name, rows in runs.items():
         for col in r_columns(rows):
-            stats = mean_se_by_iteration(rows, col)
-            worst = worst_by_iteration(rows, col)
-            cells = [
-                f"{stats[c][0]:.2f} ± {stats[c][1]:.2f} ({worst[c][0]:.2f}, #{worst[c][1]})"
-                if c in stats
-                else "–"
-                for c in checkpoints
-            ]
-            n = max((v[2] for v in stats.values()), default=0)
+            cells, n = checkpoint_cells(rows, col, checkpoints)
             lines.append(f"| {name} | {col[2:]} | {n} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def checkpoint_cells(
+    rows: Sequence[dict], column: str, checkpoints: Sequence[int]
+) -> tuple[list[str], int]:
+    """The table cells of ``column`` at each checkpoint, ``mean ± SE (worst r, #index)`` or
+    "–" where the run has no such iteration, and the number of truths."""
+    stats = mean_se_by_iteration(rows, column)
+    worst = worst_by_iteration(rows, column)
+    cells = [
+        f"{stats[c][0]:.2f} ± {stats[c][1]:.2f} ({worst[c][0]:.2f}, #{worst[c][1]})"
+        if c in stats
+        else "–"
+        for c in checkpoints
+    ]
+    return cells, max((v[2] for v in stats.values()), default=0)
 
 
 def lead_table(
