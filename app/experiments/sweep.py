@@ -146,12 +146,19 @@ def load_sweep(path: Path, parser: argparse.ArgumentParser | None = None) -> Swe
     base_argv = []
     for key, value in base.items():
         base_argv += _option_argv(path, "base", key, value, options)
-    names = {_canonical(k): k for k in base}
+    names: dict[str, str] = {}
+    for where, table in (("base", base), ("grid", grid)):
+        for key in table:
+            if _canonical(key) in names:
+                first = names[_canonical(key)]
+                raise SpecError(
+                    f"{path}: {key!r} is in both base and grid (give it in one of them)"
+                    if (first in base) != (where == "base")
+                    else f"{path}: {where}: {first!r} and {key!r} are the same option"
+                )
+            names[_canonical(key)] = key
     labels: dict[str, list[str]] = {}
     for key, values in grid.items():
-        if _canonical(key) in names:
-            raise SpecError(f"{path}: {key!r} is in both base and grid (give it in one of them)")
-        names[_canonical(key)] = key
         labels[key] = _grid_labels(path, key, values, options)
     cells = []
     for combo in itertools.product(*(range(len(v)) for v in grid.values())):
