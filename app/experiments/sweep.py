@@ -81,11 +81,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``sweep`` subcommand."""
     p = sub.add_parser("sweep", help="run `rdyn simulate` over a grid of settings (TOML/YAML)")
     p.add_argument("spec", type=Path, help="the sweep spec (.toml, .yaml or .yml)")
-    p.add_argument("--out", type=Path, help="the sweep's folder (default: the spec's out)")
     p.add_argument(
-        "--workers", type=int, help="passed to every cell's rdyn simulate (processes per cell)"
+        "--out", type=Path, metavar="DIR", help="the sweep's folder (default: the spec's out)"
     )
-    p.add_argument("--scheduler", help="passed to every cell's rdyn simulate (a Dask scheduler)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="passed to every cell's rdyn simulate (processes per cell)",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDR",
+        help="passed to every cell's rdyn simulate (a Dask scheduler)",
+    )
     p.add_argument(
         "--dry-run", action="store_true", help="list the cells and which are finished; run nothing"
     )
