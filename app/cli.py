@@ -14,6 +14,9 @@ def build_parser() -> argparse.ArgumentParser:
     from app.experiments import cli as experiments_cli
 
     experiments_cli.register(sub)
+    from app.experiments import sweep  # above simulate: it runs simulate through its parser
+
+    sweep.register(sub)
     from app.driving import cli as driving_cli
 
     driving_cli.register(sub)

@@ -15,7 +15,8 @@ import pytest
 
 from app.cli import main
 from app.experiments import report
-from app.experiments.sweep import SpecError, load_sweep, simulate_parser
+from app.experiments.sweep import simulate_parser
+from app.experiments.sweep_spec import SpecError, load_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = """
@@ -217,7 +218,7 @@ grid:
   acquisition: [information, random]
 """
     yaml = write_spec(tmp_path, yaml_text, "spec.yaml")
-    a, b = load_sweep(toml), load_sweep(yaml)
+    a, b = load_sweep(toml, simulate_parser()), load_sweep(yaml, simulate_parser())
     assert [(c.name, c.argv) for c in a.cells] == [(c.name, c.argv) for c in b.cells]
     assert [c.name for c in a.cells] == CELLS and a.out == b.out == tmp_path / "sweep"
     assert a.cells[0].argv[-2:] == ["--modes=1", "--acquisition=information"]
@@ -230,7 +231,7 @@ def test_flags_values_and_folder_names(tmp_path):
         '[grid]\ntransition_prior = ["uniform", "[[0.9, 0.1], [0.1, 0.9]]"]\n'
         "prior_bound = [-1.5, 2.0]\n",
     )
-    sweep = load_sweep(spec)
+    sweep = load_sweep(spec, simulate_parser())
     assert sweep.out == Path("/abs/sweep")
     first = sweep.cells[0]
     assert first.argv == [
@@ -348,13 +349,13 @@ def test_ctrl_c_stops_the_sweep_with_finished_cells_intact(tmp_path, capsys):
 
 def test_the_example_spec_parses(tmp_path):
     for spec in sorted((ROOT / "examples" / "sweeps").glob("*.*")):
-        sweep = load_sweep(spec)
+        sweep = load_sweep(spec, simulate_parser())
         assert sweep.cells and sweep.out is not None
 
 
 def test_load_sweep_raises_spec_errors(tmp_path):
     with pytest.raises(SpecError, match="empty list"):
-        load_sweep(write_spec(tmp_path, BASE + GRID.replace("[1, 2]", "[]")))
+        load_sweep(write_spec(tmp_path, BASE + GRID.replace("[1, 2]", "[]")), simulate_parser())
 
 
 def test_a_dry_run_lists_the_cells_and_writes_nothing(tmp_path, capsys):

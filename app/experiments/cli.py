@@ -238,9 +238,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     q.set_defaults(func=summarize)
     diagnose.register(sub)
-    from app.experiments import sweep  # sweep runs simulate through this parser
-
-    sweep.register(sub)
 
 
 def load_truths(path: Path, spec: ModelSpec) -> list[Array]:
@@ -523,7 +520,7 @@ def summarize(args: argparse.Namespace) -> int:
     from app.experiments import sweep_report  # a sweep folder: its cells across the grid
 
     if len(args.runs) == 1 and sweep_report.is_sweep(args.runs[0]):
-        return sweep_report.summarize_sweep(args.runs[0], args)
+        return _summarize_sweep(args.runs[0], args)
     args.runs = sweep_report.expand(args.runs)  # a sweep among runs: its finished cells
     runs = {}
     named = getattr(args, "up_to_naming", False)  # r up to the naming of the modes
@@ -557,6 +554,42 @@ def summarize(args: argparse.Namespace) -> int:
         print(f"wrote {args.plot}")
     if args.curves:
         ylabel = "r up to naming" if named else "r (eq. 12)"
+        report.plot_truth_curves(runs, args.curves, args.title, ylabel)
+        print(f"wrote {args.curves}")
+    return 0
+
+
+def _summarize_sweep(folder: Path, args: argparse.Namespace) -> int:
+    """`rdyn summarize DIR` on a sweep folder: the table across the grid, DIR/summary.csv and,
+    with --plot, the figure (app/experiments/sweep_report.py)."""
+    from app.experiments import sweep_report
+
+    if args.against:
+        raise SystemExit("--against pairs runs by truth: give cell folders, not a sweep folder")
+    record, runs, status = sweep_report.finished_runs(folder)
+    if args.up_to_naming:
+        runs = {n: _up_to_naming(rows, folder / n / "results.csv") for n, rows in runs.items()}
+    names = {(folder / n / "results.csv").resolve(): n for n in runs}
+    notes = _diagnosis_notes([folder / n for n in runs], runs, args.exclude_unidentifiable, names)
+    checkpoints = [int(c) for c in args.at.split(",") if c.strip()]
+    print(sweep_report.grid_table(record, runs, status, checkpoints))
+    if runs:
+        print()
+        print(report.wall_time_table(runs))
+    if notes:
+        print()
+        print("\n".join(notes))
+    rows = sweep_report.summary_rows(record, runs, status, checkpoints)
+    sweep_report.write_summary_csv(folder / "summary.csv", rows)
+    print(f"wrote {folder / 'summary.csv'}")
+    if (args.plot or args.curves) and not runs:
+        raise SystemExit(f"{folder}: no finished cells to plot")
+    if args.plot:
+        title = args.title or f"sweep {folder.resolve().name}: mean r ± SE across truths"
+        sweep_report.plot_grid(record, runs, args.plot, title)
+        print(f"wrote {args.plot}")
+    if args.curves:
+        ylabel = "r up to naming" if args.up_to_naming else "r (eq. 12)"
         report.plot_truth_curves(runs, args.curves, args.title, ylabel)
         print(f"wrote {args.curves}")
     return 0

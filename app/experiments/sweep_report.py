@@ -8,7 +8,6 @@ listed as such. docs/experiments/README.md, "Sweeps".
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -16,7 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from app.experiments import report
-from app.experiments.sweep import SWEEP_FILE, cell_status
+from app.experiments.sweep_spec import SWEEP_FILE, cell_status
 
 _STYLES = ("-", "--", ":", "-.")
 
@@ -59,13 +58,9 @@ def expand(paths: Sequence[Path]) -> list[Path]:
     return out
 
 
-def summarize_sweep(folder: Path, args: argparse.Namespace) -> int:
-    """Print the sweep's table across the grid, write DIR/summary.csv and, with --plot, the
-    figure (``rdyn summarize DIR``)."""
-    from app.experiments import cli  # the run summary's helpers; cli imports this module
-
-    if args.against:
-        raise SystemExit("--against pairs runs by truth: give cell folders, not a sweep folder")
+def finished_runs(folder: Path) -> tuple[dict, dict[str, list[dict]], dict[str, str]]:
+    """The sweep's record, the rows of its finished cells by cell name, and every cell's
+    status, in grid order."""
     record = read_record(folder)
     status = cell_statuses(folder, record)
     runs = {
@@ -73,33 +68,7 @@ def summarize_sweep(folder: Path, args: argparse.Namespace) -> int:
         for name, s in status.items()
         if s == "finished"
     }
-    if args.up_to_naming:
-        runs = {n: cli._up_to_naming(rows, folder / n / "results.csv") for n, rows in runs.items()}
-    names = {(folder / n / "results.csv").resolve(): n for n in runs}
-    notes = cli._diagnosis_notes(
-        [folder / n for n in runs], runs, args.exclude_unidentifiable, names
-    )
-    checkpoints = [int(c) for c in args.at.split(",") if c.strip()]
-    print(grid_table(record, runs, status, checkpoints))
-    if runs:
-        print()
-        print(report.wall_time_table(runs))
-    if notes:
-        print()
-        print("\n".join(notes))
-    write_summary_csv(folder / "summary.csv", summary_rows(record, runs, status, checkpoints))
-    print(f"wrote {folder / 'summary.csv'}")
-    if (args.plot or args.curves) and not runs:
-        raise SystemExit(f"{folder}: no finished cells to plot")
-    title = args.title or f"sweep {folder.resolve().name}: mean r ± SE across truths"
-    if args.plot:
-        plot_grid(record, runs, args.plot, title)
-        print(f"wrote {args.plot}")
-    if args.curves:
-        ylabel = "r up to naming" if args.up_to_naming else "r (eq. 12)"
-        report.plot_truth_curves(runs, args.curves, args.title, ylabel)
-        print(f"wrote {args.curves}")
-    return 0
+    return record, runs, status
 
 
 def _columns(runs: dict[str, Sequence[dict]]) -> list[str]:
