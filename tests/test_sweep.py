@@ -172,6 +172,7 @@ def test_changed_settings_are_refused_naming_the_cell_until_fresh(swept, tmp_pat
             "base: 'database_size' and 'database-size' are the same option",
         ),
         (BASE + "workers = 2\n" + GRID, "spec.toml", "'workers' is not a cell setting"),
+        (BASE + "fresh = true\n" + GRID, "spec.toml", "'fresh' is not a cell setting"),
         (BASE + "evidence_x = 1\n" + GRID, "spec.toml", "unknown option 'evidence_x'"),
         (
             BASE.replace("evidence = false", 'evidence = "no"') + GRID,
@@ -376,3 +377,22 @@ def test_a_cell_folder_with_foreign_files_is_refused(tmp_path):
         main(["sweep", str(spec), "--quiet"])
     assert [p.name for p in (tmp_path / "sweep").iterdir()] == [CELLS[1]]
     assert foreign.read_text() == "not from this sweep\n"
+
+
+def test_a_cell_with_results_of_only_some_truths_is_unfinished(swept, tmp_path, capsys):
+    """An interrupted simulate may write the truths it finished (config.json says how many)."""
+    spec, out = copy_of(swept, tmp_path)
+    csv_path = out / CELLS[3] / "results.csv"
+    lines = csv_path.read_text().splitlines(keepends=True)
+    header = lines[0].split(",")
+    truth = header.index("truth")
+    csv_path.write_text("".join([lines[0]] + [x for x in lines[1:] if x.split(",")[truth] == "0"]))
+    capsys.readouterr()
+    assert main(["sweep", str(spec), "--dry-run"]) == 0
+    assert "3 finished, 1 unfinished" in capsys.readouterr().out
+    assert main(["sweep", str(spec), "--quiet"]) == 0
+    assert results(csv_path) == results(swept[1] / CELLS[3] / "results.csv")
+    config = out / CELLS[2] / "config.json"
+    config.write_text(json.dumps({**json.loads(config.read_text()), "finished_truths": 1}))
+    assert main(["sweep", str(spec), "--dry-run"]) == 0
+    assert "3 finished, 1 unfinished" in capsys.readouterr().out

@@ -48,6 +48,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="passed to every cell's rdyn simulate (a Dask scheduler)",
     )
     p.add_argument(
+        "--scheduler-timeout",
+        type=float,
+        metavar="SECONDS",
+        help="passed to every cell's rdyn simulate (how long to try connecting)",
+    )
+    p.add_argument(
         "--dry-run", action="store_true", help="list the cells and which are finished; run nothing"
     )
     p.add_argument(
@@ -148,11 +154,12 @@ def _run_cells(
 
 
 def _runtime_argv(args: argparse.Namespace, parser: argparse.ArgumentParser) -> list[str]:
-    """--workers, --scheduler and --quiet for every cell, where this simulate knows them."""
+    """--workers, --scheduler, --scheduler-timeout and --quiet for every cell, where this
+    simulate knows them."""
     options = long_options(parser)
     argv = ["--quiet"] if args.quiet else []
-    for name in ("workers", "scheduler"):
-        value = getattr(args, name)
+    for name in ("workers", "scheduler", "scheduler-timeout"):
+        value = getattr(args, name.replace("-", "_"))
         if value is None:
             continue
         if name not in options:

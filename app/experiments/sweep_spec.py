@@ -10,6 +10,7 @@ checked by the simulate parser itself (given by the caller: `rdyn sweep` builds 
 from __future__ import annotations
 
 import argparse
+import csv
 import difflib
 import hashlib
 import itertools
@@ -27,7 +28,14 @@ CELL_FILE = "cell.json"  # in a cell's folder: the argv its results come from
 SPEC_KEYS = ("out", "base", "grid")
 # Options of a run rather than of its results: given on the `rdyn sweep` command line, never
 # part of a cell's settings (the same cell run with 1 or 4 workers has the same results).
-RUNTIME = {"out": "--out", "quiet": "--quiet", "workers": "--workers", "scheduler": "--scheduler"}
+RUNTIME = {
+    "out": "give --out to rdyn sweep",
+    "quiet": "give --quiet to rdyn sweep",
+    "workers": "give --workers to rdyn sweep",
+    "scheduler": "give --scheduler to rdyn sweep",
+    "scheduler-timeout": "give --scheduler-timeout to rdyn sweep",
+    "fresh": "rdyn sweep --fresh reruns the cells whose settings changed",
+}
 _SAFE = re.compile(r"[^A-Za-z0-9._+-]+")
 
 
@@ -159,9 +167,7 @@ def _option_argv(
     """``key = value`` of a spec as simulate arguments: ``--key=value``, a flag for a boolean."""
     name = _canonical(key)
     if name in RUNTIME:
-        raise SpecError(
-            f"{path}: {where}: {key!r} is not a cell setting (give {RUNTIME[name]} to rdyn sweep)"
-        )
+        raise SpecError(f"{path}: {where}: {key!r} is not a cell setting ({RUNTIME[name]})")
     action = options.get(name)
     if action is None or name.startswith("no-"):
         close = difflib.get_close_matches(name, list(options), n=1)
@@ -227,5 +233,18 @@ def cell_status(folder: Path, argv: list[str]) -> str:
         recorded = None
     if recorded != argv:
         return "changed"
-    complete = (folder / "config.json").is_file() and (folder / "results.csv").is_file()
-    return "finished" if complete else "unfinished"
+    return "finished" if _complete(folder) else "unfinished"
+
+
+def _complete(folder: Path) -> bool:
+    """A run's results with every truth: config.json (without ``finished_truths``, which an
+    interrupted `rdyn simulate` writes beside the truths it finished) and results.csv with
+    rows of as many truths as config.json counts."""
+    try:
+        config = json.loads((folder / "config.json").read_text())
+        with (folder / "results.csv").open(newline="") as fh:
+            truths = {row["truth"] for row in csv.DictReader(fh)}
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    n = config.get("truths") if isinstance(config, dict) else None
+    return "finished_truths" not in config and n == len(truths) > 0
