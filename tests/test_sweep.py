@@ -313,9 +313,8 @@ def test_summarize_sweeps_beside_each_other_takes_their_finished_cells(swept, tm
 
 
 def test_ctrl_c_stops_the_sweep_with_finished_cells_intact(tmp_path, capsys):
-    spec = write_spec(
-        tmp_path, BASE.replace("queries = 3\n", "") + "[grid]\nqueries = [3, 100000]\n"
-    )
+    base = BASE.replace("queries = 3\n", "").replace("database_size = 200", "database_size = 2000")
+    spec = write_spec(tmp_path, base + "[grid]\nqueries = [3, 1900]\n")  # the 2nd: a minute or more
     out = tmp_path / "sweep"
     code = (
         "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
@@ -330,7 +329,7 @@ def test_ctrl_c_stops_the_sweep_with_finished_cells_intact(tmp_path, capsys):
         text=True,
     )
     try:
-        started = out / "queries=100000" / "cell.json"
+        started = out / "queries=1900" / "cell.json"
         for _ in range(6000):  # a condition, polled: the long cell has begun
             if started.exists() or proc.poll() is not None:
                 break
@@ -343,7 +342,7 @@ def test_ctrl_c_stops_the_sweep_with_finished_cells_intact(tmp_path, capsys):
     assert proc.returncode == 130
     assert "interrupted: 1 of 2 cells finished" in err and "Traceback" not in err
     assert (out / "queries=3" / "results.csv").exists()
-    assert not (out / "queries=100000" / "results.csv").exists()
+    assert not (out / "queries=1900" / "results.csv").exists()
     assert main(["sweep", str(spec), "--dry-run"]) == 0
     assert "1 finished, 1 unfinished" in capsys.readouterr().out
 
