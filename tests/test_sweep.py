@@ -395,3 +395,12 @@ def test_a_cell_with_results_of_only_some_truths_is_unfinished(swept, tmp_path, 
     config.write_text(json.dumps({**json.loads(config.read_text()), "finished_truths": 1}))
     assert main(["sweep", str(spec), "--dry-run"]) == 0
     assert "3 finished, 1 unfinished" in capsys.readouterr().out
+
+
+def test_a_cell_that_never_started_is_new_whatever_its_cell_json(tmp_path, capsys):
+    spec = write_spec(tmp_path, BASE + GRID)
+    started = tmp_path / "sweep" / CELLS[0] / "cell.json"
+    started.parent.mkdir(parents=True)
+    started.write_text(json.dumps({"argv": ["--samples=80"]}))
+    assert main(["sweep", str(spec), "--dry-run"]) == 0
+    assert "4 cells" in (listing := capsys.readouterr().out) and ": 4 new" in listing

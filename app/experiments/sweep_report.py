@@ -76,6 +76,12 @@ def _columns(runs: dict[str, Sequence[dict]]) -> list[str]:
     return list(dict.fromkeys(c for rows in runs.values() for c in report.r_columns(rows)))
 
 
+def _shown(status: str) -> str:
+    """A cell's status in the summary: finished, unfinished (not run or not every truth), or
+    changed (its folder holds results of other settings)."""
+    return "unfinished" if status == "new" else status
+
+
 def _value(value: object) -> str:
     return str(value).lower() if isinstance(value, bool) else str(value)
 
@@ -99,7 +105,8 @@ def grid_table(
         rows = runs.get(cell["name"])
         if rows is None:
             dashes = ["–"] * len(checkpoints)
-            lines.append("| " + " | ".join([*values, status[cell["name"]], "–", *dashes]) + " |")
+            shown = _shown(status[cell["name"]])
+            lines.append("| " + " | ".join([*values, shown, "–", *dashes]) + " |")
             continue
         for col in report.r_columns(rows):
             cells, n = report.checkpoint_cells(rows, col, checkpoints)
@@ -122,7 +129,7 @@ def summary_rows(
         worst = {col: report.worst_by_iteration(rows, col) for col in own}
         for c in checkpoints:
             row: dict = {"cell": name, **{k: _value(cell["values"][k]) for k in record["keys"]}}
-            row |= {"status": status[name], "queries": c, "truths": ""}
+            row |= {"status": _shown(status[name]), "queries": c, "truths": ""}
             for col in columns:
                 have = col in stats and c in stats[col]
                 row["truths"] = stats[col][c][2] if have else row["truths"]

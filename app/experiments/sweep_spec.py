@@ -223,16 +223,17 @@ def _cell_name(labels: dict[str, str]) -> str:
 
 
 def cell_status(folder: Path, argv: list[str]) -> str:
-    """``finished`` (config.json and results.csv from this argv), ``unfinished`` (started with
-    this argv), ``new`` (no folder or an empty one) or ``changed`` (results of other settings)."""
+    """``finished`` (every truth's results from this argv), ``unfinished`` (started with this
+    argv), ``new`` (no folder, or nothing in it but another argv's cell.json) or ``changed``
+    (results of other settings, or files rdyn sweep did not write)."""
     if not folder.is_dir() or not any(folder.iterdir()):
         return "new"
     try:
         recorded = json.loads((folder / CELL_FILE).read_text()).get("argv")
     except (OSError, ValueError, AttributeError):
         recorded = None
-    if recorded != argv:
-        return "changed"
+    if recorded != argv:  # results of other settings, unless nothing but the cell.json
+        return "new" if all(p.name == CELL_FILE for p in folder.iterdir()) else "changed"
     return "finished" if _complete(folder) else "unfinished"
 
 
