@@ -339,8 +339,8 @@ def test_ctrl_c_stops_the_sweep_with_finished_cells_intact(tmp_path, capsys):
         _, err = proc.communicate(timeout=120)
     finally:
         proc.kill()
-    assert proc.returncode == 130
-    assert "interrupted: 1 of 2 cells finished" in err and "Traceback" not in err
+    assert proc.returncode == 130, err
+    assert "interrupted: 1 of 2 cells finished" in err and "Traceback" not in err, err
     assert (out / "queries=3" / "results.csv").exists()
     assert not (out / "queries=1900" / "results.csv").exists()
     assert main(["sweep", str(spec), "--dry-run"]) == 0
@@ -404,3 +404,29 @@ def test_a_cell_that_never_started_is_new_whatever_its_cell_json(tmp_path, capsy
     started.write_text(json.dumps({"argv": ["--samples=80"]}))
     assert main(["sweep", str(spec), "--dry-run"]) == 0
     assert "4 cells" in (listing := capsys.readouterr().out) and ": 4 new" in listing
+
+
+def test_an_error_raised_while_handling_ctrl_c_counts_as_the_interrupt():
+    from app.experiments.sweep import _from_interrupt
+
+    def converted():
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise RuntimeError("a library's own error") from exc
+
+    def during_cleanup():
+        try:
+            raise KeyboardInterrupt
+        finally:
+            raise OSError("cleanup failed")
+
+    for make in (converted, during_cleanup):
+        with pytest.raises(Exception) as err:
+            make()
+        assert _from_interrupt(err.value)
+    assert not _from_interrupt(ValueError("a plain failure"))
+    try:
+        raise ValueError("outer") from ValueError("inner")
+    except ValueError as exc:
+        assert not _from_interrupt(exc)

@@ -189,12 +189,26 @@ def _run_cell(
         if exc.code == 130:
             return 130
         raise SystemExit(f"{sweep.path}: cell {cell.name}: {exc.code}") from None
-    except Exception:  # a failure inside simulate: its traceback follows
+    except Exception as exc:  # a failure inside simulate: its traceback follows
+        if _from_interrupt(exc):  # Ctrl-C that a library turned into its own error
+            return 130
         print(f"{sweep.path}: cell {cell.name} failed:", file=sys.stderr)
         raise
     if code not in (0, 130):
         raise SystemExit(f"{sweep.path}: cell {cell.name}: rdyn simulate exited with {code}")
     return code
+
+
+def _from_interrupt(exc: BaseException) -> bool:
+    """Whether ``exc`` was raised while handling a KeyboardInterrupt (or because of one)."""
+    seen: set[int] = set()
+    current: BaseException | None = exc
+    while current is not None and id(current) not in seen:
+        if isinstance(current, KeyboardInterrupt):
+            return True
+        seen.add(id(current))
+        current = current.__cause__ or current.__context__
+    return False
 
 
 def _listing(sweep: Sweep, out: Path, status: dict[str, str]) -> str:
