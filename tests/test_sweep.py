@@ -329,10 +329,11 @@ def test_ctrl_c_stops_the_sweep_with_finished_cells_intact(tmp_path, capsys):
         text=True,
     )
     try:
-        started = out / "queries=1900" / "cell.json"
-        for _ in range(6000):  # a condition, polled: the long cell has begun
-            if started.exists() or proc.poll() is not None:
-                break
+        # a condition, polled: the long cell's simulate has begun its truths (its per-truth
+        # store is open, so the interrupt lands where a researcher's Ctrl-C usually does)
+        started = out / "queries=1900" / "truths" / "config.json"
+        deadline = time.monotonic() + 600  # only a hang catcher: the loop ends on the condition
+        while not (started.exists() or proc.poll() is not None or time.monotonic() > deadline):
             time.sleep(0.01)
         assert started.exists()
         proc.send_signal(signal.SIGINT)
