@@ -6,13 +6,15 @@ volume removal (eq. 11, Σ_a (Σ_m w_m P(a | θ_m, q))², smaller is better) and
 :func:`app.core.model.answer_probabilities` (eq. 6); it is the oracle the tests hold the fused
 kernel to.
 
-:class:`FusedKernel` computes the same scores in float32, a chunk of queries at a time in
-preallocated buffers, for any k, s and row-stochastic G:
+:class:`FusedKernel` computes the same scores in float32 for any k, s and row-stochastic G:
 
 * **pair** (k = 2, rows-equal G with positive entries, the paper's case, eq. 9): per internal
-  node P(A) = p σ_1 + (1 − p) σ_2 over one denominator, then the leaf products;
-* **forward** (anything else): the forward recursion of eq. 6 down the query tree, one level
-  of the tree per step, every level's messages extending their parent's (no per-leaf rework).
+  node P(A) = p σ_1 + (1 − p) σ_2 over one denominator, then the leaf products, by one
+  compiled (numba) pass over the queries that keeps every intermediate in cache
+  (:mod:`app.core.pair_kernel`, which documents it; sums over the samples in float64);
+* **forward** (anything else): the forward recursion of eq. 6 down the query tree, a chunk of
+  queries at a time in preallocated NumPy buffers, one level of the tree per step, every
+  level's messages extending their parent's (no per-leaf rework).
 
 The forward step for the 2^i internal nodes n at depth i (φ_n the node's trajectory, the one
 chosen before its sub-query; Δφ_n = φ_{2n+1} − φ_{2n+2}), all samples m and modes j at once::
@@ -37,7 +39,7 @@ the transition exponents |α_j·φ + b_j| are bounded by ‖α_j‖‖φ‖ + |b
 is ≤ 80 every Z lies in [e^−80/k, k e^80], so nothing over- or underflows. Queries beyond it
 (parent nodes of large ‖φ‖, e.g. 33 of the driving database's 10 000 with ‖α_j‖ ≤ 5) take the
 exact path, the others stay on the fused one. The pair path subtracts b_1 + log G11/G12 per
-sample (one pass) instead of the constant log G11/G12.
+sample (without mode biases the constant log G11/G12 for every sample).
 
 The lapse rate ε (``ModelSpec.lapse``) mixes each sub-query's P(A) as (1 − ε)·P(A) + ε/2: in
 the pair path on the node's marginal P(A) (Σ_j T_j = 1, so that is the same), in the forward
@@ -64,6 +66,7 @@ from app.core.model import (
     unpack,
     weak_leaf_probabilities,
 )
+from app.core.pair_kernel import BLOCK, pair_scores
 
 SCORED = ("volume", "information")
 EXP_LIMIT = 80.0  # float32 exp overflows past 88.7
@@ -116,12 +119,12 @@ def exact_scores(
 class _Params:
     """One call's samples as float32 matrices (d, M), and whether exponents need clipping."""
 
-    neg_w: list[Array]  # −w_j for every mode (forward) or [−w_1, −w_2, −α] (pair)
+    neg_w: list[Array]  # −w_j (d, M) for every mode (forward) or [−w_1, −w_2, −α] (M, d) (pair)
     alpha: list[Array]  # α_j, j < k (forward only)
-    weights: Array  # (M,) float32
+    weights: Array  # (M,) float32 (forward) or float64 (pair: its sums are float64)
     clip: bool
     bias: list[Array] | None = None  # mode biases (M,) float32: b_j, j < k (forward) or
-    # [b_1 + log G11/G12] (pair); None without ``ModelSpec.mode_bias``
+    # [b_1 + log G11/G12] (pair, always); None without ``ModelSpec.mode_bias`` (forward)
 
 
 class FusedKernel:
@@ -151,6 +154,9 @@ class FusedKernel:
             self.delta = [np.concatenate(self.delta, axis=1)]
             self.parent = [np.concatenate(self.parent, axis=1)]
             self.bias = float(np.log(spec.G[0, 0] / spec.G[0, 1]))
+            # The compiled pair path reads them as (2**s − 1, d, N): queries last.
+            self.delta_t, self.parent_t = (np.ascontiguousarray(x[0].transpose(1, 2, 0))
+                                           for x in (self.delta, self.parent))  # fmt: skip
         self.moving = k > 1 and not np.allclose(spec.G, np.eye(k))  # G = I: no transitions
         # The transitions use H = G with every row divided by its largest entry: a row's scale
         # cancels in f_j0 / Z_j0, and rows whose nonzero entries are equal (band) become sums.
@@ -211,6 +217,8 @@ class FusedKernel:
         rows: Array | None,
     ) -> Array:
         """The fused float32 scores of ``rows`` (None: every query) with parameters ``prm``."""
+        if self.pair:
+            return self._pair_scores(prm, method, chunk, threads, rows)
         delta, parent = self.delta, self.parent
         if rows is not None:
             rows = np.asarray(rows, dtype=np.intp)
@@ -225,10 +233,7 @@ class FusedKernel:
             for s in part:
                 sl = slice(s, min(s + chunk, N))
                 d, p = [x[sl] for x in delta], [x[sl] for x in parent]
-                if self.pair:
-                    leaves = self._pair_leaves(d[0], p[0], prm, work)
-                else:
-                    leaves = self._forward_leaves(d, p, prm, work)
+                leaves = self._forward_leaves(d, p, prm, work)
                 out[sl] = _leaf_scores(leaves, prm.weights, method, work.logs)
 
         if threads > 1 and len(starts) > 1:
@@ -237,6 +242,36 @@ class FusedKernel:
                 list(pool.map(run, parts))
         else:
             run(starts)
+        return out
+
+    def _pair_scores(
+        self, prm: _Params, method: str, chunk: int | None, threads: int, rows: Array | None
+    ) -> Array:
+        """The compiled pair path (:mod:`app.core.pair_kernel`) on ``rows`` (None: every
+        query), ``chunk`` queries per block, split into ``threads`` parts (it drops the GIL)."""
+        delta, parent = self.delta_t, self.parent_t
+        if rows is not None:
+            rows = np.asarray(rows, dtype=np.intp)
+            delta, parent = (np.ascontiguousarray(x[:, :, rows]) for x in (delta, parent))
+        N = delta.shape[2]
+        out = np.empty(N)
+        block = chunk or BLOCK
+        w1, w2, alpha = prm.neg_w
+        args = (w1, w2, alpha, prm.bias[0], prm.weights, float(self.spec.lapse))
+        info = method == "information"
+        edges = np.linspace(0, N, max(1, min(threads, N // block)) + 1).astype(int)
+        parts = [(a, b) for a, b in zip(edges[:-1], edges[1:], strict=True) if b > a]
+
+        def run(part: tuple[int, int]) -> None:
+            a, b = part
+            d, p = (np.ascontiguousarray(x[:, :, a:b]) for x in (delta, parent))
+            pair_scores(d, p, *args, info, out[a:b], block)
+
+        if len(parts) > 1:
+            with ThreadPoolExecutor(len(parts)) as pool:
+                list(pool.map(run, parts))
+        elif parts:
+            pair_scores(delta, parent, *args, info, out, block)
         return out
 
     def _split_scores(
@@ -318,7 +353,7 @@ class FusedKernel:
 
     def _default_chunk(self, M: int) -> int:
         s, k = self.spec.subqueries, self.spec.modes
-        per_query = (2**s - 1 if self.pair else k * 2 ** (s - 1)) * M
+        per_query = k * 2 ** (s - 1) * M  # the forward path's widest level
         return int(np.clip(CHUNK_ELEMENTS // per_query, 8, 4096))
 
     def _params(
@@ -334,12 +369,13 @@ class FusedKernel:
         wt = np.asarray(weights, dtype=np.float32)
         c = mode_biases(theta, self.spec)  # (M, k) or None
         top = 0.0 if c is None else float(np.abs(c).max(initial=0.0))  # largest |b_j|
-        if self.pair:
-            bound = self.max_delta * float(np.linalg.norm(theta, axis=1).max())
-            bound = max(bound, self.max_parent * float(np.linalg.norm(theta, axis=1).max()))
-            mats = [as32(-w[:, 0]), as32(-w[:, 1]), as32(-alpha[:, 0])]
-            shift = None if c is None else [np.asarray(c[:, 0] + self.bias, dtype=np.float32)]
-            return _Params(mats, [], wt, bound + top + abs(self.bias) > EXP_LIMIT, shift)
+        if self.pair:  # (M, d) rows, and b_1 + log G11/G12 per sample (the exponents are
+            # always clipped at EXP_LIMIT / 3 there, which changes nothing below it)
+            mats = [np.ascontiguousarray(x, dtype=np.float32) for x in (-w[:, 0], -w[:, 1])]
+            mats.append(np.ascontiguousarray(-alpha[:, 0], dtype=np.float32))
+            shift = np.full(theta.shape[0], self.bias) if c is None else c[:, 0] + self.bias
+            weights64 = np.ascontiguousarray(weights, dtype=float)
+            return _Params(mats, [], weights64, True, [np.asarray(shift, dtype=np.float32)])
         if self.moving and max_parent * _max_norm(alpha) + top > EXP_LIMIT:
             return None
         neg_w = [as32(-w[:, j]) for j in range(k)]
@@ -348,38 +384,7 @@ class FusedKernel:
         return _Params(neg_w, alphas, wt, _clip(self, w), bias)
 
     def _workspace(self, chunk: int, M: int) -> _Workspace:
-        s, k = self.spec.subqueries, self.spec.modes
-        return _Workspace(chunk, M, s, 1 if self.pair else k, self.pair)
-
-    def _pair_leaves(self, delta: Array, parent: Array, prm: _Params, work: _Workspace) -> Array:
-        """Leaf probabilities (n, 2**s, M) for k = 2, rows-equal G (eq. 9)."""
-        n, internal, d = delta.shape
-        rows = n * internal
-        e1, e2, ea, num = (buf[:rows] for buf in work.node)
-        np.matmul(delta.reshape(rows, d), prm.neg_w[0], out=e1)  # −w_1·Δφ
-        np.matmul(delta.reshape(rows, d), prm.neg_w[1], out=e2)  # −w_2·Δφ
-        np.matmul(parent.reshape(rows, d), prm.neg_w[2], out=ea)  # −α·φ
-        if prm.bias is None:
-            ea -= self.bias
-        else:  # − b_1 − log G11/G12 per sample
-            ea -= prm.bias[0]
-        for x in (e1, e2, ea):
-            if prm.clip:  # a third of the limit: the denominator multiplies all three
-                np.minimum(x, EXP_LIMIT / 3, out=x)
-            np.exp(x, out=x)
-        # P(A) = p σ1 + (1−p) σ2 with p = 1/(1+ea), σ_j = 1/(1+e_j), over one denominator.
-        e1 += 1.0
-        e2 += 1.0
-        np.multiply(ea, e1, out=num)
-        num += e2
-        ea += 1.0
-        ea *= e1
-        ea *= e2
-        num /= ea
-        if self.spec.lapse:
-            num *= np.float32(1.0 - self.spec.lapse)
-            num += np.float32(0.5 * self.spec.lapse)
-        return _pair_tree(num.reshape(n, internal, -1), work, self.spec.subqueries)
+        return _Workspace(chunk, M, self.spec.subqueries, self.spec.modes)
 
     def _forward_leaves(
         self, delta: list[Array], parent: list[Array], prm: _Params, work: _Workspace
@@ -509,18 +514,15 @@ class _Workspace:
     faults from fresh allocations). Forward buffers hold (k, chunk·2**(s−1), M) at most; a
     ``view`` of fewer rows is a contiguous leading part of the buffer."""
 
-    def __init__(self, chunk: int, M: int, s: int, k: int, pair: bool) -> None:
+    def __init__(self, chunk: int, M: int, s: int, k: int) -> None:
         self.M = M
         widest = chunk * 2 ** (s - 1)
-        if pair:
-            self.node = [np.empty((chunk * (2**s - 1), M), dtype=np.float32) for _ in range(4)]
-        else:
-            names = ("E", "U", "Z", "G", "Fa", "Fb")
-            self.buffers = {x: np.empty(k * widest * M, dtype=np.float32) for x in names}
-            self.buffers["T"] = np.empty(widest * M, dtype=np.float32)
-            self.buffers["B"] = np.empty(k * 2 * widest * M, dtype=np.float32)
-            self.buffers["U"].reshape(k, widest, M)[k - 1] = 1.0  # β_k = 0
-            self.widest = widest
+        names = ("E", "U", "Z", "G", "Fa", "Fb")
+        self.buffers = {x: np.empty(k * widest * M, dtype=np.float32) for x in names}
+        self.buffers["T"] = np.empty(widest * M, dtype=np.float32)
+        self.buffers["B"] = np.empty(k * 2 * widest * M, dtype=np.float32)
+        self.buffers["U"].reshape(k, widest, M)[k - 1] = 1.0  # β_k = 0
+        self.widest = widest
         self.leaves = [np.empty((chunk, 2**i, M), dtype=np.float32) for i in range(1, 1 + s)]
         self.logs = np.empty((chunk, 2**s, M), dtype=np.float32)
 
@@ -531,25 +533,6 @@ class _Workspace:
         if name == "U":
             return buf.reshape(k, self.widest, self.M)[:, :rows]
         return buf[: k * rows * self.M].reshape(k, rows, self.M)
-
-
-def _pair_tree(pA: Array, work: _Workspace, s: int) -> Array:
-    """Answer-tuple probabilities (n, 2**s, M) from P(A) at the internal nodes (n, 2**s − 1, M)."""
-    n = pA.shape[0]
-    reach = None
-    for depth in range(s):
-        first, count = 2**depth - 1, 2**depth
-        p = pA[:, first : first + count]
-        nxt = work.leaves[depth][:n]
-        left, right = nxt[:, 0::2], nxt[:, 1::2]
-        if reach is None:
-            left[:] = p
-            np.subtract(1.0, p, out=right)
-        else:
-            np.multiply(reach, p, out=left)
-            np.subtract(reach, left, out=right)
-        reach = nxt
-    return reach
 
 
 def _leaf_scores(leaves: Array, wt: Array, method: str, logs: Array) -> Array:
