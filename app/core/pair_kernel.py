@@ -244,3 +244,12 @@ def _linear(x: Array, u: Array, v: Array, q0: int, n: int, out: Array, out2: Arr
                 out[q] = _fma(r0[q], u0, y)
                 out2[q] = _fma(r0[q], v0, z)
             c += 1
+
+
+def warm_up() -> None:
+    """Compile :func:`pair_scores` (or load it from numba's cache beside this file) for the
+    argument types :class:`app.core.kernel.FusedKernel` passes, so that no selection pays it."""
+    f32 = np.zeros((3, 5, 4), dtype=np.float32)
+    u = np.zeros((2, 5), dtype=np.float32)
+    shift = np.zeros(2, dtype=np.float32)
+    pair_scores(f32, f32, u, u, u, shift, np.full(2, 0.5), 0.0, True, np.empty(4), BLOCK)

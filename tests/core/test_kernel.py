@@ -202,3 +202,87 @@ def test_queries_past_the_transition_bound_alone_take_the_exact_path(k, G):
         np.testing.assert_allclose(fast, exact, rtol=RTOL, atol=ATOL)
         rows = np.array([90, 3, 17, 44])
         np.testing.assert_allclose(kernel.scores(theta, weights, method, rows=rows), fast[rows])
+
+
+def test_compiled_exp_and_log_are_float32_accurate():
+    """The pair path's own exp and log (app.core.pair_kernel) agree with float64 to a few
+    float32 ulps over the range they are used on, and clip outside it."""
+    from app.core.pair_kernel import EXP_LIMIT, _exp, _log
+
+    ulp = float(np.finfo(np.float32).eps)
+    for x in np.linspace(-87.0, float(EXP_LIMIT), 2001).astype(np.float32):
+        got = float(_exp(x))
+        assert abs(got - np.exp(np.float64(x))) <= 2 * ulp * np.exp(np.float64(x))
+    assert float(_exp(np.float32(300.0))) == float(_exp(EXP_LIMIT))
+    for y in np.geomspace(1e-30, 1.0, 2001).astype(np.float32):
+        exact = np.log(np.float64(y))
+        assert abs(float(_log(y)) - exact) <= 2 * ulp * max(1.0, abs(exact))
+    assert float(_log(np.float32(0.0))) == float(_log(np.float32(1e-30)))
+
+
+@pytest.mark.parametrize("d", [1, 4, 5, 9])
+@pytest.mark.parametrize("s", [1, 3])
+def test_pair_path_agrees_with_exact_path_for_any_number_of_features(d, s):
+    """The compiled pair path takes features four at a time: d = 1, 5, 9 leave remainders."""
+    rng = np.random.default_rng(40 + d + s)
+    spec = ModelSpec.create(2, d, s)
+    feats = rng.uniform(-1, 1, size=(70, spec.n_nodes, d))
+    theta = BoundedUniformPrior(spec).sample(rng, 90)
+    weights = rng.dirichlet(np.ones(90))
+    kernel = FusedKernel(feats, spec)
+    assert kernel.path == "pair"
+    for method in ("volume", "information"):
+        exact = exact_scores(feats, theta, weights, spec, method)
+        np.testing.assert_allclose(kernel.scores(theta, weights, method), exact, RTOL, ATOL)
+
+
+@pytest.mark.parametrize("bias, lapse", [(False, 0.0), (True, 0.1)])
+def test_pair_path_scores_do_not_depend_on_blocks_rows_or_threads(bias, lapse):
+    """A query's pair-path score is the same bits whichever block, rows or thread it is in."""
+    spec, feats, theta, weights = problem(2, 2, "uniform", seed=9, N=523, M=77, bias=bias)
+    spec = spec.with_answer_model(lapse)
+    kernel = FusedKernel(feats, spec)
+    assert kernel.path == "pair"
+    rows = np.random.default_rng(3).permutation(523)[:61]
+    for method in ("volume", "information"):
+        whole = kernel.scores(theta, weights, method)
+        np.testing.assert_allclose(whole, exact_scores(feats, theta, weights, spec, method),
+                                   RTOL, ATOL)  # fmt: skip
+        for chunk in (1, 7, 100):
+            np.testing.assert_array_equal(kernel.scores(theta, weights, method, chunk), whole)
+        np.testing.assert_array_equal(kernel.scores(theta, weights, method, rows=rows), whole[rows])
+        np.testing.assert_array_equal(
+            kernel.scores(theta, weights, method, chunk=50, threads=3), whole
+        )
+
+
+def test_pair_path_with_large_parameters_stays_finite_and_exact():
+    """|w·Δφ| and |α·φ| far past float32's exp range: the pair path clips its exponents at
+    80/3 and still matches the exact path."""
+    spec, feats, theta, weights = problem(2, 2, "uniform", seed=4)
+    kernel = FusedKernel(feats, spec)
+    for scale in (slice(0, 2 * spec.features), slice(2 * spec.features, None)):
+        big = theta.copy()
+        big[:, scale] *= 60.0
+        for method in ("volume", "information"):
+            fast = kernel.scores(big, weights, method)
+            assert np.all(np.isfinite(fast))
+            exact = exact_scores(feats, big, weights, spec, method)
+            np.testing.assert_allclose(fast, exact, rtol=1e-3, atol=1e-5)
+
+
+def test_the_warm_up_compiles_the_pair_path_for_the_types_the_kernel_passes():
+    """After ``pair_kernel.warm_up`` (which ``app.driving.warm.warm_up`` calls at start-up) no
+    pair-path call compiles another signature: no selection pays numba's compile."""
+    from app.core.pair_kernel import pair_scores, warm_up
+
+    warm_up()
+    before = list(pair_scores.signatures)
+    for bias, lapse in ((False, 0.0), (True, 0.05)):
+        spec, feats, theta, weights = problem(2, 2, "uniform", seed=1, N=90, M=33, bias=bias)
+        kernel = FusedKernel(feats, spec.with_answer_model(lapse))
+        for method in ("volume", "information"):
+            kernel.scores(theta, weights, method)
+            kernel.scores(theta, weights, method, rows=np.array([4, 2, 80]))
+            kernel.scores(theta, weights, method, chunk=10, threads=2)
+    assert list(pair_scores.signatures) == before and len(before) >= 1
