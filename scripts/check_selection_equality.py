@@ -11,8 +11,9 @@ agree. Where two differ, it scores both queries by the exact float64 path on the
 posterior and reports whether they tie to float32 resolution (|Δ| ≤ 2⁻²³·|score|). It also
 reports the largest relative difference of a chosen query's fused score from its exact one.
 
-``--bench ROUNDS`` instead times the screened information-gain selection (thread CPU, medians)
-on a 50-answer posterior of the driving database, old and new interleaved in the same run.
+``--bench ROUNDS`` instead times the information-gain selection, screened (ROUNDS rounds) and
+full (ROUNDS / 4), thread CPU, medians, on a 50-answer posterior of the driving database (k = 2),
+old and new interleaved in the same run.
 
     PYTHONPATH=$PWD .venv/bin/python scripts/check_selection_equality.py --old /work/wt-base
     PYTHONPATH=$PWD .venv/bin/python scripts/check_selection_equality.py --bench 40
@@ -137,7 +138,7 @@ def check(old: Old, worlds: list[str], seeds: int) -> int:
 
     new = Selectors(ROOT)
     total = agree = 0
-    worst = 0.0
+    worst: dict[int, float] = {}
     eps = float(np.finfo(np.float32).eps)
     ties, real = [], []
     for i, (key, theta, weights, asked) in enumerate(posteriors(worlds, seeds)):
@@ -147,7 +148,8 @@ def check(old: Old, worlds: list[str], seeds: int) -> int:
             a, a_score, _ = old.select(*req)
             b, b_score, _ = new.select(*req)
             exact = exact_scores(feats[[a, b]], theta, weights, spec, method)
-            worst = max(worst, abs(b_score - exact[1]) / max(abs(exact[1]), 1e-12))
+            error = abs(b_score - exact[1]) / max(abs(exact[1]), 1e-12)
+            worst[key[1]] = max(worst.get(key[1], 0.0), error)
             total += 1
             if a == b:
                 agree += 1
@@ -158,7 +160,8 @@ def check(old: Old, worlds: list[str], seeds: int) -> int:
         if (i + 1) % 20 == 0:
             print(f"  {i + 1} posteriors, {agree}/{total} selections agree", flush=True)
     print(f"chosen query the same in {agree} of {total} selections ({total // 4} posteriors)")
-    print(f"largest relative |fused − exact| score of a chosen query: {worst:.2e}")
+    errors = ", ".join(f"k = {k} {e:.1e}" for k, e in sorted(worst.items()))
+    print(f"largest relative |fused − exact| score of a chosen query (new): {errors}")
     for label, rows in (("ties to float32 resolution", ties), ("NOT ties", real)):
         print(f"{len(rows)} differing selections are {label}")
         for key, method, screened, n, a, b, sa, sb, gap in rows:
@@ -186,19 +189,21 @@ def bench(old: Old, rounds: int) -> int:
         data.append(feats[q], user.answer(feats[q]))
     post = smc.update(data)
     new = Selectors(ROOT)
-    times: dict[str, list[float]] = {"old": [], "new": []}
-    for r in range(rounds + 2):  # two warm-up rounds
-        req = (key, "information", True, post.samples, post.weights, asked, r)
-        a, _, t_old = old.select(*req)
-        b, _, t_new = new.select(*req)
-        if a != b:
-            print(f"round {r}: old chose {a}, new {b}")
-        if r >= 2:
-            times["old"].append(t_old)
-            times["new"].append(t_new)
-    print(f"screened selection (128 draws x 10 000, 256 rescored on M = 1000), {rounds} rounds:")
-    for name, values in times.items():
-        print(f"  {name}: median CPU {1000 * statistics.median(values):6.1f} ms")
+    for screened, n in ((True, rounds), (False, max(3, rounds // 4))):
+        times: dict[str, list[float]] = {"old": [], "new": []}
+        for r in range(n + 2):  # two warm-up rounds
+            req = (key, "information", screened, post.samples, post.weights, asked, r)
+            a, _, t_old = old.select(*req)
+            b, _, t_new = new.select(*req)
+            if a != b:
+                print(f"round {r}: old chose {a}, new {b}")
+            if r >= 2:
+                times["old"].append(t_old)
+                times["new"].append(t_new)
+        what = "screened (128 draws x 10 000, 256 rescored on" if screened else "full (10 000 on"
+        print(f"{what} M = 1000) information-gain selection, {n} rounds:")
+        for name, values in times.items():
+            print(f"  {name}: median CPU {1000 * statistics.median(values):6.1f} ms")
     return 0
 
 

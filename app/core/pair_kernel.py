@@ -2,9 +2,10 @@
 
 :func:`pair_scores` computes the float32 scores of the paper's case in one compiled pass over
 the queries, a block of ``block`` queries at a time and, within a block, one sample at a time
-(the innermost loops run over the block's queries, so LLVM vectorises them, 16 float32 lanes
-wide with AVX-512). For sample m and internal node n (Δφ_n the difference of the node's
-options, φ_n its own features, both stored per database as (nodes, d, N), queries last)::
+(the innermost loops run over the block's queries, so LLVM vectorises them: 16 float32 lanes
+with AVX-512, 8 with AVX2; numba compiles for the host's CPU). For sample m and internal node
+n (Δφ_n the difference of the node's options, φ_n its own features, both stored per database as
+(nodes, d, N), queries last)::
 
     e_j = 1 + exp(−w_j·Δφ_n)                     1 / σ_j, eq. 2, j = 1, 2
     e_a = exp(−α·φ_n − b_1 − log G11/G12)        (1 − p) / p, eq. 3 for a rows-equal G
@@ -15,13 +16,15 @@ then the leaves' probabilities down the tree (a node's reach times P(A) for answ
 for B, heap order) and Σ_leaf P log P; the weighted sums over the samples (Σ_m w_m P(leaf | θ_m)
 and Σ_m w_m Σ P log P) accumulate in float64, in the order of m, per query, so a query's score
 never depends on which other queries are scored with it or where a block starts. Nothing of
-size N × M is written: the block's rows (a few kB each) stay in the L1 cache.
+size N × M is written: the block's scratch rows (4 kB each at the default block, some 80 kB
+in all) stay in the core's L1 and L2 caches.
 
 ``exp`` and ``log`` are Cephes' float32 ones (range reduction by the float's exponent bits and
 a polynomial, ~1 ulp, see :func:`_exp` and :func:`_log`), written out here because numba calls
 libm's, which does not vectorise; there is no fastmath, so every operation is IEEE float32 in
-the order written. The three exponents are clipped at EXP_LIMIT = 80/3 (their product, the
-denominator, stays finite in float32, as in the NumPy path this replaced).
+the order written (``_fma``: a fused multiply-add, rounded once, as the instruction is). The
+three exponents are clipped at EXP_LIMIT = 80/3 (their product, the denominator, stays finite
+in float32, as in the NumPy path this replaced).
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from numba.extending import intrinsic
 
 from app.core.model import Array
 
-BLOCK = 1024  # queries per block (default): the block's scratch rows stay in the L1 cache
+BLOCK = 1024  # queries per block (default): the block's scratch rows stay in cache
 _F = np.float32
 # Every constant is a float32, so that no float32 expression is promoted to float64.
 _ONE, _HALF, _ZERO = _F(1.0), _F(0.5), _F(0.0)
