@@ -10,16 +10,21 @@ test with a timeout, pays it (``app.driving.warm``). Usage:
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from app.core.pair_kernel import warm_up as warm_selection_kernel  # noqa: E402
 from app.driving.warm import warm_up  # noqa: E402
 
 
 def main() -> None:
-    """Call every compiled entry point once (``app.driving.warm.warm_up``)."""
-    print(f"numba functions ready in {warm_up():.1f} s")
+    """Call every compiled entry point once (``app.driving.warm.warm_up``, and the query
+    selection's compiled pair path, ``app.core.pair_kernel.warm_up``)."""
+    t0 = time.perf_counter()
+    warm_selection_kernel()
+    print(f"numba functions ready in {warm_up() + time.perf_counter() - t0:.1f} s")
 
 
 if __name__ == "__main__":

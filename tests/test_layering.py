@@ -2,7 +2,7 @@
 
 | layer | may import (of this project) | may not import |
 |---|---|---|
-| `app/core` | itself | anything but NumPy, SciPy and the standard library |
+| `app/core` | itself | anything but NumPy, SciPy, numba and the standard library |
 | `app/driving` | itself | anything but NumPy, SciPy and the standard library |
 | `app/study` | itself, `app.core`, `app.driving` | `app.web`, FastAPI, Starlette |
 | `app/study/learning` | as `app/study` | `app.study.session`, `app.study.research` |
@@ -31,6 +31,8 @@ NUMERICAL = {"numpy", "scipy", "app"} | set(sys.stdlib_module_names)
 # The driving world may also compile its rollout (numba) and pin BLAS threads around the
 # planner's lockstep loop (threadpoolctl): numerical, no web framework or database either way.
 COMPILED = NUMERICAL | {"numba", "threadpoolctl"}
+# The core may compile its selection kernel's pair path (numba; issue 31).
+NUMERICAL_COMPILED = NUMERICAL | {"numba"}
 STUDY = ("app.study", "app.core", "app.driving")
 LAYERS = {
     # layer: (own and lower packages it may import, packages of those it may not, third-party rule)
@@ -92,7 +94,7 @@ def _violations(layer: str) -> list[str]:
                 ok = name == "app" or _within(name, allowed_app)
                 ok = ok and not _within(name, forbidden)
             elif rule == "numerical":
-                ok = top in NUMERICAL
+                ok = top in NUMERICAL_COMPILED
             elif rule == "compiled":
                 ok = top in COMPILED
             else:

@@ -30,7 +30,6 @@ in float32, as in the NumPy path this replaced).
 from __future__ import annotations
 
 import numpy as np
-from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
 
@@ -62,7 +61,7 @@ def _as_bits(typingctx, x):  # noqa: ANN001, ANN202, ARG001
         return None
 
     def codegen(context, builder, signature, args):  # noqa: ANN001, ANN202, ARG001
-        return builder.bitcast(args[0], ir.IntType(32))
+        return builder.bitcast(args[0], context.get_value_type(types.int32))
 
     return types.int32(types.float32), codegen
 
@@ -74,8 +73,9 @@ def _from_bits(typingctx, x):  # noqa: ANN001, ANN202, ARG001
         return None
 
     def codegen(context, builder, signature, args):  # noqa: ANN001, ANN202, ARG001
-        low = args[0] if x.bitwidth == 32 else builder.trunc(args[0], ir.IntType(32))
-        return builder.bitcast(low, ir.FloatType())
+        i32 = context.get_value_type(types.int32)
+        low = args[0] if x.bitwidth == 32 else builder.trunc(args[0], i32)
+        return builder.bitcast(low, context.get_value_type(types.float32))
 
     return types.float32(x), codegen
 
@@ -251,7 +251,9 @@ def _linear(x: Array, u: Array, v: Array, q0: int, n: int, out: Array, out2: Arr
 
 def warm_up() -> None:
     """Compile :func:`pair_scores` (or load it from numba's cache beside this file) for the
-    argument types :class:`app.core.kernel.FusedKernel` passes, so that no selection pays it."""
+    argument types :class:`app.core.kernel.FusedKernel` passes, so that no selection pays it
+    (``scripts/warm_numba.py`` calls it; a server process compiles or loads it when it scores
+    the shared prior at start-up, ``LearningRuntime.warm_up``)."""
     f32 = np.zeros((3, 5, 4), dtype=np.float32)
     u = np.zeros((2, 5), dtype=np.float32)
     shift = np.zeros(2, dtype=np.float32)

@@ -272,7 +272,7 @@ def test_pair_path_with_large_parameters_stays_finite_and_exact():
 
 
 def test_the_warm_up_compiles_the_pair_path_for_the_types_the_kernel_passes():
-    """After ``pair_kernel.warm_up`` (which ``app.driving.warm.warm_up`` calls at start-up) no
+    """After ``pair_kernel.warm_up`` (which ``scripts/warm_numba.py`` calls before tests) no
     pair-path call compiles another signature: no selection pays numba's compile."""
     from app.core.pair_kernel import pair_scores, warm_up
 
