@@ -19,6 +19,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from app.core.acquisition import QuerySelector
+from app.core.pair_kernel import warm_up as warm_selection_kernel
 from app.core.parallel import exit_with_parent
 from app.driving.querydb import QueryDatabase
 from app.driving.warm import warm_up as warm_driving
@@ -79,7 +80,9 @@ _WORKER_RUNTIME: dict[str, LearningRuntime] = {}
 
 def _process_ready() -> int:
     """A new worker's first call: unpickling it imports this module (numpy, the core, the
-    planner's compiled functions), so a job's time limit counts the job only."""
+    planner's compiled functions), and it loads the selection's compiled pair path (issue 31:
+    ~0.2 s from numba's cache), so a job's time limit counts the job only."""
+    warm_selection_kernel()
     return os.getpid()
 
 
