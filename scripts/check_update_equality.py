@@ -51,7 +51,8 @@ def cases() -> list[dict]:
         out.append(dict(world="random", k=k, s=2, G="uniform", answers="plain", jumps=True,
                         seed=k, n=30, M=200, bias=True, prior="uniform", chunk=1))  # fmt: skip
         out.append(dict(world="random", k=k, s=2, G="band", answers="lapse", jumps=False,
-                        seed=k + 5, n=20, M=200, bias=False, prior="gaussian", chunk=2))  # fmt: skip
+                        seed=k + 5, n=20, M=200, bias=False, prior="gaussian",
+                        chunk=2))  # fmt: skip
     for k in (1, 2, 3):
         for answers in ("plain", "weak+lapse"):
             for jumps in (False, True):

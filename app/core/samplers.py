@@ -12,6 +12,7 @@ Two samplers share one interface, ``update(data) -> Posterior``:
 
 from __future__ import annotations
 
+import inspect
 import math
 import time
 from dataclasses import dataclass
@@ -29,6 +30,7 @@ from app.core.convergence import (
 from app.core.likelihood import AnswerData, log_likelihood, log_likelihood_per_query
 from app.core.model import Array, ModelSpec
 from app.core.priors import BoundedUniformPrior, GaussianPrior, Prior
+from app.core.proposals import random_walk
 
 
 @dataclass
@@ -51,9 +53,14 @@ class Posterior:
 
 def systematic_resample(weights: Array, rng: np.random.Generator, size: int) -> Array:
     """Indices drawn by systematic resampling of normalised ``weights``."""
+    return _systematic_indices(weights, rng.random(), size)
+
+
+def _systematic_indices(weights: Array, u0: float, size: int) -> Array:
+    """:func:`systematic_resample` with its one uniform draw ``u0`` given."""
     cdf = np.cumsum(weights)
     cdf[-1] = 1.0
-    u = (rng.random() + np.arange(size)) / size
+    u = (u0 + np.arange(size)) / size
     return np.minimum(np.searchsorted(cdf, u), weights.size - 1)
 
 
@@ -267,6 +274,27 @@ class SequentialMonteCarlo:
         mode_jumps: bool = False,
         rng: np.random.Generator,
     ) -> None:
+        self._configure(prior, n_particles, populations, ess_threshold, min_moves, max_moves,
+                        mode_jumps, rng)  # fmt: skip
+        self.particles = prior.sample(rng, n_particles)
+        self.log_w = np.zeros(n_particles)
+        self.loglik = np.zeros(n_particles)  # log-likelihood of the data absorbed so far
+        self.scale = 2.38 / np.sqrt(self.particles.shape[1])
+        self.seen = 0
+        self.log_z: Array | None = np.zeros(populations)  # per population; None: unknown
+
+    def _configure(
+        self,
+        prior: Prior,
+        n_particles: int,
+        populations: int,
+        ess_threshold: float,
+        min_moves: int,
+        max_moves: int,
+        mode_jumps: bool,
+        rng: np.random.Generator,
+    ) -> None:
+        """Check and set the options (everything but the particles and their state)."""
         if n_particles % populations:
             raise ValueError("n_particles must be a multiple of populations")
         if not 0.0 < ess_threshold <= 1.0:
@@ -275,12 +303,6 @@ class SequentialMonteCarlo:
         self.M, self.pops, self.threshold = n_particles, populations, ess_threshold
         self.min_moves, self.max_moves = min_moves, max_moves
         self.mode_jumps = bool(mode_jumps) and prior.spec.modes > 1
-        self.particles = prior.sample(rng, n_particles)
-        self.log_w = np.zeros(n_particles)
-        self.loglik = np.zeros(n_particles)  # log-likelihood of the data absorbed so far
-        self.scale = 2.38 / np.sqrt(self.particles.shape[1])
-        self.seen = 0
-        self.log_z: Array | None = np.zeros(populations)  # per population; None: unknown
         self._stats = {"accepted": 0, "proposed": 0, "moves": 0, "stages": 0, "jumps": 0}
 
     def get_state(self) -> dict:
@@ -308,13 +330,18 @@ class SequentialMonteCarlo:
         """
         rng = np.random.default_rng()
         rng.bit_generator.state = state["rng"]
-        smc = cls(prior, n_particles=len(state["particles"]), rng=rng, **options)
+        defaults = {
+            name: p.default
+            for name, p in inspect.signature(cls.__init__).parameters.items()
+            if name not in ("self", "prior", "n_particles", "rng")
+        }
+        smc = cls.__new__(cls)  # no prior draw: every array comes from the state
+        smc._configure(prior, len(state["particles"]), rng=rng, **{**defaults, **options})
         smc.particles = np.array(state["particles"], dtype=float)
         smc.log_w = np.array(state["log_w"], dtype=float)
         smc.loglik = np.array(state["loglik"], dtype=float)
         smc.scale, smc.seen = float(state["scale"]), int(state["seen"])
         smc.log_z = _stored_log_z(state.get("log_z"), smc.pops)
-        rng.bit_generator.state = state["rng"]  # __init__ drew the initial particles from rng
         return smc
 
     @property
@@ -385,7 +412,7 @@ class SequentialMonteCarlo:
             seconds=seconds,
             extra={
                 "stages": st["stages"],
-                "unique": int(np.unique(self.particles, axis=0).shape[0]),
+                "unique": unique_rows(self.particles),
                 "scale": float(self.scale),
                 "jumps": st["jumps"],
                 "log_evidence": self.log_evidence,
@@ -421,8 +448,7 @@ class SequentialMonteCarlo:
         target = self.threshold * self.M / self.pops
 
         def min_ess(nxt: float) -> float:
-            lw = (self.log_w + (nxt - lam) * ll_new).reshape(self.pops, -1)
-            return min(weight_ess(row) for row in lw)
+            return _min_ess((self.log_w + (nxt - lam) * ll_new).reshape(self.pops, -1))
 
         if min_ess(1.0) >= target:
             return 1.0
@@ -433,7 +459,7 @@ class SequentialMonteCarlo:
         return max(lo, lam + 1e-6)
 
     def _min_population_ess(self) -> float:
-        return min(weight_ess(row) for row in self.log_w.reshape(self.pops, -1))
+        return _min_ess(self.log_w.reshape(self.pops, -1))
 
     def _resample(self) -> Array:
         """Resample each population in place; returns the indices used."""
@@ -451,16 +477,16 @@ class SequentialMonteCarlo:
     def _move(self, data: AnswerData, lam: float, ll_new: Array) -> Array:
         """Random-walk MH moves of the tempered posterior; returns the moved ll_new."""
         size, P = self.M // self.pops, self.particles.shape[1]
-        chol = np.empty((self.pops, P, P))
+        cov = np.empty((self.pops, P, P))
         for p in range(self.pops):
-            cov = np.cov(self.particles[p * size : (p + 1) * size], rowvar=False)
-            chol[p] = np.linalg.cholesky(cov + 1e-6 * np.eye(P))
+            cov[p] = np.cov(self.particles[p * size : (p + 1) * size], rowvar=False)
+        chol = np.linalg.cholesky(cov + 1e-6 * np.eye(P))
         log_prior = self.prior.log_prob(self.particles)
         not_moved = np.ones(self.M, dtype=bool)
         steps, acc_total = 0, 0
         while steps < self.max_moves:
             z = self.rng.standard_normal((self.pops, size, P))
-            prop = self.particles + self.scale * np.einsum("pij,psj->psi", chol, z).reshape(-1, P)
+            prop = random_walk(self.particles, chol, z, self.scale)
             accept, ll_new = self._metropolis(prop, data, lam, ll_new, log_prior)
             not_moved &= ~accept
             steps += 1
@@ -522,9 +548,34 @@ class SequentialMonteCarlo:
         draws = np.empty((self.pops, size, self.particles.shape[1]))
         for p in range(self.pops):
             w = weights[p * size : (p + 1) * size]
-            idx = systematic_resample(w / w.sum(), np.random.default_rng(p), size)
+            idx = _systematic_indices(w / w.sum(), _rhat_uniform(p), size)
             draws[p] = self.particles[p * size : (p + 1) * size][idx]
         return float(np.max(rhat(draws)))
+
+
+_RHAT_UNIFORMS: dict[int, float] = {}
+
+
+def _rhat_uniform(p: int) -> float:
+    """The first uniform of ``np.random.default_rng(p)``: population p's draw in the R̂."""
+    if p not in _RHAT_UNIFORMS:
+        _RHAT_UNIFORMS[p] = float(np.random.default_rng(p).random())
+    return _RHAT_UNIFORMS[p]
+
+
+def _min_ess(log_weights: Array) -> float:
+    """The smallest row's :func:`~app.core.convergence.weight_ess` of (rows, n) log weights,
+    the same numbers row by row, in one pass."""
+    w = np.exp(log_weights - np.max(log_weights, axis=1, keepdims=True))
+    return float(np.min(w.sum(axis=1) ** 2 / np.sum(w * w, axis=1)))
+
+
+def unique_rows(x: Array) -> int:
+    """The number of distinct rows of a float array (M, P): ``np.unique(x, axis=0)``'s, with
+    −0.0 and 0.0 the same, by sorting the rows' bytes."""
+    rows = np.ascontiguousarray(x + 0.0)  # + 0.0: −0.0 → 0.0, as np.unique compares them
+    keys = np.sort(rows.view(np.dtype((np.void, rows.dtype.itemsize * rows.shape[1]))).ravel())
+    return int(1 + np.count_nonzero(keys[1:] != keys[:-1])) if keys.size else 0
 
 
 def jump_kinds(spec: ModelSpec) -> list[tuple[int, int, bool]]:

@@ -7,7 +7,8 @@ from app.core.convergence import effective_sample_size, rhat, split_rhat, weight
 from app.core.likelihood import AnswerData, log_likelihood
 from app.core.model import ModelSpec, pack
 from app.core.priors import BoundedUniformPrior, GaussianPrior, in_support
-from app.core.samplers import MetropolisHastings, SequentialMonteCarlo
+from app.core.proposals import random_walk
+from app.core.samplers import MetropolisHastings, SequentialMonteCarlo, _min_ess, unique_rows
 from app.core.users import SimulatedUser
 
 QUANTILES = (0.1, 0.5, 0.9)
@@ -284,3 +285,55 @@ def test_smc_with_a_wide_bound_matches_importance_sampling_reference():
     np.testing.assert_array_less(np.abs(post.mean() - ref_mean), tol)
     norms = np.linalg.norm(post.resampled(np.random.default_rng(0))[:, :2], axis=1)
     assert np.median(norms) > 1.5  # far outside what B = 1 allows
+
+
+@pytest.mark.parametrize("P", range(1, 41))
+def test_random_walk_proposals_equal_the_einsum_bit_for_bit(P):
+    """The compiled proposals are the numpy form's numbers exactly, for every parameter count
+    (so stored sessions replay identically): the einsum's own summation order."""
+    rng = np.random.default_rng(P)
+    for pops, size in ((4, 250), (1, 7), (3, 1)):
+        chol = rng.standard_normal((pops, P, P))
+        z = rng.standard_normal((pops, size, P))
+        particles, scale = rng.standard_normal((pops * size, P)), float(rng.random())
+        expected = particles + scale * np.einsum("pij,psj->psi", chol, z).reshape(-1, P)
+        assert np.array_equal(random_walk(particles, chol, z, scale), expected)
+
+
+def test_random_walk_refuses_mismatched_shapes():
+    with pytest.raises(ValueError, match="random_walk needs"):
+        random_walk(np.zeros((5, 3)), np.zeros((2, 3, 3)), np.zeros((2, 2, 3)), 1.0)
+
+
+def test_population_ess_and_unique_rows_equal_their_reference_forms():
+    """The bisection's one-pass ESS is weight_ess row by row; unique_rows is np.unique's count
+    (−0.0 and 0.0 the same row)."""
+    rng = np.random.default_rng(3)
+    for pops, size in ((4, 250), (1, 1000), (5, 3)):
+        lw = rng.standard_normal((pops, size)) * rng.uniform(0.1, 30.0)
+        assert _min_ess(lw) == min(weight_ess(row) for row in lw)
+    x = rng.standard_normal((50, 4))[rng.integers(50, size=300)]
+    x[:3, 0], x[3:5] = 0.0, x[5:7]
+    x[1, 0] = -0.0
+    assert unique_rows(x) == np.unique(x, axis=0).shape[0]
+    assert unique_rows(np.zeros((0, 4))) == 0
+
+
+def test_smc_from_state_takes_no_prior_draw_and_keeps_its_options(problem):
+    """from_state rebuilds the sampler without drawing from the prior (a prior whose sampler
+    fails still loads) with the given options, and refuses unknown ones."""
+    data, prior = problem["data"], problem["prior"]
+    smc = SequentialMonteCarlo(prior, n_particles=200, populations=2, rng=np.random.default_rng(1))
+    smc.update(data.subset(slice(0, 3)))
+
+    class NoDraws(BoundedUniformPrior):
+        def sample(self, rng, size):
+            raise AssertionError("from_state drew from the prior")
+
+    again = SequentialMonteCarlo.from_state(
+        NoDraws(prior.spec), smc.get_state(), populations=2, max_moves=5
+    )
+    assert (again.pops, again.max_moves, again.min_moves) == (2, 5, 2)
+    assert np.array_equal(again.particles, smc.particles)
+    with pytest.raises(TypeError):
+        SequentialMonteCarlo.from_state(prior, smc.get_state(), steps=3)
