@@ -9,6 +9,9 @@ the chosen and the other option. With the weak answer (``ModelSpec.weak_threshol
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
+
 import numpy as np
 from scipy.special import expit
 
@@ -107,10 +110,9 @@ def log_likelihood_per_query(theta: Array, data: AnswerData) -> Array:
     spec = data.spec
     if len(data) == 0:
         return np.zeros((0, theta.shape[0]))
-    if spec.rows_equal:
-        return _log_lik_factorised(theta, data)
-    if np.array_equal(spec.G, np.eye(spec.modes)):
-        return _log_lik_static(theta, data)
+    kernel = _kernel(spec.G.tobytes(), spec.G.shape, spec.modes, spec.weak)
+    if kernel is not None:
+        return kernel(theta, data)
     w, alpha = unpack(theta, spec.modes, spec.features)
     beta, bias = mode_utilities(alpha), mode_biases(theta, spec)
     Q, M = len(data), theta.shape[0]
@@ -125,6 +127,21 @@ def log_likelihood_per_query(theta: Array, data: AnswerData) -> Array:
         total += np.log(norm[..., 0])
         f = f / norm
     return total
+
+
+@functools.lru_cache(maxsize=64)
+def _kernel(G: bytes, shape: tuple, modes: int, weak: bool) -> Callable | None:
+    """The likelihood of a spec with this G (its bytes and shape), k and answer kind: the
+    k = 2 and the other rows-equal factorised forms, the static mixture (G = identity), or
+    None for the forward recursion. Cached: the choice is the same for every call."""
+    G_ = np.frombuffer(G, dtype=float).reshape(shape)
+    if np.allclose(G_, G_[0][None, :]):  # ModelSpec.rows_equal
+        if modes == 2:
+            return _log_lik_two_modes_weak if weak else _log_lik_two_modes
+        return _log_lik_factorised
+    if np.array_equal(G_, np.eye(modes)):
+        return _log_lik_static
+    return None
 
 
 def _log_lik_static(theta: Array, data: AnswerData) -> Array:
@@ -145,10 +162,6 @@ def _log_lik_static(theta: Array, data: AnswerData) -> Array:
 def _log_lik_factorised(theta: Array, data: AnswerData) -> Array:
     """Rows-equal G: the mode of each sub-query depends only on the previous trajectory."""
     spec = data.spec
-    if spec.modes == 2:
-        return (
-            _log_lik_two_modes_weak(theta, data) if spec.weak else _log_lik_two_modes(theta, data)
-        )
     w, alpha = unpack(theta, spec.modes, spec.features)
     beta, bias = mode_utilities(alpha), mode_biases(theta, spec)
     T = transition_matrices(data.parent, beta, spec.G, bias)[..., 0, :]  # (Q, s, M, k)
@@ -175,16 +188,32 @@ def _log_lik_two_modes(theta: Array, data: AnswerData) -> Array:
     bias = np.log(spec.G[0, 0] / spec.G[0, 1])
     delta = data.delta.reshape(-1, d)
     parent = data.parent.reshape(-1, d)
-    a1 = np.exp(np.clip(-(delta @ theta[:, :d].T), -_CLIP, _CLIP)) + 1.0
-    a2 = np.exp(np.clip(-(delta @ theta[:, d : 2 * d].T), -_CLIP, _CLIP)) + 1.0
-    exponent = -(parent @ theta[:, 2 * d : 3 * d].T) - bias
+    # log(a2 + ea·a1) − log1p(ea) − log(a1) − log(a2), each step in place (the same numbers
+    # as the expression, without its temporaries).
+    a1 = _exp_clipped(np.negative(delta @ theta[:, :d].T))
+    a1 += 1.0
+    a2 = _exp_clipped(np.negative(delta @ theta[:, d : 2 * d].T))
+    a2 += 1.0
+    exponent = np.negative(parent @ theta[:, 2 * d : 3 * d].T)
+    exponent -= bias
     if spec.mode_bias:
         exponent -= theta[:, 3 * d]
-    ea = np.exp(np.clip(exponent, -_CLIP, _CLIP))
-    logp = np.log(a2 + ea * a1) - np.log1p(ea) - np.log(a1) - np.log(a2)
+    ea = _exp_clipped(exponent)
+    logp = np.multiply(ea, a1)
+    logp += a2
+    np.log(logp, out=logp)
+    logp -= np.log1p(ea, out=ea)
+    logp -= np.log(a1, out=a1)
+    logp -= np.log(a2, out=a2)
     if spec.lapse:
         logp = np.logaddexp(np.log1p(-spec.lapse) + logp, np.log(0.5 * spec.lapse))
     return logp.reshape(len(data), spec.subqueries, M).sum(axis=1)
+
+
+def _exp_clipped(x: Array) -> Array:
+    """exp(clip(x, −350, 350)) in x's own buffer."""
+    np.clip(x, -_CLIP, _CLIP, out=x)
+    return np.exp(x, out=x)
 
 
 def _log_lik_two_modes_weak(theta: Array, data: AnswerData) -> Array:

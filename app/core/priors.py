@@ -22,7 +22,7 @@ from typing import Protocol
 
 import numpy as np
 
-from app.core.model import Array, ModelSpec, pack, unpack
+from app.core.model import Array, ModelSpec, pack
 
 # |b_j| ≤ 3 lets one mode be chosen with probability up to σ(3) ≈ 0.95 where α·φ = 0 (the
 # paper's H3 user, in one mode 80% of the time, needs b ≈ log 4 ≈ 1.4 or more).
@@ -50,12 +50,28 @@ def in_support(
 ) -> Array:
     """Boolean (M,) for theta (M, P): norms within ``bound``, the label-switching order holds,
     and (with ``spec.mode_bias``) every |b_j| ≤ ``bias_bound``."""
-    w, alpha = unpack(theta, spec.modes, spec.features)
-    ok = np.all(np.linalg.norm(w, axis=-1) <= bound, axis=-1)
-    if spec.modes > 1:
-        ok &= np.all(np.linalg.norm(alpha, axis=-1) <= bound, axis=-1)
-        first = np.concatenate([alpha[:, :, 0], np.zeros((theta.shape[0], 1))], axis=1)
-        ok &= np.all(np.diff(first, axis=1) < 0, axis=1)
+    # Every ‖w_j‖ and ‖α_j‖ as np.linalg.norm computes it (the square root of the squares
+    # summed along the row: for d < 8 numpy adds them in order, which the columns repeat
+    # here without its slow short-row reduction), then α_1[0] > … > α_{k−1}[0] > 0.
+    k, d = spec.modes, spec.features
+    theta = np.asarray(theta)
+    x = theta[:, : (2 * k - 1) * d]
+    squares = (x * x).reshape(theta.shape[0], 2 * k - 1, d)
+    if d < 8:
+        total = squares[:, :, 0].copy()
+        for j in range(1, d):
+            total += squares[:, :, j]
+    else:
+        total = np.add.reduce(squares, axis=-1)
+    norms = np.sqrt(total)
+    ok = norms[:, 0] <= bound
+    for j in range(1, 2 * k - 1):
+        ok &= norms[:, j] <= bound
+    if k > 1:
+        first = theta[:, k * d : (2 * k - 1) * d : d]
+        ok &= first[:, k - 2] > 0
+        for j in range(k - 2):
+            ok &= first[:, j + 1] < first[:, j]
     if spec.mode_bias:
         b = np.asarray(theta)[:, (2 * spec.modes - 1) * spec.features :]
         ok &= np.all(np.abs(b) <= bias_bound, axis=1)
