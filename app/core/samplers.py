@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import gammaln, logsumexp
+from scipy.special import gammaln
 
 from app.core.convergence import (
     Diagnostics,
@@ -28,6 +28,7 @@ from app.core.convergence import (
     weight_ess,
 )
 from app.core.likelihood import AnswerData, log_likelihood, log_likelihood_per_query
+from app.core.logsumexp import logsumexp as fast_logsumexp
 from app.core.model import Array, ModelSpec
 from app.core.priors import BoundedUniformPrior, GaussianPrior, Prior
 from app.core.proposals import random_walk
@@ -238,7 +239,7 @@ def importance_log_evidence(
     ok = np.isfinite(log_prior)
     log_w = np.full(draws, -np.inf)
     log_w[ok] = log_prior[ok] + log_likelihood(theta[ok], data) - log_q[ok]
-    log_z = float(logsumexp(log_w) - math.log(draws))
+    log_z = float(fast_logsumexp(log_w) - math.log(draws))
     w = np.exp(log_w - log_w.max())
     return log_z, float(w.std() / w.mean() / math.sqrt(draws))
 
@@ -353,7 +354,7 @@ class SequentialMonteCarlo:
         """
         if self.log_z is None:
             return None
-        return float(logsumexp(self.log_z) - np.log(self.pops))
+        return float(fast_logsumexp(self.log_z) - np.log(self.pops))
 
     @property
     def population_log_evidence(self) -> Array | None:
@@ -441,7 +442,7 @@ class SequentialMonteCarlo:
             return
         lw = self.log_w.reshape(self.pops, -1)
         inc = increment.reshape(self.pops, -1)
-        self.log_z = self.log_z + logsumexp(lw + inc, axis=1) - logsumexp(lw, axis=1)
+        self.log_z = self.log_z + fast_logsumexp(lw + inc, axis=1) - fast_logsumexp(lw, axis=1)
 
     def _next_temperature(self, ll_new: Array, lam: float) -> float:
         """Largest λ' ≤ 1 keeping every population's ESS ≥ threshold (bisection)."""

@@ -2,10 +2,15 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import array_shapes, arrays
+from scipy.special import logsumexp as scipy_logsumexp
 
+from app.core import logsumexp as logsumexp_module
 from app.core.convergence import effective_sample_size, rhat, split_rhat, weight_ess
 from app.core.likelihood import AnswerData, log_likelihood
-from app.core.model import ModelSpec, pack
+from app.core.model import ModelSpec, pack, unpack
 from app.core.priors import BoundedUniformPrior, GaussianPrior, in_support
 from app.core.proposals import random_walk
 from app.core.samplers import MetropolisHastings, SequentialMonteCarlo, _min_ess, unique_rows
@@ -337,3 +342,43 @@ def test_smc_from_state_takes_no_prior_draw_and_keeps_its_options(problem):
     assert np.array_equal(again.particles, smc.particles)
     with pytest.raises(TypeError):
         SequentialMonteCarlo.from_state(prior, smc.get_state(), steps=3)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    arrays(
+        np.float64,
+        array_shapes(min_dims=1, max_dims=2, min_side=1, max_side=40),
+        elements=st.one_of(
+            st.floats(-800, 800), st.sampled_from([-np.inf, np.inf, np.nan, 0.0, -0.0, 1.5])
+        ),
+    ),
+    st.sampled_from([None, 0, -1]),
+)
+def test_logsumexp_is_scipys_bit_for_bit(a, axis):
+    """The evidence's logsumexp gives scipy's numbers on any real array (ties, ±inf, NaN)."""
+    assert logsumexp_module.EXACT
+    with np.errstate(all="ignore"):
+        mine = np.asarray(logsumexp_module._replica(a, axis=axis))
+        theirs = np.asarray(scipy_logsumexp(a, axis=axis))
+    assert mine.shape == theirs.shape and mine.tobytes() == theirs.tobytes()
+
+
+@pytest.mark.parametrize("d", [1, 2, 5, 7, 8, 11])
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_in_support_is_the_norm_and_order_definition(k, d):
+    """in_support's column sums give np.linalg.norm's decisions exactly, on the sphere too."""
+    rng = np.random.default_rng(10 * k + d)
+    spec = ModelSpec.create(k, d, 2)
+    theta = 0.45 * rng.standard_normal((20_000, spec.n_params))
+    theta[:500] = np.round(theta[:500], 1)
+    theta[500:600] /= np.linalg.norm(theta[500:600, :d], axis=1, keepdims=True)
+    theta[600, 0], theta[601, -1], theta[602] = np.inf, np.nan, -0.0
+    w, alpha = unpack(theta, k, d)
+    for bound in (1.0, 0.7):
+        expected = np.all(np.linalg.norm(w, axis=-1) <= bound, axis=-1)
+        if k > 1:
+            expected &= np.all(np.linalg.norm(alpha, axis=-1) <= bound, axis=-1)
+            first = np.concatenate([alpha[:, :, 0], np.zeros((len(theta), 1))], axis=1)
+            expected &= np.all(np.diff(first, axis=1) < 0, axis=1)
+        assert np.array_equal(in_support(theta, spec, bound), expected)
