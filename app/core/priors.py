@@ -22,6 +22,7 @@ from typing import Protocol
 
 import numpy as np
 
+from app.core import support
 from app.core.model import Array, ModelSpec, pack
 
 # |b_j| ≤ 3 lets one mode be chosen with probability up to σ(3) ≈ 0.95 where α·φ = 0 (the
@@ -50,28 +51,18 @@ def in_support(
 ) -> Array:
     """Boolean (M,) for theta (M, P): norms within ``bound``, the label-switching order holds,
     and (with ``spec.mode_bias``) every |b_j| ≤ ``bias_bound``."""
-    # Every ‖w_j‖ and ‖α_j‖ as np.linalg.norm computes it (the square root of the squares
-    # summed along the row: for d < 8 numpy adds them in order, which the columns repeat
-    # here without its slow short-row reduction), then α_1[0] > … > α_{k−1}[0] > 0.
     k, d = spec.modes, spec.features
     theta = np.asarray(theta)
-    x = theta[:, : (2 * k - 1) * d]
-    squares = (x * x).reshape(theta.shape[0], 2 * k - 1, d)
-    if d < 8:
-        total = squares[:, :, 0].copy()
-        for j in range(1, d):
-            total += squares[:, :, j]
-    else:
-        total = np.add.reduce(squares, axis=-1)
-    norms = np.sqrt(total)
-    ok = norms[:, 0] <= bound
-    for j in range(1, 2 * k - 1):
-        ok &= norms[:, j] <= bound
+    if d <= support.MAX_FEATURES and theta.dtype == np.float64 and theta.ndim == 2:
+        return support.in_support(theta, k, d, bound, spec.n_bias, bias_bound)
+    # ‖w_j‖, ‖α_j‖ by np.linalg.norm (as the compiled form does for d ≤ 7), then the order
+    ok = np.all(np.linalg.norm(theta[:, : (2 * k - 1) * d].reshape(-1, 2 * k - 1, d), axis=-1)
+                <= bound, axis=-1)  # fmt: skip
     if k > 1:
-        first = theta[:, k * d : (2 * k - 1) * d : d]
-        ok &= first[:, k - 2] > 0
-        for j in range(k - 2):
-            ok &= first[:, j + 1] < first[:, j]
+        first = np.concatenate(
+            [theta[:, k * d : (2 * k - 1) * d : d], np.zeros((theta.shape[0], 1))], axis=1
+        )
+        ok &= np.all(np.diff(first, axis=1) < 0, axis=1)
     if spec.mode_bias:
         b = np.asarray(theta)[:, (2 * spec.modes - 1) * spec.features :]
         ok &= np.all(np.abs(b) <= bias_bound, axis=1)

@@ -572,11 +572,22 @@ def _min_ess(log_weights: Array) -> float:
 
 
 def unique_rows(x: Array) -> int:
-    """The number of distinct rows of a float array (M, P): ``np.unique(x, axis=0)``'s, with
-    −0.0 and 0.0 the same, by sorting the rows' bytes."""
-    rows = np.ascontiguousarray(x + 0.0)  # + 0.0: −0.0 → 0.0, as np.unique compares them
-    keys = np.sort(rows.view(np.dtype((np.void, rows.dtype.itemsize * rows.shape[1]))).ravel())
-    return int(1 + np.count_nonzero(keys[1:] != keys[:-1])) if keys.size else 0
+    """The number of distinct rows of a float array (M, P): ``np.unique(x, axis=0)``'s count.
+
+    Rows sorted by their first column: when every run of equal first entries holds one row
+    (copies of it), the count is the runs'; otherwise (or with non-finite entries) it is
+    ``np.unique``'s own.
+    """
+    if x.shape[0] < 2:
+        return int(x.shape[0])
+    if x.shape[1] == 0 or not np.all(np.isfinite(x)):
+        return int(np.unique(x, axis=0).shape[0])
+    rows = x[np.argsort(x[:, 0])]
+    same_first = rows[1:, 0] == rows[:-1, 0]
+    same_row = np.all(rows[1:] == rows[:-1], axis=1)
+    if np.array_equal(same_first, same_row):
+        return int(1 + np.count_nonzero(~same_first))
+    return int(np.unique(x, axis=0).shape[0])
 
 
 def jump_kinds(spec: ModelSpec) -> list[tuple[int, int, bool]]:

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import io
 import math
+import re
+import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 
@@ -100,10 +102,36 @@ def _field(row: object, name: str) -> object:
 
 def decode_state(row: SnapshotRow | PosteriorSnapshot) -> dict:
     """The ``SequentialMonteCarlo.get_state()`` dict stored in a snapshot."""
-    with np.load(io.BytesIO(row.state_arrays), allow_pickle=False) as arrays:
-        out = {name: arrays[name].copy() for name in ("particles", "log_w", "loglik")}
-        out["log_z"] = arrays["log_z"].copy() if "log_z" in arrays.files else None
+    arrays = _read_npz(row.state_arrays)
+    out = {name: arrays[name] for name in ("particles", "log_w", "loglik")}
+    out["log_z"] = arrays.get("log_z")
     return {**out, **row.state}
+
+
+# The header np.save writes for a C-ordered little-endian float64 array (format 1.0).
+_NPY_HEADER = re.compile(
+    rb"\{'descr': '<f8', 'fortran_order': False, 'shape': \(((?:\d+, ?)*\d*)\), \} *\n"
+)
+
+
+def _read_npz(blob: bytes) -> dict[str, np.ndarray]:
+    """The arrays of an ``np.savez`` archive, as ``np.load`` reads them (copies), without its
+    per-array header parsing for the float64 arrays the sampler stores (others: np.load's)."""
+    out = {}
+    with zipfile.ZipFile(io.BytesIO(blob)) as archive:
+        for info in archive.infolist():
+            raw = archive.read(info)  # CRC-checked
+            name = info.filename.removesuffix(".npy")
+            match = None
+            if raw[:8] == b"\x93NUMPY\x01\x00":
+                size = 10 + int.from_bytes(raw[8:10], "little")
+                match = _NPY_HEADER.fullmatch(raw[10:size])
+            if match is None:
+                out[name] = np.lib.format.read_array(io.BytesIO(raw), allow_pickle=False)
+                continue
+            shape = tuple(int(n) for n in match.group(1).split(b",") if n.strip())
+            out[name] = np.frombuffer(raw, dtype="<f8", offset=size).reshape(shape).copy()
+    return out
 
 
 def samples_of(row: SnapshotRow | PosteriorSnapshot | Mapping) -> tuple[np.ndarray, np.ndarray]:
