@@ -426,8 +426,9 @@ class SequentialMonteCarlo:
         lam = 0.0
         while lam < 1.0:
             nxt = self._next_temperature(ll_new, lam)
-            self._add_evidence((nxt - lam) * ll_new)
-            self.log_w += (nxt - lam) * ll_new
+            increment = (nxt - lam) * ll_new
+            self._add_evidence(increment)
+            self.log_w += increment
             lam = nxt
             self._stats["stages"] += 1
             if lam < 1.0 or self._min_population_ess() < self.threshold * self.M / self.pops:
@@ -491,9 +492,10 @@ class SequentialMonteCarlo:
             accept, ll_new = self._metropolis(prop, data, lam, ll_new, log_prior)
             not_moved &= ~accept
             steps += 1
-            acc_total += int(accept.sum())
-            self._adapt_scale(accept.mean())
-            if steps >= self.min_moves and not_moved.mean() < 0.1:
+            accepted = int(np.count_nonzero(accept))
+            acc_total += accepted
+            self._adapt_scale(accepted / self.M)  # accept.mean(), the same number
+            if steps >= self.min_moves and np.count_nonzero(not_moved) / self.M < 0.1:
                 break
         self._stats["accepted"] += acc_total
         self._stats["proposed"] += steps * self.M
@@ -535,14 +537,15 @@ class SequentialMonteCarlo:
         cur = log_prior + self.loglik + lam * ll_new
         new_lp = lp_prop + ll_old_p + lam * ll_new_p
         accept = np.log(self.rng.random(self.M)) < new_lp - cur
-        self.particles[accept] = prop[accept]
-        log_prior[accept], self.loglik[accept] = lp_prop[accept], ll_old_p[accept]
+        np.copyto(self.particles, prop, where=accept[:, None])
+        np.copyto(log_prior, lp_prop, where=accept)
+        np.copyto(self.loglik, ll_old_p, where=accept)
         return accept, np.where(accept, ll_new_p, ll_new)
 
     def _adapt_scale(self, rate: float) -> None:
         # Keep the random-walk acceptance in a useful band (about 0.2-0.4).
         self.scale *= float(np.exp(0.5 * (rate - 0.3)))
-        self.scale = float(np.clip(self.scale, 0.02, 3.0))
+        self.scale = min(max(self.scale, 0.02), 3.0)  # np.clip's value
 
     def _population_rhat(self, weights: Array) -> float:
         size = self.M // self.pops
