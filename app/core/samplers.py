@@ -12,6 +12,7 @@ Two samplers share one interface, ``update(data) -> Posterior``:
 
 from __future__ import annotations
 
+import functools
 import inspect
 import math
 import time
@@ -331,13 +332,8 @@ class SequentialMonteCarlo:
         """
         rng = np.random.default_rng()
         rng.bit_generator.state = state["rng"]
-        defaults = {
-            name: p.default
-            for name, p in inspect.signature(cls.__init__).parameters.items()
-            if name not in ("self", "prior", "n_particles", "rng")
-        }
         smc = cls.__new__(cls)  # no prior draw: every array comes from the state
-        smc._configure(prior, len(state["particles"]), rng=rng, **{**defaults, **options})
+        smc._configure(prior, len(state["particles"]), rng=rng, **{**_options(cls), **options})
         smc.particles = np.array(state["particles"], dtype=float)
         smc.log_w = np.array(state["log_w"], dtype=float)
         smc.loglik = np.array(state["loglik"], dtype=float)
@@ -555,6 +551,17 @@ class SequentialMonteCarlo:
             idx = _systematic_indices(w / w.sum(), _rhat_uniform(p), size)
             draws[p] = self.particles[p * size : (p + 1) * size][idx]
         return float(np.max(rhat(draws)))
+
+
+@functools.cache
+def _options(cls: type) -> dict:
+    """The options of ``cls.__init__`` and their defaults (all but the prior, the particle
+    count and the generator), for :meth:`SequentialMonteCarlo.from_state`."""
+    return {
+        name: p.default
+        for name, p in inspect.signature(cls.__init__).parameters.items()
+        if name not in ("self", "prior", "n_particles", "rng")
+    }
 
 
 _RHAT_UNIFORMS: dict[int, float] = {}
