@@ -15,11 +15,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.driving.warm import warm_up  # noqa: E402
+from app.study.learning import posterior  # noqa: E402
 
 
 def main() -> None:
     """Call every compiled entry point once (``app.driving.warm.warm_up``)."""
     print(f"numba functions ready in {warm_up():.1f} s")
+    posterior.warm_up()  # and the SMC update's (app.core.proposals, app.core.support)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 
 | layer | may import (of this project) | may not import |
 |---|---|---|
-| `app/core` | itself | anything but NumPy, SciPy and the standard library |
+| `app/core` | itself | anything but NumPy, SciPy, the standard library (`CORE_COMPILED`: numba) |
 | `app/driving` | itself | anything but NumPy, SciPy and the standard library |
 | `app/study` | itself, `app.core`, `app.driving` | `app.web`, FastAPI, Starlette |
 | `app/study/learning` | as `app/study` | `app.study.session`, `app.study.research` |
@@ -31,6 +31,9 @@ NUMERICAL = {"numpy", "scipy", "app"} | set(sys.stdlib_module_names)
 # The driving world may also compile its rollout (numba) and pin BLAS threads around the
 # planner's lockstep loop (threadpoolctl): numerical, no web framework or database either way.
 COMPILED = NUMERICAL | {"numba", "threadpoolctl"}
+# The SMC update's compiled kernels (issue 31), equal bit for bit to their numpy forms: the
+# only modules of app/core that may import numba.
+CORE_COMPILED = {"app/core/proposals.py", "app/core/support.py"}
 STUDY = ("app.study", "app.core", "app.driving")
 LAYERS = {
     # layer: (own and lower packages it may import, packages of those it may not, third-party rule)
@@ -91,6 +94,8 @@ def _violations(layer: str) -> list[str]:
             if top == "app":
                 ok = name == "app" or _within(name, allowed_app)
                 ok = ok and not _within(name, forbidden)
+            elif rule == "numerical" and str(path.relative_to(ROOT)) in CORE_COMPILED:
+                ok = top in COMPILED
             elif rule == "numerical":
                 ok = top in NUMERICAL
             elif rule == "compiled":

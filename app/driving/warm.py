@@ -17,7 +17,6 @@ import time
 
 import numpy as np
 
-from app.core import proposals, support
 from app.driving.compiled.batch import BatchObjective
 from app.driving.compiled.contacts import contacts
 from app.driving.compiled.objective import GRADIENTS, objective_and_gradient
@@ -53,6 +52,4 @@ def warm_up() -> float:
         objective_and_gradient(np.zeros(2 * 5), ego, env.state, plan, W[0], 0.0, 50.0,
                                gradient=gradient)  # fmt: skip
     contacts(ego_states[0], env_states[0])  # every clip's collision flags and gap
-    proposals.warm_up()  # the SMC update's compiled kernels (issue 31)
-    support.warm_up()
     return time.perf_counter() - t0

@@ -1,5 +1,10 @@
 """Samplers against an importance-sampling reference (10^6 prior draws) on a small problem."""
 
+import json
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -382,3 +387,33 @@ def test_in_support_is_the_norm_and_order_definition(k, d):
             first = np.concatenate([alpha[:, :, 0], np.zeros((len(theta), 1))], axis=1)
             expected &= np.all(np.diff(first, axis=1) < 0, axis=1)
         assert np.array_equal(in_support(theta, spec, bound), expected)
+
+
+WARM_CHECK = """
+import json
+import numpy as np
+from app.core import proposals, support
+from app.core.likelihood import AnswerData
+from app.core.model import ModelSpec
+from app.core.priors import BoundedUniformPrior
+from app.core.samplers import SequentialMonteCarlo
+from app.study.learning import posterior
+kernels = {"random_walk": proposals._random_walk, "in_support": support._in_support}
+posterior.warm_up()
+warm = {name: len(k.signatures) for name, k in kernels.items()}
+spec = ModelSpec.create(2, 5, 2)
+rng = np.random.default_rng(0)
+data = AnswerData(spec).append(rng.standard_normal((3, 7, 5)), rng.integers(2, size=(3, 2)))
+SequentialMonteCarlo(BoundedUniformPrior(spec), n_particles=200, rng=rng).update(data)
+print(json.dumps({"warm": warm, "after": {n: len(k.signatures) for n, k in kernels.items()}}))
+"""
+
+
+def test_the_warm_up_compiles_what_an_update_calls():
+    """In a fresh process, posterior.warm_up loads both compiled kernels on the argument types
+    an update passes them: the update compiles nothing more."""
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, "-c", WARM_CHECK], cwd=root, capture_output=True,
+                         text=True, check=True, timeout=600)  # fmt: skip
+    found = json.loads(out.stdout.strip().splitlines()[-1])
+    assert found["warm"] == found["after"] == {"random_walk": 1, "in_support": 1}

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.core import proposals, support
 from app.core.likelihood import AnswerData
 from app.core.model import ModelSpec, unpack
 from app.core.priors import PAPER_BOUND, BoundedUniformPrior, GaussianPrior, Prior
@@ -128,3 +129,10 @@ def mean_reward_weights(spec: ModelSpec, row: snapshots.SnapshotRow) -> np.ndarr
     them when the posterior holds several namings."""
     w, _ = unpack(snapshots.named(row, spec).mean()[None], spec.modes, spec.features)
     return w[0]
+
+
+def warm_up() -> None:
+    """Load (or compile) the SMC update's compiled kernels (``app.core.proposals``,
+    ``app.core.support``), so that no participant's first update pays numba's compile."""
+    proposals.warm_up()
+    support.warm_up()

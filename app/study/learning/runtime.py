@@ -237,6 +237,7 @@ class LearningRuntime:
         (``app.driving.warm``: clips and rating items, issue 27 item 2)."""
         if not self._driving_warm:
             warm_driving()
+            post.warm_up()  # the SMC update's compiled kernels (issue 31)
             self._driving_warm = True
         if self._planner is not None:
             self._planner.broadcast(_warm_planner, config)
