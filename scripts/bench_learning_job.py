@@ -4,7 +4,9 @@ Creates a study (M = 1000, information gain with the default screening, the defa
 10 000-query database, ``--queries`` queries), then walks ``--participants`` participants
 through it with the in-process app (TestClient, ``RDYN_LEARNING_WORKERS=0`` so the job runs in
 the request's thread and its thread CPU can be read), and reports the median thread CPU of
-``steps.compute_update`` (the whole job), of the SMC update and of the query selection.
+``steps.compute_update`` (the whole job), of the SMC update, of the query selection and of the
+job outside the selection (the update, the snapshot's encoding and decoding, the evidence after
+the last query).
 
 This is the work a learning process does per query-ending answer; ``make bench-load`` runs
 it ~7 times per second at the peak of 200 participants answering every 12-18 s.
@@ -57,6 +59,32 @@ def timed(owner: Any, name: str, key: str, into: dict[str, list[float]]) -> None
     setattr(owner, name, wrapper)
 
 
+def timed_outside(owner: Any, name: str, inner: Any, inner_name: str, key: str,  # noqa: ANN401
+                  into: dict[str, list[float]]) -> None:  # fmt: skip
+    """Wrap ``owner.name`` to record its thread CPU seconds less those of the calls to
+    ``inner.inner_name`` it makes, under ``key`` (the job outside the query selection)."""
+    fn: Callable[..., Any] = getattr(owner, name)
+    inner_fn: Callable[..., Any] = getattr(inner, inner_name)
+    spent = [0.0]
+
+    def inner_wrapper(*args: Any, **kwargs: Any) -> Any:  # noqa: ANN401
+        c0 = time.thread_time()
+        try:
+            return inner_fn(*args, **kwargs)
+        finally:
+            spent[0] += time.thread_time() - c0
+
+    def wrapper(*args: Any, **kwargs: Any) -> Any:  # noqa: ANN401
+        spent[0], c0 = 0.0, time.thread_time()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            into[key].append(time.thread_time() - c0 - spent[0])
+
+    setattr(inner, inner_name, inner_wrapper)
+    setattr(owner, name, wrapper)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--participants", type=int, default=10)
@@ -68,6 +96,8 @@ def main(argv: list[str] | None = None) -> int:
     timed(steps, "compute_update", "whole job (update + selection)", cpu)
     timed(post, "advance", "SMC update", cpu)
     timed(runtime.LearningRuntime, "select", "query selection", cpu)
+    timed_outside(steps, "compute_update", runtime.LearningRuntime, "select",
+                  "job outside the selection", cpu)  # fmt: skip
     with tempfile.TemporaryDirectory(prefix="rdyn-job-") as tmp:
         url = f"sqlite:///{tmp}/bench.sqlite3"
         config = {
