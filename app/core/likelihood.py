@@ -110,7 +110,8 @@ def log_likelihood_per_query(theta: Array, data: AnswerData) -> Array:
     spec = data.spec
     if len(data) == 0:
         return np.zeros((0, theta.shape[0]))
-    kernel = _kernel(spec.G.tobytes(), spec.G.shape, spec.modes, spec.weak)
+    G = np.asarray(spec.G, dtype=float)
+    kernel = _kernel(G.tobytes(), G.shape, spec.modes, spec.weak)
     if kernel is not None:
         return kernel(theta, data)
     w, alpha = unpack(theta, spec.modes, spec.features)
