@@ -31,7 +31,8 @@ NUMERICAL = {"numpy", "scipy", "app"} | set(sys.stdlib_module_names)
 # The driving world may also compile its rollout (numba) and pin BLAS threads around the
 # planner's lockstep loop (threadpoolctl): numerical, no web framework or database either way.
 COMPILED = NUMERICAL | {"numba", "threadpoolctl"}
-# The core may compile its selection kernel's pair path (numba; issue 31).
+# The core may compile its selection kernel's pair path and the SMC update's proposals and
+# support check (numba; issue 31).
 NUMERICAL_COMPILED = NUMERICAL | {"numba"}
 STUDY = ("app.study", "app.core", "app.driving")
 LAYERS = {

@@ -22,7 +22,8 @@ from typing import Protocol
 
 import numpy as np
 
-from app.core.model import Array, ModelSpec, pack, unpack
+from app.core import support
+from app.core.model import Array, ModelSpec, pack
 
 # |b_j| ≤ 3 lets one mode be chosen with probability up to σ(3) ≈ 0.95 where α·φ = 0 (the
 # paper's H3 user, in one mode 80% of the time, needs b ≈ log 4 ≈ 1.4 or more).
@@ -50,11 +51,17 @@ def in_support(
 ) -> Array:
     """Boolean (M,) for theta (M, P): norms within ``bound``, the label-switching order holds,
     and (with ``spec.mode_bias``) every |b_j| ≤ ``bias_bound``."""
-    w, alpha = unpack(theta, spec.modes, spec.features)
-    ok = np.all(np.linalg.norm(w, axis=-1) <= bound, axis=-1)
-    if spec.modes > 1:
-        ok &= np.all(np.linalg.norm(alpha, axis=-1) <= bound, axis=-1)
-        first = np.concatenate([alpha[:, :, 0], np.zeros((theta.shape[0], 1))], axis=1)
+    k, d = spec.modes, spec.features
+    theta = np.asarray(theta)
+    if d <= support.MAX_FEATURES and theta.dtype == np.float64 and theta.ndim == 2:
+        return support.in_support(theta, k, d, bound, spec.n_bias, bias_bound)
+    # ‖w_j‖, ‖α_j‖ by np.linalg.norm (as the compiled form does for d ≤ 7), then the order
+    ok = np.all(np.linalg.norm(theta[:, : (2 * k - 1) * d].reshape(-1, 2 * k - 1, d), axis=-1)
+                <= bound, axis=-1)  # fmt: skip
+    if k > 1:
+        first = np.concatenate(
+            [theta[:, k * d : (2 * k - 1) * d : d], np.zeros((theta.shape[0], 1))], axis=1
+        )
         ok &= np.all(np.diff(first, axis=1) < 0, axis=1)
     if spec.mode_bias:
         b = np.asarray(theta)[:, (2 * spec.modes - 1) * spec.features :]

@@ -1,13 +1,24 @@
 """Samplers against an importance-sampling reference (10^6 prior draws) on a small problem."""
 
+import json
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import array_shapes, arrays
+from scipy.special import logsumexp as scipy_logsumexp
 
+from app.core import logsumexp as logsumexp_module
 from app.core.convergence import effective_sample_size, rhat, split_rhat, weight_ess
 from app.core.likelihood import AnswerData, log_likelihood
-from app.core.model import ModelSpec, pack
+from app.core.model import ModelSpec, pack, unpack
 from app.core.priors import BoundedUniformPrior, GaussianPrior, in_support
-from app.core.samplers import MetropolisHastings, SequentialMonteCarlo
+from app.core.proposals import random_walk
+from app.core.samplers import MetropolisHastings, SequentialMonteCarlo, _min_ess, unique_rows
 from app.core.users import SimulatedUser
 
 QUANTILES = (0.1, 0.5, 0.9)
@@ -284,3 +295,125 @@ def test_smc_with_a_wide_bound_matches_importance_sampling_reference():
     np.testing.assert_array_less(np.abs(post.mean() - ref_mean), tol)
     norms = np.linalg.norm(post.resampled(np.random.default_rng(0))[:, :2], axis=1)
     assert np.median(norms) > 1.5  # far outside what B = 1 allows
+
+
+@pytest.mark.parametrize("P", range(1, 41))
+def test_random_walk_proposals_equal_the_einsum_bit_for_bit(P):
+    """The compiled proposals are the numpy form's numbers exactly, for every parameter count
+    (so stored sessions replay identically): the einsum's own summation order."""
+    rng = np.random.default_rng(P)
+    for pops, size in ((4, 250), (1, 7), (3, 1)):
+        chol = rng.standard_normal((pops, P, P))
+        z = rng.standard_normal((pops, size, P))
+        particles, scale = rng.standard_normal((pops * size, P)), float(rng.random())
+        expected = particles + scale * np.einsum("pij,psj->psi", chol, z).reshape(-1, P)
+        assert np.array_equal(random_walk(particles, chol, z, scale), expected)
+
+
+def test_random_walk_refuses_mismatched_shapes():
+    with pytest.raises(ValueError, match="random_walk needs"):
+        random_walk(np.zeros((5, 3)), np.zeros((2, 3, 3)), np.zeros((2, 2, 3)), 1.0)
+
+
+def test_population_ess_and_unique_rows_equal_their_reference_forms():
+    """The bisection's one-pass ESS is weight_ess row by row; unique_rows is np.unique's count
+    (−0.0 and 0.0 the same row)."""
+    rng = np.random.default_rng(3)
+    for pops, size in ((4, 250), (1, 1000), (5, 3)):
+        lw = rng.standard_normal((pops, size)) * rng.uniform(0.1, 30.0)
+        assert _min_ess(lw) == min(weight_ess(row) for row in lw)
+    x = rng.standard_normal((50, 4))[rng.integers(50, size=300)]
+    x[:3, 0], x[3:5] = 0.0, x[5:7]
+    x[1, 0] = -0.0
+    assert unique_rows(x) == np.unique(x, axis=0).shape[0]
+    assert unique_rows(np.zeros((0, 4))) == 0
+
+
+def test_smc_from_state_takes_no_prior_draw_and_keeps_its_options(problem):
+    """from_state rebuilds the sampler without drawing from the prior (a prior whose sampler
+    fails still loads) with the given options, and refuses unknown ones."""
+    data, prior = problem["data"], problem["prior"]
+    smc = SequentialMonteCarlo(prior, n_particles=200, populations=2, rng=np.random.default_rng(1))
+    smc.update(data.subset(slice(0, 3)))
+
+    class NoDraws(BoundedUniformPrior):
+        def sample(self, rng, size):
+            raise AssertionError("from_state drew from the prior")
+
+    again = SequentialMonteCarlo.from_state(
+        NoDraws(prior.spec), smc.get_state(), populations=2, max_moves=5
+    )
+    assert (again.pops, again.max_moves, again.min_moves) == (2, 5, 2)
+    assert np.array_equal(again.particles, smc.particles)
+    with pytest.raises(TypeError):
+        SequentialMonteCarlo.from_state(prior, smc.get_state(), steps=3)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    arrays(
+        np.float64,
+        array_shapes(min_dims=1, max_dims=2, min_side=1, max_side=40),
+        elements=st.one_of(
+            st.floats(-800, 800), st.sampled_from([-np.inf, np.inf, np.nan, 0.0, -0.0, 1.5])
+        ),
+    ),
+    st.sampled_from([None, 0, -1]),
+)
+def test_logsumexp_is_scipys_bit_for_bit(a, axis):
+    """The evidence's logsumexp gives scipy's numbers on any real array (ties, ±inf, NaN)."""
+    assert logsumexp_module.EXACT
+    with np.errstate(all="ignore"):
+        mine = np.asarray(logsumexp_module._replica(a, axis=axis))
+        theirs = np.asarray(scipy_logsumexp(a, axis=axis))
+    assert mine.shape == theirs.shape and mine.tobytes() == theirs.tobytes()
+
+
+@pytest.mark.parametrize("d", [1, 2, 5, 7, 8, 11])
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_in_support_is_the_norm_and_order_definition(k, d):
+    """in_support's column sums give np.linalg.norm's decisions exactly, on the sphere too."""
+    rng = np.random.default_rng(10 * k + d)
+    spec = ModelSpec.create(k, d, 2)
+    theta = 0.45 * rng.standard_normal((20_000, spec.n_params))
+    theta[:500] = np.round(theta[:500], 1)
+    theta[500:600] /= np.linalg.norm(theta[500:600, :d], axis=1, keepdims=True)
+    theta[600, 0], theta[601, -1], theta[602] = np.inf, np.nan, -0.0
+    w, alpha = unpack(theta, k, d)
+    for bound in (1.0, 0.7):
+        expected = np.all(np.linalg.norm(w, axis=-1) <= bound, axis=-1)
+        if k > 1:
+            expected &= np.all(np.linalg.norm(alpha, axis=-1) <= bound, axis=-1)
+            first = np.concatenate([alpha[:, :, 0], np.zeros((len(theta), 1))], axis=1)
+            expected &= np.all(np.diff(first, axis=1) < 0, axis=1)
+        assert np.array_equal(in_support(theta, spec, bound), expected)
+
+
+WARM_CHECK = """
+import json
+import numpy as np
+from app.core import proposals, support
+from app.core.likelihood import AnswerData
+from app.core.model import ModelSpec
+from app.core.priors import BoundedUniformPrior
+from app.core.samplers import SequentialMonteCarlo
+from app.study.learning import posterior
+kernels = {"random_walk": proposals._random_walk, "in_support": support._in_support}
+posterior.warm_up()
+warm = {name: len(k.signatures) for name, k in kernels.items()}
+spec = ModelSpec.create(2, 5, 2)
+rng = np.random.default_rng(0)
+data = AnswerData(spec).append(rng.standard_normal((3, 7, 5)), rng.integers(2, size=(3, 2)))
+SequentialMonteCarlo(BoundedUniformPrior(spec), n_particles=200, rng=rng).update(data)
+print(json.dumps({"warm": warm, "after": {n: len(k.signatures) for n, k in kernels.items()}}))
+"""
+
+
+def test_the_warm_up_compiles_what_an_update_calls():
+    """In a fresh process, posterior.warm_up loads both compiled kernels on the argument types
+    an update passes them: the update compiles nothing more."""
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, "-c", WARM_CHECK], cwd=root, capture_output=True,
+                         text=True, check=True, timeout=600)  # fmt: skip
+    found = json.loads(out.stdout.strip().splitlines()[-1])
+    assert found["warm"] == found["after"] == {"random_walk": 1, "in_support": 1}
