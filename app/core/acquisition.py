@@ -194,8 +194,7 @@ class QuerySelector:
         self.last_target = target
         screen = self.screen if isinstance(screen, str) else screen
         if screen is not None and screen.particles < M and screen.candidates < (~excluded).sum():
-            normalised = _normalised(weights, M)
-            return self._screened(theta, normalised, excluded, rng, exact, screen, target, groups)
+            return self._screened(theta, weights, excluded, rng, exact, screen, target, groups)
         scores = self._targeted_scores(theta, weights, target, rng, exact, groups=groups)
         scores[excluded] = np.nan
         return self._best(scores, rng)
@@ -296,7 +295,7 @@ class QuerySelector:
     def _screened(
         self,
         theta: Array,
-        weights: Array,
+        weights: Array | None,
         excluded: Array,
         rng: np.random.Generator,
         exact: bool,
@@ -304,7 +303,9 @@ class QuerySelector:
         target: str = "all",
         groups: Array | None = None,
     ) -> Selection:
-        picked = systematic_resample(weights, rng, screen.particles)
+        # The rescoring gets the weights as given (normalised once, in scores()): its scores
+        # are then those of a full selection bit for bit (the kernel sums in float64).
+        picked = systematic_resample(_normalised(weights, theta.shape[0]), rng, screen.particles)
         draws = theta[picked]
         # Each draw keeps the naming it has in the whole posterior (a naming holding less than
         # about 1/particles of the mass may get no draw: then the screening ranks by I(a; θ)
