@@ -1,6 +1,7 @@
 """`rdyn simulate` and `rdyn summarize` end to end (in-process, real files)."""
 
 import csv
+import importlib.util
 import json
 import os
 import shutil
@@ -569,3 +570,80 @@ def test_issue29_learning_script_runs_and_pools_its_runs(tmp_path):
     rows = {line.split(" | ")[0].lstrip("| "): line for line in summary[2:]}
     assert set(rows) == {"base", "optimised", "weak", "ceiling"}
     assert all(line.split(" | ")[1] == "2" for line in rows.values())  # two truths pooled
+
+
+def _script_module(name: str):  # noqa: ANN202
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_naming_calibration_counts_a_naming_as_the_truths_own_only_when_it_is():
+    """scripts/rating_weights_alignment.py's calibration: samples at the truth are named as the
+    truth, samples at the truth with its modes swapped are not; bands pool by certainty."""
+    from app.core.model import ModelSpec
+    from app.core.naming import relabel
+    from app.core.users import draw_ground_truth
+
+    script = _script_module("rating_weights_alignment")
+    spec = ModelSpec.create(2, 4, 2)
+    truth = draw_ground_truth(spec, np.random.default_rng(3))
+    weights = np.full(5, 0.2)
+    same = np.repeat(truth[None], 5, axis=0)
+    swapped = np.repeat(relabel(truth, spec, (1, 0))[None], 5, axis=0)
+    assert script.named_as_truth(same, weights, truth, spec)
+    assert not script.named_as_truth(swapped, weights, truth, spec)
+    bands = script.calibration(np.array([0.6, 0.95, 0.97, 1.0]), np.array([0.0, 1.0, 0.0, 1.0]))
+    assert [(b[0], b[1], b[3]) for b in bands] == [
+        ("[0.0, 0.7)", 1, 0.0),
+        ("[0.9, 0.99)", 2, 0.5),
+        ("[0.99, 1.0]", 1, 1.0),
+    ]
+    assert bands[1][2] == pytest.approx(0.96)
+
+
+def test_rating_weights_alignment_script_pools_runs(tmp_path):
+    """The script reads several runs' posterior.npz and prints the calibration table."""
+    outs = []
+    for seed in ("5", "6"):
+        out = tmp_path / f"run{seed}"
+        args = "simulate --truths 2 --queries 3 --samples 40 --database-size 200 --no-evidence"
+        assert main([*args.split(), "--seed", seed, "--out", str(out), "--quiet"]) == 0
+        outs.append(str(out / "posterior.npz"))
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "rating_weights_alignment.py"), *outs],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    )
+    assert "4 truths: mean naming certainty" in done.stdout
+    assert "| naming certainty | truths | mean certainty | named as the truth |" in done.stdout
+
+
+def test_prior_shape_eval_runs_rdyn_simulates_loop_and_its_priors_keep_the_support(tmp_path):
+    """scripts/prior_shape_eval.py: with the default prior a truth's last row is the one
+    ``rdyn simulate`` writes for it (the same database, truth and streams); every other prior
+    draws inside the support, in the label order, with a finite density there."""
+    from app.core.priors import in_support
+
+    script = _script_module("prior_shape_eval")
+    out = tmp_path / "sim"
+    args = "simulate --truths 2 --queries 2 --samples 40 --database-size 200 --no-evidence"
+    assert main([*args.split(), "--user", "noisy", "--seed", "3", "--out", str(out)]) == 0
+    cli_last = [r for r in read(out / "results.csv") if r["truth"] == "1" and r["iteration"] == "2"]
+    row = script._job(("uniform", 3, 1, "paper", 2, 200, 40))
+    for col in ("r_w1", "r_w2", "r_alpha1", "rn_alpha1", "naming_certainty", "query"):
+        assert float(row[col]) == pytest.approx(float(cli_last[0][col]), abs=1e-12)
+    rng = np.random.default_rng(0)
+    for name in script.PRIORS:
+        prior = script.make_prior(name)
+        draws = prior.sample(rng, 300)
+        assert draws.shape == (300, script.SPEC.n_params)
+        assert in_support(draws, script.SPEC, 5.0).all()
+        assert np.isfinite(prior.log_prob(draws)).all()
+    with pytest.raises(SystemExit, match="unknown prior"):
+        script.make_prior("flat")
