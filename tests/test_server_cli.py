@@ -77,7 +77,7 @@ def test_every_server_command_is_registered() -> None:
     commands = parser._subparsers._group_actions[0].choices
     assert {"db", "demo", "dry-run", "serve"} <= set(commands)
     args = parser.parse_args(["demo"])
-    assert (args.slug, args.queries, args.ratings, args.samples) == ("demo", 10, 3, 1000)
+    assert (args.slug, args.queries, args.ratings, args.samples) == ("demo", 10, 3, 2000)
     assert args.func is web_cli.run_demo
     up, down = parser.parse_args(["db", "upgrade"]), parser.parse_args(["db", "downgrade"])
     assert (up.direction, up.revision) == ("upgrade", "head")

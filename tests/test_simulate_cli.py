@@ -647,3 +647,23 @@ def test_prior_shape_eval_runs_rdyn_simulates_loop_and_its_priors_keep_the_suppo
         assert np.isfinite(prior.log_prob(draws)).all()
     with pytest.raises(SystemExit, match="unknown prior"):
         script.make_prior("flat")
+
+
+def test_samples_default_by_world_driving_as_a_new_studys(tmp_path):
+    """Without --samples the driving world runs M = 2000, a new study's default, and random
+    features 1000; config.json records the M used."""
+    from app.experiments.worlds import DEFAULT_SAMPLES
+    from app.study.config import StudyConfig
+
+    assert DEFAULT_SAMPLES["driving"] == StudyConfig().samples == 2000
+    db = tmp_path / "q.npz"
+    assert main(["build-queries", "--n", "120", "--seed", "4", "--out", str(db)]) == 0
+    base = ["simulate", "--queries", "1", "--truths", "1", "--no-evidence", "--quiet"]
+    for world, extra, samples in (
+        ("driving", ["--database", str(db)], 2000),
+        ("random", ["--database-size", "100"], 1000),
+    ):
+        out = tmp_path / world
+        assert main([*base, "--world", world, *extra, "--out", str(out)]) == 0
+        assert json.loads((out / "config.json").read_text())["samples"] == samples
+        assert {r["samples"] for r in read(out / "results.csv")} == {str(samples)}

@@ -79,7 +79,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=float,
         help="k=2: draw truths whose mean p(m=M1) over the database is this (Fig. 4)",
     )
-    p.add_argument("--samples", type=int, default=1000, help="posterior samples M")
+    p.add_argument(
+        "--samples",
+        type=int,
+        default=None,
+        help=f"posterior samples M (default: {worlds.DEFAULT_SAMPLES['driving']} in the driving "
+        f"world, as a new study's, {worlds.DEFAULT_SAMPLES['random']} in random features)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--threads",
@@ -362,6 +368,8 @@ def simulate(args: argparse.Namespace) -> int:
     if not (np.isfinite(args.scheduler_timeout) and args.scheduler_timeout > 0):
         raise SystemExit(f"--scheduler-timeout must be > 0 seconds, got {args.scheduler_timeout}")
     optimise = _parse_optimise(args)  # refused before the world is loaded
+    if args.samples is None:
+        args.samples = worlds.DEFAULT_SAMPLES[args.world]
     try:
         features, spec, info = worlds.load_world(args)
     except ValueError as exc:

@@ -12,6 +12,11 @@ import numpy as np
 from app.core.experiment import random_feature_database
 from app.core.model import Array, ModelSpec, transition_prior
 
+# `rdyn simulate`'s posterior samples M by world: the driving world's is a new study's
+# (StudyConfig.samples; M = 2000 learns α by +0.11 ± 0.05 over 1000 for noisy users on 60
+# truths, docs/experiments/session.md); in random features 2000 does not help.
+DEFAULT_SAMPLES = {"driving": 2000, "random": 1000}
+
 
 def load_world(args: argparse.Namespace) -> tuple[Array, ModelSpec, dict]:
     """The query database (N, 2**(s+1) − 1, d), the model spec and a description of the

@@ -194,8 +194,10 @@ class StudyConfig:
         "queries; the hierarchical queries N are the most",
     )  # fmt: skip
     samples: int = setting(
-        1000, kind="int", low=4, high=100_000, multiple_of=4, override=True, short="samples",
-        group="flow", label="Posterior samples M", help="posterior samples M (SMC populations)",
+        2000, kind="int", low=4, high=100_000, multiple_of=4, override=True, short="samples",
+        group="flow", label="Posterior samples M",
+        help="posterior samples M (SMC populations); 2000 learns α markedly better than 1000 "
+        "for noisy participants in the driving world (docs/experiments/session.md)",
     )  # fmt: skip
     # A rating item shows ŵ_j and its perturbation for each of its modes, and one random
     # vector: 2 r + 1 clips for r modes (the paper's five for k = 2); 0 = every mode.

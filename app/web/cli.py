@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     demo.add_argument("--name", default="Driving preferences (demo)")
     demo.add_argument("--queries", type=int, default=10, help="hierarchical queries N")
     demo.add_argument("--ratings", type=int, default=3, help="validation rating items")
-    demo.add_argument("--samples", type=int, default=1000, help="posterior samples M")
+    demo.add_argument("--samples", type=int, default=2000, help="posterior samples M")
     demo.add_argument("--acquisition", default="information", help="information, volume, random")
     demo.add_argument("--query-db", default=None, help="query database (.npz); built if missing")
     demo.add_argument("--redirect-url", default=None, help="completion URL; {code} is filled in")
