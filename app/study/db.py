@@ -17,6 +17,8 @@ from pathlib import Path
 from sqlalchemy import Engine, create_engine, event, func, make_url, select
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.study import faults
+
 # Per worker process. A request holds at most one pooled connection at a time (plus one lock
 # connection from the separate lock pool), and FastAPI runs sync routes on 40 threads.
 PG_POOL = {"pool_size": 10, "max_overflow": 30, "pool_timeout": 30, "pool_recycle": 1800}
@@ -73,6 +75,9 @@ def make_engine(url: str) -> Engine:
 
     @event.listens_for(engine, "begin")
     def _on_begin(connection) -> None:  # noqa: ANN001
+        full = faults.disk_full_pragma()  # None unless a disk-full test asks for it
+        if full is not None:
+            connection.exec_driver_sql(full)
         connection.exec_driver_sql("BEGIN IMMEDIATE")
 
     return engine

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -182,8 +183,18 @@ def run_serve(args: argparse.Namespace) -> int:
     """Serve ``create_app(Settings.from_env())`` with uvicorn."""
     import uvicorn
 
+    from app.study import storage
+
     settings = Settings.from_env()  # fail early on a bad setting
-    print(f"admin token: {admin_token(settings)}", flush=True)
+    problem = storage.startup_problem(settings.database_url)
+    try:
+        token = None if problem else admin_token(settings)
+    except OSError as exc:  # e.g. data/admin_token in a read-only folder
+        problem = f"cannot write the admin token file {settings.admin_token_file}: {exc.strerror}"
+    if problem:  # one line, not a traceback; nothing is served
+        print(f"rdyn serve: cannot start: {problem}", file=sys.stderr, flush=True)
+        return 2
+    print(f"admin token: {token}", flush=True)
     uvicorn.run(
         "app.web.cli:app_from_env",
         factory=True,

@@ -11,6 +11,7 @@ from jinja2 import TemplateNotFound
 from sqlalchemy import exc as sa_exc
 from starlette.exceptions import HTTPException
 
+from app.study import storage
 from app.study.config import SETTINGS, label_of
 from app.study.errors import InvalidFieldsError, StudyError
 from app.study.learning.workers import JobTimeoutError
@@ -30,6 +31,10 @@ def _wants_json(request: Request) -> bool:
 BUSY_MESSAGE = "The server is busy; please retry"
 UNSTORABLE_MESSAGE = "The request contains a value the database cannot store (e.g. a NUL character)"
 BUSY_RETRY_AFTER_S = 2
+# A full disk, an I/O error, a read-only file (app.study.storage): not "busy"; it lasts until
+# an operator acts, and nothing of the request is stored (its transaction rolled back).
+STORAGE_MESSAGE = "The server cannot store data right now ({cause}); please retry"
+STORAGE_RETRY_AFTER_S = 5
 # The database is locked, down or out of connections: a retry will likely succeed. (Integrity
 # errors are not here: they are a conflict, not a busy server.)
 UNAVAILABLE = (
@@ -172,14 +177,26 @@ def install(app: FastAPI) -> None:
             return JSONResponse(body, status_code=exc.status)
         return error_response(request, exc.status, exc.detail)
 
-    def _unavailable(request: Request, _exc: Exception) -> Response:
+    def _unavailable(request: Request, exc: Exception) -> Response:
         # The session dependency has already rolled the request's transaction back.
+        cause = storage.storage_failure(exc)
+        if cause is not None:
+            return _unstorable_now(request, cause)
         # Counted in this process only (the heartbeat reports it): writing a row into the
         # database that is busy or down would wait on it, and would write in a request that
         # must change nothing.
         _count_busy()
         headers = {"Retry-After": str(BUSY_RETRY_AFTER_S)}
         return error_response(request, 503, BUSY_MESSAGE, headers)
+
+    def _unstorable_now(request: Request, cause: str) -> Response:
+        # Counted and kept in this process (the monitoring page shows it); the error row is
+        # stored by the heartbeat once the database takes writes again.
+        slug = (request.scope.get("path_params") or {}).get("slug")
+        backlog = monitoring.backlog_of(request.app.state.engine)
+        backlog.storage_failure(path=request.url.path, cause=cause, slug=slug)
+        headers = {"Retry-After": str(STORAGE_RETRY_AFTER_S)}
+        return error_response(request, 503, STORAGE_MESSAGE.format(cause=cause), headers)
 
     for kind in UNAVAILABLE:
         app.add_exception_handler(kind, _unavailable)

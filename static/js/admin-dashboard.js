@@ -151,6 +151,23 @@
       const span = panel.querySelector(`[data-errors="${key}"]`);
       if (span) span.textContent = String(m.errors[key]);
     }
+    const here = m.errors.this_process; // storage failures of this server process (a full disk)
+    const storage = panel.querySelector('[data-monitoring="storage"]');
+    if (storage && here) {
+      const last = here.last_storage_failure;
+      const values = {
+        storage_failures: here.storage_failures,
+        cause: last ? last.cause : "–",
+        at: last ? last.at.slice(11, 19) : "–",
+        waiting: here.waiting,
+      };
+      for (const [key, value] of Object.entries(values)) {
+        const span = storage.querySelector(`[data-storage="${key}"]`);
+        if (span) span.textContent = String(value);
+      }
+      storage.hidden = !here.storage_failures && !here.waiting;
+      storage.className = here.storage_failures ? "notice" : "muted";
+    }
   }
 
   function renderConditions(rows) {

@@ -17,10 +17,11 @@ import logging
 import os
 import socket
 import threading
+import weakref
 from collections.abc import Callable
 from datetime import datetime, timedelta
 
-from sqlalchemy import func, select
+from sqlalchemy import Engine, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -334,28 +335,103 @@ def error_counts(session: Session, *, slug: str | None, now: datetime) -> dict:
             {"at": _iso(e.at), "path": e.path, "status": e.status, "detail": e.detail[:200]}
             for e in last
         ],
+        # this process: requests a full disk refused, errors not stored yet
+        "this_process": backlog_of(session.get_bind()).snapshot(),
     }
 
 
 def record_error(
     sessions: sessionmaker[Session], *, path: str, status: int, detail: str, slug: str | None
 ) -> bool:
-    """Store one server error in a session of its own (best effort: False if it failed)."""
-    try:
-        with sessions() as session:
-            session.add(
-                ServerError(
-                    study_slug=(slug or None) and slug[:80],
-                    path=path[:500],
-                    status=status,
-                    detail=detail[:2000],
-                )
-            )
-            session.commit()
-        return True
-    except Exception:  # noqa: BLE001 - never hide the error being reported
-        log.warning("could not store a server error of %s", path, exc_info=True)
-        return False
+    """Store one server error in a session of its own (best effort: False if it failed; the
+    error then waits in the database's ``backlog_of`` and is stored with the next one that
+    can be)."""
+    backlog = backlog_of(sessions.kw["bind"])
+    backlog.add(path=path, status=status, detail=detail, slug=slug)
+    return backlog.flush(sessions)
+
+
+class ErrorBacklog:
+    """This process's server errors not stored yet (the database could not take them: a full
+    disk, an I/O error), oldest first and at most ``limit``, and its storage failures: how many
+    and the last one. The monitoring page shows it (``error_counts``), the heartbeat stores
+    the waiting errors once the database takes writes again (``flush``)."""
+
+    def __init__(self, limit: int = 1000) -> None:
+        self.limit = limit
+        self._waiting: list[dict] = []
+        self._lock = threading.Lock()
+        self._flushing = threading.Lock()
+        self.dropped = 0
+        self.storage_failures = 0
+        self.last_storage_failure: dict | None = None
+
+    def add(self, *, path: str, status: int, detail: str, slug: str | None) -> None:
+        """Keep an error to be stored (the oldest is dropped past ``limit``)."""
+        row = {
+            "at": utcnow(),
+            "study_slug": (slug or None) and slug[:80],
+            "path": path[:500],
+            "status": status,
+            "detail": detail[:2000],
+        }
+        with self._lock:
+            self._waiting.append(row)
+            if len(self._waiting) > self.limit:
+                del self._waiting[0]
+                self.dropped += 1
+
+    def storage_failure(self, *, path: str, cause: str, slug: str | None) -> None:
+        """Count a request that failed because the database could not store it, and keep its
+        error (503) to be stored once it can."""
+        log.warning("refused %s: %s (nothing of it stored)", path, cause)
+        with self._lock:
+            self.storage_failures += 1
+            self.last_storage_failure = {"at": _iso(utcnow()), "path": path[:500], "cause": cause}
+        self.add(path=path, status=503, detail=f"storage: {cause}", slug=slug)
+
+    def flush(self, sessions: sessionmaker[Session]) -> bool:
+        """Store the waiting errors in one transaction of their own; True if none is left
+        (False, and they wait, if the database refused them)."""
+        with self._flushing:  # one flush at a time: no error stored twice
+            with self._lock:
+                rows = list(self._waiting)
+            if not rows:
+                return True
+            try:
+                with sessions() as session:
+                    session.add_all(ServerError(**row) for row in rows)
+                    session.commit()
+            except Exception as exc:  # noqa: BLE001 - never hide the error being reported
+                log.warning("could not store %d server errors yet: %s", len(rows), exc)
+                return False
+            stored = {id(row) for row in rows}
+            with self._lock:
+                self._waiting = [row for row in self._waiting if id(row) not in stored]
+                return not self._waiting
+
+    def snapshot(self) -> dict:
+        """What the monitoring page shows of this process."""
+        with self._lock:
+            return {
+                "storage_failures": self.storage_failures,
+                "last_storage_failure": self.last_storage_failure,
+                "waiting": len(self._waiting),
+                "dropped": self.dropped,
+            }
+
+
+_backlogs: weakref.WeakKeyDictionary[Engine, ErrorBacklog] = weakref.WeakKeyDictionary()
+_backlogs_guard = threading.Lock()
+
+
+def backlog_of(engine: Engine) -> ErrorBacklog:
+    """This process's ``ErrorBacklog`` of the database of ``engine`` (one per engine: an app)."""
+    with _backlogs_guard:
+        backlog = _backlogs.get(engine)
+        if backlog is None:
+            backlog = _backlogs[engine] = ErrorBacklog()
+        return backlog
 
 
 # --- the whole page -------------------------------------------------------------------------
@@ -479,6 +555,7 @@ class HeartbeatWriter:
         for role, data in reports.items():
             self._upsert(role, data, now)
         self.beats += 1
+        backlog_of(self._sessions.kw["bind"]).flush(self._sessions)  # what could not be stored
 
     def _upsert(self, role: str, data: dict, now: datetime) -> None:
         for _attempt in range(2):
