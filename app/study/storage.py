@@ -3,9 +3,9 @@
 ``storage_failure(exc)`` names the cause of a failed SQLite write (``SQLITE_FULL``,
 ``SQLITE_IOERR``, ``SQLITE_READONLY``, ``SQLITE_CANTOPEN``), so that the web layer can answer
 503 with a message that says so (not "busy": retrying in a second will not help until space is
-back). ``startup_problem(url)`` is what ``rdyn serve`` checks before it starts: a data folder
-that cannot be created or written, or a database file that cannot be written, is one line on
-stderr and a non-zero exit instead of a server whose every write fails.
+back). ``startup_problem(url)`` is what ``rdyn serve`` checks before it starts: a missing or
+read-only data folder, a missing, read-only or empty database file is one line on stderr and a
+non-zero exit instead of a server whose every request fails.
 """
 
 from __future__ import annotations
@@ -50,52 +50,59 @@ def sqlite_path(url: str) -> Path | None:
     return Path(database)
 
 
-def startup_problem(url: str) -> str | None:
-    """Why the SQLite database of ``url`` cannot be written, in one line, or None (also for
-    other backends, which report their own errors per request).
+MIGRATE_FIRST = "run `rdyn db upgrade` (with this DATABASE_URL) first"
 
-    A missing data folder is created (as ``make_engine`` does); it is a problem only when it
-    cannot be. The folder must be writable (SQLite creates its ``-wal`` and ``-shm`` files
-    there), and an existing database file must open for writing and be a database.
+
+def startup_problem(url: str) -> str | None:
+    """Why ``rdyn serve`` cannot serve the SQLite database of ``url``, in one line, or None
+    (also for other backends, which report their own errors per request). Creates nothing.
+
+    The data folder must exist and be writable (SQLite creates its ``-wal`` and ``-shm`` files
+    there), and the database file must exist (a missing one: a wrong working directory or a
+    lost folder, not a database to start empty), open for writing and hold tables.
     """
     path = sqlite_path(url)
     if path is None:
         return None
     folder = path.parent
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        return f"the data folder {folder} is missing and cannot be created: {_reason(exc)}"
+    if not folder.is_dir():
+        return f"the data folder {folder} does not exist (nor the database in it): {MIGRATE_FIRST}"
     try:
         fd, probe = tempfile.mkstemp(prefix=".rdyn-write-check-", dir=folder)
         os.close(fd)
         os.unlink(probe)
     except OSError as exc:
-        return f"the data folder {folder} is not writable: {_reason(exc)}"
+        return f"the data folder {folder} is not writable: {exc.strerror or exc}"
     if not path.exists():
-        return None
+        return f"the database file {path} does not exist: {MIGRATE_FIRST}"
     if not path.is_file():
         return f"the database {path} is not a file"
     try:
         with path.open("r+b"):
             pass
     except OSError as exc:
-        return f"the database file {path} is not writable: {_reason(exc)}"
-    return _unreadable_database(path)
+        return f"the database file {path} is not writable: {os_reason(exc, path)}"
+    return _unusable_database(path)
 
 
-def _unreadable_database(path: Path) -> str | None:
-    """Why SQLite cannot read ``path`` as a database (e.g. "file is not a database"), or None."""
+def _unusable_database(path: Path) -> str | None:
+    """Why SQLite cannot use ``path`` (e.g. "file is not a database", no tables), or None."""
     try:
         conn = sqlite3.connect(f"{path.resolve().as_uri()}?mode=rw", uri=True, timeout=20)
         try:
-            conn.execute("SELECT count(*) FROM sqlite_master").fetchone()
+            (tables,) = conn.execute("SELECT count(*) FROM sqlite_master").fetchone()
         finally:
             conn.close()
     except sqlite3.Error as exc:
         return f"the database file {path} cannot be used: {exc}"
+    if not tables:
+        return f"the database file {path} has no tables: {MIGRATE_FIRST}"
     return None
 
 
-def _reason(exc: OSError) -> str:
-    return exc.strerror or str(exc)
+def os_reason(exc: OSError, about: Path | str | None = None) -> str:
+    """The words of an ``OSError``, with the path it names when that is not ``about``."""
+    reason = exc.strerror or str(exc)
+    if exc.filename is not None and str(exc.filename) != str(about):
+        reason += f" ({exc.filename})"
+    return reason

@@ -190,7 +190,8 @@ def run_serve(args: argparse.Namespace) -> int:
     try:
         token = None if problem else admin_token(settings)
     except OSError as exc:  # e.g. data/admin_token in a read-only folder
-        problem = f"cannot write the admin token file {settings.admin_token_file}: {exc.strerror}"
+        where = settings.admin_token_file
+        problem = f"cannot write the admin token file {where}: {storage.os_reason(exc, where)}"
     if problem:  # one line, not a traceback; nothing is served
         print(f"rdyn serve: cannot start: {problem}", file=sys.stderr, flush=True)
         return 2

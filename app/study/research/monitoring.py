@@ -384,7 +384,7 @@ class ErrorBacklog:
     def storage_failure(self, *, path: str, cause: str, slug: str | None) -> None:
         """Count a request that failed because the database could not store it, and keep its
         error (503) to be stored once it can."""
-        log.warning("refused %s: %s (nothing of it stored)", path, cause)
+        log.warning("refused %s (503): %s; its transaction rolled back", path, cause)
         with self._lock:
             self.storage_failures += 1
             self.last_storage_failure = {"at": _iso(utcnow()), "path": path[:500], "cause": cause}
