@@ -12,6 +12,7 @@ bit, and the 503s the disk could not take are stored as server errors.
 
 from __future__ import annotations
 
+import os
 import re
 import time
 from collections.abc import Callable
@@ -19,9 +20,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
+import pytest
 
 from app.web.errors import STORAGE_MESSAGE, STORAGE_RETRY_AFTER_S
-from tests.web.conftest import Server, server_env
+from tests.web.conftest import PG_URL_ENV, Server, server_env
 from tests.web.helpers import ADMIN, ADMIN_TOKEN, SLUG, admin_login
 from tests.web.test_faults import (
     N_QUERIES,
@@ -34,6 +36,11 @@ from tests.web.test_faults import (
     query,
 )
 
+# SQLite's own errors on SQLite files: run once, in the SQLite pass (not again in CI's PostgreSQL
+# pass of tests/web, where they would test the same thing a second time)
+pytestmark = pytest.mark.skipif(
+    bool(os.environ.get(PG_URL_ENV)), reason="SQLite storage errors: tested in the SQLite pass"
+)
 FULL = STORAGE_MESSAGE.format(cause="the disk is full")
 MAX_STEPS = 40
 MONITORING = f"/api/v1/admin/studies/{SLUG}/monitoring"

@@ -14,6 +14,7 @@ read-only connection) and none for a locked database (that one is "busy").
 from __future__ import annotations
 
 import contextlib
+import os
 import sqlite3
 import subprocess
 import sys
@@ -27,8 +28,13 @@ from sqlalchemy import text
 from app.study import storage
 from app.study.db import make_engine
 from tests.browser.harness import ROOT, free_port
-from tests.web.conftest import server_env
+from tests.web.conftest import PG_URL_ENV, server_env
 
+# SQLite's own errors on SQLite files: run once, in the SQLite pass (not again in CI's PostgreSQL
+# pass of tests/web, where they would test the same thing a second time)
+pytestmark = pytest.mark.skipif(
+    bool(os.environ.get(PG_URL_ENV)), reason="SQLite storage errors: tested in the SQLite pass"
+)
 MIGRATE = storage.MIGRATE_FIRST
 START_LIMIT_S = 120  # it exits at once; the limit only catches a server that started instead
 
