@@ -8,7 +8,8 @@ their page is still open from ``last_seen_at`` (every participant request stamps
 heartbeat ``POST /participant/heartbeat`` included), the workers' health from the
 ``WorkerHeartbeat`` rows that every server process writes (``HeartbeatWriter``, started in the
 app's lifespan) and the errors from ``ServerError`` rows (written by the web layer's 5xx
-handler).
+handler), plus this process's ``ErrorBacklog``: the requests a full disk refused and the errors
+not stored yet.
 """
 
 from __future__ import annotations
@@ -346,7 +347,7 @@ def record_error(
     """Store one server error in a session of its own (best effort: False if it failed; the
     error then waits in the database's ``backlog_of`` and is stored with the next one that
     can be)."""
-    backlog = backlog_of(sessions.kw["bind"])
+    backlog = backlog_of(sessions.kw.get("bind"))
     backlog.add(path=path, status=status, detail=detail, slug=slug)
     return backlog.flush(sessions)
 
@@ -425,8 +426,11 @@ _backlogs: weakref.WeakKeyDictionary[Engine, ErrorBacklog] = weakref.WeakKeyDict
 _backlogs_guard = threading.Lock()
 
 
-def backlog_of(engine: Engine) -> ErrorBacklog:
-    """This process's ``ErrorBacklog`` of the database of ``engine`` (one per engine: an app)."""
+def backlog_of(engine: Engine | None) -> ErrorBacklog:
+    """This process's ``ErrorBacklog`` of the database of ``engine`` (one per engine: an app;
+    a new one, kept nowhere, for None)."""
+    if engine is None:
+        return ErrorBacklog()
     with _backlogs_guard:
         backlog = _backlogs.get(engine)
         if backlog is None:
@@ -555,7 +559,7 @@ class HeartbeatWriter:
         for role, data in reports.items():
             self._upsert(role, data, now)
         self.beats += 1
-        backlog_of(self._sessions.kw["bind"]).flush(self._sessions)  # what could not be stored
+        backlog_of(self._sessions.kw.get("bind")).flush(self._sessions)  # what was not stored
 
     def _upsert(self, role: str, data: dict, now: datetime) -> None:
         for _attempt in range(2):
