@@ -7,7 +7,9 @@ likelihood ratio E_{a ~ p(a | θ*, q)} [log p(a | θ*, q) − log p̄(a | q)] (t
 the posterior predictive p̄ from the truth's answer distribution; p̄ on ``--draws`` posterior
 draws). The posterior, the simulated user and the truths are those of ``rdyn simulate`` (same
 seed: same truths, same random-feature database), so its r is a ceiling to set beside the
-product's selection on the same truths.
+product's selection on the same truths. Rows also hold ``what_cos``: the cosine of a rating
+item's ŵ_j (the posterior mean in the reported naming) with the truth's w_j, the mean over the
+modes under the truth's best relabelling (as ``scripts/rating_weights_alignment.py``).
 
     python scripts/ceiling_selector.py --truths 30 --seed 101 --user noisy --queries 40 \
         --out /tmp/ceiling.csv
@@ -22,11 +24,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+from rating_weights_alignment import mode_cosine  # scripts/, beside this one
 
 from app.core.experiment import ground_truths, random_feature_database, truth_seed, truths_seed
 from app.core.likelihood import AnswerData
 from app.core.metrics import alignment
-from app.core.model import ModelSpec
+from app.core.model import ModelSpec, unpack
 from app.core.naming import r_up_to_naming, reported_naming
 from app.core.priors import DEFAULT_BOUND, BoundedUniformPrior
 from app.core.samplers import SequentialMonteCarlo, systematic_resample
@@ -78,6 +81,9 @@ def run_truth(features, truth, spec, args, rng) -> dict:  # noqa: ANN001
                 **{f"rn_{k}": v for k, v in rn.items()},
             }
             out[it]["naming_certainty"] = named.certainty
+            w_hat = unpack(named.mean()[None], spec.modes, spec.features)[0][0]
+            w_true = unpack(truth[None], spec.modes, spec.features)[0][0]
+            out[it]["what_cos"] = mode_cosine(w_hat, w_true)
     return out
 
 
@@ -117,7 +123,7 @@ def main() -> None:
     for it in args.at:
         sel = [r for r in rows if r["iteration"] == it]
         parts = []
-        for col in ("r_w1", "r_w2", "r_alpha1", "rn_w1", "rn_w2", "rn_alpha1"):
+        for col in ("r_w1", "r_w2", "r_alpha1", "rn_w1", "rn_w2", "rn_alpha1", "what_cos"):
             v = [r[col] for r in sel]
             se = statistics.stdev(v) / len(v) ** 0.5 if len(v) > 1 else 0.0
             parts.append(f"{col} {statistics.mean(v):.3f}±{se:.3f} (worst {min(v):.2f})")
