@@ -6,6 +6,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, Field, StrictBool, StrictInt, StringConstraints
 
+from app.web.storable import StorableModel
+
 Choice = Literal["A", "B"]
 SubqueryChoice = Literal["A", "B", "S"]  # "S": "about the same" (studies with weak_answers on)
 # far above any study's N, s or rating items (those are 409 out of turn), far below what the
@@ -20,7 +22,7 @@ Index = Annotated[StrictInt, Field(ge=0, le=MAX_INDEX)]  # of a query, item, che
 Key = Annotated[str, StringConstraints(max_length=40)]  # a clip, question or option id
 
 
-class ParticipantIn(BaseModel):
+class ParticipantIn(StorableModel):
     """Join (or resume) a study from its link."""
 
     external_id: Annotated[str, StringConstraints(max_length=200)] | None = None
@@ -39,7 +41,7 @@ class ParticipantOut(BaseModel):
     token: str
 
 
-class ActionIn(BaseModel):
+class ActionIn(StorableModel):
     """The body of a participant's action: its fields are the keywords of its ``flow`` action."""
 
     def fields(self) -> dict:

@@ -179,7 +179,7 @@ def test_special_files_and_long_names_as_query_db_are_422_at_once(env, tmp_path)
         "x" * 5000: "1 to 1024 characters",
         str(tmp_path / ("n" * 300)): "File name too long",
         str(tmp_path / "missing.npz"): "no query database",
-        "bad\x00name": "cannot use",
+        "bad\x00name": "contains a NUL character",  # the one rule for stored text (issue 32)
         "": "query_db",
     }
     client = env.client()

@@ -28,6 +28,7 @@ from app.study.research import admin, dashboard
 from app.web import auth
 from app.web.dryrun import DRY_RUN_SIZE
 from app.web.dryrun.jobs import jobs_of
+from app.web.storable import check_form
 
 TRANSITION_KINDS = (*TRANSITION_KINDS, "matrix")
 CONDITION_ROWS = 4
@@ -52,10 +53,12 @@ OVERRIDES = tuple(SETTINGS[n] for n in CONDITION_OVERRIDES)
 
 
 async def read_form(request: Request) -> dict[str, str]:
-    """The submitted form as a dict of strings, after checking its CSRF token."""
+    """The submitted form as a dict of strings, after checking its CSRF token and that the
+    database can store every field (``check_form``: else the 422 page naming the field)."""
     form = await request.form()
     values = {k: v for k, v in form.items() if isinstance(v, str)}
     auth.verify_csrf(request, values.get(auth.CSRF_FIELD))
+    check_form(values)
     return values
 
 

@@ -7,19 +7,20 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Response
-from pydantic import BaseModel, StringConstraints
+from pydantic import StringConstraints
 
 from app.study import exclusions, studies
 from app.study.research import quality
 from app.web.auth import require_admin
 from app.web.deps import SessionDep
+from app.web.storable import StorableModel
 
 router = APIRouter(
     prefix="/api/v1/admin/studies/{slug}", tags=["admin"], dependencies=[Depends(require_admin)]
 )
 
 
-class ExclusionIn(BaseModel):
+class ExclusionIn(StorableModel):
     """Exclude one participant by hand, with a reason."""
 
     participant_id: Annotated[str, StringConstraints(max_length=36)]

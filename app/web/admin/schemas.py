@@ -12,14 +12,16 @@ from pydantic import BaseModel, ConfigDict, Field, StrictInt, StringConstraints,
 from app.study.cohort import Cohort
 from app.study.config import SETTINGS, Setting
 from app.web.dryrun import DRY_RUN_SIZE
+from app.web.storable import StorableModel
 
 Name = Annotated[str, StringConstraints(min_length=1, max_length=200, strip_whitespace=True)]
 Slug = Annotated[str, StringConstraints(pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$")]
 PositiveInt = Annotated[StrictInt, Field(ge=1)]
 
 
-class Strict(BaseModel):
-    """Unknown keys are refused (a typo must not be silently ignored)."""
+class Strict(StorableModel):
+    """Unknown keys are refused (a typo must not be silently ignored), and so are the values
+    no database can store (``StorableModel``)."""
 
     model_config = ConfigDict(extra="forbid")
 

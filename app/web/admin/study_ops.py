@@ -18,12 +18,13 @@ from app.web import auth
 from app.web.admin.api import counted
 from app.web.admin.schemas import Name, Slug, StudyOut
 from app.web.deps import COOKIE_PREFIX, SessionDep
+from app.web.storable import StorableModel, check_form
 
 router = APIRouter()
 api = APIRouter(prefix="/api/v1/admin", tags=["admin"], dependencies=[Depends(auth.require_admin)])
 
 
-class CloneIn(BaseModel):
+class CloneIn(StorableModel):
     """The slug and name of a study's copy."""
 
     model_config = ConfigDict(extra="forbid")
@@ -74,6 +75,7 @@ def clone_form(
 ) -> RedirectResponse:
     """Clone the study from the dashboard's form and go to the copy."""
     auth.verify_csrf(request, csrf_token)
+    check_form({"new_slug": new_slug, "name": name})
     copy = admin.clone_study(
         session=session,
         slug=slug,

@@ -1,0 +1,110 @@
+"""One rule for every text and number the server stores from a request (issue 32 item 6).
+
+PostgreSQL text cannot hold a NUL character, no UTF-8 column can hold a lone surrogate (what
+a JSON escape such as ``"\\ud800"`` decodes to), and ``NaN``/``Infinity`` (which Python's
+``json`` accepts, and ``1e400`` becomes) are not JSON. SQLite stored all of them while
+PostgreSQL refused them, so one input got two answers. Every request body is checked here
+first, whatever the backend: each such value, however deeply nested in a body (dict keys
+too), is a 422 naming its field, before any service runs, so nothing is stored.
+
+``StorableModel`` is the base of every request body model (its check runs before the fields'
+own); ``check_form`` checks an HTML form's fields the same way.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterator, Mapping
+from typing import Any
+
+from fastapi.exceptions import RequestValidationError
+from pydantic import BaseModel, ValidationError, model_validator
+from pydantic_core import InitErrorDetails, PydanticCustomError
+
+NUL = "contains a NUL character (U+0000), which cannot be stored"
+SURROGATE = "contains a lone surrogate (U+D800 to U+DFFF), which is not valid Unicode text"
+NON_FINITE = "is not a finite number (NaN and Infinity cannot be stored as JSON)"
+KEY = "its key "  # a dict key's problem: "its key contains a NUL character ..."
+ERROR_TYPE = "unstorable"
+MAX_REPORTED = 10  # a body full of NULs: the first few name the fields
+_SURROGATES = re.compile("[\ud800-\udfff]")
+_UNSTORABLE = re.compile("[\x00\ud800-\udfff]")
+
+Loc = tuple[str | int, ...]
+
+
+def text_problem(text: str) -> str | None:
+    """Why ``text`` cannot be stored (NUL, lone surrogate), or None when it can."""
+    if "\x00" in text:
+        return NUL
+    if not text.isascii() and _SURROGATES.search(text):
+        return SURROGATE
+    return None
+
+
+def printable(key: str) -> str:
+    """``key`` with each unstorable character as its ``\\uXXXX`` escape (for a location)."""
+    return _UNSTORABLE.sub(lambda m: f"\\u{ord(m.group()):04x}", key)
+
+
+def problems(value: object, loc: Loc = ()) -> Iterator[tuple[Loc, str]]:
+    """Every (location, message) of an unstorable text, key or number in ``value`` (a decoded
+    JSON document: dicts, lists, strings, numbers), depth first, without recursion (a deeply
+    nested body must not overflow the stack)."""
+    stack: list[tuple[Loc, object]] = [(loc, value)]
+    while stack:
+        where, item = stack.pop()
+        if isinstance(item, str):
+            if (problem := text_problem(item)) is not None:
+                yield where, problem
+        elif isinstance(item, float):
+            if not math.isfinite(item):
+                yield where, NON_FINITE
+        elif isinstance(item, dict):
+            children = []
+            for key, child in item.items():
+                name = printable(key) if isinstance(key, str) else key
+                if isinstance(key, str) and (problem := text_problem(key)) is not None:
+                    yield (*where, name), KEY + problem
+                children.append(((*where, name), child))
+            stack.extend(reversed(children))
+        elif isinstance(item, list | tuple):
+            stack.extend(reversed([((*where, i), child) for i, child in enumerate(item)]))
+
+
+def _first(value: object, loc: Loc = ()) -> list[tuple[Loc, str]]:
+    found = []
+    for problem in problems(value, loc):
+        found.append(problem)
+        if len(found) == MAX_REPORTED:
+            break
+    return found
+
+
+class StorableModel(BaseModel):
+    """A request body: any NUL, lone surrogate or non-finite number in it is refused (each one
+    a validation error at its location) before the fields are validated."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _storable(cls, data: Any) -> Any:  # noqa: ANN401 - the raw body, of any JSON type
+        found = _first(data)
+        if found:
+            details = [
+                InitErrorDetails(type=PydanticCustomError(ERROR_TYPE, message), loc=where, input="")
+                for where, message in found
+            ]
+            raise ValidationError.from_exception_data(cls.__name__, details)
+        return data
+
+
+def check_form(values: Mapping[str, str]) -> None:
+    """Raise a ``RequestValidationError`` (the API's 422) naming each unstorable form field."""
+    found = _first(dict(values))
+    if found:
+        errors = [
+            {"type": ERROR_TYPE, "loc": ("body", *where), "msg": message, "input": ""}
+            for where, message in found
+        ]
+        raise RequestValidationError(errors)
