@@ -9,7 +9,7 @@ from pathlib import Path
 
 import anyio.to_thread
 import jinja2
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
 from fastapi.concurrency import run_in_threadpool
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
@@ -21,7 +21,7 @@ from app.study.db import make_engine, make_sessionmaker
 from app.study.learning.runtime import LearningRuntime
 from app.study.research import monitoring
 from app.study.session import background
-from app.web import api, dryrun, errors, pages, security
+from app.web import api, dryrun, errors, pages, security, storable
 from app.web.admin import api as admin_api
 from app.web.admin import pages as admin_pages
 from app.web.admin import study_ops as admin_study_ops
@@ -54,7 +54,9 @@ def create_app(settings: Settings) -> FastAPI:
         resources.close()  # its background planner first
         engine.dispose()
 
-    app = FastAPI(title="Reward Dynamics Lab", lifespan=lifespan)
+    # every route's path and query parameters: one answer to a NUL on every backend
+    url_check = [Depends(storable.check_url)]
+    app = FastAPI(title="Reward Dynamics Lab", lifespan=lifespan, dependencies=url_check)
     app.state.settings, app.state.engine, app.state.sessions = settings, engine, sessions
     app.state.resources = resources
     app.state.templates = templates(settings)

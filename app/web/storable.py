@@ -8,7 +8,9 @@ first, whatever the backend: each such value, however deeply nested in a body (d
 too), is a 422 naming its field, before any service runs, so nothing is stored.
 
 ``StorableModel`` is the base of every request body model (its check runs before the fields'
-own); ``check_form`` checks an HTML form's fields the same way.
+own); ``check_form`` checks an HTML form's fields the same way; ``check_url``, a dependency of
+every route, the path and query parameters (looked up, not stored: PostgreSQL refused a NUL in
+a lookup where SQLite answered "not found").
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import re
 from collections.abc import Iterator, Mapping
 from typing import Any
 
+from fastapi import Request
 from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ValidationError, model_validator
 from pydantic_core import InitErrorDetails, PydanticCustomError
@@ -50,27 +53,27 @@ def printable(key: str) -> str:
 
 def problems(value: object, loc: Loc = ()) -> Iterator[tuple[Loc, str]]:
     """Every (location, message) of an unstorable text, key or number in ``value`` (a decoded
-    JSON document: dicts, lists, strings, numbers), depth first, without recursion (a deeply
-    nested body must not overflow the stack)."""
-    stack: list[tuple[Loc, object]] = [(loc, value)]
+    JSON document: dicts, lists, strings, numbers) in document order, a key before its value;
+    without recursion (a deeply nested body must not overflow the stack)."""
+    stack: list[tuple[Loc, object, str | None]] = [(loc, value, None)]  # None: a value to check
     while stack:
-        where, item = stack.pop()
-        if isinstance(item, str):
+        where, item, found = stack.pop()
+        if found is not None:  # a dict key's problem, put on the stack before its value
+            yield where, found
+        elif isinstance(item, str):
             if (problem := text_problem(item)) is not None:
                 yield where, problem
         elif isinstance(item, float):
             if not math.isfinite(item):
                 yield where, NON_FINITE
         elif isinstance(item, dict):
-            children = []
-            for key, child in item.items():
+            for key, child in reversed(list(item.items())):
                 name = printable(key) if isinstance(key, str) else key
+                stack.append(((*where, name), child, None))
                 if isinstance(key, str) and (problem := text_problem(key)) is not None:
-                    yield (*where, name), KEY + problem
-                children.append(((*where, name), child))
-            stack.extend(reversed(children))
+                    stack.append(((*where, name), None, KEY + problem))
         elif isinstance(item, list | tuple):
-            stack.extend(reversed([((*where, i), child) for i, child in enumerate(item)]))
+            stack.extend(((*where, i), child, None) for i, child in reversed(list(enumerate(item))))
 
 
 def _first(value: object, loc: Loc = ()) -> list[tuple[Loc, str]]:
@@ -99,12 +102,28 @@ class StorableModel(BaseModel):
         return data
 
 
-def check_form(values: Mapping[str, str]) -> None:
-    """Raise a ``RequestValidationError`` (the API's 422) naming each unstorable form field."""
-    found = _first(dict(values))
+def _refuse(found: list[tuple[Loc, str]]) -> None:
+    """Raise the API's 422 (``RequestValidationError``) for ``found``, if anything."""
     if found:
         errors = [
-            {"type": ERROR_TYPE, "loc": ("body", *where), "msg": message, "input": ""}
+            {"type": ERROR_TYPE, "loc": where, "msg": message, "input": ""}
             for where, message in found
         ]
         raise RequestValidationError(errors)
+
+
+def check_form(values: Mapping[str, str]) -> None:
+    """Raise a ``RequestValidationError`` (the API's 422) naming each unstorable form field."""
+    _refuse(_first(dict(values), ("body",)))
+
+
+def check_url(request: Request) -> None:
+    """Refuse (422) a path or query parameter that holds a NUL (a dependency of every route)."""
+    found = []
+    for where, items in (
+        ("path", request.path_params.items()),
+        ("query", request.query_params.multi_items()),
+    ):
+        for name, value in items:
+            found += _first({name: value}, (where,))
+    _refuse(found[:MAX_REPORTED])

@@ -195,6 +195,36 @@ def test_the_dashboard_forms_refuse_a_nul_the_same_way(env) -> None:  # noqa: AN
     assert stored(env) == before
 
 
+def test_a_nul_in_a_path_or_query_parameter_is_422_on_every_backend(env) -> None:  # noqa: ANN001
+    """Looked up, not stored: PostgreSQL refused the lookup (422) where SQLite found nothing."""
+    client = env.client()
+    before = stored(env)
+    cases = {
+        "/api/v1/studies/te%00st": "path.slug",
+        f"{ADMIN_API}/participants/x%00/posterior": "path.participant_id",
+        f"{ADMIN_API}/studies/{SLUG}/export/participants.csv?simulated=%00": "query.simulated",
+    }
+    for url, where in cases.items():
+        assert_refused(client.get(url, headers=ADMIN), where, NUL)
+    page = client.get(f"/s/{SLUG}?PROLIFIC_PID=a%00b")
+    assert page.status_code == 422 and f"query.PROLIFIC_PID: {NUL}" in page.text, page.text
+    assert client.get(f"/s/{SLUG}?PROLIFIC_PID=ab").status_code == 200
+    assert stored(env) == before
+
+
+def test_the_walk_is_in_document_order_and_takes_any_depth() -> None:
+    deep: list = ["\x00"]
+    for _ in range(5_000):  # deeper than Python's recursion limit (1 000)
+        deep = [deep]
+    assert list(storable.problems(deep)) == [((0,) * 5_000 + (0,), NUL)]
+    body = {"a": [1.5, math.inf], "b\x00": {"c": "\ud800"}, "d": "fine"}
+    assert list(storable.problems(body)) == [
+        (("a", 1), NON_FINITE),
+        (("b\\u0000",), KEY + NUL),
+        (("b\\u0000", "c"), SURROGATE),
+    ]
+
+
 # The dashboard's forms that FastAPI parses (its generated ``Body_...`` models): the clone
 # form calls ``check_form`` (as ``forms.read_form`` does for the study form); the others store
 # no text of theirs (a token compared, a status or a dry-run size checked against a list).
@@ -229,7 +259,7 @@ def test_every_request_body_is_a_storable_model(env) -> None:  # noqa: ANN001
 
 ANY_CHARACTER = st.characters(codec=None, exclude_categories=())  # NUL and surrogates too
 TEXTS = st.text(ANY_CHARACTER, max_size=30) | st.sampled_from(["\x00", "\ud800", "\udfff"])
-NUMBERS_ANY = st.floats(allow_nan=True, allow_infinity=True)
+NUMBERS_ANY = st.floats() | st.sampled_from(list(NUMBERS.values()))
 PROPERTY = settings(
     max_examples=60,
     deadline=None,
@@ -239,8 +269,14 @@ PROPERTY = settings(
 )
 
 
-def _unstorable(text: str) -> bool:
-    return "\x00" in text or any(0xD800 <= ord(c) <= 0xDFFF for c in text)
+def expected_errors(text: str, number: float) -> list[tuple[str, str]]:
+    """The (field, message) of each refused value of the property's join, in body order."""
+    problem = NUL if "\x00" in text else SURROGATE
+    bad = "\x00" in text or any(0xD800 <= ord(c) <= 0xDFFF for c in text)
+    key = f"params.k{storable.printable(text)}"
+    found = [("external_id", problem), ("params.source", problem), (key, KEY + problem)]
+    found = found if bad else []
+    return found + ([(key, NON_FINITE)] if not math.isfinite(number) else [])
 
 
 def _rows_with(env, external_id: str) -> list[ParticipantRow]:  # noqa: ANN001
@@ -256,8 +292,10 @@ def test_any_join_is_refused_exactly_when_unstorable_else_stored_exactly(env, te
     external_id = f"p{text}"
     params = {"source": text, f"k{text}": number}
     response = send(env.client(), "POST", JOIN, {"external_id": external_id, "params": params})
-    if _unstorable(text) or not math.isfinite(number):
+    refused = expected_errors(text, number)
+    if refused:
         assert response.status_code == 422, response.text
+        assert [(e["field"], e["message"]) for e in response.json()["errors"]] == refused
         assert env.counts() == before
         return
     assert response.status_code in (200, 201), response.text
