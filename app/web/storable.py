@@ -15,6 +15,7 @@ a lookup where SQLite answered "not found").
 
 from __future__ import annotations
 
+import json
 import math
 import re
 from collections.abc import Iterator, Mapping
@@ -76,7 +77,22 @@ def problems(value: object, loc: Loc = ()) -> Iterator[tuple[Loc, str]]:
             stack.extend(((*where, i), child, None) for i, child in reversed(list(enumerate(item))))
 
 
+def _clean(value: object) -> bool:
+    """Whether ``value`` surely holds nothing unstorable, at C speed (the usual case: the walk
+    is authoritative, this only skips it): JSON without NaN or Infinity, encodable as UTF-8,
+    and no ``\\u0000`` escape in it (a text holding a backslash and "u0000" only costs the
+    walk)."""
+    try:
+        text = json.dumps(value, allow_nan=False, ensure_ascii=False)
+        text.encode()
+    except (TypeError, ValueError):  # non-finite, a lone surrogate, or not JSON at all
+        return False
+    return "\\u0000" not in text
+
+
 def _first(value: object, loc: Loc = ()) -> list[tuple[Loc, str]]:
+    if _clean(value):
+        return []
     found = []
     for problem in problems(value, loc):
         found.append(problem)
