@@ -186,8 +186,10 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(sa_exc.DataError)
     def _unstorable(request: Request, _exc: Exception) -> Response:
-        # E.g. a NUL character, which PostgreSQL text cannot hold (SQLite stores it). The
-        # session dependency has rolled back, so nothing of the request is stored.
+        # E.g. a NUL character, which PostgreSQL text cannot hold (SQLite stores it); the
+        # request checks of app/web/storable.py refuse those first, on every backend, naming
+        # the field; this stays for anything else a database refuses. The session dependency
+        # has rolled back, so nothing of the request is stored.
         return error_response(request, 422, UNSTORABLE_MESSAGE)
 
     @app.exception_handler(Exception)
