@@ -2,8 +2,9 @@
 
 PostgreSQL text cannot hold a NUL character, no UTF-8 column can hold a lone surrogate (what
 a JSON escape such as ``"\\ud800"`` decodes to), and ``NaN``/``Infinity`` (which Python's
-``json`` accepts, and ``1e400`` becomes) are not JSON. SQLite stored all of them while
-PostgreSQL refused them, so one input got two answers. Every request body is checked here
+``json`` accepts, and ``1e400`` becomes) are not JSON. SQLite stored all of them; PostgreSQL
+refused most with the database's own error (naming no field) but stored a NUL inside a JSON
+value: one input, two answers. Every request body is checked here
 first, whatever the backend: each such value, however deeply nested in a body (dict keys
 too), is a 422 naming its field, before any service runs, so nothing is stored.
 

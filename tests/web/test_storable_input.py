@@ -97,24 +97,28 @@ def test_a_join_with_a_non_finite_parameter_is_422(env, number: str) -> None:  #
 def test_nested_values_in_participant_actions_are_checked(env) -> None:  # noqa: ANN001
     participant = answering(env, "pid-1")
     step = participant.state()["step"]
-    answer = {"query_index": step["query_index"], "subquery": step["subquery"], "rt_ms": 900}
-    answer["choice"] = "A"
+    answer = {"query_index": step["query_index"], "subquery": step["subquery"], "choice": "A"}
+    answer["rt_ms"] = 900
     before = stored(env)
-    headers = participant.headers
-    client = participant.client
     cases = [
-        ("answers", {**answer, "events": [{"type": "play", "t": math.nan}]}, "events.0.t"),
-        ("answers", {**answer, "events": [{"type": "pl\x00y"}]}, "events.0.type"),
-        ("answers", {**answer, "events": [[1, [2, math.inf]]]}, "events.0.1.1"),
-        ("ratings", {"item_index": 0, "ratings": {"c\ud800": 4}, "rt_ms": 900}, "ratings.c"),
-        ("comprehension", {"attempt": 0, "answers": {"q1": "o\x00"}, "rt_ms": 1}, "answers.q1"),
-        ("checks", {"check_index": 0, "choice": "A", "rt_ms": math.nan}, "rt_ms"),
-        ("advance", {"choice": "A", "rt_ms": 900, "events": ["\ud800"]}, "events.0"),
+        ("answers", {**answer, "events": [{"t": math.nan}]}, "events.0.t", NON_FINITE),
+        ("answers", {**answer, "events": [{"type": "pl\x00y"}]}, "events.0.type", NUL),
+        ("answers", {**answer, "events": [[1, [2, math.inf]]]}, "events.0.1.1", NON_FINITE),
+        (
+            "ratings",
+            {"item_index": 0, "ratings": {"c\ud800": 4}, "rt_ms": 900},
+            "ratings.c\\ud800",
+            KEY + SURROGATE,
+        ),
+        ("comprehension", {"attempt": 0, "answers": {"q1": "o\x00"}}, "answers.q1", NUL),
+        ("checks", {"check_index": 0, "choice": "A", "rt_ms": math.nan}, "rt_ms", NON_FINITE),
+        ("advance", {"choice": "A", "events": ["\ud800"]}, "events.0", SURROGATE),
     ]
-    for path, body, where in cases:
-        response = send(client, "POST", f"/api/v1/participant/{path}", body, headers)
-        assert response.status_code == 422, (path, response.text)
-        assert f"{where}" in response.json()["detail"], response.text
+    for path, body, where, message in cases:
+        url = f"/api/v1/participant/{path}"
+        assert_refused(
+            send(participant.client, "POST", url, body, participant.headers), where, message
+        )
     assert stored(env) == before
     participant.answer_current()  # the refusals left the participant where they were
 
