@@ -49,6 +49,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     serve.add_argument("--workers", type=int, default=1, help="uvicorn worker processes")
     serve.set_defaults(func=run_serve)
 
+    from app.web import backup_cli  # `rdyn backup`, `rdyn restore`
+
+    backup_cli.register(sub)
+
 
 def run_db(args: argparse.Namespace) -> int:
     """Run the migrations up or down."""
