@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import sqlite3
 import subprocess
 import threading
@@ -34,6 +35,7 @@ from tests.web.conftest import (
     PgDatabases,
     Server,
     add_open_study,
+    launch_server,
     server_env,
     skip_without_postgresql,
 )
@@ -44,6 +46,7 @@ from tests.web.test_faults import (
     check_consistent,
     check_posterior,
     make_config,
+    make_study_db,
     next_action,
     query,
     session_of,
@@ -60,6 +63,29 @@ def cli(*args: str, url: str) -> subprocess.CompletedProcess:
     return subprocess.run(
         rdyn(*args), cwd=ROOT, env=env, capture_output=True, text=True, timeout=CLI_TIMEOUT_S
     )
+
+
+@dataclass
+class Done:
+    """What a command printed and its exit code."""
+
+    returncode: int
+    stdout: str
+
+
+@pytest.fixture
+def run(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> Callable[..., Done]:
+    """``run(*args, url=...)``: ``rdyn ARGS`` in this process (quicker than ``cli``) with
+    DATABASE_URL ``url``."""
+    from app.cli import main
+
+    def call(*args: str, url: str) -> Done:
+        monkeypatch.setenv("DATABASE_URL", url)
+        capsys.readouterr()
+        code = main(list(args))
+        return Done(code, capsys.readouterr().out)
+
+    return call
 
 
 def digest(path: Path) -> str:
@@ -210,11 +236,19 @@ def take_backup_under_load(load: Load, live_url: str, dest: Path) -> tuple[float
     raise AssertionError("no answer was acknowledged during any of 10 backups")
 
 
-@pytest.mark.skipif(
-    bool(os.environ.get(PG_URL_ENV)), reason="a SQLite server's backup: runs in the SQLite pass"
+# SQLite backups need no second run in the PostgreSQL pass of the suite (.ci/run)
+sqlite_pass_only = pytest.mark.skipif(
+    bool(os.environ.get(PG_URL_ENV)), reason="SQLite backups: run in the SQLite pass"
 )
+
+
+@sqlite_pass_only
 def test_a_backup_taken_under_load_restores_and_every_participant_resumes(
-    serve: Callable[..., Server], study_db: Callable[..., Path], tmp_path: Path, query_db_path: Path
+    serve: Callable[..., Server],
+    study_db: Callable[..., Path],
+    tmp_path: Path,
+    query_db_path: Path,
+    run: Callable[..., Done],
 ) -> None:
     live = study_db("live.sqlite3", n_ratings=1)
     config = make_config(query_db_path, n_ratings=1)
@@ -247,15 +281,15 @@ def test_a_backup_taken_under_load_restores_and_every_participant_resumes(
         assert {(q, s) for t, q, s in by_id[pid].acked if t < began} <= stored
         mid_session += expected_step(dest, pid) != ("done",)
     assert mid_session >= 1, "the backup caught nobody mid-session"
-    checked = cli("backup", "--check", str(dest), url="sqlite:///unused.sqlite3")
-    assert checked.returncode == 0, checked.stdout + checked.stderr
+    checked = run("backup", "--check", str(dest), url="sqlite:///unused.sqlite3")
+    assert checked.returncode == 0, checked.stdout
     n = len(pids)
     assert f"backup good: {n} of {n} participants' latest posteriors replay" in checked.stdout
 
     # restore into a fresh file; a fresh server; everyone resumes and finishes as on the live one
     restored = tmp_path / "restored.sqlite3"
-    done = cli("restore", str(dest), url=f"sqlite:///{restored}")
-    assert done.returncode == 0, done.stdout + done.stderr
+    done = run("restore", str(dest), url=f"sqlite:///{restored}")
+    assert done.returncode == 0, done.stdout
     assert "ready for `rdyn serve`" in done.stdout
     for pid in pids:
         assert session_of(restored, pid) == session_of(dest, pid)
@@ -281,13 +315,18 @@ def test_a_backup_taken_under_load_restores_and_every_participant_resumes(
     assert response.status_code == 401  # joined after the backup: not in it
 
 
-@pytest.fixture
-def backups(tmp_path: Path, study_db: Callable[..., Path]) -> tuple[Path, Path]:
-    """A study database with one participant mid-session, and a backup of it."""
-    from tests.web.conftest import launch_server
+@pytest.fixture(scope="module")
+def source_and_backup(
+    tmp_path_factory: pytest.TempPathFactory, migrated_template: Path, query_db_path: Path
+) -> tuple[Path, Path]:
+    """A study database with one participant mid-session (a query answered, posterior 1
+    stored), served once, and its backup by ``rdyn backup``."""
 
-    db = study_db("source.sqlite3", n_ratings=0)
-    server = launch_server(server_env(f"sqlite:///{db}", learning_workers=0), tmp_path / "s.log")
+    folder = tmp_path_factory.mktemp("backups")
+    db, dest = folder / "source.sqlite3", folder / "backup.sqlite3"
+    make_study_db(db, migrated_template, query_db_path, n_ratings=0)
+    env = server_env(f"sqlite:///{db}", learning_workers=0)
+    server = launch_server(env, folder / "server.log")
     try:
         p = Client(server)
         state = p.state()
@@ -296,47 +335,59 @@ def backups(tmp_path: Path, study_db: Callable[..., Path]) -> tuple[Path, Path]:
         p.close()
     finally:
         stop(server.process)
-    dest = tmp_path / "backup.sqlite3"
     done = cli("backup", str(dest), url=f"sqlite:///{db}")
     assert done.returncode == 0, done.stdout + done.stderr
     return db, dest
 
 
+@pytest.fixture
+def backups(source_and_backup: tuple[Path, Path], tmp_path: Path) -> tuple[Path, Path]:
+    """This test's copy of ``source_and_backup`` (the database, the backup)."""
+    copies = tmp_path / "source.sqlite3", tmp_path / "backup.sqlite3"
+    for original, copy in zip(source_and_backup, copies, strict=True):
+        shutil.copy(original, copy)
+    return copies
+
+
+@sqlite_pass_only
 def test_bad_input_is_refused_with_a_clear_error_and_changes_nothing(
-    backups: tuple[Path, Path], tmp_path: Path
+    backups: tuple[Path, Path], tmp_path: Path, run: Callable[..., Done]
 ) -> None:
     db, dest = backups
     url = f"sqlite:///{db}"
     kept = digest(dest)
 
-    done = cli("backup", str(dest), url=url)  # DEST exists
+    done = run("backup", str(dest), url=url)  # DEST exists
     assert done.returncode == 2 and "exists" in done.stdout and "--force" in done.stdout
     assert digest(dest) == kept
-    done = cli("backup", str(tmp_path / "no-such-folder" / "b.sqlite3"), url=url)
+    done = run("backup", str(tmp_path / "no-such-folder" / "b.sqlite3"), url=url)
     assert done.returncode == 2 and "does not exist" in done.stdout
 
     target = tmp_path / "target.sqlite3"
-    done = cli("restore", str(tmp_path / "missing.sqlite3"), url=f"sqlite:///{target}")
+    done = run("restore", str(tmp_path / "missing.sqlite3"), url=f"sqlite:///{target}")
     assert done.returncode == 2 and "no backup file" in done.stdout and not target.exists()
     junk = tmp_path / "junk.sqlite3"
     junk.write_text("not a database\n" * 10)
-    done = cli("restore", str(junk), url=f"sqlite:///{target}")
+    done = run("restore", str(junk), url=f"sqlite:///{target}")
     assert done.returncode == 2 and "neither a SQLite backup" in done.stdout
     assert not target.exists()
-    done = cli("backup", "--check", str(junk), url=url)
+    done = run("backup", "--check", str(junk), url=url)
     assert done.returncode == 2 and "not a SQLite database" in done.stdout
 
     before = digest(db)  # restore over a database that holds a study
-    done = cli("restore", str(dest), url=url)
+    done = run("restore", str(dest), url=url)
     assert done.returncode == 2 and "is not empty" in done.stdout and "--force" in done.stdout
     assert digest(db) == before
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]  # no leftovers
 
 
-def test_the_check_finds_a_backup_whose_answer_was_changed(backups: tuple[Path, Path]) -> None:
+@sqlite_pass_only
+def test_the_check_finds_a_backup_whose_answer_was_changed(
+    backups: tuple[Path, Path], run: Callable[..., Done]
+) -> None:
     """A backup's answer edited after the fact no longer replays: ``--check`` says so."""
     _, dest = backups
-    done = cli("backup", "--check", str(dest), url="sqlite:///unused.sqlite3")
+    done = run("backup", "--check", str(dest), url="sqlite:///unused.sqlite3")
     assert done.returncode == 0 and "backup good: 1 of 1" in done.stdout, done.stdout
     conn = sqlite3.connect(dest)
     with conn:
@@ -345,23 +396,24 @@ def test_the_check_finds_a_backup_whose_answer_was_changed(backups: tuple[Path, 
             " WHERE query_index = 0 AND subquery = 1"
         )
     conn.close()
-    done = cli("backup", "--check", str(dest), url="sqlite:///unused.sqlite3")
+    done = run("backup", "--check", str(dest), url="sqlite:///unused.sqlite3")
     assert done.returncode == 1, done.stdout
     assert "posterior 1 does not replay" in done.stdout and "NOT good" in done.stdout
 
 
+@sqlite_pass_only
 def test_restore_with_force_replaces_and_an_older_schema_is_pointed_at_db_upgrade(
-    backups: tuple[Path, Path], tmp_path: Path
+    backups: tuple[Path, Path], tmp_path: Path, run: Callable[..., Done]
 ) -> None:
     db, dest = backups
-    done = cli("restore", "--force", str(dest), url=f"sqlite:///{db}")
-    assert done.returncode == 0, done.stdout + done.stderr
+    done = run("restore", "--force", str(dest), url=f"sqlite:///{db}")
+    assert done.returncode == 0, done.stdout
     assert session_of(db, query(db, "SELECT id FROM participants")[0][0])["subqueries"]
     old = tmp_path / "old.sqlite3"
     migrate.upgrade(f"sqlite:///{old}", "0008")
     old_backup = tmp_path / "old-backup.sqlite3"
-    assert cli("backup", str(old_backup), url=f"sqlite:///{old}").returncode == 0
-    done = cli("restore", str(old_backup), url=f"sqlite:///{tmp_path / 'new.sqlite3'}")
+    assert run("backup", str(old_backup), url=f"sqlite:///{old}").returncode == 0
+    done = run("restore", str(old_backup), url=f"sqlite:///{tmp_path / 'new.sqlite3'}")
     assert done.returncode == 0 and "run `rdyn db upgrade`" in done.stdout, done.stdout
 
 
@@ -385,7 +437,10 @@ def pg_source(query_db_path: Path) -> Iterator[tuple[PgDatabases, str]]:
 
 
 def test_a_postgresql_backup_restores_into_an_empty_database(
-    pg_source: tuple[PgDatabases, str], servers: Callable[..., Server], tmp_path: Path
+    pg_source: tuple[PgDatabases, str],
+    servers: Callable[..., Server],
+    tmp_path: Path,
+    run: Callable[..., Done],
 ) -> None:
     databases, source = pg_source
     server = servers(server_env(source, learning_workers=0))
@@ -395,19 +450,19 @@ def test_a_postgresql_backup_restores_into_an_empty_database(
         state = p.do(next_action(state))
     p.close()
     dump = tmp_path / "backup.dump"
-    done = cli("backup", str(dump), url=source)
-    assert done.returncode == 0, done.stdout + done.stderr
+    done = run("backup", str(dump), url=source)
+    assert done.returncode == 0, done.stdout
     assert "1 participants, 3 answers" in done.stdout
     target = databases.create(migrated=False)
     try:
-        done = cli("restore", str(dump), url=target)
-        assert done.returncode == 0, done.stdout + done.stderr
+        done = run("restore", str(dump), url=target)
+        assert done.returncode == 0, done.stdout
         assert "1 participants, 3 answers" in done.stdout
-        checked = cli("backup", "--check", target, url=target)
+        checked = run("backup", "--check", target, url=target)
         assert checked.returncode == 0 and "backup good: 1 of 1" in checked.stdout, checked.stdout
-        again = cli("restore", str(dump), url=target)  # now it is not empty
+        again = run("restore", str(dump), url=target)  # now it is not empty
         assert again.returncode == 2 and "is not empty" in again.stdout
-        checked = cli("backup", "--check", str(dump), url=target)
+        checked = run("backup", "--check", str(dump), url=target)
         assert checked.returncode == 2 and "pg_dump archive" in checked.stdout
     finally:
         databases.drop(target)
