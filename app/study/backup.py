@@ -186,6 +186,8 @@ def backup(url: str, dest: Path, *, force: bool = False) -> BackupReport:
         path = sqlite_path(url)
         if not path.is_file() or not is_sqlite_file(path):
             raise BackupError(f"{path} is not a SQLite database (DATABASE_URL {url})")
+        if dest.exists() and dest.resolve() == path.resolve():
+            raise BackupError(f"{dest} is the database itself: write the backup elsewhere")
         source = read_only(path)
         try:
             with staged(dest) as tmp:

@@ -362,6 +362,8 @@ def test_bad_input_is_refused_with_a_clear_error_and_changes_nothing(
     assert digest(dest) == kept
     done = run("backup", str(tmp_path / "no-such-folder" / "b.sqlite3"), url=url)
     assert done.returncode == 2 and "does not exist" in done.stdout
+    done = run("backup", "--force", str(db), url=url)  # over the live database itself
+    assert done.returncode == 2 and "the database itself" in done.stdout
 
     target = tmp_path / "target.sqlite3"
     done = run("restore", str(tmp_path / "missing.sqlite3"), url=f"sqlite:///{target}")
