@@ -7,6 +7,9 @@ N = 10 queries, M = 1000 samples, 3 rating items, the 10 000-query database, bui
 clones those participants' rows (new ids, the same seed and answers: each clone's posteriors
 still replay) up to ``--participants``. Then times each command as a subprocess, the backup and
 restore ``--repeat`` times (median), the check once (it replays every latest posterior).
+``--postgresql URL`` (a server, e.g. ``scripts/pg_test_server.sh url``): the same rows copied
+into a new database there, then `rdyn backup` (pg_dump), `rdyn restore` (pg_restore) into a
+second new database and the check of it, timed; both databases are dropped at the end.
 Timings are of this machine at this moment.
 """
 
@@ -103,11 +106,72 @@ def clone_one(conn: sqlite3.Connection, source: str, new: str, tables: list[str]
         )
 
 
+def copy_to_postgresql(db: Path, url: str) -> None:
+    """Copy every row of the SQLite study database ``db`` into the migrated database ``url``."""
+    from sqlalchemy import create_engine, insert, select
+
+    from app.study.models import Base
+
+    source, target = create_engine(f"sqlite:///{db}"), create_engine(url)
+    with source.connect() as src, target.begin() as dst:
+        for table in Base.metadata.sorted_tables:
+            rows = src.execute(select(table)).mappings()
+            while chunk := [dict(r) for r in rows.fetchmany(50)]:
+                dst.execute(insert(table), chunk)
+    source.dispose()
+    target.dispose()
+
+
+def bench_postgresql(db: Path, server: str, folder: Path, repeat: int, check: bool) -> None:
+    """Time backup, restore and check on PostgreSQL databases made on ``server``."""
+    from sqlalchemy import create_engine, make_url, text
+
+    admin = create_engine(server, isolation_level="AUTOCOMMIT")
+    names = [f"rdyn_bench_{uuid.uuid4().hex[:8]}" for _ in range(2)]
+    url_of = [make_url(server).set(database=n).render_as_string(hide_password=False) for n in names]
+    try:
+        with admin.connect() as conn:
+            for name in names:
+                conn.execute(text(f'CREATE DATABASE "{name}"'))
+        rdyn("db", "upgrade", url=url_of[0])
+        copy_to_postgresql(db, url_of[0])
+        times: dict[str, list[tuple[float, float]]] = {"backup": [], "restore": []}
+        for k in range(repeat):
+            dump = folder / f"backup{k}.dump"
+            seconds, out = rdyn("backup", str(dump), url=url_of[0])
+            times["backup"].append((seconds, copy_seconds(out)))
+            force = ["--force"] if k else []
+            seconds, restore_out = rdyn("restore", *force, str(dump), url=url_of[1])
+            times["restore"].append((seconds, copy_seconds(restore_out)))
+        print(out.strip())
+        report(times, repeat, "PostgreSQL")
+        if check:
+            seconds, out = rdyn("backup", "--check", url_of[1], url=url_of[1])
+            print(out.strip().splitlines()[-1])
+            print(f"rdyn backup --check (PostgreSQL, restored): {seconds:.1f} s (wall)")
+    finally:
+        with admin.connect() as conn:
+            for name in names:
+                conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
+
+
+def report(times: dict[str, list[tuple[float, float]]], repeat: int, backend: str) -> None:
+    for command, runs in times.items():
+        wall = statistics.median(t for t, _ in runs)
+        own = statistics.median(t for _, t in runs)
+        print(
+            f"rdyn {command} ({backend}): median {own:.2f} s copying and checking, {wall:.2f} s "
+            f"wall (with the interpreter's start) of {repeat}"
+        )
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--participants", type=int, default=200)
     parser.add_argument("--repeat", type=int, default=3, help="backups and restores timed")
     parser.add_argument("--no-check", action="store_true", help="skip timing the check")
+    parser.add_argument("--postgresql", default=None, help="also on this PostgreSQL server")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="rdyn-bench-backup-") as tmp:
         folder = Path(tmp)
@@ -131,17 +195,13 @@ def main() -> int:
             if k:
                 dest.unlink()
         print(out.strip())
-        for command, runs in times.items():
-            wall = statistics.median(t for t, _ in runs)
-            own = statistics.median(t for _, t in runs)
-            print(
-                f"rdyn {command}: median {own:.2f} s copying and checking, {wall:.2f} s wall "
-                f"(with the interpreter's start) of {args.repeat}"
-            )
+        report(times, args.repeat, "SQLite")
         if not args.no_check:
             seconds, out = rdyn("backup", "--check", str(folder / "backup0.sqlite3"), url=url)
             print(out.strip().splitlines()[-1])
             print(f"rdyn backup --check: {seconds:.1f} s (wall)")
+        if args.postgresql:
+            bench_postgresql(db, args.postgresql, folder, args.repeat, not args.no_check)
     return 0
 
 

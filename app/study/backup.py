@@ -5,9 +5,9 @@ inside one read transaction, so the copy is the database as one commit left it w
 server goes on writing (WAL: readers never block writers). The copy is written to a temporary
 file beside the destination, switched to a single file (journal mode DELETE), checked
 (``PRAGMA integrity_check``) and only then renamed into place: a destination is either the
-whole backup or absent. PostgreSQL: ``pg_dump --format=custom`` inside an exported snapshot
-(``pg_export_snapshot``), so the dump and the counts printed with it are the same moment;
-``pg_restore --single-transaction`` into an empty database (all or nothing).
+whole backup or absent. PostgreSQL: ``pg_dump --format=custom --compress=1`` inside an
+exported snapshot (``pg_export_snapshot``), so the dump and the counts printed with it are the
+same moment; ``pg_restore --single-transaction`` into an empty database (all or nothing).
 
 ``app.study.backup_check`` checks a backup (integrity, counts, every posterior replayed).
 """
@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import quote
 
-from sqlalchemy import Connection, create_engine, make_url, text
+from sqlalchemy import Connection, Engine, create_engine, make_url, text
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.pool import NullPool
 
@@ -100,7 +100,7 @@ def read_only(path: Path) -> sqlite3.Connection:
     return sqlite3.connect(uri, uri=True, timeout=30, check_same_thread=False)
 
 
-def read_only_engine(path: Path):  # noqa: ANN201 - an Engine
+def read_only_engine(path: Path) -> Engine:
     """A SQLAlchemy engine on the SQLite file ``path``, read-only."""
     return create_engine("sqlite://", creator=lambda: read_only(path), poolclass=NullPool)
 
@@ -184,7 +184,9 @@ def backup(url: str, dest: Path, *, force: bool = False) -> BackupReport:
     t0 = time.perf_counter()
     if is_sqlite(url):
         path = sqlite_path(url)
-        if not path.is_file() or not is_sqlite_file(path):
+        if not path.is_file():
+            raise BackupError(f"no database file {path} (DATABASE_URL {url})")
+        if not is_sqlite_file(path):
             raise BackupError(f"{path} is not a SQLite database (DATABASE_URL {url})")
         if dest.exists() and dest.resolve() == path.resolve():
             raise BackupError(f"{dest} is the database itself: write the backup elsewhere")
@@ -217,6 +219,8 @@ def restore(src: Path, url: str, *, force: bool = False) -> BackupReport:
     if not is_sqlite(url):
         raise BackupError(f"{src} is a SQLite backup: DATABASE_URL must name a SQLite file")
     target = sqlite_path(url)
+    if target.exists() and target.resolve() == src.resolve():
+        raise BackupError(f"{src} is the database of DATABASE_URL itself")
     refuse_non_empty_sqlite(target, force)
     target.parent.mkdir(parents=True, exist_ok=True)
     source = read_only(src)
@@ -322,8 +326,12 @@ def pg_dump(url: str, dest: Path) -> tuple[dict[str, int], str | None]:
             snapshot = conn.execute(text("SELECT pg_export_snapshot()")).scalar_one()
             found, revision = counts(conn), pg_revision(conn)
             with staged(dest) as tmp:
-                command = [tool, "--format=custom", f"--snapshot={snapshot}", f"--file={tmp}"]
+                # zlib level 1: posterior blobs hardly compress; pg_dump's default level 6
+                # took 4x as long for a dump 5 % smaller (docs/deployment.md, Backups)
+                command = [tool, "--format=custom", "--compress=1", f"--snapshot={snapshot}"]
+                command.append(f"--file={tmp}")
                 run_tool([*command, "--dbname", conninfo], env, "pg_dump")
+                run_tool([pg_tool("pg_restore"), "--list", str(tmp)], env, "reading the dump")
                 publish(tmp, dest)
     return found, revision
 

@@ -48,7 +48,8 @@ def run_backup(args: argparse.Namespace) -> int:
         print(f"rdyn backup: {exc}")
         return 2
     print(f"backup of {display(url)} written to {args.dest} ({report.summary()})")
-    print(f"integrity ok; schema revision {report.revision}")
+    checked = "integrity" if backup.is_sqlite(url) else "archive (pg_restore --list)"
+    print(f"{checked} ok; schema revision {report.revision}")
     return 0
 
 
