@@ -223,17 +223,20 @@ def assert_prefix_of_live(backup: Path, live: Path, pid: str) -> None:
             assert ours[key] == theirs[key][:n], key
 
 
-def take_backup_under_load(load: Load, live_url: str, dest: Path) -> tuple[float, float]:
-    """``rdyn backup`` while the drivers answer, again (--force) until answers were
-    acknowledged while it ran (almost always the first time); when it began and ended."""
-    for attempt in range(10):
+def take_backup_under_load(
+    load: Load, run: Callable[..., Done], live_url: str, dest: Path
+) -> tuple[float, float]:
+    """``rdyn backup`` (in this process, so that it starts copying at once) while the drivers
+    answer, again (--force) until an answer was acknowledged while it ran; when it began and
+    ended. Each try takes a fraction of a second; answers come several a second."""
+    for attempt in range(200):
         began, before = time.monotonic(), load.answers()
-        done = cli("backup", str(dest), *(["--force"] if attempt else []), url=live_url)
-        assert done.returncode == 0, done.stdout + done.stderr
+        done = run("backup", str(dest), *(["--force"] if attempt else []), url=live_url)
+        assert done.returncode == 0, done.stdout
         assert "integrity ok" in done.stdout
         if load.answers() > before:
             return began, time.monotonic()
-    raise AssertionError("no answer was acknowledged during any of 10 backups")
+    raise AssertionError("no answer was acknowledged during any of 200 backups")
 
 
 # SQLite backups need no second run in the PostgreSQL pass of the suite (.ci/run)
@@ -257,7 +260,7 @@ def test_a_backup_taken_under_load_restores_and_every_participant_resumes(
     try:
         wait_for(lambda: load.done >= 1 and load.answers() >= 8, "the first finished participant")
         dest = tmp_path / "backup.sqlite3"
-        began, ended = take_backup_under_load(load, f"sqlite:///{live}", dest)
+        began, ended = take_backup_under_load(load, run, f"sqlite:///{live}", dest)
         wait_for(lambda: load.joined[-1].at > ended, "a participant joined after the backup")
     finally:
         load.finish()
