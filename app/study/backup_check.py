@@ -36,6 +36,7 @@ class CheckReport:
     revision: str | None
     participants: int = 0
     replayed: int = 0
+    without_posterior: int = 0  # joined, no posterior stored yet (before the first query)
     problems: list[str] = field(default_factory=list)
 
     @property
@@ -102,7 +103,9 @@ def check_participants(
                 problem = f"cannot replay: {exc.detail}"
             if problem is None:
                 report.replayed += 1
-            elif problem:
+            elif not problem:
+                report.without_posterior += 1
+            else:
                 report.problems.append(f"participant {pid}: {problem}")
             session.expunge_all()  # snapshots are large: hold one participant's at a time
             if progress is not None:

@@ -95,9 +95,10 @@ def run_check(target: str) -> int:
     for problem in report.problems:
         print(f"PROBLEM {problem}")
     verdict = "good" if report.ok else f"NOT good ({len(report.problems)} problems)"
+    none = f", {report.without_posterior} without one yet" if report.without_posterior else ""
     print(
         f"backup {verdict}: {report.replayed} of {report.participants} participants' latest "
-        f"posteriors replay bit for bit ({time.perf_counter() - t0:.1f} s)"
+        f"posteriors replay bit for bit{none} ({time.perf_counter() - t0:.1f} s)"
     )
     return 0 if report.ok else 1
 

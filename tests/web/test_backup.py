@@ -98,7 +98,7 @@ class Joined:
 
     id: str
     token: str
-    at: float  # when the join was acknowledged
+    at: float  # when the join was sent (its commit came later)
     acked: list[tuple[float, int, int]] = field(default_factory=list)  # (time, q, s)
 
 
@@ -128,8 +128,9 @@ class Load:
             self.errors.append(exc)
 
     def drive_one(self) -> None:
+        sent = time.monotonic()
         p = Client(self.server)
-        joined = Joined(p.id, p.token, time.monotonic())
+        joined = Joined(p.id, p.token, sent)
         with self.guard:
             self.joined.append(joined)
         try:
@@ -272,12 +273,11 @@ def test_a_backup_taken_under_load_restores_and_every_participant_resumes(
     after = {j.id for j in load.joined if j.at > ended}
     assert before <= pids and after and not after & pids
     by_id = {j.id: j for j in load.joined}
+    with_posterior = {r[0] for r in query(dest, "SELECT participant_id FROM posterior_snapshots")}
     mid_session = 0
     for pid in pids:
         check_consistent(dest, pid)
-        if query(dest, "SELECT count(*) FROM posterior_snapshots WHERE participant_id = ?", pid)[0][
-            0
-        ]:
+        if pid in with_posterior:
             check_posterior(dest, pid, config)
         assert_prefix_of_live(dest, live, pid)
         stored = {(r[0], r[1]) for r in subquery_rows(dest, pid) if r[5] is not None}
@@ -286,8 +286,11 @@ def test_a_backup_taken_under_load_restores_and_every_participant_resumes(
     assert mid_session >= 1, "the backup caught nobody mid-session"
     checked = run("backup", "--check", str(dest), url="sqlite:///unused.sqlite3")
     assert checked.returncode == 0, checked.stdout
-    n = len(pids)
-    assert f"backup good: {n} of {n} participants' latest posteriors replay" in checked.stdout
+    n, none = len(pids), len(pids) - len(with_posterior)
+    assert (
+        f"backup good: {n - none} of {n} participants' latest posteriors replay" in checked.stdout
+    )
+    assert (f"{none} without one yet" in checked.stdout) == (none > 0)
 
     # restore into a fresh file; a fresh server; everyone resumes and finishes as on the live one
     restored = tmp_path / "restored.sqlite3"
