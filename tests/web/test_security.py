@@ -500,4 +500,7 @@ def test_an_unavailable_database_is_a_503(env, tmp_path) -> None:  # noqa: ANN00
     with TestClient(app) as client:
         response = client.get(f"/api/v1/studies/{SLUG}")  # the list is off by default (issue 12)
         assert response.status_code == 503, response.text
-        assert response.json() == {"detail": "The server is busy; please retry"}
+        assert response.json() == {  # a storage failure (app.study.storage), not a busy server
+            "detail": "The server cannot store data right now (the database file cannot be "
+            "opened); please retry"
+        }
