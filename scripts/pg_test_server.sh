@@ -1,11 +1,16 @@
 #!/usr/bin/env bash
-# A throw-away PostgreSQL server for the tests: scripts/pg_test_server.sh start|stop|url
+# A throw-away PostgreSQL server for the tests: scripts/pg_test_server.sh start|stop|url|restart
 #
 # start  initdb into a new temporary folder, serve on 127.0.0.1 only (a free port, trust auth,
 #        unix socket inside that folder), create the database "rdyn"; prints the SQLAlchemy URL.
 #        As root the server runs as an unprivileged user (RDYN_PG_USER, default nobody).
 # stop   stop the server and delete its folder (fine to call when nothing runs).
 # url    print the SQLAlchemy URL of the running server.
+# restart [--immediate|--kill] [--down SECONDS]
+#        crash the running server and start it again on the same folder and port (the URL stays
+#        valid, the data are kept): --immediate (the default) is `pg_ctl stop -m immediate`,
+#        --kill a SIGKILL of the postmaster (its backends exit on their own, then it starts
+#        again: crash recovery from the WAL either way); --down: stay down that long first.
 #
 # RDYN_PG_STATE (default /tmp/rdyn-pg-test.env) records where the running server lives, so
 # start/stop/url of one shell session find each other.
@@ -40,6 +45,13 @@ free_port() {  # a port the kernel just handed out on loopback
 
 url_of() { echo "postgresql+psycopg://${SUPERUSER}@127.0.0.1:$1/${DB_NAME}"; }
 
+server_opts() {  # the postmaster's options for folder $1, port $2
+  # Loopback only, socket in our folder, no fsync (test data), enough connections for the suite.
+  local opts="-c listen_addresses=127.0.0.1 -p $2 -k $1 -c fsync=off"
+  opts+=" -c synchronous_commit=off -c full_page_writes=off -c max_connections=200"
+  echo "$opts"
+}
+
 cmd_start() {
   if [ -f "$STATE" ]; then
     # shellcheck disable=SC1090
@@ -59,11 +71,8 @@ cmd_start() {
   as_server_user "$initdb" -D "$dir/data" -U "$SUPERUSER" -A trust -E UTF8 --no-locale \
     >"$dir/initdb.log" 2>&1 || { cat "$dir/initdb.log" >&2; rm -rf "$dir"; return 1; }
   port=$(free_port)
-  # Loopback only, socket in our folder, no fsync (test data), enough connections for the suite.
-  local opts="-c listen_addresses=127.0.0.1 -p $port -k $dir -c fsync=off"
-  opts+=" -c synchronous_commit=off -c full_page_writes=off -c max_connections=200"
-  if ! as_server_user "$pg_ctl" -D "$dir/data" -l "$dir/server.log" -o "$opts" -w -t 60 \
-    start >/dev/null; then
+  if ! as_server_user "$pg_ctl" -D "$dir/data" -l "$dir/server.log" -o "$(server_opts "$dir" "$port")" \
+    -w -t 60 start >/dev/null; then
     cat "$dir/server.log" >&2
     rm -rf "$dir"
     return 1
@@ -91,9 +100,55 @@ cmd_url() {
   url_of "$PGPORT"
 }
 
+cmd_restart() {
+  local how=--immediate down=0
+  while [ $# -gt 0 ]; do
+    case "$1" in
+      --immediate | --kill) how=$1 ;;
+      --down)
+        [ $# -ge 2 ] || { how=bad; break; }
+        down=$2
+        shift
+        ;;
+      *) how=bad ;;
+    esac
+    shift
+  done
+  if [ "$how" = bad ] || ! [[ "$down" =~ ^[0-9]+([.][0-9]+)?$ ]]; then
+    echo "usage: $0 restart [--immediate|--kill] [--down SECONDS]" >&2
+    return 2
+  fi
+  [ -f "$STATE" ] || { echo "pg_test_server: not running (run: $0 start)" >&2; return 1; }
+  # shellcheck disable=SC1090
+  . "$STATE"
+  local pg_ctl postmaster
+  pg_ctl=$(find_bin pg_ctl)
+  if [ "$how" = --immediate ]; then
+    as_server_user "$pg_ctl" -D "$PGDIR/data" -m immediate -w stop >/dev/null
+  else
+    postmaster=$(head -n 1 "$PGDIR/data/postmaster.pid")
+    kill -KILL "$postmaster"
+    while kill -0 "$postmaster" 2>/dev/null; do sleep 0.05; done
+  fi
+  sleep "$down"
+  # After a SIGKILL the old backends notice their postmaster's death and exit; until the
+  # last one has, the shared memory is in use and a new postmaster refuses to start.
+  local deadline=$((SECONDS + 60))
+  until as_server_user "$pg_ctl" -D "$PGDIR/data" -l "$PGDIR/server.log" \
+    -o "$(server_opts "$PGDIR" "$PGPORT")" -w -t 60 start >/dev/null 2>&1; do
+    if [ "$SECONDS" -ge "$deadline" ]; then
+      tail -n 20 "$PGDIR/server.log" >&2
+      return 1
+    fi
+    sleep 0.2
+  done
+  url_of "$PGPORT"
+}
+
 case "${1:-}" in
   start) cmd_start ;;
   stop) cmd_stop ;;
   url) cmd_url ;;
-  *) echo "usage: $0 start|stop|url" >&2; exit 2 ;;
+  restart) shift; cmd_restart "$@" ;;
+  *) echo "usage: $0 start|stop|url|restart [--immediate|--kill] [--down SECONDS]" >&2; exit 2 ;;
 esac
