@@ -47,8 +47,11 @@ url_of() { echo "postgresql+psycopg://${SUPERUSER}@127.0.0.1:$1/${DB_NAME}"; }
 
 server_opts() {  # the postmaster's options for folder $1, port $2
   # Loopback only, socket in our folder, no fsync (test data), enough connections for the suite.
+  # Without fsync a commit survives a crash of PostgreSQL (not of the machine): the WAL is in
+  # the OS's cache. synchronous_commit stays on: off, a commit is acknowledged before its WAL
+  # is written, and `restart` would lose acknowledged commits (scripts/chaos.py saw it).
   local opts="-c listen_addresses=127.0.0.1 -p $2 -k $1 -c fsync=off"
-  opts+=" -c synchronous_commit=off -c full_page_writes=off -c max_connections=200"
+  opts+=" -c synchronous_commit=on -c full_page_writes=off -c max_connections=200"
   echo "$opts"
 }
 
