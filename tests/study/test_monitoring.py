@@ -6,11 +6,12 @@ dry run's per-condition results."""
 
 from __future__ import annotations
 
+import logging
 import threading
 from datetime import UTC, datetime, timedelta
 
 import pytest
-from sqlalchemy import func, select
+from sqlalchemy import create_engine, func, select
 
 from app.study.cohort import Cohort
 from app.study.config import StudyConfig
@@ -225,6 +226,25 @@ def test_the_heartbeat_writer_upserts_one_row_per_role(sessions) -> None:  # noq
         assert writer.beats >= 3
     finally:
         resources.close()  # its background planner too
+
+
+def test_a_heartbeat_on_an_unreachable_database_logs_one_line(tmp_path, caplog) -> None:  # noqa: ANN001
+    """A beat missed because the database is down is one warning line, not a traceback per
+    beat (a PostgreSQL restart filled the servers' logs with them: scripts/chaos.py)."""
+    down = create_engine(f"sqlite:///{tmp_path / 'no-such-folder' / 'db.sqlite3'}")
+    writer = monitoring.HeartbeatWriter(
+        make_sessionmaker(down), lambda: {"server": {}}, server="test:1", interval=60
+    )
+    try:
+        with caplog.at_level(logging.WARNING, logger=monitoring.log.name):
+            writer.start()  # the first beat runs in the caller
+    finally:
+        writer.close()
+        down.dispose()
+    (record,) = [r for r in caplog.records if r.name == monitoring.log.name]
+    assert record.exc_info is None
+    assert "heartbeat failed" in record.message and "unable to open" in record.message
+    assert writer.beats == 0
 
 
 def _inside(work: tuple, resources: LearningRuntime) -> dict:

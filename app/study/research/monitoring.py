@@ -21,7 +21,7 @@ from collections.abc import Callable
 from datetime import datetime, timedelta
 
 from sqlalchemy import func, select
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.study.cohort import Cohort, cohort_filter, kind_of
@@ -465,6 +465,9 @@ class HeartbeatWriter:
     def _beat_safely(self) -> None:
         try:
             self.beat()
+        except OperationalError as exc:  # e.g. the database restarts: a line, not a trace
+            reason = str(exc.orig or exc).splitlines()[0]
+            log.warning("heartbeat failed (database error; the next beat retries): %s", reason)
         except Exception:  # noqa: BLE001 - a missed beat; the next one may succeed
             log.warning("heartbeat failed", exc_info=True)
 
