@@ -8,7 +8,7 @@ consent, instructions, practice, every sub-query, every rating item), each one's
 alternating between the servers and resent as the pages resend them (on 503 after its
 ``Retry-After``, on a dropped connection after a short backoff). Every finished participant is
 then excluded through the admin API (an admin write). Meanwhile ``--count`` faults are injected
-at random moments, one at a time, each drawn from the ``--fault`` kinds:
+at random moments, one at a time, of the ``--fault`` kinds in turn:
 
   server-kill   SIGKILL a random server's whole process group, start it again on its port
   pg-immediate  scripts/pg_test_server.sh restart --immediate (RDYN_PG_STATE: that server)
@@ -372,15 +372,15 @@ async def restart_the_database(run: Run, kind: str, down: float) -> None:
 
 
 async def inject_faults(run: Run) -> None:
-    """``--count`` faults at random moments (a server is restarted in the background; a
-    database restart waits until every server is up)."""
+    """``--count`` faults at random moments, of the ``--fault`` kinds in turn (a killed server
+    is restarted in the background; a database restart waits until every server is up)."""
     args = run.args
     rng = np.random.default_rng([args.seed, 10**6])
     restarts: list[asyncio.Task] = []
     try:
-        for _ in range(args.count):
+        for k in range(args.count):
             await asyncio.sleep(rng.uniform(*args.interval))
-            kind = str(rng.choice(args.fault))
+            kind = args.fault[k % len(args.fault)]
             if kind == "server-kill":
                 await kill_a_server(run, rng, restarts)
             else:

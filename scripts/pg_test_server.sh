@@ -11,6 +11,8 @@
 #        valid, the data are kept): --immediate (the default) is `pg_ctl stop -m immediate`,
 #        --kill a SIGKILL of the postmaster (its backends exit on their own, then it starts
 #        again: crash recovery from the WAL either way); --down: stay down that long first.
+# stop-keep [--immediate|--kill]   the first half of restart: the server is down, kept
+# start-again                      the second half: start it on its folder and port
 #
 # RDYN_PG_STATE (default /tmp/rdyn-pg-test.env) records where the running server lives, so
 # start/stop/url of one shell session find each other.
@@ -103,6 +105,48 @@ cmd_url() {
   url_of "$PGPORT"
 }
 
+stop_how() {  # usage check of [--immediate|--kill]: prints the mode
+  case "${1:---immediate}" in
+    --immediate | --kill) echo "${1:---immediate}" ;;
+    *) echo "usage: $0 stop-keep|restart [--immediate|--kill] ..." >&2; return 2 ;;
+  esac
+}
+
+cmd_stop_keep() {  # crash the server, keep its folder and state (start-again restarts it)
+  local how
+  how=$(stop_how "${1:-}") || return 2
+  [ -f "$STATE" ] || { echo "pg_test_server: not running (run: $0 start)" >&2; return 1; }
+  # shellcheck disable=SC1090
+  . "$STATE"
+  if [ "$how" = --immediate ]; then
+    as_server_user "$(find_bin pg_ctl)" -D "$PGDIR/data" -m immediate -w stop >/dev/null
+  else
+    local postmaster
+    postmaster=$(head -n 1 "$PGDIR/data/postmaster.pid")
+    kill -KILL "$postmaster"
+    while kill -0 "$postmaster" 2>/dev/null; do sleep 0.05; done
+  fi
+}
+
+cmd_start_again() {  # start the stopped server on its folder and port again
+  [ -f "$STATE" ] || { echo "pg_test_server: no server to start again" >&2; return 1; }
+  # shellcheck disable=SC1090
+  . "$STATE"
+  local pg_ctl deadline=$((SECONDS + 60))
+  pg_ctl=$(find_bin pg_ctl)
+  # After a SIGKILL of the postmaster its backends notice and exit; until the last one has,
+  # the shared memory is in use and a new postmaster refuses to start.
+  until as_server_user "$pg_ctl" -D "$PGDIR/data" -l "$PGDIR/server.log" \
+    -o "$(server_opts "$PGDIR" "$PGPORT")" -w -t 60 start >/dev/null 2>&1; do
+    if [ "$SECONDS" -ge "$deadline" ]; then
+      tail -n 20 "$PGDIR/server.log" >&2
+      return 1
+    fi
+    sleep 0.2
+  done
+  url_of "$PGPORT"
+}
+
 cmd_restart() {
   local how=--immediate down=0
   while [ $# -gt 0 ]; do
@@ -121,31 +165,9 @@ cmd_restart() {
     echo "usage: $0 restart [--immediate|--kill] [--down SECONDS]" >&2
     return 2
   fi
-  [ -f "$STATE" ] || { echo "pg_test_server: not running (run: $0 start)" >&2; return 1; }
-  # shellcheck disable=SC1090
-  . "$STATE"
-  local pg_ctl postmaster
-  pg_ctl=$(find_bin pg_ctl)
-  if [ "$how" = --immediate ]; then
-    as_server_user "$pg_ctl" -D "$PGDIR/data" -m immediate -w stop >/dev/null
-  else
-    postmaster=$(head -n 1 "$PGDIR/data/postmaster.pid")
-    kill -KILL "$postmaster"
-    while kill -0 "$postmaster" 2>/dev/null; do sleep 0.05; done
-  fi
+  cmd_stop_keep "$how"
   sleep "$down"
-  # After a SIGKILL the old backends notice their postmaster's death and exit; until the
-  # last one has, the shared memory is in use and a new postmaster refuses to start.
-  local deadline=$((SECONDS + 60))
-  until as_server_user "$pg_ctl" -D "$PGDIR/data" -l "$PGDIR/server.log" \
-    -o "$(server_opts "$PGDIR" "$PGPORT")" -w -t 60 start >/dev/null 2>&1; do
-    if [ "$SECONDS" -ge "$deadline" ]; then
-      tail -n 20 "$PGDIR/server.log" >&2
-      return 1
-    fi
-    sleep 0.2
-  done
-  url_of "$PGPORT"
+  cmd_start_again
 }
 
 case "${1:-}" in
@@ -153,5 +175,11 @@ case "${1:-}" in
   stop) cmd_stop ;;
   url) cmd_url ;;
   restart) shift; cmd_restart "$@" ;;
-  *) echo "usage: $0 start|stop|url|restart [--immediate|--kill] [--down SECONDS]" >&2; exit 2 ;;
+  stop-keep) cmd_stop_keep "${2:-}" ;;
+  start-again) cmd_start_again ;;
+  *)
+    echo "usage: $0 start|stop|url|stop-keep [--immediate|--kill]|start-again" \
+      "|restart [--immediate|--kill] [--down SECONDS]" >&2
+    exit 2
+    ;;
 esac
