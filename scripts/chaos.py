@@ -41,6 +41,7 @@ import tempfile
 import time
 import uuid
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -67,6 +68,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--participants", type=int, default=6, help="concurrent participants")
     p.add_argument("--database-url", default=None, help="PostgreSQL server (a new database on it)")
     p.add_argument("--interval", type=float, nargs=2, default=(1.0, 4.0), metavar=("MIN", "MAX"))
+    p.add_argument("--min-up", type=float, default=5.0, help="s a server serves before a kill")
     p.add_argument("--down", type=float, nargs=2, default=(0.5, 3.0), metavar=("MIN", "MAX"))
     p.add_argument("--pace", type=float, nargs=2, default=(0.05, 0.4), metavar=("MIN", "MAX"))
     p.add_argument("--queries", type=int, default=3, help="hierarchical queries per participant")
@@ -99,6 +101,7 @@ class Node:
     process: subprocess.Popen | None = None
     starts: int = 0
     ready: bool = False  # started and answering (not being killed or restarted)
+    ready_at: float = 0.0  # monotonic time it last became ready
 
     @property
     def base(self) -> str:
@@ -117,7 +120,7 @@ class Cluster:
         node.starts += 1
         node.process = bench_load.start_server(self.env, node.port, 1, log)
         bench_load.wait_ready(node.base, self.slug, node.process)
-        node.ready = True
+        node.ready, node.ready_at = True, time.monotonic()
 
     def kill(self, node: Node) -> None:
         """SIGKILL the node's process group and wait until every member is gone."""
@@ -190,6 +193,7 @@ class Run:
     finished: int = 0
     resends: int = 0
     restart_s: list[float] = field(default_factory=list)  # a killed server's time to answer
+    gave_up: list = field(default_factory=list)  # participants unanswered for PATIENCE_S
 
     def outage(self) -> bool:
         return self.in_outage or time.monotonic() < self.outage_until
@@ -331,17 +335,32 @@ async def participant_slot(run: Run, client: httpx.AsyncClient, slot: int, count
         p = Participant(run, client, n)
         try:
             await p.finish()
-        except (RuntimeError, TimeoutError, KeyError) as exc:
+        except TimeoutError:  # servers down for long: they come back later by the same link
+            run.gave_up.append(p)
+        except (RuntimeError, KeyError) as exc:
             run.violations.append(f"participant {p.external} ({p.id}) stuck: {exc}")
+
+
+async def come_back(run: Run, p: Participant) -> None:
+    """A participant who gave up during the faults opens the link again and finishes."""
+    try:
+        await p.finish()
+    except (RuntimeError, TimeoutError, KeyError) as exc:
+        run.violations.append(f"participant {p.external} ({p.id}) stuck after the faults: {exc}")
 
 
 # ---------------------------------------------------------------- the faults
 
 
 async def kill_a_server(run: Run, rng: np.random.Generator, restarts: list) -> None:
-    """SIGKILL a random server that is up (the other one may be restarting) and start it
-    again in the background: kills come at random moments, not only when both are up."""
-    while not (up := [n for n in run.cluster if n.ready]):
+    """SIGKILL a random server that has served ``--min-up`` seconds (the other one may be
+    restarting: both can be down) and start it again in the background."""
+
+    def eligible() -> list[Node]:
+        now = time.monotonic()
+        return [n for n in run.cluster if n.ready and now - n.ready_at >= run.args.min_up]
+
+    while not (up := eligible()):
         await asyncio.sleep(0.1)
     node = up[int(rng.integers(len(up)))]
     node.ready = False
@@ -402,6 +421,7 @@ async def drive(run: Run) -> float:
         counter = [0]
         slots = [participant_slot(run, client, i, counter) for i in range(run.args.participants)]
         await asyncio.gather(inject_faults(run), *slots)
+        await asyncio.gather(*(come_back(run, p) for p in run.gave_up))
     return time.monotonic() - t0
 
 
@@ -415,6 +435,7 @@ def summary(run: Run, wall: float, backend: str, figures: dict, tracebacks: int)
         "faults": dict(run.faults),
         "seconds": round(wall, 1),
         "participants finished": run.finished,
+        "gave up during the faults, finished after": len(run.gave_up),
         "responses and errors resent": dict(run.statuses),
         "resends": run.resends,
         "server restart s (median, max)": [
@@ -453,8 +474,8 @@ def run_chaos(args: argparse.Namespace, tmp: Path) -> dict:
         demo = ["--slug", slug, "--queries", str(args.queries), "--ratings", str(args.ratings)]
         demo += ["--samples", str(args.samples), "--query-db", str(args.query_db)]
         bench_load.rdyn("demo", *demo, env=env)
-        for node in cluster:
-            cluster.start(node)
+        with ThreadPoolExecutor(len(cluster.nodes)) as pool:  # the first starts at once
+            list(pool.map(cluster.start, cluster.nodes))
         print(f"{args.servers} servers up on {url.split(':', 1)[0]}, study {slug}", flush=True)
         run = Run(args, cluster, admin_token)
         wall = asyncio.run(drive(run))
