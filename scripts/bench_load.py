@@ -47,8 +47,9 @@ QUERY_DB = ROOT / "data" / "queries-s2-n10000-seed0.npz"
 RETRIES = 3  # the page's JavaScript resends an unanswered action with backoff, so do we
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def build_parser(description: str = __doc__.splitlines()[0]) -> argparse.ArgumentParser:
+    """The options of the load benchmark (scripts/soak.py adds its own)."""
+    p = argparse.ArgumentParser(description=description)
     p.add_argument("--participants", type=int, default=200, help="concurrent participants")
     p.add_argument("--queries", type=int, default=3, help="hierarchical queries per participant")
     p.add_argument("--ratings", type=int, default=0, help="rating items after learning")
@@ -67,7 +68,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--ramp-seconds", type=float, default=10.0, help="arrivals spread over this")
     p.add_argument("--samples", type=int, default=1000, help="posterior samples M")
     p.add_argument("--seed", type=int, default=0)
-    return p.parse_args(argv)
+    p.add_argument("--query-db", type=Path, default=QUERY_DB, help="built if missing")
+    return p
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
 # ---------------------------------------------------------------- the server
@@ -177,6 +183,7 @@ class Tally:
     other_ms: list[float] = field(default_factory=list)
     errors: Counter = field(default_factory=Counter)
     acknowledged: dict = field(default_factory=dict)  # (pid, query, subquery) -> choice
+    stamps: dict = field(default_factory=dict)  # kind -> monotonic end of each timed request
     finished: int = 0
     rated: int = 0
     retries: int = 0
@@ -194,6 +201,7 @@ async def call(client: httpx.AsyncClient, tally: Tally, kind: str, method: str, 
         ms = 1000 * (time.perf_counter() - t0)
         if status in (200, 201):
             getattr(tally, f"{kind}_ms").append(ms)
+            tally.stamps.setdefault(kind, []).append(time.monotonic())
             return response.json()
         tally.errors[f"{kind} {status}"] += 1
         if isinstance(status, int) and 400 <= status < 500:
@@ -373,22 +381,28 @@ def report(args, tally: Tally, wall: float, cpu: float, checks: dict, url: str) 
     print("every acknowledged answer stored exactly once: " + ("yes" if ok else "NO"))
 
 
+def prepare_study(args: argparse.Namespace, url: str) -> dict[str, str]:
+    """Migrate ``url`` and create the study ``args.slug`` on it; the server's environment."""
+    env = {
+        **os.environ,
+        "DATABASE_URL": url,
+        "RDYN_ENVIRONMENT": "test",
+        "RDYN_SECRET_KEY": secrets.token_urlsafe(32),
+        "RDYN_ADMIN_TOKEN": secrets.token_urlsafe(32),
+    }
+    rdyn("db", "upgrade", env=env)
+    demo = ["--slug", args.slug, "--queries", str(args.queries), "--ratings", str(args.ratings)]
+    rdyn("demo", *demo, "--samples", str(args.samples), "--query-db", str(args.query_db), env=env)
+    return env
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     args.slug = f"bench-{secrets.token_hex(3)}"  # a new study each run, also on a kept database
-    ensure_query_db(QUERY_DB)
+    ensure_query_db(args.query_db)
     with tempfile.TemporaryDirectory(prefix="rdyn-bench-") as tmp:
         url = args.database_url or f"sqlite:///{tmp}/bench.sqlite3"
-        env = {
-            **os.environ,
-            "DATABASE_URL": url,
-            "RDYN_ENVIRONMENT": "test",
-            "RDYN_SECRET_KEY": secrets.token_urlsafe(32),
-            "RDYN_ADMIN_TOKEN": secrets.token_urlsafe(32),
-        }
-        rdyn("db", "upgrade", env=env)
-        demo = ["--slug", args.slug, "--queries", str(args.queries), "--ratings", str(args.ratings)]
-        rdyn("demo", *demo, "--samples", str(args.samples), "--query-db", str(QUERY_DB), env=env)
+        env = prepare_study(args, url)
         port = free_port()
         base = f"http://127.0.0.1:{port}"
         log = Path(tmp) / "server.log"
