@@ -7,11 +7,12 @@ its session (or gives up), a new participant joins ``--join-seconds`` later at m
 from /proc) is sampled: total and main-process RSS, open file descriptors, processes, threads,
 CPU, the machine's CPU and load average (the machine may be shared: what else ran).
 
-Writes to ``--out``: samples.csv (one row per sample), windows.csv (p50/p95/p99 of answer
-POSTs, rating POSTs and state GETs per ``--window-seconds``, with the window's median RSS and
-FDs), soak.png (RSS and FDs over time with the windows' p95), summary.txt (printed) and
-summary.json. After the server is stopped, every PID its tree ever had must be gone.
-The exit status is 1 when an acknowledged answer is missing or duplicated, or a process is left.
+Writes to ``--out``: samples.csv (one row per sample), processes.csv (RSS, FDs and threads of
+each process of the tree per sample), windows.csv (p50/p95/p99 of answer POSTs, rating POSTs
+and state GETs per ``--window-seconds``, with the window's median RSS and FDs), soak.png (RSS
+and FDs over time with the windows' p95), summary.txt (printed) and summary.json. After the
+server is stopped, every PID its tree ever had must be gone. The exit status is 1 when an
+acknowledged answer is missing or duplicated, or a process is left.
 """
 
 from __future__ import annotations
@@ -124,6 +125,7 @@ class Sampler:
     def __init__(self, root: int, t0: float) -> None:
         self.root, self.t0 = root, t0
         self.rows: list[dict] = []
+        self.per_process: list[dict] = []  # one row per process and sample: which one grows
         self.seen: dict[tuple[int, str], str] = {}  # (pid, start time) -> command line
         self._cpu = {  # CPU seconds so far, so that the first sample's CPU is of its interval
             (pid, f[19]): (int(f[11]) + int(f[12])) / TICKS for pid, f in tree(root).items()
@@ -144,7 +146,17 @@ class Sampler:
                     self.seen[key] = "?"
             cpu[key] = (int(fields[11]) + int(fields[12])) / TICKS
             rss += int(fields[21]) * PAGE
-            fds += _fds(pid)
+            fds += (n_fds := _fds(pid))
+            self.per_process.append(
+                {
+                    "t_s": round(now - self.t0, 1),
+                    "pid": pid,
+                    "rss_mb": round(int(fields[21]) * PAGE / 2**20, 2),
+                    "fds": n_fds,
+                    "threads": int(fields[17]),
+                    "command": self.seen[key][:80],
+                }
+            )
             threads += int(fields[17])
         main = procs.get(self.root)
         wall = max(now - self._last[0], 1e-9)
@@ -397,6 +409,7 @@ def main(argv: list[str] | None = None) -> int:
         checks = check_answers(url, args.slug, tally.acknowledged)
     rows = windows(tally, sampler, args)
     write_csv(args.out / "samples.csv", sampler.rows)
+    write_csv(args.out / "processes.csv", sampler.per_process)
     write_csv(args.out / "windows.csv", rows)
     plot(args.out / "soak.png", sampler.rows, rows, args)
     summary = summarize(args, tally, sampler, run, checks, left)

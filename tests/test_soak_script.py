@@ -54,6 +54,10 @@ def test_a_short_soak_writes_samples_windows_plot_and_leaves_no_process(
     assert [w["window"] for w in windows] == ["0", "1"]
     assert sum(int(w["answer_n"]) for w in windows) > 0
     assert (out / "soak.png").stat().st_size > 10_000
+    with (out / "processes.csv").open(newline="") as fh:
+        processes = list(csv.DictReader(fh))
+    assert {p["t_s"] for p in processes} == {s["t_s"] for s in samples}
+    assert all(float(p["rss_mb"]) > 0 for p in processes)
 
     summary = json.loads((out / "summary.json").read_text())
     assert summary["exactly_once"] is True
