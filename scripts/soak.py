@@ -24,6 +24,7 @@ import itertools
 import json
 import os
 import secrets
+import signal
 import sys
 import tempfile
 import time
@@ -120,30 +121,42 @@ def _machine_ticks() -> tuple[int, int]:
 
 
 class Sampler:
-    """Samples of the tree of ``root``; remembers every (pid, start time) it saw."""
+    """Samples of the tree of ``root``, each appended to ``live`` (a CSV) as it is taken;
+    remembers every (pid, start time) it saw."""
 
-    def __init__(self, root: int, t0: float) -> None:
-        self.root, self.t0 = root, t0
+    def __init__(self, root: int, live: Path) -> None:
+        self.root, self.live = root, live
         self.rows: list[dict] = []
         self.per_process: list[dict] = []  # one row per process and sample: which one grows
         self.seen: dict[tuple[int, str], str] = {}  # (pid, start time) -> command line
-        self._cpu = {  # CPU seconds so far, so that the first sample's CPU is of its interval
-            (pid, f[19]): (int(f[11]) + int(f[12])) / TICKS for pid, f in tree(root).items()
-        }
-        self._last = (time.monotonic(), time.process_time(), _machine_ticks())
+        self.start()
 
-    def sample(self, tally: Tally, sessions: int) -> dict:
+    def start(self) -> None:
+        """Time 0 of the samples; the CPU so far, so the first sample's CPU is of its interval."""
+        self.t0 = time.monotonic()
+        self._cpu = {
+            (pid, f[19]): (int(f[11]) + int(f[12])) / TICKS for pid, f in self.see().items()
+        }
+        self._last = (self.t0, time.process_time(), _machine_ticks())
+
+    def see(self) -> dict[int, list[str]]:
+        """The tree now; its processes are remembered (to be checked for after stop)."""
         procs = tree(self.root)
-        now, own, machine = time.monotonic(), time.process_time(), _machine_ticks()
-        cpu, rss, fds, threads = {}, 0, 0, 0
         for pid, fields in procs.items():
-            key = (pid, fields[19])
-            if key not in self.seen:
+            if (key := (pid, fields[19])) not in self.seen:
                 try:
                     cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")
                     self.seen[key] = cmd.decode(errors="replace").strip()[:200]
                 except OSError:
                     self.seen[key] = "?"
+        return procs
+
+    def sample(self, tally: Tally, sessions: int) -> dict:
+        procs = self.see()
+        now, own, machine = time.monotonic(), time.process_time(), _machine_ticks()
+        cpu, rss, fds, threads = {}, 0, 0, 0
+        for pid, fields in procs.items():
+            key = (pid, fields[19])
             cpu[key] = (int(fields[11]) + int(fields[12])) / TICKS
             rss += int(fields[21]) * PAGE
             fds += (n_fds := _fds(pid))
@@ -182,6 +195,11 @@ class Sampler:
         }
         self._cpu, self._last = cpu, (now, own, machine)
         self.rows.append(row)
+        with self.live.open("a", newline="") as fh:  # readable while the soak runs
+            writer = csv.DictWriter(fh, fieldnames=list(row))
+            if len(self.rows) == 1:
+                writer.writeheader()
+            writer.writerow(row)
         return row
 
     def left(self, timeout: float = 30.0) -> list[str]:
@@ -201,18 +219,30 @@ class Sampler:
 # ---------------------------------------------------------------- the participants
 
 
-async def drive(base: str, args: argparse.Namespace, root: int) -> tuple[Tally, Sampler, dict]:
-    """Keep ``args.participants`` sessions going for ``args.duration`` s, sampling ``root``."""
+def interrupt_on_sigterm() -> None:
+    """SIGTERM and SIGINT (ignored in a background job) raise KeyboardInterrupt: cleanup runs."""
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGTERM, interrupt)
+    signal.signal(signal.SIGINT, interrupt)
+
+
+async def drive(base: str, args: argparse.Namespace, sampler: Sampler) -> tuple[Tally, dict]:
+    """Keep ``args.participants`` sessions going for ``args.duration`` s, sampling the server.
+
+    SIGTERM or SIGINT stops the participants early; the run is then reported as it went."""
     tally, counter = Tally(), itertools.count()
-    started = {"sessions": 0}
+    started: dict = {"sessions": 0, "stopped by": None}
     joining = argparse.Namespace(**{**vars(args), "ramp_seconds": args.join_seconds})
     limits = httpx.Limits(max_connections=args.participants + 10)
     async with httpx.AsyncClient(
         base_url=f"{base}/api/v1", limits=limits, timeout=httpx.Timeout(60.0)
     ) as client:
-        t0 = time.monotonic()
+        sampler.start()
+        t0 = sampler.t0
         deadline = t0 + args.duration
-        sampler = Sampler(root, t0)
 
         async def slot() -> None:
             first = True
@@ -229,22 +259,35 @@ async def drive(base: str, args: argparse.Namespace, root: int) -> tuple[Tally, 
                 await asyncio.sleep(args.sample_seconds)
 
         sampling = asyncio.create_task(sample())
-        await asyncio.gather(*(slot() for _ in range(args.participants)))
+        slots = [asyncio.create_task(slot()) for _ in range(args.participants)]
+
+        def stop(signum: int) -> None:
+            started["stopped by"] = signal.Signals(signum).name
+            for task in slots:
+                task.cancel()
+
+        loop = asyncio.get_running_loop()
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(signum, stop, signum)
+        for result in await asyncio.gather(*slots, return_exceptions=True):
+            if isinstance(result, Exception):  # a bug, not a stop (CancelledError is not one)
+                raise result
         sampling.cancel()
         sampler.sample(tally, started["sessions"])
-    return tally, sampler, {"sessions started": started["sessions"], "wall": time.monotonic() - t0}
+    return tally, {**started, "wall": time.monotonic() - t0}
 
 
 # ---------------------------------------------------------------- windows, plot, summary
 
 
-def windows(tally: Tally, sampler: Sampler, args: argparse.Namespace) -> list[dict]:
-    """Latency percentiles and the tree's median RSS/FDs per window of ``--window-seconds``."""
-    width = args.window_seconds
-    count = max(1, int(np.ceil(args.duration / width)))
+def windows(tally: Tally, sampler: Sampler, args: argparse.Namespace, driven: float) -> list[dict]:
+    """Latency percentiles and the tree's median RSS/FDs per window of ``--window-seconds``
+    over the ``driven`` seconds (``--duration``, unless stopped early)."""
+    width, driven = args.window_seconds, min(driven, args.duration)
+    count = max(1, int(np.ceil(driven / width - 1e-6)))
     rows = []
     for w in range(count):
-        lo, hi = w * width, min((w + 1) * width, args.duration)
+        lo, hi = w * width, min((w + 1) * width, driven)
         row: dict = {"window": w, "start_min": round(lo / 60, 2), "end_min": round(hi / 60, 2)}
         for kind in KINDS:
             stamps = np.asarray(tally.stamps.get(kind, [])) - sampler.t0
@@ -299,7 +342,7 @@ def plot(path: Path, samples: list[dict], rows: list[dict], args: argparse.Names
         ax.legend(loc="upper left", fontsize=8)
         ax.grid(alpha=0.3)
     fig.suptitle(
-        f"soak: {args.participants} participants, {args.duration / 60:g} min, "
+        f"soak: {args.participants} participants, {rows[-1]['end_min']:g} min, "
         f"{args.workers} worker(s)",
         fontsize=10,
     )
@@ -309,7 +352,7 @@ def plot(path: Path, samples: list[dict], rows: list[dict], args: argparse.Names
 
 
 def summarize(args, tally: Tally, sampler: Sampler, run: dict, checks: dict, left: list) -> dict:
-    after = [s for s in sampler.rows if s["t_s"] >= args.warmup_seconds]
+    after = [s for s in sampler.rows if s["t_s"] >= args.warmup_seconds] or sampler.rows
     n = max(1, min(6, len(after) // 3))  # medians of the first and last few samples
     base = float(np.median([s["rss_mb"] for s in after[:n]]))
     end = float(np.median([s["rss_mb"] for s in after[-n:]]))
@@ -322,7 +365,11 @@ def summarize(args, tally: Tally, sampler: Sampler, run: dict, checks: dict, lef
         "participants": args.participants,
         "duration_s": args.duration,
         "driven_s": round(run["wall"], 1),
-        "sessions_started": run["sessions started"],
+        "stopped_early_by": run["stopped by"],
+        "tree_cpu_pct_median": float(
+            np.median([s["tree_cpu_pct"] for s in sampler.rows if s["tree_cpu_pct"] != ""] or [0])
+        ),
+        "sessions_started": run["sessions"],
         "reached_end_of_learning": tally.finished,
         "rating_items_answered": tally.rated,
         "errors": dict(sorted(tally.errors.items())),
@@ -352,7 +399,8 @@ def summary_text(summary: dict, tally: Tally, rows: list[dict]) -> str:
     lines = [
         f"soak: {s['participants']} participants for {s['driven_s']:.0f} s, "
         f"{s['sessions_started']} sessions started, {s['reached_end_of_learning']} reached the "
-        f"end of learning, {s['rating_items_answered']} rating items answered",
+        f"end of learning, {s['rating_items_answered']} rating items answered"
+        + (f" (stopped early by {s['stopped_early_by']})" if s["stopped_early_by"] else ""),
         *latency_rows(tally),
         "errors by status: "
         + (", ".join(f"{k}: {v}" for k, v in s["errors"].items()) or "none")
@@ -362,7 +410,8 @@ def summary_text(summary: dict, tally: Tally, rows: list[dict]) -> str:
         f"max {s['rss_mb_max_after_warmup']} MiB",
         f"open FDs: {s['fds_after_warmup']} after warm-up, {s['fds_end']} at the end, "
         f"min/max {s['fds_min_max_after_warmup']}; processes min/max {s['processes_min_max']}",
-        f"machine load average (1 min), median of the samples: {s['load1_median']:.2f}",
+        f"machine load average (1 min), median of the samples: {s['load1_median']:.2f}; "
+        f"server tree CPU, median: {s['tree_cpu_pct_median']:.0f} % of one core",
         "per window: minutes, answer/rating/state p50/p95/p99 ms (n), RSS MiB, FDs",
     ]
     for r in rows:
@@ -388,6 +437,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     args.slug = f"soak-{secrets.token_hex(3)}"
     args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "samples.csv").unlink(missing_ok=True)
+    interrupt_on_sigterm()
     ensure_query_db(args.query_db)
     with tempfile.TemporaryDirectory(prefix="rdyn-soak-") as tmp:
         url = args.database_url or f"sqlite:///{tmp}/soak.sqlite3"
@@ -396,19 +447,22 @@ def main(argv: list[str] | None = None) -> int:
         base = f"http://127.0.0.1:{port}"
         log = args.out / "server.log"
         server = start_server(env, port, args.workers, log)
-        sampler = None
+        sampler = Sampler(server.pid, args.out / "samples.csv")
         try:
             wait_ready(base, args.slug, server)
-            tally, sampler, run = asyncio.run(drive(base, args, server.pid))
+            tally, run = asyncio.run(drive(base, args, sampler))
+            interrupt_on_sigterm()  # asyncio.run took its handlers back
         except BaseException:
             sys.stderr.write(log.read_text(errors="replace")[-4000:])
             raise
         finally:
+            sampler.see()  # the tree as it is when stopped, whatever happened before
             stop_server(server)
-            left = sampler.left() if sampler else []
+            left = sampler.left()
+            if left:
+                sys.stderr.write("server processes left after stop:\n  " + "\n  ".join(left))
         checks = check_answers(url, args.slug, tally.acknowledged)
-    rows = windows(tally, sampler, args)
-    write_csv(args.out / "samples.csv", sampler.rows)
+    rows = windows(tally, sampler, args, run["wall"])
     write_csv(args.out / "processes.csv", sampler.per_process)
     write_csv(args.out / "windows.csv", rows)
     plot(args.out / "soak.png", sampler.rows, rows, args)
