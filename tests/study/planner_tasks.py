@@ -26,6 +26,15 @@ def die_always(marker: str, resources: object) -> int:  # noqa: ARG001
     os._exit(1)
 
 
+def clips_kept(work: tuple, resources: object) -> int:
+    """How many of the queries ``work = (config, queries)`` still have their clips cached
+    after each one's demo clip was made in turn."""
+    config, queries = work
+    for q in queries:
+        resources.clip(config, q, 0)
+    return sum(resources.clips_cached(config, q) for q in queries)
+
+
 def pid_of() -> int:
     """The process's pid (``ProcessSlots.broadcast`` reaches each process once)."""
     return os.getpid()

@@ -29,7 +29,12 @@ from app.study.config import StudyConfig
 from app.study.errors import NotFoundError, StudyError
 from app.study.learning import RatingWork, plan_rating_item, snapshots
 from app.study.learning import posterior as post
-from app.study.learning.runtime import ANYWHERE, LearningRuntime, QueryDbPolicy
+from app.study.learning.runtime import (
+    ANYWHERE,
+    WORKER_CLIP_CACHE,
+    LearningRuntime,
+    QueryDbPolicy,
+)
 from app.study.learning.selection import SCORE_CACHE, pick_from_pool
 from app.study.learning.workers import (
     HUNG_AFTER,
@@ -355,6 +360,15 @@ def test_a_dead_planner_process_is_replaced_once_then_the_failure_is_raised(tmp_
         assert (pid, doubled, workers) == (survivor, 8, 0)  # the new pool is kept
         with pytest.raises(BrokenProcessPool):  # dies in the survivor and in its replacement
             made.plan(planner_tasks.die_always, str(marker))
+    finally:
+        made.close()
+
+
+def test_a_planner_process_keeps_few_clips(config) -> None:  # noqa: ANN001
+    made = LearningRuntime(planner_workers=1)  # the server's cache keeps 4096 clips
+    try:
+        kept = made.plan(planner_tasks.clips_kept, (config, list(range(20))))
+        assert kept == WORKER_CLIP_CACHE // 7  # seven nodes a query: the newest ten queries
     finally:
         made.close()
 

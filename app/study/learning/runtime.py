@@ -76,6 +76,10 @@ class Background(Protocol):
 
 
 _WORKER_RUNTIME: dict[str, LearningRuntime] = {}
+WORKER_CLIP_CACHE = 70
+"""Clips a planner or learning process keeps (ten queries' nodes). There a clip is only a
+rating item's demo, of a query planned once, so the server's 4096 would only fill up (issue
+32's soak: ~0.15 MB per planned item, up to ~85 MB per planner process)."""
 
 
 def _process_ready() -> int:
@@ -90,7 +94,9 @@ def _plan_in_worker(fn: Callable[[Any, LearningRuntime], Any], work: Any) -> Any
     """Run ``fn(work, runtime)`` in a planner or learning process, with that process's own
     runtime (everything in-process: no further worker processes)."""
     if "runtime" not in _WORKER_RUNTIME:
-        _WORKER_RUNTIME["runtime"] = LearningRuntime(planner_workers=0)
+        _WORKER_RUNTIME["runtime"] = LearningRuntime(
+            planner_workers=0, clip_cache=WORKER_CLIP_CACHE
+        )
     return fn(work, _WORKER_RUNTIME["runtime"])
 
 
