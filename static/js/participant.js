@@ -158,7 +158,10 @@
       render(state);
       return true;
     } catch (err) {
-      if (err instanceof ApiError && err.status === 409) {
+      // A 422 to leaving the instructions means a retried request already left them (the
+      // practice question now needs a choice): show the state as it is.
+      const leftAlready = err instanceof ApiError && err.status === 422 && path === "/participant/advance" && !(payload && payload.choice);
+      if ((err instanceof ApiError && err.status === 409) || leftAlready) {
         renderedKey = null;
         await loadState();
         return false;

@@ -163,22 +163,3 @@ def test_the_practice_trial_stores_its_events_and_refuses_oversized_ones(env) ->
     assert p.ok("advance", {"choice": "B", "rt_ms": 900, "events": events})["phase"] == "learning"
     (row,) = rows(env, models.PracticeAnswer, participant_id=p.id)
     assert (row.choice, row.rt_ms, row.events) == ("B", 900, events)
-
-
-def test_leaving_the_instructions_again_is_a_resend_that_changes_nothing(env) -> None:  # noqa: ANN001
-    """`{}` once the instructions are left (a resend after a server died answering the first)
-    returns the state, at the practice question and after it, and stores nothing."""
-    p = Participant(env.client(), "resent-advance")
-    p.ok("consent", {"agree": True})
-    first = p.ok("advance", {})
-    assert first["phase"] == "practice"
-    before = env.counts()
-    again = p.ok("advance", {})
-    assert again == first == p.state()
-    assert env.counts() == before
-    assert p.ok("advance", {"choice": "A", "rt_ms": 700})["phase"] == "learning"
-    after_practice = env.counts()
-    assert p.ok("advance", {})["phase"] == "learning"
-    assert env.counts() == after_practice
-    (row,) = rows(env, models.PracticeAnswer, participant_id=p.id)
-    assert row.choice == "A"

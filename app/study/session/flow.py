@@ -88,8 +88,7 @@ def advance(
     events: list | None = None,
 ) -> None:
     """Leave the instructions (no choice) or the practice sub-query (with a choice and, from
-    the page, the trial's events). Leaving the instructions again once they are left changes
-    nothing: it is a resend (e.g. to another server after the first one died answering)."""
+    the page, the trial's events)."""
     check_events(events)
     phase = participant.phase
     if phase in ("consent", "declined", *ENDED):
@@ -104,8 +103,13 @@ def advance(
                 "answer the comprehension questions first (POST /participant/comprehension)"
             )
         participant.phase = "practice"
+    elif choice is None and phase == "practice":
+        raise BadInputError(
+            'the practice question needs "choice" ("A" or "B") and "rt_ms"; '
+            "an empty body only leaves the instructions"
+        )
     elif choice is None:
-        pass  # a resend of leaving the instructions (at the practice question or after it)
+        pass  # a resend of leaving the instructions, after the practice was answered
     elif phase == "practice":
         session.add(
             PracticeAnswer(
