@@ -303,6 +303,11 @@ class Participant:
             path, body = self.action(step)
             await asyncio.sleep(self.rng.uniform(*pace))
             r = await self.send("POST", f"/api/v1/participant/{path}", body)
+            if r.status_code == 422 and path == "advance" and not body:
+                # As the page does (static/js/participant.js): a 422 to leaving the
+                # instructions is a resend whose first attempt left them; read the state.
+                state = await self.ok("GET", "/api/v1/participant/state")
+                continue
             if r.status_code >= 300:  # a violation; the page would reload and carry on
                 self.run.violations.append(f"{self.external}: {path} {r.status_code} {r.text}")
                 state = await self.ok("GET", "/api/v1/participant/state")
