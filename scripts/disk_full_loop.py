@@ -32,7 +32,6 @@ import json
 import os
 import random
 import shutil
-import signal
 import sqlite3
 import subprocess
 import sys
@@ -47,6 +46,8 @@ import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from bench_load import stop_server  # noqa: E402  (scripts/, beside this one)
 
 from app.driving.querydb import build_query_database  # noqa: E402
 from app.web.errors import STORAGE_MESSAGE  # noqa: E402
@@ -282,16 +283,6 @@ def start_server(env: dict[str, str], log: Path) -> tuple[subprocess.Popen, str]
             pass
         time.sleep(0.3)
     raise SystemExit("the server did not start")
-
-
-def stop_server(server: subprocess.Popen) -> None:
-    if server.poll() is None:
-        os.killpg(server.pid, signal.SIGTERM)
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.killpg(server.pid, signal.SIGKILL)
-            server.wait(timeout=10)
 
 
 # ---------------------------------------------------------------- the run
