@@ -1,0 +1,141 @@
+"""The world interface (issue 30): what a task gives the rest of the app.
+
+The learning core only sees feature arrays; everything a participant sees and every check a
+study runs comes from a *world*. A world is a module ``app.<name>.world`` exposing ``WORLD``, an
+object with the attributes and methods of :class:`World`. A query database file records its
+world in its metadata (key ``"world"``; files without it are driving databases, so every
+existing driving file keeps its bytes and checksum), and a study gets its world from its
+database (:func:`app.worlds.registry.load_query_database`).
+
+Clip JSON formats (``clip["format"]``), one renderer each on the participant page
+(``static/js/players.js`` picks the player by format):
+
+- ``"rdyn-clip/1"``: a driving segment (``app.driving.clips``), drawn by ``clip.js``.
+- ``"rdyn-topdown/1"``: any 2D top-down scene (:data:`TOPDOWN_FORMAT`, documented below),
+  drawn by ``topdown.js``; the navigation world and imported trajectory databases use it.
+- ``"rdyn-media/1"``: a video or an image sequence (:data:`MEDIA_FORMAT`), played by
+  ``media.js``; imported media databases use it.
+
+Every clip, whatever its format, carries ``dt`` (s per step), ``steps`` (so its duration is
+``steps · dt``), ``t0`` (its start within its query), ``features`` ({names, raw, scaled}) and the
+keys the app adds (``query``, ``node``, ``label``, ``id``).
+
+``rdyn-topdown/1``: world coordinates in the world's units, x to the right, y up (drawn at
+−y). Keys:
+
+- ``bounds``: [x_min, y_min, x_max, y_max], the region always in view (fixed camera).
+- ``scene``: {"polygons": [{"points": [[x, y], ...], "kind": str, "fill"?: css colour}],
+  "lines": [{"points": [[x, y], ...], "kind": str, "dashed"?: bool, "stroke"?: css}]};
+  kinds are free text; ``"wall"``, ``"floor"``, ``"obstacle"``, ``"zone"`` and ``"marking"``
+  have default styles.
+- ``agents``: [{"id": str, "role": "ego" | "other", "label"?: str (drawn beside it, e.g.
+  "you"), "shape": {"kind": "circle", "radius": r} | {"kind": "rect", "length": l,
+  "width": w}, "fill"?: css colour, "states": [[x, y, heading], ...] (steps + 1 rows;
+  heading in radians from +x, counter-clockwise)}]. Exactly one agent has role "ego".
+- optional ``caption``: one line shown under the clip.
+
+``rdyn-media/1``: ``kind`` ("video" | "images"), ``src`` (a URL under ``/media/``, for
+"video"), ``frames`` (URLs, for "images", shown ``1/fps`` s each), ``fps``, ``width`` and
+``height`` (pixels, the aspect ratio), ``dt`` and ``steps`` as above (duration
+``steps · dt``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+WORLD_KEY = "world"
+"""The metadata key naming a query database's world; absent in driving files."""
+DEFAULT_WORLD = "driving"
+TOPDOWN_FORMAT = "rdyn-topdown/1"
+MEDIA_FORMAT = "rdyn-media/1"
+DRIVING_CLIP_FORMAT = "rdyn-clip/1"
+RENDERERS = ("driving", "topdown", "media")
+
+
+def world_of(metadata: dict) -> str:
+    """The world a query database's metadata names (driving files name none)."""
+    return str(metadata.get(WORLD_KEY, DEFAULT_WORLD))
+
+
+@runtime_checkable
+class QueryDb(Protocol):
+    """A loaded query database of any world: what the learning core and the study use.
+
+    ``features``: (N, nodes, d) scaled features in heap order (node 0 the shown context,
+    nodes 2p + 1 / 2p + 2 the options A / B continuing node p); ``raw_features`` the same
+    unscaled; ``subqueries`` s (nodes = 2^(s+1) − 1); ``checksum`` a SHA-256 over the content;
+    ``world`` the world's name.
+    """
+
+    world: str
+    features: np.ndarray
+    raw_features: np.ndarray
+    feature_names: tuple[str, ...]
+    subqueries: int
+    checksum: str
+
+    def __len__(self) -> int: ...
+
+    @property
+    def n_nodes(self) -> int: ...
+
+    def clip(self, query_index: int, node: int) -> dict:
+        """The JSON-able clip of one node of one query (one of the formats above)."""
+        ...
+
+    def query_clips(self, query_index: int) -> list[dict]:
+        """The clips of all nodes of one query, in heap order."""
+        ...
+
+
+class RatingPlan(Protocol):
+    """A planned rating item: its database query (the demo shown first), the weight vector of
+    each continuation by name, a plan per name whose ``clip()`` is the continuation's clip,
+    and ``record`` (JSON-able: what planning did and whether its checks passed)."""
+
+    db_query: int
+    weights: dict[str, np.ndarray]
+    plans: dict[str, Any]
+    record: dict
+
+
+class World(Protocol):
+    """What a world gives the app (one object per world: ``app.<name>.world.WORLD``)."""
+
+    name: str
+    """Short identifier: ``rdyn build-queries --world NAME``, the metadata's ``world``."""
+    title: str
+    """A few words for people ("Highway driving")."""
+    description: str
+    """One or two sentences for ``rdyn worlds`` and the study form."""
+    renderer: str
+    """One of :data:`RENDERERS`."""
+    text: dict[str, str]
+    """Words the participant page uses for this world: ``agent`` (who "you" are, e.g. "the
+    blue car"), ``task`` (one sentence: what the clips show), ``instructions`` (a paragraph
+    for the instructions page). Pages fall back to neutral words for missing keys."""
+    attention_checks: bool
+    """Whether the study's attention checks can be built from this world's databases."""
+
+    def load(self, path: str) -> QueryDb:
+        """Read a database file of this world; raise ``ValueError`` naming the problem."""
+        ...
+
+    def plan_rating_item(
+        self,
+        db: QueryDb,
+        w_hats: Sequence[np.ndarray],
+        rng: np.random.Generator,
+        *,
+        allowed: np.ndarray,
+        modes: Sequence[int] | None = None,
+        restarts: int = 2,
+    ) -> RatingPlan:
+        """Plan a rating item from the learned ŵ_j (k, d) on the posterior's scale: worlds
+        with a planner plan new continuations; others take, for each weight vector, the
+        database continuation of the demo that scores best (``app.worlds.db_rating``)."""
+        ...
