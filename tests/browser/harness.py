@@ -8,12 +8,16 @@ studies asked for (``studies``: slug → configuration, e.g. k = 3 modes). Chrom
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import json
 import os
+import shutil
 import socket
+import sqlite3
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.error
 import urllib.request
@@ -110,10 +114,13 @@ def study_server(
     log = tmp / "server.log"
     query_db = tmp / "q.npz"
     env = dict(os.environ, DATABASE_URL=f"sqlite:///{tmp / 't.sqlite3'}")
-    _run(rdyn("build-queries", "--n", "300", "--out", str(query_db)), env, log)
-    _run(rdyn("db", "upgrade"), env, log)
-    demo = ["demo", "--slug", STUDY, "--queries", "2", "--ratings", "1", "--samples", "200"]
-    _run(rdyn(*demo, "--query-db", str(query_db)), env, log)
+    template = _template()
+    shutil.copyfile(template / "q.npz", query_db)
+    with (
+        contextlib.closing(sqlite3.connect(template / "t.sqlite3")) as source,
+        contextlib.closing(sqlite3.connect(tmp / "t.sqlite3")) as target,
+    ):
+        source.backup(target)
     for slug, config in (studies or {}).items():
         config = {"query_db": str(query_db.resolve()), **config}
         _run([sys.executable, "-c", CREATE_STUDY, slug, json.dumps(config)], env, log)
@@ -127,6 +134,28 @@ def study_server(
         yield base_url
     finally:
         stop(process, grace=10)
+
+
+_TEMPLATE: list[Path] = []
+
+
+def _template() -> Path:
+    """A folder with the small query database ``q.npz`` and a migrated SQLite file
+    ``t.sqlite3`` holding the study "test", built once per test process (three CLI runs of
+    about 13 s on a quiet machine, which every browser server used to repeat) and removed at
+    exit. Each server gets its own copies; the study's configuration names this folder's
+    ``q.npz``, a byte-equal copy of the server's."""
+    if not _TEMPLATE:
+        folder = Path(tempfile.mkdtemp(prefix="rdyn-browser-template-"))
+        atexit.register(shutil.rmtree, folder, ignore_errors=True)
+        log, query_db = folder / "setup.log", folder / "q.npz"
+        env = dict(os.environ, DATABASE_URL=f"sqlite:///{folder / 't.sqlite3'}")
+        _run(rdyn("build-queries", "--n", "300", "--out", str(query_db)), env, log)
+        _run(rdyn("db", "upgrade"), env, log)
+        demo = ["demo", "--slug", STUDY, "--queries", "2", "--ratings", "1", "--samples", "200"]
+        _run(rdyn(*demo, "--query-db", str(query_db)), env, log)
+        _TEMPLATE.append(folder)
+    return _TEMPLATE[0]
 
 
 def launch(env: dict[str, str], log: Path, ready: str) -> tuple[subprocess.Popen, str]:
