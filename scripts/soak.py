@@ -66,11 +66,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--join-seconds", type=float, default=10.0, help="a new participant joins within this"
     )
+    p.add_argument(
+        "--priority",
+        type=int,
+        metavar="NICE",
+        help="the autogroup nice of the server and the load generator (-20..19; below 0 as "
+        "root): on a shared machine, so that the latencies are the server's",
+    )
     p.set_defaults(participants=50, queries=40, ratings=2)
     args = p.parse_args(argv)
     for name in ("duration", "sample_seconds", "window_seconds", "join_seconds"):
         if getattr(args, name) <= 0:
             p.error(f"--{name.replace('_', '-')} must be positive")
+    if args.priority is not None and not -20 <= args.priority <= 19:
+        p.error("--priority must be from -20 to 19")
     if not 0 <= args.warmup_seconds < args.duration:
         p.error("--warmup-seconds must be at least 0 and less than --duration")
     if args.participants < 1:
@@ -433,6 +442,16 @@ def summary_text(summary: dict, tally: Tally, rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def give_priority(pids: tuple[int, ...], nice: int) -> None:
+    """Set the scheduler autogroup of each PID (its session: the server and the processes it
+    starts) to ``nice``. With autogroups (Linux's default) a process's nice value only ranks it
+    within its own session, so on a machine shared with other sessions (test runs, builds) only
+    the autogroup's nice keeps the server from queueing behind them; below 0 needs root. The
+    load generator's session is the one it was started in: start it with ``setsid``."""
+    for pid in pids:
+        Path(f"/proc/{pid}/autogroup").write_text(f"{nice}\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     args.slug = f"soak-{secrets.token_hex(3)}"
@@ -447,6 +466,8 @@ def main(argv: list[str] | None = None) -> int:
         base = f"http://127.0.0.1:{port}"
         log = args.out / "server.log"
         server = start_server(env, port, args.workers, log)
+        if args.priority is not None:
+            give_priority((os.getpid(), server.pid), args.priority)
         sampler = Sampler(server.pid, args.out / "samples.csv")
         try:
             wait_ready(base, args.slug, server)

@@ -74,7 +74,12 @@ def test_a_short_soak_writes_samples_windows_plot_and_leaves_no_process(
 
 @pytest.mark.parametrize(
     ("option", "value"),
-    [("--duration", "0"), ("--sample-seconds", "-1"), ("--warmup-seconds", "30")],
+    [
+        ("--duration", "0"),
+        ("--sample-seconds", "-1"),
+        ("--warmup-seconds", "30"),
+        ("--priority", "20"),
+    ],  # fmt: skip
 )
 def test_a_bad_option_is_one_clear_error_and_starts_nothing(
     tmp_path: Path, option: str, value: str
