@@ -1,4 +1,4 @@
-"""The `rdyn` command line: experiments and tools around the learning core and the driving world."""
+"""The `rdyn` command line: experiments and tools around the learning core and the worlds."""
 
 from __future__ import annotations
 
@@ -20,6 +20,9 @@ def build_parser() -> argparse.ArgumentParser:
     from app.driving import cli as driving_cli
 
     driving_cli.register(sub)
+    from app.worlds import cli as worlds_cli  # after build-queries: adds its --world
+
+    worlds_cli.register(sub)
     from app.reports import cli as reports_cli
 
     reports_cli.register(sub)
@@ -34,6 +37,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the `rdyn` command line and return its exit code."""
+    from app.worlds.cli import route_build_queries
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    routed = route_build_queries(argv)  # `build-queries --world NAME` of another world
+    if routed is not None:
+        return routed
     parser = build_parser()
     args = parser.parse_args(argv)
     return int(args.func(args) or 0)

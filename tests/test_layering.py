@@ -4,7 +4,7 @@
 |---|---|---|
 | `app/core` | itself | anything but NumPy, SciPy, numba and the standard library |
 | `app/driving` | itself | anything but NumPy, SciPy and the standard library |
-| `app/study` | itself, `app.core`, `app.driving` | `app.web`, FastAPI, Starlette |
+| `app/study` | itself, `app.core`, `app.driving`, `app.worlds` | `app.web`, FastAPI, Starlette |
 | `app/study/learning` | as `app/study` | `app.study.session`, `app.study.research` |
 | `app/study/session` | as `app/study` | `app.study.research` |
 | `app/study/research` | as `app/study` | `app.web`, FastAPI, Starlette |
@@ -34,7 +34,7 @@ COMPILED = NUMERICAL | {"numba", "threadpoolctl"}
 # The core may compile its selection kernel's pair path and the SMC update's proposals and
 # support check (numba; issue 31).
 NUMERICAL_COMPILED = NUMERICAL | {"numba"}
-STUDY = ("app.study", "app.core", "app.driving")
+STUDY = ("app.study", "app.core", "app.driving", "app.worlds")
 LAYERS = {
     # layer: (own and lower packages it may import, packages of those it may not, third-party rule)
     "core": (("app.core",), (), "numerical"),

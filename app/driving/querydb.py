@@ -23,6 +23,7 @@ import json
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -116,6 +117,8 @@ class QueryDatabase:
     feature_names: tuple[str, ...] = FEATURE_NAMES
     features: np.ndarray = field(init=False, repr=False)
     checksum: str = field(init=False)
+    world: ClassVar[str] = "driving"
+    """The world's name (``app.worlds``); a class constant, in neither metadata nor checksum."""
 
     def __post_init__(self) -> None:
         scaled = scale_features(self.raw_features, self.feature_mean, self.feature_std)

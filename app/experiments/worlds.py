@@ -31,12 +31,18 @@ def load_world(args: argparse.Namespace) -> tuple[Array, ModelSpec, dict]:
         return feats, spec, {"database": f"random-uniform[-1,1] n={args.database_size}"}
     if args.database is None or not args.database.exists():
         raise SystemExit(
-            "--world driving needs --database PATH of a query database; build one with "
-            "`rdyn build-queries --n 10000 --subqueries 2 --seed 0`"
+            f"--world {args.world} needs --database PATH of a query database; build one with "
+            f"`rdyn build-queries --world {args.world}` (driving: `rdyn build-queries --n 10000 "
+            "--subqueries 2 --seed 0`)"
         )
-    from app.driving.querydb import QueryDatabase  # the world is only needed here
+    from app.worlds.registry import load_query_database  # a database is only needed here
 
-    db = QueryDatabase.load(args.database)
+    try:
+        db = load_query_database(args.database)
+    except ValueError as exc:
+        raise SystemExit(f"--database: {exc}") from exc
+    if db.world != args.world:
+        raise SystemExit(f"--world {args.world}: {args.database} is a {db.world} database")
     G = transition_prior(_parse_g(args.transition_prior), args.modes)
     spec = ModelSpec.create(args.modes, db.features.shape[2], db.subqueries, G, mode_bias=bias)
     return db.features, spec, {"database": f"{args.database} sha256={db.checksum[:12]}"}

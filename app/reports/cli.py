@@ -29,15 +29,20 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run_querydb_report(args: argparse.Namespace) -> int:
     """Write querydb-report.json, querydb-report.md and querydb-contact-sheet.png; exit code."""
-    from app.driving.querydb import QueryDatabase, QueryDatabaseError
+    from app.worlds.registry import load_query_database
+
+    try:
+        db = load_query_database(args.database)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if db.world != "driving":
+        problem = f"{args.database} is a {db.world} database; querydb-report reports driving ones"
+        print(f"error: {problem} (docs/worlds.md: each world's own report)", file=sys.stderr)
+        return 2
     from app.driving.report import database_report, markdown, summary_lines
     from app.reports.contact_sheet import contact_sheet
 
-    try:
-        db = QueryDatabase.load(args.database)
-    except (QueryDatabaseError, FileNotFoundError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     report = database_report(db)

@@ -10,6 +10,7 @@ from urllib.parse import urlsplit
 from app.core.acquisition import METHODS, TARGETS, AlphaTargeting, Screening
 from app.core.model import ModelSpec, transition_prior
 from app.core.stopping import StoppingRule
+from app.driving.world import INSTRUCTIONS as DRIVING_INSTRUCTIONS
 from app.study.errors import FieldError, InvalidFieldsError
 from app.study.models import Participant, Study
 
@@ -38,20 +39,7 @@ TIMED_OUT_TEXT = (
     "The time for this study has run out, so your session has ended. Please return it on the "
     "site you came from (e.g. Prolific), or contact the researchers."
 )
-INSTRUCTIONS_TEXT = (
-    "Each question first shows what happened so far, then two ways your car could continue, "
-    "side by side. Watch both to the end (you may replay them), then choose the one you would "
-    "rather be driven in. After your choice you see two continuations of it.\n\n"
-    "What the clips show, seen from above:\n\n"
-    '- Your car is the blue one labelled "you"; the orange car is another driver.\n'
-    "- The view follows your car: it stays at the same height in the picture and the road "
-    "moves past it, so a car that falls behind moves down.\n"
-    "- The dark grey road has three lanes with dashed white lines between them and a solid "
-    "white line along each side. Beyond that line is the light grey shoulder, which ends at a "
-    "red dashed line; then grass.\n"
-    "- When the other car is out of the picture, a small orange arrow at the top or bottom "
-    "edge shows where it is."
-)
+INSTRUCTIONS_TEXT = DRIVING_INSTRUCTIONS  # the default database's world (issue 30)
 SCREENED_OUT_TEXT = (
     "Thank you for your time. Your answers to a check question mean this study is not a good "
     "fit, so it ends here."

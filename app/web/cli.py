@@ -67,7 +67,8 @@ def run_db(args: argparse.Namespace) -> int:
 
 def ensure_query_db(path: Path) -> str:
     """Build the default query database (n=10000, seed 0) at ``path`` if missing; its checksum."""
-    from app.driving.querydb import QueryDatabase, build_query_database
+    from app.driving.querydb import build_query_database
+    from app.worlds.registry import load_query_database
 
     if not path.exists():
         print(f"building the query database {path} (n=10000, seed 0) ...", flush=True)
@@ -75,7 +76,7 @@ def ensure_query_db(path: Path) -> str:
         path.parent.mkdir(parents=True, exist_ok=True)
         build_query_database(10000, 2, 0).save(path)
         print(f"built in {time.perf_counter() - t0:.1f} s")
-    return QueryDatabase.load(path).checksum
+    return load_query_database(path).checksum
 
 
 def admin_token(settings: Settings | None = None) -> str:

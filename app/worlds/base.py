@@ -104,7 +104,15 @@ class RatingPlan(Protocol):
 
 
 class World(Protocol):
-    """What a world gives the app (one object per world: ``app.<name>.world.WORLD``)."""
+    """What a world gives the app (one object per world: ``app.<name>.world.WORLD``).
+
+    Optional, looked up with ``getattr`` (``app.worlds.registry.warm_up``, ``practice_query``):
+    ``warm_up()`` (called once per process before serving; driving compiles its kernels),
+    ``has_planner`` (bool, default False: ``plan_rating_item`` plans new clips rather than
+    taking the database's, shown by ``rdyn worlds``) and ``practice_query(db, *, skip)`` (the
+    practice query a study gets when it asks for one to be chosen; default: the first query
+    not in ``skip``).
+    """
 
     name: str
     """Short identifier: ``rdyn build-queries --world NAME``, the metadata's ``world``."""

@@ -26,12 +26,12 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.core.evidence import model_evidence
-from app.driving.querydb import QueryDatabase
 from app.study.config import StudyConfig
 from app.study.learning import posterior as post
 from app.study.learning import snapshots
 from app.study.learning.snapshots import SnapshotRow
 from app.study.models import ParticipantEvidence
+from app.worlds.base import QueryDb
 
 SAMPLER, REPLAY = "sampler", "replay"  # where the study model's log evidence came from
 
@@ -73,7 +73,7 @@ def compute_evidence(
     seed: int,
     answered: Sequence[post.AnsweredQuery],
     final: SnapshotRow | None,
-    db: QueryDatabase,
+    db: QueryDb,
 ) -> EvidenceRow:
     """The evidence of the study's model and of its two alternatives on the ``answered``
     queries (with at least one), the study model's from the final snapshot's sampler when it

@@ -13,9 +13,9 @@ from app.core.likelihood import AnswerData
 from app.core.model import ModelSpec, unpack
 from app.core.priors import PAPER_BOUND, BoundedUniformPrior, GaussianPrior, Prior
 from app.core.samplers import Posterior, SequentialMonteCarlo
-from app.driving.querydb import QueryDatabase
 from app.study.learning import snapshots
 from app.study.seeds import CHOICES, PURPOSE_PRIOR, PURPOSE_SAMPLER, SAME, participant_rng
+from app.worlds.base import QueryDb
 
 
 @dataclass
@@ -28,9 +28,7 @@ class AnsweredQuery:
     continued: list[str] | None = None
 
 
-def answer_data(
-    spec: ModelSpec, db: QueryDatabase, answered: Sequence[AnsweredQuery]
-) -> AnswerData:
+def answer_data(spec: ModelSpec, db: QueryDb, answered: Sequence[AnsweredQuery]) -> AnswerData:
     """The AnswerData of answered queries on the database's scaled features: A = 0, B = 1,
     and "about the same" 2 / 3 when the query continued with A / B (``AnswerData``'s codes)."""
     data = AnswerData(spec)
@@ -86,7 +84,7 @@ def shared_prior_rng(samples: int) -> np.random.Generator:
 
 def recompute(
     spec: ModelSpec,
-    db: QueryDatabase,
+    db: QueryDb,
     seed: int,
     samples: int,
     answered: Sequence[AnsweredQuery],
@@ -109,7 +107,7 @@ def recompute(
 
 def advance(
     spec: ModelSpec,
-    db: QueryDatabase,
+    db: QueryDb,
     state: dict,
     answered: Sequence[AnsweredQuery],
     prior: Prior | None = None,

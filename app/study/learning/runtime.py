@@ -21,8 +21,6 @@ import numpy as np
 from app.core.acquisition import QuerySelector
 from app.core.pair_kernel import warm_up as warm_selection_kernel
 from app.core.parallel import exit_with_parent
-from app.driving.querydb import QueryDatabase
-from app.driving.warm import warm_up as warm_driving
 from app.study.config import StudyConfig
 from app.study.errors import NotFoundError
 from app.study.learning import posterior as post
@@ -30,6 +28,9 @@ from app.study.learning import snapshots
 from app.study.learning.inflight import InFlight
 from app.study.learning.selection import LockedSelector
 from app.study.learning.workers import ProcessSlots, job_key, learning_worker_setup, one_blas_thread
+from app.worlds.base import QueryDb
+from app.worlds.registry import load_query_database, world_of_database
+from app.worlds.registry import warm_up as warm_world
 
 
 @dataclass(frozen=True)
@@ -106,8 +107,9 @@ def _warm_in_worker(config: StudyConfig) -> None:
 
 
 def _warm_planner(config: StudyConfig) -> None:
-    """Warm a planner process up for a study: its query database and the compiled planner."""
-    _plan_in_worker(lambda cfg, res: (warm_driving(), res.query_db(cfg)), config)
+    """Warm a planner process up for a study: its query database and its world (driving:
+    the compiled planner)."""
+    _plan_in_worker(lambda cfg, res: res.warm_world(cfg), config)
 
 
 class LearningRuntime:
@@ -150,8 +152,9 @@ class LearningRuntime:
             if planner_workers > 0
             else None
         )
-        self._driving_warm = False
-        self._dbs: dict[str, QueryDatabase] = {}
+        self._warm_worlds: set[str] = set()
+        self._core_warm = False
+        self._dbs: dict[str, QueryDb] = {}
         self._paths: dict[str, str] = {}
         self._selectors: dict[tuple, LockedSelector] = {}
         self._clips: OrderedDict[tuple, dict] = OrderedDict()
@@ -161,7 +164,7 @@ class LearningRuntime:
         self._activity = {"selections_in_flight": 0, "plans_in_flight": 0}
         self._last: dict[str, datetime | None] = {"selection": None, "plan": None}
 
-    def query_db(self, config: StudyConfig) -> QueryDatabase:
+    def query_db(self, config: StudyConfig) -> QueryDb:
         """The study's query database, loaded once and checked against the stored checksum."""
         with self._lock:  # the resolved path of each configured one, found once per process
             key = self._paths.get(config.query_db)
@@ -173,7 +176,7 @@ class LearningRuntime:
             if key not in self._dbs:
                 if not Path(key).exists():
                     raise NotFoundError(f"query database {config.query_db} is missing")
-                self._dbs[key] = QueryDatabase.load(key)
+                self._dbs[key] = load_query_database(key)
             db = self._dbs[key]
         if config.query_db_checksum and db.checksum != config.query_db_checksum:
             raise NotFoundError(f"query database {config.query_db} differs from the study's")
@@ -242,12 +245,12 @@ class LearningRuntime:
         """Build the study's selector (its worker processes start) and score the shared prior
         sample, so the first selection of every participant is ready before the first one
         (in every learning process, if any); start the planner processes with the study's
-        query database, and load the compiled driving world here and in them
-        (``app.driving.warm``: clips and rating items, issue 27 item 2)."""
-        if not self._driving_warm:
-            warm_driving()
+        query database, and warm the database's world up here and in them (its optional
+        ``warm_up()``; driving: ``app.driving.warm``, clips and rating items, issue 27 item 2)."""
+        self.warm_world(config)
+        if not self._core_warm:
             post.warm_up()  # the SMC update's compiled kernels (issue 31)
-            self._driving_warm = True
+            self._core_warm = True
         if self._planner is not None:
             self._planner.broadcast(_warm_planner, config)
         if self._learning is not None:
@@ -260,6 +263,26 @@ class LearningRuntime:
         samples, weights = snapshots.samples_of(snapshots.encode(smc, posterior, 0))
         rng = np.random.default_rng(0)  # as learning.compute sees it: float32 samples, stored
         self.select(config, samples.astype(float), weights, exclude=[], rng=rng, shared=True)
+
+    def warm_world(self, config: StudyConfig) -> None:
+        """Load the study's query database and call its world's optional ``warm_up()``, once
+        per world and process."""
+        world = world_of_database(self.query_db(config))
+        with self._lock:
+            if world.name in self._warm_worlds:
+                return
+        warm_world(world)
+        with self._lock:
+            self._warm_worlds.add(world.name)
+
+    def clip_seconds(self, config: StudyConfig) -> float | None:
+        """How long the study's clips play at normal speed (its example clip's ``steps · dt``),
+        or None if its query database cannot be read now."""
+        try:
+            clip = self.clip(config, config.example_query, 0)
+            return float(clip["steps"]) * float(clip["dt"])
+        except (NotFoundError, ValueError, OSError, IndexError, KeyError):
+            return None
 
     def clips_cached(self, config: StudyConfig, db_query: int) -> bool:
         """Whether the clips of ``db_query`` are in this process's cache."""

@@ -21,9 +21,6 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.core.stopping import alpha_sd_max
-from app.driving.querydb import QueryDatabase
-from app.driving.rating import plan_rating_item as plan_item
-from app.driving.rating import unit_scale
 from app.study import faults, seeds
 from app.study.config import StudyConfig, participant_config
 from app.study.learning import evidence, snapshots
@@ -39,6 +36,8 @@ from app.study.models import (
     ShownSubquery,
     utcnow,
 )
+from app.worlds.base import QueryDb
+from app.worlds.registry import world_of_database
 
 log = logging.getLogger(__name__)
 
@@ -304,7 +303,7 @@ def compute_update(work: UpdateWork, resources: LearningRuntime) -> Result:
     return result
 
 
-def final_evidence(work: UpdateWork, final: SnapshotRow, db: QueryDatabase) -> EvidenceRow | None:
+def final_evidence(work: UpdateWork, final: SnapshotRow, db: QueryDb) -> EvidenceRow | None:
     """The participant's model evidence after their last query (``evidence.compute_evidence``),
     or None (logged) if it fails: the participant goes on, and the evidence is computed when
     first viewed (``app.study.research.evidence``)."""
@@ -336,19 +335,21 @@ def rating_item_modes(config: StudyConfig, seed: int, item_index: int) -> list[i
 
 def plan_rating_item(work: RatingWork, resources: LearningRuntime) -> RatingItemRow:
     """The stored form of rating item ``work.item_index``: a q0 demo and the planned
-    continuations of its validation weights (``app.driving.rating.plan_rating_item``: ŵ_j and
-    its perturbation for each of the item's modes, and a random one, the paper's five for
-    k = 2, every clip checked and repaired), shuffled, with opaque clip ids and the record of
-    what planning did."""
+    continuations of its validation weights (the database's world's ``plan_rating_item`` on the
+    posterior-scale ŵ_j; driving: ``app.driving.rating.plan_rating_item``, ŵ_j and its
+    perturbation for each of the item's modes, and a random one, the paper's five for k = 2,
+    every clip checked and repaired), shuffled, with opaque clip ids and the record of what
+    planning did."""
     config, spec = work.config, work.config.model_spec()
     db = resources.query_db(config)
     t0 = time.perf_counter()
-    w_hat = unit_scale(post.mean_reward_weights(spec, work.final))  # penalty's scale
+    w_hat = post.mean_reward_weights(spec, work.final)  # the world scales it (driving: unit)
     rng = seeds.participant_rng(work.seed, seeds.PURPOSE_RATING, work.item_index)
     modes = rating_item_modes(config, work.seed, work.item_index)
     allowed = np.setdiff1d(np.arange(len(db)), work.exclude)
-    item = plan_item(db, list(w_hat), rng, allowed=allowed, modes=modes,
-                     restarts=config.planner_restarts)  # fmt: skip
+    item = world_of_database(db).plan_rating_item(
+        db, list(w_hat), rng, allowed=allowed, modes=modes, restarts=config.planner_restarts
+    )
     q, weights, plans = item.db_query, item.weights, item.plans
     names = list(weights)
     clips, variants = [], {}

@@ -20,7 +20,6 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.core.priors import GaussianPrior
-from app.driving.quality import clear_choice_query
 from app.study.cohort import (
     ACTIVE_WINDOW,
     is_completed,
@@ -58,6 +57,7 @@ from app.study.session.checks import check_query_db as check_attention_db
 from app.study.session.participants import get_participant_or_raise
 from app.study.session.recruitment import new_pilot_key
 from app.study.studies import get_or_raise
+from app.worlds.registry import practice_query
 
 SLUG_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 ACTIONS = {"open": "open", "pause": "paused", "close": "closed"}
@@ -247,7 +247,7 @@ def _query_db_errors(*, config: StudyConfig, resources: LearningRuntime, bad: se
             errors.append(_field_error_of(exc))
     if "practice_query" not in bad and config.practice_query == AUTO_PRACTICE:
         skip = [config.example_query] if "example_query" not in bad else []
-        config.practice_query = clear_choice_query(db, skip=skip)
+        config.practice_query = practice_query(db, skip=skip)
     for name in ("practice_query", "example_query"):
         if name not in bad and not 0 <= getattr(config, name) < len(db):
             problem = f"must be a query of the database (0..{len(db) - 1})"

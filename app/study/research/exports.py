@@ -24,7 +24,6 @@ from sqlalchemy import select, tuple_
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.core.naming import NamedPosterior
-from app.driving.querydb import QueryDatabase
 from app.study import seeds
 from app.study.cohort import REAL, Cohort, cohort_filter, is_completed, kind_of
 from app.study.config import config_of, participant_config
@@ -44,6 +43,7 @@ from app.study.models import (
 )
 from app.study.research import admin, evidence
 from app.study.session.flow import screen_label
+from app.worlds.base import QueryDb
 
 KINDS = ("participants", "subqueries", "ratings", "posteriors", "events", "summary", "checks")
 LONG_KINDS = KINDS[:4]  # the dashboard's long-format exports, as before issue 12
@@ -80,7 +80,7 @@ class Export:
         self.slug, self.study_id = study.slug, study.id
         self.config = config_of(study)
         self.spec = self.config.model_spec()
-        self.db: QueryDatabase = resources.query_db(self.config)
+        self.db: QueryDb = resources.query_db(self.config)
         self.features = list(self.db.feature_names)
         self.params = named_parameters(self.spec.parameter_names(), self.features)
 

@@ -321,6 +321,7 @@ class Package:
             for kind in KINDS
         }
         self.features = self.jobs["participants"].features
+        self.world = self.jobs["participants"].db.world  # its database's (issue 30)
 
     def columns(self) -> dict[str, list[str]]:
         """Each data file's columns."""
@@ -341,7 +342,7 @@ class Package:
             "name": config.get("public_title") or self.study.name,
             "schemaVersion": SCHEMA_VERSION,
             "description": (
-                f"Reward Dynamics Lab study {self.study.slug!r}: hierarchical A/B driving "
+                f"Reward Dynamics Lab study {self.study.slug!r}: hierarchical A/B {self.world} "
                 f"queries, validation ratings and posteriors (participants: {kinds}; "
                 f"excluded participants {excluded})."
             ),

@@ -47,6 +47,8 @@ from app.study import seeds
 from app.study.config import StudyConfig
 from app.study.errors import BadInputError
 from app.study.models import CheckAnswer, Participant, ShownSubquery, utcnow
+from app.worlds.base import QueryDb
+from app.worlds.registry import world_of_database
 
 LANE_KEEPING = ("keep_lane", "speed_up", "brake", "follow")
 """Manoeuvres that keep the lane: the other option of an attention check."""
@@ -64,6 +66,8 @@ MIN_SIDE_ANSWERS = 6
 MIN_FAST_ANSWERS = 3
 FLAG_RULES = ("same_side", "too_fast", "hidden_tab")
 CHECK_RULES = {"attention": "attention_check", "comprehension": "comprehension_check"}
+COMPREHENSION_WORLDS = ("driving",)
+"""The worlds the built-in comprehension questions (``COMPREHENSION``) are written for."""
 
 
 # --- attention checks -------------------------------------------------------------------------
@@ -172,9 +176,24 @@ def check_pairs(db: QueryDatabase) -> tuple[CheckPair, ...]:
     return _pairs_of(db.checksum, db)
 
 
-def check_query_db(config: StudyConfig, db: QueryDatabase) -> None:
-    """Raise BadInputError (field ``attention_checks``) if checks are asked for and ``db``
-    has no sub-query to build them from."""
+def check_query_db(config: StudyConfig, db: QueryDb) -> None:
+    """Raise BadInputError (field ``attention_checks``) if checks are asked for and ``db``'s
+    world has none (issue 30: only driving has) or ``db`` has no sub-query to build them from;
+    (field ``comprehension_check``) if the built-in questions, which are about driving, are
+    asked for on another world's database."""
+    world = world_of_database(db)
+    if config.comprehension_check == "on" and world.name not in COMPREHENSION_WORLDS:
+        raise BadInputError(
+            f"comprehension_check: the built-in questions are about driving and the query "
+            f"database is of the world {world.name!r} ({world.title}); set it to off",
+            field="comprehension_check",
+        )
+    if config.attention_checks and not world.attention_checks:
+        raise BadInputError(
+            f"attention_checks: the query database's world {world.name!r} ({world.title}) has "
+            "no attention checks; set attention_checks to 0",
+            field="attention_checks",
+        )
     if config.attention_checks and not check_pairs(db):
         raise BadInputError(
             "attention_checks: the query database has no sub-query whose one option is a "

@@ -23,14 +23,15 @@ from urllib.parse import quote
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.driving.dynamics import DT, STEPS
 from app.study.cohort import REAL, cohort_filter
 from app.study.config import StudyConfig, config_of
 from app.study.errors import StudyError
 from app.study.models import Exclusion, Participant, Study, utcnow
 from app.study.session import conditions
 
-CLIP_SECONDS = STEPS * DT  # one segment's clip at normal speed
+CLIP_SECONDS = 5.0
+"""One clip's length at normal speed when its database is not at hand (a driving segment's 50
+steps of 0.1 s); callers with the study's runtime pass the clips' own ``steps · dt``."""
 DECISION_SECONDS = 5.0  # choosing between two watched options
 RATING_SECONDS = 4.0  # one 1-7 rating
 READING_SECONDS = 90.0  # consent and instructions
@@ -218,22 +219,30 @@ def mark_timed_out_lazily(
 # --- the time estimate -----------------------------------------------------------------------
 
 
-def estimated_seconds(config: StudyConfig) -> float:
+def estimated_seconds(config: StudyConfig, clip_seconds: float | None = None) -> float:
     """Seconds the configuration takes: reading, the example and practice, N × s sub-queries
     (a context and two options, then a decision), and the rating items (a demo and 2 r + 1
-    clips, each rated)."""
-    subquery = 3 * CLIP_SECONDS + DECISION_SECONDS
+    clips, each rated); each clip ``clip_seconds`` long (None: ``CLIP_SECONDS``)."""
+    clip = _clip_seconds(clip_seconds)
+    subquery = 3 * clip + DECISION_SECONDS
     learning = config.n_queries * (config.subqueries * subquery + SELECTION_SECONDS)
     modes = config.rating_modes or config.modes
     clips = 2 * modes + 1
-    rating = CLIP_SECONDS + clips * (CLIP_SECONDS + RATING_SECONDS)
-    return READING_SECONDS + CLIP_SECONDS + subquery + learning + config.n_ratings * rating
+    rating = clip + clips * (clip + RATING_SECONDS)
+    return READING_SECONDS + clip + subquery + learning + config.n_ratings * rating
 
 
-def time_estimate_minutes(config: StudyConfig, measured: float | None = None) -> int:
+def _clip_seconds(given: float | None) -> float:
+    return CLIP_SECONDS if given is None else float(given)
+
+
+def time_estimate_minutes(
+    config: StudyConfig, measured: float | None = None, clip_seconds: float | None = None
+) -> int:
     """Whole minutes (at least 1, rounded up) the study takes: the measured median total
-    seconds of completions when given, else the configuration's estimate."""
-    seconds = measured if measured is not None else estimated_seconds(config)
+    seconds of completions when given, else the configuration's estimate (clips
+    ``clip_seconds`` long)."""
+    seconds = measured if measured is not None else estimated_seconds(config, clip_seconds)
     return max(1, math.ceil(seconds / 60))
 
 
@@ -254,22 +263,37 @@ def measured_median_seconds(
     return statistics.median(totals) if len(totals) >= MIN_MEASURED else None
 
 
-def time_estimate(*, session: Session, study: Study, condition: str | None = None) -> dict:
-    """``{"minutes", "source"}``: measured (median of real completions) or configured."""
+def time_estimate(
+    *,
+    session: Session,
+    study: Study,
+    condition: str | None = None,
+    clip_seconds: float | None = None,
+) -> dict:
+    """``{"minutes", "source"}``: measured (median of real completions) or configured (clips
+    ``clip_seconds`` long, None: ``CLIP_SECONDS``)."""
     config = config_of(study).for_condition(condition)
     measured = measured_median_seconds(session=session, study=study, condition=condition)
     return {
-        "minutes": time_estimate_minutes(config, measured),
+        "minutes": time_estimate_minutes(config, measured, clip_seconds),
         "source": "configuration" if measured is None else "measured median",
     }
 
 
-def consent_text(*, session: Session, participant: Participant, config: StudyConfig) -> str:
+def consent_text(
+    *,
+    session: Session,
+    participant: Participant,
+    config: StudyConfig,
+    clip_seconds: float | None = None,
+) -> str:
     """The consent text with ``{minutes}`` filled in from the time estimate."""
     if "{minutes}" not in config.consent_text:
         return config.consent_text
     study = participant.study
-    estimate = time_estimate(session=session, study=study, condition=participant.condition)
+    estimate = time_estimate(
+        session=session, study=study, condition=participant.condition, clip_seconds=clip_seconds
+    )
     return config.consent_text.replace("{minutes}", str(estimate["minutes"]))
 
 
@@ -281,7 +305,9 @@ def participant_url(base_url: str, study: Study) -> str:
     return f"{base_url.rstrip('/')}/s/{quote(study.slug)}"
 
 
-def recruitment_info(session: Session, study: Study, base_url: str) -> dict:
+def recruitment_info(
+    session: Session, study: Study, base_url: str, clip_seconds: float | None = None
+) -> dict:
     """Everything the recruitment panel shows: the links to paste into Prolific and MTurk,
     the completion and screen-out codes to paste back, the pilot and preview links, the
     target and quota progress, the time limit and the time estimate."""
@@ -308,7 +334,7 @@ def recruitment_info(session: Session, study: Study, base_url: str) -> dict:
         "conditions": [c["name"] for c in config.conditions],
         "admission": admission(session=session, study=study).as_dict(),
         "max_minutes": config.max_minutes,
-        "time_estimate": time_estimate(session=session, study=study),
+        "time_estimate": time_estimate(session=session, study=study, clip_seconds=clip_seconds),
     }
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from sqlalchemy.orm import Session
 
 from app.study.config import StudyConfig
+from app.study.errors import NotFoundError
 from app.study.learning.runtime import LearningRuntime
 from app.study.models import Participant
 from app.study.session import checks, recruitment
@@ -15,6 +16,7 @@ from app.study.session.flow import (
     practice_left,
     rating_items,
 )
+from app.worlds.registry import world_of_database
 
 RATING_PROMPT = "I would like to ride this car."
 
@@ -37,7 +39,12 @@ def get_state(
     done = answered_query_count(session=session, participant_id=participant.id, s=config.subqueries)
     step: dict
     if phase == "consent":
-        text = recruitment.consent_text(session=session, participant=participant, config=config)
+        text = recruitment.consent_text(
+            session=session,
+            participant=participant,
+            config=config,
+            clip_seconds=resources.clip_seconds(config),
+        )
         step = {"kind": "consent", "title": config.consent_title, "text": text}
     elif phase == "declined":
         instruction = recruitment.declined_instruction(recruitment.recruiter_of(participant))
@@ -69,7 +76,26 @@ def get_state(
     progress = {"done": done, "total": total}
     if phase == "learning" and config.stopping() is not None:
         progress["at_most"] = True  # the stopping rule may end learning before total
-    return {"phase": phase, "progress": progress, "step": step}
+    state = {"phase": phase, "progress": progress, "step": step}
+    world = world_state(resources, config)
+    if world is not None:
+        state["world"] = world
+    return state
+
+
+def world_state(resources: LearningRuntime, config: StudyConfig) -> dict | None:
+    """``{"name", "title", "renderer", "text"}`` of the world of the study's query database
+    (issue 30: the page's words and player), or None if the database cannot be read now."""
+    try:
+        world = world_of_database(resources.query_db(config))
+    except (NotFoundError, ValueError, OSError):
+        return None
+    return {
+        "name": world.name,
+        "title": world.title,
+        "renderer": world.renderer,
+        "text": dict(world.text),
+    }
 
 
 def redirect_url(config: StudyConfig, code: str | None) -> str | None:

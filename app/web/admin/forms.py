@@ -29,6 +29,7 @@ from app.web import auth
 from app.web.dryrun import DRY_RUN_SIZE
 from app.web.dryrun.jobs import jobs_of
 from app.web.storable import check_form
+from app.worlds.registry import database_world, get_world
 
 TRANSITION_KINDS = (*TRANSITION_KINDS, "matrix")
 CONDITION_ROWS = 4
@@ -185,6 +186,7 @@ def form_context(
     """Everything the study form template needs."""
     return {
         "study": None if study is None else {"slug": study.slug, "name": study.name},
+        "db_world": database_world_of(study),
         "values": values if values is not None else form_values(study),
         "errors": errors or {},
         "error_summary": error_summary(errors or {}),
@@ -199,6 +201,17 @@ def form_context(
         "transition_kinds": TRANSITION_KINDS,
         "condition_rows": range(CONDITION_ROWS),
     }
+
+
+def database_world_of(study: Study | None) -> dict | None:
+    """``{"name", "title"}`` of the world of the saved study's query database (a new study:
+    the default database's), or None if that file cannot be read (issue 30)."""
+    path = config_of(study).query_db if study is not None else StudyConfig().query_db
+    try:
+        world = get_world(database_world(path))
+    except (OSError, ValueError, ImportError):
+        return None
+    return {"name": world.name, "title": world.title}
 
 
 def _failed(study: Study | None, values: dict, exc: StudyError, *, locked: bool = False) -> dict:

@@ -15,6 +15,7 @@ from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Resp
 
 from app.study import studies
 from app.study.cohort import Cohort
+from app.study.config import config_of
 from app.study.research import admin, analysis, dashboard
 from app.study.session import participants, recruitment
 from app.web import auth
@@ -208,7 +209,10 @@ def _dashboard(request: Request, session: SessionDep, slug: str, cohort: Cohort)
     """The study page's context, for the page and its JSON twin alike (add keys here)."""
     study = studies.get_or_raise(session=session, slug=slug, open_only=False)
     context = dashboard.study_dashboard(session=session, study=study, cohort=cohort)
-    context["recruitment"] = recruitment.recruitment_info(session, study, str(request.base_url))
+    clip_seconds = request.app.state.resources.clip_seconds(config_of(study))
+    context["recruitment"] = recruitment.recruitment_info(
+        session, study, str(request.base_url), clip_seconds
+    )
     context["actions"] = admin.allowed_actions(study.status)  # the status buttons shown
     return context
 

@@ -11,6 +11,7 @@ from fastapi.responses import RedirectResponse
 from pydantic import BaseModel, ConfigDict
 
 from app.study import studies
+from app.study.config import config_of
 from app.study.models import StudyConfigVersion
 from app.study.research import admin
 from app.study.session import participants, recruitment
@@ -106,7 +107,8 @@ def clone_study(slug: str, body: CloneIn, request: Request, session: SessionDep)
 def recruitment_json(slug: str, request: Request, session: SessionDep) -> dict:
     """The recruitment panel as JSON: links, codes, pilot and preview, target and quotas."""
     study = studies.get_or_raise(session=session, slug=slug, open_only=False)
-    return recruitment.recruitment_info(session, study, base_url(request))
+    clip_seconds = request.app.state.resources.clip_seconds(config_of(study))
+    return recruitment.recruitment_info(session, study, base_url(request), clip_seconds)
 
 
 class ConfigVersionOut(BaseModel):
