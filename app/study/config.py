@@ -227,6 +227,10 @@ class StudyConfig:
     query_db_checksum: str = setting(
         "", kind="internal", help="the query database's checksum, stored when the study is saved"
     )
+    query_db_features: int = setting(
+        5, kind="internal", help="the query database's feature count d (its world's, issue 30; "
+        "5 driving features), stored when the study is saved",
+    )  # fmt: skip
     practice_query: int = setting(
         AUTO_PRACTICE, legacy=0, kind="int", low=AUTO_PRACTICE, group="flow",
         label="Practice query",
@@ -465,11 +469,11 @@ class StudyConfig:
         return self
 
     def model_spec(self) -> ModelSpec:
-        """The ModelSpec of the study (d = 5 driving features), with its answer model (the
-        weak answer's threshold and the lapse rate)."""
+        """The ModelSpec of the study (d = its query database's features, 5 in driving), with
+        its answer model (the weak answer's threshold and the lapse rate)."""
         G = transition_prior(self.transition_prior, self.modes)
         weak = self.weak_threshold / 100 if self.weak_answers == "on" else None
-        spec = ModelSpec.create(self.modes, 5, self.subqueries, G)
+        spec = ModelSpec.create(self.modes, self.query_db_features, self.subqueries, G)
         return spec.with_answer_model(self.lapse / 100, weak)
 
     def screening(self) -> Screening | None:

@@ -253,6 +253,7 @@ def _query_db_errors(*, config: StudyConfig, resources: LearningRuntime, bad: se
             problem = f"must be a query of the database (0..{len(db) - 1})"
             errors.append(field_error(name, problem))
     config.query_db_checksum = db.checksum
+    config.query_db_features = int(db.features.shape[2])  # the world's d (issue 30)
     return errors
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from sqlalchemy.orm import Session
 
-from app.study.config import StudyConfig
+from app.study.config import INSTRUCTIONS_TEXT, StudyConfig
 from app.study.errors import NotFoundError
 from app.study.learning.runtime import LearningRuntime
 from app.study.models import Participant
@@ -51,7 +51,11 @@ def get_state(
         step = {"kind": "declined", "text": config.declined_text, "instruction": instruction}
     elif phase == "instructions":
         example = resources.clip(config, config.example_query, 0)
-        step = {"kind": "instructions", "text": config.instructions_text, "example": example}
+        step = {
+            "kind": "instructions",
+            "text": _instructions(resources, config),
+            "example": example,
+        }
         if config.comprehension_check == "on":
             step["comprehension"] = _comprehension(session, config, participant)
     elif phase == "practice":
@@ -81,6 +85,15 @@ def get_state(
     if world is not None:
         state["world"] = world
     return state
+
+
+def _instructions(resources: LearningRuntime, config: StudyConfig) -> str:
+    """The study's instructions; the default text (driving's) is the world's own instructions
+    on another world's database (issue 30)."""
+    if config.instructions_text != INSTRUCTIONS_TEXT:
+        return config.instructions_text
+    world = world_of_database(resources.query_db(config))
+    return world.text.get("instructions") or config.instructions_text
 
 
 def world_state(resources: LearningRuntime, config: StudyConfig) -> dict | None:

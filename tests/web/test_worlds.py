@@ -1,0 +1,70 @@
+"""A study gets its world from its database (issue 30): the state JSON names it, a world
+without attention checks refuses them (422 naming the setting), and the exports name feature
+columns by the world's features (a tiny test world, ``tests.worlds.toy``)."""
+
+from __future__ import annotations
+
+import pytest
+
+from app.driving.world import WORLD as DRIVING
+from app.web.dryrun.client import ParticipantApi
+from app.worlds import registry
+from tests.web.helpers import ADMIN, Participant, logged_in
+from tests.worlds.toy import FEATURES, save_toy_database
+from tests.worlds.toy import WORLD as TOY
+
+
+def test_the_state_names_the_driving_world(env) -> None:  # noqa: ANN001
+    participant = Participant(env.client())
+    state = participant.state()
+    assert state["world"] == {
+        "name": "driving",
+        "title": DRIVING.title,
+        "renderer": "driving",
+        "text": DRIVING.text,
+    }
+    assert {"phase", "progress", "step"} <= set(state)
+    state = participant.ok("consent", {"agree": True})
+    assert state["step"]["text"] == DRIVING.text["instructions"] and state["world"]["name"]
+
+
+@pytest.fixture
+def toy_db(tmp_path, monkeypatch):  # noqa: ANN001, ANN201
+    monkeypatch.setitem(registry.BUILT_IN, "toy", "tests.worlds.toy")
+    return save_toy_database(tmp_path / "toy.npz", n=12)
+
+
+def test_a_study_on_another_worlds_database(env, toy_db) -> None:  # noqa: ANN001
+    client = env.client()
+    base = {"query_db": str(toy_db), "n_queries": 3, "n_ratings": 0, "samples": 200}
+    body = {"slug": "toy", "name": "Toy", "config": {**base, "attention_checks": 1}}
+    response = client.post("/api/v1/admin/studies", json=body, headers=ADMIN)
+    assert response.status_code == 422, response.text
+    assert "attention_checks" in response.text and "'toy'" in response.text
+    body["config"] = {**base, "comprehension_check": "on"}
+    response = client.post("/api/v1/admin/studies", json=body, headers=ADMIN)
+    assert response.status_code == 422 and "comprehension_check" in response.text
+    body["config"] = base
+    response = client.post("/api/v1/admin/studies", json=body, headers=ADMIN)
+    assert response.status_code == 201, response.text
+    config = response.json()["config"]
+    assert config["query_db_features"] == len(FEATURES) and config["practice_query"] == 0
+    assert client.post("/api/v1/admin/studies/toy/open", headers=ADMIN).status_code == 200
+    participant = ParticipantApi(client, "toy")
+    state = participant.state()
+    assert state["world"]["name"] == "toy" and state["world"]["renderer"] == "topdown"
+    state = participant.act("consent", {"agree": True})
+    assert state["step"]["text"] == TOY.text["instructions"]  # the default text: the world's
+    assert state["step"]["example"]["format"] == "rdyn-topdown/1"
+    participant.act("advance", {})
+    state = participant.act("advance", {"choice": "A", "rt_ms": 900})
+    assert state["phase"] == "learning" and state["step"]["kind"] == "subquery"
+    header = client.get("/api/v1/admin/studies/toy/export/posteriors.csv", headers=ADMIN)
+    columns = header.text.splitlines()[0].split(",")
+    assert {"mean_w1[progress]", "sd_w2[politeness]", "mean_alpha1[comfort]"} <= set(columns)
+    assert not [c for c in columns if "speed" in c or "heading" in c]  # no driving names
+    page = logged_in(env).get("/admin/studies/toy/edit")
+    assert (
+        page.status_code == 200
+        and "World of this database: Toy dots (<code>toy</code>)" in page.text
+    )
