@@ -63,6 +63,9 @@ def test_a_study_on_another_worlds_database(env, toy_db) -> None:  # noqa: ANN00
     columns = header.text.splitlines()[0].split(",")
     assert {"mean_w1[progress]", "sd_w2[politeness]", "mean_alpha1[comfort]"} <= set(columns)
     assert not [c for c in columns if "speed" in c or "heading" in c]  # no driving names
+    panel = client.get("/api/v1/admin/studies/toy/recruitment", headers=ADMIN).json()
+    seconds = 90 + 2 + (3 * 2 + 5) + 3 * (2 * (3 * 2 + 5) + 1)  # the toy's clips: 10 × 0.2 s
+    assert panel["time_estimate"]["minutes"] == 3 == -(-seconds // 60)  # 5 s clips: 4
     page = logged_in(env).get("/admin/studies/toy/edit")
     assert (
         page.status_code == 200

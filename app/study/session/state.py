@@ -39,11 +39,10 @@ def get_state(
     done = answered_query_count(session=session, participant_id=participant.id, s=config.subqueries)
     step: dict
     if phase == "consent":
+        timed = "{minutes}" in config.consent_text  # the estimate needs the clips' length
+        seconds = resources.clip_seconds(config) if timed else None
         text = recruitment.consent_text(
-            session=session,
-            participant=participant,
-            config=config,
-            clip_seconds=resources.clip_seconds(config),
+            session=session, participant=participant, config=config, clip_seconds=seconds
         )
         step = {"kind": "consent", "title": config.consent_title, "text": text}
     elif phase == "declined":
