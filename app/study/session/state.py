@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from sqlalchemy.orm import Session
 
-from app.study.config import StudyConfig
+from app.study.config import INSTRUCTIONS_TEXT, StudyConfig
+from app.study.errors import NotFoundError
 from app.study.learning.runtime import LearningRuntime
 from app.study.models import Participant
 from app.study.session import checks, recruitment
@@ -15,6 +16,7 @@ from app.study.session.flow import (
     practice_left,
     rating_items,
 )
+from app.worlds.registry import world_of_database
 
 RATING_PROMPT = "I would like to ride this car."
 
@@ -37,14 +39,22 @@ def get_state(
     done = answered_query_count(session=session, participant_id=participant.id, s=config.subqueries)
     step: dict
     if phase == "consent":
-        text = recruitment.consent_text(session=session, participant=participant, config=config)
+        timed = "{minutes}" in config.consent_text  # the estimate needs the clips' length
+        seconds = resources.clip_seconds(config) if timed else None
+        text = recruitment.consent_text(
+            session=session, participant=participant, config=config, clip_seconds=seconds
+        )
         step = {"kind": "consent", "title": config.consent_title, "text": text}
     elif phase == "declined":
         instruction = recruitment.declined_instruction(recruitment.recruiter_of(participant))
         step = {"kind": "declined", "text": config.declined_text, "instruction": instruction}
     elif phase == "instructions":
         example = resources.clip(config, config.example_query, 0)
-        step = {"kind": "instructions", "text": config.instructions_text, "example": example}
+        step = {
+            "kind": "instructions",
+            "text": _instructions(resources, config),
+            "example": example,
+        }
         if config.comprehension_check == "on":
             step["comprehension"] = _comprehension(session, config, participant)
     elif phase == "practice":
@@ -69,7 +79,35 @@ def get_state(
     progress = {"done": done, "total": total}
     if phase == "learning" and config.stopping() is not None:
         progress["at_most"] = True  # the stopping rule may end learning before total
-    return {"phase": phase, "progress": progress, "step": step}
+    state = {"phase": phase, "progress": progress, "step": step}
+    world = world_state(resources, config)
+    if world is not None:
+        state["world"] = world
+    return state
+
+
+def _instructions(resources: LearningRuntime, config: StudyConfig) -> str:
+    """The study's instructions; the default text (driving's) is the world's own instructions
+    on another world's database (issue 30)."""
+    if config.instructions_text != INSTRUCTIONS_TEXT:
+        return config.instructions_text
+    world = world_of_database(resources.query_db(config))
+    return world.text.get("instructions") or config.instructions_text
+
+
+def world_state(resources: LearningRuntime, config: StudyConfig) -> dict | None:
+    """``{"name", "title", "renderer", "text"}`` of the world of the study's query database
+    (issue 30: the page's words and player), or None if the database cannot be read now."""
+    try:
+        world = world_of_database(resources.query_db(config))
+    except (NotFoundError, ValueError, OSError):
+        return None
+    return {
+        "name": world.name,
+        "title": world.title,
+        "renderer": world.renderer,
+        "text": dict(world.text),
+    }
 
 
 def redirect_url(config: StudyConfig, code: str | None) -> str | None:
