@@ -4,158 +4,13 @@
 // an action and renders the state it returns; ctx.clipSpeed scales clip playback.
 // On screen the left option is always labelled "A" and the right one "B"; what is posted is
 // the tree option ("A" = node 2n+1) drawn on that side, given by step.left.
-// Exposes window.RDYN.views.
+// The shared helpers and the world's words are in view-kit.js. Exposes window.RDYN.views.
 
 (function () {
   "use strict";
 
-  const { ClipPlayer, playInSync } = window.RDYN;
-
-  function el(tag, attrs, children) {
-    const node = document.createElement(tag);
-    for (const [key, value] of Object.entries(attrs || {})) {
-      if (value === null || value === undefined || value === false) continue;
-      if (key === "text") node.textContent = value;
-      else if (key === "class") node.className = value;
-      else node.setAttribute(key, value === true ? "" : String(value));
-    }
-    for (const child of children || []) if (child) node.appendChild(child);
-    return node;
-  }
-
-  function button(text, cls, attrs) {
-    return el("button", Object.assign({ type: "button", class: `button ${cls || ""}`, text }, attrs));
-  }
-
-  // Plain text from the server as paragraphs; lines starting with "- " become a list.
-  function richText(text) {
-    const box = el("div", { class: "prose" });
-    for (const block of String(text || "").split(/\n\s*\n/)) {
-      const lines = block.split("\n").map((l) => l.trim()).filter(Boolean);
-      if (!lines.length) continue;
-      if (lines.every((l) => l.startsWith("- "))) {
-        box.appendChild(el("ul", {}, lines.map((l) => el("li", { text: l.slice(2) }))));
-      } else {
-        box.appendChild(el("p", { text: lines.join(" ") }));
-      }
-    }
-    return box;
-  }
-
-  function legend() {
-    return el("div", { class: "legend", "aria-label": "Legend" }, [
-      el("span", { class: "legend-item" }, [
-        el("span", { class: "swatch swatch-ego", "aria-hidden": "true" }),
-        el("span", { text: "You (the car you ride in)" }),
-      ]),
-      el("span", { class: "legend-item" }, [
-        el("span", { class: "swatch swatch-env", "aria-hidden": "true" }),
-        el("span", { text: "Other car" }),
-      ]),
-    ]);
-  }
-
-  function clipId(clip) {
-    if (clip.id !== undefined) return String(clip.id);
-    if (clip.query !== undefined && clip.node !== undefined) return `${clip.query}:${clip.node}`;
-    return "";
-  }
-
-  // A card with a heading, a clip player and room for controls.
-  function clipCard(clip, title, speed, cls) {
-    const heading = el("h2", { class: "card-title", text: title });
-    const stage = el("div", { class: "clip-stage" });
-    const card = el("figure", { class: `clip-card ${cls || ""}`, "data-clip-id": clipId(clip) }, [
-      heading,
-      stage,
-    ]);
-    const player = new ClipPlayer(stage, clip, { speed, title });
-    return { card, player, stage };
-  }
-
-  function statusLine() {
-    return el("p", { class: "status", role: "status", "aria-live": "polite" });
-  }
-
-  function simpleView(app, children) {
-    app.appendChild(el("section", { class: "panel" }, children));
-    return { destroy() {} };
-  }
-
-  // ---- the per-trial event log ------------------------------------------------------------
-  //
-  // Every trial (sub-query, check, comprehension page, rating item) logs, with t_ms since it
-  // was shown: "shown" (with the clip speed), focus / blur, page visibility ("hidden" /
-  // "visible"), each clip's "play" / "replay" / "ended" / "stopped", and the view's own steps
-  // ("unlock", "choose", ...). finish() adds one "watched" entry per clip: the milliseconds it
-  // was playing while the page was visible, and its plays. Sent as the answer's `events`.
-  const MAX_EVENTS = 1500;
-
-  function trialLog(ctx) {
-    const t0 = performance.now();
-    const events = [];
-    const clips = new Map();
-    const now = () => Math.round(performance.now() - t0);
-    const log = (type, extra) => {
-      if (events.length < MAX_EVENTS) events.push(Object.assign({ type, t_ms: now() }, extra));
-    };
-    const settle = (c) => {
-      if (c.since !== null) c.ms += performance.now() - c.since;
-      c.since = null;
-    };
-    const onVisibility = () => {
-      log(document.hidden ? "hidden" : "visible");
-      for (const c of clips.values()) {
-        if (document.hidden) settle(c);
-        else if (c.playing) c.since = performance.now();
-      }
-    };
-    const onFocus = () => log("focus");
-    const onBlur = () => log("blur");
-    document.addEventListener("visibilitychange", onVisibility);
-    window.addEventListener("focus", onFocus);
-    window.addEventListener("blur", onBlur);
-    log("shown", { speed: (ctx && ctx.clipSpeed) || 1, visible: !document.hidden });
-    if (ctx && ctx.reloaded) log("reload"); // the page was reloaded: its clips started again
-
-    function watch(player, name) {
-      const c = { ms: 0, since: null, playing: false, plays: 0 };
-      clips.set(name, c);
-      const box = player.container;
-      box.addEventListener("clipstart", () => {
-        c.plays += 1;
-        c.playing = true;
-        c.since = document.hidden ? null : performance.now();
-        log(c.plays > 1 ? "replay" : "play", { clip: name });
-      });
-      const end = (type) => () => {
-        settle(c);
-        c.playing = false;
-        log(type, { clip: name });
-      };
-      box.addEventListener("clipended", end("ended"));
-      box.addEventListener("clipstopped", end("stopped"));
-    }
-
-    // The events to send: the log so far and the watch time of every clip (not consumed, so a
-    // retried answer sends them again).
-    function finish() {
-      const watched = [];
-      for (const [name, c] of clips) {
-        settle(c);
-        if (c.playing && !document.hidden) c.since = performance.now();
-        watched.push({ type: "watched", clip: name, ms: Math.round(c.ms), plays: c.plays });
-      }
-      return events.concat(watched);
-    }
-
-    function destroy() {
-      document.removeEventListener("visibilitychange", onVisibility);
-      window.removeEventListener("focus", onFocus);
-      window.removeEventListener("blur", onBlur);
-    }
-    return { log, watch, finish, destroy };
-  }
+  const { playInSync } = window.RDYN;
+  const { el, button, richText, legend, clipCard, statusLine, simpleView, trialLog, worldWords } = window.RDYN.viewKit;
 
   // ---- consent, instructions, done, declined -------------------------------------------------
 
@@ -197,7 +52,10 @@
         ]),
       );
     }
-    children.push(richText(step.text), legend());
+    const words = worldWords(ctx.state);
+    children.push(richText(step.text || words.instructions));
+    const key = legend(words);
+    if (key) children.push(key);
     let player = null;
     let questions = null;
     if (step.example) {
@@ -409,6 +267,7 @@
   // ---- A/B sub-queries (practice and learning) ------------------------------------------------
 
   function choice(app, step, ctx, submit) {
+    const words = worldWords(ctx.state);
     const trial = trialLog(ctx);
     const log = trial.log;
     const isCheck = step.kind === "check";
@@ -459,8 +318,8 @@
       section.classList.add("is-unlocked");
       choosers.forEach((b) => (b.disabled = false));
       status.textContent = same
-        ? "Which car would you rather ride in? Choose A or B, or About the same."
-        : isCheck ? `${step.question} Choose A or B.` : "Which car would you rather ride in? Choose A or B.";
+        ? `${words.question} Choose A or B, or About the same.`
+        : isCheck ? `${step.question} Choose A or B.` : `${words.question} Choose A or B.`;
     };
     const narrow = window.matchMedia("(max-width: 760px)");
     const playOptions = async () => {
@@ -519,8 +378,8 @@
       });
     }
 
-    const HEADINGS = { practice: "Practice: which car would you rather ride in?", check: step.question };
-    const heading = HEADINGS[step.kind] || "Which car would you rather ride in?";
+    const HEADINGS = { practice: words.practiceQuestion, check: step.question };
+    const heading = HEADINGS[step.kind] || words.question;
     const section = el(
       "section",
       {
@@ -540,14 +399,15 @@
           isCheck ? el("p", { class: "practice-note check-note", text: step.note || "" }) : null,
           el("p", {
             class: "hint",
-            text: "First watch what happened so far, then the two ways it could go on. The choice unlocks when both have played.",
+            text: words.hint,
           }),
-          legend(),
+          legend(words),
         ]),
         el("div", { class: "query-grid" }, [context.card, optionsBox]),
         el("div", { class: "query-actions" }, same ? [replayOptions, same, status] : [replayOptions, status]),
       ],
     );
+    if (context.card.classList.contains("is-wide-clip")) section.classList.add("is-wide");
     app.appendChild(section);
     intro();
     return {
@@ -582,6 +442,10 @@
   }
 
   // ---- rating items ---------------------------------------------------------------------------
+
+  function lowerFirst(text) {
+    return text.charAt(0).toLowerCase() + text.slice(1);
+  }
 
   function scale(index, prompt, min, max, onChange) {
     const choices = [];
@@ -630,7 +494,8 @@
   function rating(app, step, ctx) {
     const saved = ratingStore.load(step) || {};
     const started = Number(saved.started) > 0 ? Number(saved.started) : Date.now();
-    const prompt = step.prompt || "I would like to ride this car.";
+    const words = worldWords(ctx.state);
+    const prompt = step.prompt || words.ratingPrompt;
     const min = (step.scale && step.scale.min) || 1;
     const max = (step.scale && step.scale.max) || 7;
     const status = statusLine();
@@ -645,13 +510,13 @@
     trial.watch(demo.player, "demo");
 
     const items = step.clips.map((clip, i) => {
-      const c = clipCard(clip, `Car ${i + 1}`, ctx.clipSpeed, "rating-card");
+      const c = clipCard(clip, `${words.ratingItem} ${i + 1}`, ctx.clipSpeed, "rating-card");
       const play = button("Play", "button-secondary button-small", { "data-action": "play" });
       const badge = el("span", { class: "watched-badge", text: "Not watched yet" });
       c.card.dataset.ratingId = String(clip.id);
       trial.watch(c.player, String(clip.id));
       c.card.appendChild(el("div", { class: "card-controls" }, [play, badge]));
-      c.card.appendChild(scale(i, `Car ${i + 1}: ${prompt}`, min, max, update));
+      c.card.appendChild(scale(i, `${words.ratingItem} ${i + 1}: ${prompt}`, min, max, update));
       return Object.assign(c, { id: String(clip.id), play, badge });
     });
     const all = [demo, ...items];
@@ -697,10 +562,10 @@
       if (!ready) {
         const parts = [];
         if (unwatched) parts.push(`watch ${unwatched} more clip${unwatched > 1 ? "s" : ""}`);
-        if (unrated) parts.push(`rate ${unrated} more car${unrated > 1 ? "s" : ""}`);
+        if (unrated) parts.push(`rate ${unrated} more ${unrated > 1 ? words.ratingItems : lowerFirst(words.ratingItem)}`);
         status.textContent = `To continue, ${parts.join(" and ")}.`;
       } else {
-        status.textContent = "All cars rated. You can change a rating before you submit.";
+        status.textContent = `All ${words.ratingItems} rated. You can change a rating before you submit.`;
       }
     }
 
@@ -749,14 +614,14 @@
     });
 
     app.appendChild(
-      el("section", { class: "rating", "data-step-kind": "rating", "data-item-index": step.item_index }, [
+      el("section", { class: `rating${demo.card.classList.contains("is-wide-clip") ? " is-wide" : ""}`, "data-step-kind": "rating", "data-item-index": step.item_index }, [
         el("div", { class: "query-head" }, [
-          el("h1", { text: "How much would you like to ride in each car?" }),
+          el("h1", { text: words.ratingHeading }),
           el("p", {
             class: "hint",
-            text: `First watch what happened so far, then each way it could go on (they play in turn). Rate each car on: “${prompt}”`,
+            text: words.ratingHint(prompt),
           }),
-          legend(),
+          legend(words),
         ]),
         el("div", { class: "rating-grid" }, [demo.card, ...items.map((i) => i.card)]),
         el("div", { class: "query-actions" }, [submitButton, status]),
