@@ -362,6 +362,29 @@ def test_a_sub_query_of_another_world_uses_its_words_and_the_wide_layout(new_pag
     assert errors == []
 
 
+def test_rating_and_instructions_of_another_world_use_its_words(new_page, static_url):
+    page, errors = open_page(new_page, static_url)
+    world = {**WORLD, "text": {**WORLD["text"], "rating_item": "robot"}}
+    clips = [hallway_clip(0.6), hallway_clip(-0.6)]
+    for i, clip in enumerate(clips):
+        clip["id"] = f"r{i}"
+    step = {"kind": "rating", "item_index": 0, "demo": hallway_clip(), "clips": clips}
+    page.evaluate(RENDER, ["rating", step, world, 20])
+    section = page.locator("section.rating")
+    assert "is-wide" in section.get_attribute("class")
+    assert section.locator("h1").inner_text() == "How much do you like each continuation?"
+    titles = section.locator(".rating-card .card-title").all_inner_texts()
+    assert titles == ["Robot 1", "Robot 2"]
+    assert (
+        "Rate each robot on: “I like this continuation.”" in section.locator(".hint").inner_text()
+    )
+    page.evaluate("() => document.getElementById('app').replaceChildren()")
+    # the instructions page shows the world's instructions when the study sends none
+    page.evaluate(RENDER, ["instructions", {"kind": "instructions", "text": ""}, WORLD, 20])
+    assert page.locator("section.panel .prose").inner_text() == WORLD["text"]["instructions"]
+    assert errors == []
+
+
 @pytest.mark.parametrize("name, viewport", [("laptop", harness.LAPTOP), ("phone", harness.PHONE)])
 def test_screenshots_agents_visible_and_inside_the_box(
     new_page, static_url, artifacts, name, viewport
