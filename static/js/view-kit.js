@@ -12,7 +12,7 @@
   // The participant state carries the study's world: {"name", "title", "renderer", "text":
   // {"agent", "task", "instructions", ...}} (app/worlds/base.py World.text). A driving study
   // (or a state without a world) gets today's driving words, unchanged; any other world gets
-  // neutral words built from its text. Either way, optional text keys override single words:
+  // neutral words built from its text (a task that is a question becomes the page's question). Either way, optional text keys override single words:
   // question, legend_ego, legend_other, rating_heading, rating_item (the noun of a rated clip,
   // e.g. "Robot": "Robot 1", "rate 1 more robot"), rating_prompt (used only when the study
   // sends no prompt). docs/worlds-d.md lists them.
@@ -47,6 +47,12 @@
     return value || null;
   }
 
+  // "You (the blue robot)"; "You: the robot (blue)" when the agent has its own brackets.
+  function egoLegend(agent) {
+    if (!agent || agent.toLowerCase() === "you") return "You";
+    return agent.includes("(") ? `You: ${agent}` : `You (${agent})`;
+  }
+
   // The words for a participant state (ctx.state); see above.
   function worldWords(state) {
     const world = (state && state.world) || null;
@@ -55,14 +61,17 @@
     const words = Object.assign({}, DRIVING_WORDS);
     if (!driving) {
       const agent = textOf(text, "agent");
+      // the task sentence: a question ("Which would you rather the robot do?") is the page's
+      // question; a statement ("The clips show …") goes before the hint
       const task = textOf(text, "task");
+      const asks = Boolean(task && task.endsWith("?"));
       Object.assign(words, {
         legend: world.renderer !== "media",
         legendShape: "round",
-        legendEgo: agent ? `You (${agent})` : "You",
+        legendEgo: egoLegend(agent),
         legendOther: "Others",
-        question: "Which continuation do you prefer?",
-        hint: task ? `${task} ${HINT}` : HINT,
+        question: asks ? task : "Which continuation do you prefer?",
+        hint: task && !asks ? `${task} ${HINT}` : HINT,
         ratingHeading: "How much do you like each continuation?",
         ratingItem: "Clip",
         ratingPrompt: "I like this continuation.",

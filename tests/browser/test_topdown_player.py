@@ -358,6 +358,19 @@ def test_a_sub_query_of_another_world_uses_its_words_and_the_wide_layout(new_pag
             x.legendEgo, x.legendOther, x.ratingHeading, x.ratingItem, x.ratingItems, x.hint]); }"""
     )
     assert words[0] == words[1] == words[2]
+    asking = page.evaluate(
+        """() => {
+          const text = { agent: 'the robot (blue)', task: 'Which would you rather it did?' };
+          const world = { name: 'nav', renderer: 'topdown', text };
+          const w = window.RDYN.viewKit.worldWords({ world });
+          return [w.question, w.practiceQuestion, w.legendEgo, w.hint]; }"""
+    )
+    assert asking[:3] == [
+        "Which would you rather it did?",
+        "Practice: which would you rather it did?",
+        "You: the robot (blue)",
+    ]
+    assert asking[3] == words[0][6]
     assert words[0][:2] == ["Which car would you rather ride in?", "You (the car you ride in)"]
     assert errors == []
 
