@@ -322,11 +322,13 @@
         : isCheck ? `${step.question} Choose A or B.` : `${words.question} Choose A or B.`;
     };
     const narrow = window.matchMedia("(max-width: 760px)");
+    // Wide clips (a landscape scene) stack the context above the options on any screen.
+    const wide = context.card.classList.contains("is-wide-clip");
     const playOptions = async () => {
       context.card.classList.remove("is-active");
       optionsBox.classList.add("is-active");
-      // On a phone the options are stacked below the context: bring both into view.
-      if (narrow.matches) optionsBox.scrollIntoView({ block: "start", behavior: "smooth" });
+      // On a phone (or with wide clips) the options are below the context: bring both into view.
+      if (narrow.matches || wide) optionsBox.scrollIntoView({ block: "start", behavior: "smooth" });
       const ended = await playInSync(players);
       optionsBox.classList.remove("is-active");
       if (ended.every(Boolean)) log("options_end");
@@ -348,6 +350,7 @@
       stopAll();
       replays += 1;
       log("replay", { clip: "context" });
+      if (wide) context.card.scrollIntoView({ block: "nearest", behavior: "smooth" });
       context.card.classList.add("is-active");
       await context.player.play();
       context.card.classList.remove("is-active");
@@ -407,7 +410,7 @@
         el("div", { class: "query-actions" }, same ? [replayOptions, same, status] : [replayOptions, status]),
       ],
     );
-    if (context.card.classList.contains("is-wide-clip")) section.classList.add("is-wide");
+    if (wide) section.classList.add("is-wide");
     app.appendChild(section);
     intro();
     return {
