@@ -58,7 +58,7 @@
         }
         stage.appendChild(card);
         const options = { speed, title: buttons[i].dataset.clipLabel };
-        players.push(new window.RDYN.ClipPlayer(card, clip, options));
+        players.push(window.RDYN.makePlayer(card, clip, options)); // by clip.format (players.js)
       });
       stage.dataset.clipId = clips.map((c) => c.id).join(" ");
       title.textContent = `${label} · clip ${clips.map((c) => c.id).join(", ")}`;
