@@ -10,7 +10,7 @@
   "use strict";
 
   const { playInSync } = window.RDYN;
-  const { el, button, richText, legend, clipCard, statusLine, simpleView, trialLog, worldWords } = window.RDYN.viewKit;
+  const { el, button, richText, legend, clipCard, statusLine, simpleView, trialLog, worldWords, DRIVING_WORDS } = window.RDYN.viewKit;
 
   // ---- consent, instructions, done, declined -------------------------------------------------
 
@@ -498,7 +498,9 @@
     const saved = ratingStore.load(step) || {};
     const started = Number(saved.started) > 0 ? Number(saved.started) : Date.now();
     const words = worldWords(ctx.state);
-    const prompt = step.prompt || words.ratingPrompt;
+    // The server's prompt, unless it is the driving default sent for another world.
+    const drivingDefault = step.prompt === DRIVING_WORDS.ratingPrompt && words.ratingPrompt !== DRIVING_WORDS.ratingPrompt;
+    const prompt = (!drivingDefault && step.prompt) || words.ratingPrompt;
     const min = (step.scale && step.scale.min) || 1;
     const max = (step.scale && step.scale.max) || 7;
     const status = statusLine();

@@ -381,7 +381,15 @@ def test_rating_and_instructions_of_another_world_use_its_words(new_page, static
     clips = [hallway_clip(0.6), hallway_clip(-0.6)]
     for i, clip in enumerate(clips):
         clip["id"] = f"r{i}"
-    step = {"kind": "rating", "item_index": 0, "demo": hallway_clip(), "clips": clips}
+    # the server's driving default prompt is not shown for another world
+    prompt = "I would like to ride this car."
+    step = {
+        "kind": "rating",
+        "item_index": 0,
+        "demo": hallway_clip(),
+        "clips": clips,
+        "prompt": prompt,
+    }
     page.evaluate(RENDER, ["rating", step, world, 20])
     section = page.locator("section.rating")
     assert "is-wide" in section.get_attribute("class")
