@@ -190,7 +190,7 @@
           d: pathData(pts, true),
           "data-kind": poly.kind || "",
         }, g);
-        if (poly.fill) el.setAttribute("fill", String(poly.fill));
+        if (poly.fill) el.style.fill = String(poly.fill); // inline: over the kind's CSS
       });
       (scene.lines || []).forEach((line, i) => {
         const pts = points(line.points, `scene.lines[${i}]`);
@@ -200,7 +200,7 @@
           fill: "none",
           "data-kind": line.kind || "",
         }, g);
-        if (line.stroke) el.setAttribute("stroke", String(line.stroke));
+        if (line.stroke) el.style.stroke = String(line.stroke);
       });
     }
 
@@ -211,7 +211,7 @@
       const g = svgEl("g", { class: `td-agent ${ego ? "td-ego" : "td-other"}`, "data-agent-id": String(agent.id) }, layer);
       const body = svgEl("g", { class: "td-body" }, g);
       const shell = svgEl(agent.shape.kind === "circle" ? "circle" : "rect", { class: "td-shell" }, body);
-      if (agent.fill) shell.setAttribute("fill", String(agent.fill));
+      if (agent.fill) shell.style.fill = String(agent.fill);
       const nose = svgEl("path", { class: "td-heading" }, body);
       let label = null;
       if (agent.label) {

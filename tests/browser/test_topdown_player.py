@@ -88,6 +88,7 @@ def hallway_clip(swerve: float = 0.6) -> dict:
                 "id": "p2",
                 "role": "other",
                 "shape": {"kind": "circle", "radius": 0.25},
+                "fill": "#c05020",
                 "states": ped2,
             },
         ],
@@ -189,7 +190,10 @@ def test_draws_the_scene_and_puts_agents_where_the_states_say(new_page, static_u
     assert (
         stage.locator(".td-poly-wall").count() == 2 and stage.locator(".td-poly-other").count() == 1
     )
-    assert stage.locator(".td-poly-other").get_attribute("fill") == "#d8c8f0"
+    fill = "(el) => getComputedStyle(el).fill"
+    assert stage.locator(".td-poly-other").evaluate(fill) == "rgb(216, 200, 240)"
+    assert stage.locator('[data-agent-id="p2"] .td-shell').evaluate(fill) == "rgb(192, 80, 32)"
+    assert stage.locator('[data-agent-id="p1"] .td-shell').evaluate(fill) == "rgb(232, 115, 26)"
     agents = page.evaluate(AGENTS, "a")
     assert sorted(a["id"] for a in agents) == ["p1", "p2", "robot"]
     ego = [a for a in agents if "td-ego" in a["cls"]]
