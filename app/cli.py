@@ -23,6 +23,9 @@ def build_parser() -> argparse.ArgumentParser:
     from app.reports import cli as reports_cli
 
     reports_cli.register(sub)
+    from app.imported import cli as imported_cli
+
+    imported_cli.register(sub)
     try:
         from app.web import cli as web_cli
     except ImportError:  # the study server is being built (issue 4)

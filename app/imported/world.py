@@ -1,0 +1,67 @@
+"""The imported world (issue 30): a lab's own task, described by a spec (``rdyn import-queries``).
+
+There is no simulator and no planner behind it: the clips are the researcher's (trajectories
+drawn by the generic top-down player, or video / image sequences), and rating items take their
+continuations from the database (``app.worlds.db_rating``). Attention checks are off.
+``renderer`` is "topdown", the world's default; each clip's ``format`` says which player it
+needs (``rdyn-topdown/1`` or ``rdyn-media/1``), and the page picks the player by clip format.
+A database's spec may give its own words (``text``: agent, task, instructions), which
+:func:`world_text` puts over these neutral ones.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from app.imported.database import WORLD_NAME, ImportedDatabase
+from app.worlds.base import RatingPlan
+
+NEUTRAL_TEXT = {
+    "agent": "you",
+    "task": "The clips show two ways the task could go.",
+    "instructions": "Each question shows a short clip of the task, then two ways it could go "
+    "on. Watch both to the end and choose the one you prefer.",
+}
+
+
+class ImportedWorld:
+    """``WORLD`` of imported databases (``app.worlds.base.World``)."""
+
+    name = WORLD_NAME
+    title = "Imported task"
+    description = (
+        "A lab's own task: clips and features imported from its files (trajectories for the "
+        "top-down player, or videos / image sequences) with `rdyn import-queries SPEC`."
+    )
+    renderer = "topdown"
+    text = NEUTRAL_TEXT
+    attention_checks = False
+
+    def load(self, path: str) -> ImportedDatabase:
+        """Read an imported database (``ImportedDatabaseError``, a ValueError, if it is bad)."""
+        return ImportedDatabase.load(path)
+
+    def plan_rating_item(
+        self,
+        db: ImportedDatabase,
+        w_hats: Sequence[np.ndarray],
+        rng: np.random.Generator,
+        *,
+        allowed: np.ndarray,
+        modes: Sequence[int] | None = None,
+        restarts: int = 2,
+    ) -> RatingPlan:
+        """Rating items from the database's own continuations (``app.worlds.db_rating``)."""
+        from app.worlds.db_rating import plan_from_database
+
+        return plan_from_database(db, w_hats, rng, allowed=allowed, modes=modes, restarts=restarts)
+
+
+def world_text(db: ImportedDatabase) -> dict[str, str]:
+    """The participant page's words for one database: its spec's, over the neutral ones."""
+    return {**NEUTRAL_TEXT, **db.text}
+
+
+WORLD = ImportedWorld()
