@@ -21,7 +21,7 @@ from app.study.db import make_engine, make_sessionmaker
 from app.study.learning.runtime import LearningRuntime
 from app.study.research import monitoring
 from app.study.session import background
-from app.web import api, dryrun, errors, pages, security, storable
+from app.web import api, dryrun, errors, media, pages, security, storable
 from app.web.admin import api as admin_api
 from app.web.admin import pages as admin_pages
 from app.web.admin import study_ops as admin_study_ops
@@ -77,6 +77,7 @@ ROUTERS = (
     admin_pages.router,
     quality_router,
     admin_study_ops.router,
+    media.router,  # imported databases' media files (app.web.media)
 )
 
 
