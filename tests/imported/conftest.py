@@ -105,16 +105,20 @@ def write_spec(folder: Path, spec: dict, name: str = "spec.yaml") -> Path:
     return path
 
 
+def import_tiny(
+    folder: Path, *, video: bool = False, edit: Callable[[dict], None] | None = None
+) -> ImportedDatabase:
+    """Import a tiny spec (``tiny_spec``, changed by ``edit``) in ``folder``/task into
+    ``folder``/db.npz."""
+    spec = tiny_spec(folder / "task", video=video)
+    if edit is not None:
+        edit(spec)
+    path = write_spec(folder / "task", spec)
+    assert import_queries([str(path), "--out", str(folder / "db.npz")]) == 0
+    return ImportedDatabase.load(folder / "db.npz")
+
+
 @pytest.fixture
 def imported(tmp_path: Path) -> Callable[..., ImportedDatabase]:
-    """Import a tiny spec (``tiny_spec``, changed by ``edit``) into tmp_path/db.npz."""
-
-    def build(*, video: bool = False, edit: Callable[[dict], None] | None = None):
-        spec = tiny_spec(tmp_path / "task", video=video)
-        if edit is not None:
-            edit(spec)
-        path = write_spec(tmp_path / "task", spec)
-        assert import_queries([str(path), "--out", str(tmp_path / "db.npz")]) == 0
-        return ImportedDatabase.load(tmp_path / "db.npz")
-
-    return build
+    """``import_tiny`` into tmp_path."""
+    return lambda **kw: import_tiny(tmp_path, **kw)
