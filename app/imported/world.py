@@ -5,8 +5,8 @@ drawn by the generic top-down player, or video / image sequences), and rating it
 continuations from the database (``app.worlds.db_rating``). Attention checks are off.
 ``renderer`` is "topdown", the world's default; each clip's ``format`` says which player it
 needs (``rdyn-topdown/1`` or ``rdyn-media/1``), and the page picks the player by clip format.
-A database's spec may give its own words (``text``: agent, task, instructions), which
-:func:`world_text` puts over these neutral ones.
+A database's spec gives its own title and may give its own words (``text``: agent, task,
+instructions), which :meth:`ImportedWorld.for_database` puts over these neutral ones.
 """
 
 from __future__ import annotations
@@ -43,6 +43,13 @@ class ImportedWorld:
         """Read an imported database (``ImportedDatabaseError``, a ValueError, if it is bad)."""
         return ImportedDatabase.load(path)
 
+    def for_database(self, db: ImportedDatabase) -> dict:
+        """The participant state's ``world`` block for one database: its spec's title and
+        words (over the neutral ones); ``renderer`` stays "topdown" (clips carry their format)."""
+        title = getattr(db, "title", None) or self.title
+        text = {**self.text, **(getattr(db, "text", None) or {})}
+        return {"name": self.name, "title": title, "renderer": self.renderer, "text": text}
+
     def plan_rating_item(
         self,
         db: ImportedDatabase,
@@ -57,11 +64,6 @@ class ImportedWorld:
         from app.worlds.db_rating import plan_from_database
 
         return plan_from_database(db, w_hats, rng, allowed=allowed, modes=modes, restarts=restarts)
-
-
-def world_text(db: ImportedDatabase) -> dict[str, str]:
-    """The participant page's words for one database: its spec's, over the neutral ones."""
-    return {**NEUTRAL_TEXT, **db.text}
 
 
 WORLD = ImportedWorld()

@@ -81,3 +81,10 @@ def test_join_clips_of_a_path() -> None:
     video = {"format": MEDIA_FORMAT, "kind": "video", "dt": 0.1, "steps": 10, "fps": 10}
     both = join_clips([{**video, "src": "/m/a"}, {**video, "src": "/m/b", "steps": 5}])
     assert [s["src"] for s in both["segments"]] == ["/m/a", "/m/b"] and both["steps"] == 15
+
+
+def test_the_world_block_takes_the_spec_words(imported) -> None:
+    block = get_world("imported").for_database(imported())
+    assert block["title"] == "Tiny task" and block["renderer"] == "topdown"
+    assert block["text"]["agent"] == "the bot"  # the spec's
+    assert block["text"]["task"] == "The clips show two ways the task could go."  # neutral

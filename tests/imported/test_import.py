@@ -13,7 +13,7 @@ from app.cli import main
 from app.imported.database import ImportedDatabase, ImportedDatabaseError
 from app.worlds.base import MEDIA_FORMAT, TOPDOWN_FORMAT, QueryDb
 from app.worlds.registry import get_world, load_query_database
-from tests.imported.conftest import tiny_spec, write_frames, write_spec
+from tests.imported.conftest import tiny_spec, trajectory, write_frames, write_spec
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -185,3 +185,38 @@ def test_moved_database_keeps_its_media_folder(imported, tmp_path: Path) -> None
     shutil.copy(tmp_path / "db.npz", tmp_path / "sub" / "db.npz")  # relative: a copy elsewhere
     moved = ImportedDatabase.load(tmp_path / "sub" / "db.npz")
     assert moved.media_folder == (tmp_path / "sub" / "task").resolve()
+
+
+TOML = """
+title = "TOML task"
+subqueries = 1
+features = [{name = "gain", scale = 1.0, mean = 1.0}, {name = "care", scale = 2.0}]
+scaling = "given"
+[topdown]
+dt = 0.1
+bounds = [0, 0, 4, 2]
+[topdown.agents.bot]
+role = "ego"
+shape = {kind = "circle", radius = 0.2}
+[topdown.agents.person]
+role = "other"
+shape = {kind = "rect", length = 0.4, width = 0.2}
+[[queries]]
+nodes = [
+  {features = [0, 1], trajectory = "traj/a.json"},
+  {features = [1, 0], trajectory = "traj/a.json"},
+  {features = [2, 2], trajectory = "traj/a.json"},
+]
+"""
+
+
+def test_toml_spec_with_given_scaling(tmp_path: Path) -> None:
+    (tmp_path / "traj").mkdir()
+    (tmp_path / "traj" / "a.json").write_text(json.dumps(trajectory(0.0)))
+    (tmp_path / "spec.toml").write_text(TOML)
+    assert (
+        main(["import-queries", str(tmp_path / "spec.toml"), "--out", str(tmp_path / "t.npz")]) == 0
+    )
+    db = ImportedDatabase.load(tmp_path / "t.npz")
+    np.testing.assert_array_equal(db.features[0], [[-1.0, 0.5], [0.0, 0.0], [1.0, 1.0]])
+    assert db.clip(0, 0)["scene"] == {"polygons": [], "lines": []}  # no scene given
