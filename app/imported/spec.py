@@ -216,6 +216,9 @@ class _Reader:
         path = self._file(node["trajectory"], where, "trajectory")
         if path is None:
             return {}
+        if not path.is_file():
+            self.errors.append(f"{where}: trajectory: {node['trajectory']}: no such file")
+            return {}
         clip, problems = topdown_clip(path, self.topdown)
         rel = node["trajectory"]
         self.errors.extend(f"{rel} (query {q}, node {n} {node_label(n)}): {p}" for p in problems)

@@ -21,21 +21,40 @@ from PIL import Image, ImageDraw
 
 HERE = Path(__file__).resolve().parent
 SUBQUERIES, QUERIES, STEPS, DT = 2, 6, 20, 0.1
-BOUNDS = [0.0, 0.0, 10.0, 6.0]
-SCENE = {
-    "polygons": [
-        {"points": [[0, 0], [10, 0], [10, 6], [0, 6]], "kind": "floor"},
-        {"points": [[4.5, 5.2], [5.5, 5.2], [5.5, 6], [4.5, 6]], "kind": "obstacle"},
-    ],
-    "lines": [
-        {"points": [[0, 0], [10, 0], [10, 6], [0, 6], [0, 0]], "kind": "wall"},
-        {"points": [[9, 0.5], [9, 5.5]], "kind": "marking", "dashed": True},
-    ],
-}
-AGENTS = {
-    "robot": {"role": "ego", "label": "robot", "shape": {"kind": "circle", "radius": 0.3}},
-    "person": {"role": "other", "shape": {"kind": "circle", "radius": 0.25}, "fill": "#c05020"},
-}
+HEADER = """\
+# The example of docs/worlds.md ("Your own task"), written by make_example.py. Import it with
+#   rdyn import-queries examples/imported-task/spec.yaml --out data/example.npz
+title: Robot carrying a cup past a person
+description: A robot crosses a room with a cup while a person walks about.
+subqueries: 2                # each query: a context clip, then 2 choices (7 clips)
+features:                    # the order of every node's feature values
+  - {name: progress, description: metres gained towards the far wall}
+  - {name: clearance, description: mean distance to the person (m)}
+  - {name: speed, description: mean speed (m/s)}
+  - {name: jerkiness, description: mean heading change per step (rad)}
+# scaling: standardise       # the default: (value - mean) / std over every node
+text:                        # the participant page's words (optional)
+  agent: the blue robot
+  task: The clips show two ways the robot could carry on across the room.
+  instructions: >-
+    Watch the robot (blue) carry a cup past a person (orange). After each pair of clips,
+    choose the one you would rather the robot did.
+topdown:                     # defaults for every trajectory file
+  dt: 0.1                    # seconds per step (CSV files give their own times)
+  bounds: [0, 0, 10, 6]      # x_min, y_min, x_max, y_max: always in view
+  scene:
+    polygons:
+      - {kind: floor, points: [[0, 0], [10, 0], [10, 6], [0, 6]]}
+      - {kind: obstacle, points: [[4.5, 5.2], [5.5, 5.2], [5.5, 6], [4.5, 6]]}
+    lines:
+      - {kind: wall, points: [[0, 0], [10, 0], [10, 6], [0, 6], [0, 0]]}
+      - {kind: marking, dashed: true, points: [[9, 0.5], [9, 5.5]]}
+  agents:                    # by the id used in the files
+    robot: {role: ego, label: robot, shape: {kind: circle, radius: 0.3}}
+    person: {role: other, shape: {kind: circle, radius: 0.25}, fill: "#c05020"}
+# Per query, its 7 nodes in heap order: q0 (context), q1A, q1B, q2A|A, q2B|A, q2A|B, q2B|B.
+# Each node: its feature values and one clip (trajectory, video or images).
+"""
 
 
 def segment(start, person, rng):
@@ -114,29 +133,9 @@ def main() -> None:
                 (HERE / "trajectories" / f"{name}.json").write_text(json.dumps({"agents": agents}))
                 nodes.append({"features": feats, "trajectory": f"trajectories/{name}.json"})
         queries.append({"nodes": nodes})
-    spec = {
-        "title": "Robot carrying a cup past a person",
-        "description": "A robot crosses a room with a cup while a person walks about.",
-        "subqueries": SUBQUERIES,
-        "features": [
-            {"name": "progress", "description": "metres gained towards the far wall"},
-            {"name": "clearance", "description": "mean distance to the person (m)"},
-            {"name": "speed", "description": "mean speed (m/s)"},
-            {"name": "jerkiness", "description": "mean heading change per step (rad)"},
-        ],
-        "text": {
-            "agent": "the blue robot",
-            "task": "The clips show two ways the robot could carry on across the room.",
-            "instructions": "Watch the robot (blue) carry a cup past a person (orange). After "
-            "each pair of clips, choose the one you prefer the robot to do.",
-        },
-        "topdown": {"dt": DT, "bounds": BOUNDS, "scene": SCENE, "agents": AGENTS},
-        "queries": queries,
-    }
     with open(HERE / "spec.yaml", "w") as fh:
-        fh.write("# rdyn import-queries examples/imported-task/spec.yaml --out data/example.npz\n")
-        fh.write("# (written by make_example.py; docs/worlds.md explains every field)\n")
-        yaml.safe_dump(spec, fh, sort_keys=False, width=100)
+        fh.write(HEADER)
+        yaml.safe_dump({"queries": queries}, fh, sort_keys=False, default_flow_style=None)
 
 
 if __name__ == "__main__":

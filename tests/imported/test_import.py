@@ -87,7 +87,7 @@ def _bad(spec: dict) -> None:
 ERRORS = [
     "spec.yaml: features: names must be distinct",
     "spec.yaml: query 0, node 1 (q1A): features has 3 values, the world has 2 features",
-    "traj/missing.json (query 0, node 2 q1B): no such file",
+    "spec.yaml: query 0, node 2 (q1B): trajectory: traj/missing.json: no such file",
     "spec.yaml: query 1, node 0 (q0): images: frames/nowhere: no such folder",
     "spec.yaml: query 1, node 1 (q1A): fps: needs a positive number",
     "spec.yaml: query 1, node 2 (q1B): images[0]: ../outside.png lies outside the spec's folder",
