@@ -115,6 +115,10 @@
       part.images = (part.clip.frames || []).map((url) => {
         const img = new Image();
         img.decoding = "async";
+        // a paused player shows its frame as soon as it arrives (the first one, on a new page)
+        img.addEventListener("load", () => {
+          if (!this.playing && this._current === part) this.seek(this.step || 0);
+        });
         img.src = url;
         return img;
       });

@@ -44,6 +44,16 @@ PLAY = """async ([clipA, clipB]) => {
            plays: players.map((p) => p.plays), pixel,
            videoTime: video ? video.currentTime : null, videoError: video && video.error };
 }"""
+# A new player shows its first frame before it plays (the images arrive after it is built).
+FIRST = """async (clip) => {
+  const box = document.getElementById("b");
+  new RDYN.MediaPlayer(box, clip, {});
+  const canvas = box.querySelector("canvas");
+  const red = () => canvas.getContext("2d").getImageData(8, 6, 1, 1).data[0];
+  const t0 = performance.now();
+  while (red() === 0 && performance.now() - t0 < 10000) await new Promise((r) => setTimeout(r, 20));
+  return [...canvas.getContext("2d").getImageData(8, 6, 1, 1).data];
+}"""
 STOP = """async (clip) => {
   const box = document.getElementById("a");
   const events = [];
@@ -147,6 +157,8 @@ def test_two_videos_in_sync_and_stop(server, page) -> None:
     assert out["ended"] == [True, True]
     a, b = out["mid"]
     assert a > 0.1 and abs(a - b) < 0.2, out["mid"]  # both playing, together
+    page.reload()
+    assert page.evaluate(FIRST, db.clip(1, 1))[:3] == [120, 0, 0]  # frame 0 of n1, unplayed
     page.reload()
     stopped = page.evaluate(STOP, clip)
     assert stopped == {"ended": False, "events": ["stopped"], "watched": False, "left": 0}
