@@ -38,6 +38,7 @@ class ImportedWorld:
     renderer = "topdown"
     text = NEUTRAL_TEXT
     attention_checks = False
+    has_planner = False  # rating items take the database's continuations
 
     def load(self, path: str) -> ImportedDatabase:
         """Read an imported database (``ImportedDatabaseError``, a ValueError, if it is bad)."""

@@ -117,13 +117,17 @@ def plan_from_database(
     restarts: int = 2,
 ) -> DatabaseRatingPlan:
     """A rating item whose continuations are the database's best for each vector (module
-    docstring): the demo ``rng.choice(allowed)``, then the design's vectors from ``rng``.
+    docstring): the demo ``rng.choice(allowed)`` (any query of the database when ``allowed``
+    is empty: a small database whose every query was asked), then the design's vectors.
 
     Returns the plan with ``record``: ``source`` "database", per name the nodes, labels and
     score of its continuation, ``duplicates`` (pairs of names sharing one), ``passed`` (no
-    pair shares one) and ``attempts`` (one, like driving's record, for the exports)."""
+    pair shares one), ``demo_reused`` (the demo was drawn from every query) and ``attempts``
+    (one, like driving's record, for the exports)."""
     del restarts  # nothing is optimised
-    q = int(rng.choice(np.asarray(allowed)))
+    allowed = np.asarray(allowed)
+    reused = allowed.size == 0  # a small database whose every query was asked
+    q = int(rng.choice(np.arange(len(db)) if reused else allowed))
     weights = design(w_hats, rng, modes, db.feature_names)
     paths = continuations(db.subqueries)
     plans, chosen = {}, {}
@@ -146,6 +150,7 @@ def plan_from_database(
     record = {
         "source": SOURCE,
         "passed": not duplicates,
+        "demo_reused": reused,
         "continuations": chosen,
         "duplicates": duplicates,
         "attempts": [{"db_query": q, "redrawn": {}, "duplicates": duplicates}],

@@ -88,3 +88,11 @@ def test_the_world_block_takes_the_spec_words(imported) -> None:
     assert block["title"] == "Tiny task" and block["renderer"] == "topdown"
     assert block["text"]["agent"] == "the bot"  # the spec's
     assert block["text"]["task"] == "The clips show two ways the task could go."  # neutral
+
+
+def test_a_demo_is_found_when_every_query_was_asked(imported) -> None:
+    db = imported()
+    w = [np.array([1.0, 0.0]), np.array([0.0, 1.0])]
+    plan = plan_from_database(db, w, np.random.default_rng(2), allowed=np.array([], dtype=int))
+    assert 0 <= plan.db_query < len(db) and plan.record["demo_reused"] is True
+    assert plan.plans["w1"].clip()["format"]
