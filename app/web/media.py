@@ -20,6 +20,7 @@ from pathlib import Path
 from fastapi import APIRouter
 from fastapi.responses import FileResponse
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from app.imported.database import WORLD_NAME, ImportedDatabase
 from app.imported.media_files import content_type, sha256
@@ -69,7 +70,7 @@ def _load(path: Path) -> ImportedDatabase | None:
     return db
 
 
-def study_database(session, checksum: str) -> ImportedDatabase | None:  # noqa: ANN001
+def study_database(session: Session, checksum: str) -> ImportedDatabase | None:
     """The imported database with ``checksum`` that a study of this server uses, or None."""
     with _lock:
         known = _known.get(checksum)
