@@ -16,6 +16,7 @@ from app.study.db import make_engine, make_sessionmaker, transaction
 from app.study.models import Study
 from app.web.app import create_app
 from app.web.settings import Settings
+from app.worlds.db_rating import join_clips
 from tests.browser import harness
 from tests.imported.conftest import import_tiny
 
@@ -162,4 +163,29 @@ def test_two_videos_in_sync_and_stop(server, page) -> None:
     page.reload()
     stopped = page.evaluate(STOP, clip)
     assert stopped == {"ended": False, "events": ["stopped"], "watched": False, "left": 0}
+    assert not problems, problems
+
+
+SEGMENTS = """async (clip) => {
+  const box = document.getElementById("a");
+  const player = new RDYN.MediaPlayer(box, clip, {});
+  const videos = [...box.querySelectorAll("video")];
+  while (videos.some((v) => v.readyState < 2)) await new Promise((r) => setTimeout(r, 20));
+  const seen = [];
+  const watch = setInterval(() => seen.push(videos.map((v) => v.style.display)), 50);
+  const t0 = performance.now();
+  const ended = await player.play();
+  clearInterval(watch);
+  return { ended, ms: performance.now() - t0, videos: videos.length,
+           shown: [...new Set(seen.map((s) => s.join()))] };
+}"""
+
+
+def test_segments_play_one_after_another(server, page) -> None:
+    _, db = server
+    page, problems = page
+    clip = join_clips([db.clip(2, 0), db.clip(2, 0)])  # a rating continuation of two videos
+    out = page.evaluate(SEGMENTS, clip)
+    assert out["ended"] is True and out["videos"] == 2 and out["ms"] >= 1200 * 0.99
+    assert out["shown"][0] == "block,none" and out["shown"][-1] == "none,block", out
     assert not problems, problems
