@@ -34,12 +34,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="run simulated users through active learning")
     p.add_argument(
         "--world",
-        choices=("random", "driving"),
+        choices=("random", "driving", "navigation"),
         default="random",
-        help="random-feature queries (no dynamics) or the driving query database",
+        help="random-feature queries (no dynamics), or the driving or navigation query database",
     )
     p.add_argument(
-        "--database", type=Path, help="driving query database (.npz) for --world driving"
+        "--database", type=Path, help="query database (.npz) for --world driving or navigation"
     )
     p.add_argument("--acquisition", choices=METHODS, default="information")
     p.add_argument(

@@ -15,7 +15,7 @@ from app.core.model import Array, ModelSpec, transition_prior
 # `rdyn simulate`'s posterior samples M by world: the driving world's is a new study's
 # (StudyConfig.samples; M = 2000 learns α by +0.11 ± 0.05 over 1000 for noisy users on 60
 # truths, docs/experiments/session.md); in random features 2000 does not help.
-DEFAULT_SAMPLES = {"driving": 2000, "random": 1000}
+DEFAULT_SAMPLES = {"driving": 2000, "random": 1000, "navigation": 2000}
 
 
 def load_world(args: argparse.Namespace) -> tuple[Array, ModelSpec, dict]:
@@ -31,12 +31,18 @@ def load_world(args: argparse.Namespace) -> tuple[Array, ModelSpec, dict]:
         return feats, spec, {"database": f"random-uniform[-1,1] n={args.database_size}"}
     if args.database is None or not args.database.exists():
         raise SystemExit(
-            "--world driving needs --database PATH of a query database; build one with "
-            "`rdyn build-queries --n 10000 --subqueries 2 --seed 0`"
+            f"--world {args.world} needs --database PATH of a query database; build one with "
+            f"`rdyn build-queries --world {args.world}` (driving: `rdyn build-queries --n 10000 "
+            "--subqueries 2 --seed 0`)"
         )
-    from app.driving.querydb import QueryDatabase  # the world is only needed here
+    from app.worlds.registry import load_query_database  # a database is only needed here
 
-    db = QueryDatabase.load(args.database)
+    try:
+        db = load_query_database(args.database)
+    except ValueError as exc:
+        raise SystemExit(f"--database: {exc}") from exc
+    if db.world != args.world:
+        raise SystemExit(f"--world {args.world}: {args.database} is a {db.world} database")
     G = transition_prior(_parse_g(args.transition_prior), args.modes)
     spec = ModelSpec.create(args.modes, db.features.shape[2], db.subqueries, G, mode_bias=bias)
     return db.features, spec, {"database": f"{args.database} sha256={db.checksum[:12]}"}
