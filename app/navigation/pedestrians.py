@@ -65,7 +65,7 @@ def step(peds: np.ndarray, params: np.ndarray, robot: np.ndarray, t: np.ndarray)
     active = (tt >= params[..., 3]) & ~stopped
     pref = (params[..., 2] * active * np.clip(dist / ARRIVE, 0.0, 1.0))[..., None] * e
     force = (pref - vel) / TAU
-    walking = (params[..., 2] * active > 0.3)[..., None]
+    walking = np.linalg.norm(pref, axis=-1, keepdims=True) > 0.3  # not arriving or standing
     right = np.stack([e[..., 1], -e[..., 0]], axis=-1)
     # other pedestrians
     rel = pos[:, None, :, :] - pos[:, :, None, :]  # [b, i, j] = pos_j - pos_i
@@ -74,7 +74,7 @@ def step(peds: np.ndarray, params: np.ndarray, robot: np.ndarray, t: np.ndarray)
     u = rel / np.where(np.isfinite(d), d, 1.0)[..., None]
     gap = d - 2 * RADIUS
     force -= ((PUSH_PED * np.exp(-gap / RANGE_PED))[..., None] * u).sum(axis=2)
-    force += walking * _sidestep(rel, d, e, right, SIDESTEP_PED).sum(axis=2)
+    force += walking * _sidestep(rel, gap, e, right, SIDESTEP_PED).sum(axis=2)
     # the robot
     rel_r = (robot[:, None, :2] - pos)[:, :, None, :]
     d_r = np.linalg.norm(rel_r, axis=-1)
@@ -82,7 +82,7 @@ def step(peds: np.ndarray, params: np.ndarray, robot: np.ndarray, t: np.ndarray)
     force -= ((PUSH_ROBOT * np.exp(-gap_r / RANGE_ROBOT))[..., None] * rel_r / d_r[..., None])[
         :, :, 0
     ]
-    force += walking * _sidestep(rel_r, d_r, e, right, SIDESTEP_ROBOT)[:, :, 0]
+    force += walking * _sidestep(rel_r, gap_r, e, right, SIDESTEP_ROBOT)[:, :, 0]
     vel = vel + rb.DT * force
     cap = np.maximum(1.2 * params[..., 2], 0.6)[..., None]
     speed = np.linalg.norm(vel, axis=-1, keepdims=True)
@@ -96,13 +96,14 @@ def step(peds: np.ndarray, params: np.ndarray, robot: np.ndarray, t: np.ndarray)
     return np.concatenate([new, heading[..., None], vel], axis=-1)
 
 
-def _sidestep(rel, d, e, right, strength: float) -> np.ndarray:
+def _sidestep(rel, gap, e, right, strength: float) -> np.ndarray:
     """Step to the right (or left, if the other is already on the right) for someone ahead:
-    rel (B, P, J, 2) other minus self, d (B, P, J), e/right (B, P, 2) → (B, P, J, 2)."""
+    rel (B, P, J, 2) other minus self, gap (B, P, J) between the discs (inf for oneself),
+    e/right (B, P, 2) → (B, P, J, 2)."""
     ahead = np.einsum("bpjk,bpk->bpj", rel, e)
     lateral = np.einsum("bpjk,bpk->bpj", rel, right)
     side = np.where(lateral > 0.05, -1.0, 1.0)
-    gap = np.where(np.isfinite(d), d, 1e9) - 2 * RADIUS
+    gap = np.where(np.isfinite(gap), gap, 1e9)
     mag = strength * np.exp(-np.maximum(gap, 0.0) / SIDESTEP_RANGE) * ((ahead > 0) & (ahead < 3))
     return (mag * side)[..., None] * right[:, :, None, :]
 
