@@ -18,6 +18,7 @@ import json
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -89,7 +90,8 @@ class NavigationDatabase:
     seed: int
     min_option_distance: float = MIN_OPTION_DISTANCE
     feature_names: tuple[str, ...] = FEATURE_NAMES
-    world: str = WORLD
+    world: ClassVar[str] = WORLD
+    """The world's name (``app.worlds``), also in the file's metadata."""
     features: np.ndarray = field(init=False, repr=False)
     checksum: str = field(init=False)
 
