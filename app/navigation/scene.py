@@ -66,10 +66,23 @@ FLOOR = ((FLOOR_X[0], 0.0, FLOOR_X[1], HALL_WIDTH),) + tuple(
 """Floor rectangles (x0, y0, x1, y1): the hallway and the corridors."""
 
 
+def floor_outline() -> list[list[float]]:
+    """The floor (hallway and corridors) as one polygon, counter-clockwise, so a renderer
+    draws no edge across a doorway."""
+    w, (y0, y1) = DOOR_HALF_WIDTH, CORRIDOR_Y
+    points = [[FLOOR_X[0], 0.0]]
+    for d in DOORS:
+        points += [[d - w, 0.0], [d - w, y0], [d + w, y0], [d + w, 0.0]]
+    points += [[FLOOR_X[1], 0.0], [FLOOR_X[1], HALL_WIDTH]]
+    for d in reversed(DOORS):
+        points += [[d + w, HALL_WIDTH], [d + w, y1], [d - w, y1], [d - w, HALL_WIDTH]]
+    return points + [[FLOOR_X[0], HALL_WIDTH]]
+
+
 def scene_json() -> dict:
-    """The ``scene`` of a ``rdyn-topdown/1`` clip: floor, walls and the goal line."""
+    """The ``scene`` of a ``rdyn-topdown/1`` clip: the floor, the walls and the goal line."""
     return {
-        "polygons": [{"points": _rect(*r), "kind": "floor"} for r in FLOOR]
+        "polygons": [{"points": floor_outline(), "kind": "floor"}]
         + [{"points": _rect(*r), "kind": "wall"} for r in WALLS],
         "lines": [
             {"points": [[GOAL_X, 0.0], [GOAL_X, HALL_WIDTH]], "kind": "marking", "dashed": True}
