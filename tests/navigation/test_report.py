@@ -50,3 +50,15 @@ def test_the_checks_find_overlaps_and_walls():
     door = peds.copy()
     door[0, :, :2] = [5.0, -1.0]  # in a side corridor (a doorway at x = 5): on the floor
     assert not check_segments(robot, door)["pedestrians_off_floor"]
+
+
+def test_the_drawn_floor_is_the_checked_floor():
+    """The clip's floor polygon and ``on_floor`` (for a tiny disc) agree on random points."""
+    from matplotlib.path import Path
+
+    from app.navigation.scene import floor_outline, on_floor
+
+    xy = np.random.default_rng(0).uniform([-4, -4], [18, 8], size=(20_000, 2))
+    inside = Path(floor_outline()).contains_points(xy)
+    assert 0.2 < inside.mean() < 0.8
+    np.testing.assert_array_equal(inside, on_floor(xy, 1e-9))
