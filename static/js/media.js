@@ -17,6 +17,10 @@
   "use strict";
 
   const MAX_DRIFT = 0.15; // seconds of clip time a video may stray from the clock
+  // The playback rates Chromium accepts (it throws outside them); faster clip speeds play at
+  // MAX_RATE, and the drift correction (MAX_DRIFT) keeps the video on the clock.
+  const MIN_RATE = 0.0625;
+  const MAX_RATE = 16;
   const END_EPSILON = 0.001; // seek this far before a video's end to show its last frame
 
   function htmlEl(name, className, parent, text) {
@@ -158,7 +162,7 @@
         const end = Math.max(0, (video.duration || part.duration) - END_EPSILON);
         const target = Math.min(local, end);
         if (playing && local < part.duration) {
-          video.playbackRate = this.speed;
+          video.playbackRate = Math.min(MAX_RATE, Math.max(MIN_RATE, this.speed));
           if (Math.abs(video.currentTime - target) > MAX_DRIFT) video.currentTime = target;
           if (video.paused) video.play().catch(() => {});
         } else {
