@@ -321,7 +321,8 @@ def test_a_study_on_imported_trajectories(worlds_server, new_page, artifacts) ->
 def test_a_study_on_imported_videos(worlds_server, new_page, artifacts) -> None:  # noqa: ANN001
     page = new_page()
     # Chromium plays media at rates up to 16 only: at the harness's 20 the player fails
-    # (MEDIA_SPEED_BUG below), so this study's page plays its clips at 8.
+    # (MEDIA_SPEED_BUG below), so this study's page plays its clips at 8. When media.js is
+    # fixed, the xfail test below passes (strict: it then fails): drop both.
     at_speed(page, "vid", 8)
     media = []
     page.on("response", lambda r: media.append(r) if "/media/" in r.url else None)
@@ -352,5 +353,5 @@ def test_a_video_plays_at_the_servers_clip_speed(worlds_server, new_page) -> Non
     p.open()
     p.agree()
     start = page.get_by_role("button", name="Start the practice question")
-    expect(start).to_be_enabled(timeout=10_000)  # the example clip: 2 s of video, 0.1 s at 20×
+    expect(start).to_be_enabled(timeout=5_000)  # the example clip: 2 s of video, 0.1 s at 20×
     assert p.errors == []
