@@ -46,6 +46,9 @@ class DrivingWorld:
         "agent": "the car you ride in",
         "task": "Which car would you rather ride in?",
         "instructions": INSTRUCTIONS,
+        "rating_prompt": "I would like to ride this car.",
+        "preparing": "each car's driving is planned for you",
+        "public_title": "How people judge driving",
     }
     attention_checks = True
     has_planner = True

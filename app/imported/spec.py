@@ -39,7 +39,11 @@ TOP_KEYS = {
 }
 NODE_KEYS = {"features", "trajectory", "video", "images", "fps", "duration", "width", "height"}
 SOURCES = ("trajectory", "video", "images")
-TEXT_KEYS = ("agent", "task", "instructions")
+TEXT_KEYS = (
+    *("agent", "task", "instructions", "rating_prompt", "preparing", "public_title"),
+    *("question", "legend_ego", "legend_other", "rating_heading", "rating_item"),
+)
+"""The world words a spec's ``text`` may set (``app.worlds.base.World.text``)."""
 MAX_SUBQUERIES = 6
 
 

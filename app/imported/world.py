@@ -23,6 +23,8 @@ NEUTRAL_TEXT = {
     "task": "The clips show two ways the task could go.",
     "instructions": "Each question shows a short clip of the task, then two ways it could go "
     "on. Watch both to the end and choose the one you prefer.",
+    "rating_prompt": "I like this continuation.",
+    "preparing": "the ways it could go on are chosen for you",
 }
 
 
@@ -46,9 +48,10 @@ class ImportedWorld:
 
     def for_database(self, db: ImportedDatabase) -> dict:
         """The participant state's ``world`` block for one database: its spec's title and
-        words (over the neutral ones); ``renderer`` stays "topdown" (clips carry their format)."""
+        words (over the neutral ones; ``public_title`` defaults to the spec's title);
+        ``renderer`` stays "topdown" (clips carry their format)."""
         title = getattr(db, "title", None) or self.title
-        text = {**self.text, **(getattr(db, "text", None) or {})}
+        text = {**self.text, "public_title": title, **(getattr(db, "text", None) or {})}
         return {"name": self.name, "title": title, "renderer": self.renderer, "text": text}
 
     def plan_rating_item(

@@ -40,9 +40,12 @@ class NavigationWorld:
     )
     renderer = "topdown"
     text = {
-        "agent": "the robot (blue)",
+        "agent": "the blue robot",
         "task": "Which would you rather the robot do?",
         "instructions": INSTRUCTIONS,
+        "rating_prompt": "I would like the robot to move like this.",
+        "preparing": "the robot's ways to go on are chosen for you",
+        "public_title": "How people judge a robot among pedestrians",
     }
     attention_checks = False
     has_planner = False

@@ -34,10 +34,13 @@ keys the app adds (``query``, ``node``, ``label``, ``id``).
   heading in radians from +x, counter-clockwise)}]. Exactly one agent has role "ego".
 - optional ``caption``: one line shown under the clip.
 
-``rdyn-media/1``: ``kind`` ("video" | "images"), ``src`` (a URL under ``/media/``, for
-"video"), ``frames`` (URLs, for "images", shown ``1/fps`` s each), ``fps``, ``width`` and
-``height`` (pixels, the aspect ratio), ``dt`` and ``steps`` as above (duration
-``steps · dt``).
+``rdyn-media/1``: ``kind`` ("video" | "images"), ``src`` (a URL ``/media/{database
+checksum}/{file}``, for "video"), ``frames`` (such URLs, for "images", shown ``1/fps`` s each),
+``fps``, ``width`` and ``height`` (pixels, the aspect ratio), ``dt`` and ``steps`` as above
+(duration ``steps · dt``). Optional ``segments``: a list of clips of this format (each with its
+own ``kind``, ``src`` / ``frames``, ``fps``, ``dt``, ``steps``) played one after another as one
+clip, e.g. a rating continuation joining several videos (``app.worlds.db_rating.join_clips``);
+its ``steps · dt`` is their total and its own ``kind`` / ``src`` are the first segment's.
 """
 
 from __future__ import annotations
@@ -106,12 +109,14 @@ class RatingPlan(Protocol):
 class World(Protocol):
     """What a world gives the app (one object per world: ``app.<name>.world.WORLD``).
 
-    Optional, looked up with ``getattr`` (``app.worlds.registry.warm_up``, ``practice_query``):
-    ``warm_up()`` (called once per process before serving; driving compiles its kernels),
-    ``has_planner`` (bool, default False: ``plan_rating_item`` plans new clips rather than
-    taking the database's, shown by ``rdyn worlds``) and ``practice_query(db, *, skip)`` (the
-    practice query a study gets when it asks for one to be chosen; default: the first query
-    not in ``skip``).
+    Optional, looked up with ``getattr`` (``app.worlds.registry.warm_up``, ``practice_query``,
+    ``world_block``): ``warm_up()`` (called once per process before serving; driving compiles
+    its kernels), ``has_planner`` (bool, default False: ``plan_rating_item`` plans new clips
+    rather than taking the database's, shown by ``rdyn worlds``), ``practice_query(db, *,
+    skip)`` (the practice query a study gets when it asks for one to be chosen; default: the
+    first query not in ``skip``) and ``for_database(db)`` (the ``{"name", "title", "renderer",
+    "text"}`` of one database, e.g. an imported spec's own title and words; default: the
+    world's attributes).
     """
 
     name: str
@@ -123,9 +128,26 @@ class World(Protocol):
     renderer: str
     """One of :data:`RENDERERS`."""
     text: dict[str, str]
-    """Words the participant page uses for this world: ``agent`` (who "you" are, e.g. "the
-    blue car"), ``task`` (one sentence: what the clips show), ``instructions`` (a paragraph
-    for the instructions page). Pages fall back to neutral words for missing keys."""
+    """Words of this world, sent in the participant state (``world.text``; read by
+    ``static/js/view-kit.js`` ``worldWords``) and used by the server. A driving page keeps its
+    own words (the agent and task below are not read for it). Keys:
+
+    - ``agent``: who "you" are ("the blue robot"): the legend reads "You (the blue robot)"
+      ("You: …" when the agent has brackets of its own, "You" for "you").
+    - ``task``: when it ends with "?" ("Which would you rather the robot do?"), the question
+      the page asks (the heading, the status line and "Practice: which would you …?"); a
+      statement ("The clips show …") goes before the hint under the heading instead, and the
+      question is then "Which continuation do you prefer?".
+    - ``instructions``: the instructions page's text of a study that keeps the default.
+    - ``rating_prompt``: the rating scale's statement, sent as the rating step's ``prompt``
+      (driving: "I would like to ride this car.").
+    - ``preparing``: the clause of the "preparing" message while a rating item is planned
+      ("Computing the clips of rating 2 from your answers: <preparing>. This takes …").
+    - ``public_title``: the participants' title of a demo study (``rdyn demo``).
+    - optional single words the page reads: ``question``, ``legend_ego``, ``legend_other``,
+      ``rating_heading``, ``rating_item`` (docs/worlds.md).
+
+    Missing keys fall back to neutral words (the server's and the page's)."""
     attention_checks: bool
     """Whether the study's attention checks can be built from this world's databases."""
 

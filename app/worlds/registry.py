@@ -68,6 +68,23 @@ def world_of_database(db: QueryDb) -> World:
     return get_world(getattr(db, "world", DEFAULT_WORLD))
 
 
+def world_block(db: QueryDb) -> dict:
+    """``{"name", "title", "renderer", "text"}`` of a loaded database's world: the world's
+    optional ``for_database(db)`` (an imported database: its spec's title and words), else its
+    attributes."""
+    world = world_of_database(db)
+    hook = getattr(world, "for_database", None)
+    if hook is not None:
+        block = dict(hook(db))
+        return {**block, "text": dict(block.get("text") or {})}
+    return {
+        "name": world.name,
+        "title": world.title,
+        "renderer": world.renderer,
+        "text": dict(world.text),
+    }
+
+
 def warm_up(world: World) -> None:
     """Call the world's optional ``warm_up()`` (driving compiles its kernels there)."""
     hook = getattr(world, "warm_up", None)

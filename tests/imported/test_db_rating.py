@@ -96,3 +96,11 @@ def test_a_demo_is_found_when_every_query_was_asked(imported) -> None:
     plan = plan_from_database(db, w, np.random.default_rng(2), allowed=np.array([], dtype=int))
     assert 0 <= plan.db_query < len(db) and plan.record["demo_reused"] is True
     assert plan.plans["w1"].clip()["format"]
+
+
+def test_a_spec_may_set_the_servers_words(imported) -> None:
+    words = {"rating_prompt": "Good bot.", "public_title": "Bots", "rating_item": "bot"}
+    block = get_world("imported").for_database(imported(edit=lambda s: s.update(text=words)))
+    assert {k: block["text"][k] for k in words} == words
+    default = get_world("imported").for_database(imported())["text"]
+    assert default["public_title"] == "Tiny task" and default["rating_prompt"]  # the spec's title

@@ -16,16 +16,18 @@ from app.study.session.flow import (
     practice_left,
     rating_items,
 )
-from app.worlds.registry import world_of_database
+from app.worlds.registry import world_block
 
-RATING_PROMPT = "I would like to ride this car."
-
+RATING_PROMPT = "I like this continuation."
+"""The rating prompt of a world whose text has no ``rating_prompt`` (driving's is "I would like
+to ride this car.")."""
+PREPARING_CLAUSE = "the continuations are chosen for you"
+"""The clause of a world whose text has no ``preparing``."""
 
 PREPARING_QUERY = "Choosing your next question from your answers so far."
 PREPARING_RATING = (
-    "Computing the clips of rating {number} from your answers: each car's driving is planned "
-    "for you. This takes a few seconds, and can take a minute when many participants finish "
-    "at the same time."
+    "Computing the clips of rating {number} from your answers: {preparing}. This takes a few "
+    "seconds, and can take a minute when many participants finish at the same time."
 )
 
 
@@ -65,7 +67,7 @@ def get_state(
     elif phase == "screened_out":
         step = screened_out_step(config, participant)
     elif phase == "rating":
-        step, done, total = _rating_step(session, participant)
+        step, done, total = _rating_step(session, participant, _world_text(resources, config))
         total = config.n_ratings
     else:
         url = redirect_url(config, participant.completion_code)
@@ -91,23 +93,24 @@ def _instructions(resources: LearningRuntime, config: StudyConfig) -> str:
     on another world's database (issue 30)."""
     if config.instructions_text != INSTRUCTIONS_TEXT:
         return config.instructions_text
-    world = world_of_database(resources.query_db(config))
-    return world.text.get("instructions") or config.instructions_text
+    text = world_block(resources.query_db(config))["text"]
+    return text.get("instructions") or config.instructions_text
 
 
 def world_state(resources: LearningRuntime, config: StudyConfig) -> dict | None:
     """``{"name", "title", "renderer", "text"}`` of the world of the study's query database
-    (issue 30: the page's words and player), or None if the database cannot be read now."""
+    (issue 30: the page's words and player; an imported database's own title and words), or
+    None if the database cannot be read now."""
     try:
-        world = world_of_database(resources.query_db(config))
+        return world_block(resources.query_db(config))
     except (NotFoundError, ValueError, OSError):
         return None
-    return {
-        "name": world.name,
-        "title": world.title,
-        "renderer": world.renderer,
-        "text": dict(world.text),
-    }
+
+
+def _world_text(resources: LearningRuntime, config: StudyConfig) -> dict:
+    """The world's words (``world_state``'s text), {} if the database cannot be read now."""
+    world = world_state(resources, config)
+    return world["text"] if world is not None else {}
 
 
 def redirect_url(config: StudyConfig, code: str | None) -> str | None:
@@ -150,12 +153,14 @@ def _subquery_step(
     }
 
 
-def _rating_step(session: Session, participant: Participant) -> tuple[dict, int, int]:
+def _rating_step(session: Session, participant: Participant, text: dict) -> tuple[dict, int, int]:
+    """The pending rating item, or "preparing" in the world's words (``text``)."""
     items = rating_items(session=session, participant_id=participant.id)
     rated = sum(1 for item in items if item.answered_at is not None)
     pending = [item for item in items if item.answered_at is None]
     if not pending:
-        message = PREPARING_RATING.format(number=rated + 1)
+        clause = text.get("preparing") or PREPARING_CLAUSE
+        message = PREPARING_RATING.format(number=rated + 1, preparing=clause)
         step = {"kind": "preparing", "what": "rating", "item_index": rated, "message": message}
         return step, rated, len(items)
     item = pending[0]
@@ -164,7 +169,7 @@ def _rating_step(session: Session, participant: Participant) -> tuple[dict, int,
         "item_index": item.item_index,
         "demo": item.demo_clip,
         "clips": item.clips,
-        "prompt": RATING_PROMPT,
+        "prompt": text.get("rating_prompt") or RATING_PROMPT,
         "scale": {"min": 1, "max": 7},
     }
     return step, rated, len(items)
