@@ -25,6 +25,8 @@ from app.driving.quality import RATING_CHECKS, rating_clip_checks
 
 HELD_FEATURES = ("road_boundary", "proximity")
 """Components of ŵ_j kept fixed in the perturbed weights (staying on the road, collisions)."""
+HELD = tuple(FEATURE_NAMES.index(name) for name in HELD_FEATURES)
+"""Their indices (0 and 3): :func:`design`'s default ``held``."""
 PERTURB_SCALE = 0.5
 RANDOM_SCALE = 2.0
 DUPLICATE_DISTANCE = CAR_LENGTH
@@ -57,12 +59,14 @@ def unit_scale(w_hats: np.ndarray) -> np.ndarray:
     return w_hats if top <= 1.0 else w_hats / top
 
 
-def _perturbed(hat: np.ndarray, rng: np.random.Generator, widen: float = 1.0) -> np.ndarray:
-    """w^p ~ N(ŵ, (0.5 · widen · |ŵ|)²) elementwise, the ``HELD_FEATURES`` components held
-    at ŵ's (``widen`` > 1: a redraw, see ``WIDEN``)."""
+def _perturbed(
+    hat: np.ndarray, rng: np.random.Generator, widen: float = 1.0, held: Sequence[int] = HELD
+) -> np.ndarray:
+    """w^p ~ N(ŵ, (0.5 · widen · |ŵ|)²) elementwise, the ``held`` components (default
+    ``HELD_FEATURES``) held at ŵ's (``widen`` > 1: a redraw, see ``WIDEN``)."""
     w = rng.normal(hat, PERTURB_SCALE * widen * np.abs(hat))
-    held = [FEATURE_NAMES.index(name) for name in HELD_FEATURES]
-    w[held] = hat[held]
+    if len(held):
+        w[list(held)] = hat[list(held)]
     return w
 
 
@@ -111,18 +115,29 @@ def mode_validation_weights(
         w_hats: k reward-weight vectors (d,) (posterior means ŵ_1 … ŵ_k).
         rng: the generator all draws come from.
     """
-    return _design(w_hats, rng, random_centre, modes)[0]
+    return design(w_hats, rng, random_centre=random_centre, modes=modes)[0]
 
 
-def _design(w_hats, rng, random_centre, modes) -> tuple[dict[str, np.ndarray], int]:
-    """:func:`mode_validation_weights` and the random vector's centre (0-based mode)."""
+def design(
+    w_hats: Sequence[np.ndarray],
+    rng: np.random.Generator,
+    *,
+    random_centre: int | None = None,
+    modes: Sequence[int] | None = None,
+    held: Sequence[int] = HELD,
+) -> tuple[dict[str, np.ndarray], int]:
+    """:func:`mode_validation_weights` and the random vector's centre (0-based mode), the
+    perturbations holding the components ``held`` (indices; default driving's
+    ``HELD_FEATURES``; ``()`` for a world whose every component is perturbed, e.g. the
+    database rating items of ``app.worlds.db_rating``). Same draws, in the same order, for any
+    ``held``."""
     hats = [np.asarray(w, dtype=float) for w in w_hats]
     chosen = list(range(len(hats))) if modes is None else [int(j) for j in modes]
     if not chosen or any(not 0 <= j < len(hats) for j in chosen) or len(set(chosen)) < len(chosen):
         raise ValueError(f"modes must be distinct indices in [0, {len(hats)})")
     out = {f"w{j + 1}": hats[j].copy() for j in chosen}
     for j in chosen:
-        out[f"w{j + 1}_perturbed"] = _perturbed(hats[j], rng)
+        out[f"w{j + 1}_perturbed"] = _perturbed(hats[j], rng, held=held)
     drawn = random_centre is None
     centre = chosen[int(rng.integers(len(chosen)))] if drawn else int(random_centre)
     out["random"] = _random(hats[centre], rng)
@@ -246,7 +261,7 @@ def plan_rating_item(
     attempts, best = [], None
     for _ in range(MAX_DEMOS):
         q = demo_query(db, allowed, rng)
-        weights, centre = _design(w_hats, rng, None, modes)
+        weights, centre = design(w_hats, rng, modes=modes)
         plans = plan_validation(db, q, weights, rng, restarts=restarts, offroad=OFFROAD_PENALTY)
         review, redrawn, replanned = _repair(db, q, w_hats, centre, weights, plans, rng, restarts)
         attempts.append({"db_query": q, "redrawn": redrawn, "replanned": replanned,

@@ -4,8 +4,8 @@ Driving plans a new continuation of a demo for each validation weight vector
 (``app.driving.rating``). A world without a planner (navigation, imported) has only the clips
 in its database, so :func:`plan_from_database` does this instead: it picks a demo query from
 ``allowed`` with ``rng``, draws the item's weight vectors with the driving planner's design
-(``app.driving.rating``: ŵ_j and its perturbation for each shown mode, and one random vector;
-no component is held, driving's held components being its road and collision features), and
+(``app.driving.rating.design`` with ``held=()``: ŵ_j and its perturbation for each shown
+mode, and one random vector, every component perturbed), and
 for each vector takes, among the database's continuations of that demo's first clip (node 0),
 the one that scores best. A continuation is a path from a child of node 0 down to a leaf
 (nodes 1 | 2, then one child per level: 2^s of them), scored by w · φ summed over its nodes
@@ -62,20 +62,13 @@ def design(
     modes: Sequence[int] | None,
     feature_names: Sequence[str],
 ) -> dict[str, np.ndarray]:
-    """The item's weight vectors by name: ``app.driving.rating``'s design (its private
-    ``_design``, the function behind ``mode_validation_weights``), draw for draw. Driving holds
-    the road-boundary and proximity components of its perturbations; another world's features
-    are not those, so its vectors get leading zero components at driving's held positions,
-    which the design holds (at zero), and lose them again: every component of the world's own
-    is perturbed. (``rating._design`` taking the held components as an argument would remove
-    this step.)"""
-    hats = [np.asarray(w, dtype=float) for w in w_hats]
-    if tuple(feature_names) == FEATURE_NAMES:
-        return rating._design(hats, rng, None, modes)[0]
-    pad = 1 + max(FEATURE_NAMES.index(name) for name in rating.HELD_FEATURES)
-    padded = [np.concatenate([np.zeros(pad), w]) for w in hats]
-    weights, _ = rating._design(padded, rng, None, modes)
-    return {name: w[pad:] for name, w in weights.items()}
+    """The item's weight vectors by name: ``app.driving.rating.design``, draw for draw, with
+    no component held (``held=()``): driving's held components are its road-boundary and
+    proximity features, and a database's continuations need no such guard (they are what the
+    database has). A database with driving's feature names holds driving's (its design
+    exactly)."""
+    held = rating.HELD if tuple(feature_names) == FEATURE_NAMES else ()
+    return rating.design(w_hats, rng, modes=modes, held=held)[0]
 
 
 @dataclass
