@@ -23,7 +23,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     demo = sub.add_parser("demo", help="create a ready study (idempotent) and print its link")
     demo.add_argument("--slug", default="demo")
-    demo.add_argument("--name", default="Driving preferences (demo)")
+    demo.add_argument("--name", default=None, help="default: the world's, e.g. "
+                      "'Driving preferences (demo)'")  # fmt: skip
     demo.add_argument("--queries", type=int, default=10, help="hierarchical queries N")
     demo.add_argument("--ratings", type=int, default=3, help="validation rating items")
     demo.add_argument("--samples", type=int, default=2000, help="posterior samples M")
@@ -79,6 +80,18 @@ def ensure_query_db(path: Path) -> str:
     return load_query_database(path).checksum
 
 
+def demo_name(path: Path) -> str:
+    """The demo study's name in the words of the database's world: "Driving preferences
+    (demo)" for driving, else "<world title> (demo)" (its public title is the world's:
+    ``admin.create_study``); ``ValueError`` if the file is not a query database."""
+    from app.worlds.registry import load_query_database, world_block
+
+    block = world_block(load_query_database(path))
+    if block["name"] == "driving":
+        return "Driving preferences (demo)"
+    return f"{block['title']} (demo)"
+
+
 def admin_token(settings: Settings | None = None) -> str:
     """RDYN_ADMIN_TOKEN, else the token in data/admin_token (generated on first use)."""
     from app.web.auth import ensure_admin_token
@@ -99,6 +112,11 @@ def run_demo(args: argparse.Namespace) -> int:
     settings = Settings.from_env()
     path = Path(args.query_db or settings.query_db)
     ensure_query_db(path)
+    try:
+        name = args.name or demo_name(path)
+    except ValueError as exc:
+        print(f"cannot create study {args.slug!r}: query_db: {exc}")
+        return 2
     config = {
         "n_queries": args.queries,
         "n_ratings": args.ratings,
@@ -116,7 +134,7 @@ def run_demo(args: argparse.Namespace) -> int:
                 admin.create_study(
                     session=session,
                     slug=args.slug,
-                    name=args.name,
+                    name=name,
                     config=config,
                     resources=resources,
                     open_now=True,

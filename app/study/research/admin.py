@@ -31,6 +31,7 @@ from app.study.config import (
     AUTO_PRACTICE,
     CONFIG_VERSION,
     EDITABLE,
+    PUBLIC_TITLE,
     SETTINGS,
     StudyConfig,
     config_of,
@@ -57,7 +58,7 @@ from app.study.session.checks import check_query_db as check_attention_db
 from app.study.session.participants import get_participant_or_raise
 from app.study.session.recruitment import new_pilot_key
 from app.study.studies import get_or_raise
-from app.worlds.registry import practice_query
+from app.worlds.registry import practice_query, world_block
 
 SLUG_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 ACTIONS = {"open": "open", "pause": "paused", "close": "closed"}
@@ -252,8 +253,33 @@ def _query_db_errors(*, config: StudyConfig, resources: LearningRuntime, bad: se
         if name not in bad and not 0 <= getattr(config, name) < len(db):
             problem = f"must be a query of the database (0..{len(db) - 1})"
             errors.append(field_error(name, problem))
+    if not bad & {"n_queries", "conditions", "practice_query", "example_query"}:
+        errors += _n_queries_errors(config, len(db))
+    if "public_title" not in bad and config.public_title == PUBLIC_TITLE:  # the default (driving)
+        block = world_block(db)
+        config.public_title = block["text"].get("public_title") or block["title"]
     config.query_db_checksum = db.checksum
     config.query_db_features = int(db.features.shape[2])  # the world's d (issue 30)
+    return errors
+
+
+def _n_queries_errors(config: StudyConfig, n_db: int) -> list:
+    """``n_queries`` (the study's, or a condition's override) above what a database of
+    ``n_db`` queries can ask: each participant's queries are distinct and never the practice or
+    the example query, so at most ``n_db`` − |{practice, example}|."""
+    limit = n_db - len({config.practice_query, config.example_query})
+    asked = [(None, config.n_queries)] + [
+        (c.get("name"), c["n_queries"]) for c in config.conditions if "n_queries" in c
+    ]
+    errors = []
+    for name, n in asked:
+        if n > limit:
+            where = "" if name is None else f"condition {name!r}: n_queries = "
+            problem = (
+                f"{where}{n} is more than the query database can ask: at most {limit} "
+                f"(its {n_db} queries less the practice and the example query)"
+            )
+            errors.append(field_error("n_queries" if name is None else "conditions", problem))
     return errors
 
 
