@@ -39,7 +39,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="random-feature queries (no dynamics), or the driving or navigation query database",
     )
     p.add_argument(
-        "--database", type=Path, help="query database (.npz) for --world driving or navigation"
+        "--database",
+        type=Path,
+        help="query database (.npz) for --world driving or navigation (default: "
+        "data/queries-s2-n10000-seed0.npz, data/navigation-s2-n10000-seed0.npz)",
     )
     p.add_argument("--acquisition", choices=METHODS, default="information")
     p.add_argument(

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 import numpy as np
 
@@ -16,6 +17,16 @@ from app.core.model import Array, ModelSpec, transition_prior
 # (StudyConfig.samples; M = 2000 learns α by +0.11 ± 0.05 over 1000 for noisy users on 60
 # truths, docs/experiments/session.md); in random features 2000 does not help.
 DEFAULT_SAMPLES = {"driving": 2000, "random": 1000, "navigation": 2000}
+# `rdyn simulate --world W` without --database: the world's default database (not built here:
+# the command that builds it is in the error)
+DEFAULT_DATABASES = {
+    "driving": Path("data/queries-s2-n10000-seed0.npz"),
+    "navigation": Path("data/navigation-s2-n10000-seed0.npz"),
+}
+BUILD_COMMANDS = {
+    "driving": "rdyn build-queries --n 10000 --subqueries 2 --seed 0",
+    "navigation": "rdyn build-queries --world navigation --n 10000 --subqueries 2 --seed 0",
+}
 
 
 def load_world(args: argparse.Namespace) -> tuple[Array, ModelSpec, dict]:
@@ -29,11 +40,13 @@ def load_world(args: argparse.Namespace) -> tuple[Array, ModelSpec, dict]:
         rng = np.random.default_rng([args.seed, 7])
         feats = random_feature_database(args.database_size, spec, rng)
         return feats, spec, {"database": f"random-uniform[-1,1] n={args.database_size}"}
+    if args.database is None and args.world in DEFAULT_DATABASES:
+        args.database = DEFAULT_DATABASES[args.world]
     if args.database is None or not args.database.exists():
+        build = BUILD_COMMANDS.get(args.world, f"rdyn build-queries --world {args.world}")
         raise SystemExit(
-            f"--world {args.world} needs --database PATH of a query database; build one with "
-            f"`rdyn build-queries --world {args.world}` (driving: `rdyn build-queries --n 10000 "
-            "--subqueries 2 --seed 0`)"
+            f"--world {args.world}: no query database at {args.database} (--database PATH); "
+            f"build the default one with `{build}`"
         )
     from app.worlds.registry import load_query_database  # a database is only needed here
 
