@@ -49,6 +49,7 @@ def test_a_study_on_another_worlds_database(env, toy_db) -> None:  # noqa: ANN00
     assert response.status_code == 201, response.text
     config = response.json()["config"]
     assert config["query_db_features"] == len(FEATURES) and config["practice_query"] == 0
+    assert config["public_title"] == TOY.title  # not driving's default public title
     assert client.post("/api/v1/admin/studies/toy/open", headers=ADMIN).status_code == 200
     participant = ParticipantApi(client, "toy")
     state = participant.state()
@@ -71,3 +72,38 @@ def test_a_study_on_another_worlds_database(env, toy_db) -> None:  # noqa: ANN00
         page.status_code == 200
         and "World of this database: Toy dots (<code>toy</code>)" in page.text
     )
+
+
+def test_an_imported_study_speaks_its_specs_words(env, tmp_path) -> None:  # noqa: ANN001
+    from tests.imported.conftest import import_tiny
+
+    words = {"agent": "the bot", "rating_prompt": "The bot did well.", "preparing": "one moment"}
+    db = import_tiny(tmp_path, edit=lambda spec: spec.update(text=words))
+    client = env.client()
+    base = {"query_db": str(tmp_path / "db.npz"), "subqueries": 1, "n_ratings": 1, "samples": 200}
+    body = {"slug": "tiny", "name": "Tiny", "config": {**base, "n_queries": 2}}
+    response = client.post("/api/v1/admin/studies", json=body, headers=ADMIN)
+    # 3 queries less the practice (0) and the example (1): refused at creation, not mid-study
+    assert response.status_code == 422 and "n_queries" in response.text, response.text
+    assert "at most 1 (its 3 queries less the practice and the example query)" in response.text
+    body["config"] = {**base, "n_queries": 1}
+    created = client.post("/api/v1/admin/studies", json=body, headers=ADMIN)
+    assert created.status_code == 201 and created.json()["config"]["public_title"] == "Tiny task"
+    update = {"config": {"n_queries": 3}}
+    response = client.patch("/api/v1/admin/studies/tiny", json=update, headers=ADMIN)
+    assert response.status_code == 422 and "at most 1" in response.text, response.text
+    assert client.post("/api/v1/admin/studies/tiny/open", headers=ADMIN).status_code == 200
+    participant = ParticipantApi(client, "tiny")
+    state = participant.state()
+    assert state["world"]["title"] == "Tiny task" == db.title  # the spec's, not the world's
+    assert state["world"]["text"]["agent"] == "the bot"
+    state = participant.act("consent", {"agree": True})
+    assert state["step"]["text"] == registry.get_world("imported").text["instructions"]
+    participant.act("advance", {})
+    state = participant.act("advance", {"choice": "A", "rt_ms": 900})
+    step = state["step"]
+    answer = {"query_index": 0, "subquery": 1, "choice": "A", "rt_ms": 900, "replays": 0}
+    assert step["kind"] == "subquery" and step["query_index"] == 0
+    participant.act("answers", answer)
+    state = participant.state()  # polls while the item is prepared
+    assert state["phase"] == "rating" and state["step"]["prompt"] == "The bot did well."

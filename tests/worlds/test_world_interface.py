@@ -119,3 +119,64 @@ def test_build_queries_world_driving_is_todays_command(tmp_path: Path, capsys) -
     assert main([*argv, "--out", str(b)]) == 0
     capsys.readouterr()
     assert a.read_bytes() == b.read_bytes()
+
+
+def test_driving_words_are_todays_exactly() -> None:
+    from app.study.session.state import PREPARING_RATING
+
+    assert DRIVING.text["rating_prompt"] == "I would like to ride this car."
+    assert PREPARING_RATING.format(number=2, preparing=DRIVING.text["preparing"]) == (
+        "Computing the clips of rating 2 from your answers: each car's driving is planned "
+        "for you. This takes a few seconds, and can take a minute when many participants finish "
+        "at the same time."
+    )
+    assert DRIVING.text["public_title"] == "How people judge driving"
+
+
+def test_the_world_block_of_a_world_without_the_hook(tmp_path, monkeypatch) -> None:  # noqa: ANN001
+    from tests.worlds.toy import WORLD as TOY
+
+    monkeypatch.setitem(registry.BUILT_IN, "toy", "tests.worlds.toy")
+    db = load_query_database(save_toy_database(tmp_path / "toy.npz", n=4))
+    block = registry.world_block(db)
+    assert block == {"name": "toy", "title": TOY.title, "renderer": "topdown", "text": TOY.text}
+    assert block["text"] is not TOY.text  # a copy: the state never edits the world's words
+
+
+def test_the_design_holds_what_it_is_told_with_the_same_draws() -> None:
+    from app.driving.rating import HELD, design, mode_validation_weights
+
+    hats = [np.array([1.0, -2.0, 0.5, 3.0, -1.0]), np.array([0.3, 0.3, -1.0, 2.0, 1.0])]
+    held, _ = design(hats, np.random.default_rng(8))
+    free, _ = design(hats, np.random.default_rng(8), held=())
+    expected = mode_validation_weights(hats, np.random.default_rng(8))
+    assert HELD == (0, 3) and all(np.array_equal(held[n], expected[n]) for n in expected)
+    others = [1, 2, 4]
+    for j in (0, 1):
+        p, f = held[f"w{j + 1}_perturbed"], free[f"w{j + 1}_perturbed"]
+        np.testing.assert_array_equal(p[list(HELD)], hats[j][list(HELD)])
+        assert np.all(f[list(HELD)] != hats[j][list(HELD)])  # perturbed too
+        np.testing.assert_array_equal(p[others], f[others])  # the same draws
+    np.testing.assert_array_equal(held["random"], free["random"])
+
+
+def test_simulate_finds_the_worlds_default_database(tmp_path, monkeypatch) -> None:  # noqa: ANN001
+    import argparse
+
+    from app.experiments import worlds
+
+    monkeypatch.chdir(tmp_path)
+    args = argparse.Namespace(world="navigation", database=None, modes=2,
+                              transition_prior="uniform")  # fmt: skip
+    with pytest.raises(SystemExit) as exc:
+        worlds.load_world(args)
+    message = str(exc.value)
+    assert "data/navigation-s2-n10000-seed0.npz" in message
+    assert "`rdyn build-queries --world navigation --n 10000 --subqueries 2 --seed 0`" in message
+    from app.navigation.querydb import build_navigation_database
+
+    (tmp_path / "data").mkdir()
+    build_navigation_database(3, subqueries=1, seed=1).save(worlds.DEFAULT_DATABASES["navigation"])
+    args.database = None
+    features, spec, info = worlds.load_world(args)
+    assert features.shape == (3, 3, 5) and info["database"].startswith("data/navigation-s2")
