@@ -256,17 +256,6 @@ def check_cards(page) -> list[dict]:  # noqa: ANN001
     return cards
 
 
-def at_speed(page, slug: str, speed: float) -> None:  # noqa: ANN001
-    """Serve the study page of ``slug`` with its clips at ``speed`` instead of the server's."""
-
-    def rewrite(route) -> None:  # noqa: ANN001
-        response = route.fetch()
-        body = re.sub(r'data-clip-speed="[^"]*"', f'data-clip-speed="{speed}"', response.text())
-        route.fulfill(response=response, body=body)
-
-    page.route(re.compile(rf"/s/{slug}(\?|$)"), rewrite)
-
-
 def take_study(page, url: str, slug: str, artifacts: Path) -> dict:  # noqa: ANN001
     """Take the study ``slug`` as a new participant; checks on the way; some figures back."""
     console: list[str] = []
@@ -319,11 +308,7 @@ def test_a_study_on_imported_trajectories(worlds_server, new_page, artifacts) ->
 
 
 def test_a_study_on_imported_videos(worlds_server, new_page, artifacts) -> None:  # noqa: ANN001
-    page = new_page()
-    # Chromium plays media at rates up to 16 only: at the harness's 20 the player fails
-    # (MEDIA_SPEED_BUG below), so this study's page plays its clips at 8. When media.js is
-    # fixed, the xfail test below passes (strict: it then fails): drop both.
-    at_speed(page, "vid", 8)
+    page = new_page()  # clips at the harness's 20×: videos play at Chromium's 16 and seek
     media = []
     page.on("response", lambda r: media.append(r) if "/media/" in r.url else None)
     figures = take_study(page, worlds_server, "vid", artifacts)
@@ -340,18 +325,13 @@ def test_a_study_on_imported_videos(worlds_server, new_page, artifacts) -> None:
         assert r.headers["content-range"].startswith("bytes ")
 
 
-MEDIA_SPEED_BUG = (
-    "static/js/media.js sets video.playbackRate = speed; Chromium refuses rates above 16 "
-    "(NotSupportedError in the frame callback), so at RDYN_CLIP_SPEED=20 a video never ends"
-)
-
-
-@pytest.mark.xfail(strict=True, reason=MEDIA_SPEED_BUG)
 def test_a_video_plays_at_the_servers_clip_speed(worlds_server, new_page) -> None:  # noqa: ANN001
     page = new_page()
     p = Participant(page, worlds_server, slug="vid")
     p.open()
     p.agree()
     start = page.get_by_role("button", name="Start the practice question")
-    expect(start).to_be_enabled(timeout=5_000)  # the example clip: 2 s of video, 0.1 s at 20×
+    # the example clip (2 s of video, 0.1 s at 20×) ends and unlocks the practice: Chromium
+    # refuses playback rates above 16, so media.js plays faster clips at 16 on the clock
+    expect(start).to_be_enabled()
     assert p.errors == []
