@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from app.imported.database import WORLD_NAME, ImportedDatabase
-from app.worlds.base import RatingPlan
+from app.worlds.base import MEDIA_FORMAT, RatingPlan
 
 NEUTRAL_TEXT = {
     "agent": "you",
@@ -49,10 +49,14 @@ class ImportedWorld:
     def for_database(self, db: ImportedDatabase) -> dict:
         """The participant state's ``world`` block for one database: its spec's title and
         words (over the neutral ones; ``public_title`` defaults to the spec's title);
-        ``renderer`` stays "topdown" (clips carry their format)."""
+        ``renderer`` "media" when every clip is a video or image sequence (the page then shows
+        no legend of agents), else "topdown" (clips carry their format either way)."""
         title = getattr(db, "title", None) or self.title
         text = {**self.text, "public_title": title, **(getattr(db, "text", None) or {})}
-        return {"name": self.name, "title": title, "renderer": self.renderer, "text": text}
+        sources = getattr(db, "sources", None) or [[{}]]
+        media = all(c.get("format") == MEDIA_FORMAT for query in sources for c in query)
+        renderer = "media" if media else self.renderer
+        return {"name": self.name, "title": title, "renderer": renderer, "text": text}
 
     def plan_rating_item(
         self,

@@ -104,3 +104,12 @@ def test_a_spec_may_set_the_servers_words(imported) -> None:
     assert {k: block["text"][k] for k in words} == words
     default = get_world("imported").for_database(imported())["text"]
     assert default["public_title"] == "Tiny task" and default["rating_prompt"]  # the spec's title
+
+
+def test_a_database_of_media_only_has_the_media_renderer(imported) -> None:
+    """No legend of agents on the page for videos and image sequences (the renderer says it)."""
+
+    def media_only(spec: dict) -> None:
+        spec["queries"] = [spec["queries"][1]]  # the image-sequence query alone
+
+    assert get_world("imported").for_database(imported(edit=media_only))["renderer"] == "media"
