@@ -1,10 +1,10 @@
 """The import spec (``rdyn import-queries SPEC``): a lab's world described in one file.
 
 A spec is YAML (``.yaml``/``.yml``), JSON (``.json``) or TOML (``.toml``); the format is in
-``docs/worlds-c.md``. Paths in it are relative to the spec's folder, which is the database's
-media folder: every file a clip plays must lie inside it. :func:`read_spec` checks everything,
-collects every problem as a message naming the file, the query, the node and the field, and
-returns the checked parts or raises :class:`SpecError` listing them all.
+``docs/worlds.md`` ("Your own task"). Paths in it are relative to the spec's folder, which is
+the database's media folder: every file a clip plays must lie inside it. :func:`read_spec`
+checks everything, collects every problem as a message naming the file, the query, the node
+and the field, and returns the checked parts or raises :class:`SpecError` listing them all.
 """
 
 from __future__ import annotations
