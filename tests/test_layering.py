@@ -3,7 +3,7 @@
 | layer | may import (of this project) | may not import |
 |---|---|---|
 | `app/core` | itself | anything but NumPy, SciPy, numba and the standard library |
-| `app/driving` | itself | anything but NumPy, SciPy and the standard library |
+| `app/driving` | itself, `app.worlds.base` and `.dbfile` | anything but NumPy, SciPy, numba |
 | `app/study` | itself, `app.core`, `app.driving`, `app.worlds` | `app.web`, FastAPI, Starlette |
 | `app/study/learning` | as `app/study` | `app.study.session`, `app.study.research` |
 | `app/study/session` | as `app/study` | `app.study.research` |
@@ -38,7 +38,7 @@ STUDY = ("app.study", "app.core", "app.driving", "app.worlds")
 LAYERS = {
     # layer: (own and lower packages it may import, packages of those it may not, third-party rule)
     "core": (("app.core",), (), "numerical"),
-    "driving": (("app.driving",), (), "compiled"),
+    "driving": (("app.driving", "app.worlds.base", "app.worlds.dbfile"), (), "compiled"),
     "study": (STUDY, (), "no web framework"),
     "study/learning": (STUDY, ("app.study.session", "app.study.research"), "no web framework"),
     "study/session": (STUDY, ("app.study.research",), "no web framework"),

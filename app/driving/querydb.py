@@ -18,8 +18,6 @@ the scaling, a JSON metadata string and a SHA-256 checksum over all of it.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -34,8 +32,8 @@ from app.driving.features import FEATURE_NAMES, feature_scaling, scale_features
 from app.driving.sampling import DRIFT_FRACTION, MANOEUVRES
 from app.driving.scenarios import FAMILIES, PARAM_NAMES, Scenarios, draw_scenarios, sample_scenarios
 from app.driving.tree import TreeResult, level, n_nodes, node_label, simulate_tree
+from app.worlds.dbfile import FILE_FORMAT, content_checksum, read_database, write_database
 
-FILE_FORMAT = "rdyn-querydb"
 FILE_VERSION = 2
 """Version 2 (issue 10): behaviour-based segments with a manoeuvre label per node."""
 LEGACY_CLEARANCE = 0.01
@@ -173,29 +171,17 @@ class QueryDatabase:
         }
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the database to an .npz file (compressed) with its metadata and checksum."""
-        meta = json.dumps(self._metadata(), sort_keys=True)
-        with open(path, "wb") as fh:
-            np.savez_compressed(
-                fh, **self._arrays(), metadata=np.array(meta), checksum=np.array(self.checksum)
-            )
+        """Write the database to an .npz file (compressed, atomically) with its metadata and
+        checksum (``app.worlds.dbfile``)."""
+        write_database(path, self._arrays(), self._metadata(), self.checksum)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> QueryDatabase:
         """Read a database written by ``save``; raise ``QueryDatabaseError`` if it is unreadable,
         of another format, or its content does not match its stored checksum."""
-        arrays, meta, stored = _read_npz(path)
-        if meta.get("format") != FILE_FORMAT:
-            raise QueryDatabaseError(f"{path}: not a query database file ({FILE_FORMAT})")
-        if meta.get("version") != FILE_VERSION:
-            raise QueryDatabaseError(
-                f"{path}: query database file version {meta.get('version')}, this code reads "
-                f"version {FILE_VERSION} only; rebuild it with `rdyn build-queries`"
-            )
-        if content_checksum(arrays, meta) != stored:
-            raise QueryDatabaseError(
-                f"{path}: checksum mismatch, the file is corrupted or was modified"
-            )
+        arrays, meta = read_database(path, world="driving", version=FILE_VERSION, names=_ARRAYS,
+                                     error=QueryDatabaseError,
+                                     rebuild="rebuild it with `rdyn build-queries`")  # fmt: skip
         keys = ("subqueries", "seed", "min_option_distance", "drift_fraction")
         db = cls(**arrays, **{k: meta[k] for k in keys}, feature_names=tuple(meta["feature_names"]),
                  min_clearance=meta.get("min_clearance", LEGACY_CLEARANCE))  # fmt: skip
@@ -261,41 +247,6 @@ class QueryDatabase:
     def _check_node(self, node: int) -> None:
         if not 0 <= int(node) < self.n_nodes:
             raise IndexError(f"node {node} out of range [0, {self.n_nodes})")
-
-
-def content_checksum(arrays: dict[str, np.ndarray], metadata: dict) -> str:
-    """Hex SHA-256 over the metadata JSON and each array's name, dtype, shape and bytes."""
-    digest = hashlib.sha256(json.dumps(metadata, sort_keys=True).encode())
-    for name in sorted(arrays):
-        a = np.ascontiguousarray(arrays[name])
-        digest.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
-        digest.update(a.tobytes())
-    return digest.hexdigest()
-
-
-def _read_npz(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict, str]:
-    """Arrays, metadata and stored checksum of a database file, or QueryDatabaseError.
-
-    The format and version are checked before the arrays are read, so a file of another
-    version is refused with a message that says so.
-    """
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            meta = json.loads(str(npz["metadata"]))
-            if not isinstance(meta, dict) or meta.get("format") != FILE_FORMAT:
-                raise QueryDatabaseError(f"{path}: not a query database file ({FILE_FORMAT})")
-            if meta.get("version") != FILE_VERSION:
-                raise QueryDatabaseError(
-                    f"{path}: query database file version {meta.get('version')}, this code "
-                    f"reads version {FILE_VERSION} only; rebuild it with `rdyn build-queries`"
-                )
-            arrays = {name: npz[name] for name in _ARRAYS}
-            stored = str(npz["checksum"])
-    except (FileNotFoundError, QueryDatabaseError):
-        raise
-    except Exception as exc:  # zip, zlib, KeyError, JSON or format errors all mean "unreadable"
-        raise QueryDatabaseError(f"{path}: unreadable query database ({exc})") from exc
-    return arrays, meta, stored
 
 
 def build_query_database(

@@ -5,7 +5,7 @@ An .npz with ``raw_features`` (N, nodes, d), the scaling ``feature_mean``/``feat
 the media folder), ``media`` (JSON: [relative path, SHA-256, bytes] of every media file),
 ``metadata`` (JSON: {"format": "rdyn-querydb", "world": "imported", "version", "title",
 "description", "subqueries", "feature_names", "features", "scaling", "text", "media_root"})
-and ``checksum``, a SHA-256 over all of it (``app.driving.querydb.content_checksum``), so the
+and ``checksum``, a SHA-256 over all of it (``app.worlds.dbfile.content_checksum``), so the
 media bytes are covered through their hashes. ``media_root`` is the folder the media come
 from: relative to the database file's folder, or absolute.
 
@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from urllib.parse import quote
@@ -24,9 +23,9 @@ from urllib.parse import quote
 import numpy as np
 
 from app.driving.features import feature_scaling, scale_features
-from app.driving.querydb import FILE_FORMAT, content_checksum
 from app.driving.tree import n_nodes, node_label, path_to
-from app.worlds.base import MEDIA_FORMAT, WORLD_KEY
+from app.worlds.base import MEDIA_FORMAT
+from app.worlds.dbfile import content_checksum, read_database, write_database
 
 WORLD_NAME = "imported"
 FILE_VERSION = 1
@@ -151,52 +150,22 @@ class ImportedDatabase:
         return int(query_index)
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the database atomically (a temporary file beside it, then renamed)."""
+        """Write the database atomically (``app.worlds.dbfile``)."""
         path = Path(path)
-        meta = json.dumps(self.meta, sort_keys=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez_compressed(
-                    fh, **self._arrays(), metadata=np.array(meta), checksum=np.array(self.checksum)
-                )
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        write_database(path, self._arrays(), self.meta, self.checksum)
         object.__setattr__(self, "path", path.resolve())
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> ImportedDatabase:
         """Read a database written by ``save``; ``ImportedDatabaseError`` naming the problem
-        if it is unreadable, of another world or version, or fails its checksum."""
+        if it is missing, unreadable, of another world or version, or fails its checksum."""
+        rebuild = "import it again (rdyn import-queries)"
         try:
-            with np.load(path, allow_pickle=False) as npz:
-                meta = json.loads(str(npz["metadata"]))
-                if not isinstance(meta, dict) or meta.get("format") != FILE_FORMAT:
-                    raise ImportedDatabaseError(f"{path}: not a query database file")
-                if meta.get(WORLD_KEY) != WORLD_NAME:
-                    raise ImportedDatabaseError(
-                        f"{path}: a database of the {meta.get(WORLD_KEY, 'driving')!r} world, "
-                        f"not an imported one"
-                    )
-                if meta.get("version") != FILE_VERSION:
-                    raise ImportedDatabaseError(
-                        f"{path}: imported database version {meta.get('version')}, this code "
-                        f"reads version {FILE_VERSION}; import it again (rdyn import-queries)"
-                    )
-                arrays = {name: npz[name] for name in _ARRAYS}
-                stored = str(npz["checksum"])
-        except ImportedDatabaseError:
-            raise
+            arrays, meta = read_database(path, world=WORLD_NAME, version=FILE_VERSION,
+                                         names=_ARRAYS, error=ImportedDatabaseError,
+                                         rebuild=rebuild)  # fmt: skip
         except FileNotFoundError as exc:
             raise ImportedDatabaseError(f"{path}: no such file") from exc
-        except Exception as exc:  # zip, zlib, KeyError, JSON: all mean "unreadable"
-            raise ImportedDatabaseError(f"{path}: unreadable query database ({exc})") from exc
-        if content_checksum(arrays, meta) != stored:
-            raise ImportedDatabaseError(
-                f"{path}: checksum mismatch, the file is corrupted or was modified"
-            )
         return cls(
             arrays["raw_features"],
             arrays["feature_mean"],

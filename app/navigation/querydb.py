@@ -14,7 +14,6 @@ parameters), the raw features, the scaling, a JSON metadata string (``"format":
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -24,7 +23,7 @@ import numpy as np
 
 from app.driving.builder import descendants
 from app.driving.features import feature_scaling, scale_features
-from app.driving.querydb import content_checksum, near_duplicate_pairs
+from app.driving.querydb import near_duplicate_pairs
 from app.driving.tree import level, level_nodes, n_nodes, node_label
 from app.navigation import pedestrians as pd
 from app.navigation import robot as rb
@@ -38,8 +37,8 @@ from app.navigation.builder import (
 from app.navigation.clips import segment_clip
 from app.navigation.scene import DOORS, HALL_LENGTH, HALL_WIDTH
 from app.navigation.simulate import FEATURE_NAMES, simulate_segments
+from app.worlds.dbfile import FILE_FORMAT, content_checksum, read_database, write_database
 
-FILE_FORMAT = "rdyn-querydb"
 WORLD = "navigation"
 FILE_VERSION = 1
 MIN_OPTION_DISTANCE = 0.5
@@ -133,49 +132,16 @@ class NavigationDatabase:
         }
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the database atomically (a temporary file beside ``path``, then renamed)."""
-        meta = json.dumps(self._metadata(), sort_keys=True)
-        tmp = f"{path}.tmp-{os.getpid()}"
-        try:
-            with open(tmp, "wb") as fh:
-                np.savez_compressed(
-                    fh, **self._arrays(), metadata=np.array(meta), checksum=np.array(self.checksum)
-                )
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
+        """Write the database atomically (``app.worlds.dbfile``)."""
+        write_database(path, self._arrays(), self._metadata(), self.checksum)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> NavigationDatabase:
         """Read a file written by ``save``; ``NavigationDatabaseError`` naming the file if it is
         unreadable, of another world or version, or fails its checksum."""
-        try:
-            with np.load(path, allow_pickle=False) as npz:
-                meta = json.loads(str(npz["metadata"]))
-                if not isinstance(meta, dict) or meta.get("format") != FILE_FORMAT:
-                    raise NavigationDatabaseError(f"{path}: not a query database file")
-                if meta.get("world") != WORLD:
-                    raise NavigationDatabaseError(
-                        f"{path}: a {meta.get('world', 'driving')!r} query database, not "
-                        "a navigation one"
-                    )
-                if meta.get("version") != FILE_VERSION:
-                    raise NavigationDatabaseError(
-                        f"{path}: navigation database version {meta.get('version')}, this code "
-                        f"reads version {FILE_VERSION}; rebuild it with "
-                        "`rdyn build-queries --world navigation`"
-                    )
-                arrays = {name: npz[name] for name in _ARRAYS}
-                stored = str(npz["checksum"])
-        except (FileNotFoundError, NavigationDatabaseError):
-            raise
-        except Exception as exc:  # zip, zlib, KeyError, JSON: all mean "unreadable"
-            raise NavigationDatabaseError(f"{path}: unreadable query database ({exc})") from exc
-        if content_checksum(arrays, meta) != stored:
-            raise NavigationDatabaseError(
-                f"{path}: checksum mismatch, the file is corrupted or was modified"
-            )
+        rebuild = "rebuild it with `rdyn build-queries --world navigation`"
+        arrays, meta = read_database(path, world=WORLD, version=FILE_VERSION, names=_ARRAYS,
+                                     error=NavigationDatabaseError, rebuild=rebuild)  # fmt: skip
         db = cls(**arrays, subqueries=meta["subqueries"], seed=meta["seed"],
                  min_option_distance=meta["min_option_distance"],
                  feature_names=tuple(meta["feature_names"]))  # fmt: skip

@@ -20,12 +20,12 @@ from app.driving.querydb import (
     QueryDatabase,
     QueryDatabaseError,
     build_query_database,
-    content_checksum,
     near_duplicate_pairs,
     option_distance,
 )
 from app.driving.sampling import MANOEUVRES
 from app.driving.scenarios import FAMILIES
+from app.worlds.dbfile import content_checksum
 
 
 def test_shapes_scaling_and_metadata(small_db):
