@@ -5,10 +5,10 @@
 //   "rdyn-media/1"                RDYN.MediaPlayer    media.js     a video or image sequence
 // Every player has the same API (play(startTime) -> Promise<bool ended>, stop(), seek(s),
 // destroy(), watched, plays) and fires clipstart / clipended / clipstopped on its container,
-// so RDYN.playInSync (clip.js) plays any of them on one clock. A clip no player can show (an
+// so RDYN.playInSync (playback.js) plays any of them on one clock. A clip no player can show (an
 // unknown format, a player script missing, a clip its player refuses) gets a MessagePlayer: a
 // clear message in the player's box, never a crash; it never ends, so nothing unlocks on it.
-// Load after clip.js, topdown.js and media.js, before views.js.
+// Load after playback.js, clip.js, topdown.js and media.js, before views.js.
 
 (function () {
   "use strict";

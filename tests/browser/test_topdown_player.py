@@ -28,6 +28,7 @@ pytestmark = pytest.mark.timeout(120)
 PAGE = """<!doctype html><html lang="en"><head><meta charset="utf-8">
 <meta name="viewport" content="width=device-width, initial-scale=1">
 <link rel="stylesheet" href="/static/css/app.css">
+<script src="/static/js/playback.js" defer></script>
 <script src="/static/js/clip.js" defer></script>
 <script src="/static/js/topdown.js" defer></script>
 <script src="/static/js/players.js" defer></script>

@@ -22,6 +22,7 @@ from tests.imported.conftest import import_tiny
 
 ROOT = Path(__file__).resolve().parents[2]
 PAGE = """<!doctype html><html><head><meta charset="utf-8"><title>media</title>
+<script src="/static/js/playback.js"></script>
 <script src="/static/js/media.js"></script></head>
 <body><div id="a"></div><div id="b"></div></body></html>"""
 # Runs in the page: two players on one clock; what the events and the media showed.
@@ -84,7 +85,8 @@ def server(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
     engine.dispose()
     static = tmp_path / "static"
     (static / "js").mkdir(parents=True)
-    shutil.copy(ROOT / "static" / "js" / "media.js", static / "js" / "media.js")
+    for name in ("playback.js", "media.js"):
+        shutil.copy(ROOT / "static" / "js" / name, static / "js" / name)
     (static / "page.html").write_text(PAGE)
     settings = Settings(environment="test", secret_key="not-a-placeholder", database_url=url,
                         static_dir=str(static))  # fmt: skip
