@@ -8,12 +8,15 @@
 // car length × width) with a pointed bonnet showing their heading. A clip whose JSON flags a
 // collision ("collision": {"any": true, "steps": [...]}) gets a red "collision" badge and red
 // outlines on the cars at the overlapping steps.
-// No dependencies; exposes window.RDYN.ClipPlayer.
+// Playback (play, stop, events, the progress bar) is RDYN.Playback's (playback.js, load it
+// first); exposes window.RDYN.ClipPlayer.
 
 (function () {
   "use strict";
 
-  const SVG_NS = "http://www.w3.org/2000/svg";
+  if (!window.RDYN || !window.RDYN.Playback) throw new Error("clip.js: load playback.js first");
+  const { Playback } = window.RDYN;
+  const { svgEl, htmlEl } = Playback;
   // Visible window around the ego car, in road units (lane width is 0.17). The window takes
   // the shape of the player's box: its height is MAX_VIEW_HEIGHT when the box is tall enough
   // for MIN_PX_PER_UNIT, and shrinks (down to MIN_VIEW_HEIGHT) in short boxes such as stacked
@@ -29,21 +32,6 @@
   const DEFAULT_CAR = { length: 0.15, width: 0.075 };
   const LABEL_W = 0.1; // the "you" label's box (font-size 0.05 in app.css), with a margin
   const LABEL_H = 0.06;
-
-  function svgEl(name, attrs, parent) {
-    const el = document.createElementNS(SVG_NS, name);
-    for (const [key, value] of Object.entries(attrs || {})) el.setAttribute(key, String(value));
-    if (parent) parent.appendChild(el);
-    return el;
-  }
-
-  function htmlEl(name, className, parent, text) {
-    const el = document.createElement(name);
-    if (className) el.className = className;
-    if (text !== undefined) el.textContent = text;
-    if (parent) parent.appendChild(el);
-    return el;
-  }
 
   function lerp(a, b, f) {
     return a + (b - a) * f;
@@ -61,27 +49,14 @@
     return [lerp(a[0], b[0], f), lerp(a[1], b[1], f), lerp(a[2], b[2], f), lerp(a[3], b[3], f)];
   }
 
-  function fmt(t) {
-    return t.toFixed(1);
-  }
-
-  class ClipPlayer {
+  class ClipPlayer extends Playback {
     // container: an element the player fills; clip: clip JSON; options: {speed, label, title}.
     constructor(container, clip, options = {}) {
-      this.container = container;
-      this.clip = clip;
-      this.speed = Number(options.speed) > 0 ? Number(options.speed) : 1;
-      this.title = options.title || "Driving clip";
-      this.dt = Number(clip.dt) || 0.1;
+      super(container, clip, options, "Driving clip");
       this.ego = clip.ego;
       this.env = clip.env || null;
       this.lastStep = this.ego.length - 1;
       this.duration = this.lastStep * this.dt; // seconds of simulated time
-      this.playing = false;
-      this.plays = 0; // started plays
-      this.endedCount = 0; // plays watched to the end
-      this._frame = null;
-      this._resolve = null;
       this._build();
       this.seek(0);
     }
@@ -111,20 +86,10 @@
       this._drawOffscreenMarkers(svg);
       this._drawCollisionBadge(svg);
 
-      const bar = htmlEl("div", "clip-time", root);
-      this.progress = htmlEl("div", "clip-progress", bar);
-      this.progress.setAttribute("role", "progressbar");
-      this.progress.setAttribute("aria-label", `${this.title} time`);
-      this.progress.setAttribute("aria-valuemin", "0");
-      this.progress.setAttribute("aria-valuemax", fmt(this.duration));
-      this.progressFill = htmlEl("div", "clip-progress-fill", this.progress);
-      this.timeText = htmlEl("span", "clip-seconds", bar);
+      this._buildTime(root);
       this.svg = svg;
       this._setView(1.0, MAX_VIEW_HEIGHT);
-      if (window.ResizeObserver) {
-        this._resize = new ResizeObserver(() => this._fit());
-        this._resize.observe(svg);
-      }
+      this._observeResize(svg);
     }
 
     // The visible window: width × height road units, the ego car at the origin.
@@ -333,80 +298,10 @@
         this.markBehind.setAttribute("visibility", behind ? "visible" : "hidden");
         this.markBehind.setAttribute("transform", `translate(${mx} ${this.behind - 0.02})`);
       }
-      const t = Math.min(this.duration, Math.max(0, s * this.dt));
-      const frac = this.duration > 0 ? t / this.duration : 1;
-      this.progressFill.style.width = `${(frac * 100).toFixed(1)}%`;
-      this.progress.setAttribute("aria-valuenow", fmt(t));
-      this.timeText.textContent = `${fmt(t)} s / ${fmt(this.duration)} s`;
+      this._showTime(this._timeAt(s));
       this.step = s;
     }
-
-    // Play from the start; resolves true when the clip reached its end, false if stopped.
-    // startTime (a performance.now() value) lets several players share one clock.
-    play(startTime) {
-      this.stop();
-      this.plays += 1;
-      this.playing = true;
-      // clipstart / clipstopped / clipended: the trial log counts plays and watch time
-      this.container.dispatchEvent(new CustomEvent("clipstart", { bubbles: true }));
-      this.root.classList.add("is-playing");
-      this.root.classList.remove("has-ended");
-      const start = startTime === undefined ? performance.now() : startTime;
-      const wallDuration = (this.duration * 1000) / this.speed;
-      return new Promise((resolve) => {
-        this._resolve = resolve;
-        const tick = (now) => {
-          const elapsed = Math.max(0, now - start);
-          if (elapsed >= wallDuration) {
-            this.seek(this.lastStep);
-            this._finish(true);
-            return;
-          }
-          this.seek(((elapsed / 1000) * this.speed) / this.dt);
-          this._frame = requestAnimationFrame(tick);
-        };
-        this.seek(0);
-        this._frame = requestAnimationFrame(tick);
-      });
-    }
-
-    _finish(ended) {
-      if (this._frame !== null) cancelAnimationFrame(this._frame);
-      this._frame = null;
-      this.playing = false;
-      this.root.classList.remove("is-playing");
-      if (ended) {
-        this.endedCount += 1;
-        this.root.classList.add("has-ended");
-        this.container.dispatchEvent(new CustomEvent("clipended", { bubbles: true }));
-      } else {
-        this.container.dispatchEvent(new CustomEvent("clipstopped", { bubbles: true }));
-      }
-      const resolve = this._resolve;
-      this._resolve = null;
-      if (resolve) resolve(ended);
-    }
-
-    stop() {
-      if (this.playing) this._finish(false);
-    }
-
-    get watched() {
-      return this.endedCount > 0;
-    }
-
-    destroy() {
-      this.stop();
-      if (this._resize) this._resize.disconnect();
-      this.root.remove();
-    }
   }
 
-  // Start several players on one clock; resolves when all have ended (array of booleans).
-  function playInSync(players) {
-    const start = performance.now();
-    return Promise.all(players.map((p) => p.play(start)));
-  }
-
-  window.RDYN = Object.assign(window.RDYN || {}, { ClipPlayer, playInSync });
+  window.RDYN = Object.assign(window.RDYN || {}, { ClipPlayer });
 })();
