@@ -9,37 +9,20 @@
 // marker (a pointed nose). The ego agent is blue with its label (e.g. "you"), the others
 // orange unless the clip gives a fill. Between steps positions are interpolated linearly and
 // headings the short way round. Strokes and labels keep their size in screen pixels.
-// Same API and events as RDYN.ClipPlayer (clip.js). No dependencies; exposes
-// window.RDYN.TopDownPlayer.
+// Same API and events as RDYN.ClipPlayer (clip.js): both extend RDYN.Playback (playback.js,
+// load it first), which plays, stops and reports. Exposes window.RDYN.TopDownPlayer.
 
 (function () {
   "use strict";
 
-  const SVG_NS = "http://www.w3.org/2000/svg";
+  if (!window.RDYN || !window.RDYN.Playback) throw new Error("topdown.js: load playback.js first");
+  const { Playback } = window.RDYN;
+  const { svgEl, htmlEl } = Playback;
   const FORMAT = "rdyn-topdown/1";
   const MARGIN = 0.04; // of the bounds' larger side, around the bounds
   const MIN_AGENT_PX = 5; // the smallest drawn radius (or half width) of an agent, in pixels
   const LABEL_PX = 14; // label font size in pixels
   const FALLBACK_PX_PER_UNIT = 20; // before the box has a size
-
-  function svgEl(name, attrs, parent) {
-    const el = document.createElementNS(SVG_NS, name);
-    for (const [key, value] of Object.entries(attrs || {})) el.setAttribute(key, String(value));
-    if (parent) parent.appendChild(el);
-    return el;
-  }
-
-  function htmlEl(name, className, parent, text) {
-    const el = document.createElement(name);
-    if (className) el.className = className;
-    if (text !== undefined) el.textContent = text;
-    if (parent) parent.appendChild(el);
-    return el;
-  }
-
-  function fmt(t) {
-    return t.toFixed(1);
-  }
 
   // The signed difference b − a of two angles, in (−π, π]: the short way round.
   function angleDelta(a, b) {
@@ -113,23 +96,14 @@
     return known.has(k) ? `${prefix}-${k}` : `${prefix}-other`;
   }
 
-  class TopDownPlayer {
+  class TopDownPlayer extends Playback {
     // container: an element the player fills; clip: rdyn-topdown/1 JSON; options: {speed, title}.
     constructor(container, clip, options = {}) {
       validate(clip);
-      this.container = container;
-      this.clip = clip;
-      this.speed = Number(options.speed) > 0 ? Number(options.speed) : 1;
-      this.title = options.title || "Clip";
-      this.dt = Number(clip.dt) || 0.1;
+      super(container, clip, options, "Clip");
       const rows = Math.max(...clip.agents.map((a) => a.states.length));
       this.lastStep = Number.isInteger(clip.steps) && clip.steps >= 0 ? clip.steps : rows - 1;
       this.duration = this.lastStep * this.dt; // seconds of simulated time
-      this.playing = false;
-      this.plays = 0; // started plays
-      this.endedCount = 0; // plays watched to the end
-      this._frame = null;
-      this._resolve = null;
       this.pxPerUnit = FALLBACK_PX_PER_UNIT;
       this._build();
       this.seek(0);
@@ -166,19 +140,9 @@
       this.agents = order.map((a) => this._drawAgent(agentLayer, a));
       if (this.clip.caption) htmlEl("p", "clip-caption", root, String(this.clip.caption));
 
-      const bar = htmlEl("div", "clip-time", root);
-      this.progress = htmlEl("div", "clip-progress", bar);
-      this.progress.setAttribute("role", "progressbar");
-      this.progress.setAttribute("aria-label", `${this.title} time`);
-      this.progress.setAttribute("aria-valuemin", "0");
-      this.progress.setAttribute("aria-valuemax", fmt(this.duration));
-      this.progressFill = htmlEl("div", "clip-progress-fill", this.progress);
-      this.timeText = htmlEl("span", "clip-seconds", bar);
+      this._buildTime(root);
       this._setView(this.bounds.width * FALLBACK_PX_PER_UNIT, this.bounds.height * FALLBACK_PX_PER_UNIT);
-      if (window.ResizeObserver) {
-        this._resize = new ResizeObserver(() => this._fit());
-        this._resize.observe(svg);
-      }
+      this._observeResize(svg);
     }
 
     _drawScene(g) {
@@ -313,71 +277,8 @@
         a.body.setAttribute("transform", `rotate(${((-heading * 180) / Math.PI).toFixed(2)})`);
       }
       for (const a of this.agents) this._placeLabel(a, at);
-      const t = Math.min(this.duration, Math.max(0, s * this.dt));
-      const frac = this.duration > 0 ? t / this.duration : 1;
-      this.progressFill.style.width = `${(frac * 100).toFixed(1)}%`;
-      this.progress.setAttribute("aria-valuenow", fmt(t));
-      this.timeText.textContent = `${fmt(t)} s / ${fmt(this.duration)} s`;
+      this._showTime(this._timeAt(s));
       this.step = s;
-    }
-
-    // Play from the start; resolves true when the clip reached its end, false if stopped.
-    // startTime (a performance.now() value) lets several players share one clock.
-    play(startTime) {
-      this.stop();
-      this.plays += 1;
-      this.playing = true;
-      this.container.dispatchEvent(new CustomEvent("clipstart", { bubbles: true }));
-      this.root.classList.add("is-playing");
-      this.root.classList.remove("has-ended");
-      const start = startTime === undefined ? performance.now() : startTime;
-      const wallDuration = (this.duration * 1000) / this.speed;
-      return new Promise((resolve) => {
-        this._resolve = resolve;
-        const tick = (now) => {
-          const elapsed = Math.max(0, now - start);
-          if (elapsed >= wallDuration) {
-            this.seek(this.lastStep);
-            this._finish(true);
-            return;
-          }
-          this.seek(((elapsed / 1000) * this.speed) / this.dt);
-          this._frame = requestAnimationFrame(tick);
-        };
-        this.seek(0);
-        this._frame = requestAnimationFrame(tick);
-      });
-    }
-
-    _finish(ended) {
-      if (this._frame !== null) cancelAnimationFrame(this._frame);
-      this._frame = null;
-      this.playing = false;
-      this.root.classList.remove("is-playing");
-      if (ended) {
-        this.endedCount += 1;
-        this.root.classList.add("has-ended");
-        this.container.dispatchEvent(new CustomEvent("clipended", { bubbles: true }));
-      } else {
-        this.container.dispatchEvent(new CustomEvent("clipstopped", { bubbles: true }));
-      }
-      const resolve = this._resolve;
-      this._resolve = null;
-      if (resolve) resolve(ended);
-    }
-
-    stop() {
-      if (this.playing) this._finish(false);
-    }
-
-    get watched() {
-      return this.endedCount > 0;
-    }
-
-    destroy() {
-      this.stop();
-      if (this._resize) this._resize.disconnect();
-      this.root.remove();
     }
   }
 
