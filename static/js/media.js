@@ -3,7 +3,7 @@
 // title}), play(startTime) → Promise<bool ended>, stop(), seek(step), destroy(), `watched`,
 // `plays`, and the clipstart / clipended / clipstopped events on the container.
 //
-// One clock drives the player, as in clip.js: the clip lasts steps · dt seconds of clip time,
+// One clock drives the player, as every player (playback.js): the clip lasts steps · dt seconds of clip time,
 // played at `speed`; players given one startTime (playInSync) run on one clock. A <video> (muted,
 // playsinline, no controls) plays at playbackRate = speed and is pulled back onto the clock
 // when it drifts more than MAX_DRIFT; an image sequence is drawn frame by frame on a <canvas>
@@ -11,7 +11,8 @@
 // still buffering, an image still downloading) the clock of this player waits, so every part of
 // the clip is seen before it counts as watched. A clip with "segments" (a rating continuation
 // of several videos, app/worlds/db_rating.py) plays its segments one after another.
-// No dependencies; exposes window.RDYN.MediaPlayer (and RDYN.playInSync if clip.js is absent).
+// It extends RDYN.Playback (playback.js, load it first), which plays, stops and reports; its own
+// hooks draw the part due, make the clock wait and pause the videos. Exposes window.RDYN.MediaPlayer.
 
 (function () {
   "use strict";
@@ -22,18 +23,9 @@
   const MIN_RATE = 0.0625;
   const MAX_RATE = 16;
   const END_EPSILON = 0.001; // seek this far before a video's end to show its last frame
-
-  function htmlEl(name, className, parent, text) {
-    const el = document.createElement(name);
-    if (className) el.className = className;
-    if (text !== undefined) el.textContent = text;
-    if (parent) parent.appendChild(el);
-    return el;
-  }
-
-  function fmt(t) {
-    return t.toFixed(1);
-  }
+  if (!window.RDYN || !window.RDYN.Playback) throw new Error("media.js: load playback.js first");
+  const { Playback } = window.RDYN;
+  const { htmlEl } = Playback;
 
   // The parts of a clip: its segments, or the clip itself; each with its start and duration.
   function partsOf(clip) {
@@ -48,23 +40,14 @@
     });
   }
 
-  class MediaPlayer {
+  class MediaPlayer extends Playback {
     // container: an element the player fills; clip: clip JSON; options: {speed, title}.
     constructor(container, clip, options = {}) {
-      this.container = container;
-      this.clip = clip;
-      this.speed = Number(options.speed) > 0 ? Number(options.speed) : 1;
-      this.title = options.title || "Clip";
-      this.dt = Number(clip.dt) || 0.1;
+      super(container, clip, options, "Clip");
       this.parts = partsOf(clip);
       const last = this.parts[this.parts.length - 1];
       this.duration = last.start + last.duration; // seconds of clip time
       this.lastStep = this.duration / this.dt;
-      this.playing = false;
-      this.plays = 0; // started plays
-      this.endedCount = 0; // plays watched to the end
-      this._frame = null;
-      this._resolve = null;
       this._current = null;
       this._build();
       this.seek(0);
@@ -87,14 +70,7 @@
         Object.assign(part.el.style, { position: "absolute", inset: "0", width: "100%" });
         Object.assign(part.el.style, { height: "100%", objectFit: "contain", display: "none" });
       }
-      const bar = htmlEl("div", "clip-time", root);
-      this.progress = htmlEl("div", "clip-progress", bar);
-      this.progress.setAttribute("role", "progressbar");
-      this.progress.setAttribute("aria-label", `${this.title} time`);
-      this.progress.setAttribute("aria-valuemin", "0");
-      this.progress.setAttribute("aria-valuemax", fmt(this.duration));
-      this.progressFill = htmlEl("div", "clip-progress-fill", this.progress);
-      this.timeText = htmlEl("span", "clip-seconds", bar);
+      this._buildTime(root);
     }
 
     _video(part, box) {
@@ -180,107 +156,44 @@
       part.shown = i;
     }
 
-    _time(t) {
-      const frac = this.duration > 0 ? t / this.duration : 1;
-      this.progressFill.style.width = `${(frac * 100).toFixed(1)}%`;
-      this.progress.setAttribute("aria-valuenow", fmt(t));
-      this.timeText.textContent = `${fmt(t)} s / ${fmt(this.duration)} s`;
-    }
-
     // Show the clip at fractional step s (steps of clip.dt), paused.
     seek(s) {
-      const t = Math.min(this.duration, Math.max(0, s * this.dt));
+      const t = this._timeAt(s);
       const [part, local] = this._at(t);
       this._show(part);
       this._draw(part, local, false);
-      this._time(t);
+      this._showTime(t);
       this.step = s;
     }
 
-    // Play from the start; resolves true when the clip reached its end, false if stopped.
-    // startTime (a performance.now() value) lets several players share one clock.
-    play(startTime) {
-      this.stop();
-      this.plays += 1;
-      this.playing = true;
-      this.container.dispatchEvent(new CustomEvent("clipstart", { bubbles: true }));
-      this.root.classList.add("is-playing");
-      this.root.classList.remove("has-ended");
-      let start = startTime === undefined ? performance.now() : startTime;
-      const wallDuration = (this.duration * 1000) / this.speed;
-      let previous = null;
-      return new Promise((resolve) => {
-        this._resolve = resolve;
-        const tick = (now) => {
-          let t = (Math.max(0, now - start) / 1000) * this.speed;
-          const [part, local] = this._at(Math.min(t, this.duration));
-          if (previous !== null && t < this.duration && !this._ready(part, local)) {
-            start += now - previous; // this player's clock waits for the frame due
-            t = (Math.max(0, now - start) / 1000) * this.speed;
-          }
-          previous = now;
-          if (now - start >= wallDuration) {
-            this.seek(this.lastStep);
-            this._finish(true);
-            return;
-          }
-          const [p, l] = this._at(t);
-          this._show(p);
-          this._draw(p, l, true);
-          this._time(t);
-          this.step = t / this.dt;
-          this._frame = requestAnimationFrame(tick);
-        };
-        this.seek(0);
-        this._frame = requestAnimationFrame(tick);
-      });
+    // While playing: the part due at clip time t, at its time, on the clock.
+    _drawPlaying(t) {
+      const [part, local] = this._at(t);
+      this._show(part);
+      this._draw(part, local, true);
+      this._showTime(t);
+      this.step = t / this.dt;
     }
 
-    _finish(ended) {
-      if (this._frame !== null) cancelAnimationFrame(this._frame);
-      this._frame = null;
-      this.playing = false;
+    // The clock waits while the frame due at t (before the end) is not loaded yet.
+    _waiting(t) {
+      const [part, local] = this._at(t);
+      return !this._ready(part, local);
+    }
+
+    _halt() {
       for (const p of this.parts) if (p.kind === "video" && !p.el.paused) p.el.pause();
-      this.root.classList.remove("is-playing");
-      if (ended) {
-        this.endedCount += 1;
-        this.root.classList.add("has-ended");
-        this.container.dispatchEvent(new CustomEvent("clipended", { bubbles: true }));
-      } else {
-        this.container.dispatchEvent(new CustomEvent("clipstopped", { bubbles: true }));
-      }
-      const resolve = this._resolve;
-      this._resolve = null;
-      if (resolve) resolve(ended);
     }
 
-    stop() {
-      if (this.playing) this._finish(false);
-    }
-
-    get watched() {
-      return this.endedCount > 0;
-    }
-
-    destroy() {
-      this.stop();
+    _release() {
       for (const p of this.parts) {
         if (p.kind === "video") {
           p.el.removeAttribute("src");
           p.el.load(); // releases the decoder
         }
       }
-      this.root.remove();
     }
   }
 
-  // Start several players on one clock; resolves when all have ended (array of booleans).
-  function playInSync(players) {
-    const start = performance.now();
-    return Promise.all(players.map((p) => p.play(start)));
-  }
-
-  const RDYN = (window.RDYN = window.RDYN || {});
-  RDYN.MediaPlayer = MediaPlayer;
-  if (!RDYN.playInSync) RDYN.playInSync = playInSync;
+  window.RDYN.MediaPlayer = MediaPlayer;
 })();
