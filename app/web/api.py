@@ -121,13 +121,15 @@ def advance(actor: ActorDep, body: AdvanceIn | None = None) -> dict:
 @router.post("/participant/answers")
 def answer(body: AnswerIn, actor: ActorDep) -> dict:
     """Record the answer to the current sub-query and return the new state."""
-    return actor.act(flow.answer, **body.fields())
+    seconds = actor.resources.clip_seconds(actor.config)  # the flags' "too fast" rule
+    return actor.act(flow.answer, clip_seconds=seconds, **body.fields())
 
 
 @router.post("/participant/ratings")
 def rate(body: RatingIn, actor: ActorDep) -> dict:
     """Record the ratings of the current rating item and return the new state."""
-    return actor.act(flow.rate, **body.fields())
+    seconds = actor.resources.clip_seconds(actor.config)
+    return actor.act(flow.rate, clip_seconds=seconds, **body.fields())
 
 
 @router.post("/participant/checks")

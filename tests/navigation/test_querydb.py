@@ -116,7 +116,8 @@ def test_tampered_or_foreign_files_are_refused(nav_file, tmp_path):
         NavigationDatabase.load(tmp_path / "tampered.npz")
     meta["world"] = "driving"
     _rewrite(nav_file, tmp_path / "other.npz", metadata=np.array(json.dumps(meta)))
-    with pytest.raises(NavigationDatabaseError, match="other.npz: a database of the 'driving' world"):
+    foreign = "other.npz: a database of the 'driving' world"
+    with pytest.raises(NavigationDatabaseError, match=foreign):
         NavigationDatabase.load(tmp_path / "other.npz")
     (tmp_path / "cut.npz").write_bytes(nav_file.read_bytes()[:500])
     with pytest.raises(NavigationDatabaseError, match="cut.npz: unreadable"):

@@ -135,6 +135,20 @@ def test_too_fast_from_the_median_time_to_answer() -> None:
     assert checks.compute_flags(answers=untimed, trial_events=[], config=config) == []
 
 
+def test_too_fast_measures_against_the_study_s_own_clip_length() -> None:
+    """A world of 3-s clips (navigation): 7 s to answer is watching both options, not too fast
+    (against driving's 5-s clips it would be); 4 s still is."""
+    config = StudyConfig()
+    seven = [Answer("A", "AB"[i % 2], events=trial(7000)) for i in range(4)]
+    assert names(checks.compute_flags(answers=seven, trial_events=[], config=config)) == [
+        "too_fast"
+    ]
+    assert checks.compute_flags(answers=seven, trial_events=[], config=config, clip_ms=3000) == []
+    four = [Answer("A", "AB"[i % 2], events=trial(4000)) for i in range(4)]
+    (flag,) = checks.compute_flags(answers=four, trial_events=[], config=config, clip_ms=3000)
+    assert "below the clips' 6000 ms" in flag["detail"]
+
+
 def test_too_fast_when_an_option_was_not_watched_to_its_end() -> None:
     answers = [Answer("A", "A", events=trial(12_000, watched=2000)), Answer("B", "A")]
     (flag,) = checks.compute_flags(answers=answers, trial_events=[], config=StudyConfig())

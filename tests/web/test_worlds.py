@@ -60,6 +60,17 @@ def test_a_study_on_another_worlds_database(env, toy_db) -> None:  # noqa: ANN00
     participant.act("advance", {})
     state = participant.act("advance", {"choice": "A", "rt_ms": 900})
     assert state["phase"] == "learning" and state["step"]["kind"] == "subquery"
+    # 5 s to answer: watching the toy's 2-s clips (context, then both options), not too fast
+    # (against driving's 5-s clips it would be: the "too fast" rule takes the study's clips)
+    watched = [{"type": "watched", "clip": c, "ms": 2000} for c in ("context", "A", "B")]
+    events = [{"type": "shown", "t_ms": 0, "speed": 1}, {"type": "choose", "t_ms": 5000}]
+    for _ in range(3):
+        step = state["step"]
+        body = {"query_index": step["query_index"], "subquery": step["subquery"],
+                "choice": "A", "rt_ms": 5000, "events": events + watched}  # fmt: skip
+        state = participant.act("answers", body)
+    summary = client.get("/api/v1/admin/studies/toy/export/summary.json", headers=ADMIN)
+    assert [row["flags"] for row in summary.json()] == [[]], summary.text
     header = client.get("/api/v1/admin/studies/toy/export/posteriors.csv", headers=ADMIN)
     columns = header.text.splitlines()[0].split(",")
     assert {"mean_w1[progress]", "sd_w2[politeness]", "mean_alpha1[comfort]"} <= set(columns)

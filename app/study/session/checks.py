@@ -401,6 +401,7 @@ def compute_flags(
     answers: Iterable[ShownSubquery],
     trial_events: Iterable[object],
     config: StudyConfig,
+    clip_ms: float | None = None,
 ) -> list[dict]:
     """The suspicious-pattern flags of a session, ``[{"flag", "detail"}]``.
 
@@ -408,7 +409,8 @@ def compute_flags(
       of the screen (the chosen option's side: ``left`` says which option was drawn left);
     - ``too_fast``: the median time from a sub-query shown to its answer (its events'
       ``choose`` time, scaled to normal clip speed) of ≥ 3 timed answers below the clips'
-      length (what happened so far, then both options: 2 × 5 s), or an answer sent before
+      length (what happened so far, then both options: 2 × ``clip_ms``, the study's clips at
+      normal speed; None: driving's 5 s), or an answer sent before
       both options were watched to their end (its ``watched`` events);
     - ``hidden_tab``: the page hidden for more than ``flag_hidden_seconds`` in total.
     """
@@ -428,11 +430,13 @@ def compute_flags(
             )
     trials = [(trial_ms(a.events), _speed(a.events)) for a in answered]
     timed = [(t, speed) for t, speed in trials if t is not None]
-    unwatched = sum(1 for a in answered if _unwatched(a.events))
+    clip_ms = CLIP_MS if clip_ms is None else clip_ms
+    unwatched = sum(1 for a in answered if _unwatched(a.events, clip_ms))
     if len(timed) >= MIN_FAST_ANSWERS:
         median = statistics.median(t * speed for t, speed in timed)  # at normal speed
-        if median < 2 * CLIP_MS:
-            detail = f"median time to answer {median:.0f} ms, below the clips' {2 * CLIP_MS:.0f} ms"
+        clips = 2 * clip_ms
+        if median < clips:
+            detail = f"median time to answer {median:.0f} ms, below the clips' {clips:.0f} ms"
             flags.append({"flag": "too_fast", "detail": detail})
             unwatched = 0
     if unwatched:
@@ -462,13 +466,13 @@ def _speed(events: object) -> float:
     return 1.0
 
 
-def _unwatched(events: object) -> bool:
-    """Whether an answer's events say an option was not watched to its end (no ``watched``
-    entries: unknown, not flagged)."""
+def _unwatched(events: object, clip_ms: float = CLIP_MS) -> bool:
+    """Whether an answer's events say an option (of ``clip_ms`` at normal speed) was not
+    watched to its end (no ``watched`` entries: unknown, not flagged)."""
     watched = watched_ms(events)
     if not watched:
         return False
-    full = 0.95 * CLIP_MS / _speed(events)
+    full = 0.95 * clip_ms / _speed(events)
     return any(watched.get(o, 0.0) < full for o in ("A", "B"))
 
 

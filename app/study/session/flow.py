@@ -151,9 +151,11 @@ def answer(
     rt_ms: int,
     replays: int | None,
     events: list | None,
+    clip_seconds: float | None = None,
 ) -> None:
     """Record the answer to the current sub-query and show the next one of the same query
-    (after "about the same": of the option drawn from the participant's seed)."""
+    (after "about the same": of the option drawn from the participant's seed);
+    ``clip_seconds``: how long the study's clips play (the flags' "too fast" rule)."""
     stmt = select(ShownSubquery).where(
         ShownSubquery.participant_id == participant.id,
         ShownSubquery.query_index == query_index,
@@ -193,7 +195,9 @@ def answer(
         chosen = row.node_a if option == "A" else row.node_b
         session.add(new_subquery(participant, query_index, subquery + 1, row.db_query, chosen))
     session.flush()
-    refresh_flags(session=session, participant=participant, config=config)
+    refresh_flags(
+        session=session, participant=participant, config=config, clip_seconds=clip_seconds
+    )
     faults.point("answer:before_commit")
 
 
@@ -212,8 +216,10 @@ def rate(
     ratings: dict[str, int],
     rt_ms: int,
     events: list | None = None,
+    clip_seconds: float | None = None,
 ) -> None:
-    """Record the ratings of the current rating item; finish the study after the last one."""
+    """Record the ratings of the current rating item; finish the study after the last one
+    (``clip_seconds``: as in :func:`answer`)."""
     items = {
         item.item_index: item
         for item in rating_items(session=session, participant_id=participant.id)
@@ -242,7 +248,9 @@ def rate(
     if item_index + 1 >= config.n_ratings:
         finish(participant, config)
     session.flush()
-    refresh_flags(session=session, participant=participant, config=config)
+    refresh_flags(
+        session=session, participant=participant, config=config, clip_seconds=clip_seconds
+    )
     faults.point("rating:before_commit")
 
 
@@ -398,9 +406,16 @@ def answer_comprehension(
     session.flush()
 
 
-def refresh_flags(*, session: Session, participant: Participant, config: StudyConfig) -> None:
+def refresh_flags(
+    *,
+    session: Session,
+    participant: Participant,
+    config: StudyConfig,
+    clip_seconds: float | None = None,
+) -> None:
     """Recompute the participant's suspicious-pattern flags (``checks.compute_flags``) from
-    their answers and trial events; with ``flags_exclude`` = yes a new flag excludes them."""
+    their answers and trial events; with ``flags_exclude`` = yes a new flag excludes them.
+    ``clip_seconds``: how long the study's clips play at normal speed (None: driving's 5 s)."""
     stmt = select(ShownSubquery).where(ShownSubquery.participant_id == participant.id)
     answers = list(session.scalars(stmt))
     items = rating_items(session=session, participant_id=participant.id)
@@ -408,7 +423,10 @@ def refresh_flags(*, session: Session, participant: Participant, config: StudyCo
         select(CheckAnswer.events).where(CheckAnswer.participant_id == participant.id)
     )
     trials = [a.events for a in answers] + [i.events for i in items] + list(check_trials)
-    raised = checks.compute_flags(answers=answers, trial_events=trials, config=config)
+    clip_ms = None if clip_seconds is None else clip_seconds * 1000.0
+    raised = checks.compute_flags(
+        answers=answers, trial_events=trials, config=config, clip_ms=clip_ms
+    )
     fresh = checks.set_flags(participant, raised, rules=checks.FLAG_RULES)
     if config.flags_exclude == "yes":
         for flag in raised:
