@@ -1,5 +1,7 @@
 """RDYN.MediaPlayer (static/js/media.js) in real headless Chromium, on a real server: a WebM
-video and a PNG sequence of a tiny imported database, served by /media under the app's CSP."""
+video and a PNG sequence of a tiny imported database, served by /media under the app's CSP.
+Chromium comes from tests/browser/conftest.py (one Playwright per test run: a second one in
+the same thread fails; no Chromium: a skip, under CI=true a failure)."""
 
 from __future__ import annotations
 
@@ -72,8 +74,6 @@ STOP = """async (clip) => {
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
     """(base URL, database): the app serving a tiny imported database's media and a test page."""
-    if not harness.CHROMIUM.exists():
-        pytest.skip(f"Chromium not found at {harness.CHROMIUM}")
     tmp_path = tmp_path_factory.mktemp("media-player")
     db = import_tiny(tmp_path, video=True)
     url = f"sqlite:///{tmp_path / 'study.sqlite3'}"
@@ -102,16 +102,6 @@ def server(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
     yield f"http://127.0.0.1:{port}", db
     uv.should_exit = True
     thread.join(timeout=10)
-
-
-@pytest.fixture(scope="module")
-def browser(server):  # noqa: ANN201
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as playwright:
-        browser = harness.launch_chromium(playwright)
-        yield browser
-        browser.close()
 
 
 @pytest.fixture
